@@ -1,0 +1,37 @@
+# posenoise: two commands set everything up.
+#   make demo   installs (if needed) and runs the main job on the embedded default data
+#   make test   installs (if needed) and runs the fast test suite
+PYTHON ?= python3
+VENV   := .venv
+PY     := $(VENV)/bin/python
+DATA   ?= ../shared/data
+OUT    ?= runs/demo
+PYTEST_ARGS ?=
+
+STAMP := $(VENV)/.installed
+
+.PHONY: install test test-slow demo clean
+
+install: $(STAMP)
+
+$(STAMP): pyproject.toml scripts/ensure-system-deps.sh
+	@scripts/ensure-system-deps.sh
+	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install --quiet --disable-pip-version-check -e '.[dev]'
+	@$(PY) -c "import open3d, gtsam, filterpy, torch, torchvision, cv2, evo" \
+		|| { echo "error: the environment in $(VENV) does not import; run 'make clean install'" >&2; exit 1; }
+	@touch $@
+
+test: $(STAMP)
+	$(PY) -m pytest $(PYTEST_ARGS)
+
+test-slow: $(STAMP)
+	$(PY) -m pytest -m slow $(PYTEST_ARGS)
+
+# Until the noise/VO/memory pipeline exists, the main job is the trajectory evaluation
+# (APE/RPE, cross-checked against evo) of the real TUM RGB-D trajectories in $(DATA).
+demo: $(STAMP)
+	$(VENV)/bin/posenoise traj demo --data $(DATA) --out $(OUT) --force
+
+clean:
+	rm -rf $(VENV) *.egg-info

@@ -1,0 +1,12 @@
+"""posenoise: visual odometry and pose-noise robustness of embodied scene memory.
+
+Layers (imports point one way): ``geometry``, ``metrics``, ``config`` <- ``datasets`` <- ``noise``,
+``vo`` <- ``robustness`` <- ``cli``. See DESIGN.md and the README.
+"""
+
+from importlib import metadata as _metadata
+
+try:
+    __version__ = _metadata.version("posenoise")
+except _metadata.PackageNotFoundError:  # running from a source tree that is not installed
+    __version__ = "0.0.0+unknown"

@@ -1,0 +1,267 @@
+"""Configuration: dataclasses, the profiles smoke | quick | paper, YAML files and ``--set`` overrides.
+
+The dataclass defaults are the paper's sizes (ANCHORS.md), so each fact lives here once; a profile
+is a YAML file of overrides in ``posenoise/configs/`` that scales them down (``smoke`` for tests
+and CI, ``quick`` for the README's main job on a 2-core laptop). Resolution order::
+
+    defaults (paper) <- profile YAML <- user YAML (--config FILE) <- --set key=value
+
+Every key is checked: an unknown key, a value of the wrong type or an impossible value raises
+:class:`ConfigError` naming the key. Sections are added by the issues that consume them.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Iterable, get_type_hints
+
+import yaml
+
+from posenoise.errors import PosenoiseError
+
+__all__ = [
+    "ConfigError",
+    "PROFILES",
+    "SimConfig",
+    "VOConfig",
+    "MemoryConfig",
+    "QAConfig",
+    "Config",
+    "load_config",
+    "config_to_dict",
+    "config_from_dict",
+    "apply_overrides",
+    "profile_path",
+]
+
+PROFILES = ("smoke", "quick", "paper")
+_PROFILE_DIR = Path(__file__).with_name("configs")
+
+
+class ConfigError(PosenoiseError, ValueError):
+    """A configuration that cannot be used: unknown key, wrong type, impossible value, bad file."""
+
+
+def _positive(obj: Any, *names: str) -> None:
+    for name in names:
+        value = getattr(obj, name)
+        if not value > 0:
+            raise ConfigError(f"{type(obj).section}.{name} must be > 0. Got {value!r}")
+
+
+@dataclass
+class SimConfig:
+    """Embedded simulator: camera and action spec (ANCHORS.md section 2)."""
+
+    section = "sim"
+    image_width: int = 640
+    image_height: int = 480
+    hfov_deg: float = 90.0
+    camera_height_m: float = 1.25
+    agent_radius_m: float = 0.1
+    max_depth_m: float = 10.0
+    action_spec: str = "emqa"  # emqa: 0.10 m / 9 deg; pointnav: 0.25 m / 30 deg
+
+    def __post_init__(self) -> None:
+        _positive(self, "image_width", "image_height", "hfov_deg", "camera_height_m", "agent_radius_m", "max_depth_m")
+        if not self.hfov_deg < 180:
+            raise ConfigError(f"sim.hfov_deg must be < 180. Got {self.hfov_deg}")
+        if self.action_spec not in ("emqa", "pointnav"):
+            raise ConfigError(f"sim.action_spec must be 'emqa' or 'pointnav'. Got {self.action_spec!r}")
+
+
+@dataclass
+class VOConfig:
+    """Learned VO training (ANCHORS.md section 4: PointNav-VO recipe, EMQA's sizes)."""
+
+    section = "vo"
+    image_width: int = 320
+    image_height: int = 240
+    train_pairs_per_action: int = 100_000
+    val_pairs_per_action: int = 20_000
+    epochs: int = 150
+    batch_size: int = 128
+    lr: float = 2.5e-4
+
+    def __post_init__(self) -> None:
+        _positive(self, "image_width", "image_height", "train_pairs_per_action", "val_pairs_per_action",
+                  "epochs", "batch_size", "lr")
+
+
+@dataclass
+class MemoryConfig:
+    """Scene memory (ANCHORS.md section 5: SMNet)."""
+
+    section = "memory"
+    cell_size_m: float = 0.02
+    crop_cells: int = 250
+    feature_dim: int = 64
+    memory_dim: int = 256
+    temporal_segments: int = 20
+
+    def __post_init__(self) -> None:
+        _positive(self, "cell_size_m", "crop_cells", "feature_dim", "memory_dim", "temporal_segments")
+
+
+@dataclass
+class QAConfig:
+    """LingUNet question answering (ANCHORS.md section 6)."""
+
+    section = "qa"
+    question_dim: int = 64
+    lr: float = 2e-4
+    weight_decay: float = 4e-4
+    grad_accumulation: int = 4
+    focal_gamma: float = 2.0
+    min_instance_pixels: int = 100  # our choice: EMQA's threshold was never published
+
+    def __post_init__(self) -> None:
+        _positive(self, "question_dim", "lr", "grad_accumulation", "min_instance_pixels")
+        if self.weight_decay < 0 or self.focal_gamma < 0:
+            raise ConfigError("qa.weight_decay and qa.focal_gamma must be >= 0")
+
+
+@dataclass
+class Config:
+    """The resolved configuration of one run."""
+
+    section = ""
+    profile: str = "paper"
+    seed: int = 0
+    sim: SimConfig = field(default_factory=SimConfig)
+    vo: VOConfig = field(default_factory=VOConfig)
+    memory: MemoryConfig = field(default_factory=MemoryConfig)
+    qa: QAConfig = field(default_factory=QAConfig)
+
+    def __post_init__(self) -> None:
+        if self.profile not in PROFILES:
+            raise ConfigError(f"profile must be one of {', '.join(PROFILES)}. Got {self.profile!r}")
+        if self.seed < 0:
+            raise ConfigError(f"seed must be >= 0. Got {self.seed}")
+
+
+# --------------------------------------------------------------------------------------------
+# dict <-> dataclass, with type checks
+# --------------------------------------------------------------------------------------------
+
+
+def config_to_dict(cfg: Any) -> dict[str, Any]:
+    """The config as plain nested dicts (YAML/JSON-ready)."""
+    return dataclasses.asdict(cfg)
+
+
+def _check_value(key: str, value: Any, expected: type) -> Any:
+    if expected is bool:
+        if isinstance(value, bool):
+            return value
+    elif expected is int:
+        if isinstance(value, int) and not isinstance(value, bool):
+            return value
+    elif expected is float:
+        if isinstance(value, (int, float)) and not isinstance(value, bool):
+            return float(value)
+    elif expected is str:
+        if isinstance(value, str):
+            return value
+    raise ConfigError(f"{key} must be of type {expected.__name__}. Got {value!r} ({type(value).__name__})")
+
+
+def _build(cls: type, data: dict[str, Any], prefix: str) -> Any:
+    if not isinstance(data, dict):
+        raise ConfigError(f"{prefix or 'config'} must be a mapping of keys to values. Got {data!r}")
+    hints = get_type_hints(cls)
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = sorted(set(data) - set(fields))
+    if unknown:
+        key = f"{prefix}{unknown[0]}"
+        raise ConfigError(f"unknown config key {key!r}; known keys: {', '.join(prefix + k for k in fields)}")
+    kwargs = {}
+    for name, value in data.items():
+        hint = hints[name]
+        if dataclasses.is_dataclass(hint):
+            kwargs[name] = _build(hint, value, f"{prefix}{name}.")
+        else:
+            kwargs[name] = _check_value(f"{prefix}{name}", value, hint)
+    try:
+        return cls(**kwargs)
+    except TypeError as e:  # e.g. a section given as a scalar
+        raise ConfigError(f"{prefix or 'config'}: {e}") from None
+
+
+def config_from_dict(data: dict[str, Any]) -> Config:
+    """Build a :class:`Config` from nested dicts, checking every key and type."""
+    return _build(Config, data, "")
+
+
+def _deep_merge(base: dict[str, Any], update: dict[str, Any]) -> dict[str, Any]:
+    out = dict(base)
+    for key, value in update.items():
+        if isinstance(value, dict) and isinstance(out.get(key), dict):
+            out[key] = _deep_merge(out[key], value)
+        else:
+            out[key] = value
+    return out
+
+
+def _read_yaml(path: Path) -> dict[str, Any]:
+    if not path.is_file():
+        raise ConfigError(f"{path}: no such config file")
+    try:
+        data = yaml.safe_load(path.read_text(encoding="utf-8"))
+    except yaml.YAMLError as e:
+        mark = getattr(e, "problem_mark", None)
+        where = f":{mark.line + 1}" if mark is not None else ""
+        raise ConfigError(f"{path}{where}: not valid YAML ({getattr(e, 'problem', e)})") from None
+    if data is None:
+        return {}
+    if not isinstance(data, dict):
+        raise ConfigError(f"{path}: a config file must hold a mapping of keys to values")
+    return data
+
+
+def _parse_override(text: str) -> dict[str, Any]:
+    key, sep, raw = text.partition("=")
+    key = key.strip()
+    if not sep or not key or any(not part for part in key.split(".")):
+        raise ConfigError(f"--set expects key=value with a dotted key such as vo.epochs=3. Got {text!r}")
+    try:
+        value = yaml.safe_load(raw) if raw.strip() else ""
+    except yaml.YAMLError:
+        value = raw
+    nested: dict[str, Any] = {}
+    node = nested
+    parts = key.split(".")
+    for part in parts[:-1]:
+        node = node.setdefault(part, {})
+    node[parts[-1]] = value
+    return nested
+
+
+def apply_overrides(cfg: Config, overrides: Iterable[str]) -> Config:
+    """Apply ``key=value`` overrides (values parsed as YAML scalars) to a config."""
+    data = config_to_dict(cfg)
+    for text in overrides:
+        data = _deep_merge(data, _parse_override(text))
+    return config_from_dict(data)
+
+
+def profile_path(profile: str) -> Path:
+    """The YAML file of a built-in profile."""
+    if profile not in PROFILES:
+        raise ConfigError(f"profile must be one of {', '.join(PROFILES)}. Got {profile!r}")
+    return _PROFILE_DIR / f"{profile}.yaml"
+
+
+def load_config(
+    profile: str = "quick", *, file: str | os.PathLike | None = None, overrides: Iterable[str] = ()
+) -> Config:
+    """Resolve a configuration: paper defaults, then the profile, the user's file, the overrides."""
+    data = _deep_merge(config_to_dict(Config()), _read_yaml(profile_path(profile)))
+    data["profile"] = profile
+    if file is not None:
+        data = _deep_merge(data, _read_yaml(Path(file)))
+    cfg = config_from_dict(data)
+    return apply_overrides(cfg, overrides)

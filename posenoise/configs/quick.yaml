@@ -1,0 +1,17 @@
+# quick: the README's main job on a 2-core laptop, at most 30 minutes end to end.
+# Sized from the measurements in DESIGN.md (VO step 230-330 samples/s at 64x64).
+sim:
+  image_width: 96
+  image_height: 96
+vo:
+  image_width: 64
+  image_height: 64
+  train_pairs_per_action: 5000
+  val_pairs_per_action: 1000
+  epochs: 8
+  batch_size: 64
+memory:
+  cell_size_m: 0.05
+  crop_cells: 128
+  feature_dim: 16
+  memory_dim: 32

@@ -1,0 +1,17 @@
+# smoke: tests and CI, seconds per stage.
+sim:
+  image_width: 32
+  image_height: 32
+vo:
+  image_width: 32
+  image_height: 32
+  train_pairs_per_action: 64
+  val_pairs_per_action: 16
+  epochs: 1
+  batch_size: 16
+memory:
+  cell_size_m: 0.1
+  crop_cells: 32
+  feature_dim: 8
+  memory_dim: 8
+  temporal_segments: 4

@@ -1,0 +1,1 @@
+"""Noise models: LoCoBot actuation noise, independent / cumulative pose noise, sensor noise."""

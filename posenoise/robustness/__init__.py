@@ -1,0 +1,1 @@
+"""Robustness experiments: scene memory, semantic maps, question answering, pose smoothing, plots."""

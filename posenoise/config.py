@@ -163,6 +163,11 @@ def _check_value(key: str, value: Any, expected: type) -> Any:
     elif expected is float:
         if isinstance(value, (int, float)) and not isinstance(value, bool):
             return float(value)
+        if isinstance(value, str):  # PyYAML (YAML 1.1) reads "1e-3", without a dot, as a string
+            try:
+                return float(value)
+            except ValueError:
+                pass
     elif expected is str:
         if isinstance(value, str):
             return value
@@ -171,7 +176,7 @@ def _check_value(key: str, value: Any, expected: type) -> Any:
 
 def _build(cls: type, data: dict[str, Any], prefix: str) -> Any:
     if not isinstance(data, dict):
-        raise ConfigError(f"{prefix or 'config'} must be a mapping of keys to values. Got {data!r}")
+        raise ConfigError(f"{prefix.rstrip('.') or 'config'} must be a mapping of keys to values. Got {data!r}")
     hints = get_type_hints(cls)
     fields = {f.name: f for f in dataclasses.fields(cls)}
     unknown = sorted(set(data) - set(fields))
@@ -188,7 +193,7 @@ def _build(cls: type, data: dict[str, Any], prefix: str) -> Any:
     try:
         return cls(**kwargs)
     except TypeError as e:  # e.g. a section given as a scalar
-        raise ConfigError(f"{prefix or 'config'}: {e}") from None
+        raise ConfigError(f"{prefix.rstrip('.') or 'config'}: {e}") from None
 
 
 def config_from_dict(data: dict[str, Any]) -> Config:

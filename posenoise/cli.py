@@ -63,6 +63,40 @@ def build_parser() -> argparse.ArgumentParser:
     p_demo.add_argument("--force", action="store_true", help="overwrite the results of an earlier run in --out")
     p_demo.add_argument("--json", action="store_true", help="print the result rows as JSON")
 
+    scenes = sub.add_parser("scenes", help="procedural houses of the embedded simulator")
+    scenes_sub = scenes.add_subparsers(dest="scenes_command", metavar="ACTION", required=True)
+    p_smake = scenes_sub.add_parser("make", help="generate N furnished houses (PLY + JSON each)")
+    p_smake.add_argument("--count", type=int, default=10, help="number of houses (default 10)")
+    p_smake.add_argument("--seed", type=int, default=0, help="seed; house k uses the k-th spawned seed (default 0)")
+    p_smake.add_argument("--out", required=True, metavar="DIR", help="output directory")
+    p_smake.add_argument("--force", action="store_true", help="overwrite the results of an earlier run in --out")
+
+    tours = sub.add_parser("tours", help="guided exploration tours through the houses")
+    tours_sub = tours.add_subparsers(dest="tours_command", metavar="ACTION", required=True)
+    p_tmake = tours_sub.add_parser("make", help="one whole-house tour per scene, plus short tours")
+    p_tmake.add_argument("--scenes", required=True, metavar="DIR", help="a directory made by 'posenoise scenes make'")
+    p_tmake.add_argument("--spec", default="emqa", help="action spec: emqa (0.10 m, 9 deg) or pointnav (0.25 m, 30 deg)")
+    p_tmake.add_argument("--seed", type=int, default=0, help="seed of the start rooms, headings, windows (default 0)")
+    p_tmake.add_argument("--short-length", type=int, default=20, help="frames per short tour (default 20)")
+    p_tmake.add_argument("--short-count", type=int, default=50, help="short tours per house, 0 for none (default 50)")
+    p_tmake.add_argument("--out", required=True, metavar="DIR", help="output directory")
+    p_tmake.add_argument("--force", action="store_true", help="overwrite the results of an earlier run in --out")
+
+    sim = sub.add_parser("sim", help="the renderer: preview a scene, benchmark")
+    sim_sub = sim.add_subparsers(dest="sim_command", metavar="ACTION", required=True)
+    p_prev = sim_sub.add_parser("preview", help="PNG: top-down semantic map with a tour, and RGB/depth/semantic frames")
+    p_prev.add_argument("scene", metavar="SCENE", help="a scene file (.json or .ply) made by 'posenoise scenes make'")
+    p_prev.add_argument("--out", required=True, metavar="FILE.png", help="the PNG to write")
+    p_prev.add_argument("--tour", metavar="TOUR", help="a tour file (.json); default: generate one")
+    p_prev.add_argument("--size", type=int, default=128, help="frame size in pixels (default 128)")
+    p_prev.add_argument("--spec", default="emqa", help="action spec of a generated tour (default emqa)")
+    p_prev.add_argument("--seed", type=int, default=0, help="seed of a generated tour (default 0)")
+    p_bench = sim_sub.add_parser("bench", help="frames/s of the full render vs bare cast_rays on the same rays")
+    p_bench.add_argument("--size", type=int, default=128, help="square image size in pixels (default 128)")
+    p_bench.add_argument("--frames", type=int, default=300, help="frames timed (default 300)")
+    p_bench.add_argument("--seed", type=int, default=0, help="seed of the benchmark house (default 0)")
+    p_bench.add_argument("--json", action="store_true", help="print one JSON object")
+
     config = sub.add_parser("config", help="show the resolved configuration of a profile")
     config_sub = config.add_subparsers(dest="config_command", metavar="ACTION", required=True)
     p_show = config_sub.add_parser("show", help="print the resolved configuration as YAML")
@@ -127,6 +161,45 @@ def _cmd_traj(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_scenes(args: argparse.Namespace) -> int:
+    from posenoise.datasets.jobs import make_scenes
+
+    rows = make_scenes(args.count, args.seed, args.out, force=args.force)
+    for r in rows:
+        print(f"{r['scene_id']}: {r['rooms']} rooms, {r['extent_x_m']:.1f} x {r['extent_z_m']:.1f} m, "
+              f"{r['instances']} objects, {r['triangles']} triangles")
+    print(f"{len(rows)} scenes in {args.out}")
+    return 0
+
+
+def _cmd_tours(args: argparse.Namespace) -> int:
+    from posenoise.datasets.jobs import make_tours
+
+    rows = make_tours(args.scenes, args.out, spec=args.spec, seed=args.seed, short_length=args.short_length,
+                      short_count=args.short_count, force=args.force)
+    for r in rows:
+        print(f"{r['tour_id']}: {r['steps']} steps, {r['path_length_m']:.1f} m, rooms {r['rooms_visited']}/{r['rooms']}, "
+              f"{r['collisions']} collisions, {r['short_tours']} short tours")
+    print(f"{len(rows)} tours in {args.out}")
+    return 0
+
+
+def _cmd_sim(args: argparse.Namespace) -> int:
+    from posenoise.datasets.jobs import bench_render, preview_scene
+
+    if args.sim_command == "preview":
+        path = preview_scene(args.scene, args.out, tour_path=args.tour, size=args.size, spec=args.spec, seed=args.seed)
+        print(f"wrote {path}")
+        return 0
+    result = bench_render(size=args.size, frames=args.frames, seed=args.seed)
+    if args.json:
+        print(json.dumps(result))
+    else:
+        print(f"{args.size}x{args.size}, {result['triangles']} triangles: render {result['render_fps']:.0f} frames/s, "
+              f"bare cast_rays {result['raycast_fps']:.0f} frames/s, ratio {result['ratio']:.2f}")
+    return 0
+
+
 def _cmd_config(args: argparse.Namespace) -> int:
     from posenoise.config import config_to_dict, load_config
 
@@ -146,6 +219,12 @@ def main(argv: Sequence[str] | None = None) -> int:
             return _cmd_traj(args)
         if args.command == "config":
             return _cmd_config(args)
+        if args.command == "scenes":
+            return _cmd_scenes(args)
+        if args.command == "tours":
+            return _cmd_tours(args)
+        if args.command == "sim":
+            return _cmd_sim(args)
     except PosenoiseError as e:
         print(f"posenoise: error: {e}", file=sys.stderr)
         return 2

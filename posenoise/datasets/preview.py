@@ -1,0 +1,102 @@
+"""A picture of a scene and a tour: the top-down semantic map with the tour drawn on it, and RGB /
+depth / semantic frames from along the tour, side by side."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+
+from posenoise.datasets.navigation import NavGrid
+from posenoise.datasets.scenes import CATEGORIES, Scene
+from posenoise.datasets.topdown import map_frame_for_scene, topdown_maps
+from posenoise.datasets.tours import Tour
+
+__all__ = ["CATEGORY_COLORS", "colorize_semantic", "preview_figure"]
+
+# RGB in [0, 1] per label: 0 void, then EMQA's 12 categories in order.
+CATEGORY_COLORS = np.array([
+    [0.00, 0.00, 0.00],  # void
+    [0.55, 0.34, 0.29],  # shelving
+    [0.84, 0.15, 0.16],  # fireplace
+    [0.12, 0.47, 0.71],  # bed
+    [1.00, 0.50, 0.05],  # table
+    [0.17, 0.63, 0.17],  # plant
+    [0.58, 0.40, 0.74],  # drawers
+    [0.74, 0.74, 0.13],  # counter
+    [0.09, 0.75, 0.81],  # cabinet
+    [0.97, 0.71, 0.82],  # cushion
+    [0.50, 0.80, 1.00],  # sink
+    [0.89, 0.47, 0.76],  # sofa
+    [0.60, 0.90, 0.45],  # chair
+])
+
+
+def colorize_semantic(labels: np.ndarray) -> np.ndarray:
+    """``(H, W)`` labels 0..12 -> ``(H, W, 3)`` float RGB with :data:`CATEGORY_COLORS`."""
+    return CATEGORY_COLORS[np.clip(labels, 0, len(CATEGORIES))]
+
+
+def preview_figure(scene: Scene, grid: NavGrid, tour: Tour | None, renderer, out: str | os.PathLike, *,
+                   num_frames: int = 3, cell_size_m: float = 0.05) -> Path:
+    """Write a PNG: the top-down map (navigable floor white, walls and clutter grey, objects in
+    category colours, the tour as a line) and ``num_frames`` rows of RGB | depth | semantic frames
+    taken at evenly spaced tour poses (marked on the map)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.patches import Patch
+
+    frame = map_frame_for_scene(scene, cell_size_m=cell_size_m)
+    maps = topdown_maps(scene, frame, samples_per_cell=2)
+    image = np.full(frame.shape + (3,), 0.35)
+    cells = np.argwhere(np.ones(frame.shape, bool))
+    nav = grid.is_navigable(frame.map_to_world(cells)).reshape(frame.shape)
+    image[nav] = 1.0
+    objects = maps.semantic > 0
+    image[objects] = colorize_semantic(maps.semantic)[objects]
+
+    fig = plt.figure(figsize=(15, 1.0 + 3.2 * max(num_frames, 1)), constrained_layout=True)
+    grid_spec = fig.add_gridspec(max(num_frames, 1), 4, width_ratios=[2.2, 1, 1, 1])
+    ax_map = fig.add_subplot(grid_spec[:, 0])
+    extent = (frame.x_min, frame.x_min + frame.cols * cell_size_m, frame.z_min + frame.rows * cell_size_m, frame.z_min)
+    ax_map.imshow(image, extent=extent, interpolation="nearest")
+    ax_map.set_xlabel("x (m)")
+    ax_map.set_ylabel("z (m)")
+    title = f"{scene.scene_id}: {len(scene.rooms)} rooms, {len(scene.instances)} objects"
+    picks: list[int] = []
+    if tour is not None and tour.num_frames:
+        ax_map.plot(tour.poses[:, 0], tour.poses[:, 1], color="k", lw=1.0, alpha=0.8)
+        picks = np.linspace(0, tour.num_frames - 1, num_frames + 2)[1:-1].round().astype(int).tolist()
+        for k, i in enumerate(picks):
+            x, z, yaw = tour.poses[i]
+            ax_map.annotate(str(k + 1), (x, z), color="red", fontsize=11, weight="bold")
+            ax_map.arrow(x, z, -0.5 * np.sin(yaw), -0.5 * np.cos(yaw), color="red", width=0.04)
+        title += f"; tour of {tour.num_steps} {tour.spec} steps"
+    for room in scene.rooms:
+        cx, cz = room.center
+        ax_map.text(cx, cz, room.kind, fontsize=8, ha="center", color="0.2", alpha=0.8)
+    ax_map.set_title(title, fontsize=10)
+    present = sorted(set(np.unique(maps.semantic).tolist()) - {0})
+    ax_map.legend(handles=[Patch(color=CATEGORY_COLORS[c], label=CATEGORIES[c - 1]) for c in present],
+                  loc="upper left", bbox_to_anchor=(0.0, -0.06), ncol=4, fontsize=8, frameon=False)
+    for k, i in enumerate(picks):
+        obs = renderer.render(tour.poses[i])
+        panels = [(obs.rgb, "RGB", None), (obs.depth, "depth (m)", "viridis"),
+                  (colorize_semantic(obs.semantic), "semantic", None)]
+        for j, (img, name, cmap) in enumerate(panels):
+            ax = fig.add_subplot(grid_spec[k, j + 1])
+            shown = ax.imshow(img, cmap=cmap, interpolation="nearest")
+            if cmap is not None:
+                fig.colorbar(shown, ax=ax, fraction=0.046)
+            ax.set_title(f"{k + 1}: {name}", fontsize=9)
+            ax.axis("off")
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_name(f".{out.name}.tmp.png")
+    fig.savefig(tmp, dpi=90)
+    plt.close(fig)
+    os.replace(tmp, out)
+    return out

@@ -1,0 +1,666 @@
+"""The Open3D ray-cast camera: RGB, depth, semantic and instance images of a :class:`Scene`.
+
+Convention (Habitat, see DESIGN.md and :mod:`posenoise.geometry`):
+    world: x right, y up, floor at y = 0. The camera frame is Habitat's too: x right, y up, the
+    camera looks along its -z. An SE(2) agent pose ``(x, z, yaw)`` puts the camera at
+    ``(x, camera_height_m, z)`` with the agent's heading and no pitch or roll
+    (``T_world_camera = se2_to_se3(pose, height_m=camera_height_m)``).
+
+    Pinhole with square pixels (ANCHORS.md section 5): ``fx = fy = (W / 2) / tan(hfov / 2)``,
+    ``cx = W / 2``, ``cy = H / 2``; pixel ``(u, v)`` (column, row; v grows downward) has its centre at
+    ``(u + 0.5, v + 0.5)``, so a point at depth ``z`` seen at ``(u, v)`` has image-frame coordinates
+    ``x = z (u + 0.5 - cx) / fx``, ``y = z (v + 0.5 - cy) / fy`` (Habitat camera frame:
+    ``(x, -y, -z)``).
+
+Images:
+    depth is the z-depth (distance along the optical axis, not along the ray), metres, float32;
+    0 where the ray hits nothing or hits beyond ``max_depth_m``. The semantic, instance and RGB
+    images keep what the ray hits also beyond ``max_depth_m`` (as Habitat's sensors do); rays that
+    hit nothing are black, semantic 0, instance 0.
+
+Appearance: every material (:class:`~posenoise.datasets.scenes.Material`) is a procedural pattern
+evaluated in WORLD coordinates (so it is stable across viewpoints) by planar projection along the
+dominant axis of each triangle's normal: walls facing x use ``(z, y)``, walls facing z use
+``(x, y)``, floors and other near-horizontal faces ``(x, z)``. Patterns (``scale_m`` = feature size):
+
+    solid    the material's colour;
+    checker  squares of side ``scale_m`` alternating ``color`` / ``color2``;
+    stripes  vertical stripes of width ``scale_m`` (along the horizontal surface axis);
+    noise    4-octave periodic value noise, base cell ``scale_m``, blending ``color`` -> ``color2``;
+    grain    wood grain: rings every ``scale_m`` across the vertical surface axis, warped by noise.
+
+Every material, solid included, also gets a fine multiplicative "detail" noise (features of 2.5-5 cm
+and 25 cm, amplitude ``detail``) so that plain walls carry trackable texture for visual odometry.
+Shading is Lambertian, per triangle: ambient + a key light from above + a weak fill light, on the
+triangle's outward normal (scenes keep normals pointing into rooms).
+
+Implementation (the speed target, DESIGN.md: >= 300 frames/s at 128x128 and >= 0.8x the bare
+``cast_rays``): patterns are baked once into an RGBA texture atlas of ``T x T`` tiles (``T = 2 m x
+texels_per_m``, periodic over 2 m), one tile per (material, shade level, projection axis) in use;
+a frame is then one small BLAS product for the rays (rays are separable in u and v), ``cast_rays``,
+and about 25 vectorised numpy/OpenCV calls on the ``H x W`` hit arrays: depth threshold, two label
+lookups, texel addressing (float32 magic-number rounding, bit packing, per-triangle pair
+selection), one atlas gather and an RGBA -> RGB repack. Sampling is nearest texel (no filtering).
+A :class:`Renderer` reuses scratch buffers between frames: use one per thread.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+import zlib
+from dataclasses import dataclass
+from typing import Callable, Sequence
+
+import numpy as np
+
+from posenoise.datasets.scenes import Material, Scene, raycasting_scene
+from posenoise.errors import PosenoiseError
+
+__all__ = [
+    "RenderError",
+    "Camera",
+    "Observation",
+    "NoiseModel",
+    "PATTERNS",
+    "Renderer",
+    "camera_pose",
+    "material_texture",
+    "sample_poses",
+    "render_bench",
+]
+
+PATTERNS = ("solid", "checker", "stripes", "noise", "grain")
+
+# Lighting (directions point towards the light; normalised below).
+_AMBIENT = 0.38
+_KEY_LIGHT = (0.35, 1.0, 0.55)
+_KEY_WEIGHT = 0.52
+_FILL_LIGHT = (-0.6, 0.25, -0.35)
+_FILL_WEIGHT = 0.18
+_SHADE_LEVELS = 32  # per-triangle shade is quantised to 1/32 (one atlas tile per level in use)
+_PERIOD_M = 2.0  # the texture atlas repeats every 2 m in world space
+_DETAIL_FEATURE_M = 0.05
+
+NoiseModel = Callable[[np.ndarray, np.random.Generator], np.ndarray]
+"""A sensor-noise model: ``(clean image, rng) -> noisy image`` of the same shape and dtype
+(RGB: ``(H, W, 3) uint8``; depth: ``(H, W) float32`` metres, 0 = invalid)."""
+
+
+class RenderError(PosenoiseError):
+    """A camera, pose or renderer option that cannot be used."""
+
+
+# --------------------------------------------------------------------------------------------
+# Camera and observation records
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Camera:
+    """A pinhole camera with square pixels.
+
+    Attributes:
+        width: image width W, pixels (positive int).
+        height: image height H, pixels (positive int).
+        hfov_deg: horizontal field of view, degrees, in (0, 180).
+
+    ``fx = fy = (W / 2) / tan(hfov / 2)``, ``cx = W / 2``, ``cy = H / 2`` (pixels); pixel centres
+    at ``(u + 0.5, v + 0.5)``. The vertical field of view follows from the aspect ratio.
+    """
+
+    width: int
+    height: int
+    hfov_deg: float = 90.0
+
+    def __post_init__(self) -> None:
+        for name in ("width", "height"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value <= 0:
+                raise RenderError(f"camera {name} must be a positive integer number of pixels. Got {value!r}")
+            object.__setattr__(self, name, int(value))
+        try:
+            hfov = float(self.hfov_deg)
+        except (TypeError, ValueError):
+            raise RenderError(f"camera hfov_deg must be a number of degrees. Got {self.hfov_deg!r}") from None
+        if not (0.0 < hfov < 180.0):
+            raise RenderError(f"camera hfov_deg must lie in (0, 180) degrees. Got {hfov}")
+        object.__setattr__(self, "hfov_deg", hfov)
+
+    @property
+    def fx(self) -> float:
+        """Focal length in pixels, ``(W / 2) / tan(hfov / 2)``."""
+        return (self.width / 2.0) / math.tan(math.radians(self.hfov_deg) / 2.0)
+
+    @property
+    def fy(self) -> float:
+        """Equal to :attr:`fx` (square pixels; SMNet's 67.5 degree VFOV is not used)."""
+        return self.fx
+
+    @property
+    def cx(self) -> float:
+        return self.width / 2.0
+
+    @property
+    def cy(self) -> float:
+        return self.height / 2.0
+
+    def intrinsics(self) -> np.ndarray:
+        """The ``(3, 3)`` float64 matrix ``[[fx, 0, cx], [0, fy, cy], [0, 0, 1]]`` (pixels)."""
+        return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
+
+    def ray_directions(self) -> np.ndarray:
+        """Per-pixel ray directions in the Habitat camera frame: ``(H, W, 3)`` float32.
+
+        Pixel ``(u, v)`` gets ``((u + 0.5 - cx) / fx, -(v + 0.5 - cy) / fy, -1)``: the z component
+        is -1, so the ray parameter of a hit is its z-depth.
+        """
+        u = (np.arange(self.width, dtype=np.float64) + 0.5 - self.cx) / self.fx
+        v = (np.arange(self.height, dtype=np.float64) + 0.5 - self.cy) / self.fy
+        d = np.empty((self.height, self.width, 3), dtype=np.float32)
+        d[..., 0] = u[None, :]
+        d[..., 1] = -v[:, None]
+        d[..., 2] = -1.0
+        return d
+
+
+@dataclass
+class Observation:
+    """One rendered frame.
+
+    Attributes:
+        rgb: ``(H, W, 3)`` uint8.
+        depth: ``(H, W)`` float32 z-depth in metres; 0 = no hit or beyond the maximum depth.
+        semantic: ``(H, W)`` uint8 category labels, 0 = void / structure, 1..12 = EMQA categories.
+        instance: ``(H, W)`` int32 instance ids, 0 = none.
+    """
+
+    rgb: np.ndarray
+    depth: np.ndarray
+    semantic: np.ndarray
+    instance: np.ndarray
+
+
+def camera_pose(pose: np.ndarray | Sequence[float], *, height_m: float = 1.25) -> np.ndarray:
+    """``T_world_camera`` ``(4, 4)`` float64 of an SE(2) agent pose ``(x, z, yaw)``.
+
+    The camera sits ``height_m`` above the floor, looks along the agent's forward (-z at yaw 0),
+    no pitch or roll; equal to ``geometry.se2_to_se3(pose, height_m=height_m)`` (written out here:
+    it runs once per frame).
+    """
+    p = np.asarray(pose, dtype=np.float64)
+    if p.shape != (3,) or not np.all(np.isfinite(p)):
+        raise RenderError(f"an agent pose must be 3 finite numbers (x, z, yaw). Got {np.asarray(pose).tolist()!r}")
+    x, z, yaw = float(p[0]), float(p[1]), float(p[2])
+    c, s = math.cos(yaw), math.sin(yaw)
+    return np.array([[c, 0.0, s, x], [0.0, 1.0, 0.0, float(height_m)], [-s, 0.0, c, z], [0.0, 0.0, 0.0, 1.0]])
+
+
+# --------------------------------------------------------------------------------------------
+# Procedural textures (evaluated once per material, on a periodic texel grid)
+# --------------------------------------------------------------------------------------------
+
+
+def _value_noise(size: int, cells: int, rng: np.random.Generator) -> np.ndarray:
+    """Periodic value noise on a ``size x size`` grid with ``cells x cells`` lattice cells: [0, 1].
+
+    Random lattice values, smoothstep-interpolated; the grid covers exactly one period, so the
+    result tiles seamlessly. Rows and columns are the two surface axes.
+    """
+    cells = int(max(1, min(cells, size)))
+    lattice = rng.random((cells, cells))
+    x = (np.arange(size) + 0.5) * cells / size
+    i0 = np.floor(x).astype(np.int64)
+    f = x - i0
+    s = f * f * (3.0 - 2.0 * f)
+    i0 %= cells
+    i1 = (i0 + 1) % cells
+    a = lattice[np.ix_(i0, i0)] * (1 - s)[None, :] + lattice[np.ix_(i0, i1)] * s[None, :]
+    b = lattice[np.ix_(i1, i0)] * (1 - s)[None, :] + lattice[np.ix_(i1, i1)] * s[None, :]
+    return a * (1 - s)[:, None] + b * s[:, None]
+
+
+def _fbm(size: int, cells: int, rng: np.random.Generator, *, octaves: int = 4) -> np.ndarray:
+    """Fractal sum of :func:`_value_noise` octaves (cells doubling, amplitude halving), stretched to [0, 1]."""
+    total = np.zeros((size, size))
+    amp = 1.0
+    for o in range(octaves):
+        c = cells * 2**o
+        if c > max(1, size // 2):  # features of at least 2 texels: finer ones would alias
+            break
+        total += amp * _value_noise(size, c, rng)
+        amp *= 0.5
+    lo, hi = total.min(), total.max()
+    return (total - lo) / (hi - lo) if hi > lo else np.zeros_like(total)
+
+
+def material_texture(material: Material, *, texels_per_m: int = 64, detail: float = 0.12,
+                     seed: int = 0) -> np.ndarray:
+    """The material's periodic texture over one 2 m x 2 m period: ``(T, T, 3)`` float32 RGB in [0, 1].
+
+    ``T = 2 * texels_per_m``; element ``[i, j]`` is the colour at surface coordinates
+    ``u = (j + 0.5) / texels_per_m`` (horizontal), ``v = (i + 0.5) / texels_per_m`` (vertical on
+    walls), metres. Feature sizes are rounded so that a whole number of them fits in the period.
+    The patterns are documented in the module docstring; ``detail`` is the amplitude of the fine
+    multiplicative noise every material gets. Unshaded (the renderer applies the lighting).
+
+    Raises:
+        RenderError: an unknown pattern or a non-positive ``scale_m``.
+    """
+    if material.pattern not in PATTERNS:
+        raise RenderError(f"material {material.name!r} has unknown pattern {material.pattern!r}; "
+                          f"expected one of {', '.join(PATTERNS)}")
+    if not (material.scale_m > 0 and math.isfinite(material.scale_m)):
+        raise RenderError(f"material {material.name!r} needs scale_m > 0 metres. Got {material.scale_m}")
+    size = int(round(_PERIOD_M * texels_per_m))
+    rng = np.random.default_rng([int(seed), zlib.crc32(material.name.encode())])
+    coords = (np.arange(size) + 0.5) / size  # fraction of the period
+    u, v = coords[None, :], coords[:, None]
+    # Features per period (at least 2 texels each: finer patterns would alias into pixel noise).
+    n_cells = min(max(1, int(round(_PERIOD_M / material.scale_m))), size // 2)
+    n_pairs = min(max(1, int(round(_PERIOD_M / (2 * material.scale_m)))), size // 4)  # alternations
+    if material.pattern == "solid":
+        w = np.zeros((size, size))
+    elif material.pattern == "checker":
+        w = ((np.floor(u * 2 * n_pairs) + np.floor(v * 2 * n_pairs)) % 2) * np.ones((size, size))
+    elif material.pattern == "stripes":
+        w = (np.floor(u * 2 * n_pairs) % 2) * np.ones((size, size))
+    elif material.pattern == "noise":
+        w = _fbm(size, n_cells, rng)
+    else:  # grain: rings across v, warped by low-frequency noise, sharpened
+        warp = _fbm(size, max(1, n_cells // 4), rng, octaves=3)
+        rings = 0.5 + 0.5 * np.sin(2 * np.pi * (v * n_cells + 2.0 * warp))
+        w = rings**3
+    c1 = np.asarray(material.color, dtype=np.float64)
+    c2 = np.asarray(material.color2, dtype=np.float64)
+    rgb = c1 * (1.0 - w[..., None]) + c2 * w[..., None]
+    if detail > 0:
+        fine_cells = max(1, int(round(_PERIOD_M / _DETAIL_FEATURE_M)))
+        fine = 0.75 * _fbm(size, fine_cells, rng, octaves=2) + 0.25 * _fbm(size, max(1, fine_cells // 8), rng, octaves=2)
+        rgb = rgb * (1.0 + detail * (2.0 * fine[..., None] - 1.0))
+    return np.clip(rgb, 0.0, 1.0).astype(np.float32)
+
+
+def _triangle_normals(scene: Scene) -> np.ndarray:
+    """Unit normals ``(F, 3)`` (zero for degenerate triangles), counter-clockwise winding."""
+    v = scene.vertices[scene.triangles]
+    n = np.cross(v[:, 1] - v[:, 0], v[:, 2] - v[:, 0])
+    norm = np.linalg.norm(n, axis=1, keepdims=True)
+    return np.divide(n, norm, out=np.zeros_like(n), where=norm > 0)
+
+
+def _shade(normals: np.ndarray) -> np.ndarray:
+    """Lambert shade ``(F,)`` in [0, 1]: ambient + key + fill light on the outward normals."""
+    key = np.asarray(_KEY_LIGHT) / np.linalg.norm(_KEY_LIGHT)
+    fill = np.asarray(_FILL_LIGHT) / np.linalg.norm(_FILL_LIGHT)
+    s = _AMBIENT + _KEY_WEIGHT * np.maximum(normals @ key, 0) + _FILL_WEIGHT * np.maximum(normals @ fill, 0)
+    return np.clip(s, 0.0, 1.0)
+
+
+# --------------------------------------------------------------------------------------------
+# The renderer
+# --------------------------------------------------------------------------------------------
+
+
+class Renderer:
+    """Ray-cast RGB, depth, semantic and instance images of one scene with one camera.
+
+    Builds the Open3D raycasting scene, the per-triangle lookup tables and the texture atlas once;
+    each frame costs one ``cast_rays`` plus a few vectorised gathers (see the module docstring).
+
+    Args:
+        scene: the labelled mesh.
+        camera: the pinhole camera.
+        camera_height_m: camera height above the floor (y = 0) for SE(2) agent poses, metres.
+        max_depth_m: depth beyond this is reported as 0 (invalid), metres.
+        texels_per_m: texture resolution (16, 32, 64 or 128 texels per metre); textures repeat
+            every 2 m.
+        detail: amplitude of the fine multiplicative noise on every material (0 = none).
+        texture_seed: seed of the procedural textures (same seed -> same textures).
+        rgb_noise, depth_noise: optional sensor-noise models ``(image, rng) -> image``
+            (:data:`NoiseModel`) applied to the clean RGB / depth when :meth:`render` is given an
+            ``rng``; without ``rng`` the clean images are returned.
+        nthreads: threads of ``cast_rays`` (0 = all cores).
+
+    Example:
+        >>> r = Renderer(scene, Camera(128, 128))           # doctest: +SKIP
+        >>> obs = r.render((0.0, 0.0, 0.0))                 # doctest: +SKIP
+        >>> obs.rgb.shape, obs.depth.dtype                  # doctest: +SKIP
+        ((128, 128, 3), dtype('float32'))
+    """
+
+    def __init__(self, scene: Scene, camera: Camera, *, camera_height_m: float = 1.25,
+                 max_depth_m: float = 10.0, texels_per_m: int = 64, detail: float = 0.12,
+                 texture_seed: int = 0, rgb_noise: NoiseModel | None = None,
+                 depth_noise: NoiseModel | None = None, nthreads: int = 0) -> None:
+        if not isinstance(scene, Scene):
+            raise RenderError(f"scene must be a posenoise Scene. Got {type(scene).__name__}")
+        if not isinstance(camera, Camera):
+            raise RenderError(f"camera must be a Camera. Got {type(camera).__name__}")
+        if not (math.isfinite(camera_height_m)):
+            raise RenderError(f"camera_height_m must be finite. Got {camera_height_m}")
+        if not (max_depth_m > 0 and math.isfinite(max_depth_m)):
+            raise RenderError(f"max_depth_m must be a positive number of metres. Got {max_depth_m}")
+        if texels_per_m not in (16, 32, 64, 128):
+            raise RenderError(f"texels_per_m must be 16, 32, 64 or 128. Got {texels_per_m!r}")
+        if not (0.0 <= detail <= 1.0):
+            raise RenderError(f"detail must lie in [0, 1]. Got {detail}")
+        for name, model in (("rgb_noise", rgb_noise), ("depth_noise", depth_noise)):
+            if model is not None and not callable(model):
+                raise RenderError(f"{name} must be a callable (image, rng) -> image or None. Got {model!r}")
+        self.scene = scene
+        self.camera = camera
+        self.camera_height_m = float(camera_height_m)
+        self.max_depth_m = float(max_depth_m)
+        self.texels_per_m = int(texels_per_m)
+        self.detail = float(detail)
+        self.texture_seed = int(texture_seed)
+        self.rgb_noise = rgb_noise
+        self.depth_noise = depth_noise
+        self.nthreads = int(nthreads)
+
+        import cv2  # RGBA -> RGB repacking (SIMD), much faster than numpy's strided copy
+        import open3d as o3d
+
+        self._cv2 = cv2
+        self._rc = raycasting_scene(scene)
+        self._build_tables()
+        self._build_rays(o3d)
+
+    # ---- setup ---------------------------------------------------------------------------
+
+    def _build_tables(self) -> None:
+        """Per-triangle lookup tables (one sentinel entry at index -1 for 'no hit') and the atlas."""
+        scene = self.scene
+        F = scene.num_triangles
+        normals = _triangle_normals(scene)
+        # Projection axis: the dominant normal component (0: x-facing wall, 1: floor, 2: z-facing wall).
+        axis = np.argmax(np.abs(normals), axis=1)
+        level = np.rint(_shade(normals) * _SHADE_LEVELS).astype(np.int64)
+        key = (scene.material.astype(np.int64) * (_SHADE_LEVELS + 1) + level) * 3 + axis
+        keys, tile_of_tri = np.unique(key, return_inverse=True)
+
+        T = int(round(_PERIOD_M * self.texels_per_m))
+        bits = T.bit_length() - 1  # T = 2**bits, 5 <= bits <= 8
+        self._tile = T
+        self._bits = bits
+        tiles = np.zeros((len(keys) + 1, T, T, 4), dtype=np.uint8)  # RGBA; tile 0: black (no hit)
+        textures: dict[int, np.ndarray] = {}
+        for i, k in enumerate(keys.tolist()):
+            m, rest = divmod(k, 3 * (_SHADE_LEVELS + 1))
+            lv, ax = divmod(rest, 3)
+            if m not in textures:
+                textures[m] = material_texture(scene.materials[m], texels_per_m=self.texels_per_m,
+                                               detail=self.detail, seed=self.texture_seed + m)
+            tex = textures[m] * np.float32(lv / _SHADE_LEVELS)
+            # A tile is indexed [second, first] of its projected pair (see _render): z-facing walls
+            # (x, y) read the texture as is; x-facing walls (y, z) and floors (z, x) read it
+            # transposed, so that the texture's "u" is horizontal on every wall.
+            tile = tex if ax == 2 else tex.transpose(1, 0, 2)
+            tiles[i + 1, ..., :3] = np.rint(tile * 255.0).astype(np.uint8)
+        self._atlas = tiles.reshape(-1, 4).view(np.uint32).reshape(-1)  # one packed RGBA word per texel
+        # One 8-byte record per triangle, gathered once per pixel: word 0 = tile base (a multiple of
+        # T^2 >= 1024) | category << 5 (4 bits) | the bit shift (5 bits) that selects the triangle's
+        # coordinate pair in the packed texel word (see _render); word 1 = instance id. The last
+        # record (index -1, the no-hit id) is all zeros: black tile 0, category 0, instance 0.
+        shift_of_axis = np.array([bits, 2 * bits, 0], dtype=np.uint32)
+        rec = np.zeros((F + 1, 2), dtype=np.uint32)
+        rec[:F, 0] = ((tile_of_tri.astype(np.uint32).ravel() + 1) << np.uint32(2 * bits)) \
+            | (scene.category.astype(np.uint32) << np.uint32(5)) | shift_of_axis[axis]
+        rec[:F, 1] = scene.instance.view(np.uint32)
+        self._records = rec.view(np.uint64).reshape(-1)
+
+    def _build_rays(self, o3d) -> None:
+        """Ray buffers and the small constant factors of the per-frame ray products.
+
+        Camera rays are separable: ``d(u, v) = (x_u, y_v, -1)``. Every per-pixel world quantity
+        that is linear in the ray (the ray itself, the texel-space direction) is then a rank-2
+        product ``[y_v, 1] @ M`` per image row, with ``M`` a tiny product of a per-camera constant
+        and a pose matrix. A frame thus writes its rays with one small BLAS call that reads no
+        per-pixel input (the per-frame cost is memory traffic, and the cache is cold after
+        ``cast_rays``).
+        """
+        cam = self.camera
+        H, W = cam.height, cam.width
+        d = cam.ray_directions()
+        x_u = d[0, :, 0].astype(np.float64)
+        K = float(self.texels_per_m)
+        self._yv1 = np.ones((H, 2), dtype=np.float32)  # (H, 2) rows [y_v, 1]
+        self._yv1[:, 0] = d[:, 0, 1]
+        # Mr (2, 6W): rays = [y_v, 1] @ Mr, Mr = Xr @ Br with Br = [[0, R[:, 0]], [o, -R[:, 2]], [0, R[:, 1]]].
+        self._Xr = np.zeros((2 * W, 3), dtype=np.float32)
+        self._Xr[:W, 2] = 1.0
+        self._Xr[W:, 0] = x_u
+        self._Xr[W:, 1] = 1.0
+        # Mp (3, 2, W): K * world direction, coordinate k = [y_v, 1] @ Mp[k], Mp = Bp @ [x_u; 1]
+        # with Bp rows (0, K R[k, 1]), (K R[k, 0], -K R[k, 2]) for k = 0, 1, 2.
+        self._Xp = np.ones((2, W), dtype=np.float32)
+        self._Xp[0] = x_u
+        self._rays = np.zeros((H * W, 6), dtype=np.float32)
+        self._rays_2d = self._rays.reshape(H, W * 6)
+        self._rays_tensor = o3d.core.Tensor.from_numpy(self._rays)  # shares memory with _rays
+        self._yv1_batch = self._yv1[None]  # (1, H, 2)
+        # Texel coordinates are rounded with the float32 "magic number" trick: adding 1.5 * 2^23
+        # to |x| < 2^22 rounds x to an integer held in the low mantissa bits. Hit points are
+        # capped at 2^20 texels from the camera, camera positions at 2^21 texels from the origin.
+        self._t_cap = np.float32(2**20 / (K * float(np.linalg.norm(d, axis=-1).max())))
+        self._max_origin_m = 2**21 / K
+        if self.max_depth_m >= self._t_cap:
+            raise RenderError(f"max_depth_m must be below {float(self._t_cap):.0f} m. Got {self.max_depth_m}")
+
+    # ---- per frame -------------------------------------------------------------------------
+
+    def _render(self, theta: list[float], rng: np.random.Generator | None) -> Observation:
+        """Render from ``theta = (R row-major (9), origin (3))`` of ``T_world_camera``."""
+        H, W = self.camera.height, self.camera.width
+        ox, oy, oz = theta[9], theta[10], theta[11]
+        if max(abs(ox), abs(oy), abs(oz)) > self._max_origin_m:
+            raise RenderError(f"camera position {[ox, oy, oz]} is beyond the renderer's range "
+                              f"(|coordinate| <= {self._max_origin_m:.0f} m)")
+        r00, r01, r02, r10, r11, r12, r20, r21, r22 = theta[:9]
+        Br = np.array([[0.0, 0.0, 0.0, r00, r10, r20], [ox, oy, oz, -r02, -r12, -r22],
+                       [0.0, 0.0, 0.0, r01, r11, r21]], dtype=np.float32)
+        np.matmul(self._yv1, (self._Xr @ Br).reshape(2, 6 * W), out=self._rays_2d)
+
+        hit = self._rc.cast_rays(self._rays_tensor, nthreads=self.nthreads)
+        t = hit["t_hit"].numpy().reshape(H, W)
+        prim = hit["primitive_ids"].numpy().view(np.int32)  # INVALID_ID -> -1
+        # Scratch space: cast_rays' outputs that the renderer does not use, freshly written and
+        # thus in cache (writing cold buffers costs more than the arithmetic here).
+        P = hit["primitive_normals"].numpy().reshape(3, H, W)
+        packed, tmp = hit["primitive_uvs"].numpy().view(np.uint32).reshape(2, H, W)
+
+        # mode="wrap": the no-hit id -1 reads the last record, the sentinel.
+        rec = self._records.take(prim, mode="wrap").view(np.uint32).reshape(H, W, 2)
+        word = hit["geometry_ids"].numpy().reshape(H, W)  # scratch too
+        np.copyto(word, rec[..., 0])  # contiguous: the bit ops below run 3x faster than strided
+        instance = np.ascontiguousarray(rec[..., 1]).view(np.int32)
+        np.right_shift(word, np.uint32(5), out=tmp)
+        tmp &= np.uint32(15)
+        semantic = tmp.astype(np.uint8)
+
+        # z-depth; 0 beyond the maximum and for no hit (inf): THRESH_TOZERO_INV zeroes values > max.
+        depth = self._cv2.threshold(t, self.max_depth_m, 0.0, self._cv2.THRESH_TOZERO_INV)[1]
+        tc = np.minimum(t, self._t_cap, out=t)  # finite: no hit -> t_cap
+
+        # Texel coordinates of the world hit point, (3, H, W): K * (o + t d) + offset, rounded.
+        b = self._bits
+        K = float(self.texels_per_m)
+        Bp = np.array([[0.0, K * r01], [K * r00, -K * r02], [0.0, K * r11], [K * r10, -K * r12],
+                       [0.0, K * r21], [K * r20, -K * r22]], dtype=np.float32)
+        np.matmul(self._yv1_batch, (Bp @ self._Xp).reshape(3, 2, W), out=P)
+        P *= tc
+        ko = [K * ox, K * oy, K * oz]
+        ko_int = [math.floor(v) for v in ko]
+        P += np.array([v - i for v, i in zip(ko, ko_int)], dtype=np.float32)[:, None, None]
+        P += np.array([i + 1.5 * 2**23 for i in ko_int], dtype=np.float32)[:, None, None]
+        q = P.view(np.uint32)
+        q &= np.uint32(self._tile - 1)  # q_k = texel coordinate mod T
+        # packed = q_x | q_y << b | q_z << 2b | q_x << 3b
+        np.multiply(q[0], np.uint32(1 + (1 << (3 * b))), out=packed)
+        np.left_shift(q[1], np.uint32(b), out=tmp)
+        packed |= tmp
+        np.left_shift(q[2], np.uint32(2 * b), out=tmp)
+        packed |= tmp
+        # The triangle's pair: (packed >> shift) & (T^2 - 1), in its tile: | base.
+        np.bitwise_and(word, np.uint32(31), out=tmp)
+        packed >>= tmp
+        packed &= np.uint32((1 << (2 * b)) - 1)
+        np.bitwise_and(word, ~np.uint32((1 << (2 * b)) - 1), out=tmp)
+        packed |= tmp
+        # Gather into t's buffer (t is no longer needed; N words either way), then RGBA -> RGB.
+        rgba = self._atlas.take(packed.reshape(-1), out=t.reshape(-1).view(np.uint32), mode="clip")
+        rgb = self._cv2.cvtColor(rgba.view(np.uint8).reshape(H, W, 4), self._cv2.COLOR_RGBA2RGB)
+
+        obs = Observation(rgb=rgb, depth=depth, semantic=semantic, instance=instance)
+        if rng is not None:
+            obs = self._apply_noise(obs, rng)
+        return obs
+
+    def render_se3(self, T_world_camera: np.ndarray, *, rng: np.random.Generator | None = None) -> Observation:
+        """Render from a general camera pose.
+
+        Args:
+            T_world_camera: ``(4, 4)`` rigid transform of the camera in the world, Habitat camera
+                convention (the camera looks along its -z, y up, x right).
+            rng: generator for the sensor-noise models; ``None`` (or no models) -> clean images.
+
+        Returns:
+            :class:`Observation` with ``(H, W)`` images; identical inputs give identical bytes.
+
+        Raises:
+            RenderError: not a finite ``(4, 4)`` rigid transform, or a camera beyond the range.
+        """
+        T = np.asarray(T_world_camera, dtype=np.float64)
+        if T.shape != (4, 4) or not np.all(np.isfinite(T)):
+            raise RenderError(f"T_world_camera must be a finite (4, 4) rigid transform. Got shape {T.shape}")
+        R = T[:3, :3]
+        if np.abs(R.T @ R - np.eye(3)).max() > 1e-4 or np.linalg.det(R) < 0:
+            raise RenderError("T_world_camera's 3x3 block is not a rotation (R^T R != I or det < 0)")
+        return self._render(R.ravel().tolist() + T[:3, 3].tolist(), rng)
+
+    def render(self, pose: np.ndarray | Sequence[float], *, rng: np.random.Generator | None = None) -> Observation:
+        """Render from an SE(2) agent pose ``(x, z, yaw)`` (metres, radians).
+
+        The camera is at ``(x, camera_height_m, z)``, looking along the agent's forward, no pitch;
+        the same as ``render_se3(camera_pose(pose, height_m=camera_height_m))``.
+        """
+        try:
+            x, z, yaw = (float(v) for v in pose)
+        except (TypeError, ValueError):
+            raise RenderError(f"an agent pose must be 3 numbers (x, z, yaw). Got {pose!r}") from None
+        if not (math.isfinite(x) and math.isfinite(z) and math.isfinite(yaw)):
+            raise RenderError(f"an agent pose must be finite. Got {(x, z, yaw)}")
+        c, s = math.cos(yaw), math.sin(yaw)
+        return self._render([c, 0.0, s, 0.0, 1.0, 0.0, -s, 0.0, c, x, self.camera_height_m, z], rng)
+
+    def _apply_noise(self, obs: Observation, rng: np.random.Generator) -> Observation:
+        for name, model, expected in (("rgb", self.rgb_noise, np.uint8), ("depth", self.depth_noise, np.float32)):
+            if model is None:
+                continue
+            clean = getattr(obs, name)
+            noisy = np.asarray(model(clean, rng))
+            if noisy.shape != clean.shape or noisy.dtype != expected:
+                raise RenderError(f"{name}_noise must return a {clean.shape} {np.dtype(expected).name} array. "
+                                  f"Got {noisy.shape} {noisy.dtype}")
+            setattr(obs, name, noisy)
+        return obs
+
+
+# --------------------------------------------------------------------------------------------
+# Benchmark
+# --------------------------------------------------------------------------------------------
+
+
+def sample_poses(scene: Scene, n: int, *, rng: np.random.Generator, margin_m: float = 0.3) -> np.ndarray:
+    """``(n, 3)`` random SE(2) poses ``(x, z, yaw)`` for benchmarks.
+
+    Positions are uniform in a random room of ``scene.rooms`` (shrunk by ``margin_m``), or in the
+    scene's bounding box shrunk by 10% per side when it has no rooms; yaw uniform in [-pi, pi).
+    Poses may fall inside furniture: that is fine for timing, not for datasets.
+    """
+    if n <= 0:
+        raise RenderError(f"the number of poses must be positive. Got {n}")
+    rooms = [r for r in scene.rooms if r.x_max - r.x_min > 2 * margin_m and r.z_max - r.z_min > 2 * margin_m]
+    if rooms:
+        boxes = np.array([[r.x_min + margin_m, r.z_min + margin_m, r.x_max - margin_m, r.z_max - margin_m]
+                          for r in rooms])
+        pick = boxes[rng.integers(0, len(rooms), n)]
+    else:
+        lo, hi = scene.bounds
+        span = hi - lo
+        box = [lo[0] + 0.1 * span[0], lo[2] + 0.1 * span[2], hi[0] - 0.1 * span[0], hi[2] - 0.1 * span[2]]
+        pick = np.tile(box, (n, 1))
+    x = rng.uniform(pick[:, 0], pick[:, 2])
+    z = rng.uniform(pick[:, 1], pick[:, 3])
+    yaw = rng.uniform(-np.pi, np.pi, n)
+    return np.stack([x, z, yaw], axis=1)
+
+
+def render_bench(scene: Scene, *, size: int = 128, frames: int = 300, warmup: int = 20,
+                 poses: np.ndarray | None = None, hfov_deg: float = 90.0, seed: int = 0,
+                 chunk: int = 25) -> dict:
+    """Frames/s of the full render vs the bare Open3D ``cast_rays`` of the very same rays.
+
+    Both run in the same process on the same raycasting scene, interleaved in chunks of ``chunk``
+    poses (render the chunk, then cast its prepared rays bare), so machine load affects both alike.
+    The full render includes ray generation, ``cast_rays`` and all post-processing (RGB, depth,
+    semantic, instance); the bare figure is ``cast_rays`` alone on ray tensors prepared outside the
+    timer.
+
+    Args:
+        scene: the scene to render.
+        size: image width = height, pixels.
+        frames: timed frames (poses cycle if fewer poses are given).
+        warmup: untimed frames of each kind first.
+        poses: ``(P, 3)`` SE(2) poses; default: ``frames`` poses from :func:`sample_poses` with ``seed``.
+
+    Returns:
+        ``{"render_fps", "raycast_fps", "ratio" (render / raycast), "size", "frames", "triangles"}``.
+    """
+    import open3d as o3d
+
+    if frames <= 0 or warmup < 0 or chunk <= 0:
+        raise RenderError(f"frames and chunk must be positive, warmup >= 0. Got {frames}, {chunk}, {warmup}")
+    renderer = Renderer(scene, Camera(size, size, hfov_deg))
+    if poses is None:
+        poses = sample_poses(scene, frames, rng=np.random.default_rng(seed))
+    poses = np.asarray(poses, dtype=np.float64).reshape(-1, 3)
+    order = np.arange(frames) % len(poses)
+    rc, nthreads = renderer._rc, renderer.nthreads
+
+    def prepared(indices: np.ndarray) -> list:
+        out = []
+        for i in indices:
+            renderer.render(poses[i])  # leaves the pose's rays in the renderer's ray buffer
+            out.append(o3d.core.Tensor(renderer._rays.copy()))
+        return out
+
+    for i in order[:warmup]:
+        renderer.render(poses[i])
+    for rays in prepared(order[:warmup]):
+        rc.cast_rays(rays, nthreads=nthreads)
+
+    t_render = t_cast = 0.0
+    for start in range(0, frames, chunk):
+        idx = order[start:start + chunk]
+        rays_list = prepared(idx)
+        t0 = time.perf_counter()
+        for i in idx:
+            renderer.render(poses[i])
+        t1 = time.perf_counter()
+        for rays in rays_list:
+            rc.cast_rays(rays, nthreads=nthreads)
+        t2 = time.perf_counter()
+        t_render += t1 - t0
+        t_cast += t2 - t1
+    render_fps = frames / t_render
+    raycast_fps = frames / t_cast
+    return {
+        "render_fps": render_fps,
+        "raycast_fps": raycast_fps,
+        "ratio": render_fps / raycast_fps,
+        "size": int(size),
+        "frames": int(frames),
+        "triangles": scene.num_triangles,
+    }

@@ -36,12 +36,11 @@ triangle's outward normal (scenes keep normals pointing into rooms).
 
 Implementation (the speed target, DESIGN.md: >= 300 frames/s at 128x128 and >= 0.8x the bare
 ``cast_rays``): patterns are baked once into an RGBA texture atlas of ``T x T`` tiles (``T = 2 m x
-texels_per_m``, periodic over 2 m), one tile per (material, shade level, projection axis) in use;
-a frame is then one small BLAS product for the rays (rays are separable in u and v), ``cast_rays``,
-and about 25 vectorised numpy/OpenCV calls on the ``H x W`` hit arrays: depth threshold, two label
-lookups, texel addressing (float32 magic-number rounding, bit packing, per-triangle pair
-selection), one atlas gather and an RGBA -> RGB repack. Sampling is nearest texel (no filtering).
-A :class:`Renderer` reuses scratch buffers between frames: use one per thread.
+texels_per_m``, periodic over 2 m), one tile per material; a frame is then one loop writing the
+rays (rays are separable in u and v), ``cast_rays``, and one fused per-pixel loop (both compiled
+with numba, :mod:`posenoise.datasets._render_kernels`) for depth, labels, the nearest texel of
+the world hit point and its flat shade. Sampling is nearest texel (no filtering).
+A :class:`Renderer` reuses its ray buffer between frames: use one per thread.
 """
 
 from __future__ import annotations
@@ -54,6 +53,7 @@ from typing import Callable, Sequence
 
 import numpy as np
 
+from posenoise.datasets._render_kernels import shade, write_rays
 from posenoise.datasets.scenes import Material, Scene, raycasting_scene
 from posenoise.errors import PosenoiseError
 
@@ -78,7 +78,7 @@ _KEY_LIGHT = (0.35, 1.0, 0.55)
 _KEY_WEIGHT = 0.52
 _FILL_LIGHT = (-0.6, 0.25, -0.35)
 _FILL_WEIGHT = 0.18
-_SHADE_LEVELS = 32  # per-triangle shade is quantised to 1/32 (one atlas tile per level in use)
+_SHADE_LEVELS = 32  # per-triangle shade is quantised to 1/32
 _PERIOD_M = 2.0  # the texture atlas repeats every 2 m in world space
 _DETAIL_FEATURE_M = 0.05
 
@@ -359,10 +359,8 @@ class Renderer:
         self.depth_noise = depth_noise
         self.nthreads = int(nthreads)
 
-        import cv2  # RGBA -> RGB repacking (SIMD), much faster than numpy's strided copy
         import open3d as o3d
 
-        self._cv2 = cv2
         self._rc = raycasting_scene(scene)
         self._build_tables()
         self._build_rays(o3d)
@@ -370,149 +368,66 @@ class Renderer:
     # ---- setup ---------------------------------------------------------------------------
 
     def _build_tables(self) -> None:
-        """Per-triangle lookup tables (one sentinel entry at index -1 for 'no hit') and the atlas."""
+        """The texture atlas (one tile per material) and the per-triangle lookup tables."""
         scene = self.scene
-        F = scene.num_triangles
         normals = _triangle_normals(scene)
-        # Projection axis: the dominant normal component (0: x-facing wall, 1: floor, 2: z-facing wall).
-        axis = np.argmax(np.abs(normals), axis=1)
-        level = np.rint(_shade(normals) * _SHADE_LEVELS).astype(np.int64)
-        key = (scene.material.astype(np.int64) * (_SHADE_LEVELS + 1) + level) * 3 + axis
-        keys, tile_of_tri = np.unique(key, return_inverse=True)
-
         T = int(round(_PERIOD_M * self.texels_per_m))
-        bits = T.bit_length() - 1  # T = 2**bits, 5 <= bits <= 8
         self._tile = T
-        self._bits = bits
-        tiles = np.zeros((len(keys) + 1, T, T, 4), dtype=np.uint8)  # RGBA; tile 0: black (no hit)
-        textures: dict[int, np.ndarray] = {}
-        for i, k in enumerate(keys.tolist()):
-            m, rest = divmod(k, 3 * (_SHADE_LEVELS + 1))
-            lv, ax = divmod(rest, 3)
-            if m not in textures:
-                textures[m] = material_texture(scene.materials[m], texels_per_m=self.texels_per_m,
-                                               detail=self.detail, seed=self.texture_seed + m)
-            tex = textures[m] * np.float32(lv / _SHADE_LEVELS)
-            # A tile is indexed [second, first] of its projected pair (see _render): z-facing walls
-            # (x, y) read the texture as is; x-facing walls (y, z) and floors (z, x) read it
-            # transposed, so that the texture's "u" is horizontal on every wall.
-            tile = tex if ax == 2 else tex.transpose(1, 0, 2)
-            tiles[i + 1, ..., :3] = np.rint(tile * 255.0).astype(np.uint8)
-        self._atlas = tiles.reshape(-1, 4).view(np.uint32).reshape(-1)  # one packed RGBA word per texel
-        # One 8-byte record per triangle, gathered once per pixel: word 0 = tile base (a multiple of
-        # T^2 >= 1024) | category << 5 (4 bits) | the bit shift (5 bits) that selects the triangle's
-        # coordinate pair in the packed texel word (see _render); word 1 = instance id. The last
-        # record (index -1, the no-hit id) is all zeros: black tile 0, category 0, instance 0.
-        shift_of_axis = np.array([bits, 2 * bits, 0], dtype=np.uint32)
-        rec = np.zeros((F + 1, 2), dtype=np.uint32)
-        rec[:F, 0] = ((tile_of_tri.astype(np.uint32).ravel() + 1) << np.uint32(2 * bits)) \
-            | (scene.category.astype(np.uint32) << np.uint32(5)) | shift_of_axis[axis]
-        rec[:F, 1] = scene.instance.view(np.uint32)
-        self._records = rec.view(np.uint64).reshape(-1)
+        # Atlas: tile 0 is black (no hit), tile m + 1 is material m's texture, one packed RGBA
+        # word per texel, indexed [row, column] = [second, first] of the projected pair.
+        tiles = np.zeros((len(scene.materials) + 1, T, T, 4), dtype=np.uint8)
+        for m in np.unique(scene.material).tolist():
+            tex = material_texture(scene.materials[m], texels_per_m=self.texels_per_m, detail=self.detail,
+                                   seed=self.texture_seed + m)
+            tiles[m + 1, ..., :3] = np.rint(tex * 255.0).astype(np.uint8)
+        self._atlas = tiles.reshape(-1, 4).view(np.uint32).reshape(-1)
+        # Per-triangle tables, with one sentinel entry at the end for the no-hit id (-1): black
+        # tile 0, void, no instance. Projection axis: the dominant normal component (0: x-facing
+        # wall, 1: floor/ceiling, 2: z-facing wall). Shade: flat Lambert, quantised to 1/32.
+        axis = np.argmax(np.abs(normals), axis=1)
+        shade_level = np.rint(_shade(normals) * _SHADE_LEVELS) / _SHADE_LEVELS
+        self._tile_base = np.append((scene.material.astype(np.int64) + 1) * T * T, np.int64(0))
+        self._axis_table = np.append(axis.astype(np.uint8), np.uint8(2))
+        self._shade_table = np.append(shade_level.astype(np.float32), np.float32(0.0))
+        self._category_table = np.append(scene.category, np.uint8(0))
+        self._instance_table = np.append(scene.instance, np.int32(0))
 
     def _build_rays(self, o3d) -> None:
-        """Ray buffers and the small constant factors of the per-frame ray products.
+        """The ray buffer (shared with an Open3D tensor) and the camera's separable directions.
 
-        Camera rays are separable: ``d(u, v) = (x_u, y_v, -1)``. Every per-pixel world quantity
-        that is linear in the ray (the ray itself, the texel-space direction) is then a rank-2
-        product ``[y_v, 1] @ M`` per image row, with ``M`` a tiny product of a per-camera constant
-        and a pose matrix. A frame thus writes its rays with one small BLAS call that reads no
-        per-pixel input (the per-frame cost is memory traffic, and the cache is cold after
-        ``cast_rays``).
+        Camera rays are separable: pixel ``(u, v)`` looks along ``(x_u, y_v, -1)`` in the camera
+        frame, so a frame writes its world rays from ``W + H`` numbers and the rotation.
         """
         cam = self.camera
         H, W = cam.height, cam.width
         d = cam.ray_directions()
-        x_u = d[0, :, 0].astype(np.float64)
-        K = float(self.texels_per_m)
-        self._yv1 = np.ones((H, 2), dtype=np.float32)  # (H, 2) rows [y_v, 1]
-        self._yv1[:, 0] = d[:, 0, 1]
-        # Mr (2, 6W): rays = [y_v, 1] @ Mr, Mr = Xr @ Br with Br = [[0, R[:, 0]], [o, -R[:, 2]], [0, R[:, 1]]].
-        self._Xr = np.zeros((2 * W, 3), dtype=np.float32)
-        self._Xr[:W, 2] = 1.0
-        self._Xr[W:, 0] = x_u
-        self._Xr[W:, 1] = 1.0
-        # Mp (3, 2, W): K * world direction, coordinate k = [y_v, 1] @ Mp[k], Mp = Bp @ [x_u; 1]
-        # with Bp rows (0, K R[k, 1]), (K R[k, 0], -K R[k, 2]) for k = 0, 1, 2.
-        self._Xp = np.ones((2, W), dtype=np.float32)
-        self._Xp[0] = x_u
+        self._x_u = np.ascontiguousarray(d[0, :, 0], dtype=np.float32)
+        self._y_v = np.ascontiguousarray(d[:, 0, 1], dtype=np.float32)
         self._rays = np.zeros((H * W, 6), dtype=np.float32)
-        self._rays_2d = self._rays.reshape(H, W * 6)
         self._rays_tensor = o3d.core.Tensor.from_numpy(self._rays)  # shares memory with _rays
-        self._yv1_batch = self._yv1[None]  # (1, H, 2)
-        # Texel coordinates are rounded with the float32 "magic number" trick: adding 1.5 * 2^23
-        # to |x| < 2^22 rounds x to an integer held in the low mantissa bits. Hit points are
-        # capped at 2^20 texels from the camera, camera positions at 2^21 texels from the origin.
-        self._t_cap = np.float32(2**20 / (K * float(np.linalg.norm(d, axis=-1).max())))
-        self._max_origin_m = 2**21 / K
-        if self.max_depth_m >= self._t_cap:
-            raise RenderError(f"max_depth_m must be below {float(self._t_cap):.0f} m. Got {self.max_depth_m}")
 
     # ---- per frame -------------------------------------------------------------------------
 
-    def _render(self, theta: list[float], rng: np.random.Generator | None) -> Observation:
-        """Render from ``theta = (R row-major (9), origin (3))`` of ``T_world_camera``."""
+    def _render(self, R: np.ndarray, origin: np.ndarray, rng: np.random.Generator | None) -> Observation:
+        """Render from the rotation ``R (3, 3)`` and position ``origin (3,)`` of ``T_world_camera``.
+
+        Per frame: write the rays, one ``cast_rays``, one fused per-pixel pass (numba, parallel
+        over rows) for RGB, depth, semantic and instance.
+        """
         H, W = self.camera.height, self.camera.width
-        ox, oy, oz = theta[9], theta[10], theta[11]
-        if max(abs(ox), abs(oy), abs(oz)) > self._max_origin_m:
-            raise RenderError(f"camera position {[ox, oy, oz]} is beyond the renderer's range "
-                              f"(|coordinate| <= {self._max_origin_m:.0f} m)")
-        r00, r01, r02, r10, r11, r12, r20, r21, r22 = theta[:9]
-        Br = np.array([[0.0, 0.0, 0.0, r00, r10, r20], [ox, oy, oz, -r02, -r12, -r22],
-                       [0.0, 0.0, 0.0, r01, r11, r21]], dtype=np.float32)
-        np.matmul(self._yv1, (self._Xr @ Br).reshape(2, 6 * W), out=self._rays_2d)
-
+        write_rays(self._rays, self._x_u, self._y_v, R, origin)
         hit = self._rc.cast_rays(self._rays_tensor, nthreads=self.nthreads)
-        t = hit["t_hit"].numpy().reshape(H, W)
-        prim = hit["primitive_ids"].numpy().view(np.int32)  # INVALID_ID -> -1
-        # Scratch space: cast_rays' outputs that the renderer does not use, freshly written and
-        # thus in cache (writing cold buffers costs more than the arithmetic here).
-        P = hit["primitive_normals"].numpy().reshape(3, H, W)
-        packed, tmp = hit["primitive_uvs"].numpy().view(np.uint32).reshape(2, H, W)
-
-        # mode="wrap": the no-hit id -1 reads the last record, the sentinel.
-        rec = self._records.take(prim, mode="wrap").view(np.uint32).reshape(H, W, 2)
-        word = hit["geometry_ids"].numpy().reshape(H, W)  # scratch too
-        np.copyto(word, rec[..., 0])  # contiguous: the bit ops below run 3x faster than strided
-        instance = np.ascontiguousarray(rec[..., 1]).view(np.int32)
-        np.right_shift(word, np.uint32(5), out=tmp)
-        tmp &= np.uint32(15)
-        semantic = tmp.astype(np.uint8)
-
-        # z-depth; 0 beyond the maximum and for no hit (inf): THRESH_TOZERO_INV zeroes values > max.
-        depth = self._cv2.threshold(t, self.max_depth_m, 0.0, self._cv2.THRESH_TOZERO_INV)[1]
-        tc = np.minimum(t, self._t_cap, out=t)  # finite: no hit -> t_cap
-
-        # Texel coordinates of the world hit point, (3, H, W): K * (o + t d) + offset, rounded.
-        b = self._bits
-        K = float(self.texels_per_m)
-        Bp = np.array([[0.0, K * r01], [K * r00, -K * r02], [0.0, K * r11], [K * r10, -K * r12],
-                       [0.0, K * r21], [K * r20, -K * r22]], dtype=np.float32)
-        np.matmul(self._yv1_batch, (Bp @ self._Xp).reshape(3, 2, W), out=P)
-        P *= tc
-        ko = [K * ox, K * oy, K * oz]
-        ko_int = [math.floor(v) for v in ko]
-        P += np.array([v - i for v, i in zip(ko, ko_int)], dtype=np.float32)[:, None, None]
-        P += np.array([i + 1.5 * 2**23 for i in ko_int], dtype=np.float32)[:, None, None]
-        q = P.view(np.uint32)
-        q &= np.uint32(self._tile - 1)  # q_k = texel coordinate mod T
-        # packed = q_x | q_y << b | q_z << 2b | q_x << 3b
-        np.multiply(q[0], np.uint32(1 + (1 << (3 * b))), out=packed)
-        np.left_shift(q[1], np.uint32(b), out=tmp)
-        packed |= tmp
-        np.left_shift(q[2], np.uint32(2 * b), out=tmp)
-        packed |= tmp
-        # The triangle's pair: (packed >> shift) & (T^2 - 1), in its tile: | base.
-        np.bitwise_and(word, np.uint32(31), out=tmp)
-        packed >>= tmp
-        packed &= np.uint32((1 << (2 * b)) - 1)
-        np.bitwise_and(word, ~np.uint32((1 << (2 * b)) - 1), out=tmp)
-        packed |= tmp
-        # Gather into t's buffer (t is no longer needed; N words either way), then RGBA -> RGB.
-        rgba = self._atlas.take(packed.reshape(-1), out=t.reshape(-1).view(np.uint32), mode="clip")
-        rgb = self._cv2.cvtColor(rgba.view(np.uint8).reshape(H, W, 4), self._cv2.COLOR_RGBA2RGB)
-
-        obs = Observation(rgb=rgb, depth=depth, semantic=semantic, instance=instance)
+        t = hit["t_hit"].numpy().reshape(-1)
+        prim = hit["primitive_ids"].numpy().reshape(-1).view(np.int32)  # INVALID_ID -> -1
+        rgb = np.empty((H * W, 3), np.uint8)
+        depth = np.empty(H * W, np.float32)
+        semantic = np.empty(H * W, np.uint8)
+        instance = np.empty(H * W, np.int32)
+        shade(t, prim, self._rays, W, float(self.texels_per_m), self._tile_base, self._axis_table,
+              self._shade_table, self._category_table, self._instance_table, self._atlas, self._tile, self.max_depth_m,
+              rgb, depth, semantic, instance)
+        obs = Observation(rgb=rgb.reshape(H, W, 3), depth=depth.reshape(H, W), semantic=semantic.reshape(H, W),
+                          instance=instance.reshape(H, W))
         if rng is not None:
             obs = self._apply_noise(obs, rng)
         return obs
@@ -537,7 +452,7 @@ class Renderer:
         R = T[:3, :3]
         if np.abs(R.T @ R - np.eye(3)).max() > 1e-4 or np.linalg.det(R) < 0:
             raise RenderError("T_world_camera's 3x3 block is not a rotation (R^T R != I or det < 0)")
-        return self._render(R.ravel().tolist() + T[:3, 3].tolist(), rng)
+        return self._render(np.ascontiguousarray(R), np.ascontiguousarray(T[:3, 3]), rng)
 
     def render(self, pose: np.ndarray | Sequence[float], *, rng: np.random.Generator | None = None) -> Observation:
         """Render from an SE(2) agent pose ``(x, z, yaw)`` (metres, radians).
@@ -552,7 +467,8 @@ class Renderer:
         if not (math.isfinite(x) and math.isfinite(z) and math.isfinite(yaw)):
             raise RenderError(f"an agent pose must be finite. Got {(x, z, yaw)}")
         c, s = math.cos(yaw), math.sin(yaw)
-        return self._render([c, 0.0, s, 0.0, 1.0, 0.0, -s, 0.0, c, x, self.camera_height_m, z], rng)
+        R = np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])  # rotation_y(yaw)
+        return self._render(R, np.array([x, self.camera_height_m, z]), rng)
 
     def _apply_noise(self, obs: Observation, rng: np.random.Generator) -> Observation:
         for name, model, expected in (("rgb", self.rgb_noise, np.uint8), ("depth", self.depth_noise, np.float32)):

@@ -1,0 +1,107 @@
+"""Per-pixel kernels of the renderer, compiled with numba.
+
+These two loops are the whole per-frame work besides Open3D's ``cast_rays``. ``cache=True``
+stores the compiled code in ``__pycache__``, so only the first run on a machine pays the
+compilation (about 1 s).
+
+They run on one thread on purpose. Measured on the 2-core machine: a numba ``parallel=True``
+version (workqueue layer) made frames slower, and the OpenMP layer halved the frame rate, because
+their threads compete with Open3D's TBB workers that ``cast_rays`` uses on both cores. A gap of
+300 us or more between two ``cast_rays`` calls also makes the next call about 20 % slower (TBB's
+workers go to sleep), which bounds the render / bare ``cast_rays`` ratio whatever the per-pixel
+code costs.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+
+
+@njit(cache=True, nogil=True)
+def write_rays(rays: np.ndarray, x_u: np.ndarray, y_v: np.ndarray, R: np.ndarray, origin: np.ndarray) -> None:
+    """Fill ``rays (H * W, 6) float32`` with the world rays of a pinhole camera at ``origin``.
+
+    The camera-frame direction of pixel ``(u, v)`` is ``(x_u[u], y_v[v], -1)`` (Habitat camera:
+    looks along -z), so its world direction is ``R @ (x_u, y_v, -1)`` with ``R`` the camera's
+    rotation; the -1 makes Open3D's ``t_hit`` the z-depth.
+    """
+    H = y_v.shape[0]
+    W = x_u.shape[0]
+    ox, oy, oz = origin[0], origin[1], origin[2]
+    for v in range(H):
+        y = y_v[v]
+        bx = R[0, 1] * y - R[0, 2]
+        by = R[1, 1] * y - R[1, 2]
+        bz = R[2, 1] * y - R[2, 2]
+        for u in range(W):
+            x = x_u[u]
+            i = v * W + u
+            rays[i, 0] = ox
+            rays[i, 1] = oy
+            rays[i, 2] = oz
+            rays[i, 3] = R[0, 0] * x + bx
+            rays[i, 4] = R[1, 0] * x + by
+            rays[i, 5] = R[2, 0] * x + bz
+
+
+@njit(cache=True, nogil=True)
+def shade(t: np.ndarray, prim: np.ndarray, rays: np.ndarray, width: int, texels_per_m: float,
+          tile_base: np.ndarray, axis: np.ndarray, shade_factor: np.ndarray, category: np.ndarray,
+          instance: np.ndarray,
+          atlas: np.ndarray, tile: int, max_depth_m: float, rgb: np.ndarray, depth: np.ndarray,
+          semantic: np.ndarray, instance_out: np.ndarray) -> None:
+    """Turn ``cast_rays`` results into the four images (flattened to ``N = H * W`` pixels).
+
+    Args:
+        t: ``(N,)`` float32 hit distances (z-depth), ``inf`` for no hit.
+        prim: ``(N,)`` int32 triangle ids, -1 for no hit.
+        rays: ``(N, 6)`` the rays cast (origin, world direction).
+        tile_base, axis, shade_factor, category, instance: per-triangle tables of length
+            ``F + 1``; entry ``F`` is the no-hit sentinel (black tile, void, no instance).
+        atlas: packed RGBA texels, one ``tile x tile`` texture per material at ``tile_base``.
+            The hit point's world texel coordinates ``q = floor(texels_per_m * p) mod tile`` are
+            projected to a pair ``(first, second)``: ``(x, y)`` on z-facing surfaces (``axis``
+            2), read at ``[second, first]``; ``(y, z)`` on x-facing walls (0) and ``(z, x)`` on
+            floors and ceilings (1), read transposed at ``[first, second]``, so that the
+            texture's horizontal axis is horizontal on every wall. The texel's RGB is multiplied
+            by the triangle's shade.
+        rgb, depth, semantic, instance_out: the outputs, ``(N, 3)`` uint8, ``(N,)`` float32
+            (0 beyond ``max_depth_m`` and for no hit), ``(N,)`` uint8, ``(N,)`` int32.
+    """
+    n = t.shape[0]
+    sentinel = tile_base.shape[0] - 1
+    mask = tile - 1
+    rows = n // width
+    for r in range(rows):
+        for i in range(r * width, (r + 1) * width):
+            p = prim[i]
+            k = p if p >= 0 else sentinel
+            semantic[i] = category[k]
+            instance_out[i] = instance[k]
+            ti = t[i]
+            depth[i] = ti if ti <= max_depth_m else np.float32(0.0)
+            if p < 0:
+                rgb[i, 0] = 0
+                rgb[i, 1] = 0
+                rgb[i, 2] = 0
+                continue
+            s = texels_per_m * ti
+            qx = np.int64(math.floor(texels_per_m * rays[i, 0] + s * rays[i, 3])) & mask
+            qy = np.int64(math.floor(texels_per_m * rays[i, 1] + s * rays[i, 4])) & mask
+            qz = np.int64(math.floor(texels_per_m * rays[i, 2] + s * rays[i, 5])) & mask
+            a = axis[k]
+            if a == 0:
+                index = qy * tile + qz
+            elif a == 1:
+                index = qz * tile + qx
+            else:
+                index = qy * tile + qx
+            texel = atlas[tile_base[k] + index]
+            f = shade_factor[k]
+            rgb[i, 0] = np.uint8(np.float32(texel & 255) * f + np.float32(0.5))
+            rgb[i, 1] = np.uint8(np.float32((texel >> 8) & 255) * f + np.float32(0.5))
+            rgb[i, 2] = np.uint8(np.float32((texel >> 16) & 255) * f + np.float32(0.5))

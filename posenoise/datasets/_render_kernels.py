@@ -49,17 +49,18 @@ def write_rays(rays: np.ndarray, x_u: np.ndarray, y_v: np.ndarray, R: np.ndarray
 
 
 @njit(cache=True, nogil=True)
-def shade(t: np.ndarray, prim: np.ndarray, rays: np.ndarray, width: int, texels_per_m: float,
-          tile_base: np.ndarray, axis: np.ndarray, shade_factor: np.ndarray, category: np.ndarray,
-          instance: np.ndarray,
-          atlas: np.ndarray, tile: int, max_depth_m: float, rgb: np.ndarray, depth: np.ndarray,
-          semantic: np.ndarray, instance_out: np.ndarray) -> None:
+def shade(t: np.ndarray, prim: np.ndarray, x_u: np.ndarray, y_v: np.ndarray, R: np.ndarray, origin: np.ndarray,
+          texels_per_m: float, tile_base: np.ndarray, axis: np.ndarray, shade_factor: np.ndarray,
+          category: np.ndarray, instance: np.ndarray, atlas: np.ndarray, tile: int, max_depth_m: float,
+          rgb: np.ndarray, depth: np.ndarray, semantic: np.ndarray, instance_out: np.ndarray) -> None:
     """Turn ``cast_rays`` results into the four images (flattened to ``N = H * W`` pixels).
 
     Args:
-        t: ``(N,)`` float32 hit distances (z-depth), ``inf`` for no hit.
+        t: ``(N,)`` float32 hit distances (z-depth, as the rays of :func:`write_rays` have a
+            camera-frame z of -1), ``inf`` for no hit.
         prim: ``(N,)`` int32 triangle ids, -1 for no hit.
-        rays: ``(N, 6)`` the rays cast (origin, world direction).
+        x_u, y_v, R, origin: the camera of :func:`write_rays` (the world hit point of pixel
+            ``(u, v)`` is ``origin + t R (x_u, y_v, -1)``, recomputed here rather than read back).
         tile_base, axis, shade_factor, category, instance: per-triangle tables of length
             ``F + 1``; entry ``F`` is the no-hit sentinel (black tile, void, no instance).
         atlas: packed RGBA texels, one ``tile x tile`` texture per material at ``tile_base``.
@@ -72,12 +73,18 @@ def shade(t: np.ndarray, prim: np.ndarray, rays: np.ndarray, width: int, texels_
         rgb, depth, semantic, instance_out: the outputs, ``(N, 3)`` uint8, ``(N,)`` float32
             (0 beyond ``max_depth_m`` and for no hit), ``(N,)`` uint8, ``(N,)`` int32.
     """
-    n = t.shape[0]
+    H = y_v.shape[0]
+    W = x_u.shape[0]
     sentinel = tile_base.shape[0] - 1
     mask = tile - 1
-    rows = n // width
-    for r in range(rows):
-        for i in range(r * width, (r + 1) * width):
+    kx, ky, kz = texels_per_m * origin[0], texels_per_m * origin[1], texels_per_m * origin[2]
+    for v in range(H):
+        y = y_v[v]
+        bx = R[0, 1] * y - R[0, 2]
+        by = R[1, 1] * y - R[1, 2]
+        bz = R[2, 1] * y - R[2, 2]
+        for u in range(W):
+            i = v * W + u
             p = prim[i]
             k = p if p >= 0 else sentinel
             semantic[i] = category[k]
@@ -90,9 +97,10 @@ def shade(t: np.ndarray, prim: np.ndarray, rays: np.ndarray, width: int, texels_
                 rgb[i, 2] = 0
                 continue
             s = texels_per_m * ti
-            qx = np.int64(math.floor(texels_per_m * rays[i, 0] + s * rays[i, 3])) & mask
-            qy = np.int64(math.floor(texels_per_m * rays[i, 1] + s * rays[i, 4])) & mask
-            qz = np.int64(math.floor(texels_per_m * rays[i, 2] + s * rays[i, 5])) & mask
+            x = x_u[u]
+            qx = np.int64(math.floor(kx + s * (R[0, 0] * x + bx))) & mask
+            qy = np.int64(math.floor(ky + s * (R[1, 0] * x + by))) & mask
+            qz = np.int64(math.floor(kz + s * (R[2, 0] * x + bz))) & mask
             a = axis[k]
             if a == 0:
                 index = qy * tile + qz

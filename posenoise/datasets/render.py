@@ -423,7 +423,7 @@ class Renderer:
         depth = np.empty(H * W, np.float32)
         semantic = np.empty(H * W, np.uint8)
         instance = np.empty(H * W, np.int32)
-        shade(t, prim, self._rays, W, float(self.texels_per_m), self._tile_base, self._axis_table,
+        shade(t, prim, self._x_u, self._y_v, R, origin, float(self.texels_per_m), self._tile_base, self._axis_table,
               self._shade_table, self._category_table, self._instance_table, self._atlas, self._tile, self.max_depth_m,
               rgb, depth, semantic, instance)
         obs = Observation(rgb=rgb.reshape(H, W, 3), depth=depth.reshape(H, W), semantic=semantic.reshape(H, W),

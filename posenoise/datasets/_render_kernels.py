@@ -21,6 +21,11 @@ from numba import njit
 
 
 
+# Added to world texel coordinates so that truncation is floor: a multiple of every tile size
+# (a power of two <= 256) and larger than any coordinate the renderer accepts (|p| < 2^20 texels).
+TEXEL_OFFSET = float(2**21)
+
+
 @njit(cache=True, nogil=True)
 def write_rays(rays: np.ndarray, x_u: np.ndarray, y_v: np.ndarray, R: np.ndarray, origin: np.ndarray) -> None:
     """Fill ``rays (H * W, 6) float32`` with the world rays of a pinhole camera at ``origin``.
@@ -50,7 +55,7 @@ def write_rays(rays: np.ndarray, x_u: np.ndarray, y_v: np.ndarray, R: np.ndarray
 
 @njit(cache=True, nogil=True)
 def shade(t: np.ndarray, prim: np.ndarray, x_u: np.ndarray, y_v: np.ndarray, R: np.ndarray, origin: np.ndarray,
-          texels_per_m: float, tile_base: np.ndarray, axis: np.ndarray, shade_factor: np.ndarray,
+          texels_per_m: float, tile_base: np.ndarray, axis: np.ndarray, shade_level: np.ndarray,
           category: np.ndarray, instance: np.ndarray, atlas: np.ndarray, tile: int, max_depth_m: float,
           rgb: np.ndarray, depth: np.ndarray, semantic: np.ndarray, instance_out: np.ndarray) -> None:
     """Turn ``cast_rays`` results into the four images (flattened to ``N = H * W`` pixels).
@@ -61,7 +66,7 @@ def shade(t: np.ndarray, prim: np.ndarray, x_u: np.ndarray, y_v: np.ndarray, R: 
         prim: ``(N,)`` int32 triangle ids, -1 for no hit.
         x_u, y_v, R, origin: the camera of :func:`write_rays` (the world hit point of pixel
             ``(u, v)`` is ``origin + t R (x_u, y_v, -1)``, recomputed here rather than read back).
-        tile_base, axis, shade_factor, category, instance: per-triangle tables of length
+        tile_base, axis, shade_level, category, instance: per-triangle tables of length
             ``F + 1``; entry ``F`` is the no-hit sentinel (black tile, void, no instance).
         atlas: packed RGBA texels, one ``tile x tile`` texture per material at ``tile_base``.
             The hit point's world texel coordinates ``q = floor(texels_per_m * p) mod tile`` are
@@ -69,7 +74,7 @@ def shade(t: np.ndarray, prim: np.ndarray, x_u: np.ndarray, y_v: np.ndarray, R: 
             2), read at ``[second, first]``; ``(y, z)`` on x-facing walls (0) and ``(z, x)`` on
             floors and ceilings (1), read transposed at ``[first, second]``, so that the
             texture's horizontal axis is horizontal on every wall. The texel's RGB is multiplied
-            by the triangle's shade.
+            by the triangle's shade, ``shade_level / 32`` (``shade_level`` in 0..32).
         rgb, depth, semantic, instance_out: the outputs, ``(N, 3)`` uint8, ``(N,)`` float32
             (0 beyond ``max_depth_m`` and for no hit), ``(N,)`` uint8, ``(N,)`` int32.
     """
@@ -77,7 +82,9 @@ def shade(t: np.ndarray, prim: np.ndarray, x_u: np.ndarray, y_v: np.ndarray, R: 
     W = x_u.shape[0]
     sentinel = tile_base.shape[0] - 1
     mask = tile - 1
-    kx, ky, kz = texels_per_m * origin[0], texels_per_m * origin[1], texels_per_m * origin[2]
+    kx = texels_per_m * origin[0] + TEXEL_OFFSET
+    ky = texels_per_m * origin[1] + TEXEL_OFFSET
+    kz = texels_per_m * origin[2] + TEXEL_OFFSET
     for v in range(H):
         y = y_v[v]
         bx = R[0, 1] * y - R[0, 2]
@@ -98,9 +105,11 @@ def shade(t: np.ndarray, prim: np.ndarray, x_u: np.ndarray, y_v: np.ndarray, R: 
                 continue
             s = texels_per_m * ti
             x = x_u[u]
-            qx = np.int64(math.floor(kx + s * (R[0, 0] * x + bx))) & mask
-            qy = np.int64(math.floor(ky + s * (R[1, 0] * x + by))) & mask
-            qz = np.int64(math.floor(kz + s * (R[2, 0] * x + bz))) & mask
+            # floor(c) mod tile as a truncation of c + OFFSET (OFFSET is a multiple of tile and
+            # keeps c + OFFSET positive: see TEXEL_OFFSET).
+            qx = np.int64(kx + s * (R[0, 0] * x + bx)) & mask
+            qy = np.int64(ky + s * (R[1, 0] * x + by)) & mask
+            qz = np.int64(kz + s * (R[2, 0] * x + bz)) & mask
             a = axis[k]
             if a == 0:
                 index = qy * tile + qz
@@ -109,7 +118,7 @@ def shade(t: np.ndarray, prim: np.ndarray, x_u: np.ndarray, y_v: np.ndarray, R: 
             else:
                 index = qy * tile + qx
             texel = atlas[tile_base[k] + index]
-            f = shade_factor[k]
-            rgb[i, 0] = np.uint8(np.float32(texel & 255) * f + np.float32(0.5))
-            rgb[i, 1] = np.uint8(np.float32((texel >> 8) & 255) * f + np.float32(0.5))
-            rgb[i, 2] = np.uint8(np.float32((texel >> 16) & 255) * f + np.float32(0.5))
+            level = shade_level[k]  # shade in 1/32 steps: rgb = round(texel * level / 32)
+            rgb[i, 0] = ((texel & 255) * level + 16) >> 5
+            rgb[i, 1] = (((texel >> 8) & 255) * level + 16) >> 5
+            rgb[i, 2] = (((texel >> 16) & 255) * level + 16) >> 5

@@ -78,7 +78,7 @@ _KEY_LIGHT = (0.35, 1.0, 0.55)
 _KEY_WEIGHT = 0.52
 _FILL_LIGHT = (-0.6, 0.25, -0.35)
 _FILL_WEIGHT = 0.18
-_SHADE_LEVELS = 32  # per-triangle shade is quantised to 1/32
+_SHADE_LEVELS = 32  # per-triangle shade is quantised to 1/32 (the kernel's `>> 5`)
 _PERIOD_M = 2.0  # the texture atlas repeats every 2 m in world space
 _DETAIL_FEATURE_M = 0.05
 
@@ -361,6 +361,10 @@ class Renderer:
 
         import open3d as o3d
 
+        # Texel coordinates must stay below 2^20 texels (_render_kernels.TEXEL_OFFSET).
+        self._max_coordinate_m = 2.0**19 / self.texels_per_m
+        if np.abs(scene.vertices).max() >= self._max_coordinate_m:
+            raise RenderError(f"scene coordinates must lie within +-{self._max_coordinate_m:.0f} m of the origin")
         self._rc = raycasting_scene(scene)
         self._build_tables()
         self._build_rays(o3d)
@@ -385,10 +389,10 @@ class Renderer:
         # tile 0, void, no instance. Projection axis: the dominant normal component (0: x-facing
         # wall, 1: floor/ceiling, 2: z-facing wall). Shade: flat Lambert, quantised to 1/32.
         axis = np.argmax(np.abs(normals), axis=1)
-        shade_level = np.rint(_shade(normals) * _SHADE_LEVELS) / _SHADE_LEVELS
+        shade_level = np.rint(_shade(normals) * _SHADE_LEVELS)
         self._tile_base = np.append((scene.material.astype(np.int64) + 1) * T * T, np.int64(0))
         self._axis_table = np.append(axis.astype(np.uint8), np.uint8(2))
-        self._shade_table = np.append(shade_level.astype(np.float32), np.float32(0.0))
+        self._shade_table = np.append(shade_level.astype(np.int64), np.int64(0))
         self._category_table = np.append(scene.category, np.uint8(0))
         self._instance_table = np.append(scene.instance, np.int32(0))
 
@@ -415,6 +419,9 @@ class Renderer:
         over rows) for RGB, depth, semantic and instance.
         """
         H, W = self.camera.height, self.camera.width
+        if np.abs(origin).max() >= self._max_coordinate_m:
+            raise RenderError(f"camera position {origin.tolist()} is beyond the renderer's range "
+                              f"(|coordinate| < {self._max_coordinate_m:.0f} m)")
         write_rays(self._rays, self._x_u, self._y_v, R, origin)
         hit = self._rc.cast_rays(self._rays_tensor, nthreads=self.nthreads)
         t = hit["t_hit"].numpy().reshape(-1)

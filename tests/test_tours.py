@@ -131,3 +131,16 @@ def test_render_tour_on_demand_and_cached(tmp_path, house, tour):
 def test_bad_tour_arrays():
     with pytest.raises(TourError, match="actions"):
         Tour("t", "s", "emqa", np.zeros(3), np.zeros((3, 3)), np.zeros(3))
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("seed", range(10, 20))
+def test_tours_of_many_houses_reach_every_room(seed):
+    scene = generate_house(seed)
+    grid = build_navgrid(scene, cell_size_m=0.05, agent_radius_m=0.1)
+    t = generate_tour(scene, grid, spec="emqa", seed=seed)
+    assert t.metadata["rooms_unreached"] == []
+    assert len(t.metadata["rooms_visited"]) == len(scene.rooms)
+    assert grid.is_navigable(t.poses[:, :2]).all()
+    for p0, p1 in zip(t.poses[:-1], t.poses[1:]):
+        assert grid.segment_free_fraction(p0[:2], p1[:2]) == pytest.approx(1.0)

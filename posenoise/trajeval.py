@@ -8,6 +8,7 @@ with evo in the same run and reports the difference.
 
 from __future__ import annotations
 
+import io
 import logging
 import os
 from dataclasses import dataclass
@@ -16,6 +17,7 @@ from typing import Any
 
 import numpy as np
 
+from posenoise._io import atomic_write_bytes
 from posenoise.geometry import Trajectory, read_trajectory
 from posenoise.metrics import Align, DeltaUnit, MetricsError, PoseErrorResult, ape, rpe
 from posenoise.runs import RunDir, open_run
@@ -91,12 +93,10 @@ def result_row(result: PoseErrorResult, spec: EvalSpec, **labels: Any) -> dict[s
 
 def plot_evaluation(result: PoseErrorResult, path: Path, title: str) -> Path:
     """Top view of the reference and the (aligned) estimate, and the error along the trajectory."""
-    import matplotlib
+    from matplotlib.figure import Figure
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, (ax_xy, ax_err) = plt.subplots(1, 2, figsize=(11, 4.2), constrained_layout=True)
+    fig = Figure(figsize=(11, 4.2), layout="constrained")  # no pyplot: no global backend or figure state
+    ax_xy, ax_err = fig.subplots(1, 2)
     ref, est = result.ref.positions, result.est.positions
     ax_xy.plot(ref[:, 0], ref[:, 1], "k--", lw=1.0, label=f"reference ({result.ref.name})")
     ax_xy.plot(est[:, 0], est[:, 1], "C0", lw=1.0, label=f"estimate ({result.est.name})")
@@ -113,12 +113,9 @@ def plot_evaluation(result: PoseErrorResult, path: Path, title: str) -> Path:
     ax_err.legend(fontsize=8)
     ax_err.set_title(f"{result.metric.upper()}, {result.pairs} pairs")
     fig.suptitle(title, fontsize=10)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp.png")
-    fig.savefig(tmp, dpi=110)
-    plt.close(fig)
-    os.replace(tmp, path)
-    return path
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=110)
+    return atomic_write_bytes(path, buf.getvalue())
 
 
 def write_evaluation(run: RunDir, result: PoseErrorResult, spec: EvalSpec, *, stem: str, title: str) -> None:

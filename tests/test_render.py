@@ -327,3 +327,96 @@ def test_render_bench_reports_both_rates():
     assert res["render_fps"] > 0 and res["raycast_fps"] > 0
     assert res["ratio"] == pytest.approx(res["render_fps"] / res["raycast_fps"])
     assert res["size"] == 32 and res["frames"] == 20 and res["triangles"] == 48
+
+
+# ---- colours against an independent reference ----------------------------------------------
+
+
+def _expected_rgb(tex: np.ndarray, rows: np.ndarray, cols: np.ndarray, normal: np.ndarray) -> np.ndarray:
+    """Reference colour: the texture's texel at (row, col) in uint8, times the flat shade in 1/32 steps."""
+    from posenoise.datasets.render import _SHADE_LEVELS, _shade
+
+    level = int(np.rint(_shade(normal[None])[0] * _SHADE_LEVELS))
+    texel = np.rint(tex[rows, cols] * 255.0).astype(np.int64)
+    return ((texel * level + _SHADE_LEVELS // 2) // _SHADE_LEVELS).astype(np.uint8)
+
+
+def _hit_points(obs, cam: Camera, pose) -> tuple[np.ndarray, np.ndarray]:
+    from posenoise.datasets.topdown import backproject_depth
+
+    pts, idx = backproject_depth(obs.depth, fx=cam.fx, fy=cam.fy, cx=cam.cx, cy=cam.cy)
+    T = camera_pose(pose)
+    return pts @ T[:3, :3].T + T[:3, 3], idx
+
+
+def test_solid_colour_is_exact():
+    mat = Material("solid", (0.5, 0.25, 0.75), "solid")
+    scene = wall_scene(3.0, (0.0, 0.0, 0.0), materials=(mat,))
+    rgb = Renderer(scene, Camera(16, 16), detail=0.0).render((0.0, 0.0, 0.0)).rgb
+    tex = material_texture(mat, texels_per_m=64, detail=0.0)
+    expected = _expected_rgb(tex, np.zeros(1, int), np.zeros(1, int), np.array([0.0, 0.0, 1.0]))[0]
+    assert np.all(rgb == expected)
+
+
+def _texel_agreement(facing: str, swap: bool) -> float:
+    # Value noise is not symmetric under transposition, so a swapped (row, col) would not match.
+    mat = Material("noise", (0.9, 0.8, 0.7), "noise", 0.1, (0.1, 0.2, 0.3))
+    cam = Camera(48, 48)
+    if facing == "z":
+        pose, normal = (0.3, 0.2, 0.0), np.array([0.0, 0.0, 1.0])
+        scene = wall_scene(1.0, pose, materials=(mat,))
+    elif facing == "x":
+        pose, normal = (0.3, 0.2, math.pi / 2), np.array([1.0, 0.0, 0.0])  # looking along -x
+        scene = wall_scene(1.0, pose, materials=(mat,))
+    else:
+        pose, normal = (0.3, 0.2, 0.0), np.array([0.0, 1.0, 0.0])
+        scene = make_scene([((-50, -1, -50), (50, 0, 50), 0, 0, 0)], (mat,))
+    obs = Renderer(scene, cam, detail=0.0).render(pose)
+    world, idx = _hit_points(obs, cam, pose)
+    q = np.floor(64 * world).astype(np.int64) % 128
+    col, row = {"z": (q[:, 0], q[:, 1]), "x": (q[:, 2], q[:, 1]), "floor": (q[:, 0], q[:, 2])}[facing]
+    if swap:
+        col, row = row, col
+    tex = material_texture(mat, texels_per_m=64, detail=0.0)
+    expected = _expected_rgb(tex, row, col, normal)
+    got = obs.rgb.reshape(-1, 3)[idx]
+    return float(np.mean(np.all(got == expected, axis=1)))
+
+
+@pytest.mark.parametrize("facing", ["z", "x", "floor"])
+def test_texels_follow_the_documented_projection(facing):
+    # The texture's (column, row) is the hit point's (x, y) on z-facing walls, (z, y) on x-facing
+    # walls and (x, z) on floors, each floor(64 p) mod T (T = 128 texels, a 2 m period). Pixels
+    # whose hit point lies within rounding of a texel edge may go either way: allow a sliver.
+    assert _texel_agreement(facing, swap=False) > 0.97
+    assert _texel_agreement(facing, swap=True) < 0.5  # the test can tell the axes apart
+
+
+def test_render_and_render_se3_agree_on_every_image():
+    scene = make_scene([((-3, -0.1, -5), (3, 0, 1), 0, 0, 0), ((-1, 0, -3), (0, 1, -2), 5, 7, 1)],
+                       (PLAIN, TEXTURED[0]))
+    r = Renderer(scene, Camera(24, 16))
+    pose = (0.2, 0.5, 0.3)
+    a, b = r.render(pose), r.render_se3(camera_pose(pose))
+    for name in ("rgb", "depth", "semantic", "instance"):
+        assert getattr(a, name).tobytes() == getattr(b, name).tobytes(), name
+
+
+def test_renderer_option_errors_and_range():
+    scene = wall_scene(2.0, (0.0, 0.0, 0.0))
+    for kw in ({"detail": "x"}, {"camera_height_m": "a"}, {"max_depth_m": None}, {"nthreads": "a"}, {"nthreads": -1}):
+        with pytest.raises(RenderError):
+            Renderer(scene, Camera(8, 8), **kw)
+    with pytest.raises(RenderError, match="beyond the renderer's range"):
+        Renderer(scene, Camera(8, 8)).render((1e5, 0.0, 0.0))
+    with pytest.raises(RenderError, match="not a rotation"):
+        Renderer(scene, Camera(8, 8)).render_se3(np.diag([1.0, 1.0, -1.0, 1.0]))
+
+
+def test_fingerprint_covers_scene_and_options():
+    scene = wall_scene(2.0, (0.0, 0.0, 0.0))
+    base = Renderer(scene, Camera(8, 8)).fingerprint()
+    assert Renderer(scene, Camera(8, 8)).fingerprint() == base
+    assert Renderer(scene, Camera(8, 8), max_depth_m=5.0).fingerprint() != base
+    assert Renderer(scene, Camera(8, 8), texture_seed=1).fingerprint() != base
+    assert Renderer(wall_scene(2.5, (0.0, 0.0, 0.0)), Camera(8, 8)).fingerprint() != base

@@ -14,15 +14,11 @@ code costs.
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 from numba import njit
 
-
-
 # Added to world texel coordinates so that truncation is floor: a multiple of every tile size
-# (a power of two <= 256) and larger than any coordinate the renderer accepts (|p| < 2^20 texels).
+# (a power of two <= 256) and larger than any coordinate the renderer accepts (|p| < 2^19 texels).
 TEXEL_OFFSET = float(2**21)
 
 
@@ -68,13 +64,13 @@ def shade(t: np.ndarray, prim: np.ndarray, x_u: np.ndarray, y_v: np.ndarray, R: 
             ``(u, v)`` is ``origin + t R (x_u, y_v, -1)``, recomputed here rather than read back).
         tile_base, axis, shade_level, category, instance: per-triangle tables of length
             ``F + 1``; entry ``F`` is the no-hit sentinel (black tile, void, no instance).
-        atlas: packed RGBA texels, one ``tile x tile`` texture per material at ``tile_base``.
-            The hit point's world texel coordinates ``q = floor(texels_per_m * p) mod tile`` are
-            projected to a pair ``(first, second)``: ``(x, y)`` on z-facing surfaces (``axis``
-            2), read at ``[second, first]``; ``(y, z)`` on x-facing walls (0) and ``(z, x)`` on
-            floors and ceilings (1), read transposed at ``[first, second]``, so that the
-            texture's horizontal axis is horizontal on every wall. The texel's RGB is multiplied
-            by the triangle's shade, ``shade_level / 32`` (``shade_level`` in 0..32).
+        atlas: packed RGBA texels (red in the low byte), one row-major ``tile x tile`` texture
+            per material at ``tile_base``. The hit point's world texel coordinates
+            ``q = floor(texels_per_m * p) mod tile`` give the texture's (column, row): ``(qz, qy)``
+            on x-facing walls (``axis`` 0), ``(qx, qz)`` on floors and ceilings (1), ``(qx, qy)``
+            on z-facing walls (2), so the texture's horizontal axis is horizontal on every wall.
+            The texel's RGB is multiplied by the triangle's shade ``shade_level / 32``
+            (``shade_level`` in 0..32, render._SHADE_LEVELS).
         rgb, depth, semantic, instance_out: the outputs, ``(N, 3)`` uint8, ``(N,)`` float32
             (0 beyond ``max_depth_m`` and for no hit), ``(N,)`` uint8, ``(N,)`` int32.
     """

@@ -5,7 +5,7 @@ Each job writes into a run directory (``config.yaml`` + ``results.json``, see :m
 
 from __future__ import annotations
 
-import logging
+import json
 import os
 from pathlib import Path
 from typing import Any
@@ -16,17 +16,14 @@ from tqdm import tqdm
 from posenoise.datasets.houses import generate_house
 from posenoise.datasets.navigation import build_navgrid
 from posenoise.datasets.render import Camera, Renderer, RenderError, render_bench
-from posenoise.datasets.scenes import CATEGORIES, Scene, SceneError, load_scene, save_scene
-from posenoise.datasets.tours import generate_tour, load_tour, save_tour, short_tours
+from posenoise.datasets.scenes import CAMERA_HEIGHT_M, CATEGORIES, Scene, SceneError, load_scene, save_scene
+from posenoise.datasets.tours import TourError, generate_tour, load_tour, save_tour, short_tours
 from posenoise.runs import open_run
 
 __all__ = ["make_scenes", "make_tours", "preview_scene", "bench_render", "scene_row", "find_scenes"]
 
-logger = logging.getLogger(__name__)
-
 NAV_CELL_M = 0.05
 AGENT_RADIUS_M = 0.1
-CAMERA_HEIGHT_M = 1.25
 
 
 def _check_size(size: int) -> None:
@@ -50,6 +47,8 @@ def make_scenes(count: int, seed: int, out: str | os.PathLike, *, force: bool = 
     """Generate ``count`` houses from ``seed`` (house k from the k-th spawned seed) into ``out``."""
     if count < 1:
         raise SceneError(f"--count must be >= 1. Got {count}")
+    if seed < 0:
+        raise SceneError(f"--seed must be >= 0. Got {seed}")
     run = open_run(out, experiment="scenes_make", force=force, count=count, seed=seed)
     children = np.random.SeedSequence(seed).spawn(count)
     rows = []
@@ -62,10 +61,22 @@ def make_scenes(count: int, seed: int, out: str | os.PathLike, *, force: bool = 
 
 
 def find_scenes(directory: str | os.PathLike) -> list[Path]:
-    """The scene files (``*.json`` next to a ``.ply``) in a directory, sorted."""
+    """The scene files of a directory, sorted: those listed by its ``results.json`` (the last
+    ``scenes make`` into it), else every ``*.json`` next to a ``.ply``."""
     d = Path(directory)
     if not d.is_dir():
         raise SceneError(f"--scenes {d}: no such directory")
+    index = d / "results.json"
+    if index.is_file():
+        try:
+            rows = json.loads(index.read_text(encoding="utf-8"))["rows"]
+            found = [d / f"{row['scene_id']}.json" for row in rows]
+        except (OSError, ValueError, KeyError, TypeError) as e:
+            raise SceneError(f"{index}: not a 'scenes make' results file ({e})") from None
+        missing = [p.name for p in found if not p.is_file()]
+        if missing:
+            raise SceneError(f"--scenes {d}: results.json lists scenes that are missing: {', '.join(missing)}")
+        return found
     found = sorted(p for p in d.glob("*.json") if p.with_suffix(".ply").is_file())
     if not found:
         raise SceneError(f"--scenes {d}: no scene files (<id>.json + <id>.ply); make some with 'posenoise scenes make'")
@@ -81,7 +92,11 @@ def make_tours(scenes_dir: str | os.PathLike, out: str | os.PathLike, *, spec: s
     """
     from posenoise.datasets.agent import get_spec
 
-    get_spec(spec)  # an unknown spec fails before any work
+    get_spec(spec)  # bad arguments fail before any work
+    if seed < 0:
+        raise TourError(f"--seed must be >= 0. Got {seed}")
+    if short_count < 0 or short_length < 2:
+        raise TourError(f"--short-count must be >= 0 and --short-length >= 2. Got {short_count}, {short_length}")
     paths = find_scenes(scenes_dir)
     run = open_run(out, experiment="tours_make", force=force, scenes=str(scenes_dir), spec=spec, seed=seed,
                    short_length=short_length, short_count=short_count, nav_cell_m=NAV_CELL_M,
@@ -94,7 +109,10 @@ def make_tours(scenes_dir: str | os.PathLike, out: str | os.PathLike, *, spec: s
         rng = np.random.default_rng(child)
         tour = generate_tour(scene, grid, spec=spec, seed=rng)
         save_tour(tour, run.path)
-        shorts = short_tours(tour, length=short_length, count=short_count, seed=rng) if short_count else []
+        for stale in (run.path / "short").glob(f"{tour.tour_id}_short*"):  # from an earlier --force run
+            stale.unlink()
+        fits = short_count and tour.num_frames >= short_length
+        shorts = short_tours(tour, length=short_length, count=short_count, seed=rng) if fits else []
         for s in shorts:
             save_tour(s, run.path / "short")
         rows.append({"tour_id": tour.tour_id, "scene_id": scene.scene_id, "spec": spec, "steps": tour.num_steps,
@@ -115,6 +133,8 @@ def preview_scene(scene_path: str | os.PathLike, out: str | os.PathLike, *, tour
     scene = load_scene(scene_path)
     grid = build_navgrid(scene, cell_size_m=NAV_CELL_M, agent_radius_m=AGENT_RADIUS_M)
     tour = load_tour(tour_path) if tour_path is not None else generate_tour(scene, grid, spec=spec, seed=seed)
+    if tour.scene_id != scene.scene_id:
+        raise TourError(f"--tour {tour_path}: recorded in scene {tour.scene_id!r}, not {scene.scene_id!r}")
     renderer = Renderer(scene, Camera(size, size), camera_height_m=CAMERA_HEIGHT_M)
     return preview_figure(scene, grid, tour, renderer, out)
 

@@ -25,7 +25,7 @@ from functools import cached_property
 import numpy as np
 from scipy import ndimage
 
-from posenoise.datasets.scenes import Scene, raycasting_scene
+from posenoise.datasets.scenes import Scene, raycasting_scene, triangle_normals
 from posenoise.errors import PosenoiseError
 
 __all__ = [
@@ -428,14 +428,6 @@ def erosion_footprint(agent_radius_m: float, cell_size_m: float) -> np.ndarray:
     return out
 
 
-def _triangle_normals(scene: Scene) -> np.ndarray:
-    """``(F, 3)`` unit outward normals from the winding (zero for degenerate triangles)."""
-    v, t = scene.vertices, scene.triangles
-    n = np.cross(v[t[:, 1]] - v[t[:, 0]], v[t[:, 2]] - v[t[:, 0]])
-    norm = np.linalg.norm(n, axis=1, keepdims=True)
-    return np.divide(n, norm, out=np.zeros_like(n), where=norm > 0)
-
-
 _SHRINK_M = 1e-4  # inward offset of every triangle before ray casting (see build_navgrid)
 
 
@@ -547,7 +539,7 @@ def build_navgrid(
 
     import open3d as o3d
 
-    normals = _triangle_normals(scene)
+    normals = triangle_normals(scene)
     rc = raycasting_scene(_shrunk_soup(scene, normals))
     hits = rc.list_intersections(o3d.core.Tensor(rays))
     splits = hits["ray_splits"].numpy().astype(np.int64)

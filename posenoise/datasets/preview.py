@@ -3,13 +3,15 @@ depth / semantic frames from along the tour, side by side."""
 
 from __future__ import annotations
 
+import io
 import os
 from pathlib import Path
 
 import numpy as np
 
+from posenoise._io import atomic_write_bytes
 from posenoise.datasets.navigation import NavGrid
-from posenoise.datasets.scenes import CATEGORIES, Scene
+from posenoise.datasets.scenes import CATEGORIES, Scene, SceneError
 from posenoise.datasets.topdown import map_frame_for_scene, topdown_maps
 from posenoise.datasets.tours import Tour
 
@@ -43,11 +45,11 @@ def preview_figure(scene: Scene, grid: NavGrid, tour: Tour | None, renderer, out
     """Write a PNG: the top-down map (navigable floor white, walls and clutter grey, objects in
     category colours, the tour as a line) and ``num_frames`` rows of RGB | depth | semantic frames
     taken at evenly spaced tour poses (marked on the map)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from matplotlib.figure import Figure
     from matplotlib.patches import Patch
+
+    if tour is not None and tour.scene_id != scene.scene_id:
+        raise SceneError(f"the tour was recorded in scene {tour.scene_id!r}, not {scene.scene_id!r}")
 
     frame = map_frame_for_scene(scene, cell_size_m=cell_size_m)
     maps = topdown_maps(scene, frame, samples_per_cell=2)
@@ -58,7 +60,7 @@ def preview_figure(scene: Scene, grid: NavGrid, tour: Tour | None, renderer, out
     objects = maps.semantic > 0
     image[objects] = colorize_semantic(maps.semantic)[objects]
 
-    fig = plt.figure(figsize=(15, 1.0 + 3.2 * max(num_frames, 1)), constrained_layout=True)
+    fig = Figure(figsize=(15, 1.0 + 3.2 * max(num_frames, 1)), layout="constrained")  # no pyplot state
     grid_spec = fig.add_gridspec(max(num_frames, 1), 4, width_ratios=[2.2, 1, 1, 1])
     ax_map = fig.add_subplot(grid_spec[:, 0])
     extent = (frame.x_min, frame.x_min + frame.cols * cell_size_m, frame.z_min + frame.rows * cell_size_m, frame.z_min)
@@ -93,10 +95,6 @@ def preview_figure(scene: Scene, grid: NavGrid, tour: Tour | None, renderer, out
                 fig.colorbar(shown, ax=ax, fraction=0.046)
             ax.set_title(f"{k + 1}: {name}", fontsize=9)
             ax.axis("off")
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(f".{out.name}.tmp.png")
-    fig.savefig(tmp, dpi=90)
-    plt.close(fig)
-    os.replace(tmp, out)
-    return out
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=90)
+    return atomic_write_bytes(out, buf.getvalue())

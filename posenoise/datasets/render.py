@@ -20,8 +20,9 @@ Images:
 
 Appearance: every material (:class:`~posenoise.datasets.scenes.Material`) is a procedural pattern
 evaluated in WORLD coordinates (so it is stable across viewpoints) by planar projection along the
-dominant axis of each triangle's normal: walls facing x use ``(z, y)``, walls facing z use
-``(x, y)``, floors and other near-horizontal faces ``(x, z)``. Patterns (``scale_m`` = feature size):
+dominant axis of each triangle's normal; the texture's (column, row) is the hit point's ``(z, y)``
+on walls facing x, ``(x, y)`` on walls facing z, ``(x, z)`` on floors and other near-horizontal
+faces. Patterns (``scale_m`` = feature size):
 
     solid    the material's colour;
     checker  squares of side ``scale_m`` alternating ``color`` / ``color2``;
@@ -45,6 +46,7 @@ A :class:`Renderer` reuses its ray buffer between frames: use one per thread.
 
 from __future__ import annotations
 
+import hashlib
 import math
 import time
 import zlib
@@ -54,7 +56,7 @@ from typing import Callable, Sequence
 import numpy as np
 
 from posenoise.datasets._render_kernels import shade, write_rays
-from posenoise.datasets.scenes import Material, Scene, raycasting_scene
+from posenoise.datasets.scenes import CAMERA_HEIGHT_M, Material, Scene, raycasting_scene, triangle_normals
 from posenoise.errors import PosenoiseError
 
 __all__ = [
@@ -78,7 +80,7 @@ _KEY_LIGHT = (0.35, 1.0, 0.55)
 _KEY_WEIGHT = 0.52
 _FILL_LIGHT = (-0.6, 0.25, -0.35)
 _FILL_WEIGHT = 0.18
-_SHADE_LEVELS = 32  # per-triangle shade is quantised to 1/32 (the kernel's `>> 5`)
+_SHADE_LEVELS = 32  # per-triangle shade is quantised to 1/32; _render_kernels.shade divides by 32 (>> 5)
 _PERIOD_M = 2.0  # the texture atlas repeats every 2 m in world space
 _DETAIL_FEATURE_M = 0.05
 
@@ -181,7 +183,13 @@ class Observation:
     instance: np.ndarray
 
 
-def camera_pose(pose: np.ndarray | Sequence[float], *, height_m: float = 1.25) -> np.ndarray:
+def _as_int(value) -> int:
+    if isinstance(value, bool) or int(value) != value:
+        raise ValueError(value)
+    return int(value)
+
+
+def camera_pose(pose: np.ndarray | Sequence[float], *, height_m: float = CAMERA_HEIGHT_M) -> np.ndarray:
     """``T_world_camera`` ``(4, 4)`` float64 of an SE(2) agent pose ``(x, z, yaw)``.
 
     The camera sits ``height_m`` above the floor, looks along the agent's forward (-z at yaw 0),
@@ -281,14 +289,6 @@ def material_texture(material: Material, *, texels_per_m: int = 64, detail: floa
     return np.clip(rgb, 0.0, 1.0).astype(np.float32)
 
 
-def _triangle_normals(scene: Scene) -> np.ndarray:
-    """Unit normals ``(F, 3)`` (zero for degenerate triangles), counter-clockwise winding."""
-    v = scene.vertices[scene.triangles]
-    n = np.cross(v[:, 1] - v[:, 0], v[:, 2] - v[:, 0])
-    norm = np.linalg.norm(n, axis=1, keepdims=True)
-    return np.divide(n, norm, out=np.zeros_like(n), where=norm > 0)
-
-
 def _shade(normals: np.ndarray) -> np.ndarray:
     """Lambert shade ``(F,)`` in [0, 1]: ambient + key + fill light on the outward normals."""
     key = np.asarray(_KEY_LIGHT) / np.linalg.norm(_KEY_LIGHT)
@@ -306,7 +306,8 @@ class Renderer:
     """Ray-cast RGB, depth, semantic and instance images of one scene with one camera.
 
     Builds the Open3D raycasting scene, the per-triangle lookup tables and the texture atlas once;
-    each frame costs one ``cast_rays`` plus a few vectorised gathers (see the module docstring).
+    each frame costs one ray-writing loop, one ``cast_rays`` and one per-pixel loop (see the
+    module docstring).
 
     Args:
         scene: the labelled mesh.
@@ -329,7 +330,7 @@ class Renderer:
         ((128, 128, 3), dtype('float32'))
     """
 
-    def __init__(self, scene: Scene, camera: Camera, *, camera_height_m: float = 1.25,
+    def __init__(self, scene: Scene, camera: Camera, *, camera_height_m: float = CAMERA_HEIGHT_M,
                  max_depth_m: float = 10.0, texels_per_m: int = 64, detail: float = 0.12,
                  texture_seed: int = 0, rgb_noise: NoiseModel | None = None,
                  depth_noise: NoiseModel | None = None, nthreads: int = 0) -> None:
@@ -337,6 +338,13 @@ class Renderer:
             raise RenderError(f"scene must be a posenoise Scene. Got {type(scene).__name__}")
         if not isinstance(camera, Camera):
             raise RenderError(f"camera must be a Camera. Got {type(camera).__name__}")
+        try:
+            camera_height_m, max_depth_m, detail = float(camera_height_m), float(max_depth_m), float(detail)
+            texture_seed, nthreads = _as_int(texture_seed), _as_int(nthreads)
+        except (TypeError, ValueError):
+            raise RenderError("camera_height_m, max_depth_m and detail must be numbers, texture_seed and "
+                              f"nthreads integers. Got {camera_height_m!r}, {max_depth_m!r}, {detail!r}, "
+                              f"{texture_seed!r}, {nthreads!r}") from None
         if not (math.isfinite(camera_height_m)):
             raise RenderError(f"camera_height_m must be finite. Got {camera_height_m}")
         if not (max_depth_m > 0 and math.isfinite(max_depth_m)):
@@ -345,6 +353,8 @@ class Renderer:
             raise RenderError(f"texels_per_m must be 16, 32, 64 or 128. Got {texels_per_m!r}")
         if not (0.0 <= detail <= 1.0):
             raise RenderError(f"detail must lie in [0, 1]. Got {detail}")
+        if nthreads < 0:
+            raise RenderError(f"nthreads must be >= 0 (0 = all cores). Got {nthreads}")
         for name, model in (("rgb_noise", rgb_noise), ("depth_noise", depth_noise)):
             if model is not None and not callable(model):
                 raise RenderError(f"{name} must be a callable (image, rng) -> image or None. Got {model!r}")
@@ -361,24 +371,37 @@ class Renderer:
 
         import open3d as o3d
 
-        # Texel coordinates must stay below 2^20 texels (_render_kernels.TEXEL_OFFSET).
+        # Hit points must stay within 2^19 texels of the origin (see _render_kernels.TEXEL_OFFSET).
         self._max_coordinate_m = 2.0**19 / self.texels_per_m
         if np.abs(scene.vertices).max() >= self._max_coordinate_m:
             raise RenderError(f"scene coordinates must lie within +-{self._max_coordinate_m:.0f} m of the origin")
         self._rc = raycasting_scene(scene)
         self._build_tables()
         self._build_rays(o3d)
+        h = hashlib.sha256()
+        for a in (scene.vertices, scene.triangles, scene.category, scene.instance, scene.material):
+            h.update(a.tobytes())
+        h.update(repr((scene.materials, camera, self.camera_height_m, self.max_depth_m, self.texels_per_m,
+                       self.detail, self.texture_seed, _SHADE_LEVELS, _AMBIENT, _KEY_LIGHT, _KEY_WEIGHT,
+                       _FILL_LIGHT, _FILL_WEIGHT)).encode())
+        self._fingerprint = h.hexdigest()
+
+    def fingerprint(self) -> str:
+        """A hash of everything the clean images depend on: the scene's content, the camera and
+        every option (caches of rendered frames key on it). Sensor-noise models are not included."""
+        return self._fingerprint
 
     # ---- setup ---------------------------------------------------------------------------
 
     def _build_tables(self) -> None:
         """The texture atlas (one tile per material) and the per-triangle lookup tables."""
         scene = self.scene
-        normals = _triangle_normals(scene)
+        normals = triangle_normals(scene)
         T = int(round(_PERIOD_M * self.texels_per_m))
         self._tile = T
         # Atlas: tile 0 is black (no hit), tile m + 1 is material m's texture, one packed RGBA
-        # word per texel, indexed [row, column] = [second, first] of the projected pair.
+        # word per texel (little-endian: red in the low byte), row-major [row, column]; the kernel
+        # maps a hit point's projected pair to (row, column), see _render_kernels.shade.
         tiles = np.zeros((len(scene.materials) + 1, T, T, 4), dtype=np.uint8)
         for m in np.unique(scene.material).tolist():
             tex = material_texture(scene.materials[m], texels_per_m=self.texels_per_m, detail=self.detail,
@@ -415,8 +438,8 @@ class Renderer:
     def _render(self, R: np.ndarray, origin: np.ndarray, rng: np.random.Generator | None) -> Observation:
         """Render from the rotation ``R (3, 3)`` and position ``origin (3,)`` of ``T_world_camera``.
 
-        Per frame: write the rays, one ``cast_rays``, one fused per-pixel pass (numba, parallel
-        over rows) for RGB, depth, semantic and instance.
+        Per frame: write the rays, one ``cast_rays``, one fused per-pixel loop (numba, one
+        thread: see :mod:`posenoise.datasets._render_kernels`) for RGB, depth, semantic and instance.
         """
         H, W = self.camera.height, self.camera.width
         if np.abs(origin).max() >= self._max_coordinate_m:
@@ -537,6 +560,9 @@ def render_bench(scene: Scene, *, size: int = 128, frames: int = 300, warmup: in
         frames: timed frames (poses cycle if fewer poses are given).
         warmup: untimed frames of each kind first.
         poses: ``(P, 3)`` SE(2) poses; default: ``frames`` poses from :func:`sample_poses` with ``seed``.
+        hfov_deg: the camera's horizontal field of view.
+        seed: seed of the default poses.
+        chunk: poses per interleaved chunk.
 
     Returns:
         ``{"render_fps", "raycast_fps", "ratio" (render / raycast), "size", "frames", "triangles"}``.

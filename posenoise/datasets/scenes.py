@@ -61,6 +61,9 @@ CATEGORIES = (
 )
 NUM_CLASSES = len(CATEGORIES) + 1  # 13 with void
 
+# The RGB-D camera's height above the floor (ANCHORS.md section 2: MP3D agent sensors at 1.25 m).
+CAMERA_HEIGHT_M = 1.25
+
 
 class SceneError(PosenoiseError):
     """A scene that cannot be built or read: bad arrays, a missing or corrupt scene file."""
@@ -150,7 +153,11 @@ class Scene:
 
     def __post_init__(self) -> None:
         v = np.ascontiguousarray(self.vertices, dtype=np.float64)
-        t = np.ascontiguousarray(self.triangles, dtype=np.int32)
+        t_raw = np.asarray(self.triangles)
+        if t_raw.size and not np.issubdtype(t_raw.dtype, np.integer):
+            if not np.all(np.isfinite(t_raw)) or np.any(t_raw != np.round(t_raw)):
+                raise SceneError("triangle vertex indices must be integers")
+        t = np.ascontiguousarray(t_raw, dtype=np.int64)
         if v.ndim != 2 or v.shape[1] != 3 or v.shape[0] == 0:
             raise SceneError(f"vertices must have shape (V, 3) with V > 0. Got {v.shape}")
         if t.ndim != 2 or t.shape[1] != 3 or t.shape[0] == 0:
@@ -159,19 +166,24 @@ class Scene:
             raise SceneError(f"triangle indices must lie in [0, {v.shape[0]}). Got [{t.min()}, {t.max()}]")
         if not np.all(np.isfinite(v)):
             raise SceneError("vertices must be finite")
+        t = t.astype(np.int32)
         f = t.shape[0]
+        if not self.materials:
+            raise SceneError("a scene needs at least one material")
+        # Ranges are checked on the values as given, before the casts (257 must not wrap to 1).
+        limits = {"category": (np.uint8, 0, NUM_CLASSES - 1), "instance": (np.int32, 0, np.iinfo(np.int32).max),
+                  "material": (np.int32, 0, len(self.materials) - 1)}
         arrays = {}
-        for name, dtype in (("category", np.uint8), ("instance", np.int32), ("material", np.int32)):
+        for name, (dtype, lo, hi) in limits.items():
             a = np.asarray(getattr(self, name))
             if a.shape != (f,):
                 raise SceneError(f"{name} must have one entry per triangle, shape ({f},). Got {a.shape}")
+            if not np.issubdtype(a.dtype, np.integer) and np.any(a != np.round(a)):
+                raise SceneError(f"{name} labels must be integers")
+            if a.min() < lo or a.max() > hi:
+                what = "indices" if name == "material" else "labels"
+                raise SceneError(f"{name} {what} must lie in [{lo}, {hi}]. Got [{a.min()}, {a.max()}]")
             arrays[name] = np.ascontiguousarray(a, dtype=dtype)
-        if arrays["category"].max() >= NUM_CLASSES:
-            raise SceneError(f"category labels must lie in [0, {NUM_CLASSES - 1}]. Got {arrays['category'].max()}")
-        if not self.materials:
-            raise SceneError("a scene needs at least one material")
-        if arrays["material"].min() < 0 or arrays["material"].max() >= len(self.materials):
-            raise SceneError(f"material indices must lie in [0, {len(self.materials)})")
         object.__setattr__(self, "vertices", v)
         object.__setattr__(self, "triangles", t)
         for name, a in arrays.items():
@@ -245,6 +257,14 @@ def merge_meshes(parts: list[tuple[np.ndarray, np.ndarray]]) -> tuple[np.ndarray
     vertices = np.concatenate([p[0] for p in parts])
     triangles = np.concatenate([p[1] + off for p, off in zip(parts, offsets)]).astype(np.int32)
     return vertices, triangles
+
+
+def triangle_normals(scene: Scene) -> np.ndarray:
+    """``(F, 3)`` unit normals from the counter-clockwise winding (outward; zero for degenerate triangles)."""
+    v, t = scene.vertices, scene.triangles
+    n = np.cross(v[t[:, 1]] - v[t[:, 0]], v[t[:, 2]] - v[t[:, 0]])
+    norm = np.linalg.norm(n, axis=1, keepdims=True)
+    return np.divide(n, norm, out=np.zeros_like(n), where=norm > 0)
 
 
 def raycasting_scene(scene: Scene):

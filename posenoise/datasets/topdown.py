@@ -6,7 +6,8 @@ scene's x/z bounds padded by 1 m on each side. The GT maps keep, per cell, the c
 instance of the TOPMOST object surface in the cell: SMNet samples object faces every 1 cm and
 keeps the highest point per 2 cm cell; we cast vertical rays onto the object triangles at
 ``samples_per_cell`` x ``samples_per_cell`` points per cell (1 cm apart for 2 cm cells) and keep
-the highest hit. Structure (walls, floor, ceiling; category 0) is not drawn: those cells are 0.
+the highest hit. Only object triangles (``instance > 0``) are drawn; structure (walls, floor,
+ceiling), which has no instance, leaves its cells 0.
 """
 
 from __future__ import annotations
@@ -15,7 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from posenoise.datasets.scenes import Scene, SceneError, raycasting_scene
+from posenoise.datasets.scenes import CAMERA_HEIGHT_M, Scene, SceneError, raycasting_scene
 from posenoise.geometry import se2_to_se3
 
 __all__ = ["MapFrame", "TopDownMaps", "map_frame_for_scene", "topdown_maps", "backproject_depth", "observed_mask"]
@@ -159,7 +160,7 @@ def backproject_depth(depth_m: np.ndarray, *, fx: float, fy: float, cx: float, c
 
 
 def observed_mask(frame: MapFrame, depths: np.ndarray, poses: np.ndarray, *, fx: float, fy: float, cx: float,
-                  cy: float, camera_height_m: float = 1.25, max_above_camera_m: float = 0.5) -> np.ndarray:
+                  cy: float, camera_height_m: float = CAMERA_HEIGHT_M, max_above_camera_m: float = 0.5) -> np.ndarray:
     """Cells of ``frame`` observed along a tour: the union over frames of the cells hit by depth points.
 
     Points higher than ``camera_height_m + max_above_camera_m`` are dropped (SMNet's height filter;

@@ -14,6 +14,8 @@ import hashlib
 import io
 import json
 import os
+import re
+import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Sequence
@@ -26,6 +28,7 @@ from posenoise.datasets.agent import follow_path, get_spec, step_pose, turn_in_p
 from posenoise.datasets.navigation import NavGrid
 from posenoise.datasets.scenes import Scene
 from posenoise.errors import PosenoiseError
+from posenoise.geometry import wrap_angle
 
 __all__ = [
     "TourError",
@@ -159,7 +162,7 @@ def generate_tour(scene: Scene, grid: NavGrid, *, spec: str = "emqa", seed: int 
     current_room = order[int(rng.integers(len(order)))]
     heading_steps = int(round(360.0 / spec_obj.turn_deg))
     yaw = float(rng.integers(heading_steps)) * spec_obj.turn_rad
-    pose = np.array([*viewpoints[current_room], np.mod(yaw + np.pi, 2 * np.pi) - np.pi])
+    pose = np.array([*viewpoints[current_room], float(wrap_angle(yaw))])
     actions: list[int] = []
     poses: list[np.ndarray] = [pose]
     collisions: list[bool] = []
@@ -208,6 +211,10 @@ def short_tours(tour: Tour, *, length: int = 20, count: int | None = None, strid
     """
     if length < 2:
         raise TourError(f"a short tour needs at least 2 frames. Got length={length}")
+    if count is not None and count < 0:
+        raise TourError(f"the number of short tours must be >= 0. Got {count}")
+    if stride is not None and stride < 1:
+        raise TourError(f"the stride between short tours must be >= 1. Got {stride}")
     if tour.num_frames < length:
         raise TourError(f"tour {tour.tour_id} has {tour.num_frames} frames, fewer than the window length {length}")
     last = tour.num_frames - length
@@ -230,17 +237,29 @@ def short_tours(tour: Tour, *, length: int = 20, count: int | None = None, strid
 # --------------------------------------------------------------------------------------------
 
 
+_ID = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]*$")
+
+
 def save_tour(tour: Tour, directory: str | os.PathLike) -> Path:
-    """Write ``<directory>/<tour_id>.npz`` (arrays) and ``.json`` (metadata, npz sha256), atomically."""
+    """Write ``<directory>/<tour_id>.npz`` (arrays) and ``.json`` (metadata, npz sha256), atomically.
+
+    The JSON is built first, so metadata that JSON cannot hold fails before anything is written.
+    """
+    if not _ID.match(tour.tour_id):
+        raise TourError(f"tour_id {tour.tour_id!r} must be a plain file name (letters, digits, _ . -)")
     directory = Path(directory)
     buf = io.BytesIO()
     np.savez(buf, actions=tour.actions, poses=tour.poses, collisions=tour.collisions)
     data = buf.getvalue()
-    npz = atomic_write_bytes(directory / f"{tour.tour_id}.npz", data)
     doc = {"format": TOUR_FORMAT, "version": TOUR_VERSION, "tour_id": tour.tour_id, "scene_id": tour.scene_id,
-           "spec": tour.spec, "num_steps": tour.num_steps, "arrays": npz.name,
+           "spec": tour.spec, "num_steps": tour.num_steps, "arrays": f"{tour.tour_id}.npz",
            "sha256": hashlib.sha256(data).hexdigest(), "metadata": tour.metadata}
-    return atomic_write_text(directory / f"{tour.tour_id}.json", json.dumps(doc, indent=2) + "\n")
+    try:
+        text = json.dumps(doc, indent=2, allow_nan=False) + "\n"
+    except (TypeError, ValueError) as e:
+        raise TourError(f"tour {tour.tour_id}: metadata must be JSON-ready ({e})") from None
+    atomic_write_bytes(directory / f"{tour.tour_id}.npz", data)
+    return atomic_write_text(directory / f"{tour.tour_id}.json", text)
 
 
 def load_tour(path: str | os.PathLike) -> Tour:
@@ -255,7 +274,16 @@ def load_tour(path: str | os.PathLike) -> Tour:
         raise TourError(f"{meta_path}: not a valid tour file ({e})") from None
     if not isinstance(doc, dict) or doc.get("format") != TOUR_FORMAT:
         raise TourError(f"{meta_path}: not a posenoise tour file (format {doc.get('format') if isinstance(doc, dict) else None!r})")
-    npz_path = meta_path.with_name(str(doc.get("arrays", "")))
+    try:
+        tour_id, scene_id, spec = str(doc["tour_id"]), str(doc["scene_id"]), str(doc["spec"])
+        arrays_name = str(doc["arrays"])
+        metadata = doc.get("metadata", {})
+        if not _ID.match(arrays_name) or not isinstance(metadata, dict):
+            raise ValueError("bad 'arrays' name or 'metadata'")
+    except (KeyError, TypeError, ValueError) as e:
+        raise TourError(f"{meta_path}: malformed tour file ({e})") from None
+    get_spec(spec)
+    npz_path = meta_path.with_name(arrays_name)
     if not npz_path.is_file():
         raise TourError(f"{npz_path}: the tour's arrays are missing")
     data = npz_path.read_bytes()
@@ -264,10 +292,11 @@ def load_tour(path: str | os.PathLike) -> Tour:
     try:
         with np.load(io.BytesIO(data), allow_pickle=False) as z:
             arrays = {k: z[k] for k in ("actions", "poses", "collisions")}
-    except (OSError, ValueError, KeyError) as e:
+    except (OSError, ValueError, KeyError, zipfile.BadZipFile) as e:
         raise TourError(f"{npz_path}: cannot read the tour arrays ({e})") from None
-    return Tour(doc["tour_id"], doc["scene_id"], doc["spec"], arrays["actions"], arrays["poses"],
-                arrays["collisions"], doc.get("metadata", {}))
+    if not np.all(np.isfinite(arrays["poses"])) or np.any((arrays["actions"] < 0) | (arrays["actions"] > 3)):
+        raise TourError(f"{npz_path}: poses must be finite and actions Habitat ids 0..3")
+    return Tour(tour_id, scene_id, spec, arrays["actions"], arrays["poses"], arrays["collisions"], metadata)
 
 
 # --------------------------------------------------------------------------------------------
@@ -287,9 +316,9 @@ class TourObservations:
 
 
 def _cache_key(tour: Tour, renderer) -> str:
-    cam = renderer.camera
+    """Hash of what the frames depend on: the poses and the renderer (scene content, camera, options)."""
     h = hashlib.sha256(tour.poses.tobytes())
-    h.update(json.dumps([tour.scene_id, cam.width, cam.height, cam.hfov_deg, renderer.camera_height_m]).encode())
+    h.update(renderer.fingerprint().encode())
     return h.hexdigest()[:16]
 
 
@@ -298,8 +327,9 @@ def render_tour(tour: Tour, renderer, *, frames: Sequence[int] | None = None,
     """Render the tour's frames (all, or ``frames``) with ``renderer``.
 
     With ``cache_dir``, all frames are rendered once and stored as
-    ``<cache_dir>/<tour_id>-<key>.npz``, where the key hashes the poses, scene and camera; later
-    calls read it back.
+    ``<cache_dir>/<tour_id>-<key>.npz``, where the key hashes the poses and the renderer's
+    fingerprint (scene content, camera, every option); later calls read it back, and a broken
+    cache file is rebuilt.
     """
     idx = np.arange(tour.num_frames) if frames is None else np.asarray(frames, dtype=np.int64)
     if idx.size and (idx.min() < 0 or idx.max() >= tour.num_frames):
@@ -311,7 +341,7 @@ def render_tour(tour: Tour, renderer, *, frames: Sequence[int] | None = None,
             try:
                 with np.load(cache, allow_pickle=False) as z:
                     return TourObservations(z["rgb"][idx], z["depth"][idx], z["semantic"][idx], z["instance"][idx])
-            except (OSError, ValueError, KeyError):
+            except (OSError, ValueError, KeyError, zipfile.BadZipFile):
                 cache.unlink(missing_ok=True)  # a broken cache is rebuilt
         idx_render = np.arange(tour.num_frames)
     else:

@@ -75,3 +75,30 @@ def test_user_errors_exit_2(made, tmp_path, capsys, argv, message):
     assert err.startswith("posenoise: error:") and len(err.splitlines()) == 1
     assert message.format(**fill) in err
     assert not (tmp_path / "t" / "results.json").exists()
+
+
+def test_tours_are_reproducible_and_force_follows_the_scene_list(made, tmp_path):
+    assert main(["tours", "make", "--scenes", str(made / "scenes"), "--short-count", "3",
+                 "--out", str(tmp_path / "again")]) == 0
+    for name in ("house_0000_tour.npz", "house_0000_tour.json", "house_0001_tour.npz"):
+        assert (tmp_path / "again" / name).read_bytes() == (made / "tours" / name).read_bytes()
+    # A forced re-run with fewer scenes: tours are made only for the scenes of that run.
+    scenes = tmp_path / "scenes"
+    assert main(["scenes", "make", "--count", "2", "--seed", "1", "--out", str(scenes)]) == 0
+    assert main(["scenes", "make", "--count", "1", "--seed", "1", "--out", str(scenes), "--force"]) == 0
+    assert main(["tours", "make", "--scenes", str(scenes), "--short-count", "0", "--out", str(tmp_path / "t")]) == 0
+    rows = json.loads((tmp_path / "t" / "results.json").read_text())["rows"]
+    assert [r["scene_id"] for r in rows] == ["house_0000"]
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["scenes", "make", "--count", "1", "--seed", "-1"], "--seed must be >= 0"),
+    (["tours", "make", "--seed", "-1"], "--seed must be >= 0"),
+    (["tours", "make", "--short-count", "-1"], "--short-count must be >= 0"),
+    (["tours", "make", "--short-length", "1"], "--short-length >= 2"),
+])
+def test_bad_numbers_exit_2_before_writing(made, tmp_path, capsys, argv, message):
+    extra = ["--scenes", str(made / "scenes")] if argv[0] == "tours" else []
+    assert main(argv + extra + ["--out", str(tmp_path / "o")]) == 2
+    assert message in capsys.readouterr().err
+    assert not (tmp_path / "o").exists()

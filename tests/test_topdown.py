@@ -73,3 +73,12 @@ def test_backprojection_and_observed_mask():
     high = np.zeros((1, 3, 3))
     high[0, 0, 1] = 3.0  # upper row: y = 1.25 + 3 / 1.5 = 3.25 m
     assert not observed_mask(frame, high, np.zeros((1, 3)), fx=1.5, fy=1.5, cx=1.5, cy=1.5).any()
+
+
+def test_observed_mask_rotates_with_the_pose():
+    # Turned left by 90 degrees the camera looks along -x: the centre ray from (1, 1) hits (-1, 1).
+    frame = MapFrame(-5.0, -5.0, 0.1, 100, 100)
+    depth = np.zeros((1, 3, 3))
+    depth[0, 1, 1] = 2.0
+    mask = observed_mask(frame, depth, np.array([[1.0, 1.0, np.pi / 2]]), fx=1.5, fy=1.5, cx=1.5, cy=1.5)
+    assert np.argwhere(mask).tolist() == [frame.world_to_map(np.array([-1.0, 1.0])).tolist()]

@@ -13,6 +13,7 @@ from posenoise.datasets.navigation import build_navgrid
 from posenoise.datasets.render import Camera, Renderer
 from posenoise.datasets.tours import (Tour, TourError, generate_tour, load_tour, render_tour, save_tour,
                                       short_tours)
+from posenoise.errors import PosenoiseError
 from posenoise.geometry import between
 
 
@@ -144,3 +145,38 @@ def test_tours_of_many_houses_reach_every_room(seed):
     assert grid.is_navigable(t.poses[:, :2]).all()
     for p0, p1 in zip(t.poses[:-1], t.poses[1:]):
         assert grid.segment_free_fraction(p0[:2], p1[:2]) == pytest.approx(1.0)
+
+
+def test_cache_follows_the_renderer_and_survives_corruption(tmp_path, house, tour):
+    scene, _ = house
+    short = short_tours(tour, length=4)[0]
+    near = Renderer(scene, Camera(16, 16), max_depth_m=1.0)
+    far = Renderer(scene, Camera(16, 16))
+    a = render_tour(short, near, cache_dir=tmp_path)
+    b = render_tour(short, far, cache_dir=tmp_path)
+    assert len(list(tmp_path.glob("*.npz"))) == 2  # different options, different cache entries
+    assert a.depth.max() <= 1.0 < b.depth.max()
+    for f in tmp_path.glob("*.npz"):
+        f.write_bytes(f.read_bytes()[:100])  # truncated: rebuilt, not an error
+    again = render_tour(short, far, cache_dir=tmp_path)
+    assert again.depth.tobytes() == b.depth.tobytes()
+
+
+def test_malformed_tour_files(tmp_path, tour):
+    path = save_tour(tour, tmp_path)
+    doc = json.loads(path.read_text())
+    for key, value in (("scene_id", None), ("arrays", ""), ("arrays", "../x.npz"), ("spec", "fast")):
+        bad = dict(doc)
+        if value is None:
+            bad.pop(key)
+        else:
+            bad[key] = value
+        path.write_text(json.dumps(bad))
+        with pytest.raises(PosenoiseError):
+            load_tour(path)
+    odd = Tour("t1", "s", "emqa", tour.actions[:3], tour.poses[:4], tour.collisions[:3], {"x": np.float32(1)})
+    with pytest.raises(TourError, match="JSON-ready"):
+        save_tour(odd, tmp_path / "odd")
+    assert not (tmp_path / "odd").exists() or not any((tmp_path / "odd").iterdir())  # nothing half-written
+    with pytest.raises(TourError, match="plain file name"):
+        save_tour(Tour("../up", "s", "emqa", tour.actions[:1], tour.poses[:2], tour.collisions[:1]), tmp_path)

@@ -370,3 +370,18 @@ def test_load_mesh_glb_nodes(tmp_path):
     sofa = s.instance == next(i.id for i in s.instances if i.category == category_id("sofa"))
     np.testing.assert_allclose(s.vertices[s.triangles[sofa].ravel()].min(axis=0), [-0.5, 0.0, -0.5], atol=1e-6)
     assert s.metadata["format"] == "glb"
+
+
+@pytest.mark.parametrize("bad, message", [
+    ({"a": 1}, "keys must be integer face labels"),
+    ({1: "sofaX"}, "unknown category 'sofaX'"),
+    ({1: None}, "must be a category name or a label"),
+    ({1: 13}, "must be a category name or a label"),
+])
+def test_bad_category_maps_are_clear_errors(bad, message):
+    from pathlib import Path
+
+    from posenoise.datasets.scenes import _map_labels
+
+    with pytest.raises(SceneError, match=message):
+        _map_labels(Path("x.ply"), np.array([1, 2]), bad)

@@ -535,6 +535,18 @@ def _up_rotation(up_axis: str) -> np.ndarray:
     raise SceneError(f"up_axis must be one of {', '.join(_UP_AXES)}. Got {up_axis!r}")
 
 
+def _map_value(key: Any, value: Any) -> int:
+    """A ``category_map`` value (a category name or a label 0..12) as a label."""
+    try:
+        label = category_id(value) if isinstance(value, str) else int(value)
+    except (TypeError, ValueError):
+        label = -1
+    if not 0 <= label < NUM_CLASSES:
+        raise SceneError(f"category_map value for {key!r} must be a category name or a label in "
+                         f"[0, {NUM_CLASSES - 1}]. Got {value!r}")
+    return label
+
+
 def _map_labels(path: Path, raw: np.ndarray, category_map: str | Mapping | None) -> np.ndarray:
     """Raw per-face labels -> EMQA labels (0..12) under ``category_map``."""
     raw = np.asarray(raw)
@@ -557,11 +569,11 @@ def _map_labels(path: Path, raw: np.ndarray, category_map: str | Mapping | None)
     elif isinstance(category_map, Mapping):
         table = {}
         for k, v in category_map.items():
-            label = category_id(v) if isinstance(v, str) else int(v)
-            if not 0 <= label < NUM_CLASSES:
-                raise SceneError(f"category_map value for {k!r} must be a category name or a label in "
-                                 f"[0, {NUM_CLASSES - 1}]. Got {v!r}")
-            table[int(k)] = label
+            label = _map_value(k, v)
+            try:
+                table[int(k)] = label
+            except (TypeError, ValueError):
+                raise SceneError(f"category_map keys must be integer face labels. Got {k!r}") from None
     else:
         raise SceneError(f"category_map must be None, 'mpcat40' or a dict. Got {type(category_map).__name__}")
     out = np.zeros(raw.shape, dtype=np.uint8)
@@ -653,11 +665,7 @@ def _name_category(names: list[str], category_map: Mapping | None) -> int:
     table: dict[str, int] = {}
     if category_map is not None:
         for k, v in category_map.items():
-            label = category_id(v) if isinstance(v, str) else int(v)
-            if not 0 <= label < NUM_CLASSES:
-                raise SceneError(f"category_map value for {k!r} must be a category name or a label in "
-                                 f"[0, {NUM_CLASSES - 1}]. Got {v!r}")
-            table[str(k).lower()] = label
+            table[str(k).lower()] = _map_value(k, v)
     for c in CATEGORIES:
         table.setdefault(c, category_id(c))
     for n in names:

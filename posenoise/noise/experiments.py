@@ -1,0 +1,259 @@
+"""Noise experiments behind the CLI: EMQA's Table 2 (independent rows) and noise sweeps with plots.
+
+1. Tours: a ``tours make`` directory (with the scenes it was made from), or a generated set.
+2. For each (controller, mode, multiplier): the pose source on every tour, seeded per tour.
+3. EMQA per-axis RMSE (:func:`posenoise.metrics.emqa_rmse`) and, for the independent mode, the
+   closed-form prediction from the noise model's truncated-Gaussian moments
+   (:func:`posenoise.noise.poses.expected_independent_rmse`).
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+from tqdm import tqdm
+
+from posenoise._io import atomic_write_bytes
+from posenoise.datasets.houses import generate_house
+from posenoise.datasets.jobs import AGENT_RADIUS_M, NAV_CELL_M, find_scenes
+from posenoise.datasets.navigation import NavGrid, build_navgrid
+from posenoise.datasets.scenes import Scene, load_scene
+from posenoise.datasets.tours import Tour, TourError, generate_tour, load_tour
+from posenoise.metrics import emqa_rmse
+from posenoise.noise.actuation import CONTROLLERS, ROBOTS, ActuationNoiseError, LoCoBotNoise
+from posenoise.noise.poses import MODES, PoseNoiseError, apply_mode, expected_independent_rmse
+from posenoise.runs import open_run
+
+__all__ = ["PAPER_TABLE2", "TourSet", "load_tour_set", "generate_tour_set", "noise_table", "noise_sweep",
+           "parse_multipliers"]
+
+# EMQA supplementary Table 2 (ANCHORS.md section 1): per-axis RMSE in metres.
+PAPER_TABLE2 = {
+    "noise_0.5x_independent": {"rmse_x": 0.068, "rmse_z": 0.066},
+    "noise_1x_independent": {"rmse_x": 0.090, "rmse_z": 0.088},
+    "egomotion_retrained_vo": {"rmse_x": 1.448, "rmse_z": 1.346},
+    "egomotion_pretrained_vo_other_spec": {"rmse_x": 11.074, "rmse_z": 10.386},
+}
+PAPER_NOTE = ("Under habitat-sim's semantics RMSE(0.5x)/RMSE(1x) = 0.5 exactly, while Table 2 has 0.75: some "
+              "error in the paper's pipeline does not scale with the multiplier (ANCHORS.md section 3). "
+              "The model is implemented faithfully and checked against its own closed form; it is not tuned "
+              "to the paper's numbers.")
+
+
+@dataclass(frozen=True, eq=False)
+class TourSet:
+    """Tours with the navigation grids of their scenes (``grids[k]`` belongs to ``tours[k]``)."""
+
+    tours: list[Tour]
+    grids: list[NavGrid]
+    scenes: list[Scene]
+    source: str
+
+
+def parse_multipliers(text: str | Sequence[float]) -> list[float]:
+    """``"0,0.5,1"`` -> ``[0.0, 0.5, 1.0]``; every multiplier must be a number >= 0."""
+    items = text.split(",") if isinstance(text, str) else list(text)
+    out = []
+    for item in items:
+        try:
+            value = float(item)
+        except (TypeError, ValueError):
+            raise ActuationNoiseError(f"--multipliers must be numbers separated by commas. Got {item!r}") from None
+        if not (value >= 0 and np.isfinite(value)):
+            raise ActuationNoiseError(f"noise multipliers must be >= 0. Got {value}")
+        out.append(value)
+    if not out:
+        raise ActuationNoiseError("--multipliers needs at least one value")
+    return out
+
+
+def _grid(scene: Scene) -> NavGrid:
+    return build_navgrid(scene, cell_size_m=NAV_CELL_M, agent_radius_m=AGENT_RADIUS_M)
+
+
+def load_tour_set(tours_dir: str | os.PathLike, *, scenes_dir: str | os.PathLike | None = None) -> TourSet:
+    """The full tours of a ``tours make`` directory and their scenes (``scenes_dir``, default: the
+    ``--scenes`` recorded in the directory's ``config.yaml``)."""
+    import yaml
+
+    d = Path(tours_dir)
+    if not d.is_dir():
+        raise TourError(f"--tours {d}: no such directory")
+    paths = sorted(d.glob("*_tour.json"))
+    if not paths:
+        raise TourError(f"--tours {d}: no tour files (<scene>_tour.json); make them with 'posenoise tours make'")
+    if scenes_dir is None:
+        try:
+            scenes_dir = yaml.safe_load((d / "config.yaml").read_text(encoding="utf-8"))["params"]["scenes"]
+        except (OSError, yaml.YAMLError, KeyError, TypeError):
+            raise TourError(f"--tours {d}: no config.yaml naming its scenes; pass --scenes DIR") from None
+    scene_paths = {p.stem: p for p in find_scenes(scenes_dir)}
+    tours = [load_tour(p) for p in paths]
+    scenes, grids = [], []
+    for tour in tours:
+        if tour.scene_id not in scene_paths:
+            raise TourError(f"tour {tour.tour_id}: its scene {tour.scene_id!r} is not in {scenes_dir}")
+        scene = load_scene(scene_paths[tour.scene_id])
+        scenes.append(scene)
+        grids.append(_grid(scene))
+    return TourSet(tours, grids, scenes, str(d))
+
+
+def generate_tour_set(count: int = 20, seed: int = 0, *, spec: str = "emqa", progress: bool = True) -> TourSet:
+    """``count`` generated houses (as ``scenes make --seed seed``) with one tour each (as ``tours make``)."""
+    children = np.random.SeedSequence(seed).spawn(count)
+    tour_seeds = np.random.SeedSequence(seed).spawn(count)
+    tours, grids, scenes = [], [], []
+    for k in tqdm(range(count), desc="tours", disable=not progress):
+        scene = generate_house(children[k], scene_id=f"house_{k:04d}")
+        grid = _grid(scene)
+        tours.append(generate_tour(scene, grid, spec=spec, seed=np.random.default_rng(tour_seeds[k])))
+        grids.append(grid)
+        scenes.append(scene)
+    return TourSet(tours, grids, scenes, f"generated: {count} houses, seed {seed}, spec {spec}")
+
+
+def _evaluate(ts: TourSet, noise: LoCoBotNoise, mode: str, seed: int) -> tuple[dict[str, Any], list]:
+    rngs = [np.random.default_rng(s) for s in np.random.SeedSequence(seed).spawn(len(ts.tours))]
+    results = [apply_mode(mode, t, g, noise, rng) for t, g, rng in zip(ts.tours, ts.grids, rngs)]
+    r = emqa_rmse([x.truth for x in results], [x.estimate for x in results])
+    row = {"method": f"noise_{noise.multiplier:g}x_{mode}", "robot": noise.robot, "controller": noise.controller,
+           "mode": mode, "multiplier": noise.multiplier, "rmse_x": r.x_m, "rmse_z": r.z_m,
+           "rmse_heading": r.heading_rad, "rmse_heading_deg": float(np.degrees(r.heading_rad)),
+           "steps": int(sum(t.num_steps for t in ts.tours)), "tours": r.tours,
+           "collisions": int(sum(int(x.collisions.sum()) for x in results)),
+           "forward_fraction": float(np.mean(np.concatenate([t.actions == 1 for t in ts.tours])))}
+    if mode == "independent":
+        px, pz, ph = expected_independent_rmse(ts.tours, noise)
+        row.update(predicted_rmse_x=px, predicted_rmse_z=pz, predicted_rmse_heading=ph,
+                   rel_diff_x=abs(r.x_m - px) / px if px > 0 else 0.0, rel_diff_z=abs(r.z_m - pz) / pz if pz > 0 else 0.0)
+    return row, results
+
+
+def _check(robot: str, controllers: Sequence[str], modes: Sequence[str]) -> None:
+    if robot not in ROBOTS:
+        raise ActuationNoiseError(f"unknown robot {robot!r}; expected one of {', '.join(ROBOTS)}")
+    for c in controllers:
+        if c not in CONTROLLERS:
+            raise ActuationNoiseError(f"unknown controller {c!r}; expected one of {', '.join(CONTROLLERS)}")
+    for m in modes:
+        if m not in MODES:
+            raise PoseNoiseError(f"unknown pose-noise mode {m!r}; expected one of {', '.join(MODES)}")
+
+
+def _tour_set(tours_dir, scenes_dir, generated: int, seed: int) -> TourSet:
+    if tours_dir is not None:
+        return load_tour_set(tours_dir, scenes_dir=scenes_dir)
+    return generate_tour_set(generated, seed)
+
+
+def noise_table(out: str | os.PathLike, *, tours_dir: str | os.PathLike | None = None,
+                scenes_dir: str | os.PathLike | None = None, multipliers: Sequence[float] = (0.5, 1.0),
+                robot: str = "LoCoBot", controller: str = "ILQR", mode: str = "independent", seed: int = 0,
+                generated: int = 20, force: bool = False) -> list[dict[str, Any]]:
+    """Table 2's noise rows: one row per multiplier, the paper's values under ``paper``."""
+    _check(robot, [controller], [mode])
+    multipliers = parse_multipliers(multipliers)
+    noises = [LoCoBotNoise(robot, controller, m) for m in multipliers]
+    ts = _tour_set(tours_dir, scenes_dir, generated, seed)  # reads and checks all input first
+    run = open_run(out, experiment="noise_table", force=force, tours=ts.source, robot=robot, controller=controller,
+                   mode=mode, multipliers=multipliers, seed=seed)
+    rows = [_evaluate(ts, noise, mode, seed)[0] for noise in noises]
+    run.write_results(rows, paper={**PAPER_TABLE2, "note": PAPER_NOTE})
+    return rows
+
+
+def noise_sweep(out: str | os.PathLike, *, tours_dir: str | os.PathLike | None = None,
+                scenes_dir: str | os.PathLike | None = None,
+                multipliers: Sequence[float] = (0.0, 0.25, 0.5, 1.0, 1.5, 2.0), robot: str = "LoCoBot",
+                controllers: Sequence[str] = CONTROLLERS, modes: Sequence[str] = ("independent", "dead_reckoning"),
+                seed: int = 0, generated: int = 20, force: bool = False, progress: bool = True) -> list[dict[str, Any]]:
+    """RMSE over multipliers x controllers x modes; ``results.json``, ``rmse_vs_multiplier.png`` and
+    ``trajectories.png`` (GT against noisy trajectories of the first tour on its top-down map)."""
+    _check(robot, controllers, modes)
+    multipliers = parse_multipliers(multipliers)
+    ts = _tour_set(tours_dir, scenes_dir, generated, seed)
+    run = open_run(out, experiment="noise_sweep", force=force, tours=ts.source, robot=robot,
+                   controllers=list(controllers), modes=list(modes), multipliers=multipliers, seed=seed)
+    rows, examples = [], {}
+    combos = [(c, md, m) for c in controllers for md in modes for m in multipliers]
+    for c, md, m in tqdm(combos, desc="sweep", disable=not progress):
+        row, results = _evaluate(ts, LoCoBotNoise(robot, c, m), md, seed)
+        rows.append(row)
+        if m == max(multipliers):
+            examples[(c, md)] = results[0]
+    atomic_write_bytes(run.artifact("rmse_vs_multiplier.png"), _plot_sweep(rows, controllers, modes))
+    atomic_write_bytes(run.artifact("trajectories.png"), _plot_trajectories(ts, examples, max(multipliers)))
+    run.write_results(rows, paper={**PAPER_TABLE2, "note": PAPER_NOTE})
+    return rows
+
+
+def _png(fig) -> bytes:
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=100)
+    return buf.getvalue()
+
+
+def _plot_sweep(rows: list[dict], controllers: Sequence[str], modes: Sequence[str]) -> bytes:
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(10, 4), layout="constrained")
+    axes = fig.subplots(1, len(modes), squeeze=False)[0]
+    for ax, mode in zip(axes, modes):
+        for k, c in enumerate(controllers):
+            sel = [r for r in rows if r["controller"] == c and r["mode"] == mode]
+            m = [r["multiplier"] for r in sel]
+            ax.plot(m, [r["rmse_x"] for r in sel], "-o", color=f"C{k}", label=f"{c} x")
+            ax.plot(m, [r["rmse_z"] for r in sel], "--s", color=f"C{k}", label=f"{c} z", alpha=0.7)
+        if mode == "independent":
+            ax.plot([0.5, 1.0], [0.068, 0.090], "k*", ms=10, label="EMQA Table 2 (x)")
+        ax.set_title(f"{mode}: EMQA per-axis RMSE")
+        ax.set_xlabel("noise multiplier")
+        ax.set_ylabel("RMSE (m)")
+        ax.legend(fontsize=7)
+        ax.grid(alpha=0.3)
+    return _png(fig)
+
+
+def _plot_trajectories(ts: TourSet, examples: dict, multiplier: float) -> bytes:
+    from matplotlib.figure import Figure
+
+    from posenoise.datasets.preview import colorize_semantic
+    from posenoise.datasets.topdown import map_frame_for_scene, topdown_maps
+
+    scene, grid, tour = ts.scenes[0], ts.grids[0], ts.tours[0]
+    frame = map_frame_for_scene(scene, cell_size_m=0.05)
+    maps = topdown_maps(scene, frame)
+    cells = np.argwhere(np.ones(frame.shape, bool))
+    image = np.full(frame.shape + (3,), 0.35)
+    image[grid.is_navigable(frame.map_to_world(cells)).reshape(frame.shape)] = 1.0
+    obj = maps.semantic > 0
+    image[obj] = colorize_semantic(maps.semantic)[obj]
+    extent = (frame.x_min, frame.x_min + frame.cols * frame.cell_size_m,
+              frame.z_min + frame.rows * frame.cell_size_m, frame.z_min)
+    modes = sorted({md for _, md in examples})
+    fig = Figure(figsize=(6 * len(modes), 5.5), layout="constrained")
+    axes = fig.subplots(1, len(modes), squeeze=False)[0]
+    for ax, mode in zip(axes, modes):
+        ax.imshow(image, extent=extent, interpolation="nearest")
+        first = next(iter(examples.values()))
+        ax.plot(first.truth[:, 0] if mode != "dead_reckoning" else tour.poses[:, 0],
+                first.truth[:, 1] if mode != "dead_reckoning" else tour.poses[:, 1], "k-", lw=1.5, label="GT tour")
+        for k, ((c, md), res) in enumerate(sorted(examples.items())):
+            if md != mode:
+                continue
+            label = f"{c}: estimate" if md != "dead_reckoning" else f"{c}: dead-reckoned estimate"
+            ax.plot(res.estimate[:, 0], res.estimate[:, 1], "-", color=f"C{k}", lw=0.9, label=label)
+            if md == "dead_reckoning":
+                ax.plot(res.truth[:, 0], res.truth[:, 1], ":", color=f"C{k}", lw=0.9, label=f"{c}: true noisy path")
+        ax.set_title(f"{scene.scene_id}, {mode}, noise {multiplier:g}x")
+        ax.set_xlabel("x (m)")
+        ax.set_ylabel("z (m)")
+        ax.legend(fontsize=7, loc="lower left")
+    return _png(fig)

@@ -90,7 +90,10 @@ def build_parser() -> argparse.ArgumentParser:
     p_prev.add_argument("--tour", metavar="TOUR", help="a tour file (.json); default: generate one")
     p_prev.add_argument("--size", type=int, default=128, help="frame size in pixels (default 128)")
     p_prev.add_argument("--spec", default="emqa", help="action spec of a generated tour (default emqa)")
-    p_prev.add_argument("--seed", type=int, default=0, help="seed of a generated tour (default 0)")
+    p_prev.add_argument("--seed", type=int, default=0, help="seed of a generated tour and of the noise (default 0)")
+    p_prev.add_argument("--rgb-noise", metavar="MODEL", help="RGB sensor noise: gaussian, speckle, salt_and_pepper, poisson")
+    p_prev.add_argument("--depth-noise", metavar="MODEL", help="depth sensor noise: redwood (needs the Redwood table)")
+    p_prev.add_argument("--noise-multiplier", type=float, default=1.0, help="scale of the sensor noise (default 1)")
     p_bench = sim_sub.add_parser("bench", help="frames/s of the full render vs bare cast_rays on the same rays")
     p_bench.add_argument("--size", type=int, default=128, help="square image size in pixels (default 128)")
     p_bench.add_argument("--frames", type=int, default=300, help="frames timed (default 300)")
@@ -212,7 +215,12 @@ def _cmd_sim(args: argparse.Namespace) -> int:
     from posenoise.datasets.jobs import bench_render, preview_scene
 
     if args.sim_command == "preview":
-        path = preview_scene(args.scene, args.out, tour_path=args.tour, size=args.size, spec=args.spec, seed=args.seed)
+        from posenoise.noise.sensors import depth_noise_model, rgb_noise_model
+
+        rgb = rgb_noise_model(args.rgb_noise, multiplier=args.noise_multiplier) if args.rgb_noise else None
+        depth = depth_noise_model(args.depth_noise, multiplier=args.noise_multiplier) if args.depth_noise else None
+        path = preview_scene(args.scene, args.out, tour_path=args.tour, size=args.size, spec=args.spec, seed=args.seed,
+                             rgb_noise=rgb, depth_noise=depth)
         print(f"wrote {path}")
         return 0
     result = bench_render(size=args.size, frames=args.frames, seed=args.seed)

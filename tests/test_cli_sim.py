@@ -102,3 +102,14 @@ def test_bad_numbers_exit_2_before_writing(made, tmp_path, capsys, argv, message
     assert main(argv + extra + ["--out", str(tmp_path / "o")]) == 2
     assert message in capsys.readouterr().err
     assert not (tmp_path / "o").exists()
+
+
+def test_preview_with_sensor_noise(made, tmp_path, capsys, data_dir, monkeypatch):
+    monkeypatch.setenv("POSENOISE_REDWOOD_TABLE", str(data_dir / "noise" / "redwood-depth-dist-model.npy"))
+    scene = str(made / "scenes" / "house_0000.json")
+    out = tmp_path / "noisy.png"
+    assert main(["sim", "preview", scene, "--size", "32", "--rgb-noise", "gaussian", "--depth-noise", "redwood",
+                 "--out", str(out)]) == 0
+    assert out.read_bytes()[:4] == b"\x89PNG"
+    assert main(["sim", "preview", scene, "--rgb-noise", "blur", "--out", str(tmp_path / "x.png")]) == 2
+    assert "unknown RGB noise model 'blur'" in capsys.readouterr().err

@@ -125,8 +125,11 @@ def make_tours(scenes_dir: str | os.PathLike, out: str | os.PathLike, *, spec: s
 
 
 def preview_scene(scene_path: str | os.PathLike, out: str | os.PathLike, *, tour_path: str | os.PathLike | None = None,
-                  size: int = 128, spec: str = "emqa", seed: int = 0) -> Path:
-    """Write the preview PNG of a saved scene, with a given tour or a freshly generated one."""
+                  size: int = 128, spec: str = "emqa", seed: int = 0, rgb_noise=None, depth_noise=None) -> Path:
+    """Write the preview PNG of a saved scene, with a given tour or a freshly generated one.
+
+    ``rgb_noise`` / ``depth_noise``: optional sensor-noise models (``(image, rng) -> image``, see
+    :mod:`posenoise.noise.sensors`) applied to the frames, seeded by ``seed``."""
     from posenoise.datasets.preview import preview_figure
 
     _check_size(size)
@@ -135,8 +138,10 @@ def preview_scene(scene_path: str | os.PathLike, out: str | os.PathLike, *, tour
     tour = load_tour(tour_path) if tour_path is not None else generate_tour(scene, grid, spec=spec, seed=seed)
     if tour.scene_id != scene.scene_id:
         raise TourError(f"--tour {tour_path}: recorded in scene {tour.scene_id!r}, not {scene.scene_id!r}")
-    renderer = Renderer(scene, Camera(size, size), camera_height_m=CAMERA_HEIGHT_M)
-    return preview_figure(scene, grid, tour, renderer, out)
+    renderer = Renderer(scene, Camera(size, size), camera_height_m=CAMERA_HEIGHT_M, rgb_noise=rgb_noise,
+                        depth_noise=depth_noise)
+    noisy = rgb_noise is not None or depth_noise is not None
+    return preview_figure(scene, grid, tour, renderer, out, rng=np.random.default_rng(seed) if noisy else None)
 
 
 def bench_render(*, size: int = 128, frames: int = 300, seed: int = 0) -> dict[str, Any]:

@@ -41,10 +41,11 @@ def colorize_semantic(labels: np.ndarray) -> np.ndarray:
 
 
 def preview_figure(scene: Scene, grid: NavGrid, tour: Tour | None, renderer, out: str | os.PathLike, *,
-                   num_frames: int = 3, cell_size_m: float = 0.05) -> Path:
+                   num_frames: int = 3, cell_size_m: float = 0.05, rng: np.random.Generator | None = None) -> Path:
     """Write a PNG: the top-down map (navigable floor white, walls and clutter grey, objects in
     category colours, the tour as a line) and ``num_frames`` rows of RGB | depth | semantic frames
-    taken at evenly spaced tour poses (marked on the map)."""
+    taken at evenly spaced tour poses (marked on the map). With ``rng``, the frames go through
+    the renderer's sensor-noise models."""
     from matplotlib.figure import Figure
     from matplotlib.patches import Patch
 
@@ -85,7 +86,7 @@ def preview_figure(scene: Scene, grid: NavGrid, tour: Tour | None, renderer, out
     ax_map.legend(handles=[Patch(color=CATEGORY_COLORS[c], label=CATEGORIES[c - 1]) for c in present],
                   loc="upper left", bbox_to_anchor=(0.0, -0.06), ncol=4, fontsize=8, frameon=False)
     for k, i in enumerate(picks):
-        obs = renderer.render(tour.poses[i])
+        obs = renderer.render(tour.poses[i], rng=rng)
         panels = [(obs.rgb, "RGB", None), (obs.depth, "depth (m)", "viridis"),
                   (colorize_semantic(obs.semantic), "semantic", None)]
         for j, (img, name, cmap) in enumerate(panels):

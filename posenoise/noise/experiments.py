@@ -242,18 +242,18 @@ def _plot_trajectories(ts: TourSet, examples: dict, multiplier: float) -> bytes:
     axes = fig.subplots(1, len(modes), squeeze=False)[0]
     for ax, mode in zip(axes, modes):
         ax.imshow(image, extent=extent, interpolation="nearest")
-        first = next(iter(examples.values()))
-        ax.plot(first.truth[:, 0] if mode != "dead_reckoning" else tour.poses[:, 0],
-                first.truth[:, 1] if mode != "dead_reckoning" else tour.poses[:, 1], "k-", lw=1.5, label="GT tour")
+        ax.plot(tour.poses[:, 0], tour.poses[:, 1], "k-", lw=1.2, label="GT tour")
         for k, ((c, md), res) in enumerate(sorted(examples.items())):
             if md != mode:
                 continue
-            label = f"{c}: estimate" if md != "dead_reckoning" else f"{c}: dead-reckoned estimate"
-            ax.plot(res.estimate[:, 0], res.estimate[:, 1], "-", color=f"C{k}", lw=0.9, label=label)
             if md == "dead_reckoning":
-                ax.plot(res.truth[:, 0], res.truth[:, 1], ":", color=f"C{k}", lw=0.9, label=f"{c}: true noisy path")
+                # The estimate integrates the commands (close to the GT tour); the agent's true
+                # path is where the noisy open-loop execution really took it.
+                ax.plot(res.truth[:, 0], res.truth[:, 1], "-", color=f"C{k}", lw=0.9, label=f"{c}: true noisy path")
+            else:
+                ax.plot(res.estimate[:, 0], res.estimate[:, 1], ".", color=f"C{k}", ms=1.5, label=f"{c}: estimates")
         ax.set_title(f"{scene.scene_id}, {mode}, noise {multiplier:g}x")
         ax.set_xlabel("x (m)")
         ax.set_ylabel("z (m)")
-        ax.legend(fontsize=7, loc="lower left")
+        ax.legend(fontsize=7, loc="lower left", markerscale=4)
     return _png(fig)

@@ -30,12 +30,14 @@ test-slow: $(STAMP)
 
 # Until the noise/VO/memory pipeline exists, the main job is: the trajectory evaluation
 # (APE/RPE, cross-checked against evo) of the real TUM RGB-D trajectories in $(DATA), and the
-# embedded simulator: three houses, their guided tours, a preview picture and the render benchmark.
+# embedded simulator: three houses, their guided tours, a preview picture, EMQA's Table 2 noise rows
+# on those tours (the full 20-tour table: posenoise noise table --out DIR) and the render benchmark.
 demo: $(STAMP)
 	$(VENV)/bin/posenoise traj demo --data $(DATA) --out $(OUT)/traj --force
 	$(VENV)/bin/posenoise scenes make --count 3 --seed 0 --out $(OUT)/scenes --force
 	$(VENV)/bin/posenoise tours make --scenes $(OUT)/scenes --spec emqa --out $(OUT)/tours --force
 	$(VENV)/bin/posenoise sim preview $(OUT)/scenes/house_0000.json --tour $(OUT)/tours/house_0000_tour.json --out $(OUT)/preview.png
+	$(VENV)/bin/posenoise noise table --tours $(OUT)/tours --multipliers 0.5,1 --out $(OUT)/noise_table --force
 	$(VENV)/bin/posenoise sim bench --size 128
 
 clean:

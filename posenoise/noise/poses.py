@@ -61,18 +61,26 @@ def _local_delta(action: int, spec: ActionSpec, noise: np.ndarray) -> np.ndarray
     return np.array([perp, -along, rot])
 
 
+def _noisy_steps(tour: Tour, grid: NavGrid, noise: LoCoBotNoise, rng: np.random.Generator, *, from_gt: bool,
+                 allow_sliding: bool) -> tuple[np.ndarray, np.ndarray]:
+    """Step the tour's actions with pre-drawn noise: each step from the GT pose (``from_gt``) or
+    from the pose the previous noisy step reached. Returns ``(poses (T + 1, 3), collided (T,))``."""
+    spec = get_spec(tour.spec)
+    draws = noise.sample_many(tour.actions, spec, rng)
+    poses = np.empty_like(tour.poses)
+    poses[0] = tour.poses[0]
+    collided = np.zeros(tour.num_steps, bool)
+    for t, a in enumerate(tour.actions.tolist()):
+        start = tour.poses[t] if from_gt else poses[t]
+        res = step_pose(grid, start, a, spec, noise=_Fixed(draws[t]), rng=rng, allow_sliding=allow_sliding)
+        poses[t + 1], collided[t] = res.pose, res.collided
+    return poses, collided
+
+
 def independent(tour: Tour, grid: NavGrid, noise: LoCoBotNoise, rng: np.random.Generator, *,
                 allow_sliding: bool = False) -> NoisyTrajectory:
     """EMQA's protocol: every noisy step starts from the previous GROUND-TRUTH pose."""
-    spec = get_spec(tour.spec)
-    draws = noise.sample_many(tour.actions, spec, rng)
-    est = np.empty_like(tour.poses)
-    est[0] = tour.poses[0]
-    collided = np.zeros(tour.num_steps, bool)
-    for t, a in enumerate(tour.actions.tolist()):
-        res = step_pose(grid, tour.poses[t], a, spec, noise=_Fixed(draws[t]), rng=rng,
-                        allow_sliding=allow_sliding)
-        est[t + 1], collided[t] = res.pose, res.collided
+    est, collided = _noisy_steps(tour, grid, noise, rng, from_gt=True, allow_sliding=allow_sliding)
     return NoisyTrajectory(est, tour.poses.copy(), collided)
 
 
@@ -89,18 +97,10 @@ def perturb(tour: Tour, noise: LoCoBotNoise, rng: np.random.Generator) -> NoisyT
 def dead_reckoning(tour: Tour, grid: NavGrid, noise: LoCoBotNoise, rng: np.random.Generator, *,
                    allow_sliding: bool = False) -> NoisyTrajectory:
     """Open-loop execution of the tour's actions with noise; the estimate integrates the commands."""
+    truth, collided = _noisy_steps(tour, grid, noise, rng, from_gt=False, allow_sliding=allow_sliding)
     spec = get_spec(tour.spec)
-    draws = noise.sample_many(tour.actions, spec, rng)
-    truth = np.empty_like(tour.poses)
-    truth[0] = tour.poses[0]
-    collided = np.zeros(tour.num_steps, bool)
-    for t, a in enumerate(tour.actions.tolist()):
-        res = step_pose(grid, truth[t], a, spec, noise=_Fixed(draws[t]), rng=rng,
-                        allow_sliding=allow_sliding)
-        truth[t + 1], collided[t] = res.pose, res.collided
     commanded = np.array([_local_delta(a, spec, np.zeros(3)) for a in tour.actions.tolist()]).reshape(-1, 3)
-    estimate = integrate(commanded, start=tour.poses[0])
-    return NoisyTrajectory(estimate, truth, collided)
+    return NoisyTrajectory(integrate(commanded, start=tour.poses[0]), truth, collided)
 
 
 def apply_mode(mode: str, tour: Tour, grid: NavGrid, noise: LoCoBotNoise, rng: np.random.Generator) -> NoisyTrajectory:

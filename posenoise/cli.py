@@ -241,7 +241,7 @@ def _cmd_noise(args: argparse.Namespace) -> int:
         rows = noise_table(args.out, multipliers=args.multipliers, controller=args.controller, mode=args.mode, **common)
         print(f"{'method':<28} {'rmse_x':>8} {'rmse_z':>8} {'pred_x':>8} {'pred_z':>8} {'heading':>8}  paper x/z")
         for r in rows:
-            paper = {0.5: "0.068/0.066", 1.0: "0.090/0.088"}.get(r["multiplier"], "-")
+            paper = f"{r['paper_rmse_x']:.3f}/{r['paper_rmse_z']:.3f}" if "paper_rmse_x" in r else "-"
             pred = (f"{r['predicted_rmse_x']:>8.4f} {r['predicted_rmse_z']:>8.4f}" if "predicted_rmse_x" in r
                     else f"{'-':>8} {'-':>8}")
             print(f"{r['method']:<28} {r['rmse_x']:>8.4f} {r['rmse_z']:>8.4f} {pred} {r['rmse_heading_deg']:>7.2f}d  {paper}")

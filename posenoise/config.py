@@ -35,9 +35,25 @@ __all__ = [
     "config_from_dict",
     "apply_overrides",
     "profile_path",
+    "seed_stream",
 ]
 
 PROFILES = ("smoke", "quick", "paper")
+
+
+def seed_stream(seed: int, name: str):
+    """An independent random stream for one purpose (``"tours"``, ``"noise"``...) of a user seed.
+
+    ``np.random.SeedSequence([seed, crc32(name)])``: different names give unrelated streams, so the
+    noise drawn for tour k never replays the numbers that generated house k or tour k.
+    """
+    import zlib
+
+    import numpy as np
+
+    if seed < 0:
+        raise ConfigError(f"seeds must be >= 0. Got {seed}")
+    return np.random.SeedSequence([int(seed), zlib.crc32(name.encode())])
 _PROFILE_DIR = Path(__file__).with_name("configs")
 
 

@@ -165,3 +165,52 @@ def test_dead_reckoning_grows_with_the_multiplier_on_open_floor():
         res = [dead_reckoning(t, OPEN, LoCoBotNoise(multiplier=m), rng) for t in tours]
         rmse.append(emqa_rmse([x.truth for x in res], [x.estimate for x in res]).x_m)
     assert all(b > a for a, b in zip(rmse, rmse[1:]))
+
+
+@pytest.mark.parametrize("yaw", [0.0, np.pi / 4, -3 * np.pi / 4])
+def test_closed_form_per_axis_at_a_fixed_heading(yaw):
+    # Straight forward steps at one heading, Movebase noise (along and perpendicular differ, and
+    # the cross term E[n_perp] E[n_along] is a sizeable part of E[e^2]): x and z are not
+    # interchangeable here, so a swapped axis, a wrong sign or a wrong heading would show.
+    n = 1500
+    poses = integrate(np.tile([0.0, -0.1, 0.0], (n, 1)), start=[0.0, 0.0, yaw])
+    tour = Tour("straight", "open", "emqa", np.ones(n, np.int8), poses, np.zeros(n, bool))
+    grid = NavGrid(np.ones((8000, 8000), bool), 0.05, -200.0, -200.0)
+    noise = LoCoBotNoise("LoCoBot", "Movebase", 1.0)
+    rng = np.random.default_rng(5)
+    res = [independent(tour, grid, noise, rng) for _ in range(4)]  # 6000 noisy steps
+    r = emqa_rmse([x.truth for x in res], [x.estimate for x in res])
+    px, pz, ph = expected_independent_rmse([tour] * 4, noise)
+    assert r.x_m == pytest.approx(px, rel=0.03) and r.z_m == pytest.approx(pz, rel=0.03)
+    assert abs(px - pz) > 0.1 * px  # the two axes differ by far more than the tolerance here
+    assert r.heading_rad == pytest.approx(ph, rel=0.03)
+
+
+def test_late_input_errors_exit_2_before_writing(small_tours, tmp_path, capsys):
+    out = tmp_path / "keep"
+    base = ["noise", "table", "--tours", str(small_tours / "tours"), "--multipliers", "1", "--out", str(out)]
+    assert main(base) == 0
+    before = (out / "results.json").read_bytes()
+    other = tmp_path / "other_scenes"
+    assert main(["scenes", "make", "--count", "2", "--seed", "4", "--out", str(other)]) == 0
+    capsys.readouterr()
+    cases = [(["--seed", "-1"], "--seed must be >= 0"),
+             (["--scenes", str(other)], "does not fit scene"),
+             (["--multipliers", "1,1"], "lists a value twice")]
+    for extra, message in cases:
+        assert main(base + extra + ["--force"]) == 2
+        err = capsys.readouterr().err.strip()
+        assert message in err and len(err.splitlines()) == 1, err
+        assert (out / "results.json").read_bytes() == before
+    for argv, message in ((["noise", "sweep", "--generate", "0"], "--generate must be >= 1"),
+                          (["noise", "table", "--generate", "-1"], "--generate must be >= 1"),
+                          (["noise", "table", "--scenes", str(other)], "--scenes goes with --tours")):
+        assert main(argv + ["--out", str(tmp_path / "o")]) == 2
+        assert message in capsys.readouterr().err
+        assert not (tmp_path / "o").exists()
+
+
+def test_tours_dir_works_from_another_directory(small_tours, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    assert main(["noise", "table", "--tours", str(small_tours / "tours"), "--multipliers", "1",
+                 "--out", str(tmp_path / "o")]) == 0

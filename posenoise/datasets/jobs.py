@@ -18,6 +18,7 @@ from posenoise.datasets.navigation import build_navgrid
 from posenoise.datasets.render import Camera, Renderer, RenderError, render_bench
 from posenoise.datasets.scenes import CAMERA_HEIGHT_M, CATEGORIES, Scene, SceneError, load_scene, save_scene
 from posenoise.datasets.tours import TourError, generate_tour, load_tour, save_tour, short_tours
+from posenoise.config import seed_stream
 from posenoise.runs import open_run
 
 __all__ = ["make_scenes", "make_tours", "preview_scene", "bench_render", "scene_row", "find_scenes"]
@@ -98,10 +99,10 @@ def make_tours(scenes_dir: str | os.PathLike, out: str | os.PathLike, *, spec: s
     if short_count < 0 or short_length < 2:
         raise TourError(f"--short-count must be >= 0 and --short-length >= 2. Got {short_count}, {short_length}")
     paths = find_scenes(scenes_dir)
-    run = open_run(out, experiment="tours_make", force=force, scenes=str(scenes_dir), spec=spec, seed=seed,
+    run = open_run(out, experiment="tours_make", force=force, scenes=str(Path(scenes_dir).resolve()), spec=spec, seed=seed,
                    short_length=short_length, short_count=short_count, nav_cell_m=NAV_CELL_M,
                    agent_radius_m=AGENT_RADIUS_M)
-    children = np.random.SeedSequence(seed).spawn(len(paths))
+    children = seed_stream(seed, "tours").spawn(len(paths))
     rows = []
     for path, child in tqdm(list(zip(paths, children)), desc="tours", disable=not progress):
         scene = load_scene(path)

@@ -20,6 +20,7 @@ import numpy as np
 from tqdm import tqdm
 
 from posenoise._io import atomic_write_bytes
+from posenoise.config import seed_stream
 from posenoise.datasets.houses import generate_house
 from posenoise.datasets.jobs import AGENT_RADIUS_M, NAV_CELL_M, find_scenes
 from posenoise.datasets.navigation import NavGrid, build_navgrid
@@ -70,6 +71,8 @@ def parse_multipliers(text: str | Sequence[float]) -> list[float]:
         out.append(value)
     if not out:
         raise ActuationNoiseError("--multipliers needs at least one value")
+    if len(set(out)) != len(out):
+        raise ActuationNoiseError(f"--multipliers lists a value twice: {out}")
     return out
 
 
@@ -100,15 +103,21 @@ def load_tour_set(tours_dir: str | os.PathLike, *, scenes_dir: str | os.PathLike
         if tour.scene_id not in scene_paths:
             raise TourError(f"tour {tour.tour_id}: its scene {tour.scene_id!r} is not in {scenes_dir}")
         scene = load_scene(scene_paths[tour.scene_id])
+        grid = _grid(scene)
+        if not grid.is_navigable(tour.poses[:, :2]).all():
+            raise TourError(f"tour {tour.tour_id} does not fit scene {scene_paths[tour.scene_id]}: some of its poses "
+                            f"are not navigable there (tours and scenes from different runs?)")
         scenes.append(scene)
-        grids.append(_grid(scene))
+        grids.append(grid)
     return TourSet(tours, grids, scenes, str(d))
 
 
 def generate_tour_set(count: int = 20, seed: int = 0, *, spec: str = "emqa", progress: bool = True) -> TourSet:
     """``count`` generated houses (as ``scenes make --seed seed``) with one tour each (as ``tours make``)."""
-    children = np.random.SeedSequence(seed).spawn(count)
-    tour_seeds = np.random.SeedSequence(seed).spawn(count)
+    if count < 1:
+        raise TourError(f"--generate must be >= 1. Got {count}")
+    children = np.random.SeedSequence(seed).spawn(count)  # as 'scenes make --seed seed'
+    tour_seeds = seed_stream(seed, "tours").spawn(count)  # as 'tours make --seed seed'
     tours, grids, scenes = [], [], []
     for k in tqdm(range(count), desc="tours", disable=not progress):
         scene = generate_house(children[k], scene_id=f"house_{k:04d}")
@@ -120,7 +129,7 @@ def generate_tour_set(count: int = 20, seed: int = 0, *, spec: str = "emqa", pro
 
 
 def _evaluate(ts: TourSet, noise: LoCoBotNoise, mode: str, seed: int) -> tuple[dict[str, Any], list]:
-    rngs = [np.random.default_rng(s) for s in np.random.SeedSequence(seed).spawn(len(ts.tours))]
+    rngs = [np.random.default_rng(s) for s in seed_stream(seed, "noise").spawn(len(ts.tours))]
     results = [apply_mode(mode, t, g, noise, rng) for t, g, rng in zip(ts.tours, ts.grids, rngs)]
     r = emqa_rmse([x.truth for x in results], [x.estimate for x in results])
     row = {"method": f"noise_{noise.multiplier:g}x_{mode}", "robot": noise.robot, "controller": noise.controller,
@@ -129,6 +138,9 @@ def _evaluate(ts: TourSet, noise: LoCoBotNoise, mode: str, seed: int) -> tuple[d
            "steps": int(sum(t.num_steps for t in ts.tours)), "tours": r.tours,
            "collisions": int(sum(int(x.collisions.sum()) for x in results)),
            "forward_fraction": float(np.mean(np.concatenate([t.actions == 1 for t in ts.tours])))}
+    paper = PAPER_TABLE2.get(row["method"]) if (noise.robot, noise.controller) == ("LoCoBot", "ILQR") else None
+    if paper is not None:
+        row.update(paper_rmse_x=paper["rmse_x"], paper_rmse_z=paper["rmse_z"])
     if mode == "independent":
         px, pz, ph = expected_independent_rmse(ts.tours, noise)
         row.update(predicted_rmse_x=px, predicted_rmse_z=pz, predicted_rmse_heading=ph,
@@ -148,8 +160,12 @@ def _check(robot: str, controllers: Sequence[str], modes: Sequence[str]) -> None
 
 
 def _tour_set(tours_dir, scenes_dir, generated: int, seed: int) -> TourSet:
+    if seed < 0:
+        raise ActuationNoiseError(f"--seed must be >= 0. Got {seed}")
     if tours_dir is not None:
         return load_tour_set(tours_dir, scenes_dir=scenes_dir)
+    if scenes_dir is not None:
+        raise TourError("--scenes goes with --tours (the scenes those tours were made in)")
     return generate_tour_set(generated, seed)
 
 

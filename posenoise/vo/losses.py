@@ -158,6 +158,16 @@ def swap_actions(action: Tensor) -> Tensor:
     return _swap_left_right(action)
 
 
+def _check_batch(x: Tensor, target: Tensor, action: Tensor) -> None:
+    """Shapes of a batch ``(x (B, 8, H, W), target (B, 3), action (B,))``."""
+    _check_x(x)
+    _check_delta(target, "target")
+    if action.shape != (x.shape[0],) or target.shape[0] != x.shape[0]:
+        raise VOError(
+            f"x, target and action must share the batch size. Got {tuple(x.shape)}, {tuple(target.shape)}, {tuple(action.shape)}"
+        )
+
+
 def swap_pairs(x: Tensor, target: Tensor, action: Tensor) -> tuple[Tensor, Tensor, Tensor]:
     """Swap the observation order of a batch: frames, targets and actions.
 
@@ -172,12 +182,7 @@ def swap_pairs(x: Tensor, target: Tensor, action: Tensor) -> tuple[Tensor, Tenso
     Returns:
         ``(swap_frames(x), swap_targets(target), swap_actions(action))``.
     """
-    _check_x(x)
-    _check_delta(target, "target")
-    if action.shape != (x.shape[0],) or target.shape[0] != x.shape[0]:
-        raise VOError(
-            f"x, target and action must share the batch size. Got {tuple(x.shape)}, {tuple(target.shape)}, {tuple(action.shape)}"
-        )
+    _check_batch(x, target, action)
     return swap_frames(x), swap_targets(target), swap_actions(action)
 
 
@@ -250,10 +255,5 @@ def mirror_pairs(x: Tensor, target: Tensor, action: Tensor) -> tuple[Tensor, Ten
     Returns:
         ``(mirror_frames(x), mirror_targets(target), turn_left <-> turn_right of action)``.
     """
-    _check_x(x)
-    _check_delta(target, "target")
-    if action.shape != (x.shape[0],) or target.shape[0] != x.shape[0]:
-        raise VOError(
-            f"x, target and action must share the batch size. Got {tuple(x.shape)}, {tuple(target.shape)}, {tuple(action.shape)}"
-        )
+    _check_batch(x, target, action)
     return mirror_frames(x), mirror_targets(target), _swap_left_right(action)

@@ -38,6 +38,7 @@ import torch
 from torch import Tensor, nn
 from torchvision.models.resnet import BasicBlock, conv1x1
 
+from posenoise.datasets.vo_pairs import DEPTH_NORM_M
 from posenoise.errors import PosenoiseError
 
 __all__ = [
@@ -58,7 +59,7 @@ __all__ = [
 ]
 
 IN_CHANNELS = 8  # [rgb_t (3), depth_t (1), rgb_t+1 (3), depth_t+1 (1)]
-MAX_DEPTH_M = 10.0  # depth is scaled to [0, 1] over 0-10 m (PointNav-VO / Habitat's depth sensor)
+MAX_DEPTH_M = DEPTH_NORM_M  # depth is scaled to [0, 1] over 0-10 m: one place, the pair datasets
 AFTER_COMPRESSION_FLAT_SIZE = 2048  # PointNav-VO's flattened feature size
 TOTAL_STRIDE = 32  # conv1 (2) x max-pool (2) x layer2-4 (2 each)
 

@@ -10,7 +10,7 @@ PYTEST_ARGS ?=
 
 STAMP := $(VENV)/.installed
 
-.PHONY: install test test-slow demo clean
+.PHONY: install test test-slow demo vo-table clean
 
 install: $(STAMP)
 
@@ -39,6 +39,22 @@ demo: $(STAMP)
 	$(VENV)/bin/posenoise sim preview $(OUT)/scenes/house_0000.json --tour $(OUT)/tours/house_0000_tour.json --out $(OUT)/preview.png
 	$(VENV)/bin/posenoise noise table --tours $(OUT)/tours --multipliers 0.5,1 --out $(OUT)/noise_table --force
 	$(VENV)/bin/posenoise sim bench --size 128
+	$(VENV)/bin/posenoise vo train --action all --profile smoke --out $(OUT)/vo_smoke --force --quiet
+	$(VENV)/bin/posenoise vo eval --models $(OUT)/vo_smoke --tours $(OUT)/tours --max-steps 200 --out $(OUT)/vo_eval_smoke --force --quiet
+	$(VENV)/bin/posenoise vo bench --profile quick --pairs 256
+
+# The README's VO table (quick profile, about an hour on 2 cores): VO models trained on the emqa spec,
+# on the pointnav spec (the "pre-trained" models of EMQA's Table 2) and on emqa pairs driven with ILQR 1x
+# actuation noise; evaluated on the tours of 10 houses, noiseless and driven with that noise.
+VO_OUT ?= runs/vo
+vo-table: $(STAMP)
+	$(VENV)/bin/posenoise vo train --action all --profile quick --spec emqa --out $(VO_OUT)/emqa --resume --quiet
+	$(VENV)/bin/posenoise vo train --action all --profile quick --spec pointnav --out $(VO_OUT)/pointnav --resume --quiet
+	$(VENV)/bin/posenoise vo train --action all --profile quick --spec emqa --actuation-noise ILQR:1.0 --out $(VO_OUT)/emqa-ilqr1 --resume --quiet
+	$(VENV)/bin/posenoise scenes make --count 10 --seed 0 --out $(VO_OUT)/scenes --force
+	$(VENV)/bin/posenoise tours make --scenes $(VO_OUT)/scenes --spec emqa --short-count 0 --out $(VO_OUT)/tours --force
+	$(VENV)/bin/posenoise vo eval --models $(VO_OUT)/emqa --models-pretrained $(VO_OUT)/pointnav --tours $(VO_OUT)/tours --out $(VO_OUT)/eval --force --quiet
+	$(VENV)/bin/posenoise vo eval --models $(VO_OUT)/emqa-ilqr1 --compare "Egomotion (trained without noise)=$(VO_OUT)/emqa" --tours $(VO_OUT)/tours --actuation-noise ILQR:1.0 --out $(VO_OUT)/eval_ilqr1 --force --quiet
 
 clean:
 	rm -rf $(VENV) *.egg-info

@@ -101,10 +101,14 @@ class VOConfig:
     epochs: int = 150
     batch_size: int = 128
     lr: float = 2.5e-4
+    joint_epochs: int = 50  # our choice: PointNav-VO does not publish the joint stage's length
+    houses: int = 20  # generated training houses (train and val split by house, 80/20)
 
     def __post_init__(self) -> None:
         _positive(self, "image_width", "image_height", "train_pairs_per_action", "val_pairs_per_action",
-                  "epochs", "batch_size", "lr")
+                  "epochs", "batch_size", "lr", "joint_epochs", "houses")
+        if self.houses < 2:
+            raise ConfigError(f"vo.houses must be >= 2 (train and val are different houses). Got {self.houses}")
 
 
 @dataclass

@@ -21,7 +21,6 @@ from posenoise.datasets.vo_pairs import (
     pair_input,
     parse_vo_action,
     split_by_scene,
-    write_hdf5_cache,
 )
 from posenoise.errors import PosenoiseError
 from posenoise.geometry import between
@@ -221,24 +220,6 @@ def test_bad_scene_list_and_index(houses):
     with pytest.raises(IndexError):
         ds[2]
     assert torch.equal(ds[-1][0], ds[1][0])
-
-
-def test_hdf5_cache_optional(houses, tmp_path):
-    ds = make(houses, num_pairs=3)
-    try:
-        import h5py  # noqa: F401
-    except ImportError:
-        with pytest.raises(VOPairsError, match="h5py"):
-            write_hdf5_cache(ds, tmp_path / "pairs.h5")
-        with pytest.raises(VOPairsError, match="h5py"):
-            make(houses, num_pairs=3, cache_path=tmp_path / "pairs.h5")
-        return
-    path = write_hdf5_cache(ds, tmp_path / "pairs.h5")
-    cached = make(houses, num_pairs=3, cache_path=path)
-    for i in range(3):
-        assert torch.equal(cached[i][0], ds[i][0]) and torch.equal(cached[i][1], ds[i][1])
-    with pytest.raises(VOPairsError, match="other pairs"):
-        make(houses, num_pairs=3, seed=9, cache_path=path)
 
 
 def test_frame_cache_gives_the_same_bytes(houses):

@@ -10,6 +10,8 @@ vo:
   val_pairs_per_action: 1000
   epochs: 8
   batch_size: 64
+  joint_epochs: 2
+  houses: 10
 memory:
   cell_size_m: 0.05
   crop_cells: 128

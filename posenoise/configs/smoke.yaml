@@ -9,6 +9,8 @@ vo:
   val_pairs_per_action: 16
   epochs: 1
   batch_size: 16
+  joint_epochs: 1
+  houses: 2
 memory:
   cell_size_m: 0.1
   crop_cells: 32

@@ -37,10 +37,9 @@ DataLoader with 2 workers gives no more (340-410: the cores are shared and a 128
 inter-process copies). ``cache_frames=True`` renders each distinct frame once per process (later
 epochs: ~16k samples/s in one process), so use ``num_workers=0, cache_frames=True`` on small machines.
 
-Optional cache (PointNav-VO stores its pairs in HDF5): :func:`write_hdf5_cache` renders every sample
-once into an HDF5 file, and ``VOPairDataset(..., cache_path=...)`` reads samples from it. It needs
-``h5py``, which is optional: without it both raise :class:`VOPairsError`. The on-the-fly path (the
-default) needs nothing but the renderer.
+Stored pairs (PointNav-VO keeps its pairs in HDF5): :mod:`posenoise.datasets.pair_folders` renders
+every pair of a dataset once into a folder of HDF5 shards with a checksummed manifest and reads the
+same samples back; the on-the-fly path here is the default.
 """
 
 from __future__ import annotations
@@ -48,7 +47,6 @@ from __future__ import annotations
 import math
 import os
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Sequence
 
 import numpy as np
@@ -73,7 +71,6 @@ __all__ = [
     "split_by_scene",
     "pair_input",
     "VOPairDataset",
-    "write_hdf5_cache",
 ]
 
 DEPTH_NORM_M = 10.0  # depth is normalised to [0, 1] over 0-10 m (ANCHORS.md section 4)
@@ -346,17 +343,19 @@ def pair_input(rgb_t: np.ndarray, depth_t: np.ndarray, rgb_tp1: np.ndarray, dept
 
     Args:
         rgb_t, rgb_tp1: ``(H, W, 3)`` uint8.
-        depth_t, depth_tp1: ``(H, W)`` float32 metres, 0 = invalid.
+        depth_t, depth_tp1: ``(H, W)`` float32 metres, 0 (or non-finite) = invalid.
 
     Returns:
         ``[rgb_t / 255, clip(depth_t / 10, 0, 1), rgb_tp1 / 255, clip(depth_tp1 / 10, 0, 1)]``
-        stacked on the channel axis, values in [0, 1].
+        stacked on the channel axis, values in [0, 1], non-finite depth -> 0; bit-identical to
+        :func:`posenoise.vo.model.make_input` of the same frames (a test checks it).
     """
     h, w = depth_t.shape
     x = np.empty((8, h, w), dtype=np.float32)
     for base, rgb, depth in ((0, rgb_t, depth_t), (4, rgb_tp1, depth_tp1)):
         np.multiply(np.moveaxis(rgb, -1, 0), np.float32(1.0 / 255.0), out=x[base:base + 3], casting="unsafe")
-        np.multiply(depth, np.float32(1.0 / DEPTH_NORM_M), out=x[base + 3])
+        np.multiply(depth, np.float32(1.0 / DEPTH_NORM_M), out=x[base + 3], casting="unsafe")
+        np.nan_to_num(x[base + 3], copy=False, nan=0.0, posinf=0.0, neginf=0.0)
         np.clip(x[base + 3], 0.0, 1.0, out=x[base + 3])
     return x
 
@@ -386,8 +385,6 @@ class VOPairDataset(Dataset):
             (two children: frame t, frame t+1).
         render_threads: ``cast_rays`` threads; None = all cores in the main process, 1 in a
             DataLoader worker.
-        cache_path: read samples from an HDF5 file written by :func:`write_hdf5_cache` (needs
-            h5py) instead of rendering.
         cache_frames: keep every rendered frame in this process's memory, keyed by (scene, pose),
             so later epochs (and pairs that share a frame: consecutive pairs of an episode) do not
             render again. Costs ``H * W * 7`` bytes per distinct frame per process (about 28 kB at
@@ -397,8 +394,7 @@ class VOPairDataset(Dataset):
     (Open3D scenes cannot be pickled; a forked worker builds its own).
 
     Raises:
-        VOPairsError: bad arguments (see :func:`generate_pairs`), a cache without h5py or that does
-            not match.
+        VOPairsError: bad arguments (see :func:`generate_pairs`).
     """
 
     def __init__(
@@ -420,7 +416,6 @@ class VOPairDataset(Dataset):
         rgb_noise: NoiseModel | None = None,
         depth_noise: NoiseModel | None = None,
         render_threads: int | None = None,
-        cache_path: str | os.PathLike | None = None,
         cache_frames: bool = False,
     ) -> None:
         scenes = list(scenes) if not isinstance(scenes, Scene) else [scenes]
@@ -454,26 +449,18 @@ class VOPairDataset(Dataset):
         self.pairs = generate_pairs(grids, action=self.action, spec=self.spec, num_pairs=self.num_pairs,
                                     seed=self.seed, noise=noise, include_collided=include_collided,
                                     allow_sliding=allow_sliding)
-        self.cache_path = None if cache_path is None else Path(cache_path)
-        if self.cache_path is not None:
-            if rgb_noise is not None or depth_noise is not None:
-                raise VOPairsError("the HDF5 cache holds clean images: use either cache_path or sensor-noise "
-                                   "models, not both")
-            _check_cache(self.cache_path, self)
         if cache_frames and (rgb_noise is not None or depth_noise is not None):
             raise VOPairsError("cache_frames keeps clean frames: it cannot be combined with sensor-noise models")
         self.cache_frames = bool(cache_frames)
         self._frames: dict[tuple[int, bytes], tuple[np.ndarray, np.ndarray]] = {}
         self._renderers: dict[int, Renderer] = {}
         self._pid = os.getpid()
-        self._h5 = None
 
     # ---- pickling: no Open3D scenes or open files travel to workers --------------------------
 
     def __getstate__(self) -> dict:
         state = self.__dict__.copy()
         state["_renderers"] = {}
-        state["_h5"] = None
         state["_frames"] = {}
         return state
 
@@ -487,7 +474,7 @@ class VOPairDataset(Dataset):
     def renderer(self, scene: int) -> Renderer:
         """This process's renderer of scene ``scene`` (built on first use)."""
         if self._pid != os.getpid():  # a forked worker: never use the parent's Open3D objects
-            self._renderers, self._h5, self._pid = {}, None, os.getpid()
+            self._renderers, self._frames, self._pid = {}, {}, os.getpid()
         r = self._renderers.get(scene)
         if r is None:
             threads = self.render_threads
@@ -498,18 +485,22 @@ class VOPairDataset(Dataset):
             self._renderers[scene] = r
         return r
 
-    def render_pair(self, index: int) -> np.ndarray:
-        """``x (8, H, W)`` float32 of pair ``index``, rendered (see :func:`pair_input`)."""
+    def frames(self, index: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """``(rgb_t, depth_t, rgb_tp1, depth_tp1)`` of pair ``index``, rendered (sensor noise included)."""
         i = self._index(index)
-        r = self.renderer(int(self.pairs.scene[i]))
+        scene = int(self.pairs.scene[i])
+        r = self.renderer(scene)
         if self.rgb_noise is None and self.depth_noise is None:
             rng_t = rng_tp1 = None
         else:
             rng_t, rng_tp1 = (np.random.default_rng(c) for c in np.random.SeedSequence([self.seed, i, 1]).spawn(2))
-        scene = int(self.pairs.scene[i])
         rgb_t, depth_t = self._frame(r, scene, self.pairs.pose_t[i], rng_t)
         rgb_tp1, depth_tp1 = self._frame(r, scene, self.pairs.pose_tp1[i], rng_tp1)
-        return pair_input(rgb_t, depth_t, rgb_tp1, depth_tp1)
+        return rgb_t, depth_t, rgb_tp1, depth_tp1
+
+    def render_pair(self, index: int) -> np.ndarray:
+        """``x (8, H, W)`` float32 of pair ``index``, rendered (see :func:`pair_input`)."""
+        return pair_input(*self.frames(index))
 
     def _frame(self, r: Renderer, scene: int, pose: np.ndarray,
                rng: np.random.Generator | None) -> tuple[np.ndarray, np.ndarray]:
@@ -532,91 +523,6 @@ class VOPairDataset(Dataset):
 
     def __getitem__(self, index: int) -> tuple[torch.Tensor, torch.Tensor, int]:
         i = self._index(index)
-        if self.cache_path is not None:
-            x = self._read_cache(i)
-        else:
-            x = self.render_pair(i)
+        x = self.render_pair(i)
         target = torch.from_numpy(self.pairs.delta[i].astype(np.float32))
         return torch.from_numpy(x), target, int(self.pairs.action[i])
-
-    # ---- optional HDF5 cache ---------------------------------------------------------------
-
-    def _read_cache(self, i: int) -> np.ndarray:
-        if self._pid != os.getpid():
-            self._renderers, self._h5, self._pid = {}, None, os.getpid()
-        if self._h5 is None:
-            h5py = _require_h5py()
-            self._h5 = h5py.File(self.cache_path, "r")
-        f = self._h5
-        return pair_input(f["rgb_t"][i], f["depth_t"][i], f["rgb_tp1"][i], f["depth_tp1"][i])
-
-
-# --------------------------------------------------------------------------------------------
-# Optional HDF5 cache (needs h5py)
-# --------------------------------------------------------------------------------------------
-
-_CACHE_FORMAT = "posenoise.vo_pairs"
-_CACHE_VERSION = 1
-
-
-def _require_h5py():
-    try:
-        import h5py
-    except ImportError:
-        raise VOPairsError("the HDF5 pair cache needs h5py, which is not installed; install h5py or leave "
-                           "cache_path unset to render pairs on the fly") from None
-    return h5py
-
-
-def _check_cache(path: Path, ds: VOPairDataset) -> None:
-    h5py = _require_h5py()
-    if not path.is_file():
-        raise VOPairsError(f"no VO pair cache at {path}; write it with write_hdf5_cache(dataset, path)")
-    try:
-        with h5py.File(path, "r") as f:
-            ok = (f.attrs.get("format") == _CACHE_FORMAT and int(f.attrs.get("version", -1)) == _CACHE_VERSION
-                  and np.array_equal(f["pose_t"][()], ds.pairs.pose_t)
-                  and np.array_equal(f["pose_tp1"][()], ds.pairs.pose_tp1)
-                  and tuple(f["rgb_t"].shape[1:3]) == ds.image_hw)
-    except (OSError, KeyError) as exc:
-        raise VOPairsError(f"cannot read the VO pair cache {path}: {exc}") from None
-    if not ok:
-        raise VOPairsError(f"the VO pair cache {path} was written for other pairs or another image size; "
-                           f"rewrite it with write_hdf5_cache")
-
-
-def write_hdf5_cache(dataset: VOPairDataset, path: str | os.PathLike) -> Path:
-    """Render every pair of ``dataset`` once into an HDF5 file (atomically: temp file + rename).
-
-    Datasets: ``rgb_t``, ``rgb_tp1`` ``(N, H, W, 3)`` uint8; ``depth_t``, ``depth_tp1`` ``(N, H, W)``
-    float32 metres; ``pose_t``, ``pose_tp1`` ``(N, 3)`` float64 (float64, not PointNav-VO's
-    float16); ``action`` ``(N,)`` int64; ``collided`` ``(N,)`` bool; ``scene`` ``(N,)`` int64.
-
-    Raises:
-        VOPairsError: h5py is not installed.
-    """
-    h5py = _require_h5py()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    n, (h, w) = len(dataset), dataset.image_hw
-    tmp = path.with_name(path.name + f".tmp{os.getpid()}")
-    p = dataset.pairs
-    try:
-        with h5py.File(tmp, "w") as f:
-            f.attrs["format"], f.attrs["version"] = _CACHE_FORMAT, _CACHE_VERSION
-            for name, arr in (("pose_t", p.pose_t), ("pose_tp1", p.pose_tp1), ("action", p.action),
-                              ("collided", p.collided), ("scene", p.scene)):
-                f.create_dataset(name, data=arr)
-            rgb = {k: f.create_dataset(k, (n, h, w, 3), dtype="u1", chunks=(1, h, w, 3)) for k in ("rgb_t", "rgb_tp1")}
-            dep = {k: f.create_dataset(k, (n, h, w), dtype="f4", chunks=(1, h, w)) for k in ("depth_t", "depth_tp1")}
-            for i in range(n):
-                r = dataset.renderer(int(p.scene[i]))
-                for suffix, pose in (("t", p.pose_t[i]), ("tp1", p.pose_tp1[i])):
-                    obs = r.render(pose)
-                    rgb[f"rgb_{suffix}"][i] = obs.rgb
-                    dep[f"depth_{suffix}"][i] = obs.depth
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
-    return path

@@ -25,7 +25,7 @@ from posenoise.geometry import compose, integrate
 from posenoise.noise.actuation import LoCoBotNoise
 
 __all__ = ["PoseNoiseError", "MODES", "NoisyTrajectory", "independent", "perturb", "dead_reckoning", "apply_mode",
-           "expected_independent_rmse"]
+           "expected_independent_rmse", "commanded_deltas", "commanded_trajectory"]
 
 MODES = ("independent", "perturb", "dead_reckoning")
 
@@ -59,6 +59,18 @@ def _local_delta(action: int, spec: ActionSpec, noise: np.ndarray) -> np.ndarray
     """SE(2) delta ``(dx, dz, dyaw)`` of the commanded motion plus noise, in the frame before the step."""
     along, perp, rot = commanded_motion(action, spec) + noise
     return np.array([perp, -along, rot])
+
+
+def commanded_deltas(actions: np.ndarray, spec: ActionSpec | str) -> np.ndarray:
+    """``(T, 3)`` nominal deltas of the actions: forward ``(0, -step, 0)``, turns ``(0, 0, +-angle)``, stop 0."""
+    spec = get_spec(spec)
+    acts = np.asarray(actions, dtype=np.int64).reshape(-1)
+    return np.array([_local_delta(a, spec, np.zeros(3)) for a in acts.tolist()]).reshape(-1, 3)
+
+
+def commanded_trajectory(actions: np.ndarray, spec: ActionSpec | str, start: np.ndarray) -> np.ndarray:
+    """Dead reckoning of the commands: ``(T + 1, 3)`` poses integrated from ``start``."""
+    return integrate(commanded_deltas(actions, spec), start=np.asarray(start, dtype=np.float64))
 
 
 def _noisy_steps(tour: Tour, grid: NavGrid, noise: LoCoBotNoise, rng: np.random.Generator, *, from_gt: bool,
@@ -98,9 +110,7 @@ def dead_reckoning(tour: Tour, grid: NavGrid, noise: LoCoBotNoise, rng: np.rando
                    allow_sliding: bool = False) -> NoisyTrajectory:
     """Open-loop execution of the tour's actions with noise; the estimate integrates the commands."""
     truth, collided = _noisy_steps(tour, grid, noise, rng, from_gt=False, allow_sliding=allow_sliding)
-    spec = get_spec(tour.spec)
-    commanded = np.array([_local_delta(a, spec, np.zeros(3)) for a in tour.actions.tolist()]).reshape(-1, 3)
-    return NoisyTrajectory(integrate(commanded, start=tour.poses[0]), truth, collided)
+    return NoisyTrajectory(commanded_trajectory(tour.actions, tour.spec, tour.poses[0]), truth, collided)
 
 
 def apply_mode(mode: str, tour: Tour, grid: NavGrid, noise: LoCoBotNoise, rng: np.random.Generator) -> NoisyTrajectory:

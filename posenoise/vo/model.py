@@ -120,10 +120,11 @@ def make_input(
     device = rgbs[0].device
     channels = []
     for rgb, depth in zip(rgbs, depths):
-        channels.append(rgb.to(device).permute(0, 3, 1, 2).to(torch.float32) / 255.0)
+        # the same float32 arithmetic as posenoise.datasets.vo_pairs.pair_input (bit-identical inputs)
+        channels.append(rgb.to(device).permute(0, 3, 1, 2).to(torch.float32) * np.float32(1.0 / 255.0))
         d = depth.to(device=device, dtype=torch.float32)
         d = torch.nan_to_num(d, nan=0.0, posinf=0.0, neginf=0.0)
-        channels.append((d / float(max_depth_m)).clamp(0.0, 1.0).unsqueeze(1))
+        channels.append((d * np.float32(1.0 / float(max_depth_m))).clamp(0.0, 1.0).unsqueeze(1))
     return torch.cat(channels, dim=1).contiguous()
 
 

@@ -1,0 +1,117 @@
+"""Baselines for the learned VO: dead reckoning of the commanded actions, and Open3D's RGB-D odometry.
+
+Dead reckoning (:func:`commanded_trajectory`): integrate the nominal motion of each action
+(``move_forward`` = ``(0, -step, 0)``, a turn ``(0, 0, +-angle)``) from the first pose; it knows
+nothing of collisions or actuation noise.
+
+RGB-D odometry (:func:`rgbd_odometry_deltas`): ``open3d.pipelines.odometry.compute_rgbd_odometry``
+between consecutive frames (hybrid photometric + geometric Jacobian by default, Steinbrucker /
+Park et al.), initialised with the commanded motion. Open3D returns ``T`` with
+``p_target = T p_source`` in OpenCV camera axes (x right, y down, z forward); with source = frame
+t and target = frame t+1 that is ``T_tp1_t``. The motion of the camera is ``T_t_tp1 = T^-1``,
+changed to Habitat's camera axes (x right, y up, z back) by ``C = diag(1, -1, -1)``:
+``C T^-1 C``, then projected to SE(2) (:func:`posenoise.geometry.se3_to_se2`). The camera sits on
+the agent's vertical axis, so its planar motion is the agent's. Open3D's intrinsics put pixel
+centres at integers, ours at ``u + 0.5``: ``cx_o3d = W / 2 - 0.5``. A pair where Open3D reports
+failure gets the commanded motion (counted in :attr:`OdometryResult.failures`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from posenoise.datasets.agent import ActionSpec, get_spec
+from posenoise.datasets.render import Camera
+from posenoise.errors import PosenoiseError
+from posenoise.geometry import se2_to_se3, se3_to_se2
+from posenoise.noise.poses import commanded_deltas, commanded_trajectory
+
+__all__ = ["OdometryError", "OdometryResult", "commanded_trajectory", "commanded_deltas", "open3d_intrinsic",
+           "rgbd_odometry_deltas"]
+
+_CV_TO_HABITAT = np.diag([1.0, -1.0, -1.0, 1.0])
+
+
+class OdometryError(PosenoiseError, ValueError):
+    """Frames that do not fit the odometry: shapes, dtypes, or a camera of another size."""
+
+
+@dataclass(frozen=True, eq=False)
+class OdometryResult:
+    """``deltas (T, 3)`` per pair (frame t+1 in frame t), ``success (T,)`` bool, ``failures`` count."""
+
+    deltas: np.ndarray
+    success: np.ndarray
+
+    @property
+    def failures(self) -> int:
+        return int((~self.success).sum())
+
+
+def open3d_intrinsic(camera: Camera):
+    """Open3D's ``PinholeCameraIntrinsic`` of a posenoise camera (pixel centres at integers)."""
+    import open3d as o3d
+
+    return o3d.camera.PinholeCameraIntrinsic(camera.width, camera.height, camera.fx, camera.fy,
+                                             camera.width / 2.0 - 0.5, camera.height / 2.0 - 0.5)
+
+
+def rgbd_odometry_deltas(rgb: np.ndarray, depth: np.ndarray, actions: np.ndarray, camera: Camera,
+                         spec: str | ActionSpec, *, max_depth_m: float = 10.0, jacobian: str = "hybrid",
+                         max_depth_diff_m: float = 0.07) -> OdometryResult:
+    """Open3D RGB-D odometry between consecutive frames, as SE(2) deltas (see the module docstring).
+
+    Args:
+        rgb: ``(T + 1, H, W, 3)`` uint8 frames.
+        depth: ``(T + 1, H, W)`` float32 depth, metres (0 = invalid).
+        actions: ``(T,)`` action ids (the commanded motion is the initial guess and the fallback).
+        camera: the camera the frames were rendered with.
+        spec: the action spec of ``actions``.
+        max_depth_m: depth beyond this is ignored.
+        jacobian: ``"hybrid"`` (photometric + geometric) or ``"color"`` (photometric only).
+        max_depth_diff_m: Open3D's ``OdometryOption.depth_diff_max``.
+    """
+    import open3d as o3d
+
+    rgb = np.asarray(rgb)
+    depth = np.asarray(depth)
+    acts = np.asarray(actions).reshape(-1)
+    n = acts.shape[0]
+    if rgb.dtype != np.uint8 or rgb.shape != (n + 1, camera.height, camera.width, 3):
+        raise OdometryError(f"rgb must be ({n + 1}, {camera.height}, {camera.width}, 3) uint8 for {n} actions. "
+                            f"Got {rgb.dtype} {rgb.shape}")
+    if depth.shape != rgb.shape[:3]:
+        raise OdometryError(f"depth must be {rgb.shape[:3]} metres. Got {depth.shape}")
+    if jacobian not in ("hybrid", "color"):
+        raise OdometryError(f"jacobian must be 'hybrid' or 'color'. Got {jacobian!r}")
+    spec = get_spec(spec)
+    intrinsic = open3d_intrinsic(camera)
+    option = o3d.pipelines.odometry.OdometryOption()
+    option.depth_max = float(max_depth_m)
+    option.depth_diff_max = float(max_depth_diff_m)
+    term = (o3d.pipelines.odometry.RGBDOdometryJacobianFromHybridTerm() if jacobian == "hybrid"
+            else o3d.pipelines.odometry.RGBDOdometryJacobianFromColorTerm())
+    commanded = commanded_deltas(acts, spec)
+
+    def rgbd(i: int):
+        d = np.ascontiguousarray(np.nan_to_num(depth[i].astype(np.float32), nan=0.0))
+        return o3d.geometry.RGBDImage.create_from_color_and_depth(
+            o3d.geometry.Image(np.ascontiguousarray(rgb[i])), o3d.geometry.Image(d), depth_scale=1.0,
+            depth_trunc=float(max_depth_m), convert_rgb_to_intensity=True)
+
+    out = commanded.copy()
+    ok = np.zeros(n, dtype=bool)
+    prev = rgbd(0) if n else None
+    for t in range(n):
+        cur = rgbd(t + 1)
+        # initial guess: the commanded motion as T_tp1_t in OpenCV axes
+        T_t_tp1 = _CV_TO_HABITAT @ se2_to_se3(commanded[t]) @ _CV_TO_HABITAT
+        init = np.linalg.inv(T_t_tp1)
+        success, T, _ = o3d.pipelines.odometry.compute_rgbd_odometry(prev, cur, intrinsic, init, term, option)
+        if success and np.all(np.isfinite(T)):
+            ok[t] = True
+            out[t] = se3_to_se2(_CV_TO_HABITAT @ np.linalg.inv(np.asarray(T)) @ _CV_TO_HABITAT)
+        prev = cur
+    return OdometryResult(out, ok)

@@ -1,0 +1,179 @@
+"""``posenoise vo eval``: the egomotion rows of EMQA's Table 2 and their baselines, on tours.
+
+For each tour the *true path* is the tour's GT poses, or, with ``actuation_noise``, the path the
+agent really takes when it executes the tour's actions open loop with that noise (the realistic
+case: :func:`posenoise.noise.poses.dead_reckoning`'s truth, noise from ``seed_stream(seed,
+"noise")``). Frames are rendered along the true path at each model set's input size. Estimators,
+all started from the first true pose:
+
+    Egomotion (re-trained)    the models of ``--models`` (trained on the tours' spec, emqa)
+    Egomotion (pre-trained)   the models of ``--models-pretrained`` (trained on the pointnav spec,
+                              applied zero-shot: EMQA's use of PointNav-VO's released models)
+    <label>                   any ``--compare LABEL=DIR`` model set
+    Dead reckoning            the commanded motions integrated (knows no collision or noise)
+    Open3D RGB-D odometry     ``compute_rgbd_odometry`` between consecutive frames (at the
+                              re-trained models' input size), projected to SE(2)
+
+Metrics per estimator (``results.json`` rows): ``rmse_x``, ``rmse_z`` (m) and ``rmse_heading``
+(rad), EMQA protocol (:func:`posenoise.metrics.emqa_rmse`: per-tour RMSE over every pose, then the
+mean over tours); ``ate_m``: the mean over tours of the RMSE of the position error (no alignment:
+every estimate starts at the true first pose); ``step_trans_mae_m`` / ``step_rot_mae_rad``: the
+mean absolute error of the per-step motion (translation norm of the delta error, wrapped yaw).
+``trajectories.png`` draws the true path against each estimate (EMQA's Fig. 7).
+"""
+
+from __future__ import annotations
+
+import io
+import os
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+from tqdm import tqdm
+
+from posenoise.config import seed_stream
+from posenoise.datasets.agent import get_spec
+from posenoise.datasets.render import Camera, Renderer
+from posenoise.geometry import between, integrate, wrap_angle
+from posenoise.metrics import emqa_rmse
+from posenoise.noise.poses import commanded_trajectory, dead_reckoning
+from posenoise.runs import open_run
+from posenoise.vo.classical import rgbd_odometry_deltas
+from posenoise.vo.predict import VOSet, load_vo_set, vo_trajectory
+from posenoise.vo.train import VOTrainError, parse_actuation_noise
+
+__all__ = ["PAPER_EGOMOTION", "trajectory_metrics", "evaluate_vo"]
+
+PAPER_EGOMOTION = {"Egomotion (re-trained)": {"rmse_x": 1.448, "rmse_z": 1.346},
+                   "Egomotion (pre-trained)": {"rmse_x": 11.074, "rmse_z": 10.386}}
+
+
+def trajectory_metrics(truths: Sequence[np.ndarray], estimates: Sequence[np.ndarray]) -> dict[str, float]:
+    """The metrics of the module docstring for matching lists of ``(N_k, 3)`` poses."""
+    r = emqa_rmse(truths, estimates)
+    ate, step_t, step_r = [], [], []
+    for g, e in zip(truths, estimates):
+        ate.append(float(np.sqrt(np.mean(np.sum((e[:, :2] - g[:, :2]) ** 2, axis=1)))))
+        d = between(e[:-1], e[1:]) - between(g[:-1], g[1:])
+        step_t.append(np.linalg.norm(d[:, :2], axis=1))
+        step_r.append(np.abs(wrap_angle(d[:, 2])))
+    return {"rmse_x": r.x_m, "rmse_z": r.z_m, "rmse_heading": r.heading_rad, "ate_m": float(np.mean(ate)),
+            "step_trans_mae_m": float(np.mean(np.concatenate(step_t))),
+            "step_rot_mae_rad": float(np.mean(np.concatenate(step_r)))}
+
+
+def _parse_compare(items: Sequence[str]) -> list[tuple[str, str]]:
+    out = []
+    for item in items:
+        label, sep, path = item.partition("=")
+        if not sep or not label.strip() or not path.strip():
+            raise VOTrainError(f"--compare takes LABEL=DIR. Got {item!r}")
+        out.append((label.strip(), path.strip()))
+    return out
+
+
+def evaluate_vo(out: str | os.PathLike, *, models: str | os.PathLike, tours_dir: str | os.PathLike,
+                scenes_dir: str | os.PathLike | None = None, pretrained: str | os.PathLike | None = None,
+                compare: Sequence[str] = (), actuation_noise: str | None = None, seed: int = 0,
+                max_tours: int | None = None, max_steps: int | None = None, open3d: bool = True,
+                hfov_deg: float = 90.0, force: bool = False, progress: bool = True) -> list[dict[str, Any]]:
+    """Run the evaluation of the module docstring into ``out``; returns the result rows."""
+    from posenoise.noise.experiments import load_tour_set
+
+    sets: list[tuple[str, VOSet]] = [("Egomotion (re-trained)", load_vo_set(models))]
+    if pretrained is not None:
+        sets.append(("Egomotion (pre-trained)", load_vo_set(pretrained)))
+    for label, path in _parse_compare(compare):
+        sets.append((label, load_vo_set(path)))
+    noise = parse_actuation_noise(actuation_noise)
+    if max_tours is not None and max_tours < 1 or max_steps is not None and max_steps < 1:
+        raise VOTrainError("--max-tours and --max-steps must be >= 1")
+    run = open_run(out, experiment="vo_eval", force=force, models={k: v.describe() for k, v in sets},
+                   tours=str(Path(tours_dir).resolve()), actuation_noise=actuation_noise, seed=seed,
+                   max_tours=max_tours, max_steps=max_steps, open3d=open3d, hfov_deg=hfov_deg)
+    ts = load_tour_set(tours_dir, scenes_dir=scenes_dir)
+    tours = ts.tours[:max_tours] if max_tours else ts.tours
+    rngs = [np.random.default_rng(s) for s in seed_stream(seed, "noise").spawn(len(tours))]
+    names = [label for label, _ in sets] + ["Dead reckoning"] + (["Open3D RGB-D odometry"] if open3d else [])
+    truths: list[np.ndarray] = []
+    est: dict[str, list[np.ndarray]] = {n: [] for n in names}
+    o3d_fail, o3d_pairs, lengths = 0, 0, []
+    hws = sorted({s.input_hw for _, s in sets})
+    for k, tour in enumerate(tqdm(tours, desc="tours", disable=not progress)):
+        if max_steps is not None and tour.num_steps > max_steps:
+            tour = _crop(tour, max_steps)
+        if noise is not None:
+            truth = dead_reckoning(tour, ts.grids[k], noise, rngs[k]).truth
+        else:
+            truth = tour.poses
+        truths.append(truth)
+        lengths.append((tour.num_steps, float(np.sum(np.linalg.norm(np.diff(truth[:, :2], axis=0), axis=1)))))
+        frames = {}
+        for hw in hws:
+            r = Renderer(ts.scenes[k], Camera(hw[1], hw[0], hfov_deg))
+            obs = [r.render(p) for p in truth]
+            frames[hw] = (np.stack([o.rgb for o in obs]), np.stack([o.depth for o in obs]))
+        for label, s in sets:
+            rgb, depth = frames[s.input_hw]
+            est[label].append(vo_trajectory(s, rgb, depth, tour.actions, truth[0]))
+        est["Dead reckoning"].append(commanded_trajectory(tour.actions, tour.spec, truth[0]))
+        if open3d:
+            hw = sets[0][1].input_hw
+            res = rgbd_odometry_deltas(*frames[hw], tour.actions, Camera(hw[1], hw[0], hfov_deg), tour.spec)
+            est["Open3D RGB-D odometry"].append(integrate(res.deltas, start=truth[0]))
+            o3d_fail += res.failures
+            o3d_pairs += tour.num_steps
+    rows = []
+    steps = np.array([n for n, _ in lengths])
+    metres = np.array([m for _, m in lengths])
+    for name in names:
+        row = {"method": name, **trajectory_metrics(truths, est[name]), "tours": len(truths),
+               "steps_mean": float(steps.mean()), "steps_min": int(steps.min()), "steps_max": int(steps.max()),
+               "path_m_mean": float(metres.mean()), "actuation_noise": actuation_noise}
+        if name in PAPER_EGOMOTION:
+            row.update({f"paper_{k}": v for k, v in PAPER_EGOMOTION[name].items()})
+        if name == "Open3D RGB-D odometry":
+            row["failed_pairs"] = o3d_fail
+            row["pairs"] = o3d_pairs
+        for label, s in sets:
+            if label == name:
+                row["trained_spec"] = s.spec
+                row["trained_actuation_noise"] = s.actuation_noise
+                row["input_hw"] = list(s.input_hw)
+        rows.append(row)
+    run.write_bytes("trajectories.png", _plot(tours, ts, truths, est, names))
+    run.write_results(rows, paper=PAPER_EGOMOTION, spec=get_spec(tours[0].spec).name)
+    return rows
+
+
+def _crop(tour, max_steps: int):
+    from posenoise.datasets.tours import Tour
+
+    return Tour(tour.tour_id, tour.scene_id, tour.spec, tour.actions[:max_steps], tour.poses[:max_steps + 1],
+                tour.collisions[:max_steps], {**tour.metadata, "cropped_to_steps": max_steps})
+
+
+def _plot(tours, ts, truths, est, names) -> bytes:
+    from matplotlib.figure import Figure
+
+    n = min(3, len(truths))
+    fig = Figure(figsize=(5.5 * n, 5.2), layout="constrained")
+    axes = fig.subplots(1, n, squeeze=False)[0]
+    for k, ax in enumerate(axes):
+        g = truths[k]
+        ax.plot(g[:, 0], g[:, 1], "k-", lw=2.0, label="true path")
+        for j, name in enumerate(names):
+            e = est[name][k]
+            ax.plot(e[:, 0], e[:, 1], "-", color=f"C{j}", lw=1.0, label=name)
+        ax.plot(g[0, 0], g[0, 1], "ko", ms=5)
+        ax.set_aspect("equal", adjustable="datalim")
+        ax.set_title(f"{tours[k].tour_id} ({g.shape[0] - 1} steps)", fontsize=9)
+        ax.set_xlabel("x (m)")
+        ax.set_ylabel("z (m)")
+        ax.invert_yaxis()
+        if k == 0:
+            ax.legend(fontsize=7, loc="best")
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=110)
+    return buf.getvalue()

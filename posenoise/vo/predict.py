@@ -1,0 +1,109 @@
+"""Prediction and integration: the ``vo`` pose source.
+
+Along a tour, each step's observation pair ``(o_t, o_t+1)`` goes to the model of its action
+(forward, left or right; a ``stop`` step has no motion), the predicted deltas are integrated from
+the first ground-truth pose (``pose_0 = GT pose_0``, ``pose_t+1 = pose_t * delta_t``, as EMQA's
+egomotion setting: the agent is given its initial pose and estimates everything after it).
+
+A :class:`VOSet` is the three models of one models directory (see :mod:`posenoise.vo.train`):
+``DIR/forward/model.pt`` and the turns from ``DIR/joint/{left,right}.pt`` when the joint stage
+ran, else ``DIR/left/model.pt`` and ``DIR/right/model.pt``. All three must share the input size
+and action spec.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from posenoise.datasets.agent import Action
+from posenoise.geometry import integrate
+from posenoise.vo.checkpoints import VOCheckpointError, load_model
+from posenoise.vo.model import VOModel, make_input
+
+__all__ = ["VOSet", "load_vo_set", "predict_deltas", "vo_trajectory"]
+
+_ACTIONS = {"forward": int(Action.MOVE_FORWARD), "left": int(Action.TURN_LEFT), "right": int(Action.TURN_RIGHT)}
+
+
+@dataclass
+class VOSet:
+    """The per-action models of one training run: ``models[action id] -> VOModel`` (eval mode)."""
+
+    models: dict[int, VOModel]
+    input_hw: tuple[int, int]
+    spec: str
+    actuation_noise: str | None
+    files: dict[str, Path]
+
+    def describe(self) -> dict[str, Any]:
+        return {"spec": self.spec, "input_hw": list(self.input_hw), "actuation_noise": self.actuation_noise,
+                "files": {k: str(v) for k, v in self.files.items()}}
+
+
+def _model_files(root: Path) -> dict[str, Path]:
+    files = {"forward": root / "forward" / "model.pt"}
+    joint = root / "joint"
+    for turn in ("left", "right"):
+        j = joint / f"{turn}.pt"
+        files[turn] = j if j.is_file() else root / turn / "model.pt"
+    return files
+
+
+def load_vo_set(models_dir: str | os.PathLike) -> VOSet:
+    """Load the three models of a models directory (see the module docstring).
+
+    Raises:
+        VOCheckpointError: a missing or unreadable model file, a file of another action, or models
+            that disagree on input size or action spec (the message names the file).
+    """
+    root = Path(models_dir)
+    if not root.is_dir():
+        raise VOCheckpointError(f"--models {root}: no such directory (train with 'posenoise vo train --out {root}')")
+    files = _model_files(root)
+    models, metas = {}, {}
+    for name, path in files.items():
+        model, meta = load_model(path, action=name)
+        models[_ACTIONS[name]], metas[name] = model, meta
+    ref = metas["forward"]
+    for name, meta in metas.items():
+        for key in ("input_hw", "spec"):
+            if meta[key] != ref[key]:
+                raise VOCheckpointError(f"{files[name]}: {key} {meta[key]!r} differs from the forward model's "
+                                        f"{ref[key]!r} ({files['forward']})")
+    return VOSet(models, tuple(ref["input_hw"]), ref["spec"], ref.get("actuation_noise"), files)
+
+
+@torch.no_grad()
+def predict_deltas(vo: VOSet, rgb: np.ndarray, depth: np.ndarray, actions: np.ndarray, *,
+                   batch_size: int = 256) -> np.ndarray:
+    """``(T, 3)`` float64 predicted deltas of the ``T`` steps of ``actions`` (stop / other ids: 0).
+
+    Args:
+        rgb: ``(T + 1, H, W, 3)`` uint8 frames at the models' input size.
+        depth: ``(T + 1, H, W)`` float depth, metres.
+        actions: ``(T,)`` Habitat action ids.
+    """
+    acts = np.asarray(actions, dtype=np.int64).reshape(-1)
+    if rgb.shape[1:3] != vo.input_hw or rgb.shape[0] != acts.size + 1:
+        raise VOCheckpointError(f"the frames must be ({acts.size + 1}, {vo.input_hw[0]}, {vo.input_hw[1]}, 3) for "
+                                f"these models and {acts.size} actions. Got {rgb.shape}")
+    out = np.zeros((acts.size, 3))
+    for action, model in vo.models.items():
+        idx = np.flatnonzero(acts == action)
+        for start in range(0, idx.size, batch_size):
+            b = idx[start:start + batch_size]
+            x = make_input(rgb[b], depth[b], rgb[b + 1], depth[b + 1])
+            out[b] = model(x).delta.double().numpy()
+    return out
+
+
+def vo_trajectory(vo: VOSet, rgb: np.ndarray, depth: np.ndarray, actions: np.ndarray,
+                  start_pose: np.ndarray) -> np.ndarray:
+    """``(T + 1, 3)`` poses: the VO deltas integrated from ``start_pose`` (the first GT pose)."""
+    return integrate(predict_deltas(vo, rgb, depth, actions), start=np.asarray(start_pose, dtype=np.float64))

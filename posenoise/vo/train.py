@@ -1,0 +1,490 @@
+"""Training of the per-action VO models in PointNav-VO's stages (ANCHORS.md section 4).
+
+Stages (``action``):
+
+    forward   the move_forward model on forward pairs.
+    left      the turn_left model on left pairs plus the right pairs with their observation order
+              swapped (a swapped turn_right is a turn_left with the inverse target): geometric
+              invariance as augmentation. With ``mirror=True`` each of those other-turn pairs is,
+              with probability 1/2, mirrored instead of swapped (Partsey et al.: a mirrored right
+              turn is a left turn).
+    right     the same for turn_right.
+    joint     left and right fine-tuned together from the ``left`` and ``right`` runs' models with
+              the consistency losses: for a left batch, ``p_fwd = left(x)``, ``p_bwd = right(swap(x))``,
+              loss = reg(p_fwd, t) + reg(p_bwd, t^-1) + L_rot(p_fwd, p_bwd) + L_pos(p_fwd, p_bwd), and
+              the same for a right batch with the roles exchanged (weights 1).
+
+A *models directory* holds one run per stage: ``DIR/forward``, ``DIR/left``, ``DIR/right``,
+``DIR/joint``. Each run directory has ``config.yaml``, ``log.csv`` (one row per epoch and model:
+train loss and per-axis MAE, val per-axis MAE, seconds), ``train_state.pt`` (the resumable state,
+rewritten atomically after every epoch), the model files (``model.pt``; ``left.pt`` and
+``right.pt`` for ``joint``) and, last, ``results.json``.
+
+Data: houses generated from ``seed_stream(seed, "vo_houses")`` (so never the houses of ``scenes
+make``, which draw from ``SeedSequence(seed)``; evaluation tours live there) or the scenes of a
+directory; split by house into train and val (:func:`posenoise.datasets.vo_pairs.split_by_scene`).
+Pairs are rendered on the fly in the main process with the frame cache (the measured best on small
+machines: DataLoader workers bring nothing there, DESIGN.md), or read from a pair folder written
+by :func:`posenoise.datasets.vo_pairs.write_pair_folder`.
+
+Determinism and ``--resume``: the order of epoch ``e`` is a permutation drawn from
+``seed_stream(seed, "vo_order:<stage>:<e>")``, the mirror/swap choices likewise; the dataset's
+samples are pure functions of their index; dropout draws from torch's global generator, whose
+state is saved with the weights, the Adam state and the log after each epoch. A run killed at any
+point and resumed from its ``train_state.pt`` therefore ends with the same weights as an
+uninterrupted run of the same seed (a test checks this bit for bit).
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+import os
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Sequence
+
+import numpy as np
+import torch
+from torch import Tensor
+from tqdm import tqdm
+
+from posenoise.config import Config, seed_stream
+from posenoise.datasets.agent import get_spec
+from posenoise.datasets.navigation import build_navgrid
+from posenoise.datasets.scenes import Scene
+from posenoise.errors import PosenoiseError
+from posenoise.runs import RunError, open_run
+from posenoise.vo.checkpoints import STATE_FORMAT, STATE_VERSION, load_archive, load_model, model_record, save_archive
+from posenoise.vo.losses import (mirror_pairs, position_consistency_loss, regression_loss, gaussian_nll_loss,
+                                 rotation_consistency_loss, swap_pairs, swap_targets, swap_frames)
+from posenoise.vo.model import VOModel
+
+__all__ = ["VOTrainError", "STAGES", "TrainSettings", "parse_actuation_noise", "settings_from_config",
+           "training_scenes", "train_stage", "train_all", "StageResult"]
+
+STAGES = ("forward", "left", "right", "joint")
+NAV_CELL_M = 0.05
+AGENT_RADIUS_M = 0.1
+LOG_HEADER = ("epoch", "stage", "model", "train_loss", "train_mae_x", "train_mae_z", "train_mae_yaw",
+              "val_mae_x", "val_mae_z", "val_mae_yaw", "seconds")
+
+
+class VOTrainError(PosenoiseError):
+    """A VO training run that cannot start or continue (bad stage, missing input models, resume mismatch)."""
+
+
+def parse_actuation_noise(text: str | None):
+    """``"[ROBOT/]CONTROLLER[:MULTIPLIER]"`` (e.g. ``"ILQR:1.0"``, ``"LoCoBot-Lite/Proportional:0.5"``)
+    -> :class:`posenoise.noise.actuation.LoCoBotNoise`; None or ``"none"`` -> None."""
+    from posenoise.noise.actuation import LoCoBotNoise
+
+    if text is None or str(text).lower() in ("", "none"):
+        return None
+    s = str(text)
+    robot, _, rest = s.rpartition("/")
+    controller, _, mult = rest.partition(":")
+    try:
+        multiplier = float(mult) if mult else 1.0
+    except ValueError:
+        raise VOTrainError(f"--actuation-noise {s!r}: the multiplier after ':' must be a number") from None
+    try:
+        return LoCoBotNoise(robot or "LoCoBot", controller, multiplier)
+    except PosenoiseError as exc:
+        raise VOTrainError(f"--actuation-noise {s!r}: {exc}") from None
+
+
+@dataclass(frozen=True)
+class TrainSettings:
+    """Everything a stage's result depends on (stored in ``train_state.pt``; ``--resume`` checks it).
+
+    Sizes default to the paper's (``VOConfig``); :func:`settings_from_config` fills them from a profile.
+    """
+
+    stage: str
+    spec: str = "emqa"
+    image_hw: tuple[int, int] = (240, 320)
+    train_pairs: int = 100_000
+    val_pairs: int = 20_000
+    epochs: int = 150
+    batch_size: int = 128
+    lr: float = 2.5e-4
+    seed: int = 0
+    houses: int = 20
+    val_fraction: float = 0.2
+    actuation_noise: str | None = None
+    base_width: int = 32
+    predict_logvar: bool = False
+    mirror: bool = False
+    hfov_deg: float = 90.0
+    scenes_dir: str | None = None
+    pairs_dir: str | None = None
+
+    def __post_init__(self) -> None:
+        if self.stage not in STAGES:
+            raise VOTrainError(f"--action must be one of {', '.join(STAGES)} (or 'all'). Got {self.stage!r}")
+        get_spec(self.spec)
+        for name in ("train_pairs", "val_pairs", "epochs", "batch_size", "houses", "base_width"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                raise VOTrainError(f"{name} must be a positive integer. Got {v!r}")
+        if not self.lr > 0:
+            raise VOTrainError(f"lr must be > 0. Got {self.lr}")
+        if self.houses < 2 and self.scenes_dir is None:
+            raise VOTrainError("VO training needs at least 2 houses (train and val are different houses)")
+        parse_actuation_noise(self.actuation_noise)
+        object.__setattr__(self, "image_hw", (int(self.image_hw[0]), int(self.image_hw[1])))
+
+    def to_dict(self) -> dict[str, Any]:
+        d = asdict(self)
+        d["image_hw"] = list(self.image_hw)
+        return d
+
+
+def settings_from_config(cfg: Config, stage: str, *, spec: str = "emqa", actuation_noise: str | None = None,
+                         **overrides: Any) -> TrainSettings:
+    """Stage settings from a resolved profile (``vo`` section, ``seed``) plus explicit overrides."""
+    vo = cfg.vo
+    kw: dict[str, Any] = dict(stage=stage, spec=spec, image_hw=(vo.image_height, vo.image_width),
+                              train_pairs=vo.train_pairs_per_action, val_pairs=vo.val_pairs_per_action,
+                              epochs=vo.joint_epochs if stage == "joint" else vo.epochs,
+                              batch_size=vo.batch_size, lr=vo.lr, seed=cfg.seed, houses=vo.houses,
+                              actuation_noise=actuation_noise, hfov_deg=cfg.sim.hfov_deg)
+    kw.update({k: v for k, v in overrides.items() if v is not None})
+    return TrainSettings(**kw)
+
+
+# --------------------------------------------------------------------------------------------
+# Data
+# --------------------------------------------------------------------------------------------
+
+
+def training_scenes(settings: TrainSettings) -> tuple[list[Scene], list[Scene]]:
+    """``(train houses, val houses)``: generated from ``seed_stream(seed, "vo_houses")`` or loaded."""
+    from posenoise.datasets.houses import generate_house
+    from posenoise.datasets.jobs import find_scenes
+    from posenoise.datasets.scenes import load_scene
+    from posenoise.datasets.vo_pairs import split_by_scene
+
+    if settings.scenes_dir is not None:
+        scenes = [load_scene(p) for p in find_scenes(settings.scenes_dir)]
+        if len(scenes) < 2:
+            raise VOTrainError(f"--scenes {settings.scenes_dir}: VO training needs at least 2 scenes (train and val)")
+    else:
+        children = seed_stream(settings.seed, "vo_houses").spawn(settings.houses)
+        scenes = [generate_house(c, scene_id=f"vo_house_{i:04d}") for i, c in enumerate(children)]
+    train, val = split_by_scene(len(scenes), val_fraction=settings.val_fraction, seed=settings.seed)
+    return [scenes[i] for i in train], [scenes[i] for i in val]
+
+
+def _pair_datasets(settings: TrainSettings, actions: Sequence[str]) -> dict[str, dict[str, Any]]:
+    """``{"train": {action: dataset}, "val": {action: dataset}}`` for the actions a stage reads."""
+    from posenoise.datasets.pair_folders import PairFolderDataset
+    from posenoise.datasets.vo_pairs import VOPairDataset
+
+    if settings.pairs_dir is not None:
+        out: dict[str, dict[str, Any]] = {"train": {}, "val": {}}
+        for split in ("train", "val"):
+            for a in actions:
+                ds = PairFolderDataset(Path(settings.pairs_dir) / split / a)
+                if ds.image_hw != settings.image_hw:
+                    raise VOTrainError(f"{ds.path}: pairs of {ds.image_hw} (H, W) images; this run trains on "
+                                       f"{settings.image_hw} (set vo.image_height / vo.image_width)")
+                out[split][a] = ds
+        return out
+    noise = parse_actuation_noise(settings.actuation_noise)
+    train_scenes, val_scenes = training_scenes(settings)
+    out = {"train": {}, "val": {}}
+    for split, scenes, n, salt in (("train", train_scenes, settings.train_pairs, 0),
+                                   ("val", val_scenes, settings.val_pairs, 1)):
+        grids = [build_navgrid(s, cell_size_m=NAV_CELL_M, agent_radius_m=AGENT_RADIUS_M) for s in scenes]
+        for a in actions:
+            seed = int(seed_stream(settings.seed, f"vo_pairs:{split}:{a}").generate_state(1)[0]) + salt
+            out[split][a] = VOPairDataset(scenes, action=a, spec=settings.spec, num_pairs=n,
+                                          image_hw=settings.image_hw, seed=seed, noise=noise, grids=grids,
+                                          hfov_deg=settings.hfov_deg, cache_frames=True)
+    return out
+
+
+def _batch(ds, idx: np.ndarray) -> tuple[Tensor, Tensor, Tensor]:
+    items = [ds[int(i)] for i in idx]
+    x = torch.stack([it[0] for it in items])
+    t = torch.stack([it[1] for it in items])
+    a = torch.tensor([it[2] for it in items], dtype=torch.int64)
+    return x, t, a
+
+
+def _rng(settings: TrainSettings, what: str, epoch: int) -> np.random.Generator:
+    return np.random.default_rng(seed_stream(settings.seed, f"vo_{what}:{settings.stage}:{epoch}"))
+
+
+# --------------------------------------------------------------------------------------------
+# Models, losses, evaluation
+# --------------------------------------------------------------------------------------------
+
+
+def _new_model(settings: TrainSettings) -> VOModel:
+    torch.manual_seed(int(seed_stream(settings.seed, f"vo_init:{settings.stage}").generate_state(1)[0]))
+    return VOModel(settings.image_hw, base_width=settings.base_width, predict_logvar=settings.predict_logvar)
+
+
+def _loss(model: VOModel, x: Tensor, target: Tensor) -> tuple[Tensor, Tensor]:
+    out = model(x)
+    if out.logvar is not None:
+        return gaussian_nll_loss(out.delta, out.logvar, target), out.delta
+    return regression_loss(out.delta, target), out.delta
+
+
+@torch.no_grad()
+def evaluate_mae(model: VOModel, ds, *, batch_size: int = 128) -> np.ndarray:
+    """Per-axis mean absolute error ``(3,)`` (m, m, rad) of ``model`` on every pair of ``ds``."""
+    model.eval()
+    total = np.zeros(3)
+    for start in range(0, len(ds), batch_size):
+        x, t, _ = _batch(ds, np.arange(start, min(start + batch_size, len(ds))))
+        total += (model(x).delta - t).abs().sum(dim=0).double().numpy()
+    return total / len(ds)
+
+
+# --------------------------------------------------------------------------------------------
+# Run state
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass
+class StageResult:
+    """What a finished stage returns: its directory, the model files and the last epoch's val MAE."""
+
+    path: Path
+    models: dict[str, Path]
+    val_mae: dict[str, list[float]]
+    history: list[dict[str, Any]] = field(default_factory=list)
+    seconds: float = 0.0
+
+
+def _write_log(run, history: list[dict[str, Any]]) -> None:
+    run.write_csv("log.csv", LOG_HEADER, [[row[k] for k in LOG_HEADER] for row in history])
+
+
+def _stage_models(settings: TrainSettings, models_dir: Path) -> dict[str, VOModel]:
+    if settings.stage != "joint":
+        return {settings.stage: _new_model(settings)}
+    out = {}
+    for a in ("left", "right"):
+        path = models_dir / a / "model.pt"
+        if not path.is_file():
+            raise VOTrainError(f"the joint stage starts from the left and right models: {path} is missing "
+                               f"(train --action {a} into {models_dir} first)")
+        model, meta = load_model(path, action=a, input_hw=settings.image_hw, spec=settings.spec)
+        if meta.get("actuation_noise") != settings.actuation_noise:
+            raise VOTrainError(f"{path}: trained with actuation noise {meta.get('actuation_noise')!r}, this joint run "
+                               f"uses {settings.actuation_noise!r}")
+        out[a] = model
+    return out
+
+
+def train_stage(settings: TrainSettings, models_dir: str | os.PathLike, *, resume: bool = False,
+                force: bool = False, progress: bool = True,
+                on_step: Callable[[int, int], None] | None = None) -> StageResult:
+    """Train one stage into ``models_dir/<stage>`` (see the module docstring).
+
+    Args:
+        settings: the stage and its sizes.
+        models_dir: the models directory (the joint stage reads ``left/model.pt`` and ``right/model.pt``).
+        resume: continue from ``train_state.pt`` (its settings must equal ``settings``).
+        force: start over in a directory that holds an earlier run.
+        progress: show a tqdm bar per epoch.
+        on_step: called as ``on_step(epoch, step)`` after every optimiser step (tests use it to
+            interrupt a run).
+
+    Raises:
+        VOTrainError / VOCheckpointError / RunError: see the messages; nothing existing is
+            overwritten without ``force`` or ``resume``.
+    """
+    root = Path(models_dir)
+    out = root / settings.stage
+    state_path = out / "train_state.pt"
+    state = None
+    if resume:
+        if not state_path.is_file():
+            raise VOTrainError(f"--resume: {state_path} does not exist (nothing to resume; drop --resume)")
+        state = load_archive(state_path, fmt=STATE_FORMAT, version=STATE_VERSION, what="VO training state")
+        if state.get("settings") != settings.to_dict():
+            diff = sorted(k for k, v in settings.to_dict().items() if state.get("settings", {}).get(k) != v)
+            raise VOTrainError(f"--resume: {state_path} was written with other settings ({', '.join(diff)} differ); "
+                               f"resume with the same profile and options, or start over with --force")
+        if (out / "results.json").is_file():
+            raise VOTrainError(f"--resume: {out} already holds a finished run (results.json); nothing to resume")
+    elif state_path.is_file() and not force:
+        raise RunError(f"--out {out}: holds a training run (train_state.pt); pass --resume to continue it or "
+                       f"--force to start over")
+    run = open_run(out, experiment=f"vo_train_{settings.stage}", force=force or resume, **settings.to_dict())
+
+    models = _stage_models(settings, root)
+    params = [p for m in models.values() for p in m.parameters()]
+    optimizer = torch.optim.Adam(params, lr=settings.lr)
+    history: list[dict[str, Any]] = []
+    start_epoch = 0
+    if state is not None:
+        for name, m in models.items():
+            m.load_state_dict(state["models"][name])
+        optimizer.load_state_dict(state["optimizer"])
+        torch.set_rng_state(state["torch_rng"])
+        history = list(state["history"])
+        start_epoch = int(state["epoch"])
+    else:
+        torch.manual_seed(int(seed_stream(settings.seed, f"vo_dropout:{settings.stage}").generate_state(1)[0]))
+
+    actions = {"forward": ["forward"], "left": ["left", "right"], "right": ["right", "left"],
+               "joint": ["left", "right"]}[settings.stage]
+    t0 = time.perf_counter()
+    data = _pair_datasets(settings, actions)
+    for epoch in range(start_epoch, settings.epochs):
+        te = time.perf_counter()
+        if settings.stage == "joint":
+            stats = _joint_epoch(settings, models, optimizer, data["train"], epoch, progress, on_step)
+        else:
+            stats = _single_epoch(settings, models[settings.stage], optimizer, data["train"], actions, epoch,
+                                  progress, on_step)
+        for name, m in models.items():
+            val = evaluate_mae(m, data["val"][name], batch_size=settings.batch_size)
+            s = stats[name]
+            history.append({"epoch": epoch + 1, "stage": settings.stage, "model": name,
+                            "train_loss": s["loss"], "train_mae_x": s["mae"][0], "train_mae_z": s["mae"][1],
+                            "train_mae_yaw": s["mae"][2], "val_mae_x": float(val[0]), "val_mae_z": float(val[1]),
+                            "val_mae_yaw": float(val[2]), "seconds": round(time.perf_counter() - te, 3)})
+        save_archive({"format": STATE_FORMAT, "version": STATE_VERSION, "settings": settings.to_dict(),
+                      "epoch": epoch + 1, "models": {n: m.state_dict() for n, m in models.items()},
+                      "optimizer": optimizer.state_dict(), "torch_rng": torch.get_rng_state(),
+                      "history": history}, state_path)
+        _write_log(run, history)
+    files = {}
+    for name, m in models.items():
+        fname = "model.pt" if settings.stage != "joint" else f"{name}.pt"
+        files[name] = save_archive(model_record(m, action=name, spec=settings.spec,
+                                                actuation_noise=settings.actuation_noise, epochs=settings.epochs),
+                                   run.artifact(fname))
+    _write_log(run, history)
+    last = {r["model"]: [r["val_mae_x"], r["val_mae_z"], r["val_mae_yaw"]] for r in history}
+    seconds = time.perf_counter() - t0
+    run.write_results([{"model": n, "file": files[n].name, "val_mae_x": v[0], "val_mae_z": v[1], "val_mae_yaw": v[2]}
+                       for n, v in last.items()], stage=settings.stage, seconds_this_session=round(seconds, 1))
+    return StageResult(out, files, last, history, seconds)
+
+
+def _single_epoch(settings: TrainSettings, model: VOModel, optimizer, train: dict[str, Any], actions: list[str],
+                  epoch: int, progress: bool, on_step) -> dict[str, dict[str, Any]]:
+    """One epoch of a single-model stage: own pairs, plus (turns) the other turn swapped or mirrored."""
+    own = train[actions[0]]
+    entries = [(0, i) for i in range(len(own))]
+    if len(actions) > 1:
+        entries += [(1, i) for i in range(len(train[actions[1]]))]
+    order = _rng(settings, "order", epoch).permutation(len(entries))
+    mirror_draw = _rng(settings, "mirror", epoch).random(len(entries)) < 0.5
+    model.train()
+    total_loss, total_abs, seen = 0.0, torch.zeros(3, dtype=torch.float64), 0
+    steps = math.ceil(len(entries) / settings.batch_size)
+    bar = tqdm(range(steps), desc=f"{settings.stage} epoch {epoch + 1}/{settings.epochs}", disable=not progress,
+               leave=False)
+    for step in bar:
+        sel = order[step * settings.batch_size:(step + 1) * settings.batch_size]
+        xs, ts = [], []
+        for src in (0, 1):
+            pick = [j for j in sel if entries[j][0] == src]
+            if not pick:
+                continue
+            ds = train[actions[src]]
+            x, t, a = _batch(ds, np.array([entries[j][1] for j in pick]))
+            if src == 1:  # the other turn, made into this one: swapped (or mirrored, with --mirror)
+                m = torch.tensor([bool(settings.mirror and mirror_draw[j]) for j in pick])
+                xs_, ts_, _ = swap_pairs(x, t, a)
+                if m.any():
+                    xm, tm, _ = mirror_pairs(x, t, a)
+                    xs_ = torch.where(m[:, None, None, None], xm, xs_)
+                    ts_ = torch.where(m[:, None], tm, ts_)
+                x, t = xs_, ts_
+            elif settings.mirror and actions[0] == "forward":  # a mirrored forward step is a forward step
+                m = torch.tensor([bool(mirror_draw[j]) for j in pick])
+                if m.any():
+                    xm, tm, _ = mirror_pairs(x, t, a)
+                    x = torch.where(m[:, None, None, None], xm, x)
+                    t = torch.where(m[:, None], tm, t)
+            xs.append(x)
+            ts.append(t)
+        x, t = torch.cat(xs), torch.cat(ts)
+        loss, pred = _loss(model, x, t)
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        optimizer.step()
+        total_loss += float(loss.detach()) * x.shape[0]
+        total_abs += (pred.detach() - t).abs().sum(dim=0).double()
+        seen += x.shape[0]
+        if progress:
+            bar.set_postfix(loss=f"{float(loss.detach()):.2e}")
+        if on_step is not None:
+            on_step(epoch, step)
+    return {settings.stage: {"loss": total_loss / seen, "mae": (total_abs / seen).tolist()}}
+
+
+def _joint_epoch(settings: TrainSettings, models: dict[str, VOModel], optimizer, train: dict[str, Any], epoch: int,
+                 progress: bool, on_step) -> dict[str, dict[str, Any]]:
+    """One epoch of the joint left/right fine-tune with the consistency losses."""
+    left, right = train["left"], train["right"]
+    order_l = _rng(settings, "order_left", epoch).permutation(len(left))
+    order_r = _rng(settings, "order_right", epoch).permutation(len(right))
+    half = max(1, settings.batch_size // 2)
+    steps = math.ceil(max(len(left), len(right)) / half)
+    for m in models.values():
+        m.train()
+    sums = {n: {"loss": 0.0, "abs": torch.zeros(3, dtype=torch.float64), "n": 0} for n in ("left", "right")}
+    bar = tqdm(range(steps), desc=f"joint epoch {epoch + 1}/{settings.epochs}", disable=not progress, leave=False)
+    for step in bar:
+        loss = torch.zeros(())
+        for name, other, ds, order in (("left", "right", left, order_l), ("right", "left", right, order_r)):
+            idx = order[(step * half) % len(ds):][:half]
+            if idx.size == 0:
+                continue
+            x, t, _ = _batch(ds, idx)
+            l_fwd, p_fwd = _loss(models[name], x, t)
+            l_bwd, p_bwd = _loss(models[other], swap_frames(x), swap_targets(t))
+            part = l_fwd + l_bwd + rotation_consistency_loss(p_fwd, p_bwd) + position_consistency_loss(p_fwd, p_bwd)
+            loss = loss + part
+            s = sums[name]
+            s["loss"] += float(part.detach()) * x.shape[0]
+            s["abs"] += (p_fwd.detach() - t).abs().sum(dim=0).double()
+            s["n"] += x.shape[0]
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        optimizer.step()
+        if progress:
+            bar.set_postfix(loss=f"{float(loss.detach()):.2e}")
+        if on_step is not None:
+            on_step(epoch, step)
+    return {n: {"loss": s["loss"] / max(s["n"], 1), "mae": (s["abs"] / max(s["n"], 1)).tolist()}
+            for n, s in sums.items()}
+
+
+def train_all(settings_for: Callable[[str], TrainSettings], models_dir: str | os.PathLike, *,
+              stages: Sequence[str] = STAGES, resume: bool = False, force: bool = False,
+              progress: bool = True) -> list[StageResult]:
+    """Run ``stages`` in order into one models directory (``--action all``).
+
+    With ``resume``, finished stages (``results.json`` present) are skipped and an interrupted one
+    continues from its ``train_state.pt``.
+    """
+    results = []
+    for stage in stages:
+        settings = settings_for(stage)
+        out = Path(models_dir) / stage
+        if resume and (out / "results.json").is_file():
+            continue
+        results.append(train_stage(settings, models_dir, resume=resume and (out / "train_state.pt").is_file(),
+                                   force=force, progress=progress))
+    return results
+
+
+def read_log(path: str | os.PathLike) -> list[dict[str, str]]:
+    """The rows of a ``log.csv``."""
+    with open(path, newline="", encoding="utf-8") as f:
+        return list(csv.DictReader(f))

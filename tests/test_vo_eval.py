@@ -1,0 +1,190 @@
+"""VO prediction, baselines and evaluation: integration, Open3D's odometry against known motions,
+the metrics against analytic cases, and the CLI end to end on tiny models."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from posenoise.cli import main
+from posenoise.datasets.houses import generate_house
+from posenoise.datasets.navigation import build_navgrid
+from posenoise.datasets.render import Camera, Renderer
+from posenoise.datasets.vo_pairs import pair_input
+from posenoise.geometry import compose, integrate
+from posenoise.vo.checkpoints import save_model
+from posenoise.vo.classical import OdometryError, commanded_trajectory, rgbd_odometry_deltas
+from posenoise.vo.evaluate import trajectory_metrics
+from posenoise.vo.model import VOModel, make_input
+from posenoise.vo.predict import load_vo_set, predict_deltas, vo_trajectory
+
+
+def test_make_input_is_bit_identical_to_pair_input():
+    rng = np.random.default_rng(0)
+    rgb = rng.integers(0, 256, (2, 3, 9, 11, 3), dtype=np.uint8)
+    depth = rng.uniform(0, 14, (2, 3, 9, 11)).astype(np.float32)
+    depth[0, 0, 0, :3] = (np.nan, np.inf, 0.0)
+    batch = make_input(rgb[0], depth[0], rgb[1], depth[1]).numpy()
+    single = np.stack([pair_input(rgb[0, b], depth[0, b], rgb[1, b], depth[1, b]) for b in range(3)])
+    assert batch.tobytes() == single.tobytes()
+    assert batch[0, 3, 0, 0] == 0 and batch[0, 3, 0, 1] == 0 and np.all(batch <= 1)
+
+
+def test_commanded_trajectory_by_hand():
+    traj = commanded_trajectory(np.array([1, 2, 1, 3, 0]), "emqa", np.array([1.0, 2.0, 0.0]))
+    a = math.radians(9)
+    assert np.allclose(traj[1], [1.0, 1.9, 0.0])
+    assert np.allclose(traj[2], [1.0, 1.9, a])
+    # forward with yaw a: the agent looks along (-sin a, -cos a) in (x, z)
+    assert np.allclose(traj[3], [1.0 - 0.1 * math.sin(a), 1.9 - 0.1 * math.cos(a), a])
+    assert np.allclose(traj[4], [traj[3][0], traj[3][1], 0.0]) and np.allclose(traj[5], traj[4])
+
+
+@pytest.fixture(scope="module")
+def house():
+    scene = generate_house(1)
+    return scene, build_navgrid(scene)
+
+
+def test_open3d_odometry_recovers_known_motions(house):
+    scene, grid = house
+    cam = Camera(96, 96, 90.0)
+    r = Renderer(scene, cam)
+    rng = np.random.default_rng(3)
+    motions = {1: np.array([0.0, -0.1, 0.0]), 2: np.array([0.0, 0.0, math.radians(9)]),
+               3: np.array([0.0, 0.0, -math.radians(9)])}
+    errs = {a: [] for a in motions}
+    for p in grid.largest_component().sample_navigable(rng, 6):
+        pose = np.array([p[0], p[1], rng.uniform(-math.pi, math.pi)])
+        for a, d in motions.items():
+            o1, o2 = r.render(pose), r.render(compose(pose, d))
+            res = rgbd_odometry_deltas(np.stack([o1.rgb, o2.rgb]), np.stack([o1.depth, o2.depth]), np.array([a]), cam,
+                                       "emqa")
+            errs[a].append(np.abs(res.deltas[0] - d))
+    for a, e in errs.items():
+        med = np.median(np.stack(e), axis=0)
+        assert med[0] < 0.01 and med[1] < 0.01 and med[2] < math.radians(0.5), (a, med)
+
+
+def test_open3d_odometry_bad_input():
+    cam = Camera(8, 8)
+    with pytest.raises(OdometryError, match="rgb must be"):
+        rgbd_odometry_deltas(np.zeros((2, 8, 8, 3), np.uint8), np.zeros((2, 8, 8), np.float32), np.array([1, 1]), cam,
+                             "emqa")
+    with pytest.raises(OdometryError, match="jacobian"):
+        rgbd_odometry_deltas(np.zeros((2, 8, 8, 3), np.uint8), np.zeros((2, 8, 8), np.float32), np.array([1]), cam,
+                             "emqa", jacobian="nope")
+
+
+def test_trajectory_metrics_analytic():
+    g = np.zeros((5, 3))
+    g[:, 1] = -0.1 * np.arange(5)
+    assert all(v == 0 for v in trajectory_metrics([g], [g.copy()]).values())
+    e = g.copy()
+    e[1:, 0] += 0.3  # constant x offset after the first pose: one step error of 0.3 m
+    m = trajectory_metrics([g], [e])
+    assert m["rmse_x"] == pytest.approx(math.sqrt(4 / 5 * 0.09)) and m["rmse_z"] == 0
+    assert m["ate_m"] == pytest.approx(math.sqrt(4 / 5 * 0.09))
+    assert m["step_trans_mae_m"] == pytest.approx(0.3 / 4) and m["step_rot_mae_rad"] == 0
+
+
+def _models(root, spec="emqa", hw=(32, 32), seed=0):
+    torch.manual_seed(seed)
+    for a in ("forward", "left", "right"):
+        save_model(VOModel(hw), root / a / "model.pt", action=a, spec=spec)
+    return root
+
+
+def test_predict_routes_each_step_to_its_model(tmp_path):
+    vo = load_vo_set(_models(tmp_path))
+    rng = np.random.default_rng(1)
+    rgb = rng.integers(0, 256, (6, 32, 32, 3), dtype=np.uint8)
+    depth = rng.uniform(0.5, 5, (6, 32, 32)).astype(np.float32)
+    actions = np.array([1, 2, 3, 0, 1])
+    d = predict_deltas(vo, rgb, depth, actions)
+    for t, a in enumerate(actions):
+        if a == 0:
+            assert np.all(d[t] == 0)
+            continue
+        x = make_input(rgb[t:t + 1], depth[t:t + 1], rgb[t + 1:t + 2], depth[t + 1:t + 2])
+        with torch.no_grad():
+            ref = vo.models[int(a)](x).delta.double().numpy()[0]
+        assert np.allclose(d[t], ref, atol=1e-6)
+    start = np.array([0.5, -1.0, 0.3])
+    assert np.allclose(vo_trajectory(vo, rgb, depth, actions, start), integrate(d, start=start))
+
+
+def test_vo_set_refuses_mixed_models(tmp_path):
+    _models(tmp_path)
+    save_model(VOModel((64, 64)), tmp_path / "right" / "model.pt", action="right", spec="emqa")
+    with pytest.raises(Exception, match=r"right/model\.pt: input_hw"):
+        load_vo_set(tmp_path)
+
+
+def test_cli_eval_end_to_end(tmp_path, capsys):
+    assert main(["scenes", "make", "--count", "1", "--seed", "4", "--out", str(tmp_path / "scenes")]) == 0
+    assert main(["tours", "make", "--scenes", str(tmp_path / "scenes"), "--short-count", "0",
+                 "--out", str(tmp_path / "tours")]) == 0
+    _models(tmp_path / "re", spec="emqa")
+    _models(tmp_path / "pre", spec="pointnav", seed=1)
+    args = ["vo", "eval", "--models", str(tmp_path / "re"), "--models-pretrained", str(tmp_path / "pre"),
+            "--compare", f"other={tmp_path / 're'}", "--tours", str(tmp_path / "tours"), "--max-steps", "40",
+            "--quiet"]
+    assert main(args + ["--out", str(tmp_path / "ev")]) == 0
+    doc = json.loads((tmp_path / "ev/results.json").read_text())
+    rows = {r["method"]: r for r in doc["rows"]}
+    assert list(rows) == ["Egomotion (re-trained)", "Egomotion (pre-trained)", "other", "Dead reckoning",
+                          "Open3D RGB-D odometry"]
+    assert rows["Egomotion (re-trained)"] == {**rows["other"], "method": "Egomotion (re-trained)",
+                                              "paper_rmse_x": 1.448, "paper_rmse_z": 1.346}
+    assert rows["Egomotion (pre-trained)"]["trained_spec"] == "pointnav"
+    for r in rows.values():
+        assert r["tours"] == 1 and r["steps_max"] == 40
+        for k in ("rmse_x", "rmse_z", "rmse_heading", "ate_m", "step_trans_mae_m", "step_rot_mae_rad"):
+            assert np.isfinite(r[k]) and r[k] >= 0
+    assert (tmp_path / "ev/trajectories.png").stat().st_size > 1000
+    # driven with actuation noise, the true path leaves the tour, and dead reckoning drifts from it
+    assert main(args + ["--actuation-noise", "ILQR:1.0", "--no-open3d", "--out", str(tmp_path / "evn")]) == 0
+    noisy = {r["method"]: r for r in json.loads((tmp_path / "evn/results.json").read_text())["rows"]}
+    assert "Open3D RGB-D odometry" not in noisy
+    assert noisy["Dead reckoning"]["ate_m"] > rows["Dead reckoning"]["ate_m"]
+    # an existing result is not overwritten
+    before = (tmp_path / "ev/results.json").read_bytes()
+    assert main(args + ["--out", str(tmp_path / "ev")]) == 2
+    assert "--force" in capsys.readouterr().err
+    assert (tmp_path / "ev/results.json").read_bytes() == before
+
+
+def test_cli_pairs_then_train_from_them_and_bench(tmp_path, capsys):
+    common = ["--profile", "smoke", "--set", "vo.train_pairs_per_action=16", "--set", "vo.val_pairs_per_action=8"]
+    assert main(["vo", "pairs", "--actions", "forward", "--shard-size", "5", *common, "--quiet",
+                 "--out", str(tmp_path / "pairs")]) == 0
+    assert (tmp_path / "pairs/train/forward/shard-00003.h5").is_file()  # 16 pairs in shards of 5
+    assert main(["vo", "train", "--action", "forward", "--pairs", str(tmp_path / "pairs"), *common, "--quiet",
+                 "--out", str(tmp_path / "models")]) == 0
+    assert (tmp_path / "models/forward/model.pt").is_file()
+    assert main(["vo", "train", "--action", "left", "--pairs", str(tmp_path / "pairs"), *common, "--quiet",
+                 "--out", str(tmp_path / "models")]) == 2
+    assert "train/left: not a pair folder" in capsys.readouterr().err
+    # a corrupt, a truncated or a missing shard: exit 2, one line naming the file
+    train = ["vo", "train", "--action", "forward", "--pairs", str(tmp_path / "pairs"), *common, "--quiet", "--out"]
+    p = tmp_path / "pairs/val/forward/shard-00000.h5"
+    data = bytearray(p.read_bytes())
+    data[-200] ^= 0x55  # same size, one byte changed
+    p.write_bytes(bytes(data))
+    assert main(train + [str(tmp_path / "m2")]) == 2
+    err = capsys.readouterr().err
+    assert "pairs/val/forward/shard-00000.h5: shard is corrupt" in err and len(err.strip().splitlines()) == 1
+    (tmp_path / "pairs/train/forward/shard-00002.h5").write_bytes(b"")
+    assert main(train + [str(tmp_path / "m3")]) == 2
+    assert "train/forward/shard-00002.h5: shard is 0 bytes" in capsys.readouterr().err
+    (tmp_path / "pairs/train/forward/shard-00001.h5").unlink()
+    assert main(train + [str(tmp_path / "m4")]) == 2
+    assert "pairs/train/forward/shard-00001.h5: shard missing" in capsys.readouterr().err
+    assert main(["vo", "bench", "--profile", "smoke", "--pairs", "8", "--epochs", "1", "--json"]) == 0
+    r = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert {"loop_sps", "model_sps", "ratio"} <= set(r) and r["loop_sps"] > 0 and r["model_sps"] > 0

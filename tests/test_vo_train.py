@@ -1,0 +1,207 @@
+"""VO training: checkpoints round-trip, --resume after a crash is exact, a tiny model overfits,
+bad checkpoints and stage misuse are clear errors naming the file."""
+
+from __future__ import annotations
+
+import csv
+
+import numpy as np
+import pytest
+import torch
+
+from posenoise.cli import main
+from posenoise.datasets.houses import generate_house
+from posenoise.datasets.navigation import build_navgrid
+from posenoise.datasets.vo_pairs import VOPairDataset
+from posenoise.runs import RunError
+from posenoise.vo.checkpoints import VOCheckpointError, load_archive, load_model, save_model, MODEL_FORMAT
+from posenoise.vo.losses import regression_loss
+from posenoise.vo.model import VOModel
+from posenoise.vo.predict import load_vo_set
+from posenoise.vo.train import LOG_HEADER, TrainSettings, VOTrainError, parse_actuation_noise, train_stage
+
+TINY = dict(spec="emqa", image_hw=(32, 32), train_pairs=12, val_pairs=6, epochs=2, batch_size=8, houses=2, seed=1)
+
+
+def tiny(stage: str, **kw) -> TrainSettings:
+    args = dict(TINY)
+    args.update(kw)
+    return TrainSettings(stage=stage, **args)
+
+
+def weights(path) -> dict[str, torch.Tensor]:
+    return load_archive(path, fmt=MODEL_FORMAT, version=1, what="model")["state_dict"]
+
+
+class Crash(Exception):
+    pass
+
+
+def test_resume_after_a_crash_gives_the_same_weights(tmp_path):
+    s = tiny("left", epochs=3)
+    full = train_stage(s, tmp_path / "a", progress=False)
+
+    def crash(epoch, step):
+        if epoch == 1 and step == 1:  # in the middle of the second epoch, after one checkpoint
+            raise Crash
+
+    with pytest.raises(Crash):
+        train_stage(s, tmp_path / "b", progress=False, on_step=crash)
+    assert (tmp_path / "b/left/train_state.pt").is_file() and not (tmp_path / "b/left/model.pt").exists()
+    with pytest.raises(RunError, match="--resume"):  # a plain re-run does not overwrite the interrupted run
+        train_stage(s, tmp_path / "b", progress=False)
+    resumed = train_stage(s, tmp_path / "b", resume=True, progress=False)
+    wa, wb = weights(full.models["left"]), weights(resumed.models["left"])
+    assert wa.keys() == wb.keys()
+    for k in wa:
+        assert torch.equal(wa[k], wb[k]), k
+    assert full.history == [dict(r, seconds=r["seconds"]) for r in full.history]
+    strip = [{k: v for k, v in r.items() if k != "seconds"} for r in full.history]
+    assert strip == [{k: v for k, v in r.items() if k != "seconds"} for r in resumed.history]
+    # the log has one row per epoch
+    with open(tmp_path / "b/left/log.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    assert [int(r["epoch"]) for r in rows] == [1, 2, 3] and tuple(rows[0]) == LOG_HEADER
+    with pytest.raises(VOTrainError, match="finished run"):
+        train_stage(s, tmp_path / "b", resume=True, progress=False)
+
+
+def test_resume_refuses_other_settings(tmp_path):
+    s = tiny("forward", epochs=2)
+
+    def crash(epoch, step):
+        if epoch == 1:
+            raise Crash
+
+    with pytest.raises(Crash):
+        train_stage(s, tmp_path, progress=False, on_step=crash)
+    with pytest.raises(VOTrainError, match="lr differ"):
+        train_stage(tiny("forward", epochs=2, lr=1e-3), tmp_path, resume=True, progress=False)
+    with pytest.raises(VOTrainError, match="nothing to resume"):
+        train_stage(s, tmp_path / "elsewhere", resume=True, progress=False)
+
+
+def test_all_stages_and_the_vo_set(tmp_path):
+    for stage in ("forward", "left", "right"):
+        r = train_stage(tiny(stage, epochs=1), tmp_path, progress=False)
+        assert set(r.val_mae) == {stage} and all(np.isfinite(r.val_mae[stage]))
+    joint = train_stage(tiny("joint", epochs=1), tmp_path, progress=False)
+    assert set(joint.models) == {"left", "right"}
+    # the joint stage starts from the left/right models and changes them
+    assert not torch.equal(weights(tmp_path / "left/model.pt")["head.5.weight"],
+                           weights(tmp_path / "joint/left.pt")["head.5.weight"])
+    vo = load_vo_set(tmp_path)
+    assert vo.files["left"].name == "left.pt" and vo.input_hw == (32, 32) and vo.spec == "emqa"
+    assert sorted(vo.models) == [1, 2, 3]
+
+
+def test_joint_needs_left_and_right(tmp_path):
+    with pytest.raises(VOTrainError, match="left/model.pt is missing"):
+        train_stage(tiny("joint"), tmp_path, progress=False)
+
+
+def test_checkpoint_round_trip_keeps_shape_and_normalizer(tmp_path):
+    torch.manual_seed(0)
+    m = VOModel((40, 48), predict_logvar=True)
+    m.train()
+    m.normalizer.update(torch.rand(3, 8, 40, 48) * 2 + 1)
+    path = save_model(m, tmp_path / "m.pt", action="forward", spec="pointnav", actuation_noise="ILQR:1.0", epochs=4)
+    m2, meta = load_model(path, action="forward", input_hw=(40, 48))
+    assert meta["spec"] == "pointnav" and meta["actuation_noise"] == "ILQR:1.0" and meta["epochs"] == 4
+    for name in ("mean", "var", "count"):
+        assert torch.equal(getattr(m.normalizer, name), getattr(m2.normalizer, name))
+    x = torch.rand(2, 8, 40, 48)
+    m.eval()
+    out, out2 = m(x), m2(x)
+    assert out2.delta.shape == (2, 3) and out2.logvar.shape == (2, 3)
+    assert torch.equal(out.delta, out2.delta) and torch.equal(out.logvar, out2.logvar)
+
+
+def test_bad_checkpoints_name_the_file(tmp_path):
+    m = VOModel((32, 32))
+    path = save_model(m, tmp_path / "left.pt", action="left", spec="emqa")
+    with pytest.raises(VOCheckpointError, match=r"left\.pt: a 'left' VO model, but a 'forward'"):
+        load_model(path, action="forward")
+    with pytest.raises(VOCheckpointError, match=r"left\.pt: trained on \(32, 32\)"):
+        load_model(path, input_hw=(64, 64))
+    rec = load_archive(path, fmt=MODEL_FORMAT, version=1, what="model")
+    rec["version"] = 7
+    torch.save(rec, tmp_path / "v7.pt")
+    with pytest.raises(VOCheckpointError, match=r"v7\.pt: VO model checkpoint version 7"):
+        load_model(tmp_path / "v7.pt")
+    data = path.read_bytes()
+    (tmp_path / "cut.pt").write_bytes(data[: len(data) // 2])
+    with pytest.raises(VOCheckpointError, match=r"cut\.pt: not a readable"):
+        load_model(tmp_path / "cut.pt")
+    torch.save({"weights": 1}, tmp_path / "other.pt")
+    with pytest.raises(VOCheckpointError, match=r"other\.pt: not a posenoise"):
+        load_model(tmp_path / "other.pt")
+    with pytest.raises(VOCheckpointError, match=r"nope\.pt: no such"):
+        load_model(tmp_path / "nope.pt")
+    rec = load_archive(path, fmt=MODEL_FORMAT, version=1, what="model")
+    rec["input_hw"] = [64, 64]  # the header says 64x64 but the head's weights are for 32x32
+    torch.save(rec, tmp_path / "lie.pt")
+    with pytest.raises(VOCheckpointError, match=r"lie\.pt: the weights do not fit"):
+        load_model(tmp_path / "lie.pt")
+
+
+def test_cli_bad_checkpoint_exits_2_naming_it(tmp_path, capsys):
+    for stage in ("forward", "left", "right"):
+        m = VOModel((32, 32))
+        save_model(m, tmp_path / "models" / stage / "model.pt", action=stage, spec="emqa")
+    p = tmp_path / "models/right/model.pt"
+    p.write_bytes(p.read_bytes()[:1000])
+    code = main(["vo", "eval", "--models", str(tmp_path / "models"), "--tours", str(tmp_path), "--out",
+                 str(tmp_path / "ev")])
+    err = capsys.readouterr().err
+    assert code == 2 and "right/model.pt: not a readable" in err and len(err.strip().splitlines()) == 1
+    # the forward model in the place of the left one
+    (tmp_path / "models/left/model.pt").write_bytes((tmp_path / "models/forward/model.pt").read_bytes())
+    code = main(["vo", "eval", "--models", str(tmp_path / "models"), "--tours", str(tmp_path), "--out",
+                 str(tmp_path / "ev")])
+    assert code == 2 and "left/model.pt: a 'forward' VO model" in capsys.readouterr().err
+
+
+def test_tiny_model_overfits_a_tiny_dataset():
+    scene = generate_house(5, num_rooms=3)
+    ds = VOPairDataset([scene], action="all", spec="emqa", num_pairs=24, image_hw=(32, 32), seed=2,
+                       grids=[build_navgrid(scene)])
+    x = torch.stack([ds[i][0] for i in range(len(ds))])
+    t = torch.stack([ds[i][1] for i in range(len(ds))])
+    torch.manual_seed(0)
+    model = VOModel((32, 32), dropout_p=0.0)
+    opt = torch.optim.Adam(model.parameters(), lr=1e-3)
+    model.train()
+    losses = []
+    for _ in range(300):
+        loss = regression_loss(model(x).delta, t)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        losses.append(float(loss.detach()))
+    model.eval()
+    with torch.no_grad():
+        final = float(regression_loss(model(x).delta, t))
+    constant = float(((t - t.mean(dim=0)) ** 2).mean(dim=0).sum())  # the best constant predictor
+    assert losses[0] / final >= 10, (losses[0], final)
+    assert final < 0.1 * constant, (final, constant)
+
+
+def test_parse_actuation_noise():
+    n = parse_actuation_noise("ILQR:0.5")
+    assert (n.robot, n.controller, n.multiplier) == ("LoCoBot", "ILQR", 0.5)
+    n = parse_actuation_noise("LoCoBot-Lite/Proportional")
+    assert (n.robot, n.controller, n.multiplier) == ("LoCoBot-Lite", "Proportional", 1.0)
+    assert parse_actuation_noise(None) is None and parse_actuation_noise("none") is None
+    for bad in ("ILQR:x", "Nope:1", "Mars/ILQR:1"):
+        with pytest.raises(VOTrainError, match="--actuation-noise"):
+            parse_actuation_noise(bad)
+
+
+def test_settings_errors():
+    with pytest.raises(VOTrainError, match="--action"):
+        TrainSettings(stage="backward")
+    with pytest.raises(VOTrainError, match="epochs"):
+        tiny("forward", epochs=0)
+    with pytest.raises(VOTrainError, match="2 houses"):
+        tiny("forward", houses=1)

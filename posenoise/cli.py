@@ -150,6 +150,8 @@ def build_parser() -> argparse.ArgumentParser:
                           help="ResNet-18 width: half (PointNav-VO, default) or full")
     p_vtrain.add_argument("--logvar", action="store_true", help="also predict per-axis log-variances (Gaussian NLL)")
     p_vtrain.add_argument("--mirror", action="store_true", help="left/right mirror augmentation (Partsey et al.)")
+    p_vtrain.add_argument("--no-calibrate", action="store_true",
+                          help="keep the trained output bias (default: recalibrate it in closed form after training)")
     profile_args(p_vtrain)
     p_vtrain.add_argument("--out", required=True, metavar="DIR", help="models directory: one run per stage in DIR/<stage>")
     p_vtrain.add_argument("--resume", action="store_true", help="continue an interrupted run from its train_state.pt")

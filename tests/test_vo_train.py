@@ -18,7 +18,8 @@ from posenoise.vo.checkpoints import VOCheckpointError, load_archive, load_model
 from posenoise.vo.losses import regression_loss
 from posenoise.vo.model import VOModel
 from posenoise.vo.predict import load_vo_set
-from posenoise.vo.train import LOG_HEADER, TrainSettings, VOTrainError, parse_actuation_noise, train_stage
+from posenoise.vo.train import (LOG_HEADER, TrainSettings, VOTrainError, calibrate_output_bias, parse_actuation_noise,
+                                 train_stage)
 
 TINY = dict(spec="emqa", image_hw=(32, 32), train_pairs=12, val_pairs=6, epochs=2, batch_size=8, houses=2, seed=1)
 
@@ -55,13 +56,17 @@ def test_resume_after_a_crash_gives_the_same_weights(tmp_path):
     assert wa.keys() == wb.keys()
     for k in wa:
         assert torch.equal(wa[k], wb[k]), k
-    assert full.history == [dict(r, seconds=r["seconds"]) for r in full.history]
-    strip = [{k: v for k, v in r.items() if k != "seconds"} for r in full.history]
-    assert strip == [{k: v for k, v in r.items() if k != "seconds"} for r in resumed.history]
-    # the log has one row per epoch
+    def same(a, b):  # history rows equal, nan == nan, the timing apart
+        return a.keys() == b.keys() and all(k == "seconds" or a[k] == b[k] or (a[k] != a[k] and b[k] != b[k]) for k in a)
+
+    assert len(full.history) == len(resumed.history) == 4
+    assert all(same(a, b) for a, b in zip(full.history, resumed.history))
+    # the log has one row per epoch, then the val MAE after the output-bias calibration
     with open(tmp_path / "b/left/log.csv", newline="") as f:
         rows = list(csv.DictReader(f))
-    assert [int(r["epoch"]) for r in rows] == [1, 2, 3] and tuple(rows[0]) == LOG_HEADER
+    assert [(int(r["epoch"]), r["model"]) for r in rows] == [(1, "left"), (2, "left"), (3, "left"),
+                                                              (3, "left+calibrated")]
+    assert tuple(rows[0]) == LOG_HEADER
     with pytest.raises(VOTrainError, match="finished run"):
         train_stage(s, tmp_path / "b", resume=True, progress=False)
 
@@ -205,3 +210,23 @@ def test_settings_errors():
         tiny("forward", epochs=0)
     with pytest.raises(VOTrainError, match="2 houses"):
         tiny("forward", houses=1)
+
+
+def test_calibration_zeroes_the_mean_residual():
+    scene = generate_house(6, num_rooms=3)
+    ds = VOPairDataset([scene], action="left", spec="emqa", num_pairs=10, image_hw=(32, 32), seed=4,
+                       grids=[build_navgrid(scene)])
+    torch.manual_seed(3)
+    model = VOModel((32, 32), predict_logvar=True)
+    x = torch.stack([ds[i][0] for i in range(10)])
+    t = torch.stack([ds[i][1] for i in range(10)])
+    model.eval()
+    with torch.no_grad():
+        before = (t - model(x).delta).double().mean(dim=0)
+        logvar_before = model(x).logvar.clone()
+    shift = calibrate_output_bias(model, ds, batch_size=4)
+    with torch.no_grad():
+        after = (t - model(x).delta).double().mean(dim=0)
+        assert torch.equal(model(x).logvar, logvar_before)  # only the delta's bias moves
+    assert np.allclose(shift, before.numpy(), atol=1e-7)
+    assert np.all(np.abs(after.numpy()) < 1e-6) and np.any(np.abs(before.numpy()) > 1e-3)

@@ -22,7 +22,7 @@ def stage_settings(cfg: Config, stage: str, args: argparse.Namespace) -> TrainSe
     return settings_from_config(
         cfg, stage, spec=args.spec, actuation_noise=args.actuation_noise,
         base_width=_WIDTHS[getattr(args, "width", "half")], predict_logvar=getattr(args, "logvar", False),
-        mirror=getattr(args, "mirror", False),
+        mirror=getattr(args, "mirror", False), calibrate=not getattr(args, "no_calibrate", False),
         scenes_dir=None if args.scenes is None else str(Path(args.scenes).resolve()),
         pairs_dir=None if getattr(args, "pairs", None) is None else str(Path(args.pairs).resolve()))
 

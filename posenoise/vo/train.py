@@ -30,8 +30,9 @@ by :func:`posenoise.datasets.vo_pairs.write_pair_folder`.
 Determinism and ``--resume``: the order of epoch ``e`` is a permutation drawn from
 ``seed_stream(seed, "vo_order:<stage>:<e>")``, the mirror/swap choices likewise; the dataset's
 samples are pure functions of their index; dropout draws from torch's global generator, whose
-state is saved with the weights, the Adam state and the log after each epoch. A run killed at any
-point and resumed from its ``train_state.pt`` therefore ends with the same weights as an
+state is saved with the weights, the Adam state and the log after each epoch. After the last epoch
+the output bias is recalibrated in closed form (:func:`calibrate_output_bias`; ``calibrate=False``
+skips it). A run killed at any point and resumed from its ``train_state.pt`` therefore ends with the same weights as an
 uninterrupted run of the same seed (a test checks this bit for bit).
 """
 
@@ -117,6 +118,7 @@ class TrainSettings:
     base_width: int = 32
     predict_logvar: bool = False
     mirror: bool = False
+    calibrate: bool = True
     hfov_deg: float = 90.0
     scenes_dir: str | None = None
     pairs_dir: str | None = None
@@ -247,6 +249,27 @@ def evaluate_mae(model: VOModel, ds, *, batch_size: int = 128) -> np.ndarray:
     return total / len(ds)
 
 
+@torch.no_grad()
+def calibrate_output_bias(model: VOModel, ds, *, batch_size: int = 128) -> list[float]:
+    """Set the output bias of the delta to its least-squares value on ``ds`` (eval mode); returns the shift.
+
+    With the other weights fixed, the bias that minimises the summed per-axis MSE over ``ds`` is the
+    current bias plus the mean residual ``mean(target - prediction)``. Why (measured, DESIGN.md): with
+    few optimiser steps Adam's updates of the output bias are a random walk of about ``lr`` per step
+    (the gradient signal of a millimetre bias is far below the per-sample noise), which left the
+    quick-profile turn models 0.3-0.55 degrees off per step in eval mode, a pure bias; this closed-form
+    correction cut the val yaw MAE 30-57x. Not in PointNav-VO (whose 150 GPU epochs average it out).
+    """
+    model.eval()
+    total = torch.zeros(3, dtype=torch.float64)
+    for start in range(0, len(ds), batch_size):
+        x, t, _ = _batch(ds, np.arange(start, min(start + batch_size, len(ds))))
+        total += (t - model(x).delta).double().sum(dim=0)
+    shift = total / len(ds)
+    model.head[-1].bias[:3] += shift.to(model.head[-1].bias.dtype)
+    return shift.tolist()
+
+
 # --------------------------------------------------------------------------------------------
 # Run state
 # --------------------------------------------------------------------------------------------
@@ -359,6 +382,16 @@ def train_stage(settings: TrainSettings, models_dir: str | os.PathLike, *, resum
                       "optimizer": optimizer.state_dict(), "torch_rng": torch.get_rng_state(),
                       "history": history}, state_path)
         _write_log(run, history)
+    calibration = {}
+    if settings.calibrate:
+        for name, m in models.items():
+            calibration[name] = calibrate_output_bias(m, data["train"][name], batch_size=settings.batch_size)
+        for name, m in models.items():  # the val MAE of the models as saved
+            val = evaluate_mae(m, data["val"][name], batch_size=settings.batch_size)
+            history.append({"epoch": settings.epochs, "stage": settings.stage, "model": f"{name}+calibrated",
+                            "train_loss": float("nan"), "train_mae_x": float("nan"), "train_mae_z": float("nan"),
+                            "train_mae_yaw": float("nan"), "val_mae_x": float(val[0]), "val_mae_z": float(val[1]),
+                            "val_mae_yaw": float(val[2]), "seconds": 0.0})
     files = {}
     for name, m in models.items():
         fname = "model.pt" if settings.stage != "joint" else f"{name}.pt"
@@ -366,10 +399,13 @@ def train_stage(settings: TrainSettings, models_dir: str | os.PathLike, *, resum
                                                 actuation_noise=settings.actuation_noise, epochs=settings.epochs),
                                    run.artifact(fname))
     _write_log(run, history)
-    last = {r["model"]: [r["val_mae_x"], r["val_mae_z"], r["val_mae_yaw"]] for r in history}
+    last = {}
+    for r in history:  # the last row of each model: after calibration, when it ran
+        last[r["model"].removesuffix("+calibrated")] = [r["val_mae_x"], r["val_mae_z"], r["val_mae_yaw"]]
     seconds = time.perf_counter() - t0
-    run.write_results([{"model": n, "file": files[n].name, "val_mae_x": v[0], "val_mae_z": v[1], "val_mae_yaw": v[2]}
-                       for n, v in last.items()], stage=settings.stage, seconds_this_session=round(seconds, 1))
+    run.write_results([{"model": n, "file": files[n].name, "val_mae_x": v[0], "val_mae_z": v[1], "val_mae_yaw": v[2],
+                        "calibration_offset": calibration.get(n)} for n, v in last.items()],
+                      stage=settings.stage, seconds_this_session=round(seconds, 1))
     return StageResult(out, files, last, history, seconds)
 
 

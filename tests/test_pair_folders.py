@@ -37,6 +37,10 @@ def test_round_trip_is_bit_exact(dataset, folder):
         x0, t0, a0 = dataset[i]
         assert torch.equal(x, x0) and torch.equal(t, t0) and a == a0 == 2
     assert torch.equal(ds[-1][0], dataset[6][0])
+    xb, tb, ab = ds.batch([6, 0, 3])
+    xr, tr, ar = dataset.batch([6, 0, 3])
+    assert torch.equal(xb, xr) and torch.equal(tb, tr) and torch.equal(ab, ar)
+    assert torch.equal(xb[1], dataset[0][0]) and ab.tolist() == [2, 2, 2]
     with pytest.raises(IndexError):
         ds[7]
     again = pickle.loads(pickle.dumps(ds))  # workers get no open files

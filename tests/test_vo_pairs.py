@@ -233,3 +233,17 @@ def test_frame_cache_gives_the_same_bytes(houses):
     assert pickle.loads(pickle.dumps(cached))._frames == {}
     with pytest.raises(VOPairsError, match="sensor-noise"):
         make(houses, num_pairs=2, cache_frames=True, rgb_noise=rgb_noise_model("gaussian"))
+
+
+def test_batch_is_the_stacked_items(houses):
+    for cache in (False, True):
+        ds = make(houses, action="all", num_pairs=9, seed=6, cache_frames=cache)
+        idx = [8, 0, 4, 4, -1]
+        x, t, a = ds.batch(idx)
+        assert x.shape == (5, 8, 32, 32) and t.shape == (5, 3) and a.dtype == torch.int64
+        for row, i in enumerate(idx):
+            xi, ti, ai = ds[i]
+            assert x[row].numpy().tobytes() == xi.numpy().tobytes()
+            assert torch.equal(t[row], ti) and int(a[row]) == ai
+    with pytest.raises(IndexError):
+        ds.batch([9])

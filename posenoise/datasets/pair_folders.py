@@ -33,7 +33,7 @@ import torch
 from torch.utils.data import Dataset
 
 from posenoise._io import atomic_write_text
-from posenoise.datasets.vo_pairs import VOPairDataset, VOPairsError, pair_input, parse_vo_action
+from posenoise.datasets.vo_pairs import VOPairDataset, VOPairsError, pair_input, pair_inputs, parse_vo_action
 from posenoise.geometry import between
 
 __all__ = ["FOLDER_FORMAT", "FOLDER_VERSION", "write_pair_folder", "PairFolderDataset"]
@@ -203,13 +203,28 @@ class PairFolderDataset(Dataset):
     def __len__(self) -> int:
         return self.num_pairs
 
-    def __getitem__(self, index: int) -> tuple[torch.Tensor, torch.Tensor, int]:
+    def _row(self, index) -> tuple[int, int, int]:
         n = self.num_pairs
         if isinstance(index, bool) or not isinstance(index, (int, np.integer)) or not -n <= index < n:
             raise IndexError(f"index {index!r} out of range for {n} pairs")
         i = int(index) % n
         k = int(np.searchsorted(self._starts, i, side="right") - 1)
-        j = i - int(self._starts[k])
+        return i, k, i - int(self._starts[k])
+
+    def _frames(self, k: int, j: int) -> tuple[np.ndarray, ...]:
         f = self._open(k)
-        x = pair_input(f["rgb_t"][j], f["depth_t"][j], f["rgb_tp1"][j], f["depth_tp1"][j])
+        return f["rgb_t"][j], f["depth_t"][j], f["rgb_tp1"][j], f["depth_tp1"][j]
+
+    def __getitem__(self, index: int) -> tuple[torch.Tensor, torch.Tensor, int]:
+        i, k, j = self._row(index)
+        x = pair_input(*self._frames(k, j))
         return torch.from_numpy(x), torch.from_numpy(self.delta[i].astype(np.float32)), int(self.actions[i])
+
+    def batch(self, indices) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Items ``indices`` stacked (as :meth:`VOPairDataset.batch`)."""
+        rows = [self._row(i) for i in np.asarray(indices).reshape(-1).tolist()]
+        frames = [self._frames(k, j) for _, k, j in rows]
+        x = pair_inputs(*(np.stack([f[c] for f in frames]) for c in range(4)))
+        i = np.array([r[0] for r in rows], dtype=np.int64)
+        return (torch.from_numpy(x), torch.from_numpy(self.delta[i].astype(np.float32)),
+                torch.from_numpy(self.actions[i]))

@@ -70,6 +70,7 @@ __all__ = [
     "generate_pairs",
     "split_by_scene",
     "pair_input",
+    "pair_inputs",
     "VOPairDataset",
 ]
 
@@ -348,15 +349,22 @@ def pair_input(rgb_t: np.ndarray, depth_t: np.ndarray, rgb_tp1: np.ndarray, dept
     Returns:
         ``[rgb_t / 255, clip(depth_t / 10, 0, 1), rgb_tp1 / 255, clip(depth_tp1 / 10, 0, 1)]``
         stacked on the channel axis, values in [0, 1], non-finite depth -> 0; bit-identical to
-        :func:`posenoise.vo.model.make_input` of the same frames (a test checks it).
+        :func:`pair_inputs` and to :func:`posenoise.vo.model.make_input` of the same frames (tests
+        check it).
     """
-    h, w = depth_t.shape
-    x = np.empty((8, h, w), dtype=np.float32)
+    return pair_inputs(rgb_t[None], depth_t[None], rgb_tp1[None], depth_tp1[None])[0]
+
+
+def pair_inputs(rgb_t: np.ndarray, depth_t: np.ndarray, rgb_tp1: np.ndarray, depth_tp1: np.ndarray) -> np.ndarray:
+    """:func:`pair_input` of a batch: ``(B, H, W, 3)`` uint8 and ``(B, H, W)`` depth -> ``(B, 8, H, W)`` float32."""
+    b, h, w = depth_t.shape
+    x = np.empty((b, 8, h, w), dtype=np.float32)
     for base, rgb, depth in ((0, rgb_t, depth_t), (4, rgb_tp1, depth_tp1)):
-        np.multiply(np.moveaxis(rgb, -1, 0), np.float32(1.0 / 255.0), out=x[base:base + 3], casting="unsafe")
-        np.multiply(depth, np.float32(1.0 / DEPTH_NORM_M), out=x[base + 3], casting="unsafe")
-        np.nan_to_num(x[base + 3], copy=False, nan=0.0, posinf=0.0, neginf=0.0)
-        np.clip(x[base + 3], 0.0, 1.0, out=x[base + 3])
+        np.multiply(np.moveaxis(rgb, -1, 1), np.float32(1.0 / 255.0), out=x[:, base:base + 3], casting="unsafe")
+        d = x[:, base + 3]
+        np.multiply(depth, np.float32(1.0 / DEPTH_NORM_M), out=d, casting="unsafe")
+        np.nan_to_num(d, copy=False, nan=0.0, posinf=0.0, neginf=0.0)
+        np.clip(d, 0.0, 1.0, out=d)
     return x
 
 
@@ -520,6 +528,19 @@ class VOPairDataset(Dataset):
         if isinstance(index, bool) or not isinstance(index, (int, np.integer)) or not -n <= index < n:
             raise IndexError(f"index {index!r} out of range for {self.num_pairs} pairs")
         return int(index) % self.num_pairs
+
+    def batch(self, indices: Sequence[int] | np.ndarray) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Items ``indices`` stacked: ``x (B, 8, H, W)``, ``target (B, 3)``, ``action (B,)`` int64.
+
+        The same bytes as stacking ``self[i]``; the input conversion runs once on the whole batch
+        (with the frame cache, later epochs cost a dictionary lookup and a copy per frame).
+        """
+        idx = [self._index(i) for i in np.asarray(indices).reshape(-1).tolist()]
+        frames = [self.frames(i) for i in idx]
+        x = pair_inputs(*(np.stack([f[k] for f in frames]) for k in range(4)))
+        rows = np.asarray(idx, dtype=np.int64)
+        return (torch.from_numpy(x), torch.from_numpy(self.pairs.delta[rows].astype(np.float32)),
+                torch.from_numpy(self.pairs.action[rows].astype(np.int64)))
 
     def __getitem__(self, index: int) -> tuple[torch.Tensor, torch.Tensor, int]:
         i = self._index(index)

@@ -44,7 +44,8 @@ import os
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Sequence
+from concurrent.futures import ThreadPoolExecutor
+from typing import Any, Callable, Iterator, Sequence
 
 import numpy as np
 import torch
@@ -210,11 +211,28 @@ def _pair_datasets(settings: TrainSettings, actions: Sequence[str]) -> dict[str,
 
 
 def _batch(ds, idx: np.ndarray) -> tuple[Tensor, Tensor, Tensor]:
+    if hasattr(ds, "batch"):
+        return ds.batch(idx)
     items = [ds[int(i)] for i in idx]
     x = torch.stack([it[0] for it in items])
     t = torch.stack([it[1] for it in items])
     a = torch.tensor([it[2] for it in items], dtype=torch.int64)
     return x, t, a
+
+
+def _prefetched(make: Callable[[int], Any], steps: int) -> Iterator[Any]:
+    """``make(0), make(1), ...`` with ``make(k + 1)`` computed in a background thread while the
+    caller works on ``make(k)`` (rendering and Open3D release the GIL, so the first epoch's
+    rendering overlaps the model's step). The items are the same as without the thread."""
+    if steps <= 0:
+        return
+    with ThreadPoolExecutor(max_workers=1, thread_name_prefix="vo-batches") as pool:
+        nxt = pool.submit(make, 0)
+        for k in range(steps):
+            cur = nxt.result()
+            if k + 1 < steps:
+                nxt = pool.submit(make, k + 1)
+            yield cur
 
 
 def _rng(settings: TrainSettings, what: str, epoch: int) -> np.random.Generator:
@@ -421,9 +439,8 @@ def _single_epoch(settings: TrainSettings, model: VOModel, optimizer, train: dic
     model.train()
     total_loss, total_abs, seen = 0.0, torch.zeros(3, dtype=torch.float64), 0
     steps = math.ceil(len(entries) / settings.batch_size)
-    bar = tqdm(range(steps), desc=f"{settings.stage} epoch {epoch + 1}/{settings.epochs}", disable=not progress,
-               leave=False)
-    for step in bar:
+
+    def make(step: int) -> tuple[Tensor, Tensor]:
         sel = order[step * settings.batch_size:(step + 1) * settings.batch_size]
         xs, ts = [], []
         for src in (0, 1):
@@ -448,7 +465,11 @@ def _single_epoch(settings: TrainSettings, model: VOModel, optimizer, train: dic
                     t = torch.where(m[:, None], tm, t)
             xs.append(x)
             ts.append(t)
-        x, t = torch.cat(xs), torch.cat(ts)
+        return torch.cat(xs), torch.cat(ts)
+
+    bar = tqdm(total=steps, desc=f"{settings.stage} epoch {epoch + 1}/{settings.epochs}", disable=not progress,
+               leave=False)
+    for step, (x, t) in enumerate(_prefetched(make, steps)):
         loss, pred = _loss(model, x, t)
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
@@ -456,10 +477,12 @@ def _single_epoch(settings: TrainSettings, model: VOModel, optimizer, train: dic
         total_loss += float(loss.detach()) * x.shape[0]
         total_abs += (pred.detach() - t).abs().sum(dim=0).double()
         seen += x.shape[0]
+        bar.update()
         if progress:
             bar.set_postfix(loss=f"{float(loss.detach()):.2e}")
         if on_step is not None:
             on_step(epoch, step)
+    bar.close()
     return {settings.stage: {"loss": total_loss / seen, "mae": (total_abs / seen).tolist()}}
 
 
@@ -474,14 +497,22 @@ def _joint_epoch(settings: TrainSettings, models: dict[str, VOModel], optimizer,
     for m in models.values():
         m.train()
     sums = {n: {"loss": 0.0, "abs": torch.zeros(3, dtype=torch.float64), "n": 0} for n in ("left", "right")}
-    bar = tqdm(range(steps), desc=f"joint epoch {epoch + 1}/{settings.epochs}", disable=not progress, leave=False)
-    for step in bar:
-        loss = torch.zeros(())
-        for name, other, ds, order in (("left", "right", left, order_l), ("right", "left", right, order_r)):
+    plan = (("left", "right", left, order_l), ("right", "left", right, order_r))
+
+    def make(step: int) -> list:
+        out = []
+        for name, other, ds, order in plan:
             idx = order[(step * half) % len(ds):][:half]
-            if idx.size == 0:
+            out.append(_batch(ds, idx)[:2] if idx.size else None)
+        return out
+
+    bar = tqdm(total=steps, desc=f"joint epoch {epoch + 1}/{settings.epochs}", disable=not progress, leave=False)
+    for step, batches in enumerate(_prefetched(make, steps)):
+        loss = torch.zeros(())
+        for (name, other, _, _), b in zip(plan, batches):
+            if b is None:
                 continue
-            x, t, _ = _batch(ds, idx)
+            x, t = b
             l_fwd, p_fwd = _loss(models[name], x, t)
             l_bwd, p_bwd = _loss(models[other], swap_frames(x), swap_targets(t))
             part = l_fwd + l_bwd + rotation_consistency_loss(p_fwd, p_bwd) + position_consistency_loss(p_fwd, p_bwd)
@@ -493,10 +524,12 @@ def _joint_epoch(settings: TrainSettings, models: dict[str, VOModel], optimizer,
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         optimizer.step()
+        bar.update()
         if progress:
             bar.set_postfix(loss=f"{float(loss.detach()):.2e}")
         if on_step is not None:
             on_step(epoch, step)
+    bar.close()
     return {n: {"loss": s["loss"] / max(s["n"], 1), "mae": (s["abs"] / max(s["n"], 1)).tolist()}
             for n, s in sums.items()}
 

@@ -70,6 +70,21 @@ def test_open3d_odometry_recovers_known_motions(house):
         assert med[0] < 0.01 and med[1] < 0.01 and med[2] < math.radians(0.5), (a, med)
 
 
+def test_open3d_implausible_steps_fall_back_to_the_command(house):
+    scene, grid = house
+    cam = Camera(64, 64, 90.0)
+    r = Renderer(scene, cam)
+    p = grid.largest_component().sample_navigable(np.random.default_rng(5), 1)[0]
+    pose = np.array([p[0], p[1], 0.3])
+    true = np.array([0.02, -0.13, 0.05])  # a noisy forward step
+    o1, o2 = r.render(pose), r.render(compose(pose, true))
+    frames = (np.stack([o1.rgb, o2.rgb]), np.stack([o1.depth, o2.depth]))
+    gated = rgbd_odometry_deltas(*frames, np.array([1]), cam, "emqa", max_step_m=0.01)
+    assert gated.failures == 1 and np.allclose(gated.deltas[0], [0.0, -0.1, 0.0])
+    free = rgbd_odometry_deltas(*frames, np.array([1]), cam, "emqa")
+    assert free.failures == 0 and np.abs(free.deltas[0] - true).max() < 0.02
+
+
 def test_open3d_odometry_bad_input():
     cam = Camera(8, 8)
     with pytest.raises(OdometryError, match="rgb must be"):

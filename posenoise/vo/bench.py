@@ -6,7 +6,8 @@ Two rates, same model, batch size, image size and number of samples:
                 forward stage): pairs rendered on the fly with the frame cache, batches collated,
                 forward / backward / Adam step; over the profile's epochs, so the first epoch's
                 rendering is amortised as in a real run (``first_epoch_sps`` reports it alone).
-    model_sps   samples/s of forward / backward / Adam step alone on ready tensors.
+    model_sps   samples/s of forward / backward / Adam step alone on ready tensors (one epoch of
+                distinct batches made beforehand, reused each epoch).
 
 ``ratio = loop_sps / model_sps``; 1.0 means the data costs nothing.
 """
@@ -49,14 +50,13 @@ def bench_vo(cfg: Config, *, pairs: int = 512, epochs: int | None = None, seed: 
     model.train()
     opt = torch.optim.Adam(model.parameters(), lr=settings.lr)
     b = settings.batch_size
-    x = torch.rand(b, 8, *settings.image_hw)
-    t = torch.randn(b, 3) * 0.1
-    tail = pairs % b
-    xt, tt = x[:tail], t[:tail]
+    # one epoch of distinct ready batches (as the loop's fresh tensors, not one cache-hot batch)
+    g = torch.Generator().manual_seed(seed)
+    batches = [(torch.rand(min(b, pairs - s), 8, *settings.image_hw, generator=g),
+                torch.randn(min(b, pairs - s), 3, generator=g) * 0.1) for s in range(0, pairs, b)]
     t0 = time.perf_counter()
     for _ in range(settings.epochs):
-        for step in range(-(-pairs // b)):
-            xb, tb = (xt, tt) if tail and step == pairs // b else (x, t)
+        for xb, tb in batches:
             loss = regression_loss(model(xb).delta, tb)
             opt.zero_grad(set_to_none=True)
             loss.backward()

@@ -13,7 +13,9 @@ changed to Habitat's camera axes (x right, y up, z back) by ``C = diag(1, -1, -1
 ``C T^-1 C``, then projected to SE(2) (:func:`posenoise.geometry.se3_to_se2`). The camera sits on
 the agent's vertical axis, so its planar motion is the agent's. Open3D's intrinsics put pixel
 centres at integers, ours at ``u + 0.5``: ``cx_o3d = W / 2 - 0.5``. A pair where Open3D reports
-failure gets the commanded motion (counted in :attr:`OdometryResult.failures`).
+failure, or whose result moves more than ``max_step_m`` (1 m) or turns more than ``max_step_rad``
+(90 deg) in one step (a wrong convergence that Open3D reports as a success: seen on tours driven
+with actuation noise), gets the commanded motion (counted in :attr:`OdometryResult.failures`).
 """
 
 from __future__ import annotations
@@ -60,7 +62,8 @@ def open3d_intrinsic(camera: Camera):
 
 def rgbd_odometry_deltas(rgb: np.ndarray, depth: np.ndarray, actions: np.ndarray, camera: Camera,
                          spec: str | ActionSpec, *, max_depth_m: float = 10.0, jacobian: str = "hybrid",
-                         max_depth_diff_m: float = 0.07) -> OdometryResult:
+                         max_depth_diff_m: float = 0.07, max_step_m: float = 1.0,
+                         max_step_rad: float = np.pi / 2) -> OdometryResult:
     """Open3D RGB-D odometry between consecutive frames, as SE(2) deltas (see the module docstring).
 
     Args:
@@ -72,6 +75,8 @@ def rgbd_odometry_deltas(rgb: np.ndarray, depth: np.ndarray, actions: np.ndarray
         max_depth_m: depth beyond this is ignored.
         jacobian: ``"hybrid"`` (photometric + geometric) or ``"color"`` (photometric only).
         max_depth_diff_m: Open3D's ``OdometryOption.depth_diff_max``.
+        max_step_m, max_step_rad: a result that moves farther or turns more than this in one step
+            is a wrong convergence (Open3D still reports success): it counts as a failure.
     """
     import open3d as o3d
 
@@ -111,7 +116,9 @@ def rgbd_odometry_deltas(rgb: np.ndarray, depth: np.ndarray, actions: np.ndarray
         init = np.linalg.inv(T_t_tp1)
         success, T, _ = o3d.pipelines.odometry.compute_rgbd_odometry(prev, cur, intrinsic, init, term, option)
         if success and np.all(np.isfinite(T)):
-            ok[t] = True
-            out[t] = se3_to_se2(_CV_TO_HABITAT @ np.linalg.inv(np.asarray(T)) @ _CV_TO_HABITAT)
+            d = se3_to_se2(_CV_TO_HABITAT @ np.linalg.inv(np.asarray(T)) @ _CV_TO_HABITAT)
+            if np.hypot(d[0], d[1]) <= max_step_m and abs(d[2]) <= max_step_rad:  # else: a wrong convergence
+                ok[t] = True
+                out[t] = d
         prev = cur
     return OdometryResult(out, ok)

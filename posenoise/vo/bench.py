@@ -22,7 +22,7 @@ import torch
 from posenoise.config import Config
 from posenoise.vo.losses import regression_loss
 from posenoise.vo.model import VOModel
-from posenoise.vo.train import TrainSettings, _pair_datasets, _single_epoch, settings_from_config
+from posenoise.vo.train import TrainSettings, stage_datasets, _single_epoch, settings_from_config
 
 __all__ = ["bench_vo"]
 
@@ -32,7 +32,7 @@ def bench_vo(cfg: Config, *, pairs: int = 512, epochs: int | None = None, seed: 
     settings: TrainSettings = settings_from_config(cfg, "forward", train_pairs=pairs, val_pairs=min(pairs, 64),
                                                    houses=max(cfg.vo.houses, 2), seed=seed,
                                                    epochs=epochs or cfg.vo.epochs)
-    data = _pair_datasets(settings, ["forward"])  # pair tables (poses only) are set-up, not timed
+    data = stage_datasets(settings, ["forward"])  # pair tables (poses only) are set-up, not timed
     torch.manual_seed(seed)
     model = VOModel(settings.image_hw, base_width=settings.base_width)
     opt = torch.optim.Adam(model.parameters(), lr=settings.lr)

@@ -39,7 +39,7 @@ def train_command(cfg: Config, args: argparse.Namespace) -> list[StageResult]:
 def pairs_command(cfg: Config, args: argparse.Namespace) -> list[dict[str, Any]]:
     """``vo pairs``: render the train and val pairs of each action into ``OUT/{train,val}/<action>``."""
     from posenoise.datasets.pair_folders import write_pair_folder
-    from posenoise.vo.train import _pair_datasets
+    from posenoise.vo.train import stage_datasets
 
     actions = [a.strip() for a in args.actions.split(",") if a.strip()]
     bad = [a for a in actions if a not in ("forward", "left", "right")]
@@ -52,7 +52,7 @@ def pairs_command(cfg: Config, args: argparse.Namespace) -> list[dict[str, Any]]
         for a in actions:
             if (run.path / split / a / "manifest.json").exists():
                 raise VOTrainError(f"{run.path / split / a}: already holds a pair folder; choose another --out")
-    data = _pair_datasets(settings, actions)
+    data = stage_datasets(settings, actions)
     rows = []
     for split in ("train", "val"):
         for a in actions:

@@ -64,7 +64,7 @@ from posenoise.vo.losses import (mirror_pairs, position_consistency_loss, regres
 from posenoise.vo.model import VOModel
 
 __all__ = ["VOTrainError", "STAGES", "TrainSettings", "parse_actuation_noise", "settings_from_config",
-           "training_scenes", "train_stage", "train_all", "StageResult"]
+           "training_scenes", "stage_datasets", "train_stage", "train_all", "StageResult"]
 
 STAGES = ("forward", "left", "right", "joint")
 NAV_CELL_M = 0.05
@@ -181,7 +181,7 @@ def training_scenes(settings: TrainSettings) -> tuple[list[Scene], list[Scene]]:
     return [scenes[i] for i in train], [scenes[i] for i in val]
 
 
-def _pair_datasets(settings: TrainSettings, actions: Sequence[str]) -> dict[str, dict[str, Any]]:
+def stage_datasets(settings: TrainSettings, actions: Sequence[str]) -> dict[str, dict[str, Any]]:
     """``{"train": {action: dataset}, "val": {action: dataset}}`` for the actions a stage reads."""
     from posenoise.datasets.pair_folders import PairFolderDataset
     from posenoise.datasets.vo_pairs import VOPairDataset
@@ -380,7 +380,7 @@ def train_stage(settings: TrainSettings, models_dir: str | os.PathLike, *, resum
     actions = {"forward": ["forward"], "left": ["left", "right"], "right": ["right", "left"],
                "joint": ["left", "right"]}[settings.stage]
     t0 = time.perf_counter()
-    data = _pair_datasets(settings, actions)
+    data = stage_datasets(settings, actions)
     for epoch in range(start_epoch, settings.epochs):
         te = time.perf_counter()
         if settings.stage == "joint":
@@ -427,6 +427,26 @@ def train_stage(settings: TrainSettings, models_dir: str | os.PathLike, *, resum
     return StageResult(out, files, last, history, seconds)
 
 
+def _optimise(optimizer, loss: Tensor, bar, progress: bool, on_step, epoch: int, step: int) -> None:
+    """One Adam step on ``loss``, then the progress bar and the ``on_step`` hook."""
+    optimizer.zero_grad(set_to_none=True)
+    loss.backward()
+    optimizer.step()
+    bar.update()
+    if progress:
+        bar.set_postfix(loss=f"{float(loss.detach()):.2e}")
+    if on_step is not None:
+        on_step(epoch, step)
+
+
+def _mirror_some(x: Tensor, t: Tensor, a: Tensor, which: Tensor) -> tuple[Tensor, Tensor]:
+    """``(x, t)`` with the rows flagged in ``which (B,) bool`` left/right mirrored (:func:`mirror_pairs`)."""
+    if not which.any():
+        return x, t
+    xm, tm, _ = mirror_pairs(x, t, a)
+    return torch.where(which[:, None, None, None], xm, x), torch.where(which[:, None], tm, t)
+
+
 def _single_epoch(settings: TrainSettings, model: VOModel, optimizer, train: dict[str, Any], actions: list[str],
                   epoch: int, progress: bool, on_step) -> dict[str, dict[str, Any]]:
     """One epoch of a single-model stage: own pairs, plus (turns) the other turn swapped or mirrored."""
@@ -449,20 +469,13 @@ def _single_epoch(settings: TrainSettings, model: VOModel, optimizer, train: dic
                 continue
             ds = train[actions[src]]
             x, t, a = _batch(ds, np.array([entries[j][1] for j in pick]))
+            m = torch.tensor([bool(settings.mirror and mirror_draw[j]) for j in pick])
             if src == 1:  # the other turn, made into this one: swapped (or mirrored, with --mirror)
-                m = torch.tensor([bool(settings.mirror and mirror_draw[j]) for j in pick])
                 xs_, ts_, _ = swap_pairs(x, t, a)
-                if m.any():
-                    xm, tm, _ = mirror_pairs(x, t, a)
-                    xs_ = torch.where(m[:, None, None, None], xm, xs_)
-                    ts_ = torch.where(m[:, None], tm, ts_)
-                x, t = xs_, ts_
-            elif settings.mirror and actions[0] == "forward":  # a mirrored forward step is a forward step
-                m = torch.tensor([bool(mirror_draw[j]) for j in pick])
-                if m.any():
-                    xm, tm, _ = mirror_pairs(x, t, a)
-                    x = torch.where(m[:, None, None, None], xm, x)
-                    t = torch.where(m[:, None], tm, t)
+                xm, tm = _mirror_some(x, t, a, m)
+                x, t = torch.where(m[:, None, None, None], xm, xs_), torch.where(m[:, None], tm, ts_)
+            elif actions[0] == "forward":  # a mirrored forward step is a forward step
+                x, t = _mirror_some(x, t, a, m)
             xs.append(x)
             ts.append(t)
         return torch.cat(xs), torch.cat(ts)
@@ -471,17 +484,10 @@ def _single_epoch(settings: TrainSettings, model: VOModel, optimizer, train: dic
                leave=False)
     for step, (x, t) in enumerate(_prefetched(make, steps)):
         loss, pred = _loss(model, x, t)
-        optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        optimizer.step()
         total_loss += float(loss.detach()) * x.shape[0]
         total_abs += (pred.detach() - t).abs().sum(dim=0).double()
         seen += x.shape[0]
-        bar.update()
-        if progress:
-            bar.set_postfix(loss=f"{float(loss.detach()):.2e}")
-        if on_step is not None:
-            on_step(epoch, step)
+        _optimise(optimizer, loss, bar, progress, on_step, epoch, step)
     bar.close()
     return {settings.stage: {"loss": total_loss / seen, "mae": (total_abs / seen).tolist()}}
 
@@ -521,14 +527,7 @@ def _joint_epoch(settings: TrainSettings, models: dict[str, VOModel], optimizer,
             s["loss"] += float(part.detach()) * x.shape[0]
             s["abs"] += (p_fwd.detach() - t).abs().sum(dim=0).double()
             s["n"] += x.shape[0]
-        optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        optimizer.step()
-        bar.update()
-        if progress:
-            bar.set_postfix(loss=f"{float(loss.detach()):.2e}")
-        if on_step is not None:
-            on_step(epoch, step)
+        _optimise(optimizer, loss, bar, progress, on_step, epoch, step)
     bar.close()
     return {n: {"loss": s["loss"] / max(s["n"], 1), "mae": (s["abs"] / max(s["n"], 1)).tolist()}
             for n, s in sums.items()}

@@ -107,6 +107,28 @@ def test_logvar_head_outputs_six_values():
     assert out.delta.shape == (4, 3) and out.logvar.shape == (4, 3)
 
 
+def test_output_init_is_scaled_by_the_gain_and_starts_at_the_bias():
+    x = _batch(6, 32, 32)
+    outs = {}
+    for gain in (1.0, 0.01):
+        torch.manual_seed(3)
+        model = VOModel((32, 32), output_gain=gain).eval()
+        if gain == 0.01:
+            model.set_output_bias([0.01, -0.1, 0.02])
+        with torch.no_grad():
+            outs[gain] = model(x).delta
+    # same draws, the orthogonal weight scaled by the gain: the output about the bias scales with it
+    torch.testing.assert_close(outs[0.01] - torch.tensor([0.01, -0.1, 0.02]), 0.01 * outs[1.0], rtol=1e-4, atol=1e-6)
+    assert outs[1.0].abs().mean() > 0.05  # gain 1 starts far from targets of a few centimetres
+    model = VOModel((32, 32))
+    with pytest.raises(VOError, match="finite"):
+        model.set_output_bias([0.0, float("nan"), 0.0])
+    with pytest.raises(VOError, match="triple"):
+        model.set_output_bias([0.0, 0.1])
+    with pytest.raises(VOError, match="output_gain"):
+        VOModel((32, 32), output_gain=0.0)
+
+
 def test_user_errors():
     with pytest.raises(VOError, match="too small"):
         vo_resnet18_half((16, 64))

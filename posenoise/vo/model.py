@@ -45,6 +45,7 @@ __all__ = [
     "VOError",
     "IN_CHANNELS",
     "MAX_DEPTH_M",
+    "OUTPUT_GAIN",
     "AFTER_COMPRESSION_FLAT_SIZE",
     "make_input",
     "group_norm",
@@ -62,6 +63,11 @@ IN_CHANNELS = 8  # [rgb_t (3), depth_t (1), rgb_t+1 (3), depth_t+1 (1)]
 MAX_DEPTH_M = DEPTH_NORM_M  # depth is scaled to [0, 1] over 0-10 m: one place, the pair datasets
 AFTER_COMPRESSION_FLAT_SIZE = 2048  # PointNav-VO's flattened feature size
 TOTAL_STRIDE = 32  # conv1 (2) x max-pool (2) x layer2-4 (2 each)
+# Gain of the output layer's orthogonal init (PointNav-VO: 1). Measured on the quick profile under
+# ILQR 1x noise (forward pairs, 64x64): with gain 1 the first outputs are ~10x the targets and the
+# model sat on a constant predictor for all of 1,250 Adam steps (val MAE = the targets' spread); with
+# 0.01 (and the bias at the targets' mean) it measured the motion from the first epoch.
+OUTPUT_GAIN = 0.01
 
 
 class VOError(PosenoiseError, ValueError):
@@ -335,6 +341,8 @@ class VOModel(nn.Module):
         predict_logvar: also predict per-axis log-variances (6 outputs instead of 3).
         normalize_inputs: apply the :class:`RunningNormalizer` (PointNav-VO's
             ``normalize_visual_inputs``; the normaliser is always present in the state_dict).
+        output_gain: gain of the output layer's orthogonal init (:data:`OUTPUT_GAIN` = 0.01;
+            PointNav-VO's is 1). Start the bias at the targets' mean with :meth:`set_output_bias`.
 
     Shapes: ``forward((B, 8, H, W) float) -> VOOutput(delta (B, 3), logvar (B, 3) | None)``.
     """
@@ -351,6 +359,7 @@ class VOModel(nn.Module):
         flat_size: int = AFTER_COMPRESSION_FLAT_SIZE,
         predict_logvar: bool = False,
         normalize_inputs: bool = True,
+        output_gain: float = OUTPUT_GAIN,
     ) -> None:
         super().__init__()
         self.input_hw = _check_hw(input_hw)
@@ -383,9 +392,20 @@ class VOModel(nn.Module):
             nn.Dropout(dropout_p),
             nn.Linear(hidden_size, n_out),
         )
-        # PointNav-VO initialises the output layer orthogonally with zero bias.
-        nn.init.orthogonal_(self.head[-1].weight)
+        # PointNav-VO initialises the output layer orthogonally (gain 1) with zero bias; we scale
+        # it down (OUTPUT_GAIN, see there) and the trainer sets the bias to the targets' mean.
+        if not output_gain > 0:
+            raise VOError(f"output_gain must be > 0. Got {output_gain}")
+        nn.init.orthogonal_(self.head[-1].weight, gain=float(output_gain))
         nn.init.zeros_(self.head[-1].bias)
+
+    @torch.no_grad()
+    def set_output_bias(self, delta: "Sequence[float] | Tensor") -> None:
+        """Set the bias of the delta outputs to ``delta (3,)`` (the trainer: the training targets' mean)."""
+        d = torch.as_tensor(delta, dtype=self.head[-1].bias.dtype).reshape(-1)
+        if d.numel() != 3 or not torch.isfinite(d).all():
+            raise VOError(f"the output bias is a finite (dx, dz, dyaw) triple. Got {d.tolist()}")
+        self.head[-1].bias[:3] = d
 
     def features(self, x: Tensor) -> Tensor:
         """``(B, 8, H, W)`` -> compressed features ``(B, C, h, w)``."""

@@ -181,8 +181,27 @@ def training_scenes(settings: TrainSettings) -> tuple[list[Scene], list[Scene]]:
     return [scenes[i] for i in train], [scenes[i] for i in val]
 
 
-def stage_datasets(settings: TrainSettings, actions: Sequence[str]) -> dict[str, dict[str, Any]]:
-    """``{"train": {action: dataset}, "val": {action: dataset}}`` for the actions a stage reads."""
+DATA_FIELDS = ("spec", "image_hw", "train_pairs", "val_pairs", "seed", "houses", "val_fraction", "actuation_noise",
+               "hfov_deg", "scenes_dir", "pairs_dir")  # the settings a stage's pairs depend on
+
+
+def stage_datasets(settings: TrainSettings, actions: Sequence[str], *,
+                   cache: dict | None = None) -> dict[str, dict[str, Any]]:
+    """``{"train": {action: dataset}, "val": {action: dataset}}`` for the actions a stage reads.
+
+    ``cache``: a dict shared by the stages of one run (:func:`train_all`); datasets of equal
+    :data:`DATA_FIELDS` are built once and keep their frame caches, so the ``right`` and ``joint``
+    stages do not render again the pairs the ``left`` stage rendered (the same pairs, bit for bit).
+    """
+    if cache is not None:
+        key = tuple(getattr(settings, f) for f in DATA_FIELDS)
+        have = cache.setdefault(key, {"train": {}, "val": {}})
+        missing = [a for a in actions if a not in have["train"]]
+        if missing:
+            new = stage_datasets(settings, missing)
+            for split in ("train", "val"):
+                have[split].update(new[split])
+        return {split: {a: have[split][a] for a in actions} for split in ("train", "val")}
     from posenoise.datasets.pair_folders import PairFolderDataset
     from posenoise.datasets.vo_pairs import VOPairDataset
 
@@ -244,9 +263,18 @@ def _rng(settings: TrainSettings, what: str, epoch: int) -> np.random.Generator:
 # --------------------------------------------------------------------------------------------
 
 
-def _new_model(settings: TrainSettings) -> VOModel:
+def _new_model(settings: TrainSettings, target_mean: np.ndarray) -> VOModel:
+    """A fresh model (seeded per stage) whose output starts at ``target_mean`` (small output gain:
+    :data:`posenoise.vo.model.OUTPUT_GAIN`), so the first steps learn the motion, not the offset."""
     torch.manual_seed(int(seed_stream(settings.seed, f"vo_init:{settings.stage}").generate_state(1)[0]))
-    return VOModel(settings.image_hw, base_width=settings.base_width, predict_logvar=settings.predict_logvar)
+    model = VOModel(settings.image_hw, base_width=settings.base_width, predict_logvar=settings.predict_logvar)
+    model.set_output_bias(target_mean)
+    return model
+
+
+def _targets(ds) -> np.ndarray:
+    """``(N, 3)`` float64 targets of a pair dataset (rendered or folder), read without rendering."""
+    return np.asarray(ds.pairs.delta if hasattr(ds, "pairs") else ds.delta, dtype=np.float64)
 
 
 def _loss(model: VOModel, x: Tensor, target: Tensor) -> tuple[Tensor, Tensor]:
@@ -308,9 +336,8 @@ def _write_log(run, history: list[dict[str, Any]]) -> None:
     run.write_csv("log.csv", LOG_HEADER, [[row[k] for k in LOG_HEADER] for row in history])
 
 
-def _stage_models(settings: TrainSettings, models_dir: Path) -> dict[str, VOModel]:
-    if settings.stage != "joint":
-        return {settings.stage: _new_model(settings)}
+def _joint_models(settings: TrainSettings, models_dir: Path) -> dict[str, VOModel]:
+    """The joint stage's starting models: the ``left`` and ``right`` runs' (checked before any data is made)."""
     out = {}
     for a in ("left", "right"):
         path = models_dir / a / "model.pt"
@@ -327,7 +354,7 @@ def _stage_models(settings: TrainSettings, models_dir: Path) -> dict[str, VOMode
 
 def train_stage(settings: TrainSettings, models_dir: str | os.PathLike, *, resume: bool = False,
                 force: bool = False, progress: bool = True,
-                on_step: Callable[[int, int], None] | None = None) -> StageResult:
+                on_step: Callable[[int, int], None] | None = None, data_cache: dict | None = None) -> StageResult:
     """Train one stage into ``models_dir/<stage>`` (see the module docstring).
 
     Args:
@@ -338,6 +365,7 @@ def train_stage(settings: TrainSettings, models_dir: str | os.PathLike, *, resum
         progress: show a tqdm bar per epoch.
         on_step: called as ``on_step(epoch, step)`` after every optimiser step (tests use it to
             interrupt a run).
+        data_cache: shared between stages by :func:`train_all` (see :func:`stage_datasets`).
 
     Raises:
         VOTrainError / VOCheckpointError / RunError: see the messages; nothing existing is
@@ -362,7 +390,13 @@ def train_stage(settings: TrainSettings, models_dir: str | os.PathLike, *, resum
                        f"--force to start over")
     run = open_run(out, experiment=f"vo_train_{settings.stage}", force=force or resume, **settings.to_dict())
 
-    models = _stage_models(settings, root)
+    actions = {"forward": ["forward"], "left": ["left", "right"], "right": ["right", "left"],
+               "joint": ["left", "right"]}[settings.stage]
+    t0 = time.perf_counter()
+    models = _joint_models(settings, root) if settings.stage == "joint" else {}
+    data = stage_datasets(settings, actions, cache=data_cache)
+    if not models:
+        models = {settings.stage: _new_model(settings, _targets(data["train"][settings.stage]).mean(axis=0))}
     params = [p for m in models.values() for p in m.parameters()]
     optimizer = torch.optim.Adam(params, lr=settings.lr)
     history: list[dict[str, Any]] = []
@@ -376,11 +410,6 @@ def train_stage(settings: TrainSettings, models_dir: str | os.PathLike, *, resum
         start_epoch = int(state["epoch"])
     else:
         torch.manual_seed(int(seed_stream(settings.seed, f"vo_dropout:{settings.stage}").generate_state(1)[0]))
-
-    actions = {"forward": ["forward"], "left": ["left", "right"], "right": ["right", "left"],
-               "joint": ["left", "right"]}[settings.stage]
-    t0 = time.perf_counter()
-    data = stage_datasets(settings, actions)
     for epoch in range(start_epoch, settings.epochs):
         te = time.perf_counter()
         if settings.stage == "joint":
@@ -478,7 +507,7 @@ def _single_epoch(settings: TrainSettings, model: VOModel, optimizer, train: dic
                 x, t = _mirror_some(x, t, a, m)
             xs.append(x)
             ts.append(t)
-        return torch.cat(xs), torch.cat(ts)
+        return (xs[0], ts[0]) if len(xs) == 1 else (torch.cat(xs), torch.cat(ts))
 
     bar = tqdm(total=steps, desc=f"{settings.stage} epoch {epoch + 1}/{settings.epochs}", disable=not progress,
                leave=False)
@@ -542,13 +571,14 @@ def train_all(settings_for: Callable[[str], TrainSettings], models_dir: str | os
     continues from its ``train_state.pt``.
     """
     results = []
+    cache: dict = {}  # one set of pair datasets (and frame caches) for all stages
     for stage in stages:
         settings = settings_for(stage)
         out = Path(models_dir) / stage
         if resume and (out / "results.json").is_file():
             continue
         results.append(train_stage(settings, models_dir, resume=resume and (out / "train_state.pt").is_file(),
-                                   force=force, progress=progress))
+                                   force=force, progress=progress, data_cache=cache))
     return results
 
 

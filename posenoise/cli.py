@@ -188,8 +188,24 @@ def build_parser() -> argparse.ArgumentParser:
     p_vbench.add_argument("--pairs", type=int, default=512, help="pairs per epoch (default 512)")
     p_vbench.add_argument("--epochs", type=int, help="epochs timed (default: the profile's vo.epochs)")
     p_vbench.add_argument("--seed", type=int, default=0, help="seed of the benchmark houses and pairs (default 0)")
+    p_vbench.add_argument("--pair-folder", metavar="DIR",
+                          help="read the pairs from this pair folder (vo pairs --out DIR) instead of rendering them")
     profile_args(p_vbench)
     p_vbench.add_argument("--json", action="store_true", help="print one JSON object")
+
+    memory = sub.add_parser("memory", help="scene memory: egocentric features projected into a top-down map")
+    memory_sub = memory.add_subparsers(dest="memory_command", metavar="ACTION", required=True)
+    p_mbench = memory_sub.add_parser("bench", help="frames/s of projection + update vs a bare scatter_reduce of the same points")
+    p_mbench.add_argument("--size", type=int, default=128, help="square depth image size in pixels (default 128)")
+    p_mbench.add_argument("--cells", type=int, default=250, help="map side in cells (default 250, the paper's crop)")
+    p_mbench.add_argument("--cell-size", type=float, default=0.05, help="cell size in metres (default 0.05)")
+    p_mbench.add_argument("--features", type=int, default=64, help="feature channels C (default 64, the paper's)")
+    p_mbench.add_argument("--memory-dim", type=int, default=256, help="GRU state size D (default 256)")
+    p_mbench.add_argument("--frames", type=int, default=64, help="frames per timed run (default 64)")
+    p_mbench.add_argument("--repeats", type=int, default=5, help="timed runs, best kept (default 5)")
+    p_mbench.add_argument("--update", default="mean", choices=("mean", "max"), help="the scatter update timed (default mean)")
+    p_mbench.add_argument("--seed", type=int, default=0, help="seed of the benchmark house and tour (default 0)")
+    p_mbench.add_argument("--json", action="store_true", help="print one JSON object")
 
     config = sub.add_parser("config", help="show the resolved configuration of a profile")
     config_sub = config.add_subparsers(dest="config_command", metavar="ACTION", required=True)
@@ -367,12 +383,13 @@ def _cmd_vo(args: argparse.Namespace) -> int:
 
         if args.pairs < 1 or (args.epochs is not None and args.epochs < 1):
             raise PosenoiseError("--pairs and --epochs must be >= 1")
-        r = bench_vo(_vo_config(args), pairs=args.pairs, epochs=args.epochs, seed=args.seed)
+        r = bench_vo(_vo_config(args), pairs=args.pairs, epochs=args.epochs, seed=args.seed,
+                     pairs_dir=args.pair_folder)
         if args.json:
             print(json.dumps(r))
         else:
             print(f"{r['image_hw'][0]}x{r['image_hw'][1]}, batch {r['batch_size']}, {r['pairs']} pairs x {r['epochs']} epochs: "
-                  f"loop {r['loop_sps']:.0f} samples/s (first epoch {r['first_epoch_sps']:.0f}), "
+                  f"{r['source']}: loop {r['loop_sps']:.0f} samples/s (first epoch {r['first_epoch_sps']:.0f}), "
                   f"model alone {r['model_sps']:.0f} samples/s, ratio {r['ratio']:.2f}")
         return 0
     raise AssertionError(args.vo_command)
@@ -384,6 +401,29 @@ def _cmd_config(args: argparse.Namespace) -> int:
     cfg = load_config(args.profile, file=args.config, overrides=args.set)
     print(yaml.safe_dump(config_to_dict(cfg), sort_keys=False), end="")
     return 0
+
+
+def _cmd_memory(args: argparse.Namespace) -> int:
+    if args.memory_command == "bench":
+        from posenoise.robustness.bench import bench_memory
+
+        for name in ("size", "cells", "features", "memory_dim", "frames", "repeats"):
+            if getattr(args, name) < 1:
+                raise PosenoiseError(f"--{name.replace('_', '-')} must be >= 1")
+        if not args.cell_size > 0:
+            raise PosenoiseError("--cell-size must be > 0")
+        r = bench_memory(size=args.size, cells=args.cells, cell_size_m=args.cell_size, feature_dim=args.features,
+                         memory_dim=args.memory_dim, frames=args.frames, repeats=args.repeats, update=args.update,
+                         seed=args.seed)
+        if args.json:
+            print(json.dumps(r))
+        else:
+            print(f"{args.size}x{args.size} depth -> {args.cells}x{args.cells} map, {args.features}-d features "
+                  f"({r['points_per_frame']:.0f} points/frame): memory ({args.update}) {r['memory_fps']:.0f} frames/s, "
+                  f"bare scatter_reduce {r['scatter_fps']:.0f} frames/s, ratio {r['ratio']:.2f}; "
+                  f"GRU {args.features}->{args.memory_dim} {r['gru_fps']:.0f} frames/s")
+        return 0
+    raise AssertionError(args.memory_command)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -407,6 +447,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             return _cmd_noise(args)
         if args.command == "vo":
             return _cmd_vo(args)
+        if args.command == "memory":
+            return _cmd_memory(args)
     except PosenoiseError as e:
         print(f"posenoise: error: {e}", file=sys.stderr)
         return 2

@@ -3,12 +3,18 @@
 Two rates, same model, batch size, image size and number of samples:
 
     loop_sps    samples/s of the real training loop (:func:`posenoise.vo.train._single_epoch`, the
-                forward stage): pairs rendered on the fly with the frame cache, batches collated,
-                forward / backward / Adam step; over the profile's epochs, so the first epoch's
-                rendering is amortised as in a real run (``first_epoch_sps`` reports it alone).
+                forward stage): pairs rendered on the fly with the frame cache (or read from a pair
+                folder with ``pairs_dir``), batches collated, forward / backward / Adam step; over the
+                profile's epochs, so the first epoch's rendering is amortised as in a real run
+                (``first_epoch_sps`` reports it alone, ``later_epoch_sps`` the cached epochs). The
+                houses' renderers are built before the clock starts (``setup_s``): a fixed cost
+                per process, not per sample.
     model_sps   samples/s of forward / backward / Adam step alone on ready tensors (one epoch of
-                distinct batches made beforehand, reused each epoch).
+                distinct batches made beforehand, reused each epoch), on a second model.
 
+The two are timed epoch by epoch in turn (loop epoch 1, model epoch 1, loop epoch 2, ...), so a
+machine that speeds up or slows down during the run (shared hosts, thermal limits) moves both rates
+alike; timed one after the other, the same code gave ratios of 0.73-0.86 on this 2-core machine.
 ``ratio = loop_sps / model_sps``; 1.0 means the data costs nothing.
 """
 
@@ -17,6 +23,7 @@ from __future__ import annotations
 import time
 from typing import Any
 
+import numpy as np
 import torch
 
 from posenoise.config import Config
@@ -27,43 +34,56 @@ from posenoise.vo.train import TrainSettings, stage_datasets, _single_epoch, set
 __all__ = ["bench_vo"]
 
 
-def bench_vo(cfg: Config, *, pairs: int = 512, epochs: int | None = None, seed: int = 0) -> dict[str, Any]:
+def bench_vo(cfg: Config, *, pairs: int = 512, epochs: int | None = None, seed: int = 0,
+             pairs_dir: str | None = None) -> dict[str, Any]:
     """Measure ``loop_sps``, ``model_sps`` and their ratio (see the module docstring)."""
     settings: TrainSettings = settings_from_config(cfg, "forward", train_pairs=pairs, val_pairs=min(pairs, 64),
                                                    houses=max(cfg.vo.houses, 2), seed=seed,
-                                                   epochs=epochs or cfg.vo.epochs)
+                                                   epochs=epochs or cfg.vo.epochs, pairs_dir=pairs_dir)
     data = stage_datasets(settings, ["forward"])  # pair tables (poses only) are set-up, not timed
-    torch.manual_seed(seed)
-    model = VOModel(settings.image_hw, base_width=settings.base_width)
-    opt = torch.optim.Adam(model.parameters(), lr=settings.lr)
-    per_epoch = []
+    n_train = len(data["train"]["forward"])
+    # so are the renderers (one Open3D scene per house and process, built once however many pairs
+    # and epochs follow: 0.6 s for 8 houses here, 0.5 % of a quick-profile stage, but 5 % of this
+    # bench's 512 x 8 samples); reported as setup_s
     t0 = time.perf_counter()
-    for epoch in range(settings.epochs):
-        te = time.perf_counter()
-        _single_epoch(settings, model, opt, data["train"], ["forward"], epoch, False, None)
-        per_epoch.append(time.perf_counter() - te)
-    loop_s = time.perf_counter() - t0
-    n = pairs * settings.epochs
-
-    torch.manual_seed(seed)
-    model = VOModel(settings.image_hw, base_width=settings.base_width)
-    model.train()
-    opt = torch.optim.Adam(model.parameters(), lr=settings.lr)
+    ds = data["train"]["forward"]
+    if hasattr(ds, "renderer"):
+        for scene in np.unique(ds.pairs.scene):
+            ds.renderer(int(scene))
+    setup_s = time.perf_counter() - t0
     b = settings.batch_size
+
+    def fresh() -> tuple[VOModel, torch.optim.Optimizer]:
+        torch.manual_seed(seed)
+        m = VOModel(settings.image_hw, base_width=settings.base_width)
+        m.train()
+        return m, torch.optim.Adam(m.parameters(), lr=settings.lr)
+
+    loop_model, loop_opt = fresh()
+    ref_model, ref_opt = fresh()
     # one epoch of distinct ready batches (as the loop's fresh tensors, not one cache-hot batch)
     g = torch.Generator().manual_seed(seed)
-    batches = [(torch.rand(min(b, pairs - s), 8, *settings.image_hw, generator=g),
-                torch.randn(min(b, pairs - s), 3, generator=g) * 0.1) for s in range(0, pairs, b)]
-    t0 = time.perf_counter()
-    for _ in range(settings.epochs):
+    batches = [(torch.rand(min(b, n_train - s), 8, *settings.image_hw, generator=g),
+                torch.randn(min(b, n_train - s), 3, generator=g) * 0.1) for s in range(0, n_train, b)]
+    loop_s, model_s = [], []
+    for epoch in range(settings.epochs):
+        t0 = time.perf_counter()
+        _single_epoch(settings, loop_model, loop_opt, data["train"], ["forward"], epoch, False, None)
+        loop_s.append(time.perf_counter() - t0)
+        t0 = time.perf_counter()
         for xb, tb in batches:
-            loss = regression_loss(model(xb).delta, tb)
-            opt.zero_grad(set_to_none=True)
+            loss = regression_loss(ref_model(xb).delta, tb)
+            ref_opt.zero_grad(set_to_none=True)
             loss.backward()
-            opt.step()
-    model_s = time.perf_counter() - t0
-    loop_sps, model_sps = n / loop_s, n / model_s
+            ref_opt.step()
+        model_s.append(time.perf_counter() - t0)
+    n = n_train * settings.epochs
+    loop_sps, model_sps = n / sum(loop_s), n / sum(model_s)
+    later = loop_s[1:]
     return {"loop_sps": loop_sps, "model_sps": model_sps, "ratio": loop_sps / model_sps,
-            "first_epoch_sps": pairs / per_epoch[0], "later_epoch_sps": pairs * (len(per_epoch) - 1) / sum(per_epoch[1:])
-            if len(per_epoch) > 1 else None, "pairs": pairs, "epochs": settings.epochs, "batch_size": b,
-            "image_hw": list(settings.image_hw), "threads": torch.get_num_threads(), "profile": cfg.profile}
+            "first_epoch_sps": n_train / loop_s[0],
+            "later_epoch_sps": n_train * len(later) / sum(later) if later else None,
+            "later_epoch_ratio": sum(model_s[1:]) / sum(later) if later else None,
+            "pairs": n_train, "epochs": settings.epochs, "batch_size": b, "image_hw": list(settings.image_hw),
+            "source": "pair folder" if pairs_dir else "rendered, frame cache", "setup_s": setup_s,
+            "threads": torch.get_num_threads(), "profile": cfg.profile}

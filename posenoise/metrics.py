@@ -1,4 +1,6 @@
-"""Trajectory metrics: timestamp association, Umeyama alignment, APE / RPE (evo-exact), EMQA RMSE.
+"""Trajectory metrics: timestamp association, Umeyama alignment, APE / RPE (evo-exact), EMQA RMSE;
+map metrics: semantic-map mIoU / accuracy / boundary F1 (SMNet's definitions), answer-map IoU /
+recall / precision (EMQA).
 
 APE and RPE follow evo 1.38 (``evo/core/sync.py``, ``geometry.py``, ``filters.py``,
 ``metrics.py``) step for step, vectorised, so their figures agree with ``evo_ape`` / ``evo_rpe``
@@ -36,6 +38,13 @@ __all__ = [
     "rpe",
     "rpe_pairs",
     "emqa_rmse",
+    "confusion_matrix",
+    "SegmentationScores",
+    "segmentation_scores",
+    "boundary_counts",
+    "boundary_f1",
+    "AnswerScores",
+    "answer_scores",
 ]
 
 STATISTICS = ("rmse", "mean", "median", "std", "min", "max")
@@ -450,3 +459,153 @@ def emqa_rmse(gt_tours: Sequence[np.ndarray], est_tours: Sequence[np.ndarray]) -
     per = np.stack(per_tour)
     mean = per.mean(axis=0)
     return EmqaRmse(float(mean[0]), float(mean[1]), float(mean[2]), per, steps)
+
+
+# --------------------------------------------------------------------------------------------
+# Map metrics
+# --------------------------------------------------------------------------------------------
+
+
+def confusion_matrix(pred: np.ndarray, gt: np.ndarray, num_classes: int, *, mask: np.ndarray | None = None) -> np.ndarray:
+    """``(K, K)`` int64 counts, row = GT class, column = predicted class, over the cells of ``mask``
+    (SMNet: the observed cells). Pool houses by summing their matrices."""
+    p, g = np.asarray(pred), np.asarray(gt)
+    if p.shape != g.shape or (mask is not None and np.asarray(mask).shape != g.shape):
+        raise MetricsError(f"prediction, GT and mask must have one shape. Got {p.shape}, {g.shape}"
+                           f"{'' if mask is None else ', ' + str(np.asarray(mask).shape)}")
+    if mask is not None:
+        m = np.asarray(mask, dtype=bool)
+        p, g = p[m], g[m]
+    p, g = p.reshape(-1).astype(np.int64), g.reshape(-1).astype(np.int64)
+    if p.size and (min(p.min(), g.min()) < 0 or max(p.max(), g.max()) >= num_classes):
+        raise MetricsError(f"labels must lie in [0, {num_classes})")
+    return np.bincount(g * num_classes + p, minlength=num_classes * num_classes).reshape(num_classes, num_classes)
+
+
+@dataclass(frozen=True)
+class SegmentationScores:
+    """From one (pooled) confusion matrix: per-class ``iou``, ``recall``, ``precision`` (nan where
+    undefined), their nanmeans over the classes (void included, as SMNet's ``IoU(13)``) and the
+    overall accuracy ``acc``."""
+
+    iou: np.ndarray
+    recall: np.ndarray
+    precision: np.ndarray
+    miou: float
+    mrecall: float
+    mprecision: float
+    acc: float
+
+
+def segmentation_scores(conf: np.ndarray) -> SegmentationScores:
+    """IoU = TP / (TP + FP + FN), recall = TP / (TP + FN), precision = TP / (TP + FP) per class;
+    accuracy = trace / total (SMNet ``metric/iou.py``)."""
+    c = np.asarray(conf, dtype=np.float64)
+    if c.ndim != 2 or c.shape[0] != c.shape[1]:
+        raise MetricsError(f"a confusion matrix is (K, K). Got {c.shape}")
+    tp = np.diag(c)
+    fp, fn = c.sum(0) - tp, c.sum(1) - tp
+    with np.errstate(divide="ignore", invalid="ignore"):
+        iou, rec, prec = tp / (tp + fp + fn), tp / (tp + fn), tp / (tp + fp)
+        acc = tp.sum() / c.sum()
+
+    def nanmean(a: np.ndarray) -> float:
+        return float(np.nanmean(a)) if np.isfinite(a).any() else float("nan")
+
+    return SegmentationScores(iou, rec, prec, nanmean(iou), nanmean(rec), nanmean(prec), float(acc))
+
+
+def _contour_points(mask: np.ndarray) -> np.ndarray:
+    """``(N, 2)`` (x, y) of every point of every contour of a bool mask (OpenCV ``RETR_LIST``, ``CHAIN_APPROX_NONE``)."""
+    import cv2
+
+    contours, _ = cv2.findContours(np.ascontiguousarray(mask, dtype=np.uint8), cv2.RETR_LIST, cv2.CHAIN_APPROX_NONE)
+    if not contours:
+        return np.zeros((0, 2), dtype=np.int64)
+    return np.concatenate([c.reshape(-1, 2) for c in contours]).astype(np.int64)
+
+
+def _matched(points: np.ndarray, others: np.ndarray, threshold: float) -> int:
+    """How many of ``points`` lie closer than ``threshold`` (strictly) to some point of ``others``."""
+    if len(points) == 0 or len(others) == 0:
+        return 0
+    from scipy.spatial import cKDTree
+
+    d, _ = cKDTree(others).query(points, k=1)
+    return int(np.count_nonzero(d < threshold))
+
+
+def boundary_counts(pred: np.ndarray, gt: np.ndarray, num_classes: int, *, mask: np.ndarray | None = None,
+                    threshold: float = 3.0) -> np.ndarray:
+    """Boundary-F1 counts of one map, ``(4, K - 1)`` for classes 1..K-1: precision numerator and
+    denominator, recall numerator and denominator (SMNet ``eval/bfscore.py``: both maps multiplied by
+    the observed mask; contours of each class's cells; a predicted contour point is precise when a GT
+    contour point lies closer than ``threshold`` cells, and a GT point is recalled likewise). Pool
+    houses by summing the counts, then :func:`boundary_f1`."""
+    p, g = np.asarray(pred), np.asarray(gt)
+    if p.shape != g.shape or p.ndim != 2:
+        raise MetricsError(f"prediction and GT must be (rows, cols) maps of one shape. Got {p.shape} and {g.shape}")
+    if mask is not None:
+        m = np.asarray(mask, dtype=bool)
+        p, g = np.where(m, p, 0), np.where(m, g, 0)
+    out = np.zeros((4, num_classes - 1), dtype=np.int64)
+    for k in range(1, num_classes):
+        cp, cg = _contour_points(p == k), _contour_points(g == k)
+        out[:, k - 1] = (_matched(cp, cg, threshold), len(cp), _matched(cg, cp, threshold), len(cg))
+    return out
+
+
+def boundary_f1(counts: np.ndarray) -> tuple[np.ndarray, float]:
+    """Per-class boundary F1 ``2 P R / (P + R)`` from pooled :func:`boundary_counts`, and its nanmean."""
+    c = np.asarray(counts, dtype=np.float64)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        prec, rec = c[0] / c[1], c[2] / c[3]
+        f1 = 2 * prec * rec / (prec + rec)
+    return f1, float(np.nanmean(f1)) if np.isfinite(f1).any() else float("nan")
+
+
+@dataclass(frozen=True)
+class AnswerScores:
+    """Answer-map scores: per question ``iou``, ``recall``, ``precision`` (nan where undefined) and
+    their means; ``pooled_*`` from the summed TP / FP / FN over all questions."""
+
+    iou: np.ndarray
+    recall: np.ndarray
+    precision: np.ndarray
+    mean_iou: float
+    mean_recall: float
+    mean_precision: float
+    pooled_iou: float
+    pooled_recall: float
+    pooled_precision: float
+
+
+def answer_scores(preds: Sequence[np.ndarray], gts: Sequence[np.ndarray], *, threshold: float = 0.5) -> AnswerScores:
+    """IoU, recall and precision of answer maps (EMQA): ``pred >= threshold`` against the GT bool map.
+
+    A question whose prediction and GT are both empty has IoU nan (excluded from the means), as has
+    the precision of an empty prediction and the recall of an empty GT.
+    """
+    if len(preds) != len(gts) or not len(preds):
+        raise MetricsError(f"need the same non-zero number of predicted and GT answer maps. Got {len(preds)} and {len(gts)}")
+    rows = []
+    for k, (p, g) in enumerate(zip(preds, gts)):
+        p, g = np.asarray(p), np.asarray(g, dtype=bool)
+        if p.shape != g.shape:
+            raise MetricsError(f"question {k}: prediction {p.shape} and GT {g.shape} differ in shape")
+        pb = p >= threshold if p.dtype != bool else p
+        tp = int(np.count_nonzero(pb & g))
+        rows.append((tp, int(np.count_nonzero(pb & ~g)), int(np.count_nonzero(~pb & g))))
+    tp, fp, fn = (np.array(v, dtype=np.float64) for v in zip(*rows))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        iou, rec, prec = tp / (tp + fp + fn), tp / (tp + fn), tp / (tp + fp)
+    T, F, N = tp.sum(), fp.sum(), fn.sum()
+
+    def ratio(a: float, b: float) -> float:
+        return float(a / b) if b > 0 else float("nan")
+
+    def nanmean(a: np.ndarray) -> float:
+        return float(np.nanmean(a)) if np.isfinite(a).any() else float("nan")
+
+    return AnswerScores(iou, rec, prec, nanmean(iou), nanmean(rec), nanmean(prec),
+                        ratio(T, T + F + N), ratio(T, T + N), ratio(T, T + F))

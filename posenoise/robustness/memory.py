@@ -1,0 +1,283 @@
+"""Scene memory: egocentric features projected into a top-down map (SMNet; ANCHORS.md section 5).
+
+Per frame ``t`` with depth ``D_t``, pose ``p_t = (x, z, yaw)`` (from any pose source: GT, noisy,
+VO, smoothed) and features ``F_t (C, H, W)``:
+
+1. **Back-projection**: pixel ``(u, v)`` with depth ``d > 0`` is the camera point
+   ``(d (u + 0.5 - cx) / fx, -d (v + 0.5 - cy) / fy, -d)`` (Habitat camera: x right, y up, looking
+   along -z), moved to the world by the agent pose at the camera height.
+2. **Height filter**: points above ``camera_height + max_above_camera_m`` (0.5 m) are dropped; no
+   lower bound, so the floor stays.
+3. **Highest point per cell**: of the points of frame ``t`` that fall in one cell, only the highest
+   one's feature is used (ties: the lowest pixel index, so the result is deterministic).
+4. **Memory update** over frames in time order, per cell observed in the frame:
+   ``gru``  (SMNet) ``h <- GRUCell(f, h)``, ``h`` starting at zero; ``mean`` the running mean of the
+   features; ``max`` their elementwise maximum. Cells never observed keep zeros.
+5. **Observed mask** = OR over frames; **temporal multi-hot**: the tour's frames split into ``S``
+   (20) equal segments, ``frame t`` in segment ``floor(t S / T)``; bit ``k`` of a cell is set when
+   a frame of segment ``k`` observed it.
+
+Everything is vectorised with torch scatter operations over batches of frames; geometry runs in
+float64 (a cell of 2 cm must not move with rounding), features in their own dtype.
+
+Map frames: :func:`posenoise.datasets.topdown.map_frame_for_scene` (the whole house, 1 m padding)
+for full tours; :func:`crop_frame` (``crop_cells`` square, 250 at paper scale) around the observed
+cells' centroid for short tours.
+
+Shapes: ``depths (T, H, W)`` float metres (0 = invalid), ``poses (T, 3)``, ``features (T, C, H, W)``;
+maps ``(C, rows, cols)`` with rows = world z, columns = world x (:class:`MapFrame`).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Sequence
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+
+from posenoise.datasets.render import Camera
+from posenoise.datasets.scenes import CAMERA_HEIGHT_M
+from posenoise.datasets.topdown import MapFrame
+from posenoise.errors import PosenoiseError
+
+__all__ = ["SceneMemoryError", "UPDATES", "Projection", "SceneMemory", "project_frames", "crop_frame", "restrict",
+           "temporal_segments", "build_memory", "bare_scatter"]
+
+UPDATES = ("gru", "mean", "max")
+MAX_ABOVE_CAMERA_M = 0.5
+_DENSE_LIMIT = 1 << 22  # (frames x cells) of one chunk's dense scatter buffers (4M entries, 32 MB float64)
+
+
+class SceneMemoryError(PosenoiseError, ValueError):
+    """Inputs a memory cannot be built from: shapes that do not match, an unknown update, a bad frame."""
+
+
+@dataclass(frozen=True)
+class Projection:
+    """The highest point of each (frame, cell): rows sorted by frame, then cell.
+
+    Attributes:
+        frame: ``(M,)`` int64 frame index in ``[0, T)``.
+        cell: ``(M,)`` int64 flat cell index ``row * cols + col`` of :attr:`map_frame`.
+        pixel: ``(M,)`` int64 flat pixel index ``v * W + u`` of the highest point.
+        height: ``(M,)`` float64 world height of that point, metres.
+        map_frame: the grid the cells index.
+        num_frames: ``T``.
+        image_hw: ``(H, W)``.
+    """
+
+    frame: Tensor
+    cell: Tensor
+    pixel: Tensor
+    height: Tensor
+    map_frame: MapFrame
+    num_frames: int
+    image_hw: tuple[int, int]
+
+    def __len__(self) -> int:
+        return int(self.cell.numel())
+
+    def cells_rc(self) -> np.ndarray:
+        """``(M, 2)`` ``(row, col)`` of :attr:`cell`."""
+        c = self.cell.numpy()
+        return np.stack([c // self.map_frame.cols, c % self.map_frame.cols], axis=-1)
+
+
+@dataclass(frozen=True)
+class SceneMemory:
+    """A built memory: ``features (D, rows, cols)``, ``observed (rows, cols)`` bool,
+    ``temporal (S, rows, cols)`` bool, on :attr:`map_frame`, by update rule :attr:`update`."""
+
+    features: Tensor
+    observed: Tensor
+    temporal: Tensor
+    map_frame: MapFrame
+    update: str
+
+
+def _as_tensor(a, dtype=None) -> Tensor:
+    t = a if isinstance(a, Tensor) else torch.from_numpy(np.ascontiguousarray(a))
+    return t if dtype is None else t.to(dtype)
+
+
+def _check_frames(depths: Tensor, poses: Tensor, camera: Camera) -> None:
+    if depths.ndim != 3:
+        raise SceneMemoryError(f"depths must be (T, H, W) metres. Got shape {tuple(depths.shape)}")
+    if tuple(depths.shape[1:]) != (camera.height, camera.width):
+        raise SceneMemoryError(f"depths are {tuple(depths.shape[1:])} (H, W) but the camera is "
+                           f"{(camera.height, camera.width)}")
+    if poses.shape != (depths.shape[0], 3):
+        raise SceneMemoryError(f"poses must be ({depths.shape[0]}, 3) (x, z, yaw) for {depths.shape[0]} frames. "
+                           f"Got {tuple(poses.shape)}")
+    if not torch.isfinite(poses).all():
+        raise SceneMemoryError("poses must be finite")
+
+
+def project_frames(depths: "np.ndarray | Tensor", poses: "np.ndarray | Tensor", camera: Camera, map_frame: MapFrame,
+                   *, camera_height_m: float = CAMERA_HEIGHT_M,
+                   max_above_camera_m: float = MAX_ABOVE_CAMERA_M) -> Projection:
+    """Back-project, height-filter and keep the highest point per cell of every frame (steps 1-3).
+
+    Args:
+        depths: ``(T, H, W)`` z-depth, metres; 0, negative or non-finite = invalid.
+        poses: ``(T, 3)`` SE(2) agent poses ``(x, z, yaw)`` the frames are placed at.
+        camera: the pinhole camera of the frames (``fx = fy``, ``cx = W / 2``, ``cy = H / 2``).
+        map_frame: the top-down grid; points outside it are dropped.
+        camera_height_m: camera height above the floor.
+        max_above_camera_m: the height filter's margin.
+    """
+    d = _as_tensor(depths, torch.float64)
+    p = _as_tensor(poses, torch.float64)
+    _check_frames(d, p, camera)
+    t_frames, h, w = d.shape
+    ncells = map_frame.rows * map_frame.cols
+    v, u = torch.meshgrid(torch.arange(h, dtype=torch.float64), torch.arange(w, dtype=torch.float64), indexing="ij")
+    rx = ((u + 0.5 - camera.width / 2.0) / camera.fx).reshape(-1)
+    ry = ((v + 0.5 - camera.height / 2.0) / camera.fy).reshape(-1)
+    top = camera_height_m + max_above_camera_m
+    parts: dict[str, list[Tensor]] = {"frame": [], "cell": [], "pixel": [], "height": []}
+    chunk = max(1, min(t_frames, _DENSE_LIMIT // max(ncells, 1)))
+    for s in range(0, t_frames, chunk):
+        dd = d[s:s + chunk].reshape(-1, h * w)  # (B, HW)
+        pp = p[s:s + chunk]
+        b = dd.shape[0]
+        c, sn = torch.cos(pp[:, 2:3]), torch.sin(pp[:, 2:3])
+        # camera point (d rx, -d ry, -d), rotated by yaw about +y and moved to (x, h, z)
+        wx = pp[:, 0:1] + dd * (c * rx - sn)
+        wz = pp[:, 1:2] + dd * (-sn * rx - c)
+        wy = camera_height_m - dd * ry
+        col = torch.floor((wx - map_frame.x_min) / map_frame.cell_size_m)
+        row = torch.floor((wz - map_frame.z_min) / map_frame.cell_size_m)
+        keep = ((dd > 0) & torch.isfinite(dd) & (wy <= top) & (col >= 0) & (col < map_frame.cols)
+                & (row >= 0) & (row < map_frame.rows))
+        fi, pix = keep.nonzero(as_tuple=True)  # row-major: by frame, then pixel
+        if fi.numel() == 0:
+            continue
+        cell = row[fi, pix].long() * map_frame.cols + col[fi, pix].long()
+        hgt = wy[fi, pix]
+        key = fi * ncells + cell
+        best = torch.full((b * ncells,), -math.inf, dtype=torch.float64)
+        best.scatter_reduce_(0, key, hgt, reduce="amax")
+        win = hgt == best[key]
+        first = torch.full((b * ncells,), h * w, dtype=torch.int64)
+        first.scatter_reduce_(0, key[win], pix[win], reduce="amin")
+        occ = (first < h * w).nonzero(as_tuple=True)[0]  # sorted keys: by frame, then cell
+        parts["frame"].append(occ // ncells + s)
+        parts["cell"].append(occ % ncells)
+        parts["pixel"].append(first[occ])
+        parts["height"].append(best[occ])
+    if parts["cell"]:
+        out = {k: torch.cat(v) for k, v in parts.items()}
+    else:
+        out = {k: torch.zeros(0, dtype=torch.float64 if k == "height" else torch.int64) for k in parts}
+    return Projection(out["frame"], out["cell"], out["pixel"], out["height"], map_frame, t_frames, (h, w))
+
+
+def crop_frame(map_frame: MapFrame, projection: Projection, size: int) -> MapFrame:
+    """A ``size x size`` window of ``map_frame`` centred on the observed cells' centroid (SMNet's
+    training crops; short tours). The window may extend past the parent grid (those cells stay unobserved)."""
+    if isinstance(size, bool) or not isinstance(size, (int, np.integer)) or size < 1:
+        raise SceneMemoryError(f"the crop size must be a positive number of cells. Got {size!r}")
+    if len(projection) == 0:
+        raise SceneMemoryError("no cell was observed: there is nothing to centre a crop on")
+    cells = torch.unique(projection.cell)
+    rc = np.stack([(cells // map_frame.cols).numpy(), (cells % map_frame.cols).numpy()], axis=-1)
+    r0 = int(round(rc[:, 0].mean() + 0.5 - size / 2.0))
+    c0 = int(round(rc[:, 1].mean() + 0.5 - size / 2.0))
+    return MapFrame(map_frame.x_min + c0 * map_frame.cell_size_m, map_frame.z_min + r0 * map_frame.cell_size_m,
+                    map_frame.cell_size_m, int(size), int(size))
+
+
+def restrict(projection: Projection, sub: MapFrame) -> Projection:
+    """``projection`` in the grid ``sub`` (same cell size, offset by whole cells: :func:`crop_frame`);
+    rows whose cell lies outside ``sub`` are dropped."""
+    parent = projection.map_frame
+    if not math.isclose(sub.cell_size_m, parent.cell_size_m):
+        raise SceneMemoryError(f"a sub-grid must have the parent's cell size ({parent.cell_size_m} m). "
+                           f"Got {sub.cell_size_m} m")
+    dc = (sub.x_min - parent.x_min) / parent.cell_size_m
+    dr = (sub.z_min - parent.z_min) / parent.cell_size_m
+    if abs(dc - round(dc)) > 1e-6 or abs(dr - round(dr)) > 1e-6:
+        raise SceneMemoryError("a sub-grid must be offset from its parent by whole cells")
+    r = projection.cell // parent.cols - int(round(dr))
+    c = projection.cell % parent.cols - int(round(dc))
+    keep = (r >= 0) & (r < sub.rows) & (c >= 0) & (c < sub.cols)
+    return Projection(projection.frame[keep], r[keep] * sub.cols + c[keep], projection.pixel[keep],
+                      projection.height[keep], sub, projection.num_frames, projection.image_hw)
+
+
+def temporal_segments(num_frames: int, segments: int = 20) -> Tensor:
+    """``(T,)`` int64 segment of each frame: ``floor(t * S / T)`` (20 equal segments, ANCHORS.md section 6)."""
+    if num_frames < 1 or segments < 1:
+        raise SceneMemoryError(f"need at least one frame and one segment. Got {num_frames} frames, {segments} segments")
+    return torch.arange(num_frames, dtype=torch.int64) * segments // num_frames
+
+
+def _features(features, projection: Projection) -> Tensor:
+    f = _as_tensor(features)
+    if not torch.is_floating_point(f):
+        f = f.float()
+    t, (h, w) = projection.num_frames, projection.image_hw
+    if f.ndim != 4 or f.shape[0] != t or tuple(f.shape[2:]) != (h, w):
+        raise SceneMemoryError(f"features must be ({t}, C, {h}, {w}) for this projection. Got {tuple(f.shape)}")
+    # (M, C): the feature of each (frame, cell)'s highest point
+    return f.reshape(t, f.shape[1], h * w)[projection.frame, :, projection.pixel]
+
+
+def build_memory(features: "np.ndarray | Tensor", projection: Projection, *, update: str = "mean",
+                 gru: nn.GRUCell | None = None, segments: int = 20) -> SceneMemory:
+    """The memory of a tour from its projection and per-frame features (steps 4-5).
+
+    Args:
+        features: ``(T, C, H, W)`` egocentric features (oracle one-hot or a learned encoder's), at the
+            depth images' resolution.
+        projection: :func:`project_frames` of the same frames.
+        update: ``"gru"`` (needs ``gru``, a ``GRUCell(C, D)``; differentiable, one step per frame in
+            time order), ``"mean"`` or ``"max"`` (``D = C``).
+        segments: the temporal multi-hot's number of segments ``S``.
+    """
+    if update not in UPDATES:
+        raise SceneMemoryError(f"update must be one of {', '.join(UPDATES)}. Got {update!r}")
+    sel = _features(features, projection)
+    mf = projection.map_frame
+    ncells = mf.rows * mf.cols
+    cell, frame = projection.cell, projection.frame
+    observed = torch.zeros(ncells, dtype=torch.bool)
+    observed[cell] = True
+    temporal = torch.zeros(segments, ncells, dtype=torch.bool)
+    temporal[temporal_segments(projection.num_frames, segments)[frame], cell] = True
+    if update == "gru":
+        if gru is None or not isinstance(gru, nn.GRUCell):
+            raise SceneMemoryError("update='gru' needs gru=nn.GRUCell(C, D)")
+        if gru.input_size != sel.shape[1]:
+            raise SceneMemoryError(f"the GRU takes {gru.input_size}-d features; these are {sel.shape[1]}-d")
+        state = torch.zeros(ncells, gru.hidden_size, dtype=sel.dtype)
+        bounds = torch.searchsorted(frame, torch.arange(projection.num_frames + 1))
+        for t in range(projection.num_frames):
+            a, b = int(bounds[t]), int(bounds[t + 1])
+            if a == b:
+                continue
+            idx = cell[a:b]
+            state = state.index_copy(0, idx, gru(sel[a:b], state[idx]))
+        mem = state
+    elif update == "mean":
+        sums = torch.zeros(ncells, sel.shape[1], dtype=sel.dtype).index_add_(0, cell, sel)
+        counts = torch.bincount(cell, minlength=ncells).clamp_min(1).to(sel.dtype)
+        mem = sums / counts[:, None]
+    else:
+        mem = torch.zeros(ncells, sel.shape[1], dtype=sel.dtype)
+        mem = mem.scatter_reduce(0, cell[:, None].expand_as(sel), sel, reduce="amax", include_self=False)
+    return SceneMemory(mem.T.reshape(-1, mf.rows, mf.cols), observed.reshape(mf.rows, mf.cols),
+                       temporal.reshape(segments, mf.rows, mf.cols), mf, update)
+
+
+def bare_scatter(features: Tensor, cell: Tensor, ncells: int) -> Tensor:
+    """The reference of ``memory bench``: every point's feature scatter-maxed into its cell, nothing else.
+
+    ``features (N, C)``, ``cell (N,)`` -> ``(ncells, C)``.
+    """
+    out = torch.zeros(ncells, features.shape[1], dtype=features.dtype)
+    return out.scatter_reduce_(0, cell[:, None].expand_as(features), features, reduce="amax", include_self=False)

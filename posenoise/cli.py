@@ -193,6 +193,14 @@ def build_parser() -> argparse.ArgumentParser:
     profile_args(p_vbench)
     p_vbench.add_argument("--json", action="store_true", help="print one JSON object")
 
+    ego = sub.add_parser("ego", help="the learned egocentric RGB-D encoder whose features the memory projects")
+    ego_sub = ego.add_subparsers(dest="ego_command", metavar="ACTION", required=True)
+    p_etrain = ego_sub.add_parser("train", help="train the encoder on frames rendered in generated houses")
+    profile_args(p_etrain)
+    p_etrain.add_argument("--out", required=True, metavar="DIR", help="output directory")
+    p_etrain.add_argument("--force", action="store_true", help="overwrite the results of an earlier run in --out")
+    p_etrain.add_argument("--quiet", action="store_true", help="no progress bars")
+
     memory = sub.add_parser("memory", help="scene memory: egocentric features projected into a top-down map")
     memory_sub = memory.add_subparsers(dest="memory_command", metavar="ACTION", required=True)
     p_mbench = memory_sub.add_parser("bench", help="frames/s of projection + update vs a bare scatter_reduce of the same points")
@@ -403,6 +411,15 @@ def _cmd_config(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_ego(args: argparse.Namespace) -> int:
+    from posenoise.robustness.ego_train import train_ego
+
+    row = train_ego(_vo_config(args), args.out, force=args.force, progress=not args.quiet)
+    print(f"{row['epoch']} epochs: val pixel accuracy {row['val_acc']:.3f}, mIoU {row['val_miou']:.3f}; "
+          f"model in {args.out}/model.pt")
+    return 0
+
+
 def _cmd_memory(args: argparse.Namespace) -> int:
     if args.memory_command == "bench":
         from posenoise.robustness.bench import bench_memory
@@ -449,6 +466,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             return _cmd_vo(args)
         if args.command == "memory":
             return _cmd_memory(args)
+        if args.command == "ego":
+            return _cmd_ego(args)
     except PosenoiseError as e:
         print(f"posenoise: error: {e}", file=sys.stderr)
         return 2

@@ -28,6 +28,7 @@ __all__ = [
     "SimConfig",
     "VOConfig",
     "MemoryConfig",
+    "EgoConfig",
     "QAConfig",
     "Config",
     "load_config",
@@ -127,6 +128,28 @@ class MemoryConfig:
 
 
 @dataclass
+class EgoConfig:
+    """The learned egocentric encoder (our stand-in for SMNet's RedNet, ANCHORS.md section 5)."""
+
+    section = "ego"
+    image_width: int = 640
+    image_height: int = 480
+    train_frames: int = 20_000
+    val_frames: int = 2_000
+    epochs: int = 20
+    batch_size: int = 16
+    lr: float = 1e-3
+    houses: int = 20
+    base_width: int = 32
+
+    def __post_init__(self) -> None:
+        _positive(self, "image_width", "image_height", "train_frames", "val_frames", "epochs", "batch_size", "lr",
+                  "houses", "base_width")
+        if self.houses < 2:
+            raise ConfigError(f"ego.houses must be >= 2 (train and val are different houses). Got {self.houses}")
+
+
+@dataclass
 class QAConfig:
     """LingUNet question answering (ANCHORS.md section 6)."""
 
@@ -154,6 +177,7 @@ class Config:
     sim: SimConfig = field(default_factory=SimConfig)
     vo: VOConfig = field(default_factory=VOConfig)
     memory: MemoryConfig = field(default_factory=MemoryConfig)
+    ego: EgoConfig = field(default_factory=EgoConfig)
     qa: QAConfig = field(default_factory=QAConfig)
 
     def __post_init__(self) -> None:

@@ -239,3 +239,23 @@ def test_memory_bench_cli(capsys):
     assert r["memory_fps"] > 0 and r["scatter_fps"] > 0 and r["points_per_frame"] > 0
     assert main(["memory", "bench", "--frames", "0"]) == 2
     assert "--frames must be >= 1" in capsys.readouterr().err
+
+
+def test_ego_train_smoke_writes_a_loadable_encoder_and_bad_files_name_themselves(tmp_path, capsys):
+    from posenoise.cli import main
+    from posenoise.robustness.features import FeatureError, learned_features, load_ego_model
+
+    assert main(["ego", "train", "--profile", "smoke", "--out", str(tmp_path / "ego"), "--quiet"]) == 0
+    assert "val pixel accuracy" in capsys.readouterr().out
+    model, rec = load_ego_model(tmp_path / "ego/model.pt", feature_dim=8)
+    assert rec["image_hw"] == [32, 32]
+    rng = np.random.default_rng(0)
+    f = learned_features(model, rng.integers(0, 255, (3, 32, 32, 3), dtype=np.uint8), np.ones((3, 32, 32), np.float32))
+    assert f.shape == (3, 8, 32, 32)
+    with pytest.raises(FeatureError, match="8-d features; this run expects 16-d"):
+        load_ego_model(tmp_path / "ego/model.pt", feature_dim=16)
+    bad = tmp_path / "truncated.pt"
+    bad.write_bytes((tmp_path / "ego/model.pt").read_bytes()[:500])
+    with pytest.raises(FeatureError, match="truncated.pt"):
+        load_ego_model(bad)
+    assert main(["ego", "train", "--profile", "smoke", "--out", str(tmp_path / "ego"), "--quiet"]) == 2  # no --force

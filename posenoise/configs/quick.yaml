@@ -17,3 +17,12 @@ memory:
   crop_cells: 128
   feature_dim: 16
   memory_dim: 32
+ego:
+  image_width: 96
+  image_height: 96
+  train_frames: 3000
+  val_frames: 500
+  epochs: 6
+  batch_size: 16
+  houses: 10
+  base_width: 16

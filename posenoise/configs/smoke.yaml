@@ -17,3 +17,12 @@ memory:
   feature_dim: 8
   memory_dim: 8
   temporal_segments: 4
+ego:
+  image_width: 32
+  image_height: 32
+  train_frames: 32
+  val_frames: 8
+  epochs: 1
+  batch_size: 8
+  houses: 2
+  base_width: 8

@@ -44,7 +44,8 @@ from posenoise.datasets.topdown import MapFrame
 from posenoise.errors import PosenoiseError
 
 __all__ = ["SceneMemoryError", "UPDATES", "Projection", "SceneMemory", "project_frames", "crop_frame", "restrict",
-           "temporal_segments", "build_memory", "bare_scatter"]
+           "temporal_segments", "select_features", "build_memory",
+           "bare_scatter"]
 
 UPDATES = ("gru", "mean", "max")
 MAX_ABOVE_CAMERA_M = 0.5
@@ -216,10 +217,17 @@ def temporal_segments(num_frames: int, segments: int = 20) -> Tensor:
     return torch.arange(num_frames, dtype=torch.int64) * segments // num_frames
 
 
-def _features(features, projection: Projection) -> Tensor:
+def select_features(features, projection: Projection) -> Tensor:
+    """``(M, C)``: the feature of each (frame, cell)'s highest point, from ``(T, C, H, W)`` frames'
+    features; pass it to :func:`build_memory` instead of the frames' features to store or reuse it."""
     f = _as_tensor(features)
     if not torch.is_floating_point(f):
         f = f.float()
+    if f.ndim == 2:
+        if f.shape[0] != len(projection):
+            raise SceneMemoryError(f"selected features must be ({len(projection)}, C), one row per projected cell. "
+                                   f"Got {tuple(f.shape)}")
+        return f
     t, (h, w) = projection.num_frames, projection.image_hw
     if f.ndim != 4 or f.shape[0] != t or tuple(f.shape[2:]) != (h, w):
         raise SceneMemoryError(f"features must be ({t}, C, {h}, {w}) for this projection. Got {tuple(f.shape)}")
@@ -233,7 +241,7 @@ def build_memory(features: "np.ndarray | Tensor", projection: Projection, *, upd
 
     Args:
         features: ``(T, C, H, W)`` egocentric features (oracle one-hot or a learned encoder's), at the
-            depth images' resolution.
+            depth images' resolution, or their :func:`select_features` ``(M, C)``.
         projection: :func:`project_frames` of the same frames.
         update: ``"gru"`` (needs ``gru``, a ``GRUCell(C, D)``; differentiable, one step per frame in
             time order), ``"mean"`` or ``"max"`` (``D = C``).
@@ -241,7 +249,7 @@ def build_memory(features: "np.ndarray | Tensor", projection: Projection, *, upd
     """
     if update not in UPDATES:
         raise SceneMemoryError(f"update must be one of {', '.join(UPDATES)}. Got {update!r}")
-    sel = _features(features, projection)
+    sel = select_features(features, projection)
     mf = projection.map_frame
     ncells = mf.rows * mf.cols
     cell, frame = projection.cell, projection.frame

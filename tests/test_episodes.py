@@ -1,0 +1,69 @@
+"""Episodes (posenoise.robustness.episodes): one tour's memory inputs and targets, built, saved, read back."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from posenoise.datasets.houses import generate_house
+from posenoise.datasets.navigation import build_navgrid
+from posenoise.datasets.render import Camera
+from posenoise.datasets.tours import generate_tour, short_tours
+from posenoise.robustness.episodes import EpisodeError, build_episode, load_episode, save_episode
+from posenoise.robustness.memory import build_memory
+
+
+@pytest.fixture(scope="module")
+def house():
+    scene = generate_house(4, num_rooms=3)
+    grid = build_navgrid(scene)
+    tour = generate_tour(scene, grid, spec="emqa", seed=0)
+    return scene, grid, tour
+
+
+def test_gt_episode_round_trip_and_memory(house, tmp_path):
+    scene, grid, tour = house
+    short = short_tours(tour, length=30, count=1, seed=0)[0]
+    cam = Camera(32, 32, 90.0)
+    ep = build_episode(short, scene, grid, pose_source="gt", camera=cam, cell_size_m=0.1, crop_cells=48,
+                       rng=np.random.default_rng(0), min_instance_pixels=10)
+    assert ep.map_frame.shape == (48, 48) and ep.pose_rmse_m == 0.0
+    assert ep.selected.shape == (len(ep.projection), 13) and ep.labels.shape == (len(ep.projection),)
+    np.testing.assert_array_equal(ep.selected.argmax(1).numpy(), ep.labels)  # oracle one-hot of the true labels
+    assert len(ep.questions) == ep.answers.shape[0] > 0 and ep.answers.any(axis=(1, 2)).all()
+    # every answer cell is a GT cell of the asked category
+    for q, a in zip(ep.questions, ep.answers):
+        assert np.all(ep.gt_semantic[a] == q.label)
+    path = save_episode(ep, tmp_path)
+    back = load_episode(path)
+    assert back.questions == ep.questions and back.map_frame == ep.map_frame
+    np.testing.assert_array_equal(back.answers, ep.answers)
+    np.testing.assert_array_equal(back.gt_instance, ep.gt_instance)
+    torch.testing.assert_close(back.selected, ep.selected)  # one-hot survives float16 exactly
+    m1 = build_memory(ep.selected, ep.projection, update="mean")
+    m2 = build_memory(back.selected, back.projection, update="mean")
+    torch.testing.assert_close(m1.features, m2.features)
+    torch.testing.assert_close(m1.observed, m2.observed)
+
+
+def test_noisy_episode_moves_the_memory_not_the_gt(house):
+    scene, grid, tour = house
+    short = short_tours(tour, length=30, count=1, seed=0)[0]
+    cam = Camera(32, 32, 90.0)
+    kw = dict(camera=cam, cell_size_m=0.1, crop_cells=None, min_instance_pixels=10)
+    gt = build_episode(short, scene, grid, pose_source="gt", rng=np.random.default_rng(0), **kw)
+    noisy = build_episode(short, scene, grid, pose_source="independent:ILQR:2.0", rng=np.random.default_rng(0), **kw)
+    assert noisy.pose_rmse_m > 0.01
+    np.testing.assert_array_equal(noisy.gt_semantic, gt.gt_semantic)  # whole-house grid: same GT
+    assert noisy.questions == gt.questions  # same true frames, same questions
+    assert not torch.equal(torch.unique(noisy.projection.cell), torch.unique(gt.projection.cell))
+
+
+def test_bad_episode_files_name_themselves(tmp_path):
+    with pytest.raises(EpisodeError, match="no such episode file"):
+        load_episode(tmp_path / "missing.npz")
+    bad = tmp_path / "bad.npz"
+    bad.write_bytes(b"not a zip")
+    with pytest.raises(EpisodeError, match="bad.npz: not a readable episode file"):
+        load_episode(bad)

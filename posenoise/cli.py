@@ -203,6 +203,20 @@ def build_parser() -> argparse.ArgumentParser:
 
     memory = sub.add_parser("memory", help="scene memory: egocentric features projected into a top-down map")
     memory_sub = memory.add_subparsers(dest="memory_command", metavar="ACTION", required=True)
+    p_mbuild = memory_sub.add_parser("build", help="the episodes of a tours directory (projection, features, GT maps, "
+                                                   "questions) under one pose source")
+    p_mbuild.add_argument("--tours", required=True, metavar="DIR", help="a 'posenoise tours make' directory")
+    p_mbuild.add_argument("--scenes", metavar="DIR", help="its scenes (default: the ones recorded in DIR/config.yaml)")
+    p_mbuild.add_argument("--pose", default="gt", metavar="SOURCE",
+                          help="gt | independent:[ROBOT/]CTRL[:MULT] | perturb:... | dead_reckoning:... | vo:DIR (default gt)")
+    p_mbuild.add_argument("--features", default="oracle", metavar="SOURCE",
+                          help="oracle (one-hot labels) or learned:DIR (an 'ego train' directory; default oracle)")
+    p_mbuild.add_argument("--short", action="store_true", help="the short tours (DIR/short), cropped to memory.crop_cells")
+    p_mbuild.add_argument("--limit", type=int, metavar="N", help="only the first N tours")
+    profile_args(p_mbuild)
+    p_mbuild.add_argument("--out", required=True, metavar="DIR", help="output directory")
+    p_mbuild.add_argument("--force", action="store_true", help="overwrite the results of an earlier run in --out")
+    p_mbuild.add_argument("--quiet", action="store_true", help="no progress bars")
     p_mbench = memory_sub.add_parser("bench", help="frames/s of projection + update vs a bare scatter_reduce of the same points")
     p_mbench.add_argument("--size", type=int, default=128, help="square depth image size in pixels (default 128)")
     p_mbench.add_argument("--cells", type=int, default=250, help="map side in cells (default 250, the paper's crop)")
@@ -421,6 +435,19 @@ def _cmd_ego(args: argparse.Namespace) -> int:
 
 
 def _cmd_memory(args: argparse.Namespace) -> int:
+    if args.memory_command == "build":
+        from posenoise.robustness.jobs import memory_build
+
+        if args.limit is not None and args.limit < 1:
+            raise PosenoiseError("--limit must be >= 1")
+        rows = memory_build(_vo_config(args), args.tours, args.out, pose=args.pose, features=args.features,
+                            short=args.short, scenes_dir=args.scenes, limit=args.limit, force=args.force,
+                            progress=not args.quiet)
+        for r in rows:
+            print(f"{r['tour_id']}: {r['frames']} frames, {r['observed_cells']} of {r['map_cells'][0]}x{r['map_cells'][1]} "
+                  f"cells observed, {r['questions']} questions, pose RMSE {r['pose_rmse_m']:.3f} m")
+        print(f"{len(rows)} episodes in {args.out}")
+        return 0
     if args.memory_command == "bench":
         from posenoise.robustness.bench import bench_memory
 

@@ -67,3 +67,24 @@ def test_bad_episode_files_name_themselves(tmp_path):
     bad.write_bytes(b"not a zip")
     with pytest.raises(EpisodeError, match="bad.npz: not a readable episode file"):
         load_episode(bad)
+
+
+def test_memory_build_cli_and_its_errors(tmp_path, capsys):
+    from posenoise.cli import main
+
+    assert main(["scenes", "make", "--count", "1", "--seed", "3", "--out", str(tmp_path / "scenes")]) == 0
+    assert main(["tours", "make", "--scenes", str(tmp_path / "scenes"), "--short-count", "2", "--out",
+                 str(tmp_path / "tours")]) == 0
+    common = ["--tours", str(tmp_path / "tours"), "--profile", "smoke", "--set", "qa.min_instance_pixels=5", "--quiet"]
+    assert main(["memory", "build", *common, "--short", "--pose", "independent:ILQR:1.0",
+                 "--out", str(tmp_path / "mem")]) == 0
+    out = capsys.readouterr().out
+    assert "2 episodes in" in out and "32x32 cells" in out  # smoke: crops of memory.crop_cells = 32
+    files = sorted((tmp_path / "mem").glob("*.npz"))
+    assert len(files) == 2 and load_episode(files[0]).pose_source == "independent:ILQR:1.0"
+    for bad, msg in ((["--pose", "noisy"], "unknown pose source 'noisy'"),
+                     (["--features", "learned:" + str(tmp_path / "nothing")], "nothing does not exist"),
+                     (["--features", "rednet"], "expected 'oracle' or 'learned:DIR'")):
+        assert main(["memory", "build", *common, *bad, "--out", str(tmp_path / "m2")]) == 2
+        err = capsys.readouterr().err
+        assert msg in err and len(err.strip().splitlines()) == 1

@@ -1,0 +1,84 @@
+"""Jobs behind the ``memory`` CLI: build the episodes of a tours directory under one pose source."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from tqdm import tqdm
+
+from posenoise.config import Config, seed_stream
+from posenoise.datasets.render import Camera
+from posenoise.datasets.tours import TourError, load_tour
+from posenoise.errors import PosenoiseError
+from posenoise.robustness.episodes import build_episode, save_episode
+from posenoise.robustness.features import FeatureError, load_ego_model
+from posenoise.robustness.pose_sources import parse_pose_source
+from posenoise.runs import open_run
+
+__all__ = ["parse_feature_source", "memory_build"]
+
+
+def parse_feature_source(text: str):
+    """``"oracle"`` -> None; ``"learned:DIR"`` -> the encoder of ``DIR/model.pt`` (``ego train --out DIR``)."""
+    s = str(text)
+    if s == "oracle":
+        return None
+    kind, _, rest = s.partition(":")
+    if kind != "learned" or not rest:
+        raise FeatureError(f"--features {s!r}: expected 'oracle' or 'learned:DIR' (DIR from 'posenoise ego train')")
+    path = Path(rest)
+    if not path.exists():
+        raise FeatureError(f"--features {s}: {path} does not exist (train an encoder with 'posenoise ego train --out {path}')")
+    return load_ego_model(path / "model.pt" if path.is_dir() else path)[0]
+
+
+def memory_build(cfg: Config, tours_dir: str | os.PathLike, out: str | os.PathLike, *, pose: str = "gt",
+                 features: str = "oracle", short: bool = False, scenes_dir: str | os.PathLike | None = None,
+                 limit: int | None = None, force: bool = False, progress: bool = True) -> list[dict[str, Any]]:
+    """One episode per tour of ``tours_dir`` (its full tours, or with ``short`` its ``short/`` windows,
+    cropped to ``memory.crop_cells``) into ``out``; returns the ``results.json`` rows.
+
+    The pose source's noise of tour ``k`` draws from ``seed_stream(seed, "memory_poses:<tour_id>")``.
+    """
+    from posenoise.noise.experiments import load_tour_set
+
+    src = parse_pose_source(pose)  # bad arguments fail before any work
+    encoder = parse_feature_source(features)
+    if encoder is not None and encoder.feature_dim != cfg.memory.feature_dim:
+        raise FeatureError(f"--features {features}: an encoder of {encoder.feature_dim}-d features; memory.feature_dim "
+                           f"is {cfg.memory.feature_dim}")
+    ts = load_tour_set(tours_dir, scenes_dir=scenes_dir)
+    by_scene = {t.scene_id: k for k, t in enumerate(ts.tours)}
+    if short:
+        paths = sorted((Path(tours_dir) / "short").glob("*_tour_short*.json"))
+        if not paths:
+            raise TourError(f"--tours {tours_dir}: no short tours in short/ (tours make --short-count N)")
+        tours = [load_tour(p) for p in paths]
+    else:
+        tours = list(ts.tours)
+    if limit is not None:
+        tours = tours[:limit]
+    run = open_run(out, experiment="memory_build", config=cfg, force=force, tours=str(Path(tours_dir).resolve()),
+                   pose=str(src), features=features, short=short)
+    camera = Camera(cfg.sim.image_width, cfg.sim.image_height, cfg.sim.hfov_deg)
+    cache = run.path / "frames"
+    topdown: dict = {}
+    rows = []
+    for tour in tqdm(tours, desc="episodes", disable=not progress):
+        k = by_scene.get(tour.scene_id)
+        if k is None:
+            raise PosenoiseError(f"tour {tour.tour_id}: its scene {tour.scene_id!r} has no full tour in {tours_dir}")
+        rng = np.random.default_rng(seed_stream(cfg.seed, f"memory_poses:{tour.tour_id}"))
+        ep = build_episode(tour, ts.scenes[k], ts.grids[k], pose_source=src, camera=camera,
+                           cell_size_m=cfg.memory.cell_size_m, crop_cells=cfg.memory.crop_cells if short else None,
+                           rng=rng, encoder=encoder, min_instance_pixels=cfg.qa.min_instance_pixels, cache_dir=cache,
+                           topdown_cache=topdown)
+        save_episode(ep, run.path)
+        rows.append({"tour_id": ep.tour_id, "scene_id": ep.scene_id, "frames": ep.projection.num_frames,
+                     "map_cells": list(ep.map_frame.shape), "observed_cells": int(np.unique(ep.projection.cell.numpy()).size),
+                     "questions": len(ep.questions), "pose_rmse_m": ep.pose_rmse_m, "file": f"{ep.tour_id}.npz"})
+    run.write_results(rows, pose=str(src), features=features, cell_size_m=cfg.memory.cell_size_m)
+    return rows

@@ -229,6 +229,23 @@ def build_parser() -> argparse.ArgumentParser:
     p_mbench.add_argument("--seed", type=int, default=0, help="seed of the benchmark house and tour (default 0)")
     p_mbench.add_argument("--json", action="store_true", help="print one JSON object")
 
+    semmap = sub.add_parser("semmap", help="semantic top-down maps from the memory (SMNet decoder, EgoSemSeg)")
+    semmap_sub = semmap.add_subparsers(dest="semmap_command", metavar="ACTION", required=True)
+    p_strain = semmap_sub.add_parser("train", help="train the memory + decoder end to end on episodes (memory build)")
+    p_strain.add_argument("--episodes", required=True, metavar="DIR", help="a 'memory build' directory (short tours)")
+    p_strain.add_argument("--update", default="gru", choices=("gru", "mean", "max"), help="memory update (default gru)")
+    p_strain.add_argument("--epochs", type=int, default=10, help="epochs (default 10)")
+    p_strain.add_argument("--lr", type=float, default=1e-3, help="Adam learning rate (default 1e-3)")
+    profile_args(p_strain)
+    p_strain.add_argument("--out", required=True, metavar="DIR", help="output directory")
+    p_strain.add_argument("--force", action="store_true", help="overwrite the results of an earlier run in --out")
+    p_strain.add_argument("--quiet", action="store_true", help="no progress bars")
+    p_seval = semmap_sub.add_parser("eval", help="mIoU / accuracy / boundary F1 of the model and of EgoSemSeg")
+    p_seval.add_argument("--model", required=True, metavar="DIR", help="a 'semmap train' directory")
+    p_seval.add_argument("--episodes", required=True, metavar="DIR", help="a 'memory build' directory (held-out houses)")
+    p_seval.add_argument("--out", required=True, metavar="DIR", help="output directory")
+    p_seval.add_argument("--force", action="store_true", help="overwrite the results of an earlier run in --out")
+
     config = sub.add_parser("config", help="show the resolved configuration of a profile")
     config_sub = config.add_subparsers(dest="config_command", metavar="ACTION", required=True)
     p_show = config_sub.add_parser("show", help="print the resolved configuration as YAML")
@@ -425,6 +442,25 @@ def _cmd_config(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_semmap(args: argparse.Namespace) -> int:
+    from posenoise.robustness import semmap_jobs
+
+    if args.semmap_command == "train":
+        if args.epochs < 1 or not args.lr > 0:
+            raise PosenoiseError("--epochs must be >= 1 and --lr > 0")
+        r = semmap_jobs.semmap_train(_vo_config(args), args.episodes, args.out, update=args.update, epochs=args.epochs,
+                                     lr=args.lr, force=args.force, progress=not args.quiet)
+        print(f"{r['epoch']} epochs: val mIoU {r['val_miou']:.3f}, accuracy {r['val_acc']:.3f}, boundary F1 "
+              f"{r['val_bf1']:.3f}; model in {args.out}/model.pt")
+        return 0
+    rows = semmap_jobs.semmap_eval(args.model, args.episodes, args.out, force=args.force)
+    for r in rows:
+        print(f"{r['method']:<10} mIoU {r['miou']:.3f}  acc {r['acc']:.3f}  BF1 {r['bf1']:.3f}  ({r['episodes']} episodes, "
+              f"poses {r['pose_source']})")
+    print(f"results in {args.out}/results.json, maps in {args.out}/semmap.png")
+    return 0
+
+
 def _cmd_ego(args: argparse.Namespace) -> int:
     from posenoise.robustness.ego_train import train_ego
 
@@ -495,6 +531,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             return _cmd_memory(args)
         if args.command == "ego":
             return _cmd_ego(args)
+        if args.command == "semmap":
+            return _cmd_semmap(args)
     except PosenoiseError as e:
         print(f"posenoise: error: {e}", file=sys.stderr)
         return 2

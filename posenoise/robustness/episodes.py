@@ -61,7 +61,8 @@ class Episode:
         selected: ``(M, C)`` float32 selected features.
         gt_semantic: ``(rows, cols)`` uint8 GT top-down categories; ``gt_instance`` int32.
         questions: the questions asked; ``answers (Q, rows, cols)`` bool their answer maps.
-        labels: ``(M,)`` uint8: the true label of each selected point (for EgoSemSeg with oracle labels).
+        labels: ``(M,)`` uint8: the egocentric label of each selected point: the rendered label
+            (oracle features) or the encoder's argmax (learned); the EgoSemSeg baseline projects them.
         pose_rmse_m: RMSE of the estimated positions against the true ones, metres.
     """
 
@@ -116,9 +117,10 @@ def build_episode(tour: Tour, scene: Scene, grid, *, pose_source: PoseSource | s
     true_tour = Tour(tour.tour_id, tour.scene_id, tour.spec, tour.actions, track.truth, tour.collisions, tour.metadata)
     obs = render_tour(true_tour, renderer_for((camera.height, camera.width)), cache_dir=cache_dir)
     if encoder is None:
-        feats, feature_source = oracle_features(obs.semantic), "oracle"
+        feats, feature_source, ego_labels = oracle_features(obs.semantic), "oracle", obs.semantic
     else:
-        feats, feature_source = learned_features(encoder, obs.rgb, obs.depth), f"learned:{encoder.feature_dim}"
+        feats, ego_labels = learned_features(encoder, obs.rgb, obs.depth, with_labels=True)
+        feature_source = f"learned:{encoder.feature_dim}"
     house = map_frame_for_scene(scene, cell_size_m=cell_size_m)
     proj = project_frames(obs.depth, track.estimate, camera, house)
     if crop_cells is not None:
@@ -141,7 +143,7 @@ def build_episode(tour: Tour, scene: Scene, grid, *, pose_source: PoseSource | s
             qs.append(q)
             answers.append(a)
     sel = select_features(feats, proj)
-    labels = torch.from_numpy(obs.semantic.reshape(obs.semantic.shape[0], -1))[proj.frame, proj.pixel].numpy()
+    labels = torch.from_numpy(ego_labels.reshape(ego_labels.shape[0], -1))[proj.frame, proj.pixel].numpy()
     err = track.estimate[:, :2] - track.truth[:, :2]
     return Episode(tour.tour_id, tour.scene_id, str(src), feature_source, frame, proj, sel.float(), gt_sem, gt_ins,
                    tuple(qs), np.stack(answers) if answers else np.zeros((0, *frame.shape), bool),

@@ -130,11 +130,19 @@ class EgoEncoder(nn.Module):
 
 
 @torch.no_grad()
-def learned_features(model: EgoEncoder, rgb: np.ndarray, depth: np.ndarray, *, batch_size: int = 32) -> Tensor:
-    """``(T, feature_dim, H, W)`` features of the frames (eval mode)."""
+def learned_features(model: EgoEncoder, rgb: np.ndarray, depth: np.ndarray, *, batch_size: int = 32,
+                     with_labels: bool = False):
+    """``(T, feature_dim, H, W)`` features of the frames (eval mode); with ``with_labels`` also the
+    encoder's own per-pixel argmax labels ``(T, H, W)`` uint8 (the EgoSemSeg baseline projects them)."""
     model.eval()
     x = ego_input(rgb, depth)
-    return torch.cat([model(x[s:s + batch_size])[0] for s in range(0, x.shape[0], batch_size)])
+    feats, labels = [], []
+    for s in range(0, x.shape[0], batch_size):
+        f, logits = model(x[s:s + batch_size])
+        feats.append(f)
+        labels.append(logits.argmax(1).to(torch.uint8))
+    out = torch.cat(feats)
+    return (out, torch.cat(labels).numpy()) if with_labels else out
 
 
 def save_ego_model(model: EgoEncoder, path, *, image_hw: tuple[int, int], epochs: int) -> Path:

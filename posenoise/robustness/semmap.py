@@ -76,7 +76,7 @@ class SemanticMapper(nn.Module):
         if abs(projection.map_frame.cell_size_m - self.cell_size_m) > 1e-9:
             raise SemmapError(f"this model was trained on {self.cell_size_m} m cells; the memory is built at "
                               f"{projection.map_frame.cell_size_m} m (build it at the model's cell size)")
-        if features.ndim != 4 or features.shape[1] != self.feature_dim:
+        if features.ndim not in (2, 4) or features.shape[1] != self.feature_dim:  # (T, C, H, W) or selected (M, C)
             raise SemmapError(f"this model takes {self.feature_dim}-d features. Got shape {tuple(features.shape)}")
         return build_memory(features, projection, update=self.update, gru=self.gru, segments=segments)
 
@@ -97,14 +97,19 @@ def semmap_loss(logits: Tensor, gt: Tensor, observed: Tensor) -> Tensor:
 
 
 def egosemseg_map(labels: "np.ndarray | Tensor", projection: Projection, num_classes: int = NUM_CLASSES) -> Tensor:
-    """``(rows, cols)`` int64 map of the egocentric labels ``(T, H, W)`` projected directly (module docstring); 0 where unobserved."""
+    """``(rows, cols)`` int64 map of the egocentric labels projected directly (module docstring); 0 where
+    unobserved. ``labels``: the frames' ``(T, H, W)``, or ``(M,)`` one per row of ``projection``."""
     lab = labels if isinstance(labels, Tensor) else torch.from_numpy(np.ascontiguousarray(labels))
     t, (h, w) = projection.num_frames, projection.image_hw
-    if tuple(lab.shape) != (t, h, w):
-        raise SemmapError(f"labels must be ({t}, {h}, {w}) for this projection. Got {tuple(lab.shape)}")
+    if lab.ndim == 1 and lab.shape[0] == len(projection):  # already one label per (frame, cell): an episode's
+        per = lab.long()
+    elif tuple(lab.shape) == (t, h, w):
+        per = lab.reshape(t, h * w)[projection.frame, projection.pixel].long()
+    else:
+        raise SemmapError(f"labels must be ({t}, {h}, {w}) frames or ({len(projection)},) selected labels for this "
+                          f"projection. Got {tuple(lab.shape)}")
     mf = projection.map_frame
     ncells = mf.rows * mf.cols
-    per = lab.reshape(t, h * w)[projection.frame, projection.pixel].long()
     if per.numel() and (per.min() < 0 or per.max() >= num_classes):
         raise SemmapError(f"labels must lie in [0, {num_classes})")
     votes = torch.bincount(projection.cell * num_classes + per, minlength=ncells * num_classes).reshape(ncells, num_classes)

@@ -1,0 +1,40 @@
+"""semmap train / eval on smoke-sized episodes: the CLI runs end to end, errors name the mismatch."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from posenoise.cli import main
+
+
+@pytest.fixture(scope="module")
+def episodes(tmp_path_factory):
+    d = tmp_path_factory.mktemp("semmap")
+    assert main(["scenes", "make", "--count", "2", "--seed", "5", "--out", str(d / "scenes")]) == 0
+    assert main(["tours", "make", "--scenes", str(d / "scenes"), "--short-count", "2", "--out", str(d / "tours")]) == 0
+    common = ["--tours", str(d / "tours"), "--profile", "smoke", "--set", "qa.min_instance_pixels=5", "--quiet"]
+    assert main(["memory", "build", *common, "--short", "--out", str(d / "short")]) == 0
+    assert main(["memory", "build", *common, "--out", str(d / "full")]) == 0
+    assert main(["memory", "build", *common, "--short", "--set", "memory.cell_size_m=0.2", "--out", str(d / "coarse")]) == 0
+    return d
+
+
+def test_semmap_train_and_eval_cli(episodes, capsys):
+    d = episodes
+    assert main(["semmap", "train", "--episodes", str(d / "short"), "--epochs", "2", "--profile", "smoke", "--quiet",
+                 "--out", str(d / "model")]) == 0
+    assert "val mIoU" in capsys.readouterr().out
+    assert main(["semmap", "eval", "--model", str(d / "model"), "--episodes", str(d / "full"), "--out", str(d / "eval")]) == 0
+    rows = json.loads((d / "eval/results.json").read_text())["rows"]
+    assert [r["method"] for r in rows] == ["SMNet", "EgoSemSeg"]
+    for r in rows:
+        assert 0 <= r["miou"] <= 1 and 0 <= r["acc"] <= 1 and r["observed_cells"] > 0
+    # oracle labels projected directly: EgoSemSeg is near exact on GT poses (errors: the topmost
+    # surface seen from the side vs the GT's top-down one)
+    assert rows[1]["acc"] > 0.8
+    assert (d / "eval/semmap.png").stat().st_size > 1000
+    assert main(["semmap", "eval", "--model", str(d / "model"), "--episodes", str(d / "coarse"), "--out", str(d / "e2")]) == 2
+    err = capsys.readouterr().err
+    assert "built at 0.2 m cells; the model expects 0.1 m" in err

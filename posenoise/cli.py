@@ -246,6 +246,24 @@ def build_parser() -> argparse.ArgumentParser:
     p_seval.add_argument("--out", required=True, metavar="DIR", help="output directory")
     p_seval.add_argument("--force", action="store_true", help="overwrite the results of an earlier run in --out")
 
+    qa = sub.add_parser("qa", help="EMQA question answering on the memory: LingUNet, LangOnly, SMNetDecoder")
+    qa_sub = qa.add_subparsers(dest="qa_command", metavar="ACTION", required=True)
+    for name, text in (("train", "train lingunet or langonly on episodes with a trained mapper's memory"),
+                       ("eval", "IoU / recall / precision of one QA method on episodes")):
+        p_q = qa_sub.add_parser(name, help=text)
+        p_q.add_argument("--model", required=True, choices=("lingunet", "langonly", "smnetdecoder"), help="the QA method")
+        p_q.add_argument("--temporal", action="store_true", help="feed the temporal bits (lingunet / langonly)")
+        p_q.add_argument("--episodes", required=True, metavar="DIR", help="a 'memory build' directory")
+        p_q.add_argument("--mapper", required=True, metavar="DIR", help="a 'semmap train' directory (its memory)")
+        if name == "train":
+            p_q.add_argument("--epochs", type=int, default=5, help="epochs (default 5)")
+        else:
+            p_q.add_argument("--trained", metavar="DIR", help="the 'qa train' directory of a lingunet / langonly model")
+        profile_args(p_q)
+        p_q.add_argument("--out", required=True, metavar="DIR", help="output directory")
+        p_q.add_argument("--force", action="store_true", help="overwrite the results of an earlier run in --out")
+        p_q.add_argument("--quiet", action="store_true", help="no progress bars")
+
     config = sub.add_parser("config", help="show the resolved configuration of a profile")
     config_sub = config.add_subparsers(dest="config_command", metavar="ACTION", required=True)
     p_show = config_sub.add_parser("show", help="print the resolved configuration as YAML")
@@ -442,6 +460,24 @@ def _cmd_config(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_qa(args: argparse.Namespace) -> int:
+    from posenoise.robustness import qa_jobs
+
+    cfg = _vo_config(args)
+    if args.qa_command == "train":
+        if args.epochs < 1:
+            raise PosenoiseError("--epochs must be >= 1")
+        r = qa_jobs.qa_train(cfg, args.episodes, args.mapper, args.out, kind=args.model, temporal=args.temporal,
+                             epochs=args.epochs, force=args.force, progress=not args.quiet)
+        print(f"{r['epoch']} epochs: val IoU {r['val_iou']:.3f}, recall {r['val_recall']:.3f}, precision "
+              f"{r['val_precision']:.3f}; model in {args.out}/model.pt")
+        return 0
+    r = qa_jobs.qa_eval(cfg, args.episodes, args.mapper, args.out, kind=args.model, trained=args.trained, force=args.force)
+    print(f"{r['method']}: IoU {r['iou']:.3f}, recall {r['recall']:.3f}, precision {r['precision']:.3f} "
+          f"(pooled IoU {r['pooled_iou']:.3f}) over {r['questions']} questions; poses {r['pose_source']}")
+    return 0
+
+
 def _cmd_semmap(args: argparse.Namespace) -> int:
     from posenoise.robustness import semmap_jobs
 
@@ -533,6 +569,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             return _cmd_ego(args)
         if args.command == "semmap":
             return _cmd_semmap(args)
+        if args.command == "qa":
+            return _cmd_qa(args)
     except PosenoiseError as e:
         print(f"posenoise: error: {e}", file=sys.stderr)
         return 2

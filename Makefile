@@ -42,6 +42,11 @@ demo: $(STAMP)
 	$(VENV)/bin/posenoise vo train --action all --profile smoke --out $(OUT)/vo_smoke --force --quiet
 	$(VENV)/bin/posenoise vo eval --models $(OUT)/vo_smoke --tours $(OUT)/tours --max-steps 200 --out $(OUT)/vo_eval_smoke --force --quiet
 	$(VENV)/bin/posenoise vo bench --profile quick --pairs 256
+	$(VENV)/bin/posenoise memory build --tours $(OUT)/tours --short --profile smoke --out $(OUT)/memory_smoke --force --quiet
+	$(VENV)/bin/posenoise semmap train --episodes $(OUT)/memory_smoke --epochs 1 --profile smoke --out $(OUT)/semmap_smoke --force --quiet
+	$(VENV)/bin/posenoise qa train --model lingunet --episodes $(OUT)/memory_smoke --mapper $(OUT)/semmap_smoke --epochs 1 --profile smoke --out $(OUT)/qa_smoke --force --quiet
+	$(VENV)/bin/posenoise qa eval --model lingunet --trained $(OUT)/qa_smoke --episodes $(OUT)/memory_smoke --mapper $(OUT)/semmap_smoke --profile smoke --out $(OUT)/qa_eval_smoke --force --quiet
+	$(VENV)/bin/posenoise memory bench --size 128 --cells 250 --features 64 --memory-dim 256
 
 # The README's VO table (quick profile, about an hour on 2 cores): VO models trained on the emqa spec,
 # on the pointnav spec (the "pre-trained" models of EMQA's Table 2) and on emqa pairs driven with ILQR 1x

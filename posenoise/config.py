@@ -155,6 +155,8 @@ class QAConfig:
 
     section = "qa"
     question_dim: int = 64
+    hidden: int = 64  # LingUNet conv levels and language kernels (h x h)
+    out_dim: int = 128  # LingUNet channels before the last 1x1 conv
     lr: float = 2e-4
     weight_decay: float = 4e-4
     grad_accumulation: int = 4
@@ -162,7 +164,7 @@ class QAConfig:
     min_instance_pixels: int = 100  # our choice: EMQA's threshold was never published
 
     def __post_init__(self) -> None:
-        _positive(self, "question_dim", "lr", "grad_accumulation", "min_instance_pixels")
+        _positive(self, "question_dim", "hidden", "out_dim", "lr", "grad_accumulation", "min_instance_pixels")
         if self.weight_decay < 0 or self.focal_gamma < 0:
             raise ConfigError("qa.weight_decay and qa.focal_gamma must be >= 0")
 

@@ -26,3 +26,7 @@ ego:
   batch_size: 16
   houses: 10
   base_width: 16
+qa:
+  hidden: 32
+  out_dim: 64
+  min_instance_pixels: 25  # our choice: a 5x5 patch of a 96x96 frame (EMQA never published its threshold)

@@ -26,3 +26,7 @@ ego:
   batch_size: 8
   houses: 2
   base_width: 8
+qa:
+  hidden: 16
+  out_dim: 32
+  min_instance_pixels: 3

@@ -60,11 +60,13 @@ def _samples(episodes: list[Episode]) -> list[tuple[int, int]]:
     return [(e, q) for e, ep in enumerate(episodes) for q in range(len(ep.questions))]
 
 
-def _new_model(kind: str, in_dim: int, *, temporal: bool, segments: int, question_dim: int):
+def _new_model(kind: str, in_dim: int, *, temporal: bool, segments: int, question_dim: int, hidden: int = 64,
+               out_dim: int = 128):
     cls = {"lingunet": LingUNet, "langonly": LangOnly}.get(kind)
     if cls is None:
         raise PosenoiseError(f"--model {kind!r}: only lingunet and langonly are trained (smnetdecoder needs no training)")
-    return cls(in_dim, temporal=temporal, temporal_segments=segments, question_dim=question_dim)
+    return cls(in_dim, temporal=temporal, temporal_segments=segments, question_dim=question_dim, hidden=hidden,
+               out_dim=out_dim)
 
 
 def _predict(model, mem: dict[str, torch.Tensor], ep: Episode, q: int) -> torch.Tensor:
@@ -85,7 +87,7 @@ def load_qa_model(path: str | os.PathLike, *, kind: str | None = None):
     if kind is not None and rec["kind"] != kind:
         raise PosenoiseError(f"{p}: a {rec['kind']} model, not {kind}")
     model = _new_model(rec["kind"], rec["memory_dim"], temporal=rec["temporal"], segments=rec["segments"],
-                       question_dim=rec["question_dim"])
+                       question_dim=rec["question_dim"], hidden=rec["hidden"], out_dim=rec["out_dim"])
     model.load_state_dict(rec["state_dict"])
     return model.eval(), rec
 
@@ -104,7 +106,8 @@ def qa_train(cfg: Config, episodes_dir, mapper_path, out, *, kind: str = "lingun
     if not tr or not va:
         raise PosenoiseError(f"--episodes {episodes_dir}: {len(tr)} train and {len(va)} val questions; both need some")
     torch.manual_seed(int(seed_stream(cfg.seed, f"qa_init:{kind}").generate_state(1)[0]))
-    model = _new_model(kind, mapper.memory_dim, temporal=temporal, segments=segs, question_dim=cfg.qa.question_dim)
+    model = _new_model(kind, mapper.memory_dim, temporal=temporal, segments=segs, question_dim=cfg.qa.question_dim,
+                       hidden=cfg.qa.hidden, out_dim=cfg.qa.out_dim)
     run = open_run(out, experiment="qa_train", config=cfg, force=force, kind=kind, temporal=temporal, epochs=epochs,
                    episodes=str(Path(episodes_dir).resolve()), mapper=str(Path(mapper_path).resolve()),
                    train_questions=len(tr), val_questions=len(va))
@@ -138,7 +141,8 @@ def qa_train(cfg: Config, episodes_dir, mapper_path, out, *, kind: str = "lingun
                         "seconds": round(time.perf_counter() - te, 2)})
         run.write_csv("log.csv", list(history[-1]), [list(r.values()) for r in history])
     save_archive({"format": QA_FORMAT, "version": QA_VERSION, "kind": kind, "temporal": temporal, "segments": segs,
-                  "memory_dim": mapper.memory_dim, "question_dim": cfg.qa.question_dim,
+                  "memory_dim": mapper.memory_dim, "question_dim": cfg.qa.question_dim, "hidden": cfg.qa.hidden,
+                  "out_dim": cfg.qa.out_dim,
                   "cell_size_m": mapper.cell_size_m, "state_dict": model.state_dict()}, run.artifact("model.pt"))
     run.write_results([history[-1]], seconds=round(time.perf_counter() - t0, 1))
     return history[-1]

@@ -44,7 +44,6 @@ import os
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from concurrent.futures import ThreadPoolExecutor
 from typing import Any, Callable, Iterator, Sequence
 
 import numpy as np
@@ -239,19 +238,12 @@ def _batch(ds, idx: np.ndarray) -> tuple[Tensor, Tensor, Tensor]:
     return x, t, a
 
 
-def _prefetched(make: Callable[[int], Any], steps: int) -> Iterator[Any]:
-    """``make(0), make(1), ...`` with ``make(k + 1)`` computed in a background thread while the
-    caller works on ``make(k)`` (rendering and Open3D release the GIL, so the first epoch's
-    rendering overlaps the model's step). The items are the same as without the thread."""
-    if steps <= 0:
-        return
-    with ThreadPoolExecutor(max_workers=1, thread_name_prefix="vo-batches") as pool:
-        nxt = pool.submit(make, 0)
-        for k in range(steps):
-            cur = nxt.result()
-            if k + 1 < steps:
-                nxt = pool.submit(make, k + 1)
-            yield cur
+def _batches(make: Callable[[int], Any], steps: int) -> Iterator[Any]:
+    """``make(0), make(1), ...``, each made when it is needed. A background thread that made the next
+    batch during the model's step was measured slower on 2 cores (vo bench ratio 0.887 / 0.921 against
+    0.931 / 0.922 without): rendering and torch then oversubscribe the cores."""
+    for k in range(steps):
+        yield make(k)
 
 
 def _rng(settings: TrainSettings, what: str, epoch: int) -> np.random.Generator:
@@ -511,7 +503,7 @@ def _single_epoch(settings: TrainSettings, model: VOModel, optimizer, train: dic
 
     bar = tqdm(total=steps, desc=f"{settings.stage} epoch {epoch + 1}/{settings.epochs}", disable=not progress,
                leave=False)
-    for step, (x, t) in enumerate(_prefetched(make, steps)):
+    for step, (x, t) in enumerate(_batches(make, steps)):
         loss, pred = _loss(model, x, t)
         total_loss += float(loss.detach()) * x.shape[0]
         total_abs += (pred.detach() - t).abs().sum(dim=0).double()
@@ -542,7 +534,7 @@ def _joint_epoch(settings: TrainSettings, models: dict[str, VOModel], optimizer,
         return out
 
     bar = tqdm(total=steps, desc=f"joint epoch {epoch + 1}/{settings.epochs}", disable=not progress, leave=False)
-    for step, batches in enumerate(_prefetched(make, steps)):
+    for step, batches in enumerate(_batches(make, steps)):
         loss = torch.zeros(())
         for (name, other, _, _), b in zip(plan, batches):
             if b is None:

@@ -259,6 +259,8 @@ def build_parser() -> argparse.ArgumentParser:
             p_q.add_argument("--epochs", type=int, default=5, help="epochs (default 5)")
         else:
             p_q.add_argument("--trained", metavar="DIR", help="the 'qa train' directory of a lingunet / langonly model")
+            p_q.add_argument("--category", action="append", metavar="NAME",
+                             help="only the questions about this category (one of the 12; repeatable)")
         profile_args(p_q)
         p_q.add_argument("--out", required=True, metavar="DIR", help="output directory")
         p_q.add_argument("--force", action="store_true", help="overwrite the results of an earlier run in --out")
@@ -472,7 +474,8 @@ def _cmd_qa(args: argparse.Namespace) -> int:
         print(f"{r['epoch']} epochs: val IoU {r['val_iou']:.3f}, recall {r['val_recall']:.3f}, precision "
               f"{r['val_precision']:.3f}; model in {args.out}/model.pt")
         return 0
-    r = qa_jobs.qa_eval(cfg, args.episodes, args.mapper, args.out, kind=args.model, trained=args.trained, force=args.force)
+    r = qa_jobs.qa_eval(cfg, args.episodes, args.mapper, args.out, kind=args.model, trained=args.trained,
+                        categories=args.category, force=args.force)
     print(f"{r['method']}: IoU {r['iou']:.3f}, recall {r['recall']:.3f}, precision {r['precision']:.3f} "
           f"(pooled IoU {r['pooled_iou']:.3f}) over {r['questions']} questions; poses {r['pose_source']}")
     return 0

@@ -58,3 +58,14 @@ def test_qa_train_and_eval_cli(episodes, capsys):
     assert "a lingunet model, not langonly" in capsys.readouterr().err
     assert main(["qa", "train", "--model", "smnetdecoder", *common, "--out", str(d / "q3")]) == 2
     assert "needs no training" in capsys.readouterr().err
+    # a category outside the 12: exit 2 naming the 12, before any work
+    assert main(["qa", "eval", "--model", "smnetdecoder", "--category", "television", *common, "--out", str(d / "q4")]) == 2
+    err = capsys.readouterr().err
+    assert "unknown category 'television'" in err and "shelving" in err and not (d / "q4").exists()
+    from posenoise.robustness.semmap_jobs import load_episodes
+
+    asked = [q.category for ep in load_episodes(d / "short") for q in ep.questions]
+    cat = max(set(asked), key=asked.count)
+    assert main(["qa", "eval", "--model", "smnetdecoder", "--category", cat, *common, "--out", str(d / "q5")]) == 0
+    row = json.loads((d / "q5/results.json").read_text())["rows"][0]
+    assert row["categories"] == [cat] and row["questions"] == asked.count(cat)

@@ -170,10 +170,17 @@ def _plot(items: list[tuple[Episode, int, np.ndarray]]) -> bytes:
     return buf.getvalue()
 
 
-def qa_eval(cfg: Config, episodes_dir, mapper_path, out, *, kind: str, trained=None, force: bool = False) -> dict[str, Any]:
-    """Score one QA method on every question of ``episodes_dir`` (module docstring); returns its row."""
+def qa_eval(cfg: Config, episodes_dir, mapper_path, out, *, kind: str, trained=None, categories=None,
+            force: bool = False) -> dict[str, Any]:
+    """Score one QA method on every question of ``episodes_dir`` (module docstring), or only on the
+    questions about ``categories``; returns its row."""
+    from posenoise.robustness.questions import Question
+
     if kind not in QA_MODELS:
         raise PosenoiseError(f"--model {kind!r}: expected one of {', '.join(QA_MODELS)}")
+    wanted = None
+    if categories:
+        wanted = {Question("see", c).category for c in categories}  # an unknown category fails here, naming the 12
     mapper = load_mapper(mapper_path)
     episodes = load_episodes(episodes_dir)
     segs = cfg.memory.temporal_segments
@@ -197,6 +204,8 @@ def qa_eval(cfg: Config, episodes_dir, mapper_path, out, *, kind: str, trained=N
         for ep in episodes:
             mem = episode_memory(mapper, ep, temporal=temporal, segments=segs)
             for q in range(len(ep.questions)):
+                if wanted is not None and ep.questions[q].category not in wanted:
+                    continue
                 if model is None:
                     p = smnet_decoder_answer(mem["semantic"], mem["temporal"], ep.questions[q]).float().numpy()
                 else:
@@ -206,13 +215,15 @@ def qa_eval(cfg: Config, episodes_dir, mapper_path, out, *, kind: str, trained=N
                 if len(shown) < 4:
                     shown.append((ep, q, p))
     if not preds:
-        raise PosenoiseError(f"--episodes {episodes_dir}: no questions to answer")
+        raise PosenoiseError(f"--episodes {episodes_dir}: no questions to answer"
+                             + (f" about {', '.join(sorted(wanted))}" if wanted else ""))
     s = answer_scores(preds, gts)
     row = {"method": {"lingunet": "LingUNet", "langonly": "LangOnly", "smnetdecoder": "SMNetDecoder"}[kind]
            + (" (temporal)" if temporal and kind != "smnetdecoder" else ""),
            "iou": s.mean_iou, "recall": s.mean_recall, "precision": s.mean_precision, "pooled_iou": s.pooled_iou,
            "pooled_recall": s.pooled_recall, "pooled_precision": s.pooled_precision, "questions": len(preds),
-           "pose_source": episodes[0].pose_source, "features": episodes[0].feature_source}
+           "pose_source": episodes[0].pose_source, "features": episodes[0].feature_source,
+           "categories": sorted(wanted) if wanted else "all"}
     run.write_bytes("answers.png", _plot(shown))
     run.write_results([row], paper={"LingUNet": 36.09, "SMNetDecoder": 30.76, "LangOnly": 15.09, "unit": "IoU %"})
     return row

@@ -28,10 +28,11 @@ test: $(STAMP)
 test-slow: $(STAMP)
 	$(PY) -m pytest -m slow $(PYTEST_ARGS)
 
-# Until the noise/VO/memory pipeline exists, the main job is: the trajectory evaluation
+# Until the memory pipeline has its quick-profile table, the main job is: the trajectory evaluation
 # (APE/RPE, cross-checked against evo) of the real TUM RGB-D trajectories in $(DATA), and the
 # embedded simulator: three houses, their guided tours, a preview picture, EMQA's Table 2 noise rows
-# on those tours (the full 20-tour table: posenoise noise table --out DIR) and the render benchmark.
+# on those tours (the full 20-tour table: posenoise noise table --out DIR) and the render benchmark;
+# then the VO and the memory/semmap/QA chains at smoke size and their benchmarks.
 demo: $(STAMP)
 	$(VENV)/bin/posenoise traj demo --data $(DATA) --out $(OUT)/traj --force
 	$(VENV)/bin/posenoise scenes make --count 3 --seed 0 --out $(OUT)/scenes --force

@@ -88,7 +88,7 @@ class Episode:
 def build_episode(tour: Tour, scene: Scene, grid, *, pose_source: PoseSource | str, camera: Camera,
                   cell_size_m: float, crop_cells: int | None, rng: np.random.Generator, encoder=None,
                   min_instance_pixels: int = 100, cache_dir: str | os.PathLike | None = None,
-                  topdown_cache: dict | None = None) -> Episode:
+                  scene_cache: dict | None = None) -> Episode:
     """Build the :class:`Episode` of ``tour`` (module docstring).
 
     Args:
@@ -101,17 +101,19 @@ def build_episode(tour: Tour, scene: Scene, grid, *, pose_source: PoseSource | s
         encoder: an :class:`~posenoise.robustness.features.EgoEncoder` for learned features; None for oracle.
         min_instance_pixels: the "seen" threshold of the questions.
         cache_dir: where rendered frames are cached.
-        topdown_cache: a dict reused across the tours of one scene (GT maps are per scene and grid).
+        scene_cache: a dict reused across tours: the GT maps (per scene and cell size) and the
+            renderers (per scene and image size) are built once, not per tour.
     """
     from posenoise.robustness.features import learned_features, oracle_features
 
     src = parse_pose_source(pose_source) if isinstance(pose_source, str) else pose_source
-    renderers: dict[tuple[int, int], Renderer] = {}
+    cache = scene_cache if scene_cache is not None else {}
 
     def renderer_for(hw: tuple[int, int]) -> Renderer:
-        if hw not in renderers:
-            renderers[hw] = Renderer(scene, Camera(hw[1], hw[0], camera.hfov_deg))
-        return renderers[hw]
+        key = ("renderer", scene.scene_id, tuple(hw), camera.hfov_deg)
+        if key not in cache:
+            cache[key] = Renderer(scene, Camera(hw[1], hw[0], camera.hfov_deg))
+        return cache[key]
 
     track = tour_poses(src, tour, grid, rng, renderer_for=renderer_for)
     true_tour = Tour(tour.tour_id, tour.scene_id, tour.spec, tour.actions, track.truth, tour.collisions, tour.metadata)
@@ -128,8 +130,7 @@ def build_episode(tour: Tour, scene: Scene, grid, *, pose_source: PoseSource | s
         proj = restrict(proj, frame)
     else:
         frame = house
-    key = (scene.scene_id, cell_size_m)
-    cache = topdown_cache if topdown_cache is not None else {}
+    key = ("topdown", scene.scene_id, cell_size_m)
     if key not in cache:
         cache[key] = topdown_maps(scene, house)
     td = cache[key]

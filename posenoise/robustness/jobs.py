@@ -65,7 +65,7 @@ def memory_build(cfg: Config, tours_dir: str | os.PathLike, out: str | os.PathLi
                    pose=str(src), features=features, short=short)
     camera = Camera(cfg.sim.image_width, cfg.sim.image_height, cfg.sim.hfov_deg)
     cache = run.path / "frames"
-    topdown: dict = {}
+    scene_cache: dict = {}  # GT maps and renderers, once per scene
     rows = []
     for tour in tqdm(tours, desc="episodes", disable=not progress):
         k = by_scene.get(tour.scene_id)
@@ -75,7 +75,7 @@ def memory_build(cfg: Config, tours_dir: str | os.PathLike, out: str | os.PathLi
         ep = build_episode(tour, ts.scenes[k], ts.grids[k], pose_source=src, camera=camera,
                            cell_size_m=cfg.memory.cell_size_m, crop_cells=cfg.memory.crop_cells if short else None,
                            rng=rng, encoder=encoder, min_instance_pixels=cfg.qa.min_instance_pixels, cache_dir=cache,
-                           topdown_cache=topdown)
+                           scene_cache=scene_cache)
         save_episode(ep, run.path)
         rows.append({"tour_id": ep.tour_id, "scene_id": ep.scene_id, "frames": ep.projection.num_frames,
                      "map_cells": list(ep.map_frame.shape), "observed_cells": int(np.unique(ep.projection.cell.numpy()).size),

@@ -76,14 +76,11 @@ def _predict(model, mem: dict[str, torch.Tensor], ep: Episode, q: int) -> torch.
 
 def load_qa_model(path: str | os.PathLike, *, kind: str | None = None):
     """A trained QA model and its record (``qa train --out DIR``)."""
-    from posenoise.vo.checkpoints import VOCheckpointError, load_archive
+    from posenoise.vo.checkpoints import load_archive  # its errors are PosenoiseErrors naming the file
 
     p = Path(path)
     p = p / "model.pt" if p.is_dir() else p
-    try:
-        rec = load_archive(p, fmt=QA_FORMAT, version=QA_VERSION, what="QA model")
-    except VOCheckpointError as exc:
-        raise PosenoiseError(str(exc)) from None
+    rec = load_archive(p, fmt=QA_FORMAT, version=QA_VERSION, what="QA model")
     if kind is not None and rec["kind"] != kind:
         raise PosenoiseError(f"{p}: a {rec['kind']} model, not {kind}")
     model = _new_model(rec["kind"], rec["memory_dim"], temporal=rec["temporal"], segments=rec["segments"],

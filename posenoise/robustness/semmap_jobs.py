@@ -87,14 +87,11 @@ def _save(model: SemanticMapper, path: Path, epochs: int) -> Path:
 
 def load_mapper(path: str | os.PathLike) -> SemanticMapper:
     """A trained mapper (``semmap train --out DIR``: ``DIR/model.pt`` or the directory)."""
-    from posenoise.vo.checkpoints import VOCheckpointError, load_archive
+    from posenoise.vo.checkpoints import load_archive  # its errors are PosenoiseErrors naming the file
 
     p = Path(path)
     p = p / "model.pt" if p.is_dir() else p
-    try:
-        rec = load_archive(p, fmt=SEMMAP_FORMAT, version=SEMMAP_VERSION, what="semantic-map model")
-    except VOCheckpointError as exc:
-        raise PosenoiseError(str(exc)) from None
+    rec = load_archive(p, fmt=SEMMAP_FORMAT, version=SEMMAP_VERSION, what="semantic-map model")
     model = SemanticMapper(rec["feature_dim"], rec["memory_dim"], update=rec["update"], cell_size_m=rec["cell_size_m"])
     try:
         model.load_state_dict(rec["state_dict"])

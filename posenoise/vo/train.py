@@ -44,7 +44,7 @@ import os
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Iterator, Sequence
+from typing import Any, Callable, Sequence
 
 import numpy as np
 import torch
@@ -236,14 +236,6 @@ def _batch(ds, idx: np.ndarray) -> tuple[Tensor, Tensor, Tensor]:
     t = torch.stack([it[1] for it in items])
     a = torch.tensor([it[2] for it in items], dtype=torch.int64)
     return x, t, a
-
-
-def _batches(make: Callable[[int], Any], steps: int) -> Iterator[Any]:
-    """``make(0), make(1), ...``, each made when it is needed. A background thread that made the next
-    batch during the model's step was measured slower on 2 cores (vo bench ratio 0.887 / 0.921 against
-    0.931 / 0.922 without): rendering and torch then oversubscribe the cores."""
-    for k in range(steps):
-        yield make(k)
 
 
 def _rng(settings: TrainSettings, what: str, epoch: int) -> np.random.Generator:
@@ -503,7 +495,10 @@ def _single_epoch(settings: TrainSettings, model: VOModel, optimizer, train: dic
 
     bar = tqdm(total=steps, desc=f"{settings.stage} epoch {epoch + 1}/{settings.epochs}", disable=not progress,
                leave=False)
-    for step, (x, t) in enumerate(_batches(make, steps)):
+    # batches are made when needed: a background thread making the next one during the model's step
+    # oversubscribed 2 cores (vo bench ratio 0.887-0.949 with it, 0.908-0.939 without)
+    for step in range(steps):
+        x, t = make(step)
         loss, pred = _loss(model, x, t)
         total_loss += float(loss.detach()) * x.shape[0]
         total_abs += (pred.detach() - t).abs().sum(dim=0).double()
@@ -534,7 +529,8 @@ def _joint_epoch(settings: TrainSettings, models: dict[str, VOModel], optimizer,
         return out
 
     bar = tqdm(total=steps, desc=f"joint epoch {epoch + 1}/{settings.epochs}", disable=not progress, leave=False)
-    for step, batches in enumerate(_batches(make, steps)):
+    for step in range(steps):
+        batches = make(step)
         loss = torch.zeros(())
         for (name, other, _, _), b in zip(plan, batches):
             if b is None:

@@ -70,8 +70,11 @@ def test_invalid_depth_and_points_outside_the_grid_are_dropped():
     d = wall_depth(2.0)
     d[:, :10] = 0.0
     d[:, 10:12] = np.nan
+    d[:, 12:14] = np.inf
+    d[:, 14] = -np.inf
+    d[:, 15] = -1.0
     proj = project_frames(d[None], np.zeros((1, 3)), CAM, GRID)
-    assert len(proj) > 0 and int((proj.pixel % CAM.width).min()) >= 12
+    assert len(proj) > 0 and int((proj.pixel % CAM.width).min()) >= 16
     far = project_frames(wall_depth(2.0)[None], np.array([[100.0, 0.0, 0.0]]), CAM, GRID)
     assert len(far) == 0
 
@@ -106,6 +109,36 @@ def test_observed_mask_equals_the_cells_hit_by_an_independent_projection():
         M._DENSE_LIMIT = old
     for a, b in ((proj.frame, again.frame), (proj.cell, again.cell), (proj.pixel, again.pixel)):
         torch.testing.assert_close(a, b)
+
+
+def test_flat_floor_ties_go_to_the_lowest_pixel_and_heights_above_the_quantum_are_ordered():
+    """Looking straight down is not possible, so: the floor seen by the bottom rows (height 0 up to
+    rounding) ties within a cell and the lowest pixel index wins; a point 1 mm higher wins over it."""
+    cam = Camera(16, 16, 90.0)
+    rows = np.arange(cam.height)
+    ry = (rows + 0.5 - cam.height / 2) / cam.fy
+    depth = np.zeros((cam.height, cam.width), np.float32)
+    lower = ry > 0
+    depth[lower] = (CAMERA_HEIGHT_M / ry[lower])[:, None]  # the floor plane, y = 0
+    grid = MapFrame(-20.0, -20.0, 1.0, 40, 40)  # 1 m cells: many floor pixels per cell
+    proj = project_frames(depth[None], np.zeros((1, 3)), cam, grid)
+    d64 = depth.astype(np.float64).ravel()
+    pix = np.arange(d64.size)
+    u, v = pix % cam.width, pix // cam.width
+    wx = d64 * (u + 0.5 - cam.width / 2) / cam.fx
+    wz = -d64
+    cell = np.floor((wz + 20.0) / 1.0) * 40 + np.floor((wx + 20.0) / 1.0)
+    ok = d64 > 0
+    expected = {int(c): int(pix[ok][cell[ok] == c].min()) for c in np.unique(cell[ok])}
+    assert {int(c): int(p) for c, p in zip(proj.cell, proj.pixel)} == expected
+    assert any(int((cell[ok] == c).sum()) > 1 for c in expected)  # real ties were broken
+    # raise one non-first pixel of a shared cell by 1 mm (a shorter depth on its ray): it wins
+    c0 = next(c for c in expected if int((cell[ok] == c).sum()) > 1)
+    other = int(pix[ok][cell[ok] == c0].max())
+    vv, uu = divmod(other, cam.width)
+    depth[vv, uu] -= np.float32(0.001 / ry[vv])
+    again = project_frames(depth[None], np.zeros((1, 3)), cam, grid)
+    assert {int(c): int(p) for c, p in zip(again.cell, again.pixel)}[c0] == other
 
 
 def test_one_row_per_frame_and_cell_sorted_by_frame():

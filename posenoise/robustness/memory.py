@@ -9,7 +9,9 @@ VO, smoothed) and features ``F_t (C, H, W)``:
 2. **Height filter**: points above ``camera_height + max_above_camera_m`` (0.5 m) are dropped; no
    lower bound, so the floor stays.
 3. **Highest point per cell**: of the points of frame ``t`` that fall in one cell, only the highest
-   one's feature is used (ties: the lowest pixel index, so the result is deterministic).
+   one's feature is used. Heights are compared in units of ``HEIGHT_QUANTUM_M`` (2^-20 m, about
+   1 um), so the points of a flat floor tie instead of being ordered by rounding noise; ties go to
+   the lowest pixel index, so the result is deterministic.
 4. **Memory update** over frames in time order, per cell observed in the frame:
    ``gru``  (SMNet) ``h <- GRUCell(f, h)``, ``h`` starting at zero; ``mean`` the running mean of the
    features; ``max`` their elementwise maximum. Cells never observed keep zeros.
@@ -17,8 +19,10 @@ VO, smoothed) and features ``F_t (C, H, W)``:
    (20) equal segments, ``frame t`` in segment ``floor(t S / T)``; bit ``k`` of a cell is set when
    a frame of segment ``k`` observed it.
 
-Everything is vectorised with torch scatter operations over batches of frames; geometry runs in
-float64 (a cell of 2 cm must not move with rounding), features in their own dtype.
+Everything is vectorised with torch scatter operations over batches of frames: one ``amin``
+scatter of an int64 code (height, then pixel) into a dense ``frames x cells`` buffer picks each
+cell's highest point. Geometry runs in float64 (a cell of 2 cm
+must not move with rounding), features in their own dtype.
 
 Map frames: :func:`posenoise.datasets.topdown.map_frame_for_scene` (the whole house, 1 m padding)
 for full tours; :func:`crop_frame` (``crop_cells`` square, 250 at paper scale) around the observed
@@ -49,7 +53,11 @@ __all__ = ["SceneMemoryError", "UPDATES", "Projection", "SceneMemory", "project_
 
 UPDATES = ("gru", "mean", "max")
 MAX_ABOVE_CAMERA_M = 0.5
-_DENSE_LIMIT = 1 << 22  # (frames x cells) of one chunk's dense scatter buffers (4M entries, 32 MB float64)
+HEIGHT_QUANTUM_M = 2.0 ** -20  # heights are compared in these units (about 1 um): a flat floor is a tie
+# (frames x cells) of one chunk's dense buffer: 1M int64 entries, 8 MB. Below glibc's largest mmap
+# threshold (32 MB), so the buffer is reused from the heap instead of page-faulted in on every call.
+_DENSE_LIMIT = 1 << 20
+_NONE = torch.iinfo(torch.int64).max
 
 
 class SceneMemoryError(PosenoiseError, ValueError):
@@ -134,42 +142,46 @@ def project_frames(depths: "np.ndarray | Tensor", poses: "np.ndarray | Tensor", 
     p = _as_tensor(poses, torch.float64)
     _check_frames(d, p, camera)
     t_frames, h, w = d.shape
+    hw = h * w
     ncells = map_frame.rows * map_frame.cols
     v, u = torch.meshgrid(torch.arange(h, dtype=torch.float64), torch.arange(w, dtype=torch.float64), indexing="ij")
     rx = ((u + 0.5 - camera.width / 2.0) / camera.fx).reshape(-1)
     ry = ((v + 0.5 - camera.height / 2.0) / camera.fy).reshape(-1)
     top = camera_height_m + max_above_camera_m
+    pix_bits = max(1, (hw - 1).bit_length())
+    q_max = (1 << (62 - pix_bits)) - 1
+    pixel = torch.arange(hw)
     parts: dict[str, list[Tensor]] = {"frame": [], "cell": [], "pixel": [], "height": []}
     chunk = max(1, min(t_frames, _DENSE_LIMIT // max(ncells, 1)))
     for s in range(0, t_frames, chunk):
-        dd = d[s:s + chunk].reshape(-1, h * w)  # (B, HW)
+        dd = d[s:s + chunk].reshape(-1, hw)  # (B, HW)
         pp = p[s:s + chunk]
         b = dd.shape[0]
         c, sn = torch.cos(pp[:, 2:3]), torch.sin(pp[:, 2:3])
         # camera point (d rx, -d ry, -d), rotated by yaw about +y and moved to (x, h, z)
-        wx = pp[:, 0:1] + dd * (c * rx - sn)
-        wz = pp[:, 1:2] + dd * (-sn * rx - c)
+        wx = torch.addcmul(pp[:, 0:1], dd, c * rx - sn)
+        wz = torch.addcmul(pp[:, 1:2], dd, -sn * rx - c)
         wy = camera_height_m - dd * ry
-        col = torch.floor((wx - map_frame.x_min) / map_frame.cell_size_m)
-        row = torch.floor((wz - map_frame.z_min) / map_frame.cell_size_m)
-        keep = ((dd > 0) & torch.isfinite(dd) & (wy <= top) & (col >= 0) & (col < map_frame.cols)
-                & (row >= 0) & (row < map_frame.rows))
-        fi, pix = keep.nonzero(as_tuple=True)  # row-major: by frame, then pixel
-        if fi.numel() == 0:
-            continue
-        cell = row[fi, pix].long() * map_frame.cols + col[fi, pix].long()
-        hgt = wy[fi, pix]
-        key = fi * ncells + cell
-        best = torch.full((b * ncells,), -math.inf, dtype=torch.float64)
-        best.scatter_reduce_(0, key, hgt, reduce="amax")
-        win = hgt == best[key]
-        first = torch.full((b * ncells,), h * w, dtype=torch.int64)
-        first.scatter_reduce_(0, key[win], pix[win], reduce="amin")
-        occ = (first < h * w).nonzero(as_tuple=True)[0]  # sorted keys: by frame, then cell
-        parts["frame"].append(occ // ncells + s)
-        parts["cell"].append(occ % ncells)
-        parts["pixel"].append(first[occ])
-        parts["height"].append(best[occ])
+        col = ((wx - map_frame.x_min) / map_frame.cell_size_m).floor_()
+        row = ((wz - map_frame.z_min) / map_frame.cell_size_m).floor_()
+        # an infinite or NaN depth gives an infinite or NaN height or cell, which these comparisons drop
+        keep = ((dd > 0) & (wy <= top) & (col >= 0) & (col < map_frame.cols) & (row >= 0)
+                & (row < map_frame.rows))
+        dump = b * ncells  # the slot of the points that are dropped
+        key = (row.long().mul_(map_frame.cols).add_(col.long())
+               .add_(torch.arange(0, dump, ncells)[:, None]).masked_fill_(~keep, dump))
+        # (depth below the top in HEIGHT_QUANTUM_M units) << pixel bits | pixel: the smallest is
+        # the highest point, ties to the lowest pixel
+        code = ((top - wy).mul_(1.0 / HEIGHT_QUANTUM_M).clamp_(0, q_max).long() << pix_bits).bitwise_or_(pixel)
+        best = torch.full((dump + 1,), _NONE, dtype=torch.int64)
+        best.scatter_reduce_(0, key.view(-1), code.view(-1), reduce="amin")
+        occ = (best[:dump] != _NONE).nonzero().squeeze(1)  # sorted keys: by frame, then cell
+        win = best.take(occ) & ((1 << pix_bits) - 1)
+        f = torch.repeat_interleave(torch.arange(b), torch.searchsorted(occ, torch.arange(0, dump + 1, ncells)).diff())
+        parts["frame"].append(f + s)
+        parts["cell"].append(occ - f * ncells)
+        parts["pixel"].append(win)
+        parts["height"].append(camera_height_m - dd.reshape(-1).take(f * hw + win) * ry.take(win))
     if parts["cell"]:
         out = {k: torch.cat(v) for k, v in parts.items()}
     else:
@@ -231,8 +243,13 @@ def select_features(features, projection: Projection) -> Tensor:
     t, (h, w) = projection.num_frames, projection.image_hw
     if f.ndim != 4 or f.shape[0] != t or tuple(f.shape[2:]) != (h, w):
         raise SceneMemoryError(f"features must be ({t}, C, {h}, {w}) for this projection. Got {tuple(f.shape)}")
-    # (M, C): the feature of each (frame, cell)'s highest point
-    return f.reshape(t, f.shape[1], h * w)[projection.frame, :, projection.pixel]
+    # (C, M) gathered frame by frame (each channel's row of a frame is contiguous), returned as (M, C)
+    f = f.reshape(t, f.shape[1], h * w)
+    bounds = torch.searchsorted(projection.frame, torch.arange(t + 1)).tolist()
+    cols = [f[i].index_select(1, projection.pixel[bounds[i]:bounds[i + 1]]) for i in range(t) if bounds[i] < bounds[i + 1]]
+    if not cols:
+        return f.new_zeros(0, f.shape[1])
+    return torch.cat(cols, 1).T
 
 
 def build_memory(features: "np.ndarray | Tensor", projection: Projection, *, update: str = "mean",
@@ -270,15 +287,14 @@ def build_memory(features: "np.ndarray | Tensor", projection: Projection, *, upd
                 continue
             idx = cell[a:b]
             state = state.index_copy(0, idx, gru(sel[a:b], state[idx]))
-        mem = state
-    elif update == "mean":
-        sums = torch.zeros(ncells, sel.shape[1], dtype=sel.dtype).index_add_(0, cell, sel)
-        counts = torch.bincount(cell, minlength=ncells).clamp_min(1).to(sel.dtype)
-        mem = sums / counts[:, None]
+        mem = state.T
+    elif update == "mean":  # channel-first (C, cells), the map's layout
+        sums = torch.zeros(sel.shape[1], ncells, dtype=sel.dtype).index_add_(1, cell, sel.T)
+        mem = sums.div_(torch.bincount(cell, minlength=ncells).clamp_min(1).to(sel.dtype))
     else:
-        mem = torch.zeros(ncells, sel.shape[1], dtype=sel.dtype)
-        mem = mem.scatter_reduce(0, cell[:, None].expand_as(sel), sel, reduce="amax", include_self=False)
-    return SceneMemory(mem.T.reshape(-1, mf.rows, mf.cols), observed.reshape(mf.rows, mf.cols),
+        mem = torch.zeros(sel.shape[1], ncells, dtype=sel.dtype)
+        mem = mem.scatter_reduce(1, cell[None].expand(sel.shape[1], -1), sel.T, reduce="amax", include_self=False)
+    return SceneMemory(mem.reshape(-1, mf.rows, mf.cols), observed.reshape(mf.rows, mf.cols),
                        temporal.reshape(segments, mf.rows, mf.cols), mf, update)
 
 

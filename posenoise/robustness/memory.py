@@ -286,7 +286,9 @@ def build_memory(features: "np.ndarray | Tensor", projection: Projection, *, upd
             if a == b:
                 continue
             idx = cell[a:b]
-            state = state.index_copy(0, idx, gru(sel[a:b], state[idx]))
+            # in place: state[idx] is a copy, so autograd keeps nothing this overwrites (a copy of
+            # the whole (cells, D) state per frame was the GRU update's main cost)
+            state.index_copy_(0, idx, gru(sel[a:b], state[idx]))
         mem = state.T
     elif update == "mean":  # channel-first (C, cells), the map's layout
         sums = torch.zeros(sel.shape[1], ncells, dtype=sel.dtype).index_add_(1, cell, sel.T)

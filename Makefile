@@ -10,7 +10,7 @@ PYTEST_ARGS ?=
 
 STAMP := $(VENV)/.installed
 
-.PHONY: install test test-slow demo vo-table clean
+.PHONY: install test test-slow demo vo-table qa-table qa-chain clean
 
 install: $(STAMP)
 
@@ -28,7 +28,7 @@ test: $(STAMP)
 test-slow: $(STAMP)
 	$(PY) -m pytest -m slow $(PYTEST_ARGS)
 
-# Until the memory pipeline has its quick-profile table, the main job is: the trajectory evaluation
+# The main job: the trajectory evaluation
 # (APE/RPE, cross-checked against evo) of the real TUM RGB-D trajectories in $(DATA), and the
 # embedded simulator: three houses, their guided tours, a preview picture, EMQA's Table 2 noise rows
 # on those tours (the full 20-tour table: posenoise noise table --out DIR) and the render benchmark;
@@ -61,6 +61,33 @@ vo-table: $(STAMP)
 	$(VENV)/bin/posenoise tours make --scenes $(VO_OUT)/scenes --spec emqa --short-count 0 --out $(VO_OUT)/tours --force
 	$(VENV)/bin/posenoise vo eval --models $(VO_OUT)/emqa --models-pretrained $(VO_OUT)/pointnav --tours $(VO_OUT)/tours --out $(VO_OUT)/eval --force --quiet
 	$(VENV)/bin/posenoise vo eval --models $(VO_OUT)/emqa-ilqr1 --compare "Egomotion (trained without noise)=$(VO_OUT)/emqa" --tours $(VO_OUT)/tours --actuation-noise ILQR:1.0 --out $(VO_OUT)/eval_ilqr1 --force --quiet
+
+# The README's EMQA Table 1 (quick profile, short tours, GT poses, about 80 minutes on 2 cores): the
+# learned egocentric encoder; 10 training houses and 4 held-out houses (seeds no other house set
+# uses), 50 short tours each; then the chain below with learned features and with oracle ones (the
+# upper bound): memories, the SMNet mapper, LingUNet (and LangOnly, which never reads the memory)
+# trained on the training houses (split 80/20 by house), everything scored on the held-out houses.
+QA_OUT ?= runs/qa
+PN := $(VENV)/bin/posenoise
+qa-table: $(STAMP)
+	$(PN) ego train --profile quick --out $(QA_OUT)/ego --force --quiet
+	$(PN) scenes make --count 10 --seed 100 --out $(QA_OUT)/scenes_train --force
+	$(PN) tours make --scenes $(QA_OUT)/scenes_train --spec emqa --out $(QA_OUT)/tours_train --force
+	$(PN) scenes make --count 4 --seed 200 --out $(QA_OUT)/scenes_test --force
+	$(PN) tours make --scenes $(QA_OUT)/scenes_test --spec emqa --out $(QA_OUT)/tours_test --force
+	$(MAKE) qa-chain TAG=learned FEATURES=learned:$(QA_OUT)/ego QA_TRAINED="lingunet langonly"
+	$(MAKE) qa-chain TAG=oracle FEATURES=oracle QA_TRAINED=lingunet
+
+qa-chain: $(STAMP)
+	$(PN) memory build --tours $(QA_OUT)/tours_train --short --features $(FEATURES) --profile quick --out $(QA_OUT)/mem_train_$(TAG) --force --quiet > /dev/null
+	$(PN) memory build --tours $(QA_OUT)/tours_test --short --features $(FEATURES) --profile quick --out $(QA_OUT)/mem_test_$(TAG) --force --quiet > /dev/null
+	$(PN) semmap train --episodes $(QA_OUT)/mem_train_$(TAG) --epochs 10 --profile quick --out $(QA_OUT)/semmap_$(TAG) --force --quiet
+	$(PN) semmap eval --model $(QA_OUT)/semmap_$(TAG) --episodes $(QA_OUT)/mem_test_$(TAG) --out $(QA_OUT)/semmap_eval_$(TAG) --force
+	for m in $(QA_TRAINED); do \
+	  $(PN) qa train --model $$m --episodes $(QA_OUT)/mem_train_$(TAG) --mapper $(QA_OUT)/semmap_$(TAG) --epochs 5 --profile quick --out $(QA_OUT)/qa_$${m}_$(TAG) --force --quiet && \
+	  $(PN) qa eval --model $$m --trained $(QA_OUT)/qa_$${m}_$(TAG) --episodes $(QA_OUT)/mem_test_$(TAG) --mapper $(QA_OUT)/semmap_$(TAG) --profile quick --out $(QA_OUT)/eval_$${m}_$(TAG) --force --quiet || exit 1; \
+	done
+	$(PN) qa eval --model smnetdecoder --episodes $(QA_OUT)/mem_test_$(TAG) --mapper $(QA_OUT)/semmap_$(TAG) --profile quick --out $(QA_OUT)/eval_smnetdecoder_$(TAG) --force --quiet
 
 clean:
 	rm -rf $(VENV) *.egg-info

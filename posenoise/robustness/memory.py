@@ -21,8 +21,8 @@ VO, smoothed) and features ``F_t (C, H, W)``:
 
 Everything is vectorised with torch scatter operations over batches of frames: one ``amin``
 scatter of an int64 code (height, then pixel) into a dense ``frames x cells`` buffer picks each
-cell's highest point. Geometry runs in float64 (a cell of 2 cm
-must not move with rounding), features in their own dtype.
+cell's highest point. Geometry runs in float64 (a cell of 2 cm must not move with rounding),
+features in their own dtype.
 
 Map frames: :func:`posenoise.datasets.topdown.map_frame_for_scene` (the whole house, 1 m padding)
 for full tours; :func:`crop_frame` (``crop_cells`` square, 250 at paper scale) around the observed

@@ -199,10 +199,11 @@ def qa_eval(cfg: Config, episodes_dir, mapper_path, out, *, kind: str, trained=N
     preds, gts, shown = [], [], []
     with torch.no_grad():
         for ep in episodes:
+            asked = [q for q, question in enumerate(ep.questions) if wanted is None or question.category in wanted]
+            if not asked:
+                continue  # no memory to build for an episode without a question to answer
             mem = episode_memory(mapper, ep, temporal=temporal, segments=segs)
-            for q in range(len(ep.questions)):
-                if wanted is not None and ep.questions[q].category not in wanted:
-                    continue
+            for q in asked:
                 if model is None:
                     p = smnet_decoder_answer(mem["semantic"], mem["temporal"], ep.questions[q]).float().numpy()
                 else:

@@ -51,3 +51,62 @@ def test_estimates_and_truths():
 
         tour_poses("vo:x", tour, grid, np.random.default_rng(0),
                    vo_set=VOSet({}, (32, 32), "emqa", None, {}))
+
+
+def test_parse_driven_vo_and_smoothed():
+    assert parse_pose_source("vo:runs/vo@ILQR:1.0") == PoseSource("vo", noise="ILQR:1.0", models_dir="runs/vo")
+    s = parse_pose_source("smoothed:isam2:vo:runs/vo@LoCoBot-Lite/Proportional:0.5")
+    assert (s.kind, s.method, s.models_dir, s.noise) == ("smoothed", "isam2", "runs/vo", "LoCoBot-Lite/Proportional:0.5")
+    assert str(s) == "smoothed:isam2:vo:runs/vo@LoCoBot-Lite/Proportional:0.5"
+    assert str(parse_pose_source("vo:a@b@ILQR")) == "vo:a@b@ILQR"  # the last '@' splits
+
+
+@pytest.mark.parametrize("text, match", [
+    ("smoothed:kalman:vo:d@ILQR", "unknown smoother 'kalman'"),
+    ("smoothed:gtsam:vo:d", "needs a driven VO base"),
+    ("smoothed:gtsam:independent:ILQR", "needs a driven VO base"),
+    ("vo:d@PID", "PID"),
+    ("vo:@ILQR", "needs a models directory"),
+])
+def test_bad_smoothed_sources(text, match):
+    with pytest.raises(PoseSourceError, match=match):
+        parse_pose_source(text)
+
+
+def test_driven_vo_and_smoothed_share_the_truth(tmp_path):
+    import json
+
+    import torch
+
+    from posenoise.datasets.render import Camera, Renderer
+    from posenoise.vo.checkpoints import save_model
+    from posenoise.vo.model import VOModel
+
+    torch.manual_seed(0)
+    for a in ("forward", "left", "right"):
+        save_model(VOModel((32, 32)), tmp_path / a / "model.pt", action=a, spec="emqa")
+        (tmp_path / a / "results.json").write_text(json.dumps({"rows": [
+            {"model": a, "file": "model.pt", "val_mae_x": 0.03, "val_mae_z": 0.04, "val_mae_yaw": 0.03}]}))
+    scene = generate_house(2, num_rooms=3)
+    grid = build_navgrid(scene)
+    tour = generate_tour(scene, grid, spec="emqa", seed=0)
+    tour = type(tour)(tour.tour_id, tour.scene_id, tour.spec, tour.actions[:30], tour.poses[:31],
+                      tour.collisions[:30], tour.metadata)
+    renderers = {}
+
+    def renderer_for(hw):
+        return renderers.setdefault(hw, Renderer(scene, Camera(hw[1], hw[0], 90.0)))
+
+    noise = "ILQR:1.0"
+    dr = tour_poses(f"dead_reckoning:{noise}", tour, grid, np.random.default_rng(4))
+    vo = tour_poses(f"vo:{tmp_path}@{noise}", tour, grid, np.random.default_rng(4), renderer_for=renderer_for)
+    np.testing.assert_array_equal(vo.truth, dr.truth)
+    assert np.abs(vo.truth - tour.poses).max() > 0.01
+    for method in ("gtsam", "ekf"):
+        sm = tour_poses(f"smoothed:{method}:vo:{tmp_path}@{noise}", tour, grid, np.random.default_rng(4),
+                        renderer_for=renderer_for)
+        np.testing.assert_array_equal(sm.truth, dr.truth)
+        assert sm.covariances.shape == (31, 3, 3) and np.all(np.linalg.eigvalsh(sm.covariances[1:]) > 0)
+        assert not np.allclose(sm.estimate, vo.estimate) and not np.allclose(sm.estimate, dr.estimate)
+    plain = tour_poses(f"vo:{tmp_path}", tour, grid, np.random.default_rng(4), renderer_for=renderer_for)
+    np.testing.assert_array_equal(plain.truth, tour.poses)

@@ -9,9 +9,16 @@ A pose source turns a tour into the poses the memory is built with. Spelled on t
                                         integrates the commands, the frames come from the true path
     vo:DIR                              the VO models of a models directory (``vo train --out DIR``)
                                         integrated along the tour's frames (rendered at GT)
+    vo:DIR@[ROBOT/]CTRL[:MULT]          the same VO on the path the agent really drives when it executes
+                                        the tour's actions open loop with that actuation noise (frames
+                                        rendered along the drifted truth, as ``dead_reckoning``)
+    smoothed:METHOD:vo:DIR@CTRL[:MULT]  the driven VO fused with the commanded actions (their covariance
+                                        from the actuation model after ``@``) by METHOD: gtsam (batch LM),
+                                        isam2, ekf or ukf (:mod:`posenoise.robustness.smoothing`)
 
 :func:`tour_poses` returns both the estimate and the *truth*: the poses the frames are rendered at
-(the tour's GT, except for ``dead_reckoning``, where the agent really drifted). A memory is built
+(the tour's GT, except for ``dead_reckoning`` and driven VO, where the agent really drifted). With the
+same rng, ``dead_reckoning:N``, ``vo:DIR@N`` and ``smoothed:M:vo:DIR@N`` drive the same truth. A memory is built
 from frames at the truth, placed at the estimate. Adding a kind of noise or an estimator means
 adding one entry here.
 """
@@ -30,7 +37,7 @@ from posenoise.errors import PosenoiseError
 
 __all__ = ["PoseSourceError", "POSE_SOURCE_KINDS", "PoseSource", "parse_pose_source", "PoseTrack", "tour_poses"]
 
-POSE_SOURCE_KINDS = ("gt", "independent", "perturb", "dead_reckoning", "vo")
+POSE_SOURCE_KINDS = ("gt", "independent", "perturb", "dead_reckoning", "vo", "smoothed")
 
 
 class PoseSourceError(PosenoiseError, ValueError):
@@ -39,27 +46,55 @@ class PoseSourceError(PosenoiseError, ValueError):
 
 @dataclass(frozen=True)
 class PoseSource:
-    """A parsed pose source (module docstring); ``noise`` is the ``[ROBOT/]CTRL[:MULT]`` text."""
+    """A parsed pose source (module docstring); ``noise`` is the ``[ROBOT/]CTRL[:MULT]`` text (for
+    ``vo`` and ``smoothed``: the driving noise after ``@``, or None); ``method`` the smoother."""
 
     kind: str
     noise: str | None = None
     models_dir: str | None = None
+    method: str | None = None
 
     def __str__(self) -> str:
         if self.kind == "gt":
             return "gt"
-        return f"{self.kind}:{self.models_dir if self.kind == 'vo' else self.noise}"
+        if self.kind in ("vo", "smoothed"):
+            vo = f"vo:{self.models_dir}" + (f"@{self.noise}" if self.noise else "")
+            return vo if self.kind == "vo" else f"smoothed:{self.method}:{vo}"
+        return f"{self.kind}:{self.noise}"
+
+
+def _noise_text(s: str, kind: str, rest: str) -> str:
+    from posenoise.vo.train import VOTrainError, parse_actuation_noise
+
+    try:
+        if parse_actuation_noise(rest) is None:
+            raise PoseSourceError(f"pose source {s!r}: {kind} needs a noise model, not 'none' (use gt)")
+    except VOTrainError as exc:
+        raise PoseSourceError(f"pose source {s!r}: {str(exc).removeprefix('--actuation-noise ')}") from None
+    return rest
+
+
+def _parse_vo(s: str, rest: str) -> tuple[str, str | None]:
+    """``DIR[@NOISE]`` -> (DIR, NOISE or None)."""
+    models, at, noise = rest.rpartition("@")
+    if not at:
+        models, noise = rest, None
+    if not models:
+        raise PoseSourceError(f"pose source {s!r}: vo needs a models directory after ':'")
+    return models, (_noise_text(s, "vo@", noise) if at else None)
 
 
 def parse_pose_source(text: str) -> PoseSource:
-    """Parse ``gt | independent:ILQR:1.0 | perturb:... | dead_reckoning:... | vo:DIR``."""
-    from posenoise.vo.train import VOTrainError, parse_actuation_noise
+    """Parse ``gt | independent:ILQR:1.0 | perturb:... | dead_reckoning:... | vo:DIR[@NOISE] |
+    smoothed:METHOD:vo:DIR@NOISE``."""
+    from posenoise.robustness.smoothing import SMOOTHERS
 
     s = str(text).strip()
     kind, _, rest = s.partition(":")
     if kind not in POSE_SOURCE_KINDS:
         raise PoseSourceError(f"unknown pose source {s!r}; expected gt, independent:CTRL[:MULT], perturb:CTRL[:MULT], "
-                              f"dead_reckoning:CTRL[:MULT] or vo:DIR (CTRL e.g. ILQR, LoCoBot-Lite/Proportional)")
+                              f"dead_reckoning:CTRL[:MULT], vo:DIR[@CTRL[:MULT]] or smoothed:METHOD:vo:DIR@CTRL[:MULT] "
+                              f"(CTRL e.g. ILQR, LoCoBot-Lite/Proportional)")
     if kind == "gt":
         if rest:
             raise PoseSourceError(f"pose source {s!r}: 'gt' takes no argument")
@@ -68,13 +103,19 @@ def parse_pose_source(text: str) -> PoseSource:
         raise PoseSourceError(f"pose source {s!r}: {kind} needs {'a models directory' if kind == 'vo' else 'a controller'} "
                               f"after ':'")
     if kind == "vo":
-        return PoseSource("vo", models_dir=rest)
-    try:
-        if parse_actuation_noise(rest) is None:
-            raise PoseSourceError(f"pose source {s!r}: {kind} needs a noise model, not 'none' (use gt)")
-    except VOTrainError as exc:
-        raise PoseSourceError(f"pose source {s!r}: {str(exc).removeprefix('--actuation-noise ')}") from None
-    return PoseSource(kind, noise=rest)
+        models, noise = _parse_vo(s, rest)
+        return PoseSource("vo", noise=noise, models_dir=models)
+    if kind == "smoothed":
+        method, _, base = rest.partition(":")
+        if method not in SMOOTHERS:
+            raise PoseSourceError(f"pose source {s!r}: unknown smoother {method!r}; expected one of {', '.join(SMOOTHERS)}")
+        bkind, _, brest = base.partition(":")
+        if bkind != "vo" or "@" not in brest:
+            raise PoseSourceError(f"pose source {s!r}: smoothed:{method} needs a driven VO base, vo:DIR@CTRL[:MULT] "
+                                  f"(the action factors take that actuation model's covariance)")
+        models, noise = _parse_vo(s, brest)
+        return PoseSource("smoothed", noise=noise, models_dir=models, method=method)
+    return PoseSource(kind, noise=_noise_text(s, kind, rest))
 
 
 @dataclass(frozen=True, eq=False)
@@ -85,6 +126,7 @@ class PoseTrack:
     estimate: np.ndarray
     truth: np.ndarray
     source: str
+    covariances: np.ndarray | None = None  # (T + 1, 3, 3) world (x, z, yaw), smoothed sources only
 
 
 def tour_poses(source: PoseSource | str, tour: Tour, grid: NavGrid, rng: np.random.Generator, *,
@@ -98,7 +140,8 @@ def tour_poses(source: PoseSource | str, tour: Tour, grid: NavGrid, rng: np.rand
         rng: the noise draws (seed it per tour).
         renderer_for: ``callable((H, W)) -> Renderer`` of the tour's scene; ``vo`` renders its
             frames at the models' input size with it.
-        vo_set: an already loaded :class:`posenoise.vo.predict.VOSet` (else loaded from the source's directory).
+        vo_set: an already loaded :class:`posenoise.vo.predict.VOSet` (else loaded from the source's
+            directory, once per directory and process).
     """
     from posenoise.noise.poses import apply_mode
     from posenoise.vo.train import parse_actuation_noise
@@ -106,18 +149,47 @@ def tour_poses(source: PoseSource | str, tour: Tour, grid: NavGrid, rng: np.rand
     src = parse_pose_source(source) if isinstance(source, str) else source
     if src.kind == "gt":
         return PoseTrack(tour.poses.copy(), tour.poses.copy(), str(src))
-    if src.kind == "vo":
+    if src.kind in ("vo", "smoothed"):
         from posenoise.datasets.tours import render_tour
-        from posenoise.vo.predict import load_vo_set, vo_trajectory
+        from posenoise.noise.poses import dead_reckoning
+        from posenoise.vo.predict import predict_deltas
+        from posenoise.geometry import integrate
 
-        vo = vo_set if vo_set is not None else load_vo_set(Path(os.fspath(src.models_dir)))
+        vo = vo_set if vo_set is not None else _cached_vo_set(src.models_dir)
         if vo.spec != tour.spec:
             raise PoseSourceError(f"{src}: the VO models were trained on the {vo.spec!r} action spec; tour "
                                   f"{tour.tour_id} uses {tour.spec!r}")
         if renderer_for is None:
-            raise PoseSourceError(f"{src}: the vo pose source needs a renderer of the tour's scene (renderer_for)")
-        obs = render_tour(tour, renderer_for(vo.input_hw))
-        est = vo_trajectory(vo, obs.rgb, obs.depth, tour.actions, tour.poses[0])
-        return PoseTrack(est, tour.poses.copy(), str(src))
+            raise PoseSourceError(f"{src}: the {src.kind} pose source needs a renderer of the tour's scene (renderer_for)")
+        noise = parse_actuation_noise(src.noise) if src.noise else None
+        truth = tour.poses.copy() if noise is None else dead_reckoning(tour, grid, noise, rng).truth
+        driven = Tour(tour.tour_id, tour.scene_id, tour.spec, tour.actions, truth, tour.collisions, tour.metadata)
+        obs = render_tour(driven, renderer_for(vo.input_hw))
+        d = predict_deltas(vo, obs.rgb, obs.depth, tour.actions)
+        if src.kind == "vo":
+            return PoseTrack(integrate(d, start=truth[0]), truth, str(src))
+        from posenoise.robustness.smoothing import action_odometry, smooth, vo_odometry, vo_sigmas
+
+        streams = [action_odometry(tour.actions, tour.spec, noise), vo_odometry(d, tour.actions, vo_sigmas(vo.files))]
+        sm = smooth(src.method, truth[0], streams)
+        return PoseTrack(sm.poses, truth, str(src), sm.covariances)
     noisy = apply_mode(src.kind, tour, grid, parse_actuation_noise(src.noise), rng)
     return PoseTrack(noisy.estimate, noisy.truth, str(src))
+
+
+_VO_CACHE: dict = {}
+
+
+def _cached_vo_set(models_dir: str):
+    """Load a VO model set once per (directory, model files' mtimes) and process."""
+    from posenoise.vo.predict import _model_files, load_vo_set
+
+    root = Path(os.fspath(models_dir))
+    try:
+        key = (str(root.resolve()), tuple(p.stat().st_mtime_ns for p in _model_files(root).values()))
+    except OSError:
+        return load_vo_set(root)  # its error names the missing file
+    if key not in _VO_CACHE:
+        _VO_CACHE.clear()
+        _VO_CACHE[key] = load_vo_set(root)
+    return _VO_CACHE[key]

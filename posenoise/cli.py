@@ -208,7 +208,8 @@ def build_parser() -> argparse.ArgumentParser:
     p_mbuild.add_argument("--tours", required=True, metavar="DIR", help="a 'posenoise tours make' directory")
     p_mbuild.add_argument("--scenes", metavar="DIR", help="its scenes (default: the ones recorded in DIR/config.yaml)")
     p_mbuild.add_argument("--pose", default="gt", metavar="SOURCE",
-                          help="gt | independent:[ROBOT/]CTRL[:MULT] | perturb:... | dead_reckoning:... | vo:DIR (default gt)")
+                          help="gt | independent:[ROBOT/]CTRL[:MULT] | perturb:... | dead_reckoning:... | vo:DIR[@CTRL[:MULT]] | "
+                               "smoothed:gtsam|isam2|ekf|ukf:vo:DIR@CTRL[:MULT] (default gt)")
     p_mbuild.add_argument("--features", default="oracle", metavar="SOURCE",
                           help="oracle (one-hot labels) or learned:DIR (an 'ego train' directory; default oracle)")
     p_mbuild.add_argument("--short", action="store_true", help="the short tours (DIR/short), cropped to memory.crop_cells")
@@ -236,6 +237,7 @@ def build_parser() -> argparse.ArgumentParser:
     p_strain.add_argument("--update", default="gru", choices=("gru", "mean", "max"), help="memory update (default gru)")
     p_strain.add_argument("--epochs", type=int, default=10, help="epochs (default 10)")
     p_strain.add_argument("--lr", type=float, default=1e-3, help="Adam learning rate (default 1e-3)")
+    p_strain.add_argument("--init", metavar="DIR", help="start from this 'semmap train' model (fine-tuning)")
     profile_args(p_strain)
     p_strain.add_argument("--out", required=True, metavar="DIR", help="output directory")
     p_strain.add_argument("--force", action="store_true", help="overwrite the results of an earlier run in --out")
@@ -257,6 +259,7 @@ def build_parser() -> argparse.ArgumentParser:
         p_q.add_argument("--mapper", required=True, metavar="DIR", help="a 'semmap train' directory (its memory)")
         if name == "train":
             p_q.add_argument("--epochs", type=int, default=5, help="epochs (default 5)")
+            p_q.add_argument("--init", metavar="DIR", help="start from this 'qa train' model (fine-tuning)")
         else:
             p_q.add_argument("--trained", metavar="DIR", help="the 'qa train' directory of a lingunet / langonly model")
             p_q.add_argument("--category", action="append", metavar="NAME",
@@ -265,6 +268,38 @@ def build_parser() -> argparse.ArgumentParser:
         p_q.add_argument("--out", required=True, metavar="DIR", help="output directory")
         p_q.add_argument("--force", action="store_true", help="overwrite the results of an earlier run in --out")
         p_q.add_argument("--quiet", action="store_true", help="no progress bars")
+
+    rep = sub.add_parser("reproduce", help="the whole pose-noise study in resumable stages: Table 2, Fig. 8, "
+                                           "the sweep, report.md")
+    profile_args(rep)
+    rep.add_argument("--out", required=True, metavar="DIR",
+                     help="output directory; an existing one is resumed (finished stages are kept)")
+    rep.add_argument("--quiet", action="store_true", help="no progress bars (the per-stage lines remain)")
+
+    exp = sub.add_parser("experiment", help="one experiment of the study: table2, fig8 or sweep")
+    exp_sub = exp.add_subparsers(dest="experiment_command", metavar="EXPERIMENT", required=True)
+    p_t2 = exp_sub.add_parser("table2", help="EMQA Table 2 (independent noise, VO) plus dead reckoning, VO and "
+                                             "VO + smoothers on driven tours")
+    p_t2.add_argument("--tours", required=True, metavar="DIR", help="a 'tours make' directory (whole tours)")
+    p_t2.add_argument("--vo", required=True, metavar="DIR", help="a 'vo train --action all' directory")
+    p_t2.add_argument("--vo-pretrained", metavar="DIR", help="VO models of another spec, applied zero-shot")
+    p_t2.add_argument("--noise", default="ILQR:1.0", metavar="[ROBOT/]CTRL[:MULT]",
+                      help="Noise1x and the driving noise (default ILQR:1.0)")
+    p_t2.add_argument("--smoothers", default="gtsam,isam2,ekf,ukf", help="comma-separated (default all four)")
+    p_t2.add_argument("--max-steps", type=int, metavar="N", help="crop each tour to its first N steps")
+    p_t2.add_argument("--seed", type=int, default=0, help="seed of the noise draws (default 0)")
+    p_t2.add_argument("--out", required=True, metavar="DIR", help="output directory")
+    p_t2.add_argument("--force", action="store_true", help="overwrite the results of an earlier run in --out")
+    p_t2.add_argument("--quiet", action="store_true", help="no progress bars")
+    for name, text in (("fig8", "EMQA Fig. 8 over seeds (train GT / Noise1x, eval GT / Noise1x / VO / smoothed)"),
+                       ("sweep", "Fig. 8's models (and, if needed, the models themselves) against the noise multiplier")):
+        p_e = exp_sub.add_parser(name, help=text)
+        p_e.add_argument("--train-tours", required=True, metavar="DIR", help="a 'tours make' directory with short tours")
+        p_e.add_argument("--test-tours", required=True, metavar="DIR", help="the same for held-out houses")
+        p_e.add_argument("--vo", metavar="DIR", help="VO models for the VO and smoothed conditions")
+        profile_args(p_e)
+        p_e.add_argument("--out", required=True, metavar="DIR", help="output directory; an existing one is resumed")
+        p_e.add_argument("--quiet", action="store_true", help="no progress bars")
 
     config = sub.add_parser("config", help="show the resolved configuration of a profile")
     config_sub = config.add_subparsers(dest="config_command", metavar="ACTION", required=True)
@@ -470,7 +505,7 @@ def _cmd_qa(args: argparse.Namespace) -> int:
         if args.epochs < 1:
             raise PosenoiseError("--epochs must be >= 1")
         r = qa_jobs.qa_train(cfg, args.episodes, args.mapper, args.out, kind=args.model, temporal=args.temporal,
-                             epochs=args.epochs, force=args.force, progress=not args.quiet)
+                             epochs=args.epochs, init=args.init, force=args.force, progress=not args.quiet)
         print(f"{r['epoch']} epochs: val IoU {r['val_iou']:.3f}, recall {r['val_recall']:.3f}, precision "
               f"{r['val_precision']:.3f}; model in {args.out}/model.pt")
         return 0
@@ -488,7 +523,7 @@ def _cmd_semmap(args: argparse.Namespace) -> int:
         if args.epochs < 1 or not args.lr > 0:
             raise PosenoiseError("--epochs must be >= 1 and --lr > 0")
         r = semmap_jobs.semmap_train(_vo_config(args), args.episodes, args.out, update=args.update, epochs=args.epochs,
-                                     lr=args.lr, force=args.force, progress=not args.quiet)
+                                     lr=args.lr, init=args.init, force=args.force, progress=not args.quiet)
         print(f"{r['epoch']} epochs: val mIoU {r['val_miou']:.3f}, accuracy {r['val_acc']:.3f}, boundary F1 "
               f"{r['val_bf1']:.3f}; model in {args.out}/model.pt")
         return 0
@@ -545,6 +580,57 @@ def _cmd_memory(args: argparse.Namespace) -> int:
     raise AssertionError(args.memory_command)
 
 
+def _cmd_reproduce(args: argparse.Namespace) -> int:
+    from posenoise.robustness.report import reproduce
+
+    doc = reproduce(_vo_config(args), args.out, progress=not args.quiet, log=lambda line: print(line, flush=True))
+    for t in doc["targets"]:
+        print(f"target: {t['target']}: {t['value']:.3f} -> {'met' if t['met'] else 'NOT met'}")
+    print(f"report: {args.out}/report.md")
+    return 0
+
+
+def _cmd_experiment(args: argparse.Namespace) -> int:
+    if args.experiment_command == "table2":
+        from posenoise.robustness.experiments import table2
+
+        if args.max_steps is not None and args.max_steps < 1:
+            raise PosenoiseError("--max-steps must be >= 1")
+        rows = table2(args.out, tours_dir=args.tours, vo_dir=args.vo, vo_pretrained=args.vo_pretrained, noise=args.noise,
+                      smoothers=[s for s in args.smoothers.split(",") if s], seed=args.seed, max_steps=args.max_steps,
+                      force=args.force, progress=not args.quiet)
+        for r in rows:
+            paper = f" (paper {r['paper_rmse_x']:.3f} / {r['paper_rmse_z']:.3f})" if "paper_rmse_x" in r else ""
+            nees = f", NEES {r['nees_mean']:.2f}" if "nees_mean" in r else ""
+            print(f"{r['method']:<34} {r['protocol']:<22} RMSE x {r['rmse_x']:.3f} z {r['rmse_z']:.3f}{paper}{nees}")
+        return 0
+    from posenoise.robustness.experiments import fig8, sweep
+    from posenoise.robustness.stages import StageRunner
+
+    cfg = _vo_config(args)
+    runner = StageRunner(args.out, log=lambda line: print(line, flush=True))
+    runner.adopt("inputs/tours_train", args.train_tours)
+    runner.adopt("inputs/tours_test", args.test_tours)
+    vo = None
+    if args.vo is not None:
+        vo = "inputs/vo"
+        runner.adopt(vo, args.vo)
+    summary = fig8(runner, cfg, train_tours="inputs/tours_train", test_tours="inputs/tours_test", vo_stage=vo,
+                   progress=not args.quiet)
+    if args.experiment_command == "fig8":
+        for m, d in summary["metrics"].items():
+            print(f"{m}: drop {d.get('drop_pct', float('nan')):+.1f}% (paper {d['paper']['drop_pct']:+.0f}%), "
+                  f"gain {d.get('gain_pct', float('nan')):+.1f}% (paper {d['paper']['gain_pct']:+.0f}%)")
+        print(f"results: {args.out}/fig8/eval/results.json")
+        return 0
+    rows = sweep(runner, cfg, test_tours="inputs/tours_test", vo_stage=vo, progress=not args.quiet)
+    for r in rows:
+        print(f"{r['source']:<16} x{r['multiplier']:<4g} pose RMSE {r['pose_rmse_m']:.3f} m  semmap {r['semmap_miou']:.3f}  "
+              f"SMNetDecoder {r['smnetdecoder_iou']:.3f}  LingUNet {r['lingunet_iou']:.3f}")
+    print(f"results: {args.out}/sweep/eval/results.json")
+    return 0
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``posenoise`` console script; returns the exit status."""
     parser = build_parser()
@@ -574,6 +660,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             return _cmd_semmap(args)
         if args.command == "qa":
             return _cmd_qa(args)
+        if args.command == "reproduce":
+            return _cmd_reproduce(args)
+        if args.command == "experiment":
+            return _cmd_experiment(args)
     except PosenoiseError as e:
         print(f"posenoise: error: {e}", file=sys.stderr)
         return 2

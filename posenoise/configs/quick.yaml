@@ -30,3 +30,16 @@ qa:
   hidden: 32
   out_dim: 64
   min_instance_pixels: 25  # our choice: a 5x5 patch of a 96x96 frame (EMQA never published its threshold)
+study:  # posenoise reproduce --profile quick: within 30 minutes on 2 cores
+  train_houses: 6
+  test_houses: 3
+  short_tours: 25
+  seeds: 3
+  semmap_epochs: 4
+  qa_epochs: 3
+  vo_pairs_per_action: 1500
+  vo_epochs: 4
+  vo_pretrained_pairs_per_action: 500
+  table2_max_steps: 233  # SMNet's tours: 233 poses on average (ANCHORS.md section 2)
+  crop_cells: 64
+  sweep_tours: 25

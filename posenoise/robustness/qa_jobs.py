@@ -90,8 +90,9 @@ def load_qa_model(path: str | os.PathLike, *, kind: str | None = None):
 
 
 def qa_train(cfg: Config, episodes_dir, mapper_path, out, *, kind: str = "lingunet", temporal: bool = False,
-             epochs: int = 5, force: bool = False, progress: bool = True) -> dict[str, Any]:
-    """Train a QA model (module docstring); returns the last epoch's row."""
+             epochs: int = 5, init=None, force: bool = False, progress: bool = True) -> dict[str, Any]:
+    """Train a QA model (module docstring); returns the last epoch's row. With ``init`` (a ``qa train``
+    directory of the same kind and sizes) start from its weights (fine-tuning)."""
     from posenoise.vo.checkpoints import save_archive
 
     mapper = load_mapper(mapper_path)
@@ -105,9 +106,18 @@ def qa_train(cfg: Config, episodes_dir, mapper_path, out, *, kind: str = "lingun
     torch.manual_seed(int(seed_stream(cfg.seed, f"qa_init:{kind}").generate_state(1)[0]))
     model = _new_model(kind, mapper.memory_dim, temporal=temporal, segments=segs, question_dim=cfg.qa.question_dim,
                        hidden=cfg.qa.hidden, out_dim=cfg.qa.out_dim)
+    if init is not None:
+        start, rec = load_qa_model(init, kind=kind)
+        want = {"temporal": temporal, "segments": segs, "memory_dim": mapper.memory_dim, "question_dim": cfg.qa.question_dim,
+                "hidden": cfg.qa.hidden, "out_dim": cfg.qa.out_dim}
+        diff = {k: (rec[k], v) for k, v in want.items() if rec[k] != v}
+        if diff:
+            raise PosenoiseError(f"--init {init}: the model differs from the one to train in "
+                                 + ", ".join(f"{k} ({a} vs {b})" for k, (a, b) in diff.items()))
+        model.load_state_dict(start.state_dict())
     run = open_run(out, experiment="qa_train", config=cfg, force=force, kind=kind, temporal=temporal, epochs=epochs,
                    episodes=str(Path(episodes_dir).resolve()), mapper=str(Path(mapper_path).resolve()),
-                   train_questions=len(tr), val_questions=len(va))
+                   train_questions=len(tr), val_questions=len(va), init=None if init is None else str(Path(init).resolve()))
     opt = torch.optim.Adam(model.parameters(), lr=cfg.qa.lr, weight_decay=cfg.qa.weight_decay)
     acc = cfg.qa.grad_accumulation
     history = []

@@ -112,16 +112,27 @@ def _check_episodes(model: SemanticMapper, episodes: list[Episode], where: str) 
 
 
 def semmap_train(cfg: Config, episodes_dir: str | os.PathLike, out: str | os.PathLike, *, update: str = "gru",
-                 epochs: int = 10, lr: float = 1e-3, force: bool = False, progress: bool = True) -> dict[str, Any]:
-    """Train a mapper on the episodes of ``episodes_dir`` into ``out`` (module docstring)."""
+                 epochs: int = 10, lr: float = 1e-3, init: str | os.PathLike | None = None, force: bool = False,
+                 progress: bool = True) -> dict[str, Any]:
+    """Train a mapper on the episodes of ``episodes_dir`` into ``out`` (module docstring); with ``init``
+    (a ``semmap train`` directory) start from its weights (fine-tuning) instead of a fresh model."""
     episodes = load_episodes(episodes_dir)
     train, val = split_episodes(episodes, seed=cfg.seed)
     feature_dim = int(train[0].selected.shape[1])
     torch.manual_seed(int(seed_stream(cfg.seed, "semmap_init").generate_state(1)[0]))
     model = SemanticMapper(feature_dim, cfg.memory.memory_dim, update=update, cell_size_m=train[0].cell_size_m)
+    if init is not None:
+        start = load_mapper(init)
+        if (start.feature_dim, start.memory_dim, start.update, start.cell_size_m) != (
+                model.feature_dim, model.memory_dim, model.update, model.cell_size_m):
+            raise PosenoiseError(f"--init {init}: a {start.feature_dim}->{start.memory_dim} {start.update} mapper at "
+                                 f"{start.cell_size_m} m cells; these episodes need {model.feature_dim}->{model.memory_dim} "
+                                 f"{model.update} at {model.cell_size_m} m")
+        model.load_state_dict(start.state_dict())
     _check_episodes(model, episodes, str(episodes_dir))
     run = open_run(out, experiment="semmap_train", config=cfg, force=force, episodes=str(Path(episodes_dir).resolve()),
-                   update=update, epochs=epochs, lr=lr, train_episodes=len(train), val_episodes=len(val))
+                   update=update, epochs=epochs, lr=lr, train_episodes=len(train), val_episodes=len(val),
+                   init=None if init is None else str(Path(init).resolve()))
     opt = torch.optim.Adam(model.parameters(), lr=lr)
     history = []
     t0 = time.perf_counter()

@@ -1,0 +1,162 @@
+"""Resumable stages: the machinery behind ``posenoise reproduce`` and ``posenoise experiment``.
+
+A stage is a directory under a root and a function that fills it. When the function returns, the
+stage writes ``stage.json`` last (atomically): its name, the key it was run with, the time it took
+and a manifest of every file it made (size and SHA-256; caches under ``frames/`` excluded). A stage
+counts as complete only if ``stage.json`` reads, its key matches the key asked for now, and every
+file of the manifest is still there with the same size and hash. Anything else (a kill in the
+middle, a truncated or edited file, another configuration, a changed input) removes the directory
+and runs the stage again; the reason is reported.
+
+A stage's key is its own parameters plus the digests of the stages it reads (``deps``): a redone
+input whose bytes changed invalidates everything downstream, an identical one does not.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+import signal
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Sequence
+
+from posenoise._io import atomic_write_text
+from posenoise.errors import PosenoiseError
+from posenoise.runs import to_jsonable
+
+__all__ = ["StageError", "StageRunner", "STAGE_FILE", "FAULT_ENV"]
+
+STAGE_FILE = "stage.json"
+STAGE_VERSION = 1
+FAULT_ENV = "POSENOISE_FAULT_AFTER"  # a stage name: SIGKILL the process after its work, before stage.json
+_SKIP_DIRS = ("frames",)  # render caches: not outputs
+
+
+class StageError(PosenoiseError):
+    """A stage root that is not a directory, or a dependency that has not run."""
+
+
+def _sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with path.open("rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def _manifest(directory: Path) -> dict[str, list]:
+    files = {}
+    for p in sorted(directory.rglob("*")):
+        rel = p.relative_to(directory)
+        if not p.is_file() or rel.parts[0] in _SKIP_DIRS or rel.as_posix() == STAGE_FILE or p.name.startswith(".tmp"):
+            continue
+        files[rel.as_posix()] = [p.stat().st_size, _sha256(p)]
+    return files
+
+
+def _digest(obj: Any) -> str:
+    return hashlib.sha256(json.dumps(to_jsonable(obj), sort_keys=True).encode()).hexdigest()
+
+
+@dataclass
+class StageRunner:
+    """Runs stages under ``root`` (module docstring); ``log`` receives one line per event."""
+
+    root: Path
+    log: Callable[[str], None] = print
+    timings: dict[str, dict[str, Any]] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        self.root = Path(self.root)
+        if self.root.exists() and not self.root.is_dir():
+            raise StageError(f"--out {self.root}: exists and is not a directory")
+        self.root.mkdir(parents=True, exist_ok=True)
+
+    def path(self, name: str) -> Path:
+        return self.root / name
+
+    def digest(self, name: str) -> str:
+        """The digest of a complete stage's outputs (its manifest)."""
+        doc = self._read(self.path(name))
+        if doc is None:
+            raise StageError(f"stage {name!r} has not run (no {self.path(name) / STAGE_FILE})")
+        return _digest(doc["files"])
+
+    @staticmethod
+    def _read(directory: Path) -> dict | None:
+        try:
+            doc = json.loads((directory / STAGE_FILE).read_text())
+        except (OSError, ValueError):
+            return None
+        return doc if isinstance(doc, dict) and doc.get("version") == STAGE_VERSION else None
+
+    def check(self, name: str, key_hash: str) -> str | None:
+        """None if stage ``name`` is complete under ``key_hash``; else why not."""
+        d = self.path(name)
+        if not d.exists():
+            return "not run yet"
+        doc = self._read(d)
+        if doc is None:
+            return "incomplete (no valid stage.json: interrupted?)"
+        if doc.get("key_hash") != key_hash:
+            return "its configuration or inputs changed"
+        files = doc.get("files")
+        if not isinstance(files, dict) or not files:
+            return "its manifest is empty"
+        for rel, (size, sha) in files.items():
+            p = d / rel
+            if not p.is_file():
+                return f"{rel} is missing"
+            if p.stat().st_size != size:
+                return f"{rel} is truncated or changed ({p.stat().st_size} bytes, {size} expected)"
+            if _sha256(p) != sha:
+                return f"{rel} changed since the stage ran"
+        return None
+
+    def adopt(self, name: str, source: str | os.PathLike) -> Path:
+        """Copy an outside directory (e.g. ``tours make`` output) in as stage ``name``; it is copied
+        again when any of its files changes (size or modification time)."""
+        src = Path(source).resolve()
+        if not src.is_dir():
+            raise StageError(f"{source}: no such directory")
+        listing = sorted((p.relative_to(src).as_posix(), p.stat().st_size, p.stat().st_mtime_ns)
+                         for p in src.rglob("*") if p.is_file() and p.relative_to(src).parts[0] not in _SKIP_DIRS)
+        return self.run(name, lambda d: shutil.copytree(src, d, dirs_exist_ok=True,
+                                                        ignore=shutil.ignore_patterns(*_SKIP_DIRS, STAGE_FILE)),
+                        key={"source": str(src), "files": _digest(listing)})
+
+    def run(self, name: str, fn: Callable[[Path], Any], *, key: Any = None, deps: Sequence[str] = ()) -> Path:
+        """Run stage ``name`` unless it is complete under ``key`` and ``deps``; returns its directory."""
+        full = {"stage": name, "key": key, "deps": {d: self.digest(d) for d in deps}}
+        key_hash = _digest(full)
+        d = self.path(name)
+        reason = self.check(name, key_hash)
+        if reason is None:
+            doc = self._read(d)
+            self.log(f"[skip] {name}: complete ({doc.get('seconds', 0):.0f} s when it ran)")
+            self.timings[name] = {"seconds": doc.get("seconds"), "skipped": True}
+            return d
+        if d.exists():
+            self.log(f"[redo] {name}: {reason}")
+            shutil.rmtree(d)
+        else:
+            self.log(f"[run ] {name}")
+        d.mkdir(parents=True)
+        t0 = time.perf_counter()
+        fn(d)
+        seconds = time.perf_counter() - t0
+        if os.environ.get(FAULT_ENV) == name:  # fault injection for the resume tests
+            os.kill(os.getpid(), signal.SIGKILL)
+        files = _manifest(d)
+        if not files:
+            raise StageError(f"stage {name!r} wrote no files into {d}")
+        doc = {"version": STAGE_VERSION, "stage": name, "key_hash": key_hash, "key": to_jsonable(full),
+               "seconds": round(seconds, 2), "finished": time.strftime("%Y-%m-%dT%H:%M:%S"), "files": files}
+        atomic_write_text(d / STAGE_FILE, json.dumps(doc, indent=1) + "\n")
+        self.log(f"[done] {name}: {seconds:.1f} s")
+        self.timings[name] = {"seconds": round(seconds, 2), "skipped": False}
+        return d

@@ -1,0 +1,126 @@
+"""``posenoise reproduce --profile smoke`` end to end (killed and resumed), the experiments' arithmetic,
+and bad input."""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from posenoise.cli import main
+from posenoise.robustness.experiments import FIG8_METRICS, noise_at, summarise_fig8
+from posenoise.robustness.stages import FAULT_ENV, STAGE_FILE
+
+RUN = [sys.executable, "-c", "import sys; from posenoise.cli import main; sys.exit(main())"]
+
+
+def _reproduce(out: Path, env_extra: dict | None = None) -> subprocess.CompletedProcess:
+    env = {**os.environ, **(env_extra or {})}
+    return subprocess.run(RUN + ["reproduce", "--profile", "smoke", "--out", str(out), "--quiet"], env=env,
+                          capture_output=True, text=True, timeout=900)
+
+
+def _stage_files(root: Path) -> dict[str, str]:
+    return {str(p.parent.relative_to(root)): p.read_text() for p in root.rglob(STAGE_FILE)}
+
+
+def test_reproduce_smoke_killed_resumed_and_damaged(tmp_path):
+    out = tmp_path / "study"
+    # 1. killed (SIGKILL) at the end of the VO stage, before its stage.json
+    killed = _reproduce(out, {FAULT_ENV: "vo/emqa"})
+    assert killed.returncode == -9, killed.stderr[-2000:]
+    assert (out / "vo/emqa/forward/model.pt").exists() and not (out / "vo/emqa" / STAGE_FILE).exists()
+    before = _stage_files(out)
+    assert set(before) == {"data/scenes_train", "data/tours_train", "data/scenes_test", "data/tours_test"}
+    # 2. started again: the finished stages are kept, the killed one is redone, the rest run
+    done = _reproduce(out)
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert "[redo] vo/emqa: incomplete" in done.stdout
+    for name in before:
+        assert f"[skip] {name}: complete" in done.stdout
+    after = _stage_files(out)
+    assert all(after[name] == text for name, text in before.items())
+    # every table and plot of the report
+    report = (out / "report.md").read_text()
+    for heading in ("## Table 2", "### Targets beyond the paper", "## Fig. 8", "## Sweep", "## Timings", "## Configuration"):
+        assert heading in report
+    for png in re.findall(r"!\[[^\]]*\]\(([^)]+)\)", report):
+        assert (out / png).stat().st_size > 5000, png
+    assert len(re.findall(r"!\[", report)) == 4
+    doc = json.loads((out / "results.json").read_text())
+    tables = {r["table"] for r in doc["rows"]}
+    assert tables == {"table2", "fig8", "sweep"}
+    t2 = {r["method"]: r for r in doc["rows"] if r["table"] == "table2"}
+    assert t2["Noise 1x (independent)"]["paper_rmse_x"] == 0.090
+    assert {"VO + gtsam (LM)", "VO + gtsam (iSAM2)", "VO + EKF", "VO + UKF", "Dead reckoning (commands)"} <= set(t2)
+    f8 = [r for r in doc["rows"] if r["table"] == "fig8"]
+    assert {(r["train"], r["eval"]) for r in f8} >= {("GT", "GT"), ("GT", "Noise1x"), ("Noise1x", "Noise1x"),
+                                                     ("GT", "VO"), ("GT", "VO+gtsam")}
+    assert {r["seed"] for r in f8} == {0, 1}  # the smoke profile's two seeds
+    assert set(doc["fig8_summary"]["metrics"]) == set(FIG8_METRICS)
+    assert doc["targets"] and all(isinstance(t["met"], bool) for t in doc["targets"])
+    # 3. a truncated output of a finished stage is detected and that stage redone, nothing upstream
+    victim = out / "fig8/eval/results.json"
+    victim.write_bytes(victim.read_bytes()[:100])
+    again = _reproduce(out)
+    assert again.returncode == 0, again.stderr[-3000:]
+    assert re.search(r"\[redo\] fig8/eval: results\.json is truncated", again.stdout)
+    assert "[skip] vo/emqa: complete" in again.stdout and "[skip] sweep/eval: complete" in again.stdout
+    json.loads(victim.read_text())  # whole again
+    # 4. another configuration redoes what depends on it and keeps the rest
+    other = subprocess.run(RUN + ["reproduce", "--profile", "smoke", "--set", "study.qa_epochs=2", "--out", str(out),
+                                  "--quiet"], capture_output=True, text=True, timeout=900)
+    assert other.returncode == 0, other.stderr[-3000:]
+    assert "[redo] fig8/models/s0/lingunet_GT: its configuration or inputs changed" in other.stdout
+    assert "[skip] fig8/models/s0/semmap_GT: complete" in other.stdout
+    assert "[redo] fig8/eval: its configuration or inputs changed" in other.stdout
+
+
+def test_summarise_fig8_arithmetic():
+    rows = []
+    for seed, (gg, gn, nn, gv, gs) in enumerate([(0.5, 0.3, 0.35, 0.2, 0.4), (0.7, 0.5, 0.55, 0.4, 0.6)]):
+        for (tc, ec), v in {("GT", "GT"): gg, ("GT", "Noise1x"): gn, ("Noise1x", "Noise1x"): nn,
+                            ("GT", "VO"): gv, ("GT", "VO+gtsam"): gs}.items():
+            rows.append({"seed": seed, "train": tc, "eval": ec, **{m: v for m in FIG8_METRICS}})
+    s = summarise_fig8(rows, ["GT", "Noise1x", "VO", "VO+gtsam"])
+    c = s["conditions"]["GT/GT"]["lingunet_iou"]
+    assert c["mean"] == pytest.approx(0.6) and c["std"] == pytest.approx(0.1414213562) and c["seeds"] == 2
+    d = s["metrics"]["semmap_miou"]
+    assert d["drop_pct"] == pytest.approx(100 * (0.4 - 0.6) / 0.6)
+    assert d["gain_pct"] == pytest.approx(100 * (0.45 - 0.4) / 0.4)
+    assert d["recovered_pct"] == pytest.approx(100 * 0.05 / 0.2)
+    assert d["vo_drop_pct"] == pytest.approx(100 * (0.3 - 0.6) / 0.6)
+    assert d["smoothing_recovered_pct"] == pytest.approx(100 * (0.5 - 0.3) / (0.6 - 0.3))
+    assert d["paper"] == {"drop_pct": -43.0, "gain_pct": 6.0}
+
+
+def test_noise_at_scales_the_multiplier():
+    assert noise_at("ILQR:1.0", 0.5) == "LoCoBot/ILQR:0.5"
+    assert noise_at("LoCoBot-Lite/Movebase:2", 1.5) == "LoCoBot-Lite/Movebase:3"
+    with pytest.raises(Exception, match="PID"):
+        noise_at("PID:1", 1)
+
+
+@pytest.mark.parametrize("override, match", [
+    ("study.noise=PID:1", "study.noise 'PID:1'"),
+    ("study.smoother=kalman", "study.smoother 'kalman'"),
+    ("study.sweep_multipliers=a,b", "multiplier"),
+    ("study.features=rednet", "study.features must be"),
+    ("study.train_houses=1", "study.train_houses must be >= 2"),
+])
+def test_reproduce_bad_config_fails_before_any_work(tmp_path, capsys, override, match):
+    out = tmp_path / "study"
+    assert main(["reproduce", "--profile", "smoke", "--set", override, "--out", str(out), "--quiet"]) == 2
+    assert match in capsys.readouterr().err
+    assert not out.exists()
+
+
+def test_experiment_table2_bad_smoother(tmp_path, capsys):
+    assert main(["experiment", "table2", "--tours", str(tmp_path), "--vo", str(tmp_path), "--smoothers", "gtsam,kf",
+                 "--out", str(tmp_path / "t2")]) == 2
+    assert "unknown smoother 'kf'" in capsys.readouterr().err

@@ -1,0 +1,110 @@
+"""Resumable stages (posenoise.robustness.stages): skip, redo on a changed key, a truncated file, a kill."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from posenoise.robustness.stages import STAGE_FILE, StageError, StageRunner
+
+
+def _writer(calls: list, text: str = "hello"):
+    def fn(d):
+        calls.append(d.name)
+        (d / "out.txt").write_text(text)
+        (d / "sub").mkdir()
+        (d / "sub" / "more.bin").write_bytes(b"\0" * 100)
+        (d / "frames").mkdir()
+        (d / "frames" / "cache.npz").write_bytes(b"cache")  # caches are not outputs
+    return fn
+
+
+def test_complete_stage_is_skipped_and_a_new_key_redoes_it(tmp_path):
+    log: list[str] = []
+    r = StageRunner(tmp_path, log=log.append)
+    calls: list = []
+    r.run("a", _writer(calls), key={"epochs": 1})
+    doc = json.loads((tmp_path / "a" / STAGE_FILE).read_text())
+    assert set(doc["files"]) == {"out.txt", "sub/more.bin"} and doc["files"]["out.txt"][0] == 5
+    r.run("a", _writer(calls), key={"epochs": 1})
+    assert calls == ["a"] and log[-1].startswith("[skip] a")
+    r.run("a", _writer(calls), key={"epochs": 2})
+    assert calls == ["a", "a"] and "configuration or inputs changed" in log[-2]
+    assert r.timings["a"]["skipped"] is False
+
+
+@pytest.mark.parametrize("damage, reason", [
+    (lambda d: (d / "out.txt").write_text("hel"), "truncated"),
+    (lambda d: (d / "out.txt").write_text("HELLO"), "changed since the stage ran"),
+    (lambda d: (d / "sub" / "more.bin").unlink(), "sub/more.bin is missing"),
+    (lambda d: (d / STAGE_FILE).write_text("{"), "incomplete"),
+])
+def test_damaged_outputs_are_detected_and_redone(tmp_path, damage, reason):
+    log: list[str] = []
+    r = StageRunner(tmp_path, log=log.append)
+    calls: list = []
+    r.run("a", _writer(calls))
+    (tmp_path / "a" / "stale.txt").write_text("left from the damaged run")
+    damage(tmp_path / "a")
+    r.run("a", _writer(calls))
+    assert calls == ["a", "a"]
+    assert any(line.startswith("[redo] a") and reason in line for line in log), log
+    assert (tmp_path / "a" / "out.txt").read_text() == "hello"
+    assert not (tmp_path / "a" / "stale.txt").exists()  # the directory was cleared, not reused
+
+
+def test_an_interrupted_stage_leaves_no_stage_file_and_is_redone(tmp_path):
+    r = StageRunner(tmp_path, log=lambda s: None)
+
+    def crash(d):
+        (d / "half.txt").write_text("half")
+        raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        r.run("a", crash)
+    assert (tmp_path / "a" / "half.txt").exists() and not (tmp_path / "a" / STAGE_FILE).exists()
+    calls: list = []
+    r.run("a", _writer(calls))
+    assert calls == ["a"] and not (tmp_path / "a" / "half.txt").exists()
+
+
+def test_dependencies_invalidate_only_on_changed_bytes(tmp_path):
+    r = StageRunner(tmp_path, log=lambda s: None)
+    up, down = [], []
+    r.run("up", _writer(up, "v1"))
+    r.run("down", _writer(down), deps=["up"])
+    r.run("up", _writer(up, "v1"), key="same bytes, new key")  # redone, identical output
+    r.run("down", _writer(down), deps=["up"])
+    assert down == ["down"]
+    r.run("up", _writer(up, "v2"), key="new bytes")
+    r.run("down", _writer(down), deps=["up"])
+    assert down == ["down", "down"]
+    with pytest.raises(StageError, match="has not run"):
+        r.run("other", _writer([]), deps=["missing"])
+
+
+def test_adopt_copies_an_outside_directory_and_recopies_on_change(tmp_path):
+    src = tmp_path / "src"
+    src.mkdir()
+    (src / "a.json").write_text("1")
+    r = StageRunner(tmp_path / "root", log=lambda s: None)
+    d = r.adopt("inputs/x", src)
+    assert (d / "a.json").read_text() == "1"
+    before = (d / STAGE_FILE).read_text()
+    r.adopt("inputs/x", src)
+    assert (d / STAGE_FILE).read_text() == before
+    (src / "a.json").write_text("22")
+    r.adopt("inputs/x", src)
+    assert (d / "a.json").read_text() == "22"
+    with pytest.raises(StageError, match="no such directory"):
+        r.adopt("inputs/y", tmp_path / "nope")
+
+
+def test_a_stage_that_writes_nothing_fails_and_a_file_root_is_refused(tmp_path):
+    r = StageRunner(tmp_path / "root", log=lambda s: None)
+    with pytest.raises(StageError, match="wrote no files"):
+        r.run("empty", lambda d: None)
+    (tmp_path / "file").write_text("x")
+    with pytest.raises(StageError, match="not a directory"):
+        StageRunner(tmp_path / "file")

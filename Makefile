@@ -28,25 +28,18 @@ test: $(STAMP)
 test-slow: $(STAMP)
 	$(PY) -m pytest -m slow $(PYTEST_ARGS)
 
-# The main job: the trajectory evaluation
-# (APE/RPE, cross-checked against evo) of the real TUM RGB-D trajectories in $(DATA), and the
-# embedded simulator: three houses, their guided tours, a preview picture, EMQA's Table 2 noise rows
-# on those tours (the full 20-tour table: posenoise noise table --out DIR) and the render benchmark;
-# then the VO and the memory/semmap/QA chains at smoke size and their benchmarks.
+# The main job: `posenoise reproduce` (the EMQA pose-noise study: Table 2, Fig. 8, the sweep and
+# report.md; resumable, so a second `make demo` skips the finished stages) at PROFILE (quick: about
+# 20-25 minutes on 2 cores; CI runs PROFILE=smoke), after the real-data trajectory evaluation (APE/RPE
+# of the TUM RGB-D trajectories in $(DATA), cross-checked against evo); then a preview picture of a
+# held-out house and the render, VO-training and memory benchmarks.
+PROFILE ?= quick
 demo: $(STAMP)
 	$(VENV)/bin/posenoise traj demo --data $(DATA) --out $(OUT)/traj --force
-	$(VENV)/bin/posenoise scenes make --count 3 --seed 0 --out $(OUT)/scenes --force
-	$(VENV)/bin/posenoise tours make --scenes $(OUT)/scenes --spec emqa --out $(OUT)/tours --force
-	$(VENV)/bin/posenoise sim preview $(OUT)/scenes/house_0000.json --tour $(OUT)/tours/house_0000_tour.json --out $(OUT)/preview.png
-	$(VENV)/bin/posenoise noise table --tours $(OUT)/tours --multipliers 0.5,1 --out $(OUT)/noise_table --force
+	$(VENV)/bin/posenoise reproduce --profile $(PROFILE) --out $(OUT)/study --quiet
+	$(VENV)/bin/posenoise sim preview $(OUT)/study/data/scenes_test/house_0000.json --tour $(OUT)/study/data/tours_test/house_0000_tour.json --out $(OUT)/preview.png
 	$(VENV)/bin/posenoise sim bench --size 128
-	$(VENV)/bin/posenoise vo train --action all --profile smoke --out $(OUT)/vo_smoke --force --quiet
-	$(VENV)/bin/posenoise vo eval --models $(OUT)/vo_smoke --tours $(OUT)/tours --max-steps 200 --out $(OUT)/vo_eval_smoke --force --quiet
 	$(VENV)/bin/posenoise vo bench --profile quick --pairs 256
-	$(VENV)/bin/posenoise memory build --tours $(OUT)/tours --short --profile smoke --out $(OUT)/memory_smoke --force --quiet
-	$(VENV)/bin/posenoise semmap train --episodes $(OUT)/memory_smoke --epochs 1 --profile smoke --out $(OUT)/semmap_smoke --force --quiet
-	$(VENV)/bin/posenoise qa train --model lingunet --episodes $(OUT)/memory_smoke --mapper $(OUT)/semmap_smoke --epochs 1 --profile smoke --out $(OUT)/qa_smoke --force --quiet
-	$(VENV)/bin/posenoise qa eval --model lingunet --trained $(OUT)/qa_smoke --episodes $(OUT)/memory_smoke --mapper $(OUT)/semmap_smoke --profile smoke --out $(OUT)/qa_eval_smoke --force --quiet
 	$(VENV)/bin/posenoise memory bench --size 128 --cells 250 --features 64 --memory-dim 256
 
 # The README's VO table (quick profile, about an hour on 2 cores): VO models trained on the emqa spec,

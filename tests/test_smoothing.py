@@ -222,3 +222,16 @@ def test_bad_input_is_refused():
         smooth("ekf", START, [])
     with pytest.raises(SmoothingError, match="start must be"):
         smooth("ukf", np.zeros(2), [a, v])
+
+
+def test_bumped_steps_loosen_the_action_factor():
+    spec, noise = get_spec("emqa"), LoCoBotNoise("LoCoBot", "ILQR", 1.0)
+    acts = np.array([int(Action.MOVE_FORWARD)] * 3)
+    plain = action_odometry(acts, spec, noise)
+    hit = action_odometry(acts, spec, noise, collided=np.array([False, True, False]))
+    np.testing.assert_array_equal(hit.deltas, plain.deltas)
+    np.testing.assert_array_equal(hit.covariances[[0, 2]], plain.covariances[[0, 2]])
+    assert hit.covariances[1, 1, 1] == pytest.approx(max(plain.covariances[1, 1, 1], spec.forward_m ** 2))
+    assert hit.covariances[1, 2, 2] == plain.covariances[1, 2, 2]  # the rotation is applied as usual
+    with pytest.raises(SmoothingError, match="collided must be"):
+        action_odometry(acts, spec, noise, collided=np.array([True]))

@@ -35,8 +35,8 @@ study:  # posenoise reproduce --profile quick: within 30 minutes on 2 cores
   test_houses: 3
   short_tours: 25
   seeds: 3
-  semmap_epochs: 4
-  qa_epochs: 3
+  semmap_epochs: 8
+  qa_epochs: 5
   vo_pairs_per_action: 1500
   vo_epochs: 4
   vo_pretrained_pairs_per_action: 500

@@ -10,7 +10,8 @@ noise or estimator is one more name.
     1x; the re-trained VO and, when given, the VO trained on the pointnav spec applied zero-shot.
   * *driven*: the agent executes the tour's actions open loop with the study's actuation noise
     (frames along the drifted truth). Dead reckoning of the commands; the actuation model's mean
-    motion (the action stream alone); the VO; the VO fused with the action stream by each smoother,
+    motion (the action stream alone, its bumped steps loosened); the VO; the VO fused with the action
+    stream by each smoother,
     with its mean NEES (consistency of the smoother's covariance; chi-square with 3 degrees of freedom).
 
 - :func:`fig8`: for (a) semantic-map mIoU, (b) SMNetDecoder QA IoU, (c) LingUNet QA IoU, models
@@ -120,7 +121,7 @@ def table2(out: str | os.PathLike, *, tours_dir: str | os.PathLike, vo_dir: str 
     est: dict[str, list[np.ndarray]] = {n: [] for n in gt_rows + dr_rows}
     gt_truth, dr_truth, nees_vals = [], [], {m: [] for m in smoothers}
     covs_first: dict[str, np.ndarray] = {}
-    tours = []
+    tours, bumps = [], []
     for k, tour in enumerate(tqdm(ts.tours, desc="table2 tours", disable=not progress)):
         if max_steps and tour.num_steps > max_steps:
             tour = _crop(tour, max_steps)
@@ -130,14 +131,16 @@ def table2(out: str | os.PathLike, *, tours_dir: str | os.PathLike, vo_dir: str 
         for name, mult in (("Noise 0.5x (independent)", 0.5), ("Noise 1x (independent)", 1.0)):
             rng = np.random.default_rng(seed_stream(seed, f"table2:independent:{mult}:{tour.tour_id}"))
             est[name].append(tour_poses(f"independent:{noise_at(noise, mult)}", tour, grid, rng).estimate)
-        est["Egomotion (re-trained)"].append(integrate(driven_vo(vo, tour, grid, None, None, rf)[1], start=tour.poses[0]))
+        est["Egomotion (re-trained)"].append(integrate(driven_vo(vo, tour, grid, None, None, rf)[1],
+                                                       start=tour.poses[0]))
         if pre is not None:  # zero-shot on the tours' spec, as EMQA used PointNav-VO's released models
             est["Egomotion (pre-trained)"].append(integrate(driven_vo(pre, tour, grid, None, None, rf)[1],
                                                             start=tour.poses[0]))
         rng = np.random.default_rng(seed_stream(seed, f"table2:drive:{tour.tour_id}"))
-        truth, d = driven_vo(vo, tour, grid, drive, rng, rf)
+        truth, d, collided = driven_vo(vo, tour, grid, drive, rng, rf)
         dr_truth.append(truth)
-        act = action_odometry(tour.actions, tour.spec, drive)
+        bumps.append(float(np.mean(collided)))
+        act = action_odometry(tour.actions, tour.spec, drive, collided=collided)
         est["Dead reckoning (commands)"].append(commanded_trajectory(tour.actions, tour.spec, truth[0]))
         est["Actuation model (commands + mean)"].append(integrate(act.deltas, start=truth[0]))
         est["VO"].append(integrate(d, start=truth[0]))
@@ -169,7 +172,7 @@ def table2(out: str | os.PathLike, *, tours_dir: str | os.PathLike, vo_dir: str 
     run.write_bytes("trajectories.png", plot_trajectories(ts.scenes[0], tours[0].poses, gt_shown, dr_truth[0], shown,
                                                           covs_first.get(smooth_names.get(smoothers[0], "")) if smoothers else None,
                                                           noise=noise_at(noise, 1.0)))
-    run.write_results(rows, paper=PAPER_TABLE2, noise=noise_at(noise, 1.0))
+    run.write_results(rows, paper=PAPER_TABLE2, noise=noise_at(noise, 1.0), collided_step_fraction=float(np.mean(bumps)))
     return rows
 
 
@@ -275,8 +278,12 @@ def summarise_fig8(rows: list[dict[str, Any]], eval_names: Sequence[str]) -> dic
         gg, gn, nn = g("GT/GT"), g("GT/Noise1x"), g("Noise1x/Noise1x")
         d: dict[str, Any] = {"paper": PAPER_FIG8[m]}
         if None not in (gg, gn, nn):
+            sd = lambda c: cond[c][m]["std"]  # noqa: E731
             d.update(drop_pct=pct(gn, gg), gain_pct=pct(nn, gn),
-                     recovered_pct=None if gg == gn else 100.0 * (nn - gn) / (gg - gn))
+                     recovered_pct=None if gg == gn else 100.0 * (nn - gn) / (gg - gn),
+                     # a change counts only beyond the seed spread (the two conditions' stds added)
+                     drop_beyond_spread=bool(gg - gn > sd("GT/GT") + sd("GT/Noise1x")),
+                     gain_beyond_spread=bool(nn - gn > sd("Noise1x/Noise1x") + sd("GT/Noise1x")))
         vo = next((e for e in eval_names if e == "VO"), None)
         smoothed = next((e for e in eval_names if e.startswith("VO+")), None)
         if vo and gg is not None and g(f"GT/{vo}") is not None:

@@ -76,6 +76,8 @@ def plot_trajectories(scene, gt_poses: np.ndarray, gt_estimates: Mapping[str, np
         for t in np.linspace(0, len(p) - 1, 12).astype(int)[1:]:
             _ellipse(ax, p[t, :2], covariances[t, :2, :2], f"C{len(names) + 1}")
         ax.plot([], [], "-", color=f"C{len(names) + 1}", lw=0.6, label=f"{names[-1]}: 2-sigma")
+    ax.set_xlim(extent[0], extent[1])
+    ax.set_ylim(extent[2], extent[3])  # ellipses larger than the house are clipped
     ax.set_title("driven with actuation noise: dead reckoning, VO, smoothed")
     ax.legend(fontsize=8, loc="lower left")
     return png(fig)
@@ -110,7 +112,8 @@ def plot_fig8(summary: Mapping[str, Any], eval_names: Sequence[str]) -> bytes:
         x = np.arange(len(order))
         ax.bar(x, means, yerr=stds, capsize=3, color=[colors.get(c, "C7" if c.startswith("GT/VO+") or "/VO+" in c
                                                                   else "C1") for c in order])
-        ax.set_xticks(x, [_condition_label(c) for c in order], fontsize=6.5)
+        ax.set_xticks(x, [c.replace("/", " -> ") for c in order], fontsize=7, rotation=35, ha="right")
+        ax.set_xlabel("train poses -> eval poses", fontsize=8)
         ax.set_ylabel("IoU (%)")
         d = summary["metrics"][m]
         sub = []
@@ -161,7 +164,8 @@ def plot_qualitative(examples: Mapping[str, Mapping[str, Any]]) -> bytes:
 
     from posenoise.datasets.preview import colorize_semantic
 
-    names = list(examples)
+    paper = ["GT/GT", "GT/Noise1x", "Noise1x/Noise1x"]
+    names = [n for n in paper if n in examples] + [n for n in examples if n.startswith("GT/VO")]
     if not names:
         fig = Figure(figsize=(4, 2))
         fig.text(0.5, 0.5, "no question to show", ha="center")

@@ -13,8 +13,9 @@ A pose source turns a tour into the poses the memory is built with. Spelled on t
                                         the tour's actions open loop with that actuation noise (frames
                                         rendered along the drifted truth, as ``dead_reckoning``)
     smoothed:METHOD:vo:DIR@CTRL[:MULT]  the driven VO fused with the commanded actions (their covariance
-                                        from the actuation model after ``@``) by METHOD: gtsam (batch LM),
-                                        isam2, ekf or ukf (:mod:`posenoise.robustness.smoothing`)
+                                        from the actuation model after ``@``; bumped steps loosened) by
+                                        METHOD: gtsam (batch LM), isam2, ekf or ukf
+                                        (:mod:`posenoise.robustness.smoothing`)
 
 :func:`tour_poses` returns both the estimate and the *truth*: the poses the frames are rendered at
 (the tour's GT, except for ``dead_reckoning`` and driven VO, where the agent really drifted). With the
@@ -35,7 +36,8 @@ from posenoise.datasets.navigation import NavGrid
 from posenoise.datasets.tours import Tour
 from posenoise.errors import PosenoiseError
 
-__all__ = ["PoseSourceError", "POSE_SOURCE_KINDS", "PoseSource", "parse_pose_source", "PoseTrack", "tour_poses"]
+__all__ = ["PoseSourceError", "POSE_SOURCE_KINDS", "PoseSource", "parse_pose_source", "PoseTrack", "tour_poses",
+           "driven_vo"]
 
 POSE_SOURCE_KINDS = ("gt", "independent", "perturb", "dead_reckoning", "vo", "smoothed")
 
@@ -150,9 +152,6 @@ def tour_poses(source: PoseSource | str, tour: Tour, grid: NavGrid, rng: np.rand
     if src.kind == "gt":
         return PoseTrack(tour.poses.copy(), tour.poses.copy(), str(src))
     if src.kind in ("vo", "smoothed"):
-        from posenoise.datasets.tours import render_tour
-        from posenoise.noise.poses import dead_reckoning
-        from posenoise.vo.predict import predict_deltas
         from posenoise.geometry import integrate
 
         vo = vo_set if vo_set is not None else _cached_vo_set(src.models_dir)
@@ -162,19 +161,38 @@ def tour_poses(source: PoseSource | str, tour: Tour, grid: NavGrid, rng: np.rand
         if renderer_for is None:
             raise PoseSourceError(f"{src}: the {src.kind} pose source needs a renderer of the tour's scene (renderer_for)")
         noise = parse_actuation_noise(src.noise) if src.noise else None
-        truth = tour.poses.copy() if noise is None else dead_reckoning(tour, grid, noise, rng).truth
-        driven = Tour(tour.tour_id, tour.scene_id, tour.spec, tour.actions, truth, tour.collisions, tour.metadata)
-        obs = render_tour(driven, renderer_for(vo.input_hw))
-        d = predict_deltas(vo, obs.rgb, obs.depth, tour.actions)
+        truth, d, collided = driven_vo(vo, tour, grid, noise, rng, renderer_for)
         if src.kind == "vo":
             return PoseTrack(integrate(d, start=truth[0]), truth, str(src))
         from posenoise.robustness.smoothing import action_odometry, smooth, vo_odometry, vo_sigmas
 
-        streams = [action_odometry(tour.actions, tour.spec, noise), vo_odometry(d, tour.actions, vo_sigmas(vo.files))]
+        streams = [action_odometry(tour.actions, tour.spec, noise, collided=collided),
+                   vo_odometry(d, tour.actions, vo_sigmas(vo.files))]
         sm = smooth(src.method, truth[0], streams)
         return PoseTrack(sm.poses, truth, str(src), sm.covariances)
     noisy = apply_mode(src.kind, tour, grid, parse_actuation_noise(src.noise), rng)
     return PoseTrack(noisy.estimate, noisy.truth, str(src))
+
+
+def driven_vo(vo, tour: Tour, grid: NavGrid, noise, rng: np.random.Generator,
+              renderer_for) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(truth (T + 1, 3), VO deltas (T, 3), collided (T,))``: the path the agent drives (the tour's GT when
+    ``noise`` is None, else the open-loop execution of its actions with that
+    :class:`~posenoise.noise.actuation.LoCoBotNoise`, drawn from ``rng``) and the VO set's deltas
+    between the frames rendered along it (at the models' input size, by ``renderer_for``), and the
+    steps whose motion a wall stopped (the bump sensor)."""
+    from posenoise.datasets.tours import render_tour
+    from posenoise.noise.poses import dead_reckoning
+    from posenoise.vo.predict import predict_deltas
+
+    if noise is None:
+        truth, collided = tour.poses.copy(), np.asarray(tour.collisions, dtype=bool).copy()
+    else:
+        drive = dead_reckoning(tour, grid, noise, rng)
+        truth, collided = drive.truth, drive.collisions
+    driven = Tour(tour.tour_id, tour.scene_id, tour.spec, tour.actions, truth, tour.collisions, tour.metadata)
+    obs = render_tour(driven, renderer_for(vo.input_hw))
+    return truth, predict_deltas(vo, obs.rgb, obs.depth, tour.actions), collided
 
 
 _VO_CACHE: dict = {}

@@ -166,14 +166,15 @@ def _p(x: Any, fmt: str = "+.1f") -> str:
 
 
 def _pattern(d: dict) -> str:
+    """The paper's pattern (a drop, then a partial recovery), judged against the seed spread."""
     drop, gain, rec = d.get("drop_pct"), d.get("gain_pct"), d.get("recovered_pct")
     if drop is None:
         return "n/a"
-    parts = ["drop" if drop < 0 else f"**no drop** ({drop:+.1f}%)"]
-    if gain is not None and gain > 0:
+    parts = ["drop" if d.get("drop_beyond_spread") else f"**no drop beyond the seed spread** ({drop:+.1f}%)"]
+    if d.get("gain_beyond_spread"):
         parts.append("partial recovery" if rec is not None and rec < 100 else "full recovery (beyond GT/GT)")
     else:
-        parts.append(f"**no recovery** ({_f(gain, '+.1f')}%)")
+        parts.append(f"**no recovery beyond the seed spread** ({_p(gain)})")
     return ", ".join(parts)
 
 

@@ -103,13 +103,17 @@ class Smoothed:
 # --------------------------------------------------------------------------------------------
 
 
-def action_odometry(actions: np.ndarray, spec, noise, *, min_sigma: float = _MIN_SIGMA) -> Odometry:
+def action_odometry(actions: np.ndarray, spec, noise, *, collided: np.ndarray | None = None,
+                    min_sigma: float = _MIN_SIGMA) -> Odometry:
     """The commanded motions plus the actuation model's mean, with its covariance.
 
     Args:
         actions: ``(T,)`` Habitat action ids.
         spec: the action spec (name or :class:`~posenoise.datasets.agent.ActionSpec`).
         noise: a :class:`~posenoise.noise.actuation.LoCoBotNoise` (the model the agent drives with).
+        collided: ``(T,)`` bool, the steps the agent's bump sensor reported (the simulator's collision
+            flag). A collided step stops somewhere short of its translation, so its translational
+            sigma becomes the forward step length (the rotation is applied as usual).
         min_sigma: floor of each axis' sigma (a stop has no noise; a covariance must be invertible).
 
     The motion is ``(perp, -(amount + along), angle + rot)`` in delta coordinates
@@ -130,6 +134,12 @@ def action_odometry(actions: np.ndarray, spec, noise, *, min_sigma: float = _MIN
         mean, var = cache[a]
         d[t] += (mean[1], -mean[0], mean[2])
         cov[t] = np.diag(np.maximum((var[1], var[0], var[2]), floor))
+    if collided is not None:
+        hit = np.asarray(collided, dtype=bool).reshape(-1)
+        if hit.shape != acts.shape:
+            raise SmoothingError(f"collided must be ({acts.size},) like the actions. Got {hit.shape}")
+        cov[hit, 0, 0] = np.maximum(cov[hit, 0, 0], spec.forward_m ** 2)
+        cov[hit, 1, 1] = np.maximum(cov[hit, 1, 1], spec.forward_m ** 2)
     return Odometry(d, cov, f"actions ({noise!r})")
 
 

@@ -8,8 +8,9 @@ file of the manifest is still there with the same size and hash. Anything else (
 middle, a truncated or edited file, another configuration, a changed input) removes the directory
 and runs the stage again; the reason is reported.
 
-A stage's key is its own parameters plus the digests of the stages it reads (``deps``): a redone
-input whose bytes changed invalidates everything downstream, an identical one does not.
+A stage's key is its own parameters, the package version, and the digests of the stages it reads
+(``deps``): a redone input whose bytes changed invalidates everything downstream, an identical one
+does not. Code changes between releases are not tracked (only the version).
 """
 
 from __future__ import annotations
@@ -131,7 +132,9 @@ class StageRunner:
 
     def run(self, name: str, fn: Callable[[Path], Any], *, key: Any = None, deps: Sequence[str] = ()) -> Path:
         """Run stage ``name`` unless it is complete under ``key`` and ``deps``; returns its directory."""
-        full = {"stage": name, "key": key, "deps": {d: self.digest(d) for d in deps}}
+        from posenoise import __version__
+
+        full = {"stage": name, "version": __version__, "key": key, "deps": {d: self.digest(d) for d in deps}}
         key_hash = _digest(full)
         d = self.path(name)
         reason = self.check(name, key_hash)

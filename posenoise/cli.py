@@ -291,6 +291,14 @@ def build_parser() -> argparse.ArgumentParser:
     p_t2.add_argument("--out", required=True, metavar="DIR", help="output directory")
     p_t2.add_argument("--force", action="store_true", help="overwrite the results of an earlier run in --out")
     p_t2.add_argument("--quiet", action="store_true", help="no progress bars")
+    p_cal = exp_sub.add_parser("calibrate", help="fit the smoother's joint (action, VO) noise on calibration tours "
+                                                 "and store it beside the VO models")
+    p_cal.add_argument("--vo", required=True, metavar="DIR", help="a 'vo train --action all' directory (written into)")
+    p_cal.add_argument("--tours", required=True, metavar="DIR", help="tours of calibration houses (not the test ones)")
+    p_cal.add_argument("--noise", default="ILQR:1.0", metavar="[ROBOT/]CTRL[:MULT]", help="the driving noise")
+    p_cal.add_argument("--max-steps", type=int, metavar="N", help="crop each tour to its first N steps")
+    p_cal.add_argument("--seed", type=int, default=0, help="seed of the noise draws (default 0)")
+    p_cal.add_argument("--quiet", action="store_true", help="no progress bars")
     for name, text in (("fig8", "EMQA Fig. 8 over seeds (train GT / Noise1x, eval GT / Noise1x / VO / smoothed)"),
                        ("sweep", "Fig. 8's models (and, if needed, the models themselves) against the noise multiplier")):
         p_e = exp_sub.add_parser(name, help=text)
@@ -603,6 +611,16 @@ def _cmd_experiment(args: argparse.Namespace) -> int:
             paper = f" (paper {r['paper_rmse_x']:.3f} / {r['paper_rmse_z']:.3f})" if "paper_rmse_x" in r else ""
             nees = f", NEES {r['nees_mean']:.2f}" if "nees_mean" in r else ""
             print(f"{r['method']:<34} {r['protocol']:<22} RMSE x {r['rmse_x']:.3f} z {r['rmse_z']:.3f}{paper}{nees}")
+        return 0
+    if args.experiment_command == "calibrate":
+        from posenoise.robustness.experiments import calibrate_smoother
+
+        if args.max_steps is not None and args.max_steps < 1:
+            raise PosenoiseError("--max-steps must be >= 1")
+        r = calibrate_smoother(args.vo, args.tours, noise=args.noise, seed=args.seed, max_steps=args.max_steps,
+                               progress=not args.quiet)
+        print(f"joint noise of {r['steps']} steps on {r['tours']} tours -> {r['file']} "
+              f"(steps per (action, bumped): {r['models']})")
         return 0
     from posenoise.robustness.experiments import fig8, sweep
     from posenoise.robustness.stages import StageRunner

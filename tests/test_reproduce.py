@@ -57,7 +57,9 @@ def test_reproduce_smoke_killed_resumed_and_damaged(tmp_path):
     assert tables == {"table2", "fig8", "sweep"}
     t2 = {r["method"]: r for r in doc["rows"] if r["table"] == "table2"}
     assert t2["Noise 1x (independent)"]["paper_rmse_x"] == 0.090
-    assert {"VO + gtsam (LM)", "VO + gtsam (iSAM2)", "VO + EKF", "VO + UKF", "Dead reckoning (commands)"} <= set(t2)
+    assert {"VO + gtsam (LM)", "VO + gtsam (iSAM2)", "VO + EKF", "VO + UKF", "Dead reckoning (commands)",
+            "VO + gtsam (LM), streams as independent"} <= set(t2)
+    assert list((out / "vo/emqa/smoothing").glob("*.json"))  # the smoother's joint-noise calibration
     f8 = [r for r in doc["rows"] if r["table"] == "fig8"]
     assert {(r["train"], r["eval"]) for r in f8} >= {("GT", "GT"), ("GT", "Noise1x"), ("Noise1x", "Noise1x"),
                                                      ("GT", "VO"), ("GT", "VO+gtsam")}
@@ -124,3 +126,11 @@ def test_experiment_table2_bad_smoother(tmp_path, capsys):
     assert main(["experiment", "table2", "--tours", str(tmp_path), "--vo", str(tmp_path), "--smoothers", "gtsam,kf",
                  "--out", str(tmp_path / "t2")]) == 2
     assert "unknown smoother 'kf'" in capsys.readouterr().err
+
+
+def test_experiment_calibrate_bad_input(tmp_path, capsys):
+    assert main(["experiment", "calibrate", "--vo", str(tmp_path / "none"), "--tours", str(tmp_path),
+                 "--quiet"]) == 2
+    assert "no such directory" in capsys.readouterr().err
+    assert main(["experiment", "calibrate", "--vo", str(tmp_path), "--tours", str(tmp_path), "--max-steps", "0"]) == 2
+    assert "--max-steps must be >= 1" in capsys.readouterr().err

@@ -235,3 +235,50 @@ def test_bumped_steps_loosen_the_action_factor():
     assert hit.covariances[1, 2, 2] == plain.covariances[1, 2, 2]  # the rotation is applied as usual
     with pytest.raises(SmoothingError, match="collided must be"):
         action_odometry(acts, spec, noise, collided=np.array([True]))
+
+
+def _correlated_draws(rng, n, C):
+    return rng.multivariate_normal(np.zeros(6), C, size=n)
+
+
+def test_joint_fusion_is_the_blue_of_correlated_streams(tmp_path):
+    """Two streams with correlated errors: the fusion fitted on calibration draws has the error
+    variance it claims (NEES ~ 3), beats both streams, and ignores a stream that only repeats the other."""
+    from posenoise.robustness.smoothing import fit_joint_noise, fused_odometry, load_joint_noise, save_joint_noise
+
+    rng = np.random.default_rng(0)
+    A = np.diag([0.03, 0.03, 0.01])
+    B = np.diag([0.02, 0.04, 0.006])
+    rho = 0.7
+    C = np.block([[A @ A, rho * A @ B], [rho * B @ A, B @ B]])
+    mean = np.array([0.002, -0.01, 0.0, 0.0, 0.004, 0.001])
+    n = 6000
+    truth = np.tile([0.0, -0.1, 0.0], (n, 1))
+    acts = np.full(n, int(Action.MOVE_FORWARD))
+    hit = np.zeros(n, bool)
+    e = _correlated_draws(rng, n, C) + mean
+    joint = fit_joint_noise([acts], [hit], [truth + e[:, :3]], [truth + e[:, 3:]], [truth])
+    model = joint.lookup(int(Action.MOVE_FORWARD), False)
+    np.testing.assert_allclose(model[1], C, atol=3e-5)
+    path = save_joint_noise(joint, tmp_path / "j.json")
+    joint = load_joint_noise(path)
+    # fresh draws through the fitted model
+    e2 = _correlated_draws(rng, n, C) + mean
+    a = Odometry(truth + e2[:, :3], np.tile(A @ A, (n, 1, 1)))
+    f = fused_odometry(acts, hit, a, truth + e2[:, 3:], joint)
+    err = f.deltas - truth
+    values = np.einsum("ni,ni->n", err, np.linalg.solve(f.covariances, err[..., None])[..., 0])
+    lo, hi = nees_bounds(n)
+    assert lo < values.mean() < hi
+    assert np.all(err.std(axis=0) < np.minimum(e2[:, :3].std(axis=0), e2[:, 3:].std(axis=0)))
+    # a VO that only repeats the action stream adds nothing: the fusion keeps the action's error
+    C2 = np.block([[A @ A, A @ A], [A @ A, A @ A]]) + 1e-10 * np.eye(6)
+    e3 = _correlated_draws(rng, n, C2)
+    dup = fit_joint_noise([acts], [hit], [truth + e3[:, :3]], [truth + e3[:, 3:]], [truth])
+    f3 = fused_odometry(acts, hit, Odometry(truth + e3[:, :3], np.tile(A @ A, (n, 1, 1))), truth + e3[:, 3:], dup)
+    np.testing.assert_allclose(np.sqrt(f3.covariances[0].diagonal()), np.diag(A), rtol=0.05)
+    (tmp_path / "bad.json").write_text('{"format": "other"}')
+    with pytest.raises(SmoothingError, match="bad.json: not a readable joint-noise calibration"):
+        load_joint_noise(tmp_path / "bad.json")
+    with pytest.raises(SmoothingError, match="no .* key has"):
+        fit_joint_noise([acts[:5]], [hit[:5]], [truth[:5]], [truth[:5]], [truth[:5]])

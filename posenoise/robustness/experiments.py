@@ -47,7 +47,8 @@ from posenoise.errors import PosenoiseError
 from posenoise.geometry import integrate
 from posenoise.robustness.stages import StageRunner
 
-__all__ = ["PAPER_TABLE2", "PAPER_FIG8", "FIG8_METRICS", "noise_at", "table2", "fig8", "sweep", "summarise_fig8"]
+__all__ = ["PAPER_TABLE2", "PAPER_FIG8", "FIG8_METRICS", "noise_at", "table2", "fig8", "sweep", "summarise_fig8",
+           "calibrate_smoother"]
 
 PAPER_TABLE2 = {"Noise 0.5x (independent)": {"rmse_x": 0.068, "rmse_z": 0.066},
                 "Noise 1x (independent)": {"rmse_x": 0.090, "rmse_z": 0.088},
@@ -95,8 +96,9 @@ def table2(out: str | os.PathLike, *, tours_dir: str | os.PathLike, vo_dir: str 
     from posenoise.noise.experiments import load_tour_set
     from posenoise.noise.poses import commanded_trajectory
     from posenoise.robustness.plots import plot_trajectories
-    from posenoise.robustness.pose_sources import driven_vo, tour_poses
-    from posenoise.robustness.smoothing import SMOOTHERS, action_odometry, nees, smooth, vo_odometry, vo_sigmas
+    from posenoise.robustness.pose_sources import driven_vo, smoothing_streams, tour_poses
+    from posenoise.robustness.smoothing import (SMOOTHERS, action_odometry, joint_noise_path, nees, smooth, vo_odometry,
+                                                vo_sigmas)
     from posenoise.runs import open_run
     from posenoise.vo.evaluate import _crop, trajectory_metrics
     from posenoise.vo.predict import load_vo_set
@@ -108,6 +110,7 @@ def table2(out: str | os.PathLike, *, tours_dir: str | os.PathLike, vo_dir: str 
             raise PosenoiseError(f"--smoothers: unknown smoother {m!r}; expected some of {', '.join(SMOOTHERS)}")
     drive = parse_actuation_noise(noise_at(noise, 1.0))
     vo = load_vo_set(vo_dir)
+    joint = joint_noise_path(vo_dir, drive).is_file()
     pre = load_vo_set(vo_pretrained) if vo_pretrained is not None else None
     sigmas = vo_sigmas(vo.files)
     ts = load_tour_set(tours_dir)
@@ -118,6 +121,8 @@ def table2(out: str | os.PathLike, *, tours_dir: str | os.PathLike, vo_dir: str 
     gt_rows = ["Noise 0.5x (independent)", "Noise 1x (independent)", "Egomotion (re-trained)"] + (
         ["Egomotion (pre-trained)"] if pre is not None else [])
     dr_rows = ["Dead reckoning (commands)", "Actuation model (commands + mean)", "VO"] + [smooth_names[m] for m in smoothers]
+    if joint:  # the calibrated fusion above; the streams taken as independent for comparison
+        dr_rows.append("VO + gtsam (LM), streams as independent")
     est: dict[str, list[np.ndarray]] = {n: [] for n in gt_rows + dr_rows}
     gt_truth, dr_truth, nees_vals = [], [], {m: [] for m in smoothers}
     covs_first: dict[str, np.ndarray] = {}
@@ -144,7 +149,10 @@ def table2(out: str | os.PathLike, *, tours_dir: str | os.PathLike, vo_dir: str 
         est["Dead reckoning (commands)"].append(commanded_trajectory(tour.actions, tour.spec, truth[0]))
         est["Actuation model (commands + mean)"].append(integrate(act.deltas, start=truth[0]))
         est["VO"].append(integrate(d, start=truth[0]))
-        streams = [act, vo_odometry(d, tour.actions, sigmas)]
+        streams = smoothing_streams(vo, vo_dir, tour, drive, d, collided)
+        if joint:
+            est["VO + gtsam (LM), streams as independent"].append(
+                smooth("gtsam", truth[0], [act, vo_odometry(d, tour.actions, sigmas)]).poses)
         for m in smoothers:
             sm = smooth(m, truth[0], streams)
             est[smooth_names[m]].append(sm.poses)
@@ -172,8 +180,43 @@ def table2(out: str | os.PathLike, *, tours_dir: str | os.PathLike, vo_dir: str 
     run.write_bytes("trajectories.png", plot_trajectories(ts.scenes[0], tours[0].poses, gt_shown, dr_truth[0], shown,
                                                           covs_first.get(smooth_names.get(smoothers[0], "")) if smoothers else None,
                                                           noise=noise_at(noise, 1.0)))
-    run.write_results(rows, paper=PAPER_TABLE2, noise=noise_at(noise, 1.0), collided_step_fraction=float(np.mean(bumps)))
+    run.write_results(rows, paper=PAPER_TABLE2, noise=noise_at(noise, 1.0), collided_step_fraction=float(np.mean(bumps)),
+                      joint_calibration=str(joint_noise_path(vo_dir, drive)) if joint else None)
     return rows
+
+
+def calibrate_smoother(models_dir: str | os.PathLike, tours_dir: str | os.PathLike, *, noise: str = "ILQR:1.0",
+                       seed: int = 0, max_steps: int | None = None, hfov_deg: float = 90.0,
+                       progress: bool = False) -> dict[str, Any]:
+    """Fit the joint (action, VO) residual model on the tours of ``tours_dir`` (calibration houses,
+    never the test ones) driven with ``noise``, and store it beside the VO models
+    (:func:`~posenoise.robustness.smoothing.joint_noise_path`), where the smoothed pose sources find it."""
+    from posenoise.geometry import deltas as pose_deltas
+    from posenoise.noise.experiments import load_tour_set
+    from posenoise.robustness.pose_sources import driven_vo
+    from posenoise.robustness.smoothing import action_odometry, fit_joint_noise, joint_noise_path, save_joint_noise
+    from posenoise.vo.evaluate import _crop
+    from posenoise.vo.predict import load_vo_set
+    from posenoise.vo.train import parse_actuation_noise
+
+    vo = load_vo_set(models_dir)
+    drive = parse_actuation_noise(noise_at(noise, 1.0))
+    ts = load_tour_set(tours_dir)
+    rec: dict[str, list] = {"actions": [], "collided": [], "action_deltas": [], "vo_deltas": [], "true_deltas": []}
+    for k, tour in enumerate(tqdm(ts.tours, desc="calibration tours", disable=not progress)):
+        if max_steps and tour.num_steps > max_steps:
+            tour = _crop(tour, max_steps)
+        rng = np.random.default_rng(seed_stream(seed, f"smoother_calibration:{tour.tour_id}"))
+        truth, d, collided = driven_vo(vo, tour, ts.grids[k], drive, rng, _renderers(ts.scenes[k], hfov_deg))
+        rec["actions"].append(tour.actions)
+        rec["collided"].append(collided)
+        rec["action_deltas"].append(action_odometry(tour.actions, tour.spec, drive).deltas)
+        rec["vo_deltas"].append(d)
+        rec["true_deltas"].append(pose_deltas(truth))
+    joint = fit_joint_noise(**rec, noise=noise_at(noise, 1.0))
+    path = save_joint_noise(joint, joint_noise_path(models_dir, drive))
+    return {"file": str(path), "tours": len(ts.tours), "steps": int(sum(a.size for a in rec["actions"])),
+            "models": {f"{a}:{b}": n for (a, b), n in joint.counts.items()}}
 
 
 def _chi2_interval(dof: int, confidence: float = 0.95) -> tuple[float, float]:

@@ -164,11 +164,9 @@ def tour_poses(source: PoseSource | str, tour: Tour, grid: NavGrid, rng: np.rand
         truth, d, collided = driven_vo(vo, tour, grid, noise, rng, renderer_for)
         if src.kind == "vo":
             return PoseTrack(integrate(d, start=truth[0]), truth, str(src))
-        from posenoise.robustness.smoothing import action_odometry, smooth, vo_odometry, vo_sigmas
+        from posenoise.robustness.smoothing import smooth
 
-        streams = [action_odometry(tour.actions, tour.spec, noise, collided=collided),
-                   vo_odometry(d, tour.actions, vo_sigmas(vo.files))]
-        sm = smooth(src.method, truth[0], streams)
+        sm = smooth(src.method, truth[0], smoothing_streams(vo, src.models_dir, tour, noise, d, collided))
         return PoseTrack(sm.poses, truth, str(src), sm.covariances)
     noisy = apply_mode(src.kind, tour, grid, parse_actuation_noise(src.noise), rng)
     return PoseTrack(noisy.estimate, noisy.truth, str(src))
@@ -193,6 +191,20 @@ def driven_vo(vo, tour: Tour, grid: NavGrid, noise, rng: np.random.Generator,
     driven = Tour(tour.tour_id, tour.scene_id, tour.spec, tour.actions, truth, tour.collisions, tour.metadata)
     obs = render_tour(driven, renderer_for(vo.input_hw))
     return truth, predict_deltas(vo, obs.rgb, obs.depth, tour.actions), collided
+
+
+def smoothing_streams(vo, models_dir, tour: Tour, noise, vo_deltas: np.ndarray, collided: np.ndarray) -> list:
+    """The odometry the smoother fuses: with a joint-noise calibration beside the VO models
+    (:func:`posenoise.robustness.smoothing.joint_noise_path`), one stream, the two fused with their
+    fitted cross-covariance; without one, the action and VO streams as independent measurements."""
+    from posenoise.robustness.smoothing import (action_odometry, fused_odometry, joint_noise_path, load_joint_noise,
+                                                vo_odometry, vo_sigmas)
+
+    act = action_odometry(tour.actions, tour.spec, noise, collided=collided)
+    path = joint_noise_path(models_dir, noise)
+    if path.is_file():
+        return [fused_odometry(tour.actions, collided, act, vo_deltas, load_joint_noise(path))]
+    return [act, vo_odometry(vo_deltas, tour.actions, vo_sigmas(vo.files))]
 
 
 _VO_CACHE: dict = {}

@@ -8,7 +8,8 @@ stage is skipped, an interrupted, truncated or differently configured one is red
     ego                                   the egocentric encoder (only with study.features: learned)
     vo/emqa                               the VO models, trained on the training houses' pairs with the
                                           study's actuation noise (the "re-trained" models), or a copy
-                                          of ``study.vo_models``
+                                          of ``study.vo_models``; then the smoother's joint (action, VO)
+                                          noise fitted on the training houses' tours
     vo/pointnav                           the same recipe on the pointnav spec (the "pre-trained" row)
     table2                                EMQA Table 2 + driven rows (dead reckoning, VO, VO + smoothers)
     fig8/memory/*, fig8/models/*, fig8/eval   EMQA Fig. 8 over seeds, with VO and smoothed poses
@@ -81,30 +82,44 @@ def reproduce(cfg: Config, out: str | os.PathLike, *, progress: bool = False,
                    key={"seed": cfg.seed, **{k: dataclasses.asdict(getattr(cfg, k)) for k in ("ego", "memory", "sim")}})
         features, features_dep = f"learned:{runner.path('ego')}", ["ego"]
 
-    def vo_stage(name: str, vo_spec: str, pairs: int, given: str) -> str:
-        if given:  # a model set trained elsewhere ('vo train --action all'), copied in
-            from posenoise.vo.predict import load_vo_set
+    def vo_stage(name: str, vo_spec: str, pairs: int, given: str, calibrate: bool) -> str:
+        """Train (or copy in ``given``) a VO set; with ``calibrate``, fit the smoother's joint (action,
+        VO) noise on the training houses' tours into it."""
+        import shutil
 
+        from posenoise.robustness.experiments import calibrate_smoother
+        from posenoise.vo.predict import load_vo_set
+
+        scenes = str(runner.path("data/scenes_train"))
+        if given:
             vo_set = load_vo_set(given)  # fails early, naming the file, if it is not a model set
             if vo_set.spec != vo_spec:
                 raise PosenoiseError(f"{given}: VO models of the {vo_set.spec!r} spec; this slot takes {vo_spec!r}")
-            runner.adopt(name, given)
-            return name
-        scenes = str(runner.path("data/scenes_train"))
 
         def settings(stage: str):
             epochs = st.vo_epochs if (st.vo_epochs and stage != "joint") else None
             return settings_from_config(cfg, stage, spec=vo_spec, actuation_noise=noise, scenes_dir=scenes,
                                         train_pairs=pairs or None, epochs=epochs)
-        runner.run(name, lambda d: train_all(settings, d, force=True, progress=progress),
-                   key={"spec": vo_spec, "noise": noise, "seed": cfg.seed, "vo": dataclasses.asdict(cfg.vo),
-                        "pairs": pairs, "epochs": st.vo_epochs, "hfov": cfg.sim.hfov_deg},
-                   deps=["data/scenes_train"])
+
+        def make(d: Path) -> None:
+            if given:
+                shutil.copytree(given, d, dirs_exist_ok=True, ignore=shutil.ignore_patterns("smoothing", "stage.json"))
+            else:
+                train_all(settings, d, force=True, progress=progress)
+            if calibrate:
+                calibrate_smoother(d, runner.path("data/tours_train"), noise=noise, seed=cfg.seed,
+                                   hfov_deg=cfg.sim.hfov_deg, progress=progress)
+        key = {"spec": vo_spec, "noise": noise, "seed": cfg.seed, "calibrate": calibrate}
+        if given:
+            key["given"] = str(Path(given).resolve())
+        else:
+            key.update(vo=dataclasses.asdict(cfg.vo), pairs=pairs, epochs=st.vo_epochs, hfov=cfg.sim.hfov_deg)
+        runner.run(name, make, key=key, deps=["data/scenes_train", "data/tours_train"])
         return name
 
-    vo = vo_stage("vo/emqa", spec, st.vo_pairs_per_action, st.vo_models)
+    vo = vo_stage("vo/emqa", spec, st.vo_pairs_per_action, st.vo_models, True)
     pre = vo_stage("vo/pointnav", "pointnav", st.vo_pretrained_pairs_per_action or st.vo_pairs_per_action,
-                   st.vo_pretrained_models) if st.vo_pretrained else None
+                   st.vo_pretrained_models, False) if st.vo_pretrained else None
     runner.run("table2", lambda d: table2(
         d, tours_dir=runner.path("data/tours_test"), vo_dir=runner.path(vo),
         vo_pretrained=None if pre is None else runner.path(pre), noise=noise, seed=cfg.seed,

@@ -30,7 +30,7 @@ test-slow: $(STAMP)
 
 # The main job: `posenoise reproduce` (the EMQA pose-noise study: Table 2, Fig. 8, the sweep and
 # report.md; resumable, so a second `make demo` skips the finished stages) at PROFILE (quick: about
-# 20-25 minutes on 2 cores; CI runs PROFILE=smoke), after the real-data trajectory evaluation (APE/RPE
+# 25-30 minutes on 2 cores; CI runs PROFILE=smoke), after the real-data trajectory evaluation (APE/RPE
 # of the TUM RGB-D trajectories in $(DATA), cross-checked against evo); then a preview picture of a
 # held-out house and the render, VO-training and memory benchmarks.
 PROFILE ?= quick

@@ -61,6 +61,7 @@ FIG8_METRICS = ("semmap_miou", "smnetdecoder_iou", "lingunet_iou")
 FIG8_TITLES = {"semmap_miou": "(a) semantic map mIoU", "smnetdecoder_iou": "(b) SMNetDecoder QA IoU",
                "lingunet_iou": "(c) LingUNet QA IoU"}
 TRAIN_CONDITIONS = ("GT", "Noise1x")
+SMOOTHER_LABELS = {"gtsam": "VO + gtsam (LM)", "isam2": "VO + gtsam (iSAM2)", "ekf": "VO + EKF", "ukf": "VO + UKF"}
 
 
 def noise_at(noise: str, multiplier: float) -> str:
@@ -97,8 +98,8 @@ def table2(out: str | os.PathLike, *, tours_dir: str | os.PathLike, vo_dir: str 
     from posenoise.noise.poses import commanded_trajectory
     from posenoise.robustness.plots import plot_trajectories
     from posenoise.robustness.pose_sources import driven_vo, smoothing_streams, tour_poses
-    from posenoise.robustness.smoothing import (SMOOTHERS, action_odometry, joint_noise_path, nees, smooth, vo_odometry,
-                                                vo_sigmas)
+    from posenoise.robustness.smoothing import (SMOOTHERS, action_odometry, joint_noise_path, nees, nees_bounds, smooth,
+                                                vo_odometry, vo_sigmas)
     from posenoise.runs import open_run
     from posenoise.vo.evaluate import _crop, trajectory_metrics
     from posenoise.vo.predict import load_vo_set
@@ -117,7 +118,7 @@ def table2(out: str | os.PathLike, *, tours_dir: str | os.PathLike, vo_dir: str 
     run = open_run(out, experiment="table2", force=force, tours=str(Path(tours_dir).resolve()), vo=vo.describe(),
                    vo_pretrained=None if pre is None else pre.describe(), noise=noise, smoothers=list(smoothers),
                    seed=seed, max_steps=max_steps, vo_sigmas={int(k): v.tolist() for k, v in sigmas.items()})
-    smooth_names = {"gtsam": "VO + gtsam (LM)", "isam2": "VO + gtsam (iSAM2)", "ekf": "VO + EKF", "ukf": "VO + UKF"}
+    smooth_names = SMOOTHER_LABELS
     gt_rows = ["Noise 0.5x (independent)", "Noise 1x (independent)", "Egomotion (re-trained)"] + (
         ["Egomotion (pre-trained)"] if pre is not None else [])
     dr_rows = ["Dead reckoning (commands)", "Actuation model (commands + mean)", "VO"] + [smooth_names[m] for m in smoothers]
@@ -170,16 +171,15 @@ def table2(out: str | os.PathLike, *, tours_dir: str | os.PathLike, vo_dir: str 
         for m in smoothers:
             if smooth_names[m] == name:
                 v = np.concatenate(nees_vals[m])
-                lo, hi = _chi2_interval(3)
+                lo, hi = nees_bounds(1)  # one pose's NEES: chi-square(3)
                 row.update(nees_mean=float(v.mean()), nees_median=float(np.median(v)),
                            nees_in_95=float(np.mean((v >= lo) & (v <= hi))))
         rows.append(row)
-    shown = {n: est[n][0] for n in ("Dead reckoning (commands)", "VO", smooth_names.get(smoothers[0], "")) if n in est} \
-        if smoothers else {n: est[n][0] for n in ("Dead reckoning (commands)", "VO")}
+    first_smoother = smooth_names[smoothers[0]] if smoothers else None
+    shown = {n: est[n][0] for n in ("Dead reckoning (commands)", "VO", first_smoother) if n}
     gt_shown = {n: est[n][0] for n in ("Egomotion (re-trained)", "Egomotion (pre-trained)") if n in est}
     run.write_bytes("trajectories.png", plot_trajectories(ts.scenes[0], tours[0].poses, gt_shown, dr_truth[0], shown,
-                                                          covs_first.get(smooth_names.get(smoothers[0], "")) if smoothers else None,
-                                                          noise=noise_at(noise, 1.0)))
+                                                          covs_first.get(first_smoother), noise=noise_at(noise, 1.0)))
     run.write_results(rows, paper=PAPER_TABLE2, noise=noise_at(noise, 1.0), collided_step_fraction=float(np.mean(bumps)),
                       joint_calibration=str(joint_noise_path(vo_dir, drive)) if joint else None)
     return rows
@@ -217,13 +217,6 @@ def calibrate_smoother(models_dir: str | os.PathLike, tours_dir: str | os.PathLi
     path = save_joint_noise(joint, joint_noise_path(models_dir, drive))
     return {"file": str(path), "tours": len(ts.tours), "steps": int(sum(a.size for a in rec["actions"])),
             "models": {f"{a}:{b}": n for (a, b), n in joint.counts.items()}}
-
-
-def _chi2_interval(dof: int, confidence: float = 0.95) -> tuple[float, float]:
-    from scipy.stats import chi2
-
-    a = (1 - confidence) / 2
-    return float(chi2.ppf(a, dof)), float(chi2.ppf(1 - a, dof))
 
 
 # --------------------------------------------------------------------------------------------
@@ -395,11 +388,11 @@ def fig8(runner: StageRunner, cfg: Config, *, train_tours: str, test_tours: str,
 
     def evaluate(d: Path) -> None:
         rows, examples = [], {}
+        loaded = [(s, tc, load_mapper(runner.path(sm)), *load_qa_model(runner.path(qa), kind="lingunet"))
+                  for s, tc, sm, qa in models]
         for ec in sources:
             episodes = load_episodes(runner.path(mem[f"test/{ec}"]))
-            for s, tc, sm, qa in tqdm(models, desc=f"fig8 eval on {ec}", disable=not progress):
-                mapper = load_mapper(runner.path(sm))
-                model, rec = load_qa_model(runner.path(qa), kind="lingunet")
+            for s, tc, mapper, model, rec in tqdm(loaded, desc=f"fig8 eval on {ec}", disable=not progress):
                 scores, ex = _score(mapper, model, rec, episodes)
                 rows.append({"seed": s, "train": tc, "eval": ec, "pose_source": episodes[0].pose_source.replace(
                     vo_dir or "\0", "VO"), **scores})

@@ -203,8 +203,20 @@ def smoothing_streams(vo, models_dir, tour: Tour, noise, vo_deltas: np.ndarray, 
     act = action_odometry(tour.actions, tour.spec, noise, collided=collided)
     path = joint_noise_path(models_dir, noise)
     if path.is_file():
-        return [fused_odometry(tour.actions, collided, act, vo_deltas, load_joint_noise(path))]
-    return [act, vo_odometry(vo_deltas, tour.actions, vo_sigmas(vo.files))]
+        return [fused_odometry(tour.actions, collided, act, vo_deltas, _cached_file(path, load_joint_noise))]
+    sigmas = _cached_file(Path(vo.files["forward"]).parent / "results.json", lambda _: vo_sigmas(vo.files))
+    return [act, vo_odometry(vo_deltas, tour.actions, sigmas)]
+
+
+_FILE_CACHE: dict = {}
+
+
+def _cached_file(path: Path, load):
+    """``load(path)`` once per (path, modification time) and process: the smoothed sources run per tour."""
+    key = (str(Path(path).resolve()), Path(path).stat().st_mtime_ns, getattr(load, "__name__", ""))
+    if key not in _FILE_CACHE:
+        _FILE_CACHE[key] = load(path)
+    return _FILE_CACHE[key]
 
 
 _VO_CACHE: dict = {}

@@ -156,8 +156,10 @@ def _paper() -> dict[str, Any]:
 
 def targets(table2_rows: list[dict], summary: dict, cfg: Config) -> list[dict[str, Any]]:
     """The targets beyond the paper (issue 7), each with its numbers and whether it is met."""
+    from posenoise.robustness.experiments import SMOOTHER_LABELS
+
     by = {r["method"]: r for r in table2_rows}
-    name = {"gtsam": "VO + gtsam (LM)", "isam2": "VO + gtsam (iSAM2)", "ekf": "VO + EKF", "ukf": "VO + UKF"}[cfg.study.smoother]
+    name = SMOOTHER_LABELS[cfg.study.smoother]
     out = []
     sm, vo, dr = by.get(name), by.get("VO"), by.get("Dead reckoning (commands)")
     if sm and vo and dr:

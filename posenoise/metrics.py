@@ -37,6 +37,8 @@ __all__ = [
     "ape",
     "rpe",
     "rpe_pairs",
+    "rotation_angle",
+    "RPE_RELATIONS",
     "emqa_rmse",
     "confusion_matrix",
     "SegmentationScores",
@@ -275,7 +277,7 @@ class PoseErrorResult:
     Attributes:
         metric: ``"ape"`` or ``"rpe"``.
         errors: ``(K,)`` translation errors, metres (one per associated pose for APE, one per
-            pose pair for RPE).
+            pose pair for RPE), or for an RPE with ``relation="angle_deg"`` rotation angles, degrees.
         stats: :func:`error_statistics` of ``errors``.
         timestamps: ``(K,)`` reference stamps of the errors (for RPE: of the pair's second pose).
         associated: number of associated poses.
@@ -323,6 +325,20 @@ def ape(
     return PoseErrorResult(
         "ape", errors, error_statistics(errors), ref_a.timestamps, len(ref_a), alignment, mode, ref_a, est_a
     )
+
+
+RPE_RELATIONS = ("trans", "angle_deg")
+
+
+def rotation_angle(R: np.ndarray) -> np.ndarray:
+    """``(*, 3, 3)`` rotations -> ``(*,)`` their angles in ``[0, pi]``, radians (``|log R|``).
+
+    ``atan2(|vee(R - R^T)| / 2, (tr R - 1) / 2)``: accurate near 0 and near pi, where the
+    ``arccos`` of the trace loses digits.
+    """
+    R = np.asarray(R, dtype=np.float64)
+    skew = np.stack([R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0], R[..., 1, 0] - R[..., 0, 1]], axis=-1)
+    return np.arctan2(np.linalg.norm(skew, axis=-1) / 2.0, (np.trace(R, axis1=-2, axis2=-1) - 1.0) / 2.0)
 
 
 def rpe_pairs(poses: np.ndarray, delta: float, unit: DeltaUnit | str, *, all_pairs: bool = False) -> np.ndarray:
@@ -382,13 +398,17 @@ def rpe(
     all_pairs: bool = False,
     max_diff: float = 0.01,
     offset: float = 0.0,
+    relation: str = "trans",
 ) -> PoseErrorResult:
-    """Relative pose error, translation part, as ``evo_rpe tum REF EST -d delta -u f|m [-a [-s]]``.
+    """Relative pose error, as ``evo_rpe tum REF EST -d delta -u f|m [-a [-s]] [-r angle_deg]``.
 
     For each pair ``(i, j)`` (chosen on the aligned estimate, evo's default):
     ``E = (Q_i^-1 Q_j)^-1 (P_i^-1 P_j)`` with Q the reference and P the estimate; the error is the
-    norm of E's translation.
+    norm of E's translation (``relation="trans"``, metres: evo's ``trans_part``) or the angle of
+    E's rotation (``"angle_deg"``, degrees: evo's ``angle_deg``).
     """
+    if relation not in RPE_RELATIONS:
+        raise MetricsError(f"relation must be one of {', '.join(RPE_RELATIONS)}. Got {relation!r}")
     mode = Align.parse(align)
     ref_a, est_a, alignment = _prepare(ref, est, mode, max_diff, offset)
     pairs = rpe_pairs(est_a.poses, delta, unit, all_pairs=all_pairs)
@@ -400,7 +420,7 @@ def rpe(
     q_rel = relative_se3(ref_a.poses[i], ref_a.poses[j])
     p_rel = relative_se3(est_a.poses[i], est_a.poses[j])
     E = relative_se3(q_rel, p_rel)
-    errors = np.linalg.norm(E[:, :3, 3], axis=1)
+    errors = np.linalg.norm(E[:, :3, 3], axis=1) if relation == "trans" else np.degrees(rotation_angle(E[:, :3, :3]))
     return PoseErrorResult(
         "rpe", errors, error_statistics(errors), ref_a.timestamps[j], len(ref_a), alignment, mode, ref_a, est_a
     )

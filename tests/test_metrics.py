@@ -26,14 +26,15 @@ PAIRS = {
 
 
 def evo_pe(ref_path, est_path, *, metric="ape", align="none", delta=1, unit="frames", all_pairs=False,
-           max_diff=0.01):
+           max_diff=0.01, relation="trans"):
     """The same evaluation computed by evo's own API (what evo_ape / evo_rpe do)."""
     ref = file_interface.read_tum_trajectory_file(str(ref_path))
     est = file_interface.read_tum_trajectory_file(str(est_path))
     ref, est = evo_sync.associate_trajectories(ref, est, max_diff=max_diff)
     if align != "none":
         est.align(ref, correct_scale=align == "sim3")
-    relation = evo_metrics.PoseRelation.translation_part
+    relation = (evo_metrics.PoseRelation.translation_part if relation == "trans"
+                else evo_metrics.PoseRelation.rotation_angle_deg)
     if metric == "ape":
         pe = evo_metrics.APE(relation)
     else:
@@ -93,6 +94,26 @@ def test_rpe_matches_evo(traj_dir, pair, delta, unit, align, all_pairs):
                  all_pairs=all_pairs)
     assert_matches_evo(ours, evo_pe(ref_path, est_path, metric="rpe", delta=delta, unit=unit, align=align,
                                     all_pairs=all_pairs))
+
+
+@pytest.mark.parametrize("pair, delta, align", [("fr2_desk", 1, "none"), ("fr2_desk", 10, "se3"),
+                                               ("fr1_xyz", 1, "none")])
+def test_rpe_rotation_angle_matches_evo(traj_dir, pair, delta, align):
+    ref_path, est_path = (traj_dir / f for f in PAIRS[pair])
+    ours = m.rpe(g.read_tum(ref_path), g.read_tum(est_path), delta=delta, align=align, relation="angle_deg")
+    assert_matches_evo(ours, evo_pe(ref_path, est_path, metric="rpe", delta=delta, align=align,
+                                    relation="angle_deg"), tol=1e-7)
+
+
+def test_rotation_angle_analytic_and_bad_relation():
+    angles = np.array([0.0, 1e-9, 0.3, np.pi / 2, np.pi - 1e-6, np.pi])
+    axes = Rotation.random(angles.size, random_state=0).as_rotvec()
+    axes /= np.linalg.norm(axes, axis=1, keepdims=True)
+    R = Rotation.from_rotvec(axes * angles[:, None]).as_matrix()
+    np.testing.assert_allclose(m.rotation_angle(R), angles, atol=1e-9)
+    traj = g.Trajectory(np.arange(3.0), np.repeat(np.eye(4)[None], 3, axis=0))
+    with pytest.raises(m.MetricsError, match="relation"):
+        m.rpe(traj, traj, relation="angle_rad")
 
 
 def test_rpe_reference_figures(traj_dir):

@@ -47,7 +47,8 @@ from posenoise.datasets.scenes import CAMERA_HEIGHT_M
 from posenoise.datasets.topdown import MapFrame
 from posenoise.errors import PosenoiseError
 
-__all__ = ["SceneMemoryError", "UPDATES", "Projection", "SceneMemory", "project_frames", "crop_frame", "restrict",
+__all__ = ["SceneMemoryError", "UPDATES", "Projection", "SceneMemory", "project_frames", "project_frames_se3",
+           "crop_frame", "restrict",
            "temporal_segments", "select_features", "build_memory",
            "bare_scatter"]
 
@@ -141,13 +142,70 @@ def project_frames(depths: "np.ndarray | Tensor", poses: "np.ndarray | Tensor", 
     d = _as_tensor(depths, torch.float64)
     p = _as_tensor(poses, torch.float64)
     _check_frames(d, p, camera)
-    t_frames, h, w = d.shape
-    hw = h * w
-    ncells = map_frame.rows * map_frame.cols
+    _, h, w = d.shape
     v, u = torch.meshgrid(torch.arange(h, dtype=torch.float64), torch.arange(w, dtype=torch.float64), indexing="ij")
     rx = ((u + 0.5 - camera.width / 2.0) / camera.fx).reshape(-1)
     ry = ((v + 0.5 - camera.height / 2.0) / camera.fy).reshape(-1)
     top = camera_height_m + max_above_camera_m
+
+    def world(s: int, dd: Tensor):
+        pp = p[s:s + dd.shape[0]]
+        c, sn = torch.cos(pp[:, 2:3]), torch.sin(pp[:, 2:3])
+        # camera point (d rx, -d ry, -d), rotated by yaw about +y and moved to (x, h, z)
+        wx = torch.addcmul(pp[:, 0:1], dd, c * rx - sn)
+        wz = torch.addcmul(pp[:, 1:2], dd, -sn * rx - c)
+        wy = camera_height_m - dd * ry
+        return wx, wy, wz, top
+
+    return _highest_points(d, world, map_frame)
+
+
+def project_frames_se3(depths: "np.ndarray | Tensor", poses: "np.ndarray | Tensor",
+                       intrinsics: tuple[float, float, float, float], map_frame: MapFrame, *,
+                       max_above_camera_m: float = MAX_ABOVE_CAMERA_M) -> Projection:
+    """:func:`project_frames` for 6-DoF cameras (real, hand-held frames: roll, pitch, height change).
+
+    Args:
+        depths: ``(T, H, W)`` z-depth, metres; 0, negative or non-finite = invalid.
+        poses: ``(T, 4, 4)`` ``T_world_camera`` with the world's y axis up (posenoise's world:
+            :func:`posenoise.datasets.tum.to_habitat_world`) and the camera in OpenCV optical
+            axes (x right, y down, z forward).
+        intrinsics: ``(fx, fy, cx, cy)`` in OpenCV's convention (pixel ``(u, v)``'s centre at ``(u, v)``).
+        map_frame: the top-down grid (rows = world z, columns = world x).
+        max_above_camera_m: points higher than each frame's camera plus this are dropped.
+    """
+    d = _as_tensor(depths, torch.float64)
+    T = _as_tensor(poses, torch.float64)
+    if d.ndim != 3:
+        raise SceneMemoryError(f"depths must be (T, H, W) metres. Got shape {tuple(d.shape)}")
+    if tuple(T.shape) != (d.shape[0], 4, 4):
+        raise SceneMemoryError(f"poses must be ({d.shape[0]}, 4, 4) T_world_camera. Got {tuple(T.shape)}")
+    if not torch.isfinite(T).all():
+        raise SceneMemoryError("poses must be finite")
+    fx, fy, cx, cy = (float(x) for x in intrinsics)
+    if not (fx > 0 and fy > 0):
+        raise SceneMemoryError(f"focal lengths must be positive. Got fx={fx}, fy={fy}")
+    _, h, w = d.shape
+    v, u = torch.meshgrid(torch.arange(h, dtype=torch.float64), torch.arange(w, dtype=torch.float64), indexing="ij")
+    rx = ((u - cx) / fx).reshape(-1)
+    ry = ((v - cy) / fy).reshape(-1)
+
+    def world(s: int, dd: Tensor):
+        TT = T[s:s + dd.shape[0]]
+        R, t = TT[:, :3, :3], TT[:, :3, 3]
+        # R (d rx, d ry, d) + t, one row of R at a time
+        wx, wy, wz = (t[:, k:k + 1] + dd * (R[:, k, 0:1] * rx + R[:, k, 1:2] * ry + R[:, k, 2:3]) for k in range(3))
+        return wx, wy, wz, t[:, 1:2] + max_above_camera_m
+
+    return _highest_points(d, world, map_frame)
+
+
+def _highest_points(d: Tensor, world, map_frame: MapFrame) -> Projection:
+    """Steps 2-3 for ``(T, H, W)`` depths; ``world(s, dd)`` gives the world ``x, y, z`` of the
+    ``(B, HW)`` depths ``dd`` of frames ``s..s+B`` and the height filter's top (scalar or ``(B, 1)``)."""
+    t_frames, h, w = d.shape
+    hw = h * w
+    ncells = map_frame.rows * map_frame.cols
     pix_bits = max(1, (hw - 1).bit_length())
     q_max = (1 << (62 - pix_bits)) - 1
     pixel = torch.arange(hw)
@@ -155,13 +213,8 @@ def project_frames(depths: "np.ndarray | Tensor", poses: "np.ndarray | Tensor", 
     chunk = max(1, min(t_frames, _DENSE_LIMIT // max(ncells, 1)))
     for s in range(0, t_frames, chunk):
         dd = d[s:s + chunk].reshape(-1, hw)  # (B, HW)
-        pp = p[s:s + chunk]
         b = dd.shape[0]
-        c, sn = torch.cos(pp[:, 2:3]), torch.sin(pp[:, 2:3])
-        # camera point (d rx, -d ry, -d), rotated by yaw about +y and moved to (x, h, z)
-        wx = torch.addcmul(pp[:, 0:1], dd, c * rx - sn)
-        wz = torch.addcmul(pp[:, 1:2], dd, -sn * rx - c)
-        wy = camera_height_m - dd * ry
+        wx, wy, wz, top = world(s, dd)
         col = ((wx - map_frame.x_min) / map_frame.cell_size_m).floor_()
         row = ((wz - map_frame.z_min) / map_frame.cell_size_m).floor_()
         # an infinite or NaN depth gives an infinite or NaN height or cell, which these comparisons drop
@@ -181,7 +234,7 @@ def project_frames(depths: "np.ndarray | Tensor", poses: "np.ndarray | Tensor", 
         parts["frame"].append(f + s)
         parts["cell"].append(occ - f * ncells)
         parts["pixel"].append(win)
-        parts["height"].append(camera_height_m - dd.reshape(-1).take(f * hw + win) * ry.take(win))
+        parts["height"].append(wy.reshape(-1).take(f * hw + win))
     if parts["cell"]:
         out = {k: torch.cat(v) for k, v in parts.items()}
     else:

@@ -31,7 +31,7 @@ from posenoise.geometry import se2_to_se3, se3_to_se2
 from posenoise.noise.poses import commanded_deltas, commanded_trajectory
 
 __all__ = ["OdometryError", "OdometryResult", "commanded_trajectory", "commanded_deltas", "open3d_intrinsic",
-           "rgbd_odometry_deltas"]
+           "rgbd_odometry_deltas", "rgbd_odometry_se3"]
 
 _CV_TO_HABITAT = np.diag([1.0, -1.0, -1.0, 1.0])
 
@@ -122,3 +122,59 @@ def rgbd_odometry_deltas(rgb: np.ndarray, depth: np.ndarray, actions: np.ndarray
                 out[t] = d
         prev = cur
     return OdometryResult(out, ok)
+
+
+def rgbd_odometry_se3(rgb: np.ndarray, depth: np.ndarray, intrinsics: tuple[float, float, float, float], *,
+                      jacobian: str = "color", max_depth_m: float = 4.0, max_depth_diff_m: float = 0.07,
+                      iterations: tuple[int, int, int] = (20, 10, 5)) -> tuple[np.ndarray, np.ndarray]:
+    """Open3D RGB-D odometry between consecutive real frames, 6-DoF, initialised with no motion.
+
+    Args:
+        rgb: ``(N, H, W, 3)`` uint8; depth: ``(N, H, W)`` float metres (0 = invalid).
+        intrinsics: ``(fx, fy, cx, cy)``, OpenCV's convention (pixel centres at integers, as Open3D).
+        jacobian: ``"color"`` (photometric, Steinbrucker et al.; the default: on TUM fr1_rpy it
+            chains to 0.55 deg per-frame rotation error where ``"hybrid"`` gives 0.75, the raw
+            Kinect depth being noisy at edges) or ``"hybrid"`` (photometric + geometric).
+
+    Returns:
+        ``(T (N - 1, 4, 4), success (N - 1,))``: ``T[t] = T_t_tp1``, the pose of camera t+1 in
+        camera t (OpenCV axes): the inverse of Open3D's result (which maps points of frame t into
+        frame t+1). A failed pair gets the identity (no motion) and ``success = False``.
+    """
+    import open3d as o3d
+
+    rgb = np.asarray(rgb)
+    depth = np.asarray(depth)
+    if rgb.ndim != 4 or rgb.shape[-1] != 3 or rgb.dtype != np.uint8:
+        raise OdometryError(f"rgb must be (N, H, W, 3) uint8. Got {rgb.dtype} {rgb.shape}")
+    if depth.shape != rgb.shape[:3]:
+        raise OdometryError(f"depth must be {rgb.shape[:3]} metres. Got {depth.shape}")
+    if jacobian not in ("hybrid", "color"):
+        raise OdometryError(f"jacobian must be 'hybrid' or 'color'. Got {jacobian!r}")
+    n, h, w = depth.shape
+    fx, fy, cx, cy = (float(x) for x in intrinsics)
+    intrinsic = o3d.camera.PinholeCameraIntrinsic(w, h, fx, fy, cx, cy)
+    option = o3d.pipelines.odometry.OdometryOption()
+    option.depth_max = float(max_depth_m)
+    option.depth_diff_max = float(max_depth_diff_m)
+    option.iteration_number_per_pyramid_level = o3d.utility.IntVector([int(i) for i in iterations])
+    term = (o3d.pipelines.odometry.RGBDOdometryJacobianFromHybridTerm() if jacobian == "hybrid"
+            else o3d.pipelines.odometry.RGBDOdometryJacobianFromColorTerm())
+
+    def rgbd(i: int):
+        d = np.ascontiguousarray(np.nan_to_num(depth[i].astype(np.float32), nan=0.0))
+        return o3d.geometry.RGBDImage.create_from_color_and_depth(
+            o3d.geometry.Image(np.ascontiguousarray(rgb[i])), o3d.geometry.Image(d), depth_scale=1.0,
+            depth_trunc=float(max_depth_m), convert_rgb_to_intensity=True)
+
+    out = np.repeat(np.eye(4)[None], max(n - 1, 0), axis=0)
+    ok = np.zeros(max(n - 1, 0), dtype=bool)
+    prev = rgbd(0) if n else None
+    for t in range(n - 1):
+        cur = rgbd(t + 1)
+        success, T, _ = o3d.pipelines.odometry.compute_rgbd_odometry(prev, cur, intrinsic, np.eye(4), term, option)
+        if success and np.all(np.isfinite(T)):
+            out[t], ok[t] = np.linalg.inv(np.asarray(T)), True
+        prev = cur
+    return out, ok
+

@@ -49,3 +49,18 @@ def test_run_dir_bad_paths(tmp_path):
     for name in ("../escape.txt", "/abs.txt"):
         with pytest.raises(RunError, match="inside"):
             run.artifact(name)
+
+
+def test_atomic_writes_get_the_umask_mode_not_mkstemps_0600(tmp_path):
+    import os
+    import stat
+
+    from posenoise._io import atomic_write_text
+
+    old = os.umask(0o027)
+    try:
+        p = atomic_write_text(tmp_path / "a.txt", "x")
+    finally:
+        os.umask(old)
+    assert stat.S_IMODE(p.stat().st_mode) == 0o640
+    assert os.umask(old) == old  # the process umask is left as it was

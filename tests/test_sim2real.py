@@ -88,7 +88,7 @@ def test_pngs_and_memory_stats(run):
         assert (out / f"{name}.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     m = doc["memory"]
     assert m["semantic_map"] == "built"
-    assert 0 < m["observed_iou"] < 1 and m["observed_cells_GT"] > 1000
+    assert 0.4 < m["observed_iou"] < 0.95 and m["observed_cells_GT"] > 1000  # measured 0.685
     assert 0.01 < m["noisy_position_error_m"]["mean"] < 0.3
     assert doc["gravity"]["angle_to_up_deg"] < 5
 
@@ -164,9 +164,41 @@ def test_independent_noise_moves_ground_poses_by_the_locobot_statistics(rpy):
     se = np.sqrt(var / n)
     assert abs(along.mean() - mean[0]) < 4 * se[0] + 1e-9 and abs(perp.mean() - mean[1]) < 4 * se[1] + 1e-9
     np.testing.assert_allclose([along.std(), perp.std()], np.sqrt(var[:2]), rtol=0.08)
+    rot = np.angle(np.exp(1j * (gn[1:, 2] - g[1:, 2])))
+    assert abs(rot.mean() - mean[2]) < 4 * se[2] + 1e-9
+    assert rot.std() == pytest.approx(np.sqrt(var[2]), rel=0.08)
     # height, roll and pitch are kept: the camera's height and the angle of its axes to the vertical
     np.testing.assert_allclose(noisy[:, 2, 3], poses[:, 2, 3], atol=1e-12)
     np.testing.assert_allclose(noisy[:, 2, :3], poses[:, 2, :3], atol=1e-12)
+
+
+def test_independent_noise_turns_each_pose_in_its_own_frame(rpy):
+    from posenoise.geometry import between
+
+    gt = tum.load_sequence(rpy).poses  # 30 distinct real poses
+    reps = 150
+    poses = np.concatenate([gt[:1]] + [gt[1:]] * reps)
+    actions = np.tile(np.where(np.arange(29) % 2 == 0, int(Action.TURN_LEFT), int(Action.TURN_RIGHT)), reps)
+    noise = LoCoBotNoise("LoCoBot", "ILQR", 1.0)
+    noisy = s2r.independent_noise(poses, actions, "emqa", noise, np.random.default_rng(3))
+    g, gn = tum.ground_poses(poses), tum.ground_poses(noisy)
+    off = between(g[1:], gn[1:])  # the offset in each pose's own frame: (perp, -along, rot)
+    for a in (int(Action.TURN_LEFT), int(Action.TURN_RIGHT)):
+        sel = actions == a
+        mean, var = noise.moments(a, "emqa")
+        se = np.sqrt(var / sel.sum())
+        np.testing.assert_allclose(off[sel].mean(axis=0), [mean[1], -mean[0], mean[2]], atol=4 * se.max() + 1e-9)
+        np.testing.assert_allclose(off[sel].std(axis=0), np.sqrt(var)[[1, 0, 2]], rtol=0.12)
+
+
+def test_degenerate_estimates_still_score(rpy):
+    pre = tum.preprocess(tum.load_sequence(rpy), every=1, blur=0, erode=0)
+    gt, stamps = pre.poses[:5], pre.stamps[:5]
+    line = np.repeat(gt[:1], 5, axis=0)
+    line[:, 0, 3] += np.linspace(0, 0.01, 5)  # collinear positions: Umeyama has no unique rotation
+    row = s2r.trajectory_row("line", stamps, line, gt)
+    assert row["ate_alignment"].startswith("translation") and np.isfinite(row["ate_rmse"])
+    assert s2r.trajectory_row("gt", stamps, gt, gt)["ate_alignment"] == "se3"
 
 
 def test_se3_projection_equals_the_planar_one_for_a_level_camera():
@@ -183,9 +215,13 @@ def test_se3_projection_equals_the_planar_one_for_a_level_camera():
     a = project_frames(depth, poses, cam, frame, camera_height_m=1.25)
     T = se2_to_se3(poses, height_m=1.25) @ np.diag([1.0, -1.0, -1.0, 1.0])  # Habitat camera -> OpenCV axes
     b = project_frames_se3(depth, T, (cam.fx, cam.fy, 23.5, 23.5), frame)
-    same = np.mean([(fa, ca) in set(zip(b.frame.tolist(), b.cell.tolist()))
-                    for fa, ca in zip(a.frame.tolist(), a.cell.tolist())])
-    assert same > 0.999 and abs(len(a) - len(b)) <= 0.001 * len(a)
+    kb = {(f, c): (p, h) for f, c, p, h in zip(b.frame.tolist(), b.cell.tolist(), b.pixel.tolist(), b.height.tolist())}
+    matched = [(kb[(f, c)], (p, h)) for f, c, p, h in zip(a.frame.tolist(), a.cell.tolist(), a.pixel.tolist(),
+                                                          a.height.tolist()) if (f, c) in kb]
+    # rounding differs between the two paths, so a point on a cell border may change cells
+    assert len(matched) > 0.999 * len(a) and abs(len(a) - len(b)) <= 0.001 * len(a)
+    assert np.mean([pb == pa for (pb, _), (pa, _) in matched]) > 0.99
+    np.testing.assert_allclose([hb for (_, hb), _ in matched], [ha for _, (_, ha) in matched], atol=1e-9)
 
 
 # ---- bad input through the CLI ------------------------------------------------------------------
@@ -195,12 +231,31 @@ def test_cli_errors_are_clear(rpy, tmp_path, capsys):
     assert main(["sim2real", "--tum", str(tmp_path / "none"), "--out", str(tmp_path / "o")]) == 2
     assert "no such sequence folder" in capsys.readouterr().err
     assert main(["sim2real", "--tum", str(rpy), "--out", str(tmp_path / "o")]) == 2  # defaults keep 1 frame
-    assert "left after preprocessing" in capsys.readouterr().err
+    assert "1 frame(s) left: 30 grouped" in capsys.readouterr().err
     assert main(["sim2real", "--tum", str(rpy), "--ego", str(tmp_path), "--out", str(tmp_path / "o")]) == 2
     assert "--mapper" in capsys.readouterr().err
     assert main(["sim2real", "--tum", str(rpy), "--dvo", str(tmp_path / "x.txt"), "--out", str(tmp_path / "o")]) == 2
     assert "x.txt: no such trajectory file" in capsys.readouterr().err
     assert not (tmp_path / "o" / "results.json").exists()
+
+
+def test_cli_skip_bad_lists_the_skipped_frame(rpy, tmp_path, capsys):
+    import shutil
+
+    dst = tmp_path / "rgbd_dataset_freiburg1_rpy"
+    shutil.copytree(rpy, dst)
+    victim = sorted((dst / "rgb").iterdir())[3]
+    victim.write_bytes(victim.read_bytes()[:1000])  # truncated
+    args = ["sim2real", "--tum", str(dst), "--every", "1", "--blur", "0", "--max-frames", "6"]
+    assert main(args + ["--out", str(tmp_path / "a")]) == 2
+    assert victim.name in capsys.readouterr().err and not (tmp_path / "a" / "results.json").exists()
+    assert main(args + ["--skip-bad", "--out", str(tmp_path / "b")]) == 0
+    doc = json.loads((tmp_path / "b" / "results.json").read_text())
+    assert doc["preprocessing"]["unreadable"][0]["stamp"] == pytest.approx(float(victim.stem))
+    assert doc["frames"]["kept"] == 5 and all(r["frames"] == 5 for r in doc["rows"])
+    assert main(["sim2real", "--tum", str(rpy), "--every", "1", "--max-frames", "2", "--blur", "0",
+                 "--out", str(tmp_path / "c")]) == 2
+    assert "at least 3" in capsys.readouterr().err
 
 
 def test_cli_never_overwrites_results(rpy, tmp_path, capsys):

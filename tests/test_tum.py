@@ -314,3 +314,41 @@ def test_ground_poses_of_a_level_camera():
     g = tum.ground_poses(T)
     # facing mocap +x = habitat +x: yaw -90 degrees (yaw 0 faces -z, positive turns left)
     np.testing.assert_allclose(g, [1.0, -2.0, -np.pi / 2], atol=1e-12)
+
+
+def test_associations_txt_is_held_to_the_grouping_rule(rpy, tmp_path, caplog):
+    dst, rows = _copy(rpy, tmp_path / "seq", n=4)
+    bad = [list(r) for r in rows]
+    bad[1][2] = f"{float(rows[1][0]) + 0.9:.6f}"  # 0.9 s apart
+    # the depth of frame 2 a second time, for an rgb stamp 5 ms after it
+    bad[3] = [f"{float(rows[2][2]) + 0.005:.6f}", rows[3][1], rows[2][2], rows[2][3]]
+    (dst / "associations.txt").write_text("".join(" ".join(r) + "\n" for r in bad))
+    with caplog.at_level(logging.WARNING):
+        s = tum.load_sequence(dst, camera="fr1")
+    assert [f.stamp for f in s.frames] == [float(rows[0][0]), float(rows[2][0])]
+    reasons = [r["reason"] for r in s.report["group"]["associations_rejected"]]
+    assert "apart" in reasons[0] and "already paired" in reasons[1]
+    assert "pair dropped" in caplog.text
+
+
+def test_groundtruth_values_are_checked_per_line(rpy, tmp_path, caplog):
+    dst, rows = _copy(rpy, tmp_path / "seq")
+    lines = (dst / "groundtruth.txt").read_text().splitlines()
+    lines[5] = lines[5].rsplit(" ", 1)[0] + " nan"  # the 6th line (a data line after 3 comments)
+    lines[7] = " ".join(lines[7].split()[:4] + ["0.5", "0.5", "0.5", "0.9"])  # not a unit quaternion
+    (dst / "groundtruth.txt").write_text("\n".join(lines) + "\n")
+    with pytest.raises(tum.TumError, match=r"groundtruth.txt:6: malformed line .*not finite"):
+        tum.load_sequence(dst, camera="fr1")
+    with caplog.at_level(logging.WARNING):
+        s = tum.load_sequence(dst, camera="fr1", skip_bad=True)
+    assert [b["line"] for b in s.report["group"]["bad_lines"]] == [6, 8]
+    assert "unit length" in caplog.text and len(s) == 3
+
+
+def test_every_counts_frames_of_the_original_sequence(rpy, tmp_path):
+    dst, rows = _copy(rpy, tmp_path / "seq", n=6)
+    (dst / "depth.txt").write_text("".join(f"{r[2]} {r[3]}\n" for i, r in enumerate(rows) if i != 1))
+    s = tum.load_sequence(dst, camera="fr1")
+    assert len(s) == 5 and s.report["group"]["rgb_without_depth"] == [float(rows[1][0])]
+    pre = tum.preprocess(s, every=2, blur=0, erode=0)
+    assert [f.stamp for f in pre.frames] == [float(rows[i][0]) for i in (0, 2, 4)]

@@ -7,8 +7,10 @@ read them (``associate.py``: commas and tabs count as spaces).
 - **Association** (:func:`associate`): TUM's rule. Every pair of stamps ``(a, b)`` with
   ``|a - (b + offset)| < max_difference`` (0.02 s) is a candidate; candidates are taken smallest
   difference first (ties by ``a``, then ``b``), each stamp at most once; the matches are returned
-  sorted by ``a``. RGB is matched with depth (or ``associations.txt`` is read when present), then
-  each pair's RGB stamp with the 100 Hz motion capture, by the same rule.
+  sorted by ``a``. RGB is matched with depth (or ``associations.txt`` is read when present; its
+  pairs must still be closer than ``max_difference`` and use each depth frame once, else they are
+  dropped with a warning and reported), then each pair's RGB stamp with the 100 Hz motion capture,
+  by the same rule.
 - **Depth**: 16-bit PNG / 5000 = metres; 0 = no measurement.
 - **Cameras** (:data:`TUM_CAMERAS`): the published ROS-default calibrations of freiburg1/2/3 (the
   colour camera, 640x480); fr1 and fr2 have Brown-Conrady distortion ``(k1, k2, p1, p2, k3)``,
@@ -24,7 +26,8 @@ read them (``associate.py``: commas and tabs count as spaces).
 
 Preprocessing (:func:`preprocess`; ANCHORS.md section 9, the paper's section 5), in order:
 
-1. ``every``: keep frames ``0, k, 2k, ...`` (10).
+1. ``every``: keep frames ``0, k, 2k, ...`` (10) of the original sequence (``rgb.txt``'s order),
+   so a frame the grouping dropped does not shift the others.
 2. ``blur``: drop frames whose variance of the Laplacian (OpenCV's 3x3 aperture, float64) of the
    grey image is below the threshold (100; 0 keeps every frame).
 3. The RGB / depth / pose grouping within 0.02 s happened when the sequence was loaded
@@ -116,7 +119,8 @@ def camera_for(root: str | os.PathLike, name: str | None = None) -> TumCamera:
         if key not in TUM_CAMERAS:
             raise TumError(f"unknown TUM camera {name!r}; expected one of {', '.join(TUM_CAMERAS)}")
         return TUM_CAMERAS[key]
-    text = Path(root).resolve().name.lower().replace("freiburg", "fr")
+    path = Path(root)
+    text = (path.name or path.resolve().name).lower().replace("freiburg", "fr")
     found = [k for k in TUM_CAMERAS if k in text]
     if len(found) != 1:
         raise TumError(f"{root}: cannot tell the camera from the folder name (expected fr1/fr2/fr3 or "
@@ -130,13 +134,15 @@ def camera_for(root: str | os.PathLike, name: str | None = None) -> TumCamera:
 
 
 def read_file_list(path: str | os.PathLike, *, min_fields: int = 1, skip_bad: bool = False,
-                   bad: list | None = None) -> dict[float, list[str]]:
+                   bad: list | None = None, validate=None) -> dict[float, list[str]]:
     """``{timestamp: [fields...]}`` of a TUM list file (comments ``#``, commas / tabs as spaces).
 
     Args:
         min_fields: fields each line must have after the timestamp.
-        skip_bad: a malformed line (non-numeric or repeated timestamp, too few fields) is logged
-            and skipped instead of raising; it is appended to ``bad`` as ``{"file", "line", "error"}``.
+        skip_bad: a malformed line (non-numeric or repeated timestamp, too few fields, or one that
+            ``validate`` refuses) is logged and skipped instead of raising; it is appended to
+            ``bad`` as ``{"file", "line", "error"}``.
+        validate: ``fields -> None | str``, a further check of a line's fields (the error text).
     """
     p = Path(path)
     if not p.is_file():
@@ -163,6 +169,8 @@ def read_file_list(path: str | os.PathLike, *, min_fields: int = 1, skip_bad: bo
                 error = f"expected a timestamp and {min_fields} field(s), got {len(fields) - 1}"
             elif stamp in out:
                 error = f"timestamp {fields[0]} appears twice"
+            elif validate is not None:
+                error = validate(fields[1:])
         if error is not None:
             msg = f"{p}:{lineno}: malformed line {raw.strip()!r}: {error}"
             if not skip_bad:
@@ -210,11 +218,12 @@ def associate(first: Iterable[float], second: Iterable[float], *, offset: float 
 # --------------------------------------------------------------------------------------------
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class TumFrame:
     """One grouped (RGB, depth, pose) tuple; ``pose`` is ``T_mocap_camera`` (4x4)."""
 
     stamp: float  # the RGB stamp
+    index: int  # position in rgb.txt (time order): the original frame sequence that --every subsamples
     rgb: Path
     depth_stamp: float
     depth: Path
@@ -244,21 +253,26 @@ class TumSequence:
         return np.stack([f.pose for f in self.frames]) if self.frames else np.zeros((0, 4, 4))
 
 
+def _pose_fields(fields: list[str]) -> str | None:
+    try:
+        vals = [float(x) for x in fields[:7]]
+    except ValueError:
+        return "a pose field is not a number (expected 'timestamp tx ty tz qx qy qz qw')"
+    if not all(math.isfinite(v) for v in vals):
+        return "a pose field is not finite"
+    if abs(math.sqrt(sum(v * v for v in vals[3:7])) - 1.0) > 1e-2:
+        return "the quaternion is not of unit length"
+    return None
+
+
 def _groundtruth(path: Path, *, skip_bad: bool, bad: list) -> Trajectory:
-    rows = read_file_list(path, min_fields=7, skip_bad=skip_bad, bad=bad)
+    rows = read_file_list(path, min_fields=7, skip_bad=skip_bad, bad=bad, validate=_pose_fields)
     if not rows:
         raise TumError(f"{path}: no poses")
     stamps = np.array(sorted(rows))
-    try:
-        vals = np.array([[float(x) for x in rows[s][:7]] for s in stamps])
-    except ValueError:
-        raise TumError(f"{path}: a pose field is not a number (expected 'timestamp tx ty tz qx qy qz qw')") from None
+    vals = np.array([[float(x) for x in rows[s][:7]] for s in stamps])
     q = vals[:, 3:7]
-    norm = np.linalg.norm(q, axis=1)
-    if not np.all(np.isfinite(vals)) or np.any(np.abs(norm - 1.0) > 1e-2):
-        i = int(np.flatnonzero(~np.isfinite(vals).all(axis=1) | (np.abs(norm - 1.0) > 1e-2))[0])
-        raise TumError(f"{path}: the pose at {stamps[i]:.6f} is not finite or its quaternion is not unit")
-    R = quat_to_rotation(q / norm[:, None], order="xyzw")
+    R = quat_to_rotation(q / np.linalg.norm(q, axis=1, keepdims=True), order="xyzw")
     return Trajectory(stamps, se3(R, vals[:, :3]))
 
 
@@ -280,18 +294,30 @@ def load_sequence(root: str | os.PathLike, *, camera: str | None = None, max_dif
     report: dict[str, Any] = {}
     rgb = read_file_list(root / "rgb.txt", skip_bad=skip_bad, bad=bad)
     depth = read_file_list(root / "depth.txt", skip_bad=skip_bad, bad=bad)
+    rejected = []
     if use_associations and assoc_path.is_file():
-        rows = read_file_list(assoc_path, min_fields=3, skip_bad=skip_bad, bad=bad)
-        pairs = []
-        for s, f in sorted(rows.items()):
+        def check(fields: list[str]) -> str | None:
             try:
-                pairs.append((s, f[0], float(f[1]), f[2]))
+                b = float(fields[1])
             except ValueError:
-                msg = f"{assoc_path}: the depth stamp {f[1]!r} of {s:.6f} is not a number"
-                if not skip_bad:
-                    raise TumError(msg) from None
-                logger.warning("%s (skipped)", msg)
-                bad.append({"file": str(assoc_path), "stamp": s, "error": "depth stamp not a number"})
+                return f"the depth stamp {fields[1]!r} is not a number"
+            return None if math.isfinite(b) else "the depth stamp is not finite"
+
+        rows = read_file_list(assoc_path, min_fields=3, skip_bad=skip_bad, bad=bad, validate=check)
+        pairs, used_depth = [], set()
+        for a, f in sorted(rows.items()):
+            b = float(f[1])
+            # the file is trusted only as far as the grouping rule goes: 0.02 s, each depth frame once
+            if not abs(a - (b + offset)) < max_difference:
+                reason = f"rgb {a:.6f} and depth {b:.6f} are {abs(a - b - offset):.4f} s apart (>= {max_difference} s)"
+            elif b in used_depth:
+                reason = f"depth {b:.6f} is already paired with an earlier rgb frame"
+            else:
+                used_depth.add(b)
+                pairs.append((a, f[0], b, f[2]))
+                continue
+            logger.warning("%s: %s: pair dropped", assoc_path, reason)
+            rejected.append({"stamp": a, "reason": reason})
         source = "associations.txt"
     else:
         pairs = [(a, rgb[a][0], b, depth[b][0]) for a, b in
@@ -300,6 +326,7 @@ def load_sequence(root: str | os.PathLike, *, camera: str | None = None, max_dif
     gt = _groundtruth(root / "groundtruth.txt", skip_bad=skip_bad, bad=bad)
     gt_match = dict(associate([p[0] for p in pairs], gt.timestamps, max_difference=max_difference))
     gt_index = {float(s): i for i, s in enumerate(gt.timestamps)}
+    rgb_index = {s: i for i, s in enumerate(sorted(set(rgb) | {p[0] for p in pairs}))}
     frames = []
     no_pose = []
     for a, rgb_file, b, depth_file in pairs:
@@ -307,14 +334,14 @@ def load_sequence(root: str | os.PathLike, *, camera: str | None = None, max_dif
             no_pose.append(a)
             continue
         g = gt_match[a]
-        frames.append(TumFrame(a, root / rgb_file, b, root / depth_file, g, gt.poses[gt_index[g]]))
+        frames.append(TumFrame(a, rgb_index[a], root / rgb_file, b, root / depth_file, g, gt.poses[gt_index[g]]))
     paired_rgb = {p[0] for p in pairs}
     paired_depth = {p[2] for p in pairs}
     report["group"] = {
         "pairs_from": source, "max_difference_s": max_difference, "rgb": len(rgb), "depth": len(depth),
         "rgb_without_depth": sorted(s for s in rgb if s not in paired_rgb) if source != "associations.txt" else [],
         "depth_without_rgb": sorted(s for s in depth if s not in paired_depth) if source != "associations.txt" else [],
-        "without_pose": no_pose, "kept": len(frames), "bad_lines": bad,
+        "associations_rejected": rejected, "without_pose": no_pose, "kept": len(frames), "bad_lines": bad,
     }
     logger.info("%s: %d frames grouped (RGB-depth from %s, %d without a pose within %.3f s)", root, len(frames),
                 source, len(no_pose), max_difference)
@@ -334,7 +361,7 @@ def _open_png(path: Path):
     try:
         img = Image.open(path)
         img.load()
-    except (UnidentifiedImageError, OSError, SyntaxError, ValueError) as exc:
+    except (UnidentifiedImageError, OSError, SyntaxError, ValueError, Image.DecompressionBombError) as exc:
         raise TumError(f"{path}: not a readable image (corrupt or truncated PNG: {exc})") from None
     return img
 
@@ -452,11 +479,13 @@ def preprocess(seq: TumSequence, *, every: int = 10, blur: float = 100.0, erode:
         raise TumError(f"the blur threshold must be a number >= 0. Got {blur!r}")
     cam = seq.camera
     report: dict[str, Any] = {"group": seq.report.get("group", {})}
-    sub = seq.frames[::int(every)]
-    report["every"] = {"k": int(every), "kept": len(sub),
-                       "dropped": [f.stamp for i, f in enumerate(seq.frames) if i % int(every)]}
+    # every k-th frame of the original sequence (rgb.txt's order), before the grouping's drops
+    sub = [f for f in seq.frames if f.index % int(every) == 0]
     if max_frames is not None:
         sub = sub[:int(max_frames)]
+    kept_stamps = {f.stamp for f in sub}
+    report["every"] = {"k": int(every), "kept": len(sub), "max_frames": max_frames,
+                       "dropped": [f.stamp for f in seq.frames if f.stamp not in kept_stamps]}
     kept, rgbs, depths, variances, blurred, unreadable = [], [], [], {}, [], []
     for f in sub:
         try:

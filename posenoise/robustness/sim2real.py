@@ -58,7 +58,7 @@ from posenoise.datasets.tum import (TumCamera, TumError, load_sequence, preproce
                                     backproject, dominant_plane)
 from posenoise.errors import PosenoiseError
 from posenoise.geometry import Trajectory, read_tum, se2_to_se3, se3_inverse, se3_to_se2
-from posenoise.metrics import Align, ape, associate, rotation_angle, rpe
+from posenoise.metrics import Align, MetricsError, ape, associate, rotation_angle, rpe
 from posenoise.noise.poses import commanded_deltas
 
 logger = logging.getLogger(__name__)
@@ -99,7 +99,7 @@ def adapt_frames(rgb: np.ndarray, depth: np.ndarray, camera: TumCamera, out_hw: 
     if mode == "stretch":
         for i in range(n):
             out_rgb[i] = cv2.resize(rgb[i], (w, h), interpolation=cv2.INTER_AREA)
-            out_depth[i] = cv2.resize(depth[i], (w, h), interpolation=cv2.INTER_NEAREST)
+            out_depth[i] = cv2.resize(depth[i], (w, h), interpolation=cv2.INTER_NEAREST_EXACT)
         sx, sy = w / camera.width, h / camera.height
         return out_rgb, out_depth, (camera.fx * sx, camera.fy * sy, (camera.cx + 0.5) * sx - 0.5,
                                     (camera.cy + 0.5) * sy - 0.5)
@@ -117,7 +117,8 @@ def adapt_frames(rgb: np.ndarray, depth: np.ndarray, camera: TumCamera, out_hw: 
     ui, vi = np.rint(u_t).astype(np.int64).clip(0, camera.width - 1), np.rint(v_t).astype(np.int64).clip(0, camera.height - 1)
     for i in range(n):
         small = cv2.resize(rgb[i], (sw, sh), interpolation=cv2.INTER_AREA)
-        out_rgb[i] = cv2.remap(small, u_s, v_s, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+        # replicate, not zeros: the outermost real pixels keep their colour (the mask zeroes beyond)
+        out_rgb[i] = cv2.remap(small, u_s, v_s, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
         out_depth[i] = np.where(inside, depth[i][vi, ui], 0.0)
     out_rgb[:, ~inside] = 0
     return out_rgb, out_depth, (f, f, cx_o, cy_o)
@@ -196,18 +197,20 @@ def independent_noise(poses_mocap: np.ndarray, actions: np.ndarray, spec: str, n
 def trajectory_row(method: str, stamps: np.ndarray, est: np.ndarray, gt: np.ndarray, **extra: Any) -> dict[str, Any]:
     """One ``results.json`` row (module docstring) of an estimate against GT on the same frames."""
     ref, e = Trajectory(stamps, gt), Trajectory(stamps, est)
-    pos = est[:, :3, 3]
-    if np.ptp(pos, axis=0).max() < 1e-12:
-        # a single point (zero motion): Umeyama is degenerate; the best rigid alignment of one point
-        # is the translation onto the GT centroid (any rotation), so the ATE is the GT's spread
-        g = gt[:, :3, 3]
-        ate_rmse = float(np.sqrt(np.mean(np.sum((g - g.mean(axis=0)) ** 2, axis=1))))
-    else:
+    g, pos = gt[:, :3, 3], est[:, :3, 3]
+    alignment = "se3"
+    try:
         ate_rmse = ape(ref, e, align=Align.SE3, max_diff=1e-6).stats["rmse"]
+    except MetricsError:
+        # a degenerate estimate (one point: zero motion; or collinear positions): Umeyama has no
+        # unique rotation. Centroids aligned, no rotation: for a single point that is the optimum
+        # (the GT's spread about its centroid); otherwise an upper bound of the SE(3)-aligned ATE
+        ate_rmse = float(np.sqrt(np.mean(np.sum((pos - pos.mean(axis=0) - (g - g.mean(axis=0))) ** 2, axis=1))))
+        alignment = "translation (degenerate estimate)"
     rt = rpe(ref, e, delta=1, max_diff=1e-6)
     rr = rpe(ref, e, delta=1, max_diff=1e-6, relation="angle_deg")
     err = se3_inverse(se3_inverse(gt[0]) @ gt[-1]) @ (se3_inverse(est[0]) @ est[-1])
-    return {"method": method, "frames": int(len(stamps)), "ate_rmse": ate_rmse,
+    return {"method": method, "frames": int(len(stamps)), "ate_rmse": ate_rmse, "ate_alignment": alignment,
             "rpe_trans": rt.stats["rmse"], "rpe_rot_deg": rr.stats["rmse"],
             "end_rot_err_deg": float(np.degrees(rotation_angle(err[:3, :3]))),
             "end_trans_err_m": float(np.linalg.norm(err[:3, 3])), **extra}
@@ -243,7 +246,7 @@ def _map_frame(points_xz: np.ndarray, cell_size_m: float, *, margin_m: float = 0
 
 def real_memories(pre, poses: Mapping[str, np.ndarray], *, cell_size_m: float = 0.02, stride: int = 2,
                   ego_path: str | os.PathLike | None = None, mapper_path: str | os.PathLike | None = None,
-                  ego_hfov_deg: float = 90.0) -> dict[str, Any]:
+                  ego_hfov_deg: float | None = None) -> dict[str, Any]:
     """RGB memories (and semantic maps, given both models) of the kept frames under each pose set.
 
     Args:
@@ -256,7 +259,7 @@ def real_memories(pre, poses: Mapping[str, np.ndarray], *, cell_size_m: float = 
     """
     import torch
 
-    from posenoise.robustness.memory import build_memory, project_frames_se3
+    from posenoise.robustness.memory import MAX_ABOVE_CAMERA_M, build_memory, project_frames_se3
 
     cam = pre.camera
     names = list(poses)
@@ -269,7 +272,7 @@ def real_memories(pre, poses: Mapping[str, np.ndarray], *, cell_size_m: float = 
     sub_cam = TumCamera(cam.name, *intr, width=d.shape[2], height=d.shape[1])
     for i in range(d.shape[0]):
         p = backproject(d[i], sub_cam, stride=4) @ ref[i, :3, :3].T + ref[i, :3, 3]
-        pts.append(p[p[:, 1] <= ref[i, 1, 3] + 0.5])
+        pts.append(p[p[:, 1] <= ref[i, 1, 3] + MAX_ABOVE_CAMERA_M])
     pts = np.concatenate(pts)
     if pts.shape[0] < 10:
         raise Sim2RealError("the frames have (almost) no valid depth: no memory can be built")
@@ -294,6 +297,9 @@ def real_memories(pre, poses: Mapping[str, np.ndarray], *, cell_size_m: float = 
             raise Sim2RealError(f"{mapper_path}: the mapper takes {mapper.feature_dim}-d features; the encoder "
                                 f"{ego_file} gives {ego.feature_dim}-d")
         hw = tuple(rec["image_hw"])
+        if ego_hfov_deg is None:
+            ego_hfov_deg = _training_hfov(ego_file.parent / "config.yaml", ("config", "sim", "hfov_deg"))
+        out["ego_hfov_deg"] = ego_hfov_deg
         rgb_a, depth_a, intr_a = adapt_frames(pre.rgb, pre.depth, cam, hw, hfov_deg=ego_hfov_deg, mode="focal")
         f = learned_features(ego, rgb_a, depth_a)
         sem_frame = _map_frame(pts[:, [0, 2]], mapper.cell_size_m)
@@ -419,14 +425,21 @@ def _plot_trajectories(stamps: np.ndarray, estimates: Mapping[str, np.ndarray], 
 # --------------------------------------------------------------------------------------------
 
 
-def _vo_hfov(models_dir: Path) -> float:
+def _training_hfov(cfg: Path, keys: tuple[str, ...]) -> float:
+    """The horizontal field of view a model was trained with, from its run's ``config.yaml``
+    (``keys``: the path to it); 90 degrees (every profile's camera) where the file does not say."""
     import yaml
 
-    cfg = models_dir / "forward" / "config.yaml"
     try:
-        doc = yaml.safe_load(cfg.read_text()) if cfg.is_file() else None
-        return float(((doc or {}).get("params") or {}).get("hfov_deg") or 90.0)
-    except (OSError, yaml.YAMLError, TypeError, ValueError):
+        node = yaml.safe_load(cfg.read_text()) if cfg.is_file() else None
+        for k in keys:
+            node = (node or {}).get(k)
+        if node is None:
+            logger.info("%s: no %s; the frames are adapted for a 90-degree camera", cfg, ".".join(keys))
+            return 90.0
+        return float(node)
+    except (OSError, yaml.YAMLError, TypeError, ValueError, AttributeError):
+        logger.warning("%s: unreadable; the frames are adapted for a 90-degree camera", cfg)
         return 90.0
 
 
@@ -458,9 +471,13 @@ def run_sim2real(tum: str | os.PathLike, out: str | os.PathLike, *, every: int =
     seq = load_sequence(tum, camera=camera, skip_bad=skip_bad)
     pre = preprocess(seq, every=every, blur=blur, erode=erode, undistort=undistort, skip_bad=skip_bad,
                      max_frames=max_frames)
-    if len(pre.frames) < 2:
-        raise Sim2RealError(f"--tum {tum}: {len(pre.frames)} frame(s) left after preprocessing (every {every}, "
-                            f"blur {blur}); the odometry needs at least 2 (lower --blur or --every)")
+    if len(pre.frames) < 3:
+        r = pre.report
+        raise Sim2RealError(
+            f"--tum {tum}: {len(pre.frames)} frame(s) left: {r['group']['kept']} grouped (RGB, depth and pose "
+            f"within {r['group']['max_difference_s']} s), {r['every']['kept']} after --every {every}, "
+            f"{len(r['unreadable'])} unreadable, {len(r['blur']['dropped'])} under --blur {blur}; "
+            f"the odometry rows need at least 3")
     run = open_run(out, experiment="sim2real", force=force, tum=str(tum), every=every, blur=blur, erode=erode,
                    undistort=undistort, camera=pre.camera.name, vo=None if vo is None else str(vo),
                    dvo=None if dvo is None else str(dvo), ego=None if ego is None else str(ego),
@@ -482,7 +499,7 @@ def run_sim2real(tum: str | os.PathLike, out: str | os.PathLike, *, every: int =
     true_planar = _planar(true_motions)
     vo_info = None
     if vo_set is not None:
-        hfov = _vo_hfov(Path(vo))
+        hfov = _training_hfov(Path(vo) / "forward" / "config.yaml", ("params", "hfov_deg"))
         actions = oracle_actions(true_motions, vo_set.spec)
         counts = {a.name.lower(): int((actions == int(a)).sum()) for a in Action if int(a) in _VO_ACTIONS}
         for mode in ADAPT_MODES:
@@ -520,11 +537,16 @@ def run_sim2real(tum: str | os.PathLike, out: str | os.PathLike, *, every: int =
     run.write_bytes("trajectories.png", _plot_trajectories(stamps, estimates, gt, covered))
 
     # gravity check: the dominant plane of the first frame's points in the mocap frame
-    pts = backproject(pre.depth[0], cam, stride=4) @ gt[0, :3, :3].T + gt[0, :3, 3]
-    normal, offset, frac = dominant_plane(pts)
-    up_check = {"up_axis": "motion-capture +z", "dominant_plane_normal": normal.tolist(),
-                "dominant_plane_height_m": offset if normal[2] > 0 else -offset, "inlier_fraction": frac,
-                "angle_to_up_deg": float(np.degrees(np.arccos(min(1.0, abs(normal[2])))))}
+    up_check: dict[str, Any] = {"up_axis": "motion-capture +z"}
+    first = next((i for i in range(len(stamps)) if (pre.depth[i] > 0).sum() >= 1000), None)
+    if first is None:
+        up_check["dominant_plane"] = "not checked: no frame has 1,000 valid depth pixels"
+    else:
+        pts = backproject(pre.depth[first], cam, stride=4) @ gt[first, :3, :3].T + gt[first, :3, 3]
+        normal, offset, frac = dominant_plane(pts)
+        up_check.update({"frame": first, "dominant_plane_normal": normal.tolist(),
+                         "dominant_plane_height_m": offset if normal[2] > 0 else -offset, "inlier_fraction": frac,
+                         "angle_to_up_deg": float(np.degrees(np.arccos(min(1.0, abs(normal[2])))))})
 
     t0 = time.perf_counter()
     rng = np.random.default_rng(seed)

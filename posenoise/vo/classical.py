@@ -126,7 +126,8 @@ def rgbd_odometry_deltas(rgb: np.ndarray, depth: np.ndarray, actions: np.ndarray
 
 def rgbd_odometry_se3(rgb: np.ndarray, depth: np.ndarray, intrinsics: tuple[float, float, float, float], *,
                       jacobian: str = "color", max_depth_m: float = 4.0, max_depth_diff_m: float = 0.07,
-                      iterations: tuple[int, int, int] = (20, 10, 5)) -> tuple[np.ndarray, np.ndarray]:
+                      iterations: tuple[int, int, int] = (20, 10, 5), max_step_m: float = 0.5,
+                      max_step_deg: float = 30.0) -> tuple[np.ndarray, np.ndarray]:
     """Open3D RGB-D odometry between consecutive real frames, 6-DoF, initialised with no motion.
 
     Args:
@@ -135,6 +136,9 @@ def rgbd_odometry_se3(rgb: np.ndarray, depth: np.ndarray, intrinsics: tuple[floa
         jacobian: ``"color"`` (photometric, Steinbrucker et al.; the default: on TUM fr1_rpy it
             chains to 0.55 deg per-frame rotation error where ``"hybrid"`` gives 0.75, the raw
             Kinect depth being noisy at edges) or ``"hybrid"`` (photometric + geometric).
+        max_step_m, max_step_deg: a result that moves or turns more than this between two frames
+            is a wrong convergence (Open3D still reports success; seen with frames 3-10 apart,
+            off by 60-120 degrees): it counts as a failure.
 
     Returns:
         ``(T (N - 1, 4, 4), success (N - 1,))``: ``T[t] = T_t_tp1``, the pose of camera t+1 in
@@ -174,7 +178,10 @@ def rgbd_odometry_se3(rgb: np.ndarray, depth: np.ndarray, intrinsics: tuple[floa
         cur = rgbd(t + 1)
         success, T, _ = o3d.pipelines.odometry.compute_rgbd_odometry(prev, cur, intrinsic, np.eye(4), term, option)
         if success and np.all(np.isfinite(T)):
-            out[t], ok[t] = np.linalg.inv(np.asarray(T)), True
+            M = np.linalg.inv(np.asarray(T))
+            angle = np.degrees(np.arccos(np.clip((np.trace(M[:3, :3]) - 1.0) / 2.0, -1.0, 1.0)))
+            if np.linalg.norm(M[:3, 3]) <= max_step_m and angle <= max_step_deg:  # else a wrong convergence
+                out[t], ok[t] = M, True
         prev = cur
     return out, ok
 

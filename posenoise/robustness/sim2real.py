@@ -60,6 +60,7 @@ from posenoise.errors import PosenoiseError
 from posenoise.geometry import Trajectory, read_tum, se2_to_se3, se3_inverse, se3_to_se2
 from posenoise.metrics import Align, MetricsError, ape, associate, rotation_angle, rpe
 from posenoise.noise.poses import commanded_deltas
+from posenoise.vo.classical import CV_TO_HABITAT
 
 logger = logging.getLogger(__name__)
 
@@ -68,7 +69,6 @@ __all__ = ["Sim2RealError", "ADAPT_MODES", "adapt_frames", "camera_motions", "or
            "run_sim2real"]
 
 ADAPT_MODES = ("focal", "stretch")
-_CV_TO_HABITAT = np.diag([1.0, -1.0, -1.0, 1.0])  # OpenCV camera axes <-> Habitat camera axes
 _VO_ACTIONS = (int(Action.MOVE_FORWARD), int(Action.TURN_LEFT), int(Action.TURN_RIGHT))
 
 
@@ -136,12 +136,12 @@ def camera_motions(poses: np.ndarray) -> np.ndarray:
 
 def _planar(motions: np.ndarray) -> np.ndarray:
     """Camera motions (OpenCV axes) -> ``(dx, dz, dyaw)`` in the camera's own x-z plane (Habitat axes)."""
-    return se3_to_se2(_CV_TO_HABITAT @ motions @ _CV_TO_HABITAT)
+    return se3_to_se2(CV_TO_HABITAT @ motions @ CV_TO_HABITAT)
 
 
 def lift_planar(deltas: np.ndarray) -> np.ndarray:
     """``(T, 3)`` ``(dx, dz, dyaw)`` in the camera's plane (Habitat axes) -> ``(T, 4, 4)`` camera motions (OpenCV)."""
-    return _CV_TO_HABITAT @ se2_to_se3(np.asarray(deltas, dtype=np.float64)) @ _CV_TO_HABITAT
+    return CV_TO_HABITAT @ se2_to_se3(np.asarray(deltas, dtype=np.float64)) @ CV_TO_HABITAT
 
 
 def oracle_actions(motions: np.ndarray, spec: str) -> np.ndarray:
@@ -184,9 +184,8 @@ def independent_noise(poses_mocap: np.ndarray, actions: np.ndarray, spec: str, n
     g_noisy[1:] = compose(g[1:], offsets)
     # the planar correction of the world that moves g to g_noisy, applied to the full pose
     delta = se2_to_se3(g_noisy) @ se3_inverse(se2_to_se3(g))
-    noisy_h = delta @ P
-    back = np.linalg.inv(to_habitat_world(np.eye(4)))  # habitat world -> mocap
-    return back @ noisy_h
+    back = np.linalg.inv(to_habitat_world(np.eye(4)))  # the world rotation, inverted: habitat -> mocap
+    return back @ delta @ P
 
 
 # --------------------------------------------------------------------------------------------
@@ -335,33 +334,13 @@ def _memory_stats(mem: dict[str, Any], a: str, b: str) -> dict[str, Any]:
 # --------------------------------------------------------------------------------------------
 
 
-def _plot_map(image: np.ndarray, frame, tracks: Mapping[str, np.ndarray], title: str) -> bytes:
-    from matplotlib.figure import Figure
-
-    from posenoise.robustness.plots import png
-
-    fig = Figure(figsize=(5.2, 5.0))
-    ax = fig.add_subplot(1, 1, 1)
-    extent = (frame.x_min, frame.x_min + frame.cols * frame.cell_size_m,
-              frame.z_min + frame.rows * frame.cell_size_m, frame.z_min)
-    ax.imshow(image, extent=extent, interpolation="nearest")
-    for k, (name, xz) in enumerate(tracks.items()):
-        ax.plot(xz[:, 0], xz[:, 1], ".-", color=f"C{k}", ms=3, lw=1.0, label=f"camera ({name})")
-    ax.set_xlabel("x (m)")
-    ax.set_ylabel("z (m)")
-    ax.set_title(title, fontsize=10)
-    ax.legend(fontsize=7, loc="lower right")
-    fig.tight_layout()
-    return png(fig)
-
-
 def _plot_panels(panels, tracks: Mapping[str, np.ndarray]) -> bytes:
     """One figure of ``[(title, image, map frame, track name), ...]`` side by side."""
     from matplotlib.figure import Figure
 
     from posenoise.robustness.plots import png
 
-    fig = Figure(figsize=(3.3 * len(panels), 4.6))
+    fig = Figure(figsize=(max(4.4, 3.3 * len(panels)), 4.6))
     for k, (title, image, frame, track) in enumerate(panels):
         ax = fig.add_subplot(1, len(panels), k + 1)
         extent = (frame.x_min, frame.x_min + frame.cols * frame.cell_size_m,
@@ -557,13 +536,13 @@ def run_sim2real(tum: str | os.PathLike, out: str | os.PathLike, *, every: int =
     mem = real_memories(pre, pose_sets, ego_path=ego, mapper_path=mapper)
     timings["memory_s"] = time.perf_counter() - t0
     for name in pose_sets:
-        run.write_bytes(f"memory_{name.lower()}.png", _plot_map(_rgb_image(mem["rgb"][name]), mem["frame"],
-                                                               {name: mem["tracks"][name]},
-                                                               f"RGB memory, {name} poses ({len(stamps)} frames)"))
+        run.write_bytes(f"memory_{name.lower()}.png", _plot_panels(
+            [(f"RGB memory, {name} poses ({len(stamps)} frames)", _rgb_image(mem["rgb"][name]), mem["frame"], name)],
+            mem["tracks"]))
         if mem["semantic"] is not None:
-            run.write_bytes(f"semmap_{name.lower()}.png",
-                            _plot_map(_semantic_image(mem["semantic"][name]), mem["semantic_frame"],
-                                      {name: mem["tracks"][name]}, f"semantic map (zero-shot), {name} poses"))
+            run.write_bytes(f"semmap_{name.lower()}.png", _plot_panels(
+                [(f"semantic map (zero-shot), {name} poses", _semantic_image(mem["semantic"][name]),
+                  mem["semantic_frame"], name)], mem["tracks"]))
     panels = [(f"RGB memory, {name} poses", _rgb_image(mem["rgb"][name]), mem["frame"], name) for name in pose_sets]
     if mem["semantic"] is not None:
         panels += [(f"semantic map (zero-shot), {name}", _semantic_image(mem["semantic"][name]), mem["semantic_frame"],

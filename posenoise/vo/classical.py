@@ -28,12 +28,14 @@ from posenoise.datasets.agent import ActionSpec, get_spec
 from posenoise.datasets.render import Camera
 from posenoise.errors import PosenoiseError
 from posenoise.geometry import se2_to_se3, se3_to_se2
+from posenoise.metrics import rotation_angle
 from posenoise.noise.poses import commanded_deltas, commanded_trajectory
 
 __all__ = ["OdometryError", "OdometryResult", "commanded_trajectory", "commanded_deltas", "open3d_intrinsic",
            "rgbd_odometry_deltas", "rgbd_odometry_se3"]
 
-_CV_TO_HABITAT = np.diag([1.0, -1.0, -1.0, 1.0])
+# OpenCV camera axes (x right, y down, z forward) <-> Habitat's (x right, y up, z back); its own inverse
+CV_TO_HABITAT = np.diag([1.0, -1.0, -1.0, 1.0])
 
 
 class OdometryError(PosenoiseError, ValueError):
@@ -58,6 +60,28 @@ def open3d_intrinsic(camera: Camera):
 
     return o3d.camera.PinholeCameraIntrinsic(camera.width, camera.height, camera.fx, camera.fy,
                                              camera.width / 2.0 - 0.5, camera.height / 2.0 - 0.5)
+
+
+def _odometry_setup(jacobian: str, max_depth_m: float, max_depth_diff_m: float):
+    """Open3D's ``(OdometryOption, Jacobian term)`` for both odometry functions."""
+    import open3d as o3d
+
+    option = o3d.pipelines.odometry.OdometryOption()
+    option.depth_max = float(max_depth_m)
+    option.depth_diff_max = float(max_depth_diff_m)
+    term = (o3d.pipelines.odometry.RGBDOdometryJacobianFromHybridTerm() if jacobian == "hybrid"
+            else o3d.pipelines.odometry.RGBDOdometryJacobianFromColorTerm())
+    return option, term
+
+
+def _rgbd_image(rgb: np.ndarray, depth: np.ndarray, max_depth_m: float):
+    """One frame as Open3D's ``RGBDImage`` (depth in metres, NaN = invalid, intensity from RGB)."""
+    import open3d as o3d
+
+    d = np.ascontiguousarray(np.nan_to_num(depth.astype(np.float32), nan=0.0))
+    return o3d.geometry.RGBDImage.create_from_color_and_depth(
+        o3d.geometry.Image(np.ascontiguousarray(rgb)), o3d.geometry.Image(d), depth_scale=1.0,
+        depth_trunc=float(max_depth_m), convert_rgb_to_intensity=True)
 
 
 def rgbd_odometry_deltas(rgb: np.ndarray, depth: np.ndarray, actions: np.ndarray, camera: Camera,
@@ -93,18 +117,11 @@ def rgbd_odometry_deltas(rgb: np.ndarray, depth: np.ndarray, actions: np.ndarray
         raise OdometryError(f"jacobian must be 'hybrid' or 'color'. Got {jacobian!r}")
     spec = get_spec(spec)
     intrinsic = open3d_intrinsic(camera)
-    option = o3d.pipelines.odometry.OdometryOption()
-    option.depth_max = float(max_depth_m)
-    option.depth_diff_max = float(max_depth_diff_m)
-    term = (o3d.pipelines.odometry.RGBDOdometryJacobianFromHybridTerm() if jacobian == "hybrid"
-            else o3d.pipelines.odometry.RGBDOdometryJacobianFromColorTerm())
+    option, term = _odometry_setup(jacobian, max_depth_m, max_depth_diff_m)
     commanded = commanded_deltas(acts, spec)
 
     def rgbd(i: int):
-        d = np.ascontiguousarray(np.nan_to_num(depth[i].astype(np.float32), nan=0.0))
-        return o3d.geometry.RGBDImage.create_from_color_and_depth(
-            o3d.geometry.Image(np.ascontiguousarray(rgb[i])), o3d.geometry.Image(d), depth_scale=1.0,
-            depth_trunc=float(max_depth_m), convert_rgb_to_intensity=True)
+        return _rgbd_image(rgb[i], depth[i], max_depth_m)
 
     out = commanded.copy()
     ok = np.zeros(n, dtype=bool)
@@ -112,11 +129,11 @@ def rgbd_odometry_deltas(rgb: np.ndarray, depth: np.ndarray, actions: np.ndarray
     for t in range(n):
         cur = rgbd(t + 1)
         # initial guess: the commanded motion as T_tp1_t in OpenCV axes
-        T_t_tp1 = _CV_TO_HABITAT @ se2_to_se3(commanded[t]) @ _CV_TO_HABITAT
+        T_t_tp1 = CV_TO_HABITAT @ se2_to_se3(commanded[t]) @ CV_TO_HABITAT
         init = np.linalg.inv(T_t_tp1)
         success, T, _ = o3d.pipelines.odometry.compute_rgbd_odometry(prev, cur, intrinsic, init, term, option)
         if success and np.all(np.isfinite(T)):
-            d = se3_to_se2(_CV_TO_HABITAT @ np.linalg.inv(np.asarray(T)) @ _CV_TO_HABITAT)
+            d = se3_to_se2(CV_TO_HABITAT @ np.linalg.inv(np.asarray(T)) @ CV_TO_HABITAT)
             if np.hypot(d[0], d[1]) <= max_step_m and abs(d[2]) <= max_step_rad:  # else: a wrong convergence
                 ok[t] = True
                 out[t] = d
@@ -158,18 +175,11 @@ def rgbd_odometry_se3(rgb: np.ndarray, depth: np.ndarray, intrinsics: tuple[floa
     n, h, w = depth.shape
     fx, fy, cx, cy = (float(x) for x in intrinsics)
     intrinsic = o3d.camera.PinholeCameraIntrinsic(w, h, fx, fy, cx, cy)
-    option = o3d.pipelines.odometry.OdometryOption()
-    option.depth_max = float(max_depth_m)
-    option.depth_diff_max = float(max_depth_diff_m)
+    option, term = _odometry_setup(jacobian, max_depth_m, max_depth_diff_m)
     option.iteration_number_per_pyramid_level = o3d.utility.IntVector([int(i) for i in iterations])
-    term = (o3d.pipelines.odometry.RGBDOdometryJacobianFromHybridTerm() if jacobian == "hybrid"
-            else o3d.pipelines.odometry.RGBDOdometryJacobianFromColorTerm())
 
     def rgbd(i: int):
-        d = np.ascontiguousarray(np.nan_to_num(depth[i].astype(np.float32), nan=0.0))
-        return o3d.geometry.RGBDImage.create_from_color_and_depth(
-            o3d.geometry.Image(np.ascontiguousarray(rgb[i])), o3d.geometry.Image(d), depth_scale=1.0,
-            depth_trunc=float(max_depth_m), convert_rgb_to_intensity=True)
+        return _rgbd_image(rgb[i], depth[i], max_depth_m)
 
     out = np.repeat(np.eye(4)[None], max(n - 1, 0), axis=0)
     ok = np.zeros(max(n - 1, 0), dtype=bool)
@@ -179,7 +189,7 @@ def rgbd_odometry_se3(rgb: np.ndarray, depth: np.ndarray, intrinsics: tuple[floa
         success, T, _ = o3d.pipelines.odometry.compute_rgbd_odometry(prev, cur, intrinsic, np.eye(4), term, option)
         if success and np.all(np.isfinite(T)):
             M = np.linalg.inv(np.asarray(T))
-            angle = np.degrees(np.arccos(np.clip((np.trace(M[:3, :3]) - 1.0) / 2.0, -1.0, 1.0)))
+            angle = np.degrees(rotation_angle(M[:3, :3]))
             if np.linalg.norm(M[:3, 3]) <= max_step_m and angle <= max_step_deg:  # else a wrong convergence
                 out[t], ok[t] = M, True
         prev = cur

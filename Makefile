@@ -4,7 +4,7 @@
 PYTHON ?= python3
 VENV   := .venv
 PY     := $(VENV)/bin/python
-DATA   ?= ../shared/data
+DATA   ?= data
 OUT    ?= runs/demo
 PYTEST_ARGS ?=
 

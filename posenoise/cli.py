@@ -57,9 +57,9 @@ def build_parser() -> argparse.ArgumentParser:
     p_rpe.add_argument("--unit", choices=("frames", "meters"), default="frames",
                        help="unit of --delta: frames or meters of travelled path (default frames)")
     p_rpe.add_argument("--all-pairs", action="store_true", help="use all pairs, not only consecutive ones")
-    p_demo = traj_sub.add_parser("demo", help="evaluate the shared TUM RGB-D trajectories (the current main job)")
-    p_demo.add_argument("--data", default="../shared/data", metavar="DIR",
-                        help="the shared data root holding trajectories/ and tum/ (default ../shared/data)")
+    p_demo = traj_sub.add_parser("demo", help="evaluate the shipped TUM RGB-D trajectories (APE/RPE, cross-checked with evo)")
+    p_demo.add_argument("--data", default="data", metavar="DIR",
+                        help="the data root holding trajectories/ and tum/ (default data, the repository's copy)")
     p_demo.add_argument("--out", default="runs/demo", metavar="DIR", help="output directory (default runs/demo)")
     p_demo.add_argument("--force", action="store_true", help="overwrite the results of an earlier run in --out")
     p_demo.add_argument("--json", action="store_true", help="print the result rows as JSON")
@@ -322,7 +322,7 @@ def build_parser() -> argparse.ArgumentParser:
     s2r.add_argument("--camera", choices=("fr1", "fr2", "fr3"), help="the camera (default: from the folder name)")
     s2r.add_argument("--vo", metavar="DIR", help="learned VO models (posenoise vo train --out DIR) for the learned-VO rows")
     s2r.add_argument("--dvo", metavar="FILE", help="a shipped TUM-format estimate for a reference row "
-                     "(e.g. ../shared/data/trajectories/freiburg1_rpy-dvo_first100.txt)")
+                     "(e.g. data/trajectories/freiburg1_rpy-dvo_first100.txt)")
     s2r.add_argument("--ego", metavar="DIR", help="a learned egocentric encoder (posenoise ego train) for the semantic map")
     s2r.add_argument("--mapper", metavar="DIR", help="a semantic mapper (posenoise semmap train) for the semantic map")
     s2r.add_argument("--noise", default="LoCoBot:ILQR:1.0", metavar="ROBOT:CTRL:MULT",

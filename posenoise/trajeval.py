@@ -1,6 +1,6 @@
 """Trajectory evaluation jobs: one APE / RPE evaluation written to a run directory, and the demo.
 
-The demo evaluates the real TUM RGB-D trajectories shipped in ``shared/data`` (ORB-SLAM on
+The demo evaluates the real TUM RGB-D trajectories shipped in the repository's ``data/`` (ORB-SLAM on
 fr2/desk, RGBDSLAM on fr1/xyz, DVO on the first 100 frames of fr1/rpy) with APE (no alignment,
 SE(3), Sim(3)) and RPE (1 and 10 frames), and, where evo is installed, recomputes every figure
 with evo in the same run and reports the difference.
@@ -124,7 +124,7 @@ def write_evaluation(run: RunDir, result: PoseErrorResult, spec: EvalSpec, *, st
     plot_evaluation(result, run.artifact(f"{stem}.png"), title)
 
 
-# (label, reference file, estimate file) relative to the shared data root.
+# (label, reference file, estimate file) relative to the data root.
 DEMO_PAIRS = (
     ("fr2_desk_ORB", "trajectories/fr2_desk_groundtruth.txt", "trajectories/fr2_desk_ORB.txt"),
     ("fr1_xyz_RGBDSLAM", "trajectories/freiburg1_xyz-groundtruth.txt", "trajectories/freiburg1_xyz-rgbdslam.txt"),
@@ -141,7 +141,7 @@ DEMO_SPECS = (
 
 
 def run_demo(data_dir: str | os.PathLike, out: str | os.PathLike, *, force: bool = False) -> list[dict[str, Any]]:
-    """Evaluate the shared TUM trajectories; write ``results.json``, CSVs and plots into ``out``."""
+    """Evaluate the shipped TUM trajectories under ``data_dir``; write ``results.json``, CSVs and plots into ``out``."""
     data = Path(data_dir)
     pairs = [(label, data / r, data / e) for label, r, e in DEMO_PAIRS]
     missing = [str(p) for _, r, e in pairs for p in (r, e) if not p.is_file()]

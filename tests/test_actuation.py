@@ -19,14 +19,14 @@ N = 40_000
 ACTIONS = (Action.MOVE_FORWARD, Action.TURN_LEFT, Action.TURN_RIGHT)
 
 
-def test_transcribed_table_matches_the_shared_json(data_dir):
-    shared = json.loads((data_dir / "noise" / "pyrobot_noise_models.json").read_text())
+def test_transcribed_table_matches_the_shipped_json(noise_data_dir):
+    shipped = json.loads((noise_data_dir / "pyrobot_noise_models.json").read_text())
     for robot in ROBOTS:
         for controller in CONTROLLERS:
             for kind in ("linear_motion", "rotational_motion"):
                 for part in ("linear", "rotation"):
                     ours = PYROBOT_NOISE_MODELS[robot][controller][kind][part]
-                    assert [list(x) for x in ours] == shared[robot][controller][kind][part]
+                    assert [list(x) for x in ours] == shipped[robot][controller][kind][part]
 
 
 def test_truncated_moments_by_hand():

@@ -104,8 +104,8 @@ def test_bad_numbers_exit_2_before_writing(made, tmp_path, capsys, argv, message
     assert not (tmp_path / "o").exists()
 
 
-def test_preview_with_sensor_noise(made, tmp_path, capsys, data_dir, monkeypatch):
-    monkeypatch.setenv("POSENOISE_REDWOOD_TABLE", str(data_dir / "noise" / "redwood-depth-dist-model.npy"))
+def test_preview_with_sensor_noise(made, tmp_path, capsys, noise_data_dir, monkeypatch):
+    monkeypatch.setenv("POSENOISE_REDWOOD_TABLE", str(noise_data_dir / "redwood-depth-dist-model.npy"))
     scene = str(made / "scenes" / "house_0000.json")
     out = tmp_path / "noisy.png"
     assert main(["sim", "preview", scene, "--size", "32", "--rgb-noise", "gaussian", "--depth-noise", "redwood",

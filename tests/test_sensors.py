@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import pickle
 from pathlib import Path
 
@@ -34,9 +35,13 @@ from posenoise.noise.sensors import (
 RGB_NAMES = sorted(RGB_MODELS)
 
 
+# sha256 of habitat-sim's data/redwood-depth-dist-model.npy (float32 (80, 400), 128 000 bytes of data)
+REDWOOD_TABLE_SHA256 = "345ee38e74917497ee997b8c4d6d1f0442149a84d8baa1ced960467396752dea"
+
+
 @pytest.fixture(scope="module")
-def table_path(data_dir: Path) -> Path:
-    return data_dir / "noise" / REDWOOD_TABLE_FILENAME
+def table_path(noise_data_dir: Path) -> Path:
+    return noise_data_dir / REDWOOD_TABLE_FILENAME
 
 
 @pytest.fixture(scope="module")
@@ -374,28 +379,31 @@ def test_bad_table_files_raise_with_the_path(tmp_path):
 
 def test_default_table_path_search_order(tmp_path, monkeypatch, table_path):
     monkeypatch.delenv("POSENOISE_REDWOOD_TABLE", raising=False)
-    monkeypatch.delenv("POSENOISE_SHARED_DATA", raising=False)
-    # The repository root's ../shared/data (the tests' own data) is found from anywhere.
+    monkeypatch.delenv("POSENOISE_DATA", raising=False)
+    # The package's own copy is found from anywhere, and it is the file an installed package ships.
     monkeypatch.chdir(tmp_path)
-    assert default_redwood_table_path().resolve() == table_path.resolve()
-    # $POSENOISE_SHARED_DATA, then $POSENOISE_REDWOOD_TABLE, take precedence.
-    shared = tmp_path / "data"
-    (shared / "noise").mkdir(parents=True)
-    np.save(shared / "noise" / REDWOOD_TABLE_FILENAME, np.load(table_path))
-    monkeypatch.setenv("POSENOISE_SHARED_DATA", str(shared))
-    assert default_redwood_table_path() == shared / "noise" / REDWOOD_TABLE_FILENAME
+    packaged = Path(sensors.__file__).resolve().parent / "data" / REDWOOD_TABLE_FILENAME
+    assert default_redwood_table_path().resolve() == packaged
+    # byte for byte habitat-sim's data/redwood-depth-dist-model.npy
+    assert hashlib.sha256(packaged.read_bytes()).hexdigest() == REDWOOD_TABLE_SHA256
+    # $POSENOISE_DATA, then $POSENOISE_REDWOOD_TABLE, take precedence.
+    root = tmp_path / "data"
+    (root / "noise").mkdir(parents=True)
+    np.save(root / "noise" / REDWOOD_TABLE_FILENAME, np.load(table_path))
+    monkeypatch.setenv("POSENOISE_DATA", str(root))
+    assert default_redwood_table_path() == root / "noise" / REDWOOD_TABLE_FILENAME
     own = tmp_path / "own.npy"
     np.save(own, np.load(table_path))
     monkeypatch.setenv("POSENOISE_REDWOOD_TABLE", str(own))
     assert default_redwood_table_path() == own
     # None found: the error names every place looked at.
     monkeypatch.setenv("POSENOISE_REDWOOD_TABLE", str(tmp_path / "gone.npy"))
-    monkeypatch.setenv("POSENOISE_SHARED_DATA", str(tmp_path / "nodata"))
-    monkeypatch.setattr(sensors, "__file__", str(tmp_path / "fake" / "posenoise" / "noise" / "sensors.py"))
+    monkeypatch.setenv("POSENOISE_DATA", str(tmp_path / "nodata"))
+    monkeypatch.setattr(sensors, "PACKAGE_DATA", tmp_path / "fake" / "posenoise" / "noise" / "data")
     with pytest.raises(SensorNoiseError) as info:
         default_redwood_table_path()
     msg = str(info.value)
-    for place in ("gone.npy", "nodata", str(tmp_path / ".." / "shared"), str(tmp_path / "fake" / ".." / "shared")):
+    for place in ("gone.npy", "nodata", str(tmp_path / "fake" / "posenoise" / "noise" / "data")):
         assert place in msg, place
     with pytest.raises(SensorNoiseError, match="was not found"):
         depth_noise_model()

@@ -29,9 +29,9 @@ Models (source: facebookresearch/habitat-sim, ``src_python/habitat_sim/sensors/n
                      pixel jitter, 10 m range limit and disparity quantisation (see
                      :func:`redwood_depth_noise`).
 
-The Redwood table is data (``shared/data/noise/redwood-depth-dist-model.npy``, never copied into the
-repository): load it with :func:`load_redwood_table` (default location:
-:func:`default_redwood_table_path`) and pass it in.
+The Redwood table is data: habitat-sim's ``data/redwood-depth-dist-model.npy`` (MIT licence; the
+model of Choi et al., CVPR 2015), shipped as package data in ``posenoise/noise/data/``. Load it with
+:func:`load_redwood_table` (default location: :func:`default_redwood_table_path`) and pass it in.
 """
 
 from __future__ import annotations
@@ -92,6 +92,8 @@ REDWOOD_DISPARITY_STEPS = 8.0  # disparity quantised to 1/8
 REDWOOD_MAX_DEPTH_M = 10.0  # samples at or beyond this depth read 0
 REDWOOD_TABLE_FILENAME = "redwood-depth-dist-model.npy"
 REDWOOD_TABLE_ENV = "POSENOISE_REDWOOD_TABLE"
+DATA_ENV = "POSENOISE_DATA"  # another data root: its noise/ folder is looked at before the package data
+PACKAGE_DATA = Path(__file__).resolve().parent / "data"  # the noise tables shipped with the package
 _REDWOOD_GRID = (80, 80, 5)  # rows of 6 px x columns of 8 px over 480 x 640, x 5 depth bins
 _REDWOOD_SENSOR_WH = (640, 480)
 _REDWOOD_MIN_FACTOR = 1e-5  # factors below this mark cells without a measurement: output 0
@@ -290,29 +292,25 @@ def default_redwood_table_path() -> Path:
     """Where the Redwood table is, first match of:
 
     1. ``$POSENOISE_REDWOOD_TABLE`` (a path to the ``.npy`` file);
-    2. ``$POSENOISE_SHARED_DATA/noise/redwood-depth-dist-model.npy``;
-    3. ``../shared/data/noise/redwood-depth-dist-model.npy`` relative to the current directory;
-    4. the same relative to the repository root (the parent of the ``posenoise`` package directory).
+    2. ``$POSENOISE_DATA/noise/redwood-depth-dist-model.npy`` (another data root);
+    3. the copy shipped with the package, ``posenoise/noise/data/redwood-depth-dist-model.npy``.
 
     Raises:
         SensorNoiseError: none of these is a file; the message lists every place looked at.
     """
-    relative = Path("..", "shared", "data", "noise", REDWOOD_TABLE_FILENAME)
     candidates: list[tuple[str, Path]] = []
     if os.environ.get(REDWOOD_TABLE_ENV):
         candidates.append((f"${REDWOOD_TABLE_ENV}", Path(os.environ[REDWOOD_TABLE_ENV])))
-    if os.environ.get("POSENOISE_SHARED_DATA"):
-        candidates.append(("$POSENOISE_SHARED_DATA",
-                           Path(os.environ["POSENOISE_SHARED_DATA"]) / "noise" / REDWOOD_TABLE_FILENAME))
-    candidates.append(("current directory", Path.cwd() / relative))
-    candidates.append(("repository root", Path(__file__).resolve().parents[2] / relative))
+    if os.environ.get(DATA_ENV):
+        candidates.append((f"${DATA_ENV}", Path(os.environ[DATA_ENV]) / "noise" / REDWOOD_TABLE_FILENAME))
+    candidates.append(("package data", PACKAGE_DATA / REDWOOD_TABLE_FILENAME))
     for _, path in candidates:
         if path.is_file():
             return path
     looked = "; ".join(f"{path} ({origin})" for origin, path in candidates)
     raise SensorNoiseError(f"the Redwood depth-noise table {REDWOOD_TABLE_FILENAME} was not found. Looked at: "
-                           f"{looked}. Set {REDWOOD_TABLE_ENV} to the file or POSENOISE_SHARED_DATA to the "
-                           f"shared/data folder")
+                           f"{looked}. Set {REDWOOD_TABLE_ENV} to the file or {DATA_ENV} to a data root "
+                           f"holding noise/{REDWOOD_TABLE_FILENAME}")
 
 
 def _check_table(table: np.ndarray, *, source: str = "the Redwood table") -> np.ndarray:

@@ -29,9 +29,10 @@ test-slow: $(STAMP)
 	$(PY) -m pytest -m slow $(PYTEST_ARGS)
 
 # The main job: `posenoise reproduce` (the EMQA pose-noise study: Table 2, Fig. 8, the sweep and
-# report.md; resumable, so a second `make demo` skips the finished stages) at PROFILE (quick: about
-# 25-30 minutes on 2 cores; CI runs PROFILE=smoke), after the real-data trajectory evaluation (APE/RPE
-# of the TUM RGB-D trajectories in $(DATA), cross-checked against evo); then the Sim2Real check on the
+# report.md; resumable, so a second `make demo` skips the finished stages; a progress bar per long
+# stage, plain progress lines in a log) at PROFILE (quick: 28.5-43.6 minutes on the 2-core hosts
+# measured; CI runs PROFILE=smoke), after the real-data trajectory evaluation (APE/RPE of the TUM RGB-D
+# trajectories in $(DATA), the repository's data/ by default, cross-checked against evo); then the Sim2Real check on the
 # 30 real fr1_rpy frames (Open3D, the study's learned VO, DVO and zero motion against motion capture;
 # memories from GT and noisy poses), a preview picture of a held-out house and the render, VO-training
 # and memory benchmarks.
@@ -40,7 +41,7 @@ PROFILE ?= quick
 S2R_SEMANTIC = $(if $(wildcard $(QA_OUT)/ego/model.pt),$(if $(wildcard $(QA_OUT)/semmap_learned/model.pt),--ego $(QA_OUT)/ego --mapper $(QA_OUT)/semmap_learned))
 demo: $(STAMP)
 	$(VENV)/bin/posenoise traj demo --data $(DATA) --out $(OUT)/traj --force
-	$(VENV)/bin/posenoise reproduce --profile $(PROFILE) --out $(OUT)/study --quiet
+	$(VENV)/bin/posenoise reproduce --profile $(PROFILE) --out $(OUT)/study
 	$(VENV)/bin/posenoise sim2real --tum $(DATA)/tum/fr1_rpy_first30 --every 1 --blur 0 --vo $(OUT)/study/vo/emqa \
 		--dvo $(DATA)/trajectories/freiburg1_rpy-dvo_first100.txt $(S2R_SEMANTIC) --out $(OUT)/sim2real --force
 	$(VENV)/bin/posenoise sim preview $(OUT)/study/data/scenes_test/house_0000.json --tour $(OUT)/study/data/tours_test/house_0000_tour.json --out $(OUT)/preview.png

@@ -1,7 +1,7 @@
 """posenoise: visual odometry and pose-noise robustness of embodied scene memory.
 
 Layers (imports point one way): ``geometry``, ``metrics``, ``config`` <- ``datasets`` <- ``noise``,
-``vo`` <- ``robustness`` <- ``cli``. See DESIGN.md and the README.
+``vo`` <- ``robustness`` <- ``cli``. See docs/architecture.md.
 """
 
 from importlib import metadata as _metadata

@@ -1,6 +1,6 @@
 """Configuration: dataclasses, the profiles smoke | quick | paper, YAML files and ``--set`` overrides.
 
-The dataclass defaults are the paper's sizes (ANCHORS.md), so each fact lives here once; a profile
+The dataclass defaults are the papers' sizes (EMQA, SMNet, PointNav-VO; each section says which), so each fact lives here once; a profile
 is a YAML file of overrides in ``posenoise/configs/`` that scales them down (``smoke`` for tests
 and CI, ``quick`` for the README's main job on a 2-core laptop). Resolution order::
 
@@ -72,7 +72,7 @@ def _positive(obj: Any, *names: str) -> None:
 
 @dataclass
 class SimConfig:
-    """Embedded simulator: camera and action spec (ANCHORS.md section 2)."""
+    """Embedded simulator: camera and action spec (EMQA's and SMNet's tours)."""
 
     section = "sim"
     image_width: int = 640
@@ -93,7 +93,7 @@ class SimConfig:
 
 @dataclass
 class VOConfig:
-    """Learned VO training (ANCHORS.md section 4: PointNav-VO recipe, EMQA's sizes)."""
+    """Learned VO training (PointNav-VO recipe, Zhao et al. ICCV 2021; EMQA's sizes)."""
 
     section = "vo"
     image_width: int = 320
@@ -115,7 +115,7 @@ class VOConfig:
 
 @dataclass
 class MemoryConfig:
-    """Scene memory (ANCHORS.md section 5: SMNet)."""
+    """Scene memory (SMNet, Cartillier et al. AAAI 2021)."""
 
     section = "memory"
     cell_size_m: float = 0.02
@@ -130,7 +130,7 @@ class MemoryConfig:
 
 @dataclass
 class EgoConfig:
-    """The learned egocentric encoder (our stand-in for SMNet's RedNet, ANCHORS.md section 5)."""
+    """The learned egocentric encoder (our stand-in for SMNet's RedNet, Cartillier et al. AAAI 2021)."""
 
     section = "ego"
     image_width: int = 640
@@ -152,7 +152,7 @@ class EgoConfig:
 
 @dataclass
 class QAConfig:
-    """LingUNet question answering (ANCHORS.md section 6)."""
+    """LingUNet question answering (EMQA, Datta et al. CVPR 2022)."""
 
     section = "qa"
     question_dim: int = 64
@@ -172,7 +172,7 @@ class QAConfig:
 
 @dataclass
 class StudyConfig:
-    """The pose-noise study of ``posenoise reproduce`` (EMQA supplementary section 6, ANCHORS.md section 1).
+    """The pose-noise study of ``posenoise reproduce`` (EMQA supplementary section 6).
 
     Houses and tours are generated (``train_houses`` with ``short_tours`` short tours each for training,
     ``test_houses`` held out); ``noise`` is EMQA's Noise1x (``[ROBOT/]CTRL[:MULT]``), also the actuation
@@ -327,7 +327,7 @@ def _parse_override(text: str) -> dict[str, Any]:
     key, sep, raw = text.partition("=")
     key = key.strip()
     if not sep or not key or any(not part for part in key.split(".")):
-        raise ConfigError(f"--set expects key=value with a dotted key such as vo.epochs=3. Got {text!r}")
+        raise ConfigError(f"expects key=value with a dotted key such as vo.epochs=3. Got {text!r}", param="overrides")
     try:
         value = yaml.safe_load(raw) if raw.strip() else ""
     except yaml.YAMLError:

@@ -1,6 +1,6 @@
 """Poses in Habitat's frame: SE(2) algebra, SE(3) lifts, quaternions, trajectories and their files.
 
-Convention (Habitat, see DESIGN.md):
+Convention (Habitat's):
     world: x right, y up; at yaw 0 the agent looks along -z.
     SE(2) pose ``(x, z, yaw)``: position on the ground plane in metres, yaw in radians,
     counter-clockwise about +y (``turn_left`` increases yaw).
@@ -34,6 +34,11 @@ if TYPE_CHECKING:  # gtsam is imported lazily: only the conversions need it.
     import gtsam
 
 __all__ = [
+    "CV_TO_HABITAT",
+    "camera_motions",
+    "lift_planar",
+    "planar_motions",
+    "chain",
     "GeometryError",
     "TrajectoryFileError",
     "wrap_angle",
@@ -636,3 +641,34 @@ def read_trajectory(path: str | os.PathLike, *, fmt: str = "tum") -> Trajectory:
     if fmt == "kitti":
         return read_kitti(path)
     raise TrajectoryFileError(f"unknown trajectory format {fmt!r}; expected 'tum' or 'kitti'")
+
+
+# ---- camera motions (SE(3), OpenCV camera axes) ---------------------------------------------
+
+CV_TO_HABITAT = np.diag([1.0, -1.0, -1.0, 1.0])
+"""OpenCV camera axes (x right, y down, z forward) <-> Habitat's (x right, y up, z backward); its own inverse."""
+
+
+def camera_motions(poses: np.ndarray) -> np.ndarray:
+    """``(N - 1, 4, 4)`` ``T_t_tp1 = P_t^-1 P_t+1`` of ``(N, 4, 4)`` poses."""
+    return se3_inverse(poses[:-1]) @ poses[1:]
+
+
+def lift_planar(deltas: np.ndarray) -> np.ndarray:
+    """``(T, 3)`` ``(dx, dz, dyaw)`` in the camera's plane (Habitat axes) -> ``(T, 4, 4)`` camera motions (OpenCV)."""
+    return CV_TO_HABITAT @ se2_to_se3(np.asarray(deltas, dtype=np.float64)) @ CV_TO_HABITAT
+
+
+def chain(start: np.ndarray, motions: np.ndarray) -> np.ndarray:
+    """``(T + 1, 4, 4)`` poses ``P_0 = start``, ``P_t+1 = P_t M_t``."""
+    out = np.empty((motions.shape[0] + 1, 4, 4))
+    out[0] = start
+    for t, m in enumerate(motions):
+        out[t + 1] = out[t] @ m
+    return out
+
+
+def planar_motions(motions: np.ndarray) -> np.ndarray:
+    """``(T, 4, 4)`` camera motions (OpenCV axes) -> ``(T, 3)`` ``(dx, dz, dyaw)`` in the camera's own x-z
+    plane (Habitat axes); the inverse of :func:`lift_planar` for planar motions."""
+    return se3_to_se2(CV_TO_HABITAT @ motions @ CV_TO_HABITAT)

@@ -5,7 +5,7 @@ recall / precision (EMQA).
 APE and RPE follow evo 1.38 (``evo/core/sync.py``, ``geometry.py``, ``filters.py``,
 ``metrics.py``) step for step, vectorised, so their figures agree with ``evo_ape`` / ``evo_rpe``
 to rounding; the tests run evo beside them. The EMQA per-axis RMSE follows the authors'
-evaluation script (ANCHORS.md section 1).
+evaluation script (EMQA supplementary, section 6).
 
 Every function is a pure function of arrays or :class:`~posenoise.geometry.Trajectory` records.
 """
@@ -457,7 +457,7 @@ def emqa_rmse(gt_tours: Sequence[np.ndarray], est_tours: Sequence[np.ndarray]) -
     """Per-axis RMSE between ground-truth and estimated SE(2) poses, EMQA protocol.
 
     Per tour, per step the squared error of x, z and the wrapped heading; per tour RMSE =
-    sqrt(mean over steps); the result is the mean of the per-tour RMSEs (ANCHORS.md section 1,
+    sqrt(mean over steps); the result is the mean of the per-tour RMSEs (EMQA supplementary, section 6;
     from the authors' evaluation script).
 
     Args:

@@ -145,10 +145,10 @@ def open_run(out: str | os.PathLike, *, experiment: str, config: Config | None =
     """
     path = Path(out)
     if path.exists() and not path.is_dir():
-        raise RunError(f"--out {path}: exists and is not a directory")
+        raise RunError(f"{path}: exists and is not a directory", param="out")
     if (path / "results.json").exists() and not force:
-        raise RunError(f"--out {path}: holds the results of an earlier run; pass --force to overwrite them "
-                       f"or choose another directory")
+        raise RunError(f"{path}: holds the results of an earlier run; pass `force` to overwrite them "
+                       f"or choose another directory", param="out")
     path.mkdir(parents=True, exist_ok=True)
     # A forced re-run first removes the old results, so a crash never leaves them beside the new config.
     (path / "results.json").unlink(missing_ok=True)

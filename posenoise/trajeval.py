@@ -8,7 +8,6 @@ with evo in the same run and reports the difference.
 
 from __future__ import annotations
 
-import io
 import logging
 import os
 from dataclasses import dataclass
@@ -18,6 +17,7 @@ from typing import Any
 import numpy as np
 
 from posenoise._io import atomic_write_bytes
+from posenoise.figures import png_bytes
 from posenoise.geometry import Trajectory, read_trajectory
 from posenoise.metrics import Align, DeltaUnit, MetricsError, PoseErrorResult, ape, rpe
 from posenoise.runs import RunDir, open_run
@@ -113,9 +113,7 @@ def plot_evaluation(result: PoseErrorResult, path: Path, title: str) -> Path:
     ax_err.legend(fontsize=8)
     ax_err.set_title(f"{result.metric.upper()}, {result.pairs} pairs")
     fig.suptitle(title, fontsize=10)
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=110)
-    return atomic_write_bytes(path, buf.getvalue())
+    return atomic_write_bytes(path, png_bytes(fig, dpi=110))
 
 
 def write_evaluation(run: RunDir, result: PoseErrorResult, spec: EvalSpec, *, stem: str, title: str) -> None:
@@ -146,7 +144,7 @@ def run_demo(data_dir: str | os.PathLike, out: str | os.PathLike, *, force: bool
     pairs = [(label, data / r, data / e) for label, r, e in DEMO_PAIRS]
     missing = [str(p) for _, r, e in pairs for p in (r, e) if not p.is_file()]
     if missing:
-        raise MetricsError(f"--data {data}: missing trajectory files: {', '.join(missing)}")
+        raise MetricsError(f"{data}: missing trajectory files: {', '.join(missing)}", param="data_dir")
     run = open_run(out, experiment="traj_demo", force=force, data=str(data))
     rows = []
     for label, ref_path, est_path in pairs:

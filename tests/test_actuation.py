@@ -30,7 +30,7 @@ def test_transcribed_table_matches_the_shipped_json(noise_data_dir):
 
 
 def test_truncated_moments_by_hand():
-    # Symmetric +-3 sigma: mean unchanged, variance 0.97334 sigma^2 (ANCHORS.md section 3).
+    # Symmetric +-3 sigma: mean unchanged, variance 0.97334 sigma^2 (scipy's truncnorm moments).
     m, v = truncated_moments(np.array(0.5), np.array(2.0), np.array(-3.0), np.array(3.0))
     z = norm.cdf(3) - norm.cdf(-3)
     assert float(m) == pytest.approx(0.5)
@@ -78,7 +78,7 @@ def test_lower_bounds_and_sign_conventions():
     m2, v2 = LoCoBotNoise("LoCoBot", "ILQR", 2.0).moments(1, spec)
     np.testing.assert_allclose(m2, 2 * m1)
     np.testing.assert_allclose(v2, 4 * v1)
-    # emqa's 0.10 m forward step: the along-track noise is cut at -1.4 sigma, mean 0.026 m (ANCHORS).
+    # emqa's 0.10 m forward step: the along-track noise is cut at -1.4 sigma, mean 0.026 m (habitat-sim's lower bound).
     m, _ = LoCoBotNoise("LoCoBot", "ILQR", 1.0).moments(1, spec)
     assert m[0] == pytest.approx(0.026, abs=5e-4)
     assert np.all(LoCoBotNoise("LoCoBot", "ILQR", 0.0).sample_many(np.full(10, 1), spec, rng) == 0)
@@ -116,3 +116,26 @@ def test_same_seed_same_noise_and_errors():
         LoCoBotNoise("LoCoBot", "PID")
     with pytest.raises(ActuationNoiseError, match=">= 0"):
         LoCoBotNoise(multiplier=-0.5)
+
+
+def test_noise_spec_parses_scales_and_prints_back():
+    n = LoCoBotNoise.parse("ILQR:0.5")
+    assert (n.robot, n.controller, n.multiplier) == ("LoCoBot", "ILQR", 0.5)
+    n = LoCoBotNoise.parse("LoCoBot-Lite/Proportional")
+    assert (n.robot, n.controller, n.multiplier) == ("LoCoBot-Lite", "Proportional", 1.0)
+    assert str(LoCoBotNoise.parse("ILQR:1.0").scaled(0.5)) == "LoCoBot/ILQR:0.5"
+    assert str(LoCoBotNoise.parse("LoCoBot-Lite/Movebase:2").scaled(1.5)) == "LoCoBot-Lite/Movebase:3"
+    for text in ("ILQR", "LoCoBot/ILQR:0.25", "LoCoBot-Lite/Movebase:2"):
+        n = LoCoBotNoise.parse(text)
+        assert LoCoBotNoise.parse(str(n)) == n and hash(LoCoBotNoise.parse(str(n))) == hash(n)
+    assert LoCoBotNoise.parse("ILQR:1") != LoCoBotNoise.parse("ILQR:2")
+
+
+@pytest.mark.parametrize("bad, why", [("ILQR:x", "multiplier after ':' must be a number"),
+                                      ("Nope:1", "unknown controller 'Nope'"), ("Mars/ILQR:1", "unknown robot 'Mars'"),
+                                      ("ILQR:-1", "must be >= 0"), ("", "expected \\[ROBOT/\\]CONTROLLER"),
+                                      ("LoCoBot:ILQR:1", "multiplier after ':' must be a number")])
+def test_bad_noise_specs_say_what_was_expected_and_name_no_flag(bad, why):
+    with pytest.raises(ActuationNoiseError, match=why) as info:
+        LoCoBotNoise.parse(bad)
+    assert "--" not in str(info.value)

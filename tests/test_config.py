@@ -10,7 +10,7 @@ from posenoise import config as c
 def test_profiles_resolve_and_scale():
     smoke, quick, paper = (c.load_config(p) for p in c.PROFILES)
     assert (smoke.profile, quick.profile, paper.profile) == ("smoke", "quick", "paper")
-    # The paper profile is the dataclass defaults: the paper's sizes (ANCHORS.md).
+    # The paper profile is the dataclass defaults: the papers' sizes.
     assert c.config_to_dict(paper) == c.config_to_dict(c.Config(profile="paper"))
     assert (paper.vo.image_width, paper.vo.image_height, paper.vo.train_pairs_per_action) == (320, 240, 100_000)
     assert (paper.memory.cell_size_m, paper.memory.crop_cells, paper.memory.memory_dim) == (0.02, 250, 256)
@@ -44,13 +44,14 @@ def test_user_file(tmp_path):
         ("sim.hfov_deg=200", "hfov_deg must be < 180"),
         ("sim.action_spec=fast", "action_spec must be 'emqa' or 'pointnav'"),
         ("vo=3", "vo must be a mapping"),
-        ("epochs", "--set expects key=value"),
-        ("vo..epochs=3", "--set expects key=value"),
+        ("epochs", "expects key=value"),
+        ("vo..epochs=3", "expects key=value"),
     ],
 )
 def test_bad_overrides(override, message):
-    with pytest.raises(c.ConfigError, match=message):
+    with pytest.raises(c.ConfigError, match=message) as info:
         c.load_config("smoke", overrides=[override])
+    assert "--" not in str(info.value)  # the CLI names the flag (param "overrides" is --set)
 
 
 def test_bad_files(tmp_path):

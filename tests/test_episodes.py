@@ -1,4 +1,4 @@
-"""Episodes (posenoise.robustness.episodes): one tour's memory inputs and targets, built, saved, read back."""
+"""Episodes (posenoise.emqa.episodes): one tour's memory inputs and targets, built, saved, read back."""
 
 from __future__ import annotations
 
@@ -10,8 +10,9 @@ from posenoise.datasets.houses import generate_house
 from posenoise.datasets.navigation import build_navgrid
 from posenoise.datasets.render import Camera
 from posenoise.datasets.tours import generate_tour, short_tours
-from posenoise.robustness.episodes import EpisodeError, build_episode, load_episode, save_episode
-from posenoise.robustness.memory import build_memory
+from posenoise.emqa.episodes import EpisodeError, build_episode, load_episode, save_episode
+from posenoise.emqa.memory import build_memory
+from posenoise.robustness.pose_sources import tour_poses
 
 
 @pytest.fixture(scope="module")
@@ -26,8 +27,8 @@ def test_gt_episode_round_trip_and_memory(house, tmp_path):
     scene, grid, tour = house
     short = short_tours(tour, length=30, count=1, seed=0)[0]
     cam = Camera(32, 32, 90.0)
-    ep = build_episode(short, scene, grid, pose_source="gt", camera=cam, cell_size_m=0.1, crop_cells=48,
-                       rng=np.random.default_rng(0), min_instance_pixels=10)
+    ep = build_episode(short, scene, truth=short.poses, estimate=short.poses, pose_source="gt", camera=cam,
+                       cell_size_m=0.1, crop_cells=48, min_instance_pixels=10)
     assert ep.map_frame.shape == (48, 48) and ep.pose_rmse_m == 0.0
     assert ep.selected.shape == (len(ep.projection), 13) and ep.labels.shape == (len(ep.projection),)
     np.testing.assert_array_equal(ep.selected.argmax(1).numpy(), ep.labels)  # oracle one-hot of the true labels
@@ -52,12 +53,21 @@ def test_noisy_episode_moves_the_memory_not_the_gt(house):
     short = short_tours(tour, length=30, count=1, seed=0)[0]
     cam = Camera(32, 32, 90.0)
     kw = dict(camera=cam, cell_size_m=0.1, crop_cells=None, min_instance_pixels=10)
-    gt = build_episode(short, scene, grid, pose_source="gt", rng=np.random.default_rng(0), **kw)
-    noisy = build_episode(short, scene, grid, pose_source="independent:ILQR:2.0", rng=np.random.default_rng(0), **kw)
+    gt = build_episode(short, scene, truth=short.poses, estimate=short.poses, pose_source="gt", **kw)
+    track = tour_poses("independent:ILQR:2.0", short, grid, np.random.default_rng(0))
+    noisy = build_episode(short, scene, truth=track.truth, estimate=track.estimate, pose_source=track.source, **kw)
     assert noisy.pose_rmse_m > 0.01
     np.testing.assert_array_equal(noisy.gt_semantic, gt.gt_semantic)  # whole-house grid: same GT
     assert noisy.questions == gt.questions  # same true frames, same questions
     assert not torch.equal(torch.unique(noisy.projection.cell), torch.unique(gt.projection.cell))
+
+
+def test_poses_of_the_wrong_shape_are_refused(house):
+    scene, grid, tour = house
+    short = short_tours(tour, length=30, count=1, seed=0)[0]
+    with pytest.raises(EpisodeError, match=r"truth and estimate must be \(\d+, 3\) poses\. Got \(\d+, 3\) and \(\d+, 3\)"):
+        build_episode(short, scene, truth=short.poses, estimate=short.poses[:-1], pose_source="gt",
+                      camera=Camera(32, 32, 90.0), cell_size_m=0.1, crop_cells=None)
 
 
 def test_bad_episode_files_name_themselves(tmp_path):
@@ -81,7 +91,7 @@ def test_memory_build_cli_and_its_errors(tmp_path, capsys):
     out = capsys.readouterr().out
     assert "2 episodes in" in out and "32x32 cells" in out  # smoke: crops of memory.crop_cells = 32
     files = sorted((tmp_path / "mem").glob("*.npz"))
-    assert len(files) == 2 and load_episode(files[0]).pose_source == "independent:ILQR:1.0"
+    assert len(files) == 2 and load_episode(files[0]).pose_source == "independent:LoCoBot/ILQR:1"  # normalised
     for bad, msg in ((["--pose", "noisy"], "unknown pose source 'noisy'"),
                      (["--features", "learned:" + str(tmp_path / "nothing")], "nothing does not exist"),
                      (["--features", "rednet"], "expected 'oracle' or 'learned:DIR'")):

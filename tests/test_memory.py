@@ -1,4 +1,4 @@
-"""Scene memory (posenoise.robustness.memory): projection against analytic scenes and an independent
+"""Scene memory (posenoise.emqa.memory): projection against analytic scenes and an independent
 numpy implementation, the highest point per cell, the update rules, the temporal bits, bad input."""
 
 from __future__ import annotations
@@ -14,7 +14,7 @@ from posenoise.datasets.navigation import build_navgrid
 from posenoise.datasets.render import Camera, Renderer
 from posenoise.datasets.scenes import CAMERA_HEIGHT_M
 from posenoise.datasets.topdown import MapFrame, map_frame_for_scene, observed_mask
-from posenoise.robustness.memory import (SceneMemoryError, bare_scatter, build_memory, crop_frame, project_frames,
+from posenoise.emqa.memory import (SceneMemoryError, bare_scatter, build_memory, crop_frame, project_frames,
                                          restrict, temporal_segments)
 
 CAM = Camera(32, 24, 90.0)
@@ -100,7 +100,7 @@ def test_observed_mask_equals_the_cells_hit_by_an_independent_projection():
     assert ref.sum() > 100
     np.testing.assert_array_equal(mem.observed.numpy(), ref)
     # chunking (frames x cells beyond one dense buffer) changes nothing
-    import posenoise.robustness.memory as M
+    import posenoise.emqa.memory as M
     old = M._DENSE_LIMIT
     try:
         M._DENSE_LIMIT = frame.rows * frame.cols * 5
@@ -237,7 +237,7 @@ def test_bad_input_is_a_clear_error():
 
 
 def test_oracle_features_are_one_hot_and_label_noise_has_its_rate():
-    from posenoise.robustness.features import FeatureError, oracle_features
+    from posenoise.emqa.features import FeatureError, oracle_features
 
     rng = np.random.default_rng(0)
     sem = rng.integers(0, 13, size=(4, 50, 60)).astype(np.uint8)
@@ -276,7 +276,7 @@ def test_memory_bench_cli(capsys):
 
 def test_ego_train_smoke_writes_a_loadable_encoder_and_bad_files_name_themselves(tmp_path, capsys):
     from posenoise.cli import main
-    from posenoise.robustness.features import FeatureError, learned_features, load_ego_model
+    from posenoise.emqa.features import FeatureError, learned_features, load_ego_model
 
     assert main(["ego", "train", "--profile", "smoke", "--out", str(tmp_path / "ego"), "--quiet"]) == 0
     assert "val pixel accuracy" in capsys.readouterr().out

@@ -14,7 +14,7 @@ from posenoise.datasets.tours import Tour
 from posenoise.geometry import integrate
 from posenoise.metrics import emqa_rmse
 from posenoise.noise.actuation import LoCoBotNoise
-from posenoise.noise.experiments import noise_sweep, noise_table
+from posenoise.noise.tables import noise_sweep, noise_table
 from posenoise.noise.poses import dead_reckoning, expected_independent_rmse, independent, perturb
 
 OPEN = NavGrid(np.ones((2400, 2400), bool), 0.05, -60.0, -60.0)  # a 120 m open floor

@@ -8,15 +8,21 @@ import pytest
 from posenoise.datasets.houses import generate_house
 from posenoise.datasets.navigation import build_navgrid
 from posenoise.datasets.tours import generate_tour
+from posenoise.noise.actuation import LoCoBotNoise
 from posenoise.robustness.pose_sources import PoseSource, PoseSourceError, parse_pose_source, tour_poses
 
 
 def test_parse_every_kind():
     assert parse_pose_source("gt") == PoseSource("gt")
-    assert parse_pose_source("independent:ILQR:1.0") == PoseSource("independent", noise="ILQR:1.0")
-    assert parse_pose_source("dead_reckoning:LoCoBot-Lite/Proportional:0.5").noise == "LoCoBot-Lite/Proportional:0.5"
+    assert parse_pose_source("independent:ILQR:1.0") == PoseSource("independent", noise=LoCoBotNoise("LoCoBot", "ILQR", 1.0))
+    assert parse_pose_source("dead_reckoning:LoCoBot-Lite/Proportional:0.5").noise == LoCoBotNoise(
+        "LoCoBot-Lite", "Proportional", 0.5)
     assert parse_pose_source("vo:runs/vo/emqa") == PoseSource("vo", models_dir="runs/vo/emqa")
-    assert str(parse_pose_source("perturb:ILQR")) == "perturb:ILQR"
+    assert str(parse_pose_source("perturb:ILQR")) == "perturb:LoCoBot/ILQR:1"  # the spec, normalised
+    for text in ("gt", "independent:LoCoBot/ILQR:0.5", "vo:runs/vo@LoCoBot/ILQR:1",
+                 "smoothed:ukf:vo:runs/vo@LoCoBot-Lite/Movebase:2"):
+        assert str(parse_pose_source(text)) == text and parse_pose_source(str(parse_pose_source(text))) == \
+            parse_pose_source(text)
 
 
 @pytest.mark.parametrize("text, match", [
@@ -54,11 +60,13 @@ def test_estimates_and_truths():
 
 
 def test_parse_driven_vo_and_smoothed():
-    assert parse_pose_source("vo:runs/vo@ILQR:1.0") == PoseSource("vo", noise="ILQR:1.0", models_dir="runs/vo")
+    assert parse_pose_source("vo:runs/vo@ILQR:1.0") == PoseSource("vo", noise=LoCoBotNoise.parse("ILQR:1.0"),
+                                                                   models_dir="runs/vo")
     s = parse_pose_source("smoothed:isam2:vo:runs/vo@LoCoBot-Lite/Proportional:0.5")
-    assert (s.kind, s.method, s.models_dir, s.noise) == ("smoothed", "isam2", "runs/vo", "LoCoBot-Lite/Proportional:0.5")
+    assert (s.kind, s.method, s.models_dir, s.noise) == ("smoothed", "isam2", "runs/vo",
+                                                        LoCoBotNoise("LoCoBot-Lite", "Proportional", 0.5))
     assert str(s) == "smoothed:isam2:vo:runs/vo@LoCoBot-Lite/Proportional:0.5"
-    assert str(parse_pose_source("vo:a@b@ILQR")) == "vo:a@b@ILQR"  # the last '@' splits
+    assert str(parse_pose_source("vo:a@b@ILQR")) == "vo:a@b@LoCoBot/ILQR:1"  # the last "@" splits
 
 
 @pytest.mark.parametrize("text, match", [

@@ -1,4 +1,4 @@
-"""QA models (posenoise.robustness.qa): LingUNet shapes and language conditioning, focal loss against
+"""QA models (posenoise.emqa.qa): LingUNet shapes and language conditioning, focal loss against
 BCE, the question encoder, the SMNetDecoder baseline's temporal selection, bad input."""
 
 from __future__ import annotations
@@ -7,9 +7,9 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from posenoise.robustness.qa import (LangOnly, LingUNet, QAError, QuestionEncoder, focal_loss, smnet_decoder_answer,
+from posenoise.emqa.qa import (LangOnly, LingUNet, QAError, QuestionEncoder, focal_loss, smnet_decoder_answer,
                                      tokens_tensor)
-from posenoise.robustness.questions import Question
+from posenoise.emqa.questions import Question
 from posenoise.datasets.scenes import CATEGORIES
 
 

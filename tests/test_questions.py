@@ -1,4 +1,4 @@
-"""EMQA questions (posenoise.robustness.questions): visibility threshold, see/first/last answer
+"""EMQA questions (posenoise.emqa.questions): visibility threshold, see/first/last answer
 instances and maps, vocabulary, crops, bad input."""
 
 from __future__ import annotations
@@ -8,7 +8,7 @@ import pytest
 
 from posenoise.datasets.scenes import CATEGORIES
 from posenoise.datasets.topdown import MapFrame
-from posenoise.robustness.questions import (KINDS, VOCABULARY, Question, QuestionError, answer_instances, answer_map,
+from posenoise.emqa.questions import (KINDS, VOCABULARY, Question, QuestionError, answer_instances, answer_map,
                                             crop_map, question_tokens, tour_questions, visibility)
 
 BED, CHAIR, SOFA = (CATEGORIES.index(c) + 1 for c in ("bed", "chair", "sofa"))

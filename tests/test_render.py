@@ -60,7 +60,7 @@ def wall_scene(d: float, pose, *, material: int = 0, materials=(PLAIN,)) -> Scen
 
 def test_camera_intrinsics_match_habitat_hfov90():
     cam = Camera(640, 480)
-    # ANCHORS.md 5: 640x480 at HFOV 90 has fx = 320; square pixels, centre at (W/2, H/2).
+    # SMNet's camera: 640x480 at HFOV 90 has fx = 320; square pixels, centre at (W/2, H/2).
     np.testing.assert_allclose(cam.intrinsics(), [[320, 0, 320], [0, 320, 240], [0, 0, 1]], atol=1e-9)
     cam = Camera(128, 96, hfov_deg=60.0)
     assert cam.fx == pytest.approx(64 / math.tan(math.radians(30)))

@@ -13,7 +13,8 @@ from pathlib import Path
 import pytest
 
 from posenoise.cli import main
-from posenoise.robustness.experiments import FIG8_METRICS, noise_at, summarise_fig8
+from posenoise.paper import FIG8_METRICS
+from posenoise.robustness.fig8 import summarise_fig8
 from posenoise.robustness.stages import FAULT_ENV, STAGE_FILE
 
 RUN = [sys.executable, "-c", "import sys; from posenoise.cli import main; sys.exit(main())"]
@@ -59,6 +60,30 @@ def test_reproduce_smoke_killed_resumed_and_damaged(tmp_path):
     assert t2["Noise 1x (independent)"]["paper_rmse_x"] == 0.090
     assert {"VO + gtsam (LM)", "VO + gtsam (iSAM2)", "VO + EKF", "VO + UKF", "Dead reckoning (commands)",
             "VO + gtsam (LM), streams as independent"} <= set(t2)
+    # Table 2's numbers. The smoke profile scores one 40-step test tour with a barely trained VO.
+    half, full, vo = t2["Noise 0.5x (independent)"], t2["Noise 1x (independent)"], t2["VO"]
+    for axis in ("rmse_x", "rmse_z", "rmse_heading"):
+        # > 0 by construction: every step of the independent protocol carries continuous noise
+        assert half[axis] > 0 and full[axis] > 0, axis
+        # seeded draws on a seeded tour, no training involved, so the same on every machine; expected
+        # ratio ~2 (separate streams per multiplier: likely, not guaranteed). Measured 1.7, 2.0, 2.3
+        assert full[axis] > half[axis], (axis, full[axis], half[axis])
+    for axis in ("rmse_x", "rmse_z"):
+        # independent noise never accumulates, the driven VO's errors do (integrated along the tour):
+        # likely, not guaranteed (the VO is trained). Measured x 0.043 < 0.285, z 0.056 < 0.093. Not
+        # against the GT-path "Egomotion (re-trained)" row, which is lower here (x 0.041, z 0.031): on
+        # noiseless motion the barely trained VO's steps are near exact (0.008 m per step vs 0.084)
+        assert full[axis] < vo[axis], (axis, full[axis], vo[axis])
+    # "smoothing no worse than the VO" does NOT hold at smoke size (measured VO + gtsam (LM) rmse_x
+    # 0.309 vs VO 0.285; rmse_z 0.0923 vs 0.0930): not asserted. The study reports it as a target;
+    # check that the report states the table's own numbers and the comparison truthfully.
+    smoothing = [t for t in doc["targets"] if t["target"].endswith("< VO and < dead reckoning")]
+    assert len(smoothing) == 2
+    for t in smoothing:
+        method, axis = t["target"].split(" < ")[0].rsplit(" ", 1)
+        value, against, dr = t2[method][axis], t2["VO"][axis], t2["Dead reckoning (commands)"][axis]
+        assert (t["value"], t["vo"], t["dead_reckoning"]) == (value, against, dr)
+        assert t["met"] == (value < against and value < dr)
     assert list((out / "vo/emqa/smoothing").glob("*.json"))  # the smoother's joint-noise calibration
     f8 = [r for r in doc["rows"] if r["table"] == "fig8"]
     assert {(r["train"], r["eval"]) for r in f8} >= {("GT", "GT"), ("GT", "Noise1x"), ("Noise1x", "Noise1x"),
@@ -99,13 +124,6 @@ def test_summarise_fig8_arithmetic():
     assert d["vo_drop_pct"] == pytest.approx(100 * (0.3 - 0.6) / 0.6)
     assert d["smoothing_recovered_pct"] == pytest.approx(100 * (0.5 - 0.3) / (0.6 - 0.3))
     assert d["paper"] == {"drop_pct": -43.0, "gain_pct": 6.0}
-
-
-def test_noise_at_scales_the_multiplier():
-    assert noise_at("ILQR:1.0", 0.5) == "LoCoBot/ILQR:0.5"
-    assert noise_at("LoCoBot-Lite/Movebase:2", 1.5) == "LoCoBot-Lite/Movebase:3"
-    with pytest.raises(Exception, match="PID"):
-        noise_at("PID:1", 1)
 
 
 @pytest.mark.parametrize("override, match", [

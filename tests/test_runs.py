@@ -33,8 +33,9 @@ def test_run_dir_files(tmp_path):
 def test_run_dir_refuses_to_overwrite(tmp_path):
     run = open_run(tmp_path, experiment="first")
     run.write_results([{"v": 1}])
-    with pytest.raises(RunError, match="--force"):
+    with pytest.raises(RunError, match="pass `force` to overwrite") as info:
         open_run(tmp_path, experiment="second")
+    assert info.value.param == "out"
     assert json.loads((tmp_path / "results.json").read_text())["experiment"] == "first"
     open_run(tmp_path, experiment="second", force=True)
     assert not (tmp_path / "results.json").exists()  # stale results removed before the new run

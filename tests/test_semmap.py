@@ -1,4 +1,4 @@
-"""Semantic maps (posenoise.robustness.semmap): decoder shapes, the observed-only loss, the
+"""Semantic maps (posenoise.emqa.semmap): decoder shapes, the observed-only loss, the
 EgoSemSeg vote, end-to-end gradients, a memory at the wrong cell size."""
 
 from __future__ import annotations
@@ -10,8 +10,8 @@ import torch.nn.functional as F
 
 from posenoise.datasets.render import Camera
 from posenoise.datasets.topdown import MapFrame
-from posenoise.robustness.memory import project_frames
-from posenoise.robustness.semmap import SemanticMapper, SemmapError, SMNetDecoder, egosemseg_map, semmap_loss
+from posenoise.emqa.memory import project_frames
+from posenoise.emqa.semmap import SemanticMapper, SemmapError, SMNetDecoder, egosemseg_map, semmap_loss
 
 CAM = Camera(16, 12, 90.0)
 GRID = MapFrame(-4.0, -4.0, 0.1, 80, 80)

@@ -62,7 +62,7 @@ def test_qa_train_and_eval_cli(episodes, capsys):
     assert main(["qa", "eval", "--model", "smnetdecoder", "--category", "television", *common, "--out", str(d / "q4")]) == 2
     err = capsys.readouterr().err
     assert "unknown category 'television'" in err and "shelving" in err and not (d / "q4").exists()
-    from posenoise.robustness.semmap_jobs import load_episodes
+    from posenoise.emqa.semmap_train import load_episodes
 
     asked = [q.category for ep in load_episodes(d / "short") for q in ep.questions]
     cat = max(set(asked), key=asked.count)

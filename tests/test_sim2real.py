@@ -12,17 +12,19 @@ import torch
 from posenoise.cli import main
 from posenoise.datasets import tum
 from posenoise.datasets.agent import Action
-from posenoise.geometry import se3_inverse
+from posenoise.geometry import camera_motions, chain, lift_planar, se3_inverse
 from posenoise.noise.actuation import LoCoBotNoise
-from posenoise.robustness import sim2real as s2r
+from posenoise.noise.poses import independent_noise_se3
+from posenoise.sim2real.frames import Sim2RealError, adapt_frames
+from posenoise.sim2real.odometry import oracle_actions, trajectory_row
 
 KEYS = ("method", "ate_rmse", "rpe_trans", "rpe_rot_deg", "end_rot_err_deg")
 
 
 def _models(root, hw=(32, 32)):
-    from posenoise.robustness.features import EgoEncoder, save_ego_model
-    from posenoise.robustness.semmap import SemanticMapper
-    from posenoise.robustness.semmap_jobs import _save
+    from posenoise.emqa.features import EgoEncoder, save_ego_model
+    from posenoise.emqa.semmap import SemanticMapper
+    from posenoise.emqa.semmap_train import _save
     from posenoise.vo.checkpoints import save_model
     from posenoise.vo.model import VOModel
 
@@ -74,10 +76,31 @@ def test_open3d_reaches_the_issue_bounds(run):
     assert o3d["failures"] == 0
 
 
-def test_zero_motion_and_dvo_reference(run):
+def test_zero_motion_and_dvo_reference(run, rpy):
+    from scipy.spatial.transform import Rotation
+
     zero = _row(run[1], "zero motion")
-    assert zero["ate_rmse"] == pytest.approx(0.025, abs=0.001)  # the GT's spread about its centroid
-    assert zero["end_rot_err_deg"] == pytest.approx(62, abs=1)  # the clip's rotation
+    # Zero motion estimates every pose as the first one, P_t = G_0: its row in closed form from the
+    # ground truth (read by the TUM reader; the maths here in numpy / scipy, not the code under test).
+    gt = tum.load_sequence(rpy).poses  # the run keeps every frame (--every 1 --blur 0)
+    assert zero["frames"] == len(gt) == 30
+    pos = gt[:, :3, 3]
+    # ATE (SE(3) alignment): a rigid map takes the one estimated point to one point c, and the RMSE
+    # is least at c = the GT's centroid: the ATE is the GT positions' RMS spread about their centroid
+    ate = np.sqrt(np.mean(np.sum((pos - pos.mean(axis=0)) ** 2, axis=1)))
+    # end error (G_0^-1 G_N)^-1 (P_0^-1 P_N) = (G_0^-1 G_N)^-1: the true first-to-last motion, undone,
+    # so its angle is the rotation between the first and last true poses
+    first_to_last = np.linalg.inv(gt[0]) @ gt[-1]
+    end_rot_deg = np.degrees(Rotation.from_matrix(first_to_last[:3, :3]).magnitude())
+    # RPE over consecutive frames: each error is a true step undone, as large as the step
+    steps = np.linalg.inv(gt[:-1]) @ gt[1:]
+    rpe_trans = np.sqrt(np.mean(np.sum(steps[:, :3, 3] ** 2, axis=1)))
+    rpe_rot_deg = np.sqrt(np.mean(np.degrees(Rotation.from_matrix(steps[:, :3, :3]).magnitude()) ** 2))
+    assert zero["ate_rmse"] == pytest.approx(ate, rel=1e-9)
+    assert zero["end_rot_err_deg"] == pytest.approx(end_rot_deg, rel=1e-9)
+    assert zero["end_trans_err_m"] == pytest.approx(np.linalg.norm(first_to_last[:3, 3]), rel=1e-9)
+    assert zero["rpe_trans"] == pytest.approx(rpe_trans, rel=1e-9)
+    assert zero["rpe_rot_deg"] == pytest.approx(rpe_rot_deg, rel=1e-9)
     dvo = _row(run[1], "DVO (shipped estimate)")
     assert dvo["rpe_rot_deg"] < 0.8 and dvo["end_rot_err_deg"] < 5 and dvo["ate_rmse"] < zero["ate_rmse"]
 
@@ -99,26 +122,26 @@ def test_pngs_and_memory_stats(run):
 def test_chaining_the_true_motions_gives_gt_and_an_inverted_chain_is_caught(rpy):
     pre = tum.preprocess(tum.load_sequence(rpy), every=1, blur=0, erode=0)
     gt, stamps = pre.poses, pre.stamps
-    motions = s2r.camera_motions(gt)
-    np.testing.assert_allclose(s2r.chain(gt[0], motions), gt, atol=1e-9)
-    perfect = s2r.trajectory_row("gt", stamps, s2r.chain(gt[0], motions), gt)
+    motions = camera_motions(gt)
+    np.testing.assert_allclose(chain(gt[0], motions), gt, atol=1e-9)
+    perfect = trajectory_row("gt", stamps, chain(gt[0], motions), gt)
     assert perfect["ate_rmse"] < 1e-9 and perfect["rpe_rot_deg"] < 1e-6 and perfect["end_rot_err_deg"] < 1e-6
-    inverted = s2r.trajectory_row("inverted", stamps, s2r.chain(gt[0], se3_inverse(motions)), gt)
+    inverted = trajectory_row("inverted", stamps, chain(gt[0], se3_inverse(motions)), gt)
     assert inverted["rpe_rot_deg"] > 3 and inverted["end_rot_err_deg"] > 90
 
 
 def test_lift_planar_turns_left_about_the_camera_vertical():
     a = np.radians(9.0)
-    M = s2r.lift_planar(np.array([[0.0, 0.0, a]]))[0]
+    M = lift_planar(np.array([[0.0, 0.0, a]]))[0]
     # OpenCV camera: x right, y down, z forward; a left turn swings the optical axis to -x
     np.testing.assert_allclose(M[:3, 2], [-np.sin(a), 0.0, np.cos(a)], atol=1e-12)
-    F = s2r.lift_planar(np.array([[0.0, -0.1, 0.0]]))[0]  # Habitat forward is -z: OpenCV +z
+    F = lift_planar(np.array([[0.0, -0.1, 0.0]]))[0]  # Habitat forward is -z: OpenCV +z
     np.testing.assert_allclose(F[:3, 3], [0.0, 0.0, 0.1], atol=1e-12)
 
 
 def test_oracle_actions_pick_the_nearest_action():
-    motions = s2r.lift_planar(np.array([[0.0, -0.09, 0.01], [0.0, 0.0, 0.02], [0.01, 0.0, -0.1], [0.0, -0.01, 0.0]]))
-    assert s2r.oracle_actions(motions, "emqa").tolist() == [int(Action.MOVE_FORWARD), int(Action.TURN_LEFT),
+    motions = lift_planar(np.array([[0.0, -0.09, 0.01], [0.0, 0.0, 0.02], [0.01, 0.0, -0.1], [0.0, -0.01, 0.0]]))
+    assert oracle_actions(motions, "emqa").tolist() == [int(Action.MOVE_FORWARD), int(Action.TURN_LEFT),
                                                            int(Action.TURN_RIGHT), int(Action.MOVE_FORWARD)]
 
 
@@ -130,7 +153,7 @@ def test_focal_adaptation_keeps_the_rays():
     u0, v0 = cam.cx + 0.2 * cam.fx, cam.cy + 0.1 * cam.fy
     rgb[0, int(v0) - 12:int(v0) + 13, int(u0) - 12:int(u0) + 13] = 255
     depth[0, int(v0) - 12:int(v0) + 13, int(u0) - 12:int(u0) + 13] = 1.0
-    out_rgb, out_depth, (fx, fy, cx, cy) = s2r.adapt_frames(rgb, depth, cam, (64, 64), hfov_deg=90.0)
+    out_rgb, out_depth, (fx, fy, cx, cy) = adapt_frames(rgb, depth, cam, (64, 64), hfov_deg=90.0)
     assert (fx, fy, cx, cy) == pytest.approx((32.0, 32.0, 31.5, 31.5))
     v, u = np.nonzero(out_rgb[0, ..., 0] > 128)
     assert abs(u.mean() - (cx + 0.2 * fx)) < 0.6 and abs(v.mean() - (cy + 0.1 * fy)) < 0.6
@@ -141,8 +164,8 @@ def test_focal_adaptation_keeps_the_rays():
     edge = int(cx - np.tan(np.radians(32)) * fx)
     assert (out_depth[0, :, :edge] == 0).all() and (out_rgb[0, :, :edge] == 0).all()
     assert (out_depth[0, 28:36, 28:36] > 0).all()
-    with pytest.raises(s2r.Sim2RealError, match="adaptation"):
-        s2r.adapt_frames(rgb, depth, cam, (64, 64), mode="crop")
+    with pytest.raises(Sim2RealError, match="adaptation"):
+        adapt_frames(rgb, depth, cam, (64, 64), mode="crop")
 
 
 def test_independent_noise_moves_ground_poses_by_the_locobot_statistics(rpy):
@@ -152,7 +175,7 @@ def test_independent_noise_moves_ground_poses_by_the_locobot_statistics(rpy):
     poses = np.repeat(gt[:1], n + 1, axis=0)
     actions = np.full(n, int(Action.MOVE_FORWARD))
     noise = LoCoBotNoise("LoCoBot", "ILQR", 1.0)
-    noisy = s2r.independent_noise(poses, actions, "emqa", noise, np.random.default_rng(0))
+    noisy = independent_noise_se3(poses, actions, "emqa", noise, np.random.default_rng(0))
     np.testing.assert_allclose(noisy[0], poses[0])
     g, gn = tum.ground_poses(poses), tum.ground_poses(noisy)
     # local-frame offsets (perp, -along): rotate the world offset into the pose's frame
@@ -180,7 +203,7 @@ def test_independent_noise_turns_each_pose_in_its_own_frame(rpy):
     poses = np.concatenate([gt[:1]] + [gt[1:]] * reps)
     actions = np.tile(np.where(np.arange(29) % 2 == 0, int(Action.TURN_LEFT), int(Action.TURN_RIGHT)), reps)
     noise = LoCoBotNoise("LoCoBot", "ILQR", 1.0)
-    noisy = s2r.independent_noise(poses, actions, "emqa", noise, np.random.default_rng(3))
+    noisy = independent_noise_se3(poses, actions, "emqa", noise, np.random.default_rng(3))
     g, gn = tum.ground_poses(poses), tum.ground_poses(noisy)
     off = between(g[1:], gn[1:])  # the offset in each pose's own frame: (perp, -along, rot)
     for a in (int(Action.TURN_LEFT), int(Action.TURN_RIGHT)):
@@ -196,16 +219,16 @@ def test_degenerate_estimates_still_score(rpy):
     gt, stamps = pre.poses[:5], pre.stamps[:5]
     line = np.repeat(gt[:1], 5, axis=0)
     line[:, 0, 3] += np.linspace(0, 0.01, 5)  # collinear positions: Umeyama has no unique rotation
-    row = s2r.trajectory_row("line", stamps, line, gt)
+    row = trajectory_row("line", stamps, line, gt)
     assert row["ate_alignment"].startswith("translation") and np.isfinite(row["ate_rmse"])
-    assert s2r.trajectory_row("gt", stamps, gt, gt)["ate_alignment"] == "se3"
+    assert trajectory_row("gt", stamps, gt, gt)["ate_alignment"] == "se3"
 
 
 def test_se3_projection_equals_the_planar_one_for_a_level_camera():
     from posenoise.datasets.render import Camera
     from posenoise.datasets.topdown import MapFrame
     from posenoise.geometry import se2_to_se3
-    from posenoise.robustness.memory import project_frames, project_frames_se3
+    from posenoise.emqa.memory import project_frames, project_frames_se3
 
     rng = np.random.default_rng(0)
     cam = Camera(48, 48, 90.0)

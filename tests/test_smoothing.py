@@ -12,9 +12,9 @@ from posenoise.datasets.agent import Action, get_spec
 from posenoise.geometry import between, compose, integrate
 from posenoise.noise.actuation import LoCoBotNoise
 from posenoise.noise.poses import _local_delta
-from posenoise.robustness.smoothing import (SMOOTHERS, Odometry, SmoothingError, _between_jacobian,
-                                            _compose_jacobians, action_odometry, filter_ekf, nees, nees_bounds,
-                                            smooth, smooth_gtsam, vo_odometry, vo_sigmas)
+from posenoise.robustness.smoothing import (SMOOTHERS, Odometry, SmoothingError, action_odometry, filter_ekf, nees,
+                                            nees_bounds, smooth, smooth_gtsam, vo_odometry, vo_sigmas)
+from posenoise.robustness.smoothing.kalman import _between_jacobian, _compose_jacobians
 
 START = np.array([1.0, 2.0, 0.3])
 SIG_A = np.array([0.02, 0.03, 0.004])  # the "actions" stream (m, m, rad)

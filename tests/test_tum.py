@@ -116,7 +116,7 @@ def test_camera_from_folder_name_and_bad_names(rpy, tmp_path):
     assert tum.camera_for(rpy).name == "fr1"
     assert tum.camera_for(tmp_path / "rgbd_dataset_freiburg3_long_office", None).name == "fr3"
     assert tum.camera_for(tmp_path, "freiburg2").fx == pytest.approx(520.908620)
-    with pytest.raises(tum.TumError, match="--camera"):
+    with pytest.raises(tum.TumError, match="pass the camera \\(`camera` fr1"):
         tum.camera_for(tmp_path / "my_sequence")
     with pytest.raises(tum.TumError, match="unknown TUM camera"):
         tum.camera_for(tmp_path, "fr4")

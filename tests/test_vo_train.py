@@ -18,7 +18,7 @@ from posenoise.vo.checkpoints import VOCheckpointError, load_archive, load_model
 from posenoise.vo.losses import regression_loss
 from posenoise.vo.model import VOModel
 from posenoise.vo.predict import load_vo_set
-from posenoise.vo.train import (LOG_HEADER, TrainSettings, VOTrainError, calibrate_output_bias, parse_actuation_noise,
+from posenoise.vo.train import (LOG_HEADER, TrainSettings, VOTrainError, calibrate_output_bias,
                                  train_stage)
 
 TINY = dict(spec="emqa", image_hw=(32, 32), train_pairs=12, val_pairs=6, epochs=2, batch_size=8, houses=2, seed=1)
@@ -49,7 +49,7 @@ def test_resume_after_a_crash_gives_the_same_weights(tmp_path):
     with pytest.raises(Crash):
         train_stage(s, tmp_path / "b", progress=False, on_step=crash)
     assert (tmp_path / "b/left/train_state.pt").is_file() and not (tmp_path / "b/left/model.pt").exists()
-    with pytest.raises(RunError, match="--resume"):  # a plain re-run does not overwrite the interrupted run
+    with pytest.raises(RunError, match="pass `resume` to continue"):  # a plain re-run does not overwrite it
         train_stage(s, tmp_path / "b", progress=False)
     resumed = train_stage(s, tmp_path / "b", resume=True, progress=False)
     wa, wb = weights(full.models["left"]), weights(resumed.models["left"])
@@ -192,20 +192,10 @@ def test_tiny_model_overfits_a_tiny_dataset():
     assert final < 0.1 * constant, (final, constant)
 
 
-def test_parse_actuation_noise():
-    n = parse_actuation_noise("ILQR:0.5")
-    assert (n.robot, n.controller, n.multiplier) == ("LoCoBot", "ILQR", 0.5)
-    n = parse_actuation_noise("LoCoBot-Lite/Proportional")
-    assert (n.robot, n.controller, n.multiplier) == ("LoCoBot-Lite", "Proportional", 1.0)
-    assert parse_actuation_noise(None) is None and parse_actuation_noise("none") is None
-    for bad in ("ILQR:x", "Nope:1", "Mars/ILQR:1"):
-        with pytest.raises(VOTrainError, match="--actuation-noise"):
-            parse_actuation_noise(bad)
-
-
 def test_settings_errors():
-    with pytest.raises(VOTrainError, match="--action"):
+    with pytest.raises(VOTrainError, match="must be one of forward, left, right, joint") as info:
         TrainSettings(stage="backward")
+    assert info.value.param == "stage"
     with pytest.raises(VOTrainError, match="epochs"):
         tiny("forward", epochs=0)
     with pytest.raises(VOTrainError, match="2 houses"):

@@ -1,5 +1,5 @@
 # quick: the README's main job on a 2-core laptop, at most 30 minutes end to end.
-# Sized from the measurements in DESIGN.md (VO step 230-330 samples/s at 64x64).
+# Sized from measurements on 2 cores (VO step 230-330 samples/s at 64x64, docs/benchmarks.md).
 sim:
   image_width: 96
   image_height: 96
@@ -40,6 +40,6 @@ study:  # posenoise reproduce --profile quick: within 30 minutes on 2 cores
   vo_pairs_per_action: 1500
   vo_epochs: 4
   vo_pretrained_pairs_per_action: 500
-  table2_max_steps: 233  # SMNet's tours: 233 poses on average (ANCHORS.md section 2)
+  table2_max_steps: 233  # SMNet's tours: 233 poses on average (SMNet's tours)
   crop_cells: 64
   sweep_tours: 25

@@ -4,7 +4,7 @@ Convention (Habitat frame, see :mod:`posenoise.geometry`): SE(2) pose ``(x, z, y
 agent looks along -z; ``turn_left`` increases yaw. The heading direction at ``yaw`` is
 ``(-sin yaw, -cos yaw)`` in ``(x, z)``, the agent's right axis ``(cos yaw, -sin yaw)``.
 
-Motion model (habitat-sim's PyRobot noisy actions, ANCHORS.md section 3): an action commands
+Motion model (habitat-sim's PyRobot noisy actions): an action commands
 ``(along_m, perp_m, rot_rad)``: ``move_forward`` ``(forward_m, 0, 0)``, ``turn_left``
 ``(0, 0, +turn_rad)``, ``turn_right`` ``(0, 0, -turn_rad)``, ``stop`` nothing. An
 :class:`ActuationNoise` adds ``(d_along_m, d_perp_m, d_rot_rad)``; the agent translates along its
@@ -82,7 +82,7 @@ class ActionSpec:
         return math.radians(self.turn_deg)
 
 
-# The one place for these facts (ANCHORS.md section 2): EMQA/SMNet tours and PointNav-VO.
+# The one place for these facts (EMQA's and SMNet's tours, PointNav-VO's actions).
 ACTION_SPECS: dict[str, ActionSpec] = {
     "emqa": ActionSpec("emqa", 0.10, 9.0),
     "pointnav": ActionSpec("pointnav", 0.25, 30.0),
@@ -384,6 +384,106 @@ def _detour(grid: NavGrid, planner: GoalPlanner, pose: np.ndarray, spec: ActionS
     return [Action.TURN_LEFT]
 
 
+def _follow_args(grid: NavGrid, start_pose: np.ndarray, goal_xz: np.ndarray, spec: ActionSpec | str,
+                 goal_radius_m: float | None, max_steps: int) -> tuple[ActionSpec, np.ndarray, np.ndarray, float]:
+    """The checked arguments of :func:`follow_path`: ``(spec, start pose (3,) with the yaw wrapped,
+    goal (2,) float64, goal radius m)``.
+
+    Raises:
+        AgentError: see :func:`follow_path`.
+    """
+    spec = get_spec(spec)
+    pose = _as_pose(start_pose, "start_pose")
+    pose = np.array([pose[0], pose[1], float(wrap_angle(pose[2]))])
+    goal = np.asarray(goal_xz, dtype=np.float64)
+    if goal.shape != (2,) or not np.all(np.isfinite(goal)):
+        raise AgentError(f"goal_xz must be one finite point of shape (2,). Got {goal.shape}")
+    radius = spec.forward_m if goal_radius_m is None else float(goal_radius_m)
+    if not radius > 0:
+        raise AgentError(f"goal_radius_m must be > 0. Got {goal_radius_m!r}")
+    if int(max_steps) != max_steps or max_steps < 0:
+        raise AgentError(f"max_steps must be a non-negative integer. Got {max_steps!r}")
+    for name, xz in (("start", pose[:2]), ("goal", goal)):
+        if not bool(grid.is_navigable(xz)):
+            raise AgentError(f"the {name} position ({xz[0]:.3f}, {xz[1]:.3f}) is not navigable")
+    return spec, pose, goal, radius
+
+
+def _at_goal(grid: NavGrid, xz: np.ndarray, goal: np.ndarray, radius: float) -> bool:
+    """Whether ``xz`` (2,) lies within ``radius`` metres of ``goal`` (2,) and sees it."""
+    return bool(np.hypot(*(xz - goal)) <= radius and grid.line_of_sight(xz, goal))
+
+
+class _Follower:
+    """The state of :func:`follow_path` between actions, and its rules (steps 2-5 of its docstring).
+
+    Attributes:
+        pose: ``(3,)`` current ``(x, z, yaw)``.
+        path: ``(P, 2)`` waypoints of the current shortest path to the goal.
+        fresh: whether ``path`` was planned from the current position.
+        queue: detour actions still to execute.
+        best_d, since_best: the best distance-field value so far (metres) and the actions since.
+    """
+
+    def __init__(self, grid: NavGrid, planner: GoalPlanner, spec: ActionSpec, pose: np.ndarray,
+                 allow_sliding: bool) -> None:
+        self.grid, self.planner, self.spec, self.allow_sliding = grid, planner, spec, allow_sliding
+        self.half_turn = 0.5 * spec.turn_rad + 1e-9
+        self.near = 0.5 * spec.forward_m
+        # Watchdog: no new best distance-field value for this many actions -> descend the field.
+        self.patience = 2 * int(math.ceil(math.pi / spec.turn_rad)) + 8
+        self.pose = pose
+        self.best_d, self.since_best = float(planner.distance_at(pose[:2])), 0
+        self.path, self.fresh = planner.path_from(pose[:2]), True  # fresh: planned from the current position
+        self.queue: list[Action] = []
+
+    def choose(self) -> Action:
+        """The next action: a queued detour action, else towards the look-ahead waypoint, else a new detour."""
+        if self.queue:
+            return self.queue.pop(0)
+        pose = self.pose
+        stuck = self.since_best > self.patience
+        target, j = (None, -1) if stuck else _lookahead(self.grid, pose[:2], self.path, self.near)
+        # Recompute when lost, or when a path planned from an earlier pose offers only its first
+        # waypoint (which may lie behind the agent by now).
+        stale = target is None or (j == 0 and self.path.shape[0] > 2 and not self.fresh)
+        if stale and self.since_best <= self.patience:
+            self.path, self.fresh = self.planner.path_from(pose[:2]), True
+            target, j = _lookahead(self.grid, pose[:2], self.path, self.near)
+        if target is None:  # on a waypoint it cannot see past, or stuck: descend the field
+            return self._detour_action()
+        return self._towards(target)
+
+    def _towards(self, target: np.ndarray) -> Action:
+        """Turn towards ``target`` (2,) when the heading error exceeds half a turn, else move forward
+        unless a noiseless forward step would collide (then a detour)."""
+        err = float(wrap_angle(_yaw_towards(self.pose[:2], target) - self.pose[2]))
+        if abs(err) > self.half_turn:
+            return Action.TURN_LEFT if err > 0 else Action.TURN_RIGHT
+        if not step_pose(self.grid, self.pose, Action.MOVE_FORWARD, self.spec,
+                         allow_sliding=self.allow_sliding).collided:
+            return Action.MOVE_FORWARD
+        return self._detour_action()
+
+    def _detour_action(self) -> Action:
+        """Queue a new :func:`_detour` from the current pose and return its first action."""
+        self.queue = _detour(self.grid, self.planner, self.pose, self.spec, self.allow_sliding)
+        return self.queue.pop(0)
+
+    def update(self, action: Action, result: StepResult, noiseless: bool) -> None:
+        """Move to ``result.pose``; after a collision drop the queue and re-plan; track the best distance."""
+        self.fresh = self.fresh and action != Action.MOVE_FORWARD and not result.collided and noiseless
+        self.pose = result.pose
+        if result.collided:
+            self.queue = []
+            self.path, self.fresh = self.planner.path_from(self.pose[:2]), True
+        d = float(self.planner.distance_at(self.pose[:2]))
+        if d < self.best_d - 1e-9:
+            self.best_d, self.since_best = d, 0
+        else:
+            self.since_best += 1
+
+
 def follow_path(
     grid: NavGrid,
     start_pose: np.ndarray,
@@ -432,74 +532,24 @@ def follow_path(
     Raises:
         AgentError: a start or goal that is not navigable, a non-positive radius or max_steps.
     """
-    spec = get_spec(spec)
-    pose = _as_pose(start_pose, "start_pose")
-    pose = np.array([pose[0], pose[1], float(wrap_angle(pose[2]))])
-    goal = np.asarray(goal_xz, dtype=np.float64)
-    if goal.shape != (2,) or not np.all(np.isfinite(goal)):
-        raise AgentError(f"goal_xz must be one finite point of shape (2,). Got {goal.shape}")
-    radius = spec.forward_m if goal_radius_m is None else float(goal_radius_m)
-    if not radius > 0:
-        raise AgentError(f"goal_radius_m must be > 0. Got {goal_radius_m!r}")
-    if int(max_steps) != max_steps or max_steps < 0:
-        raise AgentError(f"max_steps must be a non-negative integer. Got {max_steps!r}")
-    for name, xz in (("start", pose[:2]), ("goal", goal)):
-        if not bool(grid.is_navigable(xz)):
-            raise AgentError(f"the {name} position ({xz[0]:.3f}, {xz[1]:.3f}) is not navigable")
-
+    spec, pose, goal, radius = _follow_args(grid, start_pose, goal_xz, spec, goal_radius_m, max_steps)
     planner = GoalPlanner(grid, goal)
     actions: list[int] = []
     poses = [pose.copy()]
     collisions: list[bool] = []
-
-    def at_goal(xz: np.ndarray) -> bool:
-        return bool(np.hypot(*(xz - goal)) <= radius and grid.line_of_sight(xz, goal))
-
     if not planner.reachable_from(pose[:2]):
         return _result(actions, poses, collisions, False)
-    half_turn = 0.5 * spec.turn_rad + 1e-9
-    near = 0.5 * spec.forward_m
-    # Watchdog: no new best distance-field value for this many actions -> descend the field.
-    patience = 2 * int(math.ceil(math.pi / spec.turn_rad)) + 8
-    best_d, since_best = float(planner.distance_at(pose[:2])), 0
-    path, fresh = planner.path_from(pose[:2]), True  # fresh: planned from the current position
-    queue: list[Action] = []
-    reached = at_goal(pose[:2])
+    follower = _Follower(grid, planner, spec, pose, allow_sliding)
+    reached = _at_goal(grid, pose[:2], goal, radius)
     while not reached and len(actions) < max_steps:
-        if queue:
-            action = queue.pop(0)
-        else:
-            target, j = (None, -1) if since_best > patience else _lookahead(grid, pose[:2], path, near)
-            # Recompute when lost, or when a path planned from an earlier pose offers only its first
-            # waypoint (which may lie behind the agent by now).
-            stale = target is None or (j == 0 and path.shape[0] > 2 and not fresh)
-            if stale and since_best <= patience:
-                path, fresh = planner.path_from(pose[:2]), True
-                target, j = _lookahead(grid, pose[:2], path, near)
-            if target is None:  # on a waypoint it cannot see past, or stuck: descend the field
-                queue = _detour(grid, planner, pose, spec, allow_sliding)
-                action = queue.pop(0)
-            else:
-                err = float(wrap_angle(_yaw_towards(pose[:2], target) - pose[2]))
-                if abs(err) > half_turn:
-                    action = Action.TURN_LEFT if err > 0 else Action.TURN_RIGHT
-                elif not step_pose(grid, pose, Action.MOVE_FORWARD, spec, allow_sliding=allow_sliding).collided:
-                    action = Action.MOVE_FORWARD
-                else:
-                    queue = _detour(grid, planner, pose, spec, allow_sliding)
-                    action = queue.pop(0)
-        result = step_pose(grid, pose, action, spec, noise=noise, rng=rng, allow_sliding=allow_sliding)
-        fresh = fresh and action != Action.MOVE_FORWARD and not result.collided and noise is None
-        pose = result.pose
+        # 1. decide (noiselessly), 2. execute (with the noise), 3. update the plan and the watchdog.
+        action = follower.choose()
+        result = step_pose(grid, follower.pose, action, spec, noise=noise, rng=rng, allow_sliding=allow_sliding)
+        follower.update(action, result, noise is None)
         actions.append(int(action))
-        poses.append(pose.copy())
+        poses.append(follower.pose.copy())
         collisions.append(result.collided)
-        if result.collided:
-            queue = []
-            path, fresh = planner.path_from(pose[:2]), True
-        d = float(planner.distance_at(pose[:2]))
-        best_d, since_best = (d, 0) if d < best_d - 1e-9 else (best_d, since_best + 1)
-        reached = at_goal(pose[:2])
+        reached = _at_goal(grid, follower.pose[:2], goal, radius)
     return _result(actions, poses, collisions, reached)
 
 

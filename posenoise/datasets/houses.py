@@ -5,7 +5,7 @@ recursive splits, walled, floored and ceiled, with doors between adjacent rooms 
 is reachable, and furnished with box-built objects of the EMQA categories where they belong
 (beds in bedrooms, sinks and counters in kitchens and bathrooms, sofas in living rooms...).
 
-Frame (Habitat's, see DESIGN.md): x right, y up, floor at y = 0. The house's floor rectangle is
+Frame (Habitat's): x right, y up, floor at y = 0. The house's floor rectangle is
 ``x in [0, width_m]``, ``z in [0, depth_m]``; walls are centred on the room boundaries, so the outer
 wall faces lie ``WALL_THICKNESS_M / 2`` outside it. Top-down maps use columns = x, rows = z.
 
@@ -1054,127 +1054,195 @@ class _RoomPlacer:
 
 
 _Plan = list[tuple[str, list[Callable[[], list[_Item]]], int]]  # (mode, alternatives, tries)
+_Maker = Callable[[], list[_Item]]  # builds one group, drawing from the house generator, when called
+
+
+def _one(f: Callable[[], _Item]) -> _Maker:
+    """The group maker of a single object."""
+    return lambda: [f()]
+
+
+class _PlanBuilder:
+    """Collects one room's :data:`_Plan`: entries placed against a wall or near the centre, each a list
+    of alternative group makers (tried in order by :func:`_furnish`).
+
+    :meth:`want` draws one uniform from ``rng`` now, at planning time; the makers draw from it only
+    when :func:`_furnish` calls them.
+    """
+
+    def __init__(self, rng: np.random.Generator, st: _Style) -> None:
+        self.rng, self.st = rng, st
+        self.plan: _Plan = []
+
+    def want(self, p: float) -> bool:
+        """True with probability ``p`` (one ``rng.random()`` draw)."""
+        return bool(self.rng.random() < p)
+
+    def wall(self, *alts: _Maker, tries: int = 4) -> None:
+        """Add an entry placed with its back against a wall (``tries`` positions per alternative)."""
+        self.plan.append(("wall", list(alts), tries))
+
+    def centre(self, *alts: _Maker, tries: int = 6) -> None:
+        """Add an entry placed near the room's centre (``tries`` positions per alternative)."""
+        self.plan.append(("centre", list(alts), tries))
+
+    def shelving(self) -> list[_Item]:
+        """A bookcase 0.8-1.2 m wide, 1.2-2.0 m high, 0.3-0.4 m deep (a maker: pass it uncalled)."""
+        rng = self.rng
+        return [_shelving(rng, self.st, _u(rng, 0.8, 1.2), _u(rng, 1.2, 2.0), _u(rng, 0.3, 0.4))]
+
+    def plant(self) -> list[_Item]:
+        """A potted plant (a maker: pass it uncalled)."""
+        return [_plant(self.rng, self.st)]
+
+
+def _plan_living_room(b: _PlanBuilder, short: float, long_: float, area: float) -> None:
+    """Living room (sides ``short`` <= ``long_`` metres, ``area`` m^2): a sofa group, then maybe a
+    fireplace, shelving, a low cabinet, 0-2 armchairs or chairs, 1-2 plants, drawers, a dining set."""
+    rng, st = b.rng, b.st
+    table = b.want(0.8)
+    b.wall(lambda: _sofa_group(rng, st, coffee_table=table),
+           lambda: _sofa_group(rng, st, coffee_table=False),
+           lambda: _sofa_group(rng, st, coffee_table=False, width=1.5), tries=8)
+    if b.want(0.55):
+        b.wall(_one(lambda: _fireplace(rng, st)), tries=6)
+    if b.want(0.7):
+        b.wall(b.shelving)
+    if b.want(0.5):
+        b.wall(_one(lambda: _cabinet(rng, st, _u(rng, 1.0, 1.6), _u(rng, 0.45, 0.6), _u(rng, 0.4, 0.45),
+                                     plinth=False)))
+    for _ in range(int(rng.integers(0, 3))):
+        b.wall(_one(lambda: _armchair(rng, st) if rng.random() < 0.6 else _chair(rng, st)))
+    for _ in range(int(rng.integers(1, 3))):
+        b.wall(b.plant)
+    if b.want(0.2):
+        b.wall(_one(lambda: _drawers(rng, st, _u(rng, 0.7, 1.0), _u(rng, 0.7, 1.0), 0.45)))
+    if area > 24 and b.want(0.35):
+        b.centre(lambda: _dining_group(rng, st, seats=4))
+
+
+def _plan_kitchen(b: _PlanBuilder, short: float, long_: float, area: float) -> None:
+    """Kitchen (sides ``short`` <= ``long_`` metres, ``area`` m^2): a counter with a sink (run up to
+    ``long_ - 0.4`` m), then maybe a second counter, a tall cabinet, a dining set, a plant, shelving."""
+    rng, st = b.rng, b.st
+    run = min(long_ - 0.4, _u(rng, 1.6, 3.0))
+    upper = b.want(0.5)
+    b.wall(lambda: [_counter(rng, st, run, sink=True, wall_cabinets=upper)],
+           lambda: [_counter(rng, st, 1.4, sink=True)],
+           lambda: [_counter(rng, st, 1.0, sink=True)], tries=8)
+    if b.want(0.45):
+        b.wall(lambda: [_counter(rng, st, min(short - 0.4, _u(rng, 1.0, 2.0)), sink=False)])
+    if b.want(0.6):
+        b.wall(_one(lambda: _cabinet(rng, st, _u(rng, 0.6, 0.9), _u(rng, 1.8, 2.1), 0.6)))
+    if area > 10 and b.want(0.55):
+        seats = int(rng.integers(2, 5))
+        b.centre(lambda: _dining_group(rng, st, seats=seats), lambda: _dining_group(rng, st, seats=2))
+    if b.want(0.3):
+        b.wall(b.plant)
+    if b.want(0.2):
+        b.wall(b.shelving)
+
+
+def _plan_bathroom(b: _PlanBuilder, short: float, long_: float, area: float) -> None:
+    """Bathroom: a pedestal sink, a vanity or a counter with a sink, then maybe a cabinet, drawers,
+    a plant, narrow shelving (the room's size does not matter)."""
+    rng, st = b.rng, b.st
+    r = rng.random()
+    first = (_one(lambda: _pedestal_sink(rng, st)) if r < 0.45 else
+             _one(lambda: _vanity(rng, st)) if r < 0.8 else
+             (lambda: [_counter(rng, st, _u(rng, 1.0, 1.5), sink=True)]))
+    b.wall(first, _one(lambda: _pedestal_sink(rng, st)), tries=8)
+    if b.want(0.55):
+        b.wall(_one(lambda: _cabinet(rng, st, _u(rng, 0.4, 0.6), _u(rng, 1.6, 1.9), 0.35)))
+    if b.want(0.25):
+        b.wall(_one(lambda: _drawers(rng, st, _u(rng, 0.5, 0.7), _u(rng, 0.6, 0.9), 0.4)))
+    if b.want(0.3):
+        b.wall(b.plant)
+    if b.want(0.2):
+        b.wall(_one(lambda: _shelving(rng, st, _u(rng, 0.5, 0.7), _u(rng, 1.0, 1.6), 0.3)))
+
+
+def _plan_bedroom(b: _PlanBuilder, short: float, long_: float, area: float) -> None:
+    """Bedroom (short side ``short`` metres; a double bed needs >= 3 m): a bed group with 0-2
+    nightstands, then maybe a wardrobe, drawers, a desk group or a chair, a plant, shelving."""
+    rng, st = b.rng, b.st
+    double = short >= 3.0 and b.want(0.8)
+    ns = int(rng.integers(0, 3))
+    b.wall(lambda: _bed_group(rng, st, double=double, nightstands=ns),
+           lambda: _bed_group(rng, st, double=double, nightstands=0),
+           lambda: _bed_group(rng, st, double=False, nightstands=0), tries=10)
+    if b.want(0.75):
+        b.wall(_one(lambda: _cabinet(rng, st, _u(rng, 0.8, 1.4), _u(rng, 1.8, 2.1), _u(rng, 0.55, 0.6))),
+               _one(lambda: _cabinet(rng, st, 0.6, 1.8, 0.5)))
+    if b.want(0.6):
+        b.wall(_one(lambda: _drawers(rng, st, _u(rng, 0.7, 1.1), _u(rng, 0.75, 1.2), _u(rng, 0.42, 0.5))))
+    if b.want(0.25):
+        b.wall(lambda: _desk_group(rng, st))
+    elif b.want(0.2):
+        b.wall(_one(lambda: _chair(rng, st)))
+    if b.want(0.3):
+        b.wall(b.plant)
+    if b.want(0.3):
+        b.wall(b.shelving)
+
+
+def _plan_dining_room(b: _PlanBuilder, short: float, long_: float, area: float) -> None:
+    """Dining room: a dining set of 4-6 seats in the centre (fewer if it does not fit), then maybe a
+    sideboard, 0-2 plants, shelving, a fireplace, drawers (the room's size does not matter)."""
+    rng, st = b.rng, b.st
+    seats = int(rng.integers(4, 7))
+    b.centre(lambda: _dining_group(rng, st, seats=seats), lambda: _dining_group(rng, st, seats=4),
+             lambda: _dining_group(rng, st, seats=2), tries=8)
+    if b.want(0.7):
+        b.wall(_one(lambda: _cabinet(rng, st, _u(rng, 1.2, 1.6), _u(rng, 0.8, 0.9), 0.45)))
+    for _ in range(int(rng.integers(0, 3))):
+        b.wall(b.plant)
+    if b.want(0.3):
+        b.wall(b.shelving)
+    if b.want(0.2):
+        b.wall(_one(lambda: _fireplace(rng, st)))
+    if b.want(0.2):
+        b.wall(_one(lambda: _drawers(rng, st, _u(rng, 0.8, 1.0), _u(rng, 0.8, 1.0), 0.45)))
+
+
+def _plan_office(b: _PlanBuilder, short: float, long_: float, area: float) -> None:
+    """Office: a desk group, 1-2 shelvings, then maybe a cabinet, drawers, a plant, a small sofa
+    (the room's size does not matter)."""
+    rng, st = b.rng, b.st
+    b.wall(lambda: _desk_group(rng, st), tries=8)
+    for _ in range(1 + int(b.want(0.4))):
+        b.wall(b.shelving)
+    if b.want(0.4):
+        b.wall(_one(lambda: _cabinet(rng, st, _u(rng, 0.8, 1.0), _u(rng, 1.0, 2.0), 0.45)))
+    if b.want(0.5):
+        b.wall(_one(lambda: _drawers(rng, st, _u(rng, 0.5, 0.8), _u(rng, 0.6, 0.75), 0.5)))
+    if b.want(0.5):
+        b.wall(b.plant)
+    if b.want(0.2):
+        b.wall(lambda: _sofa_group(rng, st, coffee_table=False, width=1.5))
+
+
+# kind -> planner(builder, short side m, long side m, floor area m^2), one per ROOM_KINDS entry
+_ROOM_PLANNERS: dict[str, Callable[[_PlanBuilder, float, float, float], None]] = {
+    "living_room": _plan_living_room,
+    "kitchen": _plan_kitchen,
+    "bathroom": _plan_bathroom,
+    "bedroom": _plan_bedroom,
+    "dining_room": _plan_dining_room,
+    "office": _plan_office,
+}
 
 
 def _plan_room(kind: str, rect: _Rect, rng: np.random.Generator, st: _Style) -> _Plan:
     """What to put in a room, most important first; each entry tries its alternatives in order."""
     sx, sz = rect[2] - rect[0], rect[3] - rect[1]
     short, long_, area = min(sx, sz), max(sx, sz), sx * sz
-    plan: _Plan = []
-
-    def want(p: float) -> bool:
-        return bool(rng.random() < p)
-
-    def wall(*alts: Callable[[], list[_Item]], tries: int = 4) -> None:
-        plan.append(("wall", list(alts), tries))
-
-    def centre(*alts: Callable[[], list[_Item]], tries: int = 6) -> None:
-        plan.append(("centre", list(alts), tries))
-
-    def one(f: Callable[[], _Item]) -> Callable[[], list[_Item]]:
-        return lambda: [f()]
-
-    shelving = one(lambda: _shelving(rng, st, _u(rng, 0.8, 1.2), _u(rng, 1.2, 2.0), _u(rng, 0.3, 0.4)))
-    plant = one(lambda: _plant(rng, st))
-    if kind == "living_room":
-        table = want(0.8)
-        wall(lambda: _sofa_group(rng, st, coffee_table=table),
-             lambda: _sofa_group(rng, st, coffee_table=False),
-             lambda: _sofa_group(rng, st, coffee_table=False, width=1.5), tries=8)
-        if want(0.55):
-            wall(one(lambda: _fireplace(rng, st)), tries=6)
-        if want(0.7):
-            wall(shelving)
-        if want(0.5):
-            wall(one(lambda: _cabinet(rng, st, _u(rng, 1.0, 1.6), _u(rng, 0.45, 0.6), _u(rng, 0.4, 0.45),
-                                      plinth=False)))
-        for _ in range(int(rng.integers(0, 3))):
-            wall(one(lambda: _armchair(rng, st) if rng.random() < 0.6 else _chair(rng, st)))
-        for _ in range(int(rng.integers(1, 3))):
-            wall(plant)
-        if want(0.2):
-            wall(one(lambda: _drawers(rng, st, _u(rng, 0.7, 1.0), _u(rng, 0.7, 1.0), 0.45)))
-        if area > 24 and want(0.35):
-            centre(lambda: _dining_group(rng, st, seats=4))
-    elif kind == "kitchen":
-        run = min(long_ - 0.4, _u(rng, 1.6, 3.0))
-        upper = want(0.5)
-        wall(lambda: [_counter(rng, st, run, sink=True, wall_cabinets=upper)],
-             lambda: [_counter(rng, st, 1.4, sink=True)],
-             lambda: [_counter(rng, st, 1.0, sink=True)], tries=8)
-        if want(0.45):
-            wall(lambda: [_counter(rng, st, min(short - 0.4, _u(rng, 1.0, 2.0)), sink=False)])
-        if want(0.6):
-            wall(one(lambda: _cabinet(rng, st, _u(rng, 0.6, 0.9), _u(rng, 1.8, 2.1), 0.6)))
-        if area > 10 and want(0.55):
-            seats = int(rng.integers(2, 5))
-            centre(lambda: _dining_group(rng, st, seats=seats), lambda: _dining_group(rng, st, seats=2))
-        if want(0.3):
-            wall(plant)
-        if want(0.2):
-            wall(shelving)
-    elif kind == "bathroom":
-        r = rng.random()
-        first = (one(lambda: _pedestal_sink(rng, st)) if r < 0.45 else
-                 one(lambda: _vanity(rng, st)) if r < 0.8 else
-                 (lambda: [_counter(rng, st, _u(rng, 1.0, 1.5), sink=True)]))
-        wall(first, one(lambda: _pedestal_sink(rng, st)), tries=8)
-        if want(0.55):
-            wall(one(lambda: _cabinet(rng, st, _u(rng, 0.4, 0.6), _u(rng, 1.6, 1.9), 0.35)))
-        if want(0.25):
-            wall(one(lambda: _drawers(rng, st, _u(rng, 0.5, 0.7), _u(rng, 0.6, 0.9), 0.4)))
-        if want(0.3):
-            wall(plant)
-        if want(0.2):
-            wall(one(lambda: _shelving(rng, st, _u(rng, 0.5, 0.7), _u(rng, 1.0, 1.6), 0.3)))
-    elif kind == "bedroom":
-        double = short >= 3.0 and want(0.8)
-        ns = int(rng.integers(0, 3))
-        wall(lambda: _bed_group(rng, st, double=double, nightstands=ns),
-             lambda: _bed_group(rng, st, double=double, nightstands=0),
-             lambda: _bed_group(rng, st, double=False, nightstands=0), tries=10)
-        if want(0.75):
-            wall(one(lambda: _cabinet(rng, st, _u(rng, 0.8, 1.4), _u(rng, 1.8, 2.1), _u(rng, 0.55, 0.6))),
-                 one(lambda: _cabinet(rng, st, 0.6, 1.8, 0.5)))
-        if want(0.6):
-            wall(one(lambda: _drawers(rng, st, _u(rng, 0.7, 1.1), _u(rng, 0.75, 1.2), _u(rng, 0.42, 0.5))))
-        if want(0.25):
-            wall(lambda: _desk_group(rng, st))
-        elif want(0.2):
-            wall(one(lambda: _chair(rng, st)))
-        if want(0.3):
-            wall(plant)
-        if want(0.3):
-            wall(shelving)
-    elif kind == "dining_room":
-        seats = int(rng.integers(4, 7))
-        centre(lambda: _dining_group(rng, st, seats=seats), lambda: _dining_group(rng, st, seats=4),
-               lambda: _dining_group(rng, st, seats=2), tries=8)
-        if want(0.7):
-            wall(one(lambda: _cabinet(rng, st, _u(rng, 1.2, 1.6), _u(rng, 0.8, 0.9), 0.45)))
-        for _ in range(int(rng.integers(0, 3))):
-            wall(plant)
-        if want(0.3):
-            wall(shelving)
-        if want(0.2):
-            wall(one(lambda: _fireplace(rng, st)))
-        if want(0.2):
-            wall(one(lambda: _drawers(rng, st, _u(rng, 0.8, 1.0), _u(rng, 0.8, 1.0), 0.45)))
-    elif kind == "office":
-        wall(lambda: _desk_group(rng, st), tries=8)
-        for _ in range(1 + int(want(0.4))):
-            wall(shelving)
-        if want(0.4):
-            wall(one(lambda: _cabinet(rng, st, _u(rng, 0.8, 1.0), _u(rng, 1.0, 2.0), 0.45)))
-        if want(0.5):
-            wall(one(lambda: _drawers(rng, st, _u(rng, 0.5, 0.8), _u(rng, 0.6, 0.75), 0.5)))
-        if want(0.5):
-            wall(plant)
-        if want(0.2):
-            wall(lambda: _sofa_group(rng, st, coffee_table=False, width=1.5))
-    else:  # pragma: no cover - kinds come from ROOM_KINDS
+    planner = _ROOM_PLANNERS.get(kind)
+    if planner is None:  # pragma: no cover - kinds come from ROOM_KINDS
         raise SceneError(f"internal: unknown room kind {kind!r}")
-    return plan
+    builder = _PlanBuilder(rng, st)
+    planner(builder, short, long_, area)
+    return builder.plan
 
 
 def _furnish(placer: _RoomPlacer, plan: _Plan, rng: np.random.Generator) -> None:
@@ -1213,6 +1281,60 @@ def _rng_and_seed(seed: int | np.random.SeedSequence | np.random.Generator) -> t
     raise SceneError(f"seed must be an int, a numpy SeedSequence or a numpy Generator. Got {type(seed).__name__}")
 
 
+def _room_count(rng: np.random.Generator, num_rooms: int | None) -> int:
+    """The number of rooms: ``num_rooms`` checked, or (None) one draw uniform in ``MIN_ROOMS..MAX_ROOMS``."""
+    if num_rooms is None:
+        return int(rng.integers(MIN_ROOMS, MAX_ROOMS + 1))
+    if isinstance(num_rooms, bool) or not isinstance(num_rooms, (int, np.integer)) or not (
+            MIN_ROOMS <= num_rooms <= MAX_ROOMS):
+        raise SceneError(f"num_rooms must be an integer in [{MIN_ROOMS}, {MAX_ROOMS}]. Got {num_rooms!r}")
+    return int(num_rooms)
+
+
+def _furnish_rooms(boxes: _Boxes, rng: np.random.Generator, rects: list[_Rect], kinds: list[str],
+                   doors: list[_Door], st: _Style) -> list[Instance]:
+    """Plan, place and add to ``boxes`` the furniture of every room, room by room.
+
+    Returns the instances, ids ``1..N`` in placement order (a support before what rests on it).
+    """
+    instances: list[Instance] = []
+    for r, (rect, kind) in enumerate(zip(rects, kinds)):
+        placer = _RoomPlacer(rect, [dr for dr in doors if r in dr.rooms])
+        _furnish(placer, _plan_room(kind, rect, rng, st), rng)
+
+        def emit(item: _Item) -> None:
+            iid = len(instances) + 1
+            instances.append(Instance(iid, item.category, r))
+            boxes.add_item(item, iid)
+            for child in item.children:
+                emit(child)
+
+        for group in placer.groups:
+            for item in group:
+                emit(item)
+    return instances
+
+
+def _house_scene(boxes: _Boxes, mats: _MaterialTable, rects: list[_Rect], kinds: list[str],
+                 instances: list[Instance], scene_id: str, metadata: dict) -> Scene:
+    """The house's :class:`Scene`: one mesh of all ``boxes`` (12 triangles per box, labels repeated)."""
+    rows = np.asarray(boxes.rows, dtype=np.float64)
+    vertices, triangles = boxes_mesh(rows[:, :3], rows[:, 3:])
+    rooms = tuple(Room(i, k, *rect) for i, (rect, k) in enumerate(zip(rects, kinds)))
+    return Scene(
+        vertices=vertices,
+        triangles=triangles,
+        category=np.repeat(np.asarray(boxes.category, dtype=np.uint8), 12),
+        instance=np.repeat(np.asarray(boxes.instance, dtype=np.int32), 12),
+        material=np.repeat(np.asarray(boxes.material, dtype=np.int32), 12),
+        materials=tuple(mats.materials),
+        rooms=rooms,
+        instances=tuple(instances),
+        scene_id=scene_id,
+        metadata=metadata,
+    )
+
+
 def generate_house(seed: int | np.random.SeedSequence | np.random.Generator, *, num_rooms: int | None = None,
                    scene_id: str | None = None) -> Scene:
     """Generate one furnished multi-room house.
@@ -1237,13 +1359,7 @@ def generate_house(seed: int | np.random.SeedSequence | np.random.Generator, *, 
         SceneError: a bad seed or room count.
     """
     rng, seed_record = _rng_and_seed(seed)
-    if num_rooms is None:
-        n = int(rng.integers(MIN_ROOMS, MAX_ROOMS + 1))
-    else:
-        if isinstance(num_rooms, bool) or not isinstance(num_rooms, (int, np.integer)) or not (
-                MIN_ROOMS <= num_rooms <= MAX_ROOMS):
-            raise SceneError(f"num_rooms must be an integer in [{MIN_ROOMS}, {MAX_ROOMS}]. Got {num_rooms!r}")
-        n = int(num_rooms)
+    n = _room_count(rng, num_rooms)
     if scene_id is None:
         scene_id = f"house_seed{seed_record}" if isinstance(seed_record, int) else "house"
 
@@ -1265,26 +1381,9 @@ def generate_house(seed: int | np.random.SeedSequence | np.random.Generator, *, 
     _decorate(boxes, rng, rects, pieces, w, d, height, mats, st)
 
     # 4. Furniture, room by room; instance ids in placement order (supports before what rests on them).
-    instances: list[Instance] = []
-    for r, (rect, kind) in enumerate(zip(rects, kinds)):
-        placer = _RoomPlacer(rect, [dr for dr in doors if r in dr.rooms])
-        _furnish(placer, _plan_room(kind, rect, rng, st), rng)
-
-        def emit(item: _Item) -> None:
-            iid = len(instances) + 1
-            instances.append(Instance(iid, item.category, r))
-            boxes.add_item(item, iid)
-            for child in item.children:
-                emit(child)
-
-        for group in placer.groups:
-            for item in group:
-                emit(item)
+    instances = _furnish_rooms(boxes, rng, rects, kinds, doors, st)
 
     # 5. One mesh.
-    rows = np.asarray(boxes.rows, dtype=np.float64)
-    vertices, triangles = boxes_mesh(rows[:, :3], rows[:, 3:])
-    rooms = tuple(Room(i, k, *rect) for i, (rect, k) in enumerate(zip(rects, kinds)))
     metadata = {
         "generator": GENERATOR_NAME,
         "generator_version": GENERATOR_VERSION,
@@ -1296,18 +1395,7 @@ def generate_house(seed: int | np.random.SeedSequence | np.random.Generator, *, 
         "door_height_m": DOOR_HEIGHT_M,
         "doors": [dr.record() for dr in doors],
     }
-    return Scene(
-        vertices=vertices,
-        triangles=triangles,
-        category=np.repeat(np.asarray(boxes.category, dtype=np.uint8), 12),
-        instance=np.repeat(np.asarray(boxes.instance, dtype=np.int32), 12),
-        material=np.repeat(np.asarray(boxes.material, dtype=np.int32), 12),
-        materials=tuple(mats.materials),
-        rooms=rooms,
-        instances=tuple(instances),
-        scene_id=scene_id,
-        metadata=metadata,
-    )
+    return _house_scene(boxes, mats, rects, kinds, instances, scene_id, metadata)
 
 
 def generate_houses(count: int, seed: int) -> list[Scene]:

@@ -11,14 +11,14 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from tqdm import tqdm
 
+from posenoise.config import seed_stream
 from posenoise.datasets.houses import generate_house
 from posenoise.datasets.navigation import build_navgrid
 from posenoise.datasets.render import Camera, Renderer, RenderError, render_bench
 from posenoise.datasets.scenes import CAMERA_HEIGHT_M, CATEGORIES, Scene, SceneError, load_scene, save_scene
 from posenoise.datasets.tours import TourError, generate_tour, load_tour, save_tour, short_tours
-from posenoise.config import seed_stream
+from posenoise.progress import progress_bar
 from posenoise.runs import open_run
 
 __all__ = ["make_scenes", "make_tours", "preview_scene", "bench_render", "scene_row", "find_scenes"]
@@ -29,7 +29,7 @@ AGENT_RADIUS_M = 0.1
 
 def _check_size(size: int) -> None:
     if not 1 <= size <= 4096:
-        raise RenderError(f"--size must be a number of pixels in [1, 4096]. Got {size}")
+        raise RenderError(f"must be a number of pixels in [1, 4096]. Got {size}", param="size")
 
 
 def scene_row(scene: Scene) -> dict[str, Any]:
@@ -47,13 +47,13 @@ def make_scenes(count: int, seed: int, out: str | os.PathLike, *, force: bool = 
                 progress: bool = True) -> list[dict[str, Any]]:
     """Generate ``count`` houses from ``seed`` (house k from the k-th spawned seed) into ``out``."""
     if count < 1:
-        raise SceneError(f"--count must be >= 1. Got {count}")
+        raise SceneError(f"must be >= 1. Got {count}", param="count")
     if seed < 0:
-        raise SceneError(f"--seed must be >= 0. Got {seed}")
+        raise SceneError(f"must be >= 0. Got {seed}", param="seed")
     run = open_run(out, experiment="scenes_make", force=force, count=count, seed=seed)
     children = np.random.SeedSequence(seed).spawn(count)
     rows = []
-    for k in tqdm(range(count), desc="scenes", disable=not progress):
+    for k in progress_bar(range(count), desc="scenes", enabled=progress):
         scene = generate_house(children[k], scene_id=f"house_{k:04d}")
         save_scene(scene, run.path)
         rows.append(scene_row(scene))
@@ -66,7 +66,7 @@ def find_scenes(directory: str | os.PathLike) -> list[Path]:
     ``scenes make`` into it), else every ``*.json`` next to a ``.ply``."""
     d = Path(directory)
     if not d.is_dir():
-        raise SceneError(f"--scenes {d}: no such directory")
+        raise SceneError(f"{d}: no such directory", param="scenes_dir")
     index = d / "results.json"
     if index.is_file():
         try:
@@ -76,11 +76,11 @@ def find_scenes(directory: str | os.PathLike) -> list[Path]:
             raise SceneError(f"{index}: not a 'scenes make' results file ({e})") from None
         missing = [p.name for p in found if not p.is_file()]
         if missing:
-            raise SceneError(f"--scenes {d}: results.json lists scenes that are missing: {', '.join(missing)}")
+            raise SceneError(f"{d}: results.json lists scenes that are missing: {', '.join(missing)}", param="scenes_dir")
         return found
     found = sorted(p for p in d.glob("*.json") if p.with_suffix(".ply").is_file())
     if not found:
-        raise SceneError(f"--scenes {d}: no scene files (<id>.json + <id>.ply); make some with 'posenoise scenes make'")
+        raise SceneError(f"{d}: no scene files (<id>.json + <id>.ply); make some with 'posenoise scenes make'", param="scenes_dir")
     return found
 
 
@@ -95,16 +95,16 @@ def make_tours(scenes_dir: str | os.PathLike, out: str | os.PathLike, *, spec: s
 
     get_spec(spec)  # bad arguments fail before any work
     if seed < 0:
-        raise TourError(f"--seed must be >= 0. Got {seed}")
+        raise TourError(f"must be >= 0. Got {seed}", param="seed")
     if short_count < 0 or short_length < 2:
-        raise TourError(f"--short-count must be >= 0 and --short-length >= 2. Got {short_count}, {short_length}")
+        raise TourError(f"`short_count` must be >= 0 and `short_length` >= 2. Got {short_count}, {short_length}")
     paths = find_scenes(scenes_dir)
     run = open_run(out, experiment="tours_make", force=force, scenes=str(Path(scenes_dir).resolve()), spec=spec, seed=seed,
                    short_length=short_length, short_count=short_count, nav_cell_m=NAV_CELL_M,
                    agent_radius_m=AGENT_RADIUS_M)
     children = seed_stream(seed, "tours").spawn(len(paths))
     rows = []
-    for path, child in tqdm(list(zip(paths, children)), desc="tours", disable=not progress):
+    for path, child in progress_bar(list(zip(paths, children)), desc="tours", enabled=progress):
         scene = load_scene(path)
         grid = build_navgrid(scene, cell_size_m=NAV_CELL_M, agent_radius_m=AGENT_RADIUS_M)
         rng = np.random.default_rng(child)
@@ -118,7 +118,9 @@ def make_tours(scenes_dir: str | os.PathLike, out: str | os.PathLike, *, spec: s
             save_tour(s, run.path / "short")
         rows.append({"tour_id": tour.tour_id, "scene_id": scene.scene_id, "spec": spec, "steps": tour.num_steps,
                      "frames": tour.num_frames, "collisions": int(tour.collisions.sum()),
-                     "path_length_m": tour.path_length_m(), "rooms": len(scene.rooms),
+                     "path_length_m": tour.path_length_m(),  # a scene without rooms: its free-space regions
+                     "rooms": len(scene.rooms) or len(tour.metadata["rooms_visited"])
+                     + len(tour.metadata["rooms_unreached"]),
                      "rooms_visited": len(tour.metadata["rooms_visited"]),
                      "rooms_unreached": tour.metadata["rooms_unreached"], "short_tours": len(shorts)})
     run.write_results(rows)
@@ -138,7 +140,7 @@ def preview_scene(scene_path: str | os.PathLike, out: str | os.PathLike, *, tour
     grid = build_navgrid(scene, cell_size_m=NAV_CELL_M, agent_radius_m=AGENT_RADIUS_M)
     tour = load_tour(tour_path) if tour_path is not None else generate_tour(scene, grid, spec=spec, seed=seed)
     if tour.scene_id != scene.scene_id:
-        raise TourError(f"--tour {tour_path}: recorded in scene {tour.scene_id!r}, not {scene.scene_id!r}")
+        raise TourError(f"{tour_path}: recorded in scene {tour.scene_id!r}, not {scene.scene_id!r}", param="tour_path")
     renderer = Renderer(scene, Camera(size, size), camera_height_m=CAMERA_HEIGHT_M, rgb_noise=rgb_noise,
                         depth_noise=depth_noise)
     noisy = rgb_noise is not None or depth_noise is not None
@@ -149,7 +151,7 @@ def bench_render(*, size: int = 128, frames: int = 300, seed: int = 0) -> dict[s
     """Render benchmark on a generated house: full observation vs bare ``cast_rays`` of the same rays."""
     _check_size(size)
     if frames < 1:
-        raise RenderError(f"--frames must be >= 1. Got {frames}")
+        raise RenderError(f"must be >= 1. Got {frames}", param="frames")
     scene = generate_house(seed, scene_id=f"bench_{seed}")
     result = render_bench(scene, size=size, frames=frames)
     return {**result, "scene_id": scene.scene_id}

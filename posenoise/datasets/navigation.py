@@ -7,7 +7,8 @@ Convention (top-down map, Habitat frame):
     of that (closed) square is a position where the agent's disc of radius ``agent_radius_m`` and
     height ``agent_height_m`` stands on the floor without touching an obstacle (see
     :func:`build_navgrid` for the rule). A world point is navigable when the cell that contains it
-    is free; points outside the grid are not navigable.
+    is free; points outside the grid are not navigable. A grid covers one floor: its height is
+    found by :func:`find_floor_levels` (one level per storey) or given as ``floor_y_m``.
 
 Paths: :meth:`NavGrid.shortest_path` searches the 8-connected grid with scikit-image's
 ``MCP_Geometric`` (step cost = cell size times 1 or sqrt 2), then pulls the string: waypoints are
@@ -33,6 +34,7 @@ __all__ = [
     "NavGrid",
     "GoalPlanner",
     "build_navgrid",
+    "find_floor_levels",
     "erosion_footprint",
     "path_length",
 ]
@@ -428,7 +430,7 @@ def erosion_footprint(agent_radius_m: float, cell_size_m: float) -> np.ndarray:
     return out
 
 
-_SHRINK_M = 1e-4  # inward offset of every triangle before ray casting (see build_navgrid)
+_SHRINK_M = 1e-4  # inward offset of every triangle before ray casting (see _standable_cells)
 
 
 def _shrunk_soup(scene: Scene, normals: np.ndarray) -> Scene:
@@ -445,58 +447,158 @@ def _shrunk_soup(scene: Scene, normals: np.ndarray) -> Scene:
                  scene.instance, scene.material, scene.materials, scene_id=scene.scene_id)
 
 
-def build_navgrid(
-    scene: Scene,
-    *,
-    cell_size_m: float = 0.05,
-    agent_radius_m: float = 0.1,
-    agent_height_m: float = 1.5,
-    floor_tolerance_m: float = 0.05,
-    bounds_xz: tuple[float, float, float, float] | None = None,
-) -> NavGrid:
-    """Navigable grid of a scene by vertical ray casting (Open3D), vectorised over all cells.
+# --------------------------------------------------------------------------------------------
+# Floor levels
+# --------------------------------------------------------------------------------------------
 
-    Rule, per sample point ``(x, z)`` (one vertical line; Open3D's ``list_intersections`` gives
-    every surface it crosses, with the triangle's outward normal from the mesh's winding):
-        (i) floor: some up-facing surface crosses the line within ``floor_tolerance_m`` of y = 0
-            (outside the house there is none: blocked);
-        (ii) no surface at all crosses the agent's column ``floor_tolerance_m < y < agent_height_m``
-            (a table top at 0.75 m, a shelf, a low ceiling block it; a rug under the tolerance
-            does not);
-        (iii) the column is not inside a solid: its winding number, ``#up-facing - #down-facing``
-            surfaces above ``floor_tolerance_m``, is 0 (a point inside a wall sees the wall's top,
-            +1, and nothing else). Summing signs, not reading the first hit, keeps coincident faces
-            (a wall's bottom on the floor's top, a wall's top on the ceiling) from mattering; the
-            rays are cast against a copy of the mesh whose triangles are moved 0.1 mm inwards,
-            so that Open3D lists both of two coincident faces (:func:`_shrunk_soup`).
-    A cell is blocked when its centre or one of its 4 near-corner samples (inset by 0.4 % of a cell
-    so that walls on grid lines do not block their neighbours) fails; all samples are shifted by
-    ``(sqrt 2, sqrt 3) * 0.1 %`` of a cell to keep them off the triangle edges of meshes built on
-    round coordinates, where Embree may miss a hit. So every box at least a cell wide that enters
-    a cell by more than ~0.5 % of it blocks that cell; obstacles thinner than about half a cell
-    can fall between the samples. Cost: 5 rays per cell (0.4 s for a 20 m house at 5 cm, 2 cores).
+FLOOR_SAMPLE_SPACING_M = 0.1  # spacing of the vertical sample lines of find_floor_levels, metres
+FLOOR_BIN_M = 0.02  # height bin of the floor histogram, metres (a level's area sums 3 bins: 6 cm)
+FLOOR_MIN_AREA_M2 = 1.0  # a level needs at least this much standable area, square metres
+FLOOR_MIN_AREA_FRACTION = 0.25  # ... and at least this fraction of the largest level's area
+FLOOR_MAX_SLOPE_DEG = 30.0  # an upward-facing surface: normal within this angle of +y
+_MAX_FLOOR_SAMPLES = 4_000_000  # the sample spacing grows on huge meshes to stay under this
 
-    Erosion by the agent radius: a cell stays free only when the distance between its square and
-    every blocked cell's square is at least ``agent_radius_m`` (:func:`erosion_footprint`), so the
-    agent's disc centred ANYWHERE in a free cell overlaps no blocked cell (conservative: the free
-    space ends between ``r`` and ``r + 2c`` from an obstacle; a wall on a grid line leaves its
-    first free cell centre at ``r + c/2``).
+
+def _vertical_hits(rc, x: np.ndarray, z: np.ndarray, y_start: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Every surface crossed by the upward rays from ``(x, y_start, z)``: ``(N,)`` float arrays ``x``, ``z``
+    -> ``(ray_id, y, primitive_id)``, one entry per hit (Open3D ``list_intersections``, float32 rays)."""
+    import open3d as o3d
+
+    n = x.size
+    rays = np.empty((n, 6), dtype=np.float32)
+    rays[:, 0], rays[:, 1], rays[:, 2] = x, y_start, z
+    rays[:, 3:] = (0.0, 1.0, 0.0)
+    hits = rc.list_intersections(o3d.core.Tensor(rays))
+    splits = hits["ray_splits"].numpy().astype(np.int64)
+    ray_id = np.repeat(np.arange(n), np.diff(splits))
+    y = y_start + hits["t_hit"].numpy().astype(np.float64)
+    return ray_id, y, hits["primitive_ids"].numpy().astype(np.int64)
+
+
+def _standable_heights(scene: Scene, rc, normals: np.ndarray, *, agent_height_m: float,
+                       spacing_m: float) -> tuple[np.ndarray, np.ndarray, float]:
+    """Where the agent could stand, one entry per crossing of a sample line: ``heights (K,)`` metres,
+    ``roofed (K,)`` bool (a ceiling above, else nothing above), and the area (square metres) each
+    sample stands for. See :func:`find_floor_levels` for the rule."""
+    lo, hi = scene.bounds
+    ext_x, ext_z = max(float(hi[0] - lo[0]), 1e-9), max(float(hi[2] - lo[2]), 1e-9)
+    s = max(float(spacing_m), math.sqrt(ext_x * ext_z / _MAX_FLOOR_SAMPLES))
+    shift = np.array([math.sqrt(2.0), math.sqrt(3.0)]) * 1.0e-3  # off the edges of round meshes
+    xs = lo[0] + (np.arange(max(1, math.ceil(ext_x / s))) + 0.5 + shift[0]) * s
+    zs = lo[2] + (np.arange(max(1, math.ceil(ext_z / s))) + 0.5 + shift[1]) * s
+    xx, zz = np.meshgrid(xs, zs)
+    ray_id, y, prim = _vertical_hits(rc, xx.ravel(), zz.ravel(), float(lo[1]) - 1.0)
+    if y.size == 0:
+        return np.zeros(0), np.zeros(0, dtype=bool), s * s
+    order = np.lexsort((y, ray_id))
+    ray_id, y, prim = ray_id[order], y[order], prim[order]
+    ny = normals[prim, 1]
+    up = ny >= math.cos(math.radians(FLOOR_MAX_SLOPE_DEG))
+    has_next = np.r_[ray_id[1:] == ray_id[:-1], False]
+    nxt = np.minimum(np.arange(y.size) + 1, y.size - 1)
+    roofed = up & has_next & (ny[nxt] < -1e-6) & (y[nxt] - y >= agent_height_m)
+    keep = roofed | (up & ~has_next)
+    # Exact heights: a horizontal triangle's vertex y (a floor built at y = 0 gives 0.0); else the
+    # hit, moved back by the shrink of the ray-cast copy (_shrunk_soup).
+    vy = scene.vertices[scene.triangles[prim[keep]], 1]
+    flat = vy.max(axis=1) == vy.min(axis=1)
+    heights = np.where(flat, vy[:, 0], y[keep] + _SHRINK_M / np.maximum(ny[keep], 1e-6))
+    return heights, roofed[keep], s * s
+
+
+def _pick_levels(heights: np.ndarray, sample_area_m2: float, *, separation_m: float,
+                 min_area_m2: float) -> tuple[float, ...]:
+    """Floor levels from standable heights: peaks of the area histogram (see :func:`find_floor_levels`)."""
+    if heights.size == 0:
+        return ()
+    bins = np.floor(heights / FLOOR_BIN_M).astype(np.int64)
+    bins -= bins.min()
+    raw = np.bincount(bins).astype(np.float64) * sample_area_m2
+    window = raw.copy()  # area within one bin of each bin
+    window[1:] += raw[:-1]
+    window[:-1] += raw[1:]
+    threshold = max(float(min_area_m2), FLOOR_MIN_AREA_FRACTION * float(window.max()))
+    picked: list[int] = []
+    for b in np.lexsort((np.arange(raw.size), -raw, -window)):  # largest first; ties: larger bin, lower
+        if window[b] < threshold:
+            break
+        if all(abs(int(b) - p) * FLOOR_BIN_M > separation_m for p in picked):
+            picked.append(int(b))
+    levels = []
+    for b in sorted(picked):
+        members = np.sort(heights[np.abs(bins - b) <= 1])
+        levels.append(float(members[(members.size - 1) // 2]))  # lower median: a sampled height
+    return tuple(levels)
+
+
+def _floor_levels(scene: Scene, rc, normals: np.ndarray, *, agent_height_m: float, spacing_m: float,
+                  min_area_m2: float) -> tuple[float, ...]:
+    """:func:`find_floor_levels` on a prepared ray-casting scene: roofed heights first, then all."""
+    heights, roofed, area = _standable_heights(scene, rc, normals, agent_height_m=agent_height_m,
+                                               spacing_m=spacing_m)
+    levels = _pick_levels(heights[roofed], area, separation_m=agent_height_m, min_area_m2=min_area_m2)
+    if not levels:
+        levels = _pick_levels(heights, area, separation_m=agent_height_m, min_area_m2=min_area_m2)
+    return levels
+
+
+def find_floor_levels(scene: Scene, *, agent_height_m: float = 1.5, spacing_m: float = FLOOR_SAMPLE_SPACING_M,
+                      min_area_m2: float = FLOOR_MIN_AREA_M2) -> tuple[float, ...]:
+    """The heights of a mesh's floors, one per storey, ascending (metres, world y).
+
+    Rule (an area-weighted histogram of the heights of upward-facing surfaces the agent fits on):
+        (i) vertical lines every ``spacing_m`` over the scene's x/z bounds list every surface they
+            cross (Open3D ``list_intersections`` on the 0.1 mm shrunk copy of :func:`_shrunk_soup`);
+            each crossing stands for ``spacing_m ** 2`` of area;
+        (ii) a crossing is *roofed* standable when its surface faces up (normal within
+            ``FLOOR_MAX_SLOPE_DEG`` = 30 degrees of +y) and the next surface above it on the line
+            faces down (a ceiling) at least ``agent_height_m`` higher. Levels come from the roofed
+            crossings; only when they give none (an open-topped model) are upward-facing surfaces
+            with nothing above added. So the top of a closed mesh's roof slab is never a floor;
+        (iii) heights are binned by ``FLOOR_BIN_M`` = 2 cm; a bin's area is that of the bin and
+            both neighbours (6 cm, room for a scan's floor noise). Bins are visited by decreasing
+            area; one becomes a level when its area is at least ``min_area_m2`` (1 m^2) and
+            ``FLOOR_MIN_AREA_FRACTION`` = 25 % of the largest, and it lies more than
+            ``agent_height_m`` from every level already taken: table tops, beds and stair treads
+            join the storey they stand in, and storeys (about 3 m apart) are told apart;
+        (iv) a level's height is the lower median of the crossings within its 6 cm window; a
+            horizontal triangle gives its exact vertex y, so a floor built at y = 0 gives 0.0.
+
+    Limitations: a split-level floor (parts less than ``agent_height_m`` apart) counts as one
+    storey, the larger part; a storey with no ceiling in a mesh whose other storeys have one is
+    missed (pass its height to :func:`build_navgrid` as ``floor_y_m``).
 
     Args:
-        scene: the mesh, floor at y = 0, outward normals.
-        cell_size_m: grid resolution, metres (> 0).
-        agent_radius_m: agent disc radius, metres (>= 0).
-        agent_height_m: agent height, metres (> floor_tolerance_m).
-        floor_tolerance_m: how far from y = 0 a surface still counts as floor, metres (> 0).
-        bounds_xz: ``(x_min, z_min, x_max, z_max)`` area to cover; default the scene's bounds plus
-            one cell, with corners on multiples of the cell size.
+        scene: the mesh (y up, outward normals).
+        agent_height_m: agent height and least storey separation, metres (> 0).
+        spacing_m: distance between the sample lines, metres (> 0); grows on meshes so large that
+            more than 4 million lines would be cast.
+        min_area_m2: least standable area of a level, square metres (>= 0).
 
     Returns:
-        The :class:`NavGrid`.
+        The levels' heights, ascending; empty when no surface qualifies.
 
     Raises:
-        NavigationError: non-positive sizes, a tolerance above the height, empty bounds.
+        NavigationError: a non-positive height or spacing, a negative area.
     """
+    for name, value, ok in (("agent_height_m", agent_height_m, agent_height_m > 0),
+                            ("spacing_m", spacing_m, spacing_m > 0), ("min_area_m2", min_area_m2, min_area_m2 >= 0)):
+        if not (math.isfinite(value) and ok):
+            raise NavigationError(f"{name} must be a finite number {'>= 0' if name == 'min_area_m2' else '> 0'}. "
+                                  f"Got {value!r}")
+    normals = triangle_normals(scene)
+    rc = raycasting_scene(_shrunk_soup(scene, normals))
+    return _floor_levels(scene, rc, normals, agent_height_m=agent_height_m, spacing_m=spacing_m,
+                         min_area_m2=min_area_m2)
+
+
+# --------------------------------------------------------------------------------------------
+# The grid
+# --------------------------------------------------------------------------------------------
+
+
+def _check_sizes(cell_size_m: float, agent_radius_m: float, agent_height_m: float, floor_tolerance_m: float) -> float:
+    """The validated cell size of :func:`build_navgrid`'s arguments."""
     cs = float(cell_size_m)
     if not (math.isfinite(cs) and cs > 0):
         raise NavigationError(f"cell_size_m must be a positive number of metres. Got {cell_size_m!r}")
@@ -508,6 +610,13 @@ def build_navgrid(
         raise NavigationError(
             f"agent_height_m must exceed floor_tolerance_m ({floor_tolerance_m}). Got {agent_height_m!r}"
         )
+    return cs
+
+
+def _grid_frame(scene: Scene, cs: float,
+                bounds_xz: tuple[float, float, float, float] | None) -> tuple[float, float, int, int]:
+    """``(x0, z0, H, W)`` of the grid: ``bounds_xz``, or the scene's bounds plus one cell with the
+    corner on a multiple of the cell size."""
     if bounds_xz is None:
         lo, hi = scene.bounds
         x0 = math.floor(lo[0] / cs) * cs - cs
@@ -521,9 +630,50 @@ def build_navgrid(
         raise NavigationError(f"bounds_xz must have x_max > x_min and z_max > z_min. Got {(x0, z0, x1, z1)}")
     if h * w > 50_000_000:
         raise NavigationError(f"a {h} x {w} grid is too large; use a coarser cell_size_m")
+    return x0, z0, h, w
 
-    # Sample offsets inside a cell (fractions of a cell): centre + 4 inset corners, plus a tiny
-    # irrational shift that keeps samples off the edges of meshes built on round coordinates.
+
+def _resolve_floor(scene: Scene, rc, normals: np.ndarray, floor_y_m: float | None, agent_height_m: float) -> float:
+    """``floor_y_m`` checked, or (None) the detected floor level nearest y = 0."""
+    if floor_y_m is not None:
+        if not math.isfinite(floor_y_m):
+            raise NavigationError(f"floor_y_m must be a finite height in metres. Got {floor_y_m!r}")
+        return float(floor_y_m)
+    levels = _floor_levels(scene, rc, normals, agent_height_m=agent_height_m, spacing_m=FLOOR_SAMPLE_SPACING_M,
+                           min_area_m2=FLOOR_MIN_AREA_M2)
+    if not levels:
+        raise NavigationError(
+            f"scene {scene.scene_id}: no floor found (no upward-facing surface of at least {FLOOR_MIN_AREA_M2} m^2 "
+            f"with {agent_height_m} m of free space above it); pass its height as `floor_y_m`"
+        )
+    return min(levels, key=lambda y: (abs(y), y))
+
+
+def _standable_cells(rc, normals: np.ndarray, x0: float, z0: float, h: int, w: int, cs: float, *,
+                     floor_y_m: float, floor_tolerance_m: float, agent_height_m: float) -> np.ndarray:
+    """``(H, W)`` bool: cells where the agent stands on the floor at ``floor_y_m``, before erosion.
+
+    Rule, per sample point ``(x, z)`` (one vertical line; Open3D's ``list_intersections`` gives
+    every surface it crosses, with the triangle's outward normal from the mesh's winding); heights
+    are relative to the floor, ``dy = y - floor_y_m``:
+        (i) floor: some up-facing surface crosses the line within ``floor_tolerance_m`` of the floor
+            (outside the house there is none: blocked);
+        (ii) no surface at all crosses the agent's column ``floor_tolerance_m < dy < agent_height_m``
+            (a table top at 0.75 m, a shelf, a low ceiling block it; a rug under the tolerance
+            does not);
+        (iii) the column is not inside a solid: its winding number, ``#up-facing - #down-facing``
+            surfaces above ``floor_tolerance_m``, is 0 or less (a point inside a wall sees the
+            wall's top, +1, and nothing else). Summing signs, not reading the first hit, keeps
+            coincident faces (a wall's bottom on the floor's top, a wall's top on the ceiling) from
+            mattering; the rays are cast against a copy of the mesh whose triangles are moved
+            0.1 mm inwards, so that Open3D lists both of two coincident faces (:func:`_shrunk_soup`).
+    A cell is blocked when its centre or one of its 4 near-corner samples (inset by 0.4 % of a cell
+    so that walls on grid lines do not block their neighbours) fails; all samples are shifted by
+    ``(sqrt 2, sqrt 3) * 0.1 %`` of a cell to keep them off the triangle edges of meshes built on
+    round coordinates, where Embree may miss a hit. So every box at least a cell wide that enters
+    a cell by more than ~0.5 % of it blocks that cell; obstacles thinner than about half a cell
+    can fall between the samples. Rays start ``floor_tolerance_m + 1`` m below the floor.
+    """
     inset = 0.004
     shift = np.array([math.sqrt(2.0), math.sqrt(3.0)]) * 1.0e-3
     offsets = np.array([[0.5, 0.5], [inset, inset], [1 - inset, inset], [inset, 1 - inset], [1 - inset, 1 - inset]])
@@ -532,31 +682,69 @@ def build_navgrid(
     sx = x0 + (cols[None] + offsets[:, 0, None, None]) * cs  # (5, H, W)
     sz = z0 + (rows[None] + offsets[:, 1, None, None]) * cs
     n = sx.size
-    y_start = -(floor_tolerance_m + 1.0)
-    rays = np.empty((n, 6), dtype=np.float32)
-    rays[:, 0], rays[:, 1], rays[:, 2] = sx.ravel(), y_start, sz.ravel()
-    rays[:, 3:] = (0.0, 1.0, 0.0)
-
-    import open3d as o3d
-
-    normals = triangle_normals(scene)
-    rc = raycasting_scene(_shrunk_soup(scene, normals))
-    hits = rc.list_intersections(o3d.core.Tensor(rays))
-    splits = hits["ray_splits"].numpy().astype(np.int64)
-    ray_id = np.repeat(np.arange(n), np.diff(splits))
-    y = y_start + hits["t_hit"].numpy().astype(np.float64)
-    ny = normals[hits["primitive_ids"].numpy().astype(np.int64), 1]
+    ray_id, y, prim = _vertical_hits(rc, sx.ravel(), sz.ravel(), floor_y_m - (floor_tolerance_m + 1.0))
+    ny = normals[prim, 1]
     sign = np.where(ny > 1e-6, 1, np.where(ny < -1e-6, -1, 0))
-
+    dy = y - floor_y_m
     tol = floor_tolerance_m
-    floor_hit = (sign > 0) & (np.abs(y) <= tol)
-    crossing = (y > tol) & (y < agent_height_m)
-    above = y > tol
+    floor_hit = (sign > 0) & (np.abs(dy) <= tol)
+    crossing = (dy > tol) & (dy < agent_height_m)
+    above = dy > tol
     has_floor = np.bincount(ray_id[floor_hit], minlength=n) > 0
     crossed = np.bincount(ray_id[crossing], minlength=n) > 0
     winding = np.bincount(ray_id[above], weights=sign[above], minlength=n)
     ok = has_floor & ~crossed & (winding < 0.5)
-    cell_ok = ok.reshape(offsets.shape[0], h, w).all(axis=0)
+    return ok.reshape(offsets.shape[0], h, w).all(axis=0)
 
+
+def build_navgrid(
+    scene: Scene,
+    *,
+    cell_size_m: float = 0.05,
+    agent_radius_m: float = 0.1,
+    agent_height_m: float = 1.5,
+    floor_tolerance_m: float = 0.05,
+    floor_y_m: float | None = None,
+    bounds_xz: tuple[float, float, float, float] | None = None,
+) -> NavGrid:
+    """Navigable grid of one floor of a scene by vertical ray casting (Open3D), vectorised over all cells.
+
+    A cell is free when the agent stands on the floor at ``floor_y_m`` everywhere in it with its
+    column clear and outside every solid (the rule: :func:`_standable_cells`; 5 rays per cell,
+    0.4 s for a 20 m house at 5 cm on 2 cores), then eroded by the agent radius: a cell stays free
+    only when the distance between its square and every blocked cell's square is at least
+    ``agent_radius_m`` (:func:`erosion_footprint`), so the agent's disc centred ANYWHERE in a free
+    cell overlaps no blocked cell (conservative: the free space ends between ``r`` and ``r + 2c``
+    from an obstacle; a wall on a grid line leaves its first free cell centre at ``r + c/2``).
+
+    Floors: ``floor_y_m=None`` takes the level of :func:`find_floor_levels` nearest y = 0, the
+    height where scenes keep their floor (a generated house: exactly 0.0; a mesh loaded as is,
+    with its floor 0.145 m above its origin: 0.145). For a multi-storey mesh, one grid per storey:
+    ``[build_navgrid(scene, floor_y_m=y) for y in find_floor_levels(scene)]``.
+
+    Args:
+        scene: the mesh, y up, outward normals.
+        cell_size_m: grid resolution, metres (> 0).
+        agent_radius_m: agent disc radius, metres (>= 0).
+        agent_height_m: agent height, metres (> floor_tolerance_m).
+        floor_tolerance_m: how far from the floor level a surface still counts as floor, metres (> 0).
+        floor_y_m: the floor's height (world y, metres); None: detected, see above.
+        bounds_xz: ``(x_min, z_min, x_max, z_max)`` area to cover; default the scene's bounds plus
+            one cell, with corners on multiples of the cell size.
+
+    Returns:
+        The :class:`NavGrid`.
+
+    Raises:
+        NavigationError: non-positive sizes, a tolerance above the height, empty bounds, a
+            non-finite ``floor_y_m``, or (``floor_y_m=None``) a mesh without a floor.
+    """
+    cs = _check_sizes(cell_size_m, agent_radius_m, agent_height_m, floor_tolerance_m)
+    x0, z0, h, w = _grid_frame(scene, cs, bounds_xz)
+    normals = triangle_normals(scene)
+    rc = raycasting_scene(_shrunk_soup(scene, normals))
+    floor = _resolve_floor(scene, rc, normals, floor_y_m, agent_height_m)
+    cell_ok = _standable_cells(rc, normals, x0, z0, h, w, cs, floor_y_m=floor, floor_tolerance_m=floor_tolerance_m,
+                               agent_height_m=agent_height_m)
     blocked = ndimage.binary_dilation(~cell_ok, structure=erosion_footprint(agent_radius_m, cs), border_value=1)
     return NavGrid(~blocked, cs, x0, z0)

@@ -3,7 +3,6 @@ depth / semantic frames from along the tour, side by side."""
 
 from __future__ import annotations
 
-import io
 import os
 from pathlib import Path
 
@@ -12,10 +11,11 @@ import numpy as np
 from posenoise._io import atomic_write_bytes
 from posenoise.datasets.navigation import NavGrid
 from posenoise.datasets.scenes import CATEGORIES, Scene, SceneError
-from posenoise.datasets.topdown import map_frame_for_scene, topdown_maps
+from posenoise.datasets.topdown import TopDownMaps, map_frame_for_scene, topdown_maps
 from posenoise.datasets.tours import Tour
+from posenoise.figures import png_bytes
 
-__all__ = ["CATEGORY_COLORS", "colorize_semantic", "preview_figure"]
+__all__ = ["CATEGORY_COLORS", "colorize_semantic", "house_background", "preview_figure"]
 
 # RGB in [0, 1] per label: 0 void, then EMQA's 12 categories in order.
 CATEGORY_COLORS = np.array([
@@ -40,6 +40,26 @@ def colorize_semantic(labels: np.ndarray) -> np.ndarray:
     return CATEGORY_COLORS[np.clip(labels, 0, len(CATEGORIES))]
 
 
+def house_background(scene: Scene, grid: NavGrid, *, cell_size_m: float = 0.05,
+                     object_tint: float = 1.0) -> tuple[np.ndarray, tuple[float, float, float, float], TopDownMaps]:
+    """The top-down picture every map figure draws on: navigable floor white, walls and clutter grey,
+    objects in their category colours (mixed with white by ``1 - object_tint``).
+
+    Returns:
+        ``image (rows, cols, 3)`` in [0, 1], its matplotlib ``extent`` (x from left to right, z from
+        top to bottom, metres) and the top-down maps it was drawn from.
+    """
+    frame = map_frame_for_scene(scene, cell_size_m=cell_size_m)
+    maps = topdown_maps(scene, frame, samples_per_cell=2)
+    image = np.full(frame.shape + (3,), 0.35)
+    cells = np.argwhere(np.ones(frame.shape, bool))
+    image[grid.is_navigable(frame.map_to_world(cells)).reshape(frame.shape)] = 1.0
+    objects = maps.semantic > 0
+    image[objects] = (1.0 - object_tint) + object_tint * colorize_semantic(maps.semantic)[objects]
+    extent = (frame.x_min, frame.x_min + frame.cols * cell_size_m, frame.z_min + frame.rows * cell_size_m, frame.z_min)
+    return image, extent, maps
+
+
 def preview_figure(scene: Scene, grid: NavGrid, tour: Tour | None, renderer, out: str | os.PathLike, *,
                    num_frames: int = 3, cell_size_m: float = 0.05, rng: np.random.Generator | None = None) -> Path:
     """Write a PNG: the top-down map (navigable floor white, walls and clutter grey, objects in
@@ -52,19 +72,11 @@ def preview_figure(scene: Scene, grid: NavGrid, tour: Tour | None, renderer, out
     if tour is not None and tour.scene_id != scene.scene_id:
         raise SceneError(f"the tour was recorded in scene {tour.scene_id!r}, not {scene.scene_id!r}")
 
-    frame = map_frame_for_scene(scene, cell_size_m=cell_size_m)
-    maps = topdown_maps(scene, frame, samples_per_cell=2)
-    image = np.full(frame.shape + (3,), 0.35)
-    cells = np.argwhere(np.ones(frame.shape, bool))
-    nav = grid.is_navigable(frame.map_to_world(cells)).reshape(frame.shape)
-    image[nav] = 1.0
-    objects = maps.semantic > 0
-    image[objects] = colorize_semantic(maps.semantic)[objects]
+    image, extent, maps = house_background(scene, grid, cell_size_m=cell_size_m)
 
     fig = Figure(figsize=(15, 1.0 + 3.2 * max(num_frames, 1)), layout="constrained")  # no pyplot state
     grid_spec = fig.add_gridspec(max(num_frames, 1), 4, width_ratios=[2.2, 1, 1, 1])
     ax_map = fig.add_subplot(grid_spec[:, 0])
-    extent = (frame.x_min, frame.x_min + frame.cols * cell_size_m, frame.z_min + frame.rows * cell_size_m, frame.z_min)
     ax_map.imshow(image, extent=extent, interpolation="nearest")
     ax_map.set_xlabel("x (m)")
     ax_map.set_ylabel("z (m)")
@@ -96,6 +108,4 @@ def preview_figure(scene: Scene, grid: NavGrid, tour: Tour | None, renderer, out
                 fig.colorbar(shown, ax=ax, fraction=0.046)
             ax.set_title(f"{k + 1}: {name}", fontsize=9)
             ax.axis("off")
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=90)
-    return atomic_write_bytes(out, buf.getvalue())
+    return atomic_write_bytes(out, png_bytes(fig, dpi=90))

@@ -1,12 +1,12 @@
 """The Open3D ray-cast camera: RGB, depth, semantic and instance images of a :class:`Scene`.
 
-Convention (Habitat, see DESIGN.md and :mod:`posenoise.geometry`):
+Convention (Habitat's, see :mod:`posenoise.geometry`):
     world: x right, y up, floor at y = 0. The camera frame is Habitat's too: x right, y up, the
     camera looks along its -z. An SE(2) agent pose ``(x, z, yaw)`` puts the camera at
     ``(x, camera_height_m, z)`` with the agent's heading and no pitch or roll
     (``T_world_camera = se2_to_se3(pose, height_m=camera_height_m)``).
 
-    Pinhole with square pixels (ANCHORS.md section 5): ``fx = fy = (W / 2) / tan(hfov / 2)``,
+    Pinhole with square pixels (SMNet, Cartillier et al. AAAI 2021): ``fx = fy = (W / 2) / tan(hfov / 2)``,
     ``cx = W / 2``, ``cy = H / 2``; pixel ``(u, v)`` (column, row; v grows downward) has its centre at
     ``(u + 0.5, v + 0.5)``, so a point at depth ``z`` seen at ``(u, v)`` has image-frame coordinates
     ``x = z (u + 0.5 - cx) / fx``, ``y = z (v + 0.5 - cy) / fy`` (Habitat camera frame:
@@ -35,7 +35,7 @@ and 25 cm, amplitude ``detail``) so that plain walls carry trackable texture for
 Shading is Lambertian, per triangle: ambient + a key light from above + a weak fill light, on the
 triangle's outward normal (scenes keep normals pointing into rooms).
 
-Implementation (the speed target, DESIGN.md: >= 300 frames/s at 128x128 and >= 0.8x the bare
+Implementation (the speed target: >= 300 frames/s at 128x128 and >= 0.8x the bare
 ``cast_rays``): patterns are baked once into an RGBA texture atlas of ``T x T`` tiles (``T = 2 m x
 texels_per_m``, periodic over 2 m), one tile per material; a frame is then one loop writing the
 rays (rays are separable in u and v), ``cast_rays``, and one fused per-pixel loop (both compiled
@@ -66,6 +66,7 @@ __all__ = [
     "NoiseModel",
     "PATTERNS",
     "Renderer",
+    "renderer_cache",
     "camera_pose",
     "material_texture",
     "sample_poses",
@@ -511,6 +512,22 @@ class Renderer:
                                   f"Got {noisy.shape} {noisy.dtype}")
             setattr(obs, name, noisy)
         return obs
+
+
+def renderer_cache(scene: Scene, hfov_deg: float, cache: dict | None = None) -> Callable[[tuple[int, int]], Renderer]:
+    """``renderer_for((H, W)) -> Renderer`` of ``scene`` at ``hfov_deg``, each image size built once.
+
+    ``cache`` (a dict reused across calls, e.g. across the tours of one scene set) keeps the renderers
+    under ``("renderer", scene_id, (H, W), hfov_deg)``; without it the cache lives with the callable.
+    """
+    store = {} if cache is None else cache
+
+    def renderer_for(hw: tuple[int, int]) -> Renderer:
+        key = ("renderer", scene.scene_id, tuple(hw), hfov_deg)
+        if key not in store:
+            store[key] = Renderer(scene, Camera(hw[1], hw[0], hfov_deg))
+        return store[key]
+    return renderer_for
 
 
 # --------------------------------------------------------------------------------------------

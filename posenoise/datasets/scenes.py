@@ -1,5 +1,8 @@
 """Scenes: a labelled triangle mesh in Habitat's frame (y up, floor at y = 0).
 
+Generated houses are built with their floor at y = 0; a mesh read by :func:`load_mesh` keeps the
+height its file gives (``posenoise.datasets.mesh_import`` moves each storey's floor to y = 0).
+
 A :class:`Scene` is the one type every later stage consumes: the procedural houses of
 :mod:`posenoise.datasets.houses` and real meshes loaded from files both produce it.
 
@@ -11,7 +14,7 @@ per-face labels, OBJ, GLB) are read by :func:`load_mesh`.
 
 Labels are per triangle:
     category: uint8, 0 = void / structure (walls, floor, ceiling, doors), 1..12 = :data:`CATEGORIES`
-        in EMQA's order (ANCHORS.md section 6).
+        in the order of the EMQA paper's category list.
     instance: int32, 0 = no object instance (structure), > 0 = the object's instance id.
     material: int32 index into ``Scene.materials`` (drives the renderer's procedural texture).
 """
@@ -49,19 +52,21 @@ __all__ = [
     "SCENE_FORMAT",
     "SCENE_FORMAT_VERSION",
     "MPCAT40_TO_EMQA",
+    "MPCAT40_NAMES",
     "save_scene",
     "load_scene",
     "load_mesh",
 ]
 
-# EMQA's 12 categories; label = index + 1, 0 = void (ANCHORS.md section 6).
+# EMQA's 12 object categories (the EMQA paper's question set), in its order; label = index + 1, 0 = void.
 CATEGORIES = (
     "shelving", "fireplace", "bed", "table", "plant", "drawers",
     "counter", "cabinet", "cushion", "sink", "sofa", "chair",
 )
 NUM_CLASSES = len(CATEGORIES) + 1  # 13 with void
 
-# The RGB-D camera's height above the floor (ANCHORS.md section 2: MP3D agent sensors at 1.25 m).
+# The RGB-D camera's height above the floor: the RGB-D sensors of the Matterport3D agent of EMQA's
+# VO configuration sit at 1.25 m (agent height 1.5 m, radius 0.1 m).
 CAMERA_HEIGHT_M = 1.25
 
 
@@ -127,7 +132,8 @@ class Scene:
     """A labelled triangle mesh.
 
     Attributes:
-        vertices: ``(V, 3)`` float64 metres, Habitat frame (x right, y up), floor at y = 0.
+        vertices: ``(V, 3)`` float64 metres, Habitat frame (x right, y up), floor at y = 0 (a mesh
+            read by :func:`load_mesh` keeps its file's heights).
         triangles: ``(F, 3)`` int32 vertex indices, counter-clockwise seen from outside
             (normals point out of solids, into rooms).
         category: ``(F,)`` uint8 labels, 0 = void/structure, 1..12 = :data:`CATEGORIES`.
@@ -494,7 +500,10 @@ def load_scene(path: str | os.PathLike) -> Scene:
 # Real meshes: labelled PLY (Matterport3D-style), OBJ, GLB
 # --------------------------------------------------------------------------------------------
 
-# mpcat40 index -> EMQA label (mpcat40.tsv of Matterport3D; every other index -> 0 = void).
+# mpcat40 index -> EMQA label. Indices and names are those of Matterport3D's ``metadata/mpcat40.tsv``
+# (github.com/niessner/Matterport); the 12 mpcat40 classes that are EMQA categories map to them
+# (chest_of_drawers -> drawers), every other index (wall, floor, door, picture, toilet, stool,
+# tv_monitor, ...) -> 0 = void.
 MPCAT40_TO_EMQA: Mapping[int, int] = MappingProxyType({
     3: category_id("chair"),
     5: category_id("table"),
@@ -508,6 +517,11 @@ MPCAT40_TO_EMQA: Mapping[int, int] = MappingProxyType({
     26: category_id("counter"),
     27: category_id("fireplace"),
     31: category_id("shelving"),
+})
+# The mpcat40 names of those indices (for meshes whose parts are named, not numbered).
+MPCAT40_NAMES: Mapping[int, str] = MappingProxyType({
+    3: "chair", 5: "table", 7: "cabinet", 8: "cushion", 10: "sofa", 11: "bed", 13: "chest_of_drawers",
+    14: "plant", 15: "sink", 26: "counter", 27: "fireplace", 31: "shelving",
 })
 
 _LABEL_PROPERTIES = ("category_id", "category", "label", "class")

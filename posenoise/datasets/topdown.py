@@ -1,6 +1,6 @@
 """Top-down ground truth: semantic / instance maps of a scene, world <-> map transforms, observed masks.
 
-Map convention (ANCHORS.md section 5, SMNet): square cells of ``cell_size_m`` (2 cm at paper
+Map convention (SMNet, Cartillier et al. AAAI 2021): square cells of ``cell_size_m`` (2 cm at paper
 scale); columns index world x, rows index world z (row 0 at the smallest z); the map covers the
 scene's x/z bounds padded by 1 m on each side. The GT maps keep, per cell, the category and
 instance of the TOPMOST object surface in the cell: SMNet samples object faces every 1 cm and
@@ -139,7 +139,7 @@ def topdown_maps(scene: Scene, frame: MapFrame | None = None, *, samples_per_cel
 def backproject_depth(depth_m: np.ndarray, *, fx: float, fy: float, cx: float, cy: float) -> tuple[np.ndarray, np.ndarray]:
     """Back-project a z-depth image to camera-frame points (Habitat camera: x right, y up, looks along -z).
 
-    ANCHORS.md section 5: ``x = z (u + 0.5 - cx) / fx``, ``y = z (v + 0.5 - cy) / fy`` with the image
+    SMNet's back-projection: ``x = z (u + 0.5 - cx) / fx``, ``y = z (v + 0.5 - cy) / fy`` with the image
     row v growing downward, so the camera-frame point is ``(x, -y, -z)``.
 
     Args:

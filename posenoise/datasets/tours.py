@@ -1,11 +1,13 @@
 """Guided exploration tours: whole-house tours that enter every room and look around, short tours,
 episode files, and their observations rendered on demand (optionally cached).
 
-A tour is what the EMQA agent watches (ANCHORS.md section 2): discrete ``emqa`` actions (0.10 m,
-9 degrees), one more pose than actions, the true poses in float64. Our tours: from a viewpoint in
-a random room, repeatedly walk the geodesic shortest path to the nearest unvisited room's
-viewpoint (its most open free cell: the largest distance to any obstacle) and turn a full circle
-there. Short tours are windows of consecutive frames (SMNet trained on 20-frame windows).
+A tour is what the EMQA agent watches: discrete ``emqa`` actions of 0.10 m and 9 degrees (the
+step and turn of SMNet's tours, ``utils/habitat_utils.py``, which EMQA reuses), one more pose than
+actions, the true poses in float64. Our tours: from a viewpoint in a random room, repeatedly walk
+the geodesic shortest path to the nearest unvisited room's viewpoint (its most open free cell: the
+largest distance to any obstacle) and turn a full circle there. A scene without room records (a
+user's mesh) gets free-space regions instead (:func:`region_viewpoints`). Short tours are windows
+of consecutive frames (SMNet trained on 20-frame windows).
 """
 
 from __future__ import annotations
@@ -13,6 +15,7 @@ from __future__ import annotations
 import hashlib
 import io
 import json
+import math
 import os
 import re
 import zipfile
@@ -34,6 +37,7 @@ __all__ = [
     "TourError",
     "Tour",
     "room_viewpoints",
+    "region_viewpoints",
     "generate_tour",
     "short_tours",
     "save_tour",
@@ -44,6 +48,7 @@ __all__ = [
 
 TOUR_FORMAT = "posenoise-tour"
 TOUR_VERSION = 1
+REGION_SPACING_M = 3.0  # least distance between the viewpoints of a scene without rooms
 
 
 class TourError(PosenoiseError):
@@ -124,6 +129,33 @@ def room_viewpoints(scene: Scene, grid: NavGrid) -> dict[int, np.ndarray]:
     return out
 
 
+def region_viewpoints(grid: NavGrid, *, spacing_m: float = REGION_SPACING_M) -> dict[int, np.ndarray]:
+    """Viewpoints for a scene without room records: ``{k: (x, z)}``, most open first.
+
+    Greedy covering of the grid's largest 8-connected component: take its most open free cell
+    (the largest distance to a blocked cell; ties: the first in row-major order), drop every cell
+    whose centre lies closer than ``spacing_m`` (metres, straight line) to it, repeat until no
+    cell is left. So every free cell of the component lies within ``spacing_m`` of a viewpoint,
+    and viewpoints are at least ``spacing_m`` apart. Empty for a grid without free cells.
+    """
+    if not (math.isfinite(spacing_m) and spacing_m > 0):
+        raise TourError(f"spacing_m must be a positive number of metres. Got {spacing_m!r}")
+    free = grid.largest_component().free
+    clearance = np.where(free, ndimage.distance_transform_edt(free), -1.0)
+    k = int(math.ceil(spacing_m / grid.cell_size_m))
+    d = np.arange(-k, k + 1) * grid.cell_size_m
+    disc = np.hypot(d[:, None], d[None, :]) < spacing_m  # (2k+1, 2k+1) cells closer than the spacing
+    rows, cols = free.shape
+    out = {}
+    while clearance.max() > 0:
+        r, c = np.unravel_index(int(np.argmax(clearance)), clearance.shape)
+        out[len(out)] = grid.cell_to_world(np.array([[r, c]]))[0]
+        r0, r1, c0, c1 = max(r - k, 0), min(r + k + 1, rows), max(c - k, 0), min(c + k + 1, cols)
+        window = clearance[r0:r1, c0:c1]
+        window[disc[r0 - r + k : r1 - r + k, c0 - c + k : c1 - c + k]] = -1.0
+    return out
+
+
 def _look_around(grid: NavGrid, pose: np.ndarray, spec_name: str) -> tuple[list[int], list[np.ndarray], list[bool]]:
     """Turn left in place a full circle, stepped by the agent (noiseless turns never collide)."""
     spec = get_spec(spec_name)
@@ -143,7 +175,9 @@ def generate_tour(scene: Scene, grid: NavGrid, *, spec: str = "emqa", seed: int 
     """A whole-house tour: visit every reachable room's viewpoint (nearest unvisited first) and look around.
 
     Args:
-        scene: the house (its ``rooms`` give the rooms to visit).
+        scene: the house (its ``rooms`` give the rooms to visit; a scene without rooms is visited
+            by the regions of :func:`region_viewpoints`, and its metadata's ``rooms_visited`` and
+            ``rooms_unreached`` list region indices).
         grid: its navigation grid.
         spec: action spec name.
         seed: picks the start room and the start heading.
@@ -151,13 +185,13 @@ def generate_tour(scene: Scene, grid: NavGrid, *, spec: str = "emqa", seed: int 
         max_steps_per_leg: step budget of the path follower per room-to-room leg.
 
     Raises:
-        TourError: no room has a navigable viewpoint.
+        TourError: no room (no region, for a scene without rooms) has a navigable viewpoint.
     """
     spec_obj = get_spec(spec)
     rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
-    viewpoints = room_viewpoints(scene, grid)
+    viewpoints = room_viewpoints(scene, grid) if scene.rooms else region_viewpoints(grid)
     if not viewpoints:
-        raise TourError(f"scene {scene.scene_id}: no room has a navigable viewpoint")
+        raise TourError(f"scene {scene.scene_id}: no {'room' if scene.rooms else 'region'} has a navigable viewpoint")
     order = sorted(viewpoints)
     current_room = order[int(rng.integers(len(order)))]
     heading_steps = int(round(360.0 / spec_obj.turn_deg))
@@ -198,6 +232,8 @@ def generate_tour(scene: Scene, grid: NavGrid, *, spec: str = "emqa", seed: int 
     meta = {"generator": "posenoise.datasets.tours.generate_tour", "version": TOUR_VERSION,
             "rooms_visited": visited, "rooms_unreached": unreached, "look_around": look_around,
             "seed": int(seed) if isinstance(seed, (int, np.integer)) else None}
+    if not scene.rooms:
+        meta["viewpoints"] = f"free-space regions {REGION_SPACING_M} m apart"
     return Tour(tour_id or f"{scene.scene_id}_tour", scene.scene_id, spec, np.array(actions, np.int8),
                 np.array(poses), np.array(collisions, bool), meta)
 

@@ -24,7 +24,7 @@ read them (``associate.py``: commas and tabs count as spaces).
   turns mocap poses into posenoise's world (x, y up, z) with ``(x, y, z)_mocap -> (x, z, -y)``,
   and :func:`ground_poses` projects them to ``(x, z, yaw)`` on the ground plane.
 
-Preprocessing (:func:`preprocess`; ANCHORS.md section 9, the paper's section 5), in order:
+Preprocessing (:func:`preprocess`; EMQA's section 5), in order:
 
 1. ``every``: keep frames ``0, k, 2k, ...`` (10) of the original sequence (``rgb.txt``'s order),
    so a frame the grouping dropped does not shift the others.
@@ -124,7 +124,7 @@ def camera_for(root: str | os.PathLike, name: str | None = None) -> TumCamera:
     found = [k for k in TUM_CAMERAS if k in text]
     if len(found) != 1:
         raise TumError(f"{root}: cannot tell the camera from the folder name (expected fr1/fr2/fr3 or "
-                       f"freiburg1/2/3 in it); pass the camera (--camera fr1|fr2|fr3)")
+                       f"freiburg1/2/3 in it); pass the camera (`camera` fr1|fr2|fr3)", param="tum")
     return TUM_CAMERAS[found[0]]
 
 

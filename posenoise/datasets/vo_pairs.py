@@ -1,4 +1,4 @@
-"""Observation-pair datasets for learned visual odometry (PointNav-VO / EMQA, ANCHORS.md section 4).
+"""Observation-pair datasets for learned visual odometry (PointNav-VO / EMQA).
 
 Generation (as PointNav-VO's data collection): an *episode* samples a start and a goal uniformly among
 the navigable points of a scene's grid (its largest 8-connected component, so that the goal is
@@ -25,7 +25,7 @@ in the main process; workers receive it with the dataset. Rendering is determini
 sensor noise draws from ``SeedSequence([seed, index, 1])``; so sample ``i`` is the same bytes whatever
 the worker count and the reading order.
 
-Input layout of a sample (the VO model's, ANCHORS.md section 4): ``x (8, H, W) float32`` =
+Input layout of a sample (the VO model's, as PointNav-VO): ``x (8, H, W) float32`` =
 ``[rgb_t / 255 (3), clip(depth_t / 10 m, 0, 1) (1), rgb_tp1 / 255 (3), clip(depth_tp1 / 10 m, 0, 1) (1)]``
 (depth 0 = invalid stays 0); ``target (3,) float32`` = ``delta_t_tp1`` ``(dx_m, dz_m, dyaw_rad)``
 (frame t+1 in frame t, Habitat frame: a noiseless emqa forward step is ``(0, -0.1, 0)``, a left turn
@@ -53,7 +53,7 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-from posenoise.datasets.agent import Action, ActionSpec, AgentError, follow_path, get_spec
+from posenoise.datasets.agent import Action, ActionSpec, AgentError, PathFollowResult, follow_path, get_spec
 from posenoise.datasets.navigation import NavGrid, build_navgrid
 from posenoise.datasets.render import Camera, NoiseModel, Renderer
 from posenoise.datasets.scenes import CAMERA_HEIGHT_M, Scene
@@ -74,7 +74,7 @@ __all__ = [
     "VOPairDataset",
 ]
 
-DEPTH_NORM_M = 10.0  # depth is normalised to [0, 1] over 0-10 m (ANCHORS.md section 4)
+DEPTH_NORM_M = 10.0  # depth is normalised to [0, 1] over 0-10 m (PointNav-VO)
 MAX_EPISODE_STEPS = 500  # actions per episode at most (a stuck follower ends its episode here)
 
 # The action filters a dataset accepts: short name -> action ids kept.
@@ -213,6 +213,74 @@ def _check_noise(noise) -> None:
 # --------------------------------------------------------------------------------------------
 
 
+_PART_KEYS = ("scene", "pose_t", "pose_tp1", "action", "collided", "episode")  # PairTable columns but delta
+
+
+def _check_grids(grids: Sequence[NavGrid]) -> list[NavGrid]:
+    """``grids`` as a list, checked to be a non-empty sequence of :class:`NavGrid`."""
+    grids = list(grids)
+    if not grids or not all(isinstance(g, NavGrid) for g in grids):
+        raise VOPairsError("grids must be a non-empty sequence of NavGrid (one per scene)")
+    return grids
+
+
+def _largest_components(grids: list[NavGrid]) -> list[NavGrid]:
+    """Each grid's largest 8-connected component (where episodes sample start and goal).
+
+    Raises:
+        VOPairsError: a grid without navigable cells.
+    """
+    comps = []
+    for i, g in enumerate(grids):
+        c = g.largest_component()
+        if c.num_free == 0:
+            raise VOPairsError(f"scene {i} has no navigable cell; cannot sample VO pairs there")
+        comps.append(c)
+    return comps
+
+
+def _run_episode(grid: NavGrid, spec: ActionSpec, seed: int, episode: int, noise,
+                 allow_sliding: bool) -> PathFollowResult:
+    """Episode ``episode``: with ``default_rng([seed, episode])``, a start and a goal uniform among
+    ``grid``'s free cells, a start yaw uniform in ``[-pi, pi)`` rad, then :func:`follow_path` (at most
+    :data:`MAX_EPISODE_STEPS` actions; the noise draws from the same generator)."""
+    rng = np.random.default_rng([seed, episode])
+    start, goal = grid.sample_navigable(rng, 2)
+    yaw = float(rng.uniform(-math.pi, math.pi))
+    return follow_path(grid, np.array([start[0], start[1], yaw]), goal, spec, max_steps=MAX_EPISODE_STEPS,
+                       noise=noise, rng=rng, allow_sliding=allow_sliding)
+
+
+def _selected_steps(run: PathFollowResult, keep: np.ndarray, include_collided: bool) -> np.ndarray:
+    """``(k,)`` int64 indices of the actions of ``run`` in ``keep`` (and, unless ``include_collided``,
+    that did not collide), in order."""
+    mask = np.isin(run.actions, keep)
+    if not include_collided:
+        mask &= ~run.collisions
+    return np.flatnonzero(mask)
+
+
+def _append_pairs(parts: dict[str, list[np.ndarray]], run: PathFollowResult, idx: np.ndarray, scene: int,
+                  episode: int) -> None:
+    """Append the pairs ``(poses[i], poses[i + 1])`` of ``run``'s steps ``idx`` (k,) to the columns ``parts``."""
+    parts["scene"].append(np.full(idx.size, scene, dtype=np.int64))
+    parts["pose_t"].append(run.poses[idx])
+    parts["pose_tp1"].append(run.poses[idx + 1])
+    parts["action"].append(run.actions[idx])
+    parts["collided"].append(run.collisions[idx])
+    parts["episode"].append(np.full(idx.size, episode, dtype=np.int64))
+
+
+def _pair_table(parts: dict[str, list[np.ndarray]]) -> PairTable:
+    """The :class:`PairTable` of the concatenated columns ``parts`` (deltas computed here)."""
+    cat = {k: np.concatenate(v) for k, v in parts.items()}
+    pose_t = cat["pose_t"].astype(np.float64)
+    pose_tp1 = cat["pose_tp1"].astype(np.float64)
+    return PairTable(scene=cat["scene"], pose_t=pose_t, pose_tp1=pose_tp1, action=cat["action"].astype(np.int64),
+                     collided=cat["collided"].astype(bool), episode=cat["episode"],
+                     delta=between(pose_t, pose_tp1))
+
+
 def generate_pairs(
     grids: Sequence[NavGrid],
     *,
@@ -251,58 +319,36 @@ def generate_pairs(
         VOPairsError: bad arguments, a grid without free cells, or too few pairs after
             ``max_episodes`` episodes.
     """
+    # 1. Arguments.
     key = parse_vo_action(action)
     spec = _spec(spec)
     n = _positive_int(num_pairs, "num_pairs")
     seed = _seed(seed)
     _check_noise(noise)
-    grids = list(grids)
-    if not grids or not all(isinstance(g, NavGrid) for g in grids):
-        raise VOPairsError("grids must be a non-empty sequence of NavGrid (one per scene)")
+    grids = _check_grids(grids)
     limit = 100 + 10 * n if max_episodes is None else _positive_int(max_episodes, "max_episodes")
-    comps = []
-    for i, g in enumerate(grids):
-        c = g.largest_component()
-        if c.num_free == 0:
-            raise VOPairsError(f"scene {i} has no navigable cell; cannot sample VO pairs there")
-        comps.append(c)
+    comps = _largest_components(grids)
     keep = np.asarray(VO_ACTIONS[key], dtype=np.int64)
 
-    parts: dict[str, list[np.ndarray]] = {k: [] for k in ("scene", "pose_t", "pose_tp1", "action", "collided",
-                                                           "episode")}
+    # 2. Episodes, scenes in turn, until n pairs of the selected action exist.
+    parts: dict[str, list[np.ndarray]] = {k: [] for k in _PART_KEYS}
     have = 0
     for e in range(limit):
         if have >= n:
             break
         s = e % len(comps)
-        grid = comps[s]
-        rng = np.random.default_rng([seed, e])
-        start, goal = grid.sample_navigable(rng, 2)
-        yaw = float(rng.uniform(-math.pi, math.pi))
-        run = follow_path(grid, np.array([start[0], start[1], yaw]), goal, spec, max_steps=MAX_EPISODE_STEPS,
-                          noise=noise, rng=rng, allow_sliding=allow_sliding)
-        mask = np.isin(run.actions, keep)
-        if not include_collided:
-            mask &= ~run.collisions
-        idx = np.flatnonzero(mask)[: n - have]
+        run = _run_episode(comps[s], spec, seed, e, noise, allow_sliding)
+        idx = _selected_steps(run, keep, include_collided)[: n - have]
         if idx.size == 0:
             continue
-        parts["scene"].append(np.full(idx.size, s, dtype=np.int64))
-        parts["pose_t"].append(run.poses[idx])
-        parts["pose_tp1"].append(run.poses[idx + 1])
-        parts["action"].append(run.actions[idx])
-        parts["collided"].append(run.collisions[idx])
-        parts["episode"].append(np.full(idx.size, e, dtype=np.int64))
+        _append_pairs(parts, run, idx, s, e)
         have += idx.size
     if have < n:
         raise VOPairsError(f"only {have} of {n} {key!r} pairs after {limit} episodes; the scenes may be too small "
                            f"(raise max_episodes or add scenes)")
-    cat = {k: np.concatenate(v) for k, v in parts.items()}
-    pose_t = cat["pose_t"].astype(np.float64)
-    pose_tp1 = cat["pose_tp1"].astype(np.float64)
-    return PairTable(scene=cat["scene"], pose_t=pose_t, pose_tp1=pose_tp1, action=cat["action"].astype(np.int64),
-                     collided=cat["collided"].astype(bool), episode=cat["episode"],
-                     delta=between(pose_t, pose_tp1))
+
+    # 3. One table.
+    return _pair_table(parts)
 
 
 def split_by_scene(num_scenes: int, *, val_fraction: float = 0.2, seed: int = 0) -> tuple[list[int], list[int]]:

@@ -8,7 +8,7 @@ covariance: the second list holds VARIANCES (stdev = sqrt). ``linear`` is
 ``[along the heading, perpendicular (to the right)]`` in metres, ``rotation`` is ``[yaw]`` in
 radians; ``linear_motion`` applies to move_forward, ``rotational_motion`` to the turns.
 
-Sampling, as habitat-sim does it (ANCHORS.md section 3):
+Sampling, as habitat-sim does it (habitat-sim's PyRobot noisy controls):
     - every dimension is drawn from a normal truncated to mean +- 3 stdev;
     - move_forward: the along-heading component is also bounded below at ``-0.95 |step|``; turns:
       the rotation component is bounded below at ``-0.95 |turn angle|``; these bounds are in the
@@ -165,6 +165,45 @@ class LoCoBotNoise:
         raw = _RAW[robot][controller]
         self.models = {kind: MotionModel(TruncatedGaussian(*raw[kind]["linear"]), TruncatedGaussian(*raw[kind]["rotation"]))
                        for kind in ("linear_motion", "rotational_motion")}
+
+    @classmethod
+    def parse(cls, text: str) -> "LoCoBotNoise":
+        """The noise spec ``"[ROBOT/]CTRL[:MULT]"``: ``"ILQR"``, ``"ILQR:0.5"``,
+        ``"LoCoBot-Lite/Proportional:2"``. The robot defaults to LoCoBot, the multiplier to 1.
+
+        Raises:
+            ActuationNoiseError: an unknown robot or controller, or a multiplier that is not a number >= 0.
+        """
+        s = str(text).strip()
+        robot, _, rest = s.rpartition("/")
+        controller, _, mult = rest.partition(":")
+        if not controller:
+            raise ActuationNoiseError(f"noise {s!r}: expected [ROBOT/]CONTROLLER[:MULTIPLIER], e.g. ILQR:1.0 or "
+                                      f"LoCoBot-Lite/Proportional:0.5")
+        try:
+            multiplier = float(mult) if mult else 1.0
+        except ValueError:
+            raise ActuationNoiseError(f"noise {s!r}: the multiplier after ':' must be a number") from None
+        try:
+            return cls(robot or "LoCoBot", controller, multiplier)
+        except ActuationNoiseError as exc:
+            raise ActuationNoiseError(f"noise {s!r}: {exc}") from None
+
+    def scaled(self, factor: float) -> "LoCoBotNoise":
+        """The same robot and controller at ``factor`` times this multiplier."""
+        return LoCoBotNoise(self.robot, self.controller, self.multiplier * float(factor))
+
+    def __str__(self) -> str:
+        """The spec :meth:`parse` reads back: ``"LoCoBot/ILQR:0.5"``."""
+        return f"{self.robot}/{self.controller}:{self.multiplier:g}"
+
+    def __eq__(self, other: object) -> bool:
+        if not isinstance(other, LoCoBotNoise):
+            return NotImplemented
+        return (self.robot, self.controller, self.multiplier) == (other.robot, other.controller, other.multiplier)
+
+    def __hash__(self) -> int:
+        return hash((self.robot, self.controller, self.multiplier))
 
     def __repr__(self) -> str:
         return f"LoCoBotNoise({self.robot!r}, {self.controller!r}, multiplier={self.multiplier})"

@@ -1,6 +1,6 @@
 """Pose noise along a tour: each function turns a tour into an estimated trajectory.
 
-Three protocols (ANCHORS.md section 3):
+Three protocols (habitat-sim's PyRobot noisy controls):
     independent     EMQA's: pose_t+1 = step(GT pose_t, noisy action_t), then the agent is reset to
                     the ground truth; collisions as the simulator applies them; no accumulation.
     perturb         the paper's wording: noise added directly to each GT pose in its local frame
@@ -20,12 +20,13 @@ import numpy as np
 from posenoise.datasets.agent import ActionSpec, commanded_motion, get_spec, step_pose
 from posenoise.datasets.navigation import NavGrid
 from posenoise.datasets.tours import Tour
+from posenoise.datasets.tum import ground_poses, to_habitat_world
 from posenoise.errors import PosenoiseError
-from posenoise.geometry import compose, integrate
+from posenoise.geometry import compose, integrate, se2_to_se3, se3_inverse
 from posenoise.noise.actuation import LoCoBotNoise
 
 __all__ = ["PoseNoiseError", "MODES", "NoisyTrajectory", "independent", "perturb", "dead_reckoning", "apply_mode",
-           "expected_independent_rmse", "commanded_deltas", "commanded_trajectory"]
+           "expected_independent_rmse", "commanded_deltas", "commanded_trajectory", "independent_noise_se3"]
 
 MODES = ("independent", "perturb", "dead_reckoning")
 
@@ -150,3 +151,24 @@ def expected_independent_rmse(tours: list[Tour], noise: LoCoBotNoise) -> tuple[f
         per_tour.append([np.sqrt(ex2.sum() / n), np.sqrt(ez2.sum() / n), np.sqrt(sq[:, 2].sum() / n)])
     x, z, h = np.mean(per_tour, axis=0)
     return float(x), float(z), float(h)
+
+
+def independent_noise_se3(poses_mocap: np.ndarray, actions: np.ndarray, spec: str, noise: LoCoBotNoise,
+                          rng: np.random.Generator) -> np.ndarray:
+    """``(N, 4, 4)`` mocap poses (TUM, z up) with EMQA's independent noise; pose 0 is kept.
+
+    Each pose but the first is moved on the ground plane, in its own frame, by the actuation noise
+    of the action that led to it (the ``perturb`` protocol: there is no navigation grid to collide
+    with); roll, pitch and height are kept. ``actions (N - 1,)``, ``noise`` a
+    :class:`~posenoise.noise.actuation.LoCoBotNoise`.
+    """
+    P = to_habitat_world(poses_mocap)
+    g = ground_poses(poses_mocap)
+    draws = noise.sample_many(actions, spec, rng)  # (N - 1, 3): along, perp, rot
+    offsets = np.stack([draws[:, 1], -draws[:, 0], draws[:, 2]], axis=1)
+    g_noisy = g.copy()
+    g_noisy[1:] = compose(g[1:], offsets)
+    # the planar correction of the world that moves g to g_noisy, applied to the full pose
+    delta = se2_to_se3(g_noisy) @ se3_inverse(se2_to_se3(g))
+    back = np.linalg.inv(to_habitat_world(np.eye(4)))  # the world rotation, inverted: habitat -> mocap
+    return back @ delta @ P

@@ -16,7 +16,7 @@ Images:
     Depth: ``(H, W)`` float32 z-depth in metres, 0 = invalid.
 
 Models (source: facebookresearch/habitat-sim, ``src_python/habitat_sim/sensors/noise_models/`` and
-``src/esp/sensor/RedwoodNoiseModel.cu``; ANCHORS.md section 3):
+``src/esp/sensor/RedwoodNoiseModel.cu``):
 
     gaussian         ``GaussianNoiseModel``: y = x + N(0, 1) * intensity, intensity 0.2
                      (the 2020/2021 PointNav challenges used 0.1).
@@ -370,6 +370,69 @@ def redwood_levels(k: np.ndarray | int) -> np.ndarray:
     return REDWOOD_BASELINE_FOCAL * REDWOOD_DISPARITY_STEPS / np.asarray(k, dtype=np.float64)
 
 
+def _redwood_jitter(rng: np.random.Generator, H: int, W: int,
+                    m: float) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """Step 1 of :func:`redwood_depth_noise`: the jittered sample coordinates and the disparity noise.
+
+    Returns ``(y, x, n_d)``: ``(H, W)`` intp rows and columns (pixels) of each output pixel's sample,
+    and the ``(H, W)`` standard normals ``n_d`` of step 5 (None when ``m = 0``: no draws, no jitter).
+    Otherwise draws ``(3, H, W)`` standard normals at once (``n_y, n_x, n_d``).
+    """
+    rows = np.arange(H, dtype=np.float64)[:, None]
+    cols = np.arange(W, dtype=np.float64)[None, :]
+    if m == 0.0:
+        y = np.broadcast_to(np.arange(H, dtype=np.intp)[:, None], (H, W))
+        x = np.broadcast_to(np.arange(W, dtype=np.intp)[None, :], (H, W))
+        return y, x, None
+    n = rng.standard_normal((3, H, W))
+    s = REDWOOD_JITTER_PX * m
+    y = np.floor(np.clip(rows + n[0] * s, 0.0, H - 1.0) + 0.5).astype(np.intp)
+    x = np.floor(np.clip(cols + n[1] * s, 0.0, W - 1.0) + 0.5).astype(np.intp)
+    return y, x, n[2]
+
+
+def _redwood_undistort(d: np.ndarray, y: np.ndarray, x: np.ndarray, H: int, W: int,
+                       model: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Steps 3-4 of :func:`redwood_depth_noise`: range check and undistortion by the table.
+
+    Args:
+        d: ``(H, W)`` float64 sampled depths, metres.
+        y, x: ``(H, W)`` intp sample rows and columns (they pick the table cell).
+        H, W: the image size.
+        model: the ``(80, 80, 5)`` table.
+
+    Returns:
+        ``(z, valid)``: ``(H, W)`` float64 undistorted depths, metres (meaningless where not valid),
+        and the ``(H, W)`` bool mask of samples in ``(0, 10)`` m whose cell has a factor.
+    """
+    valid = (d > 0.0) & (d < REDWOOD_MAX_DEPTH_M)  # False for NaN too
+    d = np.where(valid, d, 1.0)  # placeholder, masked below
+    # flat index of the sample's cell in the (80, 80, 5) table: (row cell * 80 + column cell) * 5
+    row_base = _grid_index(H, 6, _REDWOOD_SENSOR_WH[1]) * (_REDWOOD_GRID[1] * _REDWOOD_GRID[2])
+    col_base = _grid_index(W, 8, _REDWOOD_SENSOR_WH[0]) * _REDWOOD_GRID[2]
+    base = row_base[y] + col_base[x]
+    i2 = np.floor((d + 1.0) / 2.0).astype(np.intp)  # d > 0: int() truncation = floor
+    i1 = i2 - 1
+    a = (d - (2.0 * i1 + 1.0)) / 2.0
+    flat = model.reshape(-1)
+    f = (1.0 - a) * flat[base + np.clip(i1, 0, 4)] + a * flat[base + np.minimum(i2, 4)]
+    valid &= f >= _REDWOOD_MIN_FACTOR
+    z = d / np.where(valid, f, 1.0)
+    return z, valid
+
+
+def _redwood_quantise(z: np.ndarray, valid: np.ndarray, n_d: np.ndarray | None, m: float) -> np.ndarray:
+    """Step 5 of :func:`redwood_depth_noise`: noisy disparity quantisation of ``(H, W)`` depths ``z``
+    (metres); ``valid`` (H, W) bool is narrowed in place to ``k > 1e-5``. Returns ``(H, W)`` float64
+    metres, 0 where not valid."""
+    disparity = REDWOOD_BASELINE_FOCAL / z
+    if n_d is not None:
+        disparity = disparity + n_d * (REDWOOD_DISPARITY_NOISE * m)
+    k = np.rint(disparity * REDWOOD_DISPARITY_STEPS)
+    valid &= k > 1e-5
+    return np.where(valid, REDWOOD_BASELINE_FOCAL * REDWOOD_DISPARITY_STEPS / np.where(valid, k, 1.0), 0.0)
+
+
 def redwood_depth_noise(depth_m: np.ndarray, rng: np.random.Generator, *, table: np.ndarray,
                         multiplier: float = 1.0, keep_invalid: bool = False) -> np.ndarray:
     """The Redwood depth-noise model, habitat-sim ``RedwoodDepthNoiseModel``.
@@ -426,38 +489,10 @@ def redwood_depth_noise(depth_m: np.ndarray, rng: np.random.Generator, *, table:
     H, W = depth.shape
     if depth.size == 0:
         return depth.astype(np.float32)
-    rows = np.arange(H, dtype=np.float64)[:, None]
-    cols = np.arange(W, dtype=np.float64)[None, :]
-    if m == 0.0:
-        y = np.broadcast_to(np.arange(H, dtype=np.intp)[:, None], (H, W))
-        x = np.broadcast_to(np.arange(W, dtype=np.intp)[None, :], (H, W))
-        n_d = None
-    else:
-        n = rng.standard_normal((3, H, W))
-        s = REDWOOD_JITTER_PX * m
-        y = np.floor(np.clip(rows + n[0] * s, 0.0, H - 1.0) + 0.5).astype(np.intp)
-        x = np.floor(np.clip(cols + n[1] * s, 0.0, W - 1.0) + 0.5).astype(np.intp)
-        n_d = n[2]
-    d = depth[y & ~1, x & ~1].astype(np.float64)
-    valid = (d > 0.0) & (d < REDWOOD_MAX_DEPTH_M)  # False for NaN too
-    d = np.where(valid, d, 1.0)  # placeholder, masked below
-    # flat index of the sample's cell in the (80, 80, 5) table: (row cell * 80 + column cell) * 5
-    row_base = _grid_index(H, 6, _REDWOOD_SENSOR_WH[1]) * (_REDWOOD_GRID[1] * _REDWOOD_GRID[2])
-    col_base = _grid_index(W, 8, _REDWOOD_SENSOR_WH[0]) * _REDWOOD_GRID[2]
-    base = row_base[y] + col_base[x]
-    i2 = np.floor((d + 1.0) / 2.0).astype(np.intp)  # d > 0: int() truncation = floor
-    i1 = i2 - 1
-    a = (d - (2.0 * i1 + 1.0)) / 2.0
-    flat = model.reshape(-1)
-    f = (1.0 - a) * flat[base + np.clip(i1, 0, 4)] + a * flat[base + np.minimum(i2, 4)]
-    valid &= f >= _REDWOOD_MIN_FACTOR
-    z = d / np.where(valid, f, 1.0)
-    disparity = REDWOOD_BASELINE_FOCAL / z
-    if n_d is not None:
-        disparity = disparity + n_d * (REDWOOD_DISPARITY_NOISE * m)
-    k = np.rint(disparity * REDWOOD_DISPARITY_STEPS)
-    valid &= k > 1e-5
-    out = np.where(valid, REDWOOD_BASELINE_FOCAL * REDWOOD_DISPARITY_STEPS / np.where(valid, k, 1.0), 0.0)
+    y, x, n_d = _redwood_jitter(rng, H, W, m)  # 1. jitter
+    d = depth[y & ~1, x & ~1].astype(np.float64)  # 2. downsample to even coordinates
+    z, valid = _redwood_undistort(d, y, x, H, W, model)  # 3.-4. range, undistort
+    out = _redwood_quantise(z, valid, n_d, m)  # 5. quantise in disparity
     if keep_invalid:
         out[~(depth > 0)] = 0.0
     return out.astype(np.float32)

@@ -4,37 +4,24 @@ global state)."""
 
 from __future__ import annotations
 
-import io
 from typing import Any, Mapping, Sequence
 
 import numpy as np
+from matplotlib.figure import Figure
 
-__all__ = ["png", "plot_trajectories", "plot_fig8", "plot_sweep", "plot_qualitative"]
+from posenoise.datasets.navigation import build_navgrid
+from posenoise.datasets.preview import colorize_semantic, house_background
+from posenoise.datasets.scenes import Scene
+from posenoise.figures import png_bytes
+from posenoise.paper import FIG8_METRICS, FIG8_TITLES
+
+__all__ = ["plot_trajectories", "plot_fig8", "plot_sweep", "plot_qualitative"]
 
 _DPI = 100
 
 
-def png(fig) -> bytes:
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=_DPI)
-    return buf.getvalue()
-
-
-def _house_image(scene):
-    from posenoise.datasets.navigation import build_navgrid
-    from posenoise.datasets.preview import colorize_semantic
-    from posenoise.datasets.topdown import map_frame_for_scene, topdown_maps
-
-    frame = map_frame_for_scene(scene, cell_size_m=0.05)
-    maps = topdown_maps(scene, frame)
-    grid = build_navgrid(scene)
-    cells = np.argwhere(np.ones(frame.shape, bool))
-    image = np.full(frame.shape + (3,), 0.35)
-    image[grid.is_navigable(frame.map_to_world(cells)).reshape(frame.shape)] = 1.0
-    obj = maps.semantic > 0
-    image[obj] = 0.5 + 0.5 * colorize_semantic(maps.semantic)[obj]
-    extent = (frame.x_min, frame.x_min + frame.cols * frame.cell_size_m,
-              frame.z_min + frame.rows * frame.cell_size_m, frame.z_min)
+def _house_image(scene: Scene) -> tuple[np.ndarray, tuple[float, float, float, float]]:
+    image, extent, _ = house_background(scene, build_navgrid(scene), object_tint=0.5)
     return image, extent
 
 
@@ -50,8 +37,6 @@ def plot_trajectories(scene, gt_poses: np.ndarray, gt_estimates: Mapping[str, np
                       noise: str = "") -> bytes:
     """Left (EMQA's Fig. 7): the GT tour and the VO estimates along it. Right: the path driven with
     actuation noise, dead reckoning, VO and the smoothed estimate with 2-sigma position ellipses."""
-    from matplotlib.figure import Figure
-
     image, extent = _house_image(scene)
     fig = Figure(figsize=(13, 6), layout="constrained")
     axes = fig.subplots(1, 2)
@@ -80,7 +65,7 @@ def plot_trajectories(scene, gt_poses: np.ndarray, gt_estimates: Mapping[str, np
     ax.set_ylim(extent[2], extent[3])  # ellipses larger than the house are clipped
     ax.set_title("driven with actuation noise: dead reckoning, VO, smoothed")
     ax.legend(fontsize=8, loc="lower left")
-    return png(fig)
+    return png_bytes(fig, dpi=_DPI)
 
 
 def _pct(x, fmt: str = "+.0f") -> str:
@@ -95,10 +80,6 @@ def _condition_label(c: str) -> str:
 def plot_fig8(summary: Mapping[str, Any], eval_names: Sequence[str]) -> bytes:
     """EMQA Fig. 8: per metric, bars of the conditions (mean over seeds, error bar = std), the paper's
     three first, then evaluation on VO and smoothed poses; the % drop and gain annotated."""
-    from matplotlib.figure import Figure
-
-    from posenoise.robustness.experiments import FIG8_METRICS, FIG8_TITLES
-
     cond = summary["conditions"]
     order = ["GT/GT", "GT/Noise1x", "Noise1x/Noise1x"] + [f"{t}/{e}" for e in eval_names if e.startswith("VO")
                                                            for t in ("GT", "Noise1x")]
@@ -127,15 +108,11 @@ def plot_fig8(summary: Mapping[str, Any], eval_names: Sequence[str]) -> bytes:
         ax.grid(axis="y", alpha=0.3)
     seeds = next(iter(cond.values()))[FIG8_METRICS[0]]["seeds"] if cond else 0
     fig.suptitle(f"Pose noise and retraining (mean and std over {seeds} seeds)", fontsize=10)
-    return png(fig)
+    return png_bytes(fig, dpi=_DPI)
 
 
 def plot_sweep(rows: Sequence[Mapping[str, Any]]) -> bytes:
     """Downstream scores and the memories' pose RMSE against the noise multiplier, one line per source."""
-    from matplotlib.figure import Figure
-
-    from posenoise.robustness.experiments import FIG8_METRICS, FIG8_TITLES
-
     kinds = list(dict.fromkeys(r["source"] for r in rows))
     fig = Figure(figsize=(16, 4), layout="constrained")
     axes = fig.subplots(1, len(FIG8_METRICS) + 1)
@@ -154,22 +131,18 @@ def plot_sweep(rows: Sequence[Mapping[str, Any]]) -> bytes:
         ax.set_xlabel("noise multiplier")
         ax.grid(alpha=0.3)
         ax.legend(fontsize=7)
-    return png(fig)
+    return png_bytes(fig, dpi=_DPI)
 
 
 def plot_qualitative(examples: Mapping[str, Mapping[str, Any]]) -> bytes:
     """EMQA Fig. 9 and answer maps: one held-out tour's predicted semantic map (top) and LingUNet answer
     (bottom) per condition, beside the ground truth."""
-    from matplotlib.figure import Figure
-
-    from posenoise.datasets.preview import colorize_semantic
-
     paper = ["GT/GT", "GT/Noise1x", "Noise1x/Noise1x"]
     names = [n for n in paper if n in examples] + [n for n in examples if n.startswith("GT/VO")]
     if not names:
         fig = Figure(figsize=(4, 2))
         fig.text(0.5, 0.5, "no question to show", ha="center")
-        return png(fig)
+        return png_bytes(fig, dpi=_DPI)
     first = examples[names[0]]
     fig = Figure(figsize=(2.6 * (len(names) + 1), 5.6), layout="constrained")
     axes = fig.subplots(2, len(names) + 1, squeeze=False)
@@ -187,4 +160,4 @@ def plot_qualitative(examples: Mapping[str, Mapping[str, Any]]) -> bytes:
     for ax in axes.ravel():
         ax.axis("off")
     fig.suptitle(f"held-out tour {first['tour_id']}", fontsize=9)
-    return png(fig)
+    return png_bytes(fig, dpi=_DPI)

@@ -1,4 +1,4 @@
-"""Pose sources: the one knob of every robustness experiment (DESIGN.md, data flow).
+"""Pose sources: the one knob of every robustness experiment.
 
 A pose source turns a tour into the poses the memory is built with. Spelled on the command line as:
 
@@ -17,6 +17,8 @@ A pose source turns a tour into the poses the memory is built with. Spelled on t
                                         METHOD: gtsam (batch LM), isam2, ekf or ukf
                                         (:mod:`posenoise.robustness.smoothing`)
 
+``[ROBOT/]CTRL[:MULT]`` is the noise spec of :meth:`posenoise.noise.actuation.LoCoBotNoise.parse`.
+
 :func:`tour_poses` returns both the estimate and the *truth*: the poses the frames are rendered at
 (the tour's GT, except for ``dead_reckoning`` and driven VO, where the agent really drifted). With the
 same rng, ``dead_reckoning:N``, ``vo:DIR@N`` and ``smoothed:M:vo:DIR@N`` drive the same truth. A memory is built
@@ -29,15 +31,23 @@ from __future__ import annotations
 import os
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 
 from posenoise.datasets.navigation import NavGrid
-from posenoise.datasets.tours import Tour
+from posenoise.datasets.render import Renderer
+from posenoise.datasets.tours import Tour, render_tour
 from posenoise.errors import PosenoiseError
+from posenoise.geometry import integrate
+from posenoise.noise.actuation import ActuationNoiseError, LoCoBotNoise
+from posenoise.noise.poses import apply_mode, dead_reckoning
+from posenoise.robustness.smoothing import (SMOOTHERS, Odometry, action_odometry, fused_odometry, joint_noise_path,
+                                            load_joint_noise, smooth, vo_odometry, vo_sigmas)
+from posenoise.vo.predict import VOSet, load_vo_set, model_files, predict_deltas
 
 __all__ = ["PoseSourceError", "POSE_SOURCE_KINDS", "PoseSource", "parse_pose_source", "PoseTrack", "tour_poses",
-           "driven_vo"]
+           "driven_vo", "smoothing_streams"]
 
 POSE_SOURCE_KINDS = ("gt", "independent", "perturb", "dead_reckoning", "vo", "smoothed")
 
@@ -48,11 +58,12 @@ class PoseSourceError(PosenoiseError, ValueError):
 
 @dataclass(frozen=True)
 class PoseSource:
-    """A parsed pose source (module docstring); ``noise`` is the ``[ROBOT/]CTRL[:MULT]`` text (for
-    ``vo`` and ``smoothed``: the driving noise after ``@``, or None); ``method`` the smoother."""
+    """A parsed pose source (module docstring): ``kind``; ``noise`` the actuation noise (for ``vo`` and
+    ``smoothed``: the driving noise after ``@``, or None); ``models_dir`` the VO models; ``method``
+    the smoother. ``str()`` gives the spelling :func:`parse_pose_source` reads back."""
 
     kind: str
-    noise: str | None = None
+    noise: LoCoBotNoise | None = None
     models_dir: str | None = None
     method: str | None = None
 
@@ -65,32 +76,28 @@ class PoseSource:
         return f"{self.kind}:{self.noise}"
 
 
-def _noise_text(s: str, kind: str, rest: str) -> str:
-    from posenoise.vo.train import VOTrainError, parse_actuation_noise
-
+def _noise(s: str, kind: str, rest: str) -> LoCoBotNoise:
+    if rest.lower() == "none":
+        raise PoseSourceError(f"pose source {s!r}: {kind} needs a noise model, not 'none' (use gt)")
     try:
-        if parse_actuation_noise(rest) is None:
-            raise PoseSourceError(f"pose source {s!r}: {kind} needs a noise model, not 'none' (use gt)")
-    except VOTrainError as exc:
-        raise PoseSourceError(f"pose source {s!r}: {str(exc).removeprefix('--actuation-noise ')}") from None
-    return rest
+        return LoCoBotNoise.parse(rest)
+    except ActuationNoiseError as exc:
+        raise PoseSourceError(f"pose source {s!r}: {exc}") from None
 
 
-def _parse_vo(s: str, rest: str) -> tuple[str, str | None]:
-    """``DIR[@NOISE]`` -> (DIR, NOISE or None)."""
+def _parse_vo(s: str, rest: str) -> tuple[str, LoCoBotNoise | None]:
+    """``DIR[@NOISE]`` -> (DIR, the noise or None)."""
     models, at, noise = rest.rpartition("@")
     if not at:
         models, noise = rest, None
     if not models:
         raise PoseSourceError(f"pose source {s!r}: vo needs a models directory after ':'")
-    return models, (_noise_text(s, "vo@", noise) if at else None)
+    return models, (_noise(s, "vo@", noise) if at else None)
 
 
 def parse_pose_source(text: str) -> PoseSource:
     """Parse ``gt | independent:ILQR:1.0 | perturb:... | dead_reckoning:... | vo:DIR[@NOISE] |
-    smoothed:METHOD:vo:DIR@NOISE``."""
-    from posenoise.robustness.smoothing import SMOOTHERS
-
+    smoothed:METHOD:vo:DIR@NOISE`` (module docstring)."""
     s = str(text).strip()
     kind, _, rest = s.partition(":")
     if kind not in POSE_SOURCE_KINDS:
@@ -117,7 +124,7 @@ def parse_pose_source(text: str) -> PoseSource:
                                   f"(the action factors take that actuation model's covariance)")
         models, noise = _parse_vo(s, brest)
         return PoseSource("smoothed", noise=noise, models_dir=models, method=method)
-    return PoseSource(kind, noise=_noise_text(s, kind, rest))
+    return PoseSource(kind, noise=_noise(s, kind, rest))
 
 
 @dataclass(frozen=True, eq=False)
@@ -131,8 +138,12 @@ class PoseTrack:
     covariances: np.ndarray | None = None  # (T + 1, 3, 3) world (x, z, yaw), smoothed sources only
 
 
+RendererFor = Callable[[tuple[int, int]], Renderer]
+"""``renderer_for((H, W)) -> Renderer`` of one scene (:func:`posenoise.datasets.render.renderer_cache`)."""
+
+
 def tour_poses(source: PoseSource | str, tour: Tour, grid: NavGrid, rng: np.random.Generator, *,
-               renderer_for=None, vo_set=None) -> PoseTrack:
+               renderer_for: RendererFor | None = None, vo_set: VOSet | None = None) -> PoseTrack:
     """The poses of ``tour`` under ``source``.
 
     Args:
@@ -140,49 +151,36 @@ def tour_poses(source: PoseSource | str, tour: Tour, grid: NavGrid, rng: np.rand
         tour: the tour (its actions and GT poses).
         grid: the navigation grid of the tour's scene (noisy steps collide with it).
         rng: the noise draws (seed it per tour).
-        renderer_for: ``callable((H, W)) -> Renderer`` of the tour's scene; ``vo`` renders its
-            frames at the models' input size with it.
+        renderer_for: the renderers of the tour's scene; ``vo`` renders its frames at the models'
+            input size with it.
         vo_set: an already loaded :class:`posenoise.vo.predict.VOSet` (else loaded from the source's
             directory, once per directory and process).
     """
-    from posenoise.noise.poses import apply_mode
-    from posenoise.vo.train import parse_actuation_noise
-
     src = parse_pose_source(source) if isinstance(source, str) else source
     if src.kind == "gt":
         return PoseTrack(tour.poses.copy(), tour.poses.copy(), str(src))
     if src.kind in ("vo", "smoothed"):
-        from posenoise.geometry import integrate
-
         vo = vo_set if vo_set is not None else _cached_vo_set(src.models_dir)
         if vo.spec != tour.spec:
             raise PoseSourceError(f"{src}: the VO models were trained on the {vo.spec!r} action spec; tour "
                                   f"{tour.tour_id} uses {tour.spec!r}")
         if renderer_for is None:
             raise PoseSourceError(f"{src}: the {src.kind} pose source needs a renderer of the tour's scene (renderer_for)")
-        noise = parse_actuation_noise(src.noise) if src.noise else None
-        truth, d, collided = driven_vo(vo, tour, grid, noise, rng, renderer_for)
+        truth, d, collided = driven_vo(vo, tour, grid, noise=src.noise, rng=rng, renderer_for=renderer_for)
         if src.kind == "vo":
             return PoseTrack(integrate(d, start=truth[0]), truth, str(src))
-        from posenoise.robustness.smoothing import smooth
-
-        sm = smooth(src.method, truth[0], smoothing_streams(vo, src.models_dir, tour, noise, d, collided))
+        sm = smooth(src.method, truth[0], smoothing_streams(vo, src.models_dir, tour, src.noise, d, collided))
         return PoseTrack(sm.poses, truth, str(src), sm.covariances)
-    noisy = apply_mode(src.kind, tour, grid, parse_actuation_noise(src.noise), rng)
+    noisy = apply_mode(src.kind, tour, grid, src.noise, rng)
     return PoseTrack(noisy.estimate, noisy.truth, str(src))
 
 
-def driven_vo(vo, tour: Tour, grid: NavGrid, noise, rng: np.random.Generator,
-              renderer_for) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def driven_vo(vo: VOSet, tour: Tour, grid: NavGrid, *, noise: LoCoBotNoise | None, rng: np.random.Generator | None,
+              renderer_for: RendererFor) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """``(truth (T + 1, 3), VO deltas (T, 3), collided (T,))``: the path the agent drives (the tour's GT when
-    ``noise`` is None, else the open-loop execution of its actions with that
-    :class:`~posenoise.noise.actuation.LoCoBotNoise`, drawn from ``rng``) and the VO set's deltas
-    between the frames rendered along it (at the models' input size, by ``renderer_for``), and the
-    steps whose motion a wall stopped (the bump sensor)."""
-    from posenoise.datasets.tours import render_tour
-    from posenoise.noise.poses import dead_reckoning
-    from posenoise.vo.predict import predict_deltas
-
+    ``noise`` is None, else the open-loop execution of its actions with that actuation noise, drawn
+    from ``rng``) and the VO set's deltas between the frames rendered along it (at the models' input
+    size, by ``renderer_for``), and the steps whose motion a wall stopped (the bump sensor)."""
     if noise is None:
         truth, collided = tour.poses.copy(), np.asarray(tour.collisions, dtype=bool).copy()
     else:
@@ -193,13 +191,11 @@ def driven_vo(vo, tour: Tour, grid: NavGrid, noise, rng: np.random.Generator,
     return truth, predict_deltas(vo, obs.rgb, obs.depth, tour.actions), collided
 
 
-def smoothing_streams(vo, models_dir, tour: Tour, noise, vo_deltas: np.ndarray, collided: np.ndarray) -> list:
+def smoothing_streams(vo: VOSet, models_dir: str | os.PathLike, tour: Tour, noise: LoCoBotNoise,
+                      vo_deltas: np.ndarray, collided: np.ndarray) -> list[Odometry]:
     """The odometry the smoother fuses: with a joint-noise calibration beside the VO models
     (:func:`posenoise.robustness.smoothing.joint_noise_path`), one stream, the two fused with their
     fitted cross-covariance; without one, the action and VO streams as independent measurements."""
-    from posenoise.robustness.smoothing import (action_odometry, fused_odometry, joint_noise_path, load_joint_noise,
-                                                vo_odometry, vo_sigmas)
-
     act = action_odometry(tour.actions, tour.spec, noise, collided=collided)
     path = joint_noise_path(models_dir, noise)
     if path.is_file():
@@ -222,13 +218,11 @@ def _cached_file(path: Path, load):
 _VO_CACHE: dict = {}
 
 
-def _cached_vo_set(models_dir: str):
+def _cached_vo_set(models_dir: str) -> VOSet:
     """Load a VO model set once per (directory, model files' mtimes) and process."""
-    from posenoise.vo.predict import _model_files, load_vo_set
-
     root = Path(os.fspath(models_dir))
     try:
-        key = (str(root.resolve()), tuple(p.stat().st_mtime_ns for p in _model_files(root).values()))
+        key = (str(root.resolve()), tuple(p.stat().st_mtime_ns for p in model_files(root).values()))
     except OSError:
         return load_vo_set(root)  # its error names the missing file
     if key not in _VO_CACHE:

@@ -1,163 +1,22 @@
-"""``posenoise reproduce``: the whole pose-noise study in resumable stages, and its ``report.md``.
-
-Stages, in order, each a directory under ``--out`` (:mod:`posenoise.robustness.stages`: a finished
-stage is skipped, an interrupted, truncated or differently configured one is redone):
-
-    data/scenes_train, data/tours_train   generated training houses and their tours (short tours too)
-    data/scenes_test, data/tours_test     held-out houses
-    ego                                   the egocentric encoder (only with study.features: learned)
-    vo/emqa                               the VO models, trained on the training houses' pairs with the
-                                          study's actuation noise (the "re-trained" models), or a copy
-                                          of ``study.vo_models``; then the smoother's joint (action, VO)
-                                          noise fitted on the training houses' tours
-    vo/pointnav                           the same recipe on the pointnav spec (the "pre-trained" row)
-    table2                                EMQA Table 2 + driven rows (dead reckoning, VO, VO + smoothers)
-    fig8/memory/*, fig8/models/*, fig8/eval   EMQA Fig. 8 over seeds, with VO and smoothed poses
-    sweep/memory/*, sweep/eval            downstream scores against the noise multiplier
-
-Then ``report.md`` (every table beside the paper's values, every plot, the configuration and the
-timings) and ``results.json`` are written from the stages' results.
-"""
+"""``report.md`` of ``posenoise reproduce``: every table beside the paper's values, the targets beyond
+the paper, every plot, the timings and the configuration, rendered from the ``results.json`` document."""
 
 from __future__ import annotations
 
-import dataclasses
-import json
-import os
-import time
-from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import yaml
 
-from posenoise.config import Config, config_to_dict
-from posenoise.errors import PosenoiseError
-from posenoise.robustness.stages import StageRunner
+from posenoise.config import Config
+from posenoise.paper import FIG8_METRICS, FIG8_TITLES, SMOOTHER_LABELS
 
-__all__ = ["reproduce", "render_report", "targets"]
-
-
-def _check(cfg: Config) -> None:
-    from posenoise.noise.experiments import parse_multipliers
-    from posenoise.robustness.experiments import noise_at
-    from posenoise.robustness.smoothing import SMOOTHERS
-
-    st = cfg.study
-    try:
-        noise_at(st.noise, 1.0)
-    except PosenoiseError as exc:
-        raise PosenoiseError(f"study.noise {st.noise!r}: {exc}") from None
-    if st.smoother not in SMOOTHERS:
-        raise PosenoiseError(f"study.smoother {st.smoother!r}: expected one of {', '.join(SMOOTHERS)}")
-    parse_multipliers(st.sweep_multipliers)
-
-
-def reproduce(cfg: Config, out: str | os.PathLike, *, progress: bool = False,
-              log: Callable[[str], None] = print) -> dict[str, Any]:
-    """Run every stage of the module docstring into ``out`` and write the report; returns results.json."""
-    from posenoise.datasets.jobs import make_scenes, make_tours
-    from posenoise.robustness.experiments import fig8, noise_at, sweep, table2
-    from posenoise.vo.train import settings_from_config, train_all
-
-    _check(cfg)
-    if cfg.study.crop_cells:
-        cfg = dataclasses.replace(cfg, memory=dataclasses.replace(cfg.memory, crop_cells=cfg.study.crop_cells))
-    t0 = time.perf_counter()
-    runner = StageRunner(Path(out).resolve(), log=log)
-    st = cfg.study
-    spec = cfg.sim.action_spec
-    noise = noise_at(st.noise, 1.0)
-    for split, count, seed in (("train", st.train_houses, cfg.seed + 100), ("test", st.test_houses, cfg.seed + 200)):
-        runner.run(f"data/scenes_{split}", lambda d, c=count, s=seed: make_scenes(c, s, d, force=True, progress=progress),
-                   key={"count": count, "seed": seed})
-        runner.run(f"data/tours_{split}", lambda d, sp=split: make_tours(
-            runner.path(f"data/scenes_{sp}"), d, spec=spec, seed=cfg.seed, short_count=st.short_tours, force=True,
-            progress=progress), key={"spec": spec, "seed": cfg.seed, "short_tours": st.short_tours},
-            deps=[f"data/scenes_{split}"])
-    features, features_dep = "oracle", []
-    if st.features == "learned":
-        from posenoise.robustness.ego_train import train_ego
-
-        runner.run("ego", lambda d: train_ego(cfg, d, force=True, progress=progress),
-                   key={"seed": cfg.seed, **{k: dataclasses.asdict(getattr(cfg, k)) for k in ("ego", "memory", "sim")}})
-        features, features_dep = f"learned:{runner.path('ego')}", ["ego"]
-
-    def vo_stage(name: str, vo_spec: str, pairs: int, given: str, calibrate: bool) -> str:
-        """Train (or copy in ``given``) a VO set; with ``calibrate``, fit the smoother's joint (action,
-        VO) noise on the training houses' tours into it."""
-        import shutil
-
-        from posenoise.robustness.experiments import calibrate_smoother
-        from posenoise.vo.predict import load_vo_set
-
-        scenes = str(runner.path("data/scenes_train"))
-        if given:
-            vo_set = load_vo_set(given)  # fails early, naming the file, if it is not a model set
-            if vo_set.spec != vo_spec:
-                raise PosenoiseError(f"{given}: VO models of the {vo_set.spec!r} spec; this slot takes {vo_spec!r}")
-
-        def settings(stage: str):
-            epochs = st.vo_epochs if (st.vo_epochs and stage != "joint") else None
-            return settings_from_config(cfg, stage, spec=vo_spec, actuation_noise=noise, scenes_dir=scenes,
-                                        train_pairs=pairs or None, epochs=epochs)
-
-        def make(d: Path) -> None:
-            if given:
-                shutil.copytree(given, d, dirs_exist_ok=True, ignore=shutil.ignore_patterns("smoothing", "stage.json"))
-            else:
-                train_all(settings, d, force=True, progress=progress)
-            if calibrate:
-                calibrate_smoother(d, runner.path("data/tours_train"), noise=noise, seed=cfg.seed,
-                                   hfov_deg=cfg.sim.hfov_deg, progress=progress)
-        key = {"spec": vo_spec, "noise": noise, "seed": cfg.seed, "calibrate": calibrate}
-        if given:
-            key["given"] = str(Path(given).resolve())
-        else:
-            key.update(vo=dataclasses.asdict(cfg.vo), pairs=pairs, epochs=st.vo_epochs, hfov=cfg.sim.hfov_deg)
-        runner.run(name, make, key=key, deps=["data/scenes_train", "data/tours_train"])
-        return name
-
-    vo = vo_stage("vo/emqa", spec, st.vo_pairs_per_action, st.vo_models, True)
-    pre = vo_stage("vo/pointnav", "pointnav", st.vo_pretrained_pairs_per_action or st.vo_pairs_per_action,
-                   st.vo_pretrained_models, False) if st.vo_pretrained else None
-    runner.run("table2", lambda d: table2(
-        d, tours_dir=runner.path("data/tours_test"), vo_dir=runner.path(vo),
-        vo_pretrained=None if pre is None else runner.path(pre), noise=noise, seed=cfg.seed,
-        max_steps=st.table2_max_steps or None, hfov_deg=cfg.sim.hfov_deg, force=True, progress=progress),
-        key={"noise": noise, "seed": cfg.seed, "max_steps": st.table2_max_steps},
-        deps=["data/tours_test", vo] + ([pre] if pre else []))
-    summary = fig8(runner, cfg, train_tours="data/tours_train", test_tours="data/tours_test", vo_stage=vo,
-                   features=features, features_dep=features_dep, progress=progress)
-    sweep_rows = sweep(runner, cfg, test_tours="data/tours_test", vo_stage=vo, features=features,
-                       features_dep=features_dep, progress=progress)
-    t2 = json.loads((runner.path("table2") / "results.json").read_text())["rows"]
-    f8 = json.loads((runner.path("fig8/eval") / "results.json").read_text())["rows"]
-    seconds = time.perf_counter() - t0
-    doc = {"experiment": "reproduce", "profile": cfg.profile,
-           "rows": [{"table": "table2", **r} for r in t2] + [{"table": "fig8", **r} for r in f8]
-                   + [{"table": "sweep", **r} for r in sweep_rows],
-           "fig8_summary": summary, "targets": targets(t2, summary, cfg),
-           "paper": _paper(), "timings": runner.timings, "seconds_this_run": round(seconds, 1),
-           "config": config_to_dict(cfg)}
-    from posenoise._io import atomic_write_text
-    from posenoise.runs import to_jsonable
-
-    atomic_write_text(runner.root / "results.json", json.dumps(to_jsonable(doc), indent=1, allow_nan=False) + "\n")
-    atomic_write_text(runner.root / "report.md", render_report(doc))
-    log(f"[done] report: {runner.root / 'report.md'} ({seconds:.0f} s this run)")
-    return doc
-
-
-def _paper() -> dict[str, Any]:
-    from posenoise.robustness.experiments import PAPER_FIG8, PAPER_TABLE2
-
-    return {"table2": PAPER_TABLE2, "fig8": PAPER_FIG8}
+__all__ = ["targets", "render_report"]
 
 
 def targets(table2_rows: list[dict], summary: dict, cfg: Config) -> list[dict[str, Any]]:
-    """The targets beyond the paper (issue 7), each with its numbers and whether it is met."""
-    from posenoise.robustness.experiments import SMOOTHER_LABELS
-
+    """The targets beyond the paper, each with its numbers and whether it is met: the study's smoother
+    beats the VO and dead reckoning on both axes; the smoothed poses recover at least half of the VO's
+    downstream drop."""
     by = {r["method"]: r for r in table2_rows}
     name = SMOOTHER_LABELS[cfg.study.smoother]
     out = []
@@ -197,8 +56,6 @@ def _pattern(d: dict) -> str:
 
 def render_report(doc: dict[str, Any]) -> str:
     """``report.md`` from a reproduce ``results.json`` document."""
-    from posenoise.robustness.experiments import FIG8_METRICS, FIG8_TITLES
-
     cfg = doc["config"]
     st = cfg["study"]
     lines = [f"# posenoise reproduce: the EMQA pose-noise study ({doc['profile']} profile)", "",

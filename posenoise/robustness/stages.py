@@ -74,7 +74,7 @@ class StageRunner:
     def __post_init__(self) -> None:
         self.root = Path(self.root)
         if self.root.exists() and not self.root.is_dir():
-            raise StageError(f"--out {self.root}: exists and is not a directory")
+            raise StageError(f"{self.root}: exists and is not a directory", param="out")
         self.root.mkdir(parents=True, exist_ok=True)
 
     def path(self, name: str) -> Path:

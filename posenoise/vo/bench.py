@@ -2,7 +2,7 @@
 
 Two rates, same model, batch size, image size and number of samples:
 
-    loop_sps    samples/s of the real training loop (:func:`posenoise.vo.train._single_epoch`, the
+    loop_sps    samples/s of the real training loop (:func:`posenoise.vo.train.train_epoch`, the
                 forward stage): pairs rendered on the fly with the frame cache (or read from a pair
                 folder with ``pairs_dir``), batches collated, forward / backward / Adam step; over the
                 profile's epochs, so the first epoch's rendering is amortised as in a real run
@@ -29,7 +29,7 @@ import torch
 from posenoise.config import Config
 from posenoise.vo.losses import regression_loss
 from posenoise.vo.model import VOModel
-from posenoise.vo.train import TrainSettings, stage_datasets, _single_epoch, settings_from_config
+from posenoise.vo.train import TrainSettings, stage_datasets, train_epoch, settings_from_config
 
 __all__ = ["bench_vo"]
 
@@ -68,7 +68,7 @@ def bench_vo(cfg: Config, *, pairs: int = 512, epochs: int | None = None, seed: 
     loop_s, model_s = [], []
     for epoch in range(settings.epochs):
         t0 = time.perf_counter()
-        _single_epoch(settings, loop_model, loop_opt, data["train"], ["forward"], epoch, False, None)
+        train_epoch(settings, loop_model, loop_opt, data["train"], ["forward"], epoch, False, None)
         loop_s.append(time.perf_counter() - t0)
         t0 = time.perf_counter()
         for xb, tb in batches:

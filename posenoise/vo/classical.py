@@ -27,7 +27,7 @@ import numpy as np
 from posenoise.datasets.agent import ActionSpec, get_spec
 from posenoise.datasets.render import Camera
 from posenoise.errors import PosenoiseError
-from posenoise.geometry import se2_to_se3, se3_to_se2
+from posenoise.geometry import CV_TO_HABITAT, se2_to_se3, se3_to_se2
 from posenoise.metrics import rotation_angle
 from posenoise.noise.poses import commanded_deltas, commanded_trajectory
 
@@ -35,7 +35,7 @@ __all__ = ["OdometryError", "OdometryResult", "commanded_trajectory", "commanded
            "rgbd_odometry_deltas", "rgbd_odometry_se3"]
 
 # OpenCV camera axes (x right, y down, z forward) <-> Habitat's (x right, y up, z back); its own inverse
-CV_TO_HABITAT = np.diag([1.0, -1.0, -1.0, 1.0])
+
 
 
 class OdometryError(PosenoiseError, ValueError):

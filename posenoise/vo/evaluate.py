@@ -24,29 +24,31 @@ mean absolute error of the per-step motion (translation norm of the delta error,
 
 from __future__ import annotations
 
-import io
 import os
 from pathlib import Path
 from typing import Any, Sequence
 
 import numpy as np
-from tqdm import tqdm
 
 from posenoise.config import seed_stream
 from posenoise.datasets.agent import get_spec
 from posenoise.datasets.render import Camera, Renderer
+from posenoise.datasets.tour_sets import crop_tour, load_tour_set
+from posenoise.figures import png_bytes
 from posenoise.geometry import between, integrate, wrap_angle
 from posenoise.metrics import emqa_rmse
+from posenoise.noise.actuation import LoCoBotNoise
 from posenoise.noise.poses import commanded_trajectory, dead_reckoning
+from posenoise.paper import PAPER_TABLE2
+from posenoise.progress import progress_bar
 from posenoise.runs import open_run
 from posenoise.vo.classical import rgbd_odometry_deltas
 from posenoise.vo.predict import VOSet, load_vo_set, vo_trajectory
-from posenoise.vo.train import VOTrainError, parse_actuation_noise
+from posenoise.vo.train import VOTrainError
 
 __all__ = ["PAPER_EGOMOTION", "trajectory_metrics", "evaluate_vo"]
 
-PAPER_EGOMOTION = {"Egomotion (re-trained)": {"rmse_x": 1.448, "rmse_z": 1.346},
-                   "Egomotion (pre-trained)": {"rmse_x": 11.074, "rmse_z": 10.386}}
+PAPER_EGOMOTION = {k: PAPER_TABLE2[k] for k in ("Egomotion (re-trained)", "Egomotion (pre-trained)")}
 
 
 def trajectory_metrics(truths: Sequence[np.ndarray], estimates: Sequence[np.ndarray]) -> dict[str, float]:
@@ -63,34 +65,27 @@ def trajectory_metrics(truths: Sequence[np.ndarray], estimates: Sequence[np.ndar
             "step_rot_mae_rad": float(np.mean(np.concatenate(step_r)))}
 
 
-def _parse_compare(items: Sequence[str]) -> list[tuple[str, str]]:
-    out = []
-    for item in items:
-        label, sep, path = item.partition("=")
-        if not sep or not label.strip() or not path.strip():
-            raise VOTrainError(f"--compare takes LABEL=DIR. Got {item!r}")
-        out.append((label.strip(), path.strip()))
-    return out
-
-
 def evaluate_vo(out: str | os.PathLike, *, models: str | os.PathLike, tours_dir: str | os.PathLike,
                 scenes_dir: str | os.PathLike | None = None, pretrained: str | os.PathLike | None = None,
-                compare: Sequence[str] = (), actuation_noise: str | None = None, seed: int = 0,
+                compare: Sequence[tuple[str, str | os.PathLike]] = (), actuation_noise: LoCoBotNoise | None = None,
+                seed: int = 0,
                 max_tours: int | None = None, max_steps: int | None = None, open3d: bool = True,
                 hfov_deg: float = 90.0, force: bool = False, progress: bool = True) -> list[dict[str, Any]]:
-    """Run the evaluation of the module docstring into ``out``; returns the result rows."""
-    from posenoise.noise.experiments import load_tour_set
+    """Run the evaluation of the module docstring into ``out``; returns the result rows.
 
+    ``compare``: more ``(row label, models directory)`` pairs; ``actuation_noise``: drive the tours
+    open loop with it (None: the GT tours)."""
     sets: list[tuple[str, VOSet]] = [("Egomotion (re-trained)", load_vo_set(models))]
     if pretrained is not None:
         sets.append(("Egomotion (pre-trained)", load_vo_set(pretrained)))
-    for label, path in _parse_compare(compare):
+    for label, path in compare:
         sets.append((label, load_vo_set(path)))
-    noise = parse_actuation_noise(actuation_noise)
+    noise = actuation_noise
+    noise_text = None if noise is None else str(noise)
     if max_tours is not None and max_tours < 1 or max_steps is not None and max_steps < 1:
-        raise VOTrainError("--max-tours and --max-steps must be >= 1")
+        raise VOTrainError("`max_tours` and `max_steps` must be >= 1")
     run = open_run(out, experiment="vo_eval", force=force, models={k: v.describe() for k, v in sets},
-                   tours=str(Path(tours_dir).resolve()), actuation_noise=actuation_noise, seed=seed,
+                   tours=str(Path(tours_dir).resolve()), actuation_noise=noise_text, seed=seed,
                    max_tours=max_tours, max_steps=max_steps, open3d=open3d, hfov_deg=hfov_deg)
     ts = load_tour_set(tours_dir, scenes_dir=scenes_dir)
     tours = ts.tours[:max_tours] if max_tours else ts.tours
@@ -100,9 +95,9 @@ def evaluate_vo(out: str | os.PathLike, *, models: str | os.PathLike, tours_dir:
     est: dict[str, list[np.ndarray]] = {n: [] for n in names}
     o3d_fail, o3d_pairs, lengths = 0, 0, []
     hws = sorted({s.input_hw for _, s in sets})
-    for k, tour in enumerate(tqdm(tours, desc="tours", disable=not progress)):
+    for k, tour in enumerate(progress_bar(tours, desc="tours", enabled=progress)):
         if max_steps is not None and tour.num_steps > max_steps:
-            tour = _crop(tour, max_steps)
+            tour = crop_tour(tour, max_steps)
         if noise is not None:
             truth = dead_reckoning(tour, ts.grids[k], noise, rngs[k]).truth
         else:
@@ -130,7 +125,7 @@ def evaluate_vo(out: str | os.PathLike, *, models: str | os.PathLike, tours_dir:
     for name in names:
         row = {"method": name, **trajectory_metrics(truths, est[name]), "tours": len(truths),
                "steps_mean": float(steps.mean()), "steps_min": int(steps.min()), "steps_max": int(steps.max()),
-               "path_m_mean": float(metres.mean()), "actuation_noise": actuation_noise}
+               "path_m_mean": float(metres.mean()), "actuation_noise": noise_text}
         if name in PAPER_EGOMOTION:
             row.update({f"paper_{k}": v for k, v in PAPER_EGOMOTION[name].items()})
         if name == "Open3D RGB-D odometry":
@@ -145,13 +140,6 @@ def evaluate_vo(out: str | os.PathLike, *, models: str | os.PathLike, tours_dir:
     run.write_bytes("trajectories.png", _plot(tours, ts, truths, est, names))
     run.write_results(rows, paper=PAPER_EGOMOTION, spec=get_spec(tours[0].spec).name)
     return rows
-
-
-def _crop(tour, max_steps: int):
-    from posenoise.datasets.tours import Tour
-
-    return Tour(tour.tour_id, tour.scene_id, tour.spec, tour.actions[:max_steps], tour.poses[:max_steps + 1],
-                tour.collisions[:max_steps], {**tour.metadata, "cropped_to_steps": max_steps})
 
 
 def _plot(tours, ts, truths, est, names) -> bytes:
@@ -174,6 +162,4 @@ def _plot(tours, ts, truths, est, names) -> bytes:
         ax.invert_yaxis()
         if k == 0:
             ax.legend(fontsize=7, loc="best")
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=110)
-    return buf.getvalue()
+    return png_bytes(fig, dpi=110)

@@ -1,4 +1,4 @@
-"""Losses and pair augmentations of the VO recipe (PointNav-VO, Zhao et al. ICCV 2021; ANCHORS.md s. 4).
+"""Losses and pair augmentations of the VO recipe (PointNav-VO, Zhao et al. ICCV 2021).
 
 Deltas are ``(B, 3)`` tensors ``(dx, dz, dyaw)``: the pose of frame t+1 in frame t (metres, metres,
 radians), Habitat frame (x right, the agent looks along -z, ``dyaw > 0`` turns left), composed as
@@ -76,7 +76,7 @@ def per_axis_mse(pred: Tensor, target: Tensor) -> Tensor:
 def regression_loss(pred: Tensor, target: Tensor) -> Tensor:
     """PointNav-VO's loss: ``sum_k mean_b (pred[b, k] - target[b, k])^2``, weights 1; a scalar.
 
-    Metres and radians are added as they are (ANCHORS.md: weights 1).
+    Metres and radians are added as they are (PointNav-VO weighs every term 1).
     """
     return per_axis_mse(pred, target).sum()
 
@@ -208,7 +208,7 @@ def position_consistency_loss(pred_fwd: Tensor, pred_bwd: Tensor) -> Tensor:
     ``p_bwd + R(yaw_bwd) p_fwd`` is the translation of ``T_bwd * T_fwd`` (compose as in
     :func:`posenoise.geometry.compose`), which is the identity when the backward prediction is
     the exact inverse: with ``T_bwd = (-R(-yaw) p, -yaw)`` it is ``-R(-yaw) p + R(-yaw) p = 0``.
-    So ANCHORS.md's formula, with ``R(psi) = [[cos, sin], [-sin, cos]]`` on ``(x, z)``, is exactly
+    So the geometric-invariance formula (Zhao et al.), with ``R(psi) = [[cos, sin], [-sin, cos]]`` on ``(x, z)``, is exactly
     zero for exact inverses under our convention and is used as written.
     """
     _check_delta(pred_fwd, "pred_fwd")

@@ -1,6 +1,6 @@
 """The learned VO model: a ResNet-18 regressing the SE(2) delta of an RGB-D observation pair.
 
-The recipe is PointNav-VO's (Zhao et al., ICCV 2021; ANCHORS.md section 4) in EMQA's stripped-down
+The recipe is PointNav-VO's (Zhao et al., ICCV 2021) in EMQA's stripped-down
 variant (RGB + depth only, no depth bins, no top-down projection):
 
     x (B, 8, H, W) = [rgb_t / 255 (3), depth_t / 10 m (1), rgb_t+1 / 255 (3), depth_t+1 / 10 m (1)]
@@ -462,7 +462,7 @@ def vo_resnet18_full(
 ) -> VOModel:
     """Full-width ResNet-18 (64-128-256-512, torchvision's widths), GroupNorm(16), not pretrained.
 
-    About 2.5x slower than the half-width model on CPU (DESIGN.md). Arguments as :class:`VOModel`.
+    About 2.5x slower than the half-width model on CPU (measured on 2 cores). Arguments as :class:`VOModel`.
     """
     return VOModel(
         input_hw,

@@ -46,7 +46,7 @@ class VOSet:
                 "files": {k: str(v) for k, v in self.files.items()}}
 
 
-def _model_files(root: Path) -> dict[str, Path]:
+def model_files(root: Path) -> dict[str, Path]:
     files = {"forward": root / "forward" / "model.pt"}
     joint = root / "joint"
     for turn in ("left", "right"):
@@ -64,8 +64,8 @@ def load_vo_set(models_dir: str | os.PathLike) -> VOSet:
     """
     root = Path(models_dir)
     if not root.is_dir():
-        raise VOCheckpointError(f"--models {root}: no such directory (train with 'posenoise vo train --out {root}')")
-    files = _model_files(root)
+        raise VOCheckpointError(f"{root}: no such directory (train models into it with 'posenoise vo train')", param="models_dir")
+    files = model_files(root)
     models, metas = {}, {}
     for name, path in files.items():
         model, meta = load_model(path, action=name)

@@ -1,4 +1,4 @@
-"""Training of the per-action VO models in PointNav-VO's stages (ANCHORS.md section 4).
+"""Training of the per-action VO models in PointNav-VO's stages (Zhao et al., ICCV 2021).
 
 Stages (``action``):
 
@@ -24,7 +24,7 @@ Data: houses generated from ``seed_stream(seed, "vo_houses")`` (so never the hou
 make``, which draw from ``SeedSequence(seed)``; evaluation tours live there) or the scenes of a
 directory; split by house into train and val (:func:`posenoise.datasets.vo_pairs.split_by_scene`).
 Pairs are rendered on the fly in the main process with the frame cache (the measured best on small
-machines: DataLoader workers bring nothing there, DESIGN.md), or read from a pair folder written
+machines: DataLoader workers bring nothing there, measured: docs/benchmarks.md), or read from a pair folder written
 by :func:`posenoise.datasets.vo_pairs.write_pair_folder`.
 
 Determinism and ``--resume``: the order of epoch ``e`` is a permutation drawn from
@@ -49,20 +49,21 @@ from typing import Any, Callable, Sequence
 import numpy as np
 import torch
 from torch import Tensor
-from tqdm import tqdm
 
 from posenoise.config import Config, seed_stream
 from posenoise.datasets.agent import get_spec
 from posenoise.datasets.navigation import build_navgrid
 from posenoise.datasets.scenes import Scene
 from posenoise.errors import PosenoiseError
+from posenoise.noise.actuation import LoCoBotNoise
+from posenoise.progress import progress_bar
 from posenoise.runs import RunError, open_run
 from posenoise.vo.checkpoints import STATE_FORMAT, STATE_VERSION, load_archive, load_model, model_record, save_archive
-from posenoise.vo.losses import (mirror_pairs, position_consistency_loss, regression_loss, gaussian_nll_loss,
-                                 rotation_consistency_loss, swap_pairs, swap_targets, swap_frames)
+from posenoise.vo.losses import (gaussian_nll_loss, mirror_pairs, position_consistency_loss, regression_loss,
+                                 rotation_consistency_loss, swap_frames, swap_pairs, swap_targets)
 from posenoise.vo.model import VOModel
 
-__all__ = ["VOTrainError", "STAGES", "TrainSettings", "parse_actuation_noise", "settings_from_config",
+__all__ = ["VOTrainError", "STAGES", "TrainSettings", "settings_from_config",
            "training_scenes", "stage_datasets", "train_stage", "train_all", "StageResult"]
 
 STAGES = ("forward", "left", "right", "joint")
@@ -74,26 +75,6 @@ LOG_HEADER = ("epoch", "stage", "model", "train_loss", "train_mae_x", "train_mae
 
 class VOTrainError(PosenoiseError):
     """A VO training run that cannot start or continue (bad stage, missing input models, resume mismatch)."""
-
-
-def parse_actuation_noise(text: str | None):
-    """``"[ROBOT/]CONTROLLER[:MULTIPLIER]"`` (e.g. ``"ILQR:1.0"``, ``"LoCoBot-Lite/Proportional:0.5"``)
-    -> :class:`posenoise.noise.actuation.LoCoBotNoise`; None or ``"none"`` -> None."""
-    from posenoise.noise.actuation import LoCoBotNoise
-
-    if text is None or str(text).lower() in ("", "none"):
-        return None
-    s = str(text)
-    robot, _, rest = s.rpartition("/")
-    controller, _, mult = rest.partition(":")
-    try:
-        multiplier = float(mult) if mult else 1.0
-    except ValueError:
-        raise VOTrainError(f"--actuation-noise {s!r}: the multiplier after ':' must be a number") from None
-    try:
-        return LoCoBotNoise(robot or "LoCoBot", controller, multiplier)
-    except PosenoiseError as exc:
-        raise VOTrainError(f"--actuation-noise {s!r}: {exc}") from None
 
 
 @dataclass(frozen=True)
@@ -125,7 +106,7 @@ class TrainSettings:
 
     def __post_init__(self) -> None:
         if self.stage not in STAGES:
-            raise VOTrainError(f"--action must be one of {', '.join(STAGES)} (or 'all'). Got {self.stage!r}")
+            raise VOTrainError(f"must be one of {', '.join(STAGES)} (or 'all'). Got {self.stage!r}", param="stage")
         get_spec(self.spec)
         for name in ("train_pairs", "val_pairs", "epochs", "batch_size", "houses", "base_width"):
             v = getattr(self, name)
@@ -135,8 +116,14 @@ class TrainSettings:
             raise VOTrainError(f"lr must be > 0. Got {self.lr}")
         if self.houses < 2 and self.scenes_dir is None:
             raise VOTrainError("VO training needs at least 2 houses (train and val are different houses)")
-        parse_actuation_noise(self.actuation_noise)
+        if self.actuation_noise is not None:
+            LoCoBotNoise.parse(self.actuation_noise)  # a bad spec fails here, naming itself
         object.__setattr__(self, "image_hw", (int(self.image_hw[0]), int(self.image_hw[1])))
+
+    @property
+    def noise(self) -> LoCoBotNoise | None:
+        """The actuation noise the pair episodes are driven with (``actuation_noise`` parsed), or None."""
+        return None if self.actuation_noise is None else LoCoBotNoise.parse(self.actuation_noise)
 
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
@@ -172,7 +159,7 @@ def training_scenes(settings: TrainSettings) -> tuple[list[Scene], list[Scene]]:
     if settings.scenes_dir is not None:
         scenes = [load_scene(p) for p in find_scenes(settings.scenes_dir)]
         if len(scenes) < 2:
-            raise VOTrainError(f"--scenes {settings.scenes_dir}: VO training needs at least 2 scenes (train and val)")
+            raise VOTrainError(f"{settings.scenes_dir}: VO training needs at least 2 scenes (train and val)", param="scenes_dir")
     else:
         children = seed_stream(settings.seed, "vo_houses").spawn(settings.houses)
         scenes = [generate_house(c, scene_id=f"vo_house_{i:04d}") for i, c in enumerate(children)]
@@ -214,7 +201,7 @@ def stage_datasets(settings: TrainSettings, actions: Sequence[str], *,
                                        f"{settings.image_hw} (set vo.image_height / vo.image_width)")
                 out[split][a] = ds
         return out
-    noise = parse_actuation_noise(settings.actuation_noise)
+    noise = settings.noise
     train_scenes, val_scenes = training_scenes(settings)
     out = {"train": {}, "val": {}}
     for split, scenes, n, salt in (("train", train_scenes, settings.train_pairs, 0),
@@ -284,7 +271,7 @@ def calibrate_output_bias(model: VOModel, ds, *, batch_size: int = 128) -> list[
     """Set the output bias of the delta to its least-squares value on ``ds`` (eval mode); returns the shift.
 
     With the other weights fixed, the bias that minimises the summed per-axis MSE over ``ds`` is the
-    current bias plus the mean residual ``mean(target - prediction)``. Why (measured, DESIGN.md): with
+    current bias plus the mean residual ``mean(target - prediction)``. Why (measured on the quick profile): with
     few optimiser steps Adam's updates of the output bias are a random walk of about ``lr`` per step
     (the gradient signal of a millimetre bias is far below the per-sample noise), which left the
     quick-profile turn models 0.3-0.55 degrees off per step in eval mode, a pure bias; this closed-form
@@ -327,7 +314,7 @@ def _joint_models(settings: TrainSettings, models_dir: Path) -> dict[str, VOMode
         path = models_dir / a / "model.pt"
         if not path.is_file():
             raise VOTrainError(f"the joint stage starts from the left and right models: {path} is missing "
-                               f"(train --action {a} into {models_dir} first)")
+                               f"(train the {a} stage into {models_dir} first)")
         model, meta = load_model(path, action=a, input_hw=settings.image_hw, spec=settings.spec)
         if meta.get("actuation_noise") != settings.actuation_noise:
             raise VOTrainError(f"{path}: trained with actuation noise {meta.get('actuation_noise')!r}, this joint run "
@@ -346,7 +333,7 @@ def train_stage(settings: TrainSettings, models_dir: str | os.PathLike, *, resum
         models_dir: the models directory (the joint stage reads ``left/model.pt`` and ``right/model.pt``).
         resume: continue from ``train_state.pt`` (its settings must equal ``settings``).
         force: start over in a directory that holds an earlier run.
-        progress: show a tqdm bar per epoch.
+        progress: show the stage's progress (:func:`posenoise.progress.progress_bar`).
         on_step: called as ``on_step(epoch, step)`` after every optimiser step (tests use it to
             interrupt a run).
         data_cache: shared between stages by :func:`train_all` (see :func:`stage_datasets`).
@@ -357,73 +344,29 @@ def train_stage(settings: TrainSettings, models_dir: str | os.PathLike, *, resum
     """
     root = Path(models_dir)
     out = root / settings.stage
-    state_path = out / "train_state.pt"
-    state = None
-    if resume:
-        if not state_path.is_file():
-            raise VOTrainError(f"--resume: {state_path} does not exist (nothing to resume; drop --resume)")
-        state = load_archive(state_path, fmt=STATE_FORMAT, version=STATE_VERSION, what="VO training state")
-        if state.get("settings") != settings.to_dict():
-            diff = sorted(k for k, v in settings.to_dict().items() if state.get("settings", {}).get(k) != v)
-            raise VOTrainError(f"--resume: {state_path} was written with other settings ({', '.join(diff)} differ); "
-                               f"resume with the same profile and options, or start over with --force")
-        if (out / "results.json").is_file():
-            raise VOTrainError(f"--resume: {out} already holds a finished run (results.json); nothing to resume")
-    elif state_path.is_file() and not force:
-        raise RunError(f"--out {out}: holds a training run (train_state.pt); pass --resume to continue it or "
-                       f"--force to start over")
+    state = _resume_state(settings, out, resume=resume, force=force)                       # 1. what to continue
     run = open_run(out, experiment=f"vo_train_{settings.stage}", force=force or resume, **settings.to_dict())
-
-    actions = {"forward": ["forward"], "left": ["left", "right"], "right": ["right", "left"],
-               "joint": ["left", "right"]}[settings.stage]
     t0 = time.perf_counter()
-    models = _joint_models(settings, root) if settings.stage == "joint" else {}
-    data = stage_datasets(settings, actions, cache=data_cache)
-    if not models:
-        models = {settings.stage: _new_model(settings, _targets(data["train"][settings.stage]).mean(axis=0))}
-    params = [p for m in models.values() for p in m.parameters()]
-    optimizer = torch.optim.Adam(params, lr=settings.lr)
-    history: list[dict[str, Any]] = []
-    start_epoch = 0
-    if state is not None:
-        for name, m in models.items():
-            m.load_state_dict(state["models"][name])
-        optimizer.load_state_dict(state["optimizer"])
-        torch.set_rng_state(state["torch_rng"])
-        history = list(state["history"])
-        start_epoch = int(state["epoch"])
-    else:
-        torch.manual_seed(int(seed_stream(settings.seed, f"vo_dropout:{settings.stage}").generate_state(1)[0]))
-    for epoch in range(start_epoch, settings.epochs):
+    actions = STAGE_ACTIONS[settings.stage]
+    data = stage_datasets(settings, actions, cache=data_cache)                            # 2. the pairs
+    models, optimizer, history, start_epoch = _start(settings, root, data, state)          # 3. models, optimiser
+    for epoch in range(start_epoch, settings.epochs):                                     # 4. epochs, checkpointed
         te = time.perf_counter()
         if settings.stage == "joint":
             stats = _joint_epoch(settings, models, optimizer, data["train"], epoch, progress, on_step)
         else:
-            stats = _single_epoch(settings, models[settings.stage], optimizer, data["train"], actions, epoch,
-                                  progress, on_step)
+            stats = train_epoch(settings, models[settings.stage], optimizer, data["train"], actions, epoch,
+                                progress, on_step)
         for name, m in models.items():
             val = evaluate_mae(m, data["val"][name], batch_size=settings.batch_size)
-            s = stats[name]
-            history.append({"epoch": epoch + 1, "stage": settings.stage, "model": name,
-                            "train_loss": s["loss"], "train_mae_x": s["mae"][0], "train_mae_z": s["mae"][1],
-                            "train_mae_yaw": s["mae"][2], "val_mae_x": float(val[0]), "val_mae_z": float(val[1]),
-                            "val_mae_yaw": float(val[2]), "seconds": round(time.perf_counter() - te, 3)})
+            history.append(_history_row(settings, epoch + 1, name, stats[name], val, time.perf_counter() - te))
         save_archive({"format": STATE_FORMAT, "version": STATE_VERSION, "settings": settings.to_dict(),
                       "epoch": epoch + 1, "models": {n: m.state_dict() for n, m in models.items()},
                       "optimizer": optimizer.state_dict(), "torch_rng": torch.get_rng_state(),
-                      "history": history}, state_path)
+                      "history": history}, out / "train_state.pt")
         _write_log(run, history)
-    calibration = {}
-    if settings.calibrate:
-        for name, m in models.items():
-            calibration[name] = calibrate_output_bias(m, data["train"][name], batch_size=settings.batch_size)
-        for name, m in models.items():  # the val MAE of the models as saved
-            val = evaluate_mae(m, data["val"][name], batch_size=settings.batch_size)
-            history.append({"epoch": settings.epochs, "stage": settings.stage, "model": f"{name}+calibrated",
-                            "train_loss": float("nan"), "train_mae_x": float("nan"), "train_mae_z": float("nan"),
-                            "train_mae_yaw": float("nan"), "val_mae_x": float(val[0]), "val_mae_z": float(val[1]),
-                            "val_mae_yaw": float(val[2]), "seconds": 0.0})
-    files = {}
+    calibration = _calibrate(settings, models, data, history) if settings.calibrate else {}  # 5. output bias
+    files = {}                                                                            # 6. the models
     for name, m in models.items():
         fname = "model.pt" if settings.stage != "joint" else f"{name}.pt"
         files[name] = save_archive(model_record(m, action=name, spec=settings.spec,
@@ -438,6 +381,69 @@ def train_stage(settings: TrainSettings, models_dir: str | os.PathLike, *, resum
                         "calibration_offset": calibration.get(n)} for n, v in last.items()],
                       stage=settings.stage, seconds_this_session=round(seconds, 1))
     return StageResult(out, files, last, history, seconds)
+
+
+STAGE_ACTIONS = {"forward": ["forward"], "left": ["left", "right"], "right": ["right", "left"],
+                 "joint": ["left", "right"]}
+"""The pair datasets each stage reads: its own action, plus the other turn for the turn stages (swapped
+into this one by the geometric-invariance augmentation)."""
+
+
+def _resume_state(settings: TrainSettings, out: Path, *, resume: bool, force: bool) -> dict | None:
+    """The ``train_state.pt`` to continue from (``resume``), or None; refuses what would lose work."""
+    state_path = out / "train_state.pt"
+    if not resume:
+        if state_path.is_file() and not force:
+            raise RunError(f"{out}: holds a training run (train_state.pt); pass `resume` to continue it or "
+                           f"`force` to start over", param="out")
+        return None
+    if not state_path.is_file():
+        raise VOTrainError(f"{state_path} does not exist (nothing to resume; drop `resume`)", param="resume")
+    state = load_archive(state_path, fmt=STATE_FORMAT, version=STATE_VERSION, what="VO training state")
+    if state.get("settings") != settings.to_dict():
+        diff = sorted(k for k, v in settings.to_dict().items() if state.get("settings", {}).get(k) != v)
+        raise VOTrainError(f"{state_path} was written with other settings ({', '.join(diff)} differ); "
+                           f"resume with the same profile and options, or start over with `force`", param="resume")
+    if (out / "results.json").is_file():
+        raise VOTrainError(f"{out} already holds a finished run (results.json); nothing to resume", param="resume")
+    return state
+
+
+def _start(settings: TrainSettings, root: Path, data: dict, state: dict | None):
+    """``(models, optimizer, history, first epoch)``: fresh ones (the joint stage starts from the
+    turn models), or those of ``state``."""
+    models = _joint_models(settings, root) if settings.stage == "joint" else {}
+    if not models:
+        models = {settings.stage: _new_model(settings, _targets(data["train"][settings.stage]).mean(axis=0))}
+    params = [p for m in models.values() for p in m.parameters()]
+    optimizer = torch.optim.Adam(params, lr=settings.lr)
+    if state is None:
+        torch.manual_seed(int(seed_stream(settings.seed, f"vo_dropout:{settings.stage}").generate_state(1)[0]))
+        return models, optimizer, [], 0
+    for name, m in models.items():
+        m.load_state_dict(state["models"][name])
+    optimizer.load_state_dict(state["optimizer"])
+    torch.set_rng_state(state["torch_rng"])
+    return models, optimizer, list(state["history"]), int(state["epoch"])
+
+
+def _history_row(settings: TrainSettings, epoch: int, model: str, stats: dict | None, val, seconds: float) -> dict:
+    """One row of ``train_log.csv``: the epoch's training loss and MAE (NaN: none) and the val MAE."""
+    nan = float("nan")
+    loss, mae = (nan, (nan, nan, nan)) if stats is None else (stats["loss"], stats["mae"])
+    return {"epoch": epoch, "stage": settings.stage, "model": model, "train_loss": loss, "train_mae_x": mae[0],
+            "train_mae_z": mae[1], "train_mae_yaw": mae[2], "val_mae_x": float(val[0]), "val_mae_z": float(val[1]),
+            "val_mae_yaw": float(val[2]), "seconds": round(seconds, 3)}
+
+
+def _calibrate(settings: TrainSettings, models: dict, data: dict, history: list[dict]) -> dict:
+    """Recalibrate each model's output bias in closed form; adds the val MAE of the models as saved."""
+    calibration = {name: calibrate_output_bias(m, data["train"][name], batch_size=settings.batch_size)
+                   for name, m in models.items()}
+    for name, m in models.items():
+        val = evaluate_mae(m, data["val"][name], batch_size=settings.batch_size)
+        history.append(_history_row(settings, settings.epochs, f"{name}+calibrated", None, val, 0.0))
+    return calibration
 
 
 def _optimise(optimizer, loss: Tensor, bar, progress: bool, on_step, epoch: int, step: int) -> None:
@@ -460,7 +466,7 @@ def _mirror_some(x: Tensor, t: Tensor, a: Tensor, which: Tensor) -> tuple[Tensor
     return torch.where(which[:, None, None, None], xm, x), torch.where(which[:, None], tm, t)
 
 
-def _single_epoch(settings: TrainSettings, model: VOModel, optimizer, train: dict[str, Any], actions: list[str],
+def train_epoch(settings: TrainSettings, model: VOModel, optimizer, train: dict[str, Any], actions: list[str],
                   epoch: int, progress: bool, on_step) -> dict[str, dict[str, Any]]:
     """One epoch of a single-model stage: own pairs, plus (turns) the other turn swapped or mirrored."""
     own = train[actions[0]]
@@ -493,8 +499,9 @@ def _single_epoch(settings: TrainSettings, model: VOModel, optimizer, train: dic
             ts.append(t)
         return (xs[0], ts[0]) if len(xs) == 1 else (torch.cat(xs), torch.cat(ts))
 
-    bar = tqdm(total=steps, desc=f"{settings.stage} epoch {epoch + 1}/{settings.epochs}", disable=not progress,
-               leave=False)
+    # one bar per stage: its count runs over all epochs, so the time left is the stage's
+    bar = progress_bar(total=settings.epochs * steps, initial=epoch * steps, enabled=progress, leave=False,
+                       desc=f"VO {settings.stage} epoch {epoch + 1}/{settings.epochs}")
     # batches are made when needed: a background thread making the next one during the model's step
     # oversubscribed 2 cores (vo bench ratio 0.887-0.949 with it, 0.908-0.939 without)
     for step in range(steps):
@@ -528,7 +535,8 @@ def _joint_epoch(settings: TrainSettings, models: dict[str, VOModel], optimizer,
             out.append(_batch(ds, idx)[:2] if idx.size else None)
         return out
 
-    bar = tqdm(total=steps, desc=f"joint epoch {epoch + 1}/{settings.epochs}", disable=not progress, leave=False)
+    bar = progress_bar(total=settings.epochs * steps, initial=epoch * steps, enabled=progress, leave=False,
+                       desc=f"VO joint epoch {epoch + 1}/{settings.epochs}")
     for step in range(steps):
         batches = make(step)
         loss = torch.zeros(())

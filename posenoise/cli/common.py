@@ -1,0 +1,31 @@
+"""What the command groups share: the profile options and the noise-spec option."""
+
+from __future__ import annotations
+
+import argparse
+
+from posenoise.config import Config, load_config
+from posenoise.noise.actuation import LoCoBotNoise
+
+__all__ = ["add_profile_args", "load_profile", "optional_noise"]
+
+
+def add_profile_args(p: argparse.ArgumentParser) -> None:
+    """``--profile``, ``--config`` and ``--set`` (see :func:`posenoise.config.load_config`)."""
+    p.add_argument("--profile", choices=("smoke", "quick", "paper"), default="quick",
+                   help="sizes: smoke (tests), quick (2-core laptop), paper (default quick)")
+    p.add_argument("--config", metavar="FILE", help="a YAML file of overrides")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="override one key, e.g. --set vo.epochs=3 (repeatable)")
+
+
+def load_profile(args: argparse.Namespace) -> Config:
+    """The resolved configuration of ``--profile`` / ``--config`` / ``--set``."""
+    return load_config(args.profile, file=args.config, overrides=args.set)
+
+
+def optional_noise(text: str | None) -> LoCoBotNoise | None:
+    """A ``[ROBOT/]CTRL[:MULT]`` option: None (or ``none``) for no noise."""
+    if text is None or str(text).strip().lower() in ("", "none"):
+        return None
+    return LoCoBotNoise.parse(text)

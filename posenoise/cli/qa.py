@@ -1,0 +1,50 @@
+"""``posenoise qa``."""
+
+from __future__ import annotations
+
+import argparse
+
+from posenoise.cli.commands import COMMANDS
+from posenoise.cli.common import add_profile_args, load_profile
+from posenoise.emqa import qa_train as qa_jobs
+from posenoise.errors import PosenoiseError
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    qa = sub.add_parser("qa", help=COMMANDS["qa"])
+    qa_sub = qa.add_subparsers(dest="qa_command", metavar="ACTION", required=True)
+    for name, text in (("train", "train lingunet or langonly on episodes with a trained mapper's memory"),
+                       ("eval", "IoU / recall / precision of one QA method on episodes")):
+        p_q = qa_sub.add_parser(name, help=text)
+        p_q.add_argument("--model", required=True, choices=("lingunet", "langonly", "smnetdecoder"), help="the QA method")
+        p_q.add_argument("--temporal", action="store_true", help="feed the temporal bits (lingunet / langonly)")
+        p_q.add_argument("--episodes", required=True, metavar="DIR", help="a 'memory build' directory")
+        p_q.add_argument("--mapper", required=True, metavar="DIR", help="a 'semmap train' directory (its memory)")
+        if name == "train":
+            p_q.add_argument("--epochs", type=int, default=5, help="epochs (default 5)")
+            p_q.add_argument("--init", metavar="DIR", help="start from this 'qa train' model (fine-tuning)")
+        else:
+            p_q.add_argument("--trained", metavar="DIR", help="the 'qa train' directory of a lingunet / langonly model")
+            p_q.add_argument("--category", action="append", metavar="NAME",
+                             help="only the questions about this category (one of the 12; repeatable)")
+        add_profile_args(p_q)
+        p_q.add_argument("--out", required=True, metavar="DIR", help="output directory")
+        p_q.add_argument("--force", action="store_true", help="overwrite the results of an earlier run in --out")
+        p_q.add_argument("--quiet", action="store_true", help="no progress bars")
+
+
+def run(args: argparse.Namespace) -> int:
+    cfg = load_profile(args)
+    if args.qa_command == "train":
+        if args.epochs < 1:
+            raise PosenoiseError("--epochs must be >= 1")
+        r = qa_jobs.qa_train(cfg, args.episodes, args.mapper, args.out, kind=args.model, temporal=args.temporal,
+                             epochs=args.epochs, init=args.init, force=args.force, progress=not args.quiet)
+        print(f"{r['epoch']} epochs: val IoU {r['val_iou']:.3f}, recall {r['val_recall']:.3f}, precision "
+              f"{r['val_precision']:.3f}; model in {args.out}/model.pt")
+        return 0
+    r = qa_jobs.qa_eval(cfg, args.episodes, args.mapper, args.out, kind=args.model, trained=args.trained,
+                        categories=args.category, force=args.force)
+    print(f"{r['method']}: IoU {r['iou']:.3f}, recall {r['recall']:.3f}, precision {r['precision']:.3f} "
+          f"(pooled IoU {r['pooled_iou']:.3f}) over {r['questions']} questions; poses {r['pose_source']}")
+    return 0

@@ -1,0 +1,47 @@
+"""``posenoise semmap``."""
+
+from __future__ import annotations
+
+import argparse
+
+from posenoise.cli.commands import COMMANDS
+from posenoise.cli.common import add_profile_args, load_profile
+from posenoise.emqa import semmap_train as semmap_jobs
+from posenoise.errors import PosenoiseError
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    semmap = sub.add_parser("semmap", help=COMMANDS["semmap"])
+    semmap_sub = semmap.add_subparsers(dest="semmap_command", metavar="ACTION", required=True)
+    p_strain = semmap_sub.add_parser("train", help="train the memory + decoder end to end on episodes (memory build)")
+    p_strain.add_argument("--episodes", required=True, metavar="DIR", help="a 'memory build' directory (short tours)")
+    p_strain.add_argument("--update", default="gru", choices=("gru", "mean", "max"), help="memory update (default gru)")
+    p_strain.add_argument("--epochs", type=int, default=10, help="epochs (default 10)")
+    p_strain.add_argument("--lr", type=float, default=1e-3, help="Adam learning rate (default 1e-3)")
+    p_strain.add_argument("--init", metavar="DIR", help="start from this 'semmap train' model (fine-tuning)")
+    add_profile_args(p_strain)
+    p_strain.add_argument("--out", required=True, metavar="DIR", help="output directory")
+    p_strain.add_argument("--force", action="store_true", help="overwrite the results of an earlier run in --out")
+    p_strain.add_argument("--quiet", action="store_true", help="no progress bars")
+    p_seval = semmap_sub.add_parser("eval", help="mIoU / accuracy / boundary F1 of the model and of EgoSemSeg")
+    p_seval.add_argument("--model", required=True, metavar="DIR", help="a 'semmap train' directory")
+    p_seval.add_argument("--episodes", required=True, metavar="DIR", help="a 'memory build' directory (held-out houses)")
+    p_seval.add_argument("--out", required=True, metavar="DIR", help="output directory")
+    p_seval.add_argument("--force", action="store_true", help="overwrite the results of an earlier run in --out")
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.semmap_command == "train":
+        if args.epochs < 1 or not args.lr > 0:
+            raise PosenoiseError("--epochs must be >= 1 and --lr > 0")
+        r = semmap_jobs.semmap_train(load_profile(args), args.episodes, args.out, update=args.update, epochs=args.epochs,
+                                     lr=args.lr, init=args.init, force=args.force, progress=not args.quiet)
+        print(f"{r['epoch']} epochs: val mIoU {r['val_miou']:.3f}, accuracy {r['val_acc']:.3f}, boundary F1 "
+              f"{r['val_bf1']:.3f}; model in {args.out}/model.pt")
+        return 0
+    rows = semmap_jobs.semmap_eval(args.model, args.episodes, args.out, force=args.force)
+    for r in rows:
+        print(f"{r['method']:<10} mIoU {r['miou']:.3f}  acc {r['acc']:.3f}  BF1 {r['bf1']:.3f}  ({r['episodes']} episodes, "
+              f"poses {r['pose_source']})")
+    print(f"results in {args.out}/results.json, maps in {args.out}/semmap.png")
+    return 0

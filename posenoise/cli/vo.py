@@ -1,0 +1,163 @@
+"""``posenoise vo``."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+from pathlib import Path
+
+from posenoise.cli.commands import COMMANDS
+from posenoise.cli.common import add_profile_args, load_profile, optional_noise
+from posenoise.config import Config
+from posenoise.errors import PosenoiseError
+from posenoise.vo.bench import bench_vo
+from posenoise.vo.evaluate import evaluate_vo
+from posenoise.vo.pairs import write_pairs
+from posenoise.vo.train import STAGES, StageResult, TrainSettings, settings_from_config, train_all
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    vo = sub.add_parser("vo", help=COMMANDS["vo"])
+    vo_sub = vo.add_subparsers(dest="vo_command", metavar="ACTION", required=True)
+
+
+    def pair_args(p: argparse.ArgumentParser) -> None:
+        p.add_argument("--spec", default="emqa", help="action spec: emqa (0.10 m, 9 deg) or pointnav (0.25 m, 30 deg)")
+        p.add_argument("--actuation-noise", metavar="[ROBOT/]CONTROLLER[:MULT]",
+                       help="drive the pair episodes with LoCoBot actuation noise, e.g. ILQR:1.0 (default none)")
+        p.add_argument("--scenes", metavar="DIR", help="train on these scenes (default: generated houses, vo.houses)")
+
+    p_vtrain = vo_sub.add_parser("train", help="train a stage of the per-action VO models (PointNav-VO recipe)")
+    p_vtrain.add_argument("--action", required=True, choices=("forward", "left", "right", "joint", "all"),
+                          help="stage: forward, left, right, joint (left+right fine-tune), or all four in order")
+    pair_args(p_vtrain)
+    p_vtrain.add_argument("--pairs", metavar="DIR", help="read the pairs from a 'vo pairs' folder instead of rendering")
+    p_vtrain.add_argument("--width", choices=("half", "full"), default="half",
+                          help="ResNet-18 width: half (PointNav-VO, default) or full")
+    p_vtrain.add_argument("--logvar", action="store_true", help="also predict per-axis log-variances (Gaussian NLL)")
+    p_vtrain.add_argument("--mirror", action="store_true", help="left/right mirror augmentation (Partsey et al.)")
+    p_vtrain.add_argument("--no-calibrate", action="store_true",
+                          help="keep the trained output bias (default: recalibrate it in closed form after training)")
+    add_profile_args(p_vtrain)
+    p_vtrain.add_argument("--out", required=True, metavar="DIR", help="models directory: one run per stage in DIR/<stage>")
+    p_vtrain.add_argument("--resume", action="store_true", help="continue an interrupted run from its train_state.pt")
+    p_vtrain.add_argument("--force", action="store_true", help="start over in a directory holding an earlier run")
+    p_vtrain.add_argument("--quiet", action="store_true", help="no progress bars")
+
+    p_vpairs = vo_sub.add_parser("pairs", help="render the pair datasets once into folders of HDF5 shards")
+    pair_args(p_vpairs)
+    p_vpairs.add_argument("--actions", default="forward,left,right", help="comma-separated (default forward,left,right)")
+    p_vpairs.add_argument("--shard-size", type=int, default=1024, help="pairs per HDF5 shard (default 1024)")
+    add_profile_args(p_vpairs)
+    p_vpairs.add_argument("--out", required=True, metavar="DIR", help="writes DIR/{train,val}/<action>/")
+    p_vpairs.add_argument("--quiet", action="store_true", help="no progress bars")
+
+    p_veval = vo_sub.add_parser("eval", help="EMQA Table 2 egomotion rows: VO integrated along tours, with baselines")
+    p_veval.add_argument("--models", required=True, metavar="DIR", help="models directory of the re-trained VO (emqa spec)")
+    p_veval.add_argument("--models-pretrained", metavar="DIR",
+                         help="models directory of the 'pre-trained' VO (trained on the pointnav spec)")
+    p_veval.add_argument("--compare", action="append", default=[], metavar="LABEL=DIR",
+                         help="another models directory to evaluate, as a row LABEL (repeatable)")
+    p_veval.add_argument("--tours", required=True, metavar="DIR", help="a 'tours make' directory")
+    p_veval.add_argument("--scenes", metavar="DIR", help="the scenes of --tours (default: as recorded in its config.yaml)")
+    p_veval.add_argument("--actuation-noise", metavar="[ROBOT/]CONTROLLER[:MULT]",
+                         help="drive the tours open loop with this noise (e.g. ILQR:1.0); default: the GT tours")
+    p_veval.add_argument("--seed", type=int, default=0, help="seed of the actuation noise (default 0)")
+    p_veval.add_argument("--max-tours", type=int, help="evaluate the first N tours only")
+    p_veval.add_argument("--max-steps", type=int, help="crop each tour to its first N steps")
+    p_veval.add_argument("--no-open3d", action="store_true", help="skip the Open3D RGB-D odometry baseline")
+    p_veval.add_argument("--out", required=True, metavar="DIR", help="output directory")
+    p_veval.add_argument("--force", action="store_true", help="overwrite the results of an earlier run in --out")
+    p_veval.add_argument("--quiet", action="store_true", help="no progress bars")
+
+    p_vbench = vo_sub.add_parser("bench", help="training-loop samples/s (data included) vs the model's own rate")
+    p_vbench.add_argument("--pairs", type=int, default=512, help="pairs per epoch (default 512)")
+    p_vbench.add_argument("--epochs", type=int, help="epochs timed (default: the profile's vo.epochs)")
+    p_vbench.add_argument("--seed", type=int, default=0, help="seed of the benchmark houses and pairs (default 0)")
+    p_vbench.add_argument("--pair-folder", metavar="DIR",
+                          help="read the pairs from this pair folder (vo pairs --out DIR) instead of rendering them")
+    add_profile_args(p_vbench)
+    p_vbench.add_argument("--json", action="store_true", help="print one JSON object")
+
+
+_WIDTHS = {"half": 32, "full": 64}
+
+
+def _settings(cfg: Config, stage: str, args: argparse.Namespace) -> TrainSettings:
+    """One stage's settings from the profile and the command's options."""
+    noise = optional_noise(args.actuation_noise)
+    return settings_from_config(
+        cfg, stage, spec=args.spec, actuation_noise=None if noise is None else args.actuation_noise,
+        base_width=_WIDTHS[getattr(args, "width", "half")], predict_logvar=getattr(args, "logvar", False),
+        mirror=getattr(args, "mirror", False), calibrate=not getattr(args, "no_calibrate", False),
+        scenes_dir=None if args.scenes is None else str(Path(args.scenes).resolve()),
+        pairs_dir=None if getattr(args, "pairs", None) is None else str(Path(args.pairs).resolve()))
+
+
+def _train(args: argparse.Namespace) -> list[StageResult]:
+    cfg = load_profile(args)
+    stages = STAGES if args.action == "all" else (args.action,)
+    for stage in stages:  # every stage's settings are checked before any work
+        _settings(cfg, stage, args)
+    return train_all(lambda st: _settings(cfg, st, args), args.out, stages=stages, resume=args.resume,
+                     force=args.force, progress=not args.quiet)
+
+
+def _compare(items: list[str]) -> list[tuple[str, str]]:
+    out = []
+    for item in items:
+        label, sep, path = item.partition("=")
+        if not sep or not label.strip() or not path.strip():
+            raise PosenoiseError(f"--compare takes LABEL=DIR. Got {item!r}")
+        out.append((label.strip(), path.strip()))
+    return out
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.vo_command == "train":
+        results = _train(args)
+        for r in results:
+            for name, mae in r.val_mae.items():
+                print(f"{r.path.name:<8} {name:<8} val MAE x {mae[0] * 100:.2f} cm, z {mae[1] * 100:.2f} cm, "
+                      f"yaw {math.degrees(mae[2]):.3f} deg  ({r.seconds:.0f} s)")
+        print(f"models in {args.out}")
+        return 0
+    if args.vo_command == "pairs":
+        cfg = load_profile(args)
+        rows = write_pairs(cfg, _settings(cfg, "forward", args), args.out,
+                           actions=[a.strip() for a in args.actions.split(",") if a.strip()],
+                           shard_size=args.shard_size, progress=not args.quiet)
+        for r in rows:
+            print(f"{r['split']:<5} {r['action']:<8} {r['pairs']:>7} pairs, {r['shards']} shards, {r['mib']:.1f} MiB")
+        print(f"pair folders in {args.out}")
+        return 0
+    if args.vo_command == "eval":
+        rows = evaluate_vo(args.out, models=args.models, tours_dir=args.tours, scenes_dir=args.scenes,
+                           pretrained=args.models_pretrained, compare=_compare(args.compare),
+                           actuation_noise=optional_noise(args.actuation_noise),
+                           seed=args.seed, max_tours=args.max_tours, max_steps=args.max_steps,
+                           open3d=not args.no_open3d, force=args.force, progress=not args.quiet)
+        r0 = rows[0]
+        print(f"{r0['tours']} tours, {r0['steps_mean']:.0f} steps ({r0['steps_min']}-{r0['steps_max']}), "
+              f"{r0['path_m_mean']:.1f} m on average; actuation noise: {r0['actuation_noise'] or 'none'}")
+        print(f"{'method':<28} {'rmse_x':>8} {'rmse_z':>8} {'heading':>8} {'ATE':>8} {'step_t':>8} {'step_r':>8}  paper x/z")
+        for r in rows:
+            paper = f"{r['paper_rmse_x']:.3f}/{r['paper_rmse_z']:.3f}" if "paper_rmse_x" in r else "-"
+            print(f"{r['method']:<28} {r['rmse_x']:>8.3f} {r['rmse_z']:>8.3f} {math.degrees(r['rmse_heading']):>7.1f}d "
+                  f"{r['ate_m']:>8.3f} {r['step_trans_mae_m'] * 100:>6.2f}cm {math.degrees(r['step_rot_mae_rad']):>7.2f}d  {paper}")
+        print(f"results in {args.out}/results.json, trajectories in {args.out}/trajectories.png")
+        return 0
+    if args.vo_command == "bench":
+        if args.pairs < 1 or (args.epochs is not None and args.epochs < 1):
+            raise PosenoiseError("--pairs and --epochs must be >= 1")
+        r = bench_vo(load_profile(args), pairs=args.pairs, epochs=args.epochs, seed=args.seed,
+                     pairs_dir=args.pair_folder)
+        if args.json:
+            print(json.dumps(r))
+        else:
+            print(f"{r['image_hw'][0]}x{r['image_hw'][1]}, batch {r['batch_size']}, {r['pairs']} pairs x {r['epochs']} epochs: "
+                  f"{r['source']}: loop {r['loop_sps']:.0f} samples/s (first epoch {r['first_epoch_sps']:.0f}), "
+                  f"model alone {r['model_sps']:.0f} samples/s, ratio {r['ratio']:.2f}")
+        return 0
+    raise AssertionError(args.vo_command)

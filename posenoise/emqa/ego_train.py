@@ -1,0 +1,114 @@
+"""``posenoise ego train``: the learned egocentric encoder, trained on simulator frames.
+
+Frames: ``ego.houses`` houses generated from ``seed_stream(seed, "ego_houses")`` (never the houses
+of ``scenes make``, where the evaluation tours are), split 80/20 by house; in each house, poses
+uniform over the largest navigable component with a uniform heading (house ``k`` draws from
+``seed_stream(seed, "ego_poses:<k>")``); RGB, depth and semantic labels rendered at
+``ego.image_height x ego.image_width``. Loss: per-pixel cross-entropy over the 13 classes; Adam
+(``ego.lr``). Writes ``model.pt`` (:func:`posenoise.emqa.features.save_ego_model`),
+``log.csv`` (per epoch: train loss, val pixel accuracy and mIoU) and ``results.json``.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from typing import Any
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from posenoise.config import Config, seed_stream
+from posenoise.datasets.navigation import build_navgrid
+from posenoise.datasets.render import Camera, Renderer
+from posenoise.datasets.scenes import NUM_CLASSES
+from posenoise.emqa.features import EgoEncoder, ego_input, save_ego_model
+from posenoise.metrics import confusion_matrix, segmentation_scores
+from posenoise.progress import progress_bar
+from posenoise.runs import open_run
+
+__all__ = ["ego_frames", "train_ego"]
+
+
+def ego_frames(cfg: Config) -> dict[str, dict[str, np.ndarray]]:
+    """``{"train" | "val": {"rgb", "depth", "semantic"}}`` rendered frames (module docstring)."""
+    from posenoise.datasets.houses import generate_house
+    from posenoise.datasets.vo_pairs import split_by_scene
+
+    ego = cfg.ego
+    children = seed_stream(cfg.seed, "ego_houses").spawn(ego.houses)
+    scenes = [generate_house(c, scene_id=f"ego_house_{i:04d}") for i, c in enumerate(children)]
+    train, val = split_by_scene(len(scenes), val_fraction=0.2, seed=cfg.seed)
+    camera = Camera(ego.image_width, ego.image_height, cfg.sim.hfov_deg)
+    out = {}
+    for split, idx, total in (("train", train, ego.train_frames), ("val", val, ego.val_frames)):
+        counts = np.full(len(idx), total // len(idx))
+        counts[: total % len(idx)] += 1
+        rgb, depth, sem = [], [], []
+        for k, n in zip(idx, counts):
+            scene = scenes[k]
+            rng = np.random.default_rng(seed_stream(cfg.seed, f"ego_poses:{k}"))
+            grid = build_navgrid(scene).largest_component()
+            xz = grid.sample_navigable(rng, int(n))
+            yaw = rng.uniform(-np.pi, np.pi, int(n))
+            r = Renderer(scene, camera)
+            for p in np.column_stack([xz, yaw]):
+                o = r.render(p)
+                rgb.append(o.rgb)
+                depth.append(o.depth)
+                sem.append(o.semantic)
+        out[split] = {"rgb": np.stack(rgb), "depth": np.stack(depth), "semantic": np.stack(sem)}
+    return out
+
+
+@torch.no_grad()
+def _evaluate(model: EgoEncoder, x: torch.Tensor, y: np.ndarray, batch_size: int) -> dict[str, float]:
+    model.eval()
+    conf = np.zeros((NUM_CLASSES, NUM_CLASSES), np.int64)
+    for s in range(0, x.shape[0], batch_size):
+        pred = model(x[s:s + batch_size])[1].argmax(1).numpy()
+        conf += confusion_matrix(pred, y[s:s + batch_size], NUM_CLASSES)
+    sc = segmentation_scores(conf)
+    return {"val_acc": sc.acc, "val_miou": sc.miou}
+
+
+def train_ego(cfg: Config, out: str | os.PathLike, *, force: bool = False, progress: bool = True) -> dict[str, Any]:
+    """Train the encoder of ``cfg`` into ``out`` (module docstring); returns the last epoch's row."""
+    ego = cfg.ego
+    run = open_run(out, experiment="ego_train", config=cfg, force=force)
+    t0 = time.perf_counter()
+    frames = ego_frames(cfg)
+    x_tr = ego_input(frames["train"]["rgb"], frames["train"]["depth"])
+    y_tr = torch.from_numpy(frames["train"]["semantic"].astype(np.int64))
+    x_va = ego_input(frames["val"]["rgb"], frames["val"]["depth"])
+    render_s = time.perf_counter() - t0
+    torch.manual_seed(int(seed_stream(cfg.seed, "ego_init").generate_state(1)[0]))
+    model = EgoEncoder(cfg.memory.feature_dim, base_width=ego.base_width)
+    opt = torch.optim.Adam(model.parameters(), lr=ego.lr)
+    history = []
+    for epoch in range(ego.epochs):
+        te = time.perf_counter()
+        model.train()
+        order = np.random.default_rng(seed_stream(cfg.seed, f"ego_order:{epoch}")).permutation(x_tr.shape[0])
+        total, seen = 0.0, 0
+        batches = range(0, len(order), ego.batch_size)
+        for s in progress_bar(batches, desc=f"ego epoch {epoch + 1}/{ego.epochs}", enabled=progress, leave=False,
+                              total=ego.epochs * len(batches), initial=epoch * len(batches)):
+            b = torch.from_numpy(order[s:s + ego.batch_size])
+            loss = F.cross_entropy(model(x_tr[b])[1], y_tr[b])
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            total += float(loss.detach()) * len(b)
+            seen += len(b)
+        row = {"epoch": epoch + 1, "train_loss": total / seen,
+               **_evaluate(model, x_va, frames["val"]["semantic"], ego.batch_size),
+               "seconds": round(time.perf_counter() - te, 2)}
+        history.append(row)
+        run.write_csv("log.csv", list(row), [list(r.values()) for r in history])
+    save_ego_model(model, run.artifact("model.pt"), image_hw=(ego.image_height, ego.image_width), epochs=ego.epochs)
+    last = dict(history[-1])
+    run.write_results([last], render_seconds=round(render_s, 1), seconds=round(time.perf_counter() - t0, 1),
+                      train_frames=int(x_tr.shape[0]), val_frames=int(x_va.shape[0]))
+    return last

@@ -1,0 +1,190 @@
+"""Episodes: everything the memory, semantic-map and QA models need from one tour, built once.
+
+For a tour, a pose source (:mod:`posenoise.robustness.pose_sources`) and a feature source
+(:mod:`posenoise.emqa.features`):
+
+1. frames rendered at the *true* poses (sim resolution; cached per tour and renderer);
+2. egocentric features of the frames: ``oracle`` (one-hot labels, 13-d) or ``learned`` (an encoder);
+3. the projection (:func:`posenoise.emqa.memory.project_frames`) placed at the *estimated*
+   poses, on the whole house (full tours, 1 m padding) or a ``crop_cells`` square around the
+   observed cells (short tours, SMNet's training crops);
+4. the selected features ``(M, C)`` (the highest point's feature per frame and cell), kept instead
+   of the frames' features (a 780-frame tour at 96x96 is ~460 MB of 16-d features, its selection ~40);
+5. the GT top-down semantic and instance maps on the same grid, in the world frame: a noisy pose
+   misplaces the memory against them, which is the effect under study;
+6. the questions about the categories seen along the tour and their answer maps
+   (:mod:`posenoise.emqa.questions`), from the true frames' instance images.
+
+``memory build`` writes one ``<tour_id>.npz`` per tour plus ``results.json``; :func:`load_episode`
+reads it back and checks its format version.
+"""
+
+from __future__ import annotations
+
+import io
+import os
+import zipfile
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from posenoise._io import atomic_write_bytes
+from posenoise.datasets.render import Camera, renderer_cache
+from posenoise.datasets.scenes import Scene
+from posenoise.datasets.topdown import MapFrame, map_frame_for_scene, topdown_maps
+from posenoise.datasets.tours import Tour, render_tour
+from posenoise.emqa.features import EgoEncoder, learned_features, oracle_features
+from posenoise.emqa.memory import Projection, crop_frame, project_frames, restrict, select_features
+from posenoise.emqa.questions import Question, answer_map, crop_map, tour_questions, visibility
+from posenoise.errors import PosenoiseError
+
+__all__ = ["EpisodeError", "EPISODE_VERSION", "Episode", "build_episode", "save_episode", "load_episode"]
+
+EPISODE_VERSION = 1
+
+
+class EpisodeError(PosenoiseError, ValueError):
+    """An episode that cannot be built or read."""
+
+
+@dataclass(frozen=True, eq=False)
+class Episode:
+    """One tour's memory inputs and targets (module docstring).
+
+    Attributes:
+        tour_id, scene_id: the tour.
+        pose_source, feature_source: how it was built (strings).
+        map_frame: the grid of the projection and the GT maps.
+        projection: the projection on ``map_frame``.
+        selected: ``(M, C)`` float32 selected features.
+        gt_semantic: ``(rows, cols)`` uint8 GT top-down categories; ``gt_instance`` int32.
+        questions: the questions asked; ``answers (Q, rows, cols)`` bool their answer maps.
+        labels: ``(M,)`` uint8: the egocentric label of each selected point: the rendered label
+            (oracle features) or the encoder's argmax (learned); the EgoSemSeg baseline projects them.
+        pose_rmse_m: RMSE of the estimated positions against the true ones, metres.
+    """
+
+    tour_id: str
+    scene_id: str
+    pose_source: str
+    feature_source: str
+    map_frame: MapFrame
+    projection: Projection
+    selected: torch.Tensor
+    gt_semantic: np.ndarray
+    gt_instance: np.ndarray
+    questions: tuple[Question, ...]
+    answers: np.ndarray
+    labels: np.ndarray
+    pose_rmse_m: float
+
+    @property
+    def cell_size_m(self) -> float:
+        return self.map_frame.cell_size_m
+
+
+def build_episode(tour: Tour, scene: Scene, *, truth: np.ndarray, estimate: np.ndarray, pose_source: str,
+                  camera: Camera, cell_size_m: float, crop_cells: int | None, encoder: EgoEncoder | None = None,
+                  min_instance_pixels: int = 100, cache_dir: str | os.PathLike | None = None,
+                  scene_cache: dict | None = None) -> Episode:
+    """Build the :class:`Episode` of ``tour`` (module docstring).
+
+    Args:
+        truth: ``(T + 1, 3)`` world ``(x, z, yaw)`` poses the frames are rendered at.
+        estimate: ``(T + 1, 3)`` poses the memory places the frames at.
+        pose_source: how the estimate was made, stored with the episode (e.g. ``"gt"``).
+        camera: the frames' camera (sim resolution).
+        cell_size_m: the map cell size.
+        crop_cells: a square crop around the observed cells (short tours), or None for the whole house.
+        encoder: an :class:`~posenoise.emqa.features.EgoEncoder` for learned features; None for oracle.
+        min_instance_pixels: the "seen" threshold of the questions.
+        cache_dir: where rendered frames are cached.
+        scene_cache: a dict reused across tours: the GT maps (per scene and cell size) and the
+            renderers (per scene and image size) are built once, not per tour.
+    """
+    truth, estimate = np.asarray(truth, np.float64), np.asarray(estimate, np.float64)
+    if truth.shape != (tour.num_frames, 3) or estimate.shape != truth.shape:
+        raise EpisodeError(f"tour {tour.tour_id}: truth and estimate must be ({tour.num_frames}, 3) poses. Got "
+                           f"{truth.shape} and {estimate.shape}")
+    cache = scene_cache if scene_cache is not None else {}
+    renderer_for = renderer_cache(scene, camera.hfov_deg, cache)
+    true_tour = Tour(tour.tour_id, tour.scene_id, tour.spec, tour.actions, truth, tour.collisions, tour.metadata)
+    obs = render_tour(true_tour, renderer_for((camera.height, camera.width)), cache_dir=cache_dir)
+    if encoder is None:
+        feats, feature_source, ego_labels = oracle_features(obs.semantic), "oracle", obs.semantic
+    else:
+        feats, ego_labels = learned_features(encoder, obs.rgb, obs.depth, with_labels=True)
+        feature_source = f"learned:{encoder.feature_dim}"
+    house = map_frame_for_scene(scene, cell_size_m=cell_size_m)
+    proj = project_frames(obs.depth, estimate, camera, house)
+    if crop_cells is not None:
+        frame = crop_frame(house, proj, crop_cells)
+        proj = restrict(proj, frame)
+    else:
+        frame = house
+    key = ("topdown", scene.scene_id, cell_size_m)
+    if key not in cache:
+        cache[key] = topdown_maps(scene, house)
+    td = cache[key]
+    gt_sem = crop_map(td.semantic, house, frame)
+    gt_ins = crop_map(td.instance, house, frame)
+    vis = visibility(obs.semantic, obs.instance, min_pixels=min_instance_pixels)
+    qs, answers = [], []
+    for q in tour_questions(vis):
+        a = answer_map(q, vis, gt_ins)
+        if a.any():  # a seen instance can lack top-down cells (under another object): nothing to answer
+            qs.append(q)
+            answers.append(a)
+    sel = select_features(feats, proj)
+    labels = torch.from_numpy(ego_labels.reshape(ego_labels.shape[0], -1))[proj.frame, proj.pixel].numpy()
+    err = estimate[:, :2] - truth[:, :2]
+    return Episode(tour.tour_id, tour.scene_id, pose_source, feature_source, frame, proj, sel.float(), gt_sem, gt_ins,
+                   tuple(qs), np.stack(answers) if answers else np.zeros((0, *frame.shape), bool),
+                   labels.astype(np.uint8), float(np.sqrt(np.mean(np.sum(err * err, axis=1)))))
+
+
+def save_episode(ep: Episode, directory: str | os.PathLike) -> Path:
+    """Write ``<directory>/<tour_id>.npz`` atomically (features stored as float16)."""
+    mf = ep.map_frame
+    buf = io.BytesIO()
+    np.savez_compressed(
+        buf, version=np.int64(EPISODE_VERSION), tour_id=ep.tour_id, scene_id=ep.scene_id, pose_source=ep.pose_source,
+        feature_source=ep.feature_source, map_frame=np.array([mf.x_min, mf.z_min, mf.cell_size_m, mf.rows, mf.cols]),
+        frame=ep.projection.frame.numpy(), cell=ep.projection.cell.numpy(), pixel=ep.projection.pixel.numpy(),
+        height=ep.projection.height.numpy().astype(np.float32),
+        meta=np.array([ep.projection.num_frames, *ep.projection.image_hw]),
+        selected=ep.selected.numpy().astype(np.float16), gt_semantic=ep.gt_semantic, gt_instance=ep.gt_instance,
+        question_kinds=np.array([q.kind for q in ep.questions], dtype="U5"),
+        question_categories=np.array([q.category for q in ep.questions], dtype="U16"),
+        answers=np.packbits(ep.answers, axis=-1), answers_shape=np.array(ep.answers.shape),
+        labels=ep.labels, pose_rmse_m=np.float64(ep.pose_rmse_m))
+    return atomic_write_bytes(Path(directory) / f"{ep.tour_id}.npz", buf.getvalue())
+
+
+def load_episode(path: str | os.PathLike) -> Episode:
+    """Read an episode file; :class:`EpisodeError` naming the file when it cannot be used."""
+    p = Path(path)
+    try:
+        with np.load(p, allow_pickle=False) as z:
+            if int(z["version"]) != EPISODE_VERSION:
+                raise EpisodeError(f"{p}: episode version {int(z['version'])}; this posenoise reads version "
+                                   f"{EPISODE_VERSION} (rebuild it with 'posenoise memory build')")
+            x_min, z_min, cell, rows, cols = z["map_frame"].tolist()
+            mf = MapFrame(float(x_min), float(z_min), float(cell), int(rows), int(cols))
+            t, h, w = (int(v) for v in z["meta"])
+            proj = Projection(torch.from_numpy(z["frame"]), torch.from_numpy(z["cell"]), torch.from_numpy(z["pixel"]),
+                              torch.from_numpy(z["height"].astype(np.float64)), mf, t, (h, w))
+            shape = tuple(int(v) for v in z["answers_shape"])
+            answers = np.unpackbits(z["answers"], axis=-1, count=shape[-1]).astype(bool).reshape(shape)
+            qs = tuple(Question(str(k), str(c)) for k, c in zip(z["question_kinds"], z["question_categories"]))
+            return Episode(str(z["tour_id"]), str(z["scene_id"]), str(z["pose_source"]), str(z["feature_source"]), mf,
+                           proj, torch.from_numpy(z["selected"].astype(np.float32)), z["gt_semantic"], z["gt_instance"],
+                           qs, answers, z["labels"], float(z["pose_rmse_m"]))
+    except EpisodeError:
+        raise
+    except FileNotFoundError:
+        raise EpisodeError(f"{p}: no such episode file") from None
+    except (OSError, ValueError, KeyError, zipfile.BadZipFile, EOFError) as exc:
+        raise EpisodeError(f"{p}: not a readable episode file ({type(exc).__name__}: {exc})") from None

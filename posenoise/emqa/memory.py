@@ -1,0 +1,361 @@
+"""Scene memory: egocentric features projected into a top-down map (SMNet, Cartillier et al. AAAI 2021).
+
+Per frame ``t`` with depth ``D_t``, pose ``p_t = (x, z, yaw)`` (from any pose source: GT, noisy,
+VO, smoothed) and features ``F_t (C, H, W)``:
+
+1. **Back-projection**: pixel ``(u, v)`` with depth ``d > 0`` is the camera point
+   ``(d (u + 0.5 - cx) / fx, -d (v + 0.5 - cy) / fy, -d)`` (Habitat camera: x right, y up, looking
+   along -z), moved to the world by the agent pose at the camera height.
+2. **Height filter**: points above ``camera_height + max_above_camera_m`` (0.5 m) are dropped; no
+   lower bound, so the floor stays.
+3. **Highest point per cell**: of the points of frame ``t`` that fall in one cell, only the highest
+   one's feature is used. Heights are compared in units of ``HEIGHT_QUANTUM_M`` (2^-20 m, about
+   1 um), so the points of a flat floor tie instead of being ordered by rounding noise; ties go to
+   the lowest pixel index, so the result is deterministic.
+4. **Memory update** over frames in time order, per cell observed in the frame:
+   ``gru``  (SMNet) ``h <- GRUCell(f, h)``, ``h`` starting at zero; ``mean`` the running mean of the
+   features; ``max`` their elementwise maximum. Cells never observed keep zeros.
+5. **Observed mask** = OR over frames; **temporal multi-hot**: the tour's frames split into ``S``
+   (20) equal segments, ``frame t`` in segment ``floor(t S / T)``; bit ``k`` of a cell is set when
+   a frame of segment ``k`` observed it.
+
+Everything is vectorised with torch scatter operations over batches of frames: one ``amin``
+scatter of an int64 code (height, then pixel) into a dense ``frames x cells`` buffer picks each
+cell's highest point. Geometry runs in float64 (a cell of 2 cm must not move with rounding),
+features in their own dtype.
+
+Map frames: :func:`posenoise.datasets.topdown.map_frame_for_scene` (the whole house, 1 m padding)
+for full tours; :func:`crop_frame` (``crop_cells`` square, 250 at paper scale) around the observed
+cells' centroid for short tours.
+
+Shapes: ``depths (T, H, W)`` float metres (0 = invalid), ``poses (T, 3)``, ``features (T, C, H, W)``;
+maps ``(C, rows, cols)`` with rows = world z, columns = world x (:class:`MapFrame`).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+
+from posenoise.datasets.render import Camera
+from posenoise.datasets.scenes import CAMERA_HEIGHT_M
+from posenoise.datasets.topdown import MapFrame
+from posenoise.errors import PosenoiseError
+
+__all__ = ["SceneMemoryError", "UPDATES", "Projection", "SceneMemory", "project_frames", "project_frames_se3",
+           "crop_frame", "restrict",
+           "temporal_segments", "select_features", "build_memory",
+           "bare_scatter"]
+
+UPDATES = ("gru", "mean", "max")
+MAX_ABOVE_CAMERA_M = 0.5
+HEIGHT_QUANTUM_M = 2.0 ** -20  # heights are compared in these units (about 1 um): a flat floor is a tie
+# (frames x cells) of one chunk's dense buffer: 1M int64 entries, 8 MB. Below glibc's largest mmap
+# threshold (32 MB), so the buffer is reused from the heap instead of page-faulted in on every call.
+_DENSE_LIMIT = 1 << 20
+_NONE = torch.iinfo(torch.int64).max
+
+
+class SceneMemoryError(PosenoiseError, ValueError):
+    """Inputs a memory cannot be built from: shapes that do not match, an unknown update, a bad frame."""
+
+
+@dataclass(frozen=True)
+class Projection:
+    """The highest point of each (frame, cell): rows sorted by frame, then cell.
+
+    Attributes:
+        frame: ``(M,)`` int64 frame index in ``[0, T)``.
+        cell: ``(M,)`` int64 flat cell index ``row * cols + col`` of :attr:`map_frame`.
+        pixel: ``(M,)`` int64 flat pixel index ``v * W + u`` of the highest point.
+        height: ``(M,)`` float64 world height of that point, metres.
+        map_frame: the grid the cells index.
+        num_frames: ``T``.
+        image_hw: ``(H, W)``.
+    """
+
+    frame: Tensor
+    cell: Tensor
+    pixel: Tensor
+    height: Tensor
+    map_frame: MapFrame
+    num_frames: int
+    image_hw: tuple[int, int]
+
+    def __len__(self) -> int:
+        return int(self.cell.numel())
+
+    def cells_rc(self) -> np.ndarray:
+        """``(M, 2)`` ``(row, col)`` of :attr:`cell`."""
+        c = self.cell.numpy()
+        return np.stack([c // self.map_frame.cols, c % self.map_frame.cols], axis=-1)
+
+
+@dataclass(frozen=True)
+class SceneMemory:
+    """A built memory: ``features (D, rows, cols)``, ``observed (rows, cols)`` bool,
+    ``temporal (S, rows, cols)`` bool, on :attr:`map_frame`, by update rule :attr:`update`."""
+
+    features: Tensor
+    observed: Tensor
+    temporal: Tensor
+    map_frame: MapFrame
+    update: str
+
+
+def _as_tensor(a, dtype=None) -> Tensor:
+    t = a if isinstance(a, Tensor) else torch.from_numpy(np.ascontiguousarray(a))
+    return t if dtype is None else t.to(dtype)
+
+
+def _check_frames(depths: Tensor, poses: Tensor, camera: Camera) -> None:
+    if depths.ndim != 3:
+        raise SceneMemoryError(f"depths must be (T, H, W) metres. Got shape {tuple(depths.shape)}")
+    if tuple(depths.shape[1:]) != (camera.height, camera.width):
+        raise SceneMemoryError(f"depths are {tuple(depths.shape[1:])} (H, W) but the camera is "
+                           f"{(camera.height, camera.width)}")
+    if poses.shape != (depths.shape[0], 3):
+        raise SceneMemoryError(f"poses must be ({depths.shape[0]}, 3) (x, z, yaw) for {depths.shape[0]} frames. "
+                           f"Got {tuple(poses.shape)}")
+    if not torch.isfinite(poses).all():
+        raise SceneMemoryError("poses must be finite")
+
+
+def project_frames(depths: "np.ndarray | Tensor", poses: "np.ndarray | Tensor", camera: Camera, map_frame: MapFrame,
+                   *, camera_height_m: float = CAMERA_HEIGHT_M,
+                   max_above_camera_m: float = MAX_ABOVE_CAMERA_M) -> Projection:
+    """Back-project, height-filter and keep the highest point per cell of every frame (steps 1-3).
+
+    Args:
+        depths: ``(T, H, W)`` z-depth, metres; 0, negative or non-finite = invalid.
+        poses: ``(T, 3)`` SE(2) agent poses ``(x, z, yaw)`` the frames are placed at.
+        camera: the pinhole camera of the frames (``fx = fy``, ``cx = W / 2``, ``cy = H / 2``).
+        map_frame: the top-down grid; points outside it are dropped.
+        camera_height_m: camera height above the floor.
+        max_above_camera_m: the height filter's margin.
+    """
+    d = _as_tensor(depths, torch.float64)
+    p = _as_tensor(poses, torch.float64)
+    _check_frames(d, p, camera)
+    _, h, w = d.shape
+    v, u = torch.meshgrid(torch.arange(h, dtype=torch.float64), torch.arange(w, dtype=torch.float64), indexing="ij")
+    rx = ((u + 0.5 - camera.width / 2.0) / camera.fx).reshape(-1)
+    ry = ((v + 0.5 - camera.height / 2.0) / camera.fy).reshape(-1)
+    top = camera_height_m + max_above_camera_m
+
+    def world(s: int, dd: Tensor):
+        pp = p[s:s + dd.shape[0]]
+        c, sn = torch.cos(pp[:, 2:3]), torch.sin(pp[:, 2:3])
+        # camera point (d rx, -d ry, -d), rotated by yaw about +y and moved to (x, h, z)
+        wx = torch.addcmul(pp[:, 0:1], dd, c * rx - sn)
+        wz = torch.addcmul(pp[:, 1:2], dd, -sn * rx - c)
+        wy = camera_height_m - dd * ry
+        return wx, wy, wz, top
+
+    return _highest_points(d, world, map_frame)
+
+
+def project_frames_se3(depths: "np.ndarray | Tensor", poses: "np.ndarray | Tensor",
+                       intrinsics: tuple[float, float, float, float], map_frame: MapFrame, *,
+                       max_above_camera_m: float = MAX_ABOVE_CAMERA_M) -> Projection:
+    """:func:`project_frames` for 6-DoF cameras (real, hand-held frames: roll, pitch, height change).
+
+    Args:
+        depths: ``(T, H, W)`` z-depth, metres; 0, negative or non-finite = invalid.
+        poses: ``(T, 4, 4)`` ``T_world_camera`` with the world's y axis up (posenoise's world:
+            :func:`posenoise.datasets.tum.to_habitat_world`) and the camera in OpenCV optical
+            axes (x right, y down, z forward).
+        intrinsics: ``(fx, fy, cx, cy)`` in OpenCV's convention (pixel ``(u, v)``'s centre at ``(u, v)``).
+        map_frame: the top-down grid (rows = world z, columns = world x).
+        max_above_camera_m: points higher than each frame's camera plus this are dropped.
+    """
+    d = _as_tensor(depths, torch.float64)
+    T = _as_tensor(poses, torch.float64)
+    if d.ndim != 3:
+        raise SceneMemoryError(f"depths must be (T, H, W) metres. Got shape {tuple(d.shape)}")
+    if tuple(T.shape) != (d.shape[0], 4, 4):
+        raise SceneMemoryError(f"poses must be ({d.shape[0]}, 4, 4) T_world_camera. Got {tuple(T.shape)}")
+    if not torch.isfinite(T).all():
+        raise SceneMemoryError("poses must be finite")
+    fx, fy, cx, cy = (float(x) for x in intrinsics)
+    if not (fx > 0 and fy > 0):
+        raise SceneMemoryError(f"focal lengths must be positive. Got fx={fx}, fy={fy}")
+    _, h, w = d.shape
+    v, u = torch.meshgrid(torch.arange(h, dtype=torch.float64), torch.arange(w, dtype=torch.float64), indexing="ij")
+    rx = ((u - cx) / fx).reshape(-1)
+    ry = ((v - cy) / fy).reshape(-1)
+
+    def world(s: int, dd: Tensor):
+        TT = T[s:s + dd.shape[0]]
+        R, t = TT[:, :3, :3], TT[:, :3, 3]
+        # R (d rx, d ry, d) + t, one row of R at a time
+        wx, wy, wz = (t[:, k:k + 1] + dd * (R[:, k, 0:1] * rx + R[:, k, 1:2] * ry + R[:, k, 2:3]) for k in range(3))
+        return wx, wy, wz, t[:, 1:2] + max_above_camera_m
+
+    return _highest_points(d, world, map_frame)
+
+
+def _highest_points(d: Tensor, world, map_frame: MapFrame) -> Projection:
+    """Steps 2-3 for ``(T, H, W)`` depths; ``world(s, dd)`` gives the world ``x, y, z`` of the
+    ``(B, HW)`` depths ``dd`` of frames ``s..s+B`` and the height filter's top (scalar or ``(B, 1)``)."""
+    t_frames, h, w = d.shape
+    hw = h * w
+    ncells = map_frame.rows * map_frame.cols
+    pix_bits = max(1, (hw - 1).bit_length())
+    q_max = (1 << (62 - pix_bits)) - 1
+    pixel = torch.arange(hw)
+    parts: dict[str, list[Tensor]] = {"frame": [], "cell": [], "pixel": [], "height": []}
+    chunk = max(1, min(t_frames, _DENSE_LIMIT // max(ncells, 1)))
+    for s in range(0, t_frames, chunk):
+        dd = d[s:s + chunk].reshape(-1, hw)  # (B, HW)
+        b = dd.shape[0]
+        wx, wy, wz, top = world(s, dd)
+        col = ((wx - map_frame.x_min) / map_frame.cell_size_m).floor_()
+        row = ((wz - map_frame.z_min) / map_frame.cell_size_m).floor_()
+        # an infinite or NaN depth gives an infinite or NaN height or cell, which these comparisons drop
+        keep = ((dd > 0) & (wy <= top) & (col >= 0) & (col < map_frame.cols) & (row >= 0)
+                & (row < map_frame.rows))
+        dump = b * ncells  # the slot of the points that are dropped
+        key = (row.long().mul_(map_frame.cols).add_(col.long())
+               .add_(torch.arange(0, dump, ncells)[:, None]).masked_fill_(~keep, dump))
+        # (depth below the top in HEIGHT_QUANTUM_M units) << pixel bits | pixel: the smallest is
+        # the highest point, ties to the lowest pixel
+        code = ((top - wy).mul_(1.0 / HEIGHT_QUANTUM_M).clamp_(0, q_max).long() << pix_bits).bitwise_or_(pixel)
+        best = torch.full((dump + 1,), _NONE, dtype=torch.int64)
+        best.scatter_reduce_(0, key.view(-1), code.view(-1), reduce="amin")
+        occ = (best[:dump] != _NONE).nonzero().squeeze(1)  # sorted keys: by frame, then cell
+        win = best.take(occ) & ((1 << pix_bits) - 1)
+        f = torch.repeat_interleave(torch.arange(b), torch.searchsorted(occ, torch.arange(0, dump + 1, ncells)).diff())
+        parts["frame"].append(f + s)
+        parts["cell"].append(occ - f * ncells)
+        parts["pixel"].append(win)
+        parts["height"].append(wy.reshape(-1).take(f * hw + win))
+    if parts["cell"]:
+        out = {k: torch.cat(v) for k, v in parts.items()}
+    else:
+        out = {k: torch.zeros(0, dtype=torch.float64 if k == "height" else torch.int64) for k in parts}
+    return Projection(out["frame"], out["cell"], out["pixel"], out["height"], map_frame, t_frames, (h, w))
+
+
+def crop_frame(map_frame: MapFrame, projection: Projection, size: int) -> MapFrame:
+    """A ``size x size`` window of ``map_frame`` centred on the observed cells' centroid (SMNet's
+    training crops; short tours). The window may extend past the parent grid (those cells stay unobserved)."""
+    if isinstance(size, bool) or not isinstance(size, (int, np.integer)) or size < 1:
+        raise SceneMemoryError(f"the crop size must be a positive number of cells. Got {size!r}")
+    if len(projection) == 0:
+        raise SceneMemoryError("no cell was observed: there is nothing to centre a crop on")
+    cells = torch.unique(projection.cell)
+    rc = np.stack([(cells // map_frame.cols).numpy(), (cells % map_frame.cols).numpy()], axis=-1)
+    r0 = int(round(rc[:, 0].mean() + 0.5 - size / 2.0))
+    c0 = int(round(rc[:, 1].mean() + 0.5 - size / 2.0))
+    return MapFrame(map_frame.x_min + c0 * map_frame.cell_size_m, map_frame.z_min + r0 * map_frame.cell_size_m,
+                    map_frame.cell_size_m, int(size), int(size))
+
+
+def restrict(projection: Projection, sub: MapFrame) -> Projection:
+    """``projection`` in the grid ``sub`` (same cell size, offset by whole cells: :func:`crop_frame`);
+    rows whose cell lies outside ``sub`` are dropped."""
+    parent = projection.map_frame
+    if not math.isclose(sub.cell_size_m, parent.cell_size_m):
+        raise SceneMemoryError(f"a sub-grid must have the parent's cell size ({parent.cell_size_m} m). "
+                           f"Got {sub.cell_size_m} m")
+    dc = (sub.x_min - parent.x_min) / parent.cell_size_m
+    dr = (sub.z_min - parent.z_min) / parent.cell_size_m
+    if abs(dc - round(dc)) > 1e-6 or abs(dr - round(dr)) > 1e-6:
+        raise SceneMemoryError("a sub-grid must be offset from its parent by whole cells")
+    r = projection.cell // parent.cols - int(round(dr))
+    c = projection.cell % parent.cols - int(round(dc))
+    keep = (r >= 0) & (r < sub.rows) & (c >= 0) & (c < sub.cols)
+    return Projection(projection.frame[keep], r[keep] * sub.cols + c[keep], projection.pixel[keep],
+                      projection.height[keep], sub, projection.num_frames, projection.image_hw)
+
+
+def temporal_segments(num_frames: int, segments: int = 20) -> Tensor:
+    """``(T,)`` int64 segment of each frame: ``floor(t * S / T)`` (20 equal segments, as EMQA)."""
+    if num_frames < 1 or segments < 1:
+        raise SceneMemoryError(f"need at least one frame and one segment. Got {num_frames} frames, {segments} segments")
+    return torch.arange(num_frames, dtype=torch.int64) * segments // num_frames
+
+
+def select_features(features, projection: Projection) -> Tensor:
+    """``(M, C)``: the feature of each (frame, cell)'s highest point, from ``(T, C, H, W)`` frames'
+    features; pass it to :func:`build_memory` instead of the frames' features to store or reuse it."""
+    f = _as_tensor(features)
+    if not torch.is_floating_point(f):
+        f = f.float()
+    if f.ndim == 2:
+        if f.shape[0] != len(projection):
+            raise SceneMemoryError(f"selected features must be ({len(projection)}, C), one row per projected cell. "
+                                   f"Got {tuple(f.shape)}")
+        return f
+    t, (h, w) = projection.num_frames, projection.image_hw
+    if f.ndim != 4 or f.shape[0] != t or tuple(f.shape[2:]) != (h, w):
+        raise SceneMemoryError(f"features must be ({t}, C, {h}, {w}) for this projection. Got {tuple(f.shape)}")
+    # (C, M) gathered frame by frame (each channel's row of a frame is contiguous), returned as (M, C)
+    f = f.reshape(t, f.shape[1], h * w)
+    bounds = torch.searchsorted(projection.frame, torch.arange(t + 1)).tolist()
+    cols = [f[i].index_select(1, projection.pixel[bounds[i]:bounds[i + 1]]) for i in range(t) if bounds[i] < bounds[i + 1]]
+    if not cols:
+        return f.new_zeros(0, f.shape[1])
+    return torch.cat(cols, 1).T
+
+
+def build_memory(features: "np.ndarray | Tensor", projection: Projection, *, update: str = "mean",
+                 gru: nn.GRUCell | None = None, segments: int = 20) -> SceneMemory:
+    """The memory of a tour from its projection and per-frame features (steps 4-5).
+
+    Args:
+        features: ``(T, C, H, W)`` egocentric features (oracle one-hot or a learned encoder's), at the
+            depth images' resolution, or their :func:`select_features` ``(M, C)``.
+        projection: :func:`project_frames` of the same frames.
+        update: ``"gru"`` (needs ``gru``, a ``GRUCell(C, D)``; differentiable, one step per frame in
+            time order), ``"mean"`` or ``"max"`` (``D = C``).
+        segments: the temporal multi-hot's number of segments ``S``.
+    """
+    if update not in UPDATES:
+        raise SceneMemoryError(f"update must be one of {', '.join(UPDATES)}. Got {update!r}")
+    sel = select_features(features, projection)
+    mf = projection.map_frame
+    ncells = mf.rows * mf.cols
+    cell, frame = projection.cell, projection.frame
+    observed = torch.zeros(ncells, dtype=torch.bool)
+    observed[cell] = True
+    temporal = torch.zeros(segments, ncells, dtype=torch.bool)
+    temporal[temporal_segments(projection.num_frames, segments)[frame], cell] = True
+    if update == "gru":
+        if gru is None or not isinstance(gru, nn.GRUCell):
+            raise SceneMemoryError("update='gru' needs gru=nn.GRUCell(C, D)")
+        if gru.input_size != sel.shape[1]:
+            raise SceneMemoryError(f"the GRU takes {gru.input_size}-d features; these are {sel.shape[1]}-d")
+        state = torch.zeros(ncells, gru.hidden_size, dtype=sel.dtype)
+        bounds = torch.searchsorted(frame, torch.arange(projection.num_frames + 1))
+        for t in range(projection.num_frames):
+            a, b = int(bounds[t]), int(bounds[t + 1])
+            if a == b:
+                continue
+            idx = cell[a:b]
+            # in place: state[idx] is a copy, so autograd keeps nothing this overwrites (a copy of
+            # the whole (cells, D) state per frame was the GRU update's main cost)
+            state.index_copy_(0, idx, gru(sel[a:b], state[idx]))
+        mem = state.T
+    elif update == "mean":  # channel-first (C, cells), the map's layout
+        sums = torch.zeros(sel.shape[1], ncells, dtype=sel.dtype).index_add_(1, cell, sel.T)
+        mem = sums.div_(torch.bincount(cell, minlength=ncells).clamp_min(1).to(sel.dtype))
+    else:
+        mem = torch.zeros(sel.shape[1], ncells, dtype=sel.dtype)
+        mem = mem.scatter_reduce(1, cell[None].expand(sel.shape[1], -1), sel.T, reduce="amax", include_self=False)
+    return SceneMemory(mem.reshape(-1, mf.rows, mf.cols), observed.reshape(mf.rows, mf.cols),
+                       temporal.reshape(segments, mf.rows, mf.cols), mf, update)
+
+
+def bare_scatter(features: Tensor, cell: Tensor, ncells: int) -> Tensor:
+    """The reference of ``memory bench``: every point's feature scatter-maxed into its cell, nothing else.
+
+    ``features (N, C)``, ``cell (N,)`` -> ``(ncells, C)``.
+    """
+    out = torch.zeros(ncells, features.shape[1], dtype=features.dtype)
+    return out.scatter_reduce_(0, cell[:, None].expand_as(features), features, reduce="amax", include_self=False)

@@ -1,0 +1,200 @@
+"""``posenoise semmap train|eval``: SMNet-style semantic mapping on episodes (``memory build``).
+
+train  episodes of ``--episodes DIR`` (short tours, cropped: SMNet's training crops) split by house
+       (``split_by_scene``, 80/20) into train and val; a :class:`~posenoise.emqa.semmap.SemanticMapper`
+       (GRU memory + decoder, end to end) trained with the observed-cell cross-entropy, one episode
+       per step, Adam; after every epoch the val mIoU. Writes ``model.pt``, ``log.csv``, ``results.json``.
+eval   on the episodes of another directory (full tours of held-out houses): rows ``SMNet`` (the
+       model) and ``EgoSemSeg`` (the egocentric labels projected, no memory), each with ``miou``,
+       ``acc``, ``bf1`` (one confusion matrix and one set of boundary counts pooled over the episodes'
+       observed cells), and ``semmap.png`` (GT against predictions, first episodes).
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from posenoise.config import Config, seed_stream
+from posenoise.datasets.scenes import NUM_CLASSES
+from posenoise.emqa.episodes import Episode, load_episode
+from posenoise.emqa.semmap import SemanticMapper, egosemseg_map, semmap_loss
+from posenoise.errors import PosenoiseError
+from posenoise.figures import png_bytes
+from posenoise.metrics import boundary_counts, boundary_f1, confusion_matrix, segmentation_scores
+from posenoise.progress import progress_bar
+from posenoise.runs import open_run
+
+__all__ = ["SEMMAP_FORMAT", "load_episodes", "split_episodes", "semmap_train", "semmap_eval", "load_mapper",
+           "predict_semmap", "score_semmaps"]
+
+SEMMAP_FORMAT = "posenoise.semmap.model"
+SEMMAP_VERSION = 1
+
+
+def load_episodes(directory: str | os.PathLike) -> list[Episode]:
+    """Every ``*.npz`` episode of a ``memory build`` directory, sorted by file name."""
+    d = Path(directory)
+    paths = sorted(d.glob("*.npz")) if d.is_dir() else []
+    if not paths:
+        raise PosenoiseError(f"{d}: no episode files (make them with 'posenoise memory build')", param="episodes_dir")
+    return [load_episode(p) for p in paths]
+
+
+def split_episodes(episodes: list[Episode], *, seed: int, val_fraction: float = 0.2) -> tuple[list[Episode], list[Episode]]:
+    """Train and val episodes split by house (never the same house in both)."""
+    from posenoise.datasets.vo_pairs import split_by_scene
+
+    houses = sorted({e.scene_id for e in episodes})
+    if len(houses) < 2:
+        raise PosenoiseError(f"the episodes come from {len(houses)} house; a train/val split by house needs 2 or more")
+    tr, va = split_by_scene(len(houses), val_fraction=val_fraction, seed=seed)
+    val_houses = {houses[i] for i in va}
+    return [e for e in episodes if e.scene_id not in val_houses], [e for e in episodes if e.scene_id in val_houses]
+
+
+@torch.no_grad()
+def predict_semmap(model: SemanticMapper, ep: Episode) -> tuple[np.ndarray, np.ndarray]:
+    """``(predicted labels (rows, cols), observed (rows, cols))`` of one episode (eval mode)."""
+    model.eval()
+    logits, mem = model(ep.selected, ep.projection)
+    return logits.argmax(0).numpy(), mem.observed.numpy()
+
+
+def score_semmaps(preds: list[np.ndarray], episodes: list[Episode], observed: list[np.ndarray]) -> dict[str, float]:
+    """``miou``, ``acc``, ``bf1`` pooled over the episodes' observed cells (SMNet's protocol)."""
+    conf = np.zeros((NUM_CLASSES, NUM_CLASSES), np.int64)
+    bc = np.zeros((4, NUM_CLASSES - 1), np.int64)
+    for p, ep, obs in zip(preds, episodes, observed):
+        conf += confusion_matrix(p, ep.gt_semantic, NUM_CLASSES, mask=obs)
+        bc += boundary_counts(p, ep.gt_semantic, NUM_CLASSES, mask=obs)
+    sc = segmentation_scores(conf)
+    return {"miou": sc.miou, "acc": sc.acc, "bf1": boundary_f1(bc)[1], "observed_cells": int(conf.sum())}
+
+
+def _save(model: SemanticMapper, path: Path, epochs: int) -> Path:
+    from posenoise.vo.checkpoints import save_archive
+
+    return save_archive({"format": SEMMAP_FORMAT, "version": SEMMAP_VERSION, "feature_dim": model.feature_dim,
+                         "memory_dim": model.memory_dim, "update": model.update, "cell_size_m": model.cell_size_m,
+                         "epochs": epochs, "state_dict": model.state_dict()}, path)
+
+
+def load_mapper(path: str | os.PathLike) -> SemanticMapper:
+    """A trained mapper (``semmap train --out DIR``: ``DIR/model.pt`` or the directory)."""
+    from posenoise.vo.checkpoints import load_archive  # its errors are PosenoiseErrors naming the file
+
+    p = Path(path)
+    p = p / "model.pt" if p.is_dir() else p
+    rec = load_archive(p, fmt=SEMMAP_FORMAT, version=SEMMAP_VERSION, what="semantic-map model")
+    model = SemanticMapper(rec["feature_dim"], rec["memory_dim"], update=rec["update"], cell_size_m=rec["cell_size_m"])
+    try:
+        model.load_state_dict(rec["state_dict"])
+    except (RuntimeError, KeyError) as exc:
+        raise PosenoiseError(f"{p}: the weights do not fit the model ({str(exc).splitlines()[0]})") from None
+    return model.eval()
+
+
+def _check_episodes(model: SemanticMapper, episodes: list[Episode], where: str) -> None:
+    for ep in episodes:
+        if abs(ep.cell_size_m - model.cell_size_m) > 1e-9:
+            raise PosenoiseError(f"{where}: episode {ep.tour_id} was built at {ep.cell_size_m} m cells; the model "
+                                 f"expects {model.cell_size_m} m (build them with memory.cell_size_m="
+                                 f"{model.cell_size_m})")
+        if ep.selected.shape[1] != model.feature_dim:
+            raise PosenoiseError(f"{where}: episode {ep.tour_id} has {ep.selected.shape[1]}-d features; the model "
+                                 f"takes {model.feature_dim}-d")
+
+
+def semmap_train(cfg: Config, episodes_dir: str | os.PathLike, out: str | os.PathLike, *, update: str = "gru",
+                 epochs: int = 10, lr: float = 1e-3, init: str | os.PathLike | None = None, force: bool = False,
+                 progress: bool = True) -> dict[str, Any]:
+    """Train a mapper on the episodes of ``episodes_dir`` into ``out`` (module docstring); with ``init``
+    (a ``semmap train`` directory) start from its weights (fine-tuning) instead of a fresh model."""
+    episodes = load_episodes(episodes_dir)
+    train, val = split_episodes(episodes, seed=cfg.seed)
+    feature_dim = int(train[0].selected.shape[1])
+    torch.manual_seed(int(seed_stream(cfg.seed, "semmap_init").generate_state(1)[0]))
+    model = SemanticMapper(feature_dim, cfg.memory.memory_dim, update=update, cell_size_m=train[0].cell_size_m)
+    if init is not None:
+        start = load_mapper(init)
+        if (start.feature_dim, start.memory_dim, start.update, start.cell_size_m) != (
+                model.feature_dim, model.memory_dim, model.update, model.cell_size_m):
+            raise PosenoiseError(f"{init}: a {start.feature_dim}->{start.memory_dim} {start.update} mapper at "
+                                 f"{start.cell_size_m} m cells; these episodes need {model.feature_dim}->{model.memory_dim} "
+                                 f"{model.update} at {model.cell_size_m} m", param="init")
+        model.load_state_dict(start.state_dict())
+    _check_episodes(model, episodes, str(episodes_dir))
+    run = open_run(out, experiment="semmap_train", config=cfg, force=force, episodes=str(Path(episodes_dir).resolve()),
+                   update=update, epochs=epochs, lr=lr, train_episodes=len(train), val_episodes=len(val),
+                   init=None if init is None else str(Path(init).resolve()))
+    opt = torch.optim.Adam(model.parameters(), lr=lr)
+    history = []
+    t0 = time.perf_counter()
+    for epoch in range(epochs):
+        te = time.perf_counter()
+        model.train()
+        order = np.random.default_rng(seed_stream(cfg.seed, f"semmap_order:{epoch}")).permutation(len(train))
+        total = 0.0
+        for i in progress_bar(order, desc=f"semmap epoch {epoch + 1}/{epochs}", enabled=progress, leave=False,
+                              total=epochs * len(order), initial=epoch * len(order)):
+            ep = train[int(i)]
+            logits, mem = model(ep.selected, ep.projection)
+            loss = semmap_loss(logits, torch.from_numpy(ep.gt_semantic.astype(np.int64)), mem.observed)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            total += float(loss.detach())
+        preds = [predict_semmap(model, ep) for ep in val]
+        scores = score_semmaps([p for p, _ in preds], val, [o for _, o in preds])
+        history.append({"epoch": epoch + 1, "train_loss": total / len(train), "val_miou": scores["miou"],
+                        "val_acc": scores["acc"], "val_bf1": scores["bf1"], "seconds": round(time.perf_counter() - te, 2)})
+        run.write_csv("log.csv", list(history[-1]), [list(r.values()) for r in history])
+    _save(model, run.artifact("model.pt"), epochs)
+    run.write_results([history[-1]], seconds=round(time.perf_counter() - t0, 1))
+    return history[-1]
+
+
+def _plot(episodes: list[Episode], preds: dict[str, list[np.ndarray]], observed: list[np.ndarray]) -> bytes:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    n = min(3, len(episodes))
+    cols = ["GT"] + list(preds)
+    fig, axes = plt.subplots(n, len(cols), figsize=(3 * len(cols), 3 * n), squeeze=False)
+    for r in range(n):
+        for c, name in enumerate(cols):
+            m = episodes[r].gt_semantic if name == "GT" else preds[name][r]
+            axes[r, c].imshow(np.where(observed[r], m, 0), cmap="tab20", vmin=0, vmax=NUM_CLASSES, interpolation="nearest")
+            axes[r, c].set_title(f"{episodes[r].tour_id}: {name}" if c == 0 else name, fontsize=8)
+            axes[r, c].axis("off")
+    fig.tight_layout()
+    data = png_bytes(fig, dpi=90)
+    plt.close(fig)
+    return data
+
+
+def semmap_eval(model_path: str | os.PathLike, episodes_dir: str | os.PathLike, out: str | os.PathLike, *,
+                force: bool = False) -> list[dict[str, Any]]:
+    """Score the model and EgoSemSeg on the episodes of ``episodes_dir`` (module docstring)."""
+    model = load_mapper(model_path)
+    episodes = load_episodes(episodes_dir)
+    _check_episodes(model, episodes, str(episodes_dir))
+    run = open_run(out, experiment="semmap_eval", force=force, model=str(Path(model_path).resolve()),
+                   episodes=str(Path(episodes_dir).resolve()))
+    smnet, observed = zip(*(predict_semmap(model, ep) for ep in episodes))
+    ego = [egosemseg_map(torch.from_numpy(ep.labels.astype(np.int64)), ep.projection).numpy() for ep in episodes]
+    rows = []
+    for name, preds in (("SMNet", list(smnet)), ("EgoSemSeg", ego)):
+        rows.append({"method": name, **score_semmaps(preds, episodes, list(observed)), "episodes": len(episodes),
+                     "pose_source": episodes[0].pose_source, "features": episodes[0].feature_source})
+    run.write_bytes("semmap.png", _plot(episodes, {"SMNet": list(smnet), "EgoSemSeg": ego}, list(observed)))
+    run.write_results(rows)
+    return rows

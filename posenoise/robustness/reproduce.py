@@ -1,0 +1,181 @@
+"""``posenoise reproduce``: the whole pose-noise study in resumable stages.
+
+Stages, in order, each a directory under ``--out`` (:mod:`posenoise.robustness.stages`: a finished
+stage is skipped, an interrupted, truncated or differently configured one is redone):
+
+    data/scenes_train, data/tours_train   generated training houses and their tours (short tours too)
+    data/scenes_test, data/tours_test     held-out houses
+    ego                                   the egocentric encoder (only with study.features: learned)
+    vo/emqa                               the VO models, trained on the training houses' pairs with the
+                                          study's actuation noise (the "re-trained" models), or a copy
+                                          of ``study.vo_models``; then the smoother's joint (action, VO)
+                                          noise fitted on the training houses' tours
+    vo/pointnav                           the same recipe on the pointnav spec (the "pre-trained" row)
+    table2                                EMQA Table 2 + driven rows (dead reckoning, VO, VO + smoothers)
+    fig8/memory/*, fig8/models/*, fig8/eval   EMQA Fig. 8 over seeds, with VO and smoothed poses
+    sweep/memory/*, sweep/eval            downstream scores against the noise multiplier
+
+Then ``results.json`` and ``report.md`` (:mod:`posenoise.robustness.report`: every table beside the
+paper's values, every plot, the configuration and the timings) are written from the stages' results.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import shutil
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable
+
+from posenoise._io import atomic_write_text
+from posenoise.config import Config, config_to_dict
+from posenoise.datasets.jobs import make_scenes, make_tours
+from posenoise.emqa.ego_train import train_ego
+from posenoise.errors import PosenoiseError
+from posenoise.noise.tables import parse_multipliers
+from posenoise.paper import PAPER_FIG8, PAPER_TABLE2
+from posenoise.robustness.fig8 import fig8, study_noise
+from posenoise.robustness.report import render_report, targets
+from posenoise.robustness.smoothing import SMOOTHERS
+from posenoise.robustness.stages import StageRunner
+from posenoise.robustness.sweep import sweep
+from posenoise.robustness.table2 import calibrate_smoother, table2
+from posenoise.runs import to_jsonable
+from posenoise.vo.predict import load_vo_set
+from posenoise.vo.train import TrainSettings, settings_from_config, train_all
+
+__all__ = ["StudyData", "StudyVO", "reproduce"]
+
+
+def _check(cfg: Config) -> None:
+    st = cfg.study
+    try:
+        study_noise(cfg)
+    except PosenoiseError as exc:
+        raise PosenoiseError(f"study.noise {st.noise!r}: {exc}") from None
+    if st.smoother not in SMOOTHERS:
+        raise PosenoiseError(f"study.smoother {st.smoother!r}: expected one of {', '.join(SMOOTHERS)}")
+    parse_multipliers(st.sweep_multipliers)
+
+
+@dataclass(frozen=True)
+class StudyData:
+    """Step 1: the stages of the generated houses and their tours, and the egocentric features (``oracle``
+    or ``learned:<ego stage>``) with the stages they depend on."""
+
+    tours_train: str
+    tours_test: str
+    features: str
+    features_dep: tuple[str, ...]
+
+
+@dataclass(frozen=True)
+class StudyVO:
+    """Step 2: the stage of the re-trained VO set (with its smoother calibration) and of the pre-trained
+    one (pointnav spec), or None."""
+
+    retrained: str
+    pretrained: str | None
+
+
+def reproduce(cfg: Config, out: str | os.PathLike, *, progress: bool = False,
+              log: Callable[[str], None] = print) -> dict[str, Any]:
+    """Run every stage of the module docstring into ``out`` and write the report; returns results.json."""
+    _check(cfg)
+    if cfg.study.crop_cells:
+        cfg = dataclasses.replace(cfg, memory=dataclasses.replace(cfg.memory, crop_cells=cfg.study.crop_cells))
+    t0 = time.perf_counter()
+    runner = StageRunner(Path(out).resolve(), log=log)
+    data = _data_stages(runner, cfg, progress=progress)                                     # 1. houses, tours
+    vo = _vo_stages(runner, cfg, data, progress=progress)                                  # 2. VO sets
+    st, noise = cfg.study, study_noise(cfg)
+    runner.run("table2", lambda d: table2(                                                 # 3. Table 2
+        d, tours_dir=runner.path(data.tours_test), vo_dir=runner.path(vo.retrained),
+        vo_pretrained=None if vo.pretrained is None else runner.path(vo.pretrained), noise=noise, seed=cfg.seed,
+        max_steps=st.table2_max_steps or None, hfov_deg=cfg.sim.hfov_deg, force=True, progress=progress),
+        key={"noise": str(noise), "seed": cfg.seed, "max_steps": st.table2_max_steps},
+        deps=[data.tours_test, vo.retrained] + ([vo.pretrained] if vo.pretrained else []))
+    summary = fig8(runner, cfg, train_tours=data.tours_train, test_tours=data.tours_test,   # 4. Fig. 8
+                   vo_stage=vo.retrained, features=data.features, features_dep=data.features_dep, progress=progress)
+    sweep_rows = sweep(runner, cfg, test_tours=data.tours_test, vo_stage=vo.retrained,     # 5. the sweep
+                       features=data.features, features_dep=data.features_dep, progress=progress)
+    t2 = json.loads((runner.path("table2") / "results.json").read_text())["rows"]          # 6. the report
+    f8 = json.loads((runner.path("fig8/eval") / "results.json").read_text())["rows"]
+    seconds = time.perf_counter() - t0
+    doc = {"experiment": "reproduce", "profile": cfg.profile,
+           "rows": [{"table": "table2", **r} for r in t2] + [{"table": "fig8", **r} for r in f8]
+                   + [{"table": "sweep", **r} for r in sweep_rows],
+           "fig8_summary": summary, "targets": targets(t2, summary, cfg),
+           "paper": {"table2": PAPER_TABLE2, "fig8": PAPER_FIG8}, "timings": runner.timings,
+           "seconds_this_run": round(seconds, 1), "config": config_to_dict(cfg)}
+    atomic_write_text(runner.root / "results.json", json.dumps(to_jsonable(doc), indent=1, allow_nan=False) + "\n")
+    atomic_write_text(runner.root / "report.md", render_report(doc))
+    log(f"[done] report: {runner.root / 'report.md'} ({seconds:.0f} s this run)")
+    return doc
+
+
+def _data_stages(runner: StageRunner, cfg: Config, *, progress: bool) -> StudyData:
+    """Training and held-out houses (seeds ``seed + 100`` and ``seed + 200``), their tours, and the
+    learned encoder when ``study.features`` is ``learned``."""
+    st, spec = cfg.study, cfg.sim.action_spec
+    for split, count, seed in (("train", st.train_houses, cfg.seed + 100), ("test", st.test_houses, cfg.seed + 200)):
+        runner.run(f"data/scenes_{split}", lambda d, c=count, s=seed: make_scenes(c, s, d, force=True, progress=progress),
+                   key={"count": count, "seed": seed})
+        runner.run(f"data/tours_{split}", lambda d, sp=split: make_tours(
+            runner.path(f"data/scenes_{sp}"), d, spec=spec, seed=cfg.seed, short_count=st.short_tours, force=True,
+            progress=progress), key={"spec": spec, "seed": cfg.seed, "short_tours": st.short_tours},
+            deps=[f"data/scenes_{split}"])
+    features, features_dep = "oracle", ()
+    if st.features == "learned":
+        runner.run("ego", lambda d: train_ego(cfg, d, force=True, progress=progress),
+                   key={"seed": cfg.seed, **{k: dataclasses.asdict(getattr(cfg, k)) for k in ("ego", "memory", "sim")}})
+        features, features_dep = f"learned:{runner.path('ego')}", ("ego",)
+    return StudyData("data/tours_train", "data/tours_test", features, features_dep)
+
+
+def _vo_stages(runner: StageRunner, cfg: Config, data: StudyData, *, progress: bool) -> StudyVO:
+    """The re-trained VO set (calibrated for the smoothers) and, with ``study.vo_pretrained``, the
+    pointnav-spec one; each trained, or copied in from ``study.vo_models`` / ``vo_pretrained_models``."""
+    st = cfg.study
+    retrained = _vo_stage(runner, cfg, "vo/emqa", cfg.sim.action_spec, st.vo_pairs_per_action, st.vo_models,
+                          calibrate=True, tours_train=data.tours_train, progress=progress)
+    pretrained = _vo_stage(runner, cfg, "vo/pointnav", "pointnav",
+                           st.vo_pretrained_pairs_per_action or st.vo_pairs_per_action, st.vo_pretrained_models,
+                           calibrate=False, tours_train=data.tours_train, progress=progress) if st.vo_pretrained else None
+    return StudyVO(retrained, pretrained)
+
+
+def _vo_stage(runner: StageRunner, cfg: Config, name: str, vo_spec: str, pairs: int, given: str, *, calibrate: bool,
+              tours_train: str, progress: bool) -> str:
+    """Train (or copy in ``given``) a VO set as stage ``name``; with ``calibrate``, fit the smoother's
+    joint (action, VO) noise on the training houses' tours into it."""
+    st, noise = cfg.study, study_noise(cfg)
+    scenes = str(runner.path("data/scenes_train"))
+    if given:
+        vo_set = load_vo_set(given)  # fails early, naming the file, if it is not a model set
+        if vo_set.spec != vo_spec:
+            raise PosenoiseError(f"{given}: VO models of the {vo_set.spec!r} spec; this slot takes {vo_spec!r}")
+
+    def settings(stage: str) -> TrainSettings:
+        epochs = st.vo_epochs if (st.vo_epochs and stage != "joint") else None
+        return settings_from_config(cfg, stage, spec=vo_spec, actuation_noise=str(noise), scenes_dir=scenes,
+                                    train_pairs=pairs or None, epochs=epochs)
+
+    def make(d: Path) -> None:
+        if given:
+            shutil.copytree(given, d, dirs_exist_ok=True, ignore=shutil.ignore_patterns("smoothing", "stage.json"))
+        else:
+            train_all(settings, d, force=True, progress=progress)
+        if calibrate:
+            calibrate_smoother(d, runner.path(tours_train), noise=noise, seed=cfg.seed, hfov_deg=cfg.sim.hfov_deg,
+                               progress=progress)
+    key = {"spec": vo_spec, "noise": str(noise), "seed": cfg.seed, "calibrate": calibrate}
+    if given:
+        key["given"] = str(Path(given).resolve())
+    else:
+        key.update(vo=dataclasses.asdict(cfg.vo), pairs=pairs, epochs=st.vo_epochs, hfov=cfg.sim.hfov_deg)
+    runner.run(name, make, key=key, deps=["data/scenes_train", tours_train])
+    return name

@@ -1,0 +1,210 @@
+"""EMQA's Table 2: per-axis RMSE of pose estimates along whole tours (EMQA protocol,
+:func:`posenoise.metrics.emqa_rmse`), in two blocks.
+
+* *GT path* (the paper's rows): frames along the tour's GT poses; independent noise at 0.5x and 1x;
+  the re-trained VO and, when given, the VO trained on the pointnav spec applied zero-shot.
+* *driven*: the agent executes the tour's actions open loop with the study's actuation noise (frames
+  along the drifted truth). Dead reckoning of the commands; the actuation model's mean motion (the
+  action stream alone, its bumped steps loosened); the VO; the VO fused with the action stream by
+  each smoother, with its mean NEES (consistency of the smoother's covariance; chi-square with 3
+  degrees of freedom).
+
+:func:`calibrate_smoother` fits the smoothers' joint (action, VO) noise on calibration tours.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+
+from posenoise.config import seed_stream
+from posenoise.datasets.navigation import NavGrid
+from posenoise.datasets.render import renderer_cache
+from posenoise.datasets.tour_sets import crop_tour, load_tour_set
+from posenoise.datasets.tours import Tour
+from posenoise.errors import PosenoiseError
+from posenoise.geometry import deltas, integrate
+from posenoise.noise.actuation import LoCoBotNoise
+from posenoise.noise.poses import commanded_trajectory
+from posenoise.paper import PAPER_TABLE2, SMOOTHER_LABELS
+from posenoise.progress import progress_bar
+from posenoise.robustness.plots import plot_trajectories
+from posenoise.robustness.pose_sources import PoseSource, RendererFor, driven_vo, smoothing_streams, tour_poses
+from posenoise.robustness.smoothing import (SMOOTHERS, action_odometry, fit_joint_noise, joint_noise_path, nees,
+                                            nees_bounds, save_joint_noise, smooth, vo_odometry, vo_sigmas)
+from posenoise.runs import open_run
+from posenoise.vo.evaluate import trajectory_metrics
+from posenoise.vo.predict import VOSet, load_vo_set
+
+__all__ = ["STUDY_NOISE", "Table2Models", "Table2Estimates", "table2", "calibrate_smoother"]
+
+STUDY_NOISE = LoCoBotNoise("LoCoBot", "ILQR", 1.0)  # EMQA's Noise1x: LoCoBot, ILQR controller, multiplier 1
+
+
+GT_ROWS = ("Noise 0.5x (independent)", "Noise 1x (independent)", "Egomotion (re-trained)")
+PRETRAINED_ROW = "Egomotion (pre-trained)"
+DRIVEN_ROWS = ("Dead reckoning (commands)", "Actuation model (commands + mean)", "VO")
+INDEPENDENT_STREAMS_ROW = "VO + gtsam (LM), streams as independent"
+
+
+@dataclass(frozen=True, eq=False)
+class Table2Models:
+    """Step 1: the VO set, the zero-shot one (or None), the VO stream's per-action sigmas and whether a
+    joint (action, VO) calibration is stored beside the VO set for the driving noise."""
+
+    vo: VOSet
+    pretrained: VOSet | None
+    sigmas: dict
+    joint: bool
+
+
+@dataclass(eq=False)
+class Table2Estimates:
+    """Step 2: per row name, one estimate per tour; the truths they are scored against (GT path or the
+    driven one), each smoother's NEES values, the first tour's covariances and bumped-step shares."""
+
+    tours: list[Tour] = field(default_factory=list)
+    gt_truth: list[np.ndarray] = field(default_factory=list)
+    driven_truth: list[np.ndarray] = field(default_factory=list)
+    estimates: dict[str, list[np.ndarray]] = field(default_factory=dict)
+    nees: dict[str, list[np.ndarray]] = field(default_factory=dict)
+    first_covariances: dict[str, np.ndarray] = field(default_factory=dict)
+    bumped: list[float] = field(default_factory=list)
+
+
+def table2(out: str | os.PathLike, *, tours_dir: str | os.PathLike, vo_dir: str | os.PathLike,
+           vo_pretrained: str | os.PathLike | None = None, noise: LoCoBotNoise = STUDY_NOISE,
+           smoothers: Sequence[str] | None = None, seed: int = 0, max_steps: int | None = None,
+           hfov_deg: float = 90.0, force: bool = False, progress: bool = True) -> list[dict[str, Any]]:
+    """EMQA's Table 2 plus the driven rows (module docstring) into ``out``; returns the rows.
+
+    ``noise`` is Noise1x and the driving noise (the 0.5x row scales it); ``smoothers`` some of
+    :data:`~posenoise.robustness.smoothing.SMOOTHERS` (default all); ``max_steps`` crops each tour.
+    """
+    smoothers = tuple(SMOOTHERS if smoothers is None else smoothers)
+    for m in smoothers:
+        if m not in SMOOTHERS:
+            raise PosenoiseError(f"unknown smoother {m!r}; expected some of {', '.join(SMOOTHERS)}", param="smoothers")
+    # 1. the models and the tours
+    vo = load_vo_set(vo_dir)
+    models = Table2Models(vo, load_vo_set(vo_pretrained) if vo_pretrained is not None else None, vo_sigmas(vo.files),
+                          joint_noise_path(vo_dir, noise).is_file())
+    ts = load_tour_set(tours_dir)
+    run = open_run(out, experiment="table2", force=force, tours=str(Path(tours_dir).resolve()), vo=vo.describe(),
+                   vo_pretrained=None if models.pretrained is None else models.pretrained.describe(), noise=str(noise),
+                   smoothers=list(smoothers), seed=seed, max_steps=max_steps,
+                   vo_sigmas={int(k): v.tolist() for k, v in models.sigmas.items()})
+    # 2. every row's estimate along every tour
+    est = Table2Estimates(estimates={n: [] for n in _row_names(models, smoothers)},
+                          nees={m: [] for m in smoothers})
+    for k, tour in enumerate(progress_bar(ts.tours, desc="table2 tours", enabled=progress)):
+        if max_steps and tour.num_steps > max_steps:
+            tour = crop_tour(tour, max_steps)
+        _estimate_tour(est, tour, ts.grids[k], renderer_cache(ts.scenes[k], hfov_deg), models, vo_dir=vo_dir,
+                       noise=noise, smoothers=smoothers, seed=seed, first=k == 0)
+    # 3. the rows, the figure
+    rows = [_row(name, est, noise, smoothers) for name in est.estimates]
+    first_smoother = SMOOTHER_LABELS[smoothers[0]] if smoothers else None
+    e = est.estimates
+    shown = {n: e[n][0] for n in ("Dead reckoning (commands)", "VO", first_smoother) if n}
+    gt_shown = {n: e[n][0] for n in ("Egomotion (re-trained)", PRETRAINED_ROW) if n in e}
+    run.write_bytes("trajectories.png", plot_trajectories(ts.scenes[0], est.tours[0].poses, gt_shown,
+                                                          est.driven_truth[0], shown,
+                                                          est.first_covariances.get(first_smoother), noise=str(noise)))
+    run.write_results(rows, paper=PAPER_TABLE2, noise=str(noise), collided_step_fraction=float(np.mean(est.bumped)),
+                      joint_calibration=str(joint_noise_path(vo_dir, noise)) if models.joint else None)
+    return rows
+
+
+def _row_names(models: Table2Models, smoothers: Sequence[str]) -> list[str]:
+    """The rows in order: the GT-path block, then the driven block."""
+    gt = list(GT_ROWS) + ([PRETRAINED_ROW] if models.pretrained is not None else [])
+    driven = list(DRIVEN_ROWS) + [SMOOTHER_LABELS[m] for m in smoothers]
+    if models.joint:  # the calibrated fusion above; the streams taken as independent for comparison
+        driven.append(INDEPENDENT_STREAMS_ROW)
+    return gt + driven
+
+
+def _estimate_tour(est: Table2Estimates, tour: Tour, grid: NavGrid, rf: RendererFor, models: Table2Models, *,
+                   vo_dir: str | os.PathLike, noise: LoCoBotNoise, smoothers: Sequence[str], seed: int,
+                   first: bool) -> None:
+    """Append one tour's estimates of every row to ``est``: the GT-path rows, then the driven ones."""
+    e = est.estimates
+    est.tours.append(tour)
+    est.gt_truth.append(tour.poses)
+    for name, mult in (("Noise 0.5x (independent)", 0.5), ("Noise 1x (independent)", 1.0)):
+        rng = np.random.default_rng(seed_stream(seed, f"table2:independent:{mult}:{tour.tour_id}"))
+        e[name].append(tour_poses(PoseSource("independent", noise=noise.scaled(mult)), tour, grid, rng).estimate)
+    e["Egomotion (re-trained)"].append(integrate(driven_vo(models.vo, tour, grid, noise=None, rng=None,
+                                                           renderer_for=rf)[1], start=tour.poses[0]))
+    if models.pretrained is not None:  # zero-shot on the tours' spec, as EMQA used PointNav-VO's released models
+        e[PRETRAINED_ROW].append(integrate(driven_vo(models.pretrained, tour, grid, noise=None, rng=None,
+                                                     renderer_for=rf)[1], start=tour.poses[0]))
+    rng = np.random.default_rng(seed_stream(seed, f"table2:drive:{tour.tour_id}"))
+    truth, d, collided = driven_vo(models.vo, tour, grid, noise=noise, rng=rng, renderer_for=rf)
+    est.driven_truth.append(truth)
+    est.bumped.append(float(np.mean(collided)))
+    act = action_odometry(tour.actions, tour.spec, noise, collided=collided)
+    e["Dead reckoning (commands)"].append(commanded_trajectory(tour.actions, tour.spec, truth[0]))
+    e["Actuation model (commands + mean)"].append(integrate(act.deltas, start=truth[0]))
+    e["VO"].append(integrate(d, start=truth[0]))
+    streams = smoothing_streams(models.vo, vo_dir, tour, noise, d, collided)
+    if models.joint:
+        e[INDEPENDENT_STREAMS_ROW].append(
+            smooth("gtsam", truth[0], [act, vo_odometry(d, tour.actions, models.sigmas)]).poses)
+    for m in smoothers:
+        sm = smooth(m, truth[0], streams)
+        e[SMOOTHER_LABELS[m]].append(sm.poses)
+        est.nees[m].append(nees(sm.poses[1:], sm.covariances[1:], truth[1:]))
+        if first:
+            est.first_covariances[SMOOTHER_LABELS[m]] = sm.covariances
+
+
+def _row(name: str, est: Table2Estimates, noise: LoCoBotNoise, smoothers: Sequence[str]) -> dict[str, Any]:
+    """One row: the trajectory metrics against its truths, the paper's values, a smoother's NEES."""
+    on_gt = name in GT_ROWS or name == PRETRAINED_ROW
+    truths = est.gt_truth if on_gt else est.driven_truth
+    row = {"method": name, "protocol": "GT path" if on_gt else f"driven ({noise})",
+           **trajectory_metrics(truths, est.estimates[name]), "tours": len(truths),
+           "steps_mean": float(np.mean([t.num_steps for t in est.tours]))}
+    if name in PAPER_TABLE2:
+        row.update({f"paper_{k}": v for k, v in PAPER_TABLE2[name].items()})
+    for m in smoothers:
+        if SMOOTHER_LABELS[m] == name:
+            v = np.concatenate(est.nees[m])
+            lo, hi = nees_bounds(1)  # one pose's NEES: chi-square(3)
+            row.update(nees_mean=float(v.mean()), nees_median=float(np.median(v)),
+                       nees_in_95=float(np.mean((v >= lo) & (v <= hi))))
+    return row
+
+
+def calibrate_smoother(models_dir: str | os.PathLike, tours_dir: str | os.PathLike, *, noise: LoCoBotNoise = STUDY_NOISE,
+                       seed: int = 0, max_steps: int | None = None, hfov_deg: float = 90.0,
+                       progress: bool = False) -> dict[str, Any]:
+    """Fit the joint (action, VO) residual model on the tours of ``tours_dir`` (calibration houses,
+    never the test ones) driven with ``noise``, and store it beside the VO models
+    (:func:`~posenoise.robustness.smoothing.joint_noise_path`), where the smoothed pose sources find it."""
+
+    vo = load_vo_set(models_dir)
+    drive = noise
+    ts = load_tour_set(tours_dir)
+    rec: dict[str, list] = {"actions": [], "collided": [], "action_deltas": [], "vo_deltas": [], "true_deltas": []}
+    for k, tour in enumerate(progress_bar(ts.tours, desc="calibration tours", enabled=progress)):
+        if max_steps and tour.num_steps > max_steps:
+            tour = crop_tour(tour, max_steps)
+        rng = np.random.default_rng(seed_stream(seed, f"smoother_calibration:{tour.tour_id}"))
+        truth, d, collided = driven_vo(vo, tour, ts.grids[k], noise=drive, rng=rng,
+                                        renderer_for=renderer_cache(ts.scenes[k], hfov_deg))
+        rec["actions"].append(tour.actions)
+        rec["collided"].append(collided)
+        rec["action_deltas"].append(action_odometry(tour.actions, tour.spec, drive).deltas)
+        rec["vo_deltas"].append(d)
+        rec["true_deltas"].append(deltas(truth))
+    joint = fit_joint_noise(**rec, noise=str(noise))
+    path = save_joint_noise(joint, joint_noise_path(models_dir, drive))
+    return {"file": str(path), "tours": len(ts.tours), "steps": int(sum(a.size for a in rec["actions"])),
+            "models": {f"{a}:{b}": n for (a, b), n in joint.counts.items()}}

@@ -136,9 +136,9 @@ def test_the_cli_puts_the_flag_of_the_parameter_in_front():
 
 
 def test_nothing_refers_to_the_design_notes_or_a_folder_beside_the_repository():
-    pattern = re.compile(r"ANCHORS\.md|DESIGN\.md|shared/")
+    pattern = re.compile("|".join(("ANCHORS" + r"\.md", "DESIGN" + r"\.md", "shared" + "/")))  # (not itself a hit)
     files = [p for d in ("posenoise", "tests", "docs") for p in (REPO / d).rglob("*")
-             if p.suffix in (".py", ".md", ".yaml", ".txt", ".toml") and p.name != Path(__file__).name]
+             if p.suffix in (".py", ".md", ".yaml", ".txt", ".toml")]
     files += [REPO / "README.md", REPO / "Makefile", REPO / "pyproject.toml"]
     hits = [f"{p.relative_to(REPO)}:{k}" for p in files for k, line in enumerate(p.read_text().splitlines(), 1)
             if pattern.search(line)]
@@ -158,3 +158,11 @@ def test_lower_layers_never_import_higher_ones(layer, forbidden):
     bad = [f"{m} -> {t}" for m, targets in graph.items() if m.startswith(layer) for t in targets
            if t.startswith(forbidden)]
     assert bad == []
+
+
+def test_library_code_never_touches_global_random_state():
+    banned = re.compile(r"\btorch\.(manual_seed|seed|set_rng_state|random\.manual_seed)\(|\bnp\.random\.seed\(|"
+                        r"\brandom\.seed\(")
+    hits = [f"{name}:{k}" for name, path in MODULES.items()
+            for k, line in enumerate(path.read_text(encoding="utf-8").splitlines(), 1) if banned.search(line)]
+    assert hits == []

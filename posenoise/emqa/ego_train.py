@@ -27,6 +27,7 @@ from posenoise.emqa.features import EgoEncoder, ego_input, save_ego_model
 from posenoise.metrics import confusion_matrix, segmentation_scores
 from posenoise.progress import progress_bar
 from posenoise.runs import open_run
+from posenoise.seeding import init_parameters, isolated, torch_generator
 
 __all__ = ["ego_frames", "train_ego"]
 
@@ -83,8 +84,9 @@ def train_ego(cfg: Config, out: str | os.PathLike, *, force: bool = False, progr
     y_tr = torch.from_numpy(frames["train"]["semantic"].astype(np.int64))
     x_va = ego_input(frames["val"]["rgb"], frames["val"]["depth"])
     render_s = time.perf_counter() - t0
-    torch.manual_seed(int(seed_stream(cfg.seed, "ego_init").generate_state(1)[0]))
-    model = EgoEncoder(cfg.memory.feature_dim, base_width=ego.base_width)
+    with isolated():
+        model = EgoEncoder(cfg.memory.feature_dim, base_width=ego.base_width)
+    init_parameters(model, torch_generator(seed_stream(cfg.seed, "ego_init")))  # the trainer's own stream
     opt = torch.optim.Adam(model.parameters(), lr=ego.lr)
     history = []
     for epoch in range(ego.epochs):

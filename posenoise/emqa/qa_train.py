@@ -35,6 +35,7 @@ from posenoise.figures import png_bytes
 from posenoise.metrics import answer_scores
 from posenoise.progress import progress_bar
 from posenoise.runs import open_run
+from posenoise.seeding import init_parameters, isolated, torch_generator
 
 __all__ = ["QA_MODELS", "QA_FORMAT", "episode_memory", "qa_train", "qa_eval", "load_qa_model"]
 
@@ -103,9 +104,10 @@ def qa_train(cfg: Config, episodes_dir, mapper_path, out, *, kind: str = "lingun
     tr, va = _samples(train), _samples(val)
     if not tr or not va:
         raise PosenoiseError(f"{episodes_dir}: {len(tr)} train and {len(va)} val questions; both need some", param="episodes_dir")
-    torch.manual_seed(int(seed_stream(cfg.seed, f"qa_init:{kind}").generate_state(1)[0]))
-    model = _new_model(kind, mapper.memory_dim, temporal=temporal, segments=segs, question_dim=cfg.qa.question_dim,
-                       hidden=cfg.qa.hidden, out_dim=cfg.qa.out_dim)
+    with isolated():
+        model = _new_model(kind, mapper.memory_dim, temporal=temporal, segments=segs, question_dim=cfg.qa.question_dim,
+                           hidden=cfg.qa.hidden, out_dim=cfg.qa.out_dim)
+    init_parameters(model, torch_generator(seed_stream(cfg.seed, f"qa_init:{kind}")))  # the trainer's own stream
     if init is not None:
         start, rec = load_qa_model(init, kind=kind)
         want = {"temporal": temporal, "segments": segs, "memory_dim": mapper.memory_dim, "question_dim": cfg.qa.question_dim,

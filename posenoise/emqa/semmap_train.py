@@ -29,6 +29,7 @@ from posenoise.figures import png_bytes
 from posenoise.metrics import boundary_counts, boundary_f1, confusion_matrix, segmentation_scores
 from posenoise.progress import progress_bar
 from posenoise.runs import open_run
+from posenoise.seeding import init_parameters, isolated, torch_generator
 
 __all__ = ["SEMMAP_FORMAT", "load_episodes", "split_episodes", "semmap_train", "semmap_eval", "load_mapper",
            "predict_semmap", "score_semmaps"]
@@ -119,8 +120,9 @@ def semmap_train(cfg: Config, episodes_dir: str | os.PathLike, out: str | os.Pat
     episodes = load_episodes(episodes_dir)
     train, val = split_episodes(episodes, seed=cfg.seed)
     feature_dim = int(train[0].selected.shape[1])
-    torch.manual_seed(int(seed_stream(cfg.seed, "semmap_init").generate_state(1)[0]))
-    model = SemanticMapper(feature_dim, cfg.memory.memory_dim, update=update, cell_size_m=train[0].cell_size_m)
+    with isolated():
+        model = SemanticMapper(feature_dim, cfg.memory.memory_dim, update=update, cell_size_m=train[0].cell_size_m)
+    init_parameters(model, torch_generator(seed_stream(cfg.seed, "semmap_init")))  # the trainer's own stream
     if init is not None:
         start = load_mapper(init)
         if (start.feature_dim, start.memory_dim, start.update, start.cell_size_m) != (

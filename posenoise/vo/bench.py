@@ -27,9 +27,10 @@ import numpy as np
 import torch
 
 from posenoise.config import Config
+from posenoise.seeding import torch_generator, use_generator
 from posenoise.vo.losses import regression_loss
 from posenoise.vo.model import VOModel
-from posenoise.vo.train import TrainSettings, stage_datasets, train_epoch, settings_from_config
+from posenoise.vo.train import TrainSettings, settings_from_config, stage_datasets, train_epoch
 
 __all__ = ["bench_vo"]
 
@@ -54,8 +55,8 @@ def bench_vo(cfg: Config, *, pairs: int = 512, epochs: int | None = None, seed: 
     b = settings.batch_size
 
     def fresh() -> tuple[VOModel, torch.optim.Optimizer]:
-        torch.manual_seed(seed)
-        m = VOModel(settings.image_hw, base_width=settings.base_width)
+        m = VOModel(settings.image_hw, base_width=settings.base_width, generator=torch_generator(seed))
+        use_generator(m, torch_generator(seed + 1))
         m.train()
         return m, torch.optim.Adam(m.parameters(), lr=settings.lr)
 

@@ -37,7 +37,7 @@ __all__ = ["VOCheckpointError", "MODEL_FORMAT", "MODEL_VERSION", "STATE_FORMAT",
 MODEL_FORMAT = "posenoise.vo.model"
 MODEL_VERSION = 1
 STATE_FORMAT = "posenoise.vo.train_state"
-STATE_VERSION = 1
+STATE_VERSION = 2  # 2: the dropout generator's state (dropout_rng) instead of torch's global one
 
 
 class VOCheckpointError(VOError):

@@ -40,6 +40,7 @@ from torchvision.models.resnet import BasicBlock, conv1x1
 
 from posenoise.datasets.vo_pairs import DEPTH_NORM_M
 from posenoise.errors import PosenoiseError
+from posenoise.seeding import Dropout, init_parameters, isolated
 
 __all__ = [
     "VOError",
@@ -252,10 +253,15 @@ class ResNetBackbone(nn.Module):
         self.layer3 = self._make_layer(base_width * 4, layers[2], stride=2)
         self.layer4 = self._make_layer(base_width * 8, layers[3], stride=2)
         self.out_channels = base_width * 8 * BasicBlock.expansion
+        self.init_weights(None)
 
-        for m in self.modules():  # torchvision's initialisation
+    @torch.no_grad()
+    def init_weights(self, generator: torch.Generator | None) -> None:
+        """torchvision's initialisation: convolutions ``kaiming_normal_`` (fan out, ReLU), norms ones
+        and zeros; drawn from ``generator`` (None: torch's global generator)."""
+        for m in self.modules():
             if isinstance(m, nn.Conv2d):
-                nn.init.kaiming_normal_(m.weight, mode="fan_out", nonlinearity="relu")
+                nn.init.kaiming_normal_(m.weight, mode="fan_out", nonlinearity="relu", generator=generator)
             elif isinstance(m, (nn.GroupNorm, nn.BatchNorm2d)) and m.affine:
                 nn.init.ones_(m.weight)
                 nn.init.zeros_(m.bias)
@@ -343,6 +349,9 @@ class VOModel(nn.Module):
             ``normalize_visual_inputs``; the normaliser is always present in the state_dict).
         output_gain: gain of the output layer's orthogonal init (:data:`OUTPUT_GAIN` = 0.01;
             PointNav-VO's is 1). Start the bias at the targets' mean with :meth:`set_output_bias`.
+        generator: draw every initial weight from this generator (None: torch's global one, as
+            ``nn`` layers do). The dropout masks come from the generator set with
+            :func:`posenoise.seeding.use_generator`.
 
     Shapes: ``forward((B, 8, H, W) float) -> VOOutput(delta (B, 3), logvar (B, 3) | None)``.
     """
@@ -360,43 +369,56 @@ class VOModel(nn.Module):
         predict_logvar: bool = False,
         normalize_inputs: bool = True,
         output_gain: float = OUTPUT_GAIN,
+        generator: torch.Generator | None = None,
     ) -> None:
         super().__init__()
-        self.input_hw = _check_hw(input_hw)
-        if not 0.0 <= dropout_p < 1.0:
-            raise VOError(f"dropout_p must be in [0, 1). Got {dropout_p}")
-        if hidden_size < 1 or flat_size < 1:
-            raise VOError(f"hidden_size and flat_size must be >= 1. Got {hidden_size}, {flat_size}")
-        self.predict_logvar = bool(predict_logvar)
-        self.normalize_inputs = bool(normalize_inputs)
+        with isolated(generator is not None):  # the layers' default draws leave torch's global stream as it was
+            self.input_hw = _check_hw(input_hw)
+            if not 0.0 <= dropout_p < 1.0:
+                raise VOError(f"dropout_p must be in [0, 1). Got {dropout_p}")
+            if hidden_size < 1 or flat_size < 1:
+                raise VOError(f"hidden_size and flat_size must be >= 1. Got {hidden_size}, {flat_size}")
+            self.predict_logvar = bool(predict_logvar)
+            self.normalize_inputs = bool(normalize_inputs)
 
-        self.normalizer = RunningNormalizer(IN_CHANNELS)
-        self.backbone = ResNetBackbone(
-            in_channels=IN_CHANNELS, base_width=base_width, layers=layers, norm_layer=norm_layer
-        )
-        self.feature_hw = backbone_output_hw(self.input_hw)
-        c = compression_channels(self.input_hw, flat_size=flat_size)
-        self.compression = nn.Sequential(
-            nn.Conv2d(self.backbone.out_channels, c, kernel_size=3, padding=1, bias=False),
-            nn.GroupNorm(1, c),
-            nn.ReLU(inplace=True),
-        )
-        nn.init.kaiming_normal_(self.compression[0].weight, mode="fan_out", nonlinearity="relu")
-        self.flat_size = c * self.feature_hw[0] * self.feature_hw[1]
-        n_out = 6 if self.predict_logvar else 3
-        self.head = nn.Sequential(
-            nn.Flatten(),
-            nn.Dropout(dropout_p),
-            nn.Linear(self.flat_size, hidden_size),
-            nn.ReLU(inplace=True),
-            nn.Dropout(dropout_p),
-            nn.Linear(hidden_size, n_out),
-        )
-        # PointNav-VO initialises the output layer orthogonally (gain 1) with zero bias; we scale
-        # it down (OUTPUT_GAIN, see there) and the trainer sets the bias to the targets' mean.
-        if not output_gain > 0:
-            raise VOError(f"output_gain must be > 0. Got {output_gain}")
-        nn.init.orthogonal_(self.head[-1].weight, gain=float(output_gain))
+            self.normalizer = RunningNormalizer(IN_CHANNELS)
+            self.backbone = ResNetBackbone(
+                in_channels=IN_CHANNELS, base_width=base_width, layers=layers, norm_layer=norm_layer
+            )
+            self.feature_hw = backbone_output_hw(self.input_hw)
+            c = compression_channels(self.input_hw, flat_size=flat_size)
+            self.compression = nn.Sequential(
+                nn.Conv2d(self.backbone.out_channels, c, kernel_size=3, padding=1, bias=False),
+                nn.GroupNorm(1, c),
+                nn.ReLU(inplace=True),
+            )
+            self.flat_size = c * self.feature_hw[0] * self.feature_hw[1]
+            n_out = 6 if self.predict_logvar else 3
+            self.head = nn.Sequential(
+                nn.Flatten(),
+                Dropout(dropout_p),
+                nn.Linear(self.flat_size, hidden_size),
+                nn.ReLU(inplace=True),
+                Dropout(dropout_p),
+                nn.Linear(hidden_size, n_out),
+            )
+            # PointNav-VO initialises the output layer orthogonally (gain 1) with zero bias; we scale
+            # it down (OUTPUT_GAIN, see there) and the trainer sets the bias to the targets' mean.
+            if not output_gain > 0:
+                raise VOError(f"output_gain must be > 0. Got {output_gain}")
+            self.output_gain = float(output_gain)
+            self.init_weights(generator)
+
+    @torch.no_grad()
+    def init_weights(self, generator: torch.Generator | None) -> None:
+        """Every initial weight, drawn from ``generator`` (None: torch's global generator): PyTorch's
+        defaults for the Linear layers, torchvision's for the backbone and the compression conv, and
+        the output layer orthogonal with :attr:`output_gain` and a zero bias."""
+        if generator is not None:  # (the backbone drew its own from the global generator when it was built)
+            init_parameters(self, generator)
+            self.backbone.init_weights(generator)
+        nn.init.kaiming_normal_(self.compression[0].weight, mode="fan_out", nonlinearity="relu", generator=generator)
+        nn.init.orthogonal_(self.head[-1].weight, gain=self.output_gain, generator=generator)
         nn.init.zeros_(self.head[-1].bias)
 
     @torch.no_grad()

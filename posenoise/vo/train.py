@@ -24,13 +24,15 @@ Data: houses generated from ``seed_stream(seed, "vo_houses")`` (so never the hou
 make``, which draw from ``SeedSequence(seed)``; evaluation tours live there) or the scenes of a
 directory; split by house into train and val (:func:`posenoise.datasets.vo_pairs.split_by_scene`).
 Pairs are rendered on the fly in the main process with the frame cache (the measured best on small
-machines: DataLoader workers bring nothing there, measured: docs/benchmarks.md), or read from a pair folder written
-by :func:`posenoise.datasets.vo_pairs.write_pair_folder`.
+machines: DataLoader workers bring nothing there, measured: docs/benchmarks.md), or read from a pair
+folder written by :func:`posenoise.datasets.vo_pairs.write_pair_folder`.
 
-Determinism and ``--resume``: the order of epoch ``e`` is a permutation drawn from
-``seed_stream(seed, "vo_order:<stage>:<e>")``, the mirror/swap choices likewise; the dataset's
-samples are pure functions of their index; dropout draws from torch's global generator, whose
-state is saved with the weights, the Adam state and the log after each epoch. After the last epoch
+Determinism and resuming: the stage owns its random streams, torch's global generator is never used.
+The initial weights come from a generator of ``seed_stream(seed, "vo_init:<stage>")``; the order of
+epoch ``e`` is a permutation drawn from ``seed_stream(seed, "vo_order:<stage>:<e>")``, the
+mirror/swap choices likewise; the dataset's samples are pure functions of their index; dropout draws
+from the stage's generator of ``seed_stream(seed, "vo_dropout:<stage>")``, whose state is saved with
+the weights, the Adam state and the log after each epoch. After the last epoch
 the output bias is recalibrated in closed form (:func:`calibrate_output_bias`; ``calibrate=False``
 skips it). A run killed at any point and resumed from its ``train_state.pt`` therefore ends with the same weights as an
 uninterrupted run of the same seed (a test checks this bit for bit).
@@ -58,6 +60,7 @@ from posenoise.errors import PosenoiseError
 from posenoise.noise.actuation import LoCoBotNoise
 from posenoise.progress import progress_bar
 from posenoise.runs import RunError, open_run
+from posenoise.seeding import torch_generator, use_generator
 from posenoise.vo.checkpoints import STATE_FORMAT, STATE_VERSION, load_archive, load_model, model_record, save_archive
 from posenoise.vo.losses import (gaussian_nll_loss, mirror_pairs, position_consistency_loss, regression_loss,
                                  rotation_consistency_loss, swap_frames, swap_pairs, swap_targets)
@@ -237,8 +240,9 @@ def _rng(settings: TrainSettings, what: str, epoch: int) -> np.random.Generator:
 def _new_model(settings: TrainSettings, target_mean: np.ndarray) -> VOModel:
     """A fresh model (seeded per stage) whose output starts at ``target_mean`` (small output gain:
     :data:`posenoise.vo.model.OUTPUT_GAIN`), so the first steps learn the motion, not the offset."""
-    torch.manual_seed(int(seed_stream(settings.seed, f"vo_init:{settings.stage}").generate_state(1)[0]))
-    model = VOModel(settings.image_hw, base_width=settings.base_width, predict_logvar=settings.predict_logvar)
+    init = torch_generator(seed_stream(settings.seed, f"vo_init:{settings.stage}"))
+    model = VOModel(settings.image_hw, base_width=settings.base_width, predict_logvar=settings.predict_logvar,
+                    generator=init)
     model.set_output_bias(target_mean)
     return model
 
@@ -349,7 +353,7 @@ def train_stage(settings: TrainSettings, models_dir: str | os.PathLike, *, resum
     t0 = time.perf_counter()
     actions = STAGE_ACTIONS[settings.stage]
     data = stage_datasets(settings, actions, cache=data_cache)                            # 2. the pairs
-    models, optimizer, history, start_epoch = _start(settings, root, data, state)          # 3. models, optimiser
+    models, optimizer, dropout, history, start_epoch = _start(settings, root, data, state)  # 3. models, optimiser
     for epoch in range(start_epoch, settings.epochs):                                     # 4. epochs, checkpointed
         te = time.perf_counter()
         if settings.stage == "joint":
@@ -362,7 +366,7 @@ def train_stage(settings: TrainSettings, models_dir: str | os.PathLike, *, resum
             history.append(_history_row(settings, epoch + 1, name, stats[name], val, time.perf_counter() - te))
         save_archive({"format": STATE_FORMAT, "version": STATE_VERSION, "settings": settings.to_dict(),
                       "epoch": epoch + 1, "models": {n: m.state_dict() for n, m in models.items()},
-                      "optimizer": optimizer.state_dict(), "torch_rng": torch.get_rng_state(),
+                      "optimizer": optimizer.state_dict(), "dropout_rng": dropout.get_state(),
                       "history": history}, out / "train_state.pt")
         _write_log(run, history)
     calibration = _calibrate(settings, models, data, history) if settings.calibrate else {}  # 5. output bias
@@ -410,21 +414,23 @@ def _resume_state(settings: TrainSettings, out: Path, *, resume: bool, force: bo
 
 
 def _start(settings: TrainSettings, root: Path, data: dict, state: dict | None):
-    """``(models, optimizer, history, first epoch)``: fresh ones (the joint stage starts from the
-    turn models), or those of ``state``."""
+    """``(models, optimizer, dropout generator, history, first epoch)``: fresh ones (the joint stage
+    starts from the turn models), or those of ``state``."""
     models = _joint_models(settings, root) if settings.stage == "joint" else {}
     if not models:
         models = {settings.stage: _new_model(settings, _targets(data["train"][settings.stage]).mean(axis=0))}
     params = [p for m in models.values() for p in m.parameters()]
     optimizer = torch.optim.Adam(params, lr=settings.lr)
+    dropout = torch_generator(seed_stream(settings.seed, f"vo_dropout:{settings.stage}"))
+    for m in models.values():
+        use_generator(m, dropout)
     if state is None:
-        torch.manual_seed(int(seed_stream(settings.seed, f"vo_dropout:{settings.stage}").generate_state(1)[0]))
-        return models, optimizer, [], 0
+        return models, optimizer, dropout, [], 0
     for name, m in models.items():
         m.load_state_dict(state["models"][name])
     optimizer.load_state_dict(state["optimizer"])
-    torch.set_rng_state(state["torch_rng"])
-    return models, optimizer, list(state["history"]), int(state["epoch"])
+    dropout.set_state(state["dropout_rng"])
+    return models, optimizer, dropout, list(state["history"]), int(state["epoch"])
 
 
 def _history_row(settings: TrainSettings, epoch: int, model: str, stats: dict | None, val, seconds: float) -> dict:

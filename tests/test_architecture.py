@@ -160,9 +160,19 @@ def test_lower_layers_never_import_higher_ones(layer, forbidden):
     assert bad == []
 
 
+_GLOBAL_SEEDING = {("torch", "manual_seed"), ("torch", "seed"), ("torch", "set_rng_state"),
+                   ("torch.random", "manual_seed"), ("np.random", "seed"), ("numpy.random", "seed"), ("random", "seed")}
+
+
+def _global_seeding_calls(source: str) -> list[int]:
+    return [node.lineno for node in ast.walk(ast.parse(source))
+            if isinstance(node, ast.Call) and isinstance(node.func, ast.Attribute)
+            and (ast.unparse(node.func.value), node.func.attr) in _GLOBAL_SEEDING]
+
+
 def test_library_code_never_touches_global_random_state():
-    banned = re.compile(r"\btorch\.(manual_seed|seed|set_rng_state|random\.manual_seed)\(|\bnp\.random\.seed\(|"
-                        r"\brandom\.seed\(")
-    hits = [f"{name}:{k}" for name, path in MODULES.items()
-            for k, line in enumerate(path.read_text(encoding="utf-8").splitlines(), 1) if banned.search(line)]
+    assert _global_seeding_calls("import torch\ntorch.manual_seed(1)\nnp.random.seed(2)\n"
+                                 "g = torch.Generator().manual_seed(3)\n") == [2, 3]
+    hits = [f"{name}:{line}" for name, path in MODULES.items()
+            for line in _global_seeding_calls(path.read_text(encoding="utf-8"))]
     assert hits == []

@@ -353,8 +353,9 @@ def train_stage(settings: TrainSettings, models_dir: str | os.PathLike, *, resum
     t0 = time.perf_counter()
     actions = STAGE_ACTIONS[settings.stage]
     data = stage_datasets(settings, actions, cache=data_cache)                            # 2. the pairs
-    models, optimizer, dropout, history, start_epoch = _start(settings, root, data, state)  # 3. models, optimiser
-    for epoch in range(start_epoch, settings.epochs):                                     # 4. epochs, checkpointed
+    start = _start(settings, root, data, state)                                           # 3. models, optimiser
+    models, optimizer, dropout, history = start.models, start.optimizer, start.dropout, start.history
+    for epoch in range(start.epoch, settings.epochs):                                     # 4. epochs, checkpointed
         te = time.perf_counter()
         if settings.stage == "joint":
             stats = _joint_epoch(settings, models, optimizer, data["train"], epoch, progress, on_step)
@@ -413,9 +414,21 @@ def _resume_state(settings: TrainSettings, out: Path, *, resume: bool, force: bo
     return state
 
 
-def _start(settings: TrainSettings, root: Path, data: dict, state: dict | None):
-    """``(models, optimizer, dropout generator, history, first epoch)``: fresh ones (the joint stage
-    starts from the turn models), or those of ``state``."""
+@dataclass(eq=False)
+class StageStart:
+    """Step 3 of :func:`train_stage`: the models (by action), their optimiser, the dropout generator,
+    the log so far and the first epoch to run."""
+
+    models: dict[str, VOModel]
+    optimizer: torch.optim.Optimizer
+    dropout: torch.Generator
+    history: list[dict[str, Any]]
+    epoch: int
+
+
+def _start(settings: TrainSettings, root: Path, data: dict, state: dict | None) -> StageStart:
+    """Fresh models, optimiser and generator (the joint stage starts from the turn models), or those
+    of ``state``."""
     models = _joint_models(settings, root) if settings.stage == "joint" else {}
     if not models:
         models = {settings.stage: _new_model(settings, _targets(data["train"][settings.stage]).mean(axis=0))}
@@ -425,12 +438,12 @@ def _start(settings: TrainSettings, root: Path, data: dict, state: dict | None):
     for m in models.values():
         use_generator(m, dropout)
     if state is None:
-        return models, optimizer, dropout, [], 0
+        return StageStart(models, optimizer, dropout, [], 0)
     for name, m in models.items():
         m.load_state_dict(state["models"][name])
     optimizer.load_state_dict(state["optimizer"])
     dropout.set_state(state["dropout_rng"])
-    return models, optimizer, dropout, list(state["history"]), int(state["epoch"])
+    return StageStart(models, optimizer, dropout, list(state["history"]), int(state["epoch"]))
 
 
 def _history_row(settings: TrainSettings, epoch: int, model: str, stats: dict | None, val, seconds: float) -> dict:

@@ -1,7 +1,8 @@
 """posenoise: visual odometry and pose-noise robustness of embodied scene memory.
 
-Layers (imports point one way): ``geometry``, ``metrics``, ``config`` <- ``datasets`` <- ``noise``,
-``vo`` <- ``robustness`` <- ``cli``. See docs/architecture.md.
+Layers (imports point one way): the core (``geometry``, ``metrics``, ``config``, ``paper``, ...) <-
+``datasets`` <- ``noise`` <- ``vo`` <- ``emqa`` <- ``robustness`` <- ``sim2real`` <- ``cli``.
+See docs/architecture.md; tests/test_architecture.py checks it.
 """
 
 from importlib import metadata as _metadata

@@ -190,21 +190,20 @@ def calibrate_smoother(models_dir: str | os.PathLike, tours_dir: str | os.PathLi
     (:func:`~posenoise.robustness.smoothing.joint_noise_path`), where the smoothed pose sources find it."""
 
     vo = load_vo_set(models_dir)
-    drive = noise
     ts = load_tour_set(tours_dir)
     rec: dict[str, list] = {"actions": [], "collided": [], "action_deltas": [], "vo_deltas": [], "true_deltas": []}
     for k, tour in enumerate(progress_bar(ts.tours, desc="calibration tours", enabled=progress)):
         if max_steps and tour.num_steps > max_steps:
             tour = crop_tour(tour, max_steps)
         rng = np.random.default_rng(seed_stream(seed, f"smoother_calibration:{tour.tour_id}"))
-        truth, d, collided = driven_vo(vo, tour, ts.grids[k], noise=drive, rng=rng,
+        truth, d, collided = driven_vo(vo, tour, ts.grids[k], noise=noise, rng=rng,
                                         renderer_for=renderer_cache(ts.scenes[k], hfov_deg))
         rec["actions"].append(tour.actions)
         rec["collided"].append(collided)
-        rec["action_deltas"].append(action_odometry(tour.actions, tour.spec, drive).deltas)
+        rec["action_deltas"].append(action_odometry(tour.actions, tour.spec, noise).deltas)
         rec["vo_deltas"].append(d)
         rec["true_deltas"].append(deltas(truth))
     joint = fit_joint_noise(**rec, noise=str(noise))
-    path = save_joint_noise(joint, joint_noise_path(models_dir, drive))
+    path = save_joint_noise(joint, joint_noise_path(models_dir, noise))
     return {"file": str(path), "tours": len(ts.tours), "steps": int(sum(a.size for a in rec["actions"])),
             "models": {f"{a}:{b}": n for (a, b), n in joint.counts.items()}}

@@ -31,6 +31,9 @@ __all__ = [
     "EgoConfig",
     "QAConfig",
     "StudyConfig",
+    "Fig8Config",
+    "FIG8_FACTORS",
+    "crop_cells_for",
     "Config",
     "load_config",
     "config_to_dict",
@@ -40,7 +43,7 @@ __all__ = [
     "seed_stream",
 ]
 
-PROFILES = ("smoke", "quick", "paper")
+PROFILES = ("smoke", "quick", "fig8", "paper")
 
 
 def seed_stream(seed: int, name: str):
@@ -123,9 +126,12 @@ class MemoryConfig:
     feature_dim: int = 64
     memory_dim: int = 256
     temporal_segments: int = 20
+    decoder_width: int = 128  # SMNet's decoder: 128, 64, 48, 48 channels (scaled by decoder_width / 128)
 
     def __post_init__(self) -> None:
-        _positive(self, "cell_size_m", "crop_cells", "feature_dim", "memory_dim", "temporal_segments")
+        _positive(self, "cell_size_m", "crop_cells", "feature_dim", "memory_dim", "temporal_segments", "decoder_width")
+        if self.decoder_width % 8:
+            raise ConfigError(f"memory.decoder_width must be a multiple of 8. Got {self.decoder_width}")
 
 
 @dataclass
@@ -142,10 +148,17 @@ class EgoConfig:
     lr: float = 1e-3
     houses: int = 20
     base_width: int = 32
+    levels: int = 3  # U-Net depth: 3 or 4
+    augment: bool = False  # random horizontal flips of the training frames
+    schedule: str = "constant"  # the learning rate: constant, or "onecycle" (peak 2 lr, cosine down)
 
     def __post_init__(self) -> None:
         _positive(self, "image_width", "image_height", "train_frames", "val_frames", "epochs", "batch_size", "lr",
                   "houses", "base_width")
+        if self.levels not in (3, 4):
+            raise ConfigError(f"ego.levels must be 3 or 4. Got {self.levels}")
+        if self.schedule not in ("constant", "onecycle"):
+            raise ConfigError(f"ego.schedule must be 'constant' or 'onecycle'. Got {self.schedule!r}")
         if self.houses < 2:
             raise ConfigError(f"ego.houses must be >= 2 (train and val are different houses). Got {self.houses}")
 
@@ -218,6 +231,81 @@ class StudyConfig:
             raise ConfigError(f"study.features must be 'oracle' or 'learned'. Got {self.features!r}")
 
 
+FIG8_FACTORS = ("cells", "oracle", "fixed_draw", "temporal")  # the ablation's one-factor changes
+
+
+@dataclass
+class Fig8Config:
+    """EMQA's Fig. 8 at the paper's geometry (``posenoise fig8``; EMQA supplementary section 6.3).
+
+    Memories at ``memory.cell_size_m`` (2 cm: EMQA's, SMNet's) on ``crop_m`` square crops of the short
+    tours (5 m = 250 cells: SMNet's training crops) and on whole houses for the full tours; features
+    ``learned`` (the egocentric encoder, trained once) or ``oracle``. ``train_noise``: ``fresh`` draws
+    a new independent Noise1x of every training tour in every epoch, ``fixed`` one draw per seed for
+    all epochs. Evaluation averages ``eval_draws`` fixed Noise1x draws per held-out tour. ``regimes``:
+    ``scratch`` (new models trained on Noise1x) and ``finetune`` (the GT-trained ones trained further
+    on Noise1x; for LingUNet both the mapper and LingUNet, as EMQA writes). Every training stops
+    ``patience`` epochs after its best validation score, at most ``max_epochs``. ``ablation``: the
+    one-factor changes of the second part (``cells``: ``ablation_cell_size_m`` cells, the same
+    ``crop_m``; ``oracle``; ``fixed_draw``; ``temporal``: LingUNet with the temporal channels), each
+    over ``ablation_seeds`` seeds.
+    """
+
+    section = "fig8"
+    crop_m: float = 5.0
+    features: str = "learned"
+    train_houses: int = 20
+    test_houses: int = 10
+    short_tours: int = 50
+    seeds: int = 5
+    noise: str = "ILQR:1.0"
+    train_noise: str = "fresh"
+    eval_draws: int = 3
+    regimes: str = "scratch,finetune"
+    full_tours: bool = True
+    temporal: bool = False
+    patience: int = 3
+    max_epochs: int = 50
+    semmap_lr: float = 1e-3
+    ablation: str = "cells,oracle,fixed_draw,temporal"
+    ablation_seeds: int = 3
+    ablation_cell_size_m: float = 0.05
+
+    def __post_init__(self) -> None:
+        for name in ("eval_draws", "patience", "max_epochs", "seeds", "ablation_seeds"):
+            if getattr(self, name) < 1:
+                raise ConfigError(f"fig8.{name} must be >= 1. Got {getattr(self, name)}")
+        _positive(self, "crop_m", "train_houses", "test_houses", "short_tours", "semmap_lr", "ablation_cell_size_m")
+        if self.train_houses < 2:
+            raise ConfigError(f"fig8.train_houses must be >= 2 (train and val are different houses). Got {self.train_houses}")
+        if self.features not in ("oracle", "learned"):
+            raise ConfigError(f"fig8.features must be 'oracle' or 'learned'. Got {self.features!r}")
+        if self.train_noise not in ("fresh", "fixed"):
+            raise ConfigError(f"fig8.train_noise must be 'fresh' or 'fixed'. Got {self.train_noise!r}")
+        regimes = self.regime_list()
+        if not regimes or any(r not in ("scratch", "finetune") for r in regimes) or len(set(regimes)) < len(regimes):
+            raise ConfigError(f"fig8.regimes must list 'scratch' and/or 'finetune', comma-separated. Got {self.regimes!r}")
+        factors = self.ablation_list()
+        bad = [f for f in factors if f not in FIG8_FACTORS]
+        if bad:
+            raise ConfigError(f"fig8.ablation: unknown factor {bad[0]!r}; expected some of {', '.join(FIG8_FACTORS)}")
+
+    def regime_list(self) -> tuple[str, ...]:
+        return tuple(r.strip() for r in self.regimes.split(",") if r.strip())
+
+    def ablation_list(self) -> tuple[str, ...]:
+        return tuple(f.strip() for f in self.ablation.split(",") if f.strip())
+
+
+def crop_cells_for(crop_m: float, cell_size_m: float, *, key: str) -> int:
+    """``crop_m / cell_size_m`` as a whole number of cells (at least 8), or :class:`ConfigError` naming ``key``."""
+    cells = crop_m / cell_size_m
+    if abs(cells - round(cells)) > 1e-6 or round(cells) < 8:
+        raise ConfigError(f"{key}: a {crop_m} m crop is not a whole number (>= 8) of {cell_size_m} m cells "
+                          f"({cells:.3f}); choose a crop that is a multiple of the cell size")
+    return int(round(cells))
+
+
 @dataclass
 class Config:
     """The resolved configuration of one run."""
@@ -231,6 +319,7 @@ class Config:
     ego: EgoConfig = field(default_factory=EgoConfig)
     qa: QAConfig = field(default_factory=QAConfig)
     study: StudyConfig = field(default_factory=StudyConfig)
+    fig8: Fig8Config = field(default_factory=Fig8Config)
 
     def __post_init__(self) -> None:
         if self.profile not in PROFILES:

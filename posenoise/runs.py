@@ -30,7 +30,7 @@ from posenoise._io import atomic_write_bytes, atomic_write_text
 from posenoise.config import Config, config_to_dict
 from posenoise.errors import PosenoiseError
 
-__all__ = ["RunError", "RunDir", "open_run", "environment_info", "to_jsonable"]
+__all__ = ["RunError", "RunDir", "open_run", "atomic_csv", "environment_info", "to_jsonable"]
 
 # Versions recorded in config.yaml (read from package metadata: nothing heavy is imported).
 _PACKAGES = ("posenoise", "numpy", "scipy", "torch", "torchvision", "open3d-cpu", "opencv-python-headless",
@@ -119,6 +119,15 @@ class RunDir:
         doc.update(extra)
         text = json.dumps(to_jsonable(doc), indent=2, allow_nan=False)
         return atomic_write_text(self.path / "results.json", text + "\n")
+
+
+def atomic_csv(path: str | os.PathLike, rows: Sequence[Mapping[str, Any]]) -> Path:
+    """Write ``rows`` (dicts; the header is the union of their keys, in first-seen order) as CSV, atomically."""
+    header: list[str] = []
+    for row in rows:
+        header += [k for k in row if k not in header]
+    lines = [",".join(header)] + [",".join(_csv_cell(row.get(k, "")) for k in header) for row in rows]
+    return atomic_write_text(path, "\n".join(lines) + "\n")
 
 
 def _csv_cell(value: Any) -> str:

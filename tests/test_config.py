@@ -8,8 +8,11 @@ from posenoise import config as c
 
 
 def test_profiles_resolve_and_scale():
-    smoke, quick, paper = (c.load_config(p) for p in c.PROFILES)
-    assert (smoke.profile, quick.profile, paper.profile) == ("smoke", "quick", "paper")
+    smoke, quick, fig8, paper = (c.load_config(p) for p in c.PROFILES)
+    assert (smoke.profile, quick.profile, fig8.profile, paper.profile) == ("smoke", "quick", "fig8", "paper")
+    # The fig8 profile keeps the paper's geometry: 2 cm cells, 5 m = 250-cell crops.
+    assert (fig8.memory.cell_size_m, fig8.fig8.crop_m) == (paper.memory.cell_size_m, 5.0)
+    assert c.crop_cells_for(fig8.fig8.crop_m, fig8.memory.cell_size_m, key="k") == paper.memory.crop_cells
     # The paper profile is the dataclass defaults: the papers' sizes.
     assert c.config_to_dict(paper) == c.config_to_dict(c.Config(profile="paper"))
     assert (paper.vo.image_width, paper.vo.image_height, paper.vo.train_pairs_per_action) == (320, 240, 100_000)

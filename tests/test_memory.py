@@ -206,6 +206,25 @@ def test_crop_is_centred_on_the_observed_cells_and_restrict_keeps_them():
     assert 0 < len(tiny) < len(proj)
 
 
+def test_a_large_grid_gives_the_projection_of_a_small_one_restricted():
+    """On a grid much larger than the frames the projection takes its sorting path, on a small one the
+    dense table: the same highest point per (frame, cell) either way."""
+    rng = np.random.default_rng(3)
+    depth = rng.uniform(0.3, 6.0, (5, CAM.height, CAM.width)).astype(np.float32)
+    depth[:, :3] = 0.0  # some invalid pixels
+    poses = np.column_stack([rng.uniform(-1, 1, 5), rng.uniform(-1, 1, 5), rng.uniform(-np.pi, np.pi, 5)])
+    small = MapFrame(-7.0, -7.0, 0.05, 280, 280)  # 78 400 cells > 4 x 768 pixels: the sorting path
+    tiny = MapFrame(-1.0, -1.0, 0.05, 40, 40)  # 1600 cells <= 4 x 768: the dense table
+    huge = MapFrame(-30.0, -30.0, 0.05, 1200, 1200)
+    for a, b in ((project_frames(depth, poses, CAM, huge), project_frames(depth, poses, CAM, tiny)),
+                 (project_frames(depth, poses, CAM, small), project_frames(depth, poses, CAM, tiny))):
+        r = restrict(a, b.map_frame)
+        assert len(b) > 100
+        for name in ("frame", "cell", "pixel"):
+            assert torch.equal(getattr(r, name), getattr(b, name)), name
+        assert torch.allclose(r.height, b.height)
+
+
 def test_bare_scatter_is_the_max_per_cell():
     f = torch.tensor([[1.0], [3.0], [2.0]])
     out = bare_scatter(f, torch.tensor([0, 0, 2]), 3)

@@ -17,6 +17,8 @@ COMMANDS: dict[str, str] = {
     "semmap": "semantic top-down maps from the memory (SMNet decoder, EgoSemSeg)",
     "qa": "EMQA question answering on the memory: LingUNet, LangOnly, SMNetDecoder",
     "reproduce": "the whole pose-noise study in resumable stages: Table 2, Fig. 8, the sweep, report.md",
+    "fig8": ("EMQA Fig. 8 at the paper's geometry: retraining on noisy poses to convergence, seeds with CIs, "
+             "and the one-factor ablation"),
     "experiment": "one experiment of the study: table2, fig8 or sweep",
     "sim2real": ("real TUM RGB-D frames: the paper's preprocessing, Open3D / learned VO / DVO / zero motion against "
                  "motion capture, and scene memories from GT and noisy poses"),

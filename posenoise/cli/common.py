@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from posenoise.config import Config, load_config
+from posenoise.config import PROFILES, Config, load_config
 from posenoise.noise.actuation import LoCoBotNoise
 
 __all__ = ["add_profile_args", "load_profile", "optional_noise"]
@@ -12,8 +12,8 @@ __all__ = ["add_profile_args", "load_profile", "optional_noise"]
 
 def add_profile_args(p: argparse.ArgumentParser) -> None:
     """``--profile``, ``--config`` and ``--set`` (see :func:`posenoise.config.load_config`)."""
-    p.add_argument("--profile", choices=("smoke", "quick", "paper"), default="quick",
-                   help="sizes: smoke (tests), quick (2-core laptop), paper (default quick)")
+    p.add_argument("--profile", choices=PROFILES, default="quick",
+                   help="sizes: smoke (tests), quick (2-core laptop), fig8 (the Fig. 8 study on 2 cores), paper (default quick)")
     p.add_argument("--config", metavar="FILE", help="a YAML file of overrides")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="override one key, e.g. --set vo.epochs=3 (repeatable)")

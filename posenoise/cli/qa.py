@@ -7,7 +7,9 @@ import argparse
 from posenoise.cli.commands import COMMANDS
 from posenoise.cli.common import add_profile_args, load_profile
 from posenoise.emqa import qa_train as qa_jobs
-from posenoise.errors import PosenoiseError
+from posenoise.training import Stopping
+
+FLAGS = {"max_epochs": "--epochs", "patience": "--patience"}
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -21,7 +23,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         p_q.add_argument("--episodes", required=True, metavar="DIR", help="a 'memory build' directory")
         p_q.add_argument("--mapper", required=True, metavar="DIR", help="a 'semmap train' directory (its memory)")
         if name == "train":
-            p_q.add_argument("--epochs", type=int, default=5, help="epochs (default 5)")
+            p_q.add_argument("--epochs", type=int, default=5, help="at most this many epochs (default 5)")
+            p_q.add_argument("--patience", type=int, default=None,
+                             help="stop after this many epochs without a better val IoU (default: never early)")
             p_q.add_argument("--init", metavar="DIR", help="start from this 'qa train' model (fine-tuning)")
         else:
             p_q.add_argument("--trained", metavar="DIR", help="the 'qa train' directory of a lingunet / langonly model")
@@ -36,11 +40,11 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     cfg = load_profile(args)
     if args.qa_command == "train":
-        if args.epochs < 1:
-            raise PosenoiseError("--epochs must be >= 1")
+        stopping = Stopping(patience=args.epochs if args.patience is None else args.patience, max_epochs=args.epochs)
         r = qa_jobs.qa_train(cfg, args.episodes, args.mapper, args.out, kind=args.model, temporal=args.temporal,
-                             epochs=args.epochs, init=args.init, force=args.force, progress=not args.quiet)
-        print(f"{r['epoch']} epochs: val IoU {r['val_iou']:.3f}, recall {r['val_recall']:.3f}, precision "
+                             stopping=stopping, init=args.init, force=args.force, progress=not args.quiet)
+        state = "converged" if r["converged"] else "at the epoch cap"
+        print(f"best of {r['stopped_epoch']} epochs ({state}): epoch {r['epoch']}, val IoU {r['val_iou']:.3f}, recall {r['val_recall']:.3f}, precision "
               f"{r['val_precision']:.3f}; model in {args.out}/model.pt")
         return 0
     r = qa_jobs.qa_eval(cfg, args.episodes, args.mapper, args.out, kind=args.model, trained=args.trained,

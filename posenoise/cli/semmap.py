@@ -8,6 +8,9 @@ from posenoise.cli.commands import COMMANDS
 from posenoise.cli.common import add_profile_args, load_profile
 from posenoise.emqa import semmap_train as semmap_jobs
 from posenoise.errors import PosenoiseError
+from posenoise.training import Stopping
+
+FLAGS = {"max_epochs": "--epochs", "patience": "--patience"}
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -16,7 +19,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p_strain = semmap_sub.add_parser("train", help="train the memory + decoder end to end on episodes (memory build)")
     p_strain.add_argument("--episodes", required=True, metavar="DIR", help="a 'memory build' directory (short tours)")
     p_strain.add_argument("--update", default="gru", choices=("gru", "mean", "max"), help="memory update (default gru)")
-    p_strain.add_argument("--epochs", type=int, default=10, help="epochs (default 10)")
+    p_strain.add_argument("--epochs", type=int, default=10, help="at most this many epochs (default 10)")
+    p_strain.add_argument("--patience", type=int, default=None,
+                          help="stop after this many epochs without a better val mIoU (default: never early)")
     p_strain.add_argument("--lr", type=float, default=1e-3, help="Adam learning rate (default 1e-3)")
     p_strain.add_argument("--init", metavar="DIR", help="start from this 'semmap train' model (fine-tuning)")
     add_profile_args(p_strain)
@@ -32,12 +37,15 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     if args.semmap_command == "train":
-        if args.epochs < 1 or not args.lr > 0:
-            raise PosenoiseError("--epochs must be >= 1 and --lr > 0")
-        r = semmap_jobs.semmap_train(load_profile(args), args.episodes, args.out, update=args.update, epochs=args.epochs,
-                                     lr=args.lr, init=args.init, force=args.force, progress=not args.quiet)
-        print(f"{r['epoch']} epochs: val mIoU {r['val_miou']:.3f}, accuracy {r['val_acc']:.3f}, boundary F1 "
-              f"{r['val_bf1']:.3f}; model in {args.out}/model.pt")
+        if not args.lr > 0:
+            raise PosenoiseError("--lr must be > 0")
+        stopping = Stopping(patience=args.epochs if args.patience is None else args.patience, max_epochs=args.epochs)
+        r = semmap_jobs.semmap_train(load_profile(args), args.episodes, args.out, update=args.update,
+                                     stopping=stopping, lr=args.lr, init=args.init, force=args.force,
+                                     progress=not args.quiet)
+        state = "converged" if r["converged"] else "at the epoch cap"
+        print(f"best of {r['stopped_epoch']} epochs ({state}): epoch {r['epoch']}, val mIoU {r['val_miou']:.3f}, "
+              f"accuracy {r['val_acc']:.3f}, boundary F1 {r['val_bf1']:.3f}; model in {args.out}/model.pt")
         return 0
     rows = semmap_jobs.semmap_eval(args.model, args.episodes, args.out, force=args.force)
     for r in rows:

@@ -40,3 +40,14 @@ study:
   table2_max_steps: 40
   sweep_multipliers: "0,1"
   sweep_tours: 2
+fig8:  # posenoise fig8 --profile smoke: the whole path (headline and ablation) in a few minutes
+  crop_m: 3.2  # 32 cells of 10 cm
+  train_houses: 3
+  test_houses: 1
+  short_tours: 3
+  seeds: 2
+  ablation_seeds: 2
+  eval_draws: 2
+  patience: 1
+  max_epochs: 2
+  ablation_cell_size_m: 0.2

@@ -5,7 +5,9 @@ of ``scenes make``, where the evaluation tours are), split 80/20 by house; in ea
 uniform over the largest navigable component with a uniform heading (house ``k`` draws from
 ``seed_stream(seed, "ego_poses:<k>")``); RGB, depth and semantic labels rendered at
 ``ego.image_height x ego.image_width``. Loss: per-pixel cross-entropy over the 13 classes; Adam
-(``ego.lr``). Writes ``model.pt`` (:func:`posenoise.emqa.features.save_ego_model`),
+(``ego.lr``, constant or with ``ego.schedule: onecycle`` a one-cycle schedule peaking at 2 lr);
+with ``ego.augment`` each training frame is mirrored left-right with probability 1/2 (its own
+stream ``ego_flip:<epoch>``); ``ego.levels``: a 3- or 4-level U-Net. Writes ``model.pt`` (:func:`posenoise.emqa.features.save_ego_model`),
 ``log.csv`` (per epoch: train loss, val pixel accuracy and mIoU) and ``results.json``.
 """
 
@@ -85,23 +87,33 @@ def train_ego(cfg: Config, out: str | os.PathLike, *, force: bool = False, progr
     x_va = ego_input(frames["val"]["rgb"], frames["val"]["depth"])
     render_s = time.perf_counter() - t0
     with isolated():
-        model = EgoEncoder(cfg.memory.feature_dim, base_width=ego.base_width)
+        model = EgoEncoder(cfg.memory.feature_dim, base_width=ego.base_width, levels=ego.levels)
     init_parameters(model, torch_generator(seed_stream(cfg.seed, "ego_init")))  # the trainer's own stream
     opt = torch.optim.Adam(model.parameters(), lr=ego.lr)
+    steps = ego.epochs * ((x_tr.shape[0] + ego.batch_size - 1) // ego.batch_size)
+    sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=2 * ego.lr, total_steps=steps) \
+        if ego.schedule == "onecycle" else None
     history = []
     for epoch in range(ego.epochs):
         te = time.perf_counter()
         model.train()
         order = np.random.default_rng(seed_stream(cfg.seed, f"ego_order:{epoch}")).permutation(x_tr.shape[0])
+        flips = np.random.default_rng(seed_stream(cfg.seed, f"ego_flip:{epoch}")).random(len(order)) < 0.5
         total, seen = 0.0, 0
         batches = range(0, len(order), ego.batch_size)
         for s in progress_bar(batches, desc=f"ego epoch {epoch + 1}/{ego.epochs}", enabled=progress, leave=False,
                               total=ego.epochs * len(batches), initial=epoch * len(batches)):
             b = torch.from_numpy(order[s:s + ego.batch_size])
-            loss = F.cross_entropy(model(x_tr[b])[1], y_tr[b])
+            xb, yb = x_tr[b], y_tr[b]
+            if ego.augment:  # a mirrored frame is as plausible a view as the frame
+                f = torch.from_numpy(flips[s:s + ego.batch_size])
+                xb, yb = torch.where(f[:, None, None, None], xb.flip(-1), xb), torch.where(f[:, None, None], yb.flip(-1), yb)
+            loss = F.cross_entropy(model(xb)[1], yb)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
+            if sched is not None:
+                sched.step()
             total += float(loss.detach()) * len(b)
             seen += len(b)
         row = {"epoch": epoch + 1, "train_loss": total / seen,

@@ -37,10 +37,11 @@ from posenoise.datasets.topdown import MapFrame, map_frame_for_scene, topdown_ma
 from posenoise.datasets.tours import Tour, render_tour
 from posenoise.emqa.features import EgoEncoder, learned_features, oracle_features
 from posenoise.emqa.memory import Projection, crop_frame, project_frames, restrict, select_features
-from posenoise.emqa.questions import Question, answer_map, crop_map, tour_questions, visibility
+from posenoise.emqa.questions import Question, Visibility, answer_map, crop_map, tour_questions, visibility
 from posenoise.errors import PosenoiseError
 
-__all__ = ["EpisodeError", "EPISODE_VERSION", "Episode", "build_episode", "save_episode", "load_episode"]
+__all__ = ["EpisodeError", "EPISODE_VERSION", "Episode", "TourView", "observe_tour", "place_episode", "build_episode",
+           "save_episode", "load_episode"]
 
 EPISODE_VERSION = 1
 
@@ -85,11 +86,102 @@ class Episode:
         return self.map_frame.cell_size_m
 
 
+@dataclass(frozen=True, eq=False)
+class TourView:
+    """The pose-independent part of an episode (steps 1, 2 and 6's visibility): what the camera saw
+    at the true poses. :func:`place_episode` turns it into an :class:`Episode` for one estimate, so a
+    trainer can draw a fresh pose noise every epoch without rendering or encoding the frames again.
+
+    Attributes:
+        tour: the tour at its true poses.
+        truth: ``(T, 3)`` the true poses.
+        depth: ``(T, H, W)`` float32 rendered depth.
+        features: ``(T, C, H, W)`` float16 egocentric features; ``feature_source`` says which.
+        ego_labels: ``(T, H, W)`` uint8 egocentric labels (rendered or the encoder's argmax).
+        visibility: the instances seen along the tour (:func:`posenoise.emqa.questions.visibility`).
+        house: the whole house's grid; ``topdown_semantic`` / ``topdown_instance`` its GT maps.
+    """
+
+    tour: Tour
+    truth: np.ndarray
+    depth: np.ndarray
+    features: torch.Tensor
+    feature_source: str
+    ego_labels: np.ndarray
+    visibility: Visibility
+    camera: Camera
+    house: MapFrame
+    topdown_semantic: np.ndarray
+    topdown_instance: np.ndarray
+
+    @property
+    def cell_size_m(self) -> float:
+        return self.house.cell_size_m
+
+
+def observe_tour(tour: Tour, scene: Scene, *, truth: np.ndarray, camera: Camera, cell_size_m: float,
+                 encoder: EgoEncoder | None = None, min_instance_pixels: int = 100,
+                 cache_dir: str | os.PathLike | None = None, scene_cache: dict | None = None) -> TourView:
+    """Render ``tour`` at the poses ``truth`` and compute its features and visibility (:class:`TourView`;
+    the arguments as :func:`build_episode`'s)."""
+    truth = np.asarray(truth, np.float64)
+    if truth.shape != (tour.num_frames, 3):
+        raise EpisodeError(f"tour {tour.tour_id}: truth must be ({tour.num_frames}, 3) poses. Got {truth.shape}")
+    cache = scene_cache if scene_cache is not None else {}
+    renderer_for = renderer_cache(scene, camera.hfov_deg, cache)
+    true_tour = Tour(tour.tour_id, tour.scene_id, tour.spec, tour.actions, truth, tour.collisions, tour.metadata)
+    obs = render_tour(true_tour, renderer_for((camera.height, camera.width)), cache_dir=cache_dir)
+    if encoder is None:
+        feats, feature_source, ego_labels = oracle_features(obs.semantic), "oracle", obs.semantic
+    else:
+        feats, ego_labels = learned_features(encoder, obs.rgb, obs.depth, with_labels=True)
+        feature_source = f"learned:{encoder.feature_dim}"
+    house = map_frame_for_scene(scene, cell_size_m=cell_size_m)
+    key = ("topdown", scene.scene_id, cell_size_m)
+    if key not in cache:
+        cache[key] = topdown_maps(scene, house)
+    td = cache[key]
+    vis = visibility(obs.semantic, obs.instance, min_pixels=min_instance_pixels)
+    return TourView(true_tour, truth, np.asarray(obs.depth, np.float32), feats.to(torch.float16), feature_source,
+                    np.asarray(ego_labels, np.uint8), vis, camera, house, td.semantic, td.instance)
+
+
+def place_episode(view: TourView, *, estimate: np.ndarray, pose_source: str, crop_cells: int | None) -> Episode:
+    """The :class:`Episode` of ``view`` with its frames placed at ``estimate`` (steps 3-6)."""
+    tour, truth = view.tour, view.truth
+    estimate = np.asarray(estimate, np.float64)
+    if estimate.shape != truth.shape:
+        raise EpisodeError(f"tour {tour.tour_id}: truth and estimate must be ({tour.num_frames}, 3) poses. Got "
+                           f"{truth.shape} and {estimate.shape}")
+    house = view.house
+    proj = project_frames(view.depth, estimate, view.camera, house)
+    if crop_cells is not None:
+        frame = crop_frame(house, proj, crop_cells)
+        proj = restrict(proj, frame)
+    else:
+        frame = house
+    gt_sem = crop_map(view.topdown_semantic, house, frame)
+    gt_ins = crop_map(view.topdown_instance, house, frame)
+    qs, answers = [], []
+    for q in tour_questions(view.visibility):
+        a = answer_map(q, view.visibility, gt_ins)
+        if a.any():  # a seen instance can lack top-down cells (under another object): nothing to answer
+            qs.append(q)
+            answers.append(a)
+    sel = select_features(view.features, proj)
+    labels = torch.from_numpy(view.ego_labels.reshape(view.ego_labels.shape[0], -1))[proj.frame, proj.pixel].numpy()
+    err = estimate[:, :2] - truth[:, :2]
+    return Episode(tour.tour_id, tour.scene_id, pose_source, view.feature_source, frame, proj, sel.float(), gt_sem,
+                   gt_ins, tuple(qs), np.stack(answers) if answers else np.zeros((0, *frame.shape), bool),
+                   labels.astype(np.uint8), float(np.sqrt(np.mean(np.sum(err * err, axis=1)))))
+
+
 def build_episode(tour: Tour, scene: Scene, *, truth: np.ndarray, estimate: np.ndarray, pose_source: str,
                   camera: Camera, cell_size_m: float, crop_cells: int | None, encoder: EgoEncoder | None = None,
                   min_instance_pixels: int = 100, cache_dir: str | os.PathLike | None = None,
                   scene_cache: dict | None = None) -> Episode:
-    """Build the :class:`Episode` of ``tour`` (module docstring).
+    """Build the :class:`Episode` of ``tour`` (module docstring): :func:`observe_tour`, then
+    :func:`place_episode`.
 
     Args:
         truth: ``(T + 1, 3)`` world ``(x, z, yaw)`` poses the frames are rendered at.
@@ -108,41 +200,9 @@ def build_episode(tour: Tour, scene: Scene, *, truth: np.ndarray, estimate: np.n
     if truth.shape != (tour.num_frames, 3) or estimate.shape != truth.shape:
         raise EpisodeError(f"tour {tour.tour_id}: truth and estimate must be ({tour.num_frames}, 3) poses. Got "
                            f"{truth.shape} and {estimate.shape}")
-    cache = scene_cache if scene_cache is not None else {}
-    renderer_for = renderer_cache(scene, camera.hfov_deg, cache)
-    true_tour = Tour(tour.tour_id, tour.scene_id, tour.spec, tour.actions, truth, tour.collisions, tour.metadata)
-    obs = render_tour(true_tour, renderer_for((camera.height, camera.width)), cache_dir=cache_dir)
-    if encoder is None:
-        feats, feature_source, ego_labels = oracle_features(obs.semantic), "oracle", obs.semantic
-    else:
-        feats, ego_labels = learned_features(encoder, obs.rgb, obs.depth, with_labels=True)
-        feature_source = f"learned:{encoder.feature_dim}"
-    house = map_frame_for_scene(scene, cell_size_m=cell_size_m)
-    proj = project_frames(obs.depth, estimate, camera, house)
-    if crop_cells is not None:
-        frame = crop_frame(house, proj, crop_cells)
-        proj = restrict(proj, frame)
-    else:
-        frame = house
-    key = ("topdown", scene.scene_id, cell_size_m)
-    if key not in cache:
-        cache[key] = topdown_maps(scene, house)
-    td = cache[key]
-    gt_sem = crop_map(td.semantic, house, frame)
-    gt_ins = crop_map(td.instance, house, frame)
-    vis = visibility(obs.semantic, obs.instance, min_pixels=min_instance_pixels)
-    qs, answers = [], []
-    for q in tour_questions(vis):
-        a = answer_map(q, vis, gt_ins)
-        if a.any():  # a seen instance can lack top-down cells (under another object): nothing to answer
-            qs.append(q)
-            answers.append(a)
-    sel = select_features(feats, proj)
-    labels = torch.from_numpy(ego_labels.reshape(ego_labels.shape[0], -1))[proj.frame, proj.pixel].numpy()
-    err = estimate[:, :2] - truth[:, :2]
-    return Episode(tour.tour_id, tour.scene_id, pose_source, feature_source, frame, proj, sel.float(), gt_sem, gt_ins,
-                   tuple(qs), np.stack(answers) if answers else np.zeros((0, *frame.shape), bool),
-                   labels.astype(np.uint8), float(np.sqrt(np.mean(np.sum(err * err, axis=1)))))
+    view = observe_tour(tour, scene, truth=truth, camera=camera, cell_size_m=cell_size_m, encoder=encoder,
+                        min_instance_pixels=min_instance_pixels, cache_dir=cache_dir, scene_cache=scene_cache)
+    return place_episode(view, estimate=estimate, pose_source=pose_source, crop_cells=crop_cells)
 
 
 def save_episode(ep: Episode, directory: str | os.PathLike) -> Path:

@@ -99,19 +99,26 @@ def _conv2(cin: int, cout: int) -> nn.Sequential:
 
 
 class EgoEncoder(nn.Module):
-    """A 3-level U-Net over RGB-D (4 channels) at the frames' resolution: widths ``w, 2w, 4w``, the
-    decoder's last layer has ``feature_dim`` channels (the features projected into the memory, as
-    SMNet projects RedNet's last layer), then a 1x1 conv to ``num_classes`` logits.
+    """A U-Net over RGB-D (4 channels) at the frames' resolution, ``levels`` (3 or 4) deep: widths
+    ``w, 2w, 4w (, 8w)``; the decoder's last layer has ``feature_dim`` channels (the features projected
+    into the memory, as SMNet projects RedNet's last layer), then a 1x1 conv to ``num_classes`` logits.
 
     ``forward(x (B, 4, H, W)) -> (features (B, feature_dim, H, W), logits (B, num_classes, H, W))``;
-    H and W must be divisible by 4.
+    H and W must be divisible by ``2 ** (levels - 1)``.
     """
 
-    def __init__(self, feature_dim: int = 64, *, base_width: int = 32, num_classes: int = NUM_CLASSES) -> None:
+    def __init__(self, feature_dim: int = 64, *, base_width: int = 32, num_classes: int = NUM_CLASSES,
+                 levels: int = 3) -> None:
         super().__init__()
+        if levels not in (3, 4):
+            raise FeatureError(f"the encoder has 3 or 4 levels. Got {levels!r}")
         w = base_width
-        self.feature_dim, self.base_width, self.num_classes = feature_dim, base_width, num_classes
+        self.feature_dim, self.base_width, self.num_classes, self.levels = feature_dim, base_width, num_classes, levels
         self.enc1, self.enc2, self.enc3 = _conv2(4, w), _conv2(w, 2 * w), _conv2(2 * w, 4 * w)
+        if levels == 4:
+            self.enc4 = _conv2(4 * w, 8 * w)
+            self.up3 = nn.ConvTranspose2d(8 * w, 4 * w, 2, stride=2)
+            self.dec3 = _conv2(8 * w, 4 * w)
         self.up2 = nn.ConvTranspose2d(4 * w, 2 * w, 2, stride=2)
         self.dec2 = _conv2(4 * w, 2 * w)
         self.up1 = nn.ConvTranspose2d(2 * w, w, 2, stride=2)
@@ -119,11 +126,14 @@ class EgoEncoder(nn.Module):
         self.classifier = nn.Conv2d(feature_dim, num_classes, 1)
 
     def forward(self, x: Tensor) -> tuple[Tensor, Tensor]:
-        if x.ndim != 4 or x.shape[1] != 4 or x.shape[2] % 4 or x.shape[3] % 4:
-            raise FeatureError(f"the encoder takes (B, 4, H, W) RGB-D with H, W divisible by 4. Got {tuple(x.shape)}")
+        k = 2 ** (self.levels - 1)
+        if x.ndim != 4 or x.shape[1] != 4 or x.shape[2] % k or x.shape[3] % k:
+            raise FeatureError(f"the encoder takes (B, 4, H, W) RGB-D with H, W divisible by {k}. Got {tuple(x.shape)}")
         e1 = self.enc1(x)
         e2 = self.enc2(F.max_pool2d(e1, 2))
         e3 = self.enc3(F.max_pool2d(e2, 2))
+        if self.levels == 4:
+            e3 = self.dec3(torch.cat([self.up3(self.enc4(F.max_pool2d(e3, 2))), e3], 1))
         d2 = self.dec2(torch.cat([self.up2(e3), e2], 1))
         feats = self.dec1(torch.cat([self.up1(d2), e1], 1))
         return feats, self.classifier(feats)
@@ -149,7 +159,7 @@ def save_ego_model(model: EgoEncoder, path, *, image_hw: tuple[int, int], epochs
     from posenoise.vo.checkpoints import save_archive
 
     return save_archive({"format": EGO_FORMAT, "version": EGO_VERSION, "feature_dim": model.feature_dim,
-                         "base_width": model.base_width, "num_classes": model.num_classes,
+                         "base_width": model.base_width, "num_classes": model.num_classes, "levels": model.levels,
                          "image_hw": list(image_hw), "epochs": int(epochs), "state_dict": model.state_dict()}, path)
 
 
@@ -164,7 +174,8 @@ def load_ego_model(path, *, feature_dim: int | None = None) -> tuple[EgoEncoder,
     if feature_dim is not None and rec["feature_dim"] != feature_dim:
         raise FeatureError(f"{path}: an encoder of {rec['feature_dim']}-d features; this run expects {feature_dim}-d "
                            f"(memory.feature_dim)")
-    model = EgoEncoder(rec["feature_dim"], base_width=rec["base_width"], num_classes=rec["num_classes"])
+    model = EgoEncoder(rec["feature_dim"], base_width=rec["base_width"], num_classes=rec["num_classes"],
+                       levels=rec.get("levels", 3))
     try:
         model.load_state_dict(rec["state_dict"])
     except (RuntimeError, KeyError) as exc:

@@ -199,6 +199,27 @@ def project_frames_se3(depths: "np.ndarray | Tensor", poses: "np.ndarray | Tenso
     return _highest_points(d, world, map_frame)
 
 
+def _smallest_code_per_key(key: Tensor, code: Tensor, keep: Tensor, dump: int) -> tuple[Tensor, Tensor]:
+    """``(keys, codes)``: every key of the kept points once, ascending, with its smallest code.
+
+    A dense table of ``dump`` slots (scatter-min, then the occupied slots) when the points are many
+    against the slots; otherwise two stable sorts (by code, then by key) and each key's first entry,
+    which gives the same answer without touching every cell of a large grid (a short tour placed on
+    a whole house at 2 cm: millions of slots for some ten thousand points per frame)."""
+    if key.numel() * 4 >= dump:
+        best = torch.full((dump + 1,), _NONE, dtype=torch.int64)
+        best.scatter_reduce_(0, key, code, reduce="amin")
+        occ = (best[:dump] != _NONE).nonzero().squeeze(1)  # sorted keys: by frame, then cell
+        return occ, best.take(occ)
+    k, c = key[keep], code[keep]
+    by_code = torch.argsort(c, stable=True)
+    order = by_code[torch.argsort(k[by_code], stable=True)]
+    k, c = k[order], c[order]
+    first = torch.ones_like(k, dtype=torch.bool)
+    first[1:] = k[1:] != k[:-1]
+    return k[first], c[first]
+
+
 def _highest_points(d: Tensor, world, map_frame: MapFrame) -> Projection:
     """Steps 2-3 for ``(T, H, W)`` depths; ``world(s, dd)`` gives the world ``x, y, z`` of the
     ``(B, HW)`` depths ``dd`` of frames ``s..s+B`` and the height filter's top (scalar or ``(B, 1)``)."""
@@ -209,7 +230,8 @@ def _highest_points(d: Tensor, world, map_frame: MapFrame) -> Projection:
     q_max = (1 << (62 - pix_bits)) - 1
     pixel = torch.arange(hw)
     parts: dict[str, list[Tensor]] = {"frame": [], "cell": [], "pixel": [], "height": []}
-    chunk = max(1, min(t_frames, _DENSE_LIMIT // max(ncells, 1)))
+    # frames per chunk: a dense table of ncells slots per frame, or (large grids) 4 HW points' worth
+    chunk = max(1, min(t_frames, _DENSE_LIMIT // max(min(ncells, 4 * hw), 1)))
     for s in range(0, t_frames, chunk):
         dd = d[s:s + chunk].reshape(-1, hw)  # (B, HW)
         b = dd.shape[0]
@@ -225,10 +247,8 @@ def _highest_points(d: Tensor, world, map_frame: MapFrame) -> Projection:
         # (depth below the top in HEIGHT_QUANTUM_M units) << pixel bits | pixel: the smallest is
         # the highest point, ties to the lowest pixel
         code = ((top - wy).mul_(1.0 / HEIGHT_QUANTUM_M).clamp_(0, q_max).long() << pix_bits).bitwise_or_(pixel)
-        best = torch.full((dump + 1,), _NONE, dtype=torch.int64)
-        best.scatter_reduce_(0, key.view(-1), code.view(-1), reduce="amin")
-        occ = (best[:dump] != _NONE).nonzero().squeeze(1)  # sorted keys: by frame, then cell
-        win = best.take(occ) & ((1 << pix_bits) - 1)
+        occ, win = _smallest_code_per_key(key.view(-1), code.view(-1), keep.view(-1), dump)
+        win &= (1 << pix_bits) - 1
         f = torch.repeat_interleave(torch.arange(b), torch.searchsorted(occ, torch.arange(0, dump + 1, ncells)).diff())
         parts["frame"].append(f + s)
         parts["cell"].append(occ - f * ncells)

@@ -20,24 +20,26 @@ from __future__ import annotations
 import os
 import time
 from pathlib import Path
-from typing import Any
+from typing import Any, Sequence
 
 import numpy as np
 import torch
 import torch.nn.functional as F
 
-from posenoise.config import Config, seed_stream
+from posenoise.config import Config, QAConfig, config_to_dict, seed_stream
 from posenoise.emqa.episodes import Episode
 from posenoise.emqa.qa import LangOnly, LingUNet, answer_probabilities, focal_loss, smnet_decoder_answer, tokens_tensor
-from posenoise.emqa.semmap_train import load_episodes, load_mapper, split_episodes
+from posenoise.emqa.semmap_train import EpochEpisodes, load_episodes, load_mapper, split_episodes
 from posenoise.errors import PosenoiseError
 from posenoise.figures import png_bytes
 from posenoise.metrics import answer_scores
 from posenoise.progress import progress_bar
-from posenoise.runs import open_run
+from posenoise.runs import atomic_csv, open_run
 from posenoise.seeding import init_parameters, isolated, torch_generator
+from posenoise.training import CHECKPOINT, FitResult, Stopping, fit
 
-__all__ = ["QA_MODELS", "QA_FORMAT", "episode_memory", "qa_train", "qa_eval", "load_qa_model"]
+__all__ = ["QA_MODELS", "QA_FORMAT", "episode_memory", "new_qa_model", "save_qa_model", "train_qa", "qa_train", "qa_eval",
+           "load_qa_model", "predict_answer"]
 
 QA_MODELS = ("lingunet", "langonly", "smnetdecoder")
 QA_FORMAT = "posenoise.qa.model"
@@ -90,72 +92,138 @@ def load_qa_model(path: str | os.PathLike, *, kind: str | None = None):
     return model.eval(), rec
 
 
-def qa_train(cfg: Config, episodes_dir, mapper_path, out, *, kind: str = "lingunet", temporal: bool = False,
-             epochs: int = 5, init=None, force: bool = False, progress: bool = True) -> dict[str, Any]:
-    """Train a QA model (module docstring); returns the last epoch's row. With ``init`` (a ``qa train``
-    directory of the same kind and sizes) start from its weights (fine-tuning)."""
-    from posenoise.vo.checkpoints import save_archive
-
-    mapper = load_mapper(mapper_path)
-    episodes = load_episodes(episodes_dir)
-    train, val = split_episodes(episodes, seed=cfg.seed)
-    segs = cfg.memory.temporal_segments
-    mems = {id(ep): episode_memory(mapper, ep, temporal=temporal, segments=segs) for ep in episodes}
-    tr, va = _samples(train), _samples(val)
-    if not tr or not va:
-        raise PosenoiseError(f"{episodes_dir}: {len(tr)} train and {len(va)} val questions; both need some", param="episodes_dir")
+def new_qa_model(kind: str, memory_dim: int, *, qa: QAConfig, temporal: bool, segments: int, seed: int,
+                 cell_size_m: float, init: str | os.PathLike | None = None):
+    """A fresh ``lingunet`` / ``langonly`` drawn from ``seed_stream(seed, "qa_init:<kind>")``, or with
+    ``init`` (a ``qa train`` directory of the same kind and sizes) its weights (fine-tuning)."""
     with isolated():
-        model = _new_model(kind, mapper.memory_dim, temporal=temporal, segments=segs, question_dim=cfg.qa.question_dim,
-                           hidden=cfg.qa.hidden, out_dim=cfg.qa.out_dim)
-    init_parameters(model, torch_generator(seed_stream(cfg.seed, f"qa_init:{kind}")))  # the trainer's own stream
+        model = _new_model(kind, memory_dim, temporal=temporal, segments=segments, question_dim=qa.question_dim,
+                           hidden=qa.hidden, out_dim=qa.out_dim)
+    init_parameters(model, torch_generator(seed_stream(seed, f"qa_init:{kind}")))  # the trainer's own stream
     if init is not None:
         start, rec = load_qa_model(init, kind=kind)
-        want = {"temporal": temporal, "segments": segs, "memory_dim": mapper.memory_dim, "question_dim": cfg.qa.question_dim,
-                "hidden": cfg.qa.hidden, "out_dim": cfg.qa.out_dim}
+        want = {"temporal": temporal, "segments": segments, "memory_dim": memory_dim, "question_dim": qa.question_dim,
+                "hidden": qa.hidden, "out_dim": qa.out_dim, "cell_size_m": cell_size_m}
         diff = {k: (rec[k], v) for k, v in want.items() if rec[k] != v}
         if diff:
             raise PosenoiseError(f"{init}: the model differs from the one to train in "
                                  + ", ".join(f"{k} ({a} vs {b})" for k, (a, b) in diff.items()), param="init")
         model.load_state_dict(start.state_dict())
-    run = open_run(out, experiment="qa_train", config=cfg, force=force, kind=kind, temporal=temporal, epochs=epochs,
-                   episodes=str(Path(episodes_dir).resolve()), mapper=str(Path(mapper_path).resolve()),
-                   train_questions=len(tr), val_questions=len(va), init=None if init is None else str(Path(init).resolve()))
-    opt = torch.optim.Adam(model.parameters(), lr=cfg.qa.lr, weight_decay=cfg.qa.weight_decay)
-    acc = cfg.qa.grad_accumulation
-    history = []
-    t0 = time.perf_counter()
-    for epoch in range(epochs):
+    return model
+
+
+def save_qa_model(model, path: str | os.PathLike, *, kind: str, qa: QAConfig, temporal: bool, segments: int,
+                  memory_dim: int, cell_size_m: float) -> Path:
+    from posenoise.vo.checkpoints import save_archive
+
+    return save_archive({"format": QA_FORMAT, "version": QA_VERSION, "kind": kind, "temporal": temporal,
+                         "segments": segments, "memory_dim": memory_dim, "question_dim": qa.question_dim,
+                         "hidden": qa.hidden, "out_dim": qa.out_dim, "cell_size_m": cell_size_m,
+                         "state_dict": model.state_dict()}, path)
+
+
+class _Memories:
+    """The mapper's memories of an epoch's episodes, kept while the epoch hands in the same list."""
+
+    def __init__(self, mapper, *, temporal: bool, segments: int) -> None:
+        self.mapper, self.temporal, self.segments = mapper, temporal, segments
+        self.episodes: Sequence[Episode] | None = None
+        self.memories: list[dict[str, torch.Tensor]] = []
+
+    def __call__(self, episodes: Sequence[Episode]) -> list[dict[str, torch.Tensor]]:
+        if episodes is not self.episodes:
+            self.episodes = episodes
+            self.memories = [episode_memory(self.mapper, ep, temporal=self.temporal, segments=self.segments)
+                             for ep in episodes]
+        return self.memories
+
+
+def train_qa(model, mapper, train: EpochEpisodes, val: Sequence[Episode], out: str | os.PathLike, *, qa: QAConfig,
+             temporal: bool, segments: int, seed: int, kind: str, stopping: Stopping, progress: bool = False,
+             key: Any = None) -> FitResult:
+    """Train ``model`` on ``mapper``'s memories of ``train(epoch)`` until its mean IoU on ``val``
+    stops improving (:func:`posenoise.training.fit`); ``log.csv`` is the learning curve."""
+    out = Path(out)
+    val_mems = _Memories(mapper, temporal=temporal, segments=segments)
+    train_mems = _Memories(mapper, temporal=temporal, segments=segments)
+    va = _samples(list(val))
+    if not va:
+        raise PosenoiseError("the validation episodes ask no question", param="episodes_dir")
+    opt = torch.optim.Adam(model.parameters(), lr=qa.lr, weight_decay=qa.weight_decay)
+    bar = progress_bar(total=stopping.max_epochs, desc=f"{kind} epochs", enabled=progress, leave=False)
+
+    def train_epoch(epoch: int) -> dict[str, Any]:
         te = time.perf_counter()
+        episodes = train(epoch)
+        mems, tr = train_mems(episodes), _samples(list(episodes))
+        if not tr:
+            raise PosenoiseError("the training episodes ask no question", param="episodes_dir")
         model.train()
-        order = np.random.default_rng(seed_stream(cfg.seed, f"qa_order:{kind}:{epoch}")).permutation(len(tr))
+        order = np.random.default_rng(seed_stream(seed, f"qa_order:{kind}:{epoch}")).permutation(len(tr))
         total = 0.0
         opt.zero_grad(set_to_none=True)
-        for k, i in enumerate(progress_bar(order, desc=f"qa epoch {epoch + 1}/{epochs}", enabled=progress, leave=False,
-                                           total=epochs * len(order), initial=epoch * len(order))):
+        for k, i in enumerate(order):
             e, q = tr[int(i)]
-            ep = train[e]
+            ep = episodes[e]
             r, c = ep.map_frame.shape
-            logits = model(mems[id(ep)]["input"], tokens_tensor([ep.questions[q]]))[0, 0, :r, :c]
-            loss = focal_loss(logits, torch.from_numpy(ep.answers[q]).float(), gamma=cfg.qa.focal_gamma)
-            (loss / acc).backward()
+            logits = model(mems[e]["input"], tokens_tensor([ep.questions[q]]))[0, 0, :r, :c]
+            loss = focal_loss(logits, torch.from_numpy(ep.answers[q]).float(), gamma=qa.focal_gamma)
+            (loss / qa.grad_accumulation).backward()
             total += float(loss.detach())
-            if (k + 1) % acc == 0 or k + 1 == len(order):
+            if (k + 1) % qa.grad_accumulation == 0 or k + 1 == len(order):
                 opt.step()
                 opt.zero_grad(set_to_none=True)
+        return {"train_loss": total / len(tr), "train_questions": len(tr),
+                "train_seconds": round(time.perf_counter() - te, 2)}
+
+    def validate() -> dict[str, Any]:
         model.eval()
+        mems = val_mems(val)
         with torch.no_grad():
-            preds = [predict_answer(model, mems[id(val[e])], val[e], q).numpy() for e, q in va]
+            preds = [predict_answer(model, mems[e], val[e], q).numpy() for e, q in va]
         s = answer_scores(preds, [val[e].answers[q] for e, q in va])
-        history.append({"epoch": epoch + 1, "train_loss": total / len(tr), "val_iou": s.mean_iou,
-                        "val_recall": s.mean_recall, "val_precision": s.mean_precision,
-                        "seconds": round(time.perf_counter() - te, 2)})
-        run.write_csv("log.csv", list(history[-1]), [list(r.values()) for r in history])
-    save_archive({"format": QA_FORMAT, "version": QA_VERSION, "kind": kind, "temporal": temporal, "segments": segs,
-                  "memory_dim": mapper.memory_dim, "question_dim": cfg.qa.question_dim, "hidden": cfg.qa.hidden,
-                  "out_dim": cfg.qa.out_dim,
-                  "cell_size_m": mapper.cell_size_m, "state_dict": model.state_dict()}, run.artifact("model.pt"))
-    run.write_results([history[-1]], seconds=round(time.perf_counter() - t0, 1))
-    return history[-1]
+        return {"val_iou": s.mean_iou, "val_recall": s.mean_recall, "val_precision": s.mean_precision}
+
+    def on_epoch(history: list[dict[str, Any]]) -> None:
+        atomic_csv(out / "log.csv", history)
+        bar.update(1)
+
+    result = fit(model, opt, stopping=stopping, train_epoch=train_epoch, validate=validate, score="val_iou",
+                 directory=out, on_epoch=on_epoch, key=key)
+    bar.close()
+    return result
+
+
+def qa_train(cfg: Config, episodes_dir, mapper_path, out, *, kind: str = "lingunet", temporal: bool = False,
+             stopping: Stopping, init=None, force: bool = False, progress: bool = True) -> dict[str, Any]:
+    """Train a QA model (module docstring); returns the best epoch's row. With ``init`` (a ``qa train``
+    directory of the same kind and sizes) start from its weights (fine-tuning). An interrupted training
+    in ``out`` resumes from its checkpoint; ``force`` starts it over."""
+    mapper = load_mapper(mapper_path)
+    episodes = load_episodes(episodes_dir)
+    train, val = split_episodes(episodes, seed=cfg.seed)
+    segs = cfg.memory.temporal_segments
+    if not _samples(train) or not _samples(val):
+        raise PosenoiseError(f"{episodes_dir}: {len(_samples(train))} train and {len(_samples(val))} val questions; "
+                             "both need some", param="episodes_dir")
+    model = new_qa_model(kind, mapper.memory_dim, qa=cfg.qa, temporal=temporal, segments=segs, seed=cfg.seed,
+                         cell_size_m=mapper.cell_size_m, init=init)
+    params = dict(kind=kind, temporal=temporal, patience=stopping.patience, max_epochs=stopping.max_epochs,
+                  episodes=str(Path(episodes_dir).resolve()), mapper=str(Path(mapper_path).resolve()),
+                  train_questions=len(_samples(train)), val_questions=len(_samples(val)),
+                  init=None if init is None else str(Path(init).resolve()))
+    run = open_run(out, experiment="qa_train", config=cfg, force=force, **params)
+    if force:
+        (run.path / CHECKPOINT).unlink(missing_ok=True)
+    t0 = time.perf_counter()
+    result = train_qa(model, mapper, lambda epoch: train, val, run.path, qa=cfg.qa, temporal=temporal, segments=segs,
+                      seed=cfg.seed, kind=kind, stopping=stopping, progress=progress,
+                      key={"config": config_to_dict(cfg), **params})
+    save_qa_model(model, run.artifact("model.pt"), kind=kind, qa=cfg.qa, temporal=temporal, segments=segs,
+                  memory_dim=mapper.memory_dim, cell_size_m=mapper.cell_size_m)
+    best = result.history[result.best_epoch - 1]
+    run.write_results([best], seconds=round(time.perf_counter() - t0, 1), **result.summary())
+    return {**best, **result.summary()}
 
 
 def _plot(items: list[tuple[Episode, int, np.ndarray]]) -> bytes:

@@ -38,13 +38,19 @@ def _cbr(cin: int, cout: int, k: int) -> list[nn.Module]:
 
 
 class SMNetDecoder(nn.Module):
-    """``(B, D, rows, cols)`` memory -> ``(B, num_classes, rows, cols)`` logits (SMNet's decoder)."""
+    """``(B, D, rows, cols)`` memory -> ``(B, num_classes, rows, cols)`` logits (SMNet's decoder).
 
-    def __init__(self, memory_dim: int, num_classes: int = NUM_CLASSES) -> None:
+    ``width`` scales its channels: ``width, width / 2, 3 width / 8, 3 width / 8`` (SMNet's 128, 64, 48,
+    48 at the default 128); a narrower decoder is what makes 2 cm maps affordable on a laptop."""
+
+    def __init__(self, memory_dim: int, num_classes: int = NUM_CLASSES, *, width: int = 128) -> None:
         super().__init__()
-        self.memory_dim = memory_dim
-        self.net = nn.Sequential(*_cbr(memory_dim, 128, 7), *_cbr(128, 64, 3), *_cbr(64, 48, 3), *_cbr(48, 48, 3),
-                                 nn.Conv2d(48, num_classes, 1))
+        if isinstance(width, bool) or not isinstance(width, int) or width < 8 or width % 8:
+            raise SemmapError(f"the decoder width must be a positive multiple of 8. Got {width!r}")
+        self.memory_dim, self.width = memory_dim, width
+        a, b, c = width, width // 2, 3 * width // 8
+        self.net = nn.Sequential(*_cbr(memory_dim, a, 7), *_cbr(a, b, 3), *_cbr(b, c, 3), *_cbr(c, c, 3),
+                                 nn.Conv2d(c, num_classes, 1))
 
     def forward(self, memory: Tensor) -> Tensor:
         if memory.ndim != 4 or memory.shape[1] != self.memory_dim:
@@ -61,15 +67,17 @@ class SemanticMapper(nn.Module):
         update: ``"gru"``, ``"mean"`` or ``"max"`` (:func:`posenoise.emqa.memory.build_memory`).
         cell_size_m: the map cell size the model is trained for; :meth:`forward` refuses
             projections at another one.
+        decoder_width: the :class:`SMNetDecoder`'s width (128: SMNet's).
     """
 
     def __init__(self, feature_dim: int, memory_dim: int, *, update: str = "gru", cell_size_m: float,
-                 num_classes: int = NUM_CLASSES) -> None:
+                 num_classes: int = NUM_CLASSES, decoder_width: int = 128) -> None:
         super().__init__()
         self.feature_dim, self.update, self.cell_size_m = feature_dim, update, float(cell_size_m)
         self.gru = nn.GRUCell(feature_dim, memory_dim) if update == "gru" else None
         self.memory_dim = memory_dim if update == "gru" else feature_dim
-        self.decoder = SMNetDecoder(self.memory_dim, num_classes)
+        self.decoder = SMNetDecoder(self.memory_dim, num_classes, width=decoder_width)
+        self.decoder_width = decoder_width
 
     def memory(self, features: Tensor, projection: Projection, *, segments: int = 20) -> SceneMemory:
         """The memory of one tour (differentiable through the GRU)."""

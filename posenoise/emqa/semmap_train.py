@@ -15,12 +15,12 @@ from __future__ import annotations
 import os
 import time
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable, Sequence
 
 import numpy as np
 import torch
 
-from posenoise.config import Config, seed_stream
+from posenoise.config import Config, config_to_dict, seed_stream
 from posenoise.datasets.scenes import NUM_CLASSES
 from posenoise.emqa.episodes import Episode, load_episode
 from posenoise.emqa.semmap import SemanticMapper, egosemseg_map, semmap_loss
@@ -28,14 +28,17 @@ from posenoise.errors import PosenoiseError
 from posenoise.figures import png_bytes
 from posenoise.metrics import boundary_counts, boundary_f1, confusion_matrix, segmentation_scores
 from posenoise.progress import progress_bar
-from posenoise.runs import open_run
+from posenoise.runs import atomic_csv, open_run
 from posenoise.seeding import init_parameters, isolated, torch_generator
+from posenoise.training import CHECKPOINT, FitResult, Stopping, fit
 
-__all__ = ["SEMMAP_FORMAT", "load_episodes", "split_episodes", "semmap_train", "semmap_eval", "load_mapper",
-           "predict_semmap", "score_semmaps"]
+__all__ = ["SEMMAP_FORMAT", "EpochEpisodes", "load_episodes", "split_episodes", "new_mapper", "train_mapper",
+           "semmap_train", "semmap_eval", "save_mapper", "load_mapper", "check_episodes", "predict_semmap", "score_semmaps"]
 
 SEMMAP_FORMAT = "posenoise.semmap.model"
 SEMMAP_VERSION = 1
+
+EpochEpisodes = Callable[[int], Sequence[Episode]]  # epoch (0-based) -> that epoch's training episodes
 
 
 def load_episodes(directory: str | os.PathLike) -> list[Episode]:
@@ -78,12 +81,13 @@ def score_semmaps(preds: list[np.ndarray], episodes: list[Episode], observed: li
     return {"miou": sc.miou, "acc": sc.acc, "bf1": boundary_f1(bc)[1], "observed_cells": int(conf.sum())}
 
 
-def _save(model: SemanticMapper, path: Path, epochs: int) -> Path:
+def save_mapper(model: SemanticMapper, path: str | os.PathLike, epochs: int) -> Path:
+    """Write a mapper archive (``load_mapper`` reads it); ``epochs``: the epoch its weights are from."""
     from posenoise.vo.checkpoints import save_archive
 
     return save_archive({"format": SEMMAP_FORMAT, "version": SEMMAP_VERSION, "feature_dim": model.feature_dim,
                          "memory_dim": model.memory_dim, "update": model.update, "cell_size_m": model.cell_size_m,
-                         "epochs": epochs, "state_dict": model.state_dict()}, path)
+                         "decoder_width": model.decoder_width, "epochs": epochs, "state_dict": model.state_dict()}, path)
 
 
 def load_mapper(path: str | os.PathLike) -> SemanticMapper:
@@ -93,7 +97,8 @@ def load_mapper(path: str | os.PathLike) -> SemanticMapper:
     p = Path(path)
     p = p / "model.pt" if p.is_dir() else p
     rec = load_archive(p, fmt=SEMMAP_FORMAT, version=SEMMAP_VERSION, what="semantic-map model")
-    model = SemanticMapper(rec["feature_dim"], rec["memory_dim"], update=rec["update"], cell_size_m=rec["cell_size_m"])
+    model = SemanticMapper(rec["feature_dim"], rec["memory_dim"], update=rec["update"], cell_size_m=rec["cell_size_m"],
+                           decoder_width=rec.get("decoder_width", 128))
     try:
         model.load_state_dict(rec["state_dict"])
     except (RuntimeError, KeyError) as exc:
@@ -101,7 +106,8 @@ def load_mapper(path: str | os.PathLike) -> SemanticMapper:
     return model.eval()
 
 
-def _check_episodes(model: SemanticMapper, episodes: list[Episode], where: str) -> None:
+def check_episodes(model: SemanticMapper, episodes: Sequence[Episode], where: str) -> None:
+    """Refuse episodes built at another cell size or feature width than ``model``'s."""
     for ep in episodes:
         if abs(ep.cell_size_m - model.cell_size_m) > 1e-9:
             raise PosenoiseError(f"{where}: episode {ep.tour_id} was built at {ep.cell_size_m} m cells; the model "
@@ -112,54 +118,91 @@ def _check_episodes(model: SemanticMapper, episodes: list[Episode], where: str) 
                                  f"takes {model.feature_dim}-d")
 
 
-def semmap_train(cfg: Config, episodes_dir: str | os.PathLike, out: str | os.PathLike, *, update: str = "gru",
-                 epochs: int = 10, lr: float = 1e-3, init: str | os.PathLike | None = None, force: bool = False,
-                 progress: bool = True) -> dict[str, Any]:
-    """Train a mapper on the episodes of ``episodes_dir`` into ``out`` (module docstring); with ``init``
-    (a ``semmap train`` directory) start from its weights (fine-tuning) instead of a fresh model."""
-    episodes = load_episodes(episodes_dir)
-    train, val = split_episodes(episodes, seed=cfg.seed)
-    feature_dim = int(train[0].selected.shape[1])
+def new_mapper(feature_dim: int, memory_dim: int, *, cell_size_m: float, seed: int, update: str = "gru",
+               decoder_width: int = 128, init: str | os.PathLike | None = None) -> SemanticMapper:
+    """A fresh mapper drawn from ``seed_stream(seed, "semmap_init")``, or with ``init`` (a ``semmap
+    train`` directory of the same sizes) that model's weights: the start of a fine-tuning."""
     with isolated():
-        model = SemanticMapper(feature_dim, cfg.memory.memory_dim, update=update, cell_size_m=train[0].cell_size_m)
-    init_parameters(model, torch_generator(seed_stream(cfg.seed, "semmap_init")))  # the trainer's own stream
+        model = SemanticMapper(feature_dim, memory_dim, update=update, cell_size_m=cell_size_m,
+                               decoder_width=decoder_width)
+    init_parameters(model, torch_generator(seed_stream(seed, "semmap_init")))  # the trainer's own stream
     if init is not None:
         start = load_mapper(init)
-        if (start.feature_dim, start.memory_dim, start.update, start.cell_size_m) != (
-                model.feature_dim, model.memory_dim, model.update, model.cell_size_m):
+        sizes = lambda m: (m.feature_dim, m.memory_dim, m.update, m.cell_size_m, m.decoder_width)  # noqa: E731
+        if sizes(start) != sizes(model):
             raise PosenoiseError(f"{init}: a {start.feature_dim}->{start.memory_dim} {start.update} mapper at "
-                                 f"{start.cell_size_m} m cells; these episodes need {model.feature_dim}->{model.memory_dim} "
-                                 f"{model.update} at {model.cell_size_m} m", param="init")
+                                 f"{start.cell_size_m} m cells (decoder width {start.decoder_width}); these episodes "
+                                 f"need {model.feature_dim}->{model.memory_dim} {model.update} at {model.cell_size_m} m "
+                                 f"(decoder width {model.decoder_width})", param="init")
         model.load_state_dict(start.state_dict())
-    _check_episodes(model, episodes, str(episodes_dir))
-    run = open_run(out, experiment="semmap_train", config=cfg, force=force, episodes=str(Path(episodes_dir).resolve()),
-                   update=update, epochs=epochs, lr=lr, train_episodes=len(train), val_episodes=len(val),
-                   init=None if init is None else str(Path(init).resolve()))
+    return model
+
+
+def train_mapper(model: SemanticMapper, train: EpochEpisodes, val: Sequence[Episode], out: str | os.PathLike, *,
+                 seed: int, stopping: Stopping, lr: float = 1e-3, progress: bool = False,
+                 key: Any = None) -> FitResult:
+    """Train ``model`` on ``train(epoch)`` (the episodes of each epoch: fixed, or a fresh noise draw)
+    until its mIoU on ``val`` stops improving (:func:`posenoise.training.fit`); writes ``log.csv``
+    (the learning curve) into ``out`` after every epoch and leaves the best weights in ``model``."""
+    out = Path(out)
     opt = torch.optim.Adam(model.parameters(), lr=lr)
-    history = []
-    t0 = time.perf_counter()
-    for epoch in range(epochs):
+    bar = progress_bar(total=stopping.max_epochs, desc="semmap epochs", enabled=progress, leave=False)
+
+    def train_epoch(epoch: int) -> dict[str, Any]:
         te = time.perf_counter()
+        episodes = train(epoch)
         model.train()
-        order = np.random.default_rng(seed_stream(cfg.seed, f"semmap_order:{epoch}")).permutation(len(train))
+        order = np.random.default_rng(seed_stream(seed, f"semmap_order:{epoch}")).permutation(len(episodes))
         total = 0.0
-        for i in progress_bar(order, desc=f"semmap epoch {epoch + 1}/{epochs}", enabled=progress, leave=False,
-                              total=epochs * len(order), initial=epoch * len(order)):
-            ep = train[int(i)]
+        for i in order:
+            ep = episodes[int(i)]
             logits, mem = model(ep.selected, ep.projection)
             loss = semmap_loss(logits, torch.from_numpy(ep.gt_semantic.astype(np.int64)), mem.observed)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
             total += float(loss.detach())
+        return {"train_loss": total / max(1, len(episodes)), "train_seconds": round(time.perf_counter() - te, 2)}
+
+    def validate() -> dict[str, Any]:
         preds = [predict_semmap(model, ep) for ep in val]
-        scores = score_semmaps([p for p, _ in preds], val, [o for _, o in preds])
-        history.append({"epoch": epoch + 1, "train_loss": total / len(train), "val_miou": scores["miou"],
-                        "val_acc": scores["acc"], "val_bf1": scores["bf1"], "seconds": round(time.perf_counter() - te, 2)})
-        run.write_csv("log.csv", list(history[-1]), [list(r.values()) for r in history])
-    _save(model, run.artifact("model.pt"), epochs)
-    run.write_results([history[-1]], seconds=round(time.perf_counter() - t0, 1))
-    return history[-1]
+        s = score_semmaps([p for p, _ in preds], list(val), [o for _, o in preds])
+        return {"val_miou": s["miou"], "val_acc": s["acc"], "val_bf1": s["bf1"]}
+
+    def on_epoch(history: list[dict[str, Any]]) -> None:
+        atomic_csv(out / "log.csv", history)
+        bar.update(1)
+
+    result = fit(model, opt, stopping=stopping, train_epoch=train_epoch, validate=validate, score="val_miou",
+                 directory=out, on_epoch=on_epoch, key=key)
+    bar.close()
+    return result
+
+
+def semmap_train(cfg: Config, episodes_dir: str | os.PathLike, out: str | os.PathLike, *, update: str = "gru",
+                 stopping: Stopping, lr: float = 1e-3, init: str | os.PathLike | None = None, force: bool = False,
+                 progress: bool = True) -> dict[str, Any]:
+    """Train a mapper on the episodes of ``episodes_dir`` into ``out`` (module docstring); with ``init``
+    (a ``semmap train`` directory) start from its weights (fine-tuning) instead of a fresh model. An
+    interrupted training in ``out`` resumes from its checkpoint; ``force`` starts it over."""
+    episodes = load_episodes(episodes_dir)
+    train, val = split_episodes(episodes, seed=cfg.seed)
+    model = new_mapper(int(train[0].selected.shape[1]), cfg.memory.memory_dim, cell_size_m=train[0].cell_size_m,
+                       seed=cfg.seed, update=update, decoder_width=cfg.memory.decoder_width, init=init)
+    check_episodes(model, episodes, str(episodes_dir))
+    params = dict(episodes=str(Path(episodes_dir).resolve()), update=update, patience=stopping.patience,
+                  max_epochs=stopping.max_epochs, lr=lr, train_episodes=len(train), val_episodes=len(val),
+                  init=None if init is None else str(Path(init).resolve()))
+    run = open_run(out, experiment="semmap_train", config=cfg, force=force, **params)
+    if force:
+        (run.path / CHECKPOINT).unlink(missing_ok=True)
+    t0 = time.perf_counter()
+    result = train_mapper(model, lambda epoch: train, val, run.path, seed=cfg.seed, stopping=stopping, lr=lr,
+                          progress=progress, key={"config": config_to_dict(cfg), **params})
+    save_mapper(model, run.artifact("model.pt"), result.best_epoch)
+    best = result.history[result.best_epoch - 1]
+    run.write_results([best], seconds=round(time.perf_counter() - t0, 1), **result.summary())
+    return {**best, **result.summary()}
 
 
 def _plot(episodes: list[Episode], preds: dict[str, list[np.ndarray]], observed: list[np.ndarray]) -> bytes:
@@ -188,7 +231,7 @@ def semmap_eval(model_path: str | os.PathLike, episodes_dir: str | os.PathLike, 
     """Score the model and EgoSemSeg on the episodes of ``episodes_dir`` (module docstring)."""
     model = load_mapper(model_path)
     episodes = load_episodes(episodes_dir)
-    _check_episodes(model, episodes, str(episodes_dir))
+    check_episodes(model, episodes, str(episodes_dir))
     run = open_run(out, experiment="semmap_eval", force=force, model=str(Path(model_path).resolve()),
                    episodes=str(Path(episodes_dir).resolve()))
     smnet, observed = zip(*(predict_semmap(model, ep) for ep in episodes))

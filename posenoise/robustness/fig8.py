@@ -37,6 +37,7 @@ from posenoise.robustness.plots import plot_fig8, plot_qualitative
 from posenoise.robustness.pose_sources import PoseSource
 from posenoise.robustness.stages import StageRunner
 from posenoise.runs import open_run
+from posenoise.training import Stopping
 
 __all__ = ["study_noise", "eval_sources", "stage_key", "memory_stage", "score_episodes", "summarise_fig8", "fig8"]
 
@@ -191,12 +192,12 @@ def fig8(runner: StageRunner, cfg: Config, *, train_tours: str, test_tours: str,
             se = max(1, st.semmap_epochs // 2) if tune else st.semmap_epochs
             qe = max(1, st.qa_epochs // 2) if tune else st.qa_epochs
             runner.run(sm, lambda d, cs=cs, m_stage=m_stage, se=se, init=sm_init: semmap_train(
-                cs, runner.path(m_stage), d, epochs=se, init=None if init is None else runner.path(init), force=True,
+                cs, runner.path(m_stage), d, stopping=Stopping(se, se), init=None if init is None else runner.path(init), force=True,
                 progress=progress),
                 key={"seed": s, "epochs": se, "init": sm_init, **_section_key(cfg, "memory")},
                 deps=[m_stage] + ([sm_init] if sm_init else []))
             runner.run(qa, lambda d, cs=cs, m_stage=m_stage, sm=sm, qe=qe, init=qa_init: qa_train(
-                cs, runner.path(m_stage), runner.path(sm), d, kind="lingunet", epochs=qe,
+                cs, runner.path(m_stage), runner.path(sm), d, kind="lingunet", stopping=Stopping(qe, qe),
                 init=None if init is None else runner.path(init), force=True, progress=progress),
                 key={"seed": s, "epochs": qe, "init": qa_init, **_section_key(cfg, "memory", "qa")},
                 deps=[m_stage, sm] + ([qa_init] if qa_init else []))

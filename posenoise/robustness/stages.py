@@ -29,9 +29,10 @@ from posenoise._io import atomic_write_text
 from posenoise.errors import PosenoiseError
 from posenoise.runs import to_jsonable
 
-__all__ = ["StageError", "StageRunner", "STAGE_FILE", "FAULT_ENV"]
+__all__ = ["StageError", "StageRunner", "STAGE_FILE", "STARTED_FILE", "FAULT_ENV"]
 
 STAGE_FILE = "stage.json"
+STARTED_FILE = "stage.started.json"  # a resumable stage's key, written when it starts
 STAGE_VERSION = 1
 FAULT_ENV = "POSENOISE_FAULT_AFTER"  # a stage name: SIGKILL the process after its work, before stage.json
 _SKIP_DIRS = ("frames",)  # render caches: not outputs
@@ -95,6 +96,13 @@ class StageRunner:
             return None
         return doc if isinstance(doc, dict) and doc.get("version") == STAGE_VERSION else None
 
+    @staticmethod
+    def _started(directory: Path) -> str | None:
+        try:
+            return json.loads((directory / STARTED_FILE).read_text()).get("key_hash")
+        except (OSError, ValueError, AttributeError):
+            return None
+
     def check(self, name: str, key_hash: str) -> str | None:
         """None if stage ``name`` is complete under ``key_hash``; else why not."""
         d = self.path(name)
@@ -130,8 +138,12 @@ class StageRunner:
                                                         ignore=shutil.ignore_patterns(*_SKIP_DIRS, STAGE_FILE)),
                         key={"source": str(src), "files": _digest(listing)})
 
-    def run(self, name: str, fn: Callable[[Path], Any], *, key: Any = None, deps: Sequence[str] = ()) -> Path:
-        """Run stage ``name`` unless it is complete under ``key`` and ``deps``; returns its directory."""
+    def run(self, name: str, fn: Callable[[Path], Any], *, key: Any = None, deps: Sequence[str] = (),
+            resumable: bool = False) -> Path:
+        """Run stage ``name`` unless it is complete under ``key`` and ``deps``; returns its directory.
+
+        With ``resumable``, an interrupted stage started under the same key keeps its directory and
+        ``fn`` runs again in it (a trainer continues from its checkpoint there)."""
         from posenoise import __version__
 
         full = {"stage": name, "version": __version__, "key": key, "deps": {d: self.digest(d) for d in deps}}
@@ -143,14 +155,20 @@ class StageRunner:
             self.log(f"[skip] {name}: complete ({doc.get('seconds', 0):.0f} s when it ran)")
             self.timings[name] = {"seconds": doc.get("seconds"), "skipped": True}
             return d
-        if d.exists():
-            self.log(f"[redo] {name}: {reason}")
-            shutil.rmtree(d)
+        if resumable and self._started(d) == key_hash and self._read(d) is None:
+            self.log(f"[resume] {name}: interrupted; continuing in {d}")
         else:
-            self.log(f"[run ] {name}")
-        d.mkdir(parents=True)
+            if d.exists():
+                self.log(f"[redo] {name}: {reason}")
+                shutil.rmtree(d)
+            else:
+                self.log(f"[run ] {name}")
+            d.mkdir(parents=True)
+            if resumable:
+                atomic_write_text(d / STARTED_FILE, json.dumps({"key_hash": key_hash}) + "\n")
         t0 = time.perf_counter()
         fn(d)
+        (d / STARTED_FILE).unlink(missing_ok=True)
         seconds = time.perf_counter() - t0
         if os.environ.get(FAULT_ENV) == name:  # fault injection for the resume tests
             os.kill(os.getpid(), signal.SIGKILL)

@@ -1,0 +1,39 @@
+# fig8: `make fig8` / `posenoise fig8 --profile fig8`, EMQA's Fig. 8 at the paper's geometry on a
+# 2-core laptop (the headline in at most 3 hours, the ablation a second run of about the same size).
+# The paper's geometry is kept: 2 cm cells, 5 m (250-cell) crops. What is scaled down, and why, is in
+# docs/fig8.md: frames, houses, tours and the memory / decoder / LingUNet widths.
+sim:
+  image_width: 96
+  image_height: 96
+memory:
+  cell_size_m: 0.02
+  feature_dim: 16
+  memory_dim: 16
+  decoder_width: 32
+ego:
+  image_width: 96
+  image_height: 96
+  train_frames: 6000
+  val_frames: 800
+  epochs: 10
+  batch_size: 16
+  houses: 20
+  base_width: 16
+  levels: 4
+  augment: true
+  schedule: onecycle
+qa:
+  hidden: 16
+  out_dim: 32
+  min_instance_pixels: 25  # a 5x5 patch of a 96x96 frame (as the quick profile)
+fig8:
+  crop_m: 5.0
+  features: learned
+  train_houses: 8
+  test_houses: 4
+  short_tours: 15
+  seeds: 5
+  ablation_seeds: 3
+  eval_draws: 3
+  patience: 3
+  max_epochs: 30

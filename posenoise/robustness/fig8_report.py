@@ -1,0 +1,225 @@
+"""``report.md`` of ``posenoise fig8``: the headline beside the paper, the outcome, convergence, ablation.
+
+Written from ``fig8/summary.json`` (:func:`posenoise.robustness.fig8_study.fig8_study`) with its
+figures: ``fig8/curves.png`` (every model's validation curve, its best epoch marked),
+``fig8/headline.png`` (GT/GT, GT/Noise1x, Noise1x/Noise1x per metric, short and full tours) and
+``fig8/ablation.png`` (the gain after retraining per ablation row, with its 95 % CI).
+"""
+
+from __future__ import annotations
+
+import csv
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from matplotlib.figure import Figure
+
+from posenoise._io import atomic_write_bytes, atomic_write_text
+from posenoise.figures import png_bytes
+from posenoise.paper import FIG8_METRICS, FIG8_TITLES
+
+__all__ = ["ablation_rows", "outcome", "render_fig8_report"]
+
+_CONDITIONS = ("GT/GT", "GT/Noise1x", "Noise1x/Noise1x")
+_FACTOR_LABELS = {"cells": "coarser cells", "oracle": "other features", "fixed_draw": "other training-noise protocol",
+                  "temporal": "LingUNet temporal channels toggled"}
+
+
+def _ms(s: dict[str, Any], scale: float = 100.0) -> str:
+    if s.get("mean") is None:
+        return "-"
+    return f"{scale * s['mean']:.1f}" + ("" if s.get("std") is None else f" ± {scale * s['std']:.1f}")
+
+
+def _ci(s: dict[str, Any]) -> str:
+    if s.get("mean") is None:
+        return "-"
+    if s.get("ci") is None:
+        return f"{s['mean']:+.1f}"
+    lo, hi = s["ci"]
+    return f"{s['mean']:+.1f} [{lo:+.1f}, {hi:+.1f}]" + (" *" if s["excludes_zero"] else "")
+
+
+def _describe(setup: dict[str, Any]) -> str:
+    return (f"{setup['cell_size_m'] * 100:g} cm cells, {setup['crop_cells']}-cell crops, {setup['features']} features, "
+            f"{setup['train_noise']} training noise, LingUNet{' + temporal' if setup['temporal'] else ''}, "
+            f"{len(setup['seeds'])} seeds")
+
+
+def ablation_rows(doc: dict[str, Any]) -> list[dict[str, Any]]:
+    """One row per (setup or regime or tours) variant: the base at each regime and on full tours, then
+    each factor setup at each regime (short tours), with its summary block per metric."""
+    rows = []
+    for name, entry in doc["setups"].items():
+        for key, block in entry["summary"].items():
+            tours, regime = key.split("/")
+            if name != "base" and tours != "short":
+                continue
+            label = "base" if name == "base" else f"{name} ({_FACTOR_LABELS.get(name, name)})"
+            rows.append({"row": f"{label}, {regime}, {tours} tours", "setup": name, "regime": regime, "tours": tours,
+                         "description": _describe(entry["setup"]), "block": block})
+    return rows
+
+
+def outcome(doc: dict[str, Any]) -> list[str]:
+    """Sentences stating, for the base setup, whether the recovery is positive with a CI excluding 0 on
+    all three metrics, and otherwise which ablation rows produce one."""
+    lines = []
+    base = doc["setups"].get("base")
+    if base is None:
+        return ["The headline (base setup) has not run yet."]
+    for key, block in base["summary"].items():
+        tours, regime = key.split("/")
+        ok = [m for m in FIG8_METRICS if block[m]["gain_pct"]["excludes_zero"] and block[m]["gain_pct"]["mean"] > 0]
+        if len(ok) == len(FIG8_METRICS):
+            lines.append(f"- {regime} on {tours} tours: retraining on Noise1x recovers on all three metrics, each 95 % CI "
+                         "above zero (the paper's direction).")
+        else:
+            parts = [f"{FIG8_TITLES[m].split(') ')[1]} {_ci(block[m]['gain_pct'])} %" for m in FIG8_METRICS]
+            lines.append(f"- {regime} on {tours} tours: no recovery distinguishable from zero on all three metrics "
+                         f"(gain after retraining: {'; '.join(parts)}).")
+    hits = [r for r in ablation_rows(doc) if r["setup"] != "base" and any(
+        r["block"][m]["gain_pct"]["excludes_zero"] and r["block"][m]["gain_pct"]["mean"] > 0 for m in FIG8_METRICS)]
+    for r in hits:
+        ms = [FIG8_TITLES[m] for m in FIG8_METRICS if r["block"][m]["gain_pct"]["excludes_zero"]
+              and r["block"][m]["gain_pct"]["mean"] > 0]
+        lines.append(f"- ablation row *{r['row']}* produces a recovery whose CI excludes zero on {', '.join(ms)}.")
+    if len(doc["setups"]) > 1 and not hits:
+        lines.append("- no ablation row produces a recovery whose 95 % CI excludes zero.")
+    return lines
+
+
+def _plot_curves(root: Path, stages: list[str]) -> bytes:
+    n = max(1, len(stages))
+    cols = min(4, n)
+    rows_n = (n + cols - 1) // cols
+    fig = Figure(figsize=(3.2 * cols, 2.4 * rows_n))
+    for i, stage in enumerate(stages):
+        ax = fig.add_subplot(rows_n, cols, i + 1)
+        with (root / stage / "log.csv").open() as f:
+            hist = list(csv.DictReader(f))
+        key = "val_miou" if "val_miou" in hist[0] else "val_iou"
+        y = [float(h[key]) for h in hist]
+        ax.plot(range(1, len(y) + 1), y, "-o", ms=2)
+        best = int(hist[-1]["best_epoch"])
+        ax.axvline(best, color="k", lw=0.6, ls=":")
+        ax.set_title(stage.replace("fig8/models/", ""), fontsize=6)
+        ax.set_xlabel("epoch", fontsize=6)
+        ax.set_ylabel(key, fontsize=6)
+        ax.tick_params(labelsize=5)
+    fig.tight_layout()
+    return png_bytes(fig, dpi=90)
+
+
+def _plot_headline(base: dict[str, Any]) -> bytes:
+    keys = list(base["summary"])
+    fig = Figure(figsize=(4 * len(FIG8_METRICS), 3.2))
+    for j, m in enumerate(FIG8_METRICS):
+        ax = fig.add_subplot(1, len(FIG8_METRICS), j + 1)
+        width = 0.8 / len(_CONDITIONS)
+        for c, cond in enumerate(_CONDITIONS):
+            mean = [100 * (base["summary"][k][m][cond]["mean"] or 0) for k in keys]
+            std = [100 * (base["summary"][k][m][cond]["std"] or 0) for k in keys]
+            ax.bar(np.arange(len(keys)) + c * width, mean, width, yerr=std, label=cond, capsize=2)
+        ax.set_xticks(np.arange(len(keys)) + width, [k.replace("/", "\n") for k in keys], fontsize=7)
+        ax.set_title(FIG8_TITLES[m], fontsize=9)
+        ax.set_ylabel("%")
+        if j == 0:
+            ax.legend(fontsize=7)
+    fig.tight_layout()
+    return png_bytes(fig, dpi=100)
+
+
+def _plot_ablation(rows: list[dict[str, Any]]) -> bytes:
+    fig = Figure(figsize=(4 * len(FIG8_METRICS), 0.35 * len(rows) + 1.5))
+    y = np.arange(len(rows))
+    for j, m in enumerate(FIG8_METRICS):
+        ax = fig.add_subplot(1, len(FIG8_METRICS), j + 1)
+        for i, r in enumerate(rows):
+            g = r["block"][m]["gain_pct"]
+            if g["mean"] is None:
+                continue
+            lo, hi = g["ci"] if g["ci"] else (g["mean"], g["mean"])
+            ax.errorbar(g["mean"], i, xerr=[[g["mean"] - lo], [hi - g["mean"]]], fmt="o", capsize=2,
+                        color="C0" if r["setup"] == "base" else "C1")
+        ax.axvline(0, color="k", lw=0.6)
+        paper = rows[0]["block"][m]["paper"]["gain_pct"] if rows else None
+        if paper is not None:
+            ax.axvline(paper, color="C2", lw=0.8, ls="--", label="paper")
+            ax.legend(fontsize=6)
+        ax.set_yticks(y, [r["row"] for r in rows] if j == 0 else [""] * len(rows), fontsize=6)
+        ax.invert_yaxis()
+        ax.set_xlabel("gain after retraining, % (95 % CI)", fontsize=7)
+        ax.set_title(FIG8_TITLES[m], fontsize=9)
+    fig.tight_layout()
+    return png_bytes(fig, dpi=100)
+
+
+def _headline_tables(base: dict[str, Any]) -> list[str]:
+    out = []
+    for key, block in base["summary"].items():
+        tours, regime = key.split("/")
+        out += [f"**{tours} tours, retrained {regime}** (seeds {', '.join(map(str, block[FIG8_METRICS[0]]['seeds']))})", "",
+                "| metric | GT/GT | GT/Noise1x | Noise1x/Noise1x | drop % [95 % CI] | paper drop % | "
+                "gain after retraining % [95 % CI] | paper gain % | share of the drop won back % |",
+                "|---|---|---|---|---|---|---|---|---|"]
+        for m in FIG8_METRICS:
+            b = block[m]
+            out.append(f"| {FIG8_TITLES[m]} | {_ms(b['GT/GT'])} | {_ms(b['GT/Noise1x'])} | {_ms(b['Noise1x/Noise1x'])} | "
+                       f"{_ci(b['drop_pct'])} | {b['paper']['drop_pct']:+.0f} | {_ci(b['gain_pct'])} | "
+                       f"{b['paper']['gain_pct']:+.0f} | {_ci(b['recovered_pct'])} |")
+        out.append("")
+    return out
+
+
+def _ablation_table(rows: list[dict[str, Any]]) -> list[str]:
+    out = ["| row | metric | GT/GT | GT/Noise1x | Noise1x/Noise1x | drop % [95 % CI] | gain % [95 % CI] |",
+           "|---|---|---|---|---|---|---|"]
+    for r in rows:
+        for m in FIG8_METRICS:
+            b = r["block"][m]
+            out.append(f"| {r['row']} | {FIG8_TITLES[m]} | {_ms(b['GT/GT'])} | {_ms(b['GT/Noise1x'])} | "
+                       f"{_ms(b['Noise1x/Noise1x'])} | {_ci(b['drop_pct'])} | {_ci(b['gain_pct'])} |")
+    return out
+
+
+def render_fig8_report(root: Path, doc: dict[str, Any]) -> str:
+    """Write ``report.md`` and the figures under ``root`` from the study's summary; returns the text."""
+    root = Path(root)
+    conv = doc.get("convergence", [])
+    lines = ["# EMQA Fig. 8 at the paper's geometry (posenoise fig8)", "",
+             f"Profile `{doc['config']['profile']}`, noise `{doc['config']['fig8']['noise']}` (Noise1x), "
+             f"{doc['config']['fig8']['eval_draws']} evaluation draws per held-out tour, early stopping with patience "
+             f"{doc['config']['fig8']['patience']} (at most {doc['config']['fig8']['max_epochs']} epochs). "
+             "A CI marked * excludes zero.", ""]
+    base = doc["setups"].get("base")
+    if base is not None:
+        lines += ["## Headline", "", f"Base setup: {_describe(base['setup'])}.", ""] + _headline_tables(base)
+        lines += ["![headline](fig8/headline.png)", ""]
+        atomic_write_bytes(root / "fig8" / "headline.png", _plot_headline(base))
+    lines += ["## Outcome", ""] + outcome(doc) + [""]
+    capped = [c["stage"] for c in conv if not c["converged"]]
+    lines += ["## Convergence", "",
+              f"{len(conv)} models; {len(conv) - len(capped)} converged (best validation score `patience` epochs old "
+              "when they stopped)" + (f"; at the epoch cap: {', '.join(capped)}." if capped else "; none at the epoch cap."),
+              "", "| model | best epoch | epochs run | converged | best val score |", "|---|---|---|---|---|"]
+    lines += [f"| {c['stage'].replace('fig8/models/', '')} | {c['best_epoch']} | {c['epochs']} | "
+              f"{'yes' if c['converged'] else 'no (cap)'} | {c['best_score']:.3f} |" for c in conv]
+    if conv:
+        atomic_write_bytes(root / "fig8" / "curves.png", _plot_curves(root, [c["stage"] for c in conv]))
+        lines += ["", "![learning curves](fig8/curves.png)", ""]
+    rows = ablation_rows(doc)
+    if len(doc["setups"]) > 1 or len(rows) > 1:
+        lines += ["## Ablation (one factor at a time from the base)", ""] + _ablation_table(rows)
+        atomic_write_bytes(root / "fig8" / "ablation.png", _plot_ablation(rows))
+        lines += ["", "![ablation](fig8/ablation.png)", ""]
+    timings = doc.get("timings", {})
+    total = sum(t.get("seconds") or 0 for t in timings.values())
+    lines += ["## Time", "", f"The stages took {total / 60:.1f} min in all as they ran (on the machine of "
+              f"`config.yaml`); {doc.get('seconds_this_run', 0):.0f} s this run.", "",
+              "| stage | seconds |", "|---|---|"] + [f"| {k} | {v.get('seconds') or 0:.0f} |" for k, v in timings.items()]
+    lines.append("")
+    text = "\n".join(lines) + "\n"
+    atomic_write_text(root / "report.md", text)
+    return text

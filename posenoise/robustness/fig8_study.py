@@ -1,0 +1,358 @@
+"""``posenoise fig8``: EMQA's Fig. 8 at the paper's geometry, and the ablation that says what decides it.
+
+EMQA (supplementary section 6.3) trains the memory and QA models on GT poses, scores them on
+Noise1x poses (a 39-43 % drop) and re-trains them "so that the model learns to adapt to its noisy
+inputs" (+6 % semantic map mIoU, +19 % SMNetDecoder, +10 % LingUNet IoU). The study, in stages under
+``out`` (:class:`~posenoise.robustness.stages.StageRunner`: finished stages are skipped, interrupted
+trainings resume from their last epoch):
+
+1. data: training and held-out houses and their tours (short tours too), and the egocentric
+   encoder (trained once, shared by every seed and setup);
+2. per setup (:mod:`posenoise.robustness.fig8_setups`) and seed, the models, each trained to
+   convergence (:func:`posenoise.training.fit`: early stopping on the validation houses, the best
+   epoch kept, the learning curve in ``log.csv``):
+
+       fig8/models/<geometry>/s<seed>/semmap_GT, lingunet_GT        on GT poses
+       fig8/models/<geometry>/<noise>/s<seed>/semmap_<regime>, ...  on Noise1x poses, per regime:
+                                                                     scratch, or finetune (from GT)
+
+   The validation of a noise-trained model uses one fixed Noise1x draw of the validation houses;
+3. per setup and seed, ``fig8/eval/<setup>/s<seed>``: every model on the held-out houses' short
+   tours (crops) and full tours (whole houses: the models are fully convolutional and run on the
+   whole map, no tiling), at GT poses and at ``eval_draws`` Noise1x draws (scores averaged over the
+   draws);
+4. ``fig8/summary.json`` and ``report.md``: the statistics of :func:`recovery_stats` per setup,
+   the tables beside the paper's percentages, the convergence of every model, the figures.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import time
+from pathlib import Path
+from typing import Any, Callable, Sequence
+
+import numpy as np
+from scipy import stats as sps
+
+from posenoise._io import atomic_write_text
+from posenoise.config import Config, config_to_dict, crop_cells_for
+from posenoise.datasets.jobs import make_scenes, make_tours
+from posenoise.emqa.ego_train import train_ego
+from posenoise.emqa.qa_train import load_qa_model, new_qa_model, save_qa_model, train_qa
+from posenoise.emqa.semmap_train import load_mapper, new_mapper, save_mapper, train_mapper
+from posenoise.errors import PosenoiseError
+from posenoise.noise.actuation import LoCoBotNoise
+from posenoise.paper import FIG8_METRICS, PAPER_FIG8
+from posenoise.robustness.fig8 import score_episodes
+from posenoise.robustness.fig8_report import render_fig8_report
+from posenoise.robustness.fig8_setups import Fig8Episodes, Fig8Setup, fig8_setups
+from posenoise.robustness.stages import StageRunner
+from posenoise.runs import open_run, to_jsonable
+from posenoise.training import Stopping
+
+__all__ = ["FIG8_PARTS", "check_fig8", "recovery_stats", "summarise_setup", "fig8_study"]
+
+FIG8_PARTS = ("headline", "ablation", "all")
+_CONFIG_SECTIONS = ("sim", "memory", "qa", "ego")
+
+
+def check_fig8(cfg: Config) -> None:
+    """Refuse a configuration the study cannot run, naming its key (:class:`ConfigError`)."""
+    from posenoise.config import ConfigError
+
+    crop_cells_for(cfg.fig8.crop_m, cfg.memory.cell_size_m, key="fig8.crop_m")
+    if "cells" in cfg.fig8.ablation_list():
+        crop_cells_for(cfg.fig8.crop_m, cfg.fig8.ablation_cell_size_m, key="fig8.ablation_cell_size_m")
+    try:
+        LoCoBotNoise.parse(cfg.fig8.noise)
+    except PosenoiseError as exc:
+        raise ConfigError(f"fig8.noise {cfg.fig8.noise!r}: {exc}") from None
+
+
+# --------------------------------------------------------------------------------------------
+# 1. data
+# --------------------------------------------------------------------------------------------
+
+
+def _data_stages(runner: StageRunner, cfg: Config, *, learned: bool, progress: bool) -> dict[str, str]:
+    """Training and held-out houses (seeds ``seed + 100`` and ``seed + 200``, as ``reproduce``), their
+    tours with ``fig8.short_tours`` short tours each, and the encoder when a setup uses it."""
+    f, spec = cfg.fig8, cfg.sim.action_spec
+    for split, count, seed in (("train", f.train_houses, cfg.seed + 100), ("test", f.test_houses, cfg.seed + 200)):
+        runner.run(f"data/scenes_{split}", lambda d, c=count, s=seed: make_scenes(c, s, d, force=True, progress=progress),
+                   key={"count": count, "seed": seed})
+        runner.run(f"data/tours_{split}", lambda d, sp=split: make_tours(
+            runner.path(f"data/scenes_{sp}"), d, spec=spec, seed=cfg.seed, short_count=f.short_tours, force=True,
+            progress=progress), key={"spec": spec, "seed": cfg.seed, "short_tours": f.short_tours},
+            deps=[f"data/scenes_{split}"])
+    out = {"train": "data/tours_train", "test": "data/tours_test"}
+    if learned:
+        runner.run("ego", lambda d: train_ego(cfg, d, force=True, progress=progress),
+                   key={"seed": cfg.seed, **{k: dataclasses.asdict(getattr(cfg, k)) for k in ("ego", "memory", "sim")}})
+        out["ego"] = "ego"
+    return out
+
+
+# --------------------------------------------------------------------------------------------
+# 2. models
+# --------------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class _Context:
+    runner: StageRunner
+    cfg: Config
+    data: dict[str, str]
+    episodes: Fig8Episodes
+    stopping: Stopping
+    progress: bool
+
+
+def _stage_key(ctx: _Context, setup: Fig8Setup, seed: int, what: str, **extra: Any) -> dict[str, Any]:
+    f = ctx.cfg.fig8
+    return {"what": what, "seed": seed, "cell_size_m": setup.cell_size_m, "crop_cells": setup.crop_cells,
+            "features": setup.features, "noise": f.noise, "patience": f.patience, "max_epochs": f.max_epochs,
+            "semmap_lr": f.semmap_lr, **{s: dataclasses.asdict(getattr(ctx.cfg, s)) for s in _CONFIG_SECTIONS}, **extra}
+
+
+def _data_deps(ctx: _Context, setup: Fig8Setup) -> list[str]:
+    return ["data/tours_train", "data/tours_test"] + (["ego"] if setup.features == "learned" else [])
+
+
+def _write_fit(d: Path, result, what: str) -> None:
+    best = result.history[result.best_epoch - 1]
+    doc = {"experiment": "fig8_train", "what": what, "rows": [best], **result.summary(),
+           "epochs": len(result.history)}
+    atomic_write_text(d / "results.json", json.dumps(to_jsonable(doc), indent=1) + "\n")
+
+
+def _mapper_stage(ctx: _Context, setup: Fig8Setup, seed: int, regime: str) -> str:
+    """Train one mapper: ``regime`` ``GT`` (on GT poses), ``scratch`` or ``finetune`` (on Noise1x)."""
+    runner, cfg, eps = ctx.runner, ctx.cfg, ctx.episodes
+    gt = f"fig8/models/{setup.geometry}/s{seed}/semmap_GT"
+    name = gt if regime == "GT" else f"fig8/models/{setup.noise_models}/s{seed}/semmap_{regime}"
+    init = gt if regime == "finetune" else None
+    key = _stage_key(ctx, setup, seed, f"semmap_{regime}", train_noise=setup.train_noise if regime != "GT" else None)
+
+    def make(d: Path) -> None:
+        views = eps.views(setup, "train")
+        tr, va = eps.split(views)
+        if regime == "GT":
+            gt_eps = eps.gt_episodes(setup, "train")
+            train_set = [gt_eps[i] for i in tr]
+            train, val = (lambda epoch: train_set), [gt_eps[i] for i in va]
+        else:
+            train = eps.train_draws(setup, seed, tr)
+            val = [eps.noisy(setup, "train", views[i], f"fig8_val_noise:{views[i].tour.tour_id}", seed) for i in va]
+        model = new_mapper(int(views[0].features.shape[1]), cfg.memory.memory_dim, cell_size_m=setup.cell_size_m,
+                           seed=seed, decoder_width=cfg.memory.decoder_width,
+                           init=None if init is None else runner.path(init))
+        result = train_mapper(model, train, val, d, seed=seed, stopping=ctx.stopping, lr=cfg.fig8.semmap_lr,
+                              progress=ctx.progress, key=to_jsonable(key))
+        save_mapper(model, d / "model.pt", result.best_epoch)
+        _write_fit(d, result, name)
+
+    runner.run(name, make, key=key, deps=_data_deps(ctx, setup) + ([init] if init else []), resumable=True)
+    return name
+
+
+def _lingunet_stage(ctx: _Context, setup: Fig8Setup, seed: int, regime: str, mapper: str) -> str:
+    """Train one LingUNet on ``mapper``'s memories (GT poses for ``GT``, else Noise1x)."""
+    runner, cfg, eps = ctx.runner, ctx.cfg, ctx.episodes
+    gt = f"fig8/models/{setup.geometry}/s{seed}/{setup.lingunet}_GT"
+    name = gt if regime == "GT" else f"fig8/models/{setup.noise_models}/s{seed}/{setup.lingunet}_{regime}"
+    init = gt if regime == "finetune" else None
+    key = _stage_key(ctx, setup, seed, f"{setup.lingunet}_{regime}", temporal=setup.temporal,
+                     train_noise=setup.train_noise if regime != "GT" else None)
+
+    def make(d: Path) -> None:
+        views = eps.views(setup, "train")
+        tr, va = eps.split(views)
+        if regime == "GT":
+            gt_eps = eps.gt_episodes(setup, "train")
+            train_set = [gt_eps[i] for i in tr]
+            train, val = (lambda epoch: train_set), [gt_eps[i] for i in va]
+        else:
+            train = eps.train_draws(setup, seed, tr)
+            val = [eps.noisy(setup, "train", views[i], f"fig8_val_noise:{views[i].tour.tour_id}", seed) for i in va]
+        m = load_mapper(runner.path(mapper))
+        segs = cfg.memory.temporal_segments
+        model = new_qa_model("lingunet", m.memory_dim, qa=cfg.qa, temporal=setup.temporal, segments=segs, seed=seed,
+                             cell_size_m=m.cell_size_m, init=None if init is None else runner.path(init))
+        result = train_qa(model, m, train, val, d, qa=cfg.qa, temporal=setup.temporal, segments=segs, seed=seed,
+                          kind="lingunet", stopping=ctx.stopping, progress=ctx.progress, key=to_jsonable(key))
+        save_qa_model(model, d / "model.pt", kind="lingunet", qa=cfg.qa, temporal=setup.temporal, segments=segs,
+                      memory_dim=m.memory_dim, cell_size_m=m.cell_size_m)
+        _write_fit(d, result, name)
+
+    runner.run(name, make, key=key, deps=_data_deps(ctx, setup) + [mapper] + ([init] if init else []), resumable=True)
+    return name
+
+
+def _models(ctx: _Context, setup: Fig8Setup, seed: int) -> dict[str, tuple[str, str]]:
+    """``{"GT" | "Noise1x-<regime>": (mapper stage, LingUNet stage)}`` of one seed, trained."""
+    out = {}
+    sm = _mapper_stage(ctx, setup, seed, "GT")
+    out["GT"] = (sm, _lingunet_stage(ctx, setup, seed, "GT", sm))
+    for regime in setup.regimes:
+        sm = _mapper_stage(ctx, setup, seed, regime)
+        out[f"Noise1x-{regime}"] = (sm, _lingunet_stage(ctx, setup, seed, regime, sm))
+    return out
+
+
+# --------------------------------------------------------------------------------------------
+# 3. evaluation
+# --------------------------------------------------------------------------------------------
+
+
+def _eval_stage(ctx: _Context, setup: Fig8Setup, seed: int, train: str, mapper: str, lingunet: str) -> str:
+    """Score one (mapper, LingUNet) pair on the held-out tours: ``fig8/eval/...`` beside its LingUNet's
+    ``fig8/models/...`` path, so setups that share the models share the evaluation."""
+    runner, eps, draws = ctx.runner, ctx.episodes, ctx.cfg.fig8.eval_draws
+    name = lingunet.replace("fig8/models/", "fig8/eval/", 1)
+
+    def make(d: Path) -> None:
+        m, (qa, rec) = load_mapper(runner.path(mapper)), load_qa_model(runner.path(lingunet), kind="lingunet")
+        rows = []
+        for tours in ("short", "full") if setup.full_tours else ("short",):
+            views = eps.views(setup, "test", tours)
+            conditions = [("GT", 0, lambda: eps.gt_episodes(setup, "test", tours))]
+            conditions += [("Noise1x", k, lambda k=k: [eps.noisy(setup, "test", v, f"fig8_eval_noise:{k}:{v.tour.tour_id}",
+                                                                 seed, tours) for v in views]) for k in range(draws)]
+            for ec, k, episodes in conditions:
+                scores, _ = score_episodes(m, qa, rec, episodes())
+                rows.append({"seed": seed, "tours": tours, "eval": ec, "draw": k, **scores})
+        run = open_run(d, experiment="fig8_eval", config=ctx.cfg, force=True, mapper=mapper, lingunet=lingunet, seed=seed)
+        run.write_results(rows)
+
+    key = {"seed": seed, "eval_draws": draws, "noise": ctx.cfg.fig8.noise, "full_tours": setup.full_tours,
+           "cell_size_m": setup.cell_size_m, "crop_cells": setup.crop_cells, "features": setup.features}
+    runner.run(name, make, key=key, deps=_data_deps(ctx, setup) + [mapper, lingunet])
+    return name
+
+
+def _evaluate(ctx: _Context, setup: Fig8Setup, seed: int, models: dict[str, tuple[str, str]]) -> list[dict]:
+    """The rows of every model of one seed, labelled with the setup and the training condition."""
+    rows = []
+    for train, (mapper, lingunet) in models.items():
+        d = ctx.runner.path(_eval_stage(ctx, setup, seed, train, mapper, lingunet))
+        rows += [{"setup": setup.name, "train": train, **r} for r in json.loads((d / "results.json").read_text())["rows"]]
+    return rows
+
+
+# --------------------------------------------------------------------------------------------
+# 4. statistics
+# --------------------------------------------------------------------------------------------
+
+
+def recovery_stats(values: Sequence[float], *, level: float = 0.95) -> dict[str, Any]:
+    """Mean, std (ddof 1) and the ``level`` confidence interval of the mean (Student's t on the
+    seed-paired values) of ``values``; ``excludes_zero`` says whether the interval leaves out 0."""
+    v = np.asarray([x for x in values if x is not None and np.isfinite(x)], np.float64)
+    if v.size == 0:
+        return {"mean": None, "std": None, "ci": None, "n": 0, "excludes_zero": False}
+    mean = float(v.mean())
+    if v.size < 2:
+        return {"mean": mean, "std": None, "ci": None, "n": 1, "excludes_zero": False}
+    std = float(v.std(ddof=1))
+    half = float(sps.t.ppf(0.5 + level / 2, v.size - 1) * std / np.sqrt(v.size))
+    lo, hi = mean - half, mean + half
+    return {"mean": mean, "std": std, "ci": [lo, hi], "n": int(v.size), "excludes_zero": bool(lo > 0 or hi < 0)}
+
+
+def _per_seed(rows: list[dict], tours: str, train: str, ev: str, metric: str) -> dict[int, float]:
+    out: dict[int, list[float]] = {}
+    for r in rows:
+        if r["tours"] == tours and r["train"] == train and r["eval"] == ev:
+            out.setdefault(r["seed"], []).append(r[metric])
+    return {s: float(np.mean(v)) for s, v in out.items()}  # the mean over the evaluation draws
+
+
+def summarise_setup(rows: list[dict], setup: Fig8Setup) -> dict[str, Any]:
+    """Per tours (short / full), regime and metric: GT/GT, GT/Noise1x, Noise1x/Noise1x (mean, std over
+    seeds), and from the seed-paired values the drop ``100 (GN - GG) / GG``, the gain after retraining
+    ``100 (NN - GN) / GN`` (EMQA's "% increase") and the share of the drop won back, each with its 95 % CI."""
+    out: dict[str, Any] = {}
+    for tours in sorted({r["tours"] for r in rows}, key=["short", "full"].index):
+        for regime in setup.regimes:
+            block = {}
+            for m in FIG8_METRICS:
+                gg, gn = _per_seed(rows, tours, "GT", "GT", m), _per_seed(rows, tours, "GT", "Noise1x", m)
+                nn = _per_seed(rows, tours, f"Noise1x-{regime}", "Noise1x", m)
+                ng = _per_seed(rows, tours, f"Noise1x-{regime}", "GT", m)
+                seeds = sorted(set(gg) & set(gn) & set(nn))
+                pct = lambda a, b: None if not b else 100.0 * (a - b) / b  # noqa: E731
+                block[m] = {
+                    "GT/GT": recovery_stats([gg[s] for s in seeds]), "GT/Noise1x": recovery_stats([gn[s] for s in seeds]),
+                    "Noise1x/Noise1x": recovery_stats([nn[s] for s in seeds]),
+                    "Noise1x/GT": recovery_stats([ng[s] for s in seeds if s in ng]),
+                    "drop_pct": recovery_stats([pct(gn[s], gg[s]) for s in seeds]),
+                    "gain_pct": recovery_stats([pct(nn[s], gn[s]) for s in seeds]),
+                    "recovered_pct": recovery_stats([None if gg[s] == gn[s] else 100.0 * (nn[s] - gn[s]) / (gg[s] - gn[s])
+                                                     for s in seeds]),
+                    "paper": PAPER_FIG8[m], "seeds": seeds}
+            out[f"{tours}/{regime}"] = block
+    return out
+
+
+def _convergence(runner: StageRunner, models: dict[str, list[str]]) -> list[dict[str, Any]]:
+    rows = []
+    for setup, stages in models.items():
+        for stage in stages:
+            doc = json.loads((runner.path(stage) / "results.json").read_text())
+            rows.append({"setup": setup, "stage": stage, "best_epoch": doc["best_epoch"], "epochs": doc["epochs"],
+                         "converged": doc["converged"], "best_score": doc["best_score"]})
+    return rows
+
+
+def fig8_study(cfg: Config, out: str | os.PathLike, *, part: str = "headline", progress: bool = False,
+               log: Callable[[str], None] = print) -> dict[str, Any]:
+    """Run ``part`` (``headline``, ``ablation`` or ``all``) of the study into ``out`` (module docstring)
+    and write ``fig8/summary.json`` and ``report.md`` from every setup finished so far; returns the summary."""
+    if part not in FIG8_PARTS:
+        raise PosenoiseError(f"`part` must be one of {', '.join(FIG8_PARTS)}. Got {part!r}", param="part")
+    check_fig8(cfg)
+    t0 = time.perf_counter()
+    runner = StageRunner(Path(out).resolve(), log=log)
+    setups = fig8_setups(cfg, part)
+    data = _data_stages(runner, cfg, learned=any(s.features == "learned" for s in setups), progress=progress)
+    eps = Fig8Episodes(cfg, {"train": runner.path(data["train"]), "test": runner.path(data["test"])},
+                       encoder_dir=runner.path(data["ego"]) if "ego" in data else None,
+                       cache_dir=runner.root / "cache" / "frames", progress=progress)
+    ctx = _Context(runner, cfg, data, eps, Stopping(cfg.fig8.patience, cfg.fig8.max_epochs), progress)
+    config_key = json.dumps(to_jsonable(config_to_dict(cfg)), sort_keys=True)
+    done = _load_summary(runner, config_key)
+    for setup in setups:
+        rows, trained = [], []
+        for seed in setup.seeds:
+            models = _models(ctx, setup, seed)
+            trained += [s for pair in models.values() for s in pair]
+            rows += _evaluate(ctx, setup, seed, models)
+        done["setups"][setup.name] = {"setup": dataclasses.asdict(setup), "summary": summarise_setup(rows, setup),
+                                      "rows": rows, "models": trained, "config_key": config_key}
+        log(f"[fig8] {setup.name}: done ({len(setup.seeds)} seeds)")
+    done["convergence"] = _convergence(runner, {k: v["models"] for k, v in done["setups"].items()})
+    done["config"] = config_to_dict(cfg)
+    done["timings"] = {**done.get("timings", {}), **runner.timings}
+    done["seconds_this_run"] = round(time.perf_counter() - t0, 1)
+    atomic_write_text(runner.root / "fig8" / "summary.json", json.dumps(to_jsonable(done), indent=1) + "\n")
+    render_fig8_report(runner.root, done)
+    log(f"[done] report: {runner.root / 'report.md'} ({done['seconds_this_run']:.0f} s this run)")
+    return done
+
+
+def _load_summary(runner: StageRunner, config_key: str) -> dict[str, Any]:
+    """The setups of earlier parts run under the same configuration (the ablation run after the
+    headline keeps the headline's; a setup of another configuration is dropped)."""
+    p = runner.root / "fig8" / "summary.json"
+    try:
+        doc = json.loads(p.read_text())
+    except (OSError, ValueError):
+        doc = None
+    if not isinstance(doc, dict) or not isinstance(doc.get("setups"), dict):
+        return {"setups": {}}
+    doc["setups"] = {k: v for k, v in doc["setups"].items() if isinstance(v, dict) and v.get("config_key") == config_key}
+    return doc

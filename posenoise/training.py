@@ -1,0 +1,147 @@
+"""Training to convergence: early stopping on a validation score, the best weights kept, resumption.
+
+:func:`fit` runs a trainer's epochs (``train_epoch(epoch)``, then ``validate()``) until the
+validation score has not improved by more than ``min_delta`` for ``patience`` epochs, or until
+``max_epochs``. A model counts as *converged* when training stopped that way: its best validation
+score was ``patience`` epochs old when it stopped. One that reached ``max_epochs`` first is reported
+as *at the cap* (``FitResult.converged`` is False), so a study can name it instead of hiding it.
+
+After every epoch ``checkpoint.pt`` (the model, the optimizer, the history and the best weights so
+far) is written atomically into the training's directory; a training that was stopped resumes from
+it and, since a trainer draws each epoch's randomness from that epoch's own seed stream, continues as
+if it had never stopped. When training ends the best weights are loaded into the model and the
+checkpoint is removed.
+"""
+
+from __future__ import annotations
+
+import io
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+import torch
+from torch import nn
+
+from posenoise._io import atomic_write_bytes
+from posenoise.errors import PosenoiseError
+
+__all__ = ["TrainingError", "Stopping", "FitResult", "CHECKPOINT", "fit"]
+
+CHECKPOINT = "checkpoint.pt"
+_FORMAT = "posenoise.fit.checkpoint"
+
+
+class TrainingError(PosenoiseError, ValueError):
+    """Stopping rules that cannot be used, or a checkpoint that cannot be resumed."""
+
+
+@dataclass(frozen=True)
+class Stopping:
+    """Early stopping: ``patience`` epochs without an improvement above ``min_delta``, at most ``max_epochs``."""
+
+    patience: int
+    max_epochs: int
+    min_delta: float = 0.0
+
+    def __post_init__(self) -> None:
+        for name in ("patience", "max_epochs"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise TrainingError(f"`{name}` must be an integer >= 1. Got {value!r}", param=name)
+        if not (math.isfinite(self.min_delta) and self.min_delta >= 0):
+            raise TrainingError(f"`min_delta` must be >= 0. Got {self.min_delta!r}", param="min_delta")
+
+
+@dataclass
+class FitResult:
+    """What :func:`fit` did: per-epoch ``history`` rows (with the ``score`` key), the best epoch and
+    score, the epoch it stopped after, whether it converged (stopped by patience, not by the cap)
+    and the epoch it resumed after (0: a fresh start)."""
+
+    history: list[dict[str, Any]]
+    best_epoch: int
+    best_score: float
+    stopped_epoch: int
+    converged: bool
+    resumed_from: int = 0
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    def summary(self) -> dict[str, Any]:
+        return {"best_epoch": self.best_epoch, "best_score": self.best_score, "stopped_epoch": self.stopped_epoch,
+                "converged": self.converged, "at_cap": not self.converged, "resumed_from": self.resumed_from}
+
+
+def _save(path: Path, state: dict[str, Any]) -> None:
+    buf = io.BytesIO()
+    torch.save(state, buf)
+    atomic_write_bytes(path, buf.getvalue())
+
+
+def _load(path: Path) -> dict[str, Any]:
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=False)
+    except Exception as exc:  # a truncated or foreign file: say which, and how to start over
+        raise TrainingError(f"{path}: not a readable training checkpoint ({type(exc).__name__}); remove it "
+                            "to train from the start") from None
+    if not isinstance(state, dict) or state.get("format") != _FORMAT:
+        raise TrainingError(f"{path}: not a posenoise training checkpoint; remove it to train from the start")
+    return state
+
+
+def _copy_state(model: nn.Module) -> dict[str, torch.Tensor]:
+    return {k: v.detach().clone() for k, v in model.state_dict().items()}
+
+
+def fit(model: nn.Module, optimizer: torch.optim.Optimizer, *, stopping: Stopping,
+        train_epoch: Callable[[int], dict[str, Any]], validate: Callable[[], dict[str, Any]], score: str,
+        directory: str | Path, on_epoch: Callable[[list[dict[str, Any]]], None] | None = None,
+        resume: bool = True, key: Any = None) -> FitResult:
+    """Train ``model`` to convergence (module docstring).
+
+    Args:
+        train_epoch: runs epoch ``e`` (0-based) and returns its row (e.g. ``{"train_loss": ...}``).
+        validate: scores the model (eval mode is the callee's business) and returns a row holding
+            ``score`` (higher is better).
+        score: the key of ``validate``'s row that decides.
+        directory: where ``checkpoint.pt`` lives while training runs.
+        on_epoch: called with the history after every epoch (write the learning curve there).
+        resume: continue from ``checkpoint.pt`` when there is one.
+        key: what identifies this training (its settings); a checkpoint written under another key
+            is refused, naming the file, rather than continued.
+    """
+    ckpt = Path(directory) / CHECKPOINT
+    history: list[dict[str, Any]] = []
+    best_epoch, best_score, best_state, start = 0, -math.inf, _copy_state(model), 0
+    if resume and ckpt.is_file():
+        state = _load(ckpt)
+        if state.get("key") != key:
+            raise TrainingError(f"{ckpt}: the checkpoint of another training (other settings or data); remove it, "
+                                "or start over with `force`")
+        model.load_state_dict(state["model"])
+        optimizer.load_state_dict(state["optimizer"])
+        history, best_epoch, best_score, best_state = (state["history"], state["best_epoch"], state["best_score"],
+                                                       state["best_state"])
+        start = len(history)
+    resumed_from = start
+    epoch = start
+    while epoch < stopping.max_epochs and not (best_epoch and epoch - best_epoch >= stopping.patience):
+        row = {"epoch": epoch + 1, **train_epoch(epoch)}
+        row.update(validate())
+        value = float(row[score])
+        if not math.isfinite(value):
+            raise TrainingError(f"the validation {score} of epoch {epoch + 1} is {value}: the training diverged")
+        if value > best_score + stopping.min_delta or not best_epoch:
+            best_epoch, best_score, best_state = epoch + 1, value, _copy_state(model)
+        row["best_epoch"] = best_epoch
+        history.append(row)
+        epoch += 1
+        _save(ckpt, {"format": _FORMAT, "key": key, "model": model.state_dict(), "optimizer": optimizer.state_dict(),
+                     "history": history, "best_epoch": best_epoch, "best_score": best_score, "best_state": best_state})
+        if on_epoch is not None:
+            on_epoch(history)
+    converged = bool(best_epoch) and epoch - best_epoch >= stopping.patience
+    model.load_state_dict(best_state)
+    ckpt.unlink(missing_ok=True)
+    return FitResult(history, best_epoch, best_score, epoch, converged, resumed_from)

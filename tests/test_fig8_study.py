@@ -1,0 +1,125 @@
+"""The Fig. 8 study (posenoise fig8): its setups, the fresh-noise training path, the statistics, bad input."""
+
+from __future__ import annotations
+
+import dataclasses
+import statistics
+
+import numpy as np
+import pytest
+
+from posenoise.cli import main
+from posenoise.config import ConfigError, load_config
+from posenoise.datasets.jobs import make_scenes, make_tours
+from posenoise.robustness.fig8_setups import Fig8Episodes, base_setup, fig8_setups
+from posenoise.robustness.fig8_study import check_fig8, recovery_stats, summarise_setup
+
+SMOKE = load_config("smoke")
+
+
+@pytest.fixture(scope="module")
+def tours(tmp_path_factory):
+    root = tmp_path_factory.mktemp("fig8")
+    for split, count, seed in (("train", 3, 100), ("test", 1, 200)):
+        make_scenes(count, seed, root / f"scenes_{split}", progress=False)
+        make_tours(root / f"scenes_{split}", root / f"tours_{split}", seed=0, short_count=2, progress=False)
+    return {"train": root / "tours_train", "test": root / "tours_test", "cache": root / "cache"}
+
+
+def _episodes(tours) -> Fig8Episodes:
+    return Fig8Episodes(SMOKE, {"train": tours["train"], "test": tours["test"]}, encoder_dir=None,
+                        cache_dir=tours["cache"])
+
+
+def test_each_ablation_setup_changes_one_factor_of_the_base():
+    cfg = load_config("fig8")
+    base = base_setup(cfg)
+    assert (base.cell_size_m, base.crop_cells, base.features, base.train_noise) == (0.02, 250, "learned", "fresh")
+    assert base.regimes == ("scratch", "finetune") and len(base.seeds) == 5
+    fields = [f.name for f in dataclasses.fields(base) if f.name not in ("name", "seeds")]
+    for s in fig8_setups(cfg, "ablation"):
+        changed = {f for f in fields if getattr(s, f) != getattr(base, f)}
+        assert changed == ({"cell_size_m", "crop_cells"} if s.name == "cells" else {
+            "oracle": {"features"}, "fixed_draw": {"train_noise"}, "temporal": {"temporal"}}[s.name]), s.name
+        assert len(s.seeds) == 3
+    cells = next(s for s in fig8_setups(cfg, "ablation") if s.name == "cells")
+    assert (cells.cell_size_m, cells.crop_cells) == (0.05, 100)  # the same 5 m crop
+
+
+def test_fresh_noise_draws_differ_between_epochs_and_replay_with_the_seed(tours):
+    setup = dataclasses.replace(base_setup(SMOKE), features="oracle")
+    eps = _episodes(tours)
+    tr, va = eps.split(eps.views(setup, "train"))
+    assert tr and va and not {eps.views(setup, "train")[i].tour.scene_id for i in tr} & {
+        eps.views(setup, "train")[i].tour.scene_id for i in va}
+    draws = eps.train_draws(setup, 0, tr)
+    e0, e1 = draws(0), draws(1)
+    pos = lambda e: e.projection.cell.numpy()  # noqa: E731  (where the frames were placed)
+    assert all(a.tour_id == b.tour_id for a, b in zip(e0, e1))
+    assert any(not np.array_equal(pos(a), pos(b)) for a, b in zip(e0, e1))
+    assert all(a.pose_rmse_m > 0 for a in e0)
+    again = _episodes(tours).train_draws(setup, 0, tr)(1)  # a new process would do the same
+    assert all(np.array_equal(pos(a), pos(b)) and a.pose_rmse_m == b.pose_rmse_m for a, b in zip(e1, again))
+    other_seed = eps.train_draws(setup, 1, tr)(1)
+    assert any(a.pose_rmse_m != b.pose_rmse_m for a, b in zip(e1, other_seed))
+    fixed = eps.train_draws(dataclasses.replace(setup, train_noise="fixed"), 0, tr)
+    assert all(np.array_equal(pos(a), pos(b)) for a, b in zip(fixed(0), fixed(3)))
+    assert all(np.array_equal(pos(a), pos(b)) for a, b in zip(fixed(0), e0))  # fixed = epoch 0's draw
+
+
+def test_gt_episodes_match_the_noise_free_placement(tours):
+    setup = dataclasses.replace(base_setup(SMOKE), features="oracle")
+    eps = _episodes(tours)
+    gt = eps.gt_episodes(setup, "test", "full")
+    assert len(gt) == 1 and gt[0].pose_rmse_m == 0.0 and gt[0].map_frame.shape != (32, 32)  # the whole house
+    short = eps.gt_episodes(setup, "test", "short")
+    assert all(e.map_frame.shape == (32, 32) for e in short)
+
+
+def test_recovery_stats_against_the_t_interval():
+    v = [1.0, 2.0, 4.0, 3.5, 2.5]
+    s = recovery_stats(v)
+    half = 2.7764451051977987 * statistics.stdev(v) / np.sqrt(5)  # t(0.975, 4)
+    assert s["mean"] == pytest.approx(2.6) and s["std"] == pytest.approx(statistics.stdev(v))
+    assert s["ci"] == pytest.approx([2.6 - half, 2.6 + half]) and s["excludes_zero"]
+    assert not recovery_stats([-1.0, 1.0, 0.5])["excludes_zero"]
+    assert recovery_stats([3.0])["ci"] is None and recovery_stats([])["n"] == 0
+
+
+def test_summary_pairs_the_seeds():
+    setup = dataclasses.replace(base_setup(SMOKE), regimes=("scratch",), seeds=(0, 1))
+    rows = []
+    for seed, (gg, gn, nn) in enumerate([(0.8, 0.4, 0.5), (0.6, 0.3, 0.45)]):
+        for train, ev, v in (("GT", "GT", gg), ("GT", "Noise1x", gn), ("Noise1x-scratch", "Noise1x", nn),
+                             ("Noise1x-scratch", "GT", gg)):
+            for draw in range(2):  # two draws that average to v
+                d = 0.01 if draw else -0.01
+                rows.append({"seed": seed, "tours": "short", "train": train, "eval": ev, "draw": draw,
+                             **{m: v + (d if ev == "Noise1x" else 0) for m in ("semmap_miou", "smnetdecoder_iou",
+                                                                              "lingunet_iou")}})
+    b = summarise_setup(rows, setup)["short/scratch"]["semmap_miou"]
+    assert b["drop_pct"]["mean"] == pytest.approx(-50.0)
+    assert b["gain_pct"]["mean"] == pytest.approx((25.0 + 50.0) / 2)
+    assert b["recovered_pct"]["mean"] == pytest.approx((25.0 + 50.0) / 2)
+    assert b["GT/Noise1x"]["mean"] == pytest.approx(0.35) and b["seeds"] == [0, 1]
+
+
+@pytest.mark.parametrize("override, key", [
+    ("fig8.crop_m=3.25", "fig8.crop_m"),
+    ("fig8.ablation_cell_size_m=0.3", "fig8.ablation_cell_size_m"),
+    ("fig8.eval_draws=0", "fig8.eval_draws"),
+    ("fig8.patience=0", "fig8.patience"),
+])
+def test_bad_study_configs_exit_2_with_one_line_naming_the_key(tmp_path, capsys, override, key):
+    out = tmp_path / "study"
+    assert main(["fig8", "--profile", "smoke", "--set", override, "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and key in err and err.startswith("posenoise: error:")
+    assert not out.exists()
+
+
+def test_check_fig8_accepts_the_profiles():
+    for profile in ("smoke", "quick", "fig8", "paper"):
+        check_fig8(load_config(profile))
+    with pytest.raises(ConfigError, match="fig8.noise"):
+        check_fig8(load_config("smoke", overrides=["fig8.noise=NOPE"]))

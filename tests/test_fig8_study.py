@@ -123,3 +123,37 @@ def test_check_fig8_accepts_the_profiles():
         check_fig8(load_config(profile))
     with pytest.raises(ConfigError, match="fig8.noise"):
         check_fig8(load_config("smoke", overrides=["fig8.noise=NOPE"]))
+
+
+def test_the_smoke_study_runs_both_parts_writes_the_report_and_resumes(tmp_path):
+    from posenoise.robustness.fig8_study import fig8_study
+
+    cfg = load_config("smoke", overrides=["fig8.ablation=cells,fixed_draw", "fig8.max_epochs=1", "fig8.eval_draws=1",
+                                          "fig8.full_tours=false"])
+    log: list[str] = []
+    doc = fig8_study(cfg, tmp_path, part="all", log=log.append)
+    assert set(doc["setups"]) == {"base", "cells", "fixed_draw"}
+    base = doc["setups"]["base"]["summary"]
+    assert set(base) == {"short/scratch", "short/finetune"}
+    assert base["short/scratch"]["lingunet_iou"]["seeds"] == [0, 1]
+    report = (tmp_path / "report.md").read_text()
+    for heading in ("## Headline", "## Outcome", "## Convergence", "## Ablation", "## Time"):
+        assert heading in report
+    for png in ("headline", "curves", "ablation"):
+        assert (tmp_path / "fig8" / f"{png}.png").stat().st_size > 1000
+    # every model is listed with its convergence; with one epoch each is at the cap, and named
+    # per seed: base 6 models (GT, scratch, finetune x mapper, LingUNet), cells 6, fixed_draw 4 (the GT ones shared)
+    assert len(doc["convergence"]) == 2 * (6 + 6 + 4)
+    assert all(not c["converged"] for c in doc["convergence"]) and "at the epoch cap:" in report
+    # the fixed-draw setup shares the base's GT models and their evaluation
+    assert not any("fixed_draw" in line and "_GT" in line for line in log if line.startswith("[run"))
+    again: list[str] = []
+    fig8_study(cfg, tmp_path, part="ablation", log=again.append)
+    assert not [line for line in again if line.startswith(("[run", "[redo", "[resume"))]
+    assert set(json_load(tmp_path / "fig8" / "summary.json")["setups"]) == {"base", "cells", "fixed_draw"}
+
+
+def json_load(path):
+    import json
+
+    return json.loads(path.read_text())

@@ -1,7 +1,8 @@
 """``report.md`` of ``posenoise fig8``: the headline beside the paper, the outcome, convergence, ablation.
 
 Written from ``fig8/summary.json`` (:func:`posenoise.robustness.fig8_study.fig8_study`) with its
-figures: ``fig8/curves.png`` (every model's validation curve, its best epoch marked),
+figures: ``fig8/curves.png`` (every model's validation curve, a panel per model and a line per seed, the
+best epochs marked),
 ``fig8/headline.png`` (GT/GT, GT/Noise1x, Noise1x/Noise1x per metric, short and full tours) and
 ``fig8/ablation.png`` (the gain after retraining per ablation row, with its 95 % CI).
 """
@@ -91,24 +92,31 @@ def outcome(doc: dict[str, Any]) -> list[str]:
 
 
 def _plot_curves(root: Path, stages: list[str]) -> bytes:
-    n = max(1, len(stages))
-    cols = min(4, n)
+    """One panel per model (its stage path without the seed), one line per seed; the best epochs marked."""
+    import re
+
+    groups: dict[str, list[str]] = {}
+    for stage in stages:
+        groups.setdefault(re.sub(r"/s\d+/", "/", stage.replace("fig8/models/", "")), []).append(stage)
+    n = max(1, len(groups))
+    cols = min(3, n)
     rows_n = (n + cols - 1) // cols
-    fig = Figure(figsize=(3.2 * cols, 2.4 * rows_n))
-    for i, stage in enumerate(stages):
+    fig = Figure(figsize=(3.6 * cols, 2.5 * rows_n))
+    fig.subplots_adjust(left=0.08, right=0.98, bottom=0.08, top=0.92, wspace=0.3, hspace=0.6)
+    for i, (title, members) in enumerate(groups.items()):
         ax = fig.add_subplot(rows_n, cols, i + 1)
-        with (root / stage / "log.csv").open() as f:
-            hist = list(csv.DictReader(f))
-        key = "val_miou" if "val_miou" in hist[0] else "val_iou"
-        y = [float(h[key]) for h in hist]
-        ax.plot(range(1, len(y) + 1), y, "-o", ms=2)
-        best = int(hist[-1]["best_epoch"])
-        ax.axvline(best, color="k", lw=0.6, ls=":")
-        ax.set_title(stage.replace("fig8/models/", ""), fontsize=6)
+        for k, stage in enumerate(members):
+            with (root / stage / "log.csv").open() as f:
+                hist = list(csv.DictReader(f))
+            key = "val_miou" if "val_miou" in hist[0] else "val_iou"
+            y = [float(h[key]) for h in hist]
+            best = int(hist[-1]["best_epoch"])
+            ax.plot(range(1, len(y) + 1), y, "-", lw=0.8, color=f"C{k % 10}")
+            ax.plot([best], [y[best - 1]], "o", ms=3, color=f"C{k % 10}")
+        ax.set_title(f"{title} ({len(members)} seeds)", fontsize=6)
         ax.set_xlabel("epoch", fontsize=6)
         ax.set_ylabel(key, fontsize=6)
         ax.tick_params(labelsize=5)
-    fig.tight_layout()
     return png_bytes(fig, dpi=90)
 
 

@@ -299,9 +299,12 @@ def summarise_setup(rows: list[dict], setup: Fig8Setup) -> dict[str, Any]:
 
 
 def _convergence(runner: StageRunner, models: dict[str, list[str]]) -> list[dict[str, Any]]:
-    rows = []
+    rows, seen = [], set()
     for setup, stages in models.items():
         for stage in stages:
+            if stage in seen:  # a model shared by setups (the GT models of fixed_draw, ...) is listed once
+                continue
+            seen.add(stage)
             doc = json.loads((runner.path(stage) / "results.json").read_text())
             rows.append({"setup": setup, "stage": stage, "best_epoch": doc["best_epoch"], "epochs": doc["epochs"],
                          "converged": doc["converged"], "best_score": doc["best_score"]})

@@ -245,7 +245,8 @@ class Fig8Config:
     all epochs. Evaluation averages ``eval_draws`` fixed Noise1x draws per held-out tour. ``regimes``:
     ``scratch`` (new models trained on Noise1x) and ``finetune`` (the GT-trained ones trained further
     on Noise1x; for LingUNet both the mapper and LingUNet, as EMQA writes). Every training stops
-    ``patience`` epochs after its best validation score, at most ``max_epochs``. ``ablation``: the
+    ``patience`` epochs after its best validation score, at most ``max_epochs``; with ``lr_patience``
+    its learning rate is multiplied by ``lr_factor`` after that many epochs without a better score. ``ablation``: the
     one-factor changes of the second part (``cells``: ``ablation_cell_size_m`` cells, the same
     ``crop_m``; ``oracle``; ``fixed_draw``; ``temporal``: LingUNet with the temporal channels), each
     over ``ablation_seeds`` seeds.
@@ -266,6 +267,8 @@ class Fig8Config:
     temporal: bool = False
     patience: int = 3
     max_epochs: int = 50
+    lr_patience: int = 0  # 0: a constant learning rate; else reduce it by lr_factor after this many flat epochs
+    lr_factor: float = 0.5
     semmap_lr: float = 1e-3
     ablation: str = "cells,oracle,fixed_draw,temporal"
     ablation_seeds: int = 3
@@ -276,6 +279,9 @@ class Fig8Config:
             if getattr(self, name) < 1:
                 raise ConfigError(f"fig8.{name} must be >= 1. Got {getattr(self, name)}")
         _positive(self, "crop_m", "train_houses", "test_houses", "short_tours", "semmap_lr", "ablation_cell_size_m")
+        if self.lr_patience < 0 or not 0 < self.lr_factor < 1:
+            raise ConfigError(f"fig8.lr_patience must be >= 0 and fig8.lr_factor in (0, 1). Got {self.lr_patience}, "
+                              f"{self.lr_factor}")
         if self.train_houses < 2:
             raise ConfigError(f"fig8.train_houses must be >= 2 (train and val are different houses). Got {self.train_houses}")
         if self.features not in ("oracle", "learned"):

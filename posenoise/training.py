@@ -2,7 +2,7 @@
 
 :func:`fit` runs a trainer's epochs (``train_epoch(epoch)``, then ``validate()``) until the
 validation score has not improved by more than ``min_delta`` for ``patience`` epochs, or until
-``max_epochs``. A model counts as *converged* when training stopped that way: its best validation
+``max_epochs``; optionally the learning rate is reduced on the way (``Stopping.lr_patience``). A model counts as *converged* when training stopped that way: its best validation
 score was ``patience`` epochs old when it stopped. One that reached ``max_epochs`` first is reported
 as *at the cap* (``FitResult.converged`` is False), so a study can name it instead of hiding it.
 
@@ -39,11 +39,17 @@ class TrainingError(PosenoiseError, ValueError):
 
 @dataclass(frozen=True)
 class Stopping:
-    """Early stopping: ``patience`` epochs without an improvement above ``min_delta``, at most ``max_epochs``."""
+    """Early stopping: ``patience`` epochs without an improvement above ``min_delta``, at most
+    ``max_epochs``. With ``lr_patience`` (0: never), the learning rate of every parameter group is
+    multiplied by ``lr_factor`` each time ``lr_patience`` epochs pass without an improvement (and
+    ``lr_patience`` since the last reduction): a noisy plateau gets smaller steps before it ends
+    the training."""
 
     patience: int
     max_epochs: int
     min_delta: float = 0.0
+    lr_patience: int = 0
+    lr_factor: float = 0.5
 
     def __post_init__(self) -> None:
         for name in ("patience", "max_epochs"):
@@ -52,6 +58,10 @@ class Stopping:
                 raise TrainingError(f"`{name}` must be an integer >= 1. Got {value!r}", param=name)
         if not (math.isfinite(self.min_delta) and self.min_delta >= 0):
             raise TrainingError(f"`min_delta` must be >= 0. Got {self.min_delta!r}", param="min_delta")
+        if isinstance(self.lr_patience, bool) or not isinstance(self.lr_patience, int) or self.lr_patience < 0:
+            raise TrainingError(f"`lr_patience` must be an integer >= 0. Got {self.lr_patience!r}", param="lr_patience")
+        if not 0 < self.lr_factor < 1:
+            raise TrainingError(f"`lr_factor` must lie in (0, 1). Got {self.lr_factor!r}", param="lr_factor")
 
 
 @dataclass
@@ -126,17 +136,22 @@ def fit(model: nn.Module, optimizer: torch.optim.Optimizer, *, stopping: Stoppin
         start = len(history)
     resumed_from = start
     epoch = start
+    reduced = history[-1].get("lr_reduced_at", 0) if history else 0
     while epoch < stopping.max_epochs and not (best_epoch and epoch - best_epoch >= stopping.patience):
-        row = {"epoch": epoch + 1, **train_epoch(epoch)}
+        row = {"epoch": epoch + 1, "lr": optimizer.param_groups[0]["lr"], **train_epoch(epoch)}
         row.update(validate())
         value = float(row[score])
         if not math.isfinite(value):
             raise TrainingError(f"the validation {score} of epoch {epoch + 1} is {value}: the training diverged")
         if value > best_score + stopping.min_delta or not best_epoch:
             best_epoch, best_score, best_state = epoch + 1, value, _copy_state(model)
-        row["best_epoch"] = best_epoch
-        history.append(row)
         epoch += 1
+        if stopping.lr_patience and epoch - max(best_epoch, reduced) >= stopping.lr_patience:
+            for group in optimizer.param_groups:
+                group["lr"] *= stopping.lr_factor
+            reduced = epoch
+        row.update(best_epoch=best_epoch, lr_reduced_at=reduced)
+        history.append(row)
         _save(ckpt, {"format": _FORMAT, "key": key, "model": model.state_dict(), "optimizer": optimizer.state_dict(),
                      "history": history, "best_epoch": best_epoch, "best_score": best_score, "best_state": best_state})
         if on_epoch is not None:

@@ -24,7 +24,7 @@ KEYS = ("method", "ate_rmse", "rpe_trans", "rpe_rot_deg", "end_rot_err_deg")
 def _models(root, hw=(32, 32)):
     from posenoise.emqa.features import EgoEncoder, save_ego_model
     from posenoise.emqa.semmap import SemanticMapper
-    from posenoise.emqa.semmap_train import _save
+    from posenoise.emqa.semmap_train import save_mapper
     from posenoise.vo.checkpoints import save_model
     from posenoise.vo.model import VOModel
 
@@ -32,7 +32,7 @@ def _models(root, hw=(32, 32)):
     for a in ("forward", "left", "right"):
         save_model(VOModel(hw), root / "vo" / a / "model.pt", action=a, spec="emqa")
     save_ego_model(EgoEncoder(8, base_width=8), root / "ego" / "model.pt", image_hw=hw, epochs=0)
-    _save(SemanticMapper(8, 8, update="mean", cell_size_m=0.02), root / "mapper" / "model.pt", 0)
+    save_mapper(SemanticMapper(8, 8, update="mean", cell_size_m=0.02), root / "mapper" / "model.pt", 0)
     return root
 
 

@@ -59,6 +59,19 @@ def test_min_delta_counts_small_gains_as_a_plateau(tmp_path):
     assert (r.best_epoch, r.stopped_epoch) == (1, 3)
 
 
+def test_the_learning_rate_is_reduced_on_a_plateau(tmp_path):
+    s = _Scripted([0.1, 0.5, 0.4, 0.4, 0.4, 0.45, 0.3, 0.2])
+    r = s.fit(tmp_path, Stopping(patience=5, max_epochs=20, lr_patience=2, lr_factor=0.5))
+    assert [h["lr"] for h in r.history] == pytest.approx([0.1, 0.1, 0.1, 0.1, 0.05, 0.05, 0.025])
+    assert (r.best_epoch, r.stopped_epoch) == (2, 7)
+    assert s.opt.param_groups[0]["lr"] == pytest.approx(0.025)
+    cut = _Scripted([0.1, 0.5, 0.4, 0.4, 0.4, 0.45, 0.3, 0.2], fail_at=5)  # stopped after the first reduction
+    with pytest.raises(KeyboardInterrupt):
+        cut.fit(tmp_path / "cut", Stopping(patience=5, max_epochs=20, lr_patience=2))
+    again = _Scripted([0.1, 0.5, 0.4, 0.4, 0.4, 0.45, 0.3, 0.2])
+    assert again.fit(tmp_path / "cut", Stopping(patience=5, max_epochs=20, lr_patience=2)).history == r.history
+
+
 def test_an_interrupted_training_resumes_from_its_checkpoint(tmp_path):
     scores = [0.1, 0.3, 0.5, 0.4, 0.45, 0.5, 0.2]
     whole = _Scripted(scores).fit(tmp_path / "whole", Stopping(3, 20))
@@ -86,7 +99,9 @@ def test_a_checkpoint_of_another_training_is_refused(tmp_path):
 
 @pytest.mark.parametrize("kw, name", [({"patience": 0, "max_epochs": 3}, "patience"),
                                       ({"patience": 2, "max_epochs": 0}, "max_epochs"),
-                                      ({"patience": 2, "max_epochs": 3, "min_delta": -1.0}, "min_delta")])
+                                      ({"patience": 2, "max_epochs": 3, "min_delta": -1.0}, "min_delta"),
+                                      ({"patience": 2, "max_epochs": 3, "lr_patience": -1}, "lr_patience"),
+                                      ({"patience": 2, "max_epochs": 3, "lr_factor": 1.0}, "lr_factor")])
 def test_bad_stopping_rules_name_the_parameter(kw, name):
     with pytest.raises(TrainingError) as e:
         Stopping(**kw)

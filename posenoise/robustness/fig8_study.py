@@ -90,8 +90,10 @@ def _data_stages(runner: StageRunner, cfg: Config, *, learned: bool, progress: b
             deps=[f"data/scenes_{split}"])
     out = {"train": "data/tours_train", "test": "data/tours_test"}
     if learned:
+        # the encoder depends on its own section, the camera and the feature width only
         runner.run("ego", lambda d: train_ego(cfg, d, force=True, progress=progress),
-                   key={"seed": cfg.seed, **{k: dataclasses.asdict(getattr(cfg, k)) for k in ("ego", "memory", "sim")}})
+                   key={"seed": cfg.seed, "ego": dataclasses.asdict(cfg.ego), "sim": dataclasses.asdict(cfg.sim),
+                        "feature_dim": cfg.memory.feature_dim})
         out["ego"] = "ego"
     return out
 
@@ -115,6 +117,7 @@ def _stage_key(ctx: _Context, setup: Fig8Setup, seed: int, what: str, **extra: A
     f = ctx.cfg.fig8
     return {"what": what, "seed": seed, "cell_size_m": setup.cell_size_m, "crop_cells": setup.crop_cells,
             "features": setup.features, "noise": f.noise, "patience": f.patience, "max_epochs": f.max_epochs,
+            "lr_patience": f.lr_patience, "lr_factor": f.lr_factor,
             "semmap_lr": f.semmap_lr, **{s: dataclasses.asdict(getattr(ctx.cfg, s)) for s in _CONFIG_SECTIONS}, **extra}
 
 
@@ -129,6 +132,20 @@ def _write_fit(d: Path, result, what: str) -> None:
     atomic_write_text(d / "results.json", json.dumps(to_jsonable(doc), indent=1) + "\n")
 
 
+def _train_val(eps: Fig8Episodes, setup: Fig8Setup, seed: int, regime: str):
+    """``(epoch -> training episodes, validation episodes, the training houses' views)`` of a regime:
+    GT poses for ``GT``; otherwise the training draws of :meth:`Fig8Episodes.train_draws` and one fixed
+    Noise1x draw of the validation houses."""
+    views = eps.views(setup, "train")
+    tr, va = eps.split(views)
+    if regime == "GT":
+        gt_eps = eps.gt_episodes(setup, "train")
+        train_set = [gt_eps[i] for i in tr]
+        return (lambda epoch: train_set), [gt_eps[i] for i in va], views
+    val = [eps.noisy(setup, "train", views[i], f"fig8_val_noise:{views[i].tour.tour_id}", seed) for i in va]
+    return eps.train_draws(setup, seed, tr), val, views
+
+
 def _mapper_stage(ctx: _Context, setup: Fig8Setup, seed: int, regime: str) -> str:
     """Train one mapper: ``regime`` ``GT`` (on GT poses), ``scratch`` or ``finetune`` (on Noise1x)."""
     runner, cfg, eps = ctx.runner, ctx.cfg, ctx.episodes
@@ -138,15 +155,7 @@ def _mapper_stage(ctx: _Context, setup: Fig8Setup, seed: int, regime: str) -> st
     key = _stage_key(ctx, setup, seed, f"semmap_{regime}", train_noise=setup.train_noise if regime != "GT" else None)
 
     def make(d: Path) -> None:
-        views = eps.views(setup, "train")
-        tr, va = eps.split(views)
-        if regime == "GT":
-            gt_eps = eps.gt_episodes(setup, "train")
-            train_set = [gt_eps[i] for i in tr]
-            train, val = (lambda epoch: train_set), [gt_eps[i] for i in va]
-        else:
-            train = eps.train_draws(setup, seed, tr)
-            val = [eps.noisy(setup, "train", views[i], f"fig8_val_noise:{views[i].tour.tour_id}", seed) for i in va]
+        train, val, views = _train_val(eps, setup, seed, regime)
         model = new_mapper(int(views[0].features.shape[1]), cfg.memory.memory_dim, cell_size_m=setup.cell_size_m,
                            seed=seed, decoder_width=cfg.memory.decoder_width,
                            init=None if init is None else runner.path(init))
@@ -169,15 +178,7 @@ def _lingunet_stage(ctx: _Context, setup: Fig8Setup, seed: int, regime: str, map
                      train_noise=setup.train_noise if regime != "GT" else None)
 
     def make(d: Path) -> None:
-        views = eps.views(setup, "train")
-        tr, va = eps.split(views)
-        if regime == "GT":
-            gt_eps = eps.gt_episodes(setup, "train")
-            train_set = [gt_eps[i] for i in tr]
-            train, val = (lambda epoch: train_set), [gt_eps[i] for i in va]
-        else:
-            train = eps.train_draws(setup, seed, tr)
-            val = [eps.noisy(setup, "train", views[i], f"fig8_val_noise:{views[i].tour.tour_id}", seed) for i in va]
+        train, val, _ = _train_val(eps, setup, seed, regime)
         m = load_mapper(runner.path(mapper))
         segs = cfg.memory.temporal_segments
         model = new_qa_model("lingunet", m.memory_dim, qa=cfg.qa, temporal=setup.temporal, segments=segs, seed=seed,
@@ -325,7 +326,9 @@ def fig8_study(cfg: Config, out: str | os.PathLike, *, part: str = "headline", p
     eps = Fig8Episodes(cfg, {"train": runner.path(data["train"]), "test": runner.path(data["test"])},
                        encoder_dir=runner.path(data["ego"]) if "ego" in data else None,
                        cache_dir=runner.root / "cache" / "frames", progress=progress)
-    ctx = _Context(runner, cfg, data, eps, Stopping(cfg.fig8.patience, cfg.fig8.max_epochs), progress)
+    f = cfg.fig8
+    ctx = _Context(runner, cfg, data, eps, Stopping(f.patience, f.max_epochs, lr_patience=f.lr_patience,
+                                                    lr_factor=f.lr_factor), progress)
     config_key = json.dumps(to_jsonable(config_to_dict(cfg)), sort_keys=True)
     done = _load_summary(runner, config_key)
     for setup in setups:

@@ -270,6 +270,7 @@ class Fig8Config:
     lr_patience: int = 0  # 0: a constant learning rate; else reduce it by lr_factor after this many flat epochs
     lr_factor: float = 0.5
     semmap_lr: float = 1e-3
+    augment: bool = False  # train the mappers on randomly turned / mirrored crops (semmap_train.dihedral)
     ablation: str = "cells,oracle,fixed_draw,temporal"
     ablation_seeds: int = 3
     ablation_cell_size_m: float = 0.05

@@ -26,6 +26,8 @@ from torch import nn
 
 from posenoise._io import atomic_write_bytes
 from posenoise.errors import PosenoiseError
+from posenoise.progress import progress_bar
+from posenoise.runs import atomic_csv
 
 __all__ = ["TrainingError", "Stopping", "FitResult", "CHECKPOINT", "fit"]
 
@@ -106,7 +108,7 @@ def _copy_state(model: nn.Module) -> dict[str, torch.Tensor]:
 
 def fit(model: nn.Module, optimizer: torch.optim.Optimizer, *, stopping: Stopping,
         train_epoch: Callable[[int], dict[str, Any]], validate: Callable[[], dict[str, Any]], score: str,
-        directory: str | Path, on_epoch: Callable[[list[dict[str, Any]]], None] | None = None,
+        directory: str | Path, curve: str | Path | None = None, progress: bool = False, desc: str = "epochs",
         resume: bool = True, key: Any = None) -> FitResult:
     """Train ``model`` to convergence (module docstring).
 
@@ -116,7 +118,8 @@ def fit(model: nn.Module, optimizer: torch.optim.Optimizer, *, stopping: Stoppin
             ``score`` (higher is better).
         score: the key of ``validate``'s row that decides.
         directory: where ``checkpoint.pt`` lives while training runs.
-        on_epoch: called with the history after every epoch (write the learning curve there).
+        curve: a CSV file the history (the learning curve) is written to after every epoch.
+        progress: show a progress bar over the epochs, labelled ``desc``.
         resume: continue from ``checkpoint.pt`` when there is one.
         key: what identifies this training (its settings); a checkpoint written under another key
             is refused, naming the file, rather than continued.
@@ -136,6 +139,7 @@ def fit(model: nn.Module, optimizer: torch.optim.Optimizer, *, stopping: Stoppin
         start = len(history)
     resumed_from = start
     epoch = start
+    bar = progress_bar(total=stopping.max_epochs, initial=start, desc=desc, enabled=progress, leave=False)
     reduced = history[-1].get("lr_reduced_at", 0) if history else 0
     while epoch < stopping.max_epochs and not (best_epoch and epoch - best_epoch >= stopping.patience):
         row = {"epoch": epoch + 1, "lr": optimizer.param_groups[0]["lr"], **train_epoch(epoch)}
@@ -152,10 +156,12 @@ def fit(model: nn.Module, optimizer: torch.optim.Optimizer, *, stopping: Stoppin
             reduced = epoch
         row.update(best_epoch=best_epoch, lr_reduced_at=reduced)
         history.append(row)
+        bar.update(1)
         _save(ckpt, {"format": _FORMAT, "key": key, "model": model.state_dict(), "optimizer": optimizer.state_dict(),
                      "history": history, "best_epoch": best_epoch, "best_score": best_score, "best_state": best_state})
-        if on_epoch is not None:
-            on_epoch(history)
+        if curve is not None:
+            atomic_csv(curve, history)
+    bar.close()
     converged = bool(best_epoch) and epoch - best_epoch >= stopping.patience
     model.load_state_dict(best_state)
     ckpt.unlink(missing_ok=True)

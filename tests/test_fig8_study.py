@@ -157,3 +157,32 @@ def json_load(path):
     import json
 
     return json.loads(path.read_text())
+
+
+@pytest.mark.parametrize("k, flip", [(0, False), (1, False), (2, True), (3, True), (0, True)])
+def test_dihedral_turns_the_cells_and_the_gt_map_together(k, flip):
+    import torch
+
+    from posenoise.datasets.topdown import MapFrame
+    from posenoise.emqa.episodes import Episode
+    from posenoise.emqa.memory import Projection
+    from posenoise.emqa.semmap_train import dihedral
+
+    rng = np.random.default_rng(k)
+    n = 9
+    mf = MapFrame(0.0, 0.0, 0.1, n, n)
+    cells = torch.from_numpy(rng.choice(n * n, 20, replace=False))
+    proj = Projection(torch.zeros(20, dtype=torch.int64), cells, torch.arange(20), torch.zeros(20, dtype=torch.float64),
+                      mf, 1, (4, 5))
+    gt = rng.integers(0, 13, (n, n)).astype(np.uint8)
+    ep = Episode("t", "s", "gt", "oracle", mf, proj, torch.zeros(20, 13), gt, np.zeros((n, n), np.int32), (),
+                 np.zeros((0, n, n), bool), np.zeros(20, np.uint8), 0.0)
+    p2, gt2 = dihedral(ep, k, flip)
+    observed = np.zeros((n, n), bool)
+    observed.reshape(-1)[cells.numpy()] = True
+    want = np.rot90(observed[:, ::-1] if flip else observed, k)
+    got = np.zeros((n, n), bool)
+    got.reshape(-1)[p2.cell.numpy()] = True
+    assert np.array_equal(got, want)
+    assert np.array_equal(gt2.reshape(-1)[p2.cell.numpy()], gt.reshape(-1)[cells.numpy()])  # labels travel along
+    assert np.array_equal(gt2, np.rot90(gt[:, ::-1] if flip else gt, k))

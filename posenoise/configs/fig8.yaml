@@ -35,5 +35,7 @@ fig8:
   seeds: 5
   ablation_seeds: 3
   eval_draws: 3
-  patience: 3
-  max_epochs: 30
+  patience: 6
+  lr_patience: 3  # halve the learning rate after 3 epochs without a better validation score
+  max_epochs: 40
+  augment: true  # the mappers see each crop turned / mirrored at random (docs/fig8.md: 0.226 -> 0.412 val mIoU)

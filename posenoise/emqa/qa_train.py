@@ -33,8 +33,7 @@ from posenoise.emqa.semmap_train import EpochEpisodes, load_episodes, load_mappe
 from posenoise.errors import PosenoiseError
 from posenoise.figures import png_bytes
 from posenoise.metrics import answer_scores
-from posenoise.progress import progress_bar
-from posenoise.runs import atomic_csv, open_run
+from posenoise.runs import open_run
 from posenoise.seeding import init_parameters, isolated, torch_generator
 from posenoise.training import CHECKPOINT, FitResult, Stopping, fit
 
@@ -150,7 +149,6 @@ def train_qa(model, mapper, train: EpochEpisodes, val: Sequence[Episode], out: s
     if not va:
         raise PosenoiseError("the validation episodes ask no question", param="episodes_dir")
     opt = torch.optim.Adam(model.parameters(), lr=qa.lr, weight_decay=qa.weight_decay)
-    bar = progress_bar(total=stopping.max_epochs, desc=f"{kind} epochs", enabled=progress, leave=False)
 
     def train_epoch(epoch: int) -> dict[str, Any]:
         te = time.perf_counter()
@@ -184,13 +182,8 @@ def train_qa(model, mapper, train: EpochEpisodes, val: Sequence[Episode], out: s
         s = answer_scores(preds, [val[e].answers[q] for e, q in va])
         return {"val_iou": s.mean_iou, "val_recall": s.mean_recall, "val_precision": s.mean_precision}
 
-    def on_epoch(history: list[dict[str, Any]]) -> None:
-        atomic_csv(out / "log.csv", history)
-        bar.update(1)
-
     result = fit(model, opt, stopping=stopping, train_epoch=train_epoch, validate=validate, score="val_iou",
-                 directory=out, on_epoch=on_epoch, key=key)
-    bar.close()
+                 directory=out, curve=out / "log.csv", progress=progress, desc=f"{kind} epochs", key=key)
     return result
 
 

@@ -23,16 +23,16 @@ import torch
 from posenoise.config import Config, config_to_dict, seed_stream
 from posenoise.datasets.scenes import NUM_CLASSES
 from posenoise.emqa.episodes import Episode, load_episode
+from posenoise.emqa.memory import Projection
 from posenoise.emqa.semmap import SemanticMapper, egosemseg_map, semmap_loss
 from posenoise.errors import PosenoiseError
 from posenoise.figures import png_bytes
 from posenoise.metrics import boundary_counts, boundary_f1, confusion_matrix, segmentation_scores
-from posenoise.progress import progress_bar
-from posenoise.runs import atomic_csv, open_run
+from posenoise.runs import open_run
 from posenoise.seeding import init_parameters, isolated, torch_generator
 from posenoise.training import CHECKPOINT, FitResult, Stopping, fit
 
-__all__ = ["SEMMAP_FORMAT", "EpochEpisodes", "load_episodes", "split_episodes", "new_mapper", "train_mapper",
+__all__ = ["SEMMAP_FORMAT", "EpochEpisodes", "load_episodes", "split_episodes", "new_mapper", "dihedral", "train_mapper",
            "semmap_train", "semmap_eval", "save_mapper", "load_mapper", "check_episodes", "predict_semmap", "score_semmaps"]
 
 SEMMAP_FORMAT = "posenoise.semmap.model"
@@ -138,26 +138,48 @@ def new_mapper(feature_dim: int, memory_dim: int, *, cell_size_m: float, seed: i
     return model
 
 
+def dihedral(ep: Episode, k: int, flip: bool) -> tuple[Projection, np.ndarray]:
+    """The projection and GT map of a square episode mirrored left-right (``flip``) and then turned by
+    ``k`` quarter turns as ``np.rot90``: the same memory problem seen from another heading, so a
+    mapper trained on a few houses cannot learn their layouts' orientation."""
+    n = ep.map_frame.rows
+    if ep.map_frame.cols != n:
+        raise PosenoiseError(f"episode {ep.tour_id}: only square maps (crops) can be turned. Got {ep.map_frame.shape}")
+    r, c = ep.projection.cell // n, ep.projection.cell % n
+    gt = ep.gt_semantic
+    if flip:
+        c, gt = n - 1 - c, gt[:, ::-1]
+    for _ in range(k % 4):
+        r, c = n - 1 - c, r
+    p = ep.projection
+    return (Projection(p.frame, r * n + c, p.pixel, p.height, p.map_frame, p.num_frames, p.image_hw),
+            np.ascontiguousarray(np.rot90(gt, k % 4)))
+
+
 def train_mapper(model: SemanticMapper, train: EpochEpisodes, val: Sequence[Episode], out: str | os.PathLike, *,
-                 seed: int, stopping: Stopping, lr: float = 1e-3, progress: bool = False,
+                 seed: int, stopping: Stopping, lr: float = 1e-3, augment: bool = False, progress: bool = False,
                  key: Any = None) -> FitResult:
     """Train ``model`` on ``train(epoch)`` (the episodes of each epoch: fixed, or a fresh noise draw)
     until its mIoU on ``val`` stops improving (:func:`posenoise.training.fit`); writes ``log.csv``
-    (the learning curve) into ``out`` after every epoch and leaves the best weights in ``model``."""
+    (the learning curve) into ``out`` after every epoch and leaves the best weights in ``model``.
+    With ``augment`` each training episode is seen under a random :func:`dihedral` transform (its
+    own stream ``semmap_augment:<epoch>``)."""
     out = Path(out)
     opt = torch.optim.Adam(model.parameters(), lr=lr)
-    bar = progress_bar(total=stopping.max_epochs, desc="semmap epochs", enabled=progress, leave=False)
 
     def train_epoch(epoch: int) -> dict[str, Any]:
         te = time.perf_counter()
         episodes = train(epoch)
         model.train()
         order = np.random.default_rng(seed_stream(seed, f"semmap_order:{epoch}")).permutation(len(episodes))
+        turns = np.random.default_rng(seed_stream(seed, f"semmap_augment:{epoch}")).integers(0, 8, len(episodes))
         total = 0.0
         for i in order:
             ep = episodes[int(i)]
-            logits, mem = model(ep.selected, ep.projection)
-            loss = semmap_loss(logits, torch.from_numpy(ep.gt_semantic.astype(np.int64)), mem.observed)
+            proj, gt = dihedral(ep, int(turns[i]) % 4, bool(turns[i] >= 4)) if augment else (ep.projection,
+                                                                                              ep.gt_semantic)
+            logits, mem = model(ep.selected, proj)
+            loss = semmap_loss(logits, torch.from_numpy(gt.astype(np.int64)), mem.observed)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
@@ -169,13 +191,8 @@ def train_mapper(model: SemanticMapper, train: EpochEpisodes, val: Sequence[Epis
         s = score_semmaps([p for p, _ in preds], list(val), [o for _, o in preds])
         return {"val_miou": s["miou"], "val_acc": s["acc"], "val_bf1": s["bf1"]}
 
-    def on_epoch(history: list[dict[str, Any]]) -> None:
-        atomic_csv(out / "log.csv", history)
-        bar.update(1)
-
     result = fit(model, opt, stopping=stopping, train_epoch=train_epoch, validate=validate, score="val_miou",
-                 directory=out, on_epoch=on_epoch, key=key)
-    bar.close()
+                 directory=out, curve=out / "log.csv", progress=progress, desc="semmap epochs", key=key)
     return result
 
 

@@ -118,7 +118,8 @@ def _stage_key(ctx: _Context, setup: Fig8Setup, seed: int, what: str, **extra: A
     return {"what": what, "seed": seed, "cell_size_m": setup.cell_size_m, "crop_cells": setup.crop_cells,
             "features": setup.features, "noise": f.noise, "patience": f.patience, "max_epochs": f.max_epochs,
             "lr_patience": f.lr_patience, "lr_factor": f.lr_factor,
-            "semmap_lr": f.semmap_lr, **{s: dataclasses.asdict(getattr(ctx.cfg, s)) for s in _CONFIG_SECTIONS}, **extra}
+            "semmap_lr": f.semmap_lr, "augment": f.augment,
+            **{s: dataclasses.asdict(getattr(ctx.cfg, s)) for s in _CONFIG_SECTIONS}, **extra}
 
 
 def _data_deps(ctx: _Context, setup: Fig8Setup) -> list[str]:
@@ -160,7 +161,7 @@ def _mapper_stage(ctx: _Context, setup: Fig8Setup, seed: int, regime: str) -> st
                            seed=seed, decoder_width=cfg.memory.decoder_width,
                            init=None if init is None else runner.path(init))
         result = train_mapper(model, train, val, d, seed=seed, stopping=ctx.stopping, lr=cfg.fig8.semmap_lr,
-                              progress=ctx.progress, key=to_jsonable(key))
+                              augment=cfg.fig8.augment, progress=ctx.progress, key=to_jsonable(key))
         save_mapper(model, d / "model.pt", result.best_epoch)
         _write_fit(d, result, name)
 

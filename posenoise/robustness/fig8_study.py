@@ -39,7 +39,6 @@ from scipy import stats as sps
 
 from posenoise._io import atomic_write_text
 from posenoise.config import Config, config_to_dict, crop_cells_for
-from posenoise.datasets.jobs import make_scenes, make_tours
 from posenoise.emqa.ego_train import train_ego
 from posenoise.emqa.qa_train import load_qa_model, new_qa_model, save_qa_model, train_qa
 from posenoise.emqa.semmap_train import load_mapper, new_mapper, save_mapper, train_mapper
@@ -49,7 +48,7 @@ from posenoise.paper import FIG8_METRICS, PAPER_FIG8
 from posenoise.robustness.fig8 import score_episodes
 from posenoise.robustness.fig8_report import render_fig8_report
 from posenoise.robustness.fig8_setups import Fig8Episodes, Fig8Setup, fig8_setups
-from posenoise.robustness.stages import StageRunner
+from posenoise.robustness.stages import StageRunner, house_stages
 from posenoise.runs import open_run, to_jsonable
 from posenoise.training import Stopping
 
@@ -80,15 +79,10 @@ def check_fig8(cfg: Config) -> None:
 def _data_stages(runner: StageRunner, cfg: Config, *, learned: bool, progress: bool) -> dict[str, str]:
     """Training and held-out houses (seeds ``seed + 100`` and ``seed + 200``, as ``reproduce``), their
     tours with ``fig8.short_tours`` short tours each, and the encoder when a setup uses it."""
-    f, spec = cfg.fig8, cfg.sim.action_spec
-    for split, count, seed in (("train", f.train_houses, cfg.seed + 100), ("test", f.test_houses, cfg.seed + 200)):
-        runner.run(f"data/scenes_{split}", lambda d, c=count, s=seed: make_scenes(c, s, d, force=True, progress=progress),
-                   key={"count": count, "seed": seed})
-        runner.run(f"data/tours_{split}", lambda d, sp=split: make_tours(
-            runner.path(f"data/scenes_{sp}"), d, spec=spec, seed=cfg.seed, short_count=f.short_tours, force=True,
-            progress=progress), key={"spec": spec, "seed": cfg.seed, "short_tours": f.short_tours},
-            deps=[f"data/scenes_{split}"])
-    out = {"train": "data/tours_train", "test": "data/tours_test"}
+    f = cfg.fig8
+    train, test = house_stages(runner, train_houses=f.train_houses, test_houses=f.test_houses,
+                               short_tours=f.short_tours, spec=cfg.sim.action_spec, seed=cfg.seed, progress=progress)
+    out = {"train": train, "test": test}
     if learned:
         # the encoder depends on its own section, the camera and the feature width only
         runner.run("ego", lambda d: train_ego(cfg, d, force=True, progress=progress),

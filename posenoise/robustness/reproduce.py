@@ -32,7 +32,6 @@ from typing import Any, Callable
 
 from posenoise._io import atomic_write_text
 from posenoise.config import Config, config_to_dict
-from posenoise.datasets.jobs import make_scenes, make_tours
 from posenoise.emqa.ego_train import train_ego
 from posenoise.errors import PosenoiseError
 from posenoise.noise.tables import parse_multipliers
@@ -40,7 +39,7 @@ from posenoise.paper import PAPER_FIG8, PAPER_TABLE2
 from posenoise.robustness.fig8 import fig8, study_noise
 from posenoise.robustness.report import render_report, targets
 from posenoise.robustness.smoothing import SMOOTHERS
-from posenoise.robustness.stages import StageRunner
+from posenoise.robustness.stages import StageRunner, house_stages
 from posenoise.robustness.sweep import sweep
 from posenoise.robustness.table2 import calibrate_smoother, table2
 from posenoise.runs import to_jsonable
@@ -120,20 +119,16 @@ def reproduce(cfg: Config, out: str | os.PathLike, *, progress: bool = False,
 def _data_stages(runner: StageRunner, cfg: Config, *, progress: bool) -> StudyData:
     """Training and held-out houses (seeds ``seed + 100`` and ``seed + 200``), their tours, and the
     learned encoder when ``study.features`` is ``learned``."""
-    st, spec = cfg.study, cfg.sim.action_spec
-    for split, count, seed in (("train", st.train_houses, cfg.seed + 100), ("test", st.test_houses, cfg.seed + 200)):
-        runner.run(f"data/scenes_{split}", lambda d, c=count, s=seed: make_scenes(c, s, d, force=True, progress=progress),
-                   key={"count": count, "seed": seed})
-        runner.run(f"data/tours_{split}", lambda d, sp=split: make_tours(
-            runner.path(f"data/scenes_{sp}"), d, spec=spec, seed=cfg.seed, short_count=st.short_tours, force=True,
-            progress=progress), key={"spec": spec, "seed": cfg.seed, "short_tours": st.short_tours},
-            deps=[f"data/scenes_{split}"])
+    st = cfg.study
+    tours_train, tours_test = house_stages(runner, train_houses=st.train_houses, test_houses=st.test_houses,
+                                           short_tours=st.short_tours, spec=cfg.sim.action_spec, seed=cfg.seed,
+                                           progress=progress)
     features, features_dep = "oracle", ()
     if st.features == "learned":
         runner.run("ego", lambda d: train_ego(cfg, d, force=True, progress=progress),
                    key={"seed": cfg.seed, **{k: dataclasses.asdict(getattr(cfg, k)) for k in ("ego", "memory", "sim")}})
         features, features_dep = f"learned:{runner.path('ego')}", ("ego",)
-    return StudyData("data/tours_train", "data/tours_test", features, features_dep)
+    return StudyData(tours_train, tours_test, features, features_dep)
 
 
 def _vo_stages(runner: StageRunner, cfg: Config, data: StudyData, *, progress: bool) -> StudyVO:

@@ -26,10 +26,11 @@ from pathlib import Path
 from typing import Any, Callable, Sequence
 
 from posenoise._io import atomic_write_text
+from posenoise.datasets.jobs import make_scenes, make_tours
 from posenoise.errors import PosenoiseError
 from posenoise.runs import to_jsonable
 
-__all__ = ["StageError", "StageRunner", "STAGE_FILE", "STARTED_FILE", "FAULT_ENV"]
+__all__ = ["StageError", "StageRunner", "STAGE_FILE", "STARTED_FILE", "FAULT_ENV", "house_stages"]
 
 STAGE_FILE = "stage.json"
 STARTED_FILE = "stage.started.json"  # a resumable stage's key, written when it starts
@@ -181,3 +182,18 @@ class StageRunner:
         self.log(f"[done] {name}: {seconds:.1f} s")
         self.timings[name] = {"seconds": round(seconds, 2), "skipped": False}
         return d
+
+
+def house_stages(runner: StageRunner, *, train_houses: int, test_houses: int, short_tours: int, spec: str, seed: int,
+                 progress: bool = False) -> tuple[str, str]:
+    """The studies' generated data as stages: ``train_houses`` training and ``test_houses`` held-out
+    houses (house seeds ``seed + 100`` and ``seed + 200``, so the two sets never share a house) and
+    their tours with ``short_tours`` short tours each; returns the two tours stages."""
+    for split, count, s in (("train", train_houses, seed + 100), ("test", test_houses, seed + 200)):
+        runner.run(f"data/scenes_{split}", lambda d, c=count, s=s: make_scenes(c, s, d, force=True, progress=progress),
+                   key={"count": count, "seed": s})
+        runner.run(f"data/tours_{split}", lambda d, sp=split: make_tours(
+            runner.path(f"data/scenes_{sp}"), d, spec=spec, seed=seed, short_count=short_tours, force=True,
+            progress=progress), key={"spec": spec, "seed": seed, "short_tours": short_tours},
+            deps=[f"data/scenes_{split}"])
+    return "data/tours_train", "data/tours_test"

@@ -231,7 +231,7 @@ class StudyConfig:
             raise ConfigError(f"study.features must be 'oracle' or 'learned'. Got {self.features!r}")
 
 
-FIG8_FACTORS = ("cells", "oracle", "fixed_draw", "temporal")  # the ablation's one-factor changes
+FIG8_FACTORS = ("cells", "oracle", "fixed_draw", "temporal", "regime")  # the ablation's one-factor changes
 
 
 @dataclass
@@ -244,12 +244,14 @@ class Fig8Config:
     a new independent Noise1x of every training tour in every epoch, ``fixed`` one draw per seed for
     all epochs. Evaluation averages ``eval_draws`` fixed Noise1x draws per held-out tour. ``regimes``:
     ``scratch`` (new models trained on Noise1x) and ``finetune`` (the GT-trained ones trained further
-    on Noise1x; for LingUNet both the mapper and LingUNet, as EMQA writes). Every training stops
+    on Noise1x; for LingUNet both the mapper and LingUNet, as EMQA writes). ``window_m`` (0: the whole
+    crop): the mappers train on random windows of that side of each crop (``semmap_train.window``;
+    a cheaper step, the same model: the memory update is per cell). Every training stops
     ``patience`` epochs after its best validation score, at most ``max_epochs``; with ``lr_patience``
     its learning rate is multiplied by ``lr_factor`` after that many epochs without a better score. ``ablation``: the
     one-factor changes of the second part (``cells``: ``ablation_cell_size_m`` cells, the same
-    ``crop_m``; ``oracle``; ``fixed_draw``; ``temporal``: LingUNet with the temporal channels), each
-    over ``ablation_seeds`` seeds.
+    ``crop_m``; ``oracle``; ``fixed_draw``; ``temporal``: LingUNet with the temporal channels;
+    ``regime``: the other retraining regime, when ``regimes`` names one), each over ``ablation_seeds`` seeds.
     """
 
     section = "fig8"
@@ -271,6 +273,7 @@ class Fig8Config:
     lr_factor: float = 0.5
     semmap_lr: float = 1e-3
     augment: bool = False  # train the mappers on randomly turned / mirrored crops (semmap_train.dihedral)
+    window_m: float = 0.0  # train the mappers on random windows of this side, metres (0: the whole crop)
     ablation: str = "cells,oracle,fixed_draw,temporal"
     ablation_seeds: int = 3
     ablation_cell_size_m: float = 0.05
@@ -296,6 +299,12 @@ class Fig8Config:
         bad = [f for f in factors if f not in FIG8_FACTORS]
         if bad:
             raise ConfigError(f"fig8.ablation: unknown factor {bad[0]!r}; expected some of {', '.join(FIG8_FACTORS)}")
+        if "regime" in factors and len(regimes) != 1:
+            raise ConfigError(f"fig8.ablation's 'regime' factor swaps the one regime of fig8.regimes for the other; "
+                              f"fig8.regimes is {self.regimes!r}")
+        if self.window_m < 0 or self.window_m > self.crop_m:
+            raise ConfigError(f"fig8.window_m must be 0 (the whole crop) or at most fig8.crop_m ({self.crop_m} m). "
+                              f"Got {self.window_m}")
 
     def regime_list(self) -> tuple[str, ...]:
         return tuple(r.strip() for r in self.regimes.split(",") if r.strip())

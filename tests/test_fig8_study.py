@@ -35,15 +35,19 @@ def test_each_ablation_setup_changes_one_factor_of_the_base():
     cfg = load_config("fig8")
     base = base_setup(cfg)
     assert (base.cell_size_m, base.crop_cells, base.features, base.train_noise) == (0.02, 250, "learned", "fresh")
-    assert base.regimes == ("scratch", "finetune") and len(base.seeds) == 5
+    assert base.regimes == ("scratch",) and len(base.seeds) == 5 and base.window_cells == 125
     fields = [f.name for f in dataclasses.fields(base) if f.name not in ("name", "seeds")]
-    for s in fig8_setups(cfg, "ablation"):
+    setups = fig8_setups(cfg, "ablation")
+    assert [s.name for s in setups] == ["cells", "oracle", "fixed_draw", "temporal", "regime"]
+    for s in setups:
         changed = {f for f in fields if getattr(s, f) != getattr(base, f)}
-        assert changed == ({"cell_size_m", "crop_cells"} if s.name == "cells" else {
-            "oracle": {"features"}, "fixed_draw": {"train_noise"}, "temporal": {"temporal"}}[s.name]), s.name
+        assert changed == ({"cell_size_m", "crop_cells", "window_cells"} if s.name == "cells" else {
+            "oracle": {"features"}, "fixed_draw": {"train_noise"}, "temporal": {"temporal"},
+            "regime": {"regimes"}}[s.name]), s.name
         assert len(s.seeds) == 3
-    cells = next(s for s in fig8_setups(cfg, "ablation") if s.name == "cells")
-    assert (cells.cell_size_m, cells.crop_cells) == (0.05, 100)  # the same 5 m crop
+    cells = next(s for s in setups if s.name == "cells")
+    assert (cells.cell_size_m, cells.crop_cells, cells.window_cells) == (0.05, 100, 50)  # the same 5 m crop, 2.5 m window
+    assert next(s for s in setups if s.name == "regime").regimes == ("finetune",)
 
 
 def test_fresh_noise_draws_differ_between_epochs_and_replay_with_the_seed(tours):
@@ -109,6 +113,9 @@ def test_summary_pairs_the_seeds():
     ("fig8.ablation_cell_size_m=0.3", "fig8.ablation_cell_size_m"),
     ("fig8.eval_draws=0", "fig8.eval_draws"),
     ("fig8.patience=0", "fig8.patience"),
+    ("fig8.window_m=3.5", "fig8.window_m"),  # larger than the 3.2 m crop
+    ("fig8.window_m=1.55", "fig8.window_m"),  # not whole 10 cm cells
+    ("fig8.regimes=scratch,finetune", "fig8.regimes"),  # the ablation's regime factor needs one regime
 ])
 def test_bad_study_configs_exit_2_with_one_line_naming_the_key(tmp_path, capsys, override, key):
     out = tmp_path / "study"
@@ -129,7 +136,7 @@ def test_the_smoke_study_runs_both_parts_writes_the_report_and_resumes(tmp_path)
     from posenoise.robustness.fig8_study import fig8_study
 
     cfg = load_config("smoke", overrides=["fig8.ablation=cells,fixed_draw", "fig8.max_epochs=1", "fig8.eval_draws=1",
-                                          "fig8.full_tours=false"])
+                                          "fig8.full_tours=false", "fig8.regimes=scratch,finetune"])
     log: list[str] = []
     doc = fig8_study(cfg, tmp_path, part="all", log=log.append)
     assert set(doc["setups"]) == {"base", "cells", "fixed_draw"}
@@ -186,3 +193,37 @@ def test_dihedral_turns_the_cells_and_the_gt_map_together(k, flip):
     assert np.array_equal(got, want)
     assert np.array_equal(gt2.reshape(-1)[p2.cell.numpy()], gt.reshape(-1)[cells.numpy()])  # labels travel along
     assert np.array_equal(gt2, np.rot90(gt[:, ::-1] if flip else gt, k))
+
+
+@pytest.mark.parametrize("update", ["mean", "gru"])
+def test_the_memory_of_a_window_is_the_window_of_the_memory(update):
+    import torch
+
+    from posenoise.datasets.topdown import MapFrame
+    from posenoise.emqa.memory import Projection, build_memory
+    from posenoise.emqa.semmap_train import random_window, window
+
+    rng = np.random.default_rng(3)
+    rows, cols, frames, per = 12, 10, 4, 30
+    frame = torch.repeat_interleave(torch.arange(frames), per)
+    cell = torch.cat([torch.from_numpy(np.sort(rng.choice(rows * cols, per, replace=False))) for _ in range(frames)])
+    proj = Projection(frame, cell, torch.arange(frames * per), torch.zeros(frames * per, dtype=torch.float64),
+                      MapFrame(1.0, 2.0, 0.1, rows, cols), frames, (6, 5))
+    feats = torch.from_numpy(rng.normal(size=(frames * per, 3)).astype(np.float32))
+    gt = rng.integers(0, 13, (rows, cols)).astype(np.uint8)
+    gru = torch.nn.GRUCell(3, 4) if update == "gru" else None
+    whole = build_memory(feats, proj, update=update, gru=gru)
+    for top, left, size in ((0, 0, 10), (2, 0, 7), (5, 3, 7), (4, 3, 6)):
+        p, g, f = window(proj, gt, feats, top=top, left=left, size=size)
+        part = build_memory(f, p, update=update, gru=gru)
+        sl = (slice(top, top + size), slice(left, left + size))
+        torch.testing.assert_close(part.features, whole.features[:, sl[0], sl[1]])
+        assert torch.equal(part.observed, whole.observed[sl]) and np.array_equal(g, gt[sl])
+        assert (p.map_frame.x_min, p.map_frame.z_min) == pytest.approx((1.0 + 0.1 * left, 2.0 + 0.1 * top))
+    with pytest.raises(Exception, match="does not fit"):
+        window(proj, gt, feats, top=6, left=0, size=7)
+    draws = np.random.default_rng(0)
+    for _ in range(50):
+        top, left = random_window(proj, 6, draws)
+        assert 0 <= top <= rows - 6 and 0 <= left <= cols - 6
+        assert len(window(proj, gt, feats, top=top, left=left, size=6)[0]) > 0  # centred on a point: never empty

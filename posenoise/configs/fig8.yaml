@@ -24,14 +24,14 @@ ego:
   schedule: onecycle
 qa:
   hidden: 16
-  out_dim: 32
+  out_dim: 16  # LingUNet's last deconvolution at full resolution is its cost: 16 channels halve a step (docs/fig8.md)
   min_instance_pixels: 25  # a 5x5 patch of a 96x96 frame (as the quick profile)
 fig8:
   crop_m: 5.0
   features: learned
   train_houses: 8
   test_houses: 4
-  short_tours: 15
+  short_tours: 12
   seeds: 5
   ablation_seeds: 3
   eval_draws: 3
@@ -39,3 +39,6 @@ fig8:
   lr_patience: 3  # halve the learning rate after 3 epochs without a better validation score
   max_epochs: 40
   augment: true  # the mappers see each crop turned / mirrored at random (docs/fig8.md: 0.226 -> 0.412 val mIoU)
+  window_m: 2.5  # ... and train on a random 125-cell window of it: a step costs ~0.4 of the whole crop's
+  regimes: scratch  # the headline retrains from scratch (EMQA's "re-train"); fine-tuning is the ablation's `regime`
+  ablation: cells,oracle,fixed_draw,temporal,regime

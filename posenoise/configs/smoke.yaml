@@ -51,3 +51,6 @@ fig8:  # posenoise fig8 --profile smoke: the whole path (headline and ablation) 
   patience: 1
   max_epochs: 2
   ablation_cell_size_m: 0.2
+  window_m: 1.6  # 16-cell training windows (8 at the ablation's 20 cm cells)
+  regimes: scratch
+  ablation: cells,oracle,fixed_draw,temporal,regime

@@ -24,6 +24,7 @@ from posenoise.config import Config, config_to_dict, seed_stream
 from posenoise.datasets.scenes import NUM_CLASSES
 from posenoise.emqa.episodes import Episode, load_episode
 from posenoise.emqa.memory import Projection
+from posenoise.datasets.topdown import MapFrame
 from posenoise.emqa.semmap import SemanticMapper, egosemseg_map, semmap_loss
 from posenoise.errors import PosenoiseError
 from posenoise.figures import png_bytes
@@ -32,7 +33,8 @@ from posenoise.runs import open_run
 from posenoise.seeding import init_parameters, isolated, torch_generator
 from posenoise.training import CHECKPOINT, FitResult, Stopping, fit
 
-__all__ = ["SEMMAP_FORMAT", "EpochEpisodes", "load_episodes", "split_episodes", "new_mapper", "dihedral", "train_mapper",
+__all__ = ["SEMMAP_FORMAT", "EpochEpisodes", "load_episodes", "split_episodes", "new_mapper", "dihedral", "window",
+           "random_window", "train_mapper",
            "semmap_train", "semmap_eval", "save_mapper", "load_mapper", "check_episodes", "predict_semmap", "score_semmaps"]
 
 SEMMAP_FORMAT = "posenoise.semmap.model"
@@ -156,14 +158,45 @@ def dihedral(ep: Episode, k: int, flip: bool) -> tuple[Projection, np.ndarray]:
             np.ascontiguousarray(np.rot90(gt, k % 4)))
 
 
+def window(projection: Projection, gt: np.ndarray, selected: torch.Tensor, *, top: int, left: int,
+           size: int) -> tuple[Projection, np.ndarray, torch.Tensor]:
+    """The ``size x size`` cells of a map from ``(top, left)``: the projection's points inside it (and
+    their selected features), renumbered on the window, and the GT map cut to it. The memory of a
+    window is the window of the memory (the update is per cell), so a mapper can train on windows of
+    a crop and run on the whole crop or house."""
+    mf = projection.map_frame
+    if not (0 < size <= min(mf.rows, mf.cols)) or not (0 <= top <= mf.rows - size) or not (0 <= left <= mf.cols - size):
+        raise PosenoiseError(f"a {size}-cell window at ({top}, {left}) does not fit a {mf.rows}x{mf.cols} map")
+    sub = MapFrame(mf.x_min + left * mf.cell_size_m, mf.z_min + top * mf.cell_size_m, mf.cell_size_m, size, size)
+    r, c = projection.cell // mf.cols - top, projection.cell % mf.cols - left
+    keep = (r >= 0) & (r < size) & (c >= 0) & (c < size)
+    p = projection
+    return (Projection(p.frame[keep], r[keep] * size + c[keep], p.pixel[keep], p.height[keep], sub, p.num_frames,
+                       p.image_hw),
+            np.ascontiguousarray(gt[top:top + size, left:left + size]), selected[keep])
+
+
+def random_window(projection: Projection, size: int, rng: np.random.Generator) -> tuple[int, int]:
+    """``(top, left)`` of a ``size``-cell window centred on one of the projection's points drawn at
+    random (so a window sees what the tour saw, in proportion), clamped into the map."""
+    mf = projection.map_frame
+    if len(projection) == 0:
+        return (mf.rows - size) // 2, (mf.cols - size) // 2
+    cell = int(projection.cell[int(rng.integers(len(projection)))])
+    clamp = lambda v, n: int(min(max(v - size // 2, 0), n - size))  # noqa: E731
+    return clamp(cell // mf.cols, mf.rows), clamp(cell % mf.cols, mf.cols)
+
+
 def train_mapper(model: SemanticMapper, train: EpochEpisodes, val: Sequence[Episode], out: str | os.PathLike, *,
-                 seed: int, stopping: Stopping, lr: float = 1e-3, augment: bool = False, progress: bool = False,
-                 key: Any = None) -> FitResult:
+                 seed: int, stopping: Stopping, lr: float = 1e-3, augment: bool = False, window_cells: int = 0,
+                 progress: bool = False, key: Any = None) -> FitResult:
     """Train ``model`` on ``train(epoch)`` (the episodes of each epoch: fixed, or a fresh noise draw)
     until its mIoU on ``val`` stops improving (:func:`posenoise.training.fit`); writes ``log.csv``
     (the learning curve) into ``out`` after every epoch and leaves the best weights in ``model``.
     With ``augment`` each training episode is seen under a random :func:`dihedral` transform (its
-    own stream ``semmap_augment:<epoch>``)."""
+    own stream ``semmap_augment:<epoch>``); with ``window_cells`` (0: the whole map) only a random
+    :func:`window` of that many cells a side is trained on (:func:`random_window`, stream
+    ``semmap_window:<epoch>``): a step of a 128-cell window costs about a third of a 250-cell crop's."""
     out = Path(out)
     opt = torch.optim.Adam(model.parameters(), lr=lr)
 
@@ -173,12 +206,17 @@ def train_mapper(model: SemanticMapper, train: EpochEpisodes, val: Sequence[Epis
         model.train()
         order = np.random.default_rng(seed_stream(seed, f"semmap_order:{epoch}")).permutation(len(episodes))
         turns = np.random.default_rng(seed_stream(seed, f"semmap_augment:{epoch}")).integers(0, 8, len(episodes))
+        windows = np.random.default_rng(seed_stream(seed, f"semmap_window:{epoch}"))
         total = 0.0
         for i in order:
             ep = episodes[int(i)]
             proj, gt = dihedral(ep, int(turns[i]) % 4, bool(turns[i] >= 4)) if augment else (ep.projection,
                                                                                               ep.gt_semantic)
-            logits, mem = model(ep.selected, proj)
+            selected = ep.selected
+            if window_cells and window_cells < min(proj.map_frame.rows, proj.map_frame.cols):
+                top, left = random_window(proj, window_cells, windows)
+                proj, gt, selected = window(proj, gt, selected, top=top, left=left, size=window_cells)
+            logits, mem = model(selected, proj)
             loss = semmap_loss(logits, torch.from_numpy(gt.astype(np.int64)), mem.observed)
             opt.zero_grad(set_to_none=True)
             loss.backward()

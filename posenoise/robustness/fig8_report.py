@@ -24,7 +24,7 @@ __all__ = ["ablation_rows", "outcome", "render_fig8_report"]
 
 _CONDITIONS = ("GT/GT", "GT/Noise1x", "Noise1x/Noise1x")
 _FACTOR_LABELS = {"cells": "coarser cells", "oracle": "other features", "fixed_draw": "other training-noise protocol",
-                  "temporal": "LingUNet temporal channels toggled"}
+                  "temporal": "LingUNet temporal channels toggled", "regime": "the other retraining regime"}
 
 
 def _ms(s: dict[str, Any], scale: float = 100.0) -> str:
@@ -43,8 +43,11 @@ def _ci(s: dict[str, Any]) -> str:
 
 
 def _describe(setup: dict[str, Any]) -> str:
-    return (f"{setup['cell_size_m'] * 100:g} cm cells, {setup['crop_cells']}-cell crops, {setup['features']} features, "
-            f"{setup['train_noise']} training noise, LingUNet{' + temporal' if setup['temporal'] else ''}, "
+    window = setup.get("window_cells") or 0
+    return (f"{setup['cell_size_m'] * 100:g} cm cells, {setup['crop_cells']}-cell crops"
+            + (f" (mappers trained on {window}-cell windows)" if window else "")
+            + f", {setup['features']} features, {setup['train_noise']} training noise, "
+            f"LingUNet{' + temporal' if setup['temporal'] else ''}, retrained {' and '.join(setup['regimes'])}, "
             f"{len(setup['seeds'])} seeds")
 
 

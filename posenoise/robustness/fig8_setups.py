@@ -35,7 +35,7 @@ from posenoise.noise.actuation import LoCoBotNoise
 from posenoise.noise.poses import independent
 from posenoise.progress import progress_bar
 
-__all__ = ["Fig8Setup", "base_setup", "fig8_setups", "Fig8Episodes"]
+__all__ = ["Fig8Setup", "window_cells_for", "base_setup", "fig8_setups", "Fig8Episodes"]
 
 
 @dataclass(frozen=True)
@@ -54,6 +54,7 @@ class Fig8Setup:
     regimes: tuple[str, ...]
     seeds: tuple[int, ...]
     full_tours: bool
+    window_cells: int = 0  # the mappers' training windows (0: the whole crop)
 
     @property
     def geometry(self) -> str:
@@ -70,12 +71,18 @@ class Fig8Setup:
         return "lingunet_temporal" if self.temporal else "lingunet"
 
 
+def window_cells_for(cfg: Config, cell_size_m: float) -> int:
+    """``fig8.window_m`` in cells of ``cell_size_m`` (0: no window), or :class:`ConfigError`."""
+    w = cfg.fig8.window_m
+    return 0 if w == 0 else crop_cells_for(w, cell_size_m, key="fig8.window_m")
+
+
 def base_setup(cfg: Config) -> Fig8Setup:
     """The headline setup: ``fig8``'s settings at ``memory.cell_size_m``."""
-    f = cfg.fig8
-    return Fig8Setup("base", cfg.memory.cell_size_m, crop_cells_for(f.crop_m, cfg.memory.cell_size_m, key="fig8.crop_m"),
+    f, cell = cfg.fig8, cfg.memory.cell_size_m
+    return Fig8Setup("base", cell, crop_cells_for(f.crop_m, cell, key="fig8.crop_m"),
                      f.features, f.train_noise, f.temporal, f.regime_list(),
-                     tuple(cfg.seed + k for k in range(f.seeds)), f.full_tours)
+                     tuple(cfg.seed + k for k in range(f.seeds)), f.full_tours, window_cells_for(cfg, cell))
 
 
 def fig8_setups(cfg: Config, part: str) -> list[Fig8Setup]:
@@ -87,12 +94,15 @@ def fig8_setups(cfg: Config, part: str) -> list[Fig8Setup]:
         f = cfg.fig8
         seeds = tuple(cfg.seed + k for k in range(f.ablation_seeds))
         few = dataclasses.replace(base, seeds=seeds)
+        other = {("scratch",): ("finetune",), ("finetune",): ("scratch",)}
         change = {
             "cells": dict(cell_size_m=f.ablation_cell_size_m,
-                          crop_cells=crop_cells_for(f.crop_m, f.ablation_cell_size_m, key="fig8.ablation_cell_size_m")),
+                          crop_cells=crop_cells_for(f.crop_m, f.ablation_cell_size_m, key="fig8.ablation_cell_size_m"),
+                          window_cells=window_cells_for(cfg, f.ablation_cell_size_m)),
             "oracle": dict(features="oracle" if base.features == "learned" else "learned"),
             "fixed_draw": dict(train_noise="fixed" if base.train_noise == "fresh" else "fresh"),
             "temporal": dict(temporal=not base.temporal),
+            "regime": dict(regimes=other.get(base.regimes, base.regimes)),
         }
         out += [dataclasses.replace(few, name=factor, **change[factor]) for factor in f.ablation_list()]
     return out

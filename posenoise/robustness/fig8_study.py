@@ -47,7 +47,7 @@ from posenoise.noise.actuation import LoCoBotNoise
 from posenoise.paper import FIG8_METRICS, PAPER_FIG8
 from posenoise.robustness.fig8 import score_episodes
 from posenoise.robustness.fig8_report import render_fig8_report
-from posenoise.robustness.fig8_setups import Fig8Episodes, Fig8Setup, fig8_setups
+from posenoise.robustness.fig8_setups import Fig8Episodes, Fig8Setup, fig8_setups, window_cells_for
 from posenoise.robustness.stages import StageRunner, house_stages
 from posenoise.runs import open_run, to_jsonable
 from posenoise.training import Stopping
@@ -63,8 +63,10 @@ def check_fig8(cfg: Config) -> None:
     from posenoise.config import ConfigError
 
     crop_cells_for(cfg.fig8.crop_m, cfg.memory.cell_size_m, key="fig8.crop_m")
+    window_cells_for(cfg, cfg.memory.cell_size_m)
     if "cells" in cfg.fig8.ablation_list():
         crop_cells_for(cfg.fig8.crop_m, cfg.fig8.ablation_cell_size_m, key="fig8.ablation_cell_size_m")
+        window_cells_for(cfg, cfg.fig8.ablation_cell_size_m)
     try:
         LoCoBotNoise.parse(cfg.fig8.noise)
     except PosenoiseError as exc:
@@ -109,7 +111,8 @@ class _Context:
 
 def _stage_key(ctx: _Context, setup: Fig8Setup, seed: int, what: str, **extra: Any) -> dict[str, Any]:
     f = ctx.cfg.fig8
-    return {"what": what, "seed": seed, "cell_size_m": setup.cell_size_m, "crop_cells": setup.crop_cells,
+    window = {"window_cells": setup.window_cells} if setup.window_cells and what.startswith("semmap") else {}
+    return {"what": what, "seed": seed, "cell_size_m": setup.cell_size_m, "crop_cells": setup.crop_cells, **window,
             "features": setup.features, "noise": f.noise, "patience": f.patience, "max_epochs": f.max_epochs,
             "lr_patience": f.lr_patience, "lr_factor": f.lr_factor,
             "semmap_lr": f.semmap_lr, "augment": f.augment,
@@ -155,7 +158,8 @@ def _mapper_stage(ctx: _Context, setup: Fig8Setup, seed: int, regime: str) -> st
                            seed=seed, decoder_width=cfg.memory.decoder_width,
                            init=None if init is None else runner.path(init))
         result = train_mapper(model, train, val, d, seed=seed, stopping=ctx.stopping, lr=cfg.fig8.semmap_lr,
-                              augment=cfg.fig8.augment, progress=ctx.progress, key=to_jsonable(key))
+                              augment=cfg.fig8.augment, window_cells=setup.window_cells, progress=ctx.progress,
+                              key=to_jsonable(key))
         save_mapper(model, d / "model.pt", result.best_epoch)
         _write_fit(d, result, name)
 

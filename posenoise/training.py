@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import io
 import math
+import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
@@ -69,8 +70,9 @@ class Stopping:
 @dataclass
 class FitResult:
     """What :func:`fit` did: per-epoch ``history`` rows (with the ``score`` key), the best epoch and
-    score, the epoch it stopped after, whether it converged (stopped by patience, not by the cap)
-    and the epoch it resumed after (0: a fresh start)."""
+    score, the epoch it stopped after, whether it converged (stopped by patience, not by the cap),
+    the epoch it resumed after (0: a fresh start) and ``seconds``, the wall time of all its epochs
+    (training and validation) over every run that contributed to it."""
 
     history: list[dict[str, Any]]
     best_epoch: int
@@ -78,11 +80,13 @@ class FitResult:
     stopped_epoch: int
     converged: bool
     resumed_from: int = 0
+    seconds: float = 0.0
     extra: dict[str, Any] = field(default_factory=dict)
 
     def summary(self) -> dict[str, Any]:
         return {"best_epoch": self.best_epoch, "best_score": self.best_score, "stopped_epoch": self.stopped_epoch,
-                "converged": self.converged, "at_cap": not self.converged, "resumed_from": self.resumed_from}
+                "converged": self.converged, "at_cap": not self.converged, "resumed_from": self.resumed_from,
+                "fit_seconds": round(self.seconds, 2)}
 
 
 def _save(path: Path, state: dict[str, Any]) -> None:
@@ -126,7 +130,7 @@ def fit(model: nn.Module, optimizer: torch.optim.Optimizer, *, stopping: Stoppin
     """
     ckpt = Path(directory) / CHECKPOINT
     history: list[dict[str, Any]] = []
-    best_epoch, best_score, best_state, start = 0, -math.inf, _copy_state(model), 0
+    best_epoch, best_score, best_state, start, spent = 0, -math.inf, _copy_state(model), 0, 0.0
     if resume and ckpt.is_file():
         state = _load(ckpt)
         if state.get("key") != key:
@@ -137,11 +141,14 @@ def fit(model: nn.Module, optimizer: torch.optim.Optimizer, *, stopping: Stoppin
         history, best_epoch, best_score, best_state = (state["history"], state["best_epoch"], state["best_score"],
                                                        state["best_state"])
         start = len(history)
+        # a checkpoint without the time spent (an older one): its epochs' training time, a lower bound
+        spent = float(state.get("seconds", sum(float(h.get("train_seconds", 0.0)) for h in history)))
     resumed_from = start
     epoch = start
     bar = progress_bar(total=stopping.max_epochs, initial=start, desc=desc, enabled=progress, leave=False)
     reduced = history[-1].get("lr_reduced_at", 0) if history else 0
     while epoch < stopping.max_epochs and not (best_epoch and epoch - best_epoch >= stopping.patience):
+        t0 = time.perf_counter()
         row = {"epoch": epoch + 1, "lr": optimizer.param_groups[0]["lr"], **train_epoch(epoch)}
         row.update(validate())
         value = float(row[score])
@@ -157,12 +164,14 @@ def fit(model: nn.Module, optimizer: torch.optim.Optimizer, *, stopping: Stoppin
         row.update(best_epoch=best_epoch, lr_reduced_at=reduced)
         history.append(row)
         bar.update(1)
+        spent += time.perf_counter() - t0
         _save(ckpt, {"format": _FORMAT, "key": key, "model": model.state_dict(), "optimizer": optimizer.state_dict(),
-                     "history": history, "best_epoch": best_epoch, "best_score": best_score, "best_state": best_state})
+                     "history": history, "best_epoch": best_epoch, "best_score": best_score, "best_state": best_state,
+                     "seconds": spent})
         if curve is not None:
             atomic_csv(curve, history)
     bar.close()
     converged = bool(best_epoch) and epoch - best_epoch >= stopping.patience
     model.load_state_dict(best_state)
     ckpt.unlink(missing_ok=True)
-    return FitResult(history, best_epoch, best_score, epoch, converged, resumed_from)
+    return FitResult(history, best_epoch, best_score, epoch, converged, resumed_from, spent)

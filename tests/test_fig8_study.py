@@ -35,18 +35,20 @@ def test_each_ablation_setup_changes_one_factor_of_the_base():
     cfg = load_config("fig8")
     base = base_setup(cfg)
     assert (base.cell_size_m, base.crop_cells, base.features, base.train_noise) == (0.02, 250, "learned", "fresh")
-    assert base.regimes == ("scratch",) and len(base.seeds) == 5 and base.window_cells == 125
+    assert base.regimes == ("scratch",) and len(base.seeds) == 5 and base.window_cells == 0
     fields = [f.name for f in dataclasses.fields(base) if f.name not in ("name", "seeds")]
     setups = fig8_setups(cfg, "ablation")
     assert [s.name for s in setups] == ["cells", "oracle", "fixed_draw", "temporal", "regime"]
     for s in setups:
         changed = {f for f in fields if getattr(s, f) != getattr(base, f)}
-        assert changed == ({"cell_size_m", "crop_cells", "window_cells"} if s.name == "cells" else {
+        assert changed == ({"cell_size_m", "crop_cells"} if s.name == "cells" else {
             "oracle": {"features"}, "fixed_draw": {"train_noise"}, "temporal": {"temporal"},
             "regime": {"regimes"}}[s.name]), s.name
         assert len(s.seeds) == 3
     cells = next(s for s in setups if s.name == "cells")
-    assert (cells.cell_size_m, cells.crop_cells, cells.window_cells) == (0.05, 100, 50)  # the same 5 m crop, 2.5 m window
+    assert (cells.cell_size_m, cells.crop_cells) == (0.05, 100)  # the same 5 m crop
+    smoke = fig8_setups(SMOKE, "all")  # the smoke profile trains on windows (the path CI runs)
+    assert [(s.name, s.window_cells) for s in smoke if s.name in ("base", "cells")] == [("base", 16), ("cells", 8)]
     assert next(s for s in setups if s.name == "regime").regimes == ("finetune",)
 
 

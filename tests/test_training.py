@@ -79,11 +79,28 @@ def test_an_interrupted_training_resumes_from_its_checkpoint(tmp_path):
     with pytest.raises(KeyboardInterrupt):
         s.fit(tmp_path / "cut", Stopping(3, 20))
     assert (tmp_path / "cut" / CHECKPOINT).is_file()
+    spent = torch.load(tmp_path / "cut" / CHECKPOINT, weights_only=False)["seconds"]
+    assert spent > 0
     again = _Scripted(scores)
     r = again.fit(tmp_path / "cut", Stopping(3, 20))
     assert again.trained == [4, 5]  # only the epochs that had not run
     assert r.resumed_from == 4 and r.history == whole.history and r.best_epoch == whole.best_epoch
     assert again.model.weight.item() == 3.0
+    # the time of the first run's four epochs is carried over, so a resumed model reports what it cost
+    assert r.seconds > spent and r.summary()["fit_seconds"] == round(r.seconds, 2)
+
+
+def test_a_checkpoint_without_the_time_spent_counts_its_epochs_training_time(tmp_path):
+    s = _Scripted([0.1, 0.3, 0.5, 0.4], fail_at=2)
+    with pytest.raises(KeyboardInterrupt):
+        s.fit(tmp_path, Stopping(3, 20))
+    state = torch.load(tmp_path / CHECKPOINT, weights_only=False)
+    del state["seconds"]  # as the checkpoints written before the time was kept
+    for row, t in zip(state["history"], (10.0, 20.0)):
+        row["train_seconds"] = t
+    torch.save(state, tmp_path / CHECKPOINT)
+    r = _Scripted([0.1, 0.3, 0.5, 0.4]).fit(tmp_path, Stopping(3, 4))
+    assert r.resumed_from == 2 and 30.0 <= r.seconds < 31.0
 
 
 def test_a_checkpoint_of_another_training_is_refused(tmp_path):

@@ -39,6 +39,6 @@ fig8:
   lr_patience: 3  # halve the learning rate after 3 epochs without a better validation score
   max_epochs: 40
   augment: true  # the mappers see each crop turned / mirrored at random (docs/fig8.md: 0.226 -> 0.412 val mIoU)
-  window_m: 2.5  # ... and train on a random 125-cell window of it: a step costs ~0.4 of the whole crop's
+  window_m: 0  # whole crops: a 2.5 m window costs 0.4 of a step but keeps 0.4 of the points, and learned less per epoch (docs/fig8.md)
   regimes: scratch  # the headline retrains from scratch (EMQA's "re-train"); fine-tuning is the ablation's `regime`
   ablation: cells,oracle,fixed_draw,temporal,regime

@@ -226,10 +226,14 @@ def render_fig8_report(root: Path, doc: dict[str, Any]) -> str:
         atomic_write_bytes(root / "fig8" / "ablation.png", _plot_ablation(rows))
         lines += ["", "![ablation](fig8/ablation.png)", ""]
     timings = doc.get("timings", {})
-    total = sum(t.get("seconds") or 0 for t in timings.values())
+    spent = lambda t: max(t.get("seconds") or 0, t.get("fit_seconds") or 0)  # noqa: E731
+    total = sum(spent(t) for t in timings.values())
     lines += ["## Time", "", f"The stages took {total / 60:.1f} min in all as they ran (on the machine of "
-              f"`config.yaml`); {doc.get('seconds_this_run', 0):.0f} s this run.", "",
-              "| stage | seconds |", "|---|---|"] + [f"| {k} | {v.get('seconds') or 0:.0f} |" for k, v in timings.items()]
+              f"`config.yaml`); {doc.get('seconds_this_run', 0):.0f} s this run. A training resumed after an "
+              "interruption counts the epochs of every run (its `fit_seconds`).", "",
+              "| stage | seconds |", "|---|---|"]
+    lines += [f"| {k} | {spent(v):.0f}{' (resumed after epoch %d)' % v['resumed_from'] if v.get('resumed_from') else ''} |"
+              for k, v in timings.items()]
     lines.append("")
     text = "\n".join(lines) + "\n"
     atomic_write_text(root / "report.md", text)

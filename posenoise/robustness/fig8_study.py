@@ -342,6 +342,10 @@ def fig8_study(cfg: Config, out: str | os.PathLike, *, part: str = "headline", p
     done["convergence"] = _convergence(runner, {k: v["models"] for k, v in done["setups"].items()})
     done["config"] = config_to_dict(cfg)
     done["timings"] = {**done.get("timings", {}), **runner.timings}
+    for stage in {s for v in done["setups"].values() for s in v["models"]}:  # a resumed training's whole time
+        doc = json.loads((runner.path(stage) / "results.json").read_text())
+        if stage in done["timings"] and doc.get("resumed_from"):
+            done["timings"][stage].update(fit_seconds=doc.get("fit_seconds"), resumed_from=doc["resumed_from"])
     done["seconds_this_run"] = round(time.perf_counter() - t0, 1)
     atomic_write_text(runner.root / "fig8" / "summary.json", json.dumps(to_jsonable(done), indent=1) + "\n")
     render_fig8_report(runner.root, done)

@@ -90,17 +90,19 @@ qa-chain: $(STAMP)
 	$(PN) qa eval --model smnetdecoder --episodes $(QA_OUT)/mem_test_$(TAG) --mapper $(QA_OUT)/semmap_$(TAG) --profile quick --out $(QA_OUT)/eval_smnetdecoder_$(TAG) --force --quiet
 
 # EMQA's Fig. 8 at the paper's geometry (2 cm cells, 250-cell crops, learned features, fresh Noise1x
-# draws every epoch, early stopping, scratch and fine-tuned retraining, short and full tours, 5 seeds
-# with 95 % CIs): `make fig8` runs the headline, `make fig8-ablation` the one-factor ablation into the
-# same OUT; both are resumable (a stopped run continues from its finished stages and epochs) and
-# write OUT/report.md. PROFILE=smoke runs both parts at smoke size (CI does).
+# draws every epoch, early stopping, retraining from scratch (fine-tuning in the ablation), short and
+# full tours, 5 seeds with 95 % CIs): `make fig8` runs the headline, `make fig8-ablation` the
+# one-factor ablation into the same OUT; both are resumable (a stopped run continues from its finished
+# stages and epochs) and write OUT/report.md. PROFILE=smoke runs both parts at smoke size (CI does).
+# FIG8_WORKERS processes share the cores (LingUNet's steps barely use a second thread).
 FIG8_PROFILE ?= $(if $(filter smoke,$(PROFILE)),smoke,fig8)
 FIG8_OUT ?= $(if $(filter runs/demo,$(OUT)),runs/fig8,$(OUT))
+FIG8_WORKERS ?= 2
 fig8: $(STAMP)
-	$(PN) fig8 --profile $(FIG8_PROFILE) --part $(if $(filter smoke,$(FIG8_PROFILE)),all,headline) --out $(FIG8_OUT)
+	$(PN) fig8 --profile $(FIG8_PROFILE) --part $(if $(filter smoke,$(FIG8_PROFILE)),all,headline) --workers $(FIG8_WORKERS) --out $(FIG8_OUT)
 
 fig8-ablation: $(STAMP)
-	$(PN) fig8 --profile $(FIG8_PROFILE) --part ablation --out $(FIG8_OUT)
+	$(PN) fig8 --profile $(FIG8_PROFILE) --part ablation --workers $(FIG8_WORKERS) --out $(FIG8_OUT)
 
 clean:
 	rm -rf $(VENV) *.egg-info

@@ -127,6 +127,13 @@ def test_bad_study_configs_exit_2_with_one_line_naming_the_key(tmp_path, capsys,
     assert not out.exists()
 
 
+def test_a_worker_count_below_1_exits_2_naming_the_flag(tmp_path, capsys):
+    out = tmp_path / "study"
+    assert main(["fig8", "--profile", "smoke", "--workers", "0", "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err == "posenoise: error: --workers must be an integer >= 1. Got 0" and not out.exists()
+
+
 def test_check_fig8_accepts_the_profiles():
     for profile in ("smoke", "quick", "fig8", "paper"):
         check_fig8(load_config(profile))
@@ -229,3 +236,22 @@ def test_the_memory_of_a_window_is_the_window_of_the_memory(update):
         top, left = random_window(proj, 6, draws)
         assert 0 <= top <= rows - 6 and 0 <= left <= cols - 6
         assert len(window(proj, gt, feats, top=top, left=left, size=6)[0]) > 0  # centred on a point: never empty
+
+
+def test_the_study_on_two_workers_runs_every_stage_and_either_path_resumes_it(tmp_path):
+    from posenoise.robustness.fig8_study import fig8_study
+
+    cfg = load_config("smoke", overrides=["fig8.ablation=regime", "fig8.max_epochs=1", "fig8.eval_draws=1",
+                                          "fig8.full_tours=false"])
+    doc = fig8_study(cfg, tmp_path, part="all", workers=2, log=lambda line: None)
+    assert set(doc["setups"]) == {"base", "regime"}
+    # base: GT and scratch models; regime: the finetuned ones (after the GT ones they start from), per seed
+    assert len(doc["convergence"]) == 2 * (4 + 2)
+    assert doc["setups"]["regime"]["summary"]["short/finetune"]["lingunet_iou"]["seeds"] == [0, 1]
+    assert [r["workers"] for r in json_load(tmp_path / "fig8" / "runs.json")] == [2]
+    again: list[str] = []
+    fig8_study(cfg, tmp_path, part="all", log=again.append)  # the one-process path finds every stage done
+    assert not [line for line in again if line.startswith(("[run", "[redo", "[resume"))]
+    assert "Wall time over the 2 runs" in (tmp_path / "report.md").read_text()
+    with pytest.raises(Exception, match="workers"):
+        fig8_study(cfg, tmp_path, workers=0)

@@ -63,7 +63,7 @@ def error_line(exc: PosenoiseError, flags: Mapping[str, str]) -> str:
         return flags.get(name) or FLAGS.get(name) or "--" + name.replace("_", "-")
 
     msg = re.sub(r"`([a-z][a-z0-9_]*)`", lambda m: flag(m.group(1)), str(exc))
-    return msg if exc.param is None else f"{flag(exc.param)} {msg}"
+    return msg if exc.param is None or msg.startswith(flag(exc.param)) else f"{flag(exc.param)} {msg}"
 
 
 def _command_of(argv: Sequence[str]) -> list[str]:

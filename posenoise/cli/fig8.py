@@ -16,11 +16,13 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    help="headline (the base setup), ablation (one factor at a time) or all (default headline)")
     p.add_argument("--out", required=True, metavar="DIR",
                    help="output directory; an existing one is resumed (finished stages are kept)")
+    p.add_argument("--workers", type=int, default=1, metavar="N",
+                   help="run the model and evaluation stages on N processes (default 1; docs/fig8.md)")
     p.add_argument("--quiet", action="store_true", help="no progress bars (the per-stage lines remain)")
 
 
 def run(args: argparse.Namespace) -> int:
-    doc = fig8_study(load_profile(args), args.out, part=args.part, progress=not args.quiet,
+    doc = fig8_study(load_profile(args), args.out, part=args.part, progress=not args.quiet, workers=args.workers,
                      log=lambda line: print(line, flush=True))
     for name, entry in doc["setups"].items():
         for key, block in entry["summary"].items():

@@ -31,7 +31,7 @@ fig8:
   features: learned
   train_houses: 8
   test_houses: 4
-  short_tours: 12
+  short_tours: 12  # 10 houses x 5 tours: the mapper stopped at 0.195 after 13 epochs (docs/fig8.md)
   seeds: 5
   ablation_seeds: 3
   eval_draws: 3

@@ -232,6 +232,13 @@ def render_fig8_report(root: Path, doc: dict[str, Any]) -> str:
               f"`config.yaml`); {doc.get('seconds_this_run', 0):.0f} s this run. A training resumed after an "
               "interruption counts the epochs of every run (its `fit_seconds`).", "",
               "| stage | seconds |", "|---|---|"]
+    runs = doc.get("runs", [])
+    if runs:
+        wall = sum(r.get("seconds") or 0 for r in runs)
+        lines[-3:-3] = [f"Wall time over the {len(runs)} run{'s' if len(runs) > 1 else ''} into this directory: "
+                        f"{wall / 3600:.2f} h (" + "; ".join(f"{r['part']}, {r['workers']} worker"
+                                                            f"{'s' if r['workers'] > 1 else ''}, {r['seconds'] / 60:.0f} min"
+                                                            for r in runs) + ").", ""]
     lines += [f"| {k} | {spent(v):.0f}{' (resumed after epoch %d)' % v['resumed_from'] if v.get('resumed_from') else ''} |"
               for k, v in timings.items()]
     lines.append("")

@@ -144,12 +144,27 @@ def _train_val(eps: Fig8Episodes, setup: Fig8Setup, seed: int, regime: str):
     return eps.train_draws(setup, seed, tr), val, views
 
 
+def _mapper_name(setup: Fig8Setup, seed: int, regime: str) -> str:
+    if regime == "GT":
+        return f"fig8/models/{setup.geometry}/s{seed}/semmap_GT"
+    return f"fig8/models/{setup.noise_models}/s{seed}/semmap_{regime}"
+
+
+def _lingunet_name(setup: Fig8Setup, seed: int, regime: str) -> str:
+    if regime == "GT":
+        return f"fig8/models/{setup.geometry}/s{seed}/{setup.lingunet}_GT"
+    return f"fig8/models/{setup.noise_models}/s{seed}/{setup.lingunet}_{regime}"
+
+
+def _eval_name(lingunet: str) -> str:
+    return lingunet.replace("fig8/models/", "fig8/eval/", 1)
+
+
 def _mapper_stage(ctx: _Context, setup: Fig8Setup, seed: int, regime: str) -> str:
     """Train one mapper: ``regime`` ``GT`` (on GT poses), ``scratch`` or ``finetune`` (on Noise1x)."""
     runner, cfg, eps = ctx.runner, ctx.cfg, ctx.episodes
-    gt = f"fig8/models/{setup.geometry}/s{seed}/semmap_GT"
-    name = gt if regime == "GT" else f"fig8/models/{setup.noise_models}/s{seed}/semmap_{regime}"
-    init = gt if regime == "finetune" else None
+    name = _mapper_name(setup, seed, regime)
+    init = _mapper_name(setup, seed, "GT") if regime == "finetune" else None
     key = _stage_key(ctx, setup, seed, f"semmap_{regime}", train_noise=setup.train_noise if regime != "GT" else None)
 
     def make(d: Path) -> None:
@@ -170,9 +185,8 @@ def _mapper_stage(ctx: _Context, setup: Fig8Setup, seed: int, regime: str) -> st
 def _lingunet_stage(ctx: _Context, setup: Fig8Setup, seed: int, regime: str, mapper: str) -> str:
     """Train one LingUNet on ``mapper``'s memories (GT poses for ``GT``, else Noise1x)."""
     runner, cfg, eps = ctx.runner, ctx.cfg, ctx.episodes
-    gt = f"fig8/models/{setup.geometry}/s{seed}/{setup.lingunet}_GT"
-    name = gt if regime == "GT" else f"fig8/models/{setup.noise_models}/s{seed}/{setup.lingunet}_{regime}"
-    init = gt if regime == "finetune" else None
+    name = _lingunet_name(setup, seed, regime)
+    init = _lingunet_name(setup, seed, "GT") if regime == "finetune" else None
     key = _stage_key(ctx, setup, seed, f"{setup.lingunet}_{regime}", temporal=setup.temporal,
                      train_noise=setup.train_noise if regime != "GT" else None)
 
@@ -212,7 +226,7 @@ def _eval_stage(ctx: _Context, setup: Fig8Setup, seed: int, train: str, mapper: 
     """Score one (mapper, LingUNet) pair on the held-out tours: ``fig8/eval/...`` beside its LingUNet's
     ``fig8/models/...`` path, so setups that share the models share the evaluation."""
     runner, eps, draws = ctx.runner, ctx.episodes, ctx.cfg.fig8.eval_draws
-    name = lingunet.replace("fig8/models/", "fig8/eval/", 1)
+    name = _eval_name(lingunet)
 
     def make(d: Path) -> None:
         m, (qa, rec) = load_mapper(runner.path(mapper)), load_qa_model(runner.path(lingunet), kind="lingunet")
@@ -241,6 +255,99 @@ def _evaluate(ctx: _Context, setup: Fig8Setup, seed: int, models: dict[str, tupl
         d = ctx.runner.path(_eval_stage(ctx, setup, seed, train, mapper, lingunet))
         rows += [{"setup": setup.name, "train": train, **r} for r in json.loads((d / "results.json").read_text())["rows"]]
     return rows
+
+
+# --------------------------------------------------------------------------------------------
+# 3b. the same stages on several worker processes
+# --------------------------------------------------------------------------------------------
+
+
+def _plan(setups: Sequence[Fig8Setup]) -> dict[str, tuple[tuple, list[str]]]:
+    """Every model and evaluation stage of ``setups``, once each (setups share stages by name):
+    ``{name: ((kind, setup, seed, regime, extra), the stages it needs first)}``."""
+    plan: dict[str, tuple[tuple, list[str]]] = {}
+    for setup in setups:
+        for seed in setup.seeds:
+            gm, gl = _mapper_name(setup, seed, "GT"), _lingunet_name(setup, seed, "GT")
+            plan.setdefault(gm, (("mapper", setup, seed, "GT", None), []))
+            plan.setdefault(gl, (("lingunet", setup, seed, "GT", gm), [gm]))
+            pairs = [("GT", gm, gl)]
+            for regime in setup.regimes:
+                m, q = _mapper_name(setup, seed, regime), _lingunet_name(setup, seed, regime)
+                tuned = regime == "finetune"
+                plan.setdefault(m, (("mapper", setup, seed, regime, None), [gm] if tuned else []))
+                plan.setdefault(q, (("lingunet", setup, seed, regime, m), [m] + ([gl] if tuned else [])))
+                pairs.append((f"Noise1x-{regime}", m, q))
+            for train, m, q in pairs:
+                plan.setdefault(_eval_name(q), (("eval", setup, seed, train, (m, q)), [m, q]))
+    return plan
+
+
+_WORKER: dict[str, Any] = {}
+
+
+def _worker_init(cfg: Config, root: str, data: dict[str, str], threads: int) -> None:
+    import torch
+
+    torch.set_num_threads(threads)
+    _WORKER.update(cfg=cfg, root=root, data=data)
+
+
+def _worker_context() -> _Context:
+    if "ctx" not in _WORKER:
+        cfg, data = _WORKER["cfg"], _WORKER["data"]
+        runner = StageRunner(Path(_WORKER["root"]), log=lambda line: print(f"[worker {os.getpid()}] {line}", flush=True))
+        eps = Fig8Episodes(cfg, {"train": runner.path(data["train"]), "test": runner.path(data["test"])},
+                           encoder_dir=runner.path(data["ego"]) if "ego" in data else None,
+                           cache_dir=runner.root / "cache" / "frames")
+        f = cfg.fig8
+        _WORKER["ctx"] = _Context(runner, cfg, data, eps, Stopping(f.patience, f.max_epochs, lr_patience=f.lr_patience,
+                                                                   lr_factor=f.lr_factor), False)
+    return _WORKER["ctx"]
+
+
+def _worker_task(task: tuple) -> str:
+    """Run one planned stage in a worker process (its dependencies are finished)."""
+    kind, setup, seed, regime, extra = task
+    ctx = _worker_context()
+    if kind == "mapper":
+        return _mapper_stage(ctx, setup, seed, regime)
+    if kind == "lingunet":
+        return _lingunet_stage(ctx, setup, seed, regime, extra)
+    return _eval_stage(ctx, setup, seed, regime, *extra)
+
+
+def _run_parallel(ctx: _Context, setups: Sequence[Fig8Setup], workers: int, log: Callable[[str], None]) -> None:
+    """Run the stages of :func:`_plan` on ``workers`` processes, each as soon as what it needs is done
+    (each process uses its share of the torch threads). The stages are the sequential path's, so a
+    run is resumed, or finished, by either path."""
+    import multiprocessing
+    from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+
+    import torch
+
+    plan = _plan(setups)
+    todo, done = set(plan), set()  # a finished stage is skipped by its worker at once
+    threads = max(1, torch.get_num_threads() // workers)
+    log(f"[fig8] {len(todo)} of {len(plan)} model / evaluation stages to run on {workers} workers, "
+        f"{threads} torch thread{'s' if threads > 1 else ''} each")
+    running: dict[Any, str] = {}
+    with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"), initializer=_worker_init,
+                             initargs=(ctx.cfg, str(ctx.runner.root), ctx.data, threads)) as pool:
+        while todo or running:
+            for name in [n for n in plan if n in todo and all(d in done for d in plan[n][1])]:  # seed by seed
+                if len(running) >= workers:
+                    break
+                todo.discard(name)
+                running[pool.submit(_worker_task, plan[name][0])] = name
+            if not running:
+                raise PosenoiseError(f"fig8: stages wait on each other: {', '.join(sorted(todo))}")
+            finished, _ = wait(running, return_when=FIRST_COMPLETED)
+            for fut in finished:
+                name = running.pop(fut)
+                fut.result()  # a failed stage stops the run (the finished ones are kept)
+                done.add(name)
+                log(f"[fig8] {len(done)} of {len(plan)} stages done ({name})")
 
 
 # --------------------------------------------------------------------------------------------
@@ -311,14 +418,44 @@ def _convergence(runner: StageRunner, models: dict[str, list[str]]) -> list[dict
     return rows
 
 
+class _WallClock:
+    """``fig8/runs.json``: each run of the study (part, workers, start, wall seconds so far), brought up
+    to date on every line the run logs, so a run that is killed still counts up to its last stage."""
+
+    def __init__(self, root: Path, part: str, workers: int, log: Callable[[str], None]) -> None:
+        self.path, self.log_line, self.t0 = root / "fig8" / "runs.json", log, time.perf_counter()
+        try:
+            self.runs = json.loads(self.path.read_text())
+            assert isinstance(self.runs, list)
+        except (OSError, ValueError, AssertionError):
+            self.runs = []
+        self.runs.append({"part": part, "workers": workers, "started": time.strftime("%Y-%m-%dT%H:%M:%S"),
+                          "seconds": 0.0})
+
+    def __call__(self, line: str) -> None:
+        self.log_line(line)
+        self.runs[-1]["seconds"] = round(time.perf_counter() - self.t0, 1)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        atomic_write_text(self.path, json.dumps(self.runs, indent=1) + "\n")
+
+
 def fig8_study(cfg: Config, out: str | os.PathLike, *, part: str = "headline", progress: bool = False,
-               log: Callable[[str], None] = print) -> dict[str, Any]:
+               workers: int = 1, log: Callable[[str], None] = print) -> dict[str, Any]:
     """Run ``part`` (``headline``, ``ablation`` or ``all``) of the study into ``out`` (module docstring)
-    and write ``fig8/summary.json`` and ``report.md`` from every setup finished so far; returns the summary."""
+    and write ``fig8/summary.json`` and ``report.md`` from every setup finished so far; returns the summary.
+
+    With ``workers`` > 1 the model and evaluation stages run on that many processes, each as soon as
+    the stages it needs are done, the torch threads shared out among them (:func:`_run_parallel`).
+    LingUNet's steps barely use a second core (54.5 ms on one thread, 49.5 ms on two, measured), so
+    two single-threaded workers train about twice as many of them in the same time. The stages,
+    and so the results, are the same as with one worker."""
     if part not in FIG8_PARTS:
         raise PosenoiseError(f"`part` must be one of {', '.join(FIG8_PARTS)}. Got {part!r}", param="part")
+    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
+        raise PosenoiseError(f"`workers` must be an integer >= 1. Got {workers!r}", param="workers")
     check_fig8(cfg)
     t0 = time.perf_counter()
+    log = _WallClock(Path(out).resolve(), part, workers, log)
     runner = StageRunner(Path(out).resolve(), log=log)
     setups = fig8_setups(cfg, part)
     data = _data_stages(runner, cfg, learned=any(s.features == "learned" for s in setups), progress=progress)
@@ -330,6 +467,8 @@ def fig8_study(cfg: Config, out: str | os.PathLike, *, part: str = "headline", p
                                                     lr_factor=f.lr_factor), progress)
     config_key = json.dumps(to_jsonable(config_to_dict(cfg)), sort_keys=True)
     done = _load_summary(runner, config_key)
+    if workers > 1:
+        _run_parallel(ctx, setups, workers, log)  # then the loop below finds every stage finished
     for setup in setups:
         rows, trained = [], []
         for seed in setup.seeds:
@@ -347,6 +486,8 @@ def fig8_study(cfg: Config, out: str | os.PathLike, *, part: str = "headline", p
         if stage in done["timings"] and doc.get("resumed_from"):
             done["timings"][stage].update(fit_seconds=doc.get("fit_seconds"), resumed_from=doc["resumed_from"])
     done["seconds_this_run"] = round(time.perf_counter() - t0, 1)
+    log(f"[fig8] {part} finished")
+    done["runs"] = log.runs
     atomic_write_text(runner.root / "fig8" / "summary.json", json.dumps(to_jsonable(done), indent=1) + "\n")
     render_fig8_report(runner.root, done)
     log(f"[done] report: {runner.root / 'report.md'} ({done['seconds_this_run']:.0f} s this run)")

@@ -124,7 +124,7 @@ def test_flat_floor_ties_go_to_the_lowest_pixel_and_heights_above_the_quantum_ar
     proj = project_frames(depth[None], np.zeros((1, 3)), cam, grid)
     d64 = depth.astype(np.float64).ravel()
     pix = np.arange(d64.size)
-    u, v = pix % cam.width, pix // cam.width
+    u = pix % cam.width
     wx = d64 * (u + 0.5 - cam.width / 2) / cam.fx
     wz = -d64
     cell = np.floor((wz + 20.0) / 1.0) * 40 + np.floor((wx + 20.0) / 1.0)

@@ -248,7 +248,8 @@ class Fig8Config:
     crop): the mappers train on random windows of that side of each crop (``semmap_train.window``;
     a cheaper step, the same model: the memory update is per cell). Every training stops
     ``patience`` epochs after its best validation score, at most ``max_epochs``; with ``lr_patience``
-    its learning rate is multiplied by ``lr_factor`` after that many epochs without a better score. ``ablation``: the
+    its learning rate is multiplied by ``lr_factor`` after that many epochs without a better score; none
+    stops before ``min_epochs``. ``ablation``: the
     one-factor changes of the second part (``cells``: ``ablation_cell_size_m`` cells, the same
     ``crop_m``; ``oracle``; ``fixed_draw``; ``temporal``: LingUNet with the temporal channels;
     ``regime``: the other retraining regime, when ``regimes`` names one), each over ``ablation_seeds`` seeds.
@@ -271,6 +272,7 @@ class Fig8Config:
     max_epochs: int = 50
     lr_patience: int = 0  # 0: a constant learning rate; else reduce it by lr_factor after this many flat epochs
     lr_factor: float = 0.5
+    min_epochs: int = 0  # no training stops before this epoch (the GT mapper's curve rises late)
     semmap_lr: float = 1e-3
     augment: bool = False  # train the mappers on randomly turned / mirrored crops (semmap_train.dihedral)
     window_m: float = 0.0  # train the mappers on random windows of this side, metres (0: the whole crop)
@@ -283,6 +285,8 @@ class Fig8Config:
             if getattr(self, name) < 1:
                 raise ConfigError(f"fig8.{name} must be >= 1. Got {getattr(self, name)}")
         _positive(self, "crop_m", "train_houses", "test_houses", "short_tours", "semmap_lr", "ablation_cell_size_m")
+        if not 0 <= self.min_epochs <= self.max_epochs:
+            raise ConfigError(f"fig8.min_epochs must lie in [0, fig8.max_epochs]. Got {self.min_epochs}")
         if self.lr_patience < 0 or not 0 < self.lr_factor < 1:
             raise ConfigError(f"fig8.lr_patience must be >= 0 and fig8.lr_factor in (0, 1). Got {self.lr_patience}, "
                               f"{self.lr_factor}")

@@ -46,13 +46,15 @@ class Stopping:
     ``max_epochs``. With ``lr_patience`` (0: never), the learning rate of every parameter group is
     multiplied by ``lr_factor`` each time ``lr_patience`` epochs pass without an improvement (and
     ``lr_patience`` since the last reduction): a noisy plateau gets smaller steps before it ends
-    the training."""
+    the training. No training stops before ``min_epochs`` (0: no such floor), for curves that stay
+    flat for a while before they rise."""
 
     patience: int
     max_epochs: int
     min_delta: float = 0.0
     lr_patience: int = 0
     lr_factor: float = 0.5
+    min_epochs: int = 0
 
     def __post_init__(self) -> None:
         for name in ("patience", "max_epochs"):
@@ -63,6 +65,10 @@ class Stopping:
             raise TrainingError(f"`min_delta` must be >= 0. Got {self.min_delta!r}", param="min_delta")
         if isinstance(self.lr_patience, bool) or not isinstance(self.lr_patience, int) or self.lr_patience < 0:
             raise TrainingError(f"`lr_patience` must be an integer >= 0. Got {self.lr_patience!r}", param="lr_patience")
+        if isinstance(self.min_epochs, bool) or not isinstance(self.min_epochs, int) or not (
+                0 <= self.min_epochs <= self.max_epochs):
+            raise TrainingError(f"`min_epochs` must be an integer in [0, max_epochs]. Got {self.min_epochs!r}",
+                                param="min_epochs")
         if not 0 < self.lr_factor < 1:
             raise TrainingError(f"`lr_factor` must lie in (0, 1). Got {self.lr_factor!r}", param="lr_factor")
 
@@ -147,7 +153,8 @@ def fit(model: nn.Module, optimizer: torch.optim.Optimizer, *, stopping: Stoppin
     epoch = start
     bar = progress_bar(total=stopping.max_epochs, initial=start, desc=desc, enabled=progress, leave=False)
     reduced = history[-1].get("lr_reduced_at", 0) if history else 0
-    while epoch < stopping.max_epochs and not (best_epoch and epoch - best_epoch >= stopping.patience):
+    while epoch < stopping.max_epochs and not (best_epoch and epoch >= stopping.min_epochs
+                                               and epoch - best_epoch >= stopping.patience):
         t0 = time.perf_counter()
         row = {"epoch": epoch + 1, "lr": optimizer.param_groups[0]["lr"], **train_epoch(epoch)}
         row.update(validate())

@@ -115,6 +115,7 @@ def test_summary_pairs_the_seeds():
     ("fig8.ablation_cell_size_m=0.3", "fig8.ablation_cell_size_m"),
     ("fig8.eval_draws=0", "fig8.eval_draws"),
     ("fig8.patience=0", "fig8.patience"),
+    ("fig8.min_epochs=5", "fig8.min_epochs"),  # above the smoke profile's 2-epoch cap
     ("fig8.window_m=3.5", "fig8.window_m"),  # larger than the 3.2 m crop
     ("fig8.window_m=1.55", "fig8.window_m"),  # not whole 10 cm cells
     ("fig8.regimes=scratch,finetune", "fig8.regimes"),  # the ablation's regime factor needs one regime

@@ -72,6 +72,17 @@ def test_the_learning_rate_is_reduced_on_a_plateau(tmp_path):
     assert again.fit(tmp_path / "cut", Stopping(patience=5, max_epochs=20, lr_patience=2)).history == r.history
 
 
+def test_no_training_stops_before_min_epochs(tmp_path):
+    scores = [0.5, 0.1, 0.1, 0.1, 0.1, 0.1, 0.55, 0.6, 0.1, 0.1, 0.1, 0.1, 0.1]  # flat, then a late rise
+    early = _Scripted(scores).fit(tmp_path / "a", Stopping(patience=3, max_epochs=13))
+    assert (early.best_epoch, early.stopped_epoch) == (1, 4)  # patience alone stops before the rise
+    s = _Scripted(scores)
+    r = s.fit(tmp_path / "b", Stopping(patience=3, max_epochs=13, min_epochs=7))
+    assert (r.best_epoch, r.stopped_epoch, r.converged) == (8, 11, True) and s.model.weight.item() == 8.0
+    with pytest.raises(TrainingError, match="min_epochs"):
+        Stopping(patience=3, max_epochs=5, min_epochs=6)
+
+
 def test_an_interrupted_training_resumes_from_its_checkpoint(tmp_path):
     scores = [0.1, 0.3, 0.5, 0.4, 0.45, 0.5, 0.2]
     whole = _Scripted(scores).fit(tmp_path / "whole", Stopping(3, 20))

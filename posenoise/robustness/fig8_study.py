@@ -109,12 +109,17 @@ class _Context:
     progress: bool
 
 
+def _stopping(cfg: Config) -> Stopping:
+    f = cfg.fig8
+    return Stopping(f.patience, f.max_epochs, lr_patience=f.lr_patience, lr_factor=f.lr_factor, min_epochs=f.min_epochs)
+
+
 def _stage_key(ctx: _Context, setup: Fig8Setup, seed: int, what: str, **extra: Any) -> dict[str, Any]:
     f = ctx.cfg.fig8
     window = {"window_cells": setup.window_cells} if setup.window_cells and what.startswith("semmap") else {}
     return {"what": what, "seed": seed, "cell_size_m": setup.cell_size_m, "crop_cells": setup.crop_cells, **window,
             "features": setup.features, "noise": f.noise, "patience": f.patience, "max_epochs": f.max_epochs,
-            "lr_patience": f.lr_patience, "lr_factor": f.lr_factor,
+            "lr_patience": f.lr_patience, "lr_factor": f.lr_factor, **({"min_epochs": f.min_epochs} if f.min_epochs else {}),
             "semmap_lr": f.semmap_lr, "augment": f.augment,
             **{s: dataclasses.asdict(getattr(ctx.cfg, s)) for s in _CONFIG_SECTIONS}, **extra}
 
@@ -300,9 +305,7 @@ def _worker_context() -> _Context:
         eps = Fig8Episodes(cfg, {"train": runner.path(data["train"]), "test": runner.path(data["test"])},
                            encoder_dir=runner.path(data["ego"]) if "ego" in data else None,
                            cache_dir=runner.root / "cache" / "frames")
-        f = cfg.fig8
-        _WORKER["ctx"] = _Context(runner, cfg, data, eps, Stopping(f.patience, f.max_epochs, lr_patience=f.lr_patience,
-                                                                   lr_factor=f.lr_factor), False)
+        _WORKER["ctx"] = _Context(runner, cfg, data, eps, _stopping(cfg), False)
     return _WORKER["ctx"]
 
 
@@ -462,9 +465,7 @@ def fig8_study(cfg: Config, out: str | os.PathLike, *, part: str = "headline", p
     eps = Fig8Episodes(cfg, {"train": runner.path(data["train"]), "test": runner.path(data["test"])},
                        encoder_dir=runner.path(data["ego"]) if "ego" in data else None,
                        cache_dir=runner.root / "cache" / "frames", progress=progress)
-    f = cfg.fig8
-    ctx = _Context(runner, cfg, data, eps, Stopping(f.patience, f.max_epochs, lr_patience=f.lr_patience,
-                                                    lr_factor=f.lr_factor), progress)
+    ctx = _Context(runner, cfg, data, eps, _stopping(cfg), progress)
     config_key = json.dumps(to_jsonable(config_to_dict(cfg)), sort_keys=True)
     done = _load_summary(runner, config_key)
     if workers > 1:

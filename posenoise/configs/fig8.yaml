@@ -38,7 +38,7 @@ fig8:
   patience: 6
   lr_patience: 3  # halve the learning rate after 3 epochs without a better validation score
   max_epochs: 40
-  min_epochs: 20  # the seed-0 GT mapper sat at 0.20-0.26 for epochs 4-15 and rose to 0.39 by epoch 24 (docs/fig8.md)
+  min_epochs: 20  # the seed-0 GT mapper sat near 0.2 val mIoU until about epoch 15, then rose (docs/fig8.md)
   augment: true  # the mappers see each crop turned / mirrored at random (docs/fig8.md: 0.226 -> 0.412 val mIoU)
   window_m: 0  # whole crops: a 2.5 m window costs 0.4 of a step but keeps 0.4 of the points, and learned less per epoch (docs/fig8.md)
   regimes: scratch  # the headline retrains from scratch (EMQA's "re-train"); fine-tuning is the ablation's `regime`

@@ -345,7 +345,10 @@ def _run_parallel(ctx: _Context, setups: Sequence[Fig8Setup], workers: int, log:
                 running[pool.submit(_worker_task, plan[name][0])] = name
             if not running:
                 raise PosenoiseError(f"fig8: stages wait on each other: {', '.join(sorted(todo))}")
-            finished, _ = wait(running, return_when=FIRST_COMPLETED)
+            finished, _ = wait(running, timeout=60, return_when=FIRST_COMPLETED)
+            touch = getattr(log, "touch", None)
+            if touch is not None:  # the wall clock of fig8/runs.json, kept current while stages train
+                touch()
             for fut in finished:
                 name = running.pop(fut)
                 fut.result()  # a failed stage stops the run (the finished ones are kept)
@@ -437,6 +440,9 @@ class _WallClock:
 
     def __call__(self, line: str) -> None:
         self.log_line(line)
+        self.touch()
+
+    def touch(self) -> None:
         self.runs[-1]["seconds"] = round(time.perf_counter() - self.t0, 1)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         atomic_write_text(self.path, json.dumps(self.runs, indent=1) + "\n")

@@ -22,9 +22,9 @@ import torch
 
 from posenoise.config import Config, config_to_dict, seed_stream
 from posenoise.datasets.scenes import NUM_CLASSES
+from posenoise.datasets.topdown import MapFrame
 from posenoise.emqa.episodes import Episode, load_episode
 from posenoise.emqa.memory import Projection
-from posenoise.datasets.topdown import MapFrame
 from posenoise.emqa.semmap import SemanticMapper, egosemseg_map, semmap_loss
 from posenoise.errors import PosenoiseError
 from posenoise.figures import png_bytes
@@ -196,7 +196,8 @@ def train_mapper(model: SemanticMapper, train: EpochEpisodes, val: Sequence[Epis
     With ``augment`` each training episode is seen under a random :func:`dihedral` transform (its
     own stream ``semmap_augment:<epoch>``); with ``window_cells`` (0: the whole map) only a random
     :func:`window` of that many cells a side is trained on (:func:`random_window`, stream
-    ``semmap_window:<epoch>``): a step of a 128-cell window costs about a third of a 250-cell crop's."""
+    ``semmap_window:<epoch>``): a step of a 128-cell window costs about 0.4 of a 250-cell crop's, and
+    it keeps about 0.4 of the crop's points (docs/fig8.md)."""
     out = Path(out)
     opt = torch.optim.Adam(model.parameters(), lr=lr)
 

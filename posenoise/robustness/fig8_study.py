@@ -332,7 +332,7 @@ def _run_parallel(ctx: _Context, setups: Sequence[Fig8Setup], workers: int, log:
     plan = _plan(setups)
     todo, done = set(plan), set()  # a finished stage is skipped by its worker at once
     threads = max(1, torch.get_num_threads() // workers)
-    log(f"[fig8] {len(todo)} of {len(plan)} model / evaluation stages to run on {workers} workers, "
+    log(f"[fig8] {len(plan)} model / evaluation stages (the finished ones are skipped) on {workers} workers, "
         f"{threads} torch thread{'s' if threads > 1 else ''} each")
     running: dict[Any, str] = {}
     with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"), initializer=_worker_init,
@@ -431,10 +431,10 @@ class _WallClock:
     def __init__(self, root: Path, part: str, workers: int, log: Callable[[str], None]) -> None:
         self.path, self.log_line, self.t0 = root / "fig8" / "runs.json", log, time.perf_counter()
         try:
-            self.runs = json.loads(self.path.read_text())
-            assert isinstance(self.runs, list)
-        except (OSError, ValueError, AssertionError):
-            self.runs = []
+            runs = json.loads(self.path.read_text())
+        except (OSError, ValueError):
+            runs = None
+        self.runs = runs if isinstance(runs, list) else []
         self.runs.append({"part": part, "workers": workers, "started": time.strftime("%Y-%m-%dT%H:%M:%S"),
                           "seconds": 0.0})
 

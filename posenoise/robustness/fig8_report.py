@@ -235,7 +235,7 @@ def render_fig8_report(root: Path, doc: dict[str, Any]) -> str:
     runs = doc.get("runs", [])
     if runs:
         wall = sum(r.get("seconds") or 0 for r in runs)
-        lines[-3:-3] = [f"Wall time over the {len(runs)} run{'s' if len(runs) > 1 else ''} into this directory: "
+        lines[-2:-2] = [f"Wall time over the {len(runs)} run{'s' if len(runs) > 1 else ''} into this directory: "
                         f"{wall / 3600:.2f} h (" + "; ".join(f"{r['part']}, {r['workers']} worker"
                                                             f"{'s' if r['workers'] > 1 else ''}, {r['seconds'] / 60:.0f} min"
                                                             for r in runs) + ").", ""]

@@ -211,15 +211,11 @@ def _lingunet_stage(ctx: _Context, setup: Fig8Setup, seed: int, regime: str, map
     return name
 
 
-def _models(ctx: _Context, setup: Fig8Setup, seed: int) -> dict[str, tuple[str, str]]:
-    """``{"GT" | "Noise1x-<regime>": (mapper stage, LingUNet stage)}`` of one seed, trained."""
-    out = {}
-    sm = _mapper_stage(ctx, setup, seed, "GT")
-    out["GT"] = (sm, _lingunet_stage(ctx, setup, seed, "GT", sm))
-    for regime in setup.regimes:
-        sm = _mapper_stage(ctx, setup, seed, regime)
-        out[f"Noise1x-{regime}"] = (sm, _lingunet_stage(ctx, setup, seed, regime, sm))
-    return out
+def _pairs(setup: Fig8Setup, seed: int) -> list[tuple[str, str, str, str]]:
+    """``(train condition, regime, mapper stage, LingUNet stage)`` of each model pair of one seed:
+    ``GT`` first, then ``Noise1x-<regime>`` per regime."""
+    return [(("GT" if r == "GT" else f"Noise1x-{r}"), r, _mapper_name(setup, seed, r), _lingunet_name(setup, seed, r))
+            for r in ("GT", *setup.regimes)]
 
 
 # --------------------------------------------------------------------------------------------
@@ -253,13 +249,16 @@ def _eval_stage(ctx: _Context, setup: Fig8Setup, seed: int, train: str, mapper: 
     return name
 
 
-def _evaluate(ctx: _Context, setup: Fig8Setup, seed: int, models: dict[str, tuple[str, str]]) -> list[dict]:
-    """The rows of every model of one seed, labelled with the setup and the training condition."""
-    rows = []
-    for train, (mapper, lingunet) in models.items():
-        d = ctx.runner.path(_eval_stage(ctx, setup, seed, train, mapper, lingunet))
-        rows += [{"setup": setup.name, "train": train, **r} for r in json.loads((d / "results.json").read_text())["rows"]]
-    return rows
+def _rows(runner: StageRunner, setup: Fig8Setup) -> tuple[list[dict], list[str]]:
+    """The evaluation rows of every seed's model pairs (labelled with the setup and the training
+    condition) and the model stages, once the plan has run."""
+    rows, models = [], []
+    for seed in setup.seeds:
+        for train, _, mapper, lingunet in _pairs(setup, seed):
+            models += [mapper, lingunet]
+            doc = json.loads((runner.path(_eval_name(lingunet)) / "results.json").read_text())
+            rows += [{"setup": setup.name, "train": train, **r} for r in doc["rows"]]
+    return rows, models
 
 
 # --------------------------------------------------------------------------------------------
@@ -268,24 +267,31 @@ def _evaluate(ctx: _Context, setup: Fig8Setup, seed: int, models: dict[str, tupl
 
 
 def _plan(setups: Sequence[Fig8Setup]) -> dict[str, tuple[tuple, list[str]]]:
-    """Every model and evaluation stage of ``setups``, once each (setups share stages by name):
-    ``{name: ((kind, setup, seed, regime, extra), the stages it needs first)}``."""
+    """Every model and evaluation stage of ``setups``, once each (setups share stages by name), in an
+    order that runs each after the stages it needs: ``{name: ((kind, setup, seed, regime, extra),
+    those stages)}``."""
     plan: dict[str, tuple[tuple, list[str]]] = {}
     for setup in setups:
         for seed in setup.seeds:
-            gm, gl = _mapper_name(setup, seed, "GT"), _lingunet_name(setup, seed, "GT")
-            plan.setdefault(gm, (("mapper", setup, seed, "GT", None), []))
-            plan.setdefault(gl, (("lingunet", setup, seed, "GT", gm), [gm]))
-            pairs = [("GT", gm, gl)]
-            for regime in setup.regimes:
-                m, q = _mapper_name(setup, seed, regime), _lingunet_name(setup, seed, regime)
+            pairs = _pairs(setup, seed)
+            _, _, gm, gl = pairs[0]
+            for train, regime, m, q in pairs:
                 tuned = regime == "finetune"
                 plan.setdefault(m, (("mapper", setup, seed, regime, None), [gm] if tuned else []))
                 plan.setdefault(q, (("lingunet", setup, seed, regime, m), [m] + ([gl] if tuned else [])))
-                pairs.append((f"Noise1x-{regime}", m, q))
-            for train, m, q in pairs:
+            for train, _, m, q in pairs:
                 plan.setdefault(_eval_name(q), (("eval", setup, seed, train, (m, q)), [m, q]))
     return plan
+
+
+def _run_task(ctx: _Context, task: tuple) -> str:
+    """Run one planned stage (the stages it needs are finished)."""
+    kind, setup, seed, regime, extra = task
+    if kind == "mapper":
+        return _mapper_stage(ctx, setup, seed, regime)
+    if kind == "lingunet":
+        return _lingunet_stage(ctx, setup, seed, regime, extra)
+    return _eval_stage(ctx, setup, seed, regime, *extra)
 
 
 _WORKER: dict[str, Any] = {}
@@ -310,18 +316,12 @@ def _worker_context() -> _Context:
 
 
 def _worker_task(task: tuple) -> str:
-    """Run one planned stage in a worker process (its dependencies are finished)."""
-    kind, setup, seed, regime, extra = task
-    ctx = _worker_context()
-    if kind == "mapper":
-        return _mapper_stage(ctx, setup, seed, regime)
-    if kind == "lingunet":
-        return _lingunet_stage(ctx, setup, seed, regime, extra)
-    return _eval_stage(ctx, setup, seed, regime, *extra)
+    return _run_task(_worker_context(), task)
 
 
-def _run_parallel(ctx: _Context, setups: Sequence[Fig8Setup], workers: int, log: Callable[[str], None]) -> None:
-    """Run the stages of :func:`_plan` on ``workers`` processes, each as soon as what it needs is done
+def _run_parallel(ctx: _Context, plan: dict[str, tuple[tuple, list[str]]], workers: int,
+                  log: Callable[[str], None]) -> None:
+    """Run the stages of ``plan`` on ``workers`` processes, each as soon as what it needs is done
     (each process uses its share of the torch threads). The stages are the sequential path's, so a
     run is resumed, or finished, by either path."""
     import multiprocessing
@@ -329,7 +329,6 @@ def _run_parallel(ctx: _Context, setups: Sequence[Fig8Setup], workers: int, log:
 
     import torch
 
-    plan = _plan(setups)
     todo, done = set(plan), set()  # a finished stage is skipped by its worker at once
     threads = max(1, torch.get_num_threads() // workers)
     log(f"[fig8] {len(plan)} model / evaluation stages (the finished ones are skipped) on {workers} workers, "
@@ -354,6 +353,8 @@ def _run_parallel(ctx: _Context, setups: Sequence[Fig8Setup], workers: int, log:
                 fut.result()  # a failed stage stops the run (the finished ones are kept)
                 done.add(name)
                 log(f"[fig8] {len(done)} of {len(plan)} stages done ({name})")
+    for name in plan:  # the workers' stages in this run's timings, as the one-process path has them
+        ctx.runner.note_finished(name)
 
 
 # --------------------------------------------------------------------------------------------
@@ -474,14 +475,14 @@ def fig8_study(cfg: Config, out: str | os.PathLike, *, part: str = "headline", p
     ctx = _Context(runner, cfg, data, eps, _stopping(cfg), progress)
     config_key = json.dumps(to_jsonable(config_to_dict(cfg)), sort_keys=True)
     done = _load_summary(runner, config_key)
+    plan = _plan(setups)
     if workers > 1:
-        _run_parallel(ctx, setups, workers, log)  # then the loop below finds every stage finished
+        _run_parallel(ctx, plan, workers, log)
+    else:
+        for task, _ in plan.values():
+            _run_task(ctx, task)
     for setup in setups:
-        rows, trained = [], []
-        for seed in setup.seeds:
-            models = _models(ctx, setup, seed)
-            trained += [s for pair in models.values() for s in pair]
-            rows += _evaluate(ctx, setup, seed, models)
+        rows, trained = _rows(runner, setup)
         done["setups"][setup.name] = {"setup": dataclasses.asdict(setup), "summary": summarise_setup(rows, setup),
                                       "rows": rows, "models": trained, "config_key": config_key}
         log(f"[fig8] {setup.name}: done ({len(setup.seeds)} seeds)")

@@ -127,6 +127,12 @@ class StageRunner:
                 return f"{rel} changed since the stage ran"
         return None
 
+    def note_finished(self, name: str) -> None:
+        """Put finished stage ``name`` (run by another process) into :attr:`timings`, as a skip does."""
+        doc = self._read(self.path(name))
+        if doc is not None and name not in self.timings:
+            self.timings[name] = {"seconds": doc.get("seconds"), "skipped": True}
+
     def adopt(self, name: str, source: str | os.PathLike) -> Path:
         """Copy an outside directory (e.g. ``tours make`` output) in as stage ``name``; it is copied
         again when any of its files changes (size or modification time)."""

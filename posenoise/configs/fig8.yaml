@@ -34,10 +34,10 @@ fig8:
   short_tours: 12  # 10 houses x 5 tours: the mapper stopped at 0.195 after 13 epochs (docs/fig8.md)
   seeds: 5
   ablation_seeds: 3
-  eval_draws: 3
-  patience: 6
+  eval_draws: 2
+  patience: 5
   lr_patience: 3  # halve the learning rate after 3 epochs without a better validation score
-  max_epochs: 40
+  max_epochs: 36
   min_epochs: 20  # the seed-0 GT mapper sat near 0.2 val mIoU until about epoch 15, then rose (docs/fig8.md)
   augment: true  # the mappers see each crop turned / mirrored at random (docs/fig8.md: 0.226 -> 0.412 val mIoU)
   window_m: 0  # whole crops: a 2.5 m window costs 0.4 of a step but keeps 0.4 of the points, and learned less per epoch (docs/fig8.md)

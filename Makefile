@@ -98,11 +98,16 @@ qa-chain: $(STAMP)
 FIG8_PROFILE ?= $(if $(filter smoke,$(PROFILE)),smoke,fig8)
 FIG8_OUT ?= $(if $(filter runs/demo,$(OUT)),runs/fig8,$(OUT))
 FIG8_WORKERS ?= 2
+# The fig8 profile keeps its record in git (results/fig8: the finished stages without their weights,
+# the summary, report.md and the figures), so a study that outlives a machine goes on in the next one;
+# FIG8_RECORD= (empty) runs without it.
+FIG8_RECORD ?= $(if $(filter fig8,$(FIG8_PROFILE)),results/fig8)
+FIG8_ARGS = --profile $(FIG8_PROFILE) --workers $(FIG8_WORKERS) --out $(FIG8_OUT) $(if $(FIG8_RECORD),--record $(FIG8_RECORD))
 fig8: $(STAMP)
-	$(PN) fig8 --profile $(FIG8_PROFILE) --part $(if $(filter smoke,$(FIG8_PROFILE)),all,headline) --workers $(FIG8_WORKERS) --out $(FIG8_OUT)
+	$(PN) fig8 $(FIG8_ARGS) --part $(if $(filter smoke,$(FIG8_PROFILE)),all,headline)
 
 fig8-ablation: $(STAMP)
-	$(PN) fig8 --profile $(FIG8_PROFILE) --part ablation --workers $(FIG8_WORKERS) --out $(FIG8_OUT)
+	$(PN) fig8 $(FIG8_ARGS) --part ablation
 
 clean:
 	rm -rf $(VENV) *.egg-info

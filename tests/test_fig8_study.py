@@ -256,3 +256,44 @@ def test_the_study_on_two_workers_runs_every_stage_and_either_path_resumes_it(tm
     assert "Wall time over the 2 runs" in (tmp_path / "report.md").read_text()
     with pytest.raises(Exception, match="workers"):
         fig8_study(cfg, tmp_path, workers=0)
+
+
+def test_a_record_in_git_carries_the_study_to_a_new_machine(tmp_path):
+    import shutil
+
+    from posenoise.robustness.fig8_study import fig8_study
+
+    cfg = load_config("smoke", overrides=["fig8.max_epochs=1", "fig8.eval_draws=1", "fig8.full_tours=false"])
+    rec = tmp_path / "record"
+    first = fig8_study(cfg, tmp_path / "a", part="headline", record=rec, log=lambda line: None)
+    assert (rec / "report.md").is_file() and (rec / "fig8" / "summary.json").is_file()
+    assert not list(rec.rglob("*.pt")) and not (rec / "cache").exists()  # no weights, no caches
+    # a new machine with the record only: nothing runs, not even the encoder, and the rows are the same
+    log: list[str] = []
+    again = fig8_study(cfg, tmp_path / "b", part="headline", record=rec, log=log.append)
+    assert not [line for line in log if line.startswith(("[run", "[redo", "[resume"))], log
+    assert any(line.startswith("[keep] ego") for line in log)
+    assert again["setups"]["base"]["rows"] == first["setups"]["base"]["rows"]
+    assert len(json_load(rec / "fig8" / "runs.json")) == 2
+    # a seed left unfinished: its stages run on the next machine (the encoder again, for its features);
+    # the same code on the same machine reproduces the encoder's bytes, so seed 0 stays settled
+    for stage in rec.glob("fig8/*/**/s1"):
+        shutil.rmtree(stage)
+    log = []
+    third = fig8_study(cfg, tmp_path / "c", part="headline", record=rec, log=log.append)
+    ran = [line.split("]", 1)[1].split(":")[0].strip() for line in log if line.startswith(("[run", "[redo"))]
+    assert any(line.startswith("[restore] ego") for line in log) and "ego" not in ran
+    assert any(line.startswith("[done] ego") and "identical to the record" in line for line in log), log
+    assert all("/s0/" not in name for name in ran), ran
+    assert {name.rsplit("/", 1)[-1] for name in ran if "/s1/" in name} == {"semmap_GT", "lingunet_GT", "semmap_scratch",
+                                                                          "lingunet_scratch"}
+    assert third["setups"]["base"]["rows"] == first["setups"]["base"]["rows"]
+
+
+def test_bad_record_paths_exit_2_naming_the_flag(tmp_path, capsys):
+    (tmp_path / "file").write_text("x")
+    for record in (str(tmp_path / "file"), str(tmp_path / "out" / "rec")):
+        code = main(["fig8", "--profile", "smoke", "--out", str(tmp_path / "out"), "--record", record, "--quiet"])
+        assert code == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and "--record" in err[0], err

@@ -108,3 +108,67 @@ def test_a_stage_that_writes_nothing_fails_and_a_file_root_is_refused(tmp_path):
     (tmp_path / "file").write_text("x")
     with pytest.raises(StageError, match="not a directory"):
         StageRunner(tmp_path / "file")
+
+
+def _weights_writer(calls: list, text: str = "w"):
+    def fn(d):
+        calls.append(d.name)
+        (d / "results.json").write_text("{}")
+        (d / "model.pt").write_text(text)
+    return fn
+
+
+def test_a_record_keeps_finished_stages_without_their_weights(tmp_path):
+    from posenoise.robustness.stages import export_record, import_record
+
+    run, rec = tmp_path / "run", tmp_path / "rec"
+    r = StageRunner(run, log=lambda s: None)
+    r.run("m/a", _weights_writer([]), key=1)
+    (run / "report.md").write_text("report")
+    (run / "cache" / "frames").mkdir(parents=True)
+    (run / "cache" / "frames" / "x.npz").write_text("cache")
+    (run / "m" / "b").mkdir()  # an unfinished stage: not part of the record
+    (run / "m" / "b" / "stage.started.json").write_text("{}")
+    (run / "m" / "b" / "log.csv").write_text("epoch\n")
+    assert export_record(run, rec) == ["m/a/results.json", "m/a/stage.json", "report.md"]
+    assert not (rec / "m" / "a" / "model.pt").exists() and not (rec / "m" / "b").exists()
+    # the record is complete as a record, not as a stage; a missing result is not forgiven
+    fresh = StageRunner(tmp_path / "new", log=lambda s: None)
+    assert import_record(rec, fresh.root) == ["m/a/results.json", "m/a/stage.json", "report.md"]
+    assert fresh.complete("m/a", 1, record=True) and not fresh.complete("m/a", 1)
+    assert not fresh.complete("m/a", 2, record=True)
+    assert "model.pt is missing" in fresh.check("m/a", fresh.key_hash("m/a", 1))
+    calls: list = []
+    log: list[str] = []
+    fresh.log = log.append
+    recorded = (fresh.root / "m" / "a" / STAGE_FILE).read_text()
+    fresh.run("m/a", _weights_writer(calls), key=1)  # its weights are needed: rebuilt beside the record
+    assert calls == [".restore-a"] and fresh.complete("m/a", 1) and "identical to the record" in log[-1]
+    assert (fresh.root / "m" / "a" / STAGE_FILE).read_text() == recorded  # the same stage as before
+    assert not (fresh.root / "m" / ".restore-a").exists()
+    # rebuilt weights with other bytes are another stage: it replaces the record
+    other = StageRunner(tmp_path / "other", log=log.append)
+    import_record(rec, other.root)
+    other.run("m/a", _weights_writer([], "other weights"), key=1)
+    assert "differ from the record" in log[-2] and (other.root / "m" / "a" / "model.pt").read_text() == "other weights"
+    assert other.complete("m/a", 1) and (other.root / "m" / "a" / STAGE_FILE).read_text() != recorded
+    # a stage finished here is never overwritten by the record, and the files outside stages only fill gaps
+    (fresh.root / "report.md").write_text("mine")
+    import_record(rec, fresh.root)
+    assert (fresh.root / "m" / "a" / "model.pt").exists() and (fresh.root / "report.md").read_text() == "mine"
+    (fresh.root / "m" / "a" / "results.json").unlink()
+    assert not fresh.complete("m/a", 1, record=True)
+
+
+def test_a_record_is_refused_in_or_around_the_run(tmp_path):
+    from posenoise.robustness.stages import export_record, import_record
+
+    r = StageRunner(tmp_path / "run", log=lambda s: None)
+    r.run("a", _weights_writer([]))
+    for bad in (tmp_path / "run", tmp_path / "run" / "rec", tmp_path):
+        with pytest.raises(StageError, match="beside the run directory"):
+            export_record(r.root, bad)
+    (tmp_path / "file").write_text("x")
+    with pytest.raises(StageError, match="not a directory"):
+        import_record(tmp_path / "file", r.root)
+    assert import_record(tmp_path / "none", r.root) == []

@@ -18,12 +18,15 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    help="output directory; an existing one is resumed (finished stages are kept)")
     p.add_argument("--workers", type=int, default=1, metavar="N",
                    help="run the model and evaluation stages on N processes (default 1; docs/fig8.md)")
+    p.add_argument("--record", metavar="DIR", default=None,
+                   help="keep the study's record in DIR (its finished stages without their weights, the summary and "
+                        "the report; e.g. a folder in git): brought into --out first, copied back after every stage")
     p.add_argument("--quiet", action="store_true", help="no progress bars (the per-stage lines remain)")
 
 
 def run(args: argparse.Namespace) -> int:
     doc = fig8_study(load_profile(args), args.out, part=args.part, progress=not args.quiet, workers=args.workers,
-                     log=lambda line: print(line, flush=True))
+                     record=args.record, log=lambda line: print(line, flush=True))
     for name, entry in doc["setups"].items():
         for key, block in entry["summary"].items():
             gains = ", ".join(f"{m} {block[m]['gain_pct']['mean']:+.1f} %" for m in block

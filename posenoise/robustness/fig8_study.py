@@ -48,7 +48,7 @@ from posenoise.paper import FIG8_METRICS, PAPER_FIG8
 from posenoise.robustness.fig8 import score_episodes
 from posenoise.robustness.fig8_report import render_fig8_report
 from posenoise.robustness.fig8_setups import Fig8Episodes, Fig8Setup, fig8_setups, window_cells_for
-from posenoise.robustness.stages import StageRunner, house_stages
+from posenoise.robustness.stages import StageRunner, export_record, house_stages, import_record
 from posenoise.runs import open_run, to_jsonable
 from posenoise.training import Stopping
 
@@ -84,14 +84,14 @@ def _data_stages(runner: StageRunner, cfg: Config, *, learned: bool, progress: b
     f = cfg.fig8
     train, test = house_stages(runner, train_houses=f.train_houses, test_houses=f.test_houses,
                                short_tours=f.short_tours, spec=cfg.sim.action_spec, seed=cfg.seed, progress=progress)
-    out = {"train": train, "test": test}
-    if learned:
-        # the encoder depends on its own section, the camera and the feature width only
-        runner.run("ego", lambda d: train_ego(cfg, d, force=True, progress=progress),
-                   key={"seed": cfg.seed, "ego": dataclasses.asdict(cfg.ego), "sim": dataclasses.asdict(cfg.sim),
-                        "feature_dim": cfg.memory.feature_dim})
-        out["ego"] = "ego"
-    return out
+    return {"train": train, "test": test, **({"ego": "ego"} if learned else {})}
+
+
+def _ego_spec(cfg: Config, progress: bool) -> _Spec:
+    # the encoder depends on its own section, the camera and the feature width only
+    return _Spec("ego", lambda d: train_ego(cfg, d, force=True, progress=progress),
+                 {"seed": cfg.seed, "ego": dataclasses.asdict(cfg.ego), "sim": dataclasses.asdict(cfg.sim),
+                  "feature_dim": cfg.memory.feature_dim})
 
 
 # --------------------------------------------------------------------------------------------
@@ -107,6 +107,21 @@ class _Context:
     episodes: Fig8Episodes
     stopping: Stopping
     progress: bool
+
+
+@dataclasses.dataclass(frozen=True)
+class _Spec:
+    """One stage as :meth:`StageRunner.run` takes it: built without running, so the study can ask
+    whether it is complete (or its record is) before it decides what to run."""
+    name: str
+    make: Callable[[Path], None]
+    key: dict[str, Any]
+    deps: Sequence[str] = ()
+    resumable: bool = False
+
+    def run(self, runner: StageRunner) -> str:
+        runner.run(self.name, self.make, key=self.key, deps=self.deps, resumable=self.resumable)
+        return self.name
 
 
 def _stopping(cfg: Config) -> Stopping:
@@ -165,7 +180,7 @@ def _eval_name(lingunet: str) -> str:
     return lingunet.replace("fig8/models/", "fig8/eval/", 1)
 
 
-def _mapper_stage(ctx: _Context, setup: Fig8Setup, seed: int, regime: str) -> str:
+def _mapper_stage(ctx: _Context, setup: Fig8Setup, seed: int, regime: str) -> _Spec:
     """Train one mapper: ``regime`` ``GT`` (on GT poses), ``scratch`` or ``finetune`` (on Noise1x)."""
     runner, cfg, eps = ctx.runner, ctx.cfg, ctx.episodes
     name = _mapper_name(setup, seed, regime)
@@ -183,11 +198,10 @@ def _mapper_stage(ctx: _Context, setup: Fig8Setup, seed: int, regime: str) -> st
         save_mapper(model, d / "model.pt", result.best_epoch)
         _write_fit(d, result, name)
 
-    runner.run(name, make, key=key, deps=_data_deps(ctx, setup) + ([init] if init else []), resumable=True)
-    return name
+    return _Spec(name, make, key, _data_deps(ctx, setup) + ([init] if init else []), resumable=True)
 
 
-def _lingunet_stage(ctx: _Context, setup: Fig8Setup, seed: int, regime: str, mapper: str) -> str:
+def _lingunet_stage(ctx: _Context, setup: Fig8Setup, seed: int, regime: str, mapper: str) -> _Spec:
     """Train one LingUNet on ``mapper``'s memories (GT poses for ``GT``, else Noise1x)."""
     runner, cfg, eps = ctx.runner, ctx.cfg, ctx.episodes
     name = _lingunet_name(setup, seed, regime)
@@ -207,8 +221,7 @@ def _lingunet_stage(ctx: _Context, setup: Fig8Setup, seed: int, regime: str, map
                       memory_dim=m.memory_dim, cell_size_m=m.cell_size_m)
         _write_fit(d, result, name)
 
-    runner.run(name, make, key=key, deps=_data_deps(ctx, setup) + [mapper] + ([init] if init else []), resumable=True)
-    return name
+    return _Spec(name, make, key, _data_deps(ctx, setup) + [mapper] + ([init] if init else []), resumable=True)
 
 
 def _pairs(setup: Fig8Setup, seed: int) -> list[tuple[str, str, str, str]]:
@@ -223,7 +236,7 @@ def _pairs(setup: Fig8Setup, seed: int) -> list[tuple[str, str, str, str]]:
 # --------------------------------------------------------------------------------------------
 
 
-def _eval_stage(ctx: _Context, setup: Fig8Setup, seed: int, train: str, mapper: str, lingunet: str) -> str:
+def _eval_stage(ctx: _Context, setup: Fig8Setup, seed: int, train: str, mapper: str, lingunet: str) -> _Spec:
     """Score one (mapper, LingUNet) pair on the held-out tours: ``fig8/eval/...`` beside its LingUNet's
     ``fig8/models/...`` path, so setups that share the models share the evaluation."""
     runner, eps, draws = ctx.runner, ctx.episodes, ctx.cfg.fig8.eval_draws
@@ -245,8 +258,7 @@ def _eval_stage(ctx: _Context, setup: Fig8Setup, seed: int, train: str, mapper: 
 
     key = {"seed": seed, "eval_draws": draws, "noise": ctx.cfg.fig8.noise, "full_tours": setup.full_tours,
            "cell_size_m": setup.cell_size_m, "crop_cells": setup.crop_cells, "features": setup.features}
-    runner.run(name, make, key=key, deps=_data_deps(ctx, setup) + [mapper, lingunet])
-    return name
+    return _Spec(name, make, key, _data_deps(ctx, setup) + [mapper, lingunet])
 
 
 def _rows(runner: StageRunner, setup: Fig8Setup) -> tuple[list[dict], list[str]]:
@@ -284,14 +296,38 @@ def _plan(setups: Sequence[Fig8Setup]) -> dict[str, tuple[tuple, list[str]]]:
     return plan
 
 
-def _run_task(ctx: _Context, task: tuple) -> str:
-    """Run one planned stage (the stages it needs are finished)."""
+def _spec(ctx: _Context, task: tuple) -> _Spec:
     kind, setup, seed, regime, extra = task
     if kind == "mapper":
         return _mapper_stage(ctx, setup, seed, regime)
     if kind == "lingunet":
         return _lingunet_stage(ctx, setup, seed, regime, extra)
     return _eval_stage(ctx, setup, seed, regime, *extra)
+
+
+def _run_task(ctx: _Context, task: tuple) -> str:
+    """Run one planned stage (the stages it needs are finished)."""
+    return _spec(ctx, task).run(ctx.runner)
+
+
+def _settled(ctx: _Context, plan: dict[str, tuple[tuple, list[str]]]) -> set[str]:
+    """The stages of ``plan`` that need not run: each whose record is complete under its key now,
+    as are the records of the stages it needs, and whose every consumer in the plan is settled (so
+    its weights, which a record lacks, are not needed)."""
+    consumers: dict[str, list[str]] = {n: [] for n in plan}
+    for n, (_, deps) in plan.items():
+        for d in deps:
+            consumers[d].append(n)
+    recorded: set[str] = set()
+    for name, (task, deps) in plan.items():  # what a stage needs comes before it
+        spec = _spec(ctx, task)
+        if all(d in recorded for d in deps) and ctx.runner.complete(name, spec.key, spec.deps, record=True):
+            recorded.add(name)
+    settled: set[str] = set()
+    for name in reversed(list(plan)):
+        if name in recorded and all(c in settled for c in consumers[name]):
+            settled.add(name)
+    return settled
 
 
 _WORKER: dict[str, Any] = {}
@@ -320,7 +356,7 @@ def _worker_task(task: tuple) -> str:
 
 
 def _run_parallel(ctx: _Context, plan: dict[str, tuple[tuple, list[str]]], workers: int,
-                  log: Callable[[str], None]) -> None:
+                  log: Callable[[str], None], on_done: Callable[[], Any] = lambda: None) -> None:
     """Run the stages of ``plan`` on ``workers`` processes, each as soon as what it needs is done
     (each process uses its share of the torch threads). The stages are the sequential path's, so a
     run is resumed, or finished, by either path."""
@@ -353,8 +389,7 @@ def _run_parallel(ctx: _Context, plan: dict[str, tuple[tuple, list[str]]], worke
                 fut.result()  # a failed stage stops the run (the finished ones are kept)
                 done.add(name)
                 log(f"[fig8] {len(done)} of {len(plan)} stages done ({name})")
-    for name in plan:  # the workers' stages in this run's timings, as the one-process path has them
-        ctx.runner.note_finished(name)
+                on_done()
 
 
 # --------------------------------------------------------------------------------------------
@@ -450,7 +485,8 @@ class _WallClock:
 
 
 def fig8_study(cfg: Config, out: str | os.PathLike, *, part: str = "headline", progress: bool = False,
-               workers: int = 1, log: Callable[[str], None] = print) -> dict[str, Any]:
+               workers: int = 1, record: str | os.PathLike | None = None,
+               log: Callable[[str], None] = print) -> dict[str, Any]:
     """Run ``part`` (``headline``, ``ablation`` or ``all``) of the study into ``out`` (module docstring)
     and write ``fig8/summary.json`` and ``report.md`` from every setup finished so far; returns the summary.
 
@@ -458,16 +494,26 @@ def fig8_study(cfg: Config, out: str | os.PathLike, *, part: str = "headline", p
     the stages it needs are done, the torch threads shared out among them (:func:`_run_parallel`).
     LingUNet's steps barely use a second core (54.5 ms on one thread, 49.5 ms on two, measured), so
     two single-threaded workers train about twice as many of them in the same time. The stages,
-    and so the results, are the same as with one worker."""
+    and so the results, are the same as with one worker.
+
+    With ``record`` (a directory, e.g. one kept in git), the study outlives its machine: the record
+    there is brought into ``out`` first, and ``out``'s record (every finished stage without its
+    weights, the summary and the report: :func:`~posenoise.robustness.stages.export_record`) is
+    copied back after every stage. A stage settled by its record is not run again; one whose
+    weights a remaining stage needs is (the encoder first: when it reproduces the same bytes, the
+    finished stages built on it stay settled)."""
     if part not in FIG8_PARTS:
         raise PosenoiseError(f"`part` must be one of {', '.join(FIG8_PARTS)}. Got {part!r}", param="part")
     if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
         raise PosenoiseError(f"`workers` must be an integer >= 1. Got {workers!r}", param="workers")
     check_fig8(cfg)
     t0 = time.perf_counter()
+    setups = fig8_setups(cfg, part)
+    got = [] if record is None else import_record(record, out)  # first: runs.json comes with it
     log = _WallClock(Path(out).resolve(), part, workers, log)
     runner = StageRunner(Path(out).resolve(), log=log)
-    setups = fig8_setups(cfg, part)
+    if got:
+        log(f"[fig8] {len(got)} files of the record {record} brought into {runner.root}")
     data = _data_stages(runner, cfg, learned=any(s.features == "learned" for s in setups), progress=progress)
     eps = Fig8Episodes(cfg, {"train": runner.path(data["train"]), "test": runner.path(data["test"])},
                        encoder_dir=runner.path(data["ego"]) if "ego" in data else None,
@@ -476,11 +522,32 @@ def fig8_study(cfg: Config, out: str | os.PathLike, *, part: str = "headline", p
     config_key = json.dumps(to_jsonable(config_to_dict(cfg)), sort_keys=True)
     done = _load_summary(runner, config_key)
     plan = _plan(setups)
-    if workers > 1:
-        _run_parallel(ctx, plan, workers, log)
+    keep = (lambda: export_record(runner.root, record)) if record is not None else (lambda: None)
+    for round_ in range(len(plan) + 1):  # a stage redone with other bytes unsettles its consumers: another round
+        if "ego" in data:
+            ego = _ego_spec(cfg, progress)
+            if not runner.complete("ego", ego.key):
+                if round_ == 0 and runner.complete("ego", ego.key, record=True) and len(_settled(ctx, plan)) == len(plan):
+                    log("[keep] ego: its record is complete and no stage needs its weights")
+                else:
+                    ego.run(runner)
+                    keep()
+        settled = _settled(ctx, plan)
+        todo = {n: (task, [d for d in deps if d not in settled]) for n, (task, deps) in plan.items() if n not in settled}
+        if not todo:
+            break
+        if settled:
+            log(f"[fig8] {len(settled)} of {len(plan)} stages settled by their record; {len(todo)} to run")
+        if workers > 1:
+            _run_parallel(ctx, todo, workers, log, on_done=keep)
+        else:
+            for task, _ in todo.values():
+                _run_task(ctx, task)
+                keep()
     else:
-        for task, _ in plan.values():
-            _run_task(ctx, task)
+        raise PosenoiseError(f"fig8: stages still unsettled after {len(plan) + 1} rounds")
+    for name in plan:
+        runner.note_finished(name)
     for setup in setups:
         rows, trained = _rows(runner, setup)
         done["setups"][setup.name] = {"setup": dataclasses.asdict(setup), "summary": summarise_setup(rows, setup),
@@ -498,6 +565,7 @@ def fig8_study(cfg: Config, out: str | os.PathLike, *, part: str = "headline", p
     done["runs"] = log.runs
     atomic_write_text(runner.root / "fig8" / "summary.json", json.dumps(to_jsonable(done), indent=1) + "\n")
     render_fig8_report(runner.root, done)
+    keep()
     log(f"[done] report: {runner.root / 'report.md'} ({done['seconds_this_run']:.0f} s this run)")
     return done
 

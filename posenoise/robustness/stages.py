@@ -11,6 +11,16 @@ and runs the stage again; the reason is reported.
 A stage's key is its own parameters, the package version, and the digests of the stages it reads
 (``deps``): a redone input whose bytes changed invalidates everything downstream, an identical one
 does not. Code changes between releases are not tracked (only the version).
+
+A study can outlive the machine it runs on. Its **record** is every complete stage without its
+weights (files ending in ``.pt``: models and training checkpoints, which are large and are not kept
+in git) and the files outside the stages (reports, summaries): :func:`export_record` copies it out,
+:func:`import_record` brings it into a fresh run directory, and :meth:`StageRunner.check` with
+``record=True`` accepts a stage whose weights are gone. A stage whose weights are needed again is
+rebuilt beside its record (``[restore]``): when the rebuilt weights are the recorded bytes (the same
+code on the same kind of machine: the trainers own their generators), they join the record and
+what was built on the stage stays valid; otherwise the new run replaces the record, and what was
+built on it is redone.
 """
 
 from __future__ import annotations
@@ -30,13 +40,15 @@ from posenoise.datasets.jobs import make_scenes, make_tours
 from posenoise.errors import PosenoiseError
 from posenoise.runs import to_jsonable
 
-__all__ = ["StageError", "StageRunner", "STAGE_FILE", "STARTED_FILE", "FAULT_ENV", "house_stages"]
+__all__ = ["StageError", "StageRunner", "STAGE_FILE", "STARTED_FILE", "FAULT_ENV", "WEIGHTS_SUFFIX", "export_record",
+           "import_record", "house_stages"]
 
 STAGE_FILE = "stage.json"
 STARTED_FILE = "stage.started.json"  # a resumable stage's key, written when it starts
 STAGE_VERSION = 1
 FAULT_ENV = "POSENOISE_FAULT_AFTER"  # a stage name: SIGKILL the process after its work, before stage.json
 _SKIP_DIRS = ("frames",)  # render caches: not outputs
+WEIGHTS_SUFFIX = ".pt"  # models and checkpoints: a stage's weights, left out of its record
 
 
 class StageError(PosenoiseError):
@@ -104,8 +116,23 @@ class StageRunner:
         except (OSError, ValueError, AttributeError):
             return None
 
-    def check(self, name: str, key_hash: str) -> str | None:
-        """None if stage ``name`` is complete under ``key_hash``; else why not."""
+    def key_hash(self, name: str, key: Any = None, deps: Sequence[str] = ()) -> str:
+        """The hash :meth:`run` files stage ``name`` under: its key, the version, its inputs' digests."""
+        from posenoise import __version__
+
+        return _digest({"stage": name, "version": __version__, "key": key, "deps": {d: self.digest(d) for d in deps}})
+
+    def complete(self, name: str, key: Any = None, deps: Sequence[str] = (), *, record: bool = False) -> bool:
+        """Whether stage ``name`` is complete under ``key`` and ``deps`` (with ``record``: its record
+        is, its weights may be gone); a dependency that has not run makes it incomplete."""
+        try:
+            return self.check(name, self.key_hash(name, key, deps), record=record) is None
+        except StageError:
+            return False
+
+    def check(self, name: str, key_hash: str, *, record: bool = False) -> str | None:
+        """None if stage ``name`` is complete under ``key_hash``; else why not. With ``record``, a
+        missing weights file (``*.pt``) does not count: the stage's record is complete."""
         d = self.path(name)
         if not d.exists():
             return "not run yet"
@@ -120,6 +147,8 @@ class StageRunner:
         for rel, (size, sha) in files.items():
             p = d / rel
             if not p.is_file():
+                if record and rel.endswith(WEIGHTS_SUFFIX):
+                    continue
                 return f"{rel} is missing"
             if p.stat().st_size != size:
                 return f"{rel} is truncated or changed ({p.stat().st_size} bytes, {size} expected)"
@@ -154,7 +183,7 @@ class StageRunner:
         from posenoise import __version__
 
         full = {"stage": name, "version": __version__, "key": key, "deps": {d: self.digest(d) for d in deps}}
-        key_hash = _digest(full)
+        key_hash = _digest(full)  # what key_hash() gives
         d = self.path(name)
         reason = self.check(name, key_hash)
         if reason is None:
@@ -162,32 +191,135 @@ class StageRunner:
             self.log(f"[skip] {name}: complete ({doc.get('seconds', 0):.0f} s when it ran)")
             self.timings[name] = {"seconds": doc.get("seconds"), "skipped": True}
             return d
-        if resumable and self._started(d) == key_hash and self._read(d) is None:
-            self.log(f"[resume] {name}: interrupted; continuing in {d}")
+        record = self._read(d) if self.check(name, key_hash, record=True) is None else None
+        work = d.parent / f".restore-{d.name}" if record is not None else d  # weights rebuilt beside the record
+        if resumable and self._started(work) == key_hash and self._read(work) is None:
+            self.log(f"[resume] {name}: interrupted; continuing in {work}")
         else:
-            if d.exists():
+            if record is not None:
+                self.log(f"[restore] {name}: {reason}; rebuilding its weights")
+                shutil.rmtree(work, ignore_errors=True)
+            elif d.exists():
                 self.log(f"[redo] {name}: {reason}")
                 shutil.rmtree(d)
             else:
                 self.log(f"[run ] {name}")
-            d.mkdir(parents=True)
+            work.mkdir(parents=True)
             if resumable:
-                atomic_write_text(d / STARTED_FILE, json.dumps({"key_hash": key_hash}) + "\n")
+                atomic_write_text(work / STARTED_FILE, json.dumps({"key_hash": key_hash}) + "\n")
         t0 = time.perf_counter()
-        fn(d)
-        (d / STARTED_FILE).unlink(missing_ok=True)
+        fn(work)
+        (work / STARTED_FILE).unlink(missing_ok=True)
         seconds = time.perf_counter() - t0
         if os.environ.get(FAULT_ENV) == name:  # fault injection for the resume tests
             os.kill(os.getpid(), signal.SIGKILL)
-        files = _manifest(d)
+        files = _manifest(work)
         if not files:
-            raise StageError(f"stage {name!r} wrote no files into {d}")
+            raise StageError(f"stage {name!r} wrote no files into {work}")
+        if record is not None:
+            weights = {rel: v for rel, v in record["files"].items() if rel.endswith(WEIGHTS_SUFFIX)}
+            if all(files.get(rel) == list(v) for rel, v in weights.items()):
+                # the same bytes: the stage is the recorded one again (its record, with its times, stays)
+                for rel in weights:
+                    os.replace(work / rel, d / rel)
+                shutil.rmtree(work)
+                self.log(f"[done] {name}: weights rebuilt in {seconds:.1f} s, identical to the record")
+                self.timings[name] = {"seconds": round(seconds, 2), "skipped": False, "restored": True}
+                return d
+            self.log(f"[redo] {name}: the rebuilt weights differ from the record; it replaces the record")
+            shutil.rmtree(d)
+            os.replace(work, d)
         doc = {"version": STAGE_VERSION, "stage": name, "key_hash": key_hash, "key": to_jsonable(full),
                "seconds": round(seconds, 2), "finished": time.strftime("%Y-%m-%dT%H:%M:%S"), "files": files}
         atomic_write_text(d / STAGE_FILE, json.dumps(doc, indent=1) + "\n")
         self.log(f"[done] {name}: {seconds:.1f} s")
         self.timings[name] = {"seconds": round(seconds, 2), "skipped": False}
         return d
+
+
+def _stage_dirs(root: Path) -> dict[Path, dict | None]:
+    """Every stage directory under ``root`` (one holding stage.json or stage.started.json) and its
+    stage.json (None when the stage is unfinished)."""
+    def visible(p: Path) -> bool:  # not a weights rebuild in progress (.restore-*)
+        return not any(x.startswith(".") for x in p.relative_to(root).parts)
+
+    found = {p.parent: None for p in root.rglob(STARTED_FILE) if visible(p)}
+    found.update({p.parent: StageRunner._read(p.parent) for p in root.rglob(STAGE_FILE) if visible(p)})
+    return found
+
+
+def _record_files(root: Path) -> list[Path]:
+    """The record under ``root`` (module docstring): the manifest files of each complete stage but its
+    weights, with its stage.json, and every file outside the stages but weights and render caches."""
+    stages = _stage_dirs(root)
+    out: list[Path] = []
+    for d, doc in stages.items():
+        if doc is not None and isinstance(doc.get("files"), dict):
+            out += [d / STAGE_FILE] + [d / rel for rel in doc["files"]
+                                       if not rel.endswith(WEIGHTS_SUFFIX) and (d / rel).is_file()]
+    for p in root.rglob("*"):
+        rel = p.relative_to(root)
+        if (p.is_file() and not p.name.endswith(WEIGHTS_SUFFIX) and not any(x.startswith(".") for x in rel.parts)
+                and not set(rel.parts[:-1]) & {*_SKIP_DIRS, "cache"}
+                and not any(parent in stages for parent in p.parents)):
+            out.append(p)
+    return sorted(out)
+
+
+def _apart(root: Path, record: Path) -> None:
+    if record.exists() and not record.is_dir():
+        raise StageError(f"{record}: exists and is not a directory", param="record")
+    if record == root or root in record.parents or record in root.parents:
+        raise StageError(f"{record}: a record lies beside the run directory {root}, not in it or around it",
+                         param="record")
+
+
+def export_record(root: str | os.PathLike, dest: str | os.PathLike) -> list[str]:
+    """Copy the record of the run under ``root`` (module docstring) to ``dest``, replacing what
+    ``dest`` held of each stage exported (an unfinished stage is not exported); returns the files
+    copied, relative to ``root``."""
+    root, dest = Path(root).resolve(), Path(dest).resolve()
+    if not root.is_dir():
+        raise StageError(f"{root}: no such run directory")
+    _apart(root, dest)
+    files = _record_files(root)
+    for d, doc in _stage_dirs(root).items():
+        if doc is not None and (dest / d.relative_to(root)).is_dir():
+            shutil.rmtree(dest / d.relative_to(root))
+    for p in files:
+        target = dest / p.relative_to(root)
+        target.parent.mkdir(parents=True, exist_ok=True)
+        shutil.copy2(p, target)
+    return [p.relative_to(root).as_posix() for p in files]
+
+
+def import_record(src: str | os.PathLike, root: str | os.PathLike) -> list[str]:
+    """Bring the record under ``src`` into the run directory ``root``: each stage of ``src`` that is
+    not finished in ``root`` (an unfinished copy in ``root`` is replaced), and the files outside the
+    stages that ``root`` lacks; nothing ``root`` has finished is overwritten. Returns the files
+    copied, relative to ``src``."""
+    src, root = Path(src).resolve(), Path(root).resolve()
+    _apart(root, src)
+    if not src.exists():
+        return []
+    if root.exists() and not root.is_dir():
+        raise StageError(f"{root}: exists and is not a directory", param="out")
+    have = _stage_dirs(root) if root.is_dir() else {}
+    stages = _stage_dirs(src)
+    take = {d for d, doc in stages.items() if doc is not None and have.get(root / d.relative_to(src)) is None}
+    copied = []
+    for d in sorted(take):
+        if (root / d.relative_to(src)).exists():
+            shutil.rmtree(root / d.relative_to(src))
+    for p in _record_files(src):
+        rel = p.relative_to(src)
+        stage = next((d for d in p.parents if d in stages), None)
+        if (stage is not None and stage not in take) or (stage is None and (root / rel).exists()):
+            continue
+        (root / rel).parent.mkdir(parents=True, exist_ok=True)
+        shutil.copy2(p, root / rel)
+        copied.append(rel.as_posix())
+    return copied
 
 
 def house_stages(runner: StageRunner, *, train_houses: int, test_houses: int, short_tours: int, spec: str, seed: int,

@@ -160,6 +160,20 @@ def test_a_record_keeps_finished_stages_without_their_weights(tmp_path):
     assert not fresh.complete("m/a", 1, record=True)
 
 
+def test_a_stage_killed_while_it_runs_is_left_out_of_the_record(tmp_path):
+    from posenoise.robustness.stages import export_record
+
+    r = StageRunner(tmp_path / "run", log=lambda s: None)
+
+    def crash(d):
+        (d / "partial.json").write_text("{}")
+        raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        r.run("eval/a", crash)  # not resumable: still marked as a stage while it runs
+    assert export_record(r.root, tmp_path / "rec") == []
+
+
 def test_a_record_is_refused_in_or_around_the_run(tmp_path):
     from posenoise.robustness.stages import export_record, import_record
 

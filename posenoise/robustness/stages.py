@@ -44,7 +44,7 @@ __all__ = ["StageError", "StageRunner", "STAGE_FILE", "STARTED_FILE", "FAULT_ENV
            "import_record", "house_stages"]
 
 STAGE_FILE = "stage.json"
-STARTED_FILE = "stage.started.json"  # a resumable stage's key, written when it starts
+STARTED_FILE = "stage.started.json"  # a stage's key, written when it starts (a resumable one continues under it)
 STAGE_VERSION = 1
 FAULT_ENV = "POSENOISE_FAULT_AFTER"  # a stage name: SIGKILL the process after its work, before stage.json
 _SKIP_DIRS = ("frames",)  # render caches: not outputs
@@ -205,8 +205,8 @@ class StageRunner:
             else:
                 self.log(f"[run ] {name}")
             work.mkdir(parents=True)
-            if resumable:
-                atomic_write_text(work / STARTED_FILE, json.dumps({"key_hash": key_hash}) + "\n")
+            # marks the directory as a stage (unfinished until stage.json): a record leaves it out
+            atomic_write_text(work / STARTED_FILE, json.dumps({"key_hash": key_hash, "resumable": resumable}) + "\n")
         t0 = time.perf_counter()
         fn(work)
         (work / STARTED_FILE).unlink(missing_ok=True)

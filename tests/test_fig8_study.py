@@ -277,8 +277,15 @@ def test_a_record_in_git_carries_the_study_to_a_new_machine(tmp_path):
     assert len(json_load(rec / "fig8" / "runs.json")) == 2
     # a seed left unfinished: its stages run on the next machine (the encoder again, for its features);
     # the same code on the same machine reproduces the encoder's bytes, so seed 0 stays settled
-    for stage in rec.glob("fig8/*/**/s1"):
+    for stage in list(rec.glob("fig8/*/**/s1")):
         shutil.rmtree(stage)
+    # a report of what is finished, with nothing run: seed 0 alone, seed 1 named as missing
+    log = []
+    part = fig8_study(cfg, tmp_path / "r", part="headline", record=rec, report_only=True, log=log.append)
+    assert not [line for line in log if line.startswith(("[run", "[redo", "[resume", "[restore"))], log
+    assert list(part["setups"]["base"]["setup"]["seeds"]) == [0] and part["setups"]["base"]["setup"]["seeds_missing"] == [1]
+    assert "(seeds 1 not finished yet)" in (tmp_path / "r" / "report.md").read_text()
+    assert len(json_load(rec / "fig8" / "runs.json")) == 2  # a report is not a run
     log = []
     third = fig8_study(cfg, tmp_path / "c", part="headline", record=rec, log=log.append)
     ran = [line.split("]", 1)[1].split(":")[0].strip() for line in log if line.startswith(("[run", "[redo"))]

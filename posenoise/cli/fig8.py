@@ -21,12 +21,14 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--record", metavar="DIR", default=None,
                    help="keep the study's record in DIR (its finished stages without their weights, the summary and "
                         "the report; e.g. a folder in git): brought into --out first, copied back after every stage")
+    p.add_argument("--report-only", action="store_true",
+                   help="run nothing: write the summary and report.md from the seeds finished so far")
     p.add_argument("--quiet", action="store_true", help="no progress bars (the per-stage lines remain)")
 
 
 def run(args: argparse.Namespace) -> int:
     doc = fig8_study(load_profile(args), args.out, part=args.part, progress=not args.quiet, workers=args.workers,
-                     record=args.record, log=lambda line: print(line, flush=True))
+                     record=args.record, report_only=args.report_only, log=lambda line: print(line, flush=True))
     for name, entry in doc["setups"].items():
         for key, block in entry["summary"].items():
             gains = ", ".join(f"{m} {block[m]['gain_pct']['mean']:+.1f} %" for m in block

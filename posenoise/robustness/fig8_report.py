@@ -48,7 +48,15 @@ def _describe(setup: dict[str, Any]) -> str:
             + (f" (mappers trained on {window}-cell windows)" if window else "")
             + f", {setup['features']} features, {setup['train_noise']} training noise, "
             f"LingUNet{' + temporal' if setup['temporal'] else ''}, retrained {' and '.join(setup['regimes'])}, "
-            f"{len(setup['seeds'])} seeds")
+            f"{len(setup['seeds'])} seeds"
+            + (f" (seeds {', '.join(map(str, setup['seeds_missing']))} not finished yet)" if setup.get("seeds_missing") else ""))
+
+
+def _host_text(host: dict[str, Any] | None) -> str:
+    if not host or not host.get("cpu"):
+        return ""
+    return (f", on {host['cores']} cores of {host['cpu']} (family {host.get('family')} model {host.get('model')}, "
+            f"{'/'.join(host.get('vector') or ['no AVX'])})")
 
 
 def ablation_rows(doc: dict[str, Any]) -> list[dict[str, Any]]:
@@ -238,6 +246,7 @@ def render_fig8_report(root: Path, doc: dict[str, Any]) -> str:
         lines[-2:-2] = [f"Wall time over the {len(runs)} run{'s' if len(runs) > 1 else ''} into this directory: "
                         f"{wall / 3600:.2f} h (" + "; ".join(f"{r['part']}, {r['workers']} worker"
                                                             f"{'s' if r['workers'] > 1 else ''}, {r['seconds'] / 60:.0f} min"
+                                                            + _host_text(r.get("host"))
                                                             for r in runs) + ").", ""]
     lines += [f"| {k} | {spent(v):.0f}{' (resumed after epoch %d)' % v['resumed_from'] if v.get('resumed_from') else ''} |"
               for k, v in timings.items()]

@@ -460,32 +460,50 @@ def _convergence(runner: StageRunner, models: dict[str, list[str]]) -> list[dict
     return rows
 
 
+def _host() -> dict[str, Any]:
+    """The machine a run ran on, for its times: the CPU model, its vector extensions, the cores."""
+    info = {"cores": os.cpu_count()}
+    try:
+        text = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return info
+    fields = dict(line.split(":", 1) for line in text.splitlines()[:40] if ":" in line)
+    fields = {k.strip(): v.strip() for k, v in fields.items()}
+    flags = set(fields.get("flags", "").split())
+    info.update(cpu=fields.get("model name"), family=fields.get("cpu family"), model=fields.get("model"),
+                vector=sorted(f for f in flags if f.startswith(("avx", "amx"))))
+    return info
+
+
 class _WallClock:
     """``fig8/runs.json``: each run of the study (part, workers, start, wall seconds so far), brought up
     to date on every line the run logs, so a run that is killed still counts up to its last stage."""
 
-    def __init__(self, root: Path, part: str, workers: int, log: Callable[[str], None]) -> None:
-        self.path, self.log_line, self.t0 = root / "fig8" / "runs.json", log, time.perf_counter()
+    def __init__(self, root: Path, part: str, workers: int, log: Callable[[str], None], *, count: bool = True) -> None:
+        self.path, self.log_line, self.t0, self.count = root / "fig8" / "runs.json", log, time.perf_counter(), count
         try:
             runs = json.loads(self.path.read_text())
         except (OSError, ValueError):
             runs = None
         self.runs = runs if isinstance(runs, list) else []
-        self.runs.append({"part": part, "workers": workers, "started": time.strftime("%Y-%m-%dT%H:%M:%S"),
-                          "seconds": 0.0})
+        if count:  # a report-only run trains nothing and is not a run of the study
+            self.runs.append({"part": part, "workers": workers, "started": time.strftime("%Y-%m-%dT%H:%M:%S"),
+                              "seconds": 0.0, "host": _host()})
 
     def __call__(self, line: str) -> None:
         self.log_line(line)
         self.touch()
 
     def touch(self) -> None:
+        if not self.count:
+            return
         self.runs[-1]["seconds"] = round(time.perf_counter() - self.t0, 1)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         atomic_write_text(self.path, json.dumps(self.runs, indent=1) + "\n")
 
 
 def fig8_study(cfg: Config, out: str | os.PathLike, *, part: str = "headline", progress: bool = False,
-               workers: int = 1, record: str | os.PathLike | None = None,
+               workers: int = 1, record: str | os.PathLike | None = None, report_only: bool = False,
                log: Callable[[str], None] = print) -> dict[str, Any]:
     """Run ``part`` (``headline``, ``ablation`` or ``all``) of the study into ``out`` (module docstring)
     and write ``fig8/summary.json`` and ``report.md`` from every setup finished so far; returns the summary.
@@ -501,7 +519,11 @@ def fig8_study(cfg: Config, out: str | os.PathLike, *, part: str = "headline", p
     weights, the summary and the report: :func:`~posenoise.robustness.stages.export_record`) is
     copied back after every stage. A stage settled by its record is not run again; one whose
     weights a remaining stage needs is (the encoder first: when it reproduces the same bytes, the
-    finished stages built on it stay settled)."""
+    finished stages built on it stay settled).
+
+    With ``report_only`` nothing runs: the summary and the report are written from the seeds whose
+    evaluations are finished (a study stopped half-way, or its record), each setup marked with the
+    seeds it still lacks."""
     if part not in FIG8_PARTS:
         raise PosenoiseError(f"`part` must be one of {', '.join(FIG8_PARTS)}. Got {part!r}", param="part")
     if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
@@ -510,11 +532,15 @@ def fig8_study(cfg: Config, out: str | os.PathLike, *, part: str = "headline", p
     t0 = time.perf_counter()
     setups = fig8_setups(cfg, part)
     got = [] if record is None else import_record(record, out)  # first: runs.json comes with it
-    log = _WallClock(Path(out).resolve(), part, workers, log)
+    log = _WallClock(Path(out).resolve(), part, workers, log, count=not report_only)
     runner = StageRunner(Path(out).resolve(), log=log)
     if got:
         log(f"[fig8] {len(got)} files of the record {record} brought into {runner.root}")
-    data = _data_stages(runner, cfg, learned=any(s.features == "learned" for s in setups), progress=progress)
+    learned = any(s.features == "learned" for s in setups)
+    if report_only:
+        data = {"train": "data/tours_train", "test": "data/tours_test", **({"ego": "ego"} if learned else {})}
+    else:
+        data = _data_stages(runner, cfg, learned=learned, progress=progress)
     eps = Fig8Episodes(cfg, {"train": runner.path(data["train"]), "test": runner.path(data["test"])},
                        encoder_dir=runner.path(data["ego"]) if "ego" in data else None,
                        cache_dir=runner.root / "cache" / "frames", progress=progress)
@@ -523,7 +549,8 @@ def fig8_study(cfg: Config, out: str | os.PathLike, *, part: str = "headline", p
     done = _load_summary(runner, config_key)
     plan = _plan(setups)
     keep = (lambda: export_record(runner.root, record)) if record is not None else (lambda: None)
-    for round_ in range(len(plan) + 1):  # a stage redone with other bytes unsettles its consumers: another round
+    for round_ in range(0 if report_only else len(plan) + 1):  # a stage redone with other bytes unsettles its
+        # consumers: another round
         if "ego" in data:
             ego = _ego_spec(cfg, progress)
             if not runner.complete("ego", ego.key):
@@ -545,14 +572,25 @@ def fig8_study(cfg: Config, out: str | os.PathLike, *, part: str = "headline", p
                 _run_task(ctx, task)
                 keep()
     else:
-        raise PosenoiseError(f"fig8: stages still unsettled after {len(plan) + 1} rounds")
+        if not report_only:
+            raise PosenoiseError(f"fig8: stages still unsettled after {len(plan) + 1} rounds")
     for name in plan:
         runner.note_finished(name)
+    settled = _settled(ctx, plan) if report_only else set(plan)
     for setup in setups:
+        planned = setup.seeds
+        setup = dataclasses.replace(setup, seeds=tuple(
+            s for s in planned if all(_eval_name(q) in settled for *_, q in _pairs(setup, s))))
+        if not setup.seeds:
+            log(f"[fig8] {setup.name}: no seed finished yet")
+            continue
         rows, trained = _rows(runner, setup)
-        done["setups"][setup.name] = {"setup": dataclasses.asdict(setup), "summary": summarise_setup(rows, setup),
-                                      "rows": rows, "models": trained, "config_key": config_key}
-        log(f"[fig8] {setup.name}: done ({len(setup.seeds)} seeds)")
+        missing = [s for s in planned if s not in setup.seeds]
+        done["setups"][setup.name] = {"setup": {**dataclasses.asdict(setup), "seeds_missing": missing},
+                                      "summary": summarise_setup(rows, setup), "rows": rows, "models": trained,
+                                      "config_key": config_key}
+        log(f"[fig8] {setup.name}: done ({len(setup.seeds)} seeds"
+            + (f"; seeds {', '.join(map(str, missing))} not finished)" if missing else ")"))
     done["convergence"] = _convergence(runner, {k: v["models"] for k, v in done["setups"].items()})
     done["config"] = config_to_dict(cfg)
     done["timings"] = {**done.get("timings", {}), **runner.timings}

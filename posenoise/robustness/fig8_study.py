@@ -281,10 +281,12 @@ def _rows(runner: StageRunner, setup: Fig8Setup) -> tuple[list[dict], list[str]]
 def _plan(setups: Sequence[Fig8Setup]) -> dict[str, tuple[tuple, list[str]]]:
     """Every model and evaluation stage of ``setups``, once each (setups share stages by name), in an
     order that runs each after the stages it needs: ``{name: ((kind, setup, seed, regime, extra),
-    those stages)}``."""
+    those stages)}``. Seed by seed, every setup's stages of a seed before the next seed's: the
+    ablation's rows of a seed start from, or share, the base's models of that seed, so a run stopped
+    between seeds leaves few models whose weights a later machine must rebuild."""
     plan: dict[str, tuple[tuple, list[str]]] = {}
-    for setup in setups:
-        for seed in setup.seeds:
+    for seed in sorted({s for setup in setups for s in setup.seeds}):
+        for setup in [s for s in setups if seed in s.seeds]:
             pairs = _pairs(setup, seed)
             _, _, gm, gl = pairs[0]
             for train, regime, m, q in pairs:

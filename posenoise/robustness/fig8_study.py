@@ -394,6 +394,37 @@ def _run_parallel(ctx: _Context, plan: dict[str, tuple[tuple, list[str]]], worke
                 on_done()
 
 
+def _execute(ctx: _Context, plan: dict[str, tuple[tuple, list[str]]], workers: int, log: Callable[[str], None],
+             keep: Callable[[], Any]) -> None:
+    """Run what ``plan`` still needs, in rounds: the encoder when a stage needs its weights (not when
+    every stage is settled by its record), then every unsettled stage (on ``workers`` processes),
+    calling ``keep`` after each; until every stage is settled."""
+    runner, cfg = ctx.runner, ctx.cfg
+    for round_ in range(len(plan) + 1):  # a stage redone with other bytes unsettles its consumers: another round
+        if "ego" in ctx.data:
+            ego = _ego_spec(cfg, ctx.progress)
+            if not runner.complete("ego", ego.key):
+                if round_ == 0 and runner.complete("ego", ego.key, record=True) and len(_settled(ctx, plan)) == len(plan):
+                    log("[keep] ego: its record is complete and no stage needs its weights")
+                else:
+                    ego.run(runner)
+                    keep()
+        settled = _settled(ctx, plan)
+        todo = {n: (task, [d for d in deps if d not in settled]) for n, (task, deps) in plan.items() if n not in settled}
+        if not todo:
+            break
+        if settled:
+            log(f"[fig8] {len(settled)} of {len(plan)} stages settled by their record; {len(todo)} to run")
+        if workers > 1:
+            _run_parallel(ctx, todo, workers, log, on_done=keep)
+        else:
+            for task, _ in todo.values():
+                _run_task(ctx, task)
+                keep()
+    else:
+        raise PosenoiseError(f"fig8: stages still unsettled after {len(plan) + 1} rounds")
+
+
 # --------------------------------------------------------------------------------------------
 # 4. statistics
 # --------------------------------------------------------------------------------------------
@@ -447,6 +478,17 @@ def summarise_setup(rows: list[dict], setup: Fig8Setup) -> dict[str, Any]:
                     "paper": PAPER_FIG8[m], "seeds": seeds}
             out[f"{tours}/{regime}"] = block
     return out
+
+
+def _setup_entry(runner: StageRunner, setup: Fig8Setup, settled: set[str], config_key: str) -> dict[str, Any] | None:
+    """A setup's block of the summary from its seeds whose evaluations are settled (None if none is)."""
+    done = dataclasses.replace(setup, seeds=tuple(
+        s for s in setup.seeds if all(_eval_name(q) in settled for *_, q in _pairs(setup, s))))
+    if not done.seeds:
+        return None
+    rows, trained = _rows(runner, done)
+    return {"setup": {**dataclasses.asdict(done), "seeds_missing": [s for s in setup.seeds if s not in done.seeds]},
+            "summary": summarise_setup(rows, done), "rows": rows, "models": trained, "config_key": config_key}
 
 
 def _convergence(runner: StageRunner, models: dict[str, list[str]]) -> list[dict[str, Any]]:
@@ -551,47 +593,18 @@ def fig8_study(cfg: Config, out: str | os.PathLike, *, part: str = "headline", p
     done = _load_summary(runner, config_key)
     plan = _plan(setups)
     keep = (lambda: export_record(runner.root, record)) if record is not None else (lambda: None)
-    for round_ in range(0 if report_only else len(plan) + 1):  # a stage redone with other bytes unsettles its
-        # consumers: another round
-        if "ego" in data:
-            ego = _ego_spec(cfg, progress)
-            if not runner.complete("ego", ego.key):
-                if round_ == 0 and runner.complete("ego", ego.key, record=True) and len(_settled(ctx, plan)) == len(plan):
-                    log("[keep] ego: its record is complete and no stage needs its weights")
-                else:
-                    ego.run(runner)
-                    keep()
-        settled = _settled(ctx, plan)
-        todo = {n: (task, [d for d in deps if d not in settled]) for n, (task, deps) in plan.items() if n not in settled}
-        if not todo:
-            break
-        if settled:
-            log(f"[fig8] {len(settled)} of {len(plan)} stages settled by their record; {len(todo)} to run")
-        if workers > 1:
-            _run_parallel(ctx, todo, workers, log, on_done=keep)
-        else:
-            for task, _ in todo.values():
-                _run_task(ctx, task)
-                keep()
-    else:
-        if not report_only:
-            raise PosenoiseError(f"fig8: stages still unsettled after {len(plan) + 1} rounds")
+    if not report_only:
+        _execute(ctx, plan, workers, log, keep)
     for name in plan:
         runner.note_finished(name)
     settled = _settled(ctx, plan) if report_only else set(plan)
     for setup in setups:
-        planned = setup.seeds
-        setup = dataclasses.replace(setup, seeds=tuple(
-            s for s in planned if all(_eval_name(q) in settled for *_, q in _pairs(setup, s))))
-        if not setup.seeds:
+        entry = _setup_entry(runner, setup, settled, config_key)
+        if entry is None:
             log(f"[fig8] {setup.name}: no seed finished yet")
             continue
-        rows, trained = _rows(runner, setup)
-        missing = [s for s in planned if s not in setup.seeds]
-        done["setups"][setup.name] = {"setup": {**dataclasses.asdict(setup), "seeds_missing": missing},
-                                      "summary": summarise_setup(rows, setup), "rows": rows, "models": trained,
-                                      "config_key": config_key}
-        log(f"[fig8] {setup.name}: done ({len(setup.seeds)} seeds"
+        done["setups"][setup.name], missing = entry, entry["setup"]["seeds_missing"]
+        log(f"[fig8] {setup.name}: done ({len(entry['setup']['seeds'])} seeds"
             + (f"; seeds {', '.join(map(str, missing))} not finished)" if missing else ")"))
     done["convergence"] = _convergence(runner, {k: v["models"] for k, v in done["setups"].items()})
     done["config"] = config_to_dict(cfg)

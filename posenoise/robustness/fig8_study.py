@@ -614,7 +614,7 @@ def fig8_study(cfg: Config, out: str | os.PathLike, *, part: str = "headline", p
         if stage in done["timings"] and doc.get("resumed_from"):
             done["timings"][stage].update(fit_seconds=doc.get("fit_seconds"), resumed_from=doc["resumed_from"])
     done["seconds_this_run"] = round(time.perf_counter() - t0, 1)
-    log(f"[fig8] {part} finished")
+    log(f"[fig8] {part} {'reported (nothing run)' if report_only else 'finished'}")
     done["runs"] = log.runs
     atomic_write_text(runner.root / "fig8" / "summary.json", json.dumps(to_jsonable(done), indent=1) + "\n")
     render_fig8_report(runner.root, done)

@@ -116,11 +116,14 @@ class StageRunner:
         except (OSError, ValueError, AttributeError):
             return None
 
-    def key_hash(self, name: str, key: Any = None, deps: Sequence[str] = ()) -> str:
-        """The hash :meth:`run` files stage ``name`` under: its key, the version, its inputs' digests."""
+    def _full_key(self, name: str, key: Any, deps: Sequence[str]) -> dict[str, Any]:
         from posenoise import __version__
 
-        return _digest({"stage": name, "version": __version__, "key": key, "deps": {d: self.digest(d) for d in deps}})
+        return {"stage": name, "version": __version__, "key": key, "deps": {d: self.digest(d) for d in deps}}
+
+    def key_hash(self, name: str, key: Any = None, deps: Sequence[str] = ()) -> str:
+        """The hash :meth:`run` files stage ``name`` under: its key, the version, its inputs' digests."""
+        return _digest(self._full_key(name, key, deps))
 
     def complete(self, name: str, key: Any = None, deps: Sequence[str] = (), *, record: bool = False) -> bool:
         """Whether stage ``name`` is complete under ``key`` and ``deps`` (with ``record``: its record
@@ -180,10 +183,8 @@ class StageRunner:
 
         With ``resumable``, an interrupted stage started under the same key keeps its directory and
         ``fn`` runs again in it (a trainer continues from its checkpoint there)."""
-        from posenoise import __version__
-
-        full = {"stage": name, "version": __version__, "key": key, "deps": {d: self.digest(d) for d in deps}}
-        key_hash = _digest(full)  # what key_hash() gives
+        full = self._full_key(name, key, deps)
+        key_hash = _digest(full)
         d = self.path(name)
         reason = self.check(name, key_hash)
         if reason is None:

@@ -12,7 +12,7 @@ from posenoise.cli import main
 from posenoise.config import ConfigError, load_config
 from posenoise.datasets.jobs import make_scenes, make_tours
 from posenoise.robustness.fig8_setups import Fig8Episodes, base_setup, fig8_setups
-from posenoise.robustness.fig8_study import check_fig8, recovery_stats, summarise_setup
+from posenoise.robustness.fig8_study import _plan, check_fig8, recovery_stats, summarise_setup
 
 SMOKE = load_config("smoke")
 
@@ -50,6 +50,22 @@ def test_each_ablation_setup_changes_one_factor_of_the_base():
     smoke = fig8_setups(SMOKE, "all")  # the smoke profile trains on windows (the path CI runs)
     assert [(s.name, s.window_cells) for s in smoke if s.name in ("base", "cells")] == [("base", 16), ("cells", 8)]
     assert next(s for s in setups if s.name == "regime").regimes == ("finetune",)
+
+
+def test_the_plan_runs_seed_by_seed_and_the_rows_on_the_base_weights_first():
+    plan = _plan(fig8_setups(load_config("fig8"), "all"))
+    assert len(plan) == 96  # 5 seeds x 6 base stages + 3 seeds x 22 ablation stages
+    names = list(plan)
+    for i, (name, (_, deps)) in enumerate(plan.items()):
+        assert all(names.index(d) < i for d in deps), name  # what a stage needs comes before it
+    tasks = [task for task, _ in plan.values()]
+    assert [t[2] for t in tasks] == sorted(t[2] for t in tasks)  # seed by seed
+    seed0 = [t[1].name for t in tasks if t[2] == 0]
+    order = list(dict.fromkeys(seed0))
+    # temporal trains LingUNets on the base's mappers, regime fine-tunes the base's GT pair: they run
+    # while those weights exist; cells, oracle and fixed_draw train only their own models
+    assert order == ["base", "temporal", "regime", "cells", "oracle", "fixed_draw"]
+    assert seed0[:6] == ["base"] * 6
 
 
 def test_fresh_noise_draws_differ_between_epochs_and_replay_with_the_seed(tours):

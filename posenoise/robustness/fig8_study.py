@@ -278,15 +278,32 @@ def _rows(runner: StageRunner, setup: Fig8Setup) -> tuple[list[dict], list[str]]
 # --------------------------------------------------------------------------------------------
 
 
+def _consumers_first(setups: Sequence[Fig8Setup], seed: int) -> list[Fig8Setup]:
+    """``setups`` (of one seed) with the first kept first and, after it, those that train on the
+    weights of an earlier setup's models (fine-tuning from its GT pair, LingUNets on its mappers)
+    before those that train only their own: a run stopped within a seed then rarely leaves weights
+    that a later run must rebuild for another setup."""
+    if not setups:
+        return []
+    own = {n for _, _, m, q in _pairs(setups[0], seed) for n in (m, q)}
+
+    def consumes(setup: Fig8Setup) -> bool:
+        pairs = _pairs(setup, seed)
+        new = [(r, m, q) for _, r, m, q in pairs if m not in own or q not in own]
+        return any(r == "finetune" or (m in own and q not in own) for r, m, q in new)
+    return [setups[0]] + sorted(setups[1:], key=lambda s: not consumes(s))
+
+
 def _plan(setups: Sequence[Fig8Setup]) -> dict[str, tuple[tuple, list[str]]]:
     """Every model and evaluation stage of ``setups``, once each (setups share stages by name), in an
     order that runs each after the stages it needs: ``{name: ((kind, setup, seed, regime, extra),
     those stages)}``. Seed by seed, every setup's stages of a seed before the next seed's: the
     ablation's rows of a seed start from, or share, the base's models of that seed, so a run stopped
-    between seeds leaves few models whose weights a later machine must rebuild."""
+    between seeds leaves few models whose weights a later machine must rebuild; within a seed, the
+    rows that train on the base's weights come right after it (:func:`_consumers_first`)."""
     plan: dict[str, tuple[tuple, list[str]]] = {}
     for seed in sorted({s for setup in setups for s in setup.seeds}):
-        for setup in [s for s in setups if seed in s.seeds]:
+        for setup in _consumers_first([s for s in setups if seed in s.seeds], seed):
             pairs = _pairs(setup, seed)
             _, _, gm, gl = pairs[0]
             for train, regime, m, q in pairs:

@@ -188,27 +188,21 @@ class StudyConfig:
     """The pose-noise study of ``posenoise reproduce`` (EMQA supplementary section 6).
 
     Houses and tours are generated (``train_houses`` with ``short_tours`` short tours each for training,
-    ``test_houses`` held out); ``noise`` is EMQA's Noise1x (``[ROBOT/]CTRL[:MULT]``), also the actuation
-    noise the VO is trained with and the agent drives with; ``seeds`` model seeds per condition.
+    ``test_houses`` held out); ``noise`` is the actuation noise the VO is trained with, the agent drives
+    with and Table 2's and the sweep's Noise1x (``[ROBOT/]CTRL[:MULT]``). Fig. 8's models, seeds and
+    crop are the ``fig8`` section's (:class:`Fig8Config`), trained on these houses.
     ``vo_pairs_per_action`` / ``vo_epochs`` (0: the ``vo`` section's) size the study's own VO training
-    (``vo_models`` / ``vo_pretrained_models``: use those trained model sets instead);
-    ``crop_cells`` (0: ``memory.crop_cells``) the short tours' memory crop.
+    (``vo_models`` / ``vo_pretrained_models``: use those trained model sets instead).
     """
 
     section = "study"
     train_houses: int = 20
     test_houses: int = 10
     short_tours: int = 50
-    seeds: int = 3
     noise: str = "ILQR:1.0"
     smoother: str = "gtsam"
-    features: str = "oracle"  # oracle one-hot labels; "learned" trains the ego encoder first
-    semmap_epochs: int = 20
-    qa_epochs: int = 10
-    retrain: str = "finetune"  # train=Noise1x: fine-tune the GT-trained models (half the epochs) or "scratch"
     vo_pairs_per_action: int = 0
     vo_epochs: int = 0
-    crop_cells: int = 0
     vo_pretrained: bool = True  # train the pointnav-spec set for Table 2's "pre-trained" row
     vo_pretrained_pairs_per_action: int = 0  # 0: vo_pairs_per_action
     vo_models: str = ""  # a 'vo train --action all' directory to use instead of training the study's VO
@@ -218,17 +212,13 @@ class StudyConfig:
     sweep_tours: int = 0  # short test tours per sweep point (0: all)
 
     def __post_init__(self) -> None:
-        _positive(self, "train_houses", "test_houses", "short_tours", "seeds", "semmap_epochs", "qa_epochs")
+        _positive(self, "train_houses", "test_houses", "short_tours")
         if self.train_houses < 2:
             raise ConfigError(f"study.train_houses must be >= 2 (train and val are different houses). Got {self.train_houses}")
-        for name in ("vo_pairs_per_action", "vo_epochs", "vo_pretrained_pairs_per_action", "crop_cells",
-                     "table2_max_steps", "sweep_tours"):
+        for name in ("vo_pairs_per_action", "vo_epochs", "vo_pretrained_pairs_per_action", "table2_max_steps",
+                     "sweep_tours"):
             if getattr(self, name) < 0:
                 raise ConfigError(f"study.{name} must be >= 0. Got {getattr(self, name)}")
-        if self.retrain not in ("finetune", "scratch"):
-            raise ConfigError(f"study.retrain must be 'finetune' or 'scratch'. Got {self.retrain!r}")
-        if self.features not in ("oracle", "learned"):
-            raise ConfigError(f"study.features must be 'oracle' or 'learned'. Got {self.features!r}")
 
 
 FIG8_FACTORS = ("cells", "oracle", "fixed_draw", "temporal", "regime")  # the ablation's one-factor changes
@@ -253,6 +243,10 @@ class Fig8Config:
     one-factor changes of the second part (``cells``: ``ablation_cell_size_m`` cells, the same
     ``crop_m``; ``oracle``; ``fixed_draw``; ``temporal``: LingUNet with the temporal channels;
     ``regime``: the other retraining regime, when ``regimes`` names one), each over ``ablation_seeds`` seeds.
+
+    ``posenoise reproduce`` trains its Fig. 8 with these settings too (its base setup, the first of
+    ``regimes``, no ablation), on the ``study`` section's houses instead of ``train_houses`` /
+    ``test_houses`` / ``short_tours``.
     """
 
     section = "fig8"

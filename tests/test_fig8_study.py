@@ -98,6 +98,35 @@ def test_gt_episodes_match_the_noise_free_placement(tours):
     assert all(e.map_frame.shape == (32, 32) for e in short)
 
 
+def test_tracked_episodes_drive_one_path_per_tour_and_place_each_source_on_it(tours):
+    from posenoise.config import seed_stream
+    from posenoise.datasets.tour_sets import load_tour_set
+    from posenoise.robustness.pose_sources import PoseSource, parse_pose_source, tour_poses
+
+    setup = dataclasses.replace(base_setup(SMOKE), features="oracle")
+    eps = _episodes(tours)
+    driven, again, gt = (parse_pose_source("dead_reckoning:ILQR:1"), parse_pose_source("dead_reckoning:ILQR:1"),
+                         PoseSource("gt"))
+    a, b, g = eps.tracked(setup, "test", [driven, again, gt], 3, purpose="unit")
+    views = eps.views(setup, "test")
+    assert [e.tour_id for e in a] == [v.tour.tour_id for v in views]
+    ts = load_tour_set(tours["test"])
+    for ep, ep2, ep_gt, view in zip(a, b, g, views):
+        # the pose source's own poses, from the tour's stream: the agent drifts off the GT path
+        rng = np.random.default_rng(seed_stream(3, f"unit:{view.tour.tour_id}"))
+        track = tour_poses(driven, view.tour, ts.grids[0], rng)
+        assert not np.allclose(track.truth, view.truth)
+        err = track.estimate[:, :2] - track.truth[:, :2]
+        assert ep.pose_rmse_m == pytest.approx(float(np.sqrt((err ** 2).sum(1).mean())))
+        # the same source twice: the same path, placed the same
+        assert np.array_equal(ep.projection.cell.numpy(), ep2.projection.cell.numpy())
+        assert ep.pose_source == "dead_reckoning:LoCoBot/ILQR:1"
+        assert ep_gt.pose_rmse_m == 0.0 and np.array_equal(ep_gt.projection.cell.numpy(),
+                                                            eps.gt_episodes(setup, "test")[views.index(view)].projection.cell.numpy())
+    other = eps.tracked(setup, "test", [driven], 4, purpose="unit")[0]
+    assert any(x.pose_rmse_m != y.pose_rmse_m for x, y in zip(a, other))  # another seed drives other paths
+
+
 def test_recovery_stats_against_the_t_interval():
     v = [1.0, 2.0, 4.0, 3.5, 2.5]
     s = recovery_stats(v)

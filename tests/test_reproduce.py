@@ -37,7 +37,7 @@ def test_reproduce_smoke_killed_resumed_and_damaged(tmp_path):
     assert killed.returncode == -9, killed.stderr[-2000:]
     assert (out / "vo/emqa/forward/model.pt").exists() and not (out / "vo/emqa" / STAGE_FILE).exists()
     before = _stage_files(out)
-    assert set(before) == {"data/scenes_train", "data/tours_train", "data/scenes_test", "data/tours_test"}
+    assert set(before) == {"data/scenes_train", "data/tours_train", "data/scenes_test", "data/tours_test", "ego"}
     # 2. started again: the finished stages are kept, the killed one is redone, the rest run
     done = _reproduce(out)
     assert done.returncode == 0, done.stderr[-3000:]
@@ -100,12 +100,23 @@ def test_reproduce_smoke_killed_resumed_and_damaged(tmp_path):
     assert "[skip] vo/emqa: complete" in again.stdout and "[skip] sweep/eval: complete" in again.stdout
     json.loads(victim.read_text())  # whole again
     # 4. another configuration redoes what depends on it and keeps the rest
-    other = subprocess.run(RUN + ["reproduce", "--profile", "smoke", "--set", "study.qa_epochs=2", "--out", str(out),
+    other = subprocess.run(RUN + ["reproduce", "--profile", "smoke", "--set", "fig8.eval_draws=3", "--out", str(out),
                                   "--quiet"], capture_output=True, text=True, timeout=900)
     assert other.returncode == 0, other.stderr[-3000:]
-    assert "[redo] fig8/models/s0/lingunet_GT: its configuration or inputs changed" in other.stdout
-    assert "[skip] fig8/models/s0/semmap_GT: complete" in other.stdout
+    for model in ("c10cm-learned/s0/semmap_GT", "c10cm-learned/s0/lingunet_GT", "c10cm-learned/fresh/s1/lingunet_scratch"):
+        assert f"[skip] fig8/models/{model}: complete" in other.stdout
     assert "[redo] fig8/eval: its configuration or inputs changed" in other.stdout
+    assert {r["draws"] for r in json.loads(victim.read_text())["rows"] if r["eval"] == "Noise1x"} == {3}
+    # 5. the same Fig. 8 and sweep as one experiment on the study's own tours and VO: the same models, the same rows
+    exp = tmp_path / "experiment"
+    argv = ["experiment", "sweep", "--train-tours", str(out / "data/tours_train"), "--test-tours",
+            str(out / "data/tours_test"), "--vo", str(out / "vo/emqa"), "--profile", "smoke", "--out", str(exp), "--quiet"]
+    assert subprocess.run(RUN + argv, capture_output=True, text=True, timeout=900).returncode == 0
+    ours = json.loads((exp / "fig8/eval/results.json").read_text())["rows"]
+    theirs = [r for r in doc["rows"] if r["table"] == "fig8"]
+    assert [{k: v for k, v in r.items() if k != "table"} for r in theirs] == ours
+    assert json.loads((exp / "sweep/eval/results.json").read_text())["rows"] == [
+        {k: v for k, v in r.items() if k != "table"} for r in doc["rows"] if r["table"] == "sweep"]
 
 
 def test_summarise_fig8_arithmetic():
@@ -130,7 +141,8 @@ def test_summarise_fig8_arithmetic():
     ("study.noise=PID:1", "study.noise 'PID:1'"),
     ("study.smoother=kalman", "study.smoother 'kalman'"),
     ("study.sweep_multipliers=a,b", "multiplier"),
-    ("study.features=rednet", "study.features must be"),
+    ("fig8.features=rednet", "fig8.features must be"),
+    ("fig8.crop_m=0.3", "fig8.crop_m"),
     ("study.train_houses=1", "study.train_houses must be >= 2"),
 ])
 def test_reproduce_bad_config_fails_before_any_work(tmp_path, capsys, override, match):

@@ -8,7 +8,8 @@ from posenoise.cli.commands import COMMANDS
 from posenoise.cli.common import add_profile_args, load_profile
 from posenoise.errors import PosenoiseError
 from posenoise.noise.actuation import LoCoBotNoise
-from posenoise.robustness.fig8 import fig8
+from posenoise.robustness.fig8 import fig8, fig8_models
+from posenoise.robustness.fig8_study import check_fig8, ego_stage
 from posenoise.robustness.stages import StageRunner
 from posenoise.robustness.sweep import sweep
 from posenoise.robustness.table2 import calibrate_smoother, table2
@@ -81,15 +82,20 @@ def run(args: argparse.Namespace) -> int:
     if args.vo is not None:
         vo = "inputs/vo"
         runner.adopt(vo, args.vo)
-    summary = fig8(runner, cfg, train_tours="inputs/tours_train", test_tours="inputs/tours_test", vo_stage=vo,
-                   progress=not args.quiet)
+    check_fig8(cfg)
+    data = {"train": "inputs/tours_train", "test": "inputs/tours_test"}
+    if cfg.fig8.features == "learned":
+        data["ego"] = ego_stage(runner, cfg, progress=not args.quiet)
+    summary = fig8(runner, cfg, data=data, vo_stage=vo, progress=not args.quiet)
     if args.experiment_command == "fig8":
         for m, d in summary["metrics"].items():
             print(f"{m}: drop {d.get('drop_pct', float('nan')):+.1f}% (paper {d['paper']['drop_pct']:+.0f}%), "
                   f"gain {d.get('gain_pct', float('nan')):+.1f}% (paper {d['paper']['gain_pct']:+.0f}%)")
         print(f"results: {args.out}/fig8/eval/results.json")
         return 0
-    rows = sweep(runner, cfg, test_tours="inputs/tours_test", vo_stage=vo, progress=not args.quiet)
+    features = f"learned:{runner.path(data['ego'])}" if "ego" in data else "oracle"
+    rows = sweep(runner, cfg, test_tours="inputs/tours_test", vo_stage=vo, models=fig8_models(cfg, cfg.seed)["GT"],
+                 features=features, features_dep=[data["ego"]] if "ego" in data else [], progress=not args.quiet)
     for r in rows:
         print(f"{r['source']:<16} x{r['multiplier']:<4g} pose RMSE {r['pose_rmse_m']:.3f} m  semmap {r['semmap_miou']:.3f}  "
               f"SMNetDecoder {r['smnetdecoder_iou']:.3f}  LingUNet {r['lingunet_iou']:.3f}")

@@ -33,13 +33,18 @@ qa:
 study:  # posenoise reproduce --profile quick: within 30 minutes on 2 cores
   train_houses: 6
   test_houses: 3
-  short_tours: 25
-  seeds: 3
-  semmap_epochs: 8
-  qa_epochs: 5
+  short_tours: 20  # 100 training crops an epoch: Fig. 8's models train until they stop improving (docs/fig8.md)
   vo_pairs_per_action: 1500
   vo_epochs: 4
   vo_pretrained_pairs_per_action: 500
   table2_max_steps: 233  # SMNet's tours: 233 poses on average (SMNet's tours)
-  crop_cells: 64
   sweep_tours: 25
+fig8:  # reproduce's Fig. 8: the fig8 study's protocol at 5 cm with oracle features (docs/fig8.md: what it leaves out)
+  crop_m: 3.2  # 64 cells of 5 cm
+  features: oracle
+  seeds: 2  # a converged seed costs about twice a seed of the old fixed-epoch recipe (docs/fig8.md)
+  eval_draws: 2
+  regimes: scratch
+  patience: 2
+  max_epochs: 10
+  augment: true

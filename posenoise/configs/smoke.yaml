@@ -34,9 +34,6 @@ study:
   train_houses: 2
   test_houses: 1
   short_tours: 3
-  seeds: 2
-  semmap_epochs: 1
-  qa_epochs: 1
   table2_max_steps: 40
   sweep_multipliers: "0,1"
   sweep_tours: 2

@@ -1,16 +1,22 @@
-"""EMQA's Fig. 8: retraining the memory and QA models on noisy poses.
+"""EMQA's Fig. 8 inside ``posenoise reproduce``: the Fig. 8 study's base setup at the profile's size,
+scored under VO and smoothed poses as well.
 
-For (a) semantic-map mIoU, (b) SMNetDecoder QA IoU, (c) LingUNet QA IoU, models trained on memories
-built with GT poses or with Noise1x poses (``seeds`` model seeds each; with ``study.retrain:
-finetune`` the Noise1x models are the GT-trained ones fine-tuned on the noisy memories for half the
-epochs, our reading of EMQA's "re-train our model so that it adapts"), scored on held-out memories
-built with GT, Noise1x, driven-VO and smoothed-VO poses. ``drop_pct`` is ``100 (GT/noise - GT/GT) /
-GT/GT``; ``gain_pct`` is ``100 (noise/noise - GT/noise) / GT/noise`` (EMQA's "% increase after
-retraining"); ``recovered_pct`` is the share of the drop that retraining wins back. For VO the same
-with the VO poses, and ``smoothing_recovered_pct`` the share of the VO drop that the smoothed poses
-win back (our target: at least 50).
+For (a) semantic-map mIoU, (b) SMNetDecoder QA IoU and (c) LingUNet QA IoU, the models are the Fig. 8
+study's (:mod:`posenoise.robustness.fig8_study`, the same stages, so the same code trains both): per
+seed of ``fig8.seeds``, a mapper and a LingUNet trained on GT poses, and a pair trained on Noise1x
+poses in the first regime of ``fig8.regimes`` (``scratch``: from new weights; ``finetune``: from the
+GT pair), each with early stopping on the validation houses, at ``memory.cell_size_m`` cells on
+``fig8.crop_m`` crops, with ``fig8.features`` and a Noise1x draw per epoch (``fig8.train_noise``).
 
-:func:`fig8` runs as resumable stages (:class:`~posenoise.robustness.stages.StageRunner`).
+``fig8/eval`` scores every pair on the held-out houses' short tours at GT poses, at ``fig8.eval_draws``
+Noise1x draws (their mean is the seed's score), and, with a VO set, on driven-VO and smoothed-VO
+poses: the agent drives each tour with ``study.noise`` and the memory is placed at the VO's estimate
+(:mod:`posenoise.robustness.pose_sources`). Every draw belongs to the model's seed, so the GT- and
+the noise-trained models of a seed see the same poses. With ``fig8.full_tours``, GT and Noise1x also
+on the whole houses. ``drop_pct`` is ``100 (GT/noise - GT/GT) / GT/GT``; ``gain_pct`` is ``100
+(noise/noise - GT/noise) / GT/noise`` (EMQA's "% increase after retraining"); ``recovered_pct`` the
+share of the drop that retraining wins back. For VO the same with the VO poses, and
+``smoothing_recovered_pct`` the share of the VO drop that the smoothed poses win back.
 """
 
 from __future__ import annotations
@@ -19,94 +25,55 @@ import dataclasses
 import json
 import os
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any, Mapping, Sequence
 
 import numpy as np
-import torch
 
 from posenoise.config import Config
-from posenoise.emqa.qa import smnet_decoder_answer
-from posenoise.emqa.qa_train import episode_memory, load_qa_model, predict_answer, qa_train
-from posenoise.emqa.semmap_train import load_episodes, load_mapper, score_semmaps, semmap_train
-from posenoise.metrics import answer_scores
+from posenoise.emqa.qa_train import load_qa_model
+from posenoise.emqa.semmap_train import load_mapper
 from posenoise.noise.actuation import LoCoBotNoise
 from posenoise.paper import FIG8_METRICS, PAPER_FIG8, TRAIN_CONDITIONS
 from posenoise.progress import progress_bar
-from posenoise.robustness.memories import memory_build
+from posenoise.robustness.fig8_setups import Fig8Setup, base_setup
+from posenoise.robustness.fig8_study import fig8_context, model_pairs, train_models
 from posenoise.robustness.plots import plot_fig8, plot_qualitative
 from posenoise.robustness.pose_sources import PoseSource
+from posenoise.robustness.scoring import score_episodes
 from posenoise.robustness.stages import StageRunner
 from posenoise.runs import open_run
-from posenoise.training import Stopping
+from posenoise.vo.predict import load_vo_set
 
-__all__ = ["study_noise", "eval_sources", "stage_key", "memory_stage", "score_episodes", "summarise_fig8", "fig8"]
+__all__ = ["study_noise", "eval_sources", "fig8_setup", "fig8_models", "summarise_fig8", "fig8"]
 
 
 def study_noise(cfg: Config) -> LoCoBotNoise:
-    """The study's Noise1x (``study.noise``)."""
+    """The study's actuation noise (``study.noise``): the VO's training noise, the driving noise."""
     return LoCoBotNoise.parse(cfg.study.noise)
 
 
 def eval_sources(cfg: Config, vo_dir: str | os.PathLike | None) -> dict[str, PoseSource]:
-    """The pose sources the memories are evaluated under: GT, Noise1x, and with a VO set, VO and VO+smoother."""
-    st = cfg.study
-    n = study_noise(cfg)
-    out = {"GT": PoseSource("gt"), "Noise1x": PoseSource("independent", noise=n)}
+    """The pose sources the models are scored under: GT, Noise1x (``fig8.noise``), and with a VO set,
+    driven VO and VO + ``study.smoother`` (driven with ``study.noise``)."""
+    out = {"GT": PoseSource("gt"), "Noise1x": PoseSource("independent", noise=LoCoBotNoise.parse(cfg.fig8.noise))}
     if vo_dir is not None:
+        n = study_noise(cfg)
         out["VO"] = PoseSource("vo", noise=n, models_dir=str(vo_dir))
-        out[f"VO+{st.smoother}"] = PoseSource("smoothed", noise=n, models_dir=str(vo_dir), method=st.smoother)
+        out[f"VO+{cfg.study.smoother}"] = PoseSource("smoothed", noise=n, models_dir=str(vo_dir),
+                                                      method=cfg.study.smoother)
     return out
 
 
-def stage_key(source: PoseSource) -> str:
-    """The pose source as a stage key: its VO models directory (a stage of the same run) named ``VO``."""
-    return str(dataclasses.replace(source, models_dir="VO") if source.models_dir else source)
+def fig8_setup(cfg: Config) -> Fig8Setup:
+    """The study's base setup (:func:`~posenoise.robustness.fig8_setups.base_setup`) with its first
+    retraining regime only: ``reproduce`` trains one Noise1x pair per seed."""
+    base = base_setup(cfg)
+    return dataclasses.replace(base, regimes=base.regimes[:1])
 
 
-def _with_seed(cfg: Config, seed: int) -> Config:
-    return dataclasses.replace(cfg, seed=seed)
-
-
-def _section_key(cfg: Config, *sections: str) -> dict:
-    return {s: dataclasses.asdict(getattr(cfg, s)) for s in sections}
-
-
-def memory_stage(runner: StageRunner, name: str, cfg: Config, tours_stage: str, pose: PoseSource, *,
-                 features: str, features_dep: Sequence[str], deps_extra: Sequence[str] = (), limit: int | None = None,
-                 progress: bool = False) -> Path:
-    """The memories of ``tours_stage``'s short tours under ``pose`` as stage ``name``."""
-    key = {"pose": stage_key(pose), "features": features.split(":")[0], "seed": cfg.seed, "limit": limit,
-           **_section_key(cfg, "sim", "memory", "qa")}
-    return runner.run(name, lambda d: memory_build(cfg, runner.path(tours_stage), d, pose=pose, features=features,
-                                                   short=True, limit=limit, force=True, progress=progress),
-                      key=key, deps=[tours_stage, *features_dep, *deps_extra])
-
-
-def score_episodes(mapper, qa_model, qa_rec, episodes) -> tuple[dict[str, float], dict]:
-    """semmap mIoU, SMNetDecoder and LingUNet mean IoU of one (mapper, QA model) on episodes; plus one
-    example for the qualitative figure."""
-    sem, obs, smd, lu, gts, example = [], [], [], [], [], {}
-    with torch.no_grad():
-        for ep in episodes:
-            mem = episode_memory(mapper, ep, temporal=qa_rec["temporal"], segments=qa_rec["segments"])
-            sem.append(mem["semantic"].numpy())
-            obs.append(mem["observed"].numpy())
-            for q in range(len(ep.questions)):
-                smd.append(smnet_decoder_answer(mem["semantic"], mem["temporal"], ep.questions[q]).float().numpy())
-                lu.append(predict_answer(qa_model, mem, ep, q).numpy())
-                gts.append(ep.answers[q])
-                if not example:
-                    example = {"tour_id": ep.tour_id, "question": ep.questions[q].text, "semantic": sem[-1],
-                               "observed": obs[-1], "answer": ep.answers[q], "lingunet": lu[-1], "gt_semantic": ep.gt_semantic}
-    s = score_semmaps(sem, episodes, obs)
-    out = {"semmap_miou": s["miou"], "semmap_bf1": s["bf1"]}
-    for name, preds in (("smnetdecoder", smd), ("lingunet", lu)):
-        a = answer_scores(preds, gts)
-        out.update({f"{name}_iou": a.mean_iou, f"{name}_recall": a.mean_recall, f"{name}_precision": a.mean_precision})
-    out["questions"] = len(gts)
-    out["episodes"] = len(episodes)
-    out["pose_rmse_m"] = float(np.mean([e.pose_rmse_m for e in episodes]))
-    return out, example
+def fig8_models(cfg: Config, seed: int) -> dict[str, tuple[str, str]]:
+    """``{"GT": (mapper stage, LingUNet stage), "Noise1x": (...)}`` of one seed."""
+    return {tc: (m, q) for tc, (_, m, q) in zip(TRAIN_CONDITIONS, model_pairs(fig8_setup(cfg), seed))}
 
 
 def _mean_std(values: Sequence[float]) -> tuple[float, float]:
@@ -151,77 +118,82 @@ def summarise_fig8(rows: list[dict[str, Any]], eval_names: Sequence[str]) -> dic
                 d["vo_gain_after_noise_training_pct"] = pct(g(f"Noise1x/{vo}"), gv)
             if smoothed and g(f"GT/{smoothed}") is not None:
                 gs = g(f"GT/{smoothed}")
-                d["smoothed_drop_pct"] = pct(gs, gg)
                 d["smoothing_recovered_pct"] = None if gg == gv else 100.0 * (gs - gv) / (gg - gv)
+                d["smoothed_drop_pct"] = pct(gs, gg)
         out["metrics"][m] = d
     return out
 
 
-def fig8(runner: StageRunner, cfg: Config, *, train_tours: str, test_tours: str, vo_stage: str | None,
-         features: str = "oracle", features_dep: Sequence[str] = (), prefix: str = "fig8",
+def _episodes(ctx, setup: Fig8Setup, sources: Mapping[str, PoseSource], seed: int, tours: str, vo_set) -> dict:
+    """``{eval condition: [episodes of each draw]}`` of the held-out ``tours`` for one seed."""
+    eps, draws = ctx.episodes, ctx.cfg.fig8.eval_draws
+    views = eps.views(setup, "test", tours)
+    out = {"GT": [eps.gt_episodes(setup, "test", tours)],
+           "Noise1x": [[eps.noisy(setup, "test", v, f"fig8_eval_noise:{k}:{v.tour.tour_id}", seed, tours) for v in views]
+                       for k in range(draws)]}
+    driven = {name: src for name, src in sources.items() if src.kind in ("vo", "smoothed")}
+    if driven and tours == "short":
+        placed = eps.tracked(setup, "test", list(driven.values()), seed, vo_set=vo_set, purpose="fig8_eval_driven",
+                             tours=tours)
+        out.update({name: [placed[k]] for k, name in enumerate(driven)})
+    return out
+
+
+def _score(mapper, model, rec, draws: list[list]) -> tuple[dict[str, float], dict]:
+    """The mean score over the draws of one condition, and the first draw's qualitative example."""
+    scored = [score_episodes(mapper, model, rec, episodes) for episodes in draws]
+    keys = [k for k, v in scored[0][0].items() if isinstance(v, float)]
+    mean = {**scored[0][0], **{k: float(np.mean([s[k] for s, _ in scored])) for k in keys}, "draws": len(draws)}
+    return mean, scored[0][1]
+
+
+def _fit(runner: StageRunner, stage: str) -> dict[str, Any]:
+    doc = json.loads((runner.path(stage) / "results.json").read_text())
+    return {"stage": stage, **{k: doc[k] for k in ("best_epoch", "epochs", "converged", "best_score")}}
+
+
+def fig8(runner: StageRunner, cfg: Config, *, data: Mapping[str, str], vo_stage: str | None,
          progress: bool = False) -> dict[str, Any]:
-    """Run Fig. 8 as stages under ``runner`` (module docstring); ``train_tours`` / ``test_tours`` /
-    ``vo_stage`` name stages of the same runner. Returns the summary (also in ``<prefix>/eval``)."""
-    st = cfg.study
+    """Run Fig. 8 as stages under ``runner`` (module docstring). ``data`` names the stages of the
+    training and held-out tours (``train``, ``test``) and, for learned features, the encoder
+    (``ego``); ``vo_stage`` the VO set's. Returns the summary (also in ``fig8/eval``)."""
+    setup = fig8_setup(cfg)
+    ctx = fig8_context(runner, cfg, data, progress=progress)
     vo_dir = None if vo_stage is None else str(runner.path(vo_stage))
     sources = eval_sources(cfg, vo_dir)
-    vo_deps = [] if vo_stage is None else [vo_stage]
-    seeds = [cfg.seed + k for k in range(st.seeds)]
-    mem: dict[str, str] = {}
-    mem["train/GT"] = f"{prefix}/memory/train_GT"
-    memory_stage(runner, mem["train/GT"], cfg, train_tours, sources["GT"], features=features, features_dep=features_dep,
-                 progress=progress)
-    for s in seeds:
-        mem[f"train/Noise1x/{s}"] = f"{prefix}/memory/train_Noise1x_s{s}"
-        memory_stage(runner, mem[f"train/Noise1x/{s}"], _with_seed(cfg, s), train_tours, sources["Noise1x"],
-                     features=features, features_dep=features_dep, progress=progress)
-    for name, src in sources.items():
-        mem[f"test/{name}"] = f"{prefix}/memory/test_{name.replace('+', '_')}"
-        memory_stage(runner, mem[f"test/{name}"], cfg, test_tours, src, features=features, features_dep=features_dep,
-                     deps_extra=vo_deps if name.startswith("VO") else (), progress=progress)
-    models = []
-    for s in seeds:
-        cs = _with_seed(cfg, s)
-        for tc in TRAIN_CONDITIONS:
-            m_stage = mem["train/GT"] if tc == "GT" else mem[f"train/Noise1x/{s}"]
-            sm, qa = f"{prefix}/models/s{s}/semmap_{tc}", f"{prefix}/models/s{s}/lingunet_{tc}"
-            # train=Noise1x: by default the GT-trained models fine-tuned on noisy memories (half the epochs)
-            tune = tc != "GT" and st.retrain == "finetune"
-            sm_init = f"{prefix}/models/s{s}/semmap_GT" if tune else None
-            qa_init = f"{prefix}/models/s{s}/lingunet_GT" if tune else None
-            se = max(1, st.semmap_epochs // 2) if tune else st.semmap_epochs
-            qe = max(1, st.qa_epochs // 2) if tune else st.qa_epochs
-            runner.run(sm, lambda d, cs=cs, m_stage=m_stage, se=se, init=sm_init: semmap_train(
-                cs, runner.path(m_stage), d, stopping=Stopping(se, se), init=None if init is None else runner.path(init), force=True,
-                progress=progress),
-                key={"seed": s, "epochs": se, "init": sm_init, **_section_key(cfg, "memory")},
-                deps=[m_stage] + ([sm_init] if sm_init else []))
-            runner.run(qa, lambda d, cs=cs, m_stage=m_stage, sm=sm, qe=qe, init=qa_init: qa_train(
-                cs, runner.path(m_stage), runner.path(sm), d, kind="lingunet", stopping=Stopping(qe, qe),
-                init=None if init is None else runner.path(init), force=True, progress=progress),
-                key={"seed": s, "epochs": qe, "init": qa_init, **_section_key(cfg, "memory", "qa")},
-                deps=[m_stage, sm] + ([qa_init] if qa_init else []))
-            models.append((s, tc, sm, qa))
+    models = [(s, tc, m, q) for s in setup.seeds for tc, (m, q) in zip(TRAIN_CONDITIONS, train_models(ctx, setup, s))]
 
     def evaluate(d: Path) -> None:
+        vo_set = None if vo_dir is None else load_vo_set(vo_dir)
         rows, examples = [], {}
-        loaded = [(s, tc, load_mapper(runner.path(sm)), *load_qa_model(runner.path(qa), kind="lingunet"))
-                  for s, tc, sm, qa in models]
-        for ec in sources:
-            episodes = load_episodes(runner.path(mem[f"test/{ec}"]))
-            for s, tc, mapper, model, rec in progress_bar(loaded, desc=f"fig8 eval on {ec}", enabled=progress):
-                scores, ex = score_episodes(mapper, model, rec, episodes)
-                rows.append({"seed": s, "train": tc, "eval": ec, "pose_source": episodes[0].pose_source.replace(
-                    vo_dir or "\0", "VO"), **scores})
-                if s == seeds[0]:
-                    examples[f"{tc}/{ec}"] = ex
-        summary = summarise_fig8(rows, list(sources))
+        tour_sets = ("short", "full") if setup.full_tours else ("short",)
+        for seed in progress_bar(setup.seeds, desc="fig8 eval", enabled=progress):
+            loaded = [(tc, load_mapper(runner.path(m)), *load_qa_model(runner.path(q), kind="lingunet"))
+                      for s, tc, m, q in models if s == seed]
+            for tours in tour_sets:
+                episodes = _episodes(ctx, setup, sources, seed, tours, vo_set)
+                for tc, mapper, model, rec in loaded:
+                    for ec, draws in episodes.items():
+                        scores, ex = _score(mapper, model, rec, draws)
+                        rows.append({"seed": seed, "train": tc, "eval": ec, "tours": tours, **scores,
+                                     "pose_source": draws[0][0].pose_source})
+                        if seed == setup.seeds[0] and tours == "short":
+                            examples[f"{tc}/{ec}"] = ex
+        short = [r for r in rows if r["tours"] == "short"]
+        summary = summarise_fig8(short, list(sources))
+        if setup.full_tours:
+            summary["full_tours"] = summarise_fig8([r for r in rows if r["tours"] == "full"], ["GT", "Noise1x"])
+        summary["convergence"] = [_fit(runner, stage) for *_, m, q in models for stage in (m, q)]
         run = open_run(d, experiment="fig8", config=cfg, force=True, sources={k: str(v) for k, v in sources.items()},
-                       seeds=seeds)
+                       seeds=list(setup.seeds), setup=dataclasses.asdict(setup))
         run.write_bytes("fig8.png", plot_fig8(summary, list(sources)))
         run.write_bytes("qualitative.png", plot_qualitative(examples))
         run.write_results(rows, paper=PAPER_FIG8, summary=summary)
 
-    deps = [v for v in mem.values()] + [x for _, _, sm, qa in models for x in (sm, qa)]
-    d = runner.run(f"{prefix}/eval", evaluate, key={"sources": list(sources), "seeds": seeds}, deps=deps)
+    deps = [data["train"], data["test"], *([data["ego"]] if "ego" in data else []), *([vo_stage] if vo_stage else []),
+            *[x for *_, m, q in models for x in (m, q)]]
+    key = {"sources": {k: str(dataclasses.replace(v, models_dir="VO") if v.models_dir else v) for k, v in sources.items()},
+           "seeds": list(setup.seeds), "eval_draws": cfg.fig8.eval_draws, "full_tours": setup.full_tours,
+           "cell_size_m": setup.cell_size_m, "crop_cells": setup.crop_cells, "features": setup.features}
+    d = runner.run("fig8/eval", evaluate, key=key, deps=deps)
     return json.loads((d / "results.json").read_text())["summary"]

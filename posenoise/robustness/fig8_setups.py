@@ -25,7 +25,7 @@ from typing import Sequence
 import numpy as np
 
 from posenoise.config import Config, crop_cells_for, seed_stream
-from posenoise.datasets.render import Camera
+from posenoise.datasets.render import Camera, renderer_cache
 from posenoise.datasets.tour_sets import TourSet, load_tour_set
 from posenoise.datasets.tours import TourError, load_tour
 from posenoise.datasets.vo_pairs import split_by_scene
@@ -34,6 +34,7 @@ from posenoise.emqa.features import EgoEncoder, load_ego_model
 from posenoise.noise.actuation import LoCoBotNoise
 from posenoise.noise.poses import independent
 from posenoise.progress import progress_bar
+from posenoise.robustness.pose_sources import PoseSource, tour_poses
 
 __all__ = ["Fig8Setup", "window_cells_for", "base_setup", "fig8_setups", "Fig8Episodes"]
 
@@ -198,6 +199,35 @@ class Fig8Episodes:
         est = independent(view.tour, self._grid(split, view.tour.scene_id), self.noise, rng).estimate
         return place_episode(view, estimate=est, pose_source=f"independent:{self.noise}",
                              crop_cells=self._crop(setup, tours))
+
+    def tracked(self, setup: Fig8Setup, split: str, sources: Sequence[PoseSource], seed: int, *, vo_set=None,
+                purpose: str, tours: str = "short") -> list[list[Episode]]:
+        """Per source, ``split``'s views placed at that source's poses
+        (:func:`~posenoise.robustness.pose_sources.tour_poses`). The rng of a tour is
+        ``seed_stream(seed, "<purpose>:<tour>")`` for every source, so the driven sources (``vo``,
+        ``smoothed``) drive the same path; a tour whose driven path differs from its GT poses is
+        rendered again along it (once for the sources that share it)."""
+        ts = self._tour_set(split)
+        scenes = {t.scene_id: s for t, s in zip(ts.tours, ts.scenes)}
+        cache = self._scene_caches.setdefault(split, {})
+        out: list[list[Episode]] = [[] for _ in sources]
+        for view in self.views(setup, split, tours):
+            tour, scene = view.tour, scenes[view.tour.scene_id]
+            observed: dict[bytes, TourView] = {view.truth.tobytes(): view}
+            for k, source in enumerate(sources):
+                rng = np.random.default_rng(seed_stream(seed, f"{purpose}:{tour.tour_id}"))
+                track = tour_poses(source, tour, self._grid(split, tour.scene_id), rng,
+                                   renderer_for=renderer_cache(scene, self.camera.hfov_deg, cache), vo_set=vo_set)
+                key = np.asarray(track.truth, np.float64).tobytes()
+                if key not in observed:
+                    observed[key] = observe_tour(tour, scene, truth=track.truth, camera=self.camera,
+                                                 cell_size_m=setup.cell_size_m, encoder=self._encoder_for(setup.features),
+                                                 min_instance_pixels=self.cfg.qa.min_instance_pixels,
+                                                 cache_dir=self.cache_dir / split, scene_cache=cache)
+                label = str(dataclasses.replace(source, models_dir="VO") if source.models_dir else source)
+                out[k].append(place_episode(observed[key], estimate=track.estimate, pose_source=label,
+                                            crop_cells=self._crop(setup, tours)))
+        return out
 
     def train_draws(self, setup: Fig8Setup, seed: int, indices: Sequence[int]):
         """``epoch -> episodes``: the training views at a Noise1x draw per epoch (``fresh``) or at

@@ -45,14 +45,15 @@ from posenoise.emqa.semmap_train import load_mapper, new_mapper, save_mapper, tr
 from posenoise.errors import PosenoiseError
 from posenoise.noise.actuation import LoCoBotNoise
 from posenoise.paper import FIG8_METRICS, PAPER_FIG8
-from posenoise.robustness.fig8 import score_episodes
 from posenoise.robustness.fig8_report import render_fig8_report
 from posenoise.robustness.fig8_setups import Fig8Episodes, Fig8Setup, fig8_setups, window_cells_for
+from posenoise.robustness.scoring import score_episodes
 from posenoise.robustness.stages import StageRunner, export_record, house_stages, import_record
 from posenoise.runs import open_run, to_jsonable
 from posenoise.training import Stopping
 
-__all__ = ["FIG8_PARTS", "check_fig8", "recovery_stats", "summarise_setup", "fig8_study"]
+__all__ = ["FIG8_PARTS", "check_fig8", "ego_stage", "fig8_context", "model_pairs", "train_models", "recovery_stats",
+           "summarise_setup", "fig8_study"]
 
 FIG8_PARTS = ("headline", "ablation", "all")
 _CONFIG_SECTIONS = ("sim", "memory", "qa", "ego")
@@ -85,6 +86,20 @@ def _data_stages(runner: StageRunner, cfg: Config, *, learned: bool, progress: b
     train, test = house_stages(runner, train_houses=f.train_houses, test_houses=f.test_houses,
                                short_tours=f.short_tours, spec=cfg.sim.action_spec, seed=cfg.seed, progress=progress)
     return {"train": train, "test": test, **({"ego": "ego"} if learned else {})}
+
+
+def ego_stage(runner: StageRunner, cfg: Config, *, progress: bool = False) -> str:
+    """Train the egocentric encoder as stage ``ego`` (kept when finished); returns its name."""
+    return _ego_spec(cfg, progress).run(runner)
+
+
+def fig8_context(runner: StageRunner, cfg: Config, data: dict[str, str], *, progress: bool = False) -> _Context:
+    """What the model stages need: ``data`` names the stages of the training and held-out tours
+    (``train``, ``test``) and, for learned features, of the encoder (``ego``)."""
+    eps = Fig8Episodes(cfg, {"train": runner.path(data["train"]), "test": runner.path(data["test"])},
+                       encoder_dir=runner.path(data["ego"]) if "ego" in data else None,
+                       cache_dir=runner.root / "cache" / "frames", progress=progress)
+    return _Context(runner, cfg, dict(data), eps, _stopping(cfg), progress)
 
 
 def _ego_spec(cfg: Config, progress: bool) -> _Spec:
@@ -140,7 +155,7 @@ def _stage_key(ctx: _Context, setup: Fig8Setup, seed: int, what: str, **extra: A
 
 
 def _data_deps(ctx: _Context, setup: Fig8Setup) -> list[str]:
-    return ["data/tours_train", "data/tours_test"] + (["ego"] if setup.features == "learned" else [])
+    return [ctx.data["train"], ctx.data["test"]] + ([ctx.data["ego"]] if setup.features == "learned" else [])
 
 
 def _write_fit(d: Path, result, what: str) -> None:
@@ -229,6 +244,22 @@ def _pairs(setup: Fig8Setup, seed: int) -> list[tuple[str, str, str, str]]:
     ``GT`` first, then ``Noise1x-<regime>`` per regime."""
     return [(("GT" if r == "GT" else f"Noise1x-{r}"), r, _mapper_name(setup, seed, r), _lingunet_name(setup, seed, r))
             for r in ("GT", *setup.regimes)]
+
+
+def model_pairs(setup: Fig8Setup, seed: int) -> list[tuple[str, str, str]]:
+    """``(train condition, mapper stage, LingUNet stage)`` of each model pair of one seed (GT first)."""
+    return [(train, m, q) for train, _, m, q in _pairs(setup, seed)]
+
+
+def train_models(ctx: _Context, setup: Fig8Setup, seed: int) -> list[tuple[str, str]]:
+    """Train (or keep, when finished) every model pair of one seed in order, on one process;
+    returns their ``(mapper stage, LingUNet stage)``."""
+    out = []
+    for _, regime, m, q in _pairs(setup, seed):
+        _mapper_stage(ctx, setup, seed, regime).run(ctx.runner)
+        _lingunet_stage(ctx, setup, seed, regime, m).run(ctx.runner)
+        out.append((m, q))
+    return out
 
 
 # --------------------------------------------------------------------------------------------
@@ -602,10 +633,7 @@ def fig8_study(cfg: Config, out: str | os.PathLike, *, part: str = "headline", p
         data = {"train": "data/tours_train", "test": "data/tours_test", **({"ego": "ego"} if learned else {})}
     else:
         data = _data_stages(runner, cfg, learned=learned, progress=progress)
-    eps = Fig8Episodes(cfg, {"train": runner.path(data["train"]), "test": runner.path(data["test"])},
-                       encoder_dir=runner.path(data["ego"]) if "ego" in data else None,
-                       cache_dir=runner.root / "cache" / "frames", progress=progress)
-    ctx = _Context(runner, cfg, data, eps, _stopping(cfg), progress)
+    ctx = fig8_context(runner, cfg, data, progress=progress)
     config_key = json.dumps(to_jsonable(config_to_dict(cfg)), sort_keys=True)
     done = _load_summary(runner, config_key)
     plan = _plan(setups)

@@ -54,15 +54,50 @@ def _pattern(d: dict) -> str:
     return ", ".join(parts)
 
 
+def _full_tours(s: dict[str, Any]) -> list[str]:
+    """Fig. 8's table on the held-out houses' whole tours, when they were scored."""
+    full = s.get("full_tours")
+    if not full:
+        return []
+    lines = ["Full tours (whole-house memories of the held-out tours):", "",
+             "| train / eval | " + " | ".join(FIG8_TITLES[m] for m in FIG8_METRICS) + " | drop / gain |",
+             "| --- | " + " | ".join("---" for _ in FIG8_METRICS) + " | --- |"]
+    for c in full["conditions"]:
+        cells = [f"{100 * full['conditions'][c][m]['mean']:.1f} +- {100 * full['conditions'][c][m]['std']:.1f}"
+                 for m in FIG8_METRICS]
+        lines.append(f"| {c} | " + " | ".join(cells) + " | |")
+    lines.append("| drop, gain | " + " | ".join(
+        f"{_p(full['metrics'][m].get('drop_pct'))}, {_p(full['metrics'][m].get('gain_pct'))}" for m in FIG8_METRICS) + " | |")
+    return lines + [""]
+
+
+def _convergence(s: dict[str, Any]) -> list[str]:
+    """Each Fig. 8 model's best epoch, epochs trained and whether it stopped on a plateau."""
+    rows = s.get("convergence")
+    if not rows:
+        return []
+    capped = [r["stage"] for r in rows if not r["converged"]]
+    lines = ["Convergence (early stopping on the validation houses, the best epoch kept):", "",
+             "| model | best epoch / epochs | best validation score | converged |", "| --- | --- | --- | --- |"]
+    lines += [f"| {r['stage']} | {r['best_epoch']} / {r['epochs']} | {r['best_score']:.3f} | "
+              f"{'yes' if r['converged'] else '**no: at the epoch cap**'} |" for r in rows]
+    return lines + ["", f"{len(capped)} of {len(rows)} models stopped at the epoch cap"
+                    + (f": {', '.join(capped)}." if capped else "."), ""]
+
+
 def render_report(doc: dict[str, Any]) -> str:
     """``report.md`` from a reproduce ``results.json`` document."""
     cfg = doc["config"]
-    st = cfg["study"]
+    st, f8 = cfg["study"], cfg["fig8"]
+    cell = 100 * cfg["memory"]["cell_size_m"]
     lines = [f"# posenoise reproduce: the EMQA pose-noise study ({doc['profile']} profile)", "",
              f"Total stage time {sum((t.get('seconds') or 0) for t in doc['timings'].values()) / 60:.1f} min "
              f"(this run {doc['seconds_this_run'] / 60:.1f} min; skipped stages count their original time). "
              f"{st['train_houses']} training and {st['test_houses']} held-out houses, {st['short_tours']} short tours "
-             f"each, {st['seeds']} seeds, noise {st['noise']}, smoother {st['smoother']}, {st['features']} features.", "",
+             f"each, noise {st['noise']}, smoother {st['smoother']}. Fig. 8: {f8['seeds']} seeds, {cell:g} cm cells on "
+             f"{f8['crop_m']:g} m crops, {f8['features']} features, Noise1x training draws {f8['train_noise']} "
+             f"(per epoch), retrained {f8['regimes'].split(',')[0].strip()}, early stopping (patience {f8['patience']}, "
+             f"at most {f8['max_epochs']} epochs), {f8['eval_draws']} evaluation draws per seed.", "",
              "## Table 2: pose error along whole tours (per-axis RMSE, EMQA protocol)", "",
              "| method | protocol | RMSE X (m) | RMSE Z (m) | paper X | paper Z | ATE (m) | step rot MAE (rad) | NEES mean (3 = consistent) |",
              "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
@@ -97,7 +132,9 @@ def render_report(doc: dict[str, Any]) -> str:
                      f"| {_pattern(d)} | {_p(d.get('vo_drop_pct'))} | {_p(d.get('smoothing_recovered_pct'), '.0f')} |")
     lines += ["", "drop = (GT/Noise1x - GT/GT) / GT/GT; gain = (Noise1x/Noise1x - GT/Noise1x) / GT/Noise1x (the paper's "
               "\"% increase after retraining\"); share recovered = (Noise1x/Noise1x - GT/Noise1x) / (GT/GT - GT/Noise1x).",
-              "", "![fig8](fig8/eval/fig8.png)", "", "![qualitative](fig8/eval/qualitative.png)", "",
+              ""]
+    lines += _full_tours(s) + _convergence(s)
+    lines += ["![fig8](fig8/eval/fig8.png)", "", "![qualitative](fig8/eval/qualitative.png)", "",
               "## Sweep: downstream scores against the noise multiplier (GT-trained models, seed 0)", "",
               "| source | multiplier | pose RMSE (m) | " + " | ".join(FIG8_TITLES[m] for m in FIG8_METRICS) + " |",
               "| --- | --- | --- | " + " | ".join("---" for _ in FIG8_METRICS) + " |"]

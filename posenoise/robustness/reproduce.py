@@ -5,14 +5,15 @@ stage is skipped, an interrupted, truncated or differently configured one is red
 
     data/scenes_train, data/tours_train   generated training houses and their tours (short tours too)
     data/scenes_test, data/tours_test     held-out houses
-    ego                                   the egocentric encoder (only with study.features: learned)
+    ego                                   the egocentric encoder (only with fig8.features: learned)
     vo/emqa                               the VO models, trained on the training houses' pairs with the
                                           study's actuation noise (the "re-trained" models), or a copy
                                           of ``study.vo_models``; then the smoother's joint (action, VO)
                                           noise fitted on the training houses' tours
     vo/pointnav                           the same recipe on the pointnav spec (the "pre-trained" row)
     table2                                EMQA Table 2 + driven rows (dead reckoning, VO, VO + smoothers)
-    fig8/memory/*, fig8/models/*, fig8/eval   EMQA Fig. 8 over seeds, with VO and smoothed poses
+    fig8/models/*, fig8/eval              EMQA Fig. 8 over seeds: the Fig. 8 study's models
+                                          (:mod:`posenoise.robustness.fig8`), scored with VO and smoothed poses too
     sweep/memory/*, sweep/eval            downstream scores against the noise multiplier
 
 Then ``results.json`` and ``report.md`` (:mod:`posenoise.robustness.report`: every table beside the
@@ -32,11 +33,11 @@ from typing import Any, Callable
 
 from posenoise._io import atomic_write_text
 from posenoise.config import Config, config_to_dict
-from posenoise.emqa.ego_train import train_ego
 from posenoise.errors import PosenoiseError
 from posenoise.noise.tables import parse_multipliers
 from posenoise.paper import PAPER_FIG8, PAPER_TABLE2
-from posenoise.robustness.fig8 import fig8, study_noise
+from posenoise.robustness.fig8 import fig8, fig8_models, study_noise
+from posenoise.robustness.fig8_study import check_fig8, ego_stage
 from posenoise.robustness.report import render_report, targets
 from posenoise.robustness.smoothing import SMOOTHERS
 from posenoise.robustness.stages import StageRunner, house_stages
@@ -58,6 +59,7 @@ def _check(cfg: Config) -> None:
     if st.smoother not in SMOOTHERS:
         raise PosenoiseError(f"study.smoother {st.smoother!r}: expected one of {', '.join(SMOOTHERS)}")
     parse_multipliers(st.sweep_multipliers)
+    check_fig8(cfg)
 
 
 @dataclass(frozen=True)
@@ -69,6 +71,10 @@ class StudyData:
     tours_test: str
     features: str
     features_dep: tuple[str, ...]
+
+    def stages(self) -> dict[str, str]:
+        """The stages as :func:`~posenoise.robustness.fig8.fig8` takes them."""
+        return {"train": self.tours_train, "test": self.tours_test, **({"ego": self.features_dep[0]} if self.features_dep else {})}
 
 
 @dataclass(frozen=True)
@@ -84,8 +90,6 @@ def reproduce(cfg: Config, out: str | os.PathLike, *, progress: bool = False,
               log: Callable[[str], None] = print) -> dict[str, Any]:
     """Run every stage of the module docstring into ``out`` and write the report; returns results.json."""
     _check(cfg)
-    if cfg.study.crop_cells:
-        cfg = dataclasses.replace(cfg, memory=dataclasses.replace(cfg.memory, crop_cells=cfg.study.crop_cells))
     t0 = time.perf_counter()
     runner = StageRunner(Path(out).resolve(), log=log)
     data = _data_stages(runner, cfg, progress=progress)                                     # 1. houses, tours
@@ -97,10 +101,10 @@ def reproduce(cfg: Config, out: str | os.PathLike, *, progress: bool = False,
         max_steps=st.table2_max_steps or None, hfov_deg=cfg.sim.hfov_deg, force=True, progress=progress),
         key={"noise": str(noise), "seed": cfg.seed, "max_steps": st.table2_max_steps},
         deps=[data.tours_test, vo.retrained] + ([vo.pretrained] if vo.pretrained else []))
-    summary = fig8(runner, cfg, train_tours=data.tours_train, test_tours=data.tours_test,   # 4. Fig. 8
-                   vo_stage=vo.retrained, features=data.features, features_dep=data.features_dep, progress=progress)
+    summary = fig8(runner, cfg, data=data.stages(), vo_stage=vo.retrained, progress=progress)  # 4. Fig. 8
     sweep_rows = sweep(runner, cfg, test_tours=data.tours_test, vo_stage=vo.retrained,     # 5. the sweep
-                       features=data.features, features_dep=data.features_dep, progress=progress)
+                       models=fig8_models(cfg, cfg.seed)["GT"], features=data.features,
+                       features_dep=data.features_dep, progress=progress)
     t2 = json.loads((runner.path("table2") / "results.json").read_text())["rows"]          # 6. the report
     f8 = json.loads((runner.path("fig8/eval") / "results.json").read_text())["rows"]
     seconds = time.perf_counter() - t0
@@ -118,16 +122,15 @@ def reproduce(cfg: Config, out: str | os.PathLike, *, progress: bool = False,
 
 def _data_stages(runner: StageRunner, cfg: Config, *, progress: bool) -> StudyData:
     """Training and held-out houses (seeds ``seed + 100`` and ``seed + 200``), their tours, and the
-    learned encoder when ``study.features`` is ``learned``."""
+    learned encoder when ``fig8.features`` is ``learned``."""
     st = cfg.study
     tours_train, tours_test = house_stages(runner, train_houses=st.train_houses, test_houses=st.test_houses,
                                            short_tours=st.short_tours, spec=cfg.sim.action_spec, seed=cfg.seed,
                                            progress=progress)
     features, features_dep = "oracle", ()
-    if st.features == "learned":
-        runner.run("ego", lambda d: train_ego(cfg, d, force=True, progress=progress),
-                   key={"seed": cfg.seed, **{k: dataclasses.asdict(getattr(cfg, k)) for k in ("ego", "memory", "sim")}})
-        features, features_dep = f"learned:{runner.path('ego')}", ("ego",)
+    if cfg.fig8.features == "learned":
+        ego = ego_stage(runner, cfg, progress=progress)
+        features, features_dep = f"learned:{runner.path(ego)}", (ego,)
     return StudyData(tours_train, tours_test, features, features_dep)
 
 

@@ -1,8 +1,11 @@
 """The noise sweep: the GT-trained models of seed 0 (from Fig. 8's stages) scored on memories built
-under each pose source at each noise multiplier, as resumable stages."""
+under each pose source at each noise multiplier, as resumable stages (``sweep/memory/<source>``, the
+held-out short tours' memories at ``memory.cell_size_m`` cells on crops of Fig. 8's size, and
+``sweep/eval``)."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 from typing import Any, Sequence
@@ -12,13 +15,15 @@ from posenoise.emqa.qa_train import load_qa_model
 from posenoise.emqa.semmap_train import load_episodes, load_mapper
 from posenoise.noise.tables import parse_multipliers
 from posenoise.progress import progress_bar
-from posenoise.robustness.fig8 import memory_stage, score_episodes, stage_key, study_noise
+from posenoise.robustness.fig8 import fig8_setup, study_noise
+from posenoise.robustness.memories import memory_build
 from posenoise.robustness.plots import plot_sweep
 from posenoise.robustness.pose_sources import PoseSource
+from posenoise.robustness.scoring import score_episodes
 from posenoise.robustness.stages import StageRunner
 from posenoise.runs import open_run
 
-__all__ = ["sweep_sources", "sweep"]
+__all__ = ["sweep_sources", "stage_key", "memory_stage", "sweep"]
 
 
 def sweep_sources(cfg: Config, vo_dir: str | None, multiplier: float) -> dict[str, PoseSource]:
@@ -34,10 +39,29 @@ def sweep_sources(cfg: Config, vo_dir: str | None, multiplier: float) -> dict[st
     return out
 
 
-def sweep(runner: StageRunner, cfg: Config, *, test_tours: str, vo_stage: str | None, models_prefix: str = "fig8",
+def stage_key(source: PoseSource) -> str:
+    """The pose source as a stage key: its VO models directory (a stage of the same run) named ``VO``."""
+    return str(dataclasses.replace(source, models_dir="VO") if source.models_dir else source)
+
+
+def memory_stage(runner: StageRunner, name: str, cfg: Config, tours_stage: str, pose: PoseSource, *,
+                 features: str, features_dep: Sequence[str], deps_extra: Sequence[str] = (), limit: int | None = None,
+                 progress: bool = False) -> Path:
+    """The memories of ``tours_stage``'s short tours under ``pose`` as stage ``name``."""
+    key = {"pose": stage_key(pose), "features": features.split(":")[0], "seed": cfg.seed, "limit": limit,
+           **{s: dataclasses.asdict(getattr(cfg, s)) for s in ("sim", "memory", "qa")}}
+    return runner.run(name, lambda d: memory_build(cfg, runner.path(tours_stage), d, pose=pose, features=features,
+                                                   short=True, limit=limit, force=True, progress=progress),
+                      key=key, deps=[tours_stage, *features_dep, *deps_extra])
+
+
+def sweep(runner: StageRunner, cfg: Config, *, test_tours: str, vo_stage: str | None, models: tuple[str, str],
           features: str = "oracle", features_dep: Sequence[str] = (), prefix: str = "sweep",
           progress: bool = False) -> list[dict[str, Any]]:
-    """Run the sweep as stages (module docstring), with the seed-0 GT-trained models of ``models_prefix``."""
+    """Run the sweep as stages (module docstring) with ``models``, the stages of a (mapper, LingUNet)
+    pair (Fig. 8's seed-0 GT-trained one: :func:`posenoise.robustness.fig8.fig8_models`), on crops
+    of Fig. 8's size (``fig8.crop_m``)."""
+    cfg = dataclasses.replace(cfg, memory=dataclasses.replace(cfg.memory, crop_cells=fig8_setup(cfg).crop_cells))
     st = cfg.study
     mults = parse_multipliers(st.sweep_multipliers)
     vo_dir = None if vo_stage is None else str(runner.path(vo_stage))
@@ -53,8 +77,7 @@ def sweep(runner: StageRunner, cfg: Config, *, test_tours: str, vo_stage: str | 
                              progress=progress)
             stages[(kind, m)] = name
             points.append((kind, m))
-    s0 = cfg.seed
-    sm, qa = f"{models_prefix}/models/s{s0}/semmap_GT", f"{models_prefix}/models/s{s0}/lingunet_GT"
+    sm, qa = models
 
     def evaluate(d: Path) -> None:
         mapper = load_mapper(runner.path(sm))

@@ -221,6 +221,16 @@ class StudyConfig:
                 raise ConfigError(f"study.{name} must be >= 0. Got {getattr(self, name)}")
 
 
+# keys of earlier versions and what replaced them (reproduce's Fig. 8 now trains the fig8 study's models)
+MOVED_KEYS = {
+    "study.seeds": "Fig. 8's seeds are fig8.seeds",
+    "study.semmap_epochs": "Fig. 8's models train with early stopping: fig8.patience, fig8.max_epochs",
+    "study.qa_epochs": "Fig. 8's models train with early stopping: fig8.patience, fig8.max_epochs",
+    "study.retrain": "the retraining regime is fig8.regimes (scratch or finetune)",
+    "study.features": "the features are fig8.features (oracle or learned)",
+    "study.crop_cells": "Fig. 8's and the sweep's crop is fig8.crop_m (metres)",
+}
+
 FIG8_FACTORS = ("cells", "oracle", "fixed_draw", "temporal", "regime")  # the ablation's one-factor changes
 
 
@@ -381,6 +391,8 @@ def _build(cls: type, data: dict[str, Any], prefix: str) -> Any:
     unknown = sorted(set(data) - set(fields))
     if unknown:
         key = f"{prefix}{unknown[0]}"
+        if key in MOVED_KEYS:
+            raise ConfigError(f"config key {key!r} is gone: {MOVED_KEYS[key]}")
         raise ConfigError(f"unknown config key {key!r}; known keys: {', '.join(prefix + k for k in fields)}")
     kwargs = {}
     for name, value in data.items():

@@ -143,6 +143,7 @@ def test_summarise_fig8_arithmetic():
     ("study.sweep_multipliers=a,b", "multiplier"),
     ("fig8.features=rednet", "fig8.features must be"),
     ("fig8.crop_m=0.3", "fig8.crop_m"),
+    ("study.seeds=3", "'study.seeds' is gone: Fig. 8's seeds are fig8.seeds"),
     ("study.train_houses=1", "study.train_houses must be >= 2"),
 ])
 def test_reproduce_bad_config_fails_before_any_work(tmp_path, capsys, override, match):

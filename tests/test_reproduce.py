@@ -90,6 +90,15 @@ def test_reproduce_smoke_killed_resumed_and_damaged(tmp_path):
                                                      ("GT", "VO"), ("GT", "VO+gtsam")}
     assert {r["seed"] for r in f8} == {0, 1}  # the smoke profile's two seeds
     assert set(doc["fig8_summary"]["metrics"]) == set(FIG8_METRICS)
+    # Fig. 8's models are the Fig. 8 study's, trained with early stopping; every one listed with its epochs
+    conv = doc["fig8_summary"]["convergence"]
+    assert [r["stage"] for r in conv] == [f"fig8/models/c10cm-learned/{p}s{s}/{m}" for s in (0, 1)
+                                          for p, m in (("", "semmap_GT"), ("", "lingunet_GT"),
+                                                       ("fresh/", "semmap_scratch"), ("fresh/", "lingunet_scratch"))]
+    assert all(1 <= r["best_epoch"] <= r["epochs"] <= 2 for r in conv)  # the smoke profile's max_epochs
+    assert "Convergence (early stopping" in report and "Full tours (whole-house" in report
+    assert {(r["tours"], r["eval"]) for r in f8 if r["tours"] == "full"} == {("full", "GT"), ("full", "Noise1x")}
+    assert set(doc["fig8_summary"]["full_tours"]["conditions"]) >= {"GT/GT", "GT/Noise1x", "Noise1x/Noise1x"}
     assert doc["targets"] and all(isinstance(t["met"], bool) for t in doc["targets"])
     # 3. a truncated output of a finished stage is detected and that stage redone, nothing upstream
     victim = out / "fig8/eval/results.json"

@@ -38,7 +38,7 @@ from posenoise.progress import progress_bar
 from posenoise.robustness.fig8_setups import Fig8Setup, base_setup
 from posenoise.robustness.fig8_study import fig8_context, model_pairs, train_models
 from posenoise.robustness.plots import plot_fig8, plot_qualitative
-from posenoise.robustness.pose_sources import PoseSource
+from posenoise.robustness.pose_sources import PoseSource, source_label
 from posenoise.robustness.scoring import score_episodes
 from posenoise.robustness.stages import StageRunner
 from posenoise.runs import open_run
@@ -192,7 +192,7 @@ def fig8(runner: StageRunner, cfg: Config, *, data: Mapping[str, str], vo_stage:
 
     deps = [data["train"], data["test"], *([data["ego"]] if "ego" in data else []), *([vo_stage] if vo_stage else []),
             *[x for *_, m, q in models for x in (m, q)]]
-    key = {"sources": {k: str(dataclasses.replace(v, models_dir="VO") if v.models_dir else v) for k, v in sources.items()},
+    key = {"sources": {k: source_label(v) for k, v in sources.items()},
            "seeds": list(setup.seeds), "eval_draws": cfg.fig8.eval_draws, "full_tours": setup.full_tours,
            "cell_size_m": setup.cell_size_m, "crop_cells": setup.crop_cells, "features": setup.features}
     d = runner.run("fig8/eval", evaluate, key=key, deps=deps)

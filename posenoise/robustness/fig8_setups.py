@@ -34,7 +34,7 @@ from posenoise.emqa.features import EgoEncoder, load_ego_model
 from posenoise.noise.actuation import LoCoBotNoise
 from posenoise.noise.poses import independent
 from posenoise.progress import progress_bar
-from posenoise.robustness.pose_sources import PoseSource, tour_poses
+from posenoise.robustness.pose_sources import PoseSource, source_label, tour_poses
 
 __all__ = ["Fig8Setup", "window_cells_for", "base_setup", "fig8_setups", "Fig8Episodes"]
 
@@ -224,8 +224,7 @@ class Fig8Episodes:
                                                  cell_size_m=setup.cell_size_m, encoder=self._encoder_for(setup.features),
                                                  min_instance_pixels=self.cfg.qa.min_instance_pixels,
                                                  cache_dir=self.cache_dir / split, scene_cache=cache)
-                label = str(dataclasses.replace(source, models_dir="VO") if source.models_dir else source)
-                out[k].append(place_episode(observed[key], estimate=track.estimate, pose_source=label,
+                out[k].append(place_episode(observed[key], estimate=track.estimate, pose_source=source_label(source),
                                             crop_cells=self._crop(setup, tours)))
         return out
 

@@ -28,6 +28,7 @@ adding one entry here.
 
 from __future__ import annotations
 
+import dataclasses
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -46,8 +47,8 @@ from posenoise.robustness.smoothing import (SMOOTHERS, Odometry, action_odometry
                                             load_joint_noise, smooth, vo_odometry, vo_sigmas)
 from posenoise.vo.predict import VOSet, load_vo_set, model_files, predict_deltas
 
-__all__ = ["PoseSourceError", "POSE_SOURCE_KINDS", "PoseSource", "parse_pose_source", "PoseTrack", "tour_poses",
-           "driven_vo", "smoothing_streams"]
+__all__ = ["PoseSourceError", "POSE_SOURCE_KINDS", "PoseSource", "source_label", "parse_pose_source", "PoseTrack",
+           "tour_poses", "driven_vo", "smoothing_streams"]
 
 POSE_SOURCE_KINDS = ("gt", "independent", "perturb", "dead_reckoning", "vo", "smoothed")
 
@@ -74,6 +75,12 @@ class PoseSource:
             vo = f"vo:{self.models_dir}" + (f"@{self.noise}" if self.noise else "")
             return vo if self.kind == "vo" else f"smoothed:{self.method}:{vo}"
         return f"{self.kind}:{self.noise}"
+
+
+def source_label(source: PoseSource) -> str:
+    """``str(source)`` with its VO models directory (a path of one run) spelled ``VO``: the same
+    label for the same source in every run, for stage keys and result rows."""
+    return str(dataclasses.replace(source, models_dir="VO") if source.models_dir else source)
 
 
 def _noise(s: str, kind: str, rest: str) -> LoCoBotNoise:

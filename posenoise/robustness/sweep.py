@@ -18,12 +18,12 @@ from posenoise.progress import progress_bar
 from posenoise.robustness.fig8 import fig8_setup, study_noise
 from posenoise.robustness.memories import memory_build
 from posenoise.robustness.plots import plot_sweep
-from posenoise.robustness.pose_sources import PoseSource
+from posenoise.robustness.pose_sources import PoseSource, source_label
 from posenoise.robustness.scoring import score_episodes
 from posenoise.robustness.stages import StageRunner
 from posenoise.runs import open_run
 
-__all__ = ["sweep_sources", "stage_key", "memory_stage", "sweep"]
+__all__ = ["sweep_sources", "memory_stage", "sweep"]
 
 
 def sweep_sources(cfg: Config, vo_dir: str | None, multiplier: float) -> dict[str, PoseSource]:
@@ -39,16 +39,11 @@ def sweep_sources(cfg: Config, vo_dir: str | None, multiplier: float) -> dict[st
     return out
 
 
-def stage_key(source: PoseSource) -> str:
-    """The pose source as a stage key: its VO models directory (a stage of the same run) named ``VO``."""
-    return str(dataclasses.replace(source, models_dir="VO") if source.models_dir else source)
-
-
 def memory_stage(runner: StageRunner, name: str, cfg: Config, tours_stage: str, pose: PoseSource, *,
                  features: str, features_dep: Sequence[str], deps_extra: Sequence[str] = (), limit: int | None = None,
                  progress: bool = False) -> Path:
     """The memories of ``tours_stage``'s short tours under ``pose`` as stage ``name``."""
-    key = {"pose": stage_key(pose), "features": features.split(":")[0], "seed": cfg.seed, "limit": limit,
+    key = {"pose": source_label(pose), "features": features.split(":")[0], "seed": cfg.seed, "limit": limit,
            **{s: dataclasses.asdict(getattr(cfg, s)) for s in ("sim", "memory", "qa")}}
     return runner.run(name, lambda d: memory_build(cfg, runner.path(tours_stage), d, pose=pose, features=features,
                                                    short=True, limit=limit, force=True, progress=progress),
@@ -69,7 +64,7 @@ def sweep(runner: StageRunner, cfg: Config, *, test_tours: str, vo_stage: str | 
     points, stages = [], {}
     for m in mults:
         for kind, src in sweep_sources(cfg, vo_dir, m).items():
-            safe = stage_key(src).replace(":", "_").replace("/", "-").replace("@", "_at_")
+            safe = source_label(src).replace(":", "_").replace("/", "-").replace("@", "_at_")
             name = f"{prefix}/memory/{safe}"
             if name not in stages.values():
                 memory_stage(runner, name, cfg, test_tours, src, features=features, features_dep=features_dep,

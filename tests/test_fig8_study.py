@@ -155,6 +155,41 @@ def test_summary_pairs_the_seeds():
     assert b["GT/Noise1x"]["mean"] == pytest.approx(0.35) and b["seeds"] == [0, 1]
 
 
+def _synthetic_rows(values_by_seed, tours=("short", "full")):
+    """Evaluation rows whose GT/GT, GT/Noise1x, Noise1x/Noise1x are the given values on every metric."""
+    rows = []
+    for seed, (gg, gn, nn) in enumerate(values_by_seed):
+        for t in tours:
+            for train, ev, v in (("GT", "GT", gg), ("GT", "Noise1x", gn), ("Noise1x-scratch", "Noise1x", nn)):
+                rows.append({"seed": seed, "tours": t, "train": train, "eval": ev, "draw": 0,
+                             **{m: v for m in ("semmap_miou", "smnetdecoder_iou", "lingunet_iou")}})
+    return rows
+
+
+def test_the_outcome_names_a_recovering_ablation_row_and_waits_for_a_second_seed():
+    from posenoise.robustness.fig8_report import ablation_rows, outcome
+
+    def entry(name, values):
+        setup = dataclasses.replace(base_setup(SMOKE), name=name, regimes=("scratch",), seeds=tuple(range(len(values))))
+        return {"setup": {**dataclasses.asdict(setup), "seeds_missing": []},
+                "summary": summarise_setup(_synthetic_rows(values), setup)}
+
+    # the base loses to noise and wins nothing back; the cells row gains 25, 20 and 22 % on three seeds
+    doc = {"setups": {"base": entry("base", [(0.8, 0.4, 0.4), (0.6, 0.3, 0.29), (0.7, 0.5, 0.51)]),
+                      "cells": entry("cells", [(0.8, 0.4, 0.5), (0.6, 0.3, 0.36), (0.7, 0.5, 0.61)])}}
+    rows = ablation_rows(doc)
+    assert [r["short"] for r in rows] == ["base, scratch, short", "base, scratch, full",
+                                          "cells, scratch, short", "cells, scratch, full"]
+    lines = outcome(doc)
+    assert "no recovery distinguishable from zero" in lines[0] and "full tours" in lines[1]
+    assert sum("ablation row *cells" in line for line in lines) == 2
+    assert not any("no ablation row" in line for line in lines)
+    # one seed: no interval, and the outcome says so instead of calling it indistinguishable
+    one = {"setups": {"base": entry("base", [(0.8, 0.4, 0.4)]), "cells": entry("cells", [(0.8, 0.4, 0.5)])}}
+    lines = outcome(one)
+    assert "no confidence interval yet" in lines[0] and lines[-1].startswith("- no ablation row has a confidence")
+
+
 @pytest.mark.parametrize("override, key", [
     ("fig8.crop_m=3.25", "fig8.crop_m"),
     ("fig8.ablation_cell_size_m=0.3", "fig8.ablation_cell_size_m"),

@@ -24,7 +24,7 @@ __all__ = ["ablation_rows", "outcome", "render_fig8_report"]
 
 _CONDITIONS = ("GT/GT", "GT/Noise1x", "Noise1x/Noise1x")
 _FACTOR_LABELS = {"cells": "coarser cells", "oracle": "other features", "fixed_draw": "other training-noise protocol",
-                  "temporal": "LingUNet temporal channels toggled", "regime": "the other retraining regime"}
+                  "temporal": "LingUNet temporal channels toggled; (a) and (b) are the base's mappers", "regime": "the other retraining regime"}
 
 
 def _ms(s: dict[str, Any], scale: float = 100.0) -> str:
@@ -60,16 +60,14 @@ def _host_text(host: dict[str, Any] | None) -> str:
 
 
 def ablation_rows(doc: dict[str, Any]) -> list[dict[str, Any]]:
-    """One row per (setup or regime or tours) variant: the base at each regime and on full tours, then
-    each factor setup at each regime (short tours), with its summary block per metric."""
+    """One row per (setup, tours, regime): the base, then each factor setup, each on short crops and on
+    full tours (short vs full tours is a factor of its own), with its summary block per metric."""
     rows = []
     for name, entry in doc["setups"].items():
         for key, block in entry["summary"].items():
             tours, regime = key.split("/")
-            if name != "base" and tours != "short":
-                continue
             label = "base" if name == "base" else f"{name} ({_FACTOR_LABELS.get(name, name)})"
-            rows.append({"row": f"{label}, {regime}, {tours} tours", "setup": name, "regime": regime, "tours": tours,
+            rows.append({"row": f"{label}, {regime}, {tours} tours", "short": f"{name}, {regime}, {tours}", "setup": name, "regime": regime, "tours": tours,
                          "description": _describe(entry["setup"]), "block": block})
     return rows
 
@@ -89,16 +87,22 @@ def outcome(doc: dict[str, Any]) -> list[str]:
                          "above zero (the paper's direction).")
         else:
             parts = [f"{FIG8_TITLES[m].split(') ')[1]} {_ci(block[m]['gain_pct'])} %" for m in FIG8_METRICS]
-            lines.append(f"- {regime} on {tours} tours: no recovery distinguishable from zero on all three metrics "
-                         f"(gain after retraining: {'; '.join(parts)}).")
+            untested = all(block[m]["gain_pct"]["ci"] is None for m in FIG8_METRICS)
+            verdict = ("no confidence interval yet (fewer than 2 seeds)" if untested
+                       else "no recovery distinguishable from zero on all three metrics")
+            lines.append(f"- {regime} on {tours} tours: {verdict} (gain after retraining: {'; '.join(parts)}).")
     hits = [r for r in ablation_rows(doc) if r["setup"] != "base" and any(
         r["block"][m]["gain_pct"]["excludes_zero"] and r["block"][m]["gain_pct"]["mean"] > 0 for m in FIG8_METRICS)]
     for r in hits:
         ms = [FIG8_TITLES[m] for m in FIG8_METRICS if r["block"][m]["gain_pct"]["excludes_zero"]
               and r["block"][m]["gain_pct"]["mean"] > 0]
         lines.append(f"- ablation row *{r['row']}* produces a recovery whose CI excludes zero on {', '.join(ms)}.")
-    if len(doc["setups"]) > 1 and not hits:
-        lines.append("- no ablation row produces a recovery whose 95 % CI excludes zero.")
+    factor_rows = [r for r in ablation_rows(doc) if r["setup"] != "base"]
+    if factor_rows and not hits:
+        if all(r["block"][m]["gain_pct"]["ci"] is None for r in factor_rows for m in FIG8_METRICS):
+            lines.append("- no ablation row has a confidence interval yet (fewer than 2 seeds each).")
+        else:
+            lines.append("- no ablation row produces a recovery whose 95 % CI excludes zero.")
     return lines
 
 
@@ -160,14 +164,15 @@ def _plot_ablation(rows: list[dict[str, Any]]) -> bytes:
             if g["mean"] is None:
                 continue
             lo, hi = g["ci"] if g["ci"] else (g["mean"], g["mean"])
-            ax.errorbar(g["mean"], i, xerr=[[g["mean"] - lo], [hi - g["mean"]]], fmt="o", capsize=2,
+            ax.errorbar(g["mean"], i, xerr=[[g["mean"] - lo], [hi - g["mean"]]], fmt="o" if r["tours"] == "short" else "s",
+                        capsize=2,
                         color="C0" if r["setup"] == "base" else "C1")
         ax.axvline(0, color="k", lw=0.6)
         paper = rows[0]["block"][m]["paper"]["gain_pct"] if rows else None
         if paper is not None:
             ax.axvline(paper, color="C2", lw=0.8, ls="--", label="paper")
             ax.legend(fontsize=6)
-        ax.set_yticks(y, [r["row"] for r in rows] if j == 0 else [""] * len(rows), fontsize=6)
+        ax.set_yticks(y, [r["short"] for r in rows] if j == 0 else [""] * len(rows), fontsize=7)
         ax.invert_yaxis()
         ax.set_xlabel("gain after retraining, % (95 % CI)", fontsize=7)
         ax.set_title(FIG8_TITLES[m], fontsize=9)

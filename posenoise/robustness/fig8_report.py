@@ -24,7 +24,8 @@ __all__ = ["ablation_rows", "outcome", "render_fig8_report"]
 
 _CONDITIONS = ("GT/GT", "GT/Noise1x", "Noise1x/Noise1x")
 _FACTOR_LABELS = {"cells": "coarser cells", "oracle": "other features", "fixed_draw": "other training-noise protocol",
-                  "temporal": "LingUNet temporal channels toggled; (a) and (b) are the base's mappers", "regime": "the other retraining regime"}
+                  "temporal": "LingUNet temporal channels toggled; (a) and (b) are the base's mappers",
+                  "regime": "the other retraining regime"}
 
 
 def _ms(s: dict[str, Any], scale: float = 100.0) -> str:
@@ -67,8 +68,9 @@ def ablation_rows(doc: dict[str, Any]) -> list[dict[str, Any]]:
         for key, block in entry["summary"].items():
             tours, regime = key.split("/")
             label = "base" if name == "base" else f"{name} ({_FACTOR_LABELS.get(name, name)})"
-            rows.append({"row": f"{label}, {regime}, {tours} tours", "short": f"{name}, {regime}, {tours}", "setup": name, "regime": regime, "tours": tours,
-                         "description": _describe(entry["setup"]), "block": block})
+            rows.append({"row": f"{label}, {regime}, {tours} tours", "short": f"{name}, {regime}, {tours}",
+                         "setup": name, "regime": regime, "tours": tours, "description": _describe(entry["setup"]),
+                         "block": block})
     return rows
 
 
@@ -91,13 +93,13 @@ def outcome(doc: dict[str, Any]) -> list[str]:
             verdict = ("no confidence interval yet (fewer than 2 seeds)" if untested
                        else "no recovery distinguishable from zero on all three metrics")
             lines.append(f"- {regime} on {tours} tours: {verdict} (gain after retraining: {'; '.join(parts)}).")
-    hits = [r for r in ablation_rows(doc) if r["setup"] != "base" and any(
+    factor_rows = [r for r in ablation_rows(doc) if r["setup"] != "base"]
+    hits = [r for r in factor_rows if any(
         r["block"][m]["gain_pct"]["excludes_zero"] and r["block"][m]["gain_pct"]["mean"] > 0 for m in FIG8_METRICS)]
     for r in hits:
         ms = [FIG8_TITLES[m] for m in FIG8_METRICS if r["block"][m]["gain_pct"]["excludes_zero"]
               and r["block"][m]["gain_pct"]["mean"] > 0]
         lines.append(f"- ablation row *{r['row']}* produces a recovery whose CI excludes zero on {', '.join(ms)}.")
-    factor_rows = [r for r in ablation_rows(doc) if r["setup"] != "base"]
     if factor_rows and not hits:
         if all(r["block"][m]["gain_pct"]["ci"] is None for r in factor_rows for m in FIG8_METRICS):
             lines.append("- no ablation row has a confidence interval yet (fewer than 2 seeds each).")
@@ -164,9 +166,8 @@ def _plot_ablation(rows: list[dict[str, Any]]) -> bytes:
             if g["mean"] is None:
                 continue
             lo, hi = g["ci"] if g["ci"] else (g["mean"], g["mean"])
-            ax.errorbar(g["mean"], i, xerr=[[g["mean"] - lo], [hi - g["mean"]]], fmt="o" if r["tours"] == "short" else "s",
-                        capsize=2,
-                        color="C0" if r["setup"] == "base" else "C1")
+            ax.errorbar(g["mean"], i, xerr=[[g["mean"] - lo], [hi - g["mean"]]], capsize=2,
+                        fmt="o" if r["tours"] == "short" else "s", color="C0" if r["setup"] == "base" else "C1")
         ax.axvline(0, color="k", lw=0.6)
         paper = rows[0]["block"][m]["paper"]["gain_pct"] if rows else None
         if paper is not None:

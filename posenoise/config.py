@@ -252,7 +252,10 @@ class Fig8Config:
     stops before ``min_epochs``. ``ablation``: the
     one-factor changes of the second part (``cells``: ``ablation_cell_size_m`` cells, the same
     ``crop_m``; ``oracle``; ``fixed_draw``; ``temporal``: LingUNet with the temporal channels;
-    ``regime``: the other retraining regime, when ``regimes`` names one), each over ``ablation_seeds`` seeds.
+    ``regime``: the other retraining regime, when ``regimes`` names one), each over ``ablation_seeds`` seeds;
+    ``factor:N`` gives one factor its own N seeds (``cells:5,oracle``: 5 seeds of ``cells``, the
+    ``ablation_seeds`` default for ``oracle``). Seed k of a row is seed k of the base, so a row's first
+    seeds share the base's GT models and the seed-paired intervals stay paired.
 
     ``posenoise reproduce`` trains its Fig. 8 with these settings too (its base setup, the first of
     ``regimes``, no ablation), on the ``study`` section's houses instead of ``train_houses`` /
@@ -303,7 +306,8 @@ class Fig8Config:
         regimes = self.regime_list()
         if not regimes or any(r not in ("scratch", "finetune") for r in regimes) or len(set(regimes)) < len(regimes):
             raise ConfigError(f"fig8.regimes must list 'scratch' and/or 'finetune', comma-separated. Got {self.regimes!r}")
-        factors = self.ablation_list()
+        counts = self.ablation_seed_counts()  # checks the factor:N entries
+        factors = tuple(counts)
         bad = [f for f in factors if f not in FIG8_FACTORS]
         if bad:
             raise ConfigError(f"fig8.ablation: unknown factor {bad[0]!r}; expected some of {', '.join(FIG8_FACTORS)}")
@@ -318,7 +322,23 @@ class Fig8Config:
         return tuple(r.strip() for r in self.regimes.split(",") if r.strip())
 
     def ablation_list(self) -> tuple[str, ...]:
-        return tuple(f.strip() for f in self.ablation.split(",") if f.strip())
+        """The ablation's factors, in order (without their ``:N`` seed counts)."""
+        return tuple(self.ablation_seed_counts())
+
+    def ablation_seed_counts(self) -> dict[str, int]:
+        """``{factor: seeds}`` of ``ablation``, in order: a ``factor:N`` entry's N, else ``ablation_seeds``."""
+        counts: dict[str, int] = {}
+        for entry in (e.strip() for e in self.ablation.split(",")):
+            if not entry:
+                continue
+            name, sep, n = (part.strip() for part in entry.partition(":"))
+            if sep and not (n.isdigit() and int(n) >= 1):
+                raise ConfigError(f"fig8.ablation: {entry!r} must be a factor or factor:N with N a whole number "
+                                  f"of seeds >= 1")
+            if name in counts:
+                raise ConfigError(f"fig8.ablation names {name!r} twice")
+            counts[name] = int(n) if sep else self.ablation_seeds
+        return counts
 
 
 def crop_cells_for(crop_m: float, cell_size_m: float, *, key: str) -> int:

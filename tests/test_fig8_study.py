@@ -44,7 +44,8 @@ def test_each_ablation_setup_changes_one_factor_of_the_base():
         assert changed == ({"cell_size_m", "crop_cells"} if s.name == "cells" else {
             "oracle": {"features"}, "fixed_draw": {"train_noise"}, "temporal": {"temporal"},
             "regime": {"regimes"}}[s.name]), s.name
-        assert len(s.seeds) == 3
+        # the rows whose mean gain was positive on all three metrics at 3 seeds run the headline's 5
+        assert s.seeds == ((0, 1, 2, 3, 4) if s.name in ("cells", "regime") else (0, 1, 2)), s.name
     cells = next(s for s in setups if s.name == "cells")
     assert (cells.cell_size_m, cells.crop_cells) == (0.05, 100)  # the same 5 m crop
     smoke = fig8_setups(SMOKE, "all")  # the smoke profile trains on windows (the path CI runs)
@@ -52,9 +53,21 @@ def test_each_ablation_setup_changes_one_factor_of_the_base():
     assert next(s for s in setups if s.name == "regime").regimes == ("finetune",)
 
 
+def test_an_ablation_factor_may_carry_its_own_seed_count():
+    cfg = load_config("smoke", overrides=["fig8.ablation=cells:3, oracle ,regime:1", "fig8.ablation_seeds=2"])
+    assert cfg.fig8.ablation_seed_counts() == {"cells": 3, "oracle": 2, "regime": 1}
+    assert cfg.fig8.ablation_list() == ("cells", "oracle", "regime")
+    setups = {s.name: s.seeds for s in fig8_setups(cfg, "ablation")}
+    assert setups == {"cells": (0, 1, 2), "oracle": (0, 1), "regime": (0,)}
+    # seed k of a row is seed k of the base: the plan's extra cells seed needs no base stage of its own
+    plan = _plan(fig8_setups(cfg, "all"))
+    assert len(plan) == len(_plan(fig8_setups(load_config("smoke", overrides=[
+        "fig8.ablation=cells:2,oracle,regime:1", "fig8.ablation_seeds=2"]), "all"))) + 6
+
+
 def test_the_plan_runs_seed_by_seed_and_the_rows_on_the_base_weights_first():
     plan = _plan(fig8_setups(load_config("fig8"), "all"))
-    assert len(plan) == 96  # 5 seeds x 6 base stages + 3 seeds x 22 ablation stages
+    assert len(plan) == 114  # 5 seeds x 6 base stages + 3 seeds x 22 ablation stages + 2 seeds x (6 cells + 3 regime)
     names = list(plan)
     for i, (name, (_, deps)) in enumerate(plan.items()):
         assert all(names.index(d) < i for d in deps), name  # what a stage needs comes before it
@@ -199,6 +212,9 @@ def test_the_outcome_names_a_recovering_ablation_row_and_waits_for_a_second_seed
     ("fig8.window_m=3.5", "fig8.window_m"),  # larger than the 3.2 m crop
     ("fig8.window_m=1.55", "fig8.window_m"),  # not whole 10 cm cells
     ("fig8.regimes=scratch,finetune", "fig8.regimes"),  # the ablation's regime factor needs one regime
+    ("fig8.ablation=cells:0", "fig8.ablation"),  # a row's own seed count below 1
+    ("fig8.ablation=cells:two", "fig8.ablation"),
+    ("fig8.ablation=cells,cells:3", "fig8.ablation"),  # one factor twice
 ])
 def test_bad_study_configs_exit_2_with_one_line_naming_the_key(tmp_path, capsys, override, key):
     out = tmp_path / "study"

@@ -42,4 +42,6 @@ fig8:
   augment: true  # the mappers see each crop turned / mirrored at random (docs/fig8.md: 0.226 -> 0.412 val mIoU)
   window_m: 0  # whole crops: a 2.5 m window costs 0.4 of a step but keeps 0.4 of the points, and learned less per epoch (docs/fig8.md)
   regimes: scratch  # the headline retrains from scratch (EMQA's "re-train"); fine-tuning is the ablation's `regime`
-  ablation: cells,oracle,fixed_draw,temporal,regime
+  # the two rows whose mean gain was positive on all three metrics on whole houses after 3 seeds get the
+  # headline's 5 (their seeds 3-4 reuse the headline's GT models; docs/fig8.md, fourteenth session)
+  ablation: cells:5,oracle,fixed_draw,temporal,regime:5

@@ -88,13 +88,11 @@ def base_setup(cfg: Config) -> Fig8Setup:
 
 def fig8_setups(cfg: Config, part: str) -> list[Fig8Setup]:
     """The setups of ``part``: ``headline`` (the base), ``ablation`` (one per factor of
-    ``fig8.ablation``, ``ablation_seeds`` seeds each) or ``all``."""
+    ``fig8.ablation``, with its seeds: ``ablation_seeds``, or a ``factor:N`` entry's N) or ``all``."""
     base = base_setup(cfg)
     out = [base] if part in ("headline", "all") else []
     if part in ("ablation", "all"):
         f = cfg.fig8
-        seeds = tuple(cfg.seed + k for k in range(f.ablation_seeds))
-        few = dataclasses.replace(base, seeds=seeds)
         other = {("scratch",): ("finetune",), ("finetune",): ("scratch",)}
         change = {
             "cells": dict(cell_size_m=f.ablation_cell_size_m,
@@ -105,7 +103,8 @@ def fig8_setups(cfg: Config, part: str) -> list[Fig8Setup]:
             "temporal": dict(temporal=not base.temporal),
             "regime": dict(regimes=other.get(base.regimes, base.regimes)),
         }
-        out += [dataclasses.replace(few, name=factor, **change[factor]) for factor in f.ablation_list()]
+        out += [dataclasses.replace(base, name=factor, seeds=tuple(cfg.seed + k for k in range(n)), **change[factor])
+                for factor, n in f.ablation_seed_counts().items()]
     return out
 
 

@@ -103,11 +103,17 @@ FIG8_WORKERS ?= 2
 # FIG8_RECORD= (empty) runs without it.
 FIG8_RECORD ?= $(if $(filter fig8,$(FIG8_PROFILE)),results/fig8)
 FIG8_ARGS = --profile $(FIG8_PROFILE) --workers $(FIG8_WORKERS) --out $(FIG8_OUT) $(if $(FIG8_RECORD),--record $(FIG8_RECORD))
+# The record was built with AVX2 kernels. On an AVX-512 host a run with the record pins torch, oneDNN,
+# MKL and numpy to their AVX2 kernels, so that the weights it rebuilds are the recorded bytes
+# (docs/fig8.md, "The record"); FIG8_PIN= (empty) runs the host's own kernels.
+AVX2_PIN = ATEN_CPU_CAPABILITY=avx2 DNNL_MAX_CPU_ISA=AVX2 MKL_ENABLE_INSTRUCTIONS=AVX2 \
+	NPY_DISABLE_CPU_FEATURES="X86_V4 AVX512_ICL AVX512_SPR"
+FIG8_PIN ?= $(if $(FIG8_RECORD),$(if $(shell grep -m1 -ow avx512f /proc/cpuinfo 2>/dev/null),$(AVX2_PIN)))
 fig8: $(STAMP)
-	$(PN) fig8 $(FIG8_ARGS) --part $(if $(filter smoke,$(FIG8_PROFILE)),all,headline)
+	$(FIG8_PIN) $(PN) fig8 $(FIG8_ARGS) --part $(if $(filter smoke,$(FIG8_PROFILE)),all,headline)
 
 fig8-ablation: $(STAMP)
-	$(PN) fig8 $(FIG8_ARGS) --part ablation
+	$(FIG8_PIN) $(PN) fig8 $(FIG8_ARGS) --part ablation
 
 clean:
 	rm -rf $(VENV) *.egg-info

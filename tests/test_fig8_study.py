@@ -3,7 +3,10 @@
 from __future__ import annotations
 
 import dataclasses
+import os
 import statistics
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -12,7 +15,8 @@ from posenoise.cli import main
 from posenoise.config import ConfigError, load_config
 from posenoise.datasets.jobs import make_scenes, make_tours
 from posenoise.robustness.fig8_setups import Fig8Episodes, base_setup, fig8_setups
-from posenoise.robustness.fig8_study import _plan, check_fig8, recovery_stats, summarise_setup
+from posenoise.robustness.fig8_study import (KERNEL_PINS, _plan, check_fig8, kernel_warning, recovery_stats,
+                                             summarise_setup)
 
 SMOKE = load_config("smoke")
 
@@ -138,6 +142,57 @@ def test_tracked_episodes_drive_one_path_per_tour_and_place_each_source_on_it(to
                                                             eps.gt_episodes(setup, "test")[views.index(view)].projection.cell.numpy())
     other = eps.tracked(setup, "test", [driven], 4, purpose="unit")[0]
     assert any(x.pose_rmse_m != y.pose_rmse_m for x, y in zip(a, other))  # another seed drives other paths
+
+
+def test_a_record_built_with_other_kernels_is_flagged_before_anything_is_rebuilt():
+    zen3 = {"host": {"cpu": "AMD EPYC", "vector": ["avx", "avx2"]}}  # runs before kernels were recorded
+    zen4 = {"host": {"cpu": "AMD EPYC", "vector": ["avx", "avx2", "avx512f"]}}
+    assert kernel_warning([zen3, zen3], "AVX2") is None
+    assert kernel_warning([], "AVX512") is None and kernel_warning([{"part": "headline"}], "AVX512") is None
+    warning = kernel_warning([zen3], "AVX512")
+    assert "AVX2 kernels" in warning and "AVX512" in warning and "ATEN_CPU_CAPABILITY=avx2" in warning
+    assert "NPY_DISABLE_CPU_FEATURES='X86_V4 AVX512_ICL AVX512_SPR'" in warning and "--" not in warning
+    pinned = {"host": {**zen4["host"], "kernels": "AVX2"}}  # an AVX-512 host run under the pins
+    assert kernel_warning([zen3, pinned], "AVX2") is None
+    assert "AVX2/AVX512" in kernel_warning([zen3, zen4], "AVX2")
+    assert "to restore" not in kernel_warning([zen4], "AVX2")  # no pin makes an AVX2 host run AVX-512
+
+
+@pytest.mark.skipif("avx2" not in open("/proc/cpuinfo").read() if os.path.exists("/proc/cpuinfo") else True,
+                    reason="needs an x86 host with AVX2")
+def test_the_kernel_pins_select_torchs_avx2_kernels():
+    out = subprocess.run([sys.executable, "-c", "import torch; print(torch.backends.cpu.get_cpu_capability())"],
+                         env={**os.environ, **KERNEL_PINS}, capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "AVX2"
+
+
+def test_the_headline_time_counts_each_seed_on_the_host_of_the_run_that_recorded_it(tmp_path):
+    import json
+
+    from posenoise.robustness.fig8_report import headline_time
+
+    models = [f"fig8/models/c2cm-learned/s{k}/semmap_GT" for k in (0, 1)] + \
+             [f"fig8/models/c2cm-learned/fresh/s{k}/lingunet_scratch" for k in (0, 1)]
+    stages = {models[0]: (1800, "2026-12-18T08:00:00"), models[2]: (1800, "2026-12-18T08:30:00"),
+              "fig8/eval/c2cm-learned/fresh/s0/lingunet_scratch": (360, "2026-12-18T08:40:00"),
+              models[1]: (900, "2026-12-18T12:10:00"), models[3]: (900, "2026-12-18T12:30:00"),
+              "ego": (1500, "2026-12-18T07:30:00")}
+    for stage, (sec, fin) in stages.items():
+        (tmp_path / stage).mkdir(parents=True)
+        (tmp_path / stage / "stage.json").write_text(json.dumps({"seconds": sec, "finished": fin}))
+    runs = [{"started": "2026-12-18T07:00:00", "seconds": 7200, "host": {"family": "23", "model": "1"}},
+            {"started": "2026-12-18T12:00:00", "seconds": 3600, "host": {"family": "25", "model": "1"}}]
+    doc = {"runs": runs, "setups": {"base": {"models": models, "setup": {"seeds": [0, 1], "seeds_missing": [2]}}}}
+    text = "\n".join(headline_time(tmp_path, doc))
+    assert "| 0 | 3 | 1.10 | family 23 model 1 |" in text  # 1800 + 1800 + 360 s; the s1 eval has not run
+    assert "| 1 | 2 | 0.50 | family 25 model 1 |" in text
+    assert "In all 1.60 h of one worker; on two workers about 0.80 h" in text
+    assert "the encoder (25 min on family 23 model 1)" in text
+    assert ("On family 25 model 1: 0.50 h per seed (mean of 1); 3 seeds on two workers at that rate: "
+            "about 0.75 h") in text
+    runs[0]["host"] = None  # a run from before hosts were recorded
+    assert "| 0 | 3 | 1.10 | an unrecorded host |" in "\n".join(headline_time(tmp_path, doc))
+    assert headline_time(tmp_path, {"setups": {}}) == []
 
 
 def test_recovery_stats_against_the_t_interval():

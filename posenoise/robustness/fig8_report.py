@@ -10,6 +10,9 @@ best epochs marked),
 from __future__ import annotations
 
 import csv
+import json
+import re
+import time
 from pathlib import Path
 from typing import Any
 
@@ -53,11 +56,15 @@ def _describe(setup: dict[str, Any]) -> str:
             + (f" (seeds {', '.join(map(str, setup['seeds_missing']))} not finished yet)" if setup.get("seeds_missing") else ""))
 
 
+_VECTOR_LEVELS = ("avx", "avx2", "avx512f", "amx_tile")  # the report names the levels, not every extension
+
+
 def _host_text(host: dict[str, Any] | None) -> str:
     if not host or not host.get("cpu"):
         return ""
     return (f", on {host['cores']} cores of {host['cpu']} (family {host.get('family')} model {host.get('model')}, "
-            f"{'/'.join(host.get('vector') or ['no AVX'])})")
+            f"{'/'.join([v for v in host.get('vector') or [] if v in _VECTOR_LEVELS] or ['no AVX'])}"
+            + (f"; {host['kernels']} kernels" if host.get("kernels") else "") + ")")
 
 
 def ablation_rows(doc: dict[str, Any]) -> list[dict[str, Any]]:
@@ -198,6 +205,73 @@ def _headline_tables(base: dict[str, Any]) -> list[str]:
     return out
 
 
+def _stage_doc(root: Path, stage: str) -> dict[str, Any] | None:
+    try:
+        doc = json.loads((root / stage / "stage.json").read_text())
+    except (OSError, ValueError):
+        return None
+    return doc if isinstance(doc, dict) else None
+
+
+def _run_host(runs: list[dict[str, Any]], finished: str | None) -> str:
+    """The host of the run during which a stage finished (``finished``: its stage.json time), as
+    "family F model M"; "an unrecorded host" when no recorded run with its host spans that time."""
+    try:
+        t = time.mktime(time.strptime(finished or "", "%Y-%m-%dT%H:%M:%S"))
+    except ValueError:
+        return "an unrecorded host"
+    for r in runs:
+        try:
+            t0 = time.mktime(time.strptime(r.get("started", ""), "%Y-%m-%dT%H:%M:%S"))
+        except ValueError:
+            continue
+        host = r.get("host") or {}
+        if t0 <= t <= t0 + (r.get("seconds") or 0) + 60 and host.get("family"):
+            return f"family {host['family']} model {host.get('model')}"
+    return "an unrecorded host"
+
+
+def headline_time(root: Path, doc: dict[str, Any]) -> list[str]:
+    """The headline's cost from its stages as they ran: one worker's seconds per seed of the base setup
+    (its models and their evaluations), each seed with the hosts it ran on, and the encoder's."""
+    base = doc.get("setups", {}).get("base")
+    if base is None:
+        return []
+    stages = list(base["models"]) + ["fig8/eval/" + m[len("fig8/models/"):] for m in base["models"]
+                                      if "/lingunet" in m]
+    runs, per_seed = doc.get("runs", []), {}
+    for stage in stages:
+        sd, seed = _stage_doc(root, stage), re.search(r"/s(\d+)/", stage)
+        if sd is None or seed is None:
+            continue
+        entry = per_seed.setdefault(int(seed.group(1)), {"n": 0, "seconds": 0.0, "hosts": set()})
+        entry["n"] += 1
+        entry["seconds"] += float(sd.get("seconds") or 0)
+        entry["hosts"].add(_run_host(runs, sd.get("finished")))
+    if not per_seed:
+        return []
+    out = ["The headline (the base setup) as its stages ran: one worker's time per seed (its models and their "
+           "evaluations; a stage's time is that of the run that recorded it, on the host of that run).", "",
+           "| seed | stages | one worker (h) | host |", "|---|---|---|---|"]
+    out += [f"| {k} | {v['n']} | {v['seconds'] / 3600:.2f} | {', '.join(sorted(v['hosts']))} |"
+            for k, v in sorted(per_seed.items())]
+    total = sum(v["seconds"] for v in per_seed.values())
+    ego = _stage_doc(root, "ego")
+    enc = (f", plus the encoder ({float(ego.get('seconds') or 0) / 60:.0f} min on "
+           f"{_run_host(runs, ego.get('finished'))})") if ego else ""
+    out += ["", f"In all {total / 3600:.2f} h of one worker; on two workers about {total / 7200:.2f} h{enc}."]
+    seeds = len(base["setup"]["seeds"]) + len(base["setup"].get("seeds_missing") or [])
+    by_host: dict[str, list[float]] = {}
+    for v in per_seed.values():
+        if len(v["hosts"]) == 1:  # a seed that ran on one host
+            by_host.setdefault(next(iter(v["hosts"])), []).append(v["seconds"])
+    for host, secs in sorted(by_host.items()):
+        mean = sum(secs) / len(secs)
+        out.append(f"On {host}: {mean / 3600:.2f} h per seed (mean of {len(secs)}); {seeds} seeds on two workers "
+                   f"at that rate: about {seeds * mean / 7200:.2f} h, the encoder and the data aside.")
+    return out + [""]
+
+
 def _ablation_table(rows: list[dict[str, Any]]) -> list[str]:
     out = ["| row | metric | GT/GT | GT/Noise1x | Noise1x/Noise1x | drop % [95 % CI] | gain % [95 % CI] |",
            "|---|---|---|---|---|---|---|"]
@@ -246,6 +320,7 @@ def render_fig8_report(root: Path, doc: dict[str, Any]) -> str:
               f"`config.yaml`); {doc.get('seconds_this_run', 0):.0f} s this run. A training resumed after an "
               "interruption counts the epochs of every run (its `fit_seconds`).", "",
               "| stage | seconds |", "|---|---|"]
+    lines[-4:-4] = headline_time(root, doc)
     runs = doc.get("runs", [])
     if runs:
         wall = sum(r.get("seconds") or 0 for r in runs)

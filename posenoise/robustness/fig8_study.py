@@ -35,6 +35,7 @@ from pathlib import Path
 from typing import Any, Callable, Sequence
 
 import numpy as np
+import torch
 from scipy import stats as sps
 
 from posenoise._io import atomic_write_text
@@ -552,9 +553,40 @@ def _convergence(runner: StageRunner, models: dict[str, list[str]]) -> list[dict
     return rows
 
 
+KERNEL_PINS = {"ATEN_CPU_CAPABILITY": "avx2", "DNNL_MAX_CPU_ISA": "AVX2", "MKL_ENABLE_INSTRUCTIONS": "AVX2",
+               "NPY_DISABLE_CPU_FEATURES": "X86_V4 AVX512_ICL AVX512_SPR"}
+"""The environment that makes an AVX-512 host run the AVX2 kernels (torch's own, oneDNN's, MKL's and
+numpy's dispatched loops): set before the process imports them, a restore on such a host reproduces
+the bytes an AVX2 host recorded (docs/fig8.md, "The record")."""
+
+
+def _kernels(host: dict[str, Any]) -> str:
+    """The vector kernels a run used: recorded since the fifteenth session (torch's CPU capability);
+    for earlier runs, the best the host had (AVX-512 hosts joined only then)."""
+    if host.get("kernels"):
+        return str(host["kernels"]).upper()
+    vector = host.get("vector") or []
+    return "AVX512" if "avx512f" in vector else "AVX2" if "avx2" in vector else "DEFAULT"
+
+
+def kernel_warning(runs: Sequence[dict[str, Any]], current: str) -> str | None:
+    """A warning when the runs of a record used other vector kernels than ``current`` (e.g. AVX2 then,
+    AVX512 now): weights rebuilt here would then differ from the recorded bytes in the last bits, and
+    a restore would redo every stage built on them. None when they agree (or nothing is recorded)."""
+    used = sorted({_kernels(r["host"]) for r in runs if isinstance(r, dict) and isinstance(r.get("host"), dict)
+                   and (r["host"].get("kernels") or r["host"].get("vector"))})
+    if not used or used == [current.upper()]:
+        return None
+    pins = " ".join(f"{k}={v!r}" if " " in v else f"{k}={v}" for k, v in KERNEL_PINS.items())
+    return (f"the record's runs used {'/'.join(used)} kernels and this process uses {current.upper()}: a weight "
+            f"rebuilt here will not be the recorded bytes, and what was built on it would be redone"
+            + (f"; to restore on this host, run with {pins}" if used == ["AVX2"] else ""))
+
+
 def _host() -> dict[str, Any]:
-    """The machine a run ran on, for its times: the CPU model, its vector extensions, the cores."""
-    info = {"cores": os.cpu_count()}
+    """The machine a run ran on, for its times: the CPU model, its vector extensions, the cores, and
+    the vector kernels torch used (``kernels``: AVX2 on an AVX-512 host pinned by :data:`KERNEL_PINS`)."""
+    info = {"cores": os.cpu_count(), "kernels": torch.backends.cpu.get_cpu_capability()}
     try:
         text = Path("/proc/cpuinfo").read_text()
     except OSError:
@@ -628,6 +660,9 @@ def fig8_study(cfg: Config, out: str | os.PathLike, *, part: str = "headline", p
     runner = StageRunner(Path(out).resolve(), log=log)
     if got:
         log(f"[fig8] {len(got)} files of the record {record} brought into {runner.root}")
+    warning = kernel_warning(log.runs[:-1] if log.count else log.runs, torch.backends.cpu.get_cpu_capability())
+    if warning and not report_only:
+        log(f"[fig8] warning: {warning}")
     learned = any(s.features == "learned" for s in setups)
     if report_only:
         data = {"train": "data/tours_train", "test": "data/tours_test", **({"ego": "ego"} if learned else {})}

@@ -435,7 +435,7 @@ def test_a_record_in_git_carries_the_study_to_a_new_machine(tmp_path):
     part = fig8_study(cfg, tmp_path / "r", part="headline", record=rec, report_only=True, log=log.append)
     assert not [line for line in log if line.startswith(("[run", "[redo", "[resume", "[restore"))], log
     assert list(part["setups"]["base"]["setup"]["seeds"]) == [0] and part["setups"]["base"]["setup"]["seeds_missing"] == [1]
-    assert "(seeds 1 not finished yet)" in (tmp_path / "r" / "report.md").read_text()
+    assert "(seed 1 not finished yet)" in (tmp_path / "r" / "report.md").read_text()
     assert len(json_load(rec / "fig8" / "runs.json")) == 2  # a report is not a run
     log = []
     third = fig8_study(cfg, tmp_path / "c", part="headline", record=rec, log=log.append)

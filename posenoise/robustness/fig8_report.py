@@ -53,7 +53,11 @@ def _describe(setup: dict[str, Any]) -> str:
             + f", {setup['features']} features, {setup['train_noise']} training noise, "
             f"LingUNet{' + temporal' if setup['temporal'] else ''}, retrained {' and '.join(setup['regimes'])}, "
             f"{len(setup['seeds'])} seeds"
-            + (f" (seeds {', '.join(map(str, setup['seeds_missing']))} not finished yet)" if setup.get("seeds_missing") else ""))
+            + (f" ({seeds_text(setup['seeds_missing'])} not finished yet)" if setup.get("seeds_missing") else ""))
+
+
+def seeds_text(seeds: list[int]) -> str:
+    return ("seed " if len(seeds) == 1 else "seeds ") + ", ".join(map(str, seeds))
 
 
 _VECTOR_LEVELS = ("avx", "avx2", "avx512f", "amx_tile")  # the report names the levels, not every extension

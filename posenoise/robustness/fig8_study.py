@@ -46,7 +46,7 @@ from posenoise.emqa.semmap_train import load_mapper, new_mapper, save_mapper, tr
 from posenoise.errors import PosenoiseError
 from posenoise.noise.actuation import LoCoBotNoise
 from posenoise.paper import FIG8_METRICS, PAPER_FIG8
-from posenoise.robustness.fig8_report import render_fig8_report
+from posenoise.robustness.fig8_report import render_fig8_report, seeds_text
 from posenoise.robustness.fig8_setups import Fig8Episodes, Fig8Setup, fig8_setups, window_cells_for
 from posenoise.robustness.scoring import score_episodes
 from posenoise.robustness.stages import StageRunner, export_record, house_stages, import_record
@@ -685,7 +685,7 @@ def fig8_study(cfg: Config, out: str | os.PathLike, *, part: str = "headline", p
             continue
         done["setups"][setup.name], missing = entry, entry["setup"]["seeds_missing"]
         log(f"[fig8] {setup.name}: done ({len(entry['setup']['seeds'])} seeds"
-            + (f"; seeds {', '.join(map(str, missing))} not finished)" if missing else ")"))
+            + (f"; {seeds_text(missing)} not finished)" if missing else ")"))
     done["convergence"] = _convergence(runner, {k: v["models"] for k, v in done["setups"].items()})
     done["config"] = config_to_dict(cfg)
     done["timings"] = {**done.get("timings", {}), **runner.timings}

@@ -179,7 +179,7 @@ def test_the_headline_time_counts_each_seed_on_the_host_of_the_run_that_recorded
               "ego": (1500, "2026-12-18T07:30:00")}
     for stage, (sec, fin) in stages.items():
         (tmp_path / stage).mkdir(parents=True)
-        (tmp_path / stage / "stage.json").write_text(json.dumps({"seconds": sec, "finished": fin}))
+        (tmp_path / stage / "stage.json").write_text(json.dumps({"version": 1, "seconds": sec, "finished": fin}))
     runs = [{"started": "2026-12-18T07:00:00", "seconds": 7200, "host": {"family": "23", "model": "1"}},
             {"started": "2026-12-18T12:00:00", "seconds": 3600, "host": {"family": "25", "model": "1"}}]
     doc = {"runs": runs, "setups": {"base": {"models": models, "setup": {"seeds": [0, 1], "seeds_missing": [2]}}}}

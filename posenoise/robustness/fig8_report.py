@@ -10,7 +10,6 @@ best epochs marked),
 from __future__ import annotations
 
 import csv
-import json
 import re
 import time
 from pathlib import Path
@@ -22,6 +21,7 @@ from matplotlib.figure import Figure
 from posenoise._io import atomic_write_bytes, atomic_write_text
 from posenoise.figures import png_bytes
 from posenoise.paper import FIG8_METRICS, FIG8_TITLES
+from posenoise.robustness.stages import read_stage
 
 __all__ = ["ablation_rows", "outcome", "render_fig8_report"]
 
@@ -209,30 +209,29 @@ def _headline_tables(base: dict[str, Any]) -> list[str]:
     return out
 
 
-def _stage_doc(root: Path, stage: str) -> dict[str, Any] | None:
-    try:
-        doc = json.loads((root / stage / "stage.json").read_text())
-    except (OSError, ValueError):
-        return None
-    return doc if isinstance(doc, dict) else None
-
-
-def _run_host(runs: list[dict[str, Any]], finished: str | None) -> str:
-    """The host of the run during which a stage finished (``finished``: its stage.json time), as
-    "family F model M"; "an unrecorded host" when no recorded run with its host spans that time."""
-    try:
-        t = time.mktime(time.strptime(finished or "", "%Y-%m-%dT%H:%M:%S"))
-    except ValueError:
-        return "an unrecorded host"
+def _run_spans(runs: list[dict[str, Any]]) -> list[tuple[float, float, str]]:
+    """Each recorded run with a host as (start, end, "family F model M"), its times in seconds."""
+    spans = []
     for r in runs:
-        try:
-            t0 = time.mktime(time.strptime(r.get("started", ""), "%Y-%m-%dT%H:%M:%S"))
-        except ValueError:
-            continue
         host = r.get("host") or {}
-        if t0 <= t <= t0 + (r.get("seconds") or 0) + 60 and host.get("family"):
-            return f"family {host['family']} model {host.get('model')}"
-    return "an unrecorded host"
+        t0 = _when(r.get("started"))
+        if t0 is not None and host.get("family"):
+            spans.append((t0, t0 + (r.get("seconds") or 0) + 60, f"family {host['family']} model {host.get('model')}"))
+    return spans
+
+
+def _when(stamp: str | None) -> float | None:
+    try:
+        return time.mktime(time.strptime(stamp or "", "%Y-%m-%dT%H:%M:%S"))
+    except ValueError:
+        return None
+
+
+def _host_at(spans: list[tuple[float, float, str]], finished: str | None) -> str:
+    """The host of the run during which a stage finished (``finished``: its stage.json time);
+    "an unrecorded host" when no recorded run with its host spans that time."""
+    t = _when(finished)
+    return next((host for t0, t1, host in spans if t is not None and t0 <= t <= t1), "an unrecorded host")
 
 
 def headline_time(root: Path, doc: dict[str, Any]) -> list[str]:
@@ -243,15 +242,15 @@ def headline_time(root: Path, doc: dict[str, Any]) -> list[str]:
         return []
     stages = list(base["models"]) + ["fig8/eval/" + m[len("fig8/models/"):] for m in base["models"]
                                       if "/lingunet" in m]
-    runs, per_seed = doc.get("runs", []), {}
+    spans, per_seed = _run_spans(doc.get("runs", [])), {}
     for stage in stages:
-        sd, seed = _stage_doc(root, stage), re.search(r"/s(\d+)/", stage)
+        sd, seed = read_stage(root / stage), re.search(r"/s(\d+)/", stage)
         if sd is None or seed is None:
             continue
         entry = per_seed.setdefault(int(seed.group(1)), {"n": 0, "seconds": 0.0, "hosts": set()})
         entry["n"] += 1
         entry["seconds"] += float(sd.get("seconds") or 0)
-        entry["hosts"].add(_run_host(runs, sd.get("finished")))
+        entry["hosts"].add(_host_at(spans, sd.get("finished")))
     if not per_seed:
         return []
     out = ["The headline (the base setup) as its stages ran: one worker's time per seed (its models and their "
@@ -260,9 +259,9 @@ def headline_time(root: Path, doc: dict[str, Any]) -> list[str]:
     out += [f"| {k} | {v['n']} | {v['seconds'] / 3600:.2f} | {', '.join(sorted(v['hosts']))} |"
             for k, v in sorted(per_seed.items())]
     total = sum(v["seconds"] for v in per_seed.values())
-    ego = _stage_doc(root, "ego")
+    ego = read_stage(root / "ego")
     enc = (f", plus the encoder ({float(ego.get('seconds') or 0) / 60:.0f} min on "
-           f"{_run_host(runs, ego.get('finished'))})") if ego else ""
+           f"{_host_at(spans, ego.get('finished'))})") if ego else ""
     out += ["", f"In all {total / 3600:.2f} h of one worker; on two workers about {total / 7200:.2f} h{enc}."]
     seeds = len(base["setup"]["seeds"]) + len(base["setup"].get("seeds_missing") or [])
     by_host: dict[str, list[float]] = {}

@@ -660,9 +660,8 @@ def fig8_study(cfg: Config, out: str | os.PathLike, *, part: str = "headline", p
     runner = StageRunner(Path(out).resolve(), log=log)
     if got:
         log(f"[fig8] {len(got)} files of the record {record} brought into {runner.root}")
-    warning = kernel_warning(log.runs[:-1] if log.count else log.runs, torch.backends.cpu.get_cpu_capability())
-    if warning and not report_only:
-        log(f"[fig8] warning: {warning}")
+    if not report_only and (warning := kernel_warning(log.runs[:-1], torch.backends.cpu.get_cpu_capability())):
+        log(f"[fig8] warning: {warning}")  # before anything is rebuilt (the last run is this one)
     learned = any(s.features == "learned" for s in setups)
     if report_only:
         data = {"train": "data/tours_train", "test": "data/tours_test", **({"ego": "ego"} if learned else {})}

@@ -41,7 +41,7 @@ from posenoise.errors import PosenoiseError
 from posenoise.runs import to_jsonable
 
 __all__ = ["StageError", "StageRunner", "STAGE_FILE", "STARTED_FILE", "FAULT_ENV", "WEIGHTS_SUFFIX", "export_record",
-           "import_record", "house_stages"]
+           "import_record", "house_stages", "read_stage"]
 
 STAGE_FILE = "stage.json"
 STARTED_FILE = "stage.started.json"  # a stage's key, written when it starts (a resumable one continues under it)
@@ -49,6 +49,16 @@ STAGE_VERSION = 1
 FAULT_ENV = "POSENOISE_FAULT_AFTER"  # a stage name: SIGKILL the process after its work, before stage.json
 _SKIP_DIRS = ("frames",)  # render caches: not outputs
 WEIGHTS_SUFFIX = ".pt"  # models and checkpoints: a stage's weights, left out of its record
+
+
+def read_stage(directory: str | os.PathLike) -> dict | None:
+    """The ``stage.json`` of a finished stage in ``directory``; None when it is missing, unreadable or
+    of another format version."""
+    try:
+        doc = json.loads((Path(directory) / STAGE_FILE).read_text())
+    except (OSError, ValueError):
+        return None
+    return doc if isinstance(doc, dict) and doc.get("version") == STAGE_VERSION else None
 
 
 class StageError(PosenoiseError):
@@ -103,11 +113,7 @@ class StageRunner:
 
     @staticmethod
     def _read(directory: Path) -> dict | None:
-        try:
-            doc = json.loads((directory / STAGE_FILE).read_text())
-        except (OSError, ValueError):
-            return None
-        return doc if isinstance(doc, dict) and doc.get("version") == STAGE_VERSION else None
+        return read_stage(directory)
 
     @staticmethod
     def _started(directory: Path) -> str | None:

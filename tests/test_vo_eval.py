@@ -105,6 +105,23 @@ def test_trajectory_metrics_analytic():
     assert m["rmse_x"] == pytest.approx(math.sqrt(4 / 5 * 0.09)) and m["rmse_z"] == 0
     assert m["ate_m"] == pytest.approx(math.sqrt(4 / 5 * 0.09))
     assert m["step_trans_mae_m"] == pytest.approx(0.3 / 4) and m["step_rot_mae_rad"] == 0
+    # drift: the final position error over the true path's length (0.4 m), in %
+    assert m["drift_pct"] == pytest.approx(100 * 0.3 / 0.4)
+    # per action: the only wrong step is the first (a forward step); a left turn of 9 deg estimated as 0
+    e2 = g.copy()
+    e2[1:, 0] += 0.3
+    acts = np.array([1, 2, 1, 3])
+    g2 = g.copy()
+    g2[2:, 2] = math.radians(9)  # the true left turn at step 1; the estimate keeps yaw 0 from there
+    g2[2:, :2] = e2[2:, :2] - [0.3, 0]  # positions as before (the turn does not move the agent)
+    m = trajectory_metrics([g2], [e2], [acts])
+    assert m["forward_steps"] == 2 and m["left_steps"] == 1 and m["right_steps"] == 1
+    assert m["left_rot_deg"] == pytest.approx(9.0) and m["right_rot_deg"] == pytest.approx(0.0, abs=1e-12)
+    assert m["left_trans_cm"] == pytest.approx(0.0, abs=1e-9)
+    # step 0 (forward) errs 30 cm; step 2 (forward, from a turned frame) errs by the frame's rotation only
+    assert m["forward_trans_cm"] == pytest.approx(100 * (0.3 + 0.1 * 2 * math.sin(math.radians(4.5))) / 2)
+    with pytest.raises(Exception, match="actions give 3 steps"):
+        trajectory_metrics([g2], [e2], [acts[:3]])
 
 
 def _models(root, spec="emqa", hw=(32, 32), seed=0):
@@ -162,6 +179,18 @@ def test_cli_eval_end_to_end(tmp_path, capsys):
         for k in ("rmse_x", "rmse_z", "rmse_heading", "ate_m", "step_trans_mae_m", "step_rot_mae_rad"):
             assert np.isfinite(r[k]) and r[k] >= 0
     assert (tmp_path / "ev/trajectories.png").stat().st_size > 1000
+    # the same table as CSV and LaTeX: one line per method, the per-action errors included
+    import csv as _csv
+    table = list(_csv.DictReader((tmp_path / "ev/table.csv").open()))
+    assert [t["method"] for t in table] == list(rows)
+    r0 = rows["Dead reckoning"]
+    assert float(table[3]["left_rot_deg"]) == pytest.approx(r0["left_rot_deg"])
+    # a tour opens with a full turn: its first 40 steps hold no forward step, which reads empty
+    assert r0["forward_steps"] == 0 and r0["forward_trans_cm"] is None and table[3]["forward_trans_cm"] == ""
+    assert float(table[3]["step_trans_mae_m"]) == pytest.approx(100 * r0["step_trans_mae_m"])
+    tex = (tmp_path / "ev/table.tex").read_text()
+    assert tex.startswith("\\begin{tabular}") and tex.count("\\\\") == 1 + len(rows)
+    assert "Egomotion (re-trained) & " in tex and "drift (\\%)" in tex
     # driven with actuation noise, the true path leaves the tour, and dead reckoning drifts from it
     assert main(args + ["--actuation-noise", "ILQR:1.0", "--no-open3d", "--out", str(tmp_path / "evn")]) == 0
     noisy = {r["method"]: r for r in json.loads((tmp_path / "evn/results.json").read_text())["rows"]}

@@ -141,12 +141,18 @@ def run(args: argparse.Namespace) -> int:
         r0 = rows[0]
         print(f"{r0['tours']} tours, {r0['steps_mean']:.0f} steps ({r0['steps_min']}-{r0['steps_max']}), "
               f"{r0['path_m_mean']:.1f} m on average; actuation noise: {r0['actuation_noise'] or 'none'}")
-        print(f"{'method':<28} {'rmse_x':>8} {'rmse_z':>8} {'heading':>8} {'ATE':>8} {'step_t':>8} {'step_r':>8}  paper x/z")
+        print(f"{'method':<28} {'rmse_x':>8} {'rmse_z':>8} {'heading':>8} {'ATE':>8} {'drift':>7} {'step_t':>8} "
+              f"{'step_r':>8}  {'fwd':>14} {'left':>14} {'right':>14}  paper x/z")
         for r in rows:
             paper = f"{r['paper_rmse_x']:.3f}/{r['paper_rmse_z']:.3f}" if "paper_rmse_x" in r else "-"
+            per = " ".join(("-" if r[f"{a}_steps"] == 0 else f"{r[f'{a}_trans_cm']:.2f}cm/{r[f'{a}_rot_deg']:.2f}d")
+                           .rjust(14) for a in ("forward", "left", "right"))
+            drift = "-" if r["drift_pct"] is None else f"{r['drift_pct']:.1f}%"
             print(f"{r['method']:<28} {r['rmse_x']:>8.3f} {r['rmse_z']:>8.3f} {math.degrees(r['rmse_heading']):>7.1f}d "
-                  f"{r['ate_m']:>8.3f} {r['step_trans_mae_m'] * 100:>6.2f}cm {math.degrees(r['step_rot_mae_rad']):>7.2f}d  {paper}")
-        print(f"results in {args.out}/results.json, trajectories in {args.out}/trajectories.png")
+                  f"{r['ate_m']:>8.3f} {drift:>7} {r['step_trans_mae_m'] * 100:>6.2f}cm "
+                  f"{math.degrees(r['step_rot_mae_rad']):>7.2f}d  {per}  {paper}")
+        print(f"results in {args.out}/results.json, the table in {args.out}/table.csv and table.tex, "
+              f"trajectories in {args.out}/trajectories.png")
         return 0
     if args.vo_command == "bench":
         if args.pairs < 1 or (args.epochs is not None and args.epochs < 1):

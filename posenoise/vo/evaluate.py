@@ -18,12 +18,18 @@ Metrics per estimator (``results.json`` rows): ``rmse_x``, ``rmse_z`` (m) and ``
 (rad), EMQA protocol (:func:`posenoise.metrics.emqa_rmse`: per-tour RMSE over every pose, then the
 mean over tours); ``ate_m``: the mean over tours of the RMSE of the position error (no alignment:
 every estimate starts at the true first pose); ``step_trans_mae_m`` / ``step_rot_mae_rad``: the
-mean absolute error of the per-step motion (translation norm of the delta error, wrapped yaw).
+mean absolute error of the per-step motion (translation norm of the delta error, wrapped yaw);
+``drift_pct``: the mean over tours of the final position error in % of the true path's length (the
+drift rate odometry papers quote); per action (``forward``, ``left``, ``right``):
+``<action>_trans_cm`` / ``<action>_rot_deg``, the per-step errors of that action's steps, and
+``<action>_steps``. ``table.csv`` and ``table.tex`` (a LaTeX ``tabular``, for papers; the csv for
+spreadsheets and evo-style tooling) hold the same table: one line per method with those columns.
 ``trajectories.png`` draws the true path against each estimate (EMQA's Fig. 7).
 """
 
 from __future__ import annotations
 
+import math
 import os
 from pathlib import Path
 from typing import Any, Sequence
@@ -31,7 +37,7 @@ from typing import Any, Sequence
 import numpy as np
 
 from posenoise.config import seed_stream
-from posenoise.datasets.agent import get_spec
+from posenoise.datasets.agent import Action, get_spec
 from posenoise.datasets.render import Camera, Renderer
 from posenoise.datasets.tour_sets import crop_tour, load_tour_set
 from posenoise.figures import png_bytes
@@ -46,23 +52,85 @@ from posenoise.vo.classical import rgbd_odometry_deltas
 from posenoise.vo.predict import VOSet, load_vo_set, vo_trajectory
 from posenoise.vo.train import VOTrainError
 
-__all__ = ["PAPER_EGOMOTION", "trajectory_metrics", "evaluate_vo"]
+__all__ = ["PAPER_EGOMOTION", "STEP_ACTIONS", "TABLE_COLUMNS", "trajectory_metrics", "table_lines", "latex_table",
+           "evaluate_vo"]
 
 PAPER_EGOMOTION = {k: PAPER_TABLE2[k] for k in ("Egomotion (re-trained)", "Egomotion (pre-trained)")}
+STEP_ACTIONS = {"forward": int(Action.MOVE_FORWARD), "left": int(Action.TURN_LEFT), "right": int(Action.TURN_RIGHT)}
+"""The actions whose per-step errors are reported on their own (``stop`` has no motion to measure)."""
 
 
-def trajectory_metrics(truths: Sequence[np.ndarray], estimates: Sequence[np.ndarray]) -> dict[str, float]:
-    """The metrics of the module docstring for matching lists of ``(N_k, 3)`` poses."""
+def trajectory_metrics(truths: Sequence[np.ndarray], estimates: Sequence[np.ndarray],
+                       actions: Sequence[np.ndarray] | None = None) -> dict[str, Any]:
+    """The metrics of the module docstring for matching lists of ``(N_k, 3)`` poses.
+
+    ``actions``: the ``(N_k - 1,)`` action ids of each tour's steps; with them the per-action
+    errors are added (an action no tour took reports None and 0 steps)."""
     r = emqa_rmse(truths, estimates)
-    ate, step_t, step_r = [], [], []
+    ate, drift, step_t, step_r = [], [], [], []
     for g, e in zip(truths, estimates):
         ate.append(float(np.sqrt(np.mean(np.sum((e[:, :2] - g[:, :2]) ** 2, axis=1)))))
+        length = float(np.sum(np.linalg.norm(np.diff(g[:, :2], axis=0), axis=1)))
+        drift.append(100.0 * float(np.linalg.norm(e[-1, :2] - g[-1, :2])) / length if length > 0 else float("nan"))
         d = between(e[:-1], e[1:]) - between(g[:-1], g[1:])
         step_t.append(np.linalg.norm(d[:, :2], axis=1))
         step_r.append(np.abs(wrap_angle(d[:, 2])))
-    return {"rmse_x": r.x_m, "rmse_z": r.z_m, "rmse_heading": r.heading_rad, "ate_m": float(np.mean(ate)),
-            "step_trans_mae_m": float(np.mean(np.concatenate(step_t))),
-            "step_rot_mae_rad": float(np.mean(np.concatenate(step_r)))}
+    out = {"rmse_x": r.x_m, "rmse_z": r.z_m, "rmse_heading": r.heading_rad, "ate_m": float(np.mean(ate)),
+           "drift_pct": float(np.nanmean(drift)) if np.isfinite(drift).any() else None,
+           "step_trans_mae_m": float(np.mean(np.concatenate(step_t))),
+           "step_rot_mae_rad": float(np.mean(np.concatenate(step_r)))}
+    if actions is not None:
+        acts = np.concatenate([np.asarray(a, dtype=np.int64).reshape(-1) for a in actions])
+        t_all, r_all = np.concatenate(step_t), np.concatenate(step_r)
+        if acts.shape != t_all.shape:
+            raise VOTrainError(f"actions give {acts.size} steps, the trajectories {t_all.size}")
+        for name, aid in STEP_ACTIONS.items():
+            sel = acts == aid
+            n = int(sel.sum())
+            out[f"{name}_trans_cm"] = float(100.0 * t_all[sel].mean()) if n else None
+            out[f"{name}_rot_deg"] = float(np.degrees(r_all[sel].mean())) if n else None
+            out[f"{name}_steps"] = n
+    return out
+
+
+TABLE_COLUMNS = (("method", "method", None), ("rmse_x", "RMSE x (m)", 1.0), ("rmse_z", "RMSE z (m)", 1.0),
+                 ("rmse_heading", "heading (deg)", math.degrees(1.0)), ("ate_m", "ATE (m)", 1.0),
+                 ("drift_pct", "drift (%)", 1.0), ("step_trans_mae_m", "step (cm)", 100.0),
+                 ("step_rot_mae_rad", "step (deg)", math.degrees(1.0)),
+                 *((f"{a}_{k}", f"{a} ({u})", 1.0) for a in STEP_ACTIONS for k, u in (("trans_cm", "cm"),
+                                                                                      ("rot_deg", "deg"))))
+"""``table.csv`` / ``table.tex`` columns: (result key, heading, factor from the key's unit to the heading's)."""
+
+
+def table_lines(rows: Sequence[dict[str, Any]]) -> list[list[Any]]:
+    """The table of the module docstring: a line per row, in :data:`TABLE_COLUMNS`' units."""
+    out = []
+    for r in rows:
+        line: list[Any] = []
+        for key, _, factor in TABLE_COLUMNS:
+            v = r.get(key)
+            line.append(v if factor is None or v is None else float(v) * factor)
+        out.append(line)
+    return out
+
+
+def _tex(text: str) -> str:
+    for a, b in (("\\", r"\textbackslash{}"), ("&", r"\&"), ("%", r"\%"), ("_", r"\_"), ("#", r"\#")):
+        text = text.replace(a, b)
+    return text
+
+
+def latex_table(rows: Sequence[dict[str, Any]], *, digits: int = 3) -> str:
+    """``table.tex``: a booktabs ``tabular`` of :func:`table_lines` (numbers to ``digits`` decimals; ``--``
+    for a value a row does not have)."""
+    heads = [_tex(h) for _, h, _ in TABLE_COLUMNS]
+    body = []
+    for line in table_lines(rows):
+        cells = [_tex(str(line[0]))] + ["--" if v is None or not np.isfinite(v) else f"{v:.{digits}f}"
+                                        for v in line[1:]]
+        body.append(" & ".join(cells) + r" \\")
+    return "\n".join([r"\begin{tabular}{l" + "r" * (len(heads) - 1) + "}", r"\toprule", " & ".join(heads) + r" \\",
+                      r"\midrule", *body, r"\bottomrule", r"\end{tabular}"]) + "\n"
 
 
 def evaluate_vo(out: str | os.PathLike, *, models: str | os.PathLike, tours_dir: str | os.PathLike,
@@ -92,6 +160,7 @@ def evaluate_vo(out: str | os.PathLike, *, models: str | os.PathLike, tours_dir:
     rngs = [np.random.default_rng(s) for s in seed_stream(seed, "noise").spawn(len(tours))]
     names = [label for label, _ in sets] + ["Dead reckoning"] + (["Open3D RGB-D odometry"] if open3d else [])
     truths: list[np.ndarray] = []
+    step_actions: list[np.ndarray] = []
     est: dict[str, list[np.ndarray]] = {n: [] for n in names}
     o3d_fail, o3d_pairs, lengths = 0, 0, []
     hws = sorted({s.input_hw for _, s in sets})
@@ -103,6 +172,7 @@ def evaluate_vo(out: str | os.PathLike, *, models: str | os.PathLike, tours_dir:
         else:
             truth = tour.poses
         truths.append(truth)
+        step_actions.append(np.asarray(tour.actions))
         lengths.append((tour.num_steps, float(np.sum(np.linalg.norm(np.diff(truth[:, :2], axis=0), axis=1)))))
         frames = {}
         for hw in hws:
@@ -123,7 +193,7 @@ def evaluate_vo(out: str | os.PathLike, *, models: str | os.PathLike, tours_dir:
     steps = np.array([n for n, _ in lengths])
     metres = np.array([m for _, m in lengths])
     for name in names:
-        row = {"method": name, **trajectory_metrics(truths, est[name]), "tours": len(truths),
+        row = {"method": name, **trajectory_metrics(truths, est[name], step_actions), "tours": len(truths),
                "steps_mean": float(steps.mean()), "steps_min": int(steps.min()), "steps_max": int(steps.max()),
                "path_m_mean": float(metres.mean()), "actuation_noise": noise_text}
         if name in PAPER_EGOMOTION:
@@ -138,6 +208,9 @@ def evaluate_vo(out: str | os.PathLike, *, models: str | os.PathLike, tours_dir:
                 row["input_hw"] = list(s.input_hw)
         rows.append(row)
     run.write_bytes("trajectories.png", _plot(tours, ts, truths, est, names))
+    run.write_csv("table.csv", [k for k, _, _ in TABLE_COLUMNS],
+                  [["" if v is None else v for v in line] for line in table_lines(rows)])
+    run.write_text("table.tex", latex_table(rows))
     run.write_results(rows, paper=PAPER_EGOMOTION, spec=get_spec(tours[0].spec).name)
     return rows
 

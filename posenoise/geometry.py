@@ -13,7 +13,9 @@ All functions are batched over leading axes (``(*, 3)`` for SE(2), ``(*, 4, 4)``
 ``(*, 4)`` for quaternions) and return new float64 arrays. Angles are radians everywhere.
 
 Files: TUM (``timestamp tx ty tz qx qy qz qw``) and KITTI (12 values, the 3x4 row-major
-``[R | t]``) as the TUM RGB-D tools and evo define them; malformed lines raise
+``[R | t]``) as the TUM RGB-D tools and evo define them, and EuRoC MAV ground-truth CSVs
+(``timestamp [ns], p_RS_R_x y z, q_RS_w x y z, ...``; Burri et al., IJRR 2016) as evo's
+``read_euroc_csv_trajectory`` reads them (read only); malformed lines raise
 :class:`TrajectoryFileError` naming the file and the line.
 """
 
@@ -63,6 +65,8 @@ __all__ = [
     "write_tum",
     "read_kitti",
     "write_kitti",
+    "read_euroc",
+    "TRAJECTORY_FORMATS",
     "read_trajectory",
 ]
 
@@ -518,12 +522,21 @@ class Trajectory:
 
 
 # --------------------------------------------------------------------------------------------
-# TUM and KITTI files
+# TUM, KITTI and EuRoC files
 # --------------------------------------------------------------------------------------------
 
+TRAJECTORY_FORMATS: tuple[str, ...] = ("tum", "kitti", "euroc")
+"""The formats :func:`read_trajectory` reads."""
 
-def _data_lines(path: Path) -> Iterable[tuple[int, list[str]]]:
-    """(line number, fields) of each non-empty, non-comment line; TUM tools accept ',' and tabs too."""
+_FORMATS_HINT = f"a file of another format? (trajectory formats: {', '.join(TRAJECTORY_FORMATS)})"
+
+
+def _data_lines(path: Path, *, comma_only: bool = False) -> Iterable[tuple[int, list[str]]]:
+    """(line number, fields) of each non-empty, non-comment line.
+
+    Fields are split on whitespace and commas (the TUM tools accept both), or, with ``comma_only``
+    (CSV, as evo's ``csv_read_matrix``), on commas only, each field stripped.
+    """
     if not path.is_file():
         raise TrajectoryFileError(f"{path}: no such trajectory file")
     try:
@@ -535,19 +548,26 @@ def _data_lines(path: Path) -> Iterable[tuple[int, list[str]]]:
         stripped = line.strip()
         if not stripped or stripped.startswith("#"):
             continue
-        yield lineno, stripped.replace(",", " ").split()
+        if comma_only:
+            yield lineno, [f.strip() for f in stripped.split(",")]
+        else:
+            yield lineno, stripped.replace(",", " ").split()
 
 
 def _parse_floats(path: Path, lineno: int, fields: list[str], expected: int, layout: str) -> list[float]:
     if len(fields) != expected:
         raise TrajectoryFileError(
-            f"{path}:{lineno}: expected {expected} values ({layout}), got {len(fields)}"
+            f"{path}:{lineno}: expected {expected} values ({layout}), got {len(fields)}; {_FORMATS_HINT}"
         )
+    return _floats(path, lineno, fields)
+
+
+def _floats(path: Path, lineno: int, fields: list[str]) -> list[float]:
     try:
         values = [float(v) for v in fields]
     except ValueError:
         bad = next(v for v in fields if not _is_float(v))
-        raise TrajectoryFileError(f"{path}:{lineno}: {bad!r} is not a number") from None
+        raise TrajectoryFileError(f"{path}:{lineno}: {bad!r} is not a number; {_FORMATS_HINT}") from None
     if not all(math.isfinite(v) for v in values):
         raise TrajectoryFileError(f"{path}:{lineno}: values must be finite (no nan/inf)")
     return values
@@ -634,13 +654,51 @@ def write_kitti(path: str | os.PathLike, traj: Trajectory) -> Path:
     return atomic_write_text(path, "\n".join(lines) + "\n")
 
 
+_EUROC_LAYOUT = "timestamp [ns], p_RS_R_x, p_RS_R_y, p_RS_R_z [m], q_RS_w, q_RS_x, q_RS_y, q_RS_z, ..."
+_EUROC_MIN_COLUMNS = 8
+
+
+def read_euroc(path: str | os.PathLike) -> Trajectory:
+    """Read a EuRoC MAV ground-truth CSV (``mav0/state_groundtruth_estimate0/data.csv``).
+
+    Format (EuRoC MAV dataset, Burri et al., IJRR 2016): comma-separated rows ``timestamp [ns],
+    p_RS_R_x, p_RS_R_y, p_RS_R_z [m], q_RS_w, q_RS_x, q_RS_y, q_RS_z`` followed by velocity and
+    IMU biases (17 columns in all), under a ``#`` header line. Read as evo's
+    ``read_euroc_csv_trajectory`` (1.38) reads it: the timestamp as a float divided by 1e9
+    (seconds), columns 1-3 the position, columns 4-7 the quaternion w first, the other columns
+    ignored; every row needs at least 8 values (evo's check) and, as evo's matrix, as many as the
+    first row. Lines starting with ``#`` and blank lines are skipped; quaternions are normalised.
+
+    Raises:
+        TrajectoryFileError: missing or empty file, or a malformed row (named with its line number).
+    """
+    path = Path(path)
+    rows: list[list[float]] = []
+    columns = 0
+    for lineno, fields in _data_lines(path, comma_only=True):
+        if len(fields) < _EUROC_MIN_COLUMNS or (columns and len(fields) != columns):
+            want = f"{columns}, as the first row" if columns else f"at least {_EUROC_MIN_COLUMNS}"
+            raise TrajectoryFileError(
+                f"{path}:{lineno}: expected {want} comma-separated values ({_EUROC_LAYOUT}), got {len(fields)}; "
+                f"{_FORMATS_HINT}"
+            )
+        columns = len(fields)
+        values = _floats(path, lineno, fields)
+        if math.fsum(v * v for v in values[4:8]) < 1e-12:
+            raise TrajectoryFileError(f"{path}:{lineno}: the quaternion (q_RS_w q_RS_x q_RS_y q_RS_z) is zero")
+        rows.append(values[:8])
+    if not rows:
+        raise TrajectoryFileError(f"{path}: no poses (expected comma-separated rows '{_EUROC_LAYOUT}')")
+    m = np.array(rows)
+    return Trajectory.from_xyz_quat(m[:, 0] / 1e9, m[:, 1:4], m[:, 4:8], order="wxyz", name=path.name)
+
+
 def read_trajectory(path: str | os.PathLike, *, fmt: str = "tum") -> Trajectory:
-    """Read a trajectory file of format ``fmt`` (``"tum"`` or ``"kitti"``)."""
-    if fmt == "tum":
-        return read_tum(path)
-    if fmt == "kitti":
-        return read_kitti(path)
-    raise TrajectoryFileError(f"unknown trajectory format {fmt!r}; expected 'tum' or 'kitti'")
+    """Read a trajectory file of format ``fmt``, one of :data:`TRAJECTORY_FORMATS`."""
+    readers = {"tum": read_tum, "kitti": read_kitti, "euroc": read_euroc}
+    if fmt not in readers:
+        raise TrajectoryFileError(f"unknown trajectory format {fmt!r}; expected one of {', '.join(TRAJECTORY_FORMATS)}")
+    return readers[fmt](path)
 
 
 # ---- camera motions (SE(3), OpenCV camera axes) ---------------------------------------------

@@ -101,7 +101,7 @@ def test_kitti_malformed(tmp_path):
     with pytest.raises(g.TrajectoryFileError, match=r"bad.txt:1: the 3x3 block is not a rotation"):
         g.read_kitti(path)
     with pytest.raises(g.TrajectoryFileError, match="unknown trajectory format"):
-        g.read_trajectory(path, fmt="euroc")
+        g.read_trajectory(path, fmt="bag")
 
 
 def test_write_replaces_atomically(tmp_path, traj_dir, monkeypatch):

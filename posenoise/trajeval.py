@@ -22,7 +22,8 @@ from posenoise.geometry import Trajectory, read_trajectory
 from posenoise.metrics import Align, DeltaUnit, MetricsError, PoseErrorResult, ape, rpe
 from posenoise.runs import RunDir, open_run
 
-__all__ = ["EvalSpec", "DEMO_PAIRS", "evaluate", "evo_reference", "result_row", "write_evaluation", "run_demo"]
+__all__ = ["EvalSpec", "DEMO_PAIRS", "ESTIMATE_FORMAT", "read_pair", "evaluate", "evo_reference", "result_row",
+           "write_evaluation", "run_demo"]
 
 logger = logging.getLogger(__name__)
 
@@ -43,6 +44,25 @@ class EvalSpec:
         if self.metric == "ape":
             return f"APE align={self.align.value}"
         return f"RPE delta={self.delta:g} {self.unit.value} align={self.align.value}"
+
+
+ESTIMATE_FORMAT: dict[str, str] = {"tum": "tum", "kitti": "kitti", "euroc": "tum"}
+"""The format of the estimate for each reference format: the same, except that a EuRoC ground-truth
+CSV is evaluated against a TUM estimate, as in evo's ``euroc`` mode (``evo_ape euroc STATE_GT_CSV
+EST_FILE``, the estimate "in TUM format")."""
+
+
+def read_pair(ref_path: str | os.PathLike, est_path: str | os.PathLike, fmt: str) -> tuple[Trajectory, Trajectory]:
+    """Read the reference in format ``fmt`` and the estimate in ``ESTIMATE_FORMAT[fmt]``.
+
+    KITTI files have no timestamps, so a KITTI reference and estimate must have as many poses.
+    """
+    ref = read_trajectory(ref_path, fmt=fmt)
+    est = read_trajectory(est_path, fmt=ESTIMATE_FORMAT.get(fmt, fmt))
+    if fmt == "kitti" and len(ref) != len(est):
+        raise MetricsError(f"KITTI files have no timestamps: the reference and the estimate must have as many poses "
+                           f"({len(ref)} vs {len(est)})")
+    return ref, est
 
 
 def evaluate(ref: Trajectory, est: Trajectory, spec: EvalSpec) -> PoseErrorResult:

@@ -6,16 +6,18 @@ import argparse
 import json
 
 from posenoise.cli.commands import COMMANDS
-from posenoise.geometry import read_trajectory
-from posenoise.metrics import Align, DeltaUnit, MetricsError
+from posenoise.geometry import TRAJECTORY_FORMATS
+from posenoise.metrics import Align, DeltaUnit
 from posenoise.runs import open_run
-from posenoise.trajeval import EvalSpec, evaluate, result_row, run_demo, write_evaluation
+from posenoise.trajeval import EvalSpec, evaluate, read_pair, result_row, run_demo, write_evaluation
 
 
 def _add_traj_inputs(p: argparse.ArgumentParser) -> None:
     p.add_argument("ref", metavar="REF", help="reference trajectory file (TUM: timestamp tx ty tz qx qy qz qw)")
-    p.add_argument("est", metavar="EST", help="estimated trajectory file, same format")
-    p.add_argument("--format", choices=("tum", "kitti"), default="tum", help="file format of REF and EST (default tum)")
+    p.add_argument("est", metavar="EST", help="estimated trajectory file, same format (TUM with --format euroc)")
+    p.add_argument("--format", choices=TRAJECTORY_FORMATS, default="tum",
+                   help="file format of REF and EST (default tum); euroc: REF is a EuRoC MAV ground-truth CSV "
+                        "(state_groundtruth_estimate0/data.csv) and EST a TUM file, as evo's euroc mode")
     p.add_argument("--align", choices=("none", "se3", "sim3"), default="none",
                    help="Umeyama alignment of EST onto REF: none, se3 (evo -a), sim3 (evo -a -s); default none")
     p.add_argument("--max-diff", type=float, default=0.01, metavar="S",
@@ -72,10 +74,7 @@ def run(args: argparse.Namespace) -> int:
             print(f"results in {args.out}/results.json")
         return 0
 
-    ref = read_trajectory(args.ref, fmt=args.format)
-    est = read_trajectory(args.est, fmt=args.format)
-    if args.format == "kitti" and len(ref) != len(est):
-        raise MetricsError(f"KITTI files have no timestamps: REF and EST must have as many poses ({len(ref)} vs {len(est)})")
+    ref, est = read_pair(args.ref, args.est, args.format)
     spec = EvalSpec(args.traj_command, Align.parse(args.align), max_diff=args.max_diff, offset=args.offset)
     if args.traj_command == "rpe":
         spec = EvalSpec("rpe", spec.align, delta=args.delta, unit=DeltaUnit.parse(args.unit),

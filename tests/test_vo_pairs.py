@@ -231,8 +231,21 @@ def test_frame_cache_gives_the_same_bytes(houses):
     # Consecutive pairs of an episode share a frame: fewer frames than 2 per pair.
     assert len(cached._frames) < 20
     assert pickle.loads(pickle.dumps(cached))._frames == {}
-    with pytest.raises(VOPairsError, match="sensor-noise"):
-        make(houses, num_pairs=2, cache_frames=True, rgb_noise=rgb_noise_model("gaussian"))
+    # with sensor noise the cache keeps the clean frames and draws the noise per sample on top:
+    # the bytes of rendering every time, different draws for two pairs that share a frame
+    from posenoise.noise.sensors import parse_sensor_noise
+
+    rgb_n, depth_n = parse_sensor_noise("challenge").models()
+    plain = make(houses, action="all", num_pairs=6, seed=4, rgb_noise=rgb_n, depth_noise=depth_n)
+    cached = make(houses, action="all", num_pairs=6, seed=4, rgb_noise=rgb_n, depth_noise=depth_n, cache_frames=True)
+    clean = make(houses, action="all", num_pairs=6, seed=4)
+    for _ in range(2):
+        for i in range(6):
+            assert cached[i][0].numpy().tobytes() == plain[i][0].numpy().tobytes()
+            assert cached[i][0].numpy().tobytes() != clean[i][0].numpy().tobytes()
+    f0, f1 = cached.frames(0), cached.frames(1)
+    assert cached.pairs.pose_tp1[0].tobytes() == cached.pairs.pose_t[1].tobytes()  # a shared frame...
+    assert f0[2].tobytes() != f1[0].tobytes()  # ...noised independently per sample
 
 
 def test_batch_is_the_stacked_items(houses):

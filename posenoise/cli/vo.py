@@ -14,6 +14,7 @@ from posenoise.errors import PosenoiseError
 from posenoise.vo.bench import bench_vo
 from posenoise.vo.evaluate import evaluate_vo
 from posenoise.vo.pairs import write_pairs
+from posenoise.vo.setups import SETUPS, setup_overrides
 from posenoise.vo.train import STAGES, StageResult, TrainSettings, settings_from_config, train_all
 
 
@@ -23,9 +24,18 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 
     def pair_args(p: argparse.ArgumentParser) -> None:
-        p.add_argument("--spec", default="emqa", help="action spec: emqa (0.10 m, 9 deg) or pointnav (0.25 m, 30 deg)")
+        p.add_argument("--setup", choices=SETUPS, default="emqa",
+                       help="data set-up: emqa (our tours' camera, default) or challenge2020 (PointNav-VO's: pointnav "
+                            "spec, 0.88 m camera, 70 deg HFOV, 341:192 frames, radius 0.18 m, Proportional 0.5x, "
+                            "challenge sensor noise, its own houses); the options below override it")
+        p.add_argument("--spec", help="action spec: emqa (0.10 m, 9 deg) or pointnav (0.25 m, 30 deg); default: the set-up's")
         p.add_argument("--actuation-noise", metavar="[ROBOT/]CONTROLLER[:MULT]",
-                       help="drive the pair episodes with LoCoBot actuation noise, e.g. ILQR:1.0 (default none)")
+                       help="drive the pair episodes with LoCoBot actuation noise, e.g. ILQR:1.0 (default: the set-up's; "
+                            "emqa: none)")
+        p.add_argument("--sensor-noise", metavar="NAME[:VALUE][,NAME[:VALUE]]",
+                       help="sensor noise on the pair frames: gaussian, speckle, salt_and_pepper, poisson (RGB), redwood "
+                            "(depth), VALUE their intensity / amount / multiplier; 'challenge' = gaussian:0.1,redwood:1; "
+                            "'none' (default: the set-up's; emqa: none)")
         p.add_argument("--scenes", metavar="DIR", help="train on these scenes (default: generated houses, vo.houses)")
 
     p_vtrain = vo_sub.add_parser("train", help="train a stage of the per-action VO models (PointNav-VO recipe)")
@@ -85,10 +95,15 @@ _WIDTHS = {"half": 32, "full": 64}
 
 
 def _settings(cfg: Config, stage: str, args: argparse.Namespace) -> TrainSettings:
-    """One stage's settings from the profile and the command's options."""
-    noise = optional_noise(args.actuation_noise)
+    """One stage's settings from the profile, the set-up and the command's options (which win)."""
+    setup = setup_overrides(args.setup, image_height=cfg.vo.image_height)
+    actuation = setup.pop("actuation_noise", None) if args.actuation_noise is None else args.actuation_noise
+    sensors = setup.pop("sensor_noise", None) if args.sensor_noise is None else args.sensor_noise
+    spec = setup.pop("spec", "emqa") if args.spec is None else args.spec
+    setup = {k: v for k, v in setup.items() if k not in ("actuation_noise", "sensor_noise", "spec")}
+    noise = optional_noise(actuation)
     return settings_from_config(
-        cfg, stage, spec=args.spec, actuation_noise=None if noise is None else args.actuation_noise,
+        cfg, stage, spec=spec, actuation_noise=None if noise is None else actuation, sensor_noise=sensors, **setup,
         base_width=_WIDTHS[getattr(args, "width", "half")], predict_logvar=getattr(args, "logvar", False),
         mirror=getattr(args, "mirror", False), calibrate=not getattr(args, "no_calibrate", False),
         scenes_dir=None if args.scenes is None else str(Path(args.scenes).resolve()),

@@ -501,6 +501,12 @@ class Renderer:
         R = np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])  # rotation_y(yaw)
         return self._render(R, np.array([x, self.camera_height_m, z]), rng)
 
+    def add_noise(self, rgb: np.ndarray, depth: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+        """``(rgb, depth)`` of a clean frame with this renderer's sensor-noise models applied, drawing from
+        ``rng`` as :meth:`render` does (so a cached clean frame plus this gives :meth:`render`'s bytes)."""
+        obs = self._apply_noise(Observation(rgb=rgb, depth=depth, semantic=None, instance=None), rng)
+        return obs.rgb, obs.depth
+
     def _apply_noise(self, obs: Observation, rng: np.random.Generator) -> Observation:
         for name, model, expected in (("rgb", self.rgb_noise, np.uint8), ("depth", self.depth_noise, np.float32)):
             if model is None:

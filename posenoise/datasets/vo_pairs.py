@@ -433,6 +433,7 @@ class VOPairDataset(Dataset):
             ``agent_radius_m``; about 0.5 s per house).
         agent_radius_m: agent radius of the default grids, metres.
         camera_height_m: camera height above the floor, metres.
+        texture_seed: the renderer's texture seed (another seed: other procedural textures).
         include_collided, allow_sliding: see :func:`generate_pairs`.
         rgb_noise, depth_noise: optional sensor-noise models for the renderer
             (:mod:`posenoise.noise.sensors`), drawn per sample from ``SeedSequence([seed, i, 1])``
@@ -442,7 +443,8 @@ class VOPairDataset(Dataset):
         cache_frames: keep every rendered frame in this process's memory, keyed by (scene, pose),
             so later epochs (and pairs that share a frame: consecutive pairs of an episode) do not
             render again. Costs ``H * W * 7`` bytes per distinct frame per process (about 28 kB at
-            64x64). Not allowed with sensor noise (its draws are per sample).
+            64x64). With sensor noise the cache keeps the clean frames and the noise is drawn per
+            sample on top (:meth:`Renderer.add_noise`): the same bytes as rendering each time.
 
     Renderers are built lazily, one per scene per process, and dropped when the dataset is pickled
     (Open3D scenes cannot be pickled; a forked worker builds its own).
@@ -465,6 +467,7 @@ class VOPairDataset(Dataset):
         grids: Sequence[NavGrid] | None = None,
         agent_radius_m: float = 0.1,
         camera_height_m: float = CAMERA_HEIGHT_M,
+        texture_seed: int = 0,
         include_collided: bool = True,
         allow_sliding: bool = False,
         rgb_noise: NoiseModel | None = None,
@@ -498,13 +501,12 @@ class VOPairDataset(Dataset):
         self.scenes = scenes
         self.noise = noise
         self.camera_height_m = float(camera_height_m)
+        self.texture_seed = int(texture_seed)
         self.rgb_noise, self.depth_noise = rgb_noise, depth_noise
         self.render_threads = render_threads
         self.pairs = generate_pairs(grids, action=self.action, spec=self.spec, num_pairs=self.num_pairs,
                                     seed=self.seed, noise=noise, include_collided=include_collided,
                                     allow_sliding=allow_sliding)
-        if cache_frames and (rgb_noise is not None or depth_noise is not None):
-            raise VOPairsError("cache_frames keeps clean frames: it cannot be combined with sensor-noise models")
         self.cache_frames = bool(cache_frames)
         self._frames: dict[tuple[int, bytes], tuple[np.ndarray, np.ndarray]] = {}
         self._renderers: dict[int, Renderer] = {}
@@ -535,7 +537,8 @@ class VOPairDataset(Dataset):
             if threads is None:
                 threads = 1 if torch.utils.data.get_worker_info() is not None else 0
             r = Renderer(self.scenes[scene], self.camera, camera_height_m=self.camera_height_m,
-                         rgb_noise=self.rgb_noise, depth_noise=self.depth_noise, nthreads=threads)
+                         texture_seed=self.texture_seed, rgb_noise=self.rgb_noise, depth_noise=self.depth_noise,
+                         nthreads=threads)
             self._renderers[scene] = r
         return r
 
@@ -567,7 +570,7 @@ class VOPairDataset(Dataset):
         if hit is None:
             obs = r.render(pose)
             hit = self._frames[key] = (obs.rgb, obs.depth)
-        return hit
+        return hit if rng is None else r.add_noise(hit[0], hit[1], rng)
 
     def _index(self, index) -> int:
         n = self.num_pairs

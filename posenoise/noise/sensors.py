@@ -39,6 +39,7 @@ from __future__ import annotations
 import inspect
 import math
 import os
+from dataclasses import dataclass
 from functools import partial
 from pathlib import Path
 from typing import Callable, Mapping
@@ -75,6 +76,9 @@ __all__ = [
     "DEPTH_MODELS",
     "rgb_noise_model",
     "depth_noise_model",
+    "SENSOR_PRESETS",
+    "SensorNoise",
+    "parse_sensor_noise",
 ]
 
 # ---- constants (habitat-sim defaults) -------------------------------------------------------------
@@ -574,3 +578,92 @@ def depth_noise_model(name: str = "redwood", *, multiplier: float = 1.0, table: 
     t = load_redwood_table() if table is None else np.ascontiguousarray(_check_table(table))
     bound = _bind("depth", name, fn, multiplier, params, ("table",))
     return partial(bound, table=t)
+
+
+# ---- sensor-noise specs as text (the trainers' settings, the CLI) -------------------------------
+
+_MAIN_CONSTANT = {"gaussian": "intensity", "speckle": "intensity", "salt_and_pepper": "amount",
+                  "poisson": "multiplier", "redwood": "multiplier"}
+"""What ``NAME:VALUE`` sets: the constant a user varies (habitat's ``intensity_constant`` for the
+additive models, the salt-and-pepper fraction, the noise multiplier for Poisson and Redwood)."""
+
+SENSOR_PRESETS = {"challenge": "gaussian:0.1,redwood:1"}
+"""Named sensor-noise specs. ``challenge``: the Habitat PointNav Challenge 2020/2021 sensors, the
+set-up PointNav-VO's pairs were collected with (Gaussian RGB noise of intensity 0.1, Redwood depth
+noise at multiplier 1; habitat-lab ``challenge_pointnav2020.local.rgbd.yaml``)."""
+
+
+@dataclass(frozen=True)
+class SensorNoise:
+    """A parsed sensor-noise spec: at most one RGB and one depth model, each ``(name, value)``.
+
+    ``str()`` gives the canonical text (``"gaussian:0.1,redwood:1"``), which round-trips through
+    :func:`parse_sensor_noise`."""
+
+    rgb: tuple[str, float] | None = None
+    depth: tuple[str, float] | None = None
+
+    def __str__(self) -> str:
+        return ",".join(f"{m[0]}:{m[1]:g}" for m in (self.rgb, self.depth) if m is not None) or "none"
+
+    def models(self, *, table: np.ndarray | None = None) -> tuple[NoiseFn | None, NoiseFn | None]:
+        """``(rgb model, depth model)`` for :class:`posenoise.datasets.render.Renderer` (None: clean)."""
+        rgb = depth = None
+        if self.rgb is not None:
+            name, v = self.rgb
+            key = _MAIN_CONSTANT[name]
+            rgb = (rgb_noise_model(name, multiplier=v) if key == "multiplier"
+                   else rgb_noise_model(name, params={key: v}))
+        if self.depth is not None:
+            depth = depth_noise_model(self.depth[0], multiplier=self.depth[1], table=table)
+        return rgb, depth
+
+
+def parse_sensor_noise(text: str | None) -> SensorNoise | None:
+    """Parse ``"NAME[:VALUE][,NAME[:VALUE]]"`` or a preset of :data:`SENSOR_PRESETS` (None / ``"none"``: None).
+
+    Names are those of :data:`RGB_MODELS` and :data:`DEPTH_MODELS`; VALUE sets the model's main
+    constant (``_MAIN_CONSTANT``: intensity, amount or multiplier; default: habitat's). Examples:
+    ``"gaussian:0.1"``, ``"gaussian:0.1,redwood"``, ``"challenge"``.
+
+    Raises:
+        SensorNoiseError: an unknown name (the message lists the valid ones), a bad value, two RGB
+            or two depth models.
+    """
+    if text is None:
+        return None
+    raw = str(text).strip()
+    if raw.lower() == "none":
+        return None
+    raw = SENSOR_PRESETS.get(raw.lower(), raw)
+    rgb = depth = None
+    for item in raw.split(","):
+        name, sep, value = item.strip().partition(":")
+        name = name.strip().lower()
+        if name in RGB_MODELS:
+            kind = "rgb"
+        elif name in DEPTH_MODELS:
+            kind = "depth"
+        else:
+            raise SensorNoiseError(f"unknown sensor-noise model {name!r} in {text!r}; expected "
+                                   f"{', '.join(sorted(RGB_MODELS))} (RGB), {', '.join(sorted(DEPTH_MODELS))} "
+                                   f"(depth) or a preset ({', '.join(SENSOR_PRESETS)}), as NAME[:VALUE][,NAME[:VALUE]]")
+        if sep:
+            try:
+                v = float(value)
+            except ValueError:
+                raise SensorNoiseError(f"sensor noise {item.strip()!r}: the value after ':' must be a number") from None
+        else:
+            fn = (RGB_MODELS if kind == "rgb" else DEPTH_MODELS)[name]
+            v = float(inspect.signature(fn).parameters[_MAIN_CONSTANT[name]].default)
+        if not (math.isfinite(v) and v >= 0):
+            raise SensorNoiseError(f"sensor noise {item.strip()!r}: the value must be a finite number >= 0")
+        if kind == "rgb":
+            if rgb is not None:
+                raise SensorNoiseError(f"sensor noise {text!r}: more than one RGB model")
+            rgb = (name, v)
+        else:
+            if depth is not None:
+                raise SensorNoiseError(f"sensor noise {text!r}: more than one depth model")
+            depth = (name, v)
+    return SensorNoise(rgb, depth)

@@ -71,9 +71,14 @@ def load_archive(path: str | os.PathLike, *, fmt: str, version: int, what: str) 
 
 
 def model_record(model: VOModel, *, action: str, spec: str, actuation_noise: str | None,
-                 epochs: int) -> dict[str, Any]:
-    """The model-file dict of a trained model (weights copied to CPU)."""
+                 epochs: int, trained_on: dict[str, Any] | None = None) -> dict[str, Any]:
+    """The model-file dict of a trained model (weights copied to CPU).
+
+    ``trained_on``: what the training data was (camera HFOV and height, sensor noise, houses:
+    :meth:`posenoise.vo.train.TrainSettings.trained_on`); a file without it was trained on the
+    default camera (90 deg, 1.25 m) without sensor noise."""
     return {
+        "trained_on": dict(trained_on or {}),
         "format": MODEL_FORMAT,
         "version": MODEL_VERSION,
         "action": action,

@@ -49,7 +49,7 @@ from posenoise.paper import PAPER_TABLE2
 from posenoise.progress import progress_bar
 from posenoise.runs import open_run
 from posenoise.vo.classical import rgbd_odometry_deltas
-from posenoise.vo.predict import VOSet, load_vo_set, vo_trajectory
+from posenoise.vo.predict import VOSet, load_vo_set, resample_frames, vo_trajectory
 from posenoise.vo.train import VOTrainError
 
 __all__ = ["PAPER_EGOMOTION", "STEP_ACTIONS", "TABLE_COLUMNS", "trajectory_metrics", "table_lines", "latex_table",
@@ -163,7 +163,11 @@ def evaluate_vo(out: str | os.PathLike, *, models: str | os.PathLike, tours_dir:
     step_actions: list[np.ndarray] = []
     est: dict[str, list[np.ndarray]] = {n: [] for n in names}
     o3d_fail, o3d_pairs, lengths = 0, 0, []
-    hws = sorted({s.input_hw for _, s in sets})
+    # frames per render size: a set trained on this camera sees frames rendered at its input size;
+    # a set of another camera (the challenge2020 set-up) sees this camera's frames, rendered square
+    # at its larger input side and resized to its input (predict.resample_frames)
+    views = {label: (s.input_hw if s.same_camera(hfov_deg) else (max(s.input_hw),) * 2) for label, s in sets}
+    hws = sorted(set(views.values()))
     for k, tour in enumerate(progress_bar(tours, desc="tours", enabled=progress)):
         if max_steps is not None and tour.num_steps > max_steps:
             tour = crop_tour(tour, max_steps)
@@ -180,11 +184,11 @@ def evaluate_vo(out: str | os.PathLike, *, models: str | os.PathLike, tours_dir:
             obs = [r.render(p) for p in truth]
             frames[hw] = (np.stack([o.rgb for o in obs]), np.stack([o.depth for o in obs]))
         for label, s in sets:
-            rgb, depth = frames[s.input_hw]
+            rgb, depth = resample_frames(*frames[views[label]], s.input_hw)
             est[label].append(vo_trajectory(s, rgb, depth, tour.actions, truth[0]))
         est["Dead reckoning"].append(commanded_trajectory(tour.actions, tour.spec, truth[0]))
         if open3d:
-            hw = sets[0][1].input_hw
+            hw = views[sets[0][0]]
             res = rgbd_odometry_deltas(*frames[hw], tour.actions, Camera(hw[1], hw[0], hfov_deg), tour.spec)
             est["Open3D RGB-D odometry"].append(integrate(res.deltas, start=truth[0]))
             o3d_fail += res.failures
@@ -206,6 +210,11 @@ def evaluate_vo(out: str | os.PathLike, *, models: str | os.PathLike, tours_dir:
                 row["trained_spec"] = s.spec
                 row["trained_actuation_noise"] = s.actuation_noise
                 row["input_hw"] = list(s.input_hw)
+                row["trained_on"] = s.trained_on
+                v = views[label]
+                row["frames"] = (f"rendered at {v[1]}x{v[0]} (W x H), {hfov_deg:g} deg" + (
+                    "" if v == s.input_hw else f", resized to the models' {s.input_hw[1]}x{s.input_hw[0]} "
+                                               f"({s.hfov_deg:g} deg camera)"))
         rows.append(row)
     run.write_bytes("trajectories.png", _plot(tours, ts, truths, est, names))
     run.write_csv("table.csv", [k for k, _, _ in TABLE_COLUMNS],

@@ -13,8 +13,9 @@ and action spec.
 
 from __future__ import annotations
 
+import math
 import os
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -22,11 +23,12 @@ import numpy as np
 import torch
 
 from posenoise.datasets.agent import Action
+from posenoise.datasets.scenes import CAMERA_HEIGHT_M
 from posenoise.geometry import integrate
 from posenoise.vo.checkpoints import VOCheckpointError, load_model
 from posenoise.vo.model import VOModel, make_input
 
-__all__ = ["VOSet", "load_vo_set", "predict_deltas", "vo_trajectory"]
+__all__ = ["VOSet", "load_vo_set", "resample_frames", "predict_deltas", "vo_trajectory"]
 
 _ACTIONS = {"forward": int(Action.MOVE_FORWARD), "left": int(Action.TURN_LEFT), "right": int(Action.TURN_RIGHT)}
 
@@ -40,10 +42,25 @@ class VOSet:
     spec: str
     actuation_noise: str | None
     files: dict[str, Path]
+    trained_on: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def hfov_deg(self) -> float:
+        """The horizontal field of view of the training frames (files without the record: 90)."""
+        return float(self.trained_on.get("hfov_deg", 90.0))
+
+    @property
+    def camera_height_m(self) -> float:
+        """The camera height of the training frames (files without the record: 1.25 m)."""
+        return float(self.trained_on.get("camera_height_m", CAMERA_HEIGHT_M))
+
+    def same_camera(self, hfov_deg: float, camera_height_m: float = CAMERA_HEIGHT_M) -> bool:
+        """Whether frames of this camera are the models' own (else they are resampled for it)."""
+        return math.isclose(self.hfov_deg, hfov_deg) and math.isclose(self.camera_height_m, camera_height_m)
 
     def describe(self) -> dict[str, Any]:
         return {"spec": self.spec, "input_hw": list(self.input_hw), "actuation_noise": self.actuation_noise,
-                "files": {k: str(v) for k, v in self.files.items()}}
+                "trained_on": self.trained_on, "files": {k: str(v) for k, v in self.files.items()}}
 
 
 def model_files(root: Path) -> dict[str, Path]:
@@ -76,7 +93,31 @@ def load_vo_set(models_dir: str | os.PathLike) -> VOSet:
             if meta[key] != ref[key]:
                 raise VOCheckpointError(f"{files[name]}: {key} {meta[key]!r} differs from the forward model's "
                                         f"{ref[key]!r} ({files['forward']})")
-    return VOSet(models, tuple(ref["input_hw"]), ref["spec"], ref.get("actuation_noise"), files)
+    return VOSet(models, tuple(ref["input_hw"]), ref["spec"], ref.get("actuation_noise"), files,
+                 dict(ref.get("trained_on") or {}))
+
+
+def resample_frames(rgb: np.ndarray, depth: np.ndarray, hw: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+    """Frames of one camera resized to a model's ``hw = (H, W)`` input, as a user of released models does.
+
+    The whole frame is resized (no crop, no padding): the field of view of the source camera is
+    squeezed into the model's and a square frame is stretched to the model's aspect. RGB uses
+    OpenCV's area interpolation when a side shrinks and bilinear when it grows; depth uses nearest
+    neighbour (no depth is invented across an edge, invalid 0 stays 0).
+
+    Args:
+        rgb: ``(N, h, w, 3)`` uint8; depth: ``(N, h, w)`` float metres.
+    """
+    import cv2
+
+    H, W = int(hw[0]), int(hw[1])
+    h, w = rgb.shape[1:3]
+    if (h, w) == (H, W):
+        return rgb, depth
+    interp = cv2.INTER_AREA if H <= h and W <= w else cv2.INTER_LINEAR
+    out_rgb = np.stack([cv2.resize(f, (W, H), interpolation=interp) for f in rgb])
+    out_depth = np.stack([cv2.resize(np.asarray(d, np.float32), (W, H), interpolation=cv2.INTER_NEAREST) for d in depth])
+    return out_rgb, out_depth
 
 
 @torch.no_grad()

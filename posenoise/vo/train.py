@@ -55,9 +55,10 @@ from torch import Tensor
 from posenoise.config import Config, seed_stream
 from posenoise.datasets.agent import get_spec
 from posenoise.datasets.navigation import build_navgrid
-from posenoise.datasets.scenes import Scene
+from posenoise.datasets.scenes import CAMERA_HEIGHT_M, Scene
 from posenoise.errors import PosenoiseError
 from posenoise.noise.actuation import LoCoBotNoise
+from posenoise.noise.sensors import parse_sensor_noise
 from posenoise.progress import progress_bar
 from posenoise.runs import RunError, open_run
 from posenoise.seeding import torch_generator, use_generator
@@ -106,6 +107,11 @@ class TrainSettings:
     hfov_deg: float = 90.0
     scenes_dir: str | None = None
     pairs_dir: str | None = None
+    sensor_noise: str | None = None
+    camera_height_m: float = CAMERA_HEIGHT_M
+    agent_radius_m: float = AGENT_RADIUS_M
+    texture_seed: int = 0
+    house_stream: str = "vo_houses"
 
     def __post_init__(self) -> None:
         if self.stage not in STAGES:
@@ -121,7 +127,25 @@ class TrainSettings:
             raise VOTrainError("VO training needs at least 2 houses (train and val are different houses)")
         if self.actuation_noise is not None:
             LoCoBotNoise.parse(self.actuation_noise)  # a bad spec fails here, naming itself
+        sensors = parse_sensor_noise(self.sensor_noise)  # likewise
+        object.__setattr__(self, "sensor_noise", None if sensors is None else str(sensors))
+        for name in ("camera_height_m", "agent_radius_m", "hfov_deg"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0:
+                raise VOTrainError(f"{name} must be a positive number. Got {v!r}")
+            object.__setattr__(self, name, float(v))
         object.__setattr__(self, "image_hw", (int(self.image_hw[0]), int(self.image_hw[1])))
+
+    def sensor_models(self):
+        """``(rgb, depth)`` sensor-noise models of ``sensor_noise`` for the renderer (None: clean)."""
+        sensors = parse_sensor_noise(self.sensor_noise)
+        return (None, None) if sensors is None else sensors.models()
+
+    def trained_on(self) -> dict[str, Any]:
+        """What a model file records of its data (the evaluation resamples frames of another camera)."""
+        return {"hfov_deg": self.hfov_deg, "camera_height_m": self.camera_height_m,
+                "sensor_noise": self.sensor_noise, "agent_radius_m": self.agent_radius_m,
+                "house_stream": self.house_stream, "texture_seed": self.texture_seed}
 
     @property
     def noise(self) -> LoCoBotNoise | None:
@@ -153,7 +177,7 @@ def settings_from_config(cfg: Config, stage: str, *, spec: str = "emqa", actuati
 
 
 def training_scenes(settings: TrainSettings) -> tuple[list[Scene], list[Scene]]:
-    """``(train houses, val houses)``: generated from ``seed_stream(seed, "vo_houses")`` or loaded."""
+    """``(train houses, val houses)``: generated from ``seed_stream(seed, house_stream)`` or loaded."""
     from posenoise.datasets.houses import generate_house
     from posenoise.datasets.jobs import find_scenes
     from posenoise.datasets.scenes import load_scene
@@ -164,14 +188,15 @@ def training_scenes(settings: TrainSettings) -> tuple[list[Scene], list[Scene]]:
         if len(scenes) < 2:
             raise VOTrainError(f"{settings.scenes_dir}: VO training needs at least 2 scenes (train and val)", param="scenes_dir")
     else:
-        children = seed_stream(settings.seed, "vo_houses").spawn(settings.houses)
+        children = seed_stream(settings.seed, settings.house_stream).spawn(settings.houses)
         scenes = [generate_house(c, scene_id=f"vo_house_{i:04d}") for i, c in enumerate(children)]
     train, val = split_by_scene(len(scenes), val_fraction=settings.val_fraction, seed=settings.seed)
     return [scenes[i] for i in train], [scenes[i] for i in val]
 
 
 DATA_FIELDS = ("spec", "image_hw", "train_pairs", "val_pairs", "seed", "houses", "val_fraction", "actuation_noise",
-               "hfov_deg", "scenes_dir", "pairs_dir")  # the settings a stage's pairs depend on
+               "hfov_deg", "scenes_dir", "pairs_dir", "sensor_noise", "camera_height_m", "agent_radius_m",
+               "texture_seed", "house_stream")  # the settings a stage's pairs depend on
 
 
 def stage_datasets(settings: TrainSettings, actions: Sequence[str], *,
@@ -205,16 +230,19 @@ def stage_datasets(settings: TrainSettings, actions: Sequence[str], *,
                 out[split][a] = ds
         return out
     noise = settings.noise
+    rgb_noise, depth_noise = settings.sensor_models()
     train_scenes, val_scenes = training_scenes(settings)
     out = {"train": {}, "val": {}}
     for split, scenes, n, salt in (("train", train_scenes, settings.train_pairs, 0),
                                    ("val", val_scenes, settings.val_pairs, 1)):
-        grids = [build_navgrid(s, cell_size_m=NAV_CELL_M, agent_radius_m=AGENT_RADIUS_M) for s in scenes]
+        grids = [build_navgrid(s, cell_size_m=NAV_CELL_M, agent_radius_m=settings.agent_radius_m) for s in scenes]
         for a in actions:
             seed = int(seed_stream(settings.seed, f"vo_pairs:{split}:{a}").generate_state(1)[0]) + salt
             out[split][a] = VOPairDataset(scenes, action=a, spec=settings.spec, num_pairs=n,
                                           image_hw=settings.image_hw, seed=seed, noise=noise, grids=grids,
-                                          hfov_deg=settings.hfov_deg, cache_frames=True)
+                                          hfov_deg=settings.hfov_deg, camera_height_m=settings.camera_height_m,
+                                          texture_seed=settings.texture_seed, rgb_noise=rgb_noise,
+                                          depth_noise=depth_noise, cache_frames=True)
     return out
 
 
@@ -375,7 +403,8 @@ def train_stage(settings: TrainSettings, models_dir: str | os.PathLike, *, resum
     for name, m in models.items():
         fname = "model.pt" if settings.stage != "joint" else f"{name}.pt"
         files[name] = save_archive(model_record(m, action=name, spec=settings.spec,
-                                                actuation_noise=settings.actuation_noise, epochs=settings.epochs),
+                                                actuation_noise=settings.actuation_noise, epochs=settings.epochs,
+                                                trained_on=settings.trained_on()),
                                    run.artifact(fname))
     _write_log(run, history)
     last = {}

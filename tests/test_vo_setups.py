@@ -1,0 +1,108 @@
+"""VO data set-ups and sensor noise: the challenge2020 set-up's fields, sensor noise through training,
+the record a model file keeps of its camera, the evaluation's frame resampling for another camera,
+and bad input (an unknown set-up or sensor-noise name: exit 2, one line)."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from posenoise.cli import main
+from posenoise.noise.sensors import SensorNoiseError, parse_sensor_noise
+from posenoise.vo.predict import load_vo_set, resample_frames
+from posenoise.vo.setups import setup_overrides
+from posenoise.vo.train import TrainSettings, VOTrainError, stage_datasets
+
+TINY = ["--profile", "smoke", "--set", "vo.train_pairs_per_action=12", "--set", "vo.val_pairs_per_action=6",
+        "--quiet"]
+
+
+def test_challenge2020_fields():
+    o = setup_overrides("challenge2020", image_height=64)
+    assert o["image_hw"] == (64, 114)  # 341 x 192 at 64 rows
+    assert (o["spec"], o["hfov_deg"], o["camera_height_m"], o["agent_radius_m"]) == ("pointnav", 70.0, 0.88, 0.18)
+    assert o["actuation_noise"] == "LoCoBot/Proportional:0.5" and o["sensor_noise"] == "gaussian:0.1,redwood:1"
+    assert o["house_stream"] != "vo_houses" and o["texture_seed"] != 0
+    assert setup_overrides("emqa", image_height=64) == {}
+    with pytest.raises(Exception, match="unknown VO set-up 'gibson'; expected one of emqa, challenge2020"):
+        setup_overrides("gibson", image_height=64)
+
+
+def test_sensor_noise_specs():
+    assert str(parse_sensor_noise("challenge")) == "gaussian:0.1,redwood:1"
+    assert str(parse_sensor_noise("redwood, gaussian")) == "gaussian:0.2,redwood:1"  # habitat's defaults
+    assert parse_sensor_noise("none") is None and parse_sensor_noise(None) is None
+    for bad, msg in (("gauss", "unknown sensor-noise model 'gauss'"), ("gaussian:x", "must be a number"),
+                     ("gaussian,speckle", "more than one RGB"), ("redwood:-1", "finite number >= 0")):
+        with pytest.raises(SensorNoiseError, match=msg):
+            parse_sensor_noise(bad)
+    # the settings keep the canonical text, so two spellings of one noise resume each other
+    s = TrainSettings(stage="forward", sensor_noise="challenge", houses=2)
+    assert s.sensor_noise == "gaussian:0.1,redwood:1"
+    with pytest.raises(VOTrainError, match="camera_height_m must be a positive number"):
+        TrainSettings(stage="forward", camera_height_m=0.0)
+
+
+def test_training_pairs_carry_the_sensor_noise_and_the_camera():
+    base = dict(stage="forward", image_hw=(24, 32), train_pairs=4, val_pairs=2, houses=2, seed=3)
+    clean = stage_datasets(TrainSettings(**base), ["forward"])["train"]["forward"]
+    noisy = stage_datasets(TrainSettings(**base, sensor_noise="challenge"), ["forward"])["train"]["forward"]
+    assert noisy.cache_frames and noisy.rgb_noise is not None and noisy.depth_noise is not None
+    assert np.array_equal(clean.pairs.delta, noisy.pairs.delta)  # the same pairs...
+    xc, xn = clean.batch([0, 1])[0].numpy(), noisy.batch([0, 1])[0].numpy()
+    rgb_diff = np.abs(xn[:, :3] - xc[:, :3])
+    assert 0.04 < rgb_diff.mean() < 0.12  # ...with Gaussian noise of sd 0.1 (clipped at 0 and 1)
+    low = stage_datasets(TrainSettings(**base, camera_height_m=0.88, hfov_deg=70.0), ["forward"])["train"]["forward"]
+    assert low.camera_height_m == 0.88 and low.camera.hfov_deg == 70.0
+    assert not np.array_equal(low.batch([0])[0].numpy(), clean.batch([0])[0].numpy())
+
+
+def test_resample_frames():
+    rng = np.random.default_rng(0)
+    rgb = rng.integers(0, 256, (2, 16, 16, 3), dtype=np.uint8)
+    depth = rng.choice([0.0, 1.5, 3.0], (2, 16, 16)).astype(np.float32)
+    r, d = resample_frames(rgb, depth, (8, 14))
+    assert r.shape == (2, 8, 14, 3) and r.dtype == np.uint8 and d.shape == (2, 8, 14)
+    assert set(np.unique(d)) <= {0.0, 1.5, 3.0}  # nearest: no depth invented between surfaces
+    same = resample_frames(rgb, depth, (16, 16))
+    assert same[0] is rgb and same[1] is depth
+    flat = np.full((1, 16, 16, 3), 77, np.uint8)
+    assert np.all(resample_frames(flat, depth[:1], (8, 28))[0] == 77)
+
+
+def test_cli_challenge2020_model_is_evaluated_on_resampled_frames(tmp_path, capsys):
+    assert main(["vo", "train", "--action", "all", "--setup", "challenge2020", *TINY, "--out", str(tmp_path / "pre")]) == 0
+    pre = load_vo_set(tmp_path / "pre")
+    assert pre.spec == "pointnav" and pre.input_hw == (32, 57) and pre.hfov_deg == 70.0
+    assert pre.trained_on["sensor_noise"] == "gaussian:0.1,redwood:1" and pre.camera_height_m == 0.88
+    assert pre.actuation_noise == "LoCoBot/Proportional:0.5"
+    cfg = json.loads(json.dumps(__import__("yaml").safe_load((tmp_path / "pre/forward/config.yaml").read_text())))
+    assert "vo_houses_challenge2020" in json.dumps(cfg)
+    assert main(["vo", "train", "--action", "all", *TINY, "--sensor-noise", "challenge", "--actuation-noise", "ILQR:1",
+                 "--out", str(tmp_path / "re")]) == 0
+    assert load_vo_set(tmp_path / "re").trained_on["sensor_noise"] == "gaussian:0.1,redwood:1"
+    assert main(["scenes", "make", "--count", "1", "--seed", "4", "--out", str(tmp_path / "scenes")]) == 0
+    assert main(["tours", "make", "--scenes", str(tmp_path / "scenes"), "--short-count", "0",
+                 "--out", str(tmp_path / "tours")]) == 0
+    assert main(["vo", "eval", "--models", str(tmp_path / "re"), "--models-pretrained", str(tmp_path / "pre"),
+                 "--tours", str(tmp_path / "tours"), "--max-steps", "12", "--no-open3d", "--quiet",
+                 "--out", str(tmp_path / "ev")]) == 0
+    rows = {r["method"]: r for r in json.loads((tmp_path / "ev/results.json").read_text())["rows"]}
+    assert rows["Egomotion (re-trained)"]["frames"] == "rendered at 32x32 (W x H), 90 deg"
+    assert rows["Egomotion (pre-trained)"]["frames"] == ("rendered at 57x57 (W x H), 90 deg, resized to the "
+                                                         "models' 57x32 (70 deg camera)")
+    capsys.readouterr()
+
+
+@pytest.mark.parametrize("option, value, message", [
+    ("--sensor-noise", "gauss:0.1", "unknown sensor-noise model 'gauss'"),
+    ("--sensor-noise", "gaussian,speckle", "more than one RGB model"),
+    ("--actuation-noise", "PID:1", "unknown controller"),
+])
+def test_cli_bad_noise_exits_2_with_one_line(tmp_path, capsys, option, value, message):
+    assert main(["vo", "train", "--action", "forward", *TINY, option, value, "--out", str(tmp_path / "m")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert message in err and len(err.splitlines()) == 1
+    assert not (tmp_path / "m").exists()  # nothing written

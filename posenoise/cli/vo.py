@@ -46,7 +46,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p_vtrain.add_argument("--width", choices=("half", "full"), default="half",
                           help="ResNet-18 width: half (PointNav-VO, default) or full")
     p_vtrain.add_argument("--logvar", action="store_true", help="also predict per-axis log-variances (Gaussian NLL)")
-    p_vtrain.add_argument("--mirror", action="store_true", help="left/right mirror augmentation (Partsey et al.)")
+    p_vtrain.add_argument("--augment", metavar="LIST",
+                          help="training augmentations, comma-separated: swap (observation order, PointNav-VO), flip "
+                               "(left/right mirror, Partsey et al.), or none (default: the profile's vo.augment)")
     p_vtrain.add_argument("--no-calibrate", action="store_true",
                           help="keep the trained output bias (default: recalibrate it in closed form after training)")
     add_profile_args(p_vtrain)
@@ -77,6 +79,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p_veval.add_argument("--max-tours", type=int, help="evaluate the first N tours only")
     p_veval.add_argument("--max-steps", type=int, help="crop each tour to its first N steps")
     p_veval.add_argument("--no-open3d", action="store_true", help="skip the Open3D RGB-D odometry baseline")
+    p_veval.add_argument("--tta", action="store_true",
+                         help="add a '<label> + TTA' row per model set: test-time augmentation (the mean of the "
+                              "prediction and its flipped and, for turns, swapped counterparts)")
     p_veval.add_argument("--out", required=True, metavar="DIR", help="output directory")
     p_veval.add_argument("--force", action="store_true", help="overwrite the results of an earlier run in --out")
     p_veval.add_argument("--quiet", action="store_true", help="no progress bars")
@@ -105,7 +110,7 @@ def _settings(cfg: Config, stage: str, args: argparse.Namespace) -> TrainSetting
     return settings_from_config(
         cfg, stage, spec=spec, actuation_noise=None if noise is None else actuation, sensor_noise=sensors, **setup,
         base_width=_WIDTHS[getattr(args, "width", "half")], predict_logvar=getattr(args, "logvar", False),
-        mirror=getattr(args, "mirror", False), calibrate=not getattr(args, "no_calibrate", False),
+        augment=getattr(args, "augment", None), calibrate=not getattr(args, "no_calibrate", False),
         scenes_dir=None if args.scenes is None else str(Path(args.scenes).resolve()),
         pairs_dir=None if getattr(args, "pairs", None) is None else str(Path(args.pairs).resolve()))
 
@@ -152,7 +157,7 @@ def run(args: argparse.Namespace) -> int:
                            pretrained=args.models_pretrained, compare=_compare(args.compare),
                            actuation_noise=optional_noise(args.actuation_noise),
                            seed=args.seed, max_tours=args.max_tours, max_steps=args.max_steps,
-                           open3d=not args.no_open3d, force=args.force, progress=not args.quiet)
+                           open3d=not args.no_open3d, tta=args.tta, force=args.force, progress=not args.quiet)
         r0 = rows[0]
         print(f"{r0['tours']} tours, {r0['steps_mean']:.0f} steps ({r0['steps_min']}-{r0['steps_max']}), "
               f"{r0['path_m_mean']:.1f} m on average; actuation noise: {r0['actuation_noise'] or 'none'}")

@@ -29,6 +29,7 @@ spreadsheets and evo-style tooling) hold the same table: one line per method wit
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import os
 from pathlib import Path
@@ -138,23 +139,27 @@ def evaluate_vo(out: str | os.PathLike, *, models: str | os.PathLike, tours_dir:
                 compare: Sequence[tuple[str, str | os.PathLike]] = (), actuation_noise: LoCoBotNoise | None = None,
                 seed: int = 0,
                 max_tours: int | None = None, max_steps: int | None = None, open3d: bool = True,
-                hfov_deg: float = 90.0, force: bool = False, progress: bool = True) -> list[dict[str, Any]]:
+                hfov_deg: float = 90.0, tta: bool = False, force: bool = False,
+                progress: bool = True) -> list[dict[str, Any]]:
     """Run the evaluation of the module docstring into ``out``; returns the result rows.
 
     ``compare``: more ``(row label, models directory)`` pairs; ``actuation_noise``: drive the tours
-    open loop with it (None: the GT tours)."""
+    open loop with it (None: the GT tours); ``tta``: add a row ``<label> + TTA`` per model set,
+    the same models with test-time augmentation (:func:`posenoise.vo.predict.tta_delta`)."""
     sets: list[tuple[str, VOSet]] = [("Egomotion (re-trained)", load_vo_set(models))]
     if pretrained is not None:
         sets.append(("Egomotion (pre-trained)", load_vo_set(pretrained)))
     for label, path in compare:
         sets.append((label, load_vo_set(path)))
+    if tta:
+        sets += [(f"{label} + TTA", dataclasses.replace(s, tta=True)) for label, s in sets]
     noise = actuation_noise
     noise_text = None if noise is None else str(noise)
     if max_tours is not None and max_tours < 1 or max_steps is not None and max_steps < 1:
         raise VOTrainError("`max_tours` and `max_steps` must be >= 1")
     run = open_run(out, experiment="vo_eval", force=force, models={k: v.describe() for k, v in sets},
                    tours=str(Path(tours_dir).resolve()), actuation_noise=noise_text, seed=seed,
-                   max_tours=max_tours, max_steps=max_steps, open3d=open3d, hfov_deg=hfov_deg)
+                   max_tours=max_tours, max_steps=max_steps, open3d=open3d, hfov_deg=hfov_deg, tta=tta)
     ts = load_tour_set(tours_dir, scenes_dir=scenes_dir)
     tours = ts.tours[:max_tours] if max_tours else ts.tours
     rngs = [np.random.default_rng(s) for s in seed_stream(seed, "noise").spawn(len(tours))]

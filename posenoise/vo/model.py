@@ -53,6 +53,7 @@ __all__ = [
     "RunningNormalizer",
     "ResNetBackbone",
     "backbone_output_hw",
+    "check_input_hw",
     "compression_channels",
     "VOOutput",
     "VOModel",
@@ -320,7 +321,8 @@ class VOOutput(NamedTuple):
     logvar: Tensor | None = None
 
 
-def _check_hw(input_hw: Sequence[int]) -> tuple[int, int]:
+def check_input_hw(input_hw: Sequence[int]) -> tuple[int, int]:
+    """``(H, W)`` of an input size the model can take (at least its total stride a side), else VOError."""
     try:
         h, w = (int(v) for v in input_hw)
     except (TypeError, ValueError):
@@ -373,7 +375,7 @@ class VOModel(nn.Module):
     ) -> None:
         super().__init__()
         with isolated(generator is not None):  # the layers' default draws leave torch's global stream as it was
-            self.input_hw = _check_hw(input_hw)
+            self.input_hw = check_input_hw(input_hw)
             if not 0.0 <= dropout_p < 1.0:
                 raise VOError(f"dropout_p must be in [0, 1). Got {dropout_p}")
             if hidden_size < 1 or flat_size < 1:

@@ -26,9 +26,10 @@ from posenoise.datasets.agent import Action
 from posenoise.datasets.scenes import CAMERA_HEIGHT_M
 from posenoise.geometry import integrate
 from posenoise.vo.checkpoints import VOCheckpointError, load_model
+from posenoise.vo.losses import mirror_frames, mirror_targets, swap_frames, swap_targets
 from posenoise.vo.model import VOModel, make_input
 
-__all__ = ["VOSet", "load_vo_set", "resample_frames", "predict_deltas", "vo_trajectory"]
+__all__ = ["VOSet", "load_vo_set", "resample_frames", "predict_deltas", "tta_delta", "vo_trajectory"]
 
 _ACTIONS = {"forward": int(Action.MOVE_FORWARD), "left": int(Action.TURN_LEFT), "right": int(Action.TURN_RIGHT)}
 
@@ -43,6 +44,7 @@ class VOSet:
     actuation_noise: str | None
     files: dict[str, Path]
     trained_on: dict[str, Any] = field(default_factory=dict)
+    tta: bool = False  # predict with test-time augmentation (:func:`tta_delta`)
 
     @property
     def hfov_deg(self) -> float:
@@ -60,7 +62,7 @@ class VOSet:
 
     def describe(self) -> dict[str, Any]:
         return {"spec": self.spec, "input_hw": list(self.input_hw), "actuation_noise": self.actuation_noise,
-                "trained_on": self.trained_on, "files": {k: str(v) for k, v in self.files.items()}}
+                "trained_on": self.trained_on, "tta": self.tta, "files": {k: str(v) for k, v in self.files.items()}}
 
 
 def model_files(root: Path) -> dict[str, Path]:
@@ -72,8 +74,9 @@ def model_files(root: Path) -> dict[str, Path]:
     return files
 
 
-def load_vo_set(models_dir: str | os.PathLike) -> VOSet:
-    """Load the three models of a models directory (see the module docstring).
+def load_vo_set(models_dir: str | os.PathLike, *, tta: bool = False) -> VOSet:
+    """Load the three models of a models directory (see the module docstring); ``tta``: predict
+    with test-time augmentation (:func:`tta_delta`).
 
     Raises:
         VOCheckpointError: a missing or unreadable model file, a file of another action, or models
@@ -94,7 +97,7 @@ def load_vo_set(models_dir: str | os.PathLike) -> VOSet:
                 raise VOCheckpointError(f"{files[name]}: {key} {meta[key]!r} differs from the forward model's "
                                         f"{ref[key]!r} ({files['forward']})")
     return VOSet(models, tuple(ref["input_hw"]), ref["spec"], ref.get("actuation_noise"), files,
-                 dict(ref.get("trained_on") or {}))
+                 dict(ref.get("trained_on") or {}), bool(tta))
 
 
 def resample_frames(rgb: np.ndarray, depth: np.ndarray, hw: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
@@ -140,8 +143,34 @@ def predict_deltas(vo: VOSet, rgb: np.ndarray, depth: np.ndarray, actions: np.nd
         for start in range(0, idx.size, batch_size):
             b = idx[start:start + batch_size]
             x = make_input(rgb[b], depth[b], rgb[b + 1], depth[b + 1])
-            out[b] = model(x).delta.double().numpy()
+            out[b] = (tta_delta(vo.models, x, action) if vo.tta else model(x).delta).double().numpy()
     return out
+
+
+def tta_delta(models: dict[int, VOModel], x: torch.Tensor, action: int) -> torch.Tensor:
+    """Test-time augmentation: the mean of a batch's prediction and its counterparts' (``(B, 3)``).
+
+    Each counterpart is the same pair seen another way, predicted by the model of the action it
+    then shows, and mapped back (M: the left/right mirror, dx and dyaw negated; S: the swapped
+    observation order, the SE(2) inverse; both are exact symmetries of the motion):
+
+        forward    f(x), M f(M x)
+        a turn     t(x), M o(M x), S o(S x), S M t(M S x)     (t this turn's model, o the other's)
+
+    A swapped forward step is a backward step, which no model predicts, so forward pairs are not
+    swapped (Partsey et al., CVPR 2022, average flipped predictions the same way). The mean of
+    motions this small (<= 0.25 m, 30 deg) is taken per component.
+    """
+    fwd, left, right = int(Action.MOVE_FORWARD), int(Action.TURN_LEFT), int(Action.TURN_RIGHT)
+    mx = mirror_frames(x)
+    if action == fwd:
+        f = models[fwd]
+        return (f(x).delta + mirror_targets(f(mx).delta)) / 2
+    own, other = models[action], models[right if action == left else left]
+    sx = swap_frames(x)
+    parts = (own(x).delta, mirror_targets(other(mx).delta), swap_targets(other(sx).delta),
+             swap_targets(mirror_targets(own(mirror_frames(sx)).delta)))
+    return sum(parts[1:], parts[0]) / 4
 
 
 def vo_trajectory(vo: VOSet, rgb: np.ndarray, depth: np.ndarray, actions: np.ndarray,

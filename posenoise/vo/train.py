@@ -2,12 +2,16 @@
 
 Stages (``action``):
 
-    forward   the move_forward model on forward pairs.
-    left      the turn_left model on left pairs plus the right pairs with their observation order
-              swapped (a swapped turn_right is a turn_left with the inverse target): geometric
-              invariance as augmentation. With ``mirror=True`` each of those other-turn pairs is,
-              with probability 1/2, mirrored instead of swapped (Partsey et al.: a mirrored right
-              turn is a left turn).
+    forward   the move_forward model on forward pairs; with ``flip`` each pair is mirrored with
+              probability 1/2 (a mirrored forward step is a forward step). ``swap`` does not apply (a
+              swapped forward step is a backward step, which no model predicts).
+    left      the turn_left model on left pairs plus the right pairs made into left pairs by the
+              augmentations of ``augment`` (:data:`AUGMENTATIONS`): ``swap`` (PointNav-VO's geometric
+              invariance; the default) swaps their observation order (a swapped turn_right is a
+              turn_left with the inverse target); ``flip`` (Partsey et al., CVPR 2022) mirrors both
+              frames left-right (a mirrored turn_right is a turn_left with dx and dyaw negated); with
+              both, each such pair is, with probability 1/2, mirrored instead of swapped; with
+              neither, the stage trains on its own pairs only.
     right     the same for turn_right.
     joint     left and right fine-tuned together from the ``left`` and ``right`` runs' models with
               the consistency losses: for a left batch, ``p_fwd = left(x)``, ``p_bwd = right(swap(x))``,
@@ -65,12 +69,16 @@ from posenoise.seeding import torch_generator, use_generator
 from posenoise.vo.checkpoints import STATE_FORMAT, STATE_VERSION, load_archive, load_model, model_record, save_archive
 from posenoise.vo.losses import (gaussian_nll_loss, mirror_pairs, position_consistency_loss, regression_loss,
                                  rotation_consistency_loss, swap_frames, swap_pairs, swap_targets)
-from posenoise.vo.model import VOModel
+from posenoise.vo.model import VOModel, check_input_hw
 
-__all__ = ["VOTrainError", "STAGES", "TrainSettings", "settings_from_config",
+__all__ = ["VOTrainError", "STAGES", "AUGMENTATIONS", "parse_augment", "TrainSettings", "settings_from_config",
            "training_scenes", "stage_datasets", "train_stage", "train_all", "StageResult"]
 
 STAGES = ("forward", "left", "right", "joint")
+AUGMENTATIONS = ("swap", "flip")
+"""The training augmentations of the single-model stages (module docstring); ``augment`` is a
+comma-separated subset (canonical order: this one), ``"none"`` for neither. The joint stage uses
+neither: its consistency losses already pair every batch with its swapped order."""
 NAV_CELL_M = 0.05
 AGENT_RADIUS_M = 0.1
 LOG_HEADER = ("epoch", "stage", "model", "train_loss", "train_mae_x", "train_mae_z", "train_mae_yaw",
@@ -79,6 +87,22 @@ LOG_HEADER = ("epoch", "stage", "model", "train_loss", "train_mae_x", "train_mae
 
 class VOTrainError(PosenoiseError):
     """A VO training run that cannot start or continue (bad stage, missing input models, resume mismatch)."""
+
+
+def parse_augment(text: str) -> str:
+    """The canonical form of an ``augment`` list (``"flip,swap"`` -> ``"swap,flip"``; ``""`` / ``"none"``: ``"none"``).
+
+    Raises:
+        VOTrainError: an unknown augmentation (the message lists them).
+    """
+    items = [a.strip().lower() for a in str(text).split(",") if a.strip()]
+    if items in ([], ["none"]):
+        return "none"
+    bad = [a for a in items if a not in AUGMENTATIONS]
+    if bad:
+        raise VOTrainError(f"unknown augmentation {bad[0]!r}; expected a comma-separated list of "
+                           f"{', '.join(AUGMENTATIONS)}, or none", param="augment")
+    return ",".join(a for a in AUGMENTATIONS if a in items)
 
 
 @dataclass(frozen=True)
@@ -102,7 +126,7 @@ class TrainSettings:
     actuation_noise: str | None = None
     base_width: int = 32
     predict_logvar: bool = False
-    mirror: bool = False
+    augment: str = "swap"
     calibrate: bool = True
     hfov_deg: float = 90.0
     scenes_dir: str | None = None
@@ -127,6 +151,7 @@ class TrainSettings:
             raise VOTrainError("VO training needs at least 2 houses (train and val are different houses)")
         if self.actuation_noise is not None:
             LoCoBotNoise.parse(self.actuation_noise)  # a bad spec fails here, naming itself
+        object.__setattr__(self, "augment", parse_augment(self.augment))
         sensors = parse_sensor_noise(self.sensor_noise)  # likewise
         object.__setattr__(self, "sensor_noise", None if sensors is None else str(sensors))
         for name in ("camera_height_m", "agent_radius_m", "hfov_deg"):
@@ -134,7 +159,7 @@ class TrainSettings:
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0:
                 raise VOTrainError(f"{name} must be a positive number. Got {v!r}")
             object.__setattr__(self, name, float(v))
-        object.__setattr__(self, "image_hw", (int(self.image_hw[0]), int(self.image_hw[1])))
+        object.__setattr__(self, "image_hw", check_input_hw(self.image_hw))
 
     def sensor_models(self):
         """``(rgb, depth)`` sensor-noise models of ``sensor_noise`` for the renderer (None: clean)."""
@@ -166,7 +191,7 @@ def settings_from_config(cfg: Config, stage: str, *, spec: str = "emqa", actuati
                               train_pairs=vo.train_pairs_per_action, val_pairs=vo.val_pairs_per_action,
                               epochs=vo.joint_epochs if stage == "joint" else vo.epochs,
                               batch_size=vo.batch_size, lr=vo.lr, seed=cfg.seed, houses=vo.houses,
-                              actuation_noise=actuation_noise, hfov_deg=cfg.sim.hfov_deg)
+                              actuation_noise=actuation_noise, hfov_deg=cfg.sim.hfov_deg, augment=vo.augment)
     kw.update({k: v for k, v in overrides.items() if v is not None})
     return TrainSettings(**kw)
 
@@ -519,7 +544,9 @@ def train_epoch(settings: TrainSettings, model: VOModel, optimizer, train: dict[
     """One epoch of a single-model stage: own pairs, plus (turns) the other turn swapped or mirrored."""
     own = train[actions[0]]
     entries = [(0, i) for i in range(len(own))]
-    if len(actions) > 1:
+    augment = settings.augment.split(",")
+    swap, flip = "swap" in augment, "flip" in augment
+    if len(actions) > 1 and (swap or flip):
         entries += [(1, i) for i in range(len(train[actions[1]]))]
     order = _rng(settings, "order", epoch).permutation(len(entries))
     mirror_draw = _rng(settings, "mirror", epoch).random(len(entries)) < 0.5
@@ -536,8 +563,10 @@ def train_epoch(settings: TrainSettings, model: VOModel, optimizer, train: dict[
                 continue
             ds = train[actions[src]]
             x, t, a = _batch(ds, np.array([entries[j][1] for j in pick]))
-            m = torch.tensor([bool(settings.mirror and mirror_draw[j]) for j in pick])
-            if src == 1:  # the other turn, made into this one: swapped (or mirrored, with --mirror)
+            # mirrored: with flip and swap, half of them (drawn per epoch); with flip alone, the other
+            # turn's pairs all (mirroring is then the only way to make them this turn's)
+            m = torch.tensor([bool(flip and (mirror_draw[j] or (src == 1 and not swap))) for j in pick])
+            if src == 1:  # the other turn, made into this one: swapped or mirrored
                 xs_, ts_, _ = swap_pairs(x, t, a)
                 xm, tm = _mirror_some(x, t, a, m)
                 x, t = torch.where(m[:, None, None, None], xm, xs_), torch.where(m[:, None], tm, ts_)

@@ -1,0 +1,113 @@
+"""Flip and swap augmentation in training, and test-time augmentation (TTA) in prediction: a mirrored
+pair has exactly the mirrored target; which pairs each `augment` setting trains on; TTA is exactly
+mirror-equivariant, leaves an already equivariant model unchanged and predicts no sideways motion for
+a left-right symmetric pair; unknown augmentations are one-line errors."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from torch import nn
+
+import posenoise.vo.train as vo_train
+from posenoise.cli import main
+from posenoise.config import ConfigError, load_config
+from posenoise.vo.losses import mirror_frames, mirror_pairs, mirror_targets
+from posenoise.vo.model import VOModel, VOOutput
+from posenoise.vo.predict import tta_delta
+from posenoise.vo.train import TrainSettings, VOTrainError, parse_augment, train_stage
+
+FWD, LEFT, RIGHT = 1, 2, 3
+
+
+def test_mirrored_pair_has_exactly_the_mirrored_target():
+    g = torch.Generator().manual_seed(0)
+    x = torch.rand(4, 8, 6, 10, generator=g)
+    t = torch.randn(4, 3, generator=g, dtype=torch.float32)
+    a = torch.tensor([FWD, LEFT, RIGHT, LEFT])
+    xm, tm, am = mirror_pairs(x, t, a)
+    assert torch.equal(xm, x.flip(3)) and torch.equal(xm[..., 0], x[..., -1])
+    assert torch.equal(tm[:, 0], -t[:, 0]) and torch.equal(tm[:, 1], t[:, 1]) and torch.equal(tm[:, 2], -t[:, 2])
+    assert am.tolist() == [FWD, RIGHT, LEFT, RIGHT]
+
+
+def test_parse_augment():
+    assert parse_augment("flip,swap") == "swap,flip" and parse_augment(" none ") == "none" and parse_augment("") == "none"
+    with pytest.raises(VOTrainError, match="unknown augmentation 'rotate'; expected .* swap, flip, or none"):
+        parse_augment("swap,rotate")
+    with pytest.raises(ConfigError, match="vo.augment: unknown augmentation 'mirror'"):
+        load_config("smoke", overrides=["vo.augment=mirror"])
+
+
+@pytest.mark.parametrize("augment, factor", [("none", 1), ("swap", 2), ("flip", 2), ("swap,flip", 2)])
+def test_turn_stage_trains_on_what_augment_says(tmp_path, monkeypatch, augment, factor):
+    seen = []
+    real = vo_train._loss
+
+    def spy(model, x, target):
+        seen.append(target.detach().clone())
+        return real(model, x, target)
+
+    monkeypatch.setattr(vo_train, "_loss", spy)
+    s = TrainSettings(stage="left", image_hw=(32, 32), train_pairs=10, val_pairs=4, epochs=1, batch_size=8,
+                      houses=2, seed=2, augment=augment, calibrate=False)
+    train_stage(s, tmp_path, progress=False)
+    t = torch.cat(seen)
+    assert t.shape[0] == factor * 10
+    assert bool(torch.all(t[:, 2] > 0))  # every sample is a left turn: own pairs, swapped or mirrored right turns
+
+
+def _models(seed=0):
+    torch.manual_seed(seed)
+    return {a: VOModel((32, 32), base_width=8).eval() for a in (FWD, LEFT, RIGHT)}
+
+
+def test_tta_is_exactly_mirror_equivariant():
+    models = _models()
+    x = torch.rand(3, 8, 32, 32, generator=torch.Generator().manual_seed(1))
+    with torch.no_grad():
+        for a, am in ((FWD, FWD), (LEFT, RIGHT), (RIGHT, LEFT)):
+            direct = tta_delta(models, x, a)
+            mirrored = tta_delta(models, mirror_frames(x), am)
+            assert torch.allclose(mirrored, mirror_targets(direct), atol=1e-6)
+            assert not torch.allclose(direct, models[a](x).delta, atol=1e-4)  # it does change a raw model
+
+
+class _Equivariant(nn.Module):
+    """A model made mirror-equivariant by construction: the mean of f(x) and M f(M x)."""
+
+    def __init__(self, f):
+        super().__init__()
+        self.f = f
+
+    def forward(self, x):
+        return VOOutput((self.f(x).delta + mirror_targets(self.f(mirror_frames(x)).delta)) / 2, None)
+
+
+def test_tta_changes_nothing_on_an_equivariant_model_and_a_symmetric_pair():
+    f = _Equivariant(_models()[FWD])
+    x = torch.rand(2, 8, 32, 16, generator=torch.Generator().manual_seed(2))
+    x = torch.cat([x, x.flip(3)], dim=3)  # left-right symmetric frames: x equals its mirror
+    assert torch.equal(mirror_frames(x), x)
+    with torch.no_grad():
+        assert torch.allclose(tta_delta({FWD: f}, x, FWD), f(x).delta, atol=1e-7)
+        raw = _models()[FWD]
+        d = tta_delta({FWD: raw}, x, FWD)
+        assert torch.all(d[:, [0, 2]] == 0) and torch.equal(d[:, 1], raw(x).delta[:, 1])
+
+
+def test_cli_unknown_augmentation_exits_2_with_one_line(tmp_path, capsys):
+    assert main(["vo", "train", "--action", "left", "--profile", "smoke", "--augment", "swap,rotate", "--quiet",
+                 "--out", str(tmp_path / "m")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "unknown augmentation 'rotate'" in err and len(err.splitlines()) == 1
+    assert not (tmp_path / "m").exists()
+
+
+def test_cli_input_size_the_model_cannot_take_exits_2_with_one_line(tmp_path, capsys):
+    assert main(["vo", "train", "--action", "forward", "--profile", "smoke", "--set", "vo.image_width=16", "--quiet",
+                 "--out", str(tmp_path / "m")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "(32, 16) is too small for the ResNet-18 backbone" in err and len(err.splitlines()) == 1
+    assert not (tmp_path / "m").exists()

@@ -16,6 +16,11 @@ centres at integers, ours at ``u + 0.5``: ``cx_o3d = W / 2 - 0.5``. A pair where
 failure, or whose result moves more than ``max_step_m`` (1 m) or turns more than ``max_step_rad``
 (90 deg) in one step (a wrong convergence that Open3D reports as a success: seen on tours driven
 with actuation noise), gets the commanded motion (counted in :attr:`OdometryResult.failures`).
+
+Wide-baseline registration (:func:`fpfh_registration_se3`): where photometric odometry has no
+overlap to work with, Open3D's global registration of the two depth frames' point clouds (FPFH
+features, RANSAC on their matches, Rusu et al. 2009 / Zhou et al. 2016) refined by point-to-plane
+ICP; it needs no initial guess.
 """
 
 from __future__ import annotations
@@ -31,8 +36,8 @@ from posenoise.geometry import CV_TO_HABITAT, se2_to_se3, se3_to_se2
 from posenoise.metrics import rotation_angle
 from posenoise.noise.poses import commanded_deltas, commanded_trajectory
 
-__all__ = ["OdometryError", "OdometryResult", "commanded_trajectory", "commanded_deltas", "open3d_intrinsic",
-           "rgbd_odometry_deltas", "rgbd_odometry_se3"]
+__all__ = ["OdometryError", "OdometryResult", "Registration", "commanded_trajectory", "commanded_deltas",
+           "fpfh_registration_se3", "open3d_intrinsic", "rgbd_odometry_deltas", "rgbd_odometry_se3"]
 
 # OpenCV camera axes (x right, y down, z forward) <-> Habitat's (x right, y up, z back); its own inverse
 
@@ -195,3 +200,78 @@ def rgbd_odometry_se3(rgb: np.ndarray, depth: np.ndarray, intrinsics: tuple[floa
         prev = cur
     return out, ok
 
+
+
+@dataclass(frozen=True, eq=False)
+class Registration:
+    """One :func:`fpfh_registration_se3` result: ``motion`` (4x4, the pose of the second camera in
+    the first's, OpenCV axes), ``fitness`` (ICP's fraction of the second cloud's points with a
+    match in the first) and ``inlier_rmse`` (m), and ``accepted`` (passed the gate and the fitness
+    floor)."""
+
+    motion: np.ndarray
+    fitness: float
+    inlier_rmse: float
+    accepted: bool
+
+
+def _fpfh_cloud(depth: np.ndarray, intrinsics: tuple[float, float, float, float], voxel_m: float,
+                max_depth_m: float):
+    """A depth frame's points (OpenCV camera axes), voxel-downsampled, with normals and FPFH features."""
+    import open3d as o3d
+
+    d = np.nan_to_num(np.asarray(depth, dtype=np.float64), nan=0.0)
+    fx, fy, cx, cy = intrinsics
+    v, u = np.nonzero((d > 0) & (d <= max_depth_m))
+    z = d[v, u]
+    pts = np.stack([(u - cx) / fx * z, (v - cy) / fy * z, z], axis=1)
+    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts)).voxel_down_sample(voxel_m)
+    cloud.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=2 * voxel_m, max_nn=30))
+    feature = o3d.pipelines.registration.compute_fpfh_feature(
+        cloud, o3d.geometry.KDTreeSearchParamHybrid(radius=5 * voxel_m, max_nn=100))
+    return cloud, feature
+
+
+def fpfh_registration_se3(depth_a: np.ndarray, depth_b: np.ndarray, intrinsics: tuple[float, float, float, float], *,
+                          voxel_m: float = 0.03, seed: int = 0, max_depth_m: float = 4.0, min_fitness: float = 0.25,
+                          max_step_m: float = 0.5, max_step_deg: float = 30.0,
+                          ransac_iterations: int = 100_000) -> Registration:
+    """The motion from frame a to frame b by global registration of their depth (module docstring).
+
+    Both frames are back-projected (``intrinsics`` ``(fx, fy, cx, cy)``, OpenCV's convention, depth
+    in metres, 0 / NaN invalid, beyond ``max_depth_m`` ignored) and downsampled to ``voxel_m``
+    voxels; FPFH features (radius 5 voxels) are matched mutually and RANSAC fits a rigid motion to
+    three matches at a time (correspondences within 1.5 voxels, edge-length and distance checks);
+    point-to-plane ICP (1 voxel) refines it. It is ``accepted`` when it moves at most
+    ``max_step_m`` and turns at most ``max_step_deg`` (the gate of :func:`rgbd_odometry_se3`) and
+    ICP's fitness is at least ``min_fitness``; otherwise the caller should not use it.
+
+    RANSAC draws from Open3D's one process-wide generator, the only one its API offers: it is
+    reseeded with ``seed`` right before each call, so a result depends on its two frames and
+    ``seed`` alone, not on what ran before.
+    """
+    import open3d as o3d
+
+    if not (np.isfinite(voxel_m) and voxel_m > 0):
+        raise OdometryError(f"the registration's voxel size must be a positive length in metres. Got {voxel_m!r}")
+    if np.shape(depth_a) != np.shape(depth_b) or np.ndim(depth_a) != 2:
+        raise OdometryError(f"depth_a and depth_b must be two (H, W) depth images of one size. "
+                            f"Got {np.shape(depth_a)} and {np.shape(depth_b)}")
+    reg = o3d.pipelines.registration
+    intr = tuple(float(x) for x in intrinsics)
+    target, f_target = _fpfh_cloud(depth_a, intr, voxel_m, max_depth_m)
+    source, f_source = _fpfh_cloud(depth_b, intr, voxel_m, max_depth_m)
+    if len(source.points) < 3 or len(target.points) < 3:
+        return Registration(np.eye(4), 0.0, float("inf"), False)
+    o3d.utility.random.seed(int(seed))
+    coarse = reg.registration_ransac_based_on_feature_matching(
+        source, target, f_source, f_target, True, 1.5 * voxel_m, reg.TransformationEstimationPointToPoint(False), 3,
+        [reg.CorrespondenceCheckerBasedOnEdgeLength(0.9), reg.CorrespondenceCheckerBasedOnDistance(1.5 * voxel_m)],
+        reg.RANSACConvergenceCriteria(int(ransac_iterations), 0.999))
+    fine = reg.registration_icp(source, target, voxel_m, coarse.transformation,
+                                reg.TransformationEstimationPointToPlane(), reg.ICPConvergenceCriteria(max_iteration=50))
+    # source = frame b's points, target = frame a's: the result maps b's points into a, i.e. T_a_b
+    M = np.asarray(fine.transformation, dtype=np.float64)
+    ok = bool(np.all(np.isfinite(M)) and np.linalg.norm(M[:3, 3]) <= max_step_m
+              and np.degrees(rotation_angle(M[:3, :3])) <= max_step_deg and fine.fitness >= min_fitness)
+    return Registration(M, float(fine.fitness), float(fine.inlier_rmse), ok)

@@ -6,7 +6,10 @@ import argparse
 
 from posenoise.cli.commands import COMMANDS
 from posenoise.noise.actuation import LoCoBotNoise
-from posenoise.sim2real.run import Sim2RealOptions, run_sim2real
+from posenoise.sim2real.fullrate import OPEN3D_FRAMES, PAIR_PATHS
+from posenoise.sim2real.run import FALLBACKS, Sim2RealOptions, run_sim2real
+
+FLAGS = {"fpfh_voxel_m": "--fpfh-voxel"}  # library parameter -> this group's flag
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -29,7 +32,15 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                      help="the independent pose noise of the noisy memory (default LoCoBot/ILQR:1.0)")
     s2r.add_argument("--jacobian", choices=("color", "hybrid"), default="color",
                      help="Open3D's odometry term (default color)")
-    s2r.add_argument("--seed", type=int, default=0, help="seed of the pose noise (default 0)")
+    s2r.add_argument("--open3d-frames", choices=OPEN3D_FRAMES, default="full",
+                     help="Open3D's motion between kept frames: chained over every frame between them (full, the "
+                     "default) or straight from one kept frame to the next (kept)")
+    s2r.add_argument("--fallback", choices=FALLBACKS, default="fpfh",
+                     help="a kept pair whose odometry fails its gate tries FPFH + RANSAC registration refined by "
+                     "ICP (fpfh, the default) or takes no motion for the failed steps (none)")
+    s2r.add_argument("--fpfh-voxel", type=float, default=0.03, metavar="M",
+                     help="voxel size of the FPFH fallback's point clouds, metres (default 0.03)")
+    s2r.add_argument("--seed", type=int, default=0, help="seed of the pose noise and of the fallback's RANSAC (default 0)")
     s2r.add_argument("--max-frames", type=int, metavar="N", help="use at most N frames after subsampling")
     s2r.add_argument("--skip-bad", action="store_true",
                      help="skip unreadable images and malformed lines with a warning instead of failing")
@@ -40,7 +51,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     options = Sim2RealOptions(every=args.every, blur=args.blur, erode=args.erode, undistort=args.undistort,
                               camera=args.camera, max_frames=args.max_frames, skip_bad=args.skip_bad,
-                              jacobian=args.jacobian, noise=LoCoBotNoise.parse(args.noise), seed=args.seed)
+                              jacobian=args.jacobian, open3d_frames=args.open3d_frames, fallback=args.fallback,
+                              fpfh_voxel_m=args.fpfh_voxel, noise=LoCoBotNoise.parse(args.noise), seed=args.seed)
     doc = run_sim2real(args.tum, args.out, options, vo=args.vo, dvo=args.dvo, ego=args.ego, mapper=args.mapper,
                        force=args.force)
     pre = doc["preprocessing"]
@@ -50,6 +62,9 @@ def run(args: argparse.Namespace) -> int:
     for r in doc["rows"]:
         print(f"{r['method']:<26} ATE {r['ate_rmse']:.4f} m  RPE {r['rpe_trans']:.4f} m  {r['rpe_rot_deg']:.3f} deg  "
               f"end rotation error {r['end_rot_err_deg']:.2f} deg")
+    o3d = next(r for r in doc["rows"] if r["method"] == "Open3D RGB-D odometry")
+    counts = ", ".join(f"{o3d['paths'][k]} {k}" for k in PAIR_PATHS)
+    print(f"Open3D kept pairs: {counts} ({o3d['steps']} odometry steps, {o3d['failed_steps']} failed the gate)")
     m = doc["memory"]
     print(f"memory: GT vs noisy observed-cell IoU {m['observed_iou']:.3f}; semantic map {m['semantic_map']}")
     print(f"results: {args.out}/results.json")

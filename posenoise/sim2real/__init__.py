@@ -4,7 +4,9 @@ top-down scene memories built from GT and from noisy poses (EMQA's section 5).
 Methods, each chained from the first ground-truth pose ``P_0 = G_0``, ``P_t+1 = P_t M_t``:
 
 - **Open3D RGB-D odometry** (:func:`posenoise.vo.classical.rgbd_odometry_se3`), 6-DoF, on the
-  full-resolution preprocessed frames with the TUM intrinsics.
+  full-resolution preprocessed frames with the TUM intrinsics. Each kept-to-kept motion is chained
+  over the full-rate stream between the two kept frames, with FPFH + RANSAC registration where a
+  step fails its gate (:mod:`posenoise.sim2real.fullrate`, which also names each pair's path).
 - **Learned VO** (the per-action models of ``posenoise vo train``), 3-DoF. Two adaptations of
   the real frames to the models' input (``input_hw``, square pixels, the training camera's HFOV
   from the models' ``config.yaml``):

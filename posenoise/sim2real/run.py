@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import logging
+import math
 import os
+from functools import partial
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -12,30 +14,38 @@ from typing import Any
 import numpy as np
 
 from posenoise.datasets.agent import Action
-from posenoise.datasets.tum import Preprocessed, TumError, backproject, dominant_plane, load_sequence, preprocess
+from posenoise.datasets.tum import (Preprocessed, TumError, TumSequence, backproject, dominant_plane, load_sequence,
+                                    preprocess)
 from posenoise.geometry import camera_motions, chain, lift_planar, planar_motions, se3_inverse
 from posenoise.noise.actuation import LoCoBotNoise
 from posenoise.noise.poses import independent_noise_se3
 from posenoise.runs import RunDir, open_run
 from posenoise.sim2real.frames import ADAPT_MODES, Sim2RealError, adapt_frames, training_hfov
+from posenoise.sim2real.fullrate import (MAX_STEP_DEG, MAX_STEP_M, OPEN3D_FRAMES, PAIR_PATHS, chain_kept_pairs,
+                                         full_rate_spans, kept_spans)
 from posenoise.sim2real.memories import (memory_stats, plot_panels, plot_trajectories, real_memories, rgb_image,
                                          semantic_image)
 from posenoise.sim2real.odometry import VO_ACTIONS, dvo_poses, learned_vo_deltas, oracle_actions, trajectory_row
-from posenoise.vo.classical import rgbd_odometry_se3
+from posenoise.vo.classical import fpfh_registration_se3, rgbd_odometry_se3
 from posenoise.vo.predict import VOSet, load_vo_set
 
-__all__ = ["Sim2RealOptions", "OdometryRows", "run_sim2real"]
+__all__ = ["FALLBACKS", "Sim2RealOptions", "OdometryRows", "run_sim2real"]
 
 
 logger = logging.getLogger(__name__)
 
 NOISE_1X = LoCoBotNoise("LoCoBot", "ILQR", 1.0)  # the noisy memory's default: EMQA's Noise1x
+FALLBACKS = ("fpfh", "none")  # what a kept pair whose odometry fails its gate tries next
 
 
 @dataclass(frozen=True)
 class Sim2RealOptions:
-    """How the frames are preprocessed (:func:`posenoise.datasets.tum.preprocess`), which term Open3D's
-    odometry uses, and the noise (with its seed) of the noisy memory."""
+    """How the frames are preprocessed (:func:`posenoise.datasets.tum.preprocess`); how Open3D's motion
+    between kept frames is estimated: its odometry term, over which frames (``open3d_frames``,
+    :data:`~posenoise.sim2real.fullrate.OPEN3D_FRAMES`: ``full`` chains over the full-rate stream,
+    ``kept`` runs straight between kept frames), the fallback of a pair that fails the gate
+    (:data:`FALLBACKS`) and its voxel size; the noise of the noisy memory. ``seed`` seeds the noise
+    and each RANSAC of the fallback."""
 
     every: int = 10
     blur: float = 100.0
@@ -45,6 +55,9 @@ class Sim2RealOptions:
     max_frames: int | None = None
     skip_bad: bool = False
     jacobian: str = "color"
+    open3d_frames: str = "full"
+    fallback: str = "fpfh"
+    fpfh_voxel_m: float = 0.03
     noise: LoCoBotNoise = NOISE_1X
     seed: int = 0
 
@@ -55,6 +68,7 @@ class OdometryRows:
     the seconds each method took and what the learned VO and DVO rows were made from."""
 
     rows: list[dict[str, Any]] = field(default_factory=list)
+    open3d_pairs: list[dict[str, Any]] = field(default_factory=list)
     estimates: dict[str, np.ndarray] = field(default_factory=dict)
     covered: dict[str, np.ndarray] = field(default_factory=dict)
     timings: dict[str, float] = field(default_factory=dict)
@@ -80,19 +94,21 @@ def run_sim2real(tum: str | os.PathLike, out: str | os.PathLike, options: Sim2Re
     """
     t_start = time.perf_counter()
     o = options
+    _check_options(o)
     if (ego is None) != (mapper is None):
         raise Sim2RealError("the semantic map needs both `ego` (the encoder) and `mapper` (the semantic mapper)")
     vo_set = None if vo is None else load_vo_set(vo)
     if dvo is not None and not Path(dvo).is_file():
         raise TumError(f"{dvo}: no such trajectory file", param="dvo")
     # 1. the frames
-    pre = _read(tum, o)
+    seq, pre = _read(tum, o)
     run = open_run(out, experiment="sim2real", force=force, tum=str(tum), every=o.every, blur=o.blur, erode=o.erode,
                    undistort=o.undistort, camera=pre.camera.name, vo=None if vo is None else str(vo),
                    dvo=None if dvo is None else str(dvo), ego=None if ego is None else str(ego),
-                   mapper=None if mapper is None else str(mapper), noise=str(o.noise), jacobian=o.jacobian, seed=o.seed)
+                   mapper=None if mapper is None else str(mapper), noise=str(o.noise), jacobian=o.jacobian,
+                   open3d_frames=o.open3d_frames, fallback=o.fallback, fpfh_voxel_m=o.fpfh_voxel_m, seed=o.seed)
     # 2. the odometry rows against motion capture
-    odo = _odometry(pre, o, vo_set=vo_set, vo=vo, dvo=dvo)
+    odo = _odometry(seq, pre, o, vo_set=vo_set, vo=vo, dvo=dvo)
     for r in odo.rows:
         logger.info("%-26s ATE %.4f m  RPE %.4f m %.3f deg  end rot %.2f deg", r["method"], r["ate_rmse"],
                     r["rpe_trans"], r["rpe_rot_deg"], r["end_rot_err_deg"])
@@ -109,13 +125,28 @@ def run_sim2real(tum: str | os.PathLike, out: str | os.PathLike, options: Sim2Re
                       camera={"name": cam.name, "fx": cam.fx, "fy": cam.fy, "cx": cam.cx, "cy": cam.cy,
                               "undistorted": bool(o.undistort)},
                       frames={"kept": len(pre.stamps), "stamps": pre.stamps.tolist()}, learned_vo=odo.learned_vo,
-                      dvo=odo.dvo, gravity=up_check, memory=memory, timings=odo.timings)
-    return {"rows": odo.rows, "memory": memory, "preprocessing": pre.report, "gravity": up_check}
+                      dvo=odo.dvo, open3d_pairs=odo.open3d_pairs, gravity=up_check, memory=memory,
+                      timings=odo.timings)
+    return {"rows": odo.rows, "memory": memory, "preprocessing": pre.report, "gravity": up_check,
+            "open3d_pairs": odo.open3d_pairs}
 
 
-def _read(tum: str | os.PathLike, o: Sim2RealOptions) -> Preprocessed:
-    """The sequence's frames after the paper's preprocessing; at least 3, or an error that gives the
-    count after each step."""
+def _check_options(o: Sim2RealOptions) -> None:
+    """The Open3D options, before anything is read."""
+    if o.open3d_frames not in OPEN3D_FRAMES:
+        raise Sim2RealError(f"Open3D's frames must be one of {', '.join(OPEN3D_FRAMES)}. Got {o.open3d_frames!r}",
+                            param="open3d_frames")
+    if o.fallback not in FALLBACKS:
+        raise Sim2RealError(f"the fallback must be one of {', '.join(FALLBACKS)}. Got {o.fallback!r}", param="fallback")
+    v = o.fpfh_voxel_m
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0:
+        raise Sim2RealError(f"the registration's voxel size must be a length in metres > 0. Got {v!r}",
+                            param="fpfh_voxel_m")
+
+
+def _read(tum: str | os.PathLike, o: Sim2RealOptions) -> tuple[TumSequence, Preprocessed]:
+    """The sequence (for the full-rate stream) and its frames after the paper's preprocessing; at
+    least 3, or an error that gives the count after each step."""
     seq = load_sequence(tum, camera=o.camera, skip_bad=o.skip_bad)
     pre = preprocess(seq, every=o.every, blur=o.blur, erode=o.erode, undistort=o.undistort, skip_bad=o.skip_bad,
                      max_frames=o.max_frames)
@@ -126,20 +157,16 @@ def _read(tum: str | os.PathLike, o: Sim2RealOptions) -> Preprocessed:
             f"within {r['group']['max_difference_s']} s), {r['every']['kept']} after `every` {o.every}, "
             f"{len(r['unreadable'])} unreadable, {len(r['blur']['dropped'])} under `blur` {o.blur}; "
             f"the odometry rows need at least 3", param="tum")
-    return pre
+    return seq, pre
 
 
-def _odometry(pre: Preprocessed, o: Sim2RealOptions, *, vo_set: VOSet | None, vo, dvo) -> OdometryRows:
+def _odometry(seq: TumSequence, pre: Preprocessed, o: Sim2RealOptions, *, vo_set: VOSet | None, vo,
+              dvo) -> OdometryRows:
     """Open3D, the learned VO in both adaptations, the shipped DVO estimate and zero motion."""
-    cam, gt, stamps = pre.camera, pre.poses, pre.stamps
+    gt, stamps = pre.poses, pre.stamps
     odo = OdometryRows()
     all_frames = np.arange(len(stamps))
-    t0 = time.perf_counter()
-    motions, ok = rgbd_odometry_se3(pre.rgb, pre.depth, (cam.fx, cam.fy, cam.cx, cam.cy), jacobian=o.jacobian)
-    P = chain(gt[0], motions)
-    odo.timings["open3d_s"] = time.perf_counter() - t0
-    odo.add(trajectory_row("Open3D RGB-D odometry", stamps, P, gt, dof=6, failures=int((~ok).sum()),
-                           jacobian=o.jacobian), P, all_frames)
+    _open3d_row(odo, seq, pre, o)
     if vo_set is not None:
         _learned_vo_rows(odo, pre, vo_set, Path(vo))
     if dvo is not None:
@@ -154,6 +181,29 @@ def _odometry(pre: Preprocessed, o: Sim2RealOptions, *, vo_set: VOSet | None, vo
     P = np.repeat(gt[:1], len(stamps), axis=0)
     odo.add(trajectory_row("zero motion", stamps, P, gt, dof=0), P, all_frames)
     return odo
+
+
+def _open3d_row(odo: OdometryRows, seq: TumSequence, pre: Preprocessed, o: Sim2RealOptions) -> None:
+    """Open3D's row: each kept-to-kept motion chained over the full-rate stream (or straight between
+    kept frames), with the FPFH + RANSAC fallback (:mod:`posenoise.sim2real.fullrate`)."""
+    cam, gt, stamps = pre.camera, pre.poses, pre.stamps
+    intr = (cam.fx, cam.fy, cam.cx, cam.cy)
+    t0 = time.perf_counter()
+    odometry = partial(rgbd_odometry_se3, intrinsics=intr, jacobian=o.jacobian, max_step_m=MAX_STEP_M,
+                       max_step_deg=MAX_STEP_DEG)
+    register = (partial(fpfh_registration_se3, intrinsics=intr, voxel_m=o.fpfh_voxel_m, seed=o.seed,
+                        max_step_m=MAX_STEP_M, max_step_deg=MAX_STEP_DEG) if o.fallback == "fpfh" else None)
+    spans = (full_rate_spans(seq, pre, blur=o.blur, erode=o.erode, undistort=o.undistort, skip_bad=o.skip_bad)
+             if o.open3d_frames == "full" else kept_spans(pre))
+    motions, pairs = chain_kept_pairs(spans, odometry, register)
+    P = chain(gt[0], motions)
+    odo.timings["open3d_s"] = time.perf_counter() - t0
+    paths = {k: sum(p["path"] == k for p in pairs) for k in PAIR_PATHS}
+    odo.open3d_pairs = pairs
+    odo.add(trajectory_row("Open3D RGB-D odometry", stamps, P, gt, dof=6, failures=paths["failed"],
+                           jacobian=o.jacobian, open3d_frames=o.open3d_frames, fallback=o.fallback, paths=paths,
+                           steps=sum(p["steps"] for p in pairs), failed_steps=sum(p["failed_steps"] for p in pairs)),
+            P, np.arange(len(stamps)))
 
 
 def _learned_vo_rows(odo: OdometryRows, pre: Preprocessed, vo_set: VOSet, vo: Path) -> None:

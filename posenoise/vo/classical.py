@@ -217,7 +217,9 @@ class Registration:
 
 def _fpfh_cloud(depth: np.ndarray, intrinsics: tuple[float, float, float, float], voxel_m: float,
                 max_depth_m: float):
-    """A depth frame's points (OpenCV camera axes), voxel-downsampled, with normals and FPFH features."""
+    """A depth frame's points (OpenCV camera axes), voxel-downsampled, with normals turned towards the
+    camera (the side the sensor saw; unoriented normals make FPFH confuse a surface with its flip) and
+    FPFH features."""
     import open3d as o3d
 
     d = np.nan_to_num(np.asarray(depth, dtype=np.float64), nan=0.0)
@@ -227,6 +229,7 @@ def _fpfh_cloud(depth: np.ndarray, intrinsics: tuple[float, float, float, float]
     pts = np.stack([(u - cx) / fx * z, (v - cy) / fy * z, z], axis=1)
     cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts)).voxel_down_sample(voxel_m)
     cloud.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=2 * voxel_m, max_nn=30))
+    cloud.orient_normals_towards_camera_location(np.zeros(3))
     feature = o3d.pipelines.registration.compute_fpfh_feature(
         cloud, o3d.geometry.KDTreeSearchParamHybrid(radius=5 * voxel_m, max_nn=100))
     return cloud, feature
@@ -240,15 +243,16 @@ def fpfh_registration_se3(depth_a: np.ndarray, depth_b: np.ndarray, intrinsics: 
 
     Both frames are back-projected (``intrinsics`` ``(fx, fy, cx, cy)``, OpenCV's convention, depth
     in metres, 0 / NaN invalid, beyond ``max_depth_m`` ignored) and downsampled to ``voxel_m``
-    voxels; FPFH features (radius 5 voxels) are matched mutually and RANSAC fits a rigid motion to
-    three matches at a time (correspondences within 1.5 voxels, edge-length and distance checks);
-    point-to-plane ICP (1 voxel) refines it. It is ``accepted`` when it moves at most
+    voxels; FPFH features (radius 5 voxels, normals towards the camera) are matched mutually and
+    RANSAC fits a rigid motion to three matches at a time (correspondences within 1.5 voxels;
+    edge-length, distance and 30-degree normal checks); point-to-plane ICP (1 voxel) refines it. It is ``accepted`` when it moves at most
     ``max_step_m`` and turns at most ``max_step_deg`` (the gate of :func:`rgbd_odometry_se3`) and
     ICP's fitness is at least ``min_fitness``; otherwise the caller should not use it.
 
     RANSAC draws from Open3D's one process-wide generator, the only one its API offers: it is
-    reseeded with ``seed`` right before each call, so a result depends on its two frames and
-    ``seed`` alone, not on what ran before.
+    reseeded with ``seed`` right before each call. Open3D's RANSAC is still not bit-reproducible
+    (its threads share the generator; isl-org/Open3D#6169, #7475): repeated calls agree to rounding
+    on the shipped frames, but a pair with an ambiguous best match may not.
     """
     import open3d as o3d
 
@@ -266,7 +270,8 @@ def fpfh_registration_se3(depth_a: np.ndarray, depth_b: np.ndarray, intrinsics: 
     o3d.utility.random.seed(int(seed))
     coarse = reg.registration_ransac_based_on_feature_matching(
         source, target, f_source, f_target, True, 1.5 * voxel_m, reg.TransformationEstimationPointToPoint(False), 3,
-        [reg.CorrespondenceCheckerBasedOnEdgeLength(0.9), reg.CorrespondenceCheckerBasedOnDistance(1.5 * voxel_m)],
+        [reg.CorrespondenceCheckerBasedOnEdgeLength(0.9), reg.CorrespondenceCheckerBasedOnDistance(1.5 * voxel_m),
+         reg.CorrespondenceCheckerBasedOnNormal(np.radians(30.0))],
         reg.RANSACConvergenceCriteria(int(ransac_iterations), 0.999))
     fine = reg.registration_icp(source, target, voxel_m, coarse.transformation,
                                 reg.TransformationEstimationPointToPlane(), reg.ICPConvergenceCriteria(max_iteration=50))

@@ -289,3 +289,188 @@ def test_cli_never_overwrites_results(rpy, tmp_path, capsys):
     assert main(args) == 2
     assert "--force" in capsys.readouterr().err
     assert json.loads((out / "results.json").read_text()) == {"keep": True}
+
+
+# ---- Open3D between kept frames: the full-rate chain and its fallback ---------------------------
+
+
+def _small_motions(n, seed=0):
+    """``(n, 4, 4)`` random small camera motions (a few degrees, a few cm)."""
+    from scipy.spatial.transform import Rotation
+
+    rng = np.random.default_rng(seed)
+    M = np.repeat(np.eye(4)[None], n, axis=0)
+    M[:, :3, :3] = Rotation.from_rotvec(rng.normal(0, 0.05, (n, 3))).as_matrix()
+    M[:, :3, 3] = rng.normal(0, 0.02, (n, 3))
+    return M
+
+
+def _span(frames):
+    """A span whose images carry their frame number (the fake odometry reads it back)."""
+    from posenoise.sim2real.fullrate import Span
+
+    idx = np.asarray(frames)
+    return Span(np.broadcast_to(idx[:, None, None, None], (len(idx), 2, 2, 3)).astype(np.uint8),
+                np.zeros((len(idx), 2, 2), np.float32), idx.astype(float))
+
+
+def test_chaining_known_motions_composes_and_labels_each_pair():
+    from posenoise.sim2real.fullrate import PAIR_PATHS, chain_kept_pairs, compose
+    from posenoise.vo.classical import Registration
+
+    unit = _small_motions(12)  # the true motion of frame t+1 in frame t
+    poses = chain(np.eye(4), unit)
+    bad = {(4, 6)}  # this step fails its gate
+
+    def odometry(rgb, depth):
+        f = rgb[:, 0, 0, 0].astype(int)
+        motions = np.stack([se3_inverse(poses[a]) @ poses[b] for a, b in zip(f[:-1], f[1:])])
+        return motions, np.array([(a, b) not in bad for a, b in zip(f[:-1], f[1:])])
+
+    # kept frames 0, 1, 4, 8, 12; frame 5 left out (blurred): 4 -> 6 -> 7 -> 8 bridges it
+    spans = [_span([0, 1]), _span([1, 2, 3, 4]), _span([4, 6, 7, 8]), _span([8, 9, 10, 11, 12])]
+    kept = [0, 1, 4, 8, 12]
+    accepted = Registration(se3_inverse(poses[4]) @ poses[8], 0.8, 0.01, True)
+    motions, pairs = chain_kept_pairs(spans, odometry, lambda a, b: accepted)
+    np.testing.assert_allclose(chain(np.eye(4), motions), poses[kept], atol=1e-12)
+    assert [p["path"] for p in pairs] == ["direct", "chained", "fpfh_ransac", "chained"]
+    assert [p["steps"] for p in pairs] == [1, 3, 3, 4] and [p["failed_steps"] for p in pairs] == [0, 0, 1, 0]
+    assert pairs[2]["registration"] == {"fitness": 0.8, "inlier_rmse": 0.01, "accepted": True}
+    assert (pairs[1]["from"], pairs[1]["to"]) == (1.0, 4.0) and set(p["path"] for p in pairs) <= set(PAIR_PATHS)
+    # a rejected registration (or none): the chain, the failed step as no motion
+    rejected = Registration(np.eye(4), 0.1, 0.05, False)
+    for register in (lambda a, b: rejected, None):
+        motions, pairs = chain_kept_pairs(spans[2:3], odometry, register)
+        assert pairs[0]["path"] == "failed" and ("registration" in pairs[0]) == (register is not None)
+        np.testing.assert_allclose(motions[0], (se3_inverse(poses[6]) @ poses[7]) @ (se3_inverse(poses[7]) @ poses[8]),
+                                   atol=1e-12)
+    # identities compose to the identity; all failed: no motion at all
+    np.testing.assert_array_equal(compose(np.repeat(np.eye(4)[None], 5, axis=0), np.ones(5, bool)), np.eye(4))
+    np.testing.assert_array_equal(compose(unit[:3], np.zeros(3, bool)), np.eye(4))
+
+
+def test_full_rate_spans_chain_every_frame_between_and_bridge_the_dropped_ones(rpy, tmp_path):
+    import shutil
+
+    from posenoise.sim2real.fullrate import chain_kept_pairs, full_rate_spans
+
+    seq = tum.load_sequence(rpy)
+    scores = [tum.laplacian_variance(tum.load_frame(f, seq.camera)[0]) for f in seq.frames[:11]]
+    # blur 75 drops frames 0, 1, 3, 6 and 9 of the first 11 (scores 64 to 74): every 2nd frame keeps 2, 4, 8,
+    # 10; the chain leaves out 3 and 9 (read and scored here) and 6 (dropped by the preprocessing already)
+    blur = 75.0
+    pre = tum.preprocess(seq, every=2, blur=blur, erode=0, max_frames=6)
+    spans = list(full_rate_spans(seq, pre, blur=blur, erode=0, undistort=False, skip_bad=False))
+    assert len(spans) == len(pre.frames) - 1 >= 1
+    stamps = seq.stamps
+    for s, a, b in zip(spans, pre.frames[:-1], pre.frames[1:]):
+        between = range(a.index + 1, b.index)
+        assert s.stamps.tolist() == [stamps[a.index]] + [stamps[i] for i in between if scores[i] >= blur] + \
+            [stamps[b.index]]
+        assert [d["stamp"] for d in s.skipped] == [stamps[i] for i in between if scores[i] < blur]
+        assert all(d["reason"] == "blur" for d in s.skipped)
+    assert [f.index for f in pre.frames] == [2, 4, 8, 10] and sum(len(s.skipped) for s in spans) == 3
+    # chaining the true motion of each step gives the kept frames' GT: identify frames by their pixels
+    pose_of = {tum.load_frame(f, seq.camera)[0].tobytes(): f.pose for f in seq.frames[:11]}
+
+    def true_odometry(rgb, depth):
+        P = np.stack([pose_of[im.tobytes()] for im in rgb])
+        return se3_inverse(P[:-1]) @ P[1:], np.ones(len(P) - 1, bool)
+
+    motions, pairs = chain_kept_pairs(full_rate_spans(seq, pre, blur=blur, erode=0, undistort=False, skip_bad=False),
+                                      true_odometry)
+    np.testing.assert_allclose(chain(pre.poses[0], motions), pre.poses, atol=1e-9)
+    assert [p["steps"] for p in pairs] == [len(s.stamps) - 1 for s in spans]
+    # an unreadable frame between: an error naming it, or (skip_bad) left out of the chain
+    dst = tmp_path / "rgbd_dataset_freiburg1_rpy"
+    shutil.copytree(rpy, dst)
+    seq2 = tum.load_sequence(dst)
+    seq2.frames[1].rgb.write_bytes(seq2.frames[1].rgb.read_bytes()[:1000])
+    pre2 = tum.preprocess(seq2, every=3, blur=0, erode=0, max_frames=2)
+    with pytest.raises(tum.TumError, match=seq2.frames[1].rgb.name):
+        list(full_rate_spans(seq2, pre2, blur=0, erode=0, undistort=False, skip_bad=False))
+    (s,) = full_rate_spans(seq2, pre2, blur=0, erode=0, undistort=False, skip_bad=True)
+    assert s.stamps.tolist() == [stamps[0], stamps[2], stamps[3]]
+    assert s.skipped == ({"stamp": stamps[1], "reason": "unreadable"},)
+
+
+def test_fpfh_registration_recovers_a_wide_baseline_reproducibly(rpy):
+    from posenoise.metrics import rotation_angle
+    from posenoise.vo.classical import OdometryError, fpfh_registration_se3
+
+    pre = tum.preprocess(tum.load_sequence(rpy), every=10, blur=0, max_frames=2)  # frames 0 and 10: 23 degrees
+    intr = (pre.camera.fx, pre.camera.fy, pre.camera.cx, pre.camera.cy)
+    true = se3_inverse(pre.poses[0]) @ pre.poses[1]
+    r = fpfh_registration_se3(pre.depth[0], pre.depth[1], intr, seed=0)
+    err = se3_inverse(true) @ r.motion
+    assert r.accepted and r.fitness > 0.25
+    assert np.degrees(rotation_angle(err[:3, :3])) < 3 and np.linalg.norm(err[:3, 3]) < 0.06  # measured 1.6, 0.04
+    again = fpfh_registration_se3(pre.depth[0], pre.depth[1], intr, seed=0)
+    # RANSAC is reseeded per call, but Open3D's is not bit-reproducible: the same motion to well under a mm
+    np.testing.assert_allclose(again.motion, r.motion, atol=1e-3)
+    assert not fpfh_registration_se3(pre.depth[0], pre.depth[1], intr, max_step_deg=10).accepted  # the gate
+    with pytest.raises(OdometryError, match="voxel"):
+        fpfh_registration_se3(pre.depth[0], pre.depth[1], intr, voxel_m=0.0)
+
+
+def test_cli_reports_the_path_of_each_kept_pair(rpy, tmp_path, capsys):
+    # chained over the full-rate stream: every 3rd frame, 3 steps a pair
+    assert main(["sim2real", "--tum", str(rpy), "--every", "3", "--blur", "0", "--max-frames", "3",
+                 "--out", str(tmp_path / "full")]) == 0
+    out = capsys.readouterr().out
+    assert "Open3D kept pairs: 0 direct, 2 chained, 0 fpfh_ransac, 0 failed (6 odometry steps, 0 failed" in out
+    doc = json.loads((tmp_path / "full" / "results.json").read_text())
+    row = _row(doc, "Open3D RGB-D odometry")
+    assert row["paths"] == {"direct": 0, "chained": 2, "fpfh_ransac": 0, "failed": 0} and row["steps"] == 6
+    assert row["open3d_frames"] == "full" and row["fallback"] == "fpfh" and row["failures"] == 0
+    assert [(p["path"], p["steps"]) for p in doc["open3d_pairs"]] == [("chained", 3), ("chained", 3)]
+    assert doc["open3d_pairs"][1]["from"] == doc["frames"]["stamps"][1]
+    # straight between every 5th frame Open3D fails its gate; the registration takes over
+    assert main(["sim2real", "--tum", str(rpy), "--every", "5", "--blur", "0", "--max-frames", "3",
+                 "--open3d-frames", "kept", "--out", str(tmp_path / "kept")]) == 0
+    assert "0 direct, 0 chained, 2 fpfh_ransac, 0 failed (2 odometry steps, 2 failed" in capsys.readouterr().out
+    doc = json.loads((tmp_path / "kept" / "results.json").read_text())
+    assert all(p["registration"]["accepted"] for p in doc["open3d_pairs"])
+    assert _row(doc, "Open3D RGB-D odometry")["end_rot_err_deg"] < 5  # measured 1.39 (zero motion: 22.7)
+
+
+def test_cli_rejects_bad_open3d_options(rpy, tmp_path, capsys):
+    from posenoise.sim2real.run import Sim2RealOptions, run_sim2real
+
+    base = ["sim2real", "--tum", str(rpy), "--every", "3", "--blur", "0", "--out", str(tmp_path / "o")]
+    for bad in ("0", "-0.01", "nan", "inf"):
+        assert main(base + ["--fpfh-voxel", bad]) == 2
+        err = capsys.readouterr().err
+        assert err.startswith("posenoise: error: --fpfh-voxel the registration's voxel size") and err.count("\n") == 1
+    for flag in ("--open3d-frames", "--fallback"):
+        with pytest.raises(SystemExit) as exc:
+            main(base + [flag, "sideways"])
+        assert exc.value.code == 2 and "invalid choice: 'sideways'" in capsys.readouterr().err
+    for field, value in (("open3d_frames", "sideways"), ("fallback", "icp")):
+        with pytest.raises(Sim2RealError) as exc:
+            run_sim2real(rpy, tmp_path / "o", Sim2RealOptions(every=3, blur=0, **{field: value}))
+        assert exc.value.param == field and "--" not in str(exc.value)
+    assert not (tmp_path / "o").exists()
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("every", [3, 5])
+def test_open3d_every_k_chained_over_the_full_rate_stream(every, run, rpy, data_dir, tmp_path):
+    """The issue's bounds at the paper's kind of subsampling (straight between kept frames Open3D ends
+    27 degrees off at every 3rd frame, 58 at every 5th): within 5 degrees end to end, and a per-kept-
+    frame rotation error at most sqrt(k) times the consecutive row's (k frames chained a pair)."""
+    root = _models(tmp_path / "models")
+    out = tmp_path / "out"
+    assert main(["sim2real", "--tum", str(rpy), "--every", str(every), "--blur", "0", "--out", str(out),
+                 "--vo", str(root / "vo"), "--dvo", str(data_dir / "trajectories" / "freiburg1_rpy-dvo_first100.txt")]) == 0
+    doc = json.loads((out / "results.json").read_text())
+    kept = len(range(0, 30, every))
+    o3d = _row(doc, "Open3D RGB-D odometry")
+    consecutive = _row(run[1], "Open3D RGB-D odometry")
+    assert o3d["paths"] == {"direct": 0, "chained": kept - 1, "fpfh_ransac": 0, "failed": 0}
+    assert o3d["steps"] == every * (kept - 1)
+    assert o3d["end_rot_err_deg"] < 5  # measured 3.92 (every 3), 3.65 (every 5)
+    assert o3d["rpe_rot_deg"] <= np.sqrt(every) * consecutive["rpe_rot_deg"]  # measured 0.671 <= 0.970, 1.230 <= 1.252
+    assert [r["method"] for r in doc["rows"]] == ["Open3D RGB-D odometry", "learned VO (focal)", "learned VO (stretch)",
+                                                  "DVO (shipped estimate)", "zero motion"]
+    assert all(r["frames"] == kept for r in doc["rows"]) and doc["memory"]["observed_cells_GT"] > 1000

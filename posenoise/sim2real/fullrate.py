@@ -27,7 +27,7 @@ from __future__ import annotations
 
 import bisect
 import logging
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any, Callable, Iterable, Iterator
 
 import numpy as np
@@ -73,11 +73,10 @@ class PairMotion:
     steps: int
     failed_steps: int
     registration: Registration | None = None
-    extra: dict[str, Any] = field(default_factory=dict)
 
     def record(self) -> dict[str, Any]:
         """This pair as a ``results.json`` entry."""
-        out: dict[str, Any] = {"path": self.path, "steps": self.steps, "failed_steps": self.failed_steps, **self.extra}
+        out: dict[str, Any] = {"path": self.path, "steps": self.steps, "failed_steps": self.failed_steps}
         if self.registration is not None:
             r = self.registration
             out["registration"] = {"fitness": r.fitness, "inlier_rmse": r.inlier_rmse, "accepted": r.accepted}

@@ -111,3 +111,71 @@ def test_cli_input_size_the_model_cannot_take_exits_2_with_one_line(tmp_path, ca
     err = capsys.readouterr().err.strip()
     assert "(32, 16) is too small for the ResNet-18 backbone" in err and len(err.splitlines()) == 1
     assert not (tmp_path / "m").exists()
+
+
+# --------------------------------------------------------------------------------------------
+# The action-embedding ("unified") model: trains, resumes exactly, loads and evaluates like the others
+# --------------------------------------------------------------------------------------------
+
+class _Crash(Exception):
+    pass
+
+
+def _weights(path):
+    from posenoise.vo.checkpoints import MODEL_FORMAT, load_archive
+
+    return load_archive(path, fmt=MODEL_FORMAT, version=1, what="model")["state_dict"]
+
+
+def test_unified_model_resumes_exactly_and_loads_as_a_vo_set(tmp_path):
+    from posenoise.vo.predict import load_vo_set, predict_deltas
+
+    s = TrainSettings(stage="unified", image_hw=(32, 32), train_pairs=8, val_pairs=4, epochs=2, batch_size=8,
+                      houses=2, seed=1, augment="swap,flip")
+    full = train_stage(s, tmp_path / "a", progress=False)
+    assert set(full.val_mae) == {"forward", "left", "right"}
+    assert {p.name for p in full.models.values()} == {"model.pt"}
+
+    def crash(epoch, step):
+        if epoch == 1 and step == 1:
+            raise _Crash
+
+    with pytest.raises(_Crash):
+        train_stage(s, tmp_path / "b", progress=False, on_step=crash)
+    resumed = train_stage(s, tmp_path / "b", resume=True, progress=False)
+    wa, wb = _weights(tmp_path / "a/unified/model.pt"), _weights(tmp_path / "b/unified/model.pt")
+    assert "action_embed.weight" in wa and wa.keys() == wb.keys()
+    assert all(torch.equal(wa[k], wb[k]) for k in wa)
+    # calibration shifted each action's own offset: three different shifts, one per action
+    import json
+
+    res = {r["model"]: r for r in json.loads((tmp_path / "b/unified/results.json").read_text())["rows"]}
+    shifts = [tuple(res[a]["calibration_offset"]) for a in ("forward", "left", "right")]
+    assert len(set(shifts)) == 3 and all(r["file"] == "model.pt" for r in res.values())
+    vo = load_vo_set(tmp_path / "b")
+    assert sorted(vo.models) == [FWD, LEFT, RIGHT] and vo.input_hw == (32, 32)
+    rng = np.random.default_rng(0)
+    rgb = rng.integers(0, 256, (4, 32, 32, 3), dtype=np.uint8)
+    depth = rng.uniform(0.5, 5, (4, 32, 32)).astype(np.float32)
+    d = predict_deltas(vo, rgb, depth, np.array([1, 2, 3]))
+    # each step is the shared network with its action as the input
+    assert d[0, 1] < -0.05 and d[1, 2] > 0.05 and d[2, 2] < -0.05
+
+
+def test_cli_unified_train_and_eval(tmp_path, capsys):
+    import json
+
+    common = ["--profile", "smoke", "--set", "vo.train_pairs_per_action=8", "--set", "vo.val_pairs_per_action=4",
+              "--quiet"]
+    assert main(["vo", "train", "--action", "unified", *common, "--out", str(tmp_path / "uni")]) == 0
+    assert main(["scenes", "make", "--count", "1", "--seed", "4", "--out", str(tmp_path / "scenes")]) == 0
+    assert main(["tours", "make", "--scenes", str(tmp_path / "scenes"), "--short-count", "0",
+                 "--out", str(tmp_path / "tours")]) == 0
+    assert main(["vo", "eval", "--models", str(tmp_path / "uni"), "--tours", str(tmp_path / "tours"), "--max-steps",
+                 "90", "--no-open3d", "--tta", "--quiet", "--out", str(tmp_path / "ev")]) == 0
+    rows = {r["method"]: r for r in json.loads((tmp_path / "ev/results.json").read_text())["rows"]}
+    assert list(rows) == ["Egomotion (re-trained)", "Egomotion (re-trained) + TTA", "Dead reckoning"]
+    for r in rows.values():
+        assert np.isfinite(r["ate_m"]) and r["left_steps"] >= 40 and r["forward_steps"] > 0
+    assert rows["Egomotion (re-trained)"]["ate_m"] != rows["Egomotion (re-trained) + TTA"]["ate_m"]
+    capsys.readouterr()

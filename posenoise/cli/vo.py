@@ -39,10 +39,14 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         p.add_argument("--scenes", metavar="DIR", help="train on these scenes (default: generated houses, vo.houses)")
 
     p_vtrain = vo_sub.add_parser("train", help="train a stage of the per-action VO models (PointNav-VO recipe)")
-    p_vtrain.add_argument("--action", required=True, choices=("forward", "left", "right", "joint", "all"),
-                          help="stage: forward, left, right, joint (left+right fine-tune), or all four in order")
+    p_vtrain.add_argument("--action", required=True, choices=("forward", "left", "right", "joint", "all", "unified"),
+                          help="stage: forward, left, right, joint (left+right fine-tune), all four in order, or "
+                               "unified (one action-embedding model for every action, beside the per-action ones)")
     pair_args(p_vtrain)
     p_vtrain.add_argument("--pairs", metavar="DIR", help="read the pairs from a 'vo pairs' folder instead of rendering")
+    p_vtrain.add_argument("--workers", type=int, default=0, metavar="N",
+                          help="with --pairs: N DataLoader worker processes read and augment the batches ahead of the "
+                               "model step (default 0: in the main process); the weights do not depend on N")
     p_vtrain.add_argument("--width", choices=("half", "full"), default="half",
                           help="ResNet-18 width: half (PointNav-VO, default) or full")
     p_vtrain.add_argument("--logvar", action="store_true", help="also predict per-axis log-variances (Gaussian NLL)")
@@ -92,6 +96,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p_vbench.add_argument("--seed", type=int, default=0, help="seed of the benchmark houses and pairs (default 0)")
     p_vbench.add_argument("--pair-folder", metavar="DIR",
                           help="read the pairs from this pair folder (vo pairs --out DIR) instead of rendering them")
+    p_vbench.add_argument("--workers", type=int, default=0, metavar="N",
+                          help="with --pair-folder: DataLoader worker processes making the batches (default 0)")
     add_profile_args(p_vbench)
     p_vbench.add_argument("--json", action="store_true", help="print one JSON object")
 
@@ -121,7 +127,7 @@ def _train(args: argparse.Namespace) -> list[StageResult]:
     for stage in stages:  # every stage's settings are checked before any work
         _settings(cfg, stage, args)
     return train_all(lambda st: _settings(cfg, st, args), args.out, stages=stages, resume=args.resume,
-                     force=args.force, progress=not args.quiet)
+                     force=args.force, progress=not args.quiet, workers=args.workers)
 
 
 def _compare(items: list[str]) -> list[tuple[str, str]]:
@@ -178,12 +184,12 @@ def run(args: argparse.Namespace) -> int:
         if args.pairs < 1 or (args.epochs is not None and args.epochs < 1):
             raise PosenoiseError("--pairs and --epochs must be >= 1")
         r = bench_vo(load_profile(args), pairs=args.pairs, epochs=args.epochs, seed=args.seed,
-                     pairs_dir=args.pair_folder)
+                     pairs_dir=args.pair_folder, workers=args.workers)
         if args.json:
             print(json.dumps(r))
         else:
             print(f"{r['image_hw'][0]}x{r['image_hw'][1]}, batch {r['batch_size']}, {r['pairs']} pairs x {r['epochs']} epochs: "
-                  f"{r['source']}: loop {r['loop_sps']:.0f} samples/s (first epoch {r['first_epoch_sps']:.0f}), "
+                  f"{r['source']}{', %d workers' % r['workers'] if r['workers'] else ''}: loop {r['loop_sps']:.0f} samples/s (first epoch {r['first_epoch_sps']:.0f}), "
                   f"model alone {r['model_sps']:.0f} samples/s, ratio {r['ratio']:.2f}")
         return 0
     raise AssertionError(args.vo_command)

@@ -30,14 +30,18 @@ from posenoise.config import Config
 from posenoise.seeding import torch_generator, use_generator
 from posenoise.vo.losses import regression_loss
 from posenoise.vo.model import VOModel
-from posenoise.vo.train import TrainSettings, settings_from_config, stage_datasets, train_epoch
+from posenoise.vo.train import TrainSettings, VOTrainError, settings_from_config, stage_datasets, train_epoch
 
 __all__ = ["bench_vo"]
 
 
 def bench_vo(cfg: Config, *, pairs: int = 512, epochs: int | None = None, seed: int = 0,
-             pairs_dir: str | None = None) -> dict[str, Any]:
-    """Measure ``loop_sps``, ``model_sps`` and their ratio (see the module docstring)."""
+             pairs_dir: str | None = None, workers: int = 0) -> dict[str, Any]:
+    """Measure ``loop_sps``, ``model_sps`` and their ratio (see the module docstring); ``workers``:
+    DataLoader workers making the loop's batches from the pair folder (:func:`posenoise.vo.train.batches`)."""
+    if workers and pairs_dir is None:
+        raise VOTrainError("DataLoader workers read pair folders: give the bench a pair folder to use them",
+                           param="workers")
     settings: TrainSettings = settings_from_config(cfg, "forward", train_pairs=pairs, val_pairs=min(pairs, 64),
                                                    houses=max(cfg.vo.houses, 2), seed=seed,
                                                    epochs=epochs or cfg.vo.epochs, pairs_dir=pairs_dir)
@@ -69,7 +73,7 @@ def bench_vo(cfg: Config, *, pairs: int = 512, epochs: int | None = None, seed: 
     loop_s, model_s = [], []
     for epoch in range(settings.epochs):
         t0 = time.perf_counter()
-        train_epoch(settings, loop_model, loop_opt, data["train"], ["forward"], epoch, False, None)
+        train_epoch(settings, loop_model, loop_opt, data["train"], ["forward"], epoch, False, None, workers)
         loop_s.append(time.perf_counter() - t0)
         t0 = time.perf_counter()
         for xb, tb in batches:
@@ -87,4 +91,4 @@ def bench_vo(cfg: Config, *, pairs: int = 512, epochs: int | None = None, seed: 
             "later_epoch_ratio": sum(model_s[1:]) / sum(later) if later else None,
             "pairs": n_train, "epochs": settings.epochs, "batch_size": b, "image_hw": list(settings.image_hw),
             "source": "pair folder" if pairs_dir else "rendered, frame cache", "setup_s": setup_s,
-            "threads": torch.get_num_threads(), "profile": cfg.profile}
+            "threads": torch.get_num_threads(), "profile": cfg.profile, "workers": workers}

@@ -86,6 +86,7 @@ def model_record(model: VOModel, *, action: str, spec: str, actuation_noise: str
         "input_hw": list(model.input_hw),
         "base_width": int(model.backbone.conv1.out_channels),
         "predict_logvar": bool(model.predict_logvar),
+        "action_embedding": int(model.action_embedding),
         "actuation_noise": actuation_noise,
         "epochs": int(epochs),
         "state_dict": {k: v.detach().cpu().clone() for k, v in model.state_dict().items()},
@@ -103,7 +104,8 @@ def model_from_record(rec: dict[str, Any], path: str | os.PathLike) -> VOModel:
     """Build the model a model-file dict describes and load its weights (eval mode)."""
     try:
         hw = tuple(int(v) for v in rec["input_hw"])
-        model = VOModel(hw, base_width=int(rec["base_width"]), predict_logvar=bool(rec["predict_logvar"]))
+        model = VOModel(hw, base_width=int(rec["base_width"]), predict_logvar=bool(rec["predict_logvar"]),
+                        action_embedding=int(rec.get("action_embedding", 0)))
         model.load_state_dict(rec["state_dict"], strict=True)
     except (KeyError, TypeError, ValueError, RuntimeError) as exc:
         first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__

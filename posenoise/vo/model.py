@@ -57,11 +57,14 @@ __all__ = [
     "compression_channels",
     "VOOutput",
     "VOModel",
+    "ActionBound",
+    "NUM_ACTION_IDS",
     "vo_resnet18_half",
     "vo_resnet18_full",
 ]
 
 IN_CHANNELS = 8  # [rgb_t (3), depth_t (1), rgb_t+1 (3), depth_t+1 (1)]
+NUM_ACTION_IDS = 4  # Habitat's ids 0 stop, 1 move_forward, 2 turn_left, 3 turn_right (an embedding row each)
 MAX_DEPTH_M = DEPTH_NORM_M  # depth is scaled to [0, 1] over 0-10 m: one place, the pair datasets
 AFTER_COMPRESSION_FLAT_SIZE = 2048  # PointNav-VO's flattened feature size
 TOTAL_STRIDE = 32  # conv1 (2) x max-pool (2) x layer2-4 (2 each)
@@ -354,8 +357,15 @@ class VOModel(nn.Module):
         generator: draw every initial weight from this generator (None: torch's global one, as
             ``nn`` layers do). The dropout masks come from the generator set with
             :func:`posenoise.seeding.use_generator`.
+        action_embedding: 0 (default): a model for one action, PointNav-VO's. ``E > 0``: one model
+            for every action, the action an input (ours; Partsey et al. condition one network on
+            the action likewise): a learned ``E``-vector per Habitat action id (:data:`ACTION_IDS`)
+            is appended to the flattened features before the hidden layer, and a learned per-action
+            offset (``action_bias``, the trainer starts it at each action's target mean) is added
+            to the delta, so the shared output layer learns only what varies within an action.
 
-    Shapes: ``forward((B, 8, H, W) float) -> VOOutput(delta (B, 3), logvar (B, 3) | None)``.
+    Shapes: ``forward((B, 8, H, W) float[, action (B,) int]) -> VOOutput(delta (B, 3), logvar (B, 3) | None)``;
+    ``action`` is required with an action embedding and ignored without one.
     """
 
     def __init__(
@@ -372,6 +382,7 @@ class VOModel(nn.Module):
         normalize_inputs: bool = True,
         output_gain: float = OUTPUT_GAIN,
         generator: torch.Generator | None = None,
+        action_embedding: int = 0,
     ) -> None:
         super().__init__()
         with isolated(generator is not None):  # the layers' default draws leave torch's global stream as it was
@@ -396,10 +407,16 @@ class VOModel(nn.Module):
             )
             self.flat_size = c * self.feature_hw[0] * self.feature_hw[1]
             n_out = 6 if self.predict_logvar else 3
+            if isinstance(action_embedding, bool) or not isinstance(action_embedding, int) or action_embedding < 0:
+                raise VOError(f"action_embedding must be an integer >= 0. Got {action_embedding!r}")
+            self.action_embedding = int(action_embedding)
+            if self.action_embedding:
+                self.action_embed = nn.Embedding(NUM_ACTION_IDS, self.action_embedding)
+                self.action_bias = nn.Embedding(NUM_ACTION_IDS, 3)
             self.head = nn.Sequential(
                 nn.Flatten(),
                 Dropout(dropout_p),
-                nn.Linear(self.flat_size, hidden_size),
+                nn.Linear(self.flat_size + self.action_embedding, hidden_size),
                 nn.ReLU(inplace=True),
                 Dropout(dropout_p),
                 nn.Linear(hidden_size, n_out),
@@ -422,6 +439,17 @@ class VOModel(nn.Module):
         nn.init.kaiming_normal_(self.compression[0].weight, mode="fan_out", nonlinearity="relu", generator=generator)
         nn.init.orthogonal_(self.head[-1].weight, gain=self.output_gain, generator=generator)
         nn.init.zeros_(self.head[-1].bias)
+        if self.action_embedding:
+            nn.init.zeros_(self.action_bias.weight)
+
+    def output_offset(self, action: int | None = None) -> Tensor:
+        """The ``(3,)`` parameter view the delta's constant offset lives in (the output bias, or with an
+        action embedding ``action``'s row of ``action_bias``): what bias calibration shifts."""
+        if self.action_embedding:
+            if action is None:
+                raise VOError("a model with an action embedding has one offset per action: pass the action")
+            return self.action_bias.weight[int(action)]
+        return self.head[-1].bias[:3]
 
     @torch.no_grad()
     def set_output_bias(self, delta: "Sequence[float] | Tensor") -> None:
@@ -431,6 +459,12 @@ class VOModel(nn.Module):
             raise VOError(f"the output bias is a finite (dx, dz, dyaw) triple. Got {d.tolist()}")
         self.head[-1].bias[:3] = d
 
+    @torch.no_grad()
+    def set_action_offsets(self, deltas: dict[int, "Sequence[float]"]) -> None:
+        """Start ``action_bias`` at ``{action id: (dx, dz, dyaw)}`` (the trainer: each action's target mean)."""
+        for a, d in deltas.items():
+            self.output_offset(a).copy_(torch.as_tensor(d, dtype=self.action_bias.weight.dtype))
+
     def features(self, x: Tensor) -> Tensor:
         """``(B, 8, H, W)`` -> compressed features ``(B, C, h, w)``."""
         _check_input(x, self.input_hw)
@@ -438,17 +472,26 @@ class VOModel(nn.Module):
             x = self.normalizer(x)
         return self.compression(self.backbone(x))
 
-    def forward(self, x: Tensor) -> VOOutput:
+    def forward(self, x: Tensor, action: Tensor | None = None) -> VOOutput:
         """Predict the delta of each pair.
 
         Args:
             x: ``(B, 8, H, W)`` float input from :func:`make_input` with ``(H, W) == input_hw``.
+            action: ``(B,)`` Habitat action ids; required with an action embedding.
 
         Returns:
             :class:`VOOutput` with ``delta (B, 3)`` ``(dx m, dz m, dyaw rad)`` and ``logvar (B, 3)``
             (or ``None`` without ``predict_logvar``).
         """
-        out = self.head(self.features(x))
+        if not self.action_embedding:
+            out = self.head(self.features(x))
+        else:
+            if action is None or action.shape != (x.shape[0],) or action.is_floating_point():
+                raise VOError(f"a model with an action embedding needs the (B,) action ids of its {x.shape[0]} pairs")
+            a = action.to(torch.int64)
+            f = torch.cat([self.head[0](self.features(x)), self.action_embed(a)], dim=1)
+            out = self.head[1:](f)
+            out = torch.cat([out[:, :3] + self.action_bias(a), out[:, 3:]], dim=1)
         if self.predict_logvar:
             return VOOutput(out[:, :3], out[:, 3:])
         return VOOutput(out, None)
@@ -496,3 +539,24 @@ def vo_resnet18_full(
         predict_logvar=predict_logvar,
         normalize_inputs=normalize_inputs,
     )
+
+
+class ActionBound(nn.Module):
+    """A model with an action embedding, bound to one action: ``forward(x)`` predicts every pair as
+    that action, so it stands where a per-action model stands (prediction, TTA, evaluation)."""
+
+    def __init__(self, model: VOModel, action: int) -> None:
+        super().__init__()
+        if not model.action_embedding:
+            raise VOError("ActionBound binds a model with an action embedding")
+        self.model, self.action = model, int(action)
+
+    @property
+    def input_hw(self) -> tuple[int, int]:
+        return self.model.input_hw
+
+    def output_offset(self) -> Tensor:
+        return self.model.output_offset(self.action)
+
+    def forward(self, x: Tensor) -> VOOutput:
+        return self.model(x, torch.full((x.shape[0],), self.action, dtype=torch.int64))

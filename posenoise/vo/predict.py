@@ -8,7 +8,9 @@ egomotion setting: the agent is given its initial pose and estimates everything 
 A :class:`VOSet` is the three models of one models directory (see :mod:`posenoise.vo.train`):
 ``DIR/forward/model.pt`` and the turns from ``DIR/joint/{left,right}.pt`` when the joint stage
 ran, else ``DIR/left/model.pt`` and ``DIR/right/model.pt``. All three must share the input size
-and action spec.
+and action spec. A directory with no forward model but ``DIR/unified/model.pt`` (the
+action-embedding model) gives that one model, bound to each action
+(:class:`posenoise.vo.model.ActionBound`).
 """
 
 from __future__ import annotations
@@ -27,7 +29,7 @@ from posenoise.datasets.scenes import CAMERA_HEIGHT_M
 from posenoise.geometry import integrate
 from posenoise.vo.checkpoints import VOCheckpointError, load_model
 from posenoise.vo.losses import mirror_frames, mirror_targets, swap_frames, swap_targets
-from posenoise.vo.model import VOModel, make_input
+from posenoise.vo.model import ActionBound, VOModel, make_input
 
 __all__ = ["VOSet", "load_vo_set", "resample_frames", "predict_deltas", "tta_delta", "vo_trajectory"]
 
@@ -87,6 +89,13 @@ def load_vo_set(models_dir: str | os.PathLike, *, tta: bool = False) -> VOSet:
         raise VOCheckpointError(f"{root}: no such directory (train models into it with 'posenoise vo train')", param="models_dir")
     files = model_files(root)
     models, metas = {}, {}
+    unified = root / "unified" / "model.pt"
+    if not files["forward"].is_file() and unified.is_file():  # the action-embedding model, bound per action
+        model, meta = load_model(unified, action="all")
+        files = {name: unified for name in _ACTIONS}
+        models = {aid: ActionBound(model, aid) for aid in _ACTIONS.values()}
+        return VOSet(models, tuple(meta["input_hw"]), meta["spec"], meta.get("actuation_noise"), files,
+                     dict(meta.get("trained_on") or {}), bool(tta))
     for name, path in files.items():
         model, meta = load_model(path, action=name)
         models[_ACTIONS[name]], metas[name] = model, meta

@@ -57,7 +57,7 @@ import torch
 from torch import Tensor
 
 from posenoise.config import Config, seed_stream
-from posenoise.datasets.agent import get_spec
+from posenoise.datasets.agent import Action, get_spec
 from posenoise.datasets.navigation import build_navgrid
 from posenoise.datasets.scenes import CAMERA_HEIGHT_M, Scene
 from posenoise.errors import PosenoiseError
@@ -69,12 +69,19 @@ from posenoise.seeding import torch_generator, use_generator
 from posenoise.vo.checkpoints import STATE_FORMAT, STATE_VERSION, load_archive, load_model, model_record, save_archive
 from posenoise.vo.losses import (gaussian_nll_loss, mirror_pairs, position_consistency_loss, regression_loss,
                                  rotation_consistency_loss, swap_frames, swap_pairs, swap_targets)
-from posenoise.vo.model import VOModel, check_input_hw
+from posenoise.vo.model import ActionBound, VOModel, check_input_hw
 
 __all__ = ["VOTrainError", "STAGES", "AUGMENTATIONS", "parse_augment", "TrainSettings", "settings_from_config",
            "training_scenes", "stage_datasets", "train_stage", "train_all", "StageResult"]
 
 STAGES = ("forward", "left", "right", "joint")
+"""The per-action stages, in order (``--action all``)."""
+UNIFIED = "unified"
+"""The stage of the action-embedding model: one network for every action (:class:`VOModel` with
+``action_embedding``), trained on all three actions' pairs; beside the per-action models, never with
+them (``load_vo_set`` reads a models directory's per-action models when it has them)."""
+ACTION_EMBEDDING_DIM = 16
+ACTION_IDS = {"forward": int(Action.MOVE_FORWARD), "left": int(Action.TURN_LEFT), "right": int(Action.TURN_RIGHT)}
 AUGMENTATIONS = ("swap", "flip")
 """The training augmentations of the single-model stages (module docstring); ``augment`` is a
 comma-separated subset (canonical order: this one), ``"none"`` for neither. The joint stage uses
@@ -138,8 +145,9 @@ class TrainSettings:
     house_stream: str = "vo_houses"
 
     def __post_init__(self) -> None:
-        if self.stage not in STAGES:
-            raise VOTrainError(f"must be one of {', '.join(STAGES)} (or 'all'). Got {self.stage!r}", param="stage")
+        if self.stage not in STAGES + (UNIFIED,):
+            raise VOTrainError(f"must be one of {', '.join(STAGES + (UNIFIED,))} (or 'all'). Got {self.stage!r}",
+                               param="stage")
         get_spec(self.spec)
         for name in ("train_pairs", "val_pairs", "epochs", "batch_size", "houses", "base_width"):
             v = getattr(self, name)
@@ -290,13 +298,18 @@ def _rng(settings: TrainSettings, what: str, epoch: int) -> np.random.Generator:
 # --------------------------------------------------------------------------------------------
 
 
-def _new_model(settings: TrainSettings, target_mean: np.ndarray) -> VOModel:
+def _new_model(settings: TrainSettings, target_mean: np.ndarray | dict[int, np.ndarray]) -> VOModel:
     """A fresh model (seeded per stage) whose output starts at ``target_mean`` (small output gain:
-    :data:`posenoise.vo.model.OUTPUT_GAIN`), so the first steps learn the motion, not the offset."""
+    :data:`posenoise.vo.model.OUTPUT_GAIN`), so the first steps learn the motion, not the offset.
+    For the unified stage ``target_mean`` is per action id (its per-action offsets start there)."""
     init = torch_generator(seed_stream(settings.seed, f"vo_init:{settings.stage}"))
+    unified = settings.stage == UNIFIED
     model = VOModel(settings.image_hw, base_width=settings.base_width, predict_logvar=settings.predict_logvar,
-                    generator=init)
-    model.set_output_bias(target_mean)
+                    generator=init, action_embedding=ACTION_EMBEDDING_DIM if unified else 0)
+    if unified:
+        model.set_action_offsets(target_mean)
+    else:
+        model.set_output_bias(target_mean)
     return model
 
 
@@ -305,8 +318,8 @@ def _targets(ds) -> np.ndarray:
     return np.asarray(ds.pairs.delta if hasattr(ds, "pairs") else ds.delta, dtype=np.float64)
 
 
-def _loss(model: VOModel, x: Tensor, target: Tensor) -> tuple[Tensor, Tensor]:
-    out = model(x)
+def _loss(model: VOModel, x: Tensor, target: Tensor, action: Tensor | None = None) -> tuple[Tensor, Tensor]:
+    out = model(x) if action is None else model(x, action)
     if out.logvar is not None:
         return gaussian_nll_loss(out.delta, out.logvar, target), out.delta
     return regression_loss(out.delta, target), out.delta
@@ -340,8 +353,17 @@ def calibrate_output_bias(model: VOModel, ds, *, batch_size: int = 128) -> list[
         x, t, _ = _batch(ds, np.arange(start, min(start + batch_size, len(ds))))
         total += (t - model(x).delta).double().sum(dim=0)
     shift = total / len(ds)
-    model.head[-1].bias[:3] += shift.to(model.head[-1].bias.dtype)
+    offset = model.output_offset()  # the output bias; a unified model's row of this action
+    offset += shift.to(offset.dtype)
     return shift.tolist()
+
+
+def _evaluated(settings: TrainSettings, models: dict[str, VOModel]) -> list[tuple[str, Any]]:
+    """``(action, model)`` of what a stage is validated (and calibrated) on: its models by name, or the
+    unified model bound to each action."""
+    if settings.stage == UNIFIED:
+        return [(a, ActionBound(models[UNIFIED], ACTION_IDS[a])) for a in STAGE_ACTIONS[UNIFIED]]
+    return list(models.items())
 
 
 # --------------------------------------------------------------------------------------------
@@ -382,7 +404,8 @@ def _joint_models(settings: TrainSettings, models_dir: Path) -> dict[str, VOMode
 
 def train_stage(settings: TrainSettings, models_dir: str | os.PathLike, *, resume: bool = False,
                 force: bool = False, progress: bool = True,
-                on_step: Callable[[int, int], None] | None = None, data_cache: dict | None = None) -> StageResult:
+                on_step: Callable[[int, int], None] | None = None, data_cache: dict | None = None,
+                workers: int = 0) -> StageResult:
     """Train one stage into ``models_dir/<stage>`` (see the module docstring).
 
     Args:
@@ -394,11 +417,22 @@ def train_stage(settings: TrainSettings, models_dir: str | os.PathLike, *, resum
         on_step: called as ``on_step(epoch, step)`` after every optimiser step (tests use it to
             interrupt a run).
         data_cache: shared between stages by :func:`train_all` (see :func:`stage_datasets`).
+        workers: DataLoader worker processes that read and augment the batches ahead of the model
+            step (:func:`batches`); only with a pair folder (``pairs_dir``), else 0. The batches,
+            and so the weights, are the same for any count.
 
     Raises:
         VOTrainError / VOCheckpointError / RunError: see the messages; nothing existing is
             overwritten without ``force`` or ``resume``.
     """
+    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 0:
+        raise VOTrainError(f"workers must be an integer >= 0. Got {workers!r}")
+    if workers and settings.pairs_dir is None:
+        raise VOTrainError("DataLoader workers read pair folders: train from a pair folder (pairs_dir) to use them; "
+                           "rendered pairs keep their frame cache in the main process", param="workers")
+    if settings.pairs_dir is not None and not Path(settings.pairs_dir).is_dir():
+        raise VOTrainError(f"{settings.pairs_dir}: no such pair folder (write one with 'posenoise vo pairs')",
+                           param="pairs_dir")
     root = Path(models_dir)
     out = root / settings.stage
     state = _resume_state(settings, out, resume=resume, force=force)                       # 1. what to continue
@@ -411,13 +445,16 @@ def train_stage(settings: TrainSettings, models_dir: str | os.PathLike, *, resum
     for epoch in range(start.epoch, settings.epochs):                                     # 4. epochs, checkpointed
         te = time.perf_counter()
         if settings.stage == "joint":
-            stats = _joint_epoch(settings, models, optimizer, data["train"], epoch, progress, on_step)
+            stats = _joint_epoch(settings, models, optimizer, data["train"], epoch, progress, on_step, workers)
+        elif settings.stage == UNIFIED:
+            stats = _unified_epoch(settings, models[UNIFIED], optimizer, data["train"], epoch, progress, on_step,
+                                   workers)
         else:
             stats = train_epoch(settings, models[settings.stage], optimizer, data["train"], actions, epoch,
-                                progress, on_step)
-        for name, m in models.items():
+                                progress, on_step, workers)
+        for name, m in _evaluated(settings, models):
             val = evaluate_mae(m, data["val"][name], batch_size=settings.batch_size)
-            history.append(_history_row(settings, epoch + 1, name, stats[name], val, time.perf_counter() - te))
+            history.append(_history_row(settings, epoch + 1, name, stats.get(name), val, time.perf_counter() - te))
         save_archive({"format": STATE_FORMAT, "version": STATE_VERSION, "settings": settings.to_dict(),
                       "epoch": epoch + 1, "models": {n: m.state_dict() for n, m in models.items()},
                       "optimizer": optimizer.state_dict(), "dropout_rng": dropout.get_state(),
@@ -427,11 +464,13 @@ def train_stage(settings: TrainSettings, models_dir: str | os.PathLike, *, resum
     files = {}                                                                            # 6. the models
     for name, m in models.items():
         fname = "model.pt" if settings.stage != "joint" else f"{name}.pt"
-        files[name] = save_archive(model_record(m, action=name, spec=settings.spec,
+        files[name] = save_archive(model_record(m, action="all" if name == UNIFIED else name, spec=settings.spec,
                                                 actuation_noise=settings.actuation_noise, epochs=settings.epochs,
                                                 trained_on=settings.trained_on()),
                                    run.artifact(fname))
     _write_log(run, history)
+    if settings.stage == UNIFIED:  # one file for every action
+        files = {a: files[UNIFIED] for a in STAGE_ACTIONS[UNIFIED]}
     last = {}
     for r in history:  # the last row of each model: after calibration, when it ran
         last[r["model"].removesuffix("+calibrated")] = [r["val_mae_x"], r["val_mae_z"], r["val_mae_yaw"]]
@@ -443,7 +482,7 @@ def train_stage(settings: TrainSettings, models_dir: str | os.PathLike, *, resum
 
 
 STAGE_ACTIONS = {"forward": ["forward"], "left": ["left", "right"], "right": ["right", "left"],
-                 "joint": ["left", "right"]}
+                 "joint": ["left", "right"], UNIFIED: ["forward", "left", "right"]}
 """The pair datasets each stage reads: its own action, plus the other turn for the turn stages (swapped
 into this one by the geometric-invariance augmentation)."""
 
@@ -484,6 +523,9 @@ def _start(settings: TrainSettings, root: Path, data: dict, state: dict | None) 
     """Fresh models, optimiser and generator (the joint stage starts from the turn models), or those
     of ``state``."""
     models = _joint_models(settings, root) if settings.stage == "joint" else {}
+    if settings.stage == UNIFIED:
+        models = {UNIFIED: _new_model(settings, {ACTION_IDS[a]: _targets(data["train"][a]).mean(axis=0)
+                                                 for a in STAGE_ACTIONS[UNIFIED]})}
     if not models:
         models = {settings.stage: _new_model(settings, _targets(data["train"][settings.stage]).mean(axis=0))}
     params = [p for m in models.values() for p in m.parameters()]
@@ -512,8 +554,8 @@ def _history_row(settings: TrainSettings, epoch: int, model: str, stats: dict | 
 def _calibrate(settings: TrainSettings, models: dict, data: dict, history: list[dict]) -> dict:
     """Recalibrate each model's output bias in closed form; adds the val MAE of the models as saved."""
     calibration = {name: calibrate_output_bias(m, data["train"][name], batch_size=settings.batch_size)
-                   for name, m in models.items()}
-    for name, m in models.items():
+                   for name, m in _evaluated(settings, models)}
+    for name, m in _evaluated(settings, models):
         val = evaluate_mae(m, data["val"][name], batch_size=settings.batch_size)
         history.append(_history_row(settings, settings.epochs, f"{name}+calibrated", None, val, 0.0))
     return calibration
@@ -539,8 +581,34 @@ def _mirror_some(x: Tensor, t: Tensor, a: Tensor, which: Tensor) -> tuple[Tensor
     return torch.where(which[:, None, None, None], xm, x), torch.where(which[:, None], tm, t)
 
 
+class _Steps(torch.utils.data.Dataset):
+    """The batches of one epoch as a dataset: item ``k`` is ``make(k)`` (a pure function of the step)."""
+
+    def __init__(self, make: Callable[[int], Any], steps: int) -> None:
+        self.make, self.steps = make, steps
+
+    def __len__(self) -> int:
+        return self.steps
+
+    def __getitem__(self, k: int) -> Any:
+        return self.make(k)
+
+
+def batches(make: Callable[[int], Any], steps: int, workers: int = 0):
+    """``make(0), make(1), ...`` in order: made here when they are needed (``workers = 0``), or by that many
+    DataLoader worker processes ahead of the model step (forked, so ``make`` and the datasets it reads
+    travel without pickling; a pair folder reopens its shards per process). The same batches either way:
+    ``make`` draws nothing at random (the epoch's order and augmentation choices are drawn before)."""
+    if workers == 0:
+        return (make(k) for k in range(steps))
+    import multiprocessing
+
+    return iter(torch.utils.data.DataLoader(_Steps(make, steps), batch_size=None, shuffle=False, num_workers=workers,
+                                            prefetch_factor=2, multiprocessing_context=multiprocessing.get_context("fork")))
+
+
 def train_epoch(settings: TrainSettings, model: VOModel, optimizer, train: dict[str, Any], actions: list[str],
-                  epoch: int, progress: bool, on_step) -> dict[str, dict[str, Any]]:
+                  epoch: int, progress: bool, on_step, workers: int = 0) -> dict[str, dict[str, Any]]:
     """One epoch of a single-model stage: own pairs, plus (turns) the other turn swapped or mirrored."""
     own = train[actions[0]]
     entries = [(0, i) for i in range(len(own))]
@@ -581,8 +649,7 @@ def train_epoch(settings: TrainSettings, model: VOModel, optimizer, train: dict[
                        desc=f"VO {settings.stage} epoch {epoch + 1}/{settings.epochs}")
     # batches are made when needed: a background thread making the next one during the model's step
     # oversubscribed 2 cores (vo bench ratio 0.887-0.949 with it, 0.908-0.939 without)
-    for step in range(steps):
-        x, t = make(step)
+    for step, (x, t) in enumerate(batches(make, steps, workers)):
         loss, pred = _loss(model, x, t)
         total_loss += float(loss.detach()) * x.shape[0]
         total_abs += (pred.detach() - t).abs().sum(dim=0).double()
@@ -592,8 +659,66 @@ def train_epoch(settings: TrainSettings, model: VOModel, optimizer, train: dict[
     return {settings.stage: {"loss": total_loss / seen, "mae": (total_abs / seen).tolist()}}
 
 
+def _unified_epoch(settings: TrainSettings, model: VOModel, optimizer, train: dict[str, Any], epoch: int,
+                   progress: bool, on_step, workers: int = 0) -> dict[str, dict[str, Any]]:
+    """One epoch of the action-embedding model over every action's pairs, the action an input.
+
+    Augmentations (``augment``): ``swap`` swaps each turn pair's observation order with probability
+    1/2 (a swapped left turn is a right turn with the inverse target: the model sees it as one);
+    ``flip`` mirrors each pair with probability 1/2 (left <-> right); both may apply to one pair.
+    Per-action statistics are reported by the action each sample shows after augmentation."""
+    names = STAGE_ACTIONS[UNIFIED]
+    entries = [(k, i) for k, a in enumerate(names) for i in range(len(train[a]))]
+    order = _rng(settings, "order", epoch).permutation(len(entries))
+    augment = settings.augment.split(",")
+    mirror_draw = _rng(settings, "mirror", epoch).random(len(entries)) < 0.5
+    swap_draw = _rng(settings, "swap", epoch).random(len(entries)) < 0.5
+    model.train()
+    sums = {a: {"loss": 0.0, "abs": torch.zeros(3, dtype=torch.float64), "n": 0} for a in names}
+    steps = math.ceil(len(entries) / settings.batch_size)
+
+    def make(step: int) -> tuple[Tensor, Tensor, Tensor]:
+        sel = order[step * settings.batch_size:(step + 1) * settings.batch_size]
+        xs, ts, acts = [], [], []
+        for k, name in enumerate(names):
+            pick = [j for j in sel if entries[j][0] == k]
+            if not pick:
+                continue
+            x, t, a = _batch(train[name], np.array([entries[j][1] for j in pick]))
+            if "swap" in augment and name != "forward":
+                sw = torch.tensor([bool(swap_draw[j]) for j in pick])
+                xs_, ts_, as_ = swap_pairs(x, t, a)
+                x, t = torch.where(sw[:, None, None, None], xs_, x), torch.where(sw[:, None], ts_, t)
+                a = torch.where(sw, as_, a)
+            if "flip" in augment:
+                m = torch.tensor([bool(mirror_draw[j]) for j in pick])
+                xm, tm, am = mirror_pairs(x, t, a)
+                x, t, a = (torch.where(m[:, None, None, None], xm, x), torch.where(m[:, None], tm, t),
+                           torch.where(m, am, a))
+            xs.append(x)
+            ts.append(t)
+            acts.append(a)
+        return torch.cat(xs), torch.cat(ts), torch.cat(acts)
+
+    bar = progress_bar(total=settings.epochs * steps, initial=epoch * steps, enabled=progress, leave=False,
+                       desc=f"VO unified epoch {epoch + 1}/{settings.epochs}")
+    for step, (x, t, a) in enumerate(batches(make, steps, workers)):
+        loss, pred = _loss(model, x, t, a)
+        err = (pred.detach() - t).abs().double()
+        for name in names:
+            sel = a == ACTION_IDS[name]
+            s = sums[name]
+            s["loss"] += float(loss.detach()) * int(sel.sum())
+            s["abs"] += err[sel].sum(dim=0)
+            s["n"] += int(sel.sum())
+        _optimise(optimizer, loss, bar, progress, on_step, epoch, step)
+    bar.close()
+    return {n: {"loss": s["loss"] / max(s["n"], 1), "mae": (s["abs"] / max(s["n"], 1)).tolist()}
+            for n, s in sums.items()}
+
+
 def _joint_epoch(settings: TrainSettings, models: dict[str, VOModel], optimizer, train: dict[str, Any], epoch: int,
-                 progress: bool, on_step) -> dict[str, dict[str, Any]]:
+                 progress: bool, on_step, workers: int = 0) -> dict[str, dict[str, Any]]:
     """One epoch of the joint left/right fine-tune with the consistency losses."""
     left, right = train["left"], train["right"]
     order_l = _rng(settings, "order_left", epoch).permutation(len(left))
@@ -614,10 +739,9 @@ def _joint_epoch(settings: TrainSettings, models: dict[str, VOModel], optimizer,
 
     bar = progress_bar(total=settings.epochs * steps, initial=epoch * steps, enabled=progress, leave=False,
                        desc=f"VO joint epoch {epoch + 1}/{settings.epochs}")
-    for step in range(steps):
-        batches = make(step)
+    for step, made in enumerate(batches(make, steps, workers)):
         loss = torch.zeros(())
-        for (name, other, _, _), b in zip(plan, batches):
+        for (name, other, _, _), b in zip(plan, made):
             if b is None:
                 continue
             x, t = b
@@ -637,8 +761,8 @@ def _joint_epoch(settings: TrainSettings, models: dict[str, VOModel], optimizer,
 
 def train_all(settings_for: Callable[[str], TrainSettings], models_dir: str | os.PathLike, *,
               stages: Sequence[str] = STAGES, resume: bool = False, force: bool = False,
-              progress: bool = True) -> list[StageResult]:
-    """Run ``stages`` in order into one models directory (``--action all``).
+              progress: bool = True, workers: int = 0) -> list[StageResult]:
+    """Run ``stages`` in order into one models directory (``--action all``); ``workers``: see :func:`train_stage`.
 
     With ``resume``, finished stages (``results.json`` present) are skipped and an interrupted one
     continues from its ``train_state.pt``.
@@ -651,7 +775,7 @@ def train_all(settings_for: Callable[[str], TrainSettings], models_dir: str | os
         if resume and (out / "results.json").is_file():
             continue
         results.append(train_stage(settings, models_dir, resume=resume and (out / "train_state.pt").is_file(),
-                                   force=force, progress=progress, data_cache=cache))
+                                   force=force, progress=progress, data_cache=cache, workers=workers))
     return results
 
 

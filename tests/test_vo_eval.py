@@ -173,6 +173,7 @@ def test_cli_eval_end_to_end(tmp_path, capsys):
                           "Open3D RGB-D odometry"]
     assert rows["Egomotion (re-trained)"] == {**rows["other"], "method": "Egomotion (re-trained)",
                                               "paper_rmse_x": 1.448, "paper_rmse_z": 1.346}
+    assert rows["other"]["seeds"] == 1 and rows["other"]["rmse_x_std"] == 0.0
     assert rows["Egomotion (pre-trained)"]["trained_spec"] == "pointnav"
     for r in rows.values():
         assert r["tours"] == 1 and r["steps_max"] == 40
@@ -196,6 +197,31 @@ def test_cli_eval_end_to_end(tmp_path, capsys):
     noisy = {r["method"]: r for r in json.loads((tmp_path / "evn/results.json").read_text())["rows"]}
     assert "Open3D RGB-D odometry" not in noisy
     assert noisy["Dead reckoning"]["ate_m"] > rows["Dead reckoning"]["ate_m"]
+    # seeds of one recipe: one row over them (mean, std, every seed's own metrics), and a crop beside
+    _models(tmp_path / "re2", spec="emqa", seed=5)
+    assert main(["vo", "eval", "--models", f"{tmp_path / 're'},{tmp_path / 're2'}", "--tours", str(tmp_path / "tours"),
+                 "--max-steps", "60", "--crop", "45", "--no-open3d", "--quiet", "--out", str(tmp_path / "evs")]) == 0
+    seeds = {r["method"]: r for r in json.loads((tmp_path / "evs/results.json").read_text())["rows"]}
+    re2 = seeds["Egomotion (re-trained)"]
+    per = [p["rmse_x"] for p in re2["per_seed"]]
+    assert re2["seeds"] == 2 and re2["rmse_x"] == pytest.approx(np.mean(per))
+    assert re2["rmse_x_std"] == pytest.approx(np.std(per, ddof=1)) and re2["rmse_x_std"] > 0
+    assert re2["crop"]["seeds"] == 2 and re2["crop"]["ate_m"] == pytest.approx(
+        np.mean([p["crop"]["ate_m"] for p in re2["per_seed"]]))
+    # the crop is the tours cut to their first 45 steps: the rows of an evaluation at --max-steps 45
+    assert main(["vo", "eval", "--models", f"{tmp_path / 're'},{tmp_path / 're2'}", "--tours", str(tmp_path / "tours"),
+                 "--max-steps", "45", "--no-open3d", "--quiet", "--out", str(tmp_path / "ev45")]) == 0
+    short = {r["method"]: r for r in json.loads((tmp_path / "ev45/results.json").read_text())["rows"]}
+    for name in ("Egomotion (re-trained)", "Dead reckoning"):
+        for key in ("rmse_x", "rmse_z", "ate_m", "step_rot_mae_rad", "step_trans_mae_m"):
+            # learned rows: the same float32 deltas up to the rounding of other batch compositions
+            rel = 1e-6 if name.startswith("Egomotion") else 1e-12
+            assert seeds[name]["crop"][key] == pytest.approx(short[name][key], rel=rel, abs=1e-15), (name, key)
+    assert "seeds" not in seeds["Dead reckoning"]
+    crop_csv = list(_csv.DictReader((tmp_path / "evs/table_crop.csv").open()))
+    assert float(crop_csv[0]["ate_m"]) == pytest.approx(re2["crop"]["ate_m"])
+    assert float(crop_csv[0]["ate_m_std"]) == pytest.approx(re2["crop"]["ate_m_std"])
+    assert "$\\pm$" in (tmp_path / "evs/table.tex").read_text()
     # an existing result is not overwritten
     before = (tmp_path / "ev/results.json").read_bytes()
     assert main(args + ["--out", str(tmp_path / "ev")]) == 2

@@ -70,11 +70,13 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p_vpairs.add_argument("--quiet", action="store_true", help="no progress bars")
 
     p_veval = vo_sub.add_parser("eval", help="EMQA Table 2 egomotion rows: VO integrated along tours, with baselines")
-    p_veval.add_argument("--models", required=True, metavar="DIR", help="models directory of the re-trained VO (emqa spec)")
-    p_veval.add_argument("--models-pretrained", metavar="DIR",
-                         help="models directory of the 'pre-trained' VO (trained on the pointnav spec)")
-    p_veval.add_argument("--compare", action="append", default=[], metavar="LABEL=DIR",
-                         help="another models directory to evaluate, as a row LABEL (repeatable)")
+    p_veval.add_argument("--models", required=True, metavar="DIR[,DIR...]",
+                         help="models directory of the re-trained VO (emqa spec); several, comma-separated: the same "
+                              "recipe's seeds, one row of mean +- std")
+    p_veval.add_argument("--models-pretrained", metavar="DIR[,DIR...]",
+                         help="models directory (or seeds) of the 'pre-trained' VO (pointnav spec or --setup challenge2020)")
+    p_veval.add_argument("--compare", action="append", default=[], metavar="LABEL=DIR[,DIR...]",
+                         help="another models directory (or seeds) to evaluate, as a row LABEL (repeatable)")
     p_veval.add_argument("--tours", required=True, metavar="DIR", help="a 'tours make' directory")
     p_veval.add_argument("--scenes", metavar="DIR", help="the scenes of --tours (default: as recorded in its config.yaml)")
     p_veval.add_argument("--actuation-noise", metavar="[ROBOT/]CONTROLLER[:MULT]",
@@ -82,6 +84,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p_veval.add_argument("--seed", type=int, default=0, help="seed of the actuation noise (default 0)")
     p_veval.add_argument("--max-tours", type=int, help="evaluate the first N tours only")
     p_veval.add_argument("--max-steps", type=int, help="crop each tour to its first N steps")
+    p_veval.add_argument("--crop", type=int, metavar="N",
+                         help="also score every row on each tour's first N steps (table_crop.csv; e.g. 233, SMNet's "
+                              "mean tour length)")
     p_veval.add_argument("--no-open3d", action="store_true", help="skip the Open3D RGB-D odometry baseline")
     p_veval.add_argument("--tta", action="store_true",
                          help="add a '<label> + TTA' row per model set: test-time augmentation (the mean of the "
@@ -130,14 +135,44 @@ def _train(args: argparse.Namespace) -> list[StageResult]:
                      force=args.force, progress=not args.quiet, workers=args.workers)
 
 
-def _compare(items: list[str]) -> list[tuple[str, str]]:
+def _dirs(text: str) -> list[str]:
+    dirs = [d.strip() for d in text.split(",") if d.strip()]
+    if not dirs:
+        raise PosenoiseError(f"expected DIR[,DIR...]. Got {text!r}")
+    return dirs
+
+
+def _compare(items: list[str]) -> list[tuple[str, list[str]]]:
     out = []
     for item in items:
         label, sep, path = item.partition("=")
         if not sep or not label.strip() or not path.strip():
-            raise PosenoiseError(f"--compare takes LABEL=DIR. Got {item!r}")
-        out.append((label.strip(), path.strip()))
+            raise PosenoiseError(f"--compare takes LABEL=DIR[,DIR...]. Got {item!r}")
+        out.append((label.strip(), _dirs(path)))
     return out
+
+
+def _pm(r: dict, key: str, scale: float = 1.0, digits: int = 3) -> str:
+    v = r.get(key)
+    if v is None:
+        return "-"
+    sd = r.get(f"{key}_std")
+    return f"{v * scale:.{digits}f}" + (f"+-{sd * scale:.{digits}f}" if sd is not None and r.get("seeds", 1) > 1 else "")
+
+
+def _print_table(rows: list[dict], title: str) -> None:
+    """The evaluation's rows as text: mean +- std for rows over several seeds."""
+    print(f"{title}:")
+    print(f"  {'method':<34} {'rmse_x':>13} {'rmse_z':>13} {'heading d':>9} {'ATE':>13} {'drift %':>8} {'step cm':>12} "
+          f"{'step deg':>12}  {'fwd cm/deg':>12} {'left cm/deg':>12} {'right cm/deg':>12}  paper x/z")
+    for r in rows:
+        paper = f"{r['paper_rmse_x']:.3f}/{r['paper_rmse_z']:.3f}" if "paper_rmse_x" in r else "-"
+        per = " ".join(("-" if not r.get(f"{a}_steps") else f"{r[f'{a}_trans_cm']:.2f}/{r[f'{a}_rot_deg']:.2f}")
+                       .rjust(12) for a in ("forward", "left", "right"))
+        print(f"  {r['method']:<34} {_pm(r, 'rmse_x'):>13} {_pm(r, 'rmse_z'):>13} "
+              f"{_pm(r, 'rmse_heading', math.degrees(1), 1):>9} {_pm(r, 'ate_m'):>13} {_pm(r, 'drift_pct', 1, 1):>8} "
+              f"{_pm(r, 'step_trans_mae_m', 100, 2):>12} {_pm(r, 'step_rot_mae_rad', math.degrees(1), 2):>12}  "
+              f"{per}  {paper}")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -159,25 +194,20 @@ def run(args: argparse.Namespace) -> int:
         print(f"pair folders in {args.out}")
         return 0
     if args.vo_command == "eval":
-        rows = evaluate_vo(args.out, models=args.models, tours_dir=args.tours, scenes_dir=args.scenes,
-                           pretrained=args.models_pretrained, compare=_compare(args.compare),
+        rows = evaluate_vo(args.out, models=_dirs(args.models), tours_dir=args.tours, scenes_dir=args.scenes,
+                           pretrained=None if args.models_pretrained is None else _dirs(args.models_pretrained),
+                           compare=_compare(args.compare), crop_steps=args.crop,
                            actuation_noise=optional_noise(args.actuation_noise),
                            seed=args.seed, max_tours=args.max_tours, max_steps=args.max_steps,
                            open3d=not args.no_open3d, tta=args.tta, force=args.force, progress=not args.quiet)
         r0 = rows[0]
         print(f"{r0['tours']} tours, {r0['steps_mean']:.0f} steps ({r0['steps_min']}-{r0['steps_max']}), "
               f"{r0['path_m_mean']:.1f} m on average; actuation noise: {r0['actuation_noise'] or 'none'}")
-        print(f"{'method':<28} {'rmse_x':>8} {'rmse_z':>8} {'heading':>8} {'ATE':>8} {'drift':>7} {'step_t':>8} "
-              f"{'step_r':>8}  {'fwd':>14} {'left':>14} {'right':>14}  paper x/z")
-        for r in rows:
-            paper = f"{r['paper_rmse_x']:.3f}/{r['paper_rmse_z']:.3f}" if "paper_rmse_x" in r else "-"
-            per = " ".join(("-" if r[f"{a}_steps"] == 0 else f"{r[f'{a}_trans_cm']:.2f}cm/{r[f'{a}_rot_deg']:.2f}d")
-                           .rjust(14) for a in ("forward", "left", "right"))
-            drift = "-" if r["drift_pct"] is None else f"{r['drift_pct']:.1f}%"
-            print(f"{r['method']:<28} {r['rmse_x']:>8.3f} {r['rmse_z']:>8.3f} {math.degrees(r['rmse_heading']):>7.1f}d "
-                  f"{r['ate_m']:>8.3f} {drift:>7} {r['step_trans_mae_m'] * 100:>6.2f}cm "
-                  f"{math.degrees(r['step_rot_mae_rad']):>7.2f}d  {per}  {paper}")
-        print(f"results in {args.out}/results.json, the table in {args.out}/table.csv and table.tex, "
+        _print_table(rows, "full tours" if args.crop is None else "full length")
+        if args.crop is not None:
+            _print_table([{"method": r["method"], **r["crop"]} for r in rows], f"first {args.crop} steps")
+        print(f"results in {args.out}/results.json, the table in {args.out}/table.csv and table.tex"
+              f"{' (and table_crop.*)' if args.crop is not None else ''}, "
               f"trajectories in {args.out}/trajectories.png")
         return 0
     if args.vo_command == "bench":

@@ -121,57 +121,102 @@ def _tex(text: str) -> str:
     return text
 
 
+def _several_seeds(rows: Sequence[dict[str, Any]], line: list[Any]) -> bool:
+    """Whether the row of ``line`` is a row over more than one seed (its cells then read mean +- std)."""
+    return any(r.get("method") == line[0] and r.get("seeds", 1) > 1 for r in rows)
+
+
 def latex_table(rows: Sequence[dict[str, Any]], *, digits: int = 3) -> str:
     """``table.tex``: a booktabs ``tabular`` of :func:`table_lines` (numbers to ``digits`` decimals; ``--``
-    for a value a row does not have)."""
+    for a value a row does not have; ``mean $\\pm$ std`` for a row over several seeds)."""
     heads = [_tex(h) for _, h, _ in TABLE_COLUMNS]
     body = []
-    for line in table_lines(rows):
-        cells = [_tex(str(line[0]))] + ["--" if v is None or not np.isfinite(v) else f"{v:.{digits}f}"
-                                        for v in line[1:]]
+    keys = [k for k, _, _ in TABLE_COLUMNS]
+    stds = table_lines([{k: r.get(f"{k}_std") for k in keys} for r in rows])
+    for line, sd in zip(table_lines(rows), stds):
+        cells = [_tex(str(line[0]))] + [
+            "--" if v is None or not np.isfinite(v) else
+            f"{v:.{digits}f}" + ("" if e is None or not _several_seeds(rows, line) else f" $\\pm$ {e:.{digits}f}")
+            for v, e in zip(line[1:], sd[1:])]
         body.append(" & ".join(cells) + r" \\")
     return "\n".join([r"\begin{tabular}{l" + "r" * (len(heads) - 1) + "}", r"\toprule", " & ".join(heads) + r" \\",
                       r"\midrule", *body, r"\bottomrule", r"\end{tabular}"]) + "\n"
 
 
-def evaluate_vo(out: str | os.PathLike, *, models: str | os.PathLike, tours_dir: str | os.PathLike,
-                scenes_dir: str | os.PathLike | None = None, pretrained: str | os.PathLike | None = None,
-                compare: Sequence[tuple[str, str | os.PathLike]] = (), actuation_noise: LoCoBotNoise | None = None,
+def _seed_row(per_seed: list[dict[str, Any]]) -> dict[str, Any]:
+    """A trained row over its seeds: each number the mean over seeds, ``<key>_std`` its standard
+    deviation (ddof 1; 0 for one seed), ``seeds`` the count and ``per_seed`` every seed's metrics."""
+    row: dict[str, Any] = {}
+    for k, v in per_seed[0].items():
+        vals = [p[k] for p in per_seed]
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or any(x is None for x in vals):
+            row[k] = v if all(x == v for x in vals) else None
+            continue
+        a = np.asarray(vals, dtype=np.float64)
+        row[k] = float(a.mean()) if not isinstance(v, int) or not np.all(a == a[0]) else v
+        if not isinstance(v, int):
+            row[f"{k}_std"] = float(a.std(ddof=1)) if a.size > 1 else 0.0
+    row["seeds"] = len(per_seed)
+    row["per_seed"] = per_seed
+    return row
+
+
+def _as_dirs(value) -> list:
+    return [value] if isinstance(value, (str, os.PathLike)) else list(value)
+
+
+def evaluate_vo(out: str | os.PathLike, *, models, tours_dir: str | os.PathLike,
+                scenes_dir: str | os.PathLike | None = None, pretrained=None,
+                compare: Sequence[tuple[str, Any]] = (), actuation_noise: LoCoBotNoise | None = None,
                 seed: int = 0,
-                max_tours: int | None = None, max_steps: int | None = None, open3d: bool = True,
-                hfov_deg: float = 90.0, tta: bool = False, force: bool = False,
+                max_tours: int | None = None, max_steps: int | None = None, crop_steps: int | None = None,
+                open3d: bool = True, hfov_deg: float = 90.0, tta: bool = False, force: bool = False,
                 progress: bool = True) -> list[dict[str, Any]]:
     """Run the evaluation of the module docstring into ``out``; returns the result rows.
 
-    ``compare``: more ``(row label, models directory)`` pairs; ``actuation_noise``: drive the tours
-    open loop with it (None: the GT tours); ``tta``: add a row ``<label> + TTA`` per model set,
-    the same models with test-time augmentation (:func:`posenoise.vo.predict.tta_delta`)."""
-    sets: list[tuple[str, VOSet]] = [("Egomotion (re-trained)", load_vo_set(models))]
+    ``models``, ``pretrained`` and each ``compare`` entry's second element are a models directory or
+    a list of them: the same recipe trained with different seeds, one row with the mean and spread
+    over them (:func:`_seed_row`). ``compare``: more ``(row label, models)`` pairs;
+    ``actuation_noise``: drive the tours open loop with it (None: the GT tours); ``tta``: add a row
+    ``<label> + TTA`` per model set, the same models with test-time augmentation
+    (:func:`posenoise.vo.predict.tta_delta`); ``crop_steps``: also score every row on the first
+    ``crop_steps`` steps of each tour (the same integration, cut: ``row["crop"]``, ``table_crop.csv``)."""
+    groups: list[tuple[str, list[VOSet]]] = [("Egomotion (re-trained)", [load_vo_set(d) for d in _as_dirs(models)])]
     if pretrained is not None:
-        sets.append(("Egomotion (pre-trained)", load_vo_set(pretrained)))
+        groups.append(("Egomotion (pre-trained)", [load_vo_set(d) for d in _as_dirs(pretrained)]))
     for label, path in compare:
-        sets.append((label, load_vo_set(path)))
+        groups.append((label, [load_vo_set(d) for d in _as_dirs(path)]))
     if tta:
-        sets += [(f"{label} + TTA", dataclasses.replace(s, tta=True)) for label, s in sets]
+        groups += [(f"{label} + TTA", [dataclasses.replace(s, tta=True) for s in ss]) for label, ss in groups]
+    for label, ss in groups:
+        if not ss:
+            raise VOTrainError(f"row {label!r} has no models directory")
+        if len({s.input_hw for s in ss}) > 1 or len({s.hfov_deg for s in ss}) > 1:
+            raise VOTrainError(f"row {label!r}: its models directories differ in input size or camera "
+                               f"({', '.join(str(s.files['forward'].parent.parent) for s in ss)})")
     noise = actuation_noise
     noise_text = None if noise is None else str(noise)
-    if max_tours is not None and max_tours < 1 or max_steps is not None and max_steps < 1:
-        raise VOTrainError("`max_tours` and `max_steps` must be >= 1")
-    run = open_run(out, experiment="vo_eval", force=force, models={k: v.describe() for k, v in sets},
+    if any(v is not None and v < 1 for v in (max_tours, max_steps, crop_steps)):
+        raise VOTrainError("`max_tours`, `max_steps` and `crop_steps` must be >= 1")
+    run = open_run(out, experiment="vo_eval", force=force,
+                   models={k: [s.describe() for s in ss] for k, ss in groups},
                    tours=str(Path(tours_dir).resolve()), actuation_noise=noise_text, seed=seed,
-                   max_tours=max_tours, max_steps=max_steps, open3d=open3d, hfov_deg=hfov_deg, tta=tta)
+                   max_tours=max_tours, max_steps=max_steps, crop_steps=crop_steps, open3d=open3d,
+                   hfov_deg=hfov_deg, tta=tta)
     ts = load_tour_set(tours_dir, scenes_dir=scenes_dir)
     tours = ts.tours[:max_tours] if max_tours else ts.tours
     rngs = [np.random.default_rng(s) for s in seed_stream(seed, "noise").spawn(len(tours))]
-    names = [label for label, _ in sets] + ["Dead reckoning"] + (["Open3D RGB-D odometry"] if open3d else [])
+    learned = [(label, j) for label, ss in groups for j in range(len(ss))]
+    names = [label for label, _ in groups] + ["Dead reckoning"] + (["Open3D RGB-D odometry"] if open3d else [])
     truths: list[np.ndarray] = []
     step_actions: list[np.ndarray] = []
-    est: dict[str, list[np.ndarray]] = {n: [] for n in names}
+    est: dict[Any, list[np.ndarray]] = {key: [] for key in learned + names[len(groups):]}
     o3d_fail, o3d_pairs, lengths = 0, 0, []
     # frames per render size: a set trained on this camera sees frames rendered at its input size;
     # a set of another camera (the challenge2020 set-up) sees this camera's frames, rendered square
     # at its larger input side and resized to its input (predict.resample_frames)
-    views = {label: (s.input_hw if s.same_camera(hfov_deg) else (max(s.input_hw),) * 2) for label, s in sets}
+    views = {label: (ss[0].input_hw if ss[0].same_camera(hfov_deg) else (max(ss[0].input_hw),) * 2)
+             for label, ss in groups}
     hws = sorted(set(views.values()))
     for k, tour in enumerate(progress_bar(tours, desc="tours", enabled=progress)):
         if max_steps is not None and tour.num_steps > max_steps:
@@ -188,45 +233,83 @@ def evaluate_vo(out: str | os.PathLike, *, models: str | os.PathLike, tours_dir:
             r = Renderer(ts.scenes[k], Camera(hw[1], hw[0], hfov_deg))
             obs = [r.render(p) for p in truth]
             frames[hw] = (np.stack([o.rgb for o in obs]), np.stack([o.depth for o in obs]))
-        for label, s in sets:
-            rgb, depth = resample_frames(*frames[views[label]], s.input_hw)
-            est[label].append(vo_trajectory(s, rgb, depth, tour.actions, truth[0]))
+        for label, ss in groups:
+            rgb, depth = resample_frames(*frames[views[label]], ss[0].input_hw)
+            for j, s in enumerate(ss):
+                est[(label, j)].append(vo_trajectory(s, rgb, depth, tour.actions, truth[0]))
         est["Dead reckoning"].append(commanded_trajectory(tour.actions, tour.spec, truth[0]))
         if open3d:
-            hw = views[sets[0][0]]
+            hw = views[groups[0][0]]
             res = rgbd_odometry_deltas(*frames[hw], tour.actions, Camera(hw[1], hw[0], hfov_deg), tour.spec)
             est["Open3D RGB-D odometry"].append(integrate(res.deltas, start=truth[0]))
             o3d_fail += res.failures
             o3d_pairs += tour.num_steps
+
+    def cut(poses: list[np.ndarray]) -> list[np.ndarray]:
+        return [p[:crop_steps + 1] for p in poses]
+
+    def metrics(estimates: list[np.ndarray]) -> dict[str, Any]:
+        m = trajectory_metrics(truths, estimates, step_actions)
+        if crop_steps is not None:
+            m["crop"] = trajectory_metrics(cut(truths), cut(estimates), [a[:crop_steps] for a in step_actions])
+        return m
+
     rows = []
     steps = np.array([n for n, _ in lengths])
     metres = np.array([m for _, m in lengths])
     for name in names:
-        row = {"method": name, **trajectory_metrics(truths, est[name], step_actions), "tours": len(truths),
+        group = dict(groups).get(name)
+        if group is not None:
+            per_seed = [{"models": str(s.files["forward"].parent.parent), **metrics(est[(name, j)])}
+                        for j, s in enumerate(group)]
+            body = _seed_row([{k: v for k, v in p.items() if k not in ("models", "crop")} for p in per_seed])
+            body["per_seed"] = per_seed
+            if crop_steps is not None:
+                crop = _seed_row([p["crop"] for p in per_seed])
+                crop.pop("per_seed")
+                body["crop"] = crop
+        else:
+            body = metrics(est[name])
+        row = {"method": name, **body, "tours": len(truths),
                "steps_mean": float(steps.mean()), "steps_min": int(steps.min()), "steps_max": int(steps.max()),
                "path_m_mean": float(metres.mean()), "actuation_noise": noise_text}
+        if crop_steps is not None:
+            row["crop_steps"] = crop_steps
         if name in PAPER_EGOMOTION:
             row.update({f"paper_{k}": v for k, v in PAPER_EGOMOTION[name].items()})
         if name == "Open3D RGB-D odometry":
             row["failed_pairs"] = o3d_fail
             row["pairs"] = o3d_pairs
-        for label, s in sets:
-            if label == name:
-                row["trained_spec"] = s.spec
-                row["trained_actuation_noise"] = s.actuation_noise
-                row["input_hw"] = list(s.input_hw)
-                row["trained_on"] = s.trained_on
-                v = views[label]
-                row["frames"] = (f"rendered at {v[1]}x{v[0]} (W x H), {hfov_deg:g} deg" + (
-                    "" if v == s.input_hw else f", resized to the models' {s.input_hw[1]}x{s.input_hw[0]} "
-                                               f"({s.hfov_deg:g} deg camera)"))
+        if group is not None:
+            s = group[0]
+            row["trained_spec"] = s.spec
+            row["trained_actuation_noise"] = s.actuation_noise
+            row["input_hw"] = list(s.input_hw)
+            row["trained_on"] = s.trained_on
+            v = views[name]
+            row["frames"] = (f"rendered at {v[1]}x{v[0]} (W x H), {hfov_deg:g} deg" + (
+                "" if v == s.input_hw else f", resized to the models' {s.input_hw[1]}x{s.input_hw[0]} "
+                                           f"({s.hfov_deg:g} deg camera)"))
         rows.append(row)
-    run.write_bytes("trajectories.png", _plot(tours, ts, truths, est, names))
-    run.write_csv("table.csv", [k for k, _, _ in TABLE_COLUMNS],
-                  [["" if v is None else v for v in line] for line in table_lines(rows)])
-    run.write_text("table.tex", latex_table(rows))
+    shown = {n: est[(n, 0)] if (n, 0) in est else est[n] for n in names}  # the first seed's, in the figure
+    run.write_bytes("trajectories.png", _plot(tours, ts, truths, shown, names))
+    _write_tables(run, "table", rows)
+    if crop_steps is not None:
+        _write_tables(run, "table_crop", [{"method": r["method"], **r["crop"]} for r in rows])
     run.write_results(rows, paper=PAPER_EGOMOTION, spec=get_spec(tours[0].spec).name)
     return rows
+
+
+def _write_tables(run, stem: str, rows: list[dict[str, Any]]) -> None:
+    """``<stem>.csv`` (each column, then its ``_std`` over seeds where a row has one) and ``<stem>.tex``."""
+    keys = [k for k, _, _ in TABLE_COLUMNS]
+    header = keys[:1] + [c for k in keys[1:] for c in (k, f"{k}_std")]
+    lines = []
+    for r, line in zip(rows, table_lines(rows)):
+        stds = table_lines([{k: r.get(f"{k}_std") for k in keys}])[0]
+        lines.append([line[0]] + [c for v, sd in zip(line[1:], stds[1:]) for c in (v, sd)])
+    run.write_csv(f"{stem}.csv", header, [["" if v is None else v for v in line] for line in lines])
+    run.write_text(f"{stem}.tex", latex_table(rows))
 
 
 def _plot(tours, ts, truths, est, names) -> bytes:

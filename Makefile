@@ -49,18 +49,16 @@ demo: $(STAMP)
 	$(VENV)/bin/posenoise vo bench --profile quick --pairs 256
 	$(VENV)/bin/posenoise memory bench --size 128 --cells 250 --features 64 --memory-dim 256
 
-# The README's VO table (quick profile, about an hour on 2 cores): VO models trained on the emqa spec,
-# on the pointnav spec (the "pre-trained" models of EMQA's Table 2) and on emqa pairs driven with ILQR 1x
-# actuation noise; evaluated on the tours of 10 houses, noiseless and driven with that noise.
+# The VO study (quick profile, resumable; several hours on 2 cores, docs/vo.md): EMQA Table 2's egomotion
+# rows over VO_SEEDS training seeds (re-trained under EMQA's protocol, ILQR 1x and Proportional 0.5x with
+# sensor noise; the pre-trained stand-in in PointNav-VO's challenge2020 set-up, zero-shot; a noiseless
+# sanity row), evaluated on the full tours of 10 held-out houses and their first 233 steps, noiseless
+# and driven with ILQR 1x noise; then the ablation (flip, TTA, action embedding, input size, 4x pairs).
 VO_OUT ?= runs/vo
+VO_SEEDS ?= 3
+VO_PART ?= all
 vo-table: $(STAMP)
-	$(VENV)/bin/posenoise vo train --action all --profile quick --spec emqa --out $(VO_OUT)/emqa --resume --quiet
-	$(VENV)/bin/posenoise vo train --action all --profile quick --spec pointnav --out $(VO_OUT)/pointnav --resume --quiet
-	$(VENV)/bin/posenoise vo train --action all --profile quick --spec emqa --actuation-noise ILQR:1.0 --out $(VO_OUT)/emqa-ilqr1 --resume --quiet
-	$(VENV)/bin/posenoise scenes make --count 10 --seed 0 --out $(VO_OUT)/scenes --force
-	$(VENV)/bin/posenoise tours make --scenes $(VO_OUT)/scenes --spec emqa --short-count 0 --out $(VO_OUT)/tours --force
-	$(VENV)/bin/posenoise vo eval --models $(VO_OUT)/emqa --models-pretrained $(VO_OUT)/pointnav --tours $(VO_OUT)/tours --out $(VO_OUT)/eval --force --quiet
-	$(VENV)/bin/posenoise vo eval --models $(VO_OUT)/emqa-ilqr1 --compare "Egomotion (trained without noise)=$(VO_OUT)/emqa" --tours $(VO_OUT)/tours --actuation-noise ILQR:1.0 --out $(VO_OUT)/eval_ilqr1 --force --quiet
+	$(VENV)/bin/posenoise vo study --profile quick --seeds $(VO_SEEDS) --part $(VO_PART) --out $(VO_OUT) --quiet
 
 # The README's EMQA Table 1 (quick profile, short tours, GT poses, about 80 minutes on 2 cores): the
 # learned egocentric encoder; 10 training houses and 4 held-out houses (seeds no other house set

@@ -95,6 +95,16 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p_veval.add_argument("--force", action="store_true", help="overwrite the results of an earlier run in --out")
     p_veval.add_argument("--quiet", action="store_true", help="no progress bars")
 
+    p_vstudy = vo_sub.add_parser("study", help="Table 2's egomotion rows over seeds and the VO ablation (resumable)")
+    p_vstudy.add_argument("--seeds", type=int, default=3, help="training seeds of each Table 2 row (default 3)")
+    p_vstudy.add_argument("--part", choices=("all", "table2", "ablation"), default="all",
+                          help="what to run: Table 2's rows, the ablation, or both (default all)")
+    p_vstudy.add_argument("--workers", type=int, default=0, metavar="N",
+                          help="DataLoader workers of the pair-folder ablation row (default 0)")
+    add_profile_args(p_vstudy)
+    p_vstudy.add_argument("--out", required=True, metavar="DIR", help="the study's directory (resumes what is there)")
+    p_vstudy.add_argument("--quiet", action="store_true", help="no progress bars")
+
     p_vbench = vo_sub.add_parser("bench", help="training-loop samples/s (data included) vs the model's own rate")
     p_vbench.add_argument("--pairs", type=int, default=512, help="pairs per epoch (default 512)")
     p_vbench.add_argument("--epochs", type=int, help="epochs timed (default: the profile's vo.epochs)")
@@ -209,6 +219,14 @@ def run(args: argparse.Namespace) -> int:
         print(f"results in {args.out}/results.json, the table in {args.out}/table.csv and table.tex"
               f"{' (and table_crop.*)' if args.crop is not None else ''}, "
               f"trajectories in {args.out}/trajectories.png")
+        return 0
+    if args.vo_command == "study":
+        from posenoise.vo.study import run_vo_study
+
+        parts = ("table2", "ablation") if args.part == "all" else (args.part,)
+        run_vo_study(args.out, load_profile(args), seeds=args.seeds, parts=parts, workers=args.workers,
+                     progress=not args.quiet)
+        print(f"summary in {args.out}/summary.md and summary.json")
         return 0
     if args.vo_command == "bench":
         if args.pairs < 1 or (args.epochs is not None and args.epochs < 1):

@@ -1,0 +1,250 @@
+"""``posenoise vo study`` (``make vo-table``): EMQA Table 2's egomotion rows over seeds, and the VO ablation.
+
+Resumable stages (:class:`posenoise.robustness.stages.StageRunner`) under one output directory:
+
+    data/scenes, data/tours        the evaluation houses (``scenes make --count 10 --seed 0``: houses the
+                                   training never sees) and their full guided tours
+    models/<row>/s<k>              one models directory per trained row and seed (``vo train --action
+                                   all``, or ``unified``; a killed training continues from its checkpoint)
+    pairs/ilqr1-4x                 the pair folders of the ``pairs4x`` ablation row (rendered once)
+    eval/table2_gt, eval/table2_ilqr1     ``vo eval`` of the Table 2 rows on the GT tours and on the
+                                   same tours driven open loop with LoCoBot ILQR 1x noise, full length and
+                                   their first 233 steps (``--crop 233``: SMNet's mean tour length)
+    eval/ablation                  ``vo eval --tta`` of the ablation rows on the ILQR 1x-driven tours
+
+and ``summary.md`` / ``summary.json`` last (re-written on every run from the finished evaluations).
+
+Table 2 rows (:data:`TABLE2_ROWS`), each trained at the profile's ``vo`` sizes with ``seeds`` seeds:
+
+    paper-ilqr1     re-trained, EMQA's protocol: emqa pairs under LoCoBot ILQR 1x actuation noise (the
+                    controller and multiplier of the study's Noise rows) and the challenge sensor noise
+                    (Gaussian RGB 0.1, Redwood depth), PointNav-VO's data protocol that EMQA follows
+    paper-prop05    the same under LoCoBot Proportional 0.5x (PointNav-VO's own actuation setting)
+    challenge2020   the pre-trained stand-in: ``--setup challenge2020`` on its own houses, applied
+                    zero-shot (frames of our camera resized to its input)
+    noiseless       a sanity row: noiseless pairs (one seed; every step of an action is then alike)
+
+Ablation rows (:data:`ABLATION_ROWS`, one seed each, ILQR 1x pairs without sensor noise, the setting of
+the VO table before this study, so each option is measured against the same baseline): ``base``
+(PointNav-VO's recipe: swap augmentation), ``flip`` (swap and flip), ``unified`` (the action-embedding
+model), ``in96`` / ``in128`` (input size), ``pairs4x`` (four times the training pairs, from a pair
+folder), and test-time augmentation as the ``+ TTA`` row of each.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Sequence
+
+from posenoise._io import atomic_write_text
+from posenoise.config import Config
+from posenoise.datasets.jobs import make_scenes, make_tours
+from posenoise.errors import PosenoiseError
+from posenoise.robustness.stages import StageRunner
+from posenoise.vo.setups import setup_overrides
+from posenoise.vo.train import STAGES, UNIFIED, TrainSettings, settings_from_config, train_all
+
+__all__ = ["StudyRow", "TABLE2_ROWS", "ABLATION_ROWS", "EVAL_HOUSES", "CROP_STEPS", "row_settings", "run_vo_study"]
+
+EVAL_HOUSES = 10  # the evaluation houses: scenes make --count 10 --seed 0 (the VO table's since it began)
+CROP_STEPS = 233  # SMNet's tours: 233 poses on average
+
+
+@dataclass(frozen=True)
+class StudyRow:
+    """One trained row: a label, the set-up and noise it trains with, and overrides of the profile's sizes."""
+
+    name: str
+    label: str
+    setup: str = "emqa"
+    actuation_noise: str | None = None
+    sensor_noise: str | None = None
+    augment: str | None = None  # None: the profile's vo.augment
+    stage: str = "all"  # "all" (the per-action stages) or "unified"
+    overrides: dict[str, Any] = field(default_factory=dict)  # TrainSettings fields (image_hw, train_pairs, ...)
+    pairs: str | None = None  # a pair-folder stage to read the pairs from
+    seeds: int | None = None  # None: the study's seed count
+
+
+TABLE2_ROWS = (
+    StudyRow("paper-ilqr1", "Egomotion (re-trained: ILQR 1x + sensor noise)", actuation_noise="ILQR:1.0",
+             sensor_noise="challenge"),
+    StudyRow("paper-prop05", "Egomotion (re-trained: Proportional 0.5x + sensor noise)",
+             actuation_noise="LoCoBot/Proportional:0.5", sensor_noise="challenge"),
+    StudyRow("challenge2020", "Egomotion (pre-trained stand-in: challenge2020, zero-shot)", setup="challenge2020"),
+    StudyRow("noiseless", "Sanity: re-trained on noiseless pairs", seeds=1),
+)
+ABLATION_ROWS = (
+    StudyRow("base", "base (swap)", actuation_noise="ILQR:1.0", augment="swap", seeds=1),
+    StudyRow("flip", "flip (swap + flip)", actuation_noise="ILQR:1.0", augment="swap,flip", seeds=1),
+    StudyRow("unified", "action embedding (one model)", actuation_noise="ILQR:1.0", augment="swap", stage=UNIFIED,
+             seeds=1),
+    StudyRow("in96", "input 96x96", actuation_noise="ILQR:1.0", augment="swap", overrides={"image_hw": (96, 96)},
+             seeds=1),
+    StudyRow("in128", "input 128x128", actuation_noise="ILQR:1.0", augment="swap",
+             overrides={"image_hw": (128, 128)}, seeds=1),
+    StudyRow("pairs4x", "4x training pairs (pair folder)", actuation_noise="ILQR:1.0", augment="swap",
+             pairs="pairs/ilqr1-4x", seeds=1),
+)
+
+
+def row_settings(cfg: Config, row: StudyRow, stage: str, seed: int, *, pairs_dir: str | None = None) -> TrainSettings:
+    """A row's settings for one stage and seed: the profile, then the set-up, then the row's own fields."""
+    setup = setup_overrides(row.setup, image_height=cfg.vo.image_height)
+    kw: dict[str, Any] = {k: v for k, v in setup.items() if k not in ("spec", "actuation_noise", "sensor_noise")}
+    kw.update(row.overrides)
+    if row.augment is not None:
+        kw["augment"] = row.augment
+    if row.name == "pairs4x":  # four times the profile's training pairs
+        kw["train_pairs"] = 4 * cfg.vo.train_pairs_per_action
+    return settings_from_config(cfg, stage, spec=setup.get("spec", "emqa"),
+                                actuation_noise=row.actuation_noise or setup.get("actuation_noise"),
+                                sensor_noise=row.sensor_noise or setup.get("sensor_noise"), seed=seed,
+                                pairs_dir=pairs_dir, **kw)
+
+
+def _stages(row: StudyRow) -> tuple[str, ...]:
+    return (UNIFIED,) if row.stage == UNIFIED else STAGES
+
+
+def _train(cfg: Config, row: StudyRow, seed: int, pairs_dir: str | None, progress: bool, workers: int):
+    def fn(d: Path) -> None:
+        train_all(lambda st: row_settings(cfg, row, st, seed, pairs_dir=pairs_dir), d, stages=_stages(row),
+                  resume=True, progress=progress, workers=workers if pairs_dir else 0)
+    return fn
+
+
+def _key(cfg: Config, row: StudyRow, seed: int, pairs_dir: str | None) -> dict[str, Any]:
+    return {"row": row.name, "settings": {st: row_settings(cfg, row, st, seed, pairs_dir=pairs_dir).to_dict()
+                                          for st in _stages(row)}}
+
+
+def run_vo_study(out: str | os.PathLike, cfg: Config, *, seeds: int = 3, parts: Sequence[str] = ("table2", "ablation"),
+                 workers: int = 0, eval_houses: int = EVAL_HOUSES, max_steps: int | None = None,
+                 crop_steps: int = CROP_STEPS, progress: bool = False,
+                 log: Callable[[str], None] = print) -> dict[str, Any]:
+    """Run (or resume) the study of the module docstring into ``out``; returns ``summary.json``'s content.
+
+    ``eval_houses``, ``max_steps`` (tours cut to their first steps) and ``crop_steps`` size the
+    evaluation (the tests shrink it); ``workers``: DataLoader workers of the pair-folder row."""
+    from posenoise.noise.actuation import LoCoBotNoise
+    from posenoise.vo.evaluate import evaluate_vo
+    from posenoise.vo.pairs import write_pairs
+
+    if isinstance(seeds, bool) or not isinstance(seeds, int) or seeds < 1:
+        raise PosenoiseError(f"seeds must be a positive integer. Got {seeds!r}", param="seeds")
+    bad = [p for p in parts if p not in ("table2", "ablation")]
+    if bad or not parts:
+        raise PosenoiseError(f"parts are table2 and/or ablation. Got {list(parts)}", param="parts")
+    runner = StageRunner(Path(out), log=log)
+    runner.run("data/scenes", lambda d: make_scenes(eval_houses, 0, d, force=True, progress=progress),
+               key={"count": eval_houses, "seed": 0})
+    runner.run("data/tours", lambda d: make_tours(runner.path("data/scenes"), d, spec="emqa", seed=0, short_count=0,
+                                                  force=True, progress=progress), deps=["data/scenes"],
+               key={"spec": "emqa", "seed": 0, "short_count": 0})
+    rows = (TABLE2_ROWS if "table2" in parts else ()) + (ABLATION_ROWS if "ablation" in parts else ())
+    trained: dict[str, list[str]] = {}
+    for row in rows:
+        pairs_dir = None
+        deps: list[str] = []
+        if row.pairs is not None:
+            s = row_settings(cfg, row, "forward", 0)
+            runner.run(row.pairs, lambda d, s=s: write_pairs(cfg, s, d, actions=["forward", "left", "right"],
+                                                             progress=progress),
+                       key=s.to_dict())
+            pairs_dir, deps = str(runner.path(row.pairs).resolve()), [row.pairs]
+        names = []
+        for seed in range(row.seeds or seeds):
+            name = f"models/{row.name}/s{seed}"
+            runner.run(name, _train(cfg, row, seed, pairs_dir, progress, workers), key=_key(cfg, row, seed, pairs_dir),
+                       deps=deps, resumable=True)
+            names.append(name)
+        trained[row.name] = names
+    paths = {k: [str(runner.path(n)) for n in v] for k, v in trained.items()}
+    tours = str(runner.path("data/tours"))
+    evals: dict[str, str] = {}
+
+    def evaluate(name: str, main_row: str, pretrained: str | None, compare: Sequence[str], noise: str | None,
+                 tta: bool) -> None:
+        deps = ["data/tours"] + [n for r in (main_row, pretrained, *compare) if r for n in trained[r]]
+        label = {r.name: r.label for r in TABLE2_ROWS + ABLATION_ROWS}
+        runner.run(name, lambda d: evaluate_vo(
+            d, models=paths[main_row], pretrained=None if pretrained is None else paths[pretrained],
+            compare=[(label[c], paths[c]) for c in compare], tours_dir=tours,
+            actuation_noise=None if noise is None else LoCoBotNoise.parse(noise), crop_steps=crop_steps, tta=tta,
+            max_steps=max_steps, force=True, progress=progress),
+            key={"noise": noise, "tta": tta, "crop": crop_steps, "max_steps": max_steps}, deps=deps)
+        evals[name] = str(runner.path(name))
+
+    if "table2" in parts:
+        for name, noise in (("eval/table2_gt", None), ("eval/table2_ilqr1", "ILQR:1.0")):
+            evaluate(name, "paper-ilqr1", "challenge2020", ["paper-prop05", "noiseless"], noise, False)
+    if "ablation" in parts:
+        evaluate("eval/ablation", "base", None, [r.name for r in ABLATION_ROWS[1:]], "ILQR:1.0", True)
+    summary = summarize(evals)
+    atomic_write_text(Path(out) / "summary.json", json.dumps(summary, indent=1) + "\n")
+    atomic_write_text(Path(out) / "summary.md", summary_markdown(summary))
+    return summary
+
+
+def _load_rows(path: str) -> list[dict[str, Any]]:
+    return json.loads((Path(path) / "results.json").read_text())["rows"]
+
+
+def summarize(evals: dict[str, str]) -> dict[str, Any]:
+    """The evaluations' rows, and for Table 2 the ratio of the stand-in's RMSE to the re-trained row's per seed."""
+    out: dict[str, Any] = {"evals": {name: _load_rows(p) for name, p in evals.items()}}
+    for name, rows in out["evals"].items():
+        by = {r["method"]: r for r in rows}
+        re_, pre = by.get("Egomotion (re-trained)"), by.get("Egomotion (pre-trained)")
+        if re_ is None or pre is None:
+            continue
+        ratios = []
+        for part in ("full", "crop"):
+            a = re_["per_seed"] if part == "full" else [p["crop"] for p in re_["per_seed"]]
+            b = pre["per_seed"] if part == "full" else [p["crop"] for p in pre["per_seed"]]
+            for k, (ra, rb) in enumerate(zip(a, b)):
+                ratios.append({"part": part, "seed": k, "rmse_x": rb["rmse_x"] / ra["rmse_x"],
+                               "rmse_z": rb["rmse_z"] / ra["rmse_z"]})
+        out.setdefault("ratios", {})[name] = ratios
+    return out
+
+
+def _cell(r: dict[str, Any], key: str, scale: float = 1.0, digits: int = 3) -> str:
+    v = r.get(key)
+    if v is None:
+        return "-"
+    sd = r.get(f"{key}_std")
+    return f"{v * scale:.{digits}f}" + (f" +- {sd * scale:.{digits}f}" if sd is not None and r.get("seeds", 1) > 1 else "")
+
+
+def summary_markdown(summary: dict[str, Any]) -> str:
+    """``summary.md``: one table per evaluation (full length, then the first 233 steps), the ratios."""
+    lines = ["# VO study", ""]
+    for name, rows in summary["evals"].items():
+        for part in ("full", "crop"):
+            title = "full tours" if part == "full" else f"first {rows[0].get('crop_steps')} steps"
+            lines += [f"## {name}: {title} (actuation noise: {rows[0]['actuation_noise'] or 'none'})", "",
+                      "| method | seeds | RMSE x (m) | RMSE z (m) | ATE (m) | drift (%) | step (cm) | step (deg) | "
+                      "forward cm / deg | left cm / deg | right cm / deg | paper x / z |",
+                      "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+            for r0 in rows:
+                r = r0 if part == "full" else {**r0["crop"], "method": r0["method"]}
+                per = " | ".join("-" if not r.get(f"{a}_steps") else
+                                 f"{r[f'{a}_trans_cm']:.2f} / {r[f'{a}_rot_deg']:.2f}" for a in ("forward", "left", "right"))
+                paper = f"{r0['paper_rmse_x']:.3f} / {r0['paper_rmse_z']:.3f}" if "paper_rmse_x" in r0 else "-"
+                lines.append(f"| {r['method']} | {r.get('seeds', '-')} | {_cell(r, 'rmse_x')} | {_cell(r, 'rmse_z')} | "
+                             f"{_cell(r, 'ate_m')} | {_cell(r, 'drift_pct', 1, 1)} | "
+                             f"{_cell(r, 'step_trans_mae_m', 100, 2)} | "
+                             f"{_cell(r, 'step_rot_mae_rad', math.degrees(1), 2)} | {per} | {paper} |")
+            lines.append("")
+    for name, ratios in summary.get("ratios", {}).items():
+        lines += [f"## {name}: pre-trained stand-in RMSE / re-trained RMSE, per seed", "",
+                  "| part | seed | x | z |", "| --- | --- | --- | --- |"]
+        lines += [f"| {q['part']} | {q['seed']} | {q['rmse_x']:.2f} | {q['rmse_z']:.2f} |" for q in ratios]
+        lines.append("")
+    return "\n".join(lines)

@@ -1,0 +1,43 @@
+"""``vo study``: Table 2's rows over seeds and the ablation, at smoke size on one small house: every
+row trains its seeds, the evaluations hold a row per method with per-seed metrics, the ratio table
+pairs seeds, and a second run resumes without redoing anything."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from posenoise.config import load_config
+from posenoise.vo.study import ABLATION_ROWS, TABLE2_ROWS, row_settings, run_vo_study
+
+
+def test_row_settings():
+    cfg = load_config("quick")
+    s = row_settings(cfg, TABLE2_ROWS[0], "forward", 2)
+    assert (s.actuation_noise, s.sensor_noise, s.seed, s.spec) == ("ILQR:1.0", "gaussian:0.1,redwood:1", 2, "emqa")
+    pre = row_settings(cfg, TABLE2_ROWS[2], "left", 0)
+    assert pre.spec == "pointnav" and pre.image_hw == (64, 114) and pre.actuation_noise == "LoCoBot/Proportional:0.5"
+    big = row_settings(cfg, ABLATION_ROWS[4], "forward", 0)
+    assert big.image_hw == (128, 128) and big.sensor_noise is None and big.augment == "swap"
+    assert row_settings(cfg, ABLATION_ROWS[5], "forward", 0).train_pairs == 4 * cfg.vo.train_pairs_per_action
+
+
+@pytest.mark.slow
+def test_study_at_smoke_size_runs_and_resumes(tmp_path):
+    cfg = load_config("smoke", overrides=["vo.train_pairs_per_action=8", "vo.val_pairs_per_action=4"])
+    logs: list[str] = []
+    s = run_vo_study(tmp_path, cfg, seeds=2, parts=("table2",), eval_houses=1, max_steps=60, crop_steps=45,
+                     log=logs.append)
+    gt = {r["method"]: r for r in s["evals"]["eval/table2_gt"]}
+    assert gt["Egomotion (re-trained)"]["seeds"] == 2 and len(gt["Egomotion (re-trained)"]["per_seed"]) == 2
+    assert gt["Egomotion (pre-trained)"]["trained_spec"] == "pointnav"
+    assert gt["Sanity: re-trained on noiseless pairs"]["seeds"] == 1
+    assert [q["seed"] for q in s["ratios"]["eval/table2_gt"]] == [0, 1, 0, 1]
+    md = (tmp_path / "summary.md").read_text()
+    assert "first 45 steps" in md and "+-" in md
+    logs.clear()
+    run_vo_study(tmp_path, cfg, seeds=2, parts=("table2",), eval_houses=1, max_steps=60, crop_steps=45,
+                 log=logs.append)
+    assert logs and all(line.startswith("[skip]") for line in logs), logs
+    assert json.loads((tmp_path / "summary.json").read_text())["evals"].keys() == s["evals"].keys()

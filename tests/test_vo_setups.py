@@ -46,7 +46,7 @@ def test_sensor_noise_specs():
 
 
 def test_training_pairs_carry_the_sensor_noise_and_the_camera():
-    base = dict(stage="forward", image_hw=(24, 32), train_pairs=4, val_pairs=2, houses=2, seed=3)
+    base = dict(stage="forward", image_hw=(32, 40), train_pairs=4, val_pairs=2, houses=2, seed=3)
     clean = stage_datasets(TrainSettings(**base), ["forward"])["train"]["forward"]
     noisy = stage_datasets(TrainSettings(**base, sensor_noise="challenge"), ["forward"])["train"]["forward"]
     assert noisy.cache_frames and noisy.rgb_noise is not None and noisy.depth_noise is not None

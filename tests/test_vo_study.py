@@ -9,7 +9,7 @@ import json
 import pytest
 
 from posenoise.config import load_config
-from posenoise.vo.study import ABLATION_ROWS, TABLE2_ROWS, row_settings, run_vo_study
+from posenoise.robustness.vo_study import ABLATION_ROWS, TABLE2_ROWS, row_settings, run_vo_study
 
 
 def test_row_settings():

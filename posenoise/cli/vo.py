@@ -18,31 +18,31 @@ from posenoise.vo.setups import SETUPS, setup_overrides
 from posenoise.vo.train import STAGES, StageResult, TrainSettings, settings_from_config, train_all
 
 
+def _pair_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--setup", choices=SETUPS, default="emqa",
+                   help="data set-up: emqa (our tours' camera, default) or challenge2020 (PointNav-VO's: pointnav "
+                        "spec, 0.88 m camera, 70 deg HFOV, 341:192 frames, radius 0.18 m, Proportional 0.5x, "
+                        "challenge sensor noise, its own houses); the options below override it")
+    p.add_argument("--spec", help="action spec: emqa (0.10 m, 9 deg) or pointnav (0.25 m, 30 deg); default: the set-up's")
+    p.add_argument("--actuation-noise", metavar="[ROBOT/]CONTROLLER[:MULT]",
+                   help="drive the pair episodes with LoCoBot actuation noise, e.g. ILQR:1.0 (default: the set-up's; "
+                        "emqa: none)")
+    p.add_argument("--sensor-noise", metavar="NAME[:VALUE][,NAME[:VALUE]]",
+                   help="sensor noise on the pair frames: gaussian, speckle, salt_and_pepper, poisson (RGB), redwood "
+                        "(depth), VALUE their intensity / amount / multiplier; 'challenge' = gaussian:0.1,redwood:1; "
+                        "'none' (default: the set-up's; emqa: none)")
+    p.add_argument("--scenes", metavar="DIR", help="train on these scenes (default: generated houses, vo.houses)")
+
+
 def add_parser(sub: argparse._SubParsersAction) -> None:
     vo = sub.add_parser("vo", help=COMMANDS["vo"])
     vo_sub = vo.add_subparsers(dest="vo_command", metavar="ACTION", required=True)
-
-
-    def pair_args(p: argparse.ArgumentParser) -> None:
-        p.add_argument("--setup", choices=SETUPS, default="emqa",
-                       help="data set-up: emqa (our tours' camera, default) or challenge2020 (PointNav-VO's: pointnav "
-                            "spec, 0.88 m camera, 70 deg HFOV, 341:192 frames, radius 0.18 m, Proportional 0.5x, "
-                            "challenge sensor noise, its own houses); the options below override it")
-        p.add_argument("--spec", help="action spec: emqa (0.10 m, 9 deg) or pointnav (0.25 m, 30 deg); default: the set-up's")
-        p.add_argument("--actuation-noise", metavar="[ROBOT/]CONTROLLER[:MULT]",
-                       help="drive the pair episodes with LoCoBot actuation noise, e.g. ILQR:1.0 (default: the set-up's; "
-                            "emqa: none)")
-        p.add_argument("--sensor-noise", metavar="NAME[:VALUE][,NAME[:VALUE]]",
-                       help="sensor noise on the pair frames: gaussian, speckle, salt_and_pepper, poisson (RGB), redwood "
-                            "(depth), VALUE their intensity / amount / multiplier; 'challenge' = gaussian:0.1,redwood:1; "
-                            "'none' (default: the set-up's; emqa: none)")
-        p.add_argument("--scenes", metavar="DIR", help="train on these scenes (default: generated houses, vo.houses)")
 
     p_vtrain = vo_sub.add_parser("train", help="train a stage of the per-action VO models (PointNav-VO recipe)")
     p_vtrain.add_argument("--action", required=True, choices=("forward", "left", "right", "joint", "all", "unified"),
                           help="stage: forward, left, right, joint (left+right fine-tune), all four in order, or "
                                "unified (one action-embedding model for every action, beside the per-action ones)")
-    pair_args(p_vtrain)
+    _pair_args(p_vtrain)
     p_vtrain.add_argument("--pairs", metavar="DIR", help="read the pairs from a 'vo pairs' folder instead of rendering")
     p_vtrain.add_argument("--workers", type=int, default=0, metavar="N",
                           help="with --pairs: N DataLoader worker processes read and augment the batches ahead of the "
@@ -62,13 +62,18 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p_vtrain.add_argument("--quiet", action="store_true", help="no progress bars")
 
     p_vpairs = vo_sub.add_parser("pairs", help="render the pair datasets once into folders of HDF5 shards")
-    pair_args(p_vpairs)
+    _pair_args(p_vpairs)
     p_vpairs.add_argument("--actions", default="forward,left,right", help="comma-separated (default forward,left,right)")
     p_vpairs.add_argument("--shard-size", type=int, default=1024, help="pairs per HDF5 shard (default 1024)")
     add_profile_args(p_vpairs)
     p_vpairs.add_argument("--out", required=True, metavar="DIR", help="writes DIR/{train,val}/<action>/")
     p_vpairs.add_argument("--quiet", action="store_true", help="no progress bars")
 
+    _add_eval_parsers(vo_sub)
+
+
+def _add_eval_parsers(vo_sub) -> None:
+    """``vo eval``, ``vo study`` and ``vo bench``."""
     p_veval = vo_sub.add_parser("eval", help="EMQA Table 2 egomotion rows: VO integrated along tours, with baselines")
     p_veval.add_argument("--models", required=True, metavar="DIR[,DIR...]",
                          help="models directory of the re-trained VO (emqa spec); several, comma-separated: the same "
@@ -221,7 +226,7 @@ def run(args: argparse.Namespace) -> int:
               f"trajectories in {args.out}/trajectories.png")
         return 0
     if args.vo_command == "study":
-        from posenoise.vo.study import run_vo_study
+        from posenoise.robustness.vo_study import run_vo_study
 
         parts = ("table2", "ablation") if args.part == "all" else (args.part,)
         run_vo_study(args.out, load_profile(args), seeds=args.seeds, parts=parts, workers=args.workers,

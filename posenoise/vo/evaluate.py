@@ -165,22 +165,8 @@ def _as_dirs(value) -> list:
     return [value] if isinstance(value, (str, os.PathLike)) else list(value)
 
 
-def evaluate_vo(out: str | os.PathLike, *, models, tours_dir: str | os.PathLike,
-                scenes_dir: str | os.PathLike | None = None, pretrained=None,
-                compare: Sequence[tuple[str, Any]] = (), actuation_noise: LoCoBotNoise | None = None,
-                seed: int = 0,
-                max_tours: int | None = None, max_steps: int | None = None, crop_steps: int | None = None,
-                open3d: bool = True, hfov_deg: float = 90.0, tta: bool = False, force: bool = False,
-                progress: bool = True) -> list[dict[str, Any]]:
-    """Run the evaluation of the module docstring into ``out``; returns the result rows.
-
-    ``models``, ``pretrained`` and each ``compare`` entry's second element are a models directory or
-    a list of them: the same recipe trained with different seeds, one row with the mean and spread
-    over them (:func:`_seed_row`). ``compare``: more ``(row label, models)`` pairs;
-    ``actuation_noise``: drive the tours open loop with it (None: the GT tours); ``tta``: add a row
-    ``<label> + TTA`` per model set, the same models with test-time augmentation
-    (:func:`posenoise.vo.predict.tta_delta`); ``crop_steps``: also score every row on the first
-    ``crop_steps`` steps of each tour (the same integration, cut: ``row["crop"]``, ``table_crop.csv``)."""
+def _load_groups(models, pretrained, compare, tta: bool) -> list[tuple[str, list[VOSet]]]:
+    """``(row label, model sets: one per seed)`` of each learned row, the ``+ TTA`` rows last."""
     groups: list[tuple[str, list[VOSet]]] = [("Egomotion (re-trained)", [load_vo_set(d) for d in _as_dirs(models)])]
     if pretrained is not None:
         groups.append(("Egomotion (pre-trained)", [load_vo_set(d) for d in _as_dirs(pretrained)]))
@@ -194,37 +180,44 @@ def evaluate_vo(out: str | os.PathLike, *, models, tours_dir: str | os.PathLike,
         if len({s.input_hw for s in ss}) > 1 or len({s.hfov_deg for s in ss}) > 1:
             raise VOTrainError(f"row {label!r}: its models directories differ in input size or camera "
                                f"({', '.join(str(s.files['forward'].parent.parent) for s in ss)})")
-    noise = actuation_noise
-    noise_text = None if noise is None else str(noise)
-    if any(v is not None and v < 1 for v in (max_tours, max_steps, crop_steps)):
-        raise VOTrainError("`max_tours`, `max_steps` and `crop_steps` must be >= 1")
-    run = open_run(out, experiment="vo_eval", force=force,
-                   models={k: [s.describe() for s in ss] for k, ss in groups},
-                   tours=str(Path(tours_dir).resolve()), actuation_noise=noise_text, seed=seed,
-                   max_tours=max_tours, max_steps=max_steps, crop_steps=crop_steps, open3d=open3d,
-                   hfov_deg=hfov_deg, tta=tta)
-    ts = load_tour_set(tours_dir, scenes_dir=scenes_dir)
-    tours = ts.tours[:max_tours] if max_tours else ts.tours
+    return groups
+
+
+def _trained_fields(s: VOSet, view: tuple[int, int], hfov_deg: float) -> dict[str, Any]:
+    """What a learned row records of its models and of the frames it saw."""
+    return {"trained_spec": s.spec, "trained_actuation_noise": s.actuation_noise, "input_hw": list(s.input_hw),
+            "trained_on": s.trained_on,
+            "frames": f"rendered at {view[1]}x{view[0]} (W x H), {hfov_deg:g} deg" + (
+                "" if view == s.input_hw else f", resized to the models' {s.input_hw[1]}x{s.input_hw[0]} "
+                                              f"({s.hfov_deg:g} deg camera)")}
+
+
+def _learned_body(per_seed: list[dict[str, Any]], crop: bool) -> dict[str, Any]:
+    """A learned row's metrics over its seeds (:func:`_seed_row`), the crop's likewise."""
+    body = _seed_row([{k: v for k, v in p.items() if k not in ("models", "crop")} for p in per_seed])
+    body["per_seed"] = per_seed
+    if crop:
+        c = _seed_row([p["crop"] for p in per_seed])
+        c.pop("per_seed")
+        body["crop"] = c
+    return body
+
+
+def _estimate(ts, tours, groups, views, *, noise, seed: int, max_steps: int | None, open3d: bool, hfov_deg: float,
+              progress: bool):
+    """Every estimator along every tour: ``(tours, truths, step actions, estimates by row (learned rows by
+    (label, seed index)), (steps, metres) per tour, (Open3D failures, pairs))``."""
     rngs = [np.random.default_rng(s) for s in seed_stream(seed, "noise").spawn(len(tours))]
     learned = [(label, j) for label, ss in groups for j in range(len(ss))]
-    names = [label for label, _ in groups] + ["Dead reckoning"] + (["Open3D RGB-D odometry"] if open3d else [])
-    truths: list[np.ndarray] = []
-    step_actions: list[np.ndarray] = []
-    est: dict[Any, list[np.ndarray]] = {key: [] for key in learned + names[len(groups):]}
-    o3d_fail, o3d_pairs, lengths = 0, 0, []
-    # frames per render size: a set trained on this camera sees frames rendered at its input size;
-    # a set of another camera (the challenge2020 set-up) sees this camera's frames, rendered square
-    # at its larger input side and resized to its input (predict.resample_frames)
-    views = {label: (ss[0].input_hw if ss[0].same_camera(hfov_deg) else (max(ss[0].input_hw),) * 2)
-             for label, ss in groups}
+    est: dict[Any, list[np.ndarray]] = {key: [] for key in learned + ["Dead reckoning", "Open3D RGB-D odometry"]}
+    truths, step_actions, lengths, cut_tours = [], [], [], []
+    o3d_fail = o3d_pairs = 0
     hws = sorted(set(views.values()))
     for k, tour in enumerate(progress_bar(tours, desc="tours", enabled=progress)):
         if max_steps is not None and tour.num_steps > max_steps:
             tour = crop_tour(tour, max_steps)
-        if noise is not None:
-            truth = dead_reckoning(tour, ts.grids[k], noise, rngs[k]).truth
-        else:
-            truth = tour.poses
+        cut_tours.append(tour)
+        truth = dead_reckoning(tour, ts.grids[k], noise, rngs[k]).truth if noise is not None else tour.poses
         truths.append(truth)
         step_actions.append(np.asarray(tour.actions))
         lengths.append((tour.num_steps, float(np.sum(np.linalg.norm(np.diff(truth[:, :2], axis=0), axis=1)))))
@@ -244,6 +237,47 @@ def evaluate_vo(out: str | os.PathLike, *, models, tours_dir: str | os.PathLike,
             est["Open3D RGB-D odometry"].append(integrate(res.deltas, start=truth[0]))
             o3d_fail += res.failures
             o3d_pairs += tour.num_steps
+    return cut_tours, truths, step_actions, est, lengths, (o3d_fail, o3d_pairs)
+
+
+def evaluate_vo(out: str | os.PathLike, *, models, tours_dir: str | os.PathLike,
+                scenes_dir: str | os.PathLike | None = None, pretrained=None,
+                compare: Sequence[tuple[str, Any]] = (), actuation_noise: LoCoBotNoise | None = None,
+                seed: int = 0,
+                max_tours: int | None = None, max_steps: int | None = None, crop_steps: int | None = None,
+                open3d: bool = True, hfov_deg: float = 90.0, tta: bool = False, force: bool = False,
+                progress: bool = True) -> list[dict[str, Any]]:
+    """Run the evaluation of the module docstring into ``out``; returns the result rows.
+
+    ``models``, ``pretrained`` and each ``compare`` entry's second element are a models directory or
+    a list of them: the same recipe trained with different seeds, one row with the mean and spread
+    over them (:func:`_seed_row`). ``compare``: more ``(row label, models)`` pairs;
+    ``actuation_noise``: drive the tours open loop with it (None: the GT tours); ``tta``: add a row
+    ``<label> + TTA`` per model set, the same models with test-time augmentation
+    (:func:`posenoise.vo.predict.tta_delta`); ``crop_steps``: also score every row on the first
+    ``crop_steps`` steps of each tour (the same integration, cut: ``row["crop"]``, ``table_crop.csv``)."""
+    groups = _load_groups(models, pretrained, compare, tta)
+    noise = actuation_noise
+    noise_text = None if noise is None else str(noise)
+    if any(v is not None and v < 1 for v in (max_tours, max_steps, crop_steps)):
+        raise VOTrainError("`max_tours`, `max_steps` and `crop_steps` must be >= 1")
+    run = open_run(out, experiment="vo_eval", force=force,
+                   models={k: [s.describe() for s in ss] for k, ss in groups},
+                   tours=str(Path(tours_dir).resolve()), actuation_noise=noise_text, seed=seed,
+                   max_tours=max_tours, max_steps=max_steps, crop_steps=crop_steps, open3d=open3d,
+                   hfov_deg=hfov_deg, tta=tta)
+    ts = load_tour_set(tours_dir, scenes_dir=scenes_dir)
+    tours = ts.tours[:max_tours] if max_tours else ts.tours
+    names = [label for label, _ in groups] + ["Dead reckoning"] + (["Open3D RGB-D odometry"] if open3d else [])
+    # frames per render size: a set trained on this camera sees frames rendered at its input size;
+    # a set of another camera (the challenge2020 set-up) sees this camera's frames, rendered square
+    # at its larger input side and resized to its input (predict.resample_frames)
+    views = {label: (ss[0].input_hw if ss[0].same_camera(hfov_deg) else (max(ss[0].input_hw),) * 2)
+             for label, ss in groups}
+    tours, truths, step_actions, est, lengths, o3d = _estimate(ts, tours, groups, views, noise=noise, seed=seed,
+                                                                max_steps=max_steps, open3d=open3d, hfov_deg=hfov_deg,
+                                                                progress=progress)
+    o3d_fail, o3d_pairs = o3d
 
     def cut(poses: list[np.ndarray]) -> list[np.ndarray]:
         return [p[:crop_steps + 1] for p in poses]
@@ -260,14 +294,8 @@ def evaluate_vo(out: str | os.PathLike, *, models, tours_dir: str | os.PathLike,
     for name in names:
         group = dict(groups).get(name)
         if group is not None:
-            per_seed = [{"models": str(s.files["forward"].parent.parent), **metrics(est[(name, j)])}
-                        for j, s in enumerate(group)]
-            body = _seed_row([{k: v for k, v in p.items() if k not in ("models", "crop")} for p in per_seed])
-            body["per_seed"] = per_seed
-            if crop_steps is not None:
-                crop = _seed_row([p["crop"] for p in per_seed])
-                crop.pop("per_seed")
-                body["crop"] = crop
+            body = _learned_body([{"models": str(s.files["forward"].parent.parent), **metrics(est[(name, j)])}
+                                  for j, s in enumerate(group)], crop_steps is not None)
         else:
             body = metrics(est[name])
         row = {"method": name, **body, "tours": len(truths),
@@ -281,15 +309,7 @@ def evaluate_vo(out: str | os.PathLike, *, models, tours_dir: str | os.PathLike,
             row["failed_pairs"] = o3d_fail
             row["pairs"] = o3d_pairs
         if group is not None:
-            s = group[0]
-            row["trained_spec"] = s.spec
-            row["trained_actuation_noise"] = s.actuation_noise
-            row["input_hw"] = list(s.input_hw)
-            row["trained_on"] = s.trained_on
-            v = views[name]
-            row["frames"] = (f"rendered at {v[1]}x{v[0]} (W x H), {hfov_deg:g} deg" + (
-                "" if v == s.input_hw else f", resized to the models' {s.input_hw[1]}x{s.input_hw[0]} "
-                                           f"({s.hfov_deg:g} deg camera)"))
+            row.update(_trained_fields(group[0], views[name], hfov_deg))
         rows.append(row)
     shown = {n: est[(n, 0)] if (n, 0) in est else est[n] for n in names}  # the first seed's, in the figure
     run.write_bytes("trajectories.png", _plot(tours, ts, truths, shown, names))

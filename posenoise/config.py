@@ -108,16 +108,16 @@ class VOConfig:
     lr: float = 2.5e-4
     joint_epochs: int = 50  # our choice: PointNav-VO does not publish the joint stage's length
     houses: int = 20  # generated training houses (train and val split by house, 80/20)
-    augment: str = "swap"  # training augmentations: swap (PointNav-VO), flip (Partsey et al.), both, none
-    tta: bool = False  # average each prediction with its flipped (and, for turns, swapped) counterparts
+    augment: str = "swap"  # training augmentations: swap (PointNav-VO), flip (Partsey et al.), swap,flip, none
 
     def __post_init__(self) -> None:
         _positive(self, "image_width", "image_height", "train_pairs_per_action", "val_pairs_per_action",
                   "epochs", "batch_size", "lr", "joint_epochs", "houses")
         if self.houses < 2:
             raise ConfigError(f"vo.houses must be >= 2 (train and val are different houses). Got {self.houses}")
-        items = [a.strip() for a in str(self.augment).split(",") if a.strip()]
-        bad = [a for a in items if a not in ("swap", "flip", "none")]
+        # the same rule as posenoise.vo.train.parse_augment (which the trainer applies)
+        items = [a.strip().lower() for a in str(self.augment).split(",") if a.strip()]
+        bad = [a for a in items if a not in ("swap", "flip")] if items != ["none"] else []
         if bad:
             raise ConfigError(f"vo.augment: unknown augmentation {bad[0]!r}; expected a comma-separated list of "
                               f"swap, flip, or none")

@@ -38,3 +38,14 @@ def test_workers_need_a_pair_folder(tmp_path, capsys, extra, message):
     err = capsys.readouterr().err.strip()
     assert message in err and len(err.splitlines()) == 1
     assert not (tmp_path / "m").exists()
+
+
+def test_a_pair_folder_of_other_sensors_is_refused(tmp_path, capsys):
+    assert main(["vo", "pairs", "--actions", "forward", "--sensor-noise", "gaussian:0.1", *COMMON,
+                 "--out", str(tmp_path / "pairs")]) == 0
+    assert main(["vo", "train", "--action", "forward", "--pairs", str(tmp_path / "pairs"), *COMMON,
+                 "--out", str(tmp_path / "m")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "pairs with sensor_noise 'gaussian:0.1'; these settings train with None" in err and len(err.splitlines()) == 1
+    assert main(["vo", "train", "--action", "forward", "--pairs", str(tmp_path / "pairs"), "--sensor-noise",
+                 "gaussian:0.1", *COMMON, "--out", str(tmp_path / "m2")]) == 0

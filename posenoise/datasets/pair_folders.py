@@ -145,6 +145,7 @@ class PairFolderDataset(Dataset):
             self.spec_name = str(m["spec"])
             self.image_hw = (int(m["image_hw"][0]), int(m["image_hw"][1]))
             self.num_pairs = int(m["num_pairs"])
+            self.source = dict(m.get("source") or {})  # what the writer recorded of the pairs' making
             self.shards = [(str(s["file"]), int(s["count"]), int(s["bytes"]), str(s["sha256"])) for s in m["shards"]]
         except (KeyError, TypeError, ValueError, IndexError) as exc:
             raise VOPairsError(f"{mpath}: incomplete manifest ({type(exc).__name__}: {exc})") from None

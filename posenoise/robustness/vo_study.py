@@ -44,14 +44,15 @@ from posenoise._io import atomic_write_text
 from posenoise.config import Config
 from posenoise.datasets.jobs import make_scenes, make_tours
 from posenoise.errors import PosenoiseError
-from posenoise.robustness.stages import StageRunner
+from posenoise.robustness.stages import StageRunner, read_stage
 from posenoise.vo.setups import setup_overrides
-from posenoise.vo.train import STAGES, UNIFIED, TrainSettings, settings_from_config, train_all
+from posenoise.vo.train import DATA_FIELDS, STAGES, UNIFIED, TrainSettings, settings_from_config, train_all
 
 __all__ = ["StudyRow", "TABLE2_ROWS", "ABLATION_ROWS", "EVAL_HOUSES", "CROP_STEPS", "row_settings", "run_vo_study"]
 
 EVAL_HOUSES = 10  # the evaluation houses: scenes make --count 10 --seed 0 (the VO table's since it began)
 CROP_STEPS = 233  # SMNet's tours: 233 poses on average
+EVAL_STAGES = ("eval/table2_gt", "eval/table2_ilqr1", "eval/ablation")
 
 
 @dataclass(frozen=True)
@@ -155,7 +156,7 @@ def run_vo_study(out: str | os.PathLike, cfg: Config, *, seeds: int = 3, parts: 
             s = row_settings(cfg, row, "forward", 0)
             runner.run(row.pairs, lambda d, s=s: write_pairs(cfg, s, d, actions=["forward", "left", "right"],
                                                              progress=progress),
-                       key=s.to_dict())
+                       key={f: getattr(s, f) for f in DATA_FIELDS})  # what the pairs depend on, nothing more
             pairs_dir, deps = str(runner.path(row.pairs).resolve()), [row.pairs]
         names = []
         for seed in range(row.seeds or seeds):
@@ -169,23 +170,28 @@ def run_vo_study(out: str | os.PathLike, cfg: Config, *, seeds: int = 3, parts: 
     evals: dict[str, str] = {}
 
     def evaluate(name: str, main_row: str, pretrained: str | None, compare: Sequence[str], noise: str | None,
-                 tta: bool) -> None:
+                 tta: bool, main_label: str = "Egomotion (re-trained)") -> None:
         deps = ["data/tours"] + [n for r in (main_row, pretrained, *compare) if r for n in trained[r]]
         label = {r.name: r.label for r in TABLE2_ROWS + ABLATION_ROWS}
         runner.run(name, lambda d: evaluate_vo(
             d, models=paths[main_row], pretrained=None if pretrained is None else paths[pretrained],
             compare=[(label[c], paths[c]) for c in compare], tours_dir=tours,
             actuation_noise=None if noise is None else LoCoBotNoise.parse(noise), crop_steps=crop_steps, tta=tta,
-            max_steps=max_steps, force=True, progress=progress),
-            key={"noise": noise, "tta": tta, "crop": crop_steps, "max_steps": max_steps}, deps=deps)
+            max_steps=max_steps, label=main_label, force=True, progress=progress),
+            key={"noise": noise, "tta": tta, "crop": crop_steps, "max_steps": max_steps, "label": main_label},
+            deps=deps)
         evals[name] = str(runner.path(name))
 
     if "table2" in parts:
         for name, noise in (("eval/table2_gt", None), ("eval/table2_ilqr1", "ILQR:1.0")):
             evaluate(name, "paper-ilqr1", "challenge2020", ["paper-prop05", "noiseless"], noise, False)
     if "ablation" in parts:
-        evaluate("eval/ablation", "base", None, [r.name for r in ABLATION_ROWS[1:]], "ILQR:1.0", True)
-    summary = summarize(evals)
+        evaluate("eval/ablation", "base", None, [r.name for r in ABLATION_ROWS[1:]], "ILQR:1.0", True,
+                 main_label=ABLATION_ROWS[0].label)
+    for name in EVAL_STAGES:  # finished evaluations of earlier runs (another --part) stay in the summary
+        if name not in evals and read_stage(runner.path(name)) is not None:
+            evals[name] = str(runner.path(name))
+    summary = summarize({name: evals[name] for name in EVAL_STAGES if name in evals})
     atomic_write_text(Path(out) / "summary.json", json.dumps(summary, indent=1) + "\n")
     atomic_write_text(Path(out) / "summary.md", summary_markdown(summary))
     return summary

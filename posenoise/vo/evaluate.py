@@ -165,9 +165,9 @@ def _as_dirs(value) -> list:
     return [value] if isinstance(value, (str, os.PathLike)) else list(value)
 
 
-def _load_groups(models, pretrained, compare, tta: bool) -> list[tuple[str, list[VOSet]]]:
+def _load_groups(models, pretrained, compare, tta: bool, label: str) -> list[tuple[str, list[VOSet]]]:
     """``(row label, model sets: one per seed)`` of each learned row, the ``+ TTA`` rows last."""
-    groups: list[tuple[str, list[VOSet]]] = [("Egomotion (re-trained)", [load_vo_set(d) for d in _as_dirs(models)])]
+    groups: list[tuple[str, list[VOSet]]] = [(label, [load_vo_set(d) for d in _as_dirs(models)])]
     if pretrained is not None:
         groups.append(("Egomotion (pre-trained)", [load_vo_set(d) for d in _as_dirs(pretrained)]))
     for label, path in compare:
@@ -246,7 +246,7 @@ def evaluate_vo(out: str | os.PathLike, *, models, tours_dir: str | os.PathLike,
                 seed: int = 0,
                 max_tours: int | None = None, max_steps: int | None = None, crop_steps: int | None = None,
                 open3d: bool = True, hfov_deg: float = 90.0, tta: bool = False, force: bool = False,
-                progress: bool = True) -> list[dict[str, Any]]:
+                label: str = "Egomotion (re-trained)", progress: bool = True) -> list[dict[str, Any]]:
     """Run the evaluation of the module docstring into ``out``; returns the result rows.
 
     ``models``, ``pretrained`` and each ``compare`` entry's second element are a models directory or
@@ -255,8 +255,9 @@ def evaluate_vo(out: str | os.PathLike, *, models, tours_dir: str | os.PathLike,
     ``actuation_noise``: drive the tours open loop with it (None: the GT tours); ``tta``: add a row
     ``<label> + TTA`` per model set, the same models with test-time augmentation
     (:func:`posenoise.vo.predict.tta_delta`); ``crop_steps``: also score every row on the first
-    ``crop_steps`` steps of each tour (the same integration, cut: ``row["crop"]``, ``table_crop.csv``)."""
-    groups = _load_groups(models, pretrained, compare, tta)
+    ``crop_steps`` steps of each tour (the same integration, cut: ``row["crop"]``, ``table_crop.csv``);
+    ``label``: the row of ``models`` (EMQA's values stand beside it under the default name only)."""
+    groups = _load_groups(models, pretrained, compare, tta, label)
     noise = actuation_noise
     noise_text = None if noise is None else str(noise)
     if any(v is not None and v < 1 for v in (max_tours, max_steps, crop_steps)):

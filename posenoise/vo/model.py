@@ -559,4 +559,4 @@ class ActionBound(nn.Module):
         return self.model.output_offset(self.action)
 
     def forward(self, x: Tensor) -> VOOutput:
-        return self.model(x, torch.full((x.shape[0],), self.action, dtype=torch.int64))
+        return self.model(x, torch.full((x.shape[0],), self.action, dtype=torch.int64, device=x.device))

@@ -43,7 +43,7 @@ def write_pairs(cfg: Config, settings: TrainSettings, out: str | os.PathLike, *,
                                            source={"split": split, "seed": settings.seed, "spec": settings.spec,
                                                    "actuation_noise": settings.actuation_noise,
                                                    "houses": settings.houses, "scenes": settings.scenes_dir,
-                                                   "pairs_seed": int(ds.seed)},
+                                                   "pairs_seed": int(ds.seed), **settings.trained_on()},
                                            progress=bar.update)
             size = sum(f.stat().st_size for f in folder.glob("shard-*.h5"))
             rows.append({"split": split, "action": a, "pairs": len(ds), "shards": len(list(folder.glob("shard-*.h5"))),

@@ -103,7 +103,7 @@ def parse_augment(text: str) -> str:
         VOTrainError: an unknown augmentation (the message lists them).
     """
     items = [a.strip().lower() for a in str(text).split(",") if a.strip()]
-    if items in ([], ["none"]):
+    if items in ([], ["none"]):  # "none" only alone (posenoise.config's check of vo.augment is the same rule)
         return "none"
     bad = [a for a in items if a not in AUGMENTATIONS]
     if bad:
@@ -260,6 +260,7 @@ def stage_datasets(settings: TrainSettings, actions: Sequence[str], *,
                 if ds.image_hw != settings.image_hw:
                     raise VOTrainError(f"{ds.path}: pairs of {ds.image_hw} (H, W) images; this run trains on "
                                        f"{settings.image_hw} (set vo.image_height / vo.image_width)")
+                _check_folder_source(ds, settings)
                 out[split][a] = ds
         return out
     noise = settings.noise
@@ -277,6 +278,17 @@ def stage_datasets(settings: TrainSettings, actions: Sequence[str], *,
                                           texture_seed=settings.texture_seed, rgb_noise=rgb_noise,
                                           depth_noise=depth_noise, cache_frames=True)
     return out
+
+
+def _check_folder_source(ds, settings: TrainSettings) -> None:
+    """A pair folder must hold the data the settings describe (a model file records ``trained_on``
+    from the settings, and evaluation resamples frames by it). Folders written before these fields
+    were recorded are taken as they are."""
+    source = getattr(ds, "source", {})
+    for key, want in settings.trained_on().items():
+        if key in source and source[key] != want:
+            raise VOTrainError(f"{ds.path}: pairs with {key} {source[key]!r}; these settings train with {want!r} "
+                               f"(give the same set-up and noise as when the folder was written)")
 
 
 def _batch(ds, idx: np.ndarray) -> tuple[Tensor, Tensor, Tensor]:
@@ -705,10 +717,11 @@ def _unified_epoch(settings: TrainSettings, model: VOModel, optimizer, train: di
     for step, (x, t, a) in enumerate(batches(make, steps, workers)):
         loss, pred = _loss(model, x, t, a)
         err = (pred.detach() - t).abs().double()
+        per_sample = ((pred.detach() - t) ** 2).sum(dim=1).double()  # each sample's share of the regression loss
         for name in names:
             sel = a == ACTION_IDS[name]
             s = sums[name]
-            s["loss"] += float(loss.detach()) * int(sel.sum())
+            s["loss"] += float(per_sample[sel].sum())
             s["abs"] += err[sel].sum(dim=0)
             s["n"] += int(sel.sum())
         _optimise(optimizer, loss, bar, progress, on_step, epoch, step)

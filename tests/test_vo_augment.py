@@ -132,7 +132,8 @@ def test_unified_model_resumes_exactly_and_loads_as_a_vo_set(tmp_path):
 
     s = TrainSettings(stage="unified", image_hw=(32, 32), train_pairs=8, val_pairs=4, epochs=2, batch_size=8,
                       houses=2, seed=1, augment="swap,flip")
-    full = train_stage(s, tmp_path / "a", progress=False)
+    cache: dict = {}  # the three runs share their pair datasets (as the stages of one train_all do)
+    full = train_stage(s, tmp_path / "a", progress=False, data_cache=cache)
     assert set(full.val_mae) == {"forward", "left", "right"}
     assert {p.name for p in full.models.values()} == {"model.pt"}
 
@@ -141,8 +142,8 @@ def test_unified_model_resumes_exactly_and_loads_as_a_vo_set(tmp_path):
             raise _Crash
 
     with pytest.raises(_Crash):
-        train_stage(s, tmp_path / "b", progress=False, on_step=crash)
-    resumed = train_stage(s, tmp_path / "b", resume=True, progress=False)
+        train_stage(s, tmp_path / "b", progress=False, on_step=crash, data_cache=cache)
+    resumed = train_stage(s, tmp_path / "b", resume=True, progress=False, data_cache=cache)
     wa, wb = _weights(tmp_path / "a/unified/model.pt"), _weights(tmp_path / "b/unified/model.pt")
     assert "action_embed.weight" in wa and wa.keys() == wb.keys()
     assert all(torch.equal(wa[k], wb[k]) for k in wa)

@@ -11,6 +11,10 @@ import pytest
 
 from posenoise.cli import main
 from posenoise.noise.sensors import SensorNoiseError, parse_sensor_noise
+import torch
+
+from posenoise.vo.checkpoints import load_model, save_model
+from posenoise.vo.model import VOModel
 from posenoise.vo.predict import load_vo_set, resample_frames
 from posenoise.vo.setups import setup_overrides
 from posenoise.vo.train import TrainSettings, VOTrainError, stage_datasets
@@ -72,17 +76,29 @@ def test_resample_frames():
     assert np.all(resample_frames(flat, depth[:1], (8, 28))[0] == 77)
 
 
-def test_cli_challenge2020_model_is_evaluated_on_resampled_frames(tmp_path, capsys):
-    assert main(["vo", "train", "--action", "all", "--setup", "challenge2020", *TINY, "--out", str(tmp_path / "pre")]) == 0
-    pre = load_vo_set(tmp_path / "pre")
-    assert pre.spec == "pointnav" and pre.input_hw == (32, 57) and pre.hfov_deg == 70.0
-    assert pre.trained_on["sensor_noise"] == "gaussian:0.1,redwood:1" and pre.camera_height_m == 0.88
-    assert pre.actuation_noise == "LoCoBot/Proportional:0.5"
-    cfg = json.loads(json.dumps(__import__("yaml").safe_load((tmp_path / "pre/forward/config.yaml").read_text())))
-    assert "vo_houses_challenge2020" in json.dumps(cfg)
-    assert main(["vo", "train", "--action", "all", *TINY, "--sensor-noise", "challenge", "--actuation-noise", "ILQR:1",
-                 "--out", str(tmp_path / "re")]) == 0
-    assert load_vo_set(tmp_path / "re").trained_on["sensor_noise"] == "gaussian:0.1,redwood:1"
+def test_cli_challenge2020_training_records_its_set_up(tmp_path, capsys):
+    assert main(["vo", "train", "--action", "forward", "--setup", "challenge2020", *TINY,
+                 "--out", str(tmp_path / "pre")]) == 0
+    _, meta = load_model(tmp_path / "pre/forward/model.pt", action="forward")
+    assert meta["spec"] == "pointnav" and meta["input_hw"] == [32, 57] and meta["actuation_noise"] == "LoCoBot/Proportional:0.5"
+    t = meta["trained_on"]
+    assert (t["hfov_deg"], t["camera_height_m"], t["agent_radius_m"]) == (70.0, 0.88, 0.18)
+    assert t["sensor_noise"] == "gaussian:0.1,redwood:1" and t["house_stream"] == "vo_houses_challenge2020"
+    capsys.readouterr()
+
+
+def _model_set(root, hw, spec, trained_on=None):
+    torch.manual_seed(0)
+    for a in ("forward", "left", "right"):
+        save_model(VOModel(hw, base_width=8), root / a / "model.pt", action=a, spec=spec, trained_on=trained_on)
+    return root
+
+
+def test_cli_a_model_of_another_camera_is_evaluated_on_resampled_frames(tmp_path, capsys):
+    _model_set(tmp_path / "re", (32, 32), "emqa")
+    pre = load_vo_set(_model_set(tmp_path / "pre", (32, 57), "pointnav", {"hfov_deg": 70.0, "camera_height_m": 0.88}))
+    assert pre.hfov_deg == 70.0 and pre.camera_height_m == 0.88 and not pre.same_camera(90.0)
+    assert load_vo_set(tmp_path / "re").same_camera(90.0)  # files without the record: the default camera
     assert main(["scenes", "make", "--count", "1", "--seed", "4", "--out", str(tmp_path / "scenes")]) == 0
     assert main(["tours", "make", "--scenes", str(tmp_path / "scenes"), "--short-count", "0",
                  "--out", str(tmp_path / "tours")]) == 0

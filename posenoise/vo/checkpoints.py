@@ -94,10 +94,10 @@ def model_record(model: VOModel, *, action: str, spec: str, actuation_noise: str
 
 
 def save_model(model: VOModel, path: str | os.PathLike, *, action: str, spec: str,
-               actuation_noise: str | None = None, epochs: int = 0) -> Path:
+               actuation_noise: str | None = None, epochs: int = 0, trained_on: dict[str, Any] | None = None) -> Path:
     """Write a model file (see the module docstring) atomically."""
     return save_archive(model_record(model, action=action, spec=spec, actuation_noise=actuation_noise,
-                                     epochs=epochs), path)
+                                     epochs=epochs, trained_on=trained_on), path)
 
 
 def model_from_record(rec: dict[str, Any], path: str | os.PathLike) -> VOModel:

@@ -97,19 +97,15 @@ def test_tta_changes_nothing_on_an_equivariant_model_and_a_symmetric_pair():
         assert torch.all(d[:, [0, 2]] == 0) and torch.equal(d[:, 1], raw(x).delta[:, 1])
 
 
-def test_cli_unknown_augmentation_exits_2_with_one_line(tmp_path, capsys):
-    assert main(["vo", "train", "--action", "left", "--profile", "smoke", "--augment", "swap,rotate", "--quiet",
+@pytest.mark.parametrize("option, message", [
+    (["--augment", "swap,rotate"], "unknown augmentation 'rotate'"),
+    (["--set", "vo.image_width=16"], "(32, 16) is too small for the ResNet-18 backbone"),  # an input it cannot take
+])
+def test_cli_bad_augmentation_or_input_size_exits_2_with_one_line(tmp_path, capsys, option, message):
+    assert main(["vo", "train", "--action", "left", "--profile", "smoke", *option, "--quiet",
                  "--out", str(tmp_path / "m")]) == 2
     err = capsys.readouterr().err.strip()
-    assert "unknown augmentation 'rotate'" in err and len(err.splitlines()) == 1
-    assert not (tmp_path / "m").exists()
-
-
-def test_cli_input_size_the_model_cannot_take_exits_2_with_one_line(tmp_path, capsys):
-    assert main(["vo", "train", "--action", "forward", "--profile", "smoke", "--set", "vo.image_width=16", "--quiet",
-                 "--out", str(tmp_path / "m")]) == 2
-    err = capsys.readouterr().err.strip()
-    assert "(32, 16) is too small for the ResNet-18 backbone" in err and len(err.splitlines()) == 1
+    assert message in err and len(err.splitlines()) == 1
     assert not (tmp_path / "m").exists()
 
 

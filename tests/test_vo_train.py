@@ -174,11 +174,11 @@ def test_tiny_model_overfits_a_tiny_dataset():
     x = torch.stack([ds[i][0] for i in range(len(ds))])
     t = torch.stack([ds[i][1] for i in range(len(ds))])
     torch.manual_seed(0)
-    model = VOModel((32, 32), dropout_p=0.0)
+    model = VOModel((32, 32), dropout_p=0.0, base_width=16)  # a quarter-width ResNet-18 overfits 24 pairs quickly
     opt = torch.optim.Adam(model.parameters(), lr=1e-3)
     model.train()
     losses = []
-    for _ in range(300):
+    for _ in range(150):
         loss = regression_loss(model(x).delta, t)
         opt.zero_grad()
         loss.backward()

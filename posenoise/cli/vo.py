@@ -12,9 +12,9 @@ from posenoise.cli.common import add_profile_args, load_profile, optional_noise
 from posenoise.config import Config
 from posenoise.errors import PosenoiseError
 from posenoise.vo.bench import bench_vo
-from posenoise.vo.evaluate import evaluate_vo
+from posenoise.vo.evaluate import evaluate_vo, mean_std_text
 from posenoise.vo.pairs import write_pairs
-from posenoise.vo.setups import SETUPS, setup_overrides
+from posenoise.vo.setups import SETUPS, setup_settings
 from posenoise.vo.train import STAGES, StageResult, TrainSettings, settings_from_config, train_all
 
 
@@ -127,14 +127,12 @@ _WIDTHS = {"half": 32, "full": 64}
 
 def _settings(cfg: Config, stage: str, args: argparse.Namespace) -> TrainSettings:
     """One stage's settings from the profile, the set-up and the command's options (which win)."""
-    setup = setup_overrides(args.setup, image_height=cfg.vo.image_height)
-    actuation = setup.pop("actuation_noise", None) if args.actuation_noise is None else args.actuation_noise
-    sensors = setup.pop("sensor_noise", None) if args.sensor_noise is None else args.sensor_noise
-    spec = setup.pop("spec", "emqa") if args.spec is None else args.spec
-    setup = {k: v for k, v in setup.items() if k not in ("actuation_noise", "sensor_noise", "spec")}
-    noise = optional_noise(actuation)
+    kw = setup_settings(args.setup, image_height=cfg.vo.image_height, spec=args.spec,
+                        actuation_noise=args.actuation_noise, sensor_noise=args.sensor_noise)
+    if optional_noise(kw["actuation_noise"]) is None:  # "none" spelled out: no actuation noise
+        kw["actuation_noise"] = None
     return settings_from_config(
-        cfg, stage, spec=spec, actuation_noise=None if noise is None else actuation, sensor_noise=sensors, **setup,
+        cfg, stage, **kw,
         base_width=_WIDTHS[getattr(args, "width", "half")], predict_logvar=getattr(args, "logvar", False),
         augment=getattr(args, "augment", None), calibrate=not getattr(args, "no_calibrate", False),
         scenes_dir=None if args.scenes is None else str(Path(args.scenes).resolve()),
@@ -168,11 +166,7 @@ def _compare(items: list[str]) -> list[tuple[str, list[str]]]:
 
 
 def _pm(r: dict, key: str, scale: float = 1.0, digits: int = 3) -> str:
-    v = r.get(key)
-    if v is None:
-        return "-"
-    sd = r.get(f"{key}_std")
-    return f"{v * scale:.{digits}f}" + (f"+-{sd * scale:.{digits}f}" if sd is not None and r.get("seeds", 1) > 1 else "")
+    return mean_std_text(r, key, scale, digits, sep="+-")
 
 
 def _print_table(rows: list[dict], title: str) -> None:

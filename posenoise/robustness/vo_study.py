@@ -45,7 +45,8 @@ from posenoise.config import Config
 from posenoise.datasets.jobs import make_scenes, make_tours
 from posenoise.errors import PosenoiseError
 from posenoise.robustness.stages import StageRunner, read_stage
-from posenoise.vo.setups import setup_overrides
+from posenoise.vo.evaluate import evaluate_vo, mean_std_text
+from posenoise.vo.setups import setup_settings
 from posenoise.vo.train import DATA_FIELDS, STAGES, UNIFIED, TrainSettings, settings_from_config, train_all
 
 __all__ = ["StudyRow", "TABLE2_ROWS", "ABLATION_ROWS", "EVAL_HOUSES", "CROP_STEPS", "row_settings", "run_vo_study"]
@@ -95,17 +96,14 @@ ABLATION_ROWS = (
 
 def row_settings(cfg: Config, row: StudyRow, stage: str, seed: int, *, pairs_dir: str | None = None) -> TrainSettings:
     """A row's settings for one stage and seed: the profile, then the set-up, then the row's own fields."""
-    setup = setup_overrides(row.setup, image_height=cfg.vo.image_height)
-    kw: dict[str, Any] = {k: v for k, v in setup.items() if k not in ("spec", "actuation_noise", "sensor_noise")}
+    kw = setup_settings(row.setup, image_height=cfg.vo.image_height, actuation_noise=row.actuation_noise,
+                        sensor_noise=row.sensor_noise)
     kw.update(row.overrides)
     if row.augment is not None:
         kw["augment"] = row.augment
     if row.name == "pairs4x":  # four times the profile's training pairs
         kw["train_pairs"] = 4 * cfg.vo.train_pairs_per_action
-    return settings_from_config(cfg, stage, spec=setup.get("spec", "emqa"),
-                                actuation_noise=row.actuation_noise or setup.get("actuation_noise"),
-                                sensor_noise=row.sensor_noise or setup.get("sensor_noise"), seed=seed,
-                                pairs_dir=pairs_dir, **kw)
+    return settings_from_config(cfg, stage, seed=seed, pairs_dir=pairs_dir, **kw)
 
 
 def _stages(row: StudyRow) -> tuple[str, ...]:
@@ -133,7 +131,6 @@ def run_vo_study(out: str | os.PathLike, cfg: Config, *, seeds: int = 3, parts: 
     ``eval_houses``, ``max_steps`` (tours cut to their first steps) and ``crop_steps`` size the
     evaluation (the tests shrink it); ``workers``: DataLoader workers of the pair-folder row."""
     from posenoise.noise.actuation import LoCoBotNoise
-    from posenoise.vo.evaluate import evaluate_vo
     from posenoise.vo.pairs import write_pairs
 
     if isinstance(seeds, bool) or not isinstance(seeds, int) or seeds < 1:
@@ -220,14 +217,6 @@ def summarize(evals: dict[str, str]) -> dict[str, Any]:
     return out
 
 
-def _cell(r: dict[str, Any], key: str, scale: float = 1.0, digits: int = 3) -> str:
-    v = r.get(key)
-    if v is None:
-        return "-"
-    sd = r.get(f"{key}_std")
-    return f"{v * scale:.{digits}f}" + (f" +- {sd * scale:.{digits}f}" if sd is not None and r.get("seeds", 1) > 1 else "")
-
-
 def summary_markdown(summary: dict[str, Any]) -> str:
     """``summary.md``: one table per evaluation (full length, then the first 233 steps), the ratios."""
     lines = ["# VO study", ""]
@@ -243,10 +232,10 @@ def summary_markdown(summary: dict[str, Any]) -> str:
                 per = " | ".join("-" if not r.get(f"{a}_steps") else
                                  f"{r[f'{a}_trans_cm']:.2f} / {r[f'{a}_rot_deg']:.2f}" for a in ("forward", "left", "right"))
                 paper = f"{r0['paper_rmse_x']:.3f} / {r0['paper_rmse_z']:.3f}" if "paper_rmse_x" in r0 else "-"
-                lines.append(f"| {r['method']} | {r.get('seeds', '-')} | {_cell(r, 'rmse_x')} | {_cell(r, 'rmse_z')} | "
-                             f"{_cell(r, 'ate_m')} | {_cell(r, 'drift_pct', 1, 1)} | "
-                             f"{_cell(r, 'step_trans_mae_m', 100, 2)} | "
-                             f"{_cell(r, 'step_rot_mae_rad', math.degrees(1), 2)} | {per} | {paper} |")
+                c = mean_std_text
+                lines.append(f"| {r['method']} | {r.get('seeds', '-')} | {c(r, 'rmse_x')} | {c(r, 'rmse_z')} | "
+                             f"{c(r, 'ate_m')} | {c(r, 'drift_pct', 1, 1)} | {c(r, 'step_trans_mae_m', 100, 2)} | "
+                             f"{c(r, 'step_rot_mae_rad', math.degrees(1), 2)} | {per} | {paper} |")
             lines.append("")
     for name, ratios in summary.get("ratios", {}).items():
         lines += [f"## {name}: pre-trained stand-in RMSE / re-trained RMSE, per seed", "",

@@ -54,6 +54,7 @@ from posenoise.vo.predict import VOSet, load_vo_set, resample_frames, vo_traject
 from posenoise.vo.train import VOTrainError
 
 __all__ = ["PAPER_EGOMOTION", "STEP_ACTIONS", "TABLE_COLUMNS", "trajectory_metrics", "table_lines", "latex_table",
+           "mean_std_text",
            "evaluate_vo"]
 
 PAPER_EGOMOTION = {k: PAPER_TABLE2[k] for k in ("Egomotion (re-trained)", "Egomotion (pre-trained)")}
@@ -119,6 +120,15 @@ def _tex(text: str) -> str:
     for a, b in (("\\", r"\textbackslash{}"), ("&", r"\&"), ("%", r"\%"), ("_", r"\_"), ("#", r"\#")):
         text = text.replace(a, b)
     return text
+
+
+def mean_std_text(r: dict[str, Any], key: str, scale: float = 1.0, digits: int = 3, sep: str = " +- ") -> str:
+    """``r[key]`` as text, times ``scale``; ``mean<sep>std`` for a row over several seeds; ``-`` when absent."""
+    v = r.get(key)
+    if v is None:
+        return "-"
+    sd = r.get(f"{key}_std")
+    return f"{v * scale:.{digits}f}" + (f"{sep}{sd * scale:.{digits}f}" if sd is not None and r.get("seeds", 1) > 1 else "")
 
 
 def _several_seeds(rows: Sequence[dict[str, Any]], line: list[Any]) -> bool:

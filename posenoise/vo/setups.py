@@ -30,7 +30,7 @@ from typing import Any
 
 from posenoise.errors import PosenoiseError
 
-__all__ = ["SETUPS", "CHALLENGE_2020_WH", "setup_overrides"]
+__all__ = ["SETUPS", "CHALLENGE_2020_WH", "setup_overrides", "setup_settings"]
 
 CHALLENGE_2020_WH = (341, 192)  # PointNav-VO's RGB-D frames, width x height
 SETUPS = ("emqa", "challenge2020")
@@ -51,3 +51,18 @@ def setup_overrides(name: str, *, image_height: int) -> dict[str, Any]:
                 "actuation_noise": "LoCoBot/Proportional:0.5", "sensor_noise": "gaussian:0.1,redwood:1",
                 "house_stream": "vo_houses_challenge2020", "texture_seed": 1}
     raise PosenoiseError(f"unknown VO set-up {name!r}; expected one of {', '.join(SETUPS)}")
+
+
+def setup_settings(name: str, *, image_height: int, spec: str | None = None, actuation_noise: str | None = None,
+                   sensor_noise: str | None = None) -> dict[str, Any]:
+    """Keyword arguments of :func:`posenoise.vo.train.settings_from_config` for set-up ``name``: its fields,
+    with ``spec`` and the two noise specs given here winning over the set-up's (None: the set-up's; the
+    emqa spec and no noise when it sets none)."""
+    kw = setup_overrides(name, image_height=image_height)
+    kw["spec"] = spec if spec is not None else kw.get("spec", "emqa")
+    if actuation_noise is not None:
+        kw["actuation_noise"] = actuation_noise
+    if sensor_noise is not None:
+        kw["sensor_noise"] = sensor_noise
+    kw.setdefault("actuation_noise", None)
+    return kw

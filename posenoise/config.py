@@ -210,10 +210,10 @@ class StudyConfig:
     smoother: str = "gtsam"
     vo_pairs_per_action: int = 0
     vo_epochs: int = 0
-    vo_pretrained: bool = True  # train the pointnav-spec set for Table 2's "pre-trained" row
+    vo_pretrained: bool = True  # train the challenge2020 stand-in for Table 2's "pre-trained" row
     vo_pretrained_pairs_per_action: int = 0  # 0: vo_pairs_per_action
     vo_models: str = ""  # a 'vo train --action all' directory to use instead of training the study's VO
-    vo_pretrained_models: str = ""  # the same for the pointnav-spec set
+    vo_pretrained_models: str = ""  # the same for the pre-trained stand-in (a challenge2020 set)
     table2_max_steps: int = 0  # 0: whole tours
     sweep_multipliers: str = "0,0.5,1,1.5,2"
     sweep_tours: int = 0  # short test tours per sweep point (0: all)

@@ -122,3 +122,27 @@ def test_cli_bad_noise_exits_2_with_one_line(tmp_path, capsys, option, value, me
     err = capsys.readouterr().err.strip()
     assert message in err and len(err.splitlines()) == 1
     assert not (tmp_path / "m").exists()  # nothing written
+
+
+def test_driven_vo_feeds_a_model_of_another_camera_the_resampled_frames(tmp_path):
+    """Table 2's path (``reproduce``): a stand-in of another camera sees our 90 deg frames rendered square at
+    its larger input side and resized to its input, the same deltas as doing those steps by hand."""
+    from posenoise.datasets.houses import generate_house
+    from posenoise.datasets.navigation import build_navgrid
+    from posenoise.datasets.render import Camera, Renderer, renderer_cache
+    from posenoise.datasets.tour_sets import crop_tour
+    from posenoise.datasets.tours import generate_tour
+    from posenoise.robustness.pose_sources import driven_vo
+    from posenoise.vo.predict import predict_deltas
+
+    pre = load_vo_set(_model_set(tmp_path / "pre", (32, 57), "pointnav", {"hfov_deg": 70.0, "camera_height_m": 0.88}))
+    assert pre.render_hw(90.0) == (57, 57) and load_vo_set(_model_set(tmp_path / "re", (32, 32), "emqa")).render_hw(90.0) == (32, 32)
+    scene = generate_house(np.random.SeedSequence(3), scene_id="h")
+    grid = build_navgrid(scene)
+    tour = crop_tour(generate_tour(scene, grid, spec="emqa", seed=0), 6)
+    truth, got, _ = driven_vo(pre, tour, grid, noise=None, rng=None, renderer_for=renderer_cache(scene, 90.0))
+    r = Renderer(scene, Camera(57, 57, 90.0))
+    obs = [r.render(p) for p in truth]
+    rgb, depth = resample_frames(np.stack([o.rgb for o in obs]), np.stack([o.depth for o in obs]), (32, 57))
+    assert rgb.shape == (len(truth), 32, 57, 3)
+    np.testing.assert_array_equal(got, predict_deltas(pre, rgb, depth, tour.actions))

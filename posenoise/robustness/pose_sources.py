@@ -45,7 +45,7 @@ from posenoise.noise.actuation import ActuationNoiseError, LoCoBotNoise
 from posenoise.noise.poses import apply_mode, dead_reckoning
 from posenoise.robustness.smoothing import (SMOOTHERS, Odometry, action_odometry, fused_odometry, joint_noise_path,
                                             load_joint_noise, smooth, vo_odometry, vo_sigmas)
-from posenoise.vo.predict import VOSet, load_vo_set, model_files, predict_deltas
+from posenoise.vo.predict import VOSet, load_vo_set, model_files, predict_deltas, resample_frames
 
 __all__ = ["PoseSourceError", "POSE_SOURCE_KINDS", "PoseSource", "source_label", "parse_pose_source", "PoseTrack",
            "tour_poses", "driven_vo", "smoothing_streams"]
@@ -194,8 +194,11 @@ def driven_vo(vo: VOSet, tour: Tour, grid: NavGrid, *, noise: LoCoBotNoise | Non
         drive = dead_reckoning(tour, grid, noise, rng)
         truth, collided = drive.truth, drive.collisions
     driven = Tour(tour.tour_id, tour.scene_id, tour.spec, tour.actions, truth, tour.collisions, tour.metadata)
-    obs = render_tour(driven, renderer_for(vo.input_hw))
-    return truth, predict_deltas(vo, obs.rgb, obs.depth, tour.actions), collided
+    r = renderer_for(vo.input_hw)
+    hw = vo.render_hw(r.camera.hfov_deg, r.camera_height_m)  # a set of another camera: resampled frames
+    obs = render_tour(driven, r if hw == vo.input_hw else renderer_for(hw))
+    rgb, depth = resample_frames(obs.rgb, obs.depth, vo.input_hw)
+    return truth, predict_deltas(vo, rgb, depth, tour.actions), collided
 
 
 def smoothing_streams(vo: VOSet, models_dir: str | os.PathLike, tour: Tour, noise: LoCoBotNoise,

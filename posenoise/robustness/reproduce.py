@@ -7,10 +7,11 @@ stage is skipped, an interrupted, truncated or differently configured one is red
     data/scenes_test, data/tours_test     held-out houses
     ego                                   the egocentric encoder (only with fig8.features: learned)
     vo/emqa                               the VO models, trained on the training houses' pairs with the
-                                          study's actuation noise (the "re-trained" models), or a copy
+                                          study's actuation noise and the challenge sensor noise
+                                          (the "re-trained" models, EMQA's protocol), or a copy
                                           of ``study.vo_models``; then the smoother's joint (action, VO)
                                           noise fitted on the training houses' tours
-    vo/pointnav                           the same recipe on the pointnav spec (the "pre-trained" row)
+    vo/challenge2020                      the pre-trained stand-in: PointNav-VO's set-up on its own houses
     table2                                EMQA Table 2 + driven rows (dead reckoning, VO, VO + smoothers)
     fig8/models/*, fig8/eval              EMQA Fig. 8 over seeds: the Fig. 8 study's models
                                           (:mod:`posenoise.robustness.fig8`), scored with VO and smoothed poses too
@@ -34,6 +35,7 @@ from typing import Any, Callable
 from posenoise._io import atomic_write_text
 from posenoise.config import Config, config_to_dict
 from posenoise.errors import PosenoiseError
+from posenoise.noise.sensors import SENSOR_PRESETS
 from posenoise.noise.tables import parse_multipliers
 from posenoise.paper import PAPER_FIG8, PAPER_TABLE2
 from posenoise.robustness.fig8 import fig8, fig8_models, study_noise
@@ -45,9 +47,12 @@ from posenoise.robustness.sweep import sweep
 from posenoise.robustness.table2 import calibrate_smoother, table2
 from posenoise.runs import to_jsonable
 from posenoise.vo.predict import load_vo_set
-from posenoise.vo.train import TrainSettings, settings_from_config, train_all
+from posenoise.vo.setups import setup_settings
+from posenoise.vo.train import STAGES, TrainSettings, settings_from_config, train_all
 
 __all__ = ["StudyData", "StudyVO", "reproduce"]
+
+EMQA_SENSOR_NOISE = SENSOR_PRESETS["challenge"]  # EMQA's VO data protocol (PointNav-VO's): Gaussian RGB 0.1, Redwood depth
 
 
 def _check(cfg: Config) -> None:
@@ -80,7 +85,7 @@ class StudyData:
 @dataclass(frozen=True)
 class StudyVO:
     """Step 2: the stage of the re-trained VO set (with its smoother calibration) and of the pre-trained
-    one (pointnav spec), or None."""
+    stand-in (the challenge2020 set-up), or None."""
 
     retrained: str
     pretrained: str | None
@@ -136,31 +141,40 @@ def _data_stages(runner: StageRunner, cfg: Config, *, progress: bool) -> StudyDa
 
 def _vo_stages(runner: StageRunner, cfg: Config, data: StudyData, *, progress: bool) -> StudyVO:
     """The re-trained VO set (calibrated for the smoothers) and, with ``study.vo_pretrained``, the
-    pointnav-spec one; each trained, or copied in from ``study.vo_models`` / ``vo_pretrained_models``."""
+    pre-trained stand-in; each trained, or copied in from ``study.vo_models`` / ``vo_pretrained_models``.
+
+    The re-trained set follows EMQA's protocol (PointNav-VO's data protocol on our tours' set-up):
+    pairs of the training houses under the study's actuation noise and the challenge sensor noise
+    (Gaussian RGB 0.1, Redwood depth). The stand-in is trained in the ``challenge2020`` set-up
+    (:mod:`posenoise.vo.setups`: PointNav-VO's camera, actions, noise, and houses of its own) and
+    applied zero-shot, as EMQA applied PointNav-VO's released models."""
     st = cfg.study
-    retrained = _vo_stage(runner, cfg, "vo/emqa", cfg.sim.action_spec, st.vo_pairs_per_action, st.vo_models,
+    retrained = _vo_stage(runner, cfg, "vo/emqa", "emqa", st.vo_pairs_per_action, st.vo_models,
                           calibrate=True, tours_train=data.tours_train, progress=progress)
-    pretrained = _vo_stage(runner, cfg, "vo/pointnav", "pointnav",
+    pretrained = _vo_stage(runner, cfg, "vo/challenge2020", "challenge2020",
                            st.vo_pretrained_pairs_per_action or st.vo_pairs_per_action, st.vo_pretrained_models,
                            calibrate=False, tours_train=data.tours_train, progress=progress) if st.vo_pretrained else None
     return StudyVO(retrained, pretrained)
 
 
-def _vo_stage(runner: StageRunner, cfg: Config, name: str, vo_spec: str, pairs: int, given: str, *, calibrate: bool,
+def _vo_stage(runner: StageRunner, cfg: Config, name: str, setup: str, pairs: int, given: str, *, calibrate: bool,
               tours_train: str, progress: bool) -> str:
-    """Train (or copy in ``given``) a VO set as stage ``name``; with ``calibrate``, fit the smoother's
-    joint (action, VO) noise on the training houses' tours into it."""
+    """Train (or copy in ``given``) a VO set of set-up ``setup`` as stage ``name``; with ``calibrate``,
+    fit the smoother's joint (action, VO) noise on the training houses' tours into it."""
     st, noise = cfg.study, study_noise(cfg)
-    scenes = str(runner.path("data/scenes_train"))
+    own_houses = setup == "emqa"  # the emqa set learns on the study's training houses, the stand-in on its own
+    kw = setup_settings(setup, image_height=cfg.vo.image_height, spec=cfg.sim.action_spec if own_houses else None,
+                        actuation_noise=str(noise) if own_houses else None,
+                        sensor_noise=EMQA_SENSOR_NOISE if own_houses else None)
     if given:
         vo_set = load_vo_set(given)  # fails early, naming the file, if it is not a model set
-        if vo_set.spec != vo_spec:
-            raise PosenoiseError(f"{given}: VO models of the {vo_set.spec!r} spec; this slot takes {vo_spec!r}")
+        if vo_set.spec != kw["spec"]:
+            raise PosenoiseError(f"{given}: VO models of the {vo_set.spec!r} spec; this slot takes {kw['spec']!r}")
+    scenes = str(runner.path("data/scenes_train")) if own_houses else None
 
     def settings(stage: str) -> TrainSettings:
         epochs = st.vo_epochs if (st.vo_epochs and stage != "joint") else None
-        return settings_from_config(cfg, stage, spec=vo_spec, actuation_noise=str(noise), scenes_dir=scenes,
-                                    train_pairs=pairs or None, epochs=epochs)
+        return settings_from_config(cfg, stage, scenes_dir=scenes, train_pairs=pairs or None, epochs=epochs, **kw)
 
     def make(d: Path) -> None:
         if given:
@@ -170,10 +184,10 @@ def _vo_stage(runner: StageRunner, cfg: Config, name: str, vo_spec: str, pairs: 
         if calibrate:
             calibrate_smoother(d, runner.path(tours_train), noise=noise, seed=cfg.seed, hfov_deg=cfg.sim.hfov_deg,
                                progress=progress)
-    key = {"spec": vo_spec, "noise": str(noise), "seed": cfg.seed, "calibrate": calibrate}
+    key = {"setup": setup, "noise": str(noise), "seed": cfg.seed, "calibrate": calibrate}
     if given:
         key["given"] = str(Path(given).resolve())
     else:
-        key.update(vo=dataclasses.asdict(cfg.vo), pairs=pairs, epochs=st.vo_epochs, hfov=cfg.sim.hfov_deg)
-    runner.run(name, make, key=key, deps=["data/scenes_train", tours_train])
+        key.update(settings={st_: settings(st_).to_dict() for st_ in STAGES})
+    runner.run(name, make, key=key, deps=(["data/scenes_train"] if own_houses else []) + [tours_train])
     return name

@@ -2,7 +2,9 @@
 :func:`posenoise.metrics.emqa_rmse`), in two blocks.
 
 * *GT path* (the paper's rows): frames along the tour's GT poses; independent noise at 0.5x and 1x;
-  the re-trained VO and, when given, the VO trained on the pointnav spec applied zero-shot.
+  the re-trained VO and, when given, a pre-trained stand-in applied zero-shot (in ``reproduce``: a
+  set trained in PointNav-VO's challenge2020 set-up, :mod:`posenoise.vo.setups`; a set of another
+  camera sees our frames resized to its input, :meth:`posenoise.vo.predict.VOSet.render_hw`).
 * *driven*: the agent executes the tour's actions open loop with the study's actuation noise (frames
   along the drifted truth). Dead reckoning of the commands; the actuation model's mean motion (the
   action stream alone, its bumped steps loosened); the VO; the VO fused with the action stream by

@@ -283,8 +283,7 @@ def evaluate_vo(out: str | os.PathLike, *, models, tours_dir: str | os.PathLike,
     # frames per render size: a set trained on this camera sees frames rendered at its input size;
     # a set of another camera (the challenge2020 set-up) sees this camera's frames, rendered square
     # at its larger input side and resized to its input (predict.resample_frames)
-    views = {label: (ss[0].input_hw if ss[0].same_camera(hfov_deg) else (max(ss[0].input_hw),) * 2)
-             for label, ss in groups}
+    views = {label: ss[0].render_hw(hfov_deg) for label, ss in groups}
     tours, truths, step_actions, est, lengths, o3d = _estimate(ts, tours, groups, views, noise=noise, seed=seed,
                                                                 max_steps=max_steps, open3d=open3d, hfov_deg=hfov_deg,
                                                                 progress=progress)

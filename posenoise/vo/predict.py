@@ -62,6 +62,15 @@ class VOSet:
         """Whether frames of this camera are the models' own (else they are resampled for it)."""
         return math.isclose(self.hfov_deg, hfov_deg) and math.isclose(self.camera_height_m, camera_height_m)
 
+    def render_hw(self, hfov_deg: float, camera_height_m: float = CAMERA_HEIGHT_M) -> tuple[int, int]:
+        """``(H, W)`` to render frames of a camera at for these models: their own input size when the
+        camera is theirs; else square at their larger input side, for :func:`resample_frames` to
+        resize whole to their input (how a user feeds a released model frames of another camera)."""
+        if self.same_camera(hfov_deg, camera_height_m):
+            return self.input_hw
+        side = max(self.input_hw)
+        return (side, side)
+
     def describe(self) -> dict[str, Any]:
         return {"spec": self.spec, "input_hw": list(self.input_hw), "actuation_noise": self.actuation_noise,
                 "trained_on": self.trained_on, "tta": self.tta, "files": {k: str(v) for k, v in self.files.items()}}

@@ -214,12 +214,13 @@ class StudyConfig:
     vo_pretrained_pairs_per_action: int = 0  # 0: vo_pairs_per_action
     vo_models: str = ""  # a 'vo train --action all' directory to use instead of training the study's VO
     vo_pretrained_models: str = ""  # the same for the pre-trained stand-in (a challenge2020 set)
+    vo_seeds: int = 1  # training seeds of both VO recipes; Table 2's two Egomotion rows are over all of them
     table2_max_steps: int = 0  # 0: whole tours
     sweep_multipliers: str = "0,0.5,1,1.5,2"
     sweep_tours: int = 0  # short test tours per sweep point (0: all)
 
     def __post_init__(self) -> None:
-        _positive(self, "train_houses", "test_houses", "short_tours")
+        _positive(self, "train_houses", "test_houses", "short_tours", "vo_seeds")
         if self.train_houses < 2:
             raise ConfigError(f"study.train_houses must be >= 2 (train and val are different houses). Got {self.train_houses}")
         for name in ("vo_pairs_per_action", "vo_epochs", "vo_pretrained_pairs_per_action", "table2_max_steps",

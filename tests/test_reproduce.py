@@ -154,6 +154,7 @@ def test_summarise_fig8_arithmetic():
     ("fig8.crop_m=0.3", "fig8.crop_m"),
     ("study.seeds=3", "'study.seeds' is gone: Fig. 8's seeds are fig8.seeds"),
     ("study.train_houses=1", "study.train_houses must be >= 2"),
+    ("study.vo_seeds=0", "study.vo_seeds must be > 0"),
 ])
 def test_reproduce_bad_config_fails_before_any_work(tmp_path, capsys, override, match):
     out = tmp_path / "study"
@@ -174,3 +175,50 @@ def test_experiment_calibrate_bad_input(tmp_path, capsys):
     assert "no such directory" in capsys.readouterr().err
     assert main(["experiment", "calibrate", "--vo", str(tmp_path), "--tours", str(tmp_path), "--max-steps", "0"]) == 2
     assert "--max-steps must be >= 1" in capsys.readouterr().err
+
+
+def _vo_set(root: Path, torch_seed: int) -> Path:
+    """A 32x32 emqa model set (untrained weights, drawn from ``torch_seed``) with the validation errors
+    the smoother's sigmas read (``results.json`` as ``vo train`` writes it)."""
+    import torch
+
+    from posenoise.vo.checkpoints import save_model
+    from posenoise.vo.model import VOModel
+
+    torch.manual_seed(torch_seed)
+    for a in ("forward", "left", "right"):
+        save_model(VOModel((32, 32), base_width=8), root / a / "model.pt", action=a, spec="emqa")
+        (root / a / "results.json").write_text(json.dumps(
+            {"rows": [{"model": a, "val_mae_x": 0.02, "val_mae_z": 0.02, "val_mae_yaw": 0.01}]}))
+    return root
+
+
+def test_table2_egomotion_rows_over_seeds_are_each_seed_then_the_mean(tmp_path, capsys):
+    """Table 2's GT-path Egomotion rows over several training seeds: ``per_seed`` holds each seed's row exactly
+    as a table of that set alone gives it, the numbers are their mean and ``_std`` their spread (ddof 1)."""
+    import numpy as np
+
+    from posenoise.robustness.table2 import PRETRAINED_ROW, table2
+
+    a, b, c = _vo_set(tmp_path / "a", 0), _vo_set(tmp_path / "b", 1), _vo_set(tmp_path / "c", 2)
+    assert main(["scenes", "make", "--count", "1", "--seed", "4", "--out", str(tmp_path / "scenes")]) == 0
+    assert main(["tours", "make", "--scenes", str(tmp_path / "scenes"), "--short-count", "0",
+                 "--out", str(tmp_path / "tours")]) == 0
+    capsys.readouterr()
+
+    def rows(name, **kw):
+        got = table2(tmp_path / name, tours_dir=tmp_path / "tours", smoothers=[], max_steps=10, progress=False, **kw)
+        return {r["method"]: r for r in got}
+
+    alone = [rows(f"alone_{k}", vo_dir=d, vo_pretrained=d)["Egomotion (re-trained)"] for k, d in enumerate((a, b, c))]
+    both = rows("seeds", vo_dir=a, vo_pretrained=c, vo_seeds=[b, c], vo_pretrained_seeds=[a])
+    re_row, pre_row = both["Egomotion (re-trained)"], both[PRETRAINED_ROW]
+    assert re_row["seeds"] == 3 and pre_row["seeds"] == 2
+    for key in ("rmse_x", "rmse_z", "rmse_heading"):
+        assert [p[key] for p in re_row["per_seed"]] == [r[key] for r in alone]
+        assert [p[key] for p in pre_row["per_seed"]] == [alone[2][key], alone[0][key]]
+        vals = np.array([r[key] for r in alone])
+        assert re_row[key] == pytest.approx(vals.mean(), rel=1e-12)
+        assert re_row[f"{key}_std"] == pytest.approx(vals.std(ddof=1), rel=1e-12)
+    assert len({r["rmse_x"] for r in alone}) == 3  # the seeds' sets differ, so the test can tell them apart
+    assert "seeds" not in both["VO"]  # the driven rows use the first seed's set (its calibration) alone

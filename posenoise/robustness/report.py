@@ -9,18 +9,31 @@ import yaml
 
 from posenoise.config import Config
 from posenoise.paper import FIG8_METRICS, FIG8_TITLES, SMOOTHER_LABELS
+from posenoise.vo.evaluate import mean_std_text
 
 __all__ = ["targets", "render_report"]
 
 
 def targets(table2_rows: list[dict], summary: dict, cfg: Config) -> list[dict[str, Any]]:
-    """The targets beyond the paper, each with its numbers and whether it is met: the study's smoother
-    beats the VO and dead reckoning on both axes; the smoothed poses recover at least half of the VO's
-    downstream drop."""
+    """The targets beyond the paper, each with its numbers and whether it is met: the re-trained VO beats
+    the pre-trained stand-in by at least 3x in RMSE on both axes (the paper's order); the driven VO beats
+    dead reckoning per step and in ATE; the study's smoother beats the VO and dead reckoning on both
+    axes; the smoothed poses recover at least half of the VO's downstream drop."""
     by = {r["method"]: r for r in table2_rows}
     name = SMOOTHER_LABELS[cfg.study.smoother]
     out = []
-    sm, vo, dr = by.get(name), by.get("VO"), by.get("Dead reckoning (commands)")
+    re_, pre = by.get("Egomotion (re-trained)"), by.get("Egomotion (pre-trained)")
+    if re_ and pre:  # the paper's order: the stand-in's domain gap costs a factor (the paper: 7.6x / 7.7x)
+        for axis in ("rmse_x", "rmse_z"):
+            ratio = pre[axis] / re_[axis] if re_[axis] > 0 else None
+            out.append({"target": f"pre-trained / re-trained {axis} >= 3", "value": ratio, "pre_trained": pre[axis],
+                        "re_trained": re_[axis], "met": ratio is not None and ratio >= 3.0})
+    vo, dr = by.get("VO"), by.get("Dead reckoning (commands)")
+    if vo and dr:  # the VO measures the motion: it beats the commands on the driven tours, per step and in ATE
+        for key in ("step_trans_mae_m", "step_rot_mae_rad", "ate_m"):
+            out.append({"target": f"VO {key} < dead reckoning", "value": vo[key], "dead_reckoning": dr[key],
+                        "met": vo[key] < dr[key]})
+    sm = by.get(name)
     if sm and vo and dr:
         for axis in ("rmse_x", "rmse_z"):
             out.append({"target": f"{name} {axis} < VO and < dead reckoning", "value": sm[axis],
@@ -35,6 +48,11 @@ def targets(table2_rows: list[dict], summary: dict, cfg: Config) -> list[dict[st
 
 def _f(x: Any, fmt: str = ".3f") -> str:
     return "n/a" if x is None else format(x, fmt)
+
+
+def _ms(r: dict[str, Any], key: str, digits: int = 3) -> str:
+    """A cell of a row that may be over several training seeds: ``mean ± std``."""
+    return "n/a" if r.get(key) is None else mean_std_text(r, key, digits=digits, sep=" ± ")
 
 
 def _p(x: Any, fmt: str = "+.1f") -> str:
@@ -103,8 +121,10 @@ def render_report(doc: dict[str, Any]) -> str:
              "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     t2 = [r for r in doc["rows"] if r["table"] == "table2"]
     for r in t2:
-        lines.append(f"| {r['method']} | {r['protocol']} | {_f(r['rmse_x'])} | {_f(r['rmse_z'])} | {_f(r.get('paper_rmse_x'))} "
-                     f"| {_f(r.get('paper_rmse_z'))} | {_f(r['ate_m'])} | {_f(r['step_rot_mae_rad'], '.4f')} "
+        seeds = f" ({r['seeds']} seeds)" if r.get("seeds", 1) > 1 else ""
+        lines.append(f"| {r['method']}{seeds} | {r['protocol']} | {_ms(r, 'rmse_x')} | {_ms(r, 'rmse_z')} "
+                     f"| {_f(r.get('paper_rmse_x'))} | {_f(r.get('paper_rmse_z'))} | {_ms(r, 'ate_m')} "
+                     f"| {_ms(r, 'step_rot_mae_rad', 4)} "
                      f"| {_f(r.get('nees_mean'), '.2f')} |")
     lines += ["", f"{t2[0]['tours']} held-out tours of {t2[0]['steps_mean']:.0f} steps on average. The paper's rows "
               "are the GT-path block; the driven block executes the tours' actions open loop with the noise "

@@ -12,6 +12,8 @@ stage is skipped, an interrupted, truncated or differently configured one is red
                                           of ``study.vo_models``; then the smoother's joint (action, VO)
                                           noise fitted on the training houses' tours
     vo/challenge2020                      the pre-trained stand-in: PointNav-VO's set-up on its own houses
+    vo/emqa_seed<k>, vo/challenge2020_seed<k>   the same two recipes with training seeds seed + k,
+                                          k < study.vo_seeds (Table 2's Egomotion rows: mean +- std)
     table2                                EMQA Table 2 + driven rows (dead reckoning, VO, VO + smoothers)
     fig8/models/*, fig8/eval              EMQA Fig. 8 over seeds: the Fig. 8 study's models
                                           (:mod:`posenoise.robustness.fig8`), scored with VO and smoothed poses too
@@ -89,6 +91,8 @@ class StudyVO:
 
     retrained: str
     pretrained: str | None
+    retrained_seeds: tuple[str, ...] = ()  # the stages of the other training seeds (``study.vo_seeds``)
+    pretrained_seeds: tuple[str, ...] = ()
 
 
 def reproduce(cfg: Config, out: str | os.PathLike, *, progress: bool = False,
@@ -102,10 +106,13 @@ def reproduce(cfg: Config, out: str | os.PathLike, *, progress: bool = False,
     st, noise = cfg.study, study_noise(cfg)
     runner.run("table2", lambda d: table2(                                                 # 3. Table 2
         d, tours_dir=runner.path(data.tours_test), vo_dir=runner.path(vo.retrained),
-        vo_pretrained=None if vo.pretrained is None else runner.path(vo.pretrained), noise=noise, seed=cfg.seed,
+        vo_pretrained=None if vo.pretrained is None else runner.path(vo.pretrained),
+        vo_seeds=[runner.path(n) for n in vo.retrained_seeds],
+        vo_pretrained_seeds=[runner.path(n) for n in vo.pretrained_seeds], noise=noise, seed=cfg.seed,
         max_steps=st.table2_max_steps or None, hfov_deg=cfg.sim.hfov_deg, force=True, progress=progress),
         key={"noise": str(noise), "seed": cfg.seed, "max_steps": st.table2_max_steps},
-        deps=[data.tours_test, vo.retrained] + ([vo.pretrained] if vo.pretrained else []))
+        deps=[data.tours_test, vo.retrained] + ([vo.pretrained] if vo.pretrained else []) + list(vo.retrained_seeds)
+        + list(vo.pretrained_seeds))
     summary = fig8(runner, cfg, data=data.stages(), vo_stage=vo.retrained, progress=progress)  # 4. Fig. 8
     sweep_rows = sweep(runner, cfg, test_tours=data.tours_test, vo_stage=vo.retrained,     # 5. the sweep
                        models=fig8_models(cfg, cfg.seed)["GT"], features=data.features,
@@ -154,11 +161,19 @@ def _vo_stages(runner: StageRunner, cfg: Config, data: StudyData, *, progress: b
     pretrained = _vo_stage(runner, cfg, "vo/challenge2020", "challenge2020",
                            st.vo_pretrained_pairs_per_action or st.vo_pairs_per_action, st.vo_pretrained_models,
                            calibrate=False, tours_train=data.tours_train, progress=progress) if st.vo_pretrained else None
-    return StudyVO(retrained, pretrained)
+    more, more_pre = [], []
+    for k in range(1, st.vo_seeds):  # the same recipes with other training seeds, for Table 2's GT-path rows
+        more.append(_vo_stage(runner, cfg, f"vo/emqa_seed{k}", "emqa", st.vo_pairs_per_action, "", calibrate=False,
+                              tours_train=data.tours_train, progress=progress, seed=cfg.seed + k))
+        if pretrained is not None:
+            more_pre.append(_vo_stage(runner, cfg, f"vo/challenge2020_seed{k}", "challenge2020",
+                                      st.vo_pretrained_pairs_per_action or st.vo_pairs_per_action, "", calibrate=False,
+                                      tours_train=data.tours_train, progress=progress, seed=cfg.seed + k))
+    return StudyVO(retrained, pretrained, tuple(more), tuple(more_pre))
 
 
 def _vo_stage(runner: StageRunner, cfg: Config, name: str, setup: str, pairs: int, given: str, *, calibrate: bool,
-              tours_train: str, progress: bool) -> str:
+              tours_train: str, progress: bool, seed: int | None = None) -> str:
     """Train (or copy in ``given``) a VO set of set-up ``setup`` as stage ``name``; with ``calibrate``,
     fit the smoother's joint (action, VO) noise on the training houses' tours into it."""
     st, noise = cfg.study, study_noise(cfg)
@@ -174,7 +189,8 @@ def _vo_stage(runner: StageRunner, cfg: Config, name: str, setup: str, pairs: in
 
     def settings(stage: str) -> TrainSettings:
         epochs = st.vo_epochs if (st.vo_epochs and stage != "joint") else None
-        return settings_from_config(cfg, stage, scenes_dir=scenes, train_pairs=pairs or None, epochs=epochs, **kw)
+        return settings_from_config(cfg, stage, scenes_dir=scenes, train_pairs=pairs or None, epochs=epochs,
+                                    seed=seed, **kw)
 
     def make(d: Path) -> None:
         if given:

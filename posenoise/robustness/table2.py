@@ -39,7 +39,7 @@ from posenoise.robustness.pose_sources import PoseSource, RendererFor, driven_vo
 from posenoise.robustness.smoothing import (SMOOTHERS, action_odometry, fit_joint_noise, joint_noise_path, nees,
                                             nees_bounds, save_joint_noise, smooth, vo_odometry, vo_sigmas)
 from posenoise.runs import open_run
-from posenoise.vo.evaluate import trajectory_metrics
+from posenoise.vo.evaluate import seed_row, trajectory_metrics
 from posenoise.vo.predict import VOSet, load_vo_set
 
 __all__ = ["STUDY_NOISE", "Table2Models", "Table2Estimates", "table2", "calibrate_smoother"]
@@ -62,6 +62,8 @@ class Table2Models:
     pretrained: VOSet | None
     sigmas: dict
     joint: bool
+    vo_seeds: tuple[VOSet, ...] = ()  # more training seeds of the VO set: its GT-path row over every seed
+    pretrained_seeds: tuple[VOSet, ...] = ()  # the same for the zero-shot set
 
 
 @dataclass(eq=False)
@@ -73,19 +75,25 @@ class Table2Estimates:
     gt_truth: list[np.ndarray] = field(default_factory=list)
     driven_truth: list[np.ndarray] = field(default_factory=list)
     estimates: dict[str, list[np.ndarray]] = field(default_factory=dict)
+    seed_estimates: dict[str, list[list[np.ndarray]]] = field(default_factory=dict)  # per row: per extra seed
     nees: dict[str, list[np.ndarray]] = field(default_factory=dict)
     first_covariances: dict[str, np.ndarray] = field(default_factory=dict)
     bumped: list[float] = field(default_factory=list)
 
 
 def table2(out: str | os.PathLike, *, tours_dir: str | os.PathLike, vo_dir: str | os.PathLike,
-           vo_pretrained: str | os.PathLike | None = None, noise: LoCoBotNoise = STUDY_NOISE,
+           vo_pretrained: str | os.PathLike | None = None, vo_seeds: Sequence[str | os.PathLike] = (),
+           vo_pretrained_seeds: Sequence[str | os.PathLike] = (), noise: LoCoBotNoise = STUDY_NOISE,
            smoothers: Sequence[str] | None = None, seed: int = 0, max_steps: int | None = None,
            hfov_deg: float = 90.0, force: bool = False, progress: bool = True) -> list[dict[str, Any]]:
     """EMQA's Table 2 plus the driven rows (module docstring) into ``out``; returns the rows.
 
     ``noise`` is Noise1x and the driving noise (the 0.5x row scales it); ``smoothers`` some of
     :data:`~posenoise.robustness.smoothing.SMOOTHERS` (default all); ``max_steps`` crops each tour.
+    ``vo_seeds`` / ``vo_pretrained_seeds``: the same recipes trained with other seeds; the two GT-path
+    Egomotion rows are then over every seed (each number the mean, ``<key>_std``, ``seeds``,
+    ``per_seed``: :func:`posenoise.vo.evaluate.seed_row`); the driven rows and the smoothers use
+    ``vo_dir``'s set (its calibration).
     """
     smoothers = tuple(SMOOTHERS if smoothers is None else smoothers)
     for m in smoothers:
@@ -93,15 +101,22 @@ def table2(out: str | os.PathLike, *, tours_dir: str | os.PathLike, vo_dir: str 
             raise PosenoiseError(f"unknown smoother {m!r}; expected some of {', '.join(SMOOTHERS)}", param="smoothers")
     # 1. the models and the tours
     vo = load_vo_set(vo_dir)
+    if vo_pretrained_seeds and vo_pretrained is None:
+        raise PosenoiseError("vo_pretrained_seeds needs vo_pretrained (the first seed's set)", param="vo_pretrained_seeds")
     models = Table2Models(vo, load_vo_set(vo_pretrained) if vo_pretrained is not None else None, vo_sigmas(vo.files),
-                          joint_noise_path(vo_dir, noise).is_file())
+                          joint_noise_path(vo_dir, noise).is_file(), tuple(load_vo_set(d) for d in vo_seeds),
+                          tuple(load_vo_set(d) for d in vo_pretrained_seeds))
     ts = load_tour_set(tours_dir)
     run = open_run(out, experiment="table2", force=force, tours=str(Path(tours_dir).resolve()), vo=vo.describe(),
-                   vo_pretrained=None if models.pretrained is None else models.pretrained.describe(), noise=str(noise),
+                   vo_pretrained=None if models.pretrained is None else models.pretrained.describe(),
+                   vo_seeds=[s.describe() for s in models.vo_seeds],
+                   vo_pretrained_seeds=[s.describe() for s in models.pretrained_seeds], noise=str(noise),
                    smoothers=list(smoothers), seed=seed, max_steps=max_steps,
                    vo_sigmas={int(k): v.tolist() for k, v in models.sigmas.items()})
     # 2. every row's estimate along every tour
     est = Table2Estimates(estimates={n: [] for n in _row_names(models, smoothers)},
+                          seed_estimates={"Egomotion (re-trained)": [[] for _ in models.vo_seeds],
+                                          PRETRAINED_ROW: [[] for _ in models.pretrained_seeds]},
                           nees={m: [] for m in smoothers})
     for k, tour in enumerate(progress_bar(ts.tours, desc="table2 tours", enabled=progress)):
         if max_steps and tour.num_steps > max_steps:
@@ -141,11 +156,15 @@ def _estimate_tour(est: Table2Estimates, tour: Tour, grid: NavGrid, rf: Renderer
     for name, mult in (("Noise 0.5x (independent)", 0.5), ("Noise 1x (independent)", 1.0)):
         rng = np.random.default_rng(seed_stream(seed, f"table2:independent:{mult}:{tour.tour_id}"))
         e[name].append(tour_poses(PoseSource("independent", noise=noise.scaled(mult)), tour, grid, rng).estimate)
-    e["Egomotion (re-trained)"].append(integrate(driven_vo(models.vo, tour, grid, noise=None, rng=None,
-                                                           renderer_for=rf)[1], start=tour.poses[0]))
+    def on_gt(vo: VOSet) -> np.ndarray:
+        return integrate(driven_vo(vo, tour, grid, noise=None, rng=None, renderer_for=rf)[1], start=tour.poses[0])
+
+    e["Egomotion (re-trained)"].append(on_gt(models.vo))
     if models.pretrained is not None:  # zero-shot on the tours' spec, as EMQA used PointNav-VO's released models
-        e[PRETRAINED_ROW].append(integrate(driven_vo(models.pretrained, tour, grid, noise=None, rng=None,
-                                                     renderer_for=rf)[1], start=tour.poses[0]))
+        e[PRETRAINED_ROW].append(on_gt(models.pretrained))
+    for name, sets in (("Egomotion (re-trained)", models.vo_seeds), (PRETRAINED_ROW, models.pretrained_seeds)):
+        for j, s in enumerate(sets):
+            est.seed_estimates[name][j].append(on_gt(s))
     rng = np.random.default_rng(seed_stream(seed, f"table2:drive:{tour.tour_id}"))
     truth, d, collided = driven_vo(models.vo, tour, grid, noise=noise, rng=rng, renderer_for=rf)
     est.driven_truth.append(truth)
@@ -170,8 +189,10 @@ def _row(name: str, est: Table2Estimates, noise: LoCoBotNoise, smoothers: Sequen
     """One row: the trajectory metrics against its truths, the paper's values, a smoother's NEES."""
     on_gt = name in GT_ROWS or name == PRETRAINED_ROW
     truths = est.gt_truth if on_gt else est.driven_truth
+    runs = [est.estimates[name]] + est.seed_estimates.get(name, [])
+    metrics = [trajectory_metrics(truths, r) for r in runs]
     row = {"method": name, "protocol": "GT path" if on_gt else f"driven ({noise})",
-           **trajectory_metrics(truths, est.estimates[name]), "tours": len(truths),
+           **(metrics[0] if len(runs) == 1 else seed_row(metrics)), "tours": len(truths),
            "steps_mean": float(np.mean([t.num_steps for t in est.tours]))}
     if name in PAPER_TABLE2:
         row.update({f"paper_{k}": v for k, v in PAPER_TABLE2[name].items()})

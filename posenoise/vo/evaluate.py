@@ -54,8 +54,7 @@ from posenoise.vo.predict import VOSet, load_vo_set, resample_frames, vo_traject
 from posenoise.vo.train import VOTrainError
 
 __all__ = ["PAPER_EGOMOTION", "STEP_ACTIONS", "TABLE_COLUMNS", "trajectory_metrics", "table_lines", "latex_table",
-           "mean_std_text",
-           "evaluate_vo"]
+           "mean_std_text", "seed_row", "evaluate_vo"]
 
 PAPER_EGOMOTION = {k: PAPER_TABLE2[k] for k in ("Egomotion (re-trained)", "Egomotion (pre-trained)")}
 STEP_ACTIONS = {"forward": int(Action.MOVE_FORWARD), "left": int(Action.TURN_LEFT), "right": int(Action.TURN_RIGHT)}
@@ -153,7 +152,7 @@ def latex_table(rows: Sequence[dict[str, Any]], *, digits: int = 3) -> str:
                       r"\midrule", *body, r"\bottomrule", r"\end{tabular}"]) + "\n"
 
 
-def _seed_row(per_seed: list[dict[str, Any]]) -> dict[str, Any]:
+def seed_row(per_seed: list[dict[str, Any]]) -> dict[str, Any]:
     """A trained row over its seeds: each number the mean over seeds, ``<key>_std`` its standard
     deviation (ddof 1; 0 for one seed), ``seeds`` the count and ``per_seed`` every seed's metrics."""
     row: dict[str, Any] = {}
@@ -203,11 +202,11 @@ def _trained_fields(s: VOSet, view: tuple[int, int], hfov_deg: float) -> dict[st
 
 
 def _learned_body(per_seed: list[dict[str, Any]], crop: bool) -> dict[str, Any]:
-    """A learned row's metrics over its seeds (:func:`_seed_row`), the crop's likewise."""
-    body = _seed_row([{k: v for k, v in p.items() if k not in ("models", "crop")} for p in per_seed])
+    """A learned row's metrics over its seeds (:func:`seed_row`), the crop's likewise."""
+    body = seed_row([{k: v for k, v in p.items() if k not in ("models", "crop")} for p in per_seed])
     body["per_seed"] = per_seed
     if crop:
-        c = _seed_row([p["crop"] for p in per_seed])
+        c = seed_row([p["crop"] for p in per_seed])
         c.pop("per_seed")
         body["crop"] = c
     return body
@@ -261,7 +260,7 @@ def evaluate_vo(out: str | os.PathLike, *, models, tours_dir: str | os.PathLike,
 
     ``models``, ``pretrained`` and each ``compare`` entry's second element are a models directory or
     a list of them: the same recipe trained with different seeds, one row with the mean and spread
-    over them (:func:`_seed_row`). ``compare``: more ``(row label, models)`` pairs;
+    over them (:func:`seed_row`). ``compare``: more ``(row label, models)`` pairs;
     ``actuation_noise``: drive the tours open loop with it (None: the GT tours); ``tta``: add a row
     ``<label> + TTA`` per model set, the same models with test-time augmentation
     (:func:`posenoise.vo.predict.tta_delta`); ``crop_steps``: also score every row on the first

@@ -214,6 +214,14 @@ def summarize(evals: dict[str, str]) -> dict[str, Any]:
                 ratios.append({"part": part, "seed": k, "rmse_x": rb["rmse_x"] / ra["rmse_x"],
                                "rmse_z": rb["rmse_z"] / ra["rmse_z"]})
         out.setdefault("ratios", {})[name] = ratios
+    for name, rows in out["evals"].items():  # a VO that learned only the commands would sit at ratio 1
+        dr = next((r for r in rows if r["method"] == "Dead reckoning"), None)
+        if dr is None:
+            continue
+        out.setdefault("vs_dead_reckoning", {})[name] = [
+            {"method": r["method"], **{f"{k}_ratio": [p[k] / dr[k] for p in r.get("per_seed", [r])]
+                                       for k in ("step_trans_mae_m", "step_rot_mae_rad", "ate_m")}}
+            for r in rows if r["method"] not in ("Dead reckoning",)]
     return out
 
 
@@ -241,5 +249,12 @@ def summary_markdown(summary: dict[str, Any]) -> str:
         lines += [f"## {name}: pre-trained stand-in RMSE / re-trained RMSE, per seed", "",
                   "| part | seed | x | z |", "| --- | --- | --- | --- |"]
         lines += [f"| {q['part']} | {q['seed']} | {q['rmse_x']:.2f} | {q['rmse_z']:.2f} |" for q in ratios]
+        lines.append("")
+    for name, rows in summary.get("vs_dead_reckoning", {}).items():
+        lines += [f"## {name}: error / dead reckoning's error (full tours; per seed, 1.00 = no better than the commands)",
+                  "", "| method | step translation | step rotation | ATE |", "| --- | --- | --- | --- |"]
+        lines += [f"| {r['method']} | " + " | ".join(", ".join(f"{v:.2f}" for v in r[f"{k}_ratio"])
+                                                    for k in ("step_trans_mae_m", "step_rot_mae_rad", "ate_m")) + " |"
+                  for r in rows]
         lines.append("")
     return "\n".join(lines)

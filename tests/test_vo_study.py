@@ -46,3 +46,23 @@ def test_study_at_smoke_size_runs_and_resumes(tmp_path):
                  log=logs.append)
     assert logs and all(line.startswith("[skip]") for line in logs), logs
     assert json.loads((tmp_path / "summary.json").read_text())["evals"].keys() == s["evals"].keys()
+
+
+def test_ablation_table_gives_each_option_against_the_base_row():
+    import math
+
+    from posenoise.robustness.vo_study import ABLATION_ROWS, summary_markdown
+
+    def row(method, cm, deg, ate):
+        return {"method": method, "actuation_noise": "LoCoBot/ILQR:1.0", "crop_steps": 233,
+                "step_trans_mae_m": cm / 100, "step_rot_mae_rad": math.radians(deg), "ate_m": 2 * ate,
+                "rmse_x": 1.0, "rmse_z": 1.0, "crop": {"step_trans_mae_m": cm / 100, "step_rot_mae_rad": math.radians(deg),
+                                                       "ate_m": ate, "rmse_x": 1.0, "rmse_z": 1.0}}
+
+    rows = [row(ABLATION_ROWS[0].label, 5.0, 2.0, 1.0), row(ABLATION_ROWS[1].label, 4.0, 1.0, 1.5),
+            row("Dead reckoning", 6.4, 4.0, 2.0)]
+    md = summary_markdown({"evals": {"eval/ablation": rows}})
+    lines = md[md.index("## Ablation: what each option bought"):].splitlines()
+    assert lines[4] == f"| {ABLATION_ROWS[0].label} (base) | 5 | 2 | 1 |"
+    assert lines[5] == f"| {ABLATION_ROWS[1].label} | 4 (-20 %) | 1 (-50 %) | 1.5 (+50 %) |"
+    assert lines[6] == "| Dead reckoning | 6.4 | 4 | 2 |"

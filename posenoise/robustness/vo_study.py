@@ -250,6 +250,8 @@ def summary_markdown(summary: dict[str, Any]) -> str:
                   "| part | seed | x | z |", "| --- | --- | --- | --- |"]
         lines += [f"| {q['part']} | {q['seed']} | {q['rmse_x']:.2f} | {q['rmse_z']:.2f} |" for q in ratios]
         lines.append("")
+    if "eval/ablation" in summary["evals"]:
+        lines += _ablation_lines(summary["evals"]["eval/ablation"])
     for name, rows in summary.get("vs_dead_reckoning", {}).items():
         lines += [f"## {name}: error / dead reckoning's error (full tours; per seed, 1.00 = no better than the commands)",
                   "", "| method | step translation | step rotation | ATE |", "| --- | --- | --- | --- |"]
@@ -258,3 +260,32 @@ def summary_markdown(summary: dict[str, Any]) -> str:
                   for r in rows]
         lines.append("")
     return "\n".join(lines)
+
+
+def _ablation_lines(rows: list[dict[str, Any]]) -> list[str]:
+    """What each option bought: every ablation row's per-step error and 233-step ATE beside the base row's."""
+    by = {r["method"]: r for r in rows}
+    base = by.get(ABLATION_ROWS[0].label)
+    if base is None:
+        return []
+
+    def cells(r: dict[str, Any]) -> list[tuple[float, float]]:
+        vals = [(r["step_trans_mae_m"] * 100, base["step_trans_mae_m"] * 100),
+                (math.degrees(r["step_rot_mae_rad"]), math.degrees(base["step_rot_mae_rad"]))]
+        if "crop" in r and "crop" in base:
+            vals.append((r["crop"]["ate_m"], base["crop"]["ate_m"]))
+        return vals
+
+    lines = ["## Ablation: what each option bought (ILQR 1x-driven tours; change against the base row)", "",
+             "| row | step (cm) | step (deg) | ATE, first 233 steps (m) |", "| --- | --- | --- | --- |"]
+    for r in rows:
+        if r["method"] in ("Dead reckoning", "Open3D RGB-D odometry") or r is base:
+            continue
+        lines.append(f"| {r['method']} | " + " | ".join(f"{v:.3g} ({100 * (v / b - 1):+.0f} %)" for v, b in cells(r))
+                     + " |")
+    lines.insert(4, f"| {base['method']} (base) | " + " | ".join(f"{b:.3g}" for _, b in cells(base)) + " |")
+    for name in ("Dead reckoning", "Open3D RGB-D odometry"):
+        if name in by:
+            lines.append(f"| {name} | " + " | ".join(f"{v:.3g}" for v, _ in cells(by[name])) + " |")
+    return lines + [""]
+

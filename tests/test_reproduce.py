@@ -222,3 +222,44 @@ def test_table2_egomotion_rows_over_seeds_are_each_seed_then_the_mean(tmp_path, 
         assert re_row[f"{key}_std"] == pytest.approx(vals.std(ddof=1), rel=1e-12)
     assert len({r["rmse_x"] for r in alone}) == 3  # the seeds' sets differ, so the test can tell them apart
     assert "seeds" not in both["VO"]  # the driven rows use the first seed's set (its calibration) alone
+
+
+def test_vo_seeds_train_each_recipe_again_with_the_next_seeds(tmp_path, monkeypatch):
+    """``study.vo_seeds``: stages ``vo/<slot>_seed<k>`` train the same recipe with seed ``seed + k``; a given
+    set gets no seeds; the stand-in's stages do not depend on the study's noise or training tours."""
+    import posenoise.robustness.reproduce as rep
+    from posenoise.config import load_config
+    from posenoise.robustness.stages import StageRunner
+
+    trained = {}
+
+    def fake_train(settings, d, **kw):
+        trained[Path(d).name] = {st: settings(st) for st in ("forward", "left", "right", "joint")}
+        (Path(d) / "trained.txt").write_text("x")
+
+    monkeypatch.setattr(rep, "train_all", fake_train)
+    monkeypatch.setattr(rep, "calibrate_smoother", lambda *a, **k: None)
+    data = rep.StudyData("data/tours_train", "data/tours_test", "oracle", ())
+    for root in (tmp_path, tmp_path / "g"):  # the stages the VO stages depend on, as stand-ins
+        for dep in ("data/scenes_train", "data/tours_train"):
+            StageRunner(root, log=lambda _: None).run(dep, lambda d: (d / "x.txt").write_text("x"), key={})
+    cfg = load_config("smoke", overrides=["study.vo_seeds=3", "seed=5"])
+    vo = rep._vo_stages(StageRunner(tmp_path, log=lambda _: None), cfg, data, progress=False)
+    assert vo.retrained_seeds == ("vo/emqa_seed1", "vo/emqa_seed2")
+    assert vo.pretrained_seeds == ("vo/challenge2020_seed1", "vo/challenge2020_seed2")
+    seeds = {name: {s.seed for s in st.values()} for name, st in trained.items()}
+    assert seeds == {"emqa": {5}, "emqa_seed1": {6}, "emqa_seed2": {7}, "challenge2020": {5},
+                     "challenge2020_seed1": {6}, "challenge2020_seed2": {7}}
+    re_, pre = trained["emqa_seed1"]["forward"], trained["challenge2020_seed2"]["forward"]
+    assert (re_.spec, re_.sensor_noise, re_.scenes_dir is not None) == ("emqa", "gaussian:0.1,redwood:1", True)
+    assert (pre.spec, pre.hfov_deg, pre.scenes_dir, pre.house_stream) == ("pointnav", 70.0, None, "vo_houses_challenge2020")
+    # a different study noise redoes the re-trained stages, not the stand-in's
+    logs = []
+    other = load_config("smoke", overrides=["study.vo_seeds=3", "seed=5", "study.noise=ILQR:0.5"])
+    rep._vo_stages(StageRunner(tmp_path, log=logs.append), other, data, progress=False)
+    assert sum(line.startswith("[skip] vo/challenge2020") for line in logs) == 3
+    assert sum(line.startswith("[redo] vo/emqa") for line in logs) == 3
+    # a given set: no seeds of its recipe
+    given = load_config("smoke", overrides=["study.vo_seeds=2", f"study.vo_models={_vo_set(tmp_path / 'given', 0)}"])
+    assert rep._vo_stages(StageRunner(tmp_path / "g", log=lambda _: None), given, data,
+                          progress=False).retrained_seeds == ()

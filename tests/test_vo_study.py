@@ -36,10 +36,12 @@ def test_study_at_smoke_size_runs_and_resumes(tmp_path):
     assert [q["seed"] for q in s["ratios"]["eval/table2_gt"]] == [0, 1, 0, 1]
     md = (tmp_path / "summary.md").read_text()
     assert "first 45 steps" in md and "+-" in md
-    dr = gt["Dead reckoning"]
-    vs = {r["method"]: r for r in s["vs_dead_reckoning"]["eval/table2_gt"]}
+    driven = {r["method"]: r for r in s["evals"]["eval/table2_ilqr1"]}
+    dr = driven["Dead reckoning"]
+    assert "eval/table2_gt" not in s["vs_dead_reckoning"]  # on the recorded tours dead reckoning is exact
+    vs = {r["method"]: r for r in s["vs_dead_reckoning"]["eval/table2_ilqr1"]}
     assert vs["Egomotion (re-trained)"]["ate_m_ratio"] == [p["ate_m"] / dr["ate_m"]
-                                                         for p in gt["Egomotion (re-trained)"]["per_seed"]]
+                                                         for p in driven["Egomotion (re-trained)"]["per_seed"]]
     assert "error / dead reckoning's error" in md
     logs.clear()
     run_vo_study(tmp_path, cfg, seeds=2, parts=("table2",), eval_houses=1, max_steps=60, crop_steps=45,

@@ -183,11 +183,14 @@ def tour_poses(source: PoseSource | str, tour: Tour, grid: NavGrid, rng: np.rand
 
 
 def driven_vo(vo: VOSet, tour: Tour, grid: NavGrid, *, noise: LoCoBotNoise | None, rng: np.random.Generator | None,
-              renderer_for: RendererFor) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+              renderer_for: RendererFor, frames: dict | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """``(truth (T + 1, 3), VO deltas (T, 3), collided (T,))``: the path the agent drives (the tour's GT when
     ``noise`` is None, else the open-loop execution of its actions with that actuation noise, drawn
-    from ``rng``) and the VO set's deltas between the frames rendered along it (at the models' input
-    size, by ``renderer_for``), and the steps whose motion a wall stopped (the bump sensor)."""
+    from ``rng``) and the VO set's deltas between the frames rendered along it by ``renderer_for``
+    (at the models' input size; for a set of another camera square at its larger input side and
+    resized to its input: :meth:`~posenoise.vo.predict.VOSet.render_hw`), and the steps whose motion
+    a wall stopped (the bump sensor). ``frames``: a dict the GT-path calls of one tour share, so
+    several model sets of one input size render the tour once (keyed by the render size)."""
     if noise is None:
         truth, collided = tour.poses.copy(), np.asarray(tour.collisions, dtype=bool).copy()
     else:
@@ -196,8 +199,11 @@ def driven_vo(vo: VOSet, tour: Tour, grid: NavGrid, *, noise: LoCoBotNoise | Non
     driven = Tour(tour.tour_id, tour.scene_id, tour.spec, tour.actions, truth, tour.collisions, tour.metadata)
     r = renderer_for(vo.input_hw)
     hw = vo.render_hw(r.camera.hfov_deg, r.camera_height_m)  # a set of another camera: resampled frames
-    obs = render_tour(driven, r if hw == vo.input_hw else renderer_for(hw))
-    rgb, depth = resample_frames(obs.rgb, obs.depth, vo.input_hw)
+    cache = {} if frames is None or noise is not None else frames
+    if hw not in cache:
+        obs = render_tour(driven, r if hw == vo.input_hw else renderer_for(hw))
+        cache[hw] = (obs.rgb, obs.depth)
+    rgb, depth = resample_frames(*cache[hw], vo.input_hw)
     return truth, predict_deltas(vo, rgb, depth, tour.actions), collided
 
 

@@ -25,7 +25,6 @@ paper's values, every plot, the configuration and the timings) are written from 
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import os
 import shutil
@@ -148,7 +147,8 @@ def _data_stages(runner: StageRunner, cfg: Config, *, progress: bool) -> StudyDa
 
 def _vo_stages(runner: StageRunner, cfg: Config, data: StudyData, *, progress: bool) -> StudyVO:
     """The re-trained VO set (calibrated for the smoothers) and, with ``study.vo_pretrained``, the
-    pre-trained stand-in; each trained, or copied in from ``study.vo_models`` / ``vo_pretrained_models``.
+    pre-trained stand-in; each trained, or copied in from ``study.vo_models`` / ``vo_pretrained_models``;
+    with ``study.vo_seeds`` > 1, each trained recipe again with seeds ``seed + k`` (a given set gets none).
 
     The re-trained set follows EMQA's protocol (PointNav-VO's data protocol on our tours' set-up):
     pairs of the training houses under the study's actuation noise and the challenge sensor noise
@@ -163,9 +163,10 @@ def _vo_stages(runner: StageRunner, cfg: Config, data: StudyData, *, progress: b
                            calibrate=False, tours_train=data.tours_train, progress=progress) if st.vo_pretrained else None
     more, more_pre = [], []
     for k in range(1, st.vo_seeds):  # the same recipes with other training seeds, for Table 2's GT-path rows
-        more.append(_vo_stage(runner, cfg, f"vo/emqa_seed{k}", "emqa", st.vo_pairs_per_action, "", calibrate=False,
-                              tours_train=data.tours_train, progress=progress, seed=cfg.seed + k))
-        if pretrained is not None:
+        if not st.vo_models:  # a given set is one model set: no seeds of its recipe to add
+            more.append(_vo_stage(runner, cfg, f"vo/emqa_seed{k}", "emqa", st.vo_pairs_per_action, "",
+                                  calibrate=False, tours_train=data.tours_train, progress=progress, seed=cfg.seed + k))
+        if pretrained is not None and not st.vo_pretrained_models:
             more_pre.append(_vo_stage(runner, cfg, f"vo/challenge2020_seed{k}", "challenge2020",
                                       st.vo_pretrained_pairs_per_action or st.vo_pairs_per_action, "", calibrate=False,
                                       tours_train=data.tours_train, progress=progress, seed=cfg.seed + k))
@@ -200,10 +201,14 @@ def _vo_stage(runner: StageRunner, cfg: Config, name: str, setup: str, pairs: in
         if calibrate:
             calibrate_smoother(d, runner.path(tours_train), noise=noise, seed=cfg.seed, hfov_deg=cfg.sim.hfov_deg,
                                progress=progress)
-    key = {"setup": setup, "noise": str(noise), "seed": cfg.seed, "calibrate": calibrate}
+    key: dict[str, Any] = {"setup": setup, "calibrate": calibrate}
+    if own_houses or calibrate:  # the stand-in's noise is its set-up's, in its settings
+        key.update(noise=str(noise), seed=cfg.seed)
     if given:
         key["given"] = str(Path(given).resolve())
-    else:
-        key.update(settings={st_: settings(st_).to_dict() for st_ in STAGES})
-    runner.run(name, make, key=key, deps=(["data/scenes_train"] if own_houses else []) + [tours_train])
+    else:  # the training houses' path is not part of the key: the dependency on their stage covers them
+        key.update(settings={st_: {k: v for k, v in settings(st_).to_dict().items() if k != "scenes_dir"}
+                             for st_ in STAGES})
+    deps = (["data/scenes_train"] if own_houses and not given else []) + ([tours_train] if calibrate else [])
+    runner.run(name, make, key=key, deps=deps)
     return name

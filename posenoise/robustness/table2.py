@@ -156,8 +156,11 @@ def _estimate_tour(est: Table2Estimates, tour: Tour, grid: NavGrid, rf: Renderer
     for name, mult in (("Noise 0.5x (independent)", 0.5), ("Noise 1x (independent)", 1.0)):
         rng = np.random.default_rng(seed_stream(seed, f"table2:independent:{mult}:{tour.tour_id}"))
         e[name].append(tour_poses(PoseSource("independent", noise=noise.scaled(mult)), tour, grid, rng).estimate)
+    frames: dict = {}  # the GT path's frames per render size, shared by the model sets and seeds
+
     def on_gt(vo: VOSet) -> np.ndarray:
-        return integrate(driven_vo(vo, tour, grid, noise=None, rng=None, renderer_for=rf)[1], start=tour.poses[0])
+        d = driven_vo(vo, tour, grid, noise=None, rng=None, renderer_for=rf, frames=frames)[1]
+        return integrate(d, start=tour.poses[0])
 
     e["Egomotion (re-trained)"].append(on_gt(models.vo))
     if models.pretrained is not None:  # zero-shot on the tours' spec, as EMQA used PointNav-VO's released models

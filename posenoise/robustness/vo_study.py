@@ -199,7 +199,8 @@ def _load_rows(path: str) -> list[dict[str, Any]]:
 
 
 def summarize(evals: dict[str, str]) -> dict[str, Any]:
-    """The evaluations' rows, and for Table 2 the ratio of the stand-in's RMSE to the re-trained row's per seed."""
+    """The evaluations' rows; for Table 2 the ratio of the stand-in's RMSE to the re-trained row's per seed;
+    for the driven evaluations each row's per-step and ATE error over dead reckoning's, per seed."""
     out: dict[str, Any] = {"evals": {name: _load_rows(p) for name, p in evals.items()}}
     for name, rows in out["evals"].items():
         by = {r["method"]: r for r in rows}
@@ -216,17 +217,19 @@ def summarize(evals: dict[str, str]) -> dict[str, Any]:
         out.setdefault("ratios", {})[name] = ratios
     for name, rows in out["evals"].items():  # a VO that learned only the commands would sit at ratio 1
         dr = next((r for r in rows if r["method"] == "Dead reckoning"), None)
-        if dr is None:
-            continue
+        if dr is None or not rows[0].get("actuation_noise"):
+            continue  # on the recorded tours the commands are the motion: dead reckoning is exact
         out.setdefault("vs_dead_reckoning", {})[name] = [
-            {"method": r["method"], **{f"{k}_ratio": [p[k] / dr[k] for p in r.get("per_seed", [r])]
+            {"method": r["method"], **{f"{k}_ratio": [p[k] / dr[k] if dr[k] > 1e-9 else None
+                                                      for p in r.get("per_seed", [r])]
                                        for k in ("step_trans_mae_m", "step_rot_mae_rad", "ate_m")}}
-            for r in rows if r["method"] not in ("Dead reckoning",)]
+            for r in rows if r["method"] != "Dead reckoning"]
     return out
 
 
 def summary_markdown(summary: dict[str, Any]) -> str:
-    """``summary.md``: one table per evaluation (full length, then the first 233 steps), the ratios."""
+    """``summary.md``: one table per evaluation (full length, then the first 233 steps), the ratios, the
+    ablation's table of what each option bought, the errors over dead reckoning's."""
     lines = ["# VO study", ""]
     for name, rows in summary["evals"].items():
         for part in ("full", "crop"):
@@ -255,7 +258,7 @@ def summary_markdown(summary: dict[str, Any]) -> str:
     for name, rows in summary.get("vs_dead_reckoning", {}).items():
         lines += [f"## {name}: error / dead reckoning's error (full tours; per seed, 1.00 = no better than the commands)",
                   "", "| method | step translation | step rotation | ATE |", "| --- | --- | --- | --- |"]
-        lines += [f"| {r['method']} | " + " | ".join(", ".join(f"{v:.2f}" for v in r[f"{k}_ratio"])
+        lines += [f"| {r['method']} | " + " | ".join(", ".join("-" if v is None else f"{v:.2f}" for v in r[f"{k}_ratio"])
                                                     for k in ("step_trans_mae_m", "step_rot_mae_rad", "ate_m")) + " |"
                   for r in rows]
         lines.append("")
@@ -272,12 +275,14 @@ def _ablation_lines(rows: list[dict[str, Any]]) -> list[str]:
     def cells(r: dict[str, Any]) -> list[tuple[float, float]]:
         vals = [(r["step_trans_mae_m"] * 100, base["step_trans_mae_m"] * 100),
                 (math.degrees(r["step_rot_mae_rad"]), math.degrees(base["step_rot_mae_rad"]))]
-        if "crop" in r and "crop" in base:
+        if crop:
             vals.append((r["crop"]["ate_m"], base["crop"]["ate_m"]))
         return vals
 
+    crop = base.get("crop_steps")
     lines = ["## Ablation: what each option bought (ILQR 1x-driven tours; change against the base row)", "",
-             "| row | step (cm) | step (deg) | ATE, first 233 steps (m) |", "| --- | --- | --- | --- |"]
+             f"| row | step (cm) | step (deg) | ATE, first {crop} steps (m) |" if crop else
+             "| row | step (cm) | step (deg) |", "| --- | --- | --- | --- |" if crop else "| --- | --- | --- |"]
     for r in rows:
         if r["method"] in ("Dead reckoning", "Open3D RGB-D odometry") or r is base:
             continue

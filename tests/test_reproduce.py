@@ -70,12 +70,13 @@ def test_reproduce_smoke_killed_resumed_and_damaged(tmp_path):
         assert full[axis] > half[axis], (axis, full[axis], half[axis])
     for axis in ("rmse_x", "rmse_z"):
         # independent noise never accumulates, the driven VO's errors do (integrated along the tour):
-        # likely, not guaranteed (the VO is trained). Measured x 0.043 < 0.285, z 0.056 < 0.093. Not
-        # against the GT-path "Egomotion (re-trained)" row, which is lower here (x 0.041, z 0.031): on
-        # noiseless motion the barely trained VO's steps are near exact (0.008 m per step vs 0.084)
+        # likely, not guaranteed (the VO is trained). Measured x 0.043 < 0.283, z 0.056 < 0.095 (the VO
+        # trained with sensor noise; before: 0.285, 0.093). Not against the GT-path "Egomotion (re-trained)"
+        # row (x 0.053, z 0.032): the smoke tour's 40 steps are mostly its first look-around, turns in place,
+        # where the barely trained VO's steps are near exact (0.0085 m per step vs 0.084)
         assert full[axis] < vo[axis], (axis, full[axis], vo[axis])
     # "smoothing no worse than the VO" does NOT hold at smoke size (measured VO + gtsam (LM) rmse_x
-    # 0.309 vs VO 0.285; rmse_z 0.0923 vs 0.0930): not asserted. The study reports it as a target;
+    # 0.309 vs VO 0.283; rmse_z 0.103 vs 0.095): not asserted. The study reports it as a target;
     # check that the report states the table's own numbers and the comparison truthfully.
     smoothing = [t for t in doc["targets"] if t["target"].endswith("< VO and < dead reckoning")]
     assert len(smoothing) == 2

@@ -33,6 +33,7 @@ def test_study_at_smoke_size_runs_and_resumes(tmp_path):
     assert gt["Egomotion (re-trained)"]["seeds"] == 2 and len(gt["Egomotion (re-trained)"]["per_seed"]) == 2
     assert gt["Egomotion (pre-trained)"]["trained_spec"] == "pointnav"
     assert gt["Sanity: re-trained on noiseless pairs"]["seeds"] == 1
+    assert gt["Egomotion (re-trained) + TTA"]["seeds"] == 2  # every Table 2 row also with test-time augmentation
     assert [q["seed"] for q in s["ratios"]["eval/table2_gt"]] == [0, 1, 0, 1]
     md = (tmp_path / "summary.md").read_text()
     assert "first 45 steps" in md and "+-" in md

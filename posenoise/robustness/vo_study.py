@@ -7,9 +7,10 @@ Resumable stages (:class:`posenoise.robustness.stages.StageRunner`) under one ou
     models/<row>/s<k>              one models directory per trained row and seed (``vo train --action
                                    all``, or ``unified``; a killed training continues from its checkpoint)
     pairs/ilqr1-4x                 the pair folders of the ``pairs4x`` ablation row (rendered once)
-    eval/table2_gt, eval/table2_ilqr1     ``vo eval`` of the Table 2 rows on the GT tours and on the
+    eval/table2_gt, eval/table2_ilqr1     ``vo eval --tta`` of the Table 2 rows on the GT tours and on the
                                    same tours driven open loop with LoCoBot ILQR 1x noise, full length and
-                                   their first 233 steps (``--crop 233``: SMNet's mean tour length)
+                                   their first 233 steps (``--crop 233``: SMNet's mean tour length); each
+                                   row also with test-time augmentation (its ``+ TTA`` row)
     eval/ablation                  ``vo eval --tta`` of the ablation rows on the ILQR 1x-driven tours
 
 and ``summary.md`` / ``summary.json`` last (re-written on every run from the finished evaluations).
@@ -181,7 +182,7 @@ def run_vo_study(out: str | os.PathLike, cfg: Config, *, seeds: int = 3, parts: 
 
     if "table2" in parts:
         for name, noise in (("eval/table2_gt", None), ("eval/table2_ilqr1", "ILQR:1.0")):
-            evaluate(name, "paper-ilqr1", "challenge2020", ["paper-prop05", "noiseless"], noise, False)
+            evaluate(name, "paper-ilqr1", "challenge2020", ["paper-prop05", "noiseless"], noise, True)
     if "ablation" in parts:
         evaluate("eval/ablation", "base", None, [r.name for r in ABLATION_ROWS[1:]], "ILQR:1.0", True,
                  main_label=ABLATION_ROWS[0].label)

@@ -36,7 +36,6 @@ from typing import Any, Callable
 from posenoise._io import atomic_write_text
 from posenoise.config import Config, config_to_dict
 from posenoise.errors import PosenoiseError
-from posenoise.noise.sensors import SENSOR_PRESETS
 from posenoise.noise.tables import parse_multipliers
 from posenoise.paper import PAPER_FIG8, PAPER_TABLE2
 from posenoise.robustness.fig8 import fig8, fig8_models, study_noise
@@ -52,8 +51,6 @@ from posenoise.vo.setups import setup_settings
 from posenoise.vo.train import STAGES, TrainSettings, settings_from_config, train_all
 
 __all__ = ["StudyData", "StudyVO", "reproduce"]
-
-EMQA_SENSOR_NOISE = SENSOR_PRESETS["challenge"]  # EMQA's VO data protocol (PointNav-VO's): Gaussian RGB 0.1, Redwood depth
 
 
 def _check(cfg: Config) -> None:
@@ -181,7 +178,7 @@ def _vo_stage(runner: StageRunner, cfg: Config, name: str, setup: str, pairs: in
     own_houses = setup == "emqa"  # the emqa set learns on the study's training houses, the stand-in on its own
     kw = setup_settings(setup, image_height=cfg.vo.image_height, spec=cfg.sim.action_spec if own_houses else None,
                         actuation_noise=str(noise) if own_houses else None,
-                        sensor_noise=EMQA_SENSOR_NOISE if own_houses else None)
+                        sensor_noise="challenge" if own_houses else None)  # EMQA's protocol: Gaussian RGB 0.1, Redwood
     if given:
         vo_set = load_vo_set(given)  # fails early, naming the file, if it is not a model set
         if vo_set.spec != kw["spec"]:

@@ -199,7 +199,7 @@ def test_table2_egomotion_rows_over_seeds_are_each_seed_then_the_mean(tmp_path, 
     as a table of that set alone gives it, the numbers are their mean and ``_std`` their spread (ddof 1)."""
     import numpy as np
 
-    from posenoise.robustness.table2 import PRETRAINED_ROW, table2
+    from posenoise.robustness.table2 import FULL_SUFFIX, PRETRAINED_ROW, table2
 
     a, b, c = _vo_set(tmp_path / "a", 0), _vo_set(tmp_path / "b", 1), _vo_set(tmp_path / "c", 2)
     assert main(["scenes", "make", "--count", "1", "--seed", "4", "--out", str(tmp_path / "scenes")]) == 0
@@ -207,8 +207,9 @@ def test_table2_egomotion_rows_over_seeds_are_each_seed_then_the_mean(tmp_path, 
                  "--out", str(tmp_path / "tours")]) == 0
     capsys.readouterr()
 
-    def rows(name, **kw):
-        got = table2(tmp_path / name, tours_dir=tmp_path / "tours", smoothers=[], max_steps=10, progress=False, **kw)
+    def rows(name, max_steps=10, **kw):
+        got = table2(tmp_path / name, tours_dir=tmp_path / "tours", smoothers=[], max_steps=max_steps,
+                     progress=False, **kw)
         return {r["method"]: r for r in got}
 
     alone = [rows(f"alone_{k}", vo_dir=d, vo_pretrained=d)["Egomotion (re-trained)"] for k, d in enumerate((a, b, c))]
@@ -223,6 +224,14 @@ def test_table2_egomotion_rows_over_seeds_are_each_seed_then_the_mean(tmp_path, 
         assert re_row[f"{key}_std"] == pytest.approx(vals.std(ddof=1), rel=1e-12)
     assert len({r["rmse_x"] for r in alone}) == 3  # the seeds' sets differ, so the test can tell them apart
     assert "seeds" not in both["VO"]  # the driven rows use the first seed's set (its calibration) alone
+    # the whole tours beside the crop: the ", full tours" rows are the uncropped table's Egomotion rows, per seed
+    whole = rows("whole", vo_dir=a, vo_pretrained=c, vo_seeds=[b, c], vo_pretrained_seeds=[a], max_steps=None)
+    assert not any(n.endswith(FULL_SUFFIX) for n in whole)  # nothing cropped: no second row
+    for name in ("Egomotion (re-trained)", PRETRAINED_ROW):
+        f = both[name + FULL_SUFFIX]
+        assert f["steps_mean"] == whole[name]["steps_mean"] > both[name]["steps_mean"] == 10
+        for key in ("rmse_x", "rmse_z", "ate_m"):
+            assert [p[key] for p in f["per_seed"]] == [p[key] for p in whole[name]["per_seed"]]
 
 
 def test_vo_seeds_train_each_recipe_again_with_the_next_seeds(tmp_path, monkeypatch):
@@ -264,3 +273,23 @@ def test_vo_seeds_train_each_recipe_again_with_the_next_seeds(tmp_path, monkeypa
     given = load_config("smoke", overrides=["study.vo_seeds=2", f"study.vo_models={_vo_set(tmp_path / 'given', 0)}"])
     assert rep._vo_stages(StageRunner(tmp_path / "g", log=lambda _: None), given, data,
                           progress=False).retrained_seeds == ()
+
+
+def test_report_targets_compare_the_stand_in_with_the_re_trained_vo_seed_by_seed():
+    """The domain-gap target holds on the mean and, with seeds, on every seed (seed k against seed k)."""
+    from posenoise.config import load_config
+    from posenoise.robustness.report import targets
+
+    def row(name, xs):
+        return {"method": name, "rmse_x": sum(xs) / len(xs), "rmse_z": 1.0,
+                "per_seed": [{"rmse_x": x, "rmse_z": 1.0} for x in xs]}
+
+    # mean ratio 12.2 / 2.0 = 6.1 passes, but seed 2's 3.0 / 2.5 = 1.2 does not
+    rows = [row("Egomotion (re-trained)", [1.0, 2.5, 2.5]), row("Egomotion (pre-trained)", [30.0, 3.0, 3.6])]
+    got = {t["target"]: t for t in targets(rows, {}, load_config("smoke"))}
+    assert got["pre-trained / re-trained rmse_x >= 3"]["met"] is True
+    worst = got["pre-trained / re-trained rmse_x >= 3 on each of 3 seeds"]
+    assert worst["value"] == pytest.approx(1.2) and worst["met"] is False
+    assert got["pre-trained / re-trained rmse_z >= 3 on each of 3 seeds"]["met"] is False  # 1.0 / 1.0
+    one = [{k: v for k, v in r.items() if k != "per_seed"} for r in rows]  # one seed: no per-seed target
+    assert not [t for t in targets(one, {}, load_config("smoke")) if "each of" in t["target"]]

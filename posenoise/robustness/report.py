@@ -28,6 +28,11 @@ def targets(table2_rows: list[dict], summary: dict, cfg: Config) -> list[dict[st
             ratio = pre[axis] / re_[axis] if re_[axis] > 0 else None
             out.append({"target": f"pre-trained / re-trained {axis} >= 3", "value": ratio, "pre_trained": pre[axis],
                         "re_trained": re_[axis], "met": ratio is not None and ratio >= 3.0})
+            per_seed = _seed_ratios(pre, re_, axis)
+            if len(per_seed) > 1:  # seed k of the stand-in against seed k of the re-trained recipe
+                worst = min(per_seed, key=lambda r: float("inf") if r is None else r)
+                out.append({"target": f"pre-trained / re-trained {axis} >= 3 on each of {len(per_seed)} seeds",
+                            "value": worst, "met": None not in per_seed and worst >= 3.0})
     vo, dr = by.get("VO"), by.get("Dead reckoning (commands)")
     if vo and dr:  # the VO measures the motion: it beats the commands on the driven tours, per step and in ATE
         for key in ("step_trans_mae_m", "step_rot_mae_rad", "ate_m"):
@@ -44,6 +49,14 @@ def targets(table2_rows: list[dict], summary: dict, cfg: Config) -> list[dict[st
             out.append({"target": f"{m}: smoothed poses recover >= 50% of the VO drop", "value": rec,
                         "vo_drop_pct": d.get("vo_drop_pct"), "met": rec >= 50.0})
     return out
+
+
+def _seed_ratios(pre: dict[str, Any], re_: dict[str, Any], axis: str) -> list[float | None]:
+    """``pre / re`` per training seed (seed k against seed k) of two rows over seeds; [] unless both have them."""
+    a, b = pre.get("per_seed"), re_.get("per_seed")
+    if not a or not b or len(a) != len(b):
+        return []
+    return [p[axis] / r[axis] if r[axis] > 0 else None for p, r in zip(a, b)]
 
 
 def _f(x: Any, fmt: str = ".3f") -> str:

@@ -4,7 +4,10 @@
 * *GT path* (the paper's rows): frames along the tour's GT poses; independent noise at 0.5x and 1x;
   the re-trained VO and, when given, a pre-trained stand-in applied zero-shot (in ``reproduce``: a
   set trained in PointNav-VO's challenge2020 set-up, :mod:`posenoise.vo.setups`; a set of another
-  camera sees our frames resized to its input, :meth:`posenoise.vo.predict.VOSet.render_hw`).
+  camera sees our frames resized to its input, :meth:`posenoise.vo.predict.VOSet.render_hw`). With
+  ``max_steps`` the rows score the tours' first steps; the two Egomotion rows are also given over the
+  whole tours (``... , full tours``: the VO integrated along every step; the cropped row is the same
+  integration's first steps, integration being causal).
 * *driven*: the agent executes the tour's actions open loop with the study's actuation noise (frames
   along the drifted truth). Dead reckoning of the commands; the actuation model's mean motion (the
   action stream alone, its bumped steps loosened); the VO; the VO fused with the action stream by
@@ -49,6 +52,7 @@ STUDY_NOISE = LoCoBotNoise("LoCoBot", "ILQR", 1.0)  # EMQA's Noise1x: LoCoBot, I
 
 GT_ROWS = ("Noise 0.5x (independent)", "Noise 1x (independent)", "Egomotion (re-trained)")
 PRETRAINED_ROW = "Egomotion (pre-trained)"
+FULL_SUFFIX = ", full tours"  # the Egomotion rows over the whole tours when the others are cropped
 DRIVEN_ROWS = ("Dead reckoning (commands)", "Actuation model (commands + mean)", "VO")
 INDEPENDENT_STREAMS_ROW = "VO + gtsam (LM), streams as independent"
 
@@ -73,6 +77,7 @@ class Table2Estimates:
 
     tours: list[Tour] = field(default_factory=list)
     gt_truth: list[np.ndarray] = field(default_factory=list)
+    full_truth: list[np.ndarray] = field(default_factory=list)  # the uncropped GT poses (rows ``FULL_SUFFIX``)
     driven_truth: list[np.ndarray] = field(default_factory=list)
     estimates: dict[str, list[np.ndarray]] = field(default_factory=dict)
     seed_estimates: dict[str, list[list[np.ndarray]]] = field(default_factory=dict)  # per row: per extra seed
@@ -115,13 +120,15 @@ def table2(out: str | os.PathLike, *, tours_dir: str | os.PathLike, vo_dir: str 
                    vo_sigmas={int(k): v.tolist() for k, v in models.sigmas.items()})
     # 2. every row's estimate along every tour
     est = Table2Estimates(estimates={n: [] for n in _row_names(models, smoothers)},
-                          seed_estimates={"Egomotion (re-trained)": [[] for _ in models.vo_seeds],
-                                          PRETRAINED_ROW: [[] for _ in models.pretrained_seeds]},
+                          seed_estimates={name + sfx: [[] for _ in sets] for sfx in ("", FULL_SUFFIX)
+                                          for name, sets in (("Egomotion (re-trained)", models.vo_seeds),
+                                                             (PRETRAINED_ROW, models.pretrained_seeds))},
                           nees={m: [] for m in smoothers})
-    for k, tour in enumerate(progress_bar(ts.tours, desc="table2 tours", enabled=progress)):
-        if max_steps and tour.num_steps > max_steps:
-            tour = crop_tour(tour, max_steps)
-        _estimate_tour(est, tour, ts.grids[k], renderer_cache(ts.scenes[k], hfov_deg), models, vo_dir=vo_dir,
+    if not max_steps:
+        est.estimates = {n: v for n, v in est.estimates.items() if not n.endswith(FULL_SUFFIX)}
+    for k, full in enumerate(progress_bar(ts.tours, desc="table2 tours", enabled=progress)):
+        tour = crop_tour(full, max_steps) if max_steps and full.num_steps > max_steps else full
+        _estimate_tour(est, tour, full, ts.grids[k], renderer_cache(ts.scenes[k], hfov_deg), models, vo_dir=vo_dir,
                        noise=noise, smoothers=smoothers, seed=seed, first=k == 0)
     # 3. the rows, the figure
     rows = [_row(name, est, noise, smoothers) for name in est.estimates]
@@ -140,34 +147,40 @@ def table2(out: str | os.PathLike, *, tours_dir: str | os.PathLike, vo_dir: str 
 def _row_names(models: Table2Models, smoothers: Sequence[str]) -> list[str]:
     """The rows in order: the GT-path block, then the driven block."""
     gt = list(GT_ROWS) + ([PRETRAINED_ROW] if models.pretrained is not None else [])
+    gt += [n + FULL_SUFFIX for n in gt if n.startswith("Egomotion")]  # (dropped by table2 without a crop)
     driven = list(DRIVEN_ROWS) + [SMOOTHER_LABELS[m] for m in smoothers]
     if models.joint:  # the calibrated fusion above; the streams taken as independent for comparison
         driven.append(INDEPENDENT_STREAMS_ROW)
     return gt + driven
 
 
-def _estimate_tour(est: Table2Estimates, tour: Tour, grid: NavGrid, rf: RendererFor, models: Table2Models, *,
-                   vo_dir: str | os.PathLike, noise: LoCoBotNoise, smoothers: Sequence[str], seed: int,
-                   first: bool) -> None:
-    """Append one tour's estimates of every row to ``est``: the GT-path rows, then the driven ones."""
+def _estimate_tour(est: Table2Estimates, tour: Tour, full: Tour, grid: NavGrid, rf: RendererFor,
+                   models: Table2Models, *, vo_dir: str | os.PathLike, noise: LoCoBotNoise, smoothers: Sequence[str],
+                   seed: int, first: bool) -> None:
+    """Append one tour's estimates of every row to ``est``: the GT-path rows, then the driven ones.
+    ``tour`` is what the rows score, ``full`` the uncropped tour (the same one without a crop)."""
     e = est.estimates
     est.tours.append(tour)
     est.gt_truth.append(tour.poses)
+    est.full_truth.append(full.poses)
     for name, mult in (("Noise 0.5x (independent)", 0.5), ("Noise 1x (independent)", 1.0)):
         rng = np.random.default_rng(seed_stream(seed, f"table2:independent:{mult}:{tour.tour_id}"))
         e[name].append(tour_poses(PoseSource("independent", noise=noise.scaled(mult)), tour, grid, rng).estimate)
     frames: dict = {}  # the GT path's frames per render size, shared by the model sets and seeds
 
-    def on_gt(vo: VOSet) -> np.ndarray:
-        d = driven_vo(vo, tour, grid, noise=None, rng=None, renderer_for=rf, frames=frames)[1]
-        return integrate(d, start=tour.poses[0])
+    def on_gt(name: str, vo: VOSet, out: dict) -> None:  # the whole tour, and its first steps
+        d = driven_vo(vo, full, grid, noise=None, rng=None, renderer_for=rf, frames=frames)[1]
+        poses = integrate(d, start=full.poses[0])
+        out[name].append(poses[:tour.num_steps + 1])
+        if name + FULL_SUFFIX in out:
+            out[name + FULL_SUFFIX].append(poses)
 
-    e["Egomotion (re-trained)"].append(on_gt(models.vo))
+    on_gt("Egomotion (re-trained)", models.vo, e)
     if models.pretrained is not None:  # zero-shot on the tours' spec, as EMQA used PointNav-VO's released models
-        e[PRETRAINED_ROW].append(on_gt(models.pretrained))
+        on_gt(PRETRAINED_ROW, models.pretrained, e)
     for name, sets in (("Egomotion (re-trained)", models.vo_seeds), (PRETRAINED_ROW, models.pretrained_seeds)):
         for j, s in enumerate(sets):
-            est.seed_estimates[name][j].append(on_gt(s))
+            on_gt(name, s, {n: est.seed_estimates[n][j] for n in (name, name + FULL_SUFFIX) if n in e})
     rng = np.random.default_rng(seed_stream(seed, f"table2:drive:{tour.tour_id}"))
     truth, d, collided = driven_vo(models.vo, tour, grid, noise=noise, rng=rng, renderer_for=rf)
     est.driven_truth.append(truth)
@@ -190,13 +203,14 @@ def _estimate_tour(est: Table2Estimates, tour: Tour, grid: NavGrid, rf: Renderer
 
 def _row(name: str, est: Table2Estimates, noise: LoCoBotNoise, smoothers: Sequence[str]) -> dict[str, Any]:
     """One row: the trajectory metrics against its truths, the paper's values, a smoother's NEES."""
-    on_gt = name in GT_ROWS or name == PRETRAINED_ROW
-    truths = est.gt_truth if on_gt else est.driven_truth
+    full = name.endswith(FULL_SUFFIX)
+    on_gt = full or name in GT_ROWS or name == PRETRAINED_ROW
+    truths = est.full_truth if full else est.gt_truth if on_gt else est.driven_truth
     runs = [est.estimates[name]] + est.seed_estimates.get(name, [])
     metrics = [trajectory_metrics(truths, r) for r in runs]
     row = {"method": name, "protocol": "GT path" if on_gt else f"driven ({noise})",
            **(metrics[0] if len(runs) == 1 else seed_row(metrics)), "tours": len(truths),
-           "steps_mean": float(np.mean([t.num_steps for t in est.tours]))}
+           "steps_mean": float(np.mean([len(t) - 1 for t in truths]))}
     if name in PAPER_TABLE2:
         row.update({f"paper_{k}": v for k, v in PAPER_TABLE2[name].items()})
     for m in smoothers:

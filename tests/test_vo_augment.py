@@ -176,3 +176,23 @@ def test_cli_unified_train_and_eval(tmp_path, capsys):
         assert np.isfinite(r["ate_m"]) and r["left_steps"] >= 40 and r["forward_steps"] > 0
     assert rows["Egomotion (re-trained)"]["ate_m"] != rows["Egomotion (re-trained) + TTA"]["ate_m"]
     capsys.readouterr()
+
+
+def test_unified_stage_trains_its_hidden_head_layer_at_a_tenth_of_lr():
+    """The unified stage's Adam: the hidden head layer at ``lr * UNIFIED_HIDDEN_LR_SCALE`` (at the full lr
+    its ReLU units all died on the VO-table profile), every other parameter at ``lr``; a per-action stage
+    keeps PointNav-VO's single group."""
+    from posenoise.vo.model import VOModel
+    from posenoise.vo.train import UNIFIED_HIDDEN_LR_SCALE, _param_groups
+
+    gen = torch.Generator().manual_seed(0)
+    m = VOModel((32, 32), action_embedding=16, generator=gen)
+    s = TrainSettings(stage="unified", image_hw=(32, 32), lr=2e-4)
+    opt = torch.optim.Adam(_param_groups(s, {"unified": m}), lr=s.lr)
+    rest, hidden = opt.param_groups
+    assert [p is q for p, q in zip(hidden["params"], m.head[2].parameters())] == [True, True]
+    assert hidden["lr"] == pytest.approx(2e-5) and UNIFIED_HIDDEN_LR_SCALE == 0.1 and rest["lr"] == 2e-4
+    assert len(rest["params"]) + 2 == len(list(m.parameters()))
+    fwd = VOModel((32, 32), generator=gen)
+    groups = _param_groups(TrainSettings(stage="forward", image_hw=(32, 32)), {"forward": fwd})
+    assert len(groups) == 1 and len(groups[0]["params"]) == len(list(fwd.parameters()))

@@ -81,6 +81,18 @@ UNIFIED = "unified"
 ``action_embedding``), trained on all three actions' pairs; beside the per-action models, never with
 them (``load_vo_set`` reads a models directory's per-action models when it has them)."""
 ACTION_EMBEDDING_DIM = 16
+UNIFIED_HIDDEN_LR_SCALE = 0.1
+"""The unified stage trains the head's hidden layer (``Linear(2064 -> 512)``) at this fraction of
+``lr``; everything else at ``lr``. Why (measured on the VO-table profile, ILQR 1x, 5,000 pairs per
+action, 64x64): at the full ``lr`` Adam moves each of that layer's 2,064 weights of a unit by about
+``lr`` per step in one shared direction, so the unit's pre-activation jumps by about 0.06 a step;
+units pushed below zero get no gradient through the ReLU and stay there. In the per-action models
+87 % of the units die within 40 steps and the survivors carry the fit; in the unified model all 512
+were dead by step 210 (75 % alive after 1 step, 20 % after 10, 1 % after 60) and it predicted each
+action's mean for all 8 epochs. A 200-step learning-rate warm-up only delayed it (15 % alive at step
+220). At ``lr / 10`` the unified model learns (its left / right val yaw MAE 0.078 / 0.076 rad after
+epoch 1, 0.035 / 0.036 after epoch 5, where the dead model stayed at 0.079 / 0.077). The per-action models keep PointNav-VO's single ``lr`` (at ``lr / 10`` their
+forward model's val MAE moved by about 5 %, one training each)."""
 ACTION_IDS = {"forward": int(Action.MOVE_FORWARD), "left": int(Action.TURN_LEFT), "right": int(Action.TURN_RIGHT)}
 AUGMENTATIONS = ("swap", "flip")
 """The training augmentations of the single-model stages (module docstring); ``augment`` is a
@@ -540,8 +552,7 @@ def _start(settings: TrainSettings, root: Path, data: dict, state: dict | None) 
                                                  for a in STAGE_ACTIONS[UNIFIED]})}
     if not models:
         models = {settings.stage: _new_model(settings, _targets(data["train"][settings.stage]).mean(axis=0))}
-    params = [p for m in models.values() for p in m.parameters()]
-    optimizer = torch.optim.Adam(params, lr=settings.lr)
+    optimizer = torch.optim.Adam(_param_groups(settings, models), lr=settings.lr)
     dropout = torch_generator(seed_stream(settings.seed, f"vo_dropout:{settings.stage}"))
     for m in models.values():
         use_generator(m, dropout)
@@ -552,6 +563,17 @@ def _start(settings: TrainSettings, root: Path, data: dict, state: dict | None) 
     optimizer.load_state_dict(state["optimizer"])
     dropout.set_state(state["dropout_rng"])
     return StageStart(models, optimizer, dropout, list(state["history"]), int(state["epoch"]))
+
+
+def _param_groups(settings: TrainSettings, models: dict[str, VOModel]) -> list[dict[str, Any]]:
+    """Adam's parameter groups: every parameter at ``lr``; the unified stage's hidden head layer at
+    ``lr * UNIFIED_HIDDEN_LR_SCALE`` (see there)."""
+    params = [p for m in models.values() for p in m.parameters()]
+    if settings.stage != UNIFIED:
+        return [{"params": params}]
+    hidden = {id(p) for m in models.values() for p in m.head[2].parameters()}  # Linear(flat + E -> 512)
+    return [{"params": [p for p in params if id(p) not in hidden]},
+            {"params": [p for p in params if id(p) in hidden], "lr": settings.lr * UNIFIED_HIDDEN_LR_SCALE}]
 
 
 def _history_row(settings: TrainSettings, epoch: int, model: str, stats: dict | None, val, seconds: float) -> dict:

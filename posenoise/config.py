@@ -215,6 +215,7 @@ class StudyConfig:
     vo_models: str = ""  # a 'vo train --action all' directory to use instead of training the study's VO
     vo_pretrained_models: str = ""  # the same for the pre-trained stand-in (a challenge2020 set)
     vo_seeds: int = 1  # training seeds of both VO recipes; Table 2's two Egomotion rows are over all of them
+    vo_sanity: bool = False  # also train the VO on noiseless pairs: Table 2's sanity row (it learns the commands)
     table2_max_steps: int = 0  # 0: whole tours
     sweep_multipliers: str = "0,0.5,1,1.5,2"
     sweep_tours: int = 0  # short test tours per sweep point (0: all)

@@ -273,6 +273,15 @@ def test_vo_seeds_train_each_recipe_again_with_the_next_seeds(tmp_path, monkeypa
     given = load_config("smoke", overrides=["study.vo_seeds=2", f"study.vo_models={_vo_set(tmp_path / 'given', 0)}"])
     assert rep._vo_stages(StageRunner(tmp_path / "g", log=lambda _: None), given, data,
                           progress=False).retrained_seeds == ()
+    # study.vo_sanity: one more set, the re-trained recipe on noiseless pairs (no actuation, no sensor noise)
+    assert vo.sanity is None and "noiseless" not in trained
+    logs.clear()
+    sane = load_config("smoke", overrides=["study.vo_seeds=3", "seed=5", "study.noise=ILQR:0.5", "study.vo_sanity=true"])
+    vo = rep._vo_stages(StageRunner(tmp_path, log=logs.append), sane, data, progress=False)
+    assert vo.sanity == "vo/noiseless" and "[run ] vo/noiseless" in logs
+    assert sum(line.startswith("[skip] vo/") for line in logs) == 6  # the noisy recipes are unchanged
+    s = trained["noiseless"]["forward"]
+    assert (s.seed, s.spec, s.actuation_noise, s.sensor_noise, s.scenes_dir is not None) == (5, "emqa", None, None, True)
 
 
 def test_report_targets_compare_the_stand_in_with_the_re_trained_vo_seed_by_seed():

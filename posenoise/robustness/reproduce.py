@@ -89,6 +89,7 @@ class StudyVO:
     pretrained: str | None
     retrained_seeds: tuple[str, ...] = ()  # the stages of the other training seeds (``study.vo_seeds``)
     pretrained_seeds: tuple[str, ...] = ()
+    sanity: str | None = None  # the set trained on noiseless pairs (``study.vo_sanity``), or None
 
 
 def reproduce(cfg: Config, out: str | os.PathLike, *, progress: bool = False,
@@ -104,11 +105,12 @@ def reproduce(cfg: Config, out: str | os.PathLike, *, progress: bool = False,
         d, tours_dir=runner.path(data.tours_test), vo_dir=runner.path(vo.retrained),
         vo_pretrained=None if vo.pretrained is None else runner.path(vo.pretrained),
         vo_seeds=[runner.path(n) for n in vo.retrained_seeds],
-        vo_pretrained_seeds=[runner.path(n) for n in vo.pretrained_seeds], noise=noise, seed=cfg.seed,
+        vo_pretrained_seeds=[runner.path(n) for n in vo.pretrained_seeds],
+        vo_sanity=None if vo.sanity is None else runner.path(vo.sanity), noise=noise, seed=cfg.seed,
         max_steps=st.table2_max_steps or None, hfov_deg=cfg.sim.hfov_deg, force=True, progress=progress),
         key={"noise": str(noise), "seed": cfg.seed, "max_steps": st.table2_max_steps},
         deps=[data.tours_test, vo.retrained] + ([vo.pretrained] if vo.pretrained else []) + list(vo.retrained_seeds)
-        + list(vo.pretrained_seeds))
+        + list(vo.pretrained_seeds) + ([vo.sanity] if vo.sanity else []))
     summary = fig8(runner, cfg, data=data.stages(), vo_stage=vo.retrained, progress=progress)  # 4. Fig. 8
     sweep_rows = sweep(runner, cfg, test_tours=data.tours_test, vo_stage=vo.retrained,     # 5. the sweep
                        models=fig8_models(cfg, cfg.seed)["GT"], features=data.features,
@@ -151,7 +153,9 @@ def _vo_stages(runner: StageRunner, cfg: Config, data: StudyData, *, progress: b
     pairs of the training houses under the study's actuation noise and the challenge sensor noise
     (Gaussian RGB 0.1, Redwood depth). The stand-in is trained in the ``challenge2020`` set-up
     (:mod:`posenoise.vo.setups`: PointNav-VO's camera, actions, noise, and houses of its own) and
-    applied zero-shot, as EMQA applied PointNav-VO's released models."""
+    applied zero-shot, as EMQA applied PointNav-VO's released models. With ``study.vo_sanity`` a third
+    recipe, the re-trained one on noiseless pairs (stage ``vo/noiseless``, one seed), is Table 2's
+    sanity row: with every step of an action alike it can only learn the commands."""
     st = cfg.study
     retrained = _vo_stage(runner, cfg, "vo/emqa", "emqa", st.vo_pairs_per_action, st.vo_models,
                           calibrate=True, tours_train=data.tours_train, progress=progress)
@@ -167,18 +171,22 @@ def _vo_stages(runner: StageRunner, cfg: Config, data: StudyData, *, progress: b
             more_pre.append(_vo_stage(runner, cfg, f"vo/challenge2020_seed{k}", "challenge2020",
                                       st.vo_pretrained_pairs_per_action or st.vo_pairs_per_action, "", calibrate=False,
                                       tours_train=data.tours_train, progress=progress, seed=cfg.seed + k))
-    return StudyVO(retrained, pretrained, tuple(more), tuple(more_pre))
+    sanity = _vo_stage(runner, cfg, "vo/noiseless", "emqa", st.vo_pairs_per_action, "", calibrate=False,
+                       tours_train=data.tours_train, progress=progress, noiseless=True) if st.vo_sanity else None
+    return StudyVO(retrained, pretrained, tuple(more), tuple(more_pre), sanity)
 
 
 def _vo_stage(runner: StageRunner, cfg: Config, name: str, setup: str, pairs: int, given: str, *, calibrate: bool,
-              tours_train: str, progress: bool, seed: int | None = None) -> str:
+              tours_train: str, progress: bool, seed: int | None = None, noiseless: bool = False) -> str:
     """Train (or copy in ``given``) a VO set of set-up ``setup`` as stage ``name``; with ``calibrate``,
-    fit the smoother's joint (action, VO) noise on the training houses' tours into it."""
+    fit the smoother's joint (action, VO) noise on the training houses' tours into it; ``noiseless``:
+    pairs without actuation or sensor noise (the sanity row)."""
     st, noise = cfg.study, study_noise(cfg)
     own_houses = setup == "emqa"  # the emqa set learns on the study's training houses, the stand-in on its own
+    noisy = own_houses and not noiseless
     kw = setup_settings(setup, image_height=cfg.vo.image_height, spec=cfg.sim.action_spec if own_houses else None,
-                        actuation_noise=str(noise) if own_houses else None,
-                        sensor_noise="challenge" if own_houses else None)  # EMQA's protocol: Gaussian RGB 0.1, Redwood
+                        actuation_noise=str(noise) if noisy else None,
+                        sensor_noise="challenge" if noisy else None)  # EMQA's protocol: Gaussian RGB 0.1, Redwood
     if given:
         vo_set = load_vo_set(given)  # fails early, naming the file, if it is not a model set
         if vo_set.spec != kw["spec"]:
@@ -199,7 +207,7 @@ def _vo_stage(runner: StageRunner, cfg: Config, name: str, setup: str, pairs: in
             calibrate_smoother(d, runner.path(tours_train), noise=noise, seed=cfg.seed, hfov_deg=cfg.sim.hfov_deg,
                                progress=progress)
     key: dict[str, Any] = {"setup": setup, "calibrate": calibrate}
-    if own_houses or calibrate:  # the stand-in's noise is its set-up's, in its settings
+    if noisy or calibrate:  # the stand-in's noise is its set-up's, in its settings
         key.update(noise=str(noise), seed=cfg.seed)
     if given:
         key["given"] = str(Path(given).resolve())

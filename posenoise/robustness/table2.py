@@ -52,6 +52,7 @@ STUDY_NOISE = LoCoBotNoise("LoCoBot", "ILQR", 1.0)  # EMQA's Noise1x: LoCoBot, I
 
 GT_ROWS = ("Noise 0.5x (independent)", "Noise 1x (independent)", "Egomotion (re-trained)")
 PRETRAINED_ROW = "Egomotion (pre-trained)"
+SANITY_ROW = "Egomotion (sanity: re-trained on noiseless pairs)"  # every step of an action alike: the commands
 FULL_SUFFIX = ", full tours"  # the Egomotion rows over the whole tours when the others are cropped
 DRIVEN_ROWS = ("Dead reckoning (commands)", "Actuation model (commands + mean)", "VO")
 INDEPENDENT_STREAMS_ROW = "VO + gtsam (LM), streams as independent"
@@ -68,6 +69,7 @@ class Table2Models:
     joint: bool
     vo_seeds: tuple[VOSet, ...] = ()  # more training seeds of the VO set: its GT-path row over every seed
     pretrained_seeds: tuple[VOSet, ...] = ()  # the same for the zero-shot set
+    sanity: VOSet | None = None  # a set trained on noiseless pairs (the sanity row), or None
 
 
 @dataclass(eq=False)
@@ -88,7 +90,8 @@ class Table2Estimates:
 
 def table2(out: str | os.PathLike, *, tours_dir: str | os.PathLike, vo_dir: str | os.PathLike,
            vo_pretrained: str | os.PathLike | None = None, vo_seeds: Sequence[str | os.PathLike] = (),
-           vo_pretrained_seeds: Sequence[str | os.PathLike] = (), noise: LoCoBotNoise = STUDY_NOISE,
+           vo_pretrained_seeds: Sequence[str | os.PathLike] = (), vo_sanity: str | os.PathLike | None = None,
+           noise: LoCoBotNoise = STUDY_NOISE,
            smoothers: Sequence[str] | None = None, seed: int = 0, max_steps: int | None = None,
            hfov_deg: float = 90.0, force: bool = False, progress: bool = True) -> list[dict[str, Any]]:
     """EMQA's Table 2 plus the driven rows (module docstring) into ``out``; returns the rows.
@@ -98,7 +101,9 @@ def table2(out: str | os.PathLike, *, tours_dir: str | os.PathLike, vo_dir: str 
     ``vo_seeds`` / ``vo_pretrained_seeds``: the same recipes trained with other seeds; the two GT-path
     Egomotion rows are then over every seed (each number the mean, ``<key>_std``, ``seeds``,
     ``per_seed``: :func:`posenoise.vo.evaluate.seed_row`); the driven rows and the smoothers use
-    ``vo_dir``'s set (its calibration).
+    ``vo_dir``'s set (its calibration). ``vo_sanity``: a set trained on noiseless pairs, the GT-path
+    row :data:`SANITY_ROW` (with noiseless actuation every step of an action is the same, so such a
+    set can only learn the commands).
     """
     smoothers = tuple(SMOOTHERS if smoothers is None else smoothers)
     for m in smoothers:
@@ -110,12 +115,14 @@ def table2(out: str | os.PathLike, *, tours_dir: str | os.PathLike, vo_dir: str 
         raise PosenoiseError("vo_pretrained_seeds needs vo_pretrained (the first seed's set)", param="vo_pretrained_seeds")
     models = Table2Models(vo, load_vo_set(vo_pretrained) if vo_pretrained is not None else None, vo_sigmas(vo.files),
                           joint_noise_path(vo_dir, noise).is_file(), tuple(load_vo_set(d) for d in vo_seeds),
-                          tuple(load_vo_set(d) for d in vo_pretrained_seeds))
+                          tuple(load_vo_set(d) for d in vo_pretrained_seeds),
+                          None if vo_sanity is None else load_vo_set(vo_sanity))
     ts = load_tour_set(tours_dir)
     run = open_run(out, experiment="table2", force=force, tours=str(Path(tours_dir).resolve()), vo=vo.describe(),
                    vo_pretrained=None if models.pretrained is None else models.pretrained.describe(),
                    vo_seeds=[s.describe() for s in models.vo_seeds],
-                   vo_pretrained_seeds=[s.describe() for s in models.pretrained_seeds], noise=str(noise),
+                   vo_pretrained_seeds=[s.describe() for s in models.pretrained_seeds],
+                   vo_sanity=None if models.sanity is None else models.sanity.describe(), noise=str(noise),
                    smoothers=list(smoothers), seed=seed, max_steps=max_steps,
                    vo_sigmas={int(k): v.tolist() for k, v in models.sigmas.items()})
     # 2. every row's estimate along every tour
@@ -147,6 +154,7 @@ def table2(out: str | os.PathLike, *, tours_dir: str | os.PathLike, vo_dir: str 
 def _row_names(models: Table2Models, smoothers: Sequence[str]) -> list[str]:
     """The rows in order: the GT-path block, then the driven block."""
     gt = list(GT_ROWS) + ([PRETRAINED_ROW] if models.pretrained is not None else [])
+    gt += [SANITY_ROW] if models.sanity is not None else []
     gt += [n + FULL_SUFFIX for n in gt if n.startswith("Egomotion")]  # (dropped by table2 without a crop)
     driven = list(DRIVEN_ROWS) + [SMOOTHER_LABELS[m] for m in smoothers]
     if models.joint:  # the calibrated fusion above; the streams taken as independent for comparison
@@ -178,6 +186,8 @@ def _estimate_tour(est: Table2Estimates, tour: Tour, full: Tour, grid: NavGrid, 
     on_gt("Egomotion (re-trained)", models.vo, e)
     if models.pretrained is not None:  # zero-shot on the tours' spec, as EMQA used PointNav-VO's released models
         on_gt(PRETRAINED_ROW, models.pretrained, e)
+    if models.sanity is not None:
+        on_gt(SANITY_ROW, models.sanity, e)
     for name, sets in (("Egomotion (re-trained)", models.vo_seeds), (PRETRAINED_ROW, models.pretrained_seeds)):
         for j, s in enumerate(sets):
             on_gt(name, s, {n: est.seed_estimates[n][j] for n in (name, name + FULL_SUFFIX) if n in e})
@@ -204,7 +214,7 @@ def _estimate_tour(est: Table2Estimates, tour: Tour, full: Tour, grid: NavGrid, 
 def _row(name: str, est: Table2Estimates, noise: LoCoBotNoise, smoothers: Sequence[str]) -> dict[str, Any]:
     """One row: the trajectory metrics against its truths, the paper's values, a smoother's NEES."""
     full = name.endswith(FULL_SUFFIX)
-    on_gt = full or name in GT_ROWS or name == PRETRAINED_ROW
+    on_gt = full or name in GT_ROWS or name in (PRETRAINED_ROW, SANITY_ROW)
     truths = est.full_truth if full else est.gt_truth if on_gt else est.driven_truth
     runs = [est.estimates[name]] + est.seed_estimates.get(name, [])
     metrics = [trajectory_metrics(truths, r) for r in runs]

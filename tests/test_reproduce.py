@@ -199,7 +199,7 @@ def test_table2_egomotion_rows_over_seeds_are_each_seed_then_the_mean(tmp_path, 
     as a table of that set alone gives it, the numbers are their mean and ``_std`` their spread (ddof 1)."""
     import numpy as np
 
-    from posenoise.robustness.table2 import FULL_SUFFIX, PRETRAINED_ROW, table2
+    from posenoise.robustness.table2 import FULL_SUFFIX, PRETRAINED_ROW, SANITY_ROW, table2
 
     a, b, c = _vo_set(tmp_path / "a", 0), _vo_set(tmp_path / "b", 1), _vo_set(tmp_path / "c", 2)
     assert main(["scenes", "make", "--count", "1", "--seed", "4", "--out", str(tmp_path / "scenes")]) == 0
@@ -213,7 +213,7 @@ def test_table2_egomotion_rows_over_seeds_are_each_seed_then_the_mean(tmp_path, 
         return {r["method"]: r for r in got}
 
     alone = [rows(f"alone_{k}", vo_dir=d, vo_pretrained=d)["Egomotion (re-trained)"] for k, d in enumerate((a, b, c))]
-    both = rows("seeds", vo_dir=a, vo_pretrained=c, vo_seeds=[b, c], vo_pretrained_seeds=[a])
+    both = rows("seeds", vo_dir=a, vo_pretrained=c, vo_seeds=[b, c], vo_pretrained_seeds=[a], vo_sanity=b)
     re_row, pre_row = both["Egomotion (re-trained)"], both[PRETRAINED_ROW]
     assert re_row["seeds"] == 3 and pre_row["seeds"] == 2
     for key in ("rmse_x", "rmse_z", "rmse_heading"):
@@ -224,9 +224,15 @@ def test_table2_egomotion_rows_over_seeds_are_each_seed_then_the_mean(tmp_path, 
         assert re_row[f"{key}_std"] == pytest.approx(vals.std(ddof=1), rel=1e-12)
     assert len({r["rmse_x"] for r in alone}) == 3  # the seeds' sets differ, so the test can tell them apart
     assert "seeds" not in both["VO"]  # the driven rows use the first seed's set (its calibration) alone
+    sanity = both[SANITY_ROW]  # a GT-path row of its own set (here b's: seed 2 of the re-trained row)
+    assert (sanity["protocol"], "seeds" in sanity) == ("GT path", False)
+    assert all(sanity[k] == alone[1][k] for k in ("rmse_x", "rmse_z", "rmse_heading"))
+    assert SANITY_ROW not in alone[0]
     # the whole tours beside the crop: the ", full tours" rows are the uncropped table's Egomotion rows, per seed
     whole = rows("whole", vo_dir=a, vo_pretrained=c, vo_seeds=[b, c], vo_pretrained_seeds=[a], max_steps=None)
     assert not any(n.endswith(FULL_SUFFIX) for n in whole)  # nothing cropped: no second row
+    whole_sanity = rows("whole_sanity", vo_dir=b, max_steps=None)["Egomotion (re-trained)"]
+    assert both[SANITY_ROW + FULL_SUFFIX]["rmse_x"] == whole_sanity["rmse_x"]
     for name in ("Egomotion (re-trained)", PRETRAINED_ROW):
         f = both[name + FULL_SUFFIX]
         assert f["steps_mean"] == whole[name]["steps_mean"] > both[name]["steps_mean"] == 10

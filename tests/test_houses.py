@@ -374,3 +374,13 @@ def test_rooms_are_mutually_reachable_with_corridors(houses):
         for r in h.rooms:
             inside = (X > r.x_min) & (X < r.x_max) & (Z > r.z_min) & (Z < r.z_max)
             assert (reach & inside).sum() >= 0.25 * inside.sum(), (h.scene_id, r.kind)
+
+
+def test_a_picture_on_a_wall_with_exactly_its_room_is_placed():
+    """House 2 of the challenge2020 stand-in's stream drew a picture whose millimetre-rounded width left
+    its centre an empty range (numpy: ``high - low < 0``); 300 more houses of another stream build too."""
+    from posenoise.config import seed_stream
+
+    generate_house(seed_stream(0, "vo_houses_challenge2020").spawn(10)[2], scene_id="vo_house_0002")
+    for child in np.random.SeedSequence(123).spawn(300):
+        generate_house(child, scene_id="h")

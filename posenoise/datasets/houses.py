@@ -915,7 +915,9 @@ def _decorate(boxes: _Boxes, rng: np.random.Generator, rects: list[_Rect], piece
             used.append(k)
             _, normal, face, sign, a0, a1 = mine[k]
             pw, ph = _u(rng, 0.3, min(0.9, a1 - a0 - 0.8)), _u(rng, 0.3, 0.7)
-            c, yc = _u(rng, a0 + 0.4 + pw / 2, a1 - 0.4 - pw / 2), _u(rng, 1.35, 1.65)
+            # (max: _u rounds to the millimetre, which can leave pw a hair wider than the wall's room for it)
+            lo = a0 + 0.4 + pw / 2
+            c, yc = _u(rng, lo, max(lo, a1 - 0.4 - pw / 2)), _u(rng, 1.35, 1.65)
             ci = int(rng.integers(len(_CANVASES)))
             pattern = _pick(rng, ("noise", "stripes", "checker", "solid"))
             canvas = mats.add(Material(f"canvas_{ci}_{pattern}", _CANVASES[ci], pattern, _u(rng, 0.04, 0.12),

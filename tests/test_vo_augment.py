@@ -196,3 +196,22 @@ def test_unified_stage_trains_its_hidden_head_layer_at_a_tenth_of_lr():
     fwd = VOModel((32, 32), generator=gen)
     groups = _param_groups(TrainSettings(stage="forward", image_hw=(32, 32)), {"forward": fwd})
     assert len(groups) == 1 and len(groups[0]["params"]) == len(list(fwd.parameters()))
+    # hidden_lr_scale sets it for any stage; only a set value enters the stored settings (older runs match)
+    slow = TrainSettings(stage="forward", image_hw=(32, 32), lr=2e-4, hidden_lr_scale=0.25)
+    rest, hidden = _param_groups(slow, {"forward": fwd})
+    assert hidden["lr"] == pytest.approx(5e-5) and len(hidden["params"]) == 2
+    assert slow.to_dict()["hidden_lr_scale"] == 0.25 and "hidden_lr_scale" not in s.to_dict()
+    assert TrainSettings(stage="unified", hidden_lr_scale=1).stage_hidden_lr_scale == 1.0
+    for bad in (0, -1.0, float("nan"), True):
+        with pytest.raises(VOTrainError, match="hidden_lr_scale must be a positive number"):
+            TrainSettings(stage="forward", hidden_lr_scale=bad)
+
+
+def test_config_hidden_lr_scale_reaches_the_settings():
+    from posenoise.vo.train import settings_from_config
+
+    assert settings_from_config(load_config("smoke"), "forward").hidden_lr_scale is None  # 0: the stage's default
+    cfg = load_config("smoke", overrides=["vo.hidden_lr_scale=0.5"])
+    assert settings_from_config(cfg, "left").stage_hidden_lr_scale == 0.5
+    with pytest.raises(ConfigError, match="vo.hidden_lr_scale must be >= 0"):
+        load_config("smoke", overrides=["vo.hidden_lr_scale=-1"])

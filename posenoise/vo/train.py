@@ -155,6 +155,7 @@ class TrainSettings:
     agent_radius_m: float = AGENT_RADIUS_M
     texture_seed: int = 0
     house_stream: str = "vo_houses"
+    hidden_lr_scale: float | None = None  # the head's hidden layer at lr * this (None: stage_hidden_lr_scale)
 
     def __post_init__(self) -> None:
         if self.stage not in STAGES + (UNIFIED,):
@@ -167,6 +168,12 @@ class TrainSettings:
                 raise VOTrainError(f"{name} must be a positive integer. Got {v!r}")
         if not self.lr > 0:
             raise VOTrainError(f"lr must be > 0. Got {self.lr}")
+        if self.hidden_lr_scale is not None:
+            v = self.hidden_lr_scale
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0:
+                raise VOTrainError(f"hidden_lr_scale must be a positive number (or None). Got {v!r}",
+                                   param="hidden_lr_scale")
+            object.__setattr__(self, "hidden_lr_scale", float(v))
         if self.houses < 2 and self.scenes_dir is None:
             raise VOTrainError("VO training needs at least 2 houses (train and val are different houses)")
         if self.actuation_noise is not None:
@@ -197,9 +204,21 @@ class TrainSettings:
         """The actuation noise the pair episodes are driven with (``actuation_noise`` parsed), or None."""
         return None if self.actuation_noise is None else LoCoBotNoise.parse(self.actuation_noise)
 
+    @property
+    def stage_hidden_lr_scale(self) -> float:
+        """The hidden head layer's share of ``lr``: ``hidden_lr_scale``, or by default 1 for the per-action
+        stages (PointNav-VO) and :data:`UNIFIED_HIDDEN_LR_SCALE` for the unified one."""
+        if self.hidden_lr_scale is not None:
+            return self.hidden_lr_scale
+        return UNIFIED_HIDDEN_LR_SCALE if self.stage == UNIFIED else 1.0
+
     def to_dict(self) -> dict[str, Any]:
+        """Every field (``image_hw`` a list). ``hidden_lr_scale`` only when set: it came after runs whose
+        stored settings (resume checks, stage keys) hold no such field and trained with its default."""
         d = asdict(self)
         d["image_hw"] = list(self.image_hw)
+        if d["hidden_lr_scale"] is None:
+            del d["hidden_lr_scale"]
         return d
 
 
@@ -211,7 +230,8 @@ def settings_from_config(cfg: Config, stage: str, *, spec: str = "emqa", actuati
                               train_pairs=vo.train_pairs_per_action, val_pairs=vo.val_pairs_per_action,
                               epochs=vo.joint_epochs if stage == "joint" else vo.epochs,
                               batch_size=vo.batch_size, lr=vo.lr, seed=cfg.seed, houses=vo.houses,
-                              actuation_noise=actuation_noise, hfov_deg=cfg.sim.hfov_deg, augment=vo.augment)
+                              actuation_noise=actuation_noise, hfov_deg=cfg.sim.hfov_deg, augment=vo.augment,
+                              hidden_lr_scale=vo.hidden_lr_scale or None)
     kw.update({k: v for k, v in overrides.items() if v is not None})
     return TrainSettings(**kw)
 
@@ -566,14 +586,15 @@ def _start(settings: TrainSettings, root: Path, data: dict, state: dict | None) 
 
 
 def _param_groups(settings: TrainSettings, models: dict[str, VOModel]) -> list[dict[str, Any]]:
-    """Adam's parameter groups: every parameter at ``lr``; the unified stage's hidden head layer at
-    ``lr * UNIFIED_HIDDEN_LR_SCALE`` (see there)."""
+    """Adam's parameter groups: every parameter at ``lr``, the hidden head layer at
+    ``lr * settings.stage_hidden_lr_scale`` (one group when that is 1; :data:`UNIFIED_HIDDEN_LR_SCALE`: why)."""
     params = [p for m in models.values() for p in m.parameters()]
-    if settings.stage != UNIFIED:
+    scale = settings.stage_hidden_lr_scale
+    if scale == 1.0:
         return [{"params": params}]
-    hidden = {id(p) for m in models.values() for p in m.head[2].parameters()}  # Linear(flat + E -> 512)
+    hidden = {id(p) for m in models.values() for p in m.head[2].parameters()}  # Linear(flat (+ E) -> 512)
     return [{"params": [p for p in params if id(p) not in hidden]},
-            {"params": [p for p in params if id(p) in hidden], "lr": settings.lr * UNIFIED_HIDDEN_LR_SCALE}]
+            {"params": [p for p in params if id(p) in hidden], "lr": settings.lr * scale}]
 
 
 def _history_row(settings: TrainSettings, epoch: int, model: str, stats: dict | None, val, seconds: float) -> dict:

@@ -58,6 +58,10 @@ def test_reproduce_smoke_killed_resumed_and_damaged(tmp_path):
     assert tables == {"table2", "fig8", "sweep"}
     t2 = {r["method"]: r for r in doc["rows"] if r["table"] == "table2"}
     assert t2["Noise 1x (independent)"]["paper_rmse_x"] == 0.090
+    # the smoke profile's sanity row (study.vo_sanity) and the Egomotion rows over the whole tours too
+    full_rows = {f"Egomotion ({k}), full tours" for k in ("re-trained", "pre-trained", "sanity: re-trained on noiseless pairs")}
+    assert full_rows | {"Egomotion (sanity: re-trained on noiseless pairs)"} <= set(t2)
+    assert t2["Egomotion (re-trained), full tours"]["steps_mean"] > t2["Egomotion (re-trained)"]["steps_mean"] == 40
     assert {"VO + gtsam (LM)", "VO + gtsam (iSAM2)", "VO + EKF", "VO + UKF", "Dead reckoning (commands)",
             "VO + gtsam (LM), streams as independent"} <= set(t2)
     # Table 2's numbers. The smoke profile scores one 40-step test tour with a barely trained VO.

@@ -38,6 +38,7 @@ study:  # posenoise reproduce --profile quick: within 30 minutes on 2 cores
   vo_epochs: 4
   vo_pretrained_pairs_per_action: 500
   vo_seeds: 3  # Table 2's Egomotion rows over 3 training seeds of each VO recipe (mean +- std)
+  vo_sanity: true  # Table 2's sanity row: the re-trained recipe on noiseless pairs (one seed)
   table2_max_steps: 233  # SMNet's tours: 233 poses on average (SMNet's tours)
   sweep_tours: 25
 fig8:  # reproduce's Fig. 8: the fig8 study's protocol at 5 cm with oracle features (docs/fig8.md: what it leaves out)

@@ -35,6 +35,7 @@ study:
   test_houses: 1
   short_tours: 3
   table2_max_steps: 40
+  vo_sanity: true  # Table 2's sanity row (a VO on noiseless pairs): the path CI runs
   sweep_multipliers: "0,1"
   sweep_tours: 2
 fig8:  # posenoise fig8 --profile smoke: the whole path (headline and ablation) in a few minutes

@@ -263,7 +263,7 @@ def test_vo_seeds_train_each_recipe_again_with_the_next_seeds(tmp_path, monkeypa
     for root in (tmp_path, tmp_path / "g"):  # the stages the VO stages depend on, as stand-ins
         for dep in ("data/scenes_train", "data/tours_train"):
             StageRunner(root, log=lambda _: None).run(dep, lambda d: (d / "x.txt").write_text("x"), key={})
-    cfg = load_config("smoke", overrides=["study.vo_seeds=3", "seed=5"])
+    cfg = load_config("smoke", overrides=["study.vo_seeds=3", "seed=5", "study.vo_sanity=false"])
     vo = rep._vo_stages(StageRunner(tmp_path, log=lambda _: None), cfg, data, progress=False)
     assert vo.retrained_seeds == ("vo/emqa_seed1", "vo/emqa_seed2")
     assert vo.pretrained_seeds == ("vo/challenge2020_seed1", "vo/challenge2020_seed2")
@@ -275,12 +275,12 @@ def test_vo_seeds_train_each_recipe_again_with_the_next_seeds(tmp_path, monkeypa
     assert (pre.spec, pre.hfov_deg, pre.scenes_dir, pre.house_stream) == ("pointnav", 70.0, None, "vo_houses_challenge2020")
     # a different study noise redoes the re-trained stages, not the stand-in's
     logs = []
-    other = load_config("smoke", overrides=["study.vo_seeds=3", "seed=5", "study.noise=ILQR:0.5"])
+    other = load_config("smoke", overrides=["study.vo_seeds=3", "seed=5", "study.noise=ILQR:0.5", "study.vo_sanity=false"])
     rep._vo_stages(StageRunner(tmp_path, log=logs.append), other, data, progress=False)
     assert sum(line.startswith("[skip] vo/challenge2020") for line in logs) == 3
     assert sum(line.startswith("[redo] vo/emqa") for line in logs) == 3
     # a given set: no seeds of its recipe
-    given = load_config("smoke", overrides=["study.vo_seeds=2", f"study.vo_models={_vo_set(tmp_path / 'given', 0)}"])
+    given = load_config("smoke", overrides=["study.vo_seeds=2", "study.vo_sanity=false", f"study.vo_models={_vo_set(tmp_path / 'given', 0)}"])
     assert rep._vo_stages(StageRunner(tmp_path / "g", log=lambda _: None), given, data,
                           progress=False).retrained_seeds == ()
     # study.vo_sanity: one more set, the re-trained recipe on noiseless pairs (no actuation, no sensor noise)

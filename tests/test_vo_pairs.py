@@ -222,6 +222,17 @@ def test_bad_scene_list_and_index(houses):
     assert torch.equal(ds[-1][0], ds[1][0])
 
 
+class _Counting:
+    """A noise model that records its calls and draws as the one it wraps."""
+
+    def __init__(self, model, calls: list) -> None:
+        self.model, self.calls = model, calls
+
+    def __call__(self, x, rng):
+        self.calls.append(1)
+        return self.model(x, rng)
+
+
 def test_frame_cache_gives_the_same_bytes(houses):
     plain = make(houses, action="all", num_pairs=10, seed=4)
     cached = make(houses, action="all", num_pairs=10, seed=4, cache_frames=True)
@@ -246,6 +257,15 @@ def test_frame_cache_gives_the_same_bytes(houses):
     f0, f1 = cached.frames(0), cached.frames(1)
     assert cached.pairs.pose_tp1[0].tobytes() == cached.pairs.pose_t[1].tobytes()  # a shared frame...
     assert f0[2].tobytes() != f1[0].tobytes()  # ...noised independently per sample
+    # each pair's noisy frames are kept: a second epoch draws no noise (the models are not called)
+    assert sorted(cached._noisy) == list(range(6))
+    calls: list = []
+    for r in cached._renderers.values():
+        r.rgb_noise, r.depth_noise = _Counting(rgb_n, calls), _Counting(depth_n, calls)
+    for i in range(6):
+        assert cached[i][0].numpy().tobytes() == plain[i][0].numpy().tobytes()
+    assert calls == []
+    assert pickle.loads(pickle.dumps(cached))._noisy == {}
 
 
 def test_batch_is_the_stacked_items(houses):

@@ -443,8 +443,13 @@ class VOPairDataset(Dataset):
         cache_frames: keep every rendered frame in this process's memory, keyed by (scene, pose),
             so later epochs (and pairs that share a frame: consecutive pairs of an episode) do not
             render again. Costs ``H * W * 7`` bytes per distinct frame per process (about 28 kB at
-            64x64). With sensor noise the cache keeps the clean frames and the noise is drawn per
-            sample on top (:meth:`Renderer.add_noise`): the same bytes as rendering each time.
+            64x64). With sensor noise the cache keeps the clean frames, draws the noise on top
+            (:meth:`Renderer.add_noise`) and also keeps each pair's two noisy frames, keyed by the
+            pair's index (another ``H * W * 14`` bytes per pair): a pair's noise is drawn from its
+            own index, so every epoch reads the same bytes as rendering each time, and the noise
+            models run once per pair instead of once per pair and epoch (at the quick profile's
+            64x64 with the challenge noise, an epoch of 1500 forward pairs took 15-16.5 s before
+            this cache and 9.6-10.8 s with it, on 2 cores).
 
     Renderers are built lazily, one per scene per process, and dropped when the dataset is pickled
     (Open3D scenes cannot be pickled; a forked worker builds its own).
@@ -509,6 +514,7 @@ class VOPairDataset(Dataset):
                                     allow_sliding=allow_sliding)
         self.cache_frames = bool(cache_frames)
         self._frames: dict[tuple[int, bytes], tuple[np.ndarray, np.ndarray]] = {}
+        self._noisy: dict[int, tuple[np.ndarray, ...]] = {}  # pair index -> its noisy frames (cache_frames)
         self._renderers: dict[int, Renderer] = {}
         self._pid = os.getpid()
 
@@ -518,6 +524,7 @@ class VOPairDataset(Dataset):
         state = self.__dict__.copy()
         state["_renderers"] = {}
         state["_frames"] = {}
+        state["_noisy"] = {}
         return state
 
     def __setstate__(self, state: dict) -> None:
@@ -530,7 +537,7 @@ class VOPairDataset(Dataset):
     def renderer(self, scene: int) -> Renderer:
         """This process's renderer of scene ``scene`` (built on first use)."""
         if self._pid != os.getpid():  # a forked worker: never use the parent's Open3D objects
-            self._renderers, self._frames, self._pid = {}, {}, os.getpid()
+            self._renderers, self._frames, self._noisy, self._pid = {}, {}, {}, os.getpid()
         r = self._renderers.get(scene)
         if r is None:
             threads = self.render_threads
@@ -547,13 +554,17 @@ class VOPairDataset(Dataset):
         i = self._index(index)
         scene = int(self.pairs.scene[i])
         r = self.renderer(scene)
-        if self.rgb_noise is None and self.depth_noise is None:
+        noisy = self.rgb_noise is not None or self.depth_noise is not None
+        if noisy and self.cache_frames and i in self._noisy:
+            return self._noisy[i]
+        if not noisy:
             rng_t = rng_tp1 = None
         else:
             rng_t, rng_tp1 = (np.random.default_rng(c) for c in np.random.SeedSequence([self.seed, i, 1]).spawn(2))
-        rgb_t, depth_t = self._frame(r, scene, self.pairs.pose_t[i], rng_t)
-        rgb_tp1, depth_tp1 = self._frame(r, scene, self.pairs.pose_tp1[i], rng_tp1)
-        return rgb_t, depth_t, rgb_tp1, depth_tp1
+        out = (*self._frame(r, scene, self.pairs.pose_t[i], rng_t), *self._frame(r, scene, self.pairs.pose_tp1[i], rng_tp1))
+        if noisy and self.cache_frames:
+            self._noisy[i] = out
+        return out
 
     def render_pair(self, index: int) -> np.ndarray:
         """``x (8, H, W)`` float32 of pair ``index``, rendered (see :func:`pair_input`)."""

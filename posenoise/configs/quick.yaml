@@ -1,4 +1,5 @@
-# quick: the README's main job on a 2-core laptop, at most 30 minutes end to end.
+# quick: the README's main job on a 2-core laptop. Meant for 30 minutes end to end; measured 67.6 min
+# for the study on a quiet 2-core AMD EPYC host (2026-12-21), 42.5 min of it Table 2's seven VO sets.
 # Sized from measurements on 2 cores (VO step 230-330 samples/s at 64x64, docs/benchmarks.md).
 sim:
   image_width: 96
@@ -30,7 +31,7 @@ qa:
   hidden: 32
   out_dim: 64
   min_instance_pixels: 25  # our choice: a 5x5 patch of a 96x96 frame (EMQA never published its threshold)
-study:  # posenoise reproduce --profile quick: within 30 minutes on 2 cores
+study:  # posenoise reproduce --profile quick (see the header for its time)
   train_houses: 6
   test_houses: 3
   short_tours: 20  # 100 training crops an epoch: Fig. 8's models train until they stop improving (docs/fig8.md)

@@ -109,13 +109,13 @@ class VOConfig:
     joint_epochs: int = 50  # our choice: PointNav-VO does not publish the joint stage's length
     houses: int = 20  # generated training houses (train and val split by house, 80/20)
     augment: str = "swap"  # training augmentations: swap (PointNav-VO), flip (Partsey et al.), swap,flip, none
-    hidden_lr_scale: float = 0.0  # the head's hidden layer at lr * this; 0: 1 per-action (PointNav-VO), 0.1 unified
+    hidden_lr_scale: float = 0.1  # the head's hidden layer at lr * this (1: PointNav-VO's single rate; vo.train.HIDDEN_LR_SCALE: why)
 
     def __post_init__(self) -> None:
         _positive(self, "image_width", "image_height", "train_pairs_per_action", "val_pairs_per_action",
                   "epochs", "batch_size", "lr", "joint_epochs", "houses")
-        if not self.hidden_lr_scale >= 0:
-            raise ConfigError(f"vo.hidden_lr_scale must be >= 0 (0: the stage's default). Got {self.hidden_lr_scale}")
+        if not self.hidden_lr_scale > 0:
+            raise ConfigError(f"vo.hidden_lr_scale must be > 0. Got {self.hidden_lr_scale}")
         if self.houses < 2:
             raise ConfigError(f"vo.houses must be >= 2 (train and val are different houses). Got {self.houses}")
         # the same rule as posenoise.vo.train.parse_augment (which the trainer applies)

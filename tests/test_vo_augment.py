@@ -178,31 +178,33 @@ def test_cli_unified_train_and_eval(tmp_path, capsys):
     capsys.readouterr()
 
 
-def test_unified_stage_trains_its_hidden_head_layer_at_a_tenth_of_lr():
-    """The unified stage's Adam: the hidden head layer at ``lr * UNIFIED_HIDDEN_LR_SCALE`` (at the full lr
-    its ReLU units all died on the VO-table profile), every other parameter at ``lr``; a per-action stage
-    keeps PointNav-VO's single group."""
+def test_every_stage_trains_its_hidden_head_layer_at_a_tenth_of_lr():
+    """Adam's groups: the hidden head layer at ``lr * HIDDEN_LR_SCALE`` by default in every stage (at the
+    full lr its ReLU units died: the unified model on the VO-table profile, a per-action right model in
+    the VO study), every other parameter at ``lr``; ``hidden_lr_scale=1`` is PointNav-VO's single group."""
     from posenoise.vo.model import VOModel
-    from posenoise.vo.train import UNIFIED_HIDDEN_LR_SCALE, _param_groups
+    from posenoise.vo.train import HIDDEN_LR_SCALE, _param_groups
 
     gen = torch.Generator().manual_seed(0)
-    m = VOModel((32, 32), action_embedding=16, generator=gen)
-    s = TrainSettings(stage="unified", image_hw=(32, 32), lr=2e-4)
-    opt = torch.optim.Adam(_param_groups(s, {"unified": m}), lr=s.lr)
-    rest, hidden = opt.param_groups
-    assert [p is q for p, q in zip(hidden["params"], m.head[2].parameters())] == [True, True]
-    assert hidden["lr"] == pytest.approx(2e-5) and UNIFIED_HIDDEN_LR_SCALE == 0.1 and rest["lr"] == 2e-4
-    assert len(rest["params"]) + 2 == len(list(m.parameters()))
+    assert HIDDEN_LR_SCALE == 0.1
+    for stage, model in (("unified", VOModel((32, 32), action_embedding=16, generator=gen)),
+                         ("forward", VOModel((32, 32), generator=gen))):
+        s = TrainSettings(stage=stage, image_hw=(32, 32), lr=2e-4)
+        opt = torch.optim.Adam(_param_groups(s, {stage: model}), lr=s.lr)
+        rest, hidden = opt.param_groups
+        assert [p is q for p, q in zip(hidden["params"], model.head[2].parameters())] == [True, True]
+        assert hidden["lr"] == pytest.approx(2e-5) and rest["lr"] == 2e-4
+        assert len(rest["params"]) + 2 == len(list(model.parameters()))
+        assert s.to_dict()["hidden_lr_scale"] == 0.1  # always stored: runs from before it no longer match
     fwd = VOModel((32, 32), generator=gen)
-    groups = _param_groups(TrainSettings(stage="forward", image_hw=(32, 32)), {"forward": fwd})
+    one = TrainSettings(stage="forward", image_hw=(32, 32), hidden_lr_scale=1)
+    groups = _param_groups(one, {"forward": fwd})
     assert len(groups) == 1 and len(groups[0]["params"]) == len(list(fwd.parameters()))
-    # hidden_lr_scale sets it for any stage; only a set value enters the stored settings (older runs match)
-    slow = TrainSettings(stage="forward", image_hw=(32, 32), lr=2e-4, hidden_lr_scale=0.25)
-    rest, hidden = _param_groups(slow, {"forward": fwd})
+    slow = TrainSettings(stage="left", image_hw=(32, 32), lr=2e-4, hidden_lr_scale=0.25)
+    rest, hidden = _param_groups(slow, {"left": fwd})
     assert hidden["lr"] == pytest.approx(5e-5) and len(hidden["params"]) == 2
-    assert slow.to_dict()["hidden_lr_scale"] == 0.25 and "hidden_lr_scale" not in s.to_dict()
-    assert TrainSettings(stage="unified", hidden_lr_scale=1).stage_hidden_lr_scale == 1.0
-    for bad in (0, -1.0, float("nan"), True):
+    assert slow.to_dict()["hidden_lr_scale"] == 0.25 and isinstance(one.hidden_lr_scale, float)
+    for bad in (0, -1.0, float("nan"), True, None):
         with pytest.raises(VOTrainError, match="hidden_lr_scale must be a positive number"):
             TrainSettings(stage="forward", hidden_lr_scale=bad)
 
@@ -210,8 +212,9 @@ def test_unified_stage_trains_its_hidden_head_layer_at_a_tenth_of_lr():
 def test_config_hidden_lr_scale_reaches_the_settings():
     from posenoise.vo.train import settings_from_config
 
-    assert settings_from_config(load_config("smoke"), "forward").hidden_lr_scale is None  # 0: the stage's default
+    assert settings_from_config(load_config("smoke"), "forward").hidden_lr_scale == 0.1
     cfg = load_config("smoke", overrides=["vo.hidden_lr_scale=0.5"])
-    assert settings_from_config(cfg, "left").stage_hidden_lr_scale == 0.5
-    with pytest.raises(ConfigError, match="vo.hidden_lr_scale must be >= 0"):
-        load_config("smoke", overrides=["vo.hidden_lr_scale=-1"])
+    assert settings_from_config(cfg, "left").hidden_lr_scale == 0.5
+    for bad in ("-1", "0"):
+        with pytest.raises(ConfigError, match="vo.hidden_lr_scale must be > 0"):
+            load_config("smoke", overrides=[f"vo.hidden_lr_scale={bad}"])

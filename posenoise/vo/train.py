@@ -81,18 +81,22 @@ UNIFIED = "unified"
 ``action_embedding``), trained on all three actions' pairs; beside the per-action models, never with
 them (``load_vo_set`` reads a models directory's per-action models when it has them)."""
 ACTION_EMBEDDING_DIM = 16
-UNIFIED_HIDDEN_LR_SCALE = 0.1
-"""The unified stage trains the head's hidden layer (``Linear(2064 -> 512)``) at this fraction of
-``lr``; everything else at ``lr``. Why (measured on the VO-table profile, ILQR 1x, 5,000 pairs per
-action, 64x64): at the full ``lr`` Adam moves each of that layer's 2,064 weights of a unit by about
-``lr`` per step in one shared direction, so the unit's pre-activation jumps by about 0.06 a step;
-units pushed below zero get no gradient through the ReLU and stay there. In the per-action models
-87 % of the units die within 40 steps and the survivors carry the fit; in the unified model all 512
-were dead by step 210 (75 % alive after 1 step, 20 % after 10, 1 % after 60) and it predicted each
-action's mean for all 8 epochs. A 200-step learning-rate warm-up only delayed it (15 % alive at step
-220). At ``lr / 10`` the unified model learns (its left / right val yaw MAE 0.078 / 0.076 rad after
-epoch 1, 0.035 / 0.036 after epoch 5, where the dead model stayed at 0.079 / 0.077). The per-action models keep PointNav-VO's single ``lr`` (at ``lr / 10`` their
-forward model's val MAE moved by about 5 %, one training each)."""
+HIDDEN_LR_SCALE = 0.1
+"""Every stage trains the head's hidden layer (``Linear(2048 (+ E) -> 512)``) at this fraction of
+``lr`` by default (``TrainSettings.hidden_lr_scale``; 1 is PointNav-VO's single rate); everything
+else at ``lr``. Why (measured on 2 cores, 64x64 inputs, ILQR 1x pairs): at the full ``lr`` Adam
+moves each of that layer's 2,048 weights of a unit by about ``lr`` per step in one shared
+direction, so the unit's pre-activation jumps by about 0.06 a step; units pushed below zero get no
+gradient through the ReLU and stay there. In a per-action forward model 87 % of the units die
+within 40 steps; in the unified model all 512 were dead by step 210 and it predicted each action's
+mean for all 8 epochs (a 200-step warm-up only delayed it), and a per-action turn model can die
+the same way: the VO study's first ILQR 1x + sensor-noise right model (5,000 pairs, 8 epochs)
+stayed a constant predictor (val yaw MAE 4.41 deg, its targets' spread). At ``lr / 10`` the
+unified model learns (left / right val yaw MAE 0.035 / 0.036 rad after 5 epochs, where the dead
+one stayed at 0.079 / 0.077), and at the quick study's sizes (1,500 pairs, 4 epochs, ILQR 1x +
+sensor noise, one training each) the turn models learn where the full rate did not or less:
+left val yaw MAE 2.62 deg (full rate 3.12), right 3.10 deg (full rate 4.41: dead), forward about
+equal (2.72 / 2.65 deg, x 4.95 / 4.87 cm)."""
 ACTION_IDS = {"forward": int(Action.MOVE_FORWARD), "left": int(Action.TURN_LEFT), "right": int(Action.TURN_RIGHT)}
 AUGMENTATIONS = ("swap", "flip")
 """The training augmentations of the single-model stages (module docstring); ``augment`` is a
@@ -155,7 +159,7 @@ class TrainSettings:
     agent_radius_m: float = AGENT_RADIUS_M
     texture_seed: int = 0
     house_stream: str = "vo_houses"
-    hidden_lr_scale: float | None = None  # the head's hidden layer at lr * this (None: stage_hidden_lr_scale)
+    hidden_lr_scale: float = HIDDEN_LR_SCALE  # the head's hidden layer at lr * this (1: PointNav-VO's one rate)
 
     def __post_init__(self) -> None:
         if self.stage not in STAGES + (UNIFIED,):
@@ -168,12 +172,10 @@ class TrainSettings:
                 raise VOTrainError(f"{name} must be a positive integer. Got {v!r}")
         if not self.lr > 0:
             raise VOTrainError(f"lr must be > 0. Got {self.lr}")
-        if self.hidden_lr_scale is not None:
-            v = self.hidden_lr_scale
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0:
-                raise VOTrainError(f"hidden_lr_scale must be a positive number (or None). Got {v!r}",
-                                   param="hidden_lr_scale")
-            object.__setattr__(self, "hidden_lr_scale", float(v))
+        v = self.hidden_lr_scale
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0:
+            raise VOTrainError(f"hidden_lr_scale must be a positive number. Got {v!r}", param="hidden_lr_scale")
+        object.__setattr__(self, "hidden_lr_scale", float(v))
         if self.houses < 2 and self.scenes_dir is None:
             raise VOTrainError("VO training needs at least 2 houses (train and val are different houses)")
         if self.actuation_noise is not None:
@@ -204,21 +206,12 @@ class TrainSettings:
         """The actuation noise the pair episodes are driven with (``actuation_noise`` parsed), or None."""
         return None if self.actuation_noise is None else LoCoBotNoise.parse(self.actuation_noise)
 
-    @property
-    def stage_hidden_lr_scale(self) -> float:
-        """The hidden head layer's share of ``lr``: ``hidden_lr_scale``, or by default 1 for the per-action
-        stages (PointNav-VO) and :data:`UNIFIED_HIDDEN_LR_SCALE` for the unified one."""
-        if self.hidden_lr_scale is not None:
-            return self.hidden_lr_scale
-        return UNIFIED_HIDDEN_LR_SCALE if self.stage == UNIFIED else 1.0
-
     def to_dict(self) -> dict[str, Any]:
-        """Every field (``image_hw`` a list). ``hidden_lr_scale`` only when set: it came after runs whose
-        stored settings (resume checks, stage keys) hold no such field and trained with its default."""
+        """Every field (``image_hw`` a list). Runs stored before ``hidden_lr_scale`` existed hold no such
+        field and trained their per-action stages at the full rate, so they no longer match (a resume
+        refuses them, a study stage re-runs)."""
         d = asdict(self)
         d["image_hw"] = list(self.image_hw)
-        if d["hidden_lr_scale"] is None:
-            del d["hidden_lr_scale"]
         return d
 
 
@@ -231,7 +224,7 @@ def settings_from_config(cfg: Config, stage: str, *, spec: str = "emqa", actuati
                               epochs=vo.joint_epochs if stage == "joint" else vo.epochs,
                               batch_size=vo.batch_size, lr=vo.lr, seed=cfg.seed, houses=vo.houses,
                               actuation_noise=actuation_noise, hfov_deg=cfg.sim.hfov_deg, augment=vo.augment,
-                              hidden_lr_scale=vo.hidden_lr_scale or None)
+                              hidden_lr_scale=vo.hidden_lr_scale)
     kw.update({k: v for k, v in overrides.items() if v is not None})
     return TrainSettings(**kw)
 
@@ -587,9 +580,9 @@ def _start(settings: TrainSettings, root: Path, data: dict, state: dict | None) 
 
 def _param_groups(settings: TrainSettings, models: dict[str, VOModel]) -> list[dict[str, Any]]:
     """Adam's parameter groups: every parameter at ``lr``, the hidden head layer at
-    ``lr * settings.stage_hidden_lr_scale`` (one group when that is 1; :data:`UNIFIED_HIDDEN_LR_SCALE`: why)."""
+    ``lr * settings.hidden_lr_scale`` (one group when that is 1; :data:`HIDDEN_LR_SCALE`: why)."""
     params = [p for m in models.values() for p in m.parameters()]
-    scale = settings.stage_hidden_lr_scale
+    scale = settings.hidden_lr_scale
     if scale == 1.0:
         return [{"params": params}]
     hidden = {id(p) for m in models.values() for p in m.head[2].parameters()}  # Linear(flat (+ E) -> 512)

@@ -188,7 +188,12 @@ def test_cli_eval_end_to_end(tmp_path, capsys):
     assert float(table[3]["left_rot_deg"]) == pytest.approx(r0["left_rot_deg"])
     # a tour opens with a full turn: its first 40 steps hold no forward step, which reads empty
     assert r0["forward_steps"] == 0 and r0["forward_trans_cm"] is None and table[3]["forward_trans_cm"] == ""
-    assert float(table[3]["step_trans_mae_m"]) == pytest.approx(100 * r0["step_trans_mae_m"])
+    # each CSV column names the unit of its numbers (the table's units: cm, deg), not the result key's
+    assert float(table[3]["step_trans_mae_cm"]) == pytest.approx(100 * r0["step_trans_mae_m"])
+    assert float(table[3]["step_rot_mae_deg"]) == pytest.approx(np.degrees(r0["step_rot_mae_rad"]))
+    assert float(table[3]["rmse_heading_deg"]) == pytest.approx(np.degrees(r0["rmse_heading"]))
+    assert float(table[3]["rmse_x_m"]) == pytest.approx(r0["rmse_x"])
+    assert not {"step_trans_mae_m", "step_rot_mae_rad", "rmse_heading"} & set(table[3])
     tex = (tmp_path / "ev/table.tex").read_text()
     assert tex.startswith("\\begin{tabular}") and tex.count("\\\\") == 1 + len(rows)
     assert "Egomotion (re-trained) & " in tex and "drift (\\%)" in tex

@@ -101,6 +101,10 @@ TABLE_COLUMNS = (("method", "method", None), ("rmse_x", "RMSE x (m)", 1.0), ("rm
                  *((f"{a}_{k}", f"{a} ({u})", 1.0) for a in STEP_ACTIONS for k, u in (("trans_cm", "cm"),
                                                                                       ("rot_deg", "deg"))))
 """``table.csv`` / ``table.tex`` columns: (result key, heading, factor from the key's unit to the heading's)."""
+CSV_NAMES = {"rmse_x": "rmse_x_m", "rmse_z": "rmse_z_m", "rmse_heading": "rmse_heading_deg",
+             "step_trans_mae_m": "step_trans_mae_cm", "step_rot_mae_rad": "step_rot_mae_deg"}
+"""``table.csv``'s column names where the result key's unit is not the table's (the others are the keys):
+each name says the unit of the numbers under it."""
 
 
 def table_lines(rows: Sequence[dict[str, Any]]) -> list[list[Any]]:
@@ -332,7 +336,8 @@ def evaluate_vo(out: str | os.PathLike, *, models, tours_dir: str | os.PathLike,
 def _write_tables(run, stem: str, rows: list[dict[str, Any]]) -> None:
     """``<stem>.csv`` (each column, then its ``_std`` over seeds where a row has one) and ``<stem>.tex``."""
     keys = [k for k, _, _ in TABLE_COLUMNS]
-    header = keys[:1] + [c for k in keys[1:] for c in (k, f"{k}_std")]
+    names = [CSV_NAMES.get(k, k) for k in keys]
+    header = names[:1] + [c for k in names[1:] for c in (k, f"{k}_std")]
     lines = []
     for r, line in zip(rows, table_lines(rows)):
         stds = table_lines([{k: r.get(f"{k}_std") for k in keys}])[0]

@@ -263,3 +263,41 @@ def test_cli_pairs_then_train_from_them_and_bench(tmp_path, capsys):
     assert main(["vo", "bench", "--profile", "smoke", "--pairs", "8", "--epochs", "1", "--json"]) == 0
     r = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert {"loop_sps", "model_sps", "ratio"} <= set(r) and r["loop_sps"] > 0 and r["model_sps"] > 0
+
+
+def test_cli_eval_frames_with_sensor_noise(tmp_path, capsys):
+    """``--sensor-noise trained`` gives each learned row's frames the noise its models were trained with
+    (none recorded: clean, the default's bytes); a spec gives every learned row that noise; dead
+    reckoning keeps its numbers; a rerun draws the same noise; an unknown name exits 2, writing nothing."""
+    assert main(["scenes", "make", "--count", "1", "--seed", "4", "--out", str(tmp_path / "scenes")]) == 0
+    assert main(["tours", "make", "--scenes", str(tmp_path / "scenes"), "--short-count", "0",
+                 "--out", str(tmp_path / "tours")]) == 0
+    _models(tmp_path / "clean")
+    torch.manual_seed(0)  # the same weights as "clean", recorded as trained under the challenge noise
+    for a in ("forward", "left", "right"):
+        save_model(VOModel((32, 32)), tmp_path / "noisy" / a / "model.pt", action=a, spec="emqa",
+                   trained_on={"sensor_noise": "gaussian:0.1,redwood:1"})
+    base = ["vo", "eval", "--tours", str(tmp_path / "tours"), "--max-steps", "30", "--no-open3d", "--quiet"]
+
+    def rows(models, out, *extra):
+        assert main(base + ["--models", str(tmp_path / models), "--out", str(tmp_path / out), *extra]) == 0
+        return {r["method"]: r for r in json.loads((tmp_path / out / "results.json").read_text())["rows"]}
+
+    keys = ("rmse_x", "rmse_z", "ate_m", "step_trans_mae_m", "step_rot_mae_rad")
+    clean = rows("clean", "e0")
+    same = rows("clean", "e1", "--sensor-noise", "trained")
+    noisy = rows("noisy", "e2", "--sensor-noise", "trained")
+    again = rows("noisy", "e3", "--sensor-noise", "trained")
+    spec = rows("clean", "e4", "--sensor-noise", "challenge")
+    vo = "Egomotion (re-trained)"
+    assert clean[vo]["frames_sensor_noise"] is None and same[vo]["frames_sensor_noise"] is None
+    assert noisy[vo]["frames_sensor_noise"] == "gaussian:0.1,redwood:1" == spec[vo]["frames_sensor_noise"]
+    assert all(clean[vo][k] == same[vo][k] for k in keys)
+    assert all(noisy[vo][k] == again[vo][k] == spec[vo][k] for k in keys)
+    assert noisy[vo]["step_trans_mae_m"] != clean[vo]["step_trans_mae_m"]
+    assert all(noisy["Dead reckoning"][k] == clean["Dead reckoning"][k] for k in keys)
+    capsys.readouterr()
+    assert main(base + ["--models", str(tmp_path / "clean"), "--out", str(tmp_path / "bad"),
+                        "--sensor-noise", "bogus"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "bogus" in err[0] and not (tmp_path / "bad").exists()

@@ -92,6 +92,10 @@ def _add_eval_parsers(vo_sub) -> None:
     p_veval.add_argument("--crop", type=int, metavar="N",
                          help="also score every row on each tour's first N steps (table_crop.csv; e.g. 233, SMNet's "
                               "mean tour length)")
+    p_veval.add_argument("--sensor-noise", metavar="trained|NAME[:VALUE][,NAME[:VALUE]]",
+                         help="sensor noise on the learned rows' frames: 'trained' (each model set's own "
+                              "training noise), a spec as in 'vo train' (e.g. challenge), or none (default: "
+                              "clean frames); dead reckoning and Open3D keep clean frames")
     p_veval.add_argument("--no-open3d", action="store_true", help="skip the Open3D RGB-D odometry baseline")
     p_veval.add_argument("--tta", action="store_true",
                          help="add a '<label> + TTA' row per model set: test-time augmentation (the mean of the "
@@ -208,7 +212,8 @@ def run(args: argparse.Namespace) -> int:
                            compare=_compare(args.compare), crop_steps=args.crop,
                            actuation_noise=optional_noise(args.actuation_noise),
                            seed=args.seed, max_tours=args.max_tours, max_steps=args.max_steps,
-                           open3d=not args.no_open3d, tta=args.tta, force=args.force, progress=not args.quiet)
+                           open3d=not args.no_open3d, tta=args.tta, force=args.force,
+                           sensor_noise=args.sensor_noise, progress=not args.quiet)
         r0 = rows[0]
         print(f"{r0['tours']} tours, {r0['steps_mean']:.0f} steps ({r0['steps_min']}-{r0['steps_max']}), "
               f"{r0['path_m_mean']:.1f} m on average; actuation noise: {r0['actuation_noise'] or 'none'}")

@@ -3,8 +3,11 @@
 For each tour the *true path* is the tour's GT poses, or, with ``actuation_noise``, the path the
 agent really takes when it executes the tour's actions open loop with that noise (the realistic
 case: :func:`posenoise.noise.poses.dead_reckoning`'s truth, noise from ``seed_stream(seed,
-"noise")``). Frames are rendered along the true path at each model set's input size. Estimators,
-all started from the first true pose:
+"noise")``). Frames are rendered along the true path at each model set's input size, clean by
+default; with ``sensor_noise`` a learned row's frames carry sensor noise (``"trained"``: the noise
+its models were trained with, as recorded in their files; a spec such as ``"challenge"``: that
+noise for every learned row), drawn per tour from ``seed_stream(seed, "sensor:<spec>")`` (dead
+reckoning and Open3D keep the clean frames). Estimators, all started from the first true pose:
 
     Egomotion (re-trained)    the models of ``--models`` (trained on the tours' spec, emqa)
     Egomotion (pre-trained)   the models of ``--models-pretrained`` (trained on the pointnav spec,
@@ -45,6 +48,7 @@ from posenoise.figures import png_bytes
 from posenoise.geometry import between, integrate, wrap_angle
 from posenoise.metrics import emqa_rmse
 from posenoise.noise.actuation import LoCoBotNoise
+from posenoise.noise.sensors import parse_sensor_noise
 from posenoise.noise.poses import commanded_trajectory, dead_reckoning
 from posenoise.paper import PAPER_TABLE2
 from posenoise.progress import progress_bar
@@ -216,6 +220,35 @@ def _learned_body(per_seed: list[dict[str, Any]], crop: bool) -> dict[str, Any]:
     return body
 
 
+def _render_frames(scene, view: tuple[tuple[int, int], str | None], truth: np.ndarray, hfov_deg: float,
+                   seq: np.random.SeedSequence | None) -> tuple[np.ndarray, np.ndarray]:
+    """``(rgb (T, H, W, 3), depth (T, H, W))`` along ``truth`` at ``view = ((H, W), sensor-noise text or
+    None)``; with noise, every frame draws from one generator seeded by ``seq``."""
+    hw, text = view
+    rgb_noise, depth_noise = (None, None) if text is None else parse_sensor_noise(text).models()
+    r = Renderer(scene, Camera(hw[1], hw[0], hfov_deg), rgb_noise=rgb_noise, depth_noise=depth_noise)
+    rng = None if seq is None else np.random.default_rng(seq)
+    obs = [r.render(p, rng=rng) for p in truth]
+    return np.stack([o.rgb for o in obs]), np.stack([o.depth for o in obs])
+
+
+def _frame_noise(sensor_noise: str | None, s: VOSet) -> str | None:
+    """The canonical sensor-noise text a learned row's frames get (None: clean), see the module docstring."""
+    if sensor_noise is None:
+        return None
+    text = s.trained_on.get("sensor_noise") if str(sensor_noise).strip().lower() == "trained" else sensor_noise
+    parsed = parse_sensor_noise(text)
+    return None if parsed is None else str(parsed)
+
+
+def _views(groups, hfov_deg: float, sensor_noise: str | None) -> dict[str, tuple[tuple[int, int], str | None]]:
+    """Each learned row's frames: ``(render (H, W), sensor-noise text or None)``. A set trained on this
+    camera sees frames rendered at its input size; a set of another camera (the challenge2020 set-up)
+    sees this camera's frames, rendered square at its larger input side and resized to its input
+    (:func:`posenoise.vo.predict.resample_frames`)."""
+    return {label: (ss[0].render_hw(hfov_deg), _frame_noise(sensor_noise, ss[0])) for label, ss in groups}
+
+
 def _estimate(ts, tours, groups, views, *, noise, seed: int, max_steps: int | None, open3d: bool, hfov_deg: float,
               progress: bool):
     """Every estimator along every tour: ``(tours, truths, step actions, estimates by row (learned rows by
@@ -225,7 +258,9 @@ def _estimate(ts, tours, groups, views, *, noise, seed: int, max_steps: int | No
     est: dict[Any, list[np.ndarray]] = {key: [] for key in learned + ["Dead reckoning", "Open3D RGB-D odometry"]}
     truths, step_actions, lengths, cut_tours = [], [], [], []
     o3d_fail = o3d_pairs = 0
-    hws = sorted(set(views.values()))
+    frame_views = set(views.values()) | ({(views[groups[0][0]][0], None)} if open3d else set())
+    sensor_seeds = {text: seed_stream(seed, f"sensor:{text}").spawn(len(tours))
+                    for text in sorted({t for _, t in frame_views if t is not None})}
     for k, tour in enumerate(progress_bar(tours, desc="tours", enabled=progress)):
         if max_steps is not None and tour.num_steps > max_steps:
             tour = crop_tour(tour, max_steps)
@@ -234,19 +269,17 @@ def _estimate(ts, tours, groups, views, *, noise, seed: int, max_steps: int | No
         truths.append(truth)
         step_actions.append(np.asarray(tour.actions))
         lengths.append((tour.num_steps, float(np.sum(np.linalg.norm(np.diff(truth[:, :2], axis=0), axis=1)))))
-        frames = {}
-        for hw in hws:
-            r = Renderer(ts.scenes[k], Camera(hw[1], hw[0], hfov_deg))
-            obs = [r.render(p) for p in truth]
-            frames[hw] = (np.stack([o.rgb for o in obs]), np.stack([o.depth for o in obs]))
+        frames = {view: _render_frames(ts.scenes[k], view, truth, hfov_deg,
+                                       None if view[1] is None else sensor_seeds[view[1]][k])
+                  for view in sorted(frame_views, key=str)}
         for label, ss in groups:
             rgb, depth = resample_frames(*frames[views[label]], ss[0].input_hw)
             for j, s in enumerate(ss):
                 est[(label, j)].append(vo_trajectory(s, rgb, depth, tour.actions, truth[0]))
         est["Dead reckoning"].append(commanded_trajectory(tour.actions, tour.spec, truth[0]))
         if open3d:
-            hw = views[groups[0][0]]
-            res = rgbd_odometry_deltas(*frames[hw], tour.actions, Camera(hw[1], hw[0], hfov_deg), tour.spec)
+            hw = views[groups[0][0]][0]
+            res = rgbd_odometry_deltas(*frames[(hw, None)], tour.actions, Camera(hw[1], hw[0], hfov_deg), tour.spec)
             est["Open3D RGB-D odometry"].append(integrate(res.deltas, start=truth[0]))
             o3d_fail += res.failures
             o3d_pairs += tour.num_steps
@@ -259,7 +292,8 @@ def evaluate_vo(out: str | os.PathLike, *, models, tours_dir: str | os.PathLike,
                 seed: int = 0,
                 max_tours: int | None = None, max_steps: int | None = None, crop_steps: int | None = None,
                 open3d: bool = True, hfov_deg: float = 90.0, tta: bool = False, force: bool = False,
-                label: str = "Egomotion (re-trained)", progress: bool = True) -> list[dict[str, Any]]:
+                label: str = "Egomotion (re-trained)", sensor_noise: str | None = None,
+                progress: bool = True) -> list[dict[str, Any]]:
     """Run the evaluation of the module docstring into ``out``; returns the result rows.
 
     ``models``, ``pretrained`` and each ``compare`` entry's second element are a models directory or
@@ -269,8 +303,11 @@ def evaluate_vo(out: str | os.PathLike, *, models, tours_dir: str | os.PathLike,
     ``<label> + TTA`` per model set, the same models with test-time augmentation
     (:func:`posenoise.vo.predict.tta_delta`); ``crop_steps``: also score every row on the first
     ``crop_steps`` steps of each tour (the same integration, cut: ``row["crop"]``, ``table_crop.csv``);
-    ``label``: the row of ``models`` (EMQA's values stand beside it under the default name only)."""
+    ``label``: the row of ``models`` (EMQA's values stand beside it under the default name only);
+    ``sensor_noise``: None (clean frames), ``"trained"`` or a sensor-noise spec (module docstring;
+    an unknown name raises :class:`posenoise.noise.sensors.SensorNoiseError` before anything runs)."""
     groups = _load_groups(models, pretrained, compare, tta, label)
+    views = _views(groups, hfov_deg, sensor_noise)
     noise = actuation_noise
     noise_text = None if noise is None else str(noise)
     if any(v is not None and v < 1 for v in (max_tours, max_steps, crop_steps)):
@@ -279,14 +316,10 @@ def evaluate_vo(out: str | os.PathLike, *, models, tours_dir: str | os.PathLike,
                    models={k: [s.describe() for s in ss] for k, ss in groups},
                    tours=str(Path(tours_dir).resolve()), actuation_noise=noise_text, seed=seed,
                    max_tours=max_tours, max_steps=max_steps, crop_steps=crop_steps, open3d=open3d,
-                   hfov_deg=hfov_deg, tta=tta)
+                   hfov_deg=hfov_deg, tta=tta, sensor_noise=sensor_noise)
     ts = load_tour_set(tours_dir, scenes_dir=scenes_dir)
     tours = ts.tours[:max_tours] if max_tours else ts.tours
     names = [label for label, _ in groups] + ["Dead reckoning"] + (["Open3D RGB-D odometry"] if open3d else [])
-    # frames per render size: a set trained on this camera sees frames rendered at its input size;
-    # a set of another camera (the challenge2020 set-up) sees this camera's frames, rendered square
-    # at its larger input side and resized to its input (predict.resample_frames)
-    views = {label: ss[0].render_hw(hfov_deg) for label, ss in groups}
     tours, truths, step_actions, est, lengths, o3d = _estimate(ts, tours, groups, views, noise=noise, seed=seed,
                                                                 max_steps=max_steps, open3d=open3d, hfov_deg=hfov_deg,
                                                                 progress=progress)
@@ -322,7 +355,8 @@ def evaluate_vo(out: str | os.PathLike, *, models, tours_dir: str | os.PathLike,
             row["failed_pairs"] = o3d_fail
             row["pairs"] = o3d_pairs
         if group is not None:
-            row.update(_trained_fields(group[0], views[name], hfov_deg))
+            row.update(_trained_fields(group[0], views[name][0], hfov_deg))
+            row["frames_sensor_noise"] = views[name][1]
         rows.append(row)
     shown = {n: est[(n, 0)] if (n, 0) in est else est[n] for n in names}  # the first seed's, in the figure
     run.write_bytes("trajectories.png", _plot(tours, ts, truths, shown, names))

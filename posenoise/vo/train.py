@@ -172,10 +172,6 @@ class TrainSettings:
                 raise VOTrainError(f"{name} must be a positive integer. Got {v!r}")
         if not self.lr > 0:
             raise VOTrainError(f"lr must be > 0. Got {self.lr}")
-        v = self.hidden_lr_scale
-        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0:
-            raise VOTrainError(f"hidden_lr_scale must be a positive number. Got {v!r}", param="hidden_lr_scale")
-        object.__setattr__(self, "hidden_lr_scale", float(v))
         if self.houses < 2 and self.scenes_dir is None:
             raise VOTrainError("VO training needs at least 2 houses (train and val are different houses)")
         if self.actuation_noise is not None:
@@ -183,7 +179,7 @@ class TrainSettings:
         object.__setattr__(self, "augment", parse_augment(self.augment))
         sensors = parse_sensor_noise(self.sensor_noise)  # likewise
         object.__setattr__(self, "sensor_noise", None if sensors is None else str(sensors))
-        for name in ("camera_height_m", "agent_radius_m", "hfov_deg"):
+        for name in ("camera_height_m", "agent_radius_m", "hfov_deg", "hidden_lr_scale"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0:
                 raise VOTrainError(f"{name} must be a positive number. Got {v!r}")

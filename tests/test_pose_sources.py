@@ -118,3 +118,83 @@ def test_driven_vo_and_smoothed_share_the_truth(tmp_path):
         assert not np.allclose(sm.estimate, vo.estimate) and not np.allclose(sm.estimate, dr.estimate)
     plain = tour_poses(f"vo:{tmp_path}", tour, grid, np.random.default_rng(4), renderer_for=renderer_for)
     np.testing.assert_array_equal(plain.truth, tour.poses)
+
+
+def test_sensor_noise_added_to_clean_frames_gives_the_noisy_renderers_bytes():
+    """``add_sensor_noise`` on clean frames draws exactly what a renderer with the same noise models draws
+    frame by frame from the same generator (RGB then depth per frame): the two paths give equal bytes."""
+    from posenoise.datasets.render import Camera, Renderer
+    from posenoise.noise.sensors import parse_sensor_noise
+    from posenoise.vo.predict import add_sensor_noise
+
+    scene = generate_house(2, num_rooms=3)
+    tour = generate_tour(scene, build_navgrid(scene), spec="emqa", seed=0)
+    poses = tour.poses[:6]
+    text = "gaussian:0.1,redwood:1"
+    rgb_noise, depth_noise = parse_sensor_noise(text).models()
+    noisy = Renderer(scene, Camera(32, 24, 90.0), rgb_noise=rgb_noise, depth_noise=depth_noise)
+    clean = Renderer(scene, Camera(32, 24, 90.0))
+    rng = np.random.default_rng(7)
+    want = [noisy.render(p, rng=rng) for p in poses]
+    frames = [clean.render(p) for p in poses]
+    rgb, depth = np.stack([f.rgb for f in frames]), np.stack([f.depth for f in frames])
+    got_rgb, got_depth = add_sensor_noise(rgb, depth, text, np.random.default_rng(7))
+    np.testing.assert_array_equal(got_rgb, np.stack([w.rgb for w in want]))
+    np.testing.assert_array_equal(got_depth, np.stack([w.depth for w in want]))
+    assert not np.array_equal(got_rgb, rgb) and not np.array_equal(got_depth, depth)
+    assert add_sensor_noise(rgb, depth, None, np.random.default_rng(7))[0] is rgb  # None: the frames unchanged
+
+
+def _models(root, trained_on=None):
+    import json
+
+    import torch
+
+    from posenoise.vo.checkpoints import save_model
+    from posenoise.vo.model import VOModel
+
+    torch.manual_seed(0)
+    for a in ("forward", "left", "right"):
+        save_model(VOModel((32, 32)), root / a / "model.pt", action=a, spec="emqa", trained_on=trained_on)
+        (root / a / "results.json").write_text(json.dumps({"rows": [
+            {"model": a, "file": "model.pt", "val_mae_x": 0.03, "val_mae_z": 0.04, "val_mae_yaw": 0.03}]}))
+    return root
+
+
+def test_vo_sources_see_the_sensor_noise_their_models_were_trained_with(tmp_path):
+    """A ``vo`` source's frames carry the sensor noise its files record (the same weights recorded as
+    trained clean predict other deltas); ``vo_sensor_noise=None`` gives clean frames, the clean set's
+    numbers; the drive (the truth) never changes; the same generator gives the same frames; a bad name
+    or noisy frames without a generator fail naming the problem."""
+    from posenoise.datasets.render import Camera, Renderer
+    from posenoise.noise.sensors import SensorNoiseError
+    from posenoise.robustness.pose_sources import driven_vo
+    from posenoise.vo.predict import load_vo_set
+
+    clean_dir = _models(tmp_path / "clean")
+    noisy_dir = _models(tmp_path / "noisy", trained_on={"sensor_noise": "gaussian:0.1,redwood:1"})
+    scene = generate_house(2, num_rooms=3)
+    grid = build_navgrid(scene)
+    tour = generate_tour(scene, grid, spec="emqa", seed=0)
+    tour = type(tour)(tour.tour_id, tour.scene_id, tour.spec, tour.actions[:20], tour.poses[:21],
+                      tour.collisions[:20], tour.metadata)
+    renderers = {}
+
+    def renderer_for(hw):
+        return renderers.setdefault(hw, Renderer(scene, Camera(hw[1], hw[0], 90.0)))
+
+    def poses(models, **kw):
+        return tour_poses(f"vo:{models}@ILQR:1.0", tour, grid, np.random.default_rng(3), renderer_for=renderer_for, **kw)
+
+    clean, noisy, again = poses(clean_dir), poses(noisy_dir), poses(noisy_dir)
+    noisy_as_clean = poses(noisy_dir, vo_sensor_noise=None)
+    np.testing.assert_array_equal(clean.truth, noisy.truth)
+    np.testing.assert_array_equal(noisy.estimate, again.estimate)
+    np.testing.assert_array_equal(noisy_as_clean.estimate, clean.estimate)
+    assert np.abs(noisy.estimate - clean.estimate).max() > 1e-6
+    vo = load_vo_set(noisy_dir)
+    with pytest.raises(PoseSourceError, match="sensor_rng"):
+        driven_vo(vo, tour, grid, noise=None, rng=None, renderer_for=renderer_for, sensor_noise="trained")
+    with pytest.raises(SensorNoiseError, match="bogus"):
+        driven_vo(vo, tour, grid, noise=None, rng=None, renderer_for=renderer_for, sensor_noise="bogus",
+                  sensor_rng=np.random.default_rng(0))

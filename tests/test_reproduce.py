@@ -182,7 +182,17 @@ def test_experiment_calibrate_bad_input(tmp_path, capsys):
     assert "--max-steps must be >= 1" in capsys.readouterr().err
 
 
-def _vo_set(root: Path, torch_seed: int) -> Path:
+def test_experiment_table2_unknown_sensor_noise_exits_2_naming_it(tmp_path, capsys):
+    vo = _vo_set(tmp_path / "vo", 0)
+    out = tmp_path / "t2"
+    assert main(["experiment", "table2", "--tours", str(tmp_path), "--vo", str(vo), "--sensor-noise", "bogus",
+                 "--out", str(out), "--quiet"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "bogus" in err and len(err.splitlines()) == 1
+    assert not out.exists()
+
+
+def _vo_set(root: Path, torch_seed: int, trained_on: dict | None = None) -> Path:
     """A 32x32 emqa model set (untrained weights, drawn from ``torch_seed``) with the validation errors
     the smoother's sigmas read (``results.json`` as ``vo train`` writes it)."""
     import torch
@@ -192,7 +202,7 @@ def _vo_set(root: Path, torch_seed: int) -> Path:
 
     torch.manual_seed(torch_seed)
     for a in ("forward", "left", "right"):
-        save_model(VOModel((32, 32), base_width=8), root / a / "model.pt", action=a, spec="emqa")
+        save_model(VOModel((32, 32), base_width=8), root / a / "model.pt", action=a, spec="emqa", trained_on=trained_on)
         (root / a / "results.json").write_text(json.dumps(
             {"rows": [{"model": a, "val_mae_x": 0.02, "val_mae_z": 0.02, "val_mae_yaw": 0.01}]}))
     return root
@@ -242,6 +252,44 @@ def test_table2_egomotion_rows_over_seeds_are_each_seed_then_the_mean(tmp_path, 
         assert f["steps_mean"] == whole[name]["steps_mean"] > both[name]["steps_mean"] == 10
         for key in ("rmse_x", "rmse_z", "ate_m"):
             assert [p[key] for p in f["per_seed"]] == [p[key] for p in whole[name]["per_seed"]]
+
+
+def test_table2_vo_rows_see_their_training_sensor_noise_with_clean_frames_beside(tmp_path, capsys):
+    """By default every learned row predicts from frames with the sensor noise its set was trained with;
+    the re-trained and pre-trained rows come again on clean frames (``, clean frames``), which are exactly
+    the rows of a table with clean frames throughout; ``none`` gives that table (no clean rows); rows name
+    their frames; an unknown name fails before anything is written."""
+    from posenoise.noise.sensors import SensorNoiseError
+    from posenoise.robustness.table2 import CLEAN_SUFFIX, PRETRAINED_ROW, table2
+
+    text = "gaussian:0.1,redwood:1"
+    a = _vo_set(tmp_path / "a", 0, trained_on={"sensor_noise": text})
+    b = _vo_set(tmp_path / "b", 1, trained_on={"sensor_noise": text})
+    assert main(["scenes", "make", "--count", "1", "--seed", "4", "--out", str(tmp_path / "scenes")]) == 0
+    assert main(["tours", "make", "--scenes", str(tmp_path / "scenes"), "--short-count", "0",
+                 "--out", str(tmp_path / "tours")]) == 0
+    capsys.readouterr()
+
+    def rows(name, **kw):
+        got = table2(tmp_path / name, tours_dir=tmp_path / "tours", vo_dir=a, vo_pretrained=b, vo_seeds=[b],
+                     smoothers=["ekf"], max_steps=10, progress=False, **kw)
+        return {r["method"]: r for r in got}
+
+    noisy, clean, none = rows("noisy"), rows("clean", sensor_noise=None), rows("none", sensor_noise="none")
+    keys = ("rmse_x", "rmse_z", "rmse_heading", "ate_m")
+    assert not any(n.endswith(CLEAN_SUFFIX) for n in clean) and set(none) == set(clean)
+    for name in ("Egomotion (re-trained)", PRETRAINED_ROW):
+        assert all(noisy[name + CLEAN_SUFFIX][k] == clean[name][k] == none[name][k] for k in keys)
+        assert noisy[name]["rmse_x"] != clean[name]["rmse_x"]
+        assert (noisy[name]["frames"], noisy[name + CLEAN_SUFFIX]["frames"], clean[name]["frames"]) == (text, "clean", "clean")
+    re_clean = noisy["Egomotion (re-trained)" + CLEAN_SUFFIX]
+    assert re_clean["seeds"] == 2 and [p["rmse_x"] for p in re_clean["per_seed"]] == \
+        [p["rmse_x"] for p in clean["Egomotion (re-trained)"]["per_seed"]]
+    assert noisy["VO"]["frames"] == text and noisy["VO"]["ate_m"] != clean["VO"]["ate_m"]
+    assert noisy["Dead reckoning (commands)"]["ate_m"] == clean["Dead reckoning (commands)"]["ate_m"]
+    with pytest.raises(SensorNoiseError, match="bogus"):
+        rows("bad", sensor_noise="bogus")
+    assert not (tmp_path / "bad").exists()
 
 
 def test_vo_seeds_train_each_recipe_again_with_the_next_seeds(tmp_path, monkeypatch):

@@ -16,6 +16,8 @@ from posenoise.robustness.table2 import calibrate_smoother, table2
 
 
 FLAGS = {"vo_dir": "--vo", "models_dir": "--vo"}  # library parameter -> this group's flag
+VO_FRAMES_HELP = ("the frames the VO predicts from: 'trained' (default: the sensor noise its models were trained "
+                  "with), 'none' (clean) or NAME[:VALUE][,NAME[:VALUE]]")
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -31,6 +33,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p_t2.add_argument("--smoothers", default="gtsam,isam2,ekf,ukf", help="comma-separated (default all four)")
     p_t2.add_argument("--max-steps", type=int, metavar="N", help="crop each tour to its first N steps")
     p_t2.add_argument("--seed", type=int, default=0, help="seed of the noise draws (default 0)")
+    p_t2.add_argument("--sensor-noise", default="trained", metavar="trained|none|SPEC", help=VO_FRAMES_HELP + "; "
+                      "with noise, the re-trained and pre-trained rows are also given on clean frames")
     p_t2.add_argument("--out", required=True, metavar="DIR", help="output directory")
     p_t2.add_argument("--force", action="store_true", help="overwrite the results of an earlier run in --out")
     p_t2.add_argument("--quiet", action="store_true", help="no progress bars")
@@ -41,6 +45,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p_cal.add_argument("--noise", default="ILQR:1.0", metavar="[ROBOT/]CTRL[:MULT]", help="the driving noise")
     p_cal.add_argument("--max-steps", type=int, metavar="N", help="crop each tour to its first N steps")
     p_cal.add_argument("--seed", type=int, default=0, help="seed of the noise draws (default 0)")
+    p_cal.add_argument("--sensor-noise", default="trained", metavar="trained|none|SPEC", help=VO_FRAMES_HELP)
     p_cal.add_argument("--quiet", action="store_true", help="no progress bars")
     for name, text in (("fig8", "EMQA Fig. 8 over seeds (train GT / Noise1x, eval GT / Noise1x / VO / smoothed)"),
                        ("sweep", "Fig. 8's models (and, if needed, the models themselves) against the noise multiplier")):
@@ -60,7 +65,7 @@ def run(args: argparse.Namespace) -> int:
         rows = table2(args.out, tours_dir=args.tours, vo_dir=args.vo, vo_pretrained=args.vo_pretrained,
                       noise=LoCoBotNoise.parse(args.noise),
                       smoothers=[s for s in args.smoothers.split(",") if s], seed=args.seed, max_steps=args.max_steps,
-                      force=args.force, progress=not args.quiet)
+                      sensor_noise=args.sensor_noise, force=args.force, progress=not args.quiet)
         for r in rows:
             paper = f" (paper {r['paper_rmse_x']:.3f} / {r['paper_rmse_z']:.3f})" if "paper_rmse_x" in r else ""
             nees = f", NEES {r['nees_mean']:.2f}" if "nees_mean" in r else ""
@@ -69,8 +74,8 @@ def run(args: argparse.Namespace) -> int:
     if args.experiment_command == "calibrate":
         if args.max_steps is not None and args.max_steps < 1:
             raise PosenoiseError("--max-steps must be >= 1")
-        r = calibrate_smoother(args.vo, args.tours, noise=LoCoBotNoise.parse(args.noise), seed=args.seed, max_steps=args.max_steps,
-                               progress=not args.quiet)
+        r = calibrate_smoother(args.vo, args.tours, noise=LoCoBotNoise.parse(args.noise), seed=args.seed,
+                               max_steps=args.max_steps, sensor_noise=args.sensor_noise, progress=not args.quiet)
         print(f"joint noise of {r['steps']} steps on {r['tours']} tours -> {r['file']} "
               f"(steps per (action, bumped): {r['models']})")
         return 0

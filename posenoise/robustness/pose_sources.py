@@ -19,6 +19,12 @@ A pose source turns a tour into the poses the memory is built with. Spelled on t
 
 ``[ROBOT/]CTRL[:MULT]`` is the noise spec of :meth:`posenoise.noise.actuation.LoCoBotNoise.parse`.
 
+The VO predicts from frames with the sensor noise its models were trained with (EMQA's protocol
+trains on Gaussian RGB + Redwood depth frames: a robot's VO sees the sensor it was built for; a set
+trained on clean pairs sees clean frames), drawn from the tour's generator after the drive. The
+memory itself is always built from clean frames. ``tour_poses(vo_sensor_noise=None)`` gives the VO
+clean frames instead (Table 2's ``clean frames`` rows measure what that domain gap costs).
+
 :func:`tour_poses` returns both the estimate and the *truth*: the poses the frames are rendered at
 (the tour's GT, except for ``dead_reckoning`` and driven VO, where the agent really drifted). With the
 same rng, ``dead_reckoning:N``, ``vo:DIR@N`` and ``smoothed:M:vo:DIR@N`` drive the same truth. A memory is built
@@ -45,7 +51,8 @@ from posenoise.noise.actuation import ActuationNoiseError, LoCoBotNoise
 from posenoise.noise.poses import apply_mode, dead_reckoning
 from posenoise.robustness.smoothing import (SMOOTHERS, Odometry, action_odometry, fused_odometry, joint_noise_path,
                                             load_joint_noise, smooth, vo_odometry, vo_sigmas)
-from posenoise.vo.predict import VOSet, load_vo_set, model_files, predict_deltas, resample_frames
+from posenoise.vo.predict import (VOSet, add_sensor_noise, frame_sensor_noise, load_vo_set, model_files, predict_deltas,
+                                  resample_frames)
 
 __all__ = ["PoseSourceError", "POSE_SOURCE_KINDS", "PoseSource", "source_label", "parse_pose_source", "PoseTrack",
            "tour_poses", "driven_vo", "smoothing_streams"]
@@ -150,7 +157,8 @@ RendererFor = Callable[[tuple[int, int]], Renderer]
 
 
 def tour_poses(source: PoseSource | str, tour: Tour, grid: NavGrid, rng: np.random.Generator, *,
-               renderer_for: RendererFor | None = None, vo_set: VOSet | None = None) -> PoseTrack:
+               renderer_for: RendererFor | None = None, vo_set: VOSet | None = None,
+               vo_sensor_noise: str | None = "trained") -> PoseTrack:
     """The poses of ``tour`` under ``source``.
 
     Args:
@@ -162,6 +170,9 @@ def tour_poses(source: PoseSource | str, tour: Tour, grid: NavGrid, rng: np.rand
             input size with it.
         vo_set: an already loaded :class:`posenoise.vo.predict.VOSet` (else loaded from the source's
             directory, once per directory and process).
+        vo_sensor_noise: the frames ``vo`` and ``smoothed`` predict from (:func:`driven_vo`): by default
+            with the sensor noise the VO was trained with (drawn from ``rng`` after the drive, so
+            ``vo:DIR@N`` and ``smoothed:M:vo:DIR@N`` see the same frames); None: clean frames.
     """
     src = parse_pose_source(source) if isinstance(source, str) else source
     if src.kind == "gt":
@@ -173,7 +184,8 @@ def tour_poses(source: PoseSource | str, tour: Tour, grid: NavGrid, rng: np.rand
                                   f"{tour.tour_id} uses {tour.spec!r}")
         if renderer_for is None:
             raise PoseSourceError(f"{src}: the {src.kind} pose source needs a renderer of the tour's scene (renderer_for)")
-        truth, d, collided = driven_vo(vo, tour, grid, noise=src.noise, rng=rng, renderer_for=renderer_for)
+        truth, d, collided = driven_vo(vo, tour, grid, noise=src.noise, rng=rng, renderer_for=renderer_for,
+                                       sensor_noise=vo_sensor_noise, sensor_rng=rng)
         if src.kind == "vo":
             return PoseTrack(integrate(d, start=truth[0]), truth, str(src))
         sm = smooth(src.method, truth[0], smoothing_streams(vo, src.models_dir, tour, src.noise, d, collided))
@@ -183,14 +195,21 @@ def tour_poses(source: PoseSource | str, tour: Tour, grid: NavGrid, rng: np.rand
 
 
 def driven_vo(vo: VOSet, tour: Tour, grid: NavGrid, *, noise: LoCoBotNoise | None, rng: np.random.Generator | None,
-              renderer_for: RendererFor, frames: dict | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+              renderer_for: RendererFor, frames: dict | None = None, sensor_noise: str | None = None,
+              sensor_rng: np.random.Generator | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """``(truth (T + 1, 3), VO deltas (T, 3), collided (T,))``: the path the agent drives (the tour's GT when
     ``noise`` is None, else the open-loop execution of its actions with that actuation noise, drawn
     from ``rng``) and the VO set's deltas between the frames rendered along it by ``renderer_for``
     (at the models' input size; for a set of another camera square at its larger input side and
     resized to its input: :meth:`~posenoise.vo.predict.VOSet.render_hw`), and the steps whose motion
     a wall stopped (the bump sensor). ``frames``: a dict the GT-path calls of one tour share, so
-    several model sets of one input size render the tour once (keyed by the render size)."""
+    several model sets of one input size render the tour once (keyed by the render size; it holds
+    clean frames). ``sensor_noise``: the frames the VO sees, None (clean), ``"trained"`` (the noise
+    its models were trained with) or a spec (:func:`posenoise.vo.predict.frame_sensor_noise`); the
+    noise is drawn from ``sensor_rng`` at the render size, before any resize."""
+    text = frame_sensor_noise(sensor_noise, vo)
+    if text is not None and sensor_rng is None:
+        raise PoseSourceError(f"frames with sensor noise {text!r} need a generator for it (sensor_rng)")
     if noise is None:
         truth, collided = tour.poses.copy(), np.asarray(tour.collisions, dtype=bool).copy()
     else:
@@ -203,7 +222,7 @@ def driven_vo(vo: VOSet, tour: Tour, grid: NavGrid, *, noise: LoCoBotNoise | Non
     if hw not in cache:
         obs = render_tour(driven, r if hw == vo.input_hw else renderer_for(hw))
         cache[hw] = (obs.rgb, obs.depth)
-    rgb, depth = resample_frames(*cache[hw], vo.input_hw)
+    rgb, depth = resample_frames(*add_sensor_noise(*cache[hw], text, sensor_rng), vo.input_hw)
     return truth, predict_deltas(vo, rgb, depth, tour.actions), collided
 
 

@@ -130,18 +130,21 @@ def render_report(doc: dict[str, Any]) -> str:
              f"(per epoch), retrained {f8['regimes'].split(',')[0].strip()}, early stopping (patience {f8['patience']}, "
              f"at most {f8['max_epochs']} epochs), {f8['eval_draws']} evaluation draws per seed.", "",
              "## Table 2: pose error along whole tours (per-axis RMSE, EMQA protocol)", "",
-             "| method | protocol | RMSE X (m) | RMSE Z (m) | paper X | paper Z | ATE (m) | step rot MAE (rad) | NEES mean (3 = consistent) |",
-             "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+             "| method | protocol | VO frames | RMSE X (m) | RMSE Z (m) | paper X | paper Z | ATE (m) | step rot MAE (rad) "
+             "| NEES mean (3 = consistent) |",
+             "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     t2 = [r for r in doc["rows"] if r["table"] == "table2"]
     for r in t2:
         seeds = f" ({r['seeds']} seeds)" if r.get("seeds", 1) > 1 else ""
-        lines.append(f"| {r['method']}{seeds} | {r['protocol']} | {_ms(r, 'rmse_x')} | {_ms(r, 'rmse_z')} "
+        lines.append(f"| {r['method']}{seeds} | {r['protocol']} | {r.get('frames', '-')} | {_ms(r, 'rmse_x')} | {_ms(r, 'rmse_z')} "
                      f"| {_f(r.get('paper_rmse_x'))} | {_f(r.get('paper_rmse_z'))} | {_ms(r, 'ate_m')} "
                      f"| {_ms(r, 'step_rot_mae_rad', 4)} "
                      f"| {_f(r.get('nees_mean'), '.2f')} |")
     lines += ["", f"{t2[0]['tours']} held-out tours of {t2[0]['steps_mean']:.0f} steps on average. The paper's rows "
               "are the GT-path block; the driven block executes the tours' actions open loop with the noise "
-              "(its truth drifts), which is where smoothing has two odometry streams to fuse.", "",
+              "(its truth drifts), which is where smoothing has two odometry streams to fuse. VO frames: the sensor "
+              "noise of the frames a learned row predicts from (the noise its set was trained with; the `clean "
+              "frames` rows feed the same sets clean renders).", "",
               "![trajectories](table2/trajectories.png)", "", "### Targets beyond the paper", "",
               "| target | value | against | met |", "| --- | --- | --- | --- |"]
     for t in doc["targets"]:

@@ -10,7 +10,8 @@ stage is skipped, an interrupted, truncated or differently configured one is red
                                           study's actuation noise and the challenge sensor noise
                                           (the "re-trained" models, EMQA's protocol), or a copy
                                           of ``study.vo_models``; then the smoother's joint (action, VO)
-                                          noise fitted on the training houses' tours
+                                          noise fitted on the training houses' tours (the VO
+                                          on frames with its training sensor noise, :data:`VO_FRAMES`)
     vo/challenge2020                      the pre-trained stand-in: PointNav-VO's set-up on its own houses
     vo/emqa_seed<k>, vo/challenge2020_seed<k>   the same two recipes with training seeds seed + k,
                                           k < study.vo_seeds (Table 2's Egomotion rows: mean +- std)
@@ -50,7 +51,12 @@ from posenoise.vo.predict import load_vo_set
 from posenoise.vo.setups import setup_settings
 from posenoise.vo.train import STAGES, TrainSettings, settings_from_config, train_all
 
-__all__ = ["StudyData", "StudyVO", "reproduce"]
+__all__ = ["StudyData", "StudyVO", "VO_FRAMES", "reproduce"]
+
+VO_FRAMES = "trained"
+"""The frames every learned VO of the study predicts from: with the sensor noise it was trained with
+(Table 2's VO rows, the smoother's calibration, the ``vo`` / ``smoothed`` pose sources of Fig. 8 and
+the sweep); Table 2 gives the re-trained and pre-trained rows on clean frames beside."""
 
 
 def _check(cfg: Config) -> None:
@@ -107,8 +113,9 @@ def reproduce(cfg: Config, out: str | os.PathLike, *, progress: bool = False,
         vo_seeds=[runner.path(n) for n in vo.retrained_seeds],
         vo_pretrained_seeds=[runner.path(n) for n in vo.pretrained_seeds],
         vo_sanity=None if vo.sanity is None else runner.path(vo.sanity), noise=noise, seed=cfg.seed,
-        max_steps=st.table2_max_steps or None, hfov_deg=cfg.sim.hfov_deg, force=True, progress=progress),
-        key={"noise": str(noise), "seed": cfg.seed, "max_steps": st.table2_max_steps},
+        max_steps=st.table2_max_steps or None, hfov_deg=cfg.sim.hfov_deg, sensor_noise=VO_FRAMES, force=True,
+        progress=progress),
+        key={"noise": str(noise), "seed": cfg.seed, "max_steps": st.table2_max_steps, "vo_frames": VO_FRAMES},
         deps=[data.tours_test, vo.retrained] + ([vo.pretrained] if vo.pretrained else []) + list(vo.retrained_seeds)
         + list(vo.pretrained_seeds) + ([vo.sanity] if vo.sanity else []))
     summary = fig8(runner, cfg, data=data.stages(), vo_stage=vo.retrained, progress=progress)  # 4. Fig. 8
@@ -205,10 +212,12 @@ def _vo_stage(runner: StageRunner, cfg: Config, name: str, setup: str, pairs: in
             train_all(settings, d, force=True, progress=progress)
         if calibrate:
             calibrate_smoother(d, runner.path(tours_train), noise=noise, seed=cfg.seed, hfov_deg=cfg.sim.hfov_deg,
-                               progress=progress)
+                               sensor_noise=VO_FRAMES, progress=progress)
     key: dict[str, Any] = {"setup": setup, "calibrate": calibrate}
     if noisy or calibrate:  # the stand-in's noise is its set-up's, in its settings
         key.update(noise=str(noise), seed=cfg.seed)
+    if calibrate:  # the calibration's VO sees the frames the smoothed pose sources give it
+        key["vo_frames"] = VO_FRAMES
     if given:
         key["given"] = str(Path(given).resolve())
     else:  # the training houses' path is not part of the key: the dependency on their stage covers them

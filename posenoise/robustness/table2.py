@@ -7,7 +7,11 @@
   camera sees our frames resized to its input, :meth:`posenoise.vo.predict.VOSet.render_hw`). With
   ``max_steps`` the rows score the tours' first steps; the two Egomotion rows are also given over the
   whole tours (``... , full tours``: the VO integrated along every step; the cropped row is the same
-  integration's first steps, integration being causal).
+  integration's first steps, integration being causal). The learned rows predict from frames with
+  the sensor noise each set was trained with (``sensor_noise="trained"``: EMQA's protocol trains on
+  noisy frames, and a robot's VO sees its own sensor); the re-trained and pre-trained rows are given
+  again on clean frames (``... , clean frames``, the same seeds), the domain gap of a model trained
+  on noisy frames fed clean renders.
 * *driven*: the agent executes the tour's actions open loop with the study's actuation noise (frames
   along the drifted truth). Dead reckoning of the commands; the actuation model's mean motion (the
   action stream alone, its bumped steps loosened); the VO; the VO fused with the action stream by
@@ -43,7 +47,7 @@ from posenoise.robustness.smoothing import (SMOOTHERS, action_odometry, fit_join
                                             nees_bounds, save_joint_noise, smooth, vo_odometry, vo_sigmas)
 from posenoise.runs import open_run
 from posenoise.vo.evaluate import seed_row, trajectory_metrics
-from posenoise.vo.predict import VOSet, load_vo_set
+from posenoise.vo.predict import VOSet, frame_sensor_noise, load_vo_set
 
 __all__ = ["STUDY_NOISE", "Table2Models", "Table2Estimates", "table2", "calibrate_smoother"]
 
@@ -54,6 +58,8 @@ GT_ROWS = ("Noise 0.5x (independent)", "Noise 1x (independent)", "Egomotion (re-
 PRETRAINED_ROW = "Egomotion (pre-trained)"
 SANITY_ROW = "Egomotion (sanity: re-trained on noiseless pairs)"  # every step of an action alike: the commands
 FULL_SUFFIX = ", full tours"  # the Egomotion rows over the whole tours when the others are cropped
+CLEAN_SUFFIX = ", clean frames"  # a learned row on clean frames when the others see sensor noise
+CLEAN_ROWS = ("Egomotion (re-trained)", PRETRAINED_ROW)  # the rows given again on clean frames
 DRIVEN_ROWS = ("Dead reckoning (commands)", "Actuation model (commands + mean)", "VO")
 INDEPENDENT_STREAMS_ROW = "VO + gtsam (LM), streams as independent"
 
@@ -86,6 +92,7 @@ class Table2Estimates:
     nees: dict[str, list[np.ndarray]] = field(default_factory=dict)
     first_covariances: dict[str, np.ndarray] = field(default_factory=dict)
     bumped: list[float] = field(default_factory=list)
+    frames: dict[str, str] = field(default_factory=dict)  # per learned row: its frames' sensor noise or "clean"
 
 
 def table2(out: str | os.PathLike, *, tours_dir: str | os.PathLike, vo_dir: str | os.PathLike,
@@ -93,7 +100,8 @@ def table2(out: str | os.PathLike, *, tours_dir: str | os.PathLike, vo_dir: str 
            vo_pretrained_seeds: Sequence[str | os.PathLike] = (), vo_sanity: str | os.PathLike | None = None,
            noise: LoCoBotNoise = STUDY_NOISE,
            smoothers: Sequence[str] | None = None, seed: int = 0, max_steps: int | None = None,
-           hfov_deg: float = 90.0, force: bool = False, progress: bool = True) -> list[dict[str, Any]]:
+           hfov_deg: float = 90.0, sensor_noise: str | None = "trained", force: bool = False,
+           progress: bool = True) -> list[dict[str, Any]]:
     """EMQA's Table 2 plus the driven rows (module docstring) into ``out``; returns the rows.
 
     ``noise`` is Noise1x and the driving noise (the 0.5x row scales it); ``smoothers`` some of
@@ -103,7 +111,11 @@ def table2(out: str | os.PathLike, *, tours_dir: str | os.PathLike, vo_dir: str 
     ``per_seed``: :func:`posenoise.vo.evaluate.seed_row`); the driven rows and the smoothers use
     ``vo_dir``'s set (its calibration). ``vo_sanity``: a set trained on noiseless pairs, the GT-path
     row :data:`SANITY_ROW` (with noiseless actuation every step of an action is the same, so such a
-    set can only learn the commands).
+    set can only learn the commands). ``sensor_noise``: the frames of every learned row, GT path and
+    driven (:func:`posenoise.robustness.pose_sources.driven_vo`): ``"trained"`` (default), None (clean:
+    no ``clean frames`` rows then) or a sensor-noise spec; drawn per tour from ``seed_stream(seed,
+    "table2:sensor:<tour id>")`` on the GT path (every set and seed the same draws) and from the drive's
+    generator after the drive on the driven path.
     """
     smoothers = tuple(SMOOTHERS if smoothers is None else smoothers)
     for m in smoothers:
@@ -111,6 +123,9 @@ def table2(out: str | os.PathLike, *, tours_dir: str | os.PathLike, vo_dir: str 
             raise PosenoiseError(f"unknown smoother {m!r}; expected some of {', '.join(SMOOTHERS)}", param="smoothers")
     # 1. the models and the tours
     vo = load_vo_set(vo_dir)
+    if sensor_noise is not None and frame_sensor_noise(sensor_noise, vo) is None and \
+            str(sensor_noise).strip().lower() != "trained":
+        sensor_noise = None  # "none": clean frames everywhere (an unknown name raised just above)
     if vo_pretrained_seeds and vo_pretrained is None:
         raise PosenoiseError("vo_pretrained_seeds needs vo_pretrained (the first seed's set)", param="vo_pretrained_seeds")
     models = Table2Models(vo, load_vo_set(vo_pretrained) if vo_pretrained is not None else None, vo_sigmas(vo.files),
@@ -123,11 +138,11 @@ def table2(out: str | os.PathLike, *, tours_dir: str | os.PathLike, vo_dir: str 
                    vo_seeds=[s.describe() for s in models.vo_seeds],
                    vo_pretrained_seeds=[s.describe() for s in models.pretrained_seeds],
                    vo_sanity=None if models.sanity is None else models.sanity.describe(), noise=str(noise),
-                   smoothers=list(smoothers), seed=seed, max_steps=max_steps,
+                   smoothers=list(smoothers), seed=seed, max_steps=max_steps, sensor_noise=sensor_noise,
                    vo_sigmas={int(k): v.tolist() for k, v in models.sigmas.items()})
     # 2. every row's estimate along every tour
-    est = Table2Estimates(estimates={n: [] for n in _row_names(models, smoothers)},
-                          seed_estimates={name + sfx: [[] for _ in sets] for sfx in ("", FULL_SUFFIX)
+    est = Table2Estimates(estimates={n: [] for n in _row_names(models, smoothers, clean=sensor_noise is not None)},
+                          seed_estimates={name + sfx: [[] for _ in sets] for sfx in ("", FULL_SUFFIX, CLEAN_SUFFIX)
                                           for name, sets in (("Egomotion (re-trained)", models.vo_seeds),
                                                              (PRETRAINED_ROW, models.pretrained_seeds))},
                           nees={m: [] for m in smoothers})
@@ -136,7 +151,7 @@ def table2(out: str | os.PathLike, *, tours_dir: str | os.PathLike, vo_dir: str 
     for k, full in enumerate(progress_bar(ts.tours, desc="table2 tours", enabled=progress)):
         tour = crop_tour(full, max_steps) if max_steps and full.num_steps > max_steps else full
         _estimate_tour(est, tour, full, ts.grids[k], renderer_cache(ts.scenes[k], hfov_deg), models, vo_dir=vo_dir,
-                       noise=noise, smoothers=smoothers, seed=seed, first=k == 0)
+                       noise=noise, smoothers=smoothers, seed=seed, first=k == 0, sensor_noise=sensor_noise)
     # 3. the rows, the figure
     rows = [_row(name, est, noise, smoothers) for name in est.estimates]
     first_smoother = SMOOTHER_LABELS[smoothers[0]] if smoothers else None
@@ -151,11 +166,14 @@ def table2(out: str | os.PathLike, *, tours_dir: str | os.PathLike, vo_dir: str 
     return rows
 
 
-def _row_names(models: Table2Models, smoothers: Sequence[str]) -> list[str]:
-    """The rows in order: the GT-path block, then the driven block."""
+def _row_names(models: Table2Models, smoothers: Sequence[str], *, clean: bool) -> list[str]:
+    """The rows in order: the GT-path block (with ``clean``, the :data:`CLEAN_ROWS` again on clean
+    frames), then the driven block."""
     gt = list(GT_ROWS) + ([PRETRAINED_ROW] if models.pretrained is not None else [])
     gt += [SANITY_ROW] if models.sanity is not None else []
-    gt += [n + FULL_SUFFIX for n in gt if n.startswith("Egomotion")]  # (dropped by table2 without a crop)
+    gt += [n + CLEAN_SUFFIX for n in gt if n in CLEAN_ROWS] if clean else []
+    gt += [n + FULL_SUFFIX for n in gt if n.startswith("Egomotion") and not n.endswith(CLEAN_SUFFIX)]  # (dropped by
+    # table2 without a crop)
     driven = list(DRIVEN_ROWS) + [SMOOTHER_LABELS[m] for m in smoothers]
     if models.joint:  # the calibrated fusion above; the streams taken as independent for comparison
         driven.append(INDEPENDENT_STREAMS_ROW)
@@ -164,7 +182,7 @@ def _row_names(models: Table2Models, smoothers: Sequence[str]) -> list[str]:
 
 def _estimate_tour(est: Table2Estimates, tour: Tour, full: Tour, grid: NavGrid, rf: RendererFor,
                    models: Table2Models, *, vo_dir: str | os.PathLike, noise: LoCoBotNoise, smoothers: Sequence[str],
-                   seed: int, first: bool) -> None:
+                   seed: int, first: bool, sensor_noise: str | None) -> None:
     """Append one tour's estimates of every row to ``est``: the GT-path rows, then the driven ones.
     ``tour`` is what the rows score, ``full`` the uncropped tour (the same one without a crop)."""
     e = est.estimates
@@ -176,12 +194,18 @@ def _estimate_tour(est: Table2Estimates, tour: Tour, full: Tour, grid: NavGrid, 
         e[name].append(tour_poses(PoseSource("independent", noise=noise.scaled(mult)), tour, grid, rng).estimate)
     frames: dict = {}  # the GT path's frames per render size, shared by the model sets and seeds
 
-    def on_gt(name: str, vo: VOSet, out: dict) -> None:  # the whole tour, and its first steps
-        d = driven_vo(vo, full, grid, noise=None, rng=None, renderer_for=rf, frames=frames)[1]
-        poses = integrate(d, start=full.poses[0])
-        out[name].append(poses[:tour.num_steps + 1])
-        if name + FULL_SUFFIX in out:
-            out[name + FULL_SUFFIX].append(poses)
+    def on_gt(name: str, vo: VOSet, out: dict) -> None:  # the whole tour, and its first steps; clean beside
+        for row, frames_noise in ((name, sensor_noise), (name + CLEAN_SUFFIX, None)):
+            if row not in out:
+                continue
+            gen = np.random.default_rng(seed_stream(seed, f"table2:sensor:{tour.tour_id}"))
+            d = driven_vo(vo, full, grid, noise=None, rng=None, renderer_for=rf, frames=frames,
+                          sensor_noise=frames_noise, sensor_rng=gen)[1]
+            poses = integrate(d, start=full.poses[0])
+            out[row].append(poses[:tour.num_steps + 1])
+            est.frames.setdefault(row, frame_sensor_noise(frames_noise, vo) or "clean")
+            if row + FULL_SUFFIX in out:
+                out[row + FULL_SUFFIX].append(poses)
 
     on_gt("Egomotion (re-trained)", models.vo, e)
     if models.pretrained is not None:  # zero-shot on the tours' spec, as EMQA used PointNav-VO's released models
@@ -190,10 +214,14 @@ def _estimate_tour(est: Table2Estimates, tour: Tour, full: Tour, grid: NavGrid, 
         on_gt(SANITY_ROW, models.sanity, e)
     for name, sets in (("Egomotion (re-trained)", models.vo_seeds), (PRETRAINED_ROW, models.pretrained_seeds)):
         for j, s in enumerate(sets):
-            on_gt(name, s, {n: est.seed_estimates[n][j] for n in (name, name + FULL_SUFFIX) if n in e})
+            on_gt(name, s, {n: est.seed_estimates[n][j] for n in (name, name + FULL_SUFFIX, name + CLEAN_SUFFIX)
+                            if n in e})
     rng = np.random.default_rng(seed_stream(seed, f"table2:drive:{tour.tour_id}"))
-    truth, d, collided = driven_vo(models.vo, tour, grid, noise=noise, rng=rng, renderer_for=rf)
+    truth, d, collided = driven_vo(models.vo, tour, grid, noise=noise, rng=rng, renderer_for=rf,
+                                   sensor_noise=sensor_noise, sensor_rng=rng)
     est.driven_truth.append(truth)
+    for row in ("VO", *(SMOOTHER_LABELS[m] for m in smoothers), *([INDEPENDENT_STREAMS_ROW] if models.joint else [])):
+        est.frames.setdefault(row, frame_sensor_noise(sensor_noise, models.vo) or "clean")
     est.bumped.append(float(np.mean(collided)))
     act = action_odometry(tour.actions, tour.spec, noise, collided=collided)
     e["Dead reckoning (commands)"].append(commanded_trajectory(tour.actions, tour.spec, truth[0]))
@@ -214,13 +242,15 @@ def _estimate_tour(est: Table2Estimates, tour: Tour, full: Tour, grid: NavGrid, 
 def _row(name: str, est: Table2Estimates, noise: LoCoBotNoise, smoothers: Sequence[str]) -> dict[str, Any]:
     """One row: the trajectory metrics against its truths, the paper's values, a smoother's NEES."""
     full = name.endswith(FULL_SUFFIX)
-    on_gt = full or name in GT_ROWS or name in (PRETRAINED_ROW, SANITY_ROW)
+    on_gt = full or name.endswith(CLEAN_SUFFIX) or name in GT_ROWS or name in (PRETRAINED_ROW, SANITY_ROW)
     truths = est.full_truth if full else est.gt_truth if on_gt else est.driven_truth
     runs = [est.estimates[name]] + est.seed_estimates.get(name, [])
     metrics = [trajectory_metrics(truths, r) for r in runs]
     row = {"method": name, "protocol": "GT path" if on_gt else f"driven ({noise})",
            **(metrics[0] if len(runs) == 1 else seed_row(metrics)), "tours": len(truths),
            "steps_mean": float(np.mean([len(t) - 1 for t in truths]))}
+    if name in est.frames:
+        row["frames"] = est.frames[name]
     if name in PAPER_TABLE2:
         row.update({f"paper_{k}": v for k, v in PAPER_TABLE2[name].items()})
     for m in smoothers:
@@ -234,10 +264,12 @@ def _row(name: str, est: Table2Estimates, noise: LoCoBotNoise, smoothers: Sequen
 
 def calibrate_smoother(models_dir: str | os.PathLike, tours_dir: str | os.PathLike, *, noise: LoCoBotNoise = STUDY_NOISE,
                        seed: int = 0, max_steps: int | None = None, hfov_deg: float = 90.0,
-                       progress: bool = False) -> dict[str, Any]:
+                       sensor_noise: str | None = "trained", progress: bool = False) -> dict[str, Any]:
     """Fit the joint (action, VO) residual model on the tours of ``tours_dir`` (calibration houses,
     never the test ones) driven with ``noise``, and store it beside the VO models
-    (:func:`~posenoise.robustness.smoothing.joint_noise_path`), where the smoothed pose sources find it."""
+    (:func:`~posenoise.robustness.smoothing.joint_noise_path`), where the smoothed pose sources find it.
+    ``sensor_noise``: the VO's frames, as the smoothed pose sources give them (default: the noise it
+    was trained with, :func:`posenoise.robustness.pose_sources.driven_vo`)."""
 
     vo = load_vo_set(models_dir)
     ts = load_tour_set(tours_dir)
@@ -247,7 +279,8 @@ def calibrate_smoother(models_dir: str | os.PathLike, tours_dir: str | os.PathLi
             tour = crop_tour(tour, max_steps)
         rng = np.random.default_rng(seed_stream(seed, f"smoother_calibration:{tour.tour_id}"))
         truth, d, collided = driven_vo(vo, tour, ts.grids[k], noise=noise, rng=rng,
-                                        renderer_for=renderer_cache(ts.scenes[k], hfov_deg))
+                                        renderer_for=renderer_cache(ts.scenes[k], hfov_deg),
+                                        sensor_noise=sensor_noise, sensor_rng=rng)
         rec["actions"].append(tour.actions)
         rec["collided"].append(collided)
         rec["action_deltas"].append(action_odometry(tour.actions, tour.spec, noise).deltas)
@@ -256,4 +289,5 @@ def calibrate_smoother(models_dir: str | os.PathLike, tours_dir: str | os.PathLi
     joint = fit_joint_noise(**rec, noise=str(noise))
     path = save_joint_noise(joint, joint_noise_path(models_dir, noise))
     return {"file": str(path), "tours": len(ts.tours), "steps": int(sum(a.size for a in rec["actions"])),
+            "frames": frame_sensor_noise(sensor_noise, vo) or "clean",
             "models": {f"{a}:{b}": n for (a, b), n in joint.counts.items()}}

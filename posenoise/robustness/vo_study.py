@@ -11,6 +11,9 @@ Resumable stages (:class:`posenoise.robustness.stages.StageRunner`) under one ou
                                    same tours driven open loop with LoCoBot ILQR 1x noise, full length and
                                    their first 233 steps (``--crop 233``: SMNet's mean tour length); each
                                    row also with test-time augmentation (its ``+ TTA`` row)
+    eval/table2_gt_clean           the GT-tour evaluation again on clean frames (the others give each
+                                   learned row frames with the sensor noise it was trained with,
+                                   ``vo eval --sensor-noise trained``: the domain gap of clean renders)
     eval/ablation                  ``vo eval --tta`` of the ablation rows on the ILQR 1x-driven tours
 
 and ``summary.md`` / ``summary.json`` last (re-written on every run from the finished evaluations).
@@ -54,7 +57,7 @@ __all__ = ["StudyRow", "TABLE2_ROWS", "ABLATION_ROWS", "EVAL_HOUSES", "CROP_STEP
 
 EVAL_HOUSES = 10  # the evaluation houses: scenes make --count 10 --seed 0 (the VO table's since it began)
 CROP_STEPS = 233  # SMNet's tours: 233 poses on average
-EVAL_STAGES = ("eval/table2_gt", "eval/table2_ilqr1", "eval/ablation")
+EVAL_STAGES = ("eval/table2_gt", "eval/table2_ilqr1", "eval/table2_gt_clean", "eval/ablation")
 
 
 @dataclass(frozen=True)
@@ -168,21 +171,23 @@ def run_vo_study(out: str | os.PathLike, cfg: Config, *, seeds: int = 3, parts: 
     evals: dict[str, str] = {}
 
     def evaluate(name: str, main_row: str, pretrained: str | None, compare: Sequence[str], noise: str | None,
-                 tta: bool, main_label: str = "Egomotion (re-trained)") -> None:
+                 tta: bool, main_label: str = "Egomotion (re-trained)", frames: str | None = "trained") -> None:
         deps = ["data/tours"] + [n for r in (main_row, pretrained, *compare) if r for n in trained[r]]
         label = {r.name: r.label for r in TABLE2_ROWS + ABLATION_ROWS}
         runner.run(name, lambda d: evaluate_vo(
             d, models=paths[main_row], pretrained=None if pretrained is None else paths[pretrained],
             compare=[(label[c], paths[c]) for c in compare], tours_dir=tours,
             actuation_noise=None if noise is None else LoCoBotNoise.parse(noise), crop_steps=crop_steps, tta=tta,
-            max_steps=max_steps, label=main_label, force=True, progress=progress),
-            key={"noise": noise, "tta": tta, "crop": crop_steps, "max_steps": max_steps, "label": main_label},
+            max_steps=max_steps, label=main_label, sensor_noise=frames, force=True, progress=progress),
+            key={"noise": noise, "tta": tta, "crop": crop_steps, "max_steps": max_steps, "label": main_label,
+                 "frames": frames},
             deps=deps)
         evals[name] = str(runner.path(name))
 
     if "table2" in parts:
-        for name, noise in (("eval/table2_gt", None), ("eval/table2_ilqr1", "ILQR:1.0")):
-            evaluate(name, "paper-ilqr1", "challenge2020", ["paper-prop05", "noiseless"], noise, True)
+        for name, noise, frames in (("eval/table2_gt", None, "trained"), ("eval/table2_ilqr1", "ILQR:1.0", "trained"),
+                                    ("eval/table2_gt_clean", None, None)):
+            evaluate(name, "paper-ilqr1", "challenge2020", ["paper-prop05", "noiseless"], noise, True, frames=frames)
     if "ablation" in parts:
         evaluate("eval/ablation", "base", None, [r.name for r in ABLATION_ROWS[1:]], "ILQR:1.0", True,
                  main_label=ABLATION_ROWS[0].label)
@@ -235,7 +240,9 @@ def summary_markdown(summary: dict[str, Any]) -> str:
     for name, rows in summary["evals"].items():
         for part in ("full", "crop"):
             title = "full tours" if part == "full" else f"first {rows[0].get('crop_steps')} steps"
-            lines += [f"## {name}: {title} (actuation noise: {rows[0]['actuation_noise'] or 'none'})", "",
+            frames = "clean" if name.endswith("_clean") else "each set's training sensor noise"
+            lines += [f"## {name}: {title} (actuation noise: {rows[0]['actuation_noise'] or 'none'}; frames: {frames})",
+                      "",
                       "| method | seeds | RMSE x (m) | RMSE z (m) | ATE (m) | drift (%) | step (cm) | step (deg) | "
                       "forward cm / deg | left cm / deg | right cm / deg | paper x / z |",
                       "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]

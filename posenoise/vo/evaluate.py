@@ -48,13 +48,13 @@ from posenoise.figures import png_bytes
 from posenoise.geometry import between, integrate, wrap_angle
 from posenoise.metrics import emqa_rmse
 from posenoise.noise.actuation import LoCoBotNoise
-from posenoise.noise.sensors import parse_sensor_noise
 from posenoise.noise.poses import commanded_trajectory, dead_reckoning
 from posenoise.paper import PAPER_TABLE2
 from posenoise.progress import progress_bar
 from posenoise.runs import open_run
 from posenoise.vo.classical import rgbd_odometry_deltas
-from posenoise.vo.predict import VOSet, load_vo_set, resample_frames, vo_trajectory
+from posenoise.vo.predict import (VOSet, add_sensor_noise, frame_sensor_noise, load_vo_set, resample_frames,
+                                  vo_trajectory)
 from posenoise.vo.train import VOTrainError
 
 __all__ = ["PAPER_EGOMOTION", "STEP_ACTIONS", "TABLE_COLUMNS", "trajectory_metrics", "table_lines", "latex_table",
@@ -225,20 +225,10 @@ def _render_frames(scene, view: tuple[tuple[int, int], str | None], truth: np.nd
     """``(rgb (T, H, W, 3), depth (T, H, W))`` along ``truth`` at ``view = ((H, W), sensor-noise text or
     None)``; with noise, every frame draws from one generator seeded by ``seq``."""
     hw, text = view
-    rgb_noise, depth_noise = (None, None) if text is None else parse_sensor_noise(text).models()
-    r = Renderer(scene, Camera(hw[1], hw[0], hfov_deg), rgb_noise=rgb_noise, depth_noise=depth_noise)
-    rng = None if seq is None else np.random.default_rng(seq)
-    obs = [r.render(p, rng=rng) for p in truth]
-    return np.stack([o.rgb for o in obs]), np.stack([o.depth for o in obs])
-
-
-def _frame_noise(sensor_noise: str | None, s: VOSet) -> str | None:
-    """The canonical sensor-noise text a learned row's frames get (None: clean), see the module docstring."""
-    if sensor_noise is None:
-        return None
-    text = s.trained_on.get("sensor_noise") if str(sensor_noise).strip().lower() == "trained" else sensor_noise
-    parsed = parse_sensor_noise(text)
-    return None if parsed is None else str(parsed)
+    r = Renderer(scene, Camera(hw[1], hw[0], hfov_deg))
+    obs = [r.render(p) for p in truth]
+    rgb, depth = np.stack([o.rgb for o in obs]), np.stack([o.depth for o in obs])
+    return (rgb, depth) if seq is None else add_sensor_noise(rgb, depth, text, np.random.default_rng(seq))
 
 
 def _views(groups, hfov_deg: float, sensor_noise: str | None) -> dict[str, tuple[tuple[int, int], str | None]]:
@@ -246,7 +236,7 @@ def _views(groups, hfov_deg: float, sensor_noise: str | None) -> dict[str, tuple
     camera sees frames rendered at its input size; a set of another camera (the challenge2020 set-up)
     sees this camera's frames, rendered square at its larger input side and resized to its input
     (:func:`posenoise.vo.predict.resample_frames`)."""
-    return {label: (ss[0].render_hw(hfov_deg), _frame_noise(sensor_noise, ss[0])) for label, ss in groups}
+    return {label: (ss[0].render_hw(hfov_deg), frame_sensor_noise(sensor_noise, ss[0])) for label, ss in groups}
 
 
 def _estimate(ts, tours, groups, views, *, noise, seed: int, max_steps: int | None, open3d: bool, hfov_deg: float,

@@ -27,11 +27,13 @@ import torch
 from posenoise.datasets.agent import Action
 from posenoise.datasets.scenes import CAMERA_HEIGHT_M
 from posenoise.geometry import integrate
+from posenoise.noise.sensors import parse_sensor_noise
 from posenoise.vo.checkpoints import VOCheckpointError, load_model
 from posenoise.vo.losses import mirror_frames, mirror_targets, swap_frames, swap_targets
 from posenoise.vo.model import ActionBound, VOModel, make_input
 
-__all__ = ["VOSet", "load_vo_set", "resample_frames", "predict_deltas", "tta_delta", "vo_trajectory"]
+__all__ = ["VOSet", "load_vo_set", "frame_sensor_noise", "add_sensor_noise", "resample_frames", "predict_deltas",
+           "tta_delta", "vo_trajectory"]
 
 _ACTIONS = {"forward": int(Action.MOVE_FORWARD), "left": int(Action.TURN_LEFT), "right": int(Action.TURN_RIGHT)}
 
@@ -116,6 +118,41 @@ def load_vo_set(models_dir: str | os.PathLike, *, tta: bool = False) -> VOSet:
                                         f"{ref[key]!r} ({files['forward']})")
     return VOSet(models, tuple(ref["input_hw"]), ref["spec"], ref.get("actuation_noise"), files,
                  dict(ref.get("trained_on") or {}), bool(tta))
+
+
+def frame_sensor_noise(sensor_noise: str | None, vo: VOSet) -> str | None:
+    """The canonical sensor-noise text of the frames ``vo`` predicts from (None: clean frames).
+
+    ``sensor_noise``: None (clean), ``"trained"`` (the noise the set's models were trained with, as
+    their files record it; a set trained on clean pairs, or files without the record, get clean
+    frames) or a sensor-noise spec (:func:`posenoise.noise.sensors.parse_sensor_noise`, which raises
+    :class:`~posenoise.noise.sensors.SensorNoiseError` on an unknown name).
+    """
+    if sensor_noise is None:
+        return None
+    text = vo.trained_on.get("sensor_noise") if str(sensor_noise).strip().lower() == "trained" else sensor_noise
+    parsed = parse_sensor_noise(text)
+    return None if parsed is None else str(parsed)
+
+
+def add_sensor_noise(rgb: np.ndarray, depth: np.ndarray, text: str | None,
+                     rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """Frames ``(rgb (T, H, W, 3), depth (T, H, W))`` with the sensor noise ``text`` (None: unchanged).
+
+    Frame by frame in order, RGB then depth, all from ``rng``: the draws
+    :meth:`posenoise.datasets.render.Renderer.render` makes with the same noise models, so clean
+    frames plus this are the bytes of frames rendered noisy with the same generator.
+    """
+    if text is None:
+        return rgb, depth
+    rgb_noise, depth_noise = parse_sensor_noise(text).models()
+    out_rgb, out_depth = np.array(rgb, copy=True), np.array(depth, copy=True)
+    for t in range(out_rgb.shape[0]):
+        if rgb_noise is not None:
+            out_rgb[t] = rgb_noise(out_rgb[t], rng)
+        if depth_noise is not None:
+            out_depth[t] = depth_noise(out_depth[t], rng)
+    return out_rgb, out_depth
 
 
 def resample_frames(rgb: np.ndarray, depth: np.ndarray, hw: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:

@@ -81,29 +81,41 @@ def test_bad_smoothed_sources(text, match):
         parse_pose_source(text)
 
 
-def test_driven_vo_and_smoothed_share_the_truth(tmp_path):
+def _models(root, trained_on=None):
     import json
 
     import torch
 
-    from posenoise.datasets.render import Camera, Renderer
     from posenoise.vo.checkpoints import save_model
     from posenoise.vo.model import VOModel
 
     torch.manual_seed(0)
     for a in ("forward", "left", "right"):
-        save_model(VOModel((32, 32)), tmp_path / a / "model.pt", action=a, spec="emqa")
-        (tmp_path / a / "results.json").write_text(json.dumps({"rows": [
+        save_model(VOModel((32, 32)), root / a / "model.pt", action=a, spec="emqa", trained_on=trained_on)
+        (root / a / "results.json").write_text(json.dumps({"rows": [
             {"model": a, "file": "model.pt", "val_mae_x": 0.03, "val_mae_z": 0.04, "val_mae_yaw": 0.03}]}))
+    return root
+
+
+def _cropped_tour(steps):
+    """A tour of house 2 cut to its first ``steps`` steps, its grid, and a renderer cache of its scene."""
+    from posenoise.datasets.render import Camera, Renderer
+
     scene = generate_house(2, num_rooms=3)
     grid = build_navgrid(scene)
     tour = generate_tour(scene, grid, spec="emqa", seed=0)
-    tour = type(tour)(tour.tour_id, tour.scene_id, tour.spec, tour.actions[:30], tour.poses[:31],
-                      tour.collisions[:30], tour.metadata)
+    tour = type(tour)(tour.tour_id, tour.scene_id, tour.spec, tour.actions[:steps], tour.poses[:steps + 1],
+                      tour.collisions[:steps], tour.metadata)
     renderers = {}
 
     def renderer_for(hw):
         return renderers.setdefault(hw, Renderer(scene, Camera(hw[1], hw[0], 90.0)))
+    return tour, grid, renderer_for
+
+
+def test_driven_vo_and_smoothed_share_the_truth(tmp_path):
+    _models(tmp_path)
+    tour, grid, renderer_for = _cropped_tour(30)
 
     noise = "ILQR:1.0"
     dr = tour_poses(f"dead_reckoning:{noise}", tour, grid, np.random.default_rng(4))
@@ -145,43 +157,18 @@ def test_sensor_noise_added_to_clean_frames_gives_the_noisy_renderers_bytes():
     assert add_sensor_noise(rgb, depth, None, np.random.default_rng(7))[0] is rgb  # None: the frames unchanged
 
 
-def _models(root, trained_on=None):
-    import json
-
-    import torch
-
-    from posenoise.vo.checkpoints import save_model
-    from posenoise.vo.model import VOModel
-
-    torch.manual_seed(0)
-    for a in ("forward", "left", "right"):
-        save_model(VOModel((32, 32)), root / a / "model.pt", action=a, spec="emqa", trained_on=trained_on)
-        (root / a / "results.json").write_text(json.dumps({"rows": [
-            {"model": a, "file": "model.pt", "val_mae_x": 0.03, "val_mae_z": 0.04, "val_mae_yaw": 0.03}]}))
-    return root
-
-
 def test_vo_sources_see_the_sensor_noise_their_models_were_trained_with(tmp_path):
     """A ``vo`` source's frames carry the sensor noise its files record (the same weights recorded as
     trained clean predict other deltas); ``vo_sensor_noise=None`` gives clean frames, the clean set's
     numbers; the drive (the truth) never changes; the same generator gives the same frames; a bad name
     or noisy frames without a generator fail naming the problem."""
-    from posenoise.datasets.render import Camera, Renderer
     from posenoise.noise.sensors import SensorNoiseError
     from posenoise.robustness.pose_sources import driven_vo
     from posenoise.vo.predict import load_vo_set
 
     clean_dir = _models(tmp_path / "clean")
     noisy_dir = _models(tmp_path / "noisy", trained_on={"sensor_noise": "gaussian:0.1,redwood:1"})
-    scene = generate_house(2, num_rooms=3)
-    grid = build_navgrid(scene)
-    tour = generate_tour(scene, grid, spec="emqa", seed=0)
-    tour = type(tour)(tour.tour_id, tour.scene_id, tour.spec, tour.actions[:20], tour.poses[:21],
-                      tour.collisions[:20], tour.metadata)
-    renderers = {}
-
-    def renderer_for(hw):
-        return renderers.setdefault(hw, Renderer(scene, Camera(hw[1], hw[0], 90.0)))
+    tour, grid, renderer_for = _cropped_tour(20)
 
     def poses(models, **kw):
         return tour_poses(f"vo:{models}@ILQR:1.0", tour, grid, np.random.default_rng(3), renderer_for=renderer_for, **kw)

@@ -260,7 +260,7 @@ def test_table2_vo_rows_see_their_training_sensor_noise_with_clean_frames_beside
     the rows of a table with clean frames throughout; ``none`` gives that table (no clean rows); rows name
     their frames; an unknown name fails before anything is written."""
     from posenoise.noise.sensors import SensorNoiseError
-    from posenoise.robustness.table2 import CLEAN_SUFFIX, PRETRAINED_ROW, table2
+    from posenoise.robustness.table2 import CLEAN_SUFFIX, FULL_SUFFIX, PRETRAINED_ROW, table2
 
     text = "gaussian:0.1,redwood:1"
     a = _vo_set(tmp_path / "a", 0, trained_on={"sensor_noise": text})
@@ -285,6 +285,7 @@ def test_table2_vo_rows_see_their_training_sensor_noise_with_clean_frames_beside
     re_clean = noisy["Egomotion (re-trained)" + CLEAN_SUFFIX]
     assert re_clean["seeds"] == 2 and [p["rmse_x"] for p in re_clean["per_seed"]] == \
         [p["rmse_x"] for p in clean["Egomotion (re-trained)"]["per_seed"]]
+    assert noisy["Egomotion (re-trained)" + FULL_SUFFIX]["frames"] == text
     assert noisy["VO"]["frames"] == text and noisy["VO"]["ate_m"] != clean["VO"]["ate_m"]
     assert noisy["Dead reckoning (commands)"]["ate_m"] == clean["Dead reckoning (commands)"]["ate_m"]
     with pytest.raises(SensorNoiseError, match="bogus"):

@@ -203,7 +203,8 @@ def _estimate_tour(est: Table2Estimates, tour: Tour, full: Tour, grid: NavGrid, 
                           sensor_noise=frames_noise, sensor_rng=gen)[1]
             poses = integrate(d, start=full.poses[0])
             out[row].append(poses[:tour.num_steps + 1])
-            est.frames.setdefault(row, frame_sensor_noise(frames_noise, vo) or "clean")
+            for named in (row, row + FULL_SUFFIX):
+                est.frames.setdefault(named, frame_sensor_noise(frames_noise, vo) or "clean")
             if row + FULL_SUFFIX in out:
                 out[row + FULL_SUFFIX].append(poses)
 

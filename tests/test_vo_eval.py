@@ -7,6 +7,7 @@ import json
 import math
 
 import numpy as np
+import yaml
 import pytest
 import torch
 
@@ -105,6 +106,8 @@ def test_trajectory_metrics_analytic():
     assert m["rmse_x"] == pytest.approx(math.sqrt(4 / 5 * 0.09)) and m["rmse_z"] == 0
     assert m["ate_m"] == pytest.approx(math.sqrt(4 / 5 * 0.09))
     assert m["step_trans_mae_m"] == pytest.approx(0.3 / 4) and m["step_rot_mae_rad"] == 0
+    # the median of the step errors (0.3, 0, 0, 0) is 0: one bad step moves the mean, not the median
+    assert m["step_trans_median_m"] == 0 and m["step_rot_median_rad"] == 0
     # drift: the final position error over the true path's length (0.4 m), in %
     assert m["drift_pct"] == pytest.approx(100 * 0.3 / 0.4)
     # per action: the only wrong step is the first (a forward step); a left turn of 9 deg estimated as 0
@@ -118,6 +121,12 @@ def test_trajectory_metrics_analytic():
     assert m["forward_steps"] == 2 and m["left_steps"] == 1 and m["right_steps"] == 1
     assert m["left_rot_deg"] == pytest.approx(9.0) and m["right_rot_deg"] == pytest.approx(0.0, abs=1e-12)
     assert m["left_trans_cm"] == pytest.approx(0.0, abs=1e-9)
+    # step rotation errors (0, 9, 0, 0) deg: median 0. Translation errors (0.3, 0, e, e): the steps after
+    # the turn move 0.1 m along a heading the estimate lacks, e = 2 * 0.1 * sin(4.5 deg); median e
+    e_turned = 0.1 * 2 * math.sin(math.radians(4.5))
+    assert m["step_rot_median_rad"] == pytest.approx(0.0, abs=1e-12)
+    assert m["step_trans_median_m"] == pytest.approx(e_turned)
+    assert m["right_trans_cm"] == pytest.approx(100 * e_turned)
     # step 0 (forward) errs 30 cm; step 2 (forward, from a turned frame) errs by the frame's rotation only
     assert m["forward_trans_cm"] == pytest.approx(100 * (0.3 + 0.1 * 2 * math.sin(math.radians(4.5))) / 2)
     with pytest.raises(Exception, match="actions give 3 steps"):
@@ -232,6 +241,37 @@ def test_cli_eval_end_to_end(tmp_path, capsys):
     assert main(args + ["--out", str(tmp_path / "ev")]) == 2
     assert "--force" in capsys.readouterr().err
     assert (tmp_path / "ev/results.json").read_bytes() == before
+
+
+def test_cli_eval_open3d_at_other_sizes(tmp_path, capsys):
+    """``--open3d-size`` adds an Open3D row per size on clean frames rendered at that size: at the main
+    row's size it equals the default Open3D row (the same frames); at a larger size the
+    frames are sharper and the per-step error is smaller on the GT tour; a size Open3D's pyramid
+    cannot take, or a malformed one, exits 2 with one line and writes nothing."""
+    assert main(["scenes", "make", "--count", "1", "--seed", "4", "--out", str(tmp_path / "scenes")]) == 0
+    assert main(["tours", "make", "--scenes", str(tmp_path / "scenes"), "--short-count", "0",
+                 "--out", str(tmp_path / "tours")]) == 0
+    _models(tmp_path / "re")
+    base = ["vo", "eval", "--models", str(tmp_path / "re"), "--tours", str(tmp_path / "tours"), "--max-steps", "40",
+            "--quiet"]
+    assert main(base + ["--open3d-size", "32x32", "--open3d-size", "128", "--out", str(tmp_path / "ev")]) == 0
+    doc = json.loads((tmp_path / "ev/results.json").read_text())
+    rows = {r["method"]: r for r in doc["rows"]}
+    assert list(rows)[-3:] == ["Open3D RGB-D odometry", "Open3D RGB-D odometry, 32x32",
+                               "Open3D RGB-D odometry, 128x128"]
+    same, big = rows["Open3D RGB-D odometry, 32x32"], rows["Open3D RGB-D odometry, 128x128"]
+    keys = ("rmse_x", "rmse_z", "ate_m", "step_trans_mae_m", "step_rot_mae_rad", "step_trans_median_m")
+    # the same frames: equal up to the summation order of Open3D's multithreaded reductions (~1e-14)
+    assert all(same[k] == pytest.approx(rows["Open3D RGB-D odometry"][k], rel=1e-9) for k in keys)
+    assert big["frames"] == "clean, rendered at 128x128 (W x H)" and big["pairs"] == 40
+    assert big["step_trans_mae_m"] < same["step_trans_mae_m"] and big["step_rot_mae_rad"] < same["step_rot_mae_rad"]
+    assert yaml.safe_load((tmp_path / "ev/config.yaml").read_text())["params"]["open3d_sizes"] == [[32, 32], [128, 128]]
+    for bad, word in (("8x8", "16 px"), ("12x", "WxH"), ("big", "WxH")):
+        capsys.readouterr()
+        assert main(base + ["--open3d-size", bad, "--out", str(tmp_path / f"bad{bad}")]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and word in err[0], err
+        assert not (tmp_path / f"bad{bad}").exists()
 
 
 def test_cli_pairs_then_train_from_them_and_bench(tmp_path, capsys):

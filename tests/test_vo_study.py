@@ -56,16 +56,20 @@ def test_ablation_table_gives_each_option_against_the_base_row():
 
     from posenoise.robustness.vo_study import ABLATION_ROWS, summary_markdown
 
-    def row(method, cm, deg, ate):
+    def row(method, cm, deg, ate):  # medians: half the means
         return {"method": method, "actuation_noise": "LoCoBot/ILQR:1.0", "crop_steps": 233,
                 "step_trans_mae_m": cm / 100, "step_rot_mae_rad": math.radians(deg), "ate_m": 2 * ate,
+                "step_trans_median_m": cm / 200, "step_rot_median_rad": math.radians(deg / 2),
                 "rmse_x": 1.0, "rmse_z": 1.0, "crop": {"step_trans_mae_m": cm / 100, "step_rot_mae_rad": math.radians(deg),
                                                        "ate_m": ate, "rmse_x": 1.0, "rmse_z": 1.0}}
 
     rows = [row(ABLATION_ROWS[0].label, 5.0, 2.0, 1.0), row(ABLATION_ROWS[1].label, 4.0, 1.0, 1.5),
-            row("Dead reckoning", 6.4, 4.0, 2.0)]
+            row("Open3D RGB-D odometry, 256x256", 1.0, 0.5, 0.25), row("Dead reckoning", 6.4, 4.0, 2.0)]
     md = summary_markdown({"evals": {"eval/ablation": rows}})
     lines = md[md.index("## Ablation: what each option bought"):].splitlines()
-    assert lines[4] == f"| {ABLATION_ROWS[0].label} (base) | 5 | 2 | 1 |"
-    assert lines[5] == f"| {ABLATION_ROWS[1].label} | 4 (-20 %) | 1 (-50 %) | 1.5 (+50 %) |"
-    assert lines[6] == "| Dead reckoning | 6.4 | 4 | 2 |"
+    assert lines[2] == "| row | step (cm) | step (deg) | median step (cm) | median step (deg) | ATE, first 233 steps (m) |"
+    assert lines[4] == f"| {ABLATION_ROWS[0].label} (base) | 5 | 2 | 2.5 | 1 | 1 |"
+    assert lines[5] == f"| {ABLATION_ROWS[1].label} | 4 (-20 %) | 1 (-50 %) | 2 (-20 %) | 0.5 (-50 %) | 1.5 (+50 %) |"
+    # the baselines last, dead reckoning first, then each Open3D row (not options: no change column)
+    assert lines[6] == "| Dead reckoning | 6.4 | 4 | 3.2 | 2 | 2 |"
+    assert lines[7] == "| Open3D RGB-D odometry, 256x256 | 1 | 0.5 | 0.5 | 0.25 | 0.25 |"

@@ -97,6 +97,9 @@ def _add_eval_parsers(vo_sub) -> None:
                               "training noise), a spec as in 'vo train' (e.g. challenge), or none (default: "
                               "clean frames); dead reckoning and Open3D keep clean frames")
     p_veval.add_argument("--no-open3d", action="store_true", help="skip the Open3D RGB-D odometry baseline")
+    p_veval.add_argument("--open3d-size", action="append", default=[], metavar="WxH",
+                         help="add an Open3D row on clean frames rendered at W x H (e.g. 256x256; a single number: "
+                              "square); repeatable")
     p_veval.add_argument("--tta", action="store_true",
                          help="add a '<label> + TTA' row per model set: test-time augmentation (the mean of the "
                               "prediction and its flipped and, for turns, swapped counterparts)")
@@ -159,6 +162,18 @@ def _dirs(text: str) -> list[str]:
     return dirs
 
 
+def _sizes(items: list[str]) -> list[tuple[int, int]]:
+    """``--open3d-size`` values (``WxH`` or ``N``) as ``(H, W)`` pairs."""
+    out = []
+    for item in items:
+        parts = item.lower().split("x")
+        if len(parts) > 2 or not all(p.strip().isdigit() for p in parts):
+            raise PosenoiseError(f"--open3d-size takes WxH or N (pixels). Got {item!r}")
+        w, h = (int(parts[0]), int(parts[-1]))
+        out.append((h, w))
+    return out
+
+
 def _compare(items: list[str]) -> list[tuple[str, list[str]]]:
     out = []
     for item in items:
@@ -212,7 +227,8 @@ def run(args: argparse.Namespace) -> int:
                            compare=_compare(args.compare), crop_steps=args.crop,
                            actuation_noise=optional_noise(args.actuation_noise),
                            seed=args.seed, max_tours=args.max_tours, max_steps=args.max_steps,
-                           open3d=not args.no_open3d, tta=args.tta, force=args.force,
+                           open3d=not args.no_open3d, open3d_sizes=_sizes(args.open3d_size), tta=args.tta,
+                           force=args.force,
                            sensor_noise=args.sensor_noise, progress=not args.quiet)
         r0 = rows[0]
         print(f"{r0['tours']} tours, {r0['steps_mean']:.0f} steps ({r0['steps_min']}-{r0['steps_max']}), "

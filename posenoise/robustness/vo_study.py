@@ -32,7 +32,9 @@ Ablation rows (:data:`ABLATION_ROWS`, one seed each, ILQR 1x pairs without senso
 the VO table before this study, so each option is measured against the same baseline): ``base``
 (PointNav-VO's recipe: swap augmentation), ``flip`` (swap and flip), ``unified`` (the action-embedding
 model), ``in96`` / ``in128`` (input size), ``pairs4x`` (four times the training pairs, from a pair
-folder), and test-time augmentation as the ``+ TTA`` row of each.
+folder), and test-time augmentation as the ``+ TTA`` row of each. Beside them, Open3D's RGB-D odometry
+on clean frames at 64 (the base row's input), 96, 128 and 256 px a side (:data:`ABLATION_OPEN3D_SIZES`):
+what a geometric method measures from frames of each size.
 """
 
 from __future__ import annotations
@@ -49,7 +51,7 @@ from posenoise.config import Config
 from posenoise.datasets.jobs import make_scenes, make_tours
 from posenoise.errors import PosenoiseError
 from posenoise.robustness.stages import StageRunner, read_stage
-from posenoise.vo.evaluate import evaluate_vo, mean_std_text
+from posenoise.vo.evaluate import OPEN3D_ROW, evaluate_vo, mean_std_text
 from posenoise.vo.setups import setup_settings
 from posenoise.vo.train import DATA_FIELDS, STAGES, UNIFIED, TrainSettings, settings_from_config, train_all
 
@@ -57,6 +59,7 @@ __all__ = ["StudyRow", "TABLE2_ROWS", "ABLATION_ROWS", "EVAL_HOUSES", "CROP_STEP
 
 EVAL_HOUSES = 10  # the evaluation houses: scenes make --count 10 --seed 0 (the VO table's since it began)
 CROP_STEPS = 233  # SMNet's tours: 233 poses on average
+ABLATION_OPEN3D_SIZES = ((96, 96), (128, 128), (256, 256))  # Open3D beside the input-size rows: the geometric ceiling
 EVAL_STAGES = ("eval/table2_gt", "eval/table2_ilqr1", "eval/table2_gt_clean", "eval/ablation")
 
 
@@ -171,16 +174,18 @@ def run_vo_study(out: str | os.PathLike, cfg: Config, *, seeds: int = 3, parts: 
     evals: dict[str, str] = {}
 
     def evaluate(name: str, main_row: str, pretrained: str | None, compare: Sequence[str], noise: str | None,
-                 tta: bool, main_label: str = "Egomotion (re-trained)", frames: str | None = "trained") -> None:
+                 tta: bool, main_label: str = "Egomotion (re-trained)", frames: str | None = "trained",
+                 open3d_sizes: Sequence[tuple[int, int]] = ()) -> None:
         deps = ["data/tours"] + [n for r in (main_row, pretrained, *compare) if r for n in trained[r]]
         label = {r.name: r.label for r in TABLE2_ROWS + ABLATION_ROWS}
         runner.run(name, lambda d: evaluate_vo(
             d, models=paths[main_row], pretrained=None if pretrained is None else paths[pretrained],
             compare=[(label[c], paths[c]) for c in compare], tours_dir=tours,
             actuation_noise=None if noise is None else LoCoBotNoise.parse(noise), crop_steps=crop_steps, tta=tta,
-            max_steps=max_steps, label=main_label, sensor_noise=frames, force=True, progress=progress),
+            max_steps=max_steps, label=main_label, sensor_noise=frames, open3d_sizes=open3d_sizes, force=True,
+            progress=progress),
             key={"noise": noise, "tta": tta, "crop": crop_steps, "max_steps": max_steps, "label": main_label,
-                 "frames": frames},
+                 "frames": frames, **({"open3d_sizes": [list(s) for s in open3d_sizes]} if open3d_sizes else {})},
             deps=deps)
         evals[name] = str(runner.path(name))
 
@@ -190,7 +195,7 @@ def run_vo_study(out: str | os.PathLike, cfg: Config, *, seeds: int = 3, parts: 
             evaluate(name, "paper-ilqr1", "challenge2020", ["paper-prop05", "noiseless"], noise, True, frames=frames)
     if "ablation" in parts:
         evaluate("eval/ablation", "base", None, [r.name for r in ABLATION_ROWS[1:]], "ILQR:1.0", True,
-                 main_label=ABLATION_ROWS[0].label)
+                 main_label=ABLATION_ROWS[0].label, open3d_sizes=ABLATION_OPEN3D_SIZES)
     for name in EVAL_STAGES:  # finished evaluations of earlier runs (another --part) stay in the summary
         if name not in evals and read_stage(runner.path(name)) is not None:
             evals[name] = str(runner.path(name))
@@ -282,22 +287,24 @@ def _ablation_lines(rows: list[dict[str, Any]]) -> list[str]:
 
     def cells(r: dict[str, Any]) -> list[tuple[float, float]]:
         vals = [(r["step_trans_mae_m"] * 100, base["step_trans_mae_m"] * 100),
-                (math.degrees(r["step_rot_mae_rad"]), math.degrees(base["step_rot_mae_rad"]))]
+                (math.degrees(r["step_rot_mae_rad"]), math.degrees(base["step_rot_mae_rad"])),
+                (r["step_trans_median_m"] * 100, base["step_trans_median_m"] * 100),
+                (math.degrees(r["step_rot_median_rad"]), math.degrees(base["step_rot_median_rad"]))]
         if crop:
             vals.append((r["crop"]["ate_m"], base["crop"]["ate_m"]))
         return vals
 
     crop = base.get("crop_steps")
     lines = ["## Ablation: what each option bought (ILQR 1x-driven tours; change against the base row)", "",
-             f"| row | step (cm) | step (deg) | ATE, first {crop} steps (m) |" if crop else
-             "| row | step (cm) | step (deg) |", "| --- | --- | --- | --- |" if crop else "| --- | --- | --- |"]
+             "| row | step (cm) | step (deg) | median step (cm) | median step (deg) |"
+             + (f" ATE, first {crop} steps (m) |" if crop else ""), "| --- " * (5 + bool(crop)) + "|"]
     for r in rows:
-        if r["method"] in ("Dead reckoning", "Open3D RGB-D odometry") or r is base:
+        if r["method"] == "Dead reckoning" or r["method"].startswith(OPEN3D_ROW) or r is base:
             continue
         lines.append(f"| {r['method']} | " + " | ".join(f"{v:.3g} ({100 * (v / b - 1):+.0f} %)" for v, b in cells(r))
                      + " |")
     lines.insert(4, f"| {base['method']} (base) | " + " | ".join(f"{b:.3g}" for _, b in cells(base)) + " |")
-    for name in ("Dead reckoning", "Open3D RGB-D odometry"):
+    for name in ["Dead reckoning"] + [r["method"] for r in rows if r["method"].startswith(OPEN3D_ROW)]:
         if name in by:
             lines.append(f"| {name} | " + " | ".join(f"{v:.3g}" for v, _ in cells(by[name])) + " |")
     return lines + [""]

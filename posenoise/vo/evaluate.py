@@ -16,14 +16,19 @@ reckoning and Open3D keep the clean frames). Estimators, all started from the fi
     Dead reckoning            the commanded motions integrated (knows no collision or noise)
     Open3D RGB-D odometry     ``compute_rgbd_odometry`` between consecutive frames (at the
                               re-trained models' input size), projected to SE(2)
+    Open3D RGB-D odometry, WxH   the same on clean frames rendered at W x H, one row per
+                              ``open3d_sizes`` entry: what a geometric method measures at each
+                              resolution, the ceiling a learned VO's input size sets
 
 Metrics per estimator (``results.json`` rows): ``rmse_x``, ``rmse_z`` (m) and ``rmse_heading``
 (rad), EMQA protocol (:func:`posenoise.metrics.emqa_rmse`: per-tour RMSE over every pose, then the
 mean over tours); ``ate_m``: the mean over tours of the RMSE of the position error (no alignment:
 every estimate starts at the true first pose); ``step_trans_mae_m`` / ``step_rot_mae_rad``: the
 mean absolute error of the per-step motion (translation norm of the delta error, wrapped yaw);
-``drift_pct``: the mean over tours of the final position error in % of the true path's length (the
-drift rate odometry papers quote); per action (``forward``, ``left``, ``right``):
+``step_trans_median_m`` / ``step_rot_median_rad``: their medians (a method that is exact on most
+steps and fails on a few, like photometric odometry facing a bare wall, has a small median and a
+large mean); ``drift_pct``: the mean over tours of the final position error in % of the true path's
+length (the drift rate odometry papers quote); per action (``forward``, ``left``, ``right``):
 ``<action>_trans_cm`` / ``<action>_rot_deg``, the per-step errors of that action's steps, and
 ``<action>_steps``. ``table.csv`` and ``table.tex`` (a LaTeX ``tabular``, for papers; the csv for
 spreadsheets and evo-style tooling) hold the same table: one line per method with those columns.
@@ -63,6 +68,8 @@ __all__ = ["PAPER_EGOMOTION", "STEP_ACTIONS", "TABLE_COLUMNS", "trajectory_metri
 PAPER_EGOMOTION = {k: PAPER_TABLE2[k] for k in ("Egomotion (re-trained)", "Egomotion (pre-trained)")}
 STEP_ACTIONS = {"forward": int(Action.MOVE_FORWARD), "left": int(Action.TURN_LEFT), "right": int(Action.TURN_RIGHT)}
 """The actions whose per-step errors are reported on their own (``stop`` has no motion to measure)."""
+OPEN3D_ROW = "Open3D RGB-D odometry"
+MIN_OPEN3D_SIDE = 16  # Open3D's default odometry pyramid has 3 levels: 4 px a side at the coarsest
 
 
 def trajectory_metrics(truths: Sequence[np.ndarray], estimates: Sequence[np.ndarray],
@@ -83,7 +90,9 @@ def trajectory_metrics(truths: Sequence[np.ndarray], estimates: Sequence[np.ndar
     out = {"rmse_x": r.x_m, "rmse_z": r.z_m, "rmse_heading": r.heading_rad, "ate_m": float(np.mean(ate)),
            "drift_pct": float(np.nanmean(drift)) if np.isfinite(drift).any() else None,
            "step_trans_mae_m": float(np.mean(np.concatenate(step_t))),
-           "step_rot_mae_rad": float(np.mean(np.concatenate(step_r)))}
+           "step_rot_mae_rad": float(np.mean(np.concatenate(step_r))),
+           "step_trans_median_m": float(np.median(np.concatenate(step_t))),
+           "step_rot_median_rad": float(np.median(np.concatenate(step_r)))}
     if actions is not None:
         acts = np.concatenate([np.asarray(a, dtype=np.int64).reshape(-1) for a in actions])
         t_all, r_all = np.concatenate(step_t), np.concatenate(step_r)
@@ -239,16 +248,17 @@ def _views(groups, hfov_deg: float, sensor_noise: str | None) -> dict[str, tuple
     return {label: (ss[0].render_hw(hfov_deg), frame_sensor_noise(sensor_noise, ss[0])) for label, ss in groups}
 
 
-def _estimate(ts, tours, groups, views, *, noise, seed: int, max_steps: int | None, open3d: bool, hfov_deg: float,
-              progress: bool):
+def _estimate(ts, tours, groups, views, *, noise, seed: int, max_steps: int | None,
+              o3d_views: dict[str, tuple[int, int]], hfov_deg: float, progress: bool):
     """Every estimator along every tour: ``(tours, truths, step actions, estimates by row (learned rows by
-    (label, seed index)), (steps, metres) per tour, (Open3D failures, pairs))``."""
+    (label, seed index)), (steps, metres) per tour, Open3D row -> [failures, pairs])``. ``o3d_views``:
+    each Open3D row's clean render size ``(H, W)``."""
     rngs = [np.random.default_rng(s) for s in seed_stream(seed, "noise").spawn(len(tours))]
     learned = [(label, j) for label, ss in groups for j in range(len(ss))]
-    est: dict[Any, list[np.ndarray]] = {key: [] for key in learned + ["Dead reckoning", "Open3D RGB-D odometry"]}
+    est: dict[Any, list[np.ndarray]] = {key: [] for key in learned + ["Dead reckoning", *o3d_views]}
     truths, step_actions, lengths, cut_tours = [], [], [], []
-    o3d_fail = o3d_pairs = 0
-    frame_views = set(views.values()) | ({(views[groups[0][0]][0], None)} if open3d else set())
+    o3d = {name: [0, 0] for name in o3d_views}
+    frame_views = set(views.values()) | {(hw, None) for hw in o3d_views.values()}
     sensor_seeds = {text: seed_stream(seed, f"sensor:{text}").spawn(len(tours))
                     for text in sorted({t for _, t in frame_views if t is not None})}
     for k, tour in enumerate(progress_bar(tours, desc="tours", enabled=progress)):
@@ -267,13 +277,28 @@ def _estimate(ts, tours, groups, views, *, noise, seed: int, max_steps: int | No
             for j, s in enumerate(ss):
                 est[(label, j)].append(vo_trajectory(s, rgb, depth, tour.actions, truth[0]))
         est["Dead reckoning"].append(commanded_trajectory(tour.actions, tour.spec, truth[0]))
-        if open3d:
-            hw = views[groups[0][0]][0]
+        for name, hw in o3d_views.items():
             res = rgbd_odometry_deltas(*frames[(hw, None)], tour.actions, Camera(hw[1], hw[0], hfov_deg), tour.spec)
-            est["Open3D RGB-D odometry"].append(integrate(res.deltas, start=truth[0]))
-            o3d_fail += res.failures
-            o3d_pairs += tour.num_steps
-    return cut_tours, truths, step_actions, est, lengths, (o3d_fail, o3d_pairs)
+            est[name].append(integrate(res.deltas, start=truth[0]))
+            o3d[name][0] += res.failures
+            o3d[name][1] += tour.num_steps
+    return cut_tours, truths, step_actions, est, lengths, o3d
+
+
+def _o3d_views(groups, views, open3d: bool, open3d_sizes) -> dict[str, tuple[int, int]]:
+    """The Open3D rows and their render sizes ``(H, W)``: the main row's frames (``open3d``) and each
+    of ``open3d_sizes`` (``(H, W)`` pairs, at least :data:`MIN_OPEN3D_SIDE` a side)."""
+    out = {OPEN3D_ROW: views[groups[0][0]][0]} if open3d else {}
+    for size in open3d_sizes:
+        try:
+            h, w = (int(v) for v in size)
+        except (TypeError, ValueError):
+            raise VOTrainError(f"open3d_sizes: each entry is an (H, W) pair of integers. Got {size!r}") from None
+        if min(h, w) < MIN_OPEN3D_SIDE:
+            raise VOTrainError(f"open3d_sizes: Open3D's odometry pyramid needs at least {MIN_OPEN3D_SIDE} px a "
+                               f"side. Got {w}x{h} (W x H)")
+        out.setdefault(f"{OPEN3D_ROW}, {w}x{h}", (h, w))
+    return out
 
 
 def evaluate_vo(out: str | os.PathLike, *, models, tours_dir: str | os.PathLike,
@@ -281,9 +306,9 @@ def evaluate_vo(out: str | os.PathLike, *, models, tours_dir: str | os.PathLike,
                 compare: Sequence[tuple[str, Any]] = (), actuation_noise: LoCoBotNoise | None = None,
                 seed: int = 0,
                 max_tours: int | None = None, max_steps: int | None = None, crop_steps: int | None = None,
-                open3d: bool = True, hfov_deg: float = 90.0, tta: bool = False, force: bool = False,
-                label: str = "Egomotion (re-trained)", sensor_noise: str | None = None,
-                progress: bool = True) -> list[dict[str, Any]]:
+                open3d: bool = True, open3d_sizes: Sequence[tuple[int, int]] = (), hfov_deg: float = 90.0,
+                tta: bool = False, force: bool = False, label: str = "Egomotion (re-trained)",
+                sensor_noise: str | None = None, progress: bool = True) -> list[dict[str, Any]]:
     """Run the evaluation of the module docstring into ``out``; returns the result rows.
 
     ``models``, ``pretrained`` and each ``compare`` entry's second element are a models directory or
@@ -295,9 +320,12 @@ def evaluate_vo(out: str | os.PathLike, *, models, tours_dir: str | os.PathLike,
     ``crop_steps`` steps of each tour (the same integration, cut: ``row["crop"]``, ``table_crop.csv``);
     ``label``: the row of ``models`` (EMQA's values stand beside it under the default name only);
     ``sensor_noise``: None (clean frames), ``"trained"`` or a sensor-noise spec (module docstring;
-    an unknown name raises :class:`posenoise.noise.sensors.SensorNoiseError` before anything runs)."""
+    an unknown name raises :class:`posenoise.noise.sensors.SensorNoiseError` before anything runs);
+    ``open3d``: the Open3D row at the main row's input size; ``open3d_sizes``: more Open3D rows, one
+    per ``(H, W)``, on clean frames rendered at that size."""
     groups = _load_groups(models, pretrained, compare, tta, label)
     views = _views(groups, hfov_deg, sensor_noise)
+    o3d_views = _o3d_views(groups, views, open3d, open3d_sizes)
     noise = actuation_noise
     noise_text = None if noise is None else str(noise)
     if any(v is not None and v < 1 for v in (max_tours, max_steps, crop_steps)):
@@ -306,14 +334,14 @@ def evaluate_vo(out: str | os.PathLike, *, models, tours_dir: str | os.PathLike,
                    models={k: [s.describe() for s in ss] for k, ss in groups},
                    tours=str(Path(tours_dir).resolve()), actuation_noise=noise_text, seed=seed,
                    max_tours=max_tours, max_steps=max_steps, crop_steps=crop_steps, open3d=open3d,
+                   open3d_sizes=[list(hw) for name, hw in o3d_views.items() if name != OPEN3D_ROW],
                    hfov_deg=hfov_deg, tta=tta, sensor_noise=sensor_noise)
     ts = load_tour_set(tours_dir, scenes_dir=scenes_dir)
     tours = ts.tours[:max_tours] if max_tours else ts.tours
-    names = [label for label, _ in groups] + ["Dead reckoning"] + (["Open3D RGB-D odometry"] if open3d else [])
+    names = [label for label, _ in groups] + ["Dead reckoning"] + list(o3d_views)
     tours, truths, step_actions, est, lengths, o3d = _estimate(ts, tours, groups, views, noise=noise, seed=seed,
-                                                                max_steps=max_steps, open3d=open3d, hfov_deg=hfov_deg,
-                                                                progress=progress)
-    o3d_fail, o3d_pairs = o3d
+                                                                max_steps=max_steps, o3d_views=o3d_views,
+                                                                hfov_deg=hfov_deg, progress=progress)
 
     def cut(poses: list[np.ndarray]) -> list[np.ndarray]:
         return [p[:crop_steps + 1] for p in poses]
@@ -325,8 +353,7 @@ def evaluate_vo(out: str | os.PathLike, *, models, tours_dir: str | os.PathLike,
         return m
 
     rows = []
-    steps = np.array([n for n, _ in lengths])
-    metres = np.array([m for _, m in lengths])
+    common = _common_fields(truths, lengths, noise_text, crop_steps)
     for name in names:
         group = dict(groups).get(name)
         if group is not None:
@@ -334,16 +361,12 @@ def evaluate_vo(out: str | os.PathLike, *, models, tours_dir: str | os.PathLike,
                                   for j, s in enumerate(group)], crop_steps is not None)
         else:
             body = metrics(est[name])
-        row = {"method": name, **body, "tours": len(truths),
-               "steps_mean": float(steps.mean()), "steps_min": int(steps.min()), "steps_max": int(steps.max()),
-               "path_m_mean": float(metres.mean()), "actuation_noise": noise_text}
-        if crop_steps is not None:
-            row["crop_steps"] = crop_steps
+        row = {"method": name, **body, **common}
         if name in PAPER_EGOMOTION:
             row.update({f"paper_{k}": v for k, v in PAPER_EGOMOTION[name].items()})
-        if name == "Open3D RGB-D odometry":
-            row["failed_pairs"] = o3d_fail
-            row["pairs"] = o3d_pairs
+        if name in o3d:
+            row["failed_pairs"], row["pairs"] = o3d[name]
+            row["frames"] = f"clean, rendered at {o3d_views[name][1]}x{o3d_views[name][0]} (W x H)"
         if group is not None:
             row.update(_trained_fields(group[0], views[name][0], hfov_deg))
             row["frames_sensor_noise"] = views[name][1]
@@ -355,6 +378,17 @@ def evaluate_vo(out: str | os.PathLike, *, models, tours_dir: str | os.PathLike,
         _write_tables(run, "table_crop", [{"method": r["method"], **r["crop"]} for r in rows])
     run.write_results(rows, paper=PAPER_EGOMOTION, spec=get_spec(tours[0].spec).name)
     return rows
+
+
+def _common_fields(truths, lengths, noise_text: str | None, crop_steps: int | None) -> dict[str, Any]:
+    """What every row of one evaluation shares: the tours, their lengths, the noise, the crop."""
+    steps = np.array([n for n, _ in lengths])
+    metres = np.array([m for _, m in lengths])
+    out = {"tours": len(truths), "steps_mean": float(steps.mean()), "steps_min": int(steps.min()),
+           "steps_max": int(steps.max()), "path_m_mean": float(metres.mean()), "actuation_noise": noise_text}
+    if crop_steps is not None:
+        out["crop_steps"] = crop_steps
+    return out
 
 
 def _write_tables(run, stem: str, rows: list[dict[str, Any]]) -> None:

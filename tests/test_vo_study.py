@@ -18,9 +18,12 @@ def test_row_settings():
     assert (s.actuation_noise, s.sensor_noise, s.seed, s.spec) == ("ILQR:1.0", "gaussian:0.1,redwood:1", 2, "emqa")
     pre = row_settings(cfg, TABLE2_ROWS[2], "left", 0)
     assert pre.spec == "pointnav" and pre.image_hw == (64, 114) and pre.actuation_noise == "LoCoBot/Proportional:0.5"
-    big = row_settings(cfg, ABLATION_ROWS[4], "forward", 0)
+    rows = {r.name: r for r in ABLATION_ROWS}
+    big = row_settings(cfg, rows["in128"], "forward", 0)
     assert big.image_hw == (128, 128) and big.sensor_noise is None and big.augment == "swap"
-    assert row_settings(cfg, ABLATION_ROWS[5], "forward", 0).train_pairs == 4 * cfg.vo.train_pairs_per_action
+    assert row_settings(cfg, rows["pairs4x"], "forward", 0).train_pairs == 4 * cfg.vo.train_pairs_per_action
+    both = row_settings(cfg, rows["combined"], "unified", 0)
+    assert (both.augment, both.image_hw, both.stage) == ("swap,flip", (64, 64), "unified")
 
 
 @pytest.mark.slow

@@ -31,8 +31,10 @@ Table 2 rows (:data:`TABLE2_ROWS`), each trained at the profile's ``vo`` sizes w
 Ablation rows (:data:`ABLATION_ROWS`, one seed each, ILQR 1x pairs without sensor noise, the setting of
 the VO table before this study, so each option is measured against the same baseline): ``base``
 (PointNav-VO's recipe: swap augmentation), ``flip`` (swap and flip), ``unified`` (the action-embedding
-model), ``in96`` / ``in128`` (input size), ``pairs4x`` (four times the training pairs, from a pair
-folder), and test-time augmentation as the ``+ TTA`` row of each. Beside them, Open3D's RGB-D odometry
+model), ``in96`` / ``in128`` (input size), ``combined`` (the recipe options that won on their own at
+64 px: the action-embedding model trained with swap and flip; its ``+ TTA`` row adds the third),
+``pairs4x`` (four times the training pairs, from a pair folder), and test-time augmentation as the
+``+ TTA`` row of each. Beside them, Open3D's RGB-D odometry
 on clean frames at 64 (the base row's input), 96, 128 and 256 px a side (:data:`ABLATION_OPEN3D_SIZES`):
 what a geometric method measures from frames of each size.
 """
@@ -96,6 +98,8 @@ ABLATION_ROWS = (
              seeds=1),
     StudyRow("in128", "input 128x128", actuation_noise="ILQR:1.0", augment="swap",
              overrides={"image_hw": (128, 128)}, seeds=1),
+    StudyRow("combined", "combined: action embedding + swap + flip", actuation_noise="ILQR:1.0", augment="swap,flip",
+             stage=UNIFIED, seeds=1),
     StudyRow("pairs4x", "4x training pairs (pair folder)", actuation_noise="ILQR:1.0", augment="swap",
              pairs="pairs/ilqr1-4x", seeds=1),
 )

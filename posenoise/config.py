@@ -110,6 +110,7 @@ class VOConfig:
     houses: int = 20  # generated training houses (train and val split by house, 80/20)
     augment: str = "swap"  # training augmentations: swap (PointNav-VO), flip (Partsey et al.), swap,flip, none
     hidden_lr_scale: float = 0.1  # the head's hidden layer at lr * this (1: PointNav-VO's single rate; vo.train.HIDDEN_LR_SCALE: why)
+    tta: bool = False  # studies predict with test-time augmentation (vo.predict.tta_delta): Table 2, calibration, vo:
 
     def __post_init__(self) -> None:
         _positive(self, "image_width", "image_height", "train_pairs_per_action", "val_pairs_per_action",

@@ -185,3 +185,25 @@ def test_vo_sources_see_the_sensor_noise_their_models_were_trained_with(tmp_path
     with pytest.raises(SensorNoiseError, match="bogus"):
         driven_vo(vo, tour, grid, noise=None, rng=None, renderer_for=renderer_for, sensor_noise="bogus",
                   sensor_rng=np.random.default_rng(0))
+
+
+def test_vo_sources_with_tta_predict_as_a_tta_set_does(tmp_path):
+    """``tour_poses(vo_tta=True)``: the source's set predicts with test-time augmentation, exactly as the
+    same set loaded with ``tta=True`` and given as ``vo_set``; other poses than without it, the same truth."""
+    import dataclasses
+
+    from posenoise.vo.predict import load_vo_set
+
+    _models(tmp_path)
+    tour, grid, renderer_for = _cropped_tour(20)
+
+    def poses(**kw):
+        return tour_poses(f"vo:{tmp_path}@ILQR:1.0", tour, grid, np.random.default_rng(3), renderer_for=renderer_for,
+                          **kw)
+
+    plain, tta = poses(), poses(vo_tta=True)
+    given = poses(vo_set=dataclasses.replace(load_vo_set(tmp_path), tta=True))
+    np.testing.assert_array_equal(tta.estimate, given.estimate)
+    np.testing.assert_array_equal(tta.truth, plain.truth)
+    assert np.abs(tta.estimate - plain.estimate).max() > 1e-6
+    np.testing.assert_array_equal(poses().estimate, plain.estimate)  # the cache hands the plain set back plain

@@ -361,3 +361,76 @@ def test_report_targets_compare_the_stand_in_with_the_re_trained_vo_seed_by_seed
     assert got["pre-trained / re-trained rmse_z >= 3 on each of 3 seeds"]["met"] is False  # 1.0 / 1.0
     one = [{k: v for k, v in r.items() if k != "per_seed"} for r in rows]  # one seed: no per-seed target
     assert not [t for t in targets(one, {}, load_config("smoke")) if "each of" in t["target"]]
+
+
+def test_table2_with_tta_predicts_every_learned_row_with_it_and_reads_its_own_calibration(tmp_path, capsys,
+                                                                                            monkeypatch):
+    """``table2(tta=True)``: every learned row predicts with test-time augmentation (the rows of sets
+    loaded with ``tta=True`` by hand; other numbers than without it), the rows without a VO do not
+    move; ``calibrate_smoother(tta=True)`` writes its own file beside the plain one, and the table reads
+    the one that matches how its VO predicts. ``vo.tta`` adds itself to the VO stages' keys only when set,
+    so a study run before it existed is not redone."""
+    import dataclasses
+
+    import posenoise.robustness.reproduce as rep
+    import posenoise.robustness.table2 as t2
+    from posenoise.config import load_config
+    from posenoise.noise.actuation import LoCoBotNoise
+    from posenoise.robustness.smoothing import joint_noise_path
+    from posenoise.robustness.stages import StageRunner
+    from posenoise.vo.predict import load_vo_set
+
+    a = _vo_set(tmp_path / "a", 0)
+    assert main(["scenes", "make", "--count", "1", "--seed", "4", "--out", str(tmp_path / "scenes")]) == 0
+    assert main(["tours", "make", "--scenes", str(tmp_path / "scenes"), "--short-count", "0",
+                 "--out", str(tmp_path / "tours")]) == 0
+    capsys.readouterr()
+    noise = LoCoBotNoise.parse("ILQR:1.0")
+    plain_cal = t2.calibrate_smoother(a, tmp_path / "tours", noise=noise, max_steps=120)
+    tta_cal = t2.calibrate_smoother(a, tmp_path / "tours", noise=noise, max_steps=120, tta=True)
+    assert Path(plain_cal["file"]) == joint_noise_path(a, noise) and plain_cal["tta"] is False
+    assert Path(tta_cal["file"]) == joint_noise_path(a, noise, tta=True) and tta_cal["file"].endswith("1+tta.json")
+    assert Path(plain_cal["file"]).read_text() != Path(tta_cal["file"]).read_text()
+
+    def rows(name, **kw):
+        got = t2.table2(tmp_path / name, tours_dir=tmp_path / "tours", vo_dir=a, vo_pretrained=a, smoothers=["ekf"],
+                        max_steps=10, progress=False, **kw)
+        return {r["method"]: r for r in got}
+
+    plain, tta = rows("plain"), rows("tta", tta=True)
+    loaded = []
+    real_load = t2.load_vo_set
+    monkeypatch.setattr(t2, "load_vo_set", lambda d, tta=False: loaded.append(tta) or dataclasses.replace(
+        real_load(d), tta=True))
+    by_hand = rows("by_hand")  # every set loaded plain, then switched to TTA by hand
+    monkeypatch.undo()
+    assert loaded and all(x is False for x in loaded)
+    keys = ("rmse_x", "rmse_z", "rmse_heading", "ate_m")
+    for name in ("Egomotion (re-trained)", "Egomotion (pre-trained)", "VO"):
+        assert all(tta[name][k] == by_hand[name][k] for k in keys), name
+        assert tta[name]["rmse_x"] != plain[name]["rmse_x"], name
+    for name in ("Noise 1x (independent)", "Dead reckoning (commands)"):
+        assert all(tta[name][k] == plain[name][k] for k in keys)
+    assert tta["VO + EKF"]["ate_m"] == by_hand["VO + EKF"]["ate_m"] != plain["VO + EKF"]["ate_m"]
+    cfg_t = json.loads((tmp_path / "tta" / "results.json").read_text())
+    assert cfg_t["joint_calibration"] == tta_cal["file"]
+    assert load_vo_set(a, tta=True).tta and not load_vo_set(a).tta
+
+    # the stage keys: vo.tta=false (the default) keeps the keys of before; true redoes the calibrated set only
+    trained = []
+    monkeypatch.setattr(rep, "train_all", lambda settings, d, **kw: trained.append(Path(d).name) or
+                        (Path(d) / "trained.txt").write_text("x"))
+    monkeypatch.setattr(rep, "calibrate_smoother", lambda *a_, **k: None)
+    data = rep.StudyData("data/tours_train", "data/tours_test", "oracle", ())
+    root = tmp_path / "study"
+    for dep in ("data/scenes_train", "data/tours_train"):
+        StageRunner(root, log=lambda _: None).run(dep, lambda d: (d / "x.txt").write_text("x"), key={})
+    for overrides in (["study.vo_sanity=false"], ["study.vo_sanity=false", "vo.tta=false"],
+                      ["study.vo_sanity=false", "vo.tta=true"]):
+        logs = []
+        rep._vo_stages(StageRunner(root, log=logs.append), load_config("smoke", overrides=overrides), data,
+                       progress=False)
+        if overrides[-1] == "vo.tta=false":
+            assert all(line.startswith("[skip]") for line in logs), logs
+    assert sum(line.startswith("[redo] vo/emqa") for line in logs) == 1
+    assert sum(line.startswith("[skip] vo/challenge2020") for line in logs) == 1

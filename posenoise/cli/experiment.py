@@ -20,6 +20,10 @@ VO_FRAMES_HELP = ("the frames the VO predicts from: 'trained' (default: the sens
                   "with), 'none' (clean) or NAME[:VALUE][,NAME[:VALUE]]")
 
 
+TTA_HELP = ("the VO predicts with test-time augmentation (the mean of its prediction and the flipped and, for "
+            "turns, swapped ones)")
+
+
 def add_parser(sub: argparse._SubParsersAction) -> None:
     exp = sub.add_parser("experiment", help=COMMANDS["experiment"])
     exp_sub = exp.add_subparsers(dest="experiment_command", metavar="EXPERIMENT", required=True)
@@ -35,6 +39,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p_t2.add_argument("--seed", type=int, default=0, help="seed of the noise draws (default 0)")
     p_t2.add_argument("--sensor-noise", default="trained", metavar="trained|none|SPEC", help=VO_FRAMES_HELP + "; "
                       "with noise, the re-trained and pre-trained rows are also given on clean frames")
+    p_t2.add_argument("--tta", action="store_true", help=TTA_HELP)
     p_t2.add_argument("--out", required=True, metavar="DIR", help="output directory")
     p_t2.add_argument("--force", action="store_true", help="overwrite the results of an earlier run in --out")
     p_t2.add_argument("--quiet", action="store_true", help="no progress bars")
@@ -46,6 +51,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p_cal.add_argument("--max-steps", type=int, metavar="N", help="crop each tour to its first N steps")
     p_cal.add_argument("--seed", type=int, default=0, help="seed of the noise draws (default 0)")
     p_cal.add_argument("--sensor-noise", default="trained", metavar="trained|none|SPEC", help=VO_FRAMES_HELP)
+    p_cal.add_argument("--tta", action="store_true", help=TTA_HELP + " (its own calibration file, beside the plain one)")
     p_cal.add_argument("--quiet", action="store_true", help="no progress bars")
     for name, text in (("fig8", "EMQA Fig. 8 over seeds (train GT / Noise1x, eval GT / Noise1x / VO / smoothed)"),
                        ("sweep", "Fig. 8's models (and, if needed, the models themselves) against the noise multiplier")):
@@ -65,7 +71,7 @@ def run(args: argparse.Namespace) -> int:
         rows = table2(args.out, tours_dir=args.tours, vo_dir=args.vo, vo_pretrained=args.vo_pretrained,
                       noise=LoCoBotNoise.parse(args.noise),
                       smoothers=[s for s in args.smoothers.split(",") if s], seed=args.seed, max_steps=args.max_steps,
-                      sensor_noise=args.sensor_noise, force=args.force, progress=not args.quiet)
+                      sensor_noise=args.sensor_noise, tta=args.tta, force=args.force, progress=not args.quiet)
         for r in rows:
             paper = f" (paper {r['paper_rmse_x']:.3f} / {r['paper_rmse_z']:.3f})" if "paper_rmse_x" in r else ""
             nees = f", NEES {r['nees_mean']:.2f}" if "nees_mean" in r else ""
@@ -75,7 +81,8 @@ def run(args: argparse.Namespace) -> int:
         if args.max_steps is not None and args.max_steps < 1:
             raise PosenoiseError("--max-steps must be >= 1")
         r = calibrate_smoother(args.vo, args.tours, noise=LoCoBotNoise.parse(args.noise), seed=args.seed,
-                               max_steps=args.max_steps, sensor_noise=args.sensor_noise, progress=not args.quiet)
+                               max_steps=args.max_steps, sensor_noise=args.sensor_noise, tta=args.tta,
+                               progress=not args.quiet)
         print(f"joint noise of {r['steps']} steps on {r['tours']} tours -> {r['file']} "
               f"(steps per (action, bumped): {r['models']})")
         return 0

@@ -158,7 +158,7 @@ RendererFor = Callable[[tuple[int, int]], Renderer]
 
 def tour_poses(source: PoseSource | str, tour: Tour, grid: NavGrid, rng: np.random.Generator, *,
                renderer_for: RendererFor | None = None, vo_set: VOSet | None = None,
-               vo_sensor_noise: str | None = "trained") -> PoseTrack:
+               vo_sensor_noise: str | None = "trained", vo_tta: bool = False) -> PoseTrack:
     """The poses of ``tour`` under ``source``.
 
     Args:
@@ -173,12 +173,15 @@ def tour_poses(source: PoseSource | str, tour: Tour, grid: NavGrid, rng: np.rand
         vo_sensor_noise: the frames ``vo`` and ``smoothed`` predict from (:func:`driven_vo`): by default
             with the sensor noise the VO was trained with (drawn from ``rng`` after the drive, so
             ``vo:DIR@N`` and ``smoothed:M:vo:DIR@N`` see the same frames); None: clean frames.
+        vo_tta: the VO loaded from the source's directory predicts with test-time augmentation
+            (:func:`posenoise.vo.predict.tta_delta`); the smoother then reads the calibration made with
+            it (:func:`~posenoise.robustness.smoothing.joint_noise_path`). A given ``vo_set`` keeps its own.
     """
     src = parse_pose_source(source) if isinstance(source, str) else source
     if src.kind == "gt":
         return PoseTrack(tour.poses.copy(), tour.poses.copy(), str(src))
     if src.kind in ("vo", "smoothed"):
-        vo = vo_set if vo_set is not None else _cached_vo_set(src.models_dir)
+        vo = vo_set if vo_set is not None else _cached_vo_set(src.models_dir, vo_tta)
         if vo.spec != tour.spec:
             raise PoseSourceError(f"{src}: the VO models were trained on the {vo.spec!r} action spec; tour "
                                   f"{tour.tour_id} uses {tour.spec!r}")
@@ -232,7 +235,7 @@ def smoothing_streams(vo: VOSet, models_dir: str | os.PathLike, tour: Tour, nois
     (:func:`posenoise.robustness.smoothing.joint_noise_path`), one stream, the two fused with their
     fitted cross-covariance; without one, the action and VO streams as independent measurements."""
     act = action_odometry(tour.actions, tour.spec, noise, collided=collided)
-    path = joint_noise_path(models_dir, noise)
+    path = joint_noise_path(models_dir, noise, tta=vo.tta)
     if path.is_file():
         return [fused_odometry(tour.actions, collided, act, vo_deltas, _cached_file(path, load_joint_noise))]
     sigmas = _cached_file(Path(vo.files["forward"]).parent / "results.json", lambda _: vo_sigmas(vo.files))
@@ -253,14 +256,15 @@ def _cached_file(path: Path, load):
 _VO_CACHE: dict = {}
 
 
-def _cached_vo_set(models_dir: str) -> VOSet:
-    """Load a VO model set once per (directory, model files' mtimes) and process."""
+def _cached_vo_set(models_dir: str, tta: bool = False) -> VOSet:
+    """Load a VO model set once per (directory, model files' mtimes) and process; ``tta``: predicting
+    with test-time augmentation (the same models)."""
     root = Path(os.fspath(models_dir))
     try:
         key = (str(root.resolve()), tuple(p.stat().st_mtime_ns for p in model_files(root).values()))
     except OSError:
-        return load_vo_set(root)  # its error names the missing file
+        return load_vo_set(root, tta=tta)  # its error names the missing file
     if key not in _VO_CACHE:
         _VO_CACHE.clear()
         _VO_CACHE[key] = load_vo_set(root)
-    return _VO_CACHE[key]
+    return dataclasses.replace(_VO_CACHE[key], tta=True) if tta else _VO_CACHE[key]

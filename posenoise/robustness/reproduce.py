@@ -113,9 +113,10 @@ def reproduce(cfg: Config, out: str | os.PathLike, *, progress: bool = False,
         vo_seeds=[runner.path(n) for n in vo.retrained_seeds],
         vo_pretrained_seeds=[runner.path(n) for n in vo.pretrained_seeds],
         vo_sanity=None if vo.sanity is None else runner.path(vo.sanity), noise=noise, seed=cfg.seed,
-        max_steps=st.table2_max_steps or None, hfov_deg=cfg.sim.hfov_deg, sensor_noise=VO_FRAMES, force=True,
-        progress=progress),
-        key={"noise": str(noise), "seed": cfg.seed, "max_steps": st.table2_max_steps, "vo_frames": VO_FRAMES},
+        max_steps=st.table2_max_steps or None, hfov_deg=cfg.sim.hfov_deg, sensor_noise=VO_FRAMES, tta=cfg.vo.tta,
+        force=True, progress=progress),
+        key={"noise": str(noise), "seed": cfg.seed, "max_steps": st.table2_max_steps, "vo_frames": VO_FRAMES,
+             **({"vo_tta": True} if cfg.vo.tta else {})},
         deps=[data.tours_test, vo.retrained] + ([vo.pretrained] if vo.pretrained else []) + list(vo.retrained_seeds)
         + list(vo.pretrained_seeds) + ([vo.sanity] if vo.sanity else []))
     summary = fig8(runner, cfg, data=data.stages(), vo_stage=vo.retrained, progress=progress)  # 4. Fig. 8
@@ -212,12 +213,14 @@ def _vo_stage(runner: StageRunner, cfg: Config, name: str, setup: str, pairs: in
             train_all(settings, d, force=True, progress=progress)
         if calibrate:
             calibrate_smoother(d, runner.path(tours_train), noise=noise, seed=cfg.seed, hfov_deg=cfg.sim.hfov_deg,
-                               sensor_noise=VO_FRAMES, progress=progress)
+                               sensor_noise=VO_FRAMES, tta=cfg.vo.tta, progress=progress)
     key: dict[str, Any] = {"setup": setup, "calibrate": calibrate}
     if noisy or calibrate:  # the stand-in's noise is its set-up's, in its settings
         key.update(noise=str(noise), seed=cfg.seed)
-    if calibrate:  # the calibration's VO sees the frames the smoothed pose sources give it
+    if calibrate:  # the calibration's VO sees the frames the smoothed pose sources give it, and predicts as they do
         key["vo_frames"] = VO_FRAMES
+        if cfg.vo.tta:
+            key["vo_tta"] = True
     if given:
         key["given"] = str(Path(given).resolve())
     else:  # the training houses' path is not part of the key: the dependency on their stage covers them

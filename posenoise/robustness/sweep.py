@@ -45,6 +45,8 @@ def memory_stage(runner: StageRunner, name: str, cfg: Config, tours_stage: str, 
     """The memories of ``tours_stage``'s short tours under ``pose`` as stage ``name``."""
     key = {"pose": source_label(pose), "features": features.split(":")[0], "seed": cfg.seed, "limit": limit,
            **{s: dataclasses.asdict(getattr(cfg, s)) for s in ("sim", "memory", "qa")}}
+    if pose.kind in ("vo", "smoothed") and cfg.vo.tta:  # the VO's predictions (a key without it: plain)
+        key["vo_tta"] = True
     return runner.run(name, lambda d: memory_build(cfg, runner.path(tours_stage), d, pose=pose, features=features,
                                                    short=True, limit=limit, force=True, progress=progress),
                       key=key, deps=[tours_stage, *features_dep, *deps_extra])

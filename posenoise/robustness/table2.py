@@ -100,7 +100,7 @@ def table2(out: str | os.PathLike, *, tours_dir: str | os.PathLike, vo_dir: str 
            vo_pretrained_seeds: Sequence[str | os.PathLike] = (), vo_sanity: str | os.PathLike | None = None,
            noise: LoCoBotNoise = STUDY_NOISE,
            smoothers: Sequence[str] | None = None, seed: int = 0, max_steps: int | None = None,
-           hfov_deg: float = 90.0, sensor_noise: str | None = "trained", force: bool = False,
+           hfov_deg: float = 90.0, sensor_noise: str | None = "trained", tta: bool = False, force: bool = False,
            progress: bool = True) -> list[dict[str, Any]]:
     """EMQA's Table 2 plus the driven rows (module docstring) into ``out``; returns the rows.
 
@@ -115,30 +115,34 @@ def table2(out: str | os.PathLike, *, tours_dir: str | os.PathLike, vo_dir: str 
     driven (:func:`posenoise.robustness.pose_sources.driven_vo`): ``"trained"`` (default), None (clean:
     no ``clean frames`` rows then) or a sensor-noise spec; drawn per tour from ``seed_stream(seed,
     "table2:sensor:<tour id>")`` on the GT path (every set and seed the same draws) and from the drive's
-    generator after the drive on the driven path.
+    generator after the drive on the driven path. ``tta``: every learned row predicts with test-time
+    augmentation (:func:`posenoise.vo.predict.tta_delta`), and the smoothers read ``vo_dir``'s
+    calibration made with it.
     """
     smoothers = tuple(SMOOTHERS if smoothers is None else smoothers)
     for m in smoothers:
         if m not in SMOOTHERS:
             raise PosenoiseError(f"unknown smoother {m!r}; expected some of {', '.join(SMOOTHERS)}", param="smoothers")
     # 1. the models and the tours
-    vo = load_vo_set(vo_dir)
+    def load(d: str | os.PathLike) -> VOSet:
+        return load_vo_set(d, tta=tta)
+
+    vo = load(vo_dir)
     if sensor_noise is not None and frame_sensor_noise(sensor_noise, vo) is None and \
             str(sensor_noise).strip().lower() != "trained":
         sensor_noise = None  # "none": clean frames everywhere (an unknown name raised just above)
     if vo_pretrained_seeds and vo_pretrained is None:
         raise PosenoiseError("vo_pretrained_seeds needs vo_pretrained (the first seed's set)", param="vo_pretrained_seeds")
-    models = Table2Models(vo, load_vo_set(vo_pretrained) if vo_pretrained is not None else None, vo_sigmas(vo.files),
-                          joint_noise_path(vo_dir, noise).is_file(), tuple(load_vo_set(d) for d in vo_seeds),
-                          tuple(load_vo_set(d) for d in vo_pretrained_seeds),
-                          None if vo_sanity is None else load_vo_set(vo_sanity))
+    models = Table2Models(vo, load(vo_pretrained) if vo_pretrained is not None else None, vo_sigmas(vo.files),
+                          joint_noise_path(vo_dir, noise, tta=tta).is_file(), tuple(load(d) for d in vo_seeds),
+                          tuple(load(d) for d in vo_pretrained_seeds), None if vo_sanity is None else load(vo_sanity))
     ts = load_tour_set(tours_dir)
     run = open_run(out, experiment="table2", force=force, tours=str(Path(tours_dir).resolve()), vo=vo.describe(),
                    vo_pretrained=None if models.pretrained is None else models.pretrained.describe(),
                    vo_seeds=[s.describe() for s in models.vo_seeds],
                    vo_pretrained_seeds=[s.describe() for s in models.pretrained_seeds],
                    vo_sanity=None if models.sanity is None else models.sanity.describe(), noise=str(noise),
-                   smoothers=list(smoothers), seed=seed, max_steps=max_steps, sensor_noise=sensor_noise,
+                   smoothers=list(smoothers), seed=seed, max_steps=max_steps, sensor_noise=sensor_noise, tta=tta,
                    vo_sigmas={int(k): v.tolist() for k, v in models.sigmas.items()})
     # 2. every row's estimate along every tour
     est = Table2Estimates(estimates={n: [] for n in _row_names(models, smoothers, clean=sensor_noise is not None)},
@@ -162,7 +166,7 @@ def table2(out: str | os.PathLike, *, tours_dir: str | os.PathLike, vo_dir: str 
                                                           est.driven_truth[0], shown,
                                                           est.first_covariances.get(first_smoother), noise=str(noise)))
     run.write_results(rows, paper=PAPER_TABLE2, noise=str(noise), collided_step_fraction=float(np.mean(est.bumped)),
-                      joint_calibration=str(joint_noise_path(vo_dir, noise)) if models.joint else None)
+                      joint_calibration=str(joint_noise_path(vo_dir, noise, tta=tta)) if models.joint else None)
     return rows
 
 
@@ -265,14 +269,15 @@ def _row(name: str, est: Table2Estimates, noise: LoCoBotNoise, smoothers: Sequen
 
 def calibrate_smoother(models_dir: str | os.PathLike, tours_dir: str | os.PathLike, *, noise: LoCoBotNoise = STUDY_NOISE,
                        seed: int = 0, max_steps: int | None = None, hfov_deg: float = 90.0,
-                       sensor_noise: str | None = "trained", progress: bool = False) -> dict[str, Any]:
+                       sensor_noise: str | None = "trained", tta: bool = False, progress: bool = False) -> dict[str, Any]:
     """Fit the joint (action, VO) residual model on the tours of ``tours_dir`` (calibration houses,
     never the test ones) driven with ``noise``, and store it beside the VO models
     (:func:`~posenoise.robustness.smoothing.joint_noise_path`), where the smoothed pose sources find it.
     ``sensor_noise``: the VO's frames, as the smoothed pose sources give them (default: the noise it
-    was trained with, :func:`posenoise.robustness.pose_sources.driven_vo`)."""
+    was trained with, :func:`posenoise.robustness.pose_sources.driven_vo`); ``tta``: the VO predicting
+    with test-time augmentation (its own calibration file: ``joint_noise_path(..., tta=True)``)."""
 
-    vo = load_vo_set(models_dir)
+    vo = load_vo_set(models_dir, tta=tta)
     ts = load_tour_set(tours_dir)
     rec: dict[str, list] = {"actions": [], "collided": [], "action_deltas": [], "vo_deltas": [], "true_deltas": []}
     for k, tour in enumerate(progress_bar(ts.tours, desc="calibration tours", enabled=progress)):
@@ -288,7 +293,7 @@ def calibrate_smoother(models_dir: str | os.PathLike, tours_dir: str | os.PathLi
         rec["vo_deltas"].append(d)
         rec["true_deltas"].append(deltas(truth))
     joint = fit_joint_noise(**rec, noise=str(noise))
-    path = save_joint_noise(joint, joint_noise_path(models_dir, noise))
+    path = save_joint_noise(joint, joint_noise_path(models_dir, noise, tta=tta))
     return {"file": str(path), "tours": len(ts.tours), "steps": int(sum(a.size for a in rec["actions"])),
-            "frames": frame_sensor_noise(sensor_noise, vo) or "clean",
+            "frames": frame_sensor_noise(sensor_noise, vo) or "clean", "tta": tta,
             "models": {f"{a}:{b}": n for (a, b), n in joint.counts.items()}}

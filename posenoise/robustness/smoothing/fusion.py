@@ -110,10 +110,11 @@ def fused_odometry(actions: np.ndarray, collided: np.ndarray | None, action: Odo
     return Odometry(d, cov, "actions + vo (joint)")
 
 
-def joint_noise_path(models_dir: str | Path, noise) -> Path:
+def joint_noise_path(models_dir: str | Path, noise, *, tta: bool = False) -> Path:
     """Where a VO model set keeps its joint-noise calibration for an actuation noise
-    (:class:`~posenoise.noise.actuation.LoCoBotNoise`): ``<models_dir>/smoothing/<robot>-<ctrl>_<mult>.json``."""
-    return Path(models_dir) / "smoothing" / f"{noise.robot}-{noise.controller}_{noise.multiplier:g}.json"
+    (:class:`~posenoise.noise.actuation.LoCoBotNoise`): ``<models_dir>/smoothing/<robot>-<ctrl>_<mult>.json``;
+    with ``tta`` (the set predicting with test-time augmentation, whose residuals differ) ``..._<mult>+tta.json``."""
+    return Path(models_dir) / "smoothing" / f"{noise.robot}-{noise.controller}_{noise.multiplier:g}{'+tta' if tta else ''}.json"
 
 
 def save_joint_noise(joint: JointNoise, path: str | Path) -> Path:

@@ -78,7 +78,8 @@ def memory_build(cfg: Config, tours_dir: str | os.PathLike, out: str | os.PathLi
             raise PosenoiseError(f"tour {tour.tour_id}: its scene {tour.scene_id!r} has no full tour in {tours_dir}")
         rng = np.random.default_rng(seed_stream(cfg.seed, f"memory_poses:{tour.tour_id}"))
         track = tour_poses(src, tour, ts.grids[k], rng,
-                           renderer_for=renderer_cache(ts.scenes[k], camera.hfov_deg, scene_cache), vo_tta=cfg.vo.tta)
+                           renderer_for=renderer_cache(ts.scenes[k], camera.hfov_deg, scene_cache),
+                           vo_tta=cfg.vo.tta)
         ep = build_episode(tour, ts.scenes[k], truth=track.truth, estimate=track.estimate, pose_source=str(src),
                            camera=camera,
                            cell_size_m=cfg.memory.cell_size_m, crop_cells=cfg.memory.crop_cells if short else None,

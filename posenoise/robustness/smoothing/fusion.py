@@ -114,7 +114,8 @@ def joint_noise_path(models_dir: str | Path, noise, *, tta: bool = False) -> Pat
     """Where a VO model set keeps its joint-noise calibration for an actuation noise
     (:class:`~posenoise.noise.actuation.LoCoBotNoise`): ``<models_dir>/smoothing/<robot>-<ctrl>_<mult>.json``;
     with ``tta`` (the set predicting with test-time augmentation, whose residuals differ) ``..._<mult>+tta.json``."""
-    return Path(models_dir) / "smoothing" / f"{noise.robot}-{noise.controller}_{noise.multiplier:g}{'+tta' if tta else ''}.json"
+    stem = f"{noise.robot}-{noise.controller}_{noise.multiplier:g}{'+tta' if tta else ''}"
+    return Path(models_dir) / "smoothing" / f"{stem}.json"
 
 
 def save_joint_noise(joint: JointNoise, path: str | Path) -> Path:

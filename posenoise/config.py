@@ -111,6 +111,7 @@ class VOConfig:
     augment: str = "swap"  # training augmentations: swap (PointNav-VO), flip (Partsey et al.), swap,flip, none
     hidden_lr_scale: float = 0.1  # the head's hidden layer at lr * this (1: PointNav-VO's single rate; vo.train.HIDDEN_LR_SCALE: why)
     tta: bool = False  # studies predict with test-time augmentation (vo.predict.tta_delta): Table 2, calibration, vo:
+    model: str = "per_action"  # what the studies train: per_action (PointNav-VO's 3 models) or unified (one, action as input)
 
     def __post_init__(self) -> None:
         _positive(self, "image_width", "image_height", "train_pairs_per_action", "val_pairs_per_action",
@@ -119,6 +120,8 @@ class VOConfig:
             raise ConfigError(f"vo.hidden_lr_scale must be > 0. Got {self.hidden_lr_scale}")
         if self.houses < 2:
             raise ConfigError(f"vo.houses must be >= 2 (train and val are different houses). Got {self.houses}")
+        if self.model not in ("per_action", "unified"):  # posenoise.vo.train.MODEL_KINDS
+            raise ConfigError(f"vo.model must be per_action or unified. Got {self.model!r}")
         # the same rule as posenoise.vo.train.parse_augment (which the trainer applies)
         items = [a.strip().lower() for a in str(self.augment).split(",") if a.strip()]
         bad = [a for a in items if a not in ("swap", "flip")] if items != ["none"] else []

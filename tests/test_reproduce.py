@@ -434,3 +434,34 @@ def test_table2_with_tta_predicts_every_learned_row_with_it_and_reads_its_own_ca
             assert all(line.startswith("[skip]") for line in logs), logs
     assert sum(line.startswith("[redo] vo/emqa") for line in logs) == 1
     assert sum(line.startswith("[skip] vo/challenge2020") for line in logs) == 1
+
+
+def test_vo_model_unified_trains_the_action_embedding_model_in_every_vo_stage(tmp_path, monkeypatch):
+    """``vo.model=unified``: every VO stage of the study trains the one action-embedding model (stage
+    ``unified``) instead of the per-action stages, and its key says so (the per-action sets are redone);
+    an unknown kind is refused by the config, naming the key."""
+    import posenoise.robustness.reproduce as rep
+    from posenoise.config import ConfigError, load_config
+    from posenoise.robustness.stages import StageRunner
+    from posenoise.vo.train import STAGES, model_stages
+
+    calls = {}
+    monkeypatch.setattr(rep, "train_all", lambda settings, d, stages=STAGES, **kw: calls.setdefault(
+        Path(d).name, tuple(stages)) and (Path(d) / "trained.txt").write_text("x"))
+    monkeypatch.setattr(rep, "calibrate_smoother", lambda *a, **k: None)
+    data = rep.StudyData("data/tours_train", "data/tours_test", "oracle", ())
+    for dep in ("data/scenes_train", "data/tours_train"):
+        StageRunner(tmp_path, log=lambda _: None).run(dep, lambda d: (d / "x.txt").write_text("x"), key={})
+    rep._vo_stages(StageRunner(tmp_path, log=lambda _: None), load_config("smoke"), data, progress=False)
+    assert calls and all(st == STAGES for st in calls.values())
+    calls.clear()
+    logs = []
+    rep._vo_stages(StageRunner(tmp_path, log=logs.append), load_config("smoke", overrides=["vo.model=unified"]), data,
+                   progress=False)
+    assert calls and all(st == ("unified",) for st in calls.values()), calls
+    assert all(line.startswith("[redo]") for line in logs if line.startswith(("[skip]", "[redo]"))), logs
+    assert model_stages("per_action") == STAGES and model_stages("unified") == ("unified",)
+    with pytest.raises(ConfigError, match="vo.model"):
+        load_config("smoke", overrides=["vo.model=both"])
+    with pytest.raises(Exception, match="unknown VO model kind 'both'"):
+        model_stages("both")

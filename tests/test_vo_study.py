@@ -24,6 +24,13 @@ def test_row_settings():
     assert row_settings(cfg, rows["pairs4x"], "forward", 0).train_pairs == 4 * cfg.vo.train_pairs_per_action
     both = row_settings(cfg, rows["combined"], "unified", 0)
     assert (both.augment, both.image_hw, both.stage) == ("swap,flip", (64, 64), "unified")
+    # Table 2's rows train what the profile's vo.model says; the ablation's rows keep their own model
+    from posenoise.robustness.vo_study import _stages
+
+    unified = load_config("quick", overrides=["vo.model=unified"])
+    assert _stages(cfg, TABLE2_ROWS[0]) == ("forward", "left", "right", "joint")
+    assert _stages(unified, TABLE2_ROWS[0]) == ("unified",)
+    assert [_stages(unified, r) for r in ABLATION_ROWS] == [_stages(cfg, r) for r in ABLATION_ROWS]
 
 
 @pytest.mark.slow

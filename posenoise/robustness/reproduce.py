@@ -49,7 +49,7 @@ from posenoise.robustness.table2 import calibrate_smoother, table2
 from posenoise.runs import to_jsonable
 from posenoise.vo.predict import load_vo_set
 from posenoise.vo.setups import setup_settings
-from posenoise.vo.train import STAGES, TrainSettings, settings_from_config, train_all
+from posenoise.vo.train import TrainSettings, model_stages, settings_from_config, train_all
 
 __all__ = ["StudyData", "StudyVO", "VO_FRAMES", "reproduce"]
 
@@ -210,7 +210,7 @@ def _vo_stage(runner: StageRunner, cfg: Config, name: str, setup: str, pairs: in
         if given:
             shutil.copytree(given, d, dirs_exist_ok=True, ignore=shutil.ignore_patterns("smoothing", "stage.json"))
         else:
-            train_all(settings, d, force=True, progress=progress)
+            train_all(settings, d, stages=model_stages(cfg.vo.model), force=True, progress=progress)
         if calibrate:
             calibrate_smoother(d, runner.path(tours_train), noise=noise, seed=cfg.seed, hfov_deg=cfg.sim.hfov_deg,
                                sensor_noise=VO_FRAMES, tta=cfg.vo.tta, progress=progress)
@@ -225,7 +225,7 @@ def _vo_stage(runner: StageRunner, cfg: Config, name: str, setup: str, pairs: in
         key["given"] = str(Path(given).resolve())
     else:  # the training houses' path is not part of the key: the dependency on their stage covers them
         key.update(settings={st_: {k: v for k, v in settings(st_).to_dict().items() if k != "scenes_dir"}
-                             for st_ in STAGES})
+                             for st_ in model_stages(cfg.vo.model)})
     deps = (["data/scenes_train"] if own_houses and not given else []) + ([tours_train] if calibrate else [])
     runner.run(name, make, key=key, deps=deps)
     return name

@@ -55,7 +55,8 @@ from posenoise.errors import PosenoiseError
 from posenoise.robustness.stages import StageRunner, read_stage
 from posenoise.vo.evaluate import OPEN3D_ROW, evaluate_vo, mean_std_text
 from posenoise.vo.setups import setup_settings
-from posenoise.vo.train import DATA_FIELDS, STAGES, UNIFIED, TrainSettings, settings_from_config, train_all
+from posenoise.vo.train import (DATA_FIELDS, STAGES, UNIFIED, TrainSettings, model_stages, settings_from_config,
+                                train_all)
 
 __all__ = ["StudyRow", "TABLE2_ROWS", "ABLATION_ROWS", "EVAL_HOUSES", "CROP_STEPS", "row_settings", "run_vo_study"]
 
@@ -75,7 +76,7 @@ class StudyRow:
     actuation_noise: str | None = None
     sensor_noise: str | None = None
     augment: str | None = None  # None: the profile's vo.augment
-    stage: str = "all"  # "all" (the per-action stages) or "unified"
+    stage: str | None = None  # "all" (the per-action stages), "unified", or None: the profile's vo.model
     overrides: dict[str, Any] = field(default_factory=dict)  # TrainSettings fields (image_hw, train_pairs, ...)
     pairs: str | None = None  # a pair-folder stage to read the pairs from
     seeds: int | None = None  # None: the study's seed count
@@ -90,17 +91,17 @@ TABLE2_ROWS = (
     StudyRow("noiseless", "Sanity: re-trained on noiseless pairs", seeds=1),
 )
 ABLATION_ROWS = (
-    StudyRow("base", "base (swap)", actuation_noise="ILQR:1.0", augment="swap", seeds=1),
-    StudyRow("flip", "flip (swap + flip)", actuation_noise="ILQR:1.0", augment="swap,flip", seeds=1),
+    StudyRow("base", "base (swap)", actuation_noise="ILQR:1.0", augment="swap", stage="all", seeds=1),
+    StudyRow("flip", "flip (swap + flip)", actuation_noise="ILQR:1.0", augment="swap,flip", stage="all", seeds=1),
     StudyRow("unified", "action embedding (one model)", actuation_noise="ILQR:1.0", augment="swap", stage=UNIFIED,
              seeds=1),
-    StudyRow("in96", "input 96x96", actuation_noise="ILQR:1.0", augment="swap", overrides={"image_hw": (96, 96)},
-             seeds=1),
-    StudyRow("in128", "input 128x128", actuation_noise="ILQR:1.0", augment="swap",
+    StudyRow("in96", "input 96x96", actuation_noise="ILQR:1.0", augment="swap", stage="all",
+             overrides={"image_hw": (96, 96)}, seeds=1),
+    StudyRow("in128", "input 128x128", actuation_noise="ILQR:1.0", augment="swap", stage="all",
              overrides={"image_hw": (128, 128)}, seeds=1),
     StudyRow("combined", "combined: action embedding + swap + flip", actuation_noise="ILQR:1.0", augment="swap,flip",
              stage=UNIFIED, seeds=1),
-    StudyRow("pairs4x", "4x training pairs (pair folder)", actuation_noise="ILQR:1.0", augment="swap",
+    StudyRow("pairs4x", "4x training pairs (pair folder)", actuation_noise="ILQR:1.0", augment="swap", stage="all",
              pairs="pairs/ilqr1-4x", seeds=1),
 )
 
@@ -117,20 +118,22 @@ def row_settings(cfg: Config, row: StudyRow, stage: str, seed: int, *, pairs_dir
     return settings_from_config(cfg, stage, seed=seed, pairs_dir=pairs_dir, **kw)
 
 
-def _stages(row: StudyRow) -> tuple[str, ...]:
+def _stages(cfg: Config, row: StudyRow) -> tuple[str, ...]:
+    if row.stage is None:
+        return model_stages(cfg.vo.model)
     return (UNIFIED,) if row.stage == UNIFIED else STAGES
 
 
 def _train(cfg: Config, row: StudyRow, seed: int, pairs_dir: str | None, progress: bool, workers: int):
     def fn(d: Path) -> None:
-        train_all(lambda st: row_settings(cfg, row, st, seed, pairs_dir=pairs_dir), d, stages=_stages(row),
+        train_all(lambda st: row_settings(cfg, row, st, seed, pairs_dir=pairs_dir), d, stages=_stages(cfg, row),
                   resume=True, progress=progress, workers=workers if pairs_dir else 0)
     return fn
 
 
 def _key(cfg: Config, row: StudyRow, seed: int, pairs_dir: str | None) -> dict[str, Any]:
     return {"row": row.name, "settings": {st: row_settings(cfg, row, st, seed, pairs_dir=pairs_dir).to_dict()
-                                          for st in _stages(row)}}
+                                          for st in _stages(cfg, row)}}
 
 
 def run_vo_study(out: str | os.PathLike, cfg: Config, *, seeds: int = 3, parts: Sequence[str] = ("table2", "ablation"),

@@ -71,7 +71,7 @@ from posenoise.vo.losses import (gaussian_nll_loss, mirror_pairs, position_consi
                                  rotation_consistency_loss, swap_frames, swap_pairs, swap_targets)
 from posenoise.vo.model import ActionBound, VOModel, check_input_hw
 
-__all__ = ["VOTrainError", "STAGES", "AUGMENTATIONS", "parse_augment", "TrainSettings", "settings_from_config",
+__all__ = ["VOTrainError", "STAGES", "UNIFIED", "MODEL_KINDS", "model_stages", "AUGMENTATIONS", "parse_augment", "TrainSettings", "settings_from_config",
            "training_scenes", "stage_datasets", "train_stage", "train_all", "StageResult"]
 
 STAGES = ("forward", "left", "right", "joint")
@@ -80,6 +80,9 @@ UNIFIED = "unified"
 """The stage of the action-embedding model: one network for every action (:class:`VOModel` with
 ``action_embedding``), trained on all three actions' pairs; beside the per-action models, never with
 them (``load_vo_set`` reads a models directory's per-action models when it has them)."""
+MODEL_KINDS = ("per_action", "unified")
+"""What a models directory holds (``vo.model``): PointNav-VO's per-action models (:data:`STAGES`) or
+the action-embedding model (:data:`UNIFIED`)."""
 ACTION_EMBEDDING_DIM = 16
 HIDDEN_LR_SCALE = 0.1
 """Every stage trains the head's hidden layer (``Linear(2048 (+ E) -> 512)``) at this fraction of
@@ -209,6 +212,13 @@ class TrainSettings:
         d = asdict(self)
         d["image_hw"] = list(self.image_hw)
         return d
+
+
+def model_stages(model: str) -> tuple[str, ...]:
+    """The stages that train a models directory of kind ``model`` (:data:`MODEL_KINDS`)."""
+    if model not in MODEL_KINDS:
+        raise VOTrainError(f"unknown VO model kind {model!r}; expected one of {', '.join(MODEL_KINDS)}", param="model")
+    return (UNIFIED,) if model == UNIFIED else STAGES
 
 
 def settings_from_config(cfg: Config, stage: str, *, spec: str = "emqa", actuation_noise: str | None = None,

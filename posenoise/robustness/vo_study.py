@@ -55,14 +55,13 @@ from posenoise.errors import PosenoiseError
 from posenoise.robustness.stages import StageRunner, read_stage
 from posenoise.vo.evaluate import OPEN3D_ROW, evaluate_vo, mean_std_text
 from posenoise.vo.setups import setup_settings
-from posenoise.vo.train import (DATA_FIELDS, STAGES, UNIFIED, TrainSettings, model_stages, settings_from_config,
-                                train_all)
+from posenoise.vo.train import DATA_FIELDS, UNIFIED, TrainSettings, model_stages, settings_from_config, train_all
 
 __all__ = ["StudyRow", "TABLE2_ROWS", "ABLATION_ROWS", "EVAL_HOUSES", "CROP_STEPS", "row_settings", "run_vo_study"]
 
 EVAL_HOUSES = 10  # the evaluation houses: scenes make --count 10 --seed 0 (the VO table's since it began)
 CROP_STEPS = 233  # SMNet's tours: 233 poses on average
-ABLATION_OPEN3D_SIZES = ((96, 96), (128, 128), (256, 256))  # Open3D beside the input-size rows: the geometric ceiling
+ABLATION_OPEN3D_SIZES = ((96, 96), (128, 128), (256, 256))  # Open3D beside the input-size rows
 EVAL_STAGES = ("eval/table2_gt", "eval/table2_ilqr1", "eval/table2_gt_clean", "eval/ablation")
 
 
@@ -76,7 +75,7 @@ class StudyRow:
     actuation_noise: str | None = None
     sensor_noise: str | None = None
     augment: str | None = None  # None: the profile's vo.augment
-    stage: str | None = None  # "all" (the per-action stages), "unified", or None: the profile's vo.model
+    model: str | None = None  # per_action or unified (vo.train.MODEL_KINDS); None: the profile's vo.model
     overrides: dict[str, Any] = field(default_factory=dict)  # TrainSettings fields (image_hw, train_pairs, ...)
     pairs: str | None = None  # a pair-folder stage to read the pairs from
     seeds: int | None = None  # None: the study's seed count
@@ -91,17 +90,17 @@ TABLE2_ROWS = (
     StudyRow("noiseless", "Sanity: re-trained on noiseless pairs", seeds=1),
 )
 ABLATION_ROWS = (
-    StudyRow("base", "base (swap)", actuation_noise="ILQR:1.0", augment="swap", stage="all", seeds=1),
-    StudyRow("flip", "flip (swap + flip)", actuation_noise="ILQR:1.0", augment="swap,flip", stage="all", seeds=1),
-    StudyRow("unified", "action embedding (one model)", actuation_noise="ILQR:1.0", augment="swap", stage=UNIFIED,
+    StudyRow("base", "base (swap)", actuation_noise="ILQR:1.0", augment="swap", model="per_action", seeds=1),
+    StudyRow("flip", "flip (swap + flip)", actuation_noise="ILQR:1.0", augment="swap,flip", model="per_action", seeds=1),
+    StudyRow("unified", "action embedding (one model)", actuation_noise="ILQR:1.0", augment="swap", model=UNIFIED,
              seeds=1),
-    StudyRow("in96", "input 96x96", actuation_noise="ILQR:1.0", augment="swap", stage="all",
+    StudyRow("in96", "input 96x96", actuation_noise="ILQR:1.0", augment="swap", model="per_action",
              overrides={"image_hw": (96, 96)}, seeds=1),
-    StudyRow("in128", "input 128x128", actuation_noise="ILQR:1.0", augment="swap", stage="all",
+    StudyRow("in128", "input 128x128", actuation_noise="ILQR:1.0", augment="swap", model="per_action",
              overrides={"image_hw": (128, 128)}, seeds=1),
     StudyRow("combined", "combined: action embedding + swap + flip", actuation_noise="ILQR:1.0", augment="swap,flip",
-             stage=UNIFIED, seeds=1),
-    StudyRow("pairs4x", "4x training pairs (pair folder)", actuation_noise="ILQR:1.0", augment="swap", stage="all",
+             model=UNIFIED, seeds=1),
+    StudyRow("pairs4x", "4x training pairs (pair folder)", actuation_noise="ILQR:1.0", augment="swap", model="per_action",
              pairs="pairs/ilqr1-4x", seeds=1),
 )
 
@@ -119,9 +118,7 @@ def row_settings(cfg: Config, row: StudyRow, stage: str, seed: int, *, pairs_dir
 
 
 def _stages(cfg: Config, row: StudyRow) -> tuple[str, ...]:
-    if row.stage is None:
-        return model_stages(cfg.vo.model)
-    return (UNIFIED,) if row.stage == UNIFIED else STAGES
+    return model_stages(row.model or cfg.vo.model)
 
 
 def _train(cfg: Config, row: StudyRow, seed: int, pairs_dir: str | None, progress: bool, workers: int):

@@ -17,8 +17,8 @@ reckoning and Open3D keep the clean frames). Estimators, all started from the fi
     Open3D RGB-D odometry     ``compute_rgbd_odometry`` between consecutive frames (at the
                               re-trained models' input size), projected to SE(2)
     Open3D RGB-D odometry, WxH   the same on clean frames rendered at W x H, one row per
-                              ``open3d_sizes`` entry: what a geometric method measures at each
-                              resolution, the ceiling a learned VO's input size sets
+                              ``open3d_sizes`` entry: what a geometric method measures from
+                              frames of each resolution
 
 Metrics per estimator (``results.json`` rows): ``rmse_x``, ``rmse_z`` (m) and ``rmse_heading``
 (rad), EMQA protocol (:func:`posenoise.metrics.emqa_rmse`: per-tour RMSE over every pose, then the
@@ -87,15 +87,13 @@ def trajectory_metrics(truths: Sequence[np.ndarray], estimates: Sequence[np.ndar
         d = between(e[:-1], e[1:]) - between(g[:-1], g[1:])
         step_t.append(np.linalg.norm(d[:, :2], axis=1))
         step_r.append(np.abs(wrap_angle(d[:, 2])))
+    t_all, r_all = np.concatenate(step_t), np.concatenate(step_r)
     out = {"rmse_x": r.x_m, "rmse_z": r.z_m, "rmse_heading": r.heading_rad, "ate_m": float(np.mean(ate)),
            "drift_pct": float(np.nanmean(drift)) if np.isfinite(drift).any() else None,
-           "step_trans_mae_m": float(np.mean(np.concatenate(step_t))),
-           "step_rot_mae_rad": float(np.mean(np.concatenate(step_r))),
-           "step_trans_median_m": float(np.median(np.concatenate(step_t))),
-           "step_rot_median_rad": float(np.median(np.concatenate(step_r)))}
+           "step_trans_mae_m": float(np.mean(t_all)), "step_rot_mae_rad": float(np.mean(r_all)),
+           "step_trans_median_m": float(np.median(t_all)), "step_rot_median_rad": float(np.median(r_all))}
     if actions is not None:
         acts = np.concatenate([np.asarray(a, dtype=np.int64).reshape(-1) for a in actions])
-        t_all, r_all = np.concatenate(step_t), np.concatenate(step_r)
         if acts.shape != t_all.shape:
             raise VOTrainError(f"actions give {acts.size} steps, the trajectories {t_all.size}")
         for name, aid in STEP_ACTIONS.items():

@@ -57,8 +57,13 @@ demo: $(STAMP)
 VO_OUT ?= runs/vo
 VO_SEEDS ?= 3
 VO_PART ?= all
+# The study keeps its record in git (results/vo: the finished stages without their weights and pair
+# shards, and the summary), so it goes on from where the last machine left it; VO_RECORD= (empty)
+# runs without it.
+VO_RECORD ?= results/vo
 vo-table: $(STAMP)
-	$(VENV)/bin/posenoise vo study --profile quick --seeds $(VO_SEEDS) --part $(VO_PART) --out $(VO_OUT) --quiet
+	$(VENV)/bin/posenoise vo study --profile quick --seeds $(VO_SEEDS) --part $(VO_PART) --out $(VO_OUT) \
+		$(if $(VO_RECORD),--record $(VO_RECORD)) --quiet
 
 # The README's EMQA Table 1 (quick profile, short tours, GT poses, about 80 minutes on 2 cores): the
 # learned egocentric encoder; 10 training houses and 4 held-out houses (seeds no other house set

@@ -110,8 +110,11 @@ class VOConfig:
     houses: int = 20  # generated training houses (train and val split by house, 80/20)
     augment: str = "swap"  # training augmentations: swap (PointNav-VO), flip (Partsey et al.), swap,flip, none
     hidden_lr_scale: float = 0.1  # the head's hidden layer at lr * this (1: PointNav-VO's single rate; vo.train.HIDDEN_LR_SCALE: why)
-    tta: bool = False  # studies predict with test-time augmentation (vo.predict.tta_delta): Table 2, calibration, vo:
-    model: str = "per_action"  # what the studies train: per_action (PointNav-VO's 3 models) or unified (one, action as input)
+    # what the studies train and how they predict, chosen by the VO study's ablation (docs/vo.md): the
+    # action-embedding model (unified; per_action: PointNav-VO's forward / left / right models) with
+    # test-time augmentation (vo.predict.tta_delta) in Table 2, the calibration and the vo: sources
+    tta: bool = True
+    model: str = "unified"
 
     def __post_init__(self) -> None:
         _positive(self, "image_width", "image_height", "train_pairs_per_action", "val_pairs_per_action",

@@ -35,7 +35,7 @@ def test_reproduce_smoke_killed_resumed_and_damaged(tmp_path):
     # 1. killed (SIGKILL) at the end of the VO stage, before its stage.json
     killed = _reproduce(out, {FAULT_ENV: "vo/emqa"})
     assert killed.returncode == -9, killed.stderr[-2000:]
-    assert (out / "vo/emqa/forward/model.pt").exists() and not (out / "vo/emqa" / STAGE_FILE).exists()
+    assert (out / "vo/emqa/unified/model.pt").exists() and not (out / "vo/emqa" / STAGE_FILE).exists()
     before = _stage_files(out)
     assert set(before) == {"data/scenes_train", "data/tours_train", "data/scenes_test", "data/tours_test", "ego"}
     # 2. started again: the finished stages are kept, the killed one is redone, the rest run
@@ -416,7 +416,8 @@ def test_table2_with_tta_predicts_every_learned_row_with_it_and_reads_its_own_ca
     assert cfg_t["joint_calibration"] == tta_cal["file"]
     assert load_vo_set(a, tta=True).tta and not load_vo_set(a).tta
 
-    # the stage keys: vo.tta=false (the default) keeps the keys of before; true redoes the calibrated set only
+    # the stage keys: vo.tta=false keeps the keys of a study run before the key existed (a second run
+    # skips everything); true (the default) redoes the calibrated set only
     trained = []
     monkeypatch.setattr(rep, "train_all", lambda settings, d, **kw: trained.append(Path(d).name) or
                         (Path(d) / "trained.txt").write_text("x"))
@@ -425,19 +426,19 @@ def test_table2_with_tta_predicts_every_learned_row_with_it_and_reads_its_own_ca
     root = tmp_path / "study"
     for dep in ("data/scenes_train", "data/tours_train"):
         StageRunner(root, log=lambda _: None).run(dep, lambda d: (d / "x.txt").write_text("x"), key={})
-    for overrides in (["study.vo_sanity=false"], ["study.vo_sanity=false", "vo.tta=false"],
-                      ["study.vo_sanity=false", "vo.tta=true"]):
+    for k, overrides in enumerate((["study.vo_sanity=false", "vo.tta=false"], ["study.vo_sanity=false", "vo.tta=false"],
+                                   ["study.vo_sanity=false"])):
         logs = []
         rep._vo_stages(StageRunner(root, log=logs.append), load_config("smoke", overrides=overrides), data,
                        progress=False)
-        if overrides[-1] == "vo.tta=false":
+        if k == 1:
             assert all(line.startswith("[skip]") for line in logs), logs
     assert sum(line.startswith("[redo] vo/emqa") for line in logs) == 1
     assert sum(line.startswith("[skip] vo/challenge2020") for line in logs) == 1
 
 
 def test_vo_model_unified_trains_the_action_embedding_model_in_every_vo_stage(tmp_path, monkeypatch):
-    """``vo.model=unified``: every VO stage of the study trains the one action-embedding model (stage
+    """``vo.model=unified`` (the default): every VO stage of the study trains the one action-embedding model (stage
     ``unified``) instead of the per-action stages, and its key says so (the per-action sets are redone);
     an unknown kind is refused by the config, naming the key."""
     import posenoise.robustness.reproduce as rep
@@ -452,12 +453,12 @@ def test_vo_model_unified_trains_the_action_embedding_model_in_every_vo_stage(tm
     data = rep.StudyData("data/tours_train", "data/tours_test", "oracle", ())
     for dep in ("data/scenes_train", "data/tours_train"):
         StageRunner(tmp_path, log=lambda _: None).run(dep, lambda d: (d / "x.txt").write_text("x"), key={})
-    rep._vo_stages(StageRunner(tmp_path, log=lambda _: None), load_config("smoke"), data, progress=False)
+    rep._vo_stages(StageRunner(tmp_path, log=lambda _: None), load_config("smoke", overrides=["vo.model=per_action"]),
+                   data, progress=False)
     assert calls and all(st == STAGES for st in calls.values())
     calls.clear()
     logs = []
-    rep._vo_stages(StageRunner(tmp_path, log=logs.append), load_config("smoke", overrides=["vo.model=unified"]), data,
-                   progress=False)
+    rep._vo_stages(StageRunner(tmp_path, log=logs.append), load_config("smoke"), data, progress=False)  # the default
     assert calls and all(st == ("unified",) for st in calls.values()), calls
     assert all(line.startswith("[redo]") for line in logs if line.startswith(("[skip]", "[redo]"))), logs
     assert model_stages("per_action") == STAGES and model_stages("unified") == ("unified",)

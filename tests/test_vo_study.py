@@ -27,17 +27,18 @@ def test_row_settings():
     # Table 2's rows train what the profile's vo.model says; the ablation's rows keep their own model
     from posenoise.robustness.vo_study import _stages
 
-    unified = load_config("quick", overrides=["vo.model=unified"])
-    assert _stages(cfg, TABLE2_ROWS[0]) == ("forward", "left", "right", "joint")
-    assert _stages(unified, TABLE2_ROWS[0]) == ("unified",)
-    assert [_stages(unified, r) for r in ABLATION_ROWS] == [_stages(cfg, r) for r in ABLATION_ROWS]
+    per_action = load_config("quick", overrides=["vo.model=per_action"])
+    assert _stages(per_action, TABLE2_ROWS[0]) == ("forward", "left", "right", "joint")
+    assert _stages(cfg, TABLE2_ROWS[0]) == ("unified",)  # the default
+    assert [_stages(per_action, r) for r in ABLATION_ROWS] == [_stages(cfg, r) for r in ABLATION_ROWS]
 
 
 @pytest.mark.slow
 def test_study_at_smoke_size_runs_and_resumes(tmp_path):
+    run = tmp_path / "run"
     cfg = load_config("smoke", overrides=["vo.train_pairs_per_action=8", "vo.val_pairs_per_action=4"])
     logs: list[str] = []
-    s = run_vo_study(tmp_path, cfg, seeds=2, parts=("table2",), eval_houses=1, max_steps=60, crop_steps=45,
+    s = run_vo_study(run, cfg, seeds=2, parts=("table2",), eval_houses=1, max_steps=60, crop_steps=45,
                      log=logs.append)
     gt = {r["method"]: r for r in s["evals"]["eval/table2_gt"]}
     assert gt["Egomotion (re-trained)"]["seeds"] == 2 and len(gt["Egomotion (re-trained)"]["per_seed"]) == 2
@@ -45,7 +46,7 @@ def test_study_at_smoke_size_runs_and_resumes(tmp_path):
     assert gt["Sanity: re-trained on noiseless pairs"]["seeds"] == 1
     assert gt["Egomotion (re-trained) + TTA"]["seeds"] == 2  # every Table 2 row also with test-time augmentation
     assert [q["seed"] for q in s["ratios"]["eval/table2_gt"]] == [0, 1, 0, 1]
-    md = (tmp_path / "summary.md").read_text()
+    md = (run / "summary.md").read_text()
     assert "first 45 steps" in md and "+-" in md
     driven = {r["method"]: r for r in s["evals"]["eval/table2_ilqr1"]}
     dr = driven["Dead reckoning"]
@@ -55,10 +56,20 @@ def test_study_at_smoke_size_runs_and_resumes(tmp_path):
                                                          for p in driven["Egomotion (re-trained)"]["per_seed"]]
     assert "error / dead reckoning's error" in md
     logs.clear()
-    run_vo_study(tmp_path, cfg, seeds=2, parts=("table2",), eval_houses=1, max_steps=60, crop_steps=45,
+    run_vo_study(run, cfg, seeds=2, parts=("table2",), eval_houses=1, max_steps=60, crop_steps=45,
                  log=logs.append)
     assert logs and all(line.startswith("[skip]") for line in logs), logs
-    assert json.loads((tmp_path / "summary.json").read_text())["evals"].keys() == s["evals"].keys()
+    assert json.loads((run / "summary.json").read_text())["evals"].keys() == s["evals"].keys()
+    # its record (no weights) in a fresh directory: nothing runs, the same summary
+    from posenoise.robustness.stages import export_record
+
+    export_record(run, tmp_path / "record")
+    assert not list((tmp_path / "record").rglob("*.pt"))
+    logs.clear()
+    again = run_vo_study(tmp_path / "fresh", cfg, seeds=2, parts=("table2",), eval_houses=1, max_steps=60, crop_steps=45,
+                         record=tmp_path / "record", log=logs.append)
+    assert len(logs) == 1 and "brought into" in logs[0], logs
+    assert again == s
 
 
 def test_ablation_table_gives_each_option_against_the_base_row():
@@ -83,3 +94,64 @@ def test_ablation_table_gives_each_option_against_the_base_row():
     # the baselines last, dead reckoning first, then each Open3D row (not options: no change column)
     assert lines[6] == "| Dead reckoning | 6.4 | 4 | 3.2 | 2 | 2 |"
     assert lines[7] == "| Open3D RGB-D odometry, 256x256 | 1 | 0.5 | 0.5 | 0.25 | 0.25 |"
+
+
+def test_record_settles_finished_stages_and_rebuilds_weights_a_stage_needs(tmp_path):
+    """The study's record (weights and pair shards left out): a fresh run directory with the record
+    runs nothing; an evaluation missing from it rebuilds the weights it reads, beside the record,
+    and keeps the record when the bytes match; a rebuild with other bytes redoes its readers."""
+    from posenoise.robustness.stages import StageRunner, export_record, import_record
+    from posenoise.robustness.vo_study import _execute, _Stage
+
+    calls: list[str] = []
+    salt = {"model": b"w"}
+
+    def model(d):
+        calls.append("model")
+        (d / "model.pt").write_bytes(salt["model"] * 64)
+        (d / "pairs").mkdir()
+        (d / "pairs" / "shard-00000.h5").write_bytes(b"pairs")
+        (d / "results.json").write_text('{"val": 1}')
+
+    def evaluate(d):
+        calls.append("eval")
+        (d / "results.json").write_text(str(len((runner.path("models/a") / "model.pt").read_bytes())
+                                            + sum(salt["model"])))
+
+    stages = [_Stage("models/a", model, {"k": 1}, resumable=True), _Stage("eval/a", evaluate, {"e": 1}, ("models/a",))]
+    runner = StageRunner(tmp_path / "run1", log=lambda line: None)
+    _execute(runner, stages, True, lambda line: None, lambda: None)
+    assert calls == ["model", "eval"]
+    export_record(runner.root, tmp_path / "record")
+    kept = sorted(p.relative_to(tmp_path / "record").as_posix() for p in (tmp_path / "record").rglob("*") if p.is_file())
+    assert kept == ["eval/a/results.json", "eval/a/stage.json", "models/a/results.json", "models/a/stage.json"]
+
+    calls.clear()
+    import_record(tmp_path / "record", tmp_path / "run2")
+    logs: list[str] = []
+    runner = StageRunner(tmp_path / "run2", log=logs.append)
+    _execute(runner, stages, True, logs.append, lambda: None)
+    assert calls == [] and logs == []  # settled: nothing runs, the missing weights are not needed
+
+    import shutil
+
+    shutil.rmtree(tmp_path / "run2" / "eval")  # the evaluation must run: the model's weights come back first
+    _execute(runner, stages, True, logs.append, lambda: None)
+    assert calls == ["model", "eval"]
+    assert any("[restore] models/a" in line for line in logs) and any("identical to the record" in line for line in logs)
+    assert (tmp_path / "run2" / "eval" / "a" / "results.json").read_text() == (tmp_path / "run1" / "eval" / "a" / "results.json").read_text()
+
+    calls.clear()
+    logs.clear()
+    salt["model"] = b"v"  # a rebuild with other bytes: the record is replaced and its reader redone
+    import_record(tmp_path / "record", tmp_path / "run3")
+    shutil.rmtree(tmp_path / "run3" / "eval")
+    runner = StageRunner(tmp_path / "run3", log=logs.append)
+    _execute(runner, stages, True, logs.append, lambda: None)
+    assert calls == ["model", "eval"]
+    assert any("differ from the record" in line for line in logs)
+    assert (tmp_path / "run3" / "eval" / "a" / "results.json").read_text() != (tmp_path / "run1" / "eval" / "a" / "results.json").read_text()
+    # without a record every stage is run or skipped as before
+    calls.clear()
+    _execute(StageRunner(tmp_path / "run1", log=lambda line: None), stages, False, lambda line: None, lambda: None)
+    assert calls == []

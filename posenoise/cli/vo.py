@@ -115,6 +115,10 @@ def _add_eval_parsers(vo_sub) -> None:
                           help="DataLoader workers of the pair-folder ablation row (default 0)")
     add_profile_args(p_vstudy)
     p_vstudy.add_argument("--out", required=True, metavar="DIR", help="the study's directory (resumes what is there)")
+    p_vstudy.add_argument("--record", metavar="DIR", default=None,
+                          help="keep the study's record in DIR (its finished stages without weights and pair shards, "
+                               "and the summary; e.g. a folder in git): brought into --out first, copied back after "
+                               "every stage")
     p_vstudy.add_argument("--quiet", action="store_true", help="no progress bars")
 
     p_vbench = vo_sub.add_parser("bench", help="training-loop samples/s (data included) vs the model's own rate")
@@ -245,7 +249,7 @@ def run(args: argparse.Namespace) -> int:
 
         parts = ("table2", "ablation") if args.part == "all" else (args.part,)
         run_vo_study(args.out, load_profile(args), seeds=args.seeds, parts=parts, workers=args.workers,
-                     progress=not args.quiet)
+                     record=args.record, progress=not args.quiet)
         print(f"summary in {args.out}/summary.md and summary.json")
         return 0
     if args.vo_command == "bench":

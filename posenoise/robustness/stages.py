@@ -13,8 +13,9 @@ A stage's key is its own parameters, the package version, and the digests of the
 does not. Code changes between releases are not tracked (only the version).
 
 A study can outlive the machine it runs on. Its **record** is every complete stage without its
-weights (files ending in ``.pt``: models and training checkpoints, which are large and are not kept
-in git) and the files outside the stages (reports, summaries): :func:`export_record` copies it out,
+weights (:data:`WEIGHTS_SUFFIXES`: models and training checkpoints, ``*.pt``, and the shards of a
+stored pair folder, ``*.h5``; large, rebuilt from their stage's key, never kept in git) and the
+files outside the stages (reports, summaries): :func:`export_record` copies it out,
 :func:`import_record` brings it into a fresh run directory, and :meth:`StageRunner.check` with
 ``record=True`` accepts a stage whose weights are gone. A stage whose weights are needed again is
 rebuilt beside its record (``[restore]``): when the rebuilt weights are the recorded bytes (the same
@@ -40,7 +41,7 @@ from posenoise.datasets.jobs import make_scenes, make_tours
 from posenoise.errors import PosenoiseError
 from posenoise.runs import to_jsonable
 
-__all__ = ["StageError", "StageRunner", "STAGE_FILE", "STARTED_FILE", "FAULT_ENV", "WEIGHTS_SUFFIX", "export_record",
+__all__ = ["StageError", "StageRunner", "STAGE_FILE", "STARTED_FILE", "FAULT_ENV", "WEIGHTS_SUFFIXES", "export_record",
            "import_record", "house_stages", "read_stage"]
 
 STAGE_FILE = "stage.json"
@@ -48,7 +49,7 @@ STARTED_FILE = "stage.started.json"  # a stage's key, written when it starts (a 
 STAGE_VERSION = 1
 FAULT_ENV = "POSENOISE_FAULT_AFTER"  # a stage name: SIGKILL the process after its work, before stage.json
 _SKIP_DIRS = ("frames",)  # render caches: not outputs
-WEIGHTS_SUFFIX = ".pt"  # models and checkpoints: a stage's weights, left out of its record
+WEIGHTS_SUFFIXES = (".pt", ".h5")  # models and checkpoints, pair-folder shards: left out of a record
 
 
 def read_stage(directory: str | os.PathLike) -> dict | None:
@@ -141,7 +142,7 @@ class StageRunner:
 
     def check(self, name: str, key_hash: str, *, record: bool = False) -> str | None:
         """None if stage ``name`` is complete under ``key_hash``; else why not. With ``record``, a
-        missing weights file (``*.pt``) does not count: the stage's record is complete."""
+        missing weights file (:data:`WEIGHTS_SUFFIXES`) does not count: the stage's record is complete."""
         d = self.path(name)
         if not d.exists():
             return "not run yet"
@@ -156,7 +157,7 @@ class StageRunner:
         for rel, (size, sha) in files.items():
             p = d / rel
             if not p.is_file():
-                if record and rel.endswith(WEIGHTS_SUFFIX):
+                if record and rel.endswith(WEIGHTS_SUFFIXES):
                     continue
                 return f"{rel} is missing"
             if p.stat().st_size != size:
@@ -224,10 +225,11 @@ class StageRunner:
         if not files:
             raise StageError(f"stage {name!r} wrote no files into {work}")
         if record is not None:
-            weights = {rel: v for rel, v in record["files"].items() if rel.endswith(WEIGHTS_SUFFIX)}
+            weights = {rel: v for rel, v in record["files"].items() if rel.endswith(WEIGHTS_SUFFIXES)}
             if all(files.get(rel) == list(v) for rel, v in weights.items()):
                 # the same bytes: the stage is the recorded one again (its record, with its times, stays)
-                for rel in weights:
+                for rel in weights:  # a subfolder (a pair folder's action) may hold only weights
+                    (d / rel).parent.mkdir(parents=True, exist_ok=True)
                     os.replace(work / rel, d / rel)
                 shutil.rmtree(work)
                 self.log(f"[done] {name}: weights rebuilt in {seconds:.1f} s, identical to the record")
@@ -263,10 +265,10 @@ def _record_files(root: Path) -> list[Path]:
     for d, doc in stages.items():
         if doc is not None and isinstance(doc.get("files"), dict):
             out += [d / STAGE_FILE] + [d / rel for rel in doc["files"]
-                                       if not rel.endswith(WEIGHTS_SUFFIX) and (d / rel).is_file()]
+                                       if not rel.endswith(WEIGHTS_SUFFIXES) and (d / rel).is_file()]
     for p in root.rglob("*"):
         rel = p.relative_to(root)
-        if (p.is_file() and not p.name.endswith(WEIGHTS_SUFFIX) and not any(x.startswith(".") for x in rel.parts)
+        if (p.is_file() and not p.name.endswith(WEIGHTS_SUFFIXES) and not any(x.startswith(".") for x in rel.parts)
                 and not set(rel.parts[:-1]) & {*_SKIP_DIRS, "cache"}
                 and not any(parent in stages for parent in p.parents)):
             out.append(p)

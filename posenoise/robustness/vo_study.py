@@ -5,7 +5,8 @@ Resumable stages (:class:`posenoise.robustness.stages.StageRunner`) under one ou
     data/scenes, data/tours        the evaluation houses (``scenes make --count 10 --seed 0``: houses the
                                    training never sees) and their full guided tours
     models/<row>/s<k>              one models directory per trained row and seed (``vo train --action
-                                   all``, or ``unified``; a killed training continues from its checkpoint)
+                                   unified``, the profile's ``vo.model``, or ``all``; a killed training
+                                   continues from its checkpoint)
     pairs/ilqr1-4x                 the pair folders of the ``pairs4x`` ablation row (rendered once)
     eval/table2_gt, eval/table2_ilqr1     ``vo eval --tta`` of the Table 2 rows on the GT tours and on the
                                    same tours driven open loop with LoCoBot ILQR 1x noise, full length and
@@ -33,6 +34,7 @@ the VO table before this study, so each option is measured against the same base
 (PointNav-VO's recipe: swap augmentation), ``flip`` (swap and flip), ``unified`` (the action-embedding
 model), ``in96`` / ``in128`` (input size), ``combined`` (the recipe options that won on their own at
 64 px: the action-embedding model trained with swap and flip; its ``+ TTA`` row adds the third),
+``unified96`` (the two that won most on their own: the action-embedding model at input 96),
 ``pairs4x`` (four times the training pairs, from a pair folder), and test-time augmentation as the
 ``+ TTA`` row of each. Beside them, Open3D's RGB-D odometry
 on clean frames at 64 (the base row's input), 96, 128 and 256 px a side (:data:`ABLATION_OPEN3D_SIZES`):
@@ -52,7 +54,7 @@ from posenoise._io import atomic_write_text
 from posenoise.config import Config
 from posenoise.datasets.jobs import make_scenes, make_tours
 from posenoise.errors import PosenoiseError
-from posenoise.robustness.stages import StageRunner, read_stage
+from posenoise.robustness.stages import StageRunner, export_record, import_record, read_stage
 from posenoise.vo.evaluate import OPEN3D_ROW, evaluate_vo, mean_std_text
 from posenoise.vo.setups import setup_settings
 from posenoise.vo.train import DATA_FIELDS, UNIFIED, TrainSettings, model_stages, settings_from_config, train_all
@@ -100,6 +102,8 @@ ABLATION_ROWS = (
              overrides={"image_hw": (128, 128)}, seeds=1),
     StudyRow("combined", "combined: action embedding + swap + flip", actuation_noise="ILQR:1.0", augment="swap,flip",
              model=UNIFIED, seeds=1),
+    StudyRow("unified96", "action embedding + input 96x96", actuation_noise="ILQR:1.0", augment="swap", model=UNIFIED,
+             overrides={"image_hw": (96, 96)}, seeds=1),
     StudyRow("pairs4x", "4x training pairs (pair folder)", actuation_noise="ILQR:1.0", augment="swap", model="per_action",
              pairs="pairs/ilqr1-4x", seeds=1),
 )
@@ -133,80 +137,146 @@ def _key(cfg: Config, row: StudyRow, seed: int, pairs_dir: str | None) -> dict[s
                                           for st in _stages(cfg, row)}}
 
 
+@dataclass(frozen=True)
+class _Stage:
+    """One stage of the study: what :meth:`StageRunner.run` takes."""
+
+    name: str
+    fn: Callable[[Path], Any]
+    key: Any
+    deps: tuple[str, ...] = ()
+    resumable: bool = False
+
+
 def run_vo_study(out: str | os.PathLike, cfg: Config, *, seeds: int = 3, parts: Sequence[str] = ("table2", "ablation"),
                  workers: int = 0, eval_houses: int = EVAL_HOUSES, max_steps: int | None = None,
-                 crop_steps: int = CROP_STEPS, progress: bool = False,
+                 crop_steps: int = CROP_STEPS, record: str | os.PathLike | None = None, progress: bool = False,
                  log: Callable[[str], None] = print) -> dict[str, Any]:
     """Run (or resume) the study of the module docstring into ``out``; returns ``summary.json``'s content.
 
     ``eval_houses``, ``max_steps`` (tours cut to their first steps) and ``crop_steps`` size the
-    evaluation (the tests shrink it); ``workers``: DataLoader workers of the pair-folder row."""
-    from posenoise.noise.actuation import LoCoBotNoise
-    from posenoise.vo.pairs import write_pairs
+    evaluation (the tests shrink it); ``workers``: DataLoader workers of the pair-folder row.
 
+    With ``record`` (a directory, e.g. ``results/vo`` in git), the study outlives its machine, as
+    Fig. 8's does: the record there is brought into ``out`` first, and ``out``'s record (every
+    finished stage without its weights and pair shards, and the summary:
+    :func:`~posenoise.robustness.stages.export_record`) is copied back after every stage. A stage
+    whose record is complete is not run again unless a stage still to run needs its weights; then
+    it is rebuilt beside its record (``[restore]``), and what was built on it stays valid when the
+    rebuilt bytes are the recorded ones."""
     if isinstance(seeds, bool) or not isinstance(seeds, int) or seeds < 1:
         raise PosenoiseError(f"seeds must be a positive integer. Got {seeds!r}", param="seeds")
     bad = [p for p in parts if p not in ("table2", "ablation")]
     if bad or not parts:
         raise PosenoiseError(f"parts are table2 and/or ablation. Got {list(parts)}", param="parts")
+    got = [] if record is None else import_record(record, out)
     runner = StageRunner(Path(out), log=log)
-    runner.run("data/scenes", lambda d: make_scenes(eval_houses, 0, d, force=True, progress=progress),
-               key={"count": eval_houses, "seed": 0})
-    runner.run("data/tours", lambda d: make_tours(runner.path("data/scenes"), d, spec="emqa", seed=0, short_count=0,
-                                                  force=True, progress=progress), deps=["data/scenes"],
-               key={"spec": "emqa", "seed": 0, "short_count": 0})
+    if got:
+        log(f"[vo study] {len(got)} files of the record {record} brought into {runner.root}")
+    keep = (lambda: export_record(runner.root, record)) if record is not None else (lambda: None)
+    stages = _study_stages(runner, cfg, seeds, parts, workers, eval_houses, max_steps, crop_steps, progress)
+    _execute(runner, stages, record is not None, log, keep)
+    evals = {}
+    for name in EVAL_STAGES:  # this run's evaluations and the finished ones of earlier runs (another part)
+        if read_stage(runner.path(name)) is not None:
+            evals[name] = str(runner.path(name))
+    summary = summarize(evals)
+    atomic_write_text(Path(out) / "summary.json", json.dumps(summary, indent=1) + "\n")
+    atomic_write_text(Path(out) / "summary.md", summary_markdown(summary))
+    keep()
+    return summary
+
+
+def _study_stages(runner: StageRunner, cfg: Config, seeds: int, parts: Sequence[str], workers: int, eval_houses: int,
+                  max_steps: int | None, crop_steps: int, progress: bool) -> list[_Stage]:
+    """The study's stages of ``parts``, each after the stages it reads."""
+    from posenoise.noise.actuation import LoCoBotNoise
+    from posenoise.vo.pairs import write_pairs
+
+    out = [_Stage("data/scenes", lambda d: make_scenes(eval_houses, 0, d, force=True, progress=progress),
+                  {"count": eval_houses, "seed": 0}),
+           _Stage("data/tours", lambda d: make_tours(runner.path("data/scenes"), d, spec="emqa", seed=0, short_count=0,
+                                                     force=True, progress=progress),
+                  {"spec": "emqa", "seed": 0, "short_count": 0}, ("data/scenes",))]
     rows = (TABLE2_ROWS if "table2" in parts else ()) + (ABLATION_ROWS if "ablation" in parts else ())
     trained: dict[str, list[str]] = {}
     for row in rows:
-        pairs_dir = None
-        deps: list[str] = []
+        pairs_dir, deps = None, ()
         if row.pairs is not None:
             s = row_settings(cfg, row, "forward", 0)
-            runner.run(row.pairs, lambda d, s=s: write_pairs(cfg, s, d, actions=["forward", "left", "right"],
-                                                             progress=progress),
-                       key={f: getattr(s, f) for f in DATA_FIELDS})  # what the pairs depend on, nothing more
-            pairs_dir, deps = str(runner.path(row.pairs).resolve()), [row.pairs]
-        names = []
-        for seed in range(row.seeds or seeds):
-            name = f"models/{row.name}/s{seed}"
-            runner.run(name, _train(cfg, row, seed, pairs_dir, progress, workers), key=_key(cfg, row, seed, pairs_dir),
-                       deps=deps, resumable=True)
-            names.append(name)
-        trained[row.name] = names
+            out.append(_Stage(row.pairs, lambda d, s=s: write_pairs(cfg, s, d, actions=["forward", "left", "right"],
+                                                                    progress=progress),
+                              {f: getattr(s, f) for f in DATA_FIELDS}))  # what the pairs depend on, nothing more
+            pairs_dir, deps = str(runner.path(row.pairs).resolve()), (row.pairs,)
+        trained[row.name] = [f"models/{row.name}/s{seed}" for seed in range(row.seeds or seeds)]
+        out += [_Stage(name, _train(cfg, row, seed, pairs_dir, progress, workers), _key(cfg, row, seed, pairs_dir),
+                       deps, resumable=True) for seed, name in enumerate(trained[row.name])]
     paths = {k: [str(runner.path(n)) for n in v] for k, v in trained.items()}
     tours = str(runner.path("data/tours"))
-    evals: dict[str, str] = {}
+    label = {r.name: r.label for r in TABLE2_ROWS + ABLATION_ROWS}
 
     def evaluate(name: str, main_row: str, pretrained: str | None, compare: Sequence[str], noise: str | None,
                  tta: bool, main_label: str = "Egomotion (re-trained)", frames: str | None = "trained",
-                 open3d_sizes: Sequence[tuple[int, int]] = ()) -> None:
-        deps = ["data/tours"] + [n for r in (main_row, pretrained, *compare) if r for n in trained[r]]
-        label = {r.name: r.label for r in TABLE2_ROWS + ABLATION_ROWS}
-        runner.run(name, lambda d: evaluate_vo(
+                 open3d_sizes: Sequence[tuple[int, int]] = ()) -> _Stage:
+        deps = ("data/tours",) + tuple(n for r in (main_row, pretrained, *compare) if r for n in trained[r])
+        return _Stage(name, lambda d: evaluate_vo(
             d, models=paths[main_row], pretrained=None if pretrained is None else paths[pretrained],
             compare=[(label[c], paths[c]) for c in compare], tours_dir=tours,
             actuation_noise=None if noise is None else LoCoBotNoise.parse(noise), crop_steps=crop_steps, tta=tta,
             max_steps=max_steps, label=main_label, sensor_noise=frames, open3d_sizes=open3d_sizes, force=True,
             progress=progress),
-            key={"noise": noise, "tta": tta, "crop": crop_steps, "max_steps": max_steps, "label": main_label,
-                 "frames": frames, **({"open3d_sizes": [list(s) for s in open3d_sizes]} if open3d_sizes else {})},
-            deps=deps)
-        evals[name] = str(runner.path(name))
+            {"noise": noise, "tta": tta, "crop": crop_steps, "max_steps": max_steps, "label": main_label,
+             "frames": frames, **({"open3d_sizes": [list(s) for s in open3d_sizes]} if open3d_sizes else {})},
+            deps)
 
     if "table2" in parts:
-        for name, noise, frames in (("eval/table2_gt", None, "trained"), ("eval/table2_ilqr1", "ILQR:1.0", "trained"),
-                                    ("eval/table2_gt_clean", None, None)):
-            evaluate(name, "paper-ilqr1", "challenge2020", ["paper-prop05", "noiseless"], noise, True, frames=frames)
+        out += [evaluate(name, "paper-ilqr1", "challenge2020", ["paper-prop05", "noiseless"], noise, True, frames=frames)
+                for name, noise, frames in (("eval/table2_gt", None, "trained"),
+                                            ("eval/table2_ilqr1", "ILQR:1.0", "trained"),
+                                            ("eval/table2_gt_clean", None, None))]
     if "ablation" in parts:
-        evaluate("eval/ablation", "base", None, [r.name for r in ABLATION_ROWS[1:]], "ILQR:1.0", True,
-                 main_label=ABLATION_ROWS[0].label, open3d_sizes=ABLATION_OPEN3D_SIZES)
-    for name in EVAL_STAGES:  # finished evaluations of earlier runs (another --part) stay in the summary
-        if name not in evals and read_stage(runner.path(name)) is not None:
-            evals[name] = str(runner.path(name))
-    summary = summarize({name: evals[name] for name in EVAL_STAGES if name in evals})
-    atomic_write_text(Path(out) / "summary.json", json.dumps(summary, indent=1) + "\n")
-    atomic_write_text(Path(out) / "summary.md", summary_markdown(summary))
-    return summary
+        out.append(evaluate("eval/ablation", "base", None, [r.name for r in ABLATION_ROWS[1:]], "ILQR:1.0", True,
+                            main_label=ABLATION_ROWS[0].label, open3d_sizes=ABLATION_OPEN3D_SIZES))
+    return out
+
+
+def _settled(runner: StageRunner, stages: Sequence[_Stage]) -> set[str]:
+    """The stages that need not run: each whose record is complete under its key now (as are the
+    records of the stages it reads) and whose every reader is settled, so that its weights, which
+    a record lacks, are not needed."""
+    readers: dict[str, list[str]] = {s.name: [] for s in stages}
+    for s in stages:
+        for d in s.deps:
+            readers[d].append(s.name)
+    recorded: set[str] = set()
+    for s in stages:  # what a stage reads comes before it
+        if all(d in recorded for d in s.deps) and runner.complete(s.name, s.key, s.deps, record=True):
+            recorded.add(s.name)
+    settled: set[str] = set()
+    for s in reversed(stages):
+        if s.name in recorded and all(r in settled for r in readers[s.name]):
+            settled.add(s.name)
+    return settled
+
+
+def _execute(runner: StageRunner, stages: Sequence[_Stage], record: bool, log: Callable[[str], None],
+             keep: Callable[[], Any]) -> None:
+    """Run every stage (a complete one is skipped), calling ``keep`` after each. With a ``record``,
+    in rounds: the stages its record settles are left alone (:func:`_settled`); a stage rebuilt with
+    other bytes than its record's unsettles its readers, which the next round runs."""
+    for _ in range(len(stages) + 1):
+        settled = _settled(runner, stages) if record else set()
+        todo = [s for s in stages if s.name not in settled]
+        if not todo:
+            return
+        if settled:
+            log(f"[vo study] {len(settled)} of {len(stages)} stages settled by their record; {len(todo)} to run")
+        for s in todo:
+            runner.run(s.name, s.fn, key=s.key, deps=s.deps, resumable=s.resumable)
+            keep()
+        if not record:
+            return
+    raise PosenoiseError(f"vo study: stages still unsettled after {len(stages) + 1} rounds")
 
 
 def _load_rows(path: str) -> list[dict[str, Any]]:

@@ -155,3 +155,26 @@ def test_record_settles_finished_stages_and_rebuilds_weights_a_stage_needs(tmp_p
     calls.clear()
     _execute(StageRunner(tmp_path / "run1", log=lambda line: None), stages, False, lambda line: None, lambda: None)
     assert calls == []
+
+
+def test_an_evaluation_merges_its_per_row_stages_in_the_rows_order(tmp_path):
+    """Each row's evaluation is its own stage; the summary's table lists the learned rows in the study's
+    row order, then their TTA rows, one dead reckoning row, Open3D last, and skips unfinished rows."""
+    from posenoise.robustness.stages import StageRunner
+    from posenoise.robustness.vo_study import _merged_rows
+
+    runner = StageRunner(tmp_path, log=lambda line: None)
+
+    def stage(row, methods):
+        runner.run(f"eval/ablation/{row}", lambda d: (d / "results.json").write_text(json.dumps(
+            {"rows": [{"method": m, "from": row} for m in methods]})))
+
+    base, flip = ABLATION_ROWS[0].label, ABLATION_ROWS[1].label
+    assert _merged_rows(runner, "eval/ablation") is None
+    stage("flip", [flip, "Dead reckoning", f"{flip} + TTA"])
+    stage("base", [base, f"{base} + TTA", "Dead reckoning", "Open3D RGB-D odometry", "Open3D RGB-D odometry, 96x96"])
+    (tmp_path / "eval" / "ablation" / "unified").mkdir()  # started, not finished: left out
+    got = _merged_rows(runner, "eval/ablation")
+    assert [r["method"] for r in got] == [base, flip, f"{base} + TTA", f"{flip} + TTA", "Dead reckoning",
+                                          "Open3D RGB-D odometry", "Open3D RGB-D odometry, 96x96"]
+    assert got[4]["from"] == "base"

@@ -8,16 +8,20 @@ Resumable stages (:class:`posenoise.robustness.stages.StageRunner`) under one ou
                                    unified``, the profile's ``vo.model``, or ``all``; a killed training
                                    continues from its checkpoint)
     pairs/ilqr1-4x                 the pair folders of the ``pairs4x`` ablation row (rendered once)
-    eval/table2_gt, eval/table2_ilqr1     ``vo eval --tta`` of the Table 2 rows on the GT tours and on the
-                                   same tours driven open loop with LoCoBot ILQR 1x noise, full length and
-                                   their first 233 steps (``--crop 233``: SMNet's mean tour length); each
-                                   row also with test-time augmentation (its ``+ TTA`` row)
-    eval/table2_gt_clean           the GT-tour evaluation again on clean frames (the others give each
+    eval/table2_gt/<row>           ``vo eval --tta`` of each Table 2 row (its seeds) on the GT tours, and
+    eval/table2_ilqr1/<row>        on the same tours driven open loop with LoCoBot ILQR 1x noise, full
+                                   length and their first 233 steps (``--crop 233``: SMNet's mean tour
+                                   length); each row also with test-time augmentation (its ``+ TTA`` row),
+                                   dead reckoning in every stage, Open3D beside the first row
+    eval/table2_gt_clean/<row>     the GT-tour evaluation again on clean frames (the others give each
                                    learned row frames with the sensor noise it was trained with,
                                    ``vo eval --sensor-noise trained``: the domain gap of clean renders)
-    eval/ablation                  ``vo eval --tta`` of the ablation rows on the ILQR 1x-driven tours
+    eval/ablation/<row>            ``vo eval --tta`` of each ablation row on the ILQR 1x-driven tours
 
-and ``summary.md`` / ``summary.json`` last (re-written on every run from the finished evaluations).
+Every evaluation is one stage per row that reads only that row's models, and it comes right after
+them: a row is evaluated on the machine that trained it (a study's record keeps no weights, so an
+evaluation left for a later machine would first have to train its models again). ``summary.md`` /
+``summary.json`` merge each evaluation's finished rows, re-written on every run.
 
 Table 2 rows (:data:`TABLE2_ROWS`), each trained at the profile's ``vo`` sizes with ``seeds`` seeds:
 
@@ -64,7 +68,10 @@ __all__ = ["StudyRow", "TABLE2_ROWS", "ABLATION_ROWS", "EVAL_HOUSES", "CROP_STEP
 EVAL_HOUSES = 10  # the evaluation houses: scenes make --count 10 --seed 0 (the VO table's since it began)
 CROP_STEPS = 233  # SMNet's tours: 233 poses on average
 ABLATION_OPEN3D_SIZES = ((96, 96), (128, 128), (256, 256))  # Open3D beside the input-size rows
-EVAL_STAGES = ("eval/table2_gt", "eval/table2_ilqr1", "eval/table2_gt_clean", "eval/ablation")
+TABLE2_EVALS = (("eval/table2_gt", None, "trained"), ("eval/table2_ilqr1", "ILQR:1.0", "trained"),
+                ("eval/table2_gt_clean", None, None))  # (evaluation, actuation noise, frames)
+ABLATION_EVALS = (("eval/ablation", "ILQR:1.0", "trained"),)
+EVAL_SETTINGS = tuple(name for name, _, _ in TABLE2_EVALS + ABLATION_EVALS)
 
 
 @dataclass(frozen=True)
@@ -176,10 +183,10 @@ def run_vo_study(out: str | os.PathLike, cfg: Config, *, seeds: int = 3, parts: 
     keep = (lambda: export_record(runner.root, record)) if record is not None else (lambda: None)
     stages = _study_stages(runner, cfg, seeds, parts, workers, eval_houses, max_steps, crop_steps, progress)
     _execute(runner, stages, record is not None, log, keep)
-    evals = {}
-    for name in EVAL_STAGES:  # this run's evaluations and the finished ones of earlier runs (another part)
-        if read_stage(runner.path(name)) is not None:
-            evals[name] = str(runner.path(name))
+    evals = {}  # this run's evaluations and the finished ones of earlier runs (another part)
+    for name in EVAL_SETTINGS:
+        if (rows := _merged_rows(runner, name)) is not None:
+            evals[name] = rows
     summary = summarize(evals)
     atomic_write_text(Path(out) / "summary.json", json.dumps(summary, indent=1) + "\n")
     atomic_write_text(Path(out) / "summary.md", summary_markdown(summary))
@@ -189,8 +196,8 @@ def run_vo_study(out: str | os.PathLike, cfg: Config, *, seeds: int = 3, parts: 
 
 def _study_stages(runner: StageRunner, cfg: Config, seeds: int, parts: Sequence[str], workers: int, eval_houses: int,
                   max_steps: int | None, crop_steps: int, progress: bool) -> list[_Stage]:
-    """The study's stages of ``parts``, each after the stages it reads."""
-    from posenoise.noise.actuation import LoCoBotNoise
+    """The study's stages of ``parts``, each after the stages it reads: per row, its pair folder, its
+    seeds' models, then its evaluations."""
     from posenoise.vo.pairs import write_pairs
 
     out = [_Stage("data/scenes", lambda d: make_scenes(eval_houses, 0, d, force=True, progress=progress),
@@ -211,33 +218,52 @@ def _study_stages(runner: StageRunner, cfg: Config, seeds: int, parts: Sequence[
         trained[row.name] = [f"models/{row.name}/s{seed}" for seed in range(row.seeds or seeds)]
         out += [_Stage(name, _train(cfg, row, seed, pairs_dir, progress, workers), _key(cfg, row, seed, pairs_dir),
                        deps, resumable=True) for seed, name in enumerate(trained[row.name])]
-    paths = {k: [str(runner.path(n)) for n in v] for k, v in trained.items()}
-    tours = str(runner.path("data/tours"))
-    label = {r.name: r.label for r in TABLE2_ROWS + ABLATION_ROWS}
-
-    def evaluate(name: str, main_row: str, pretrained: str | None, compare: Sequence[str], noise: str | None,
-                 tta: bool, main_label: str = "Egomotion (re-trained)", frames: str | None = "trained",
-                 open3d_sizes: Sequence[tuple[int, int]] = ()) -> _Stage:
-        deps = ("data/tours",) + tuple(n for r in (main_row, pretrained, *compare) if r for n in trained[r])
-        return _Stage(name, lambda d: evaluate_vo(
-            d, models=paths[main_row], pretrained=None if pretrained is None else paths[pretrained],
-            compare=[(label[c], paths[c]) for c in compare], tours_dir=tours,
-            actuation_noise=None if noise is None else LoCoBotNoise.parse(noise), crop_steps=crop_steps, tta=tta,
-            max_steps=max_steps, label=main_label, sensor_noise=frames, open3d_sizes=open3d_sizes, force=True,
-            progress=progress),
-            {"noise": noise, "tta": tta, "crop": crop_steps, "max_steps": max_steps, "label": main_label,
-             "frames": frames, **({"open3d_sizes": [list(s) for s in open3d_sizes]} if open3d_sizes else {})},
-            deps)
-
-    if "table2" in parts:
-        out += [evaluate(name, "paper-ilqr1", "challenge2020", ["paper-prop05", "noiseless"], noise, True, frames=frames)
-                for name, noise, frames in (("eval/table2_gt", None, "trained"),
-                                            ("eval/table2_ilqr1", "ILQR:1.0", "trained"),
-                                            ("eval/table2_gt_clean", None, None))]
-    if "ablation" in parts:
-        out.append(evaluate("eval/ablation", "base", None, [r.name for r in ABLATION_ROWS[1:]], "ILQR:1.0", True,
-                            main_label=ABLATION_ROWS[0].label, open3d_sizes=ABLATION_OPEN3D_SIZES))
+        out += [_eval_stage(runner, setting, row, trained[row.name], max_steps, crop_steps, progress)
+                for setting in (TABLE2_EVALS if row in TABLE2_ROWS else ABLATION_EVALS)]
     return out
+
+
+def _row_label(row: StudyRow) -> str:
+    """The row's label in the evaluations (Table 2's two Egomotion rows under EMQA's names)."""
+    return {"paper-ilqr1": "Egomotion (re-trained)", "challenge2020": "Egomotion (pre-trained)"}.get(row.name, row.label)
+
+
+def _eval_stage(runner: StageRunner, setting: tuple[str, str | None, str | None], row: StudyRow, models: list[str],
+                max_steps: int | None, crop_steps: int, progress: bool) -> _Stage:
+    """``<setting>/<row>``: ``vo eval --tta`` of one row's seeds (and dead reckoning; Open3D beside the
+    first row of its part). One stage per row, reading only that row's models, so a row is evaluated
+    as soon as its seeds are trained, on the machine that holds their weights."""
+    from posenoise.noise.actuation import LoCoBotNoise
+
+    name, noise, frames = setting
+    first = row in (TABLE2_ROWS[0], ABLATION_ROWS[0])
+    sizes = ABLATION_OPEN3D_SIZES if first and row in ABLATION_ROWS else ()
+    paths = [str(runner.path(n)) for n in models]
+    label = _row_label(row)
+    return _Stage(f"{name}/{row.name}", lambda d: evaluate_vo(
+        d, models=paths, tours_dir=str(runner.path("data/tours")),
+        actuation_noise=None if noise is None else LoCoBotNoise.parse(noise), crop_steps=crop_steps, tta=True,
+        max_steps=max_steps, label=label, sensor_noise=frames, open3d=first, open3d_sizes=sizes, force=True,
+        progress=progress),
+        {"noise": noise, "tta": True, "crop": crop_steps, "max_steps": max_steps, "label": label, "frames": frames,
+         "open3d": first, **({"open3d_sizes": [list(s) for s in sizes]} if sizes else {})},
+        ("data/tours", *models))
+
+
+def _merged_rows(runner: StageRunner, setting: str) -> list[dict[str, Any]] | None:
+    """One evaluation's rows from its finished per-row stages, in the rows' order: the learned rows,
+    their ``+ TTA`` rows, dead reckoning (the same in every stage: the first one's), then Open3D's;
+    None when no row of it is finished."""
+    rows = TABLE2_ROWS if setting.startswith("eval/table2") else ABLATION_ROWS
+    got = [_load_rows(str(runner.path(f"{setting}/{r.name}"))) for r in rows
+           if read_stage(runner.path(f"{setting}/{r.name}")) is not None]
+    if not got:
+        return None
+    every = [r for rows_ in got for r in rows_]
+    plain = [r for r in every if r["method"] != "Dead reckoning" and not r["method"].startswith(OPEN3D_ROW)]
+    out = [r for r in plain if not r["method"].endswith(" + TTA")] + [r for r in plain if r["method"].endswith(" + TTA")]
+    out += [next(r for r in every if r["method"] == "Dead reckoning")]
+    return out + [r for r in every if r["method"].startswith(OPEN3D_ROW)]
 
 
 def _settled(runner: StageRunner, stages: Sequence[_Stage]) -> set[str]:
@@ -283,10 +309,10 @@ def _load_rows(path: str) -> list[dict[str, Any]]:
     return json.loads((Path(path) / "results.json").read_text())["rows"]
 
 
-def summarize(evals: dict[str, str]) -> dict[str, Any]:
+def summarize(evals: dict[str, list[dict[str, Any]]]) -> dict[str, Any]:
     """The evaluations' rows; for Table 2 the ratio of the stand-in's RMSE to the re-trained row's per seed;
     for the driven evaluations each row's per-step and ATE error over dead reckoning's, per seed."""
-    out: dict[str, Any] = {"evals": {name: _load_rows(p) for name, p in evals.items()}}
+    out: dict[str, Any] = {"evals": dict(evals)}
     for name, rows in out["evals"].items():
         by = {r["method"]: r for r in rows}
         re_, pre = by.get("Egomotion (re-trained)"), by.get("Egomotion (pre-trained)")

@@ -178,3 +178,17 @@ def test_an_evaluation_merges_its_per_row_stages_in_the_rows_order(tmp_path):
     assert [r["method"] for r in got] == [base, flip, f"{base} + TTA", f"{flip} + TTA", "Dead reckoning",
                                           "Open3D RGB-D odometry", "Open3D RGB-D odometry, 96x96"]
     assert got[4]["from"] == "base"
+
+
+def test_cli_study_refuses_a_record_that_is_a_file_or_inside_the_run(tmp_path, capsys):
+    from posenoise.cli import main
+
+    f = tmp_path / "record.txt"
+    f.write_text("keep")
+    assert main(["vo", "study", "--profile", "smoke", "--record", str(f), "--out", str(tmp_path / "run")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--record" in err[0] and "not a directory" in err[0]
+    assert not (tmp_path / "run").exists() and f.read_text() == "keep"  # nothing made, nothing lost
+    assert main(["vo", "study", "--profile", "smoke", "--record", str(tmp_path / "run" / "rec"),
+                 "--out", str(tmp_path / "run")]) == 2
+    assert "beside the run directory" in capsys.readouterr().err

@@ -209,7 +209,8 @@ class StudyConfig:
     with and Table 2's and the sweep's Noise1x (``[ROBOT/]CTRL[:MULT]``). Fig. 8's models, seeds and
     crop are the ``fig8`` section's (:class:`Fig8Config`), trained on these houses.
     ``vo_pairs_per_action`` / ``vo_epochs`` (0: the ``vo`` section's) size the study's own VO training
-    (``vo_models`` / ``vo_pretrained_models``: use those trained model sets instead).
+    and ``vo_model`` (empty: ``vo.model``) says what it trains (``vo_models`` / ``vo_pretrained_models``:
+    use those trained model sets instead).
     """
 
     section = "study"
@@ -226,6 +227,7 @@ class StudyConfig:
     vo_pretrained_models: str = ""  # the same for the pre-trained stand-in (a challenge2020 set)
     vo_seeds: int = 1  # training seeds of both VO recipes; Table 2's two Egomotion rows are over all of them
     vo_sanity: bool = False  # also train the VO on noiseless pairs: Table 2's sanity row (it learns the commands)
+    vo_model: str = ""  # what the study's own VO sets train: per_action or unified ("": vo.model)
     table2_max_steps: int = 0  # 0: whole tours
     sweep_multipliers: str = "0,0.5,1,1.5,2"
     sweep_tours: int = 0  # short test tours per sweep point (0: all)
@@ -238,6 +240,8 @@ class StudyConfig:
                      "sweep_tours"):
             if getattr(self, name) < 0:
                 raise ConfigError(f"study.{name} must be >= 0. Got {getattr(self, name)}")
+        if self.vo_model not in ("", "per_action", "unified"):  # posenoise.vo.train.MODEL_KINDS
+            raise ConfigError(f"study.vo_model must be per_action, unified or empty (vo.model). Got {self.vo_model!r}")
 
 
 # keys of earlier versions and what replaced them (reproduce's Fig. 8 now trains the fig8 study's models)

@@ -461,6 +461,14 @@ def test_vo_model_unified_trains_the_action_embedding_model_in_every_vo_stage(tm
     rep._vo_stages(StageRunner(tmp_path, log=logs.append), load_config("smoke"), data, progress=False)  # the default
     assert calls and all(st == ("unified",) for st in calls.values()), calls
     assert all(line.startswith("[redo]") for line in logs if line.startswith(("[skip]", "[redo]"))), logs
+    # study.vo_model, when set, is what the study's own sets train (the quick profile: per_action)
+    calls.clear()
+    rep._vo_stages(StageRunner(tmp_path, log=lambda _: None), load_config("smoke", overrides=["study.vo_model=per_action"]),
+                   data, progress=False)
+    assert calls and all(st == STAGES for st in calls.values()), calls
+    assert load_config("quick").study.vo_model == "per_action" and load_config("quick").vo.model == "unified"
+    with pytest.raises(ConfigError, match="study.vo_model"):
+        load_config("smoke", overrides=["study.vo_model=both"])
     assert model_stages("per_action") == STAGES and model_stages("unified") == ("unified",)
     with pytest.raises(ConfigError, match="vo.model"):
         load_config("smoke", overrides=["vo.model=both"])

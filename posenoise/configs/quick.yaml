@@ -37,6 +37,11 @@ study:  # posenoise reproduce --profile quick (see the header for its time)
   short_tours: 20  # 100 training crops an epoch: Fig. 8's models train until they stop improving (docs/fig8.md)
   vo_pairs_per_action: 1500
   vo_epochs: 4
+  # PointNav-VO's per-action models, not vo.model's unified one: at these sizes (1,500 pairs x 4
+  # epochs) the unified model's turns do not learn (val yaw 4.6 / 4.3 deg left / right, their targets'
+  # spread; per-action 2.6 / 3.1) and Table 2's re-trained row was 3.45 / 2.52 m against 2.16 / 2.37 m
+  # (docs/vo.md, "The defaults and why"); the unified one wins at the VO table's 5,000 x 8
+  vo_model: per_action
   vo_pretrained_pairs_per_action: 500
   vo_seeds: 3  # Table 2's Egomotion rows over 3 training seeds of each VO recipe (mean +- std)
   vo_sanity: true  # Table 2's sanity row: the re-trained recipe on noiseless pairs (one seed)

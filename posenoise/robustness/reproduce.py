@@ -201,6 +201,8 @@ def _vo_stage(runner: StageRunner, cfg: Config, name: str, setup: str, pairs: in
             raise PosenoiseError(f"{given}: VO models of the {vo_set.spec!r} spec; this slot takes {kw['spec']!r}")
     scenes = str(runner.path("data/scenes_train")) if own_houses else None
 
+    kind = st.vo_model or cfg.vo.model
+
     def settings(stage: str) -> TrainSettings:
         epochs = st.vo_epochs if (st.vo_epochs and stage != "joint") else None
         return settings_from_config(cfg, stage, scenes_dir=scenes, train_pairs=pairs or None, epochs=epochs,
@@ -210,7 +212,7 @@ def _vo_stage(runner: StageRunner, cfg: Config, name: str, setup: str, pairs: in
         if given:
             shutil.copytree(given, d, dirs_exist_ok=True, ignore=shutil.ignore_patterns("smoothing", "stage.json"))
         else:
-            train_all(settings, d, stages=model_stages(cfg.vo.model), force=True, progress=progress)
+            train_all(settings, d, stages=model_stages(kind), force=True, progress=progress)
         if calibrate:
             calibrate_smoother(d, runner.path(tours_train), noise=noise, seed=cfg.seed, hfov_deg=cfg.sim.hfov_deg,
                                sensor_noise=VO_FRAMES, tta=cfg.vo.tta, progress=progress)
@@ -225,7 +227,7 @@ def _vo_stage(runner: StageRunner, cfg: Config, name: str, setup: str, pairs: in
         key["given"] = str(Path(given).resolve())
     else:  # the training houses' path is not part of the key: the dependency on their stage covers them
         key.update(settings={st_: {k: v for k, v in settings(st_).to_dict().items() if k != "scenes_dir"}
-                             for st_ in model_stages(cfg.vo.model)})
+                             for st_ in model_stages(kind)})
     deps = (["data/scenes_train"] if own_houses and not given else []) + ([tours_train] if calibrate else [])
     runner.run(name, make, key=key, deps=deps)
     return name

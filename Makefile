@@ -30,8 +30,8 @@ test-slow: $(STAMP)
 
 # The main job: `posenoise reproduce` (the EMQA pose-noise study: Table 2, Fig. 8, the sweep and
 # report.md; resumable, so a second `make demo` skips the finished stages; a progress bar per long
-# stage, plain progress lines in a log) at PROFILE (quick: 69.5 minutes in all on a quiet 2-core AMD
-# EPYC host, 2026-12-21, its seven VO sets 42.5 min of it; CI runs PROFILE=smoke), after the real-data trajectory evaluation (APE/RPE of the TUM RGB-D
+# stage, plain progress lines in a log) at PROFILE (quick: about 50 minutes on a quiet 2-core AMD
+# EPYC host, 2026-12-22, its seven VO sets 27.6 min of it; CI runs PROFILE=smoke), after the real-data trajectory evaluation (APE/RPE of the TUM RGB-D
 # trajectories in $(DATA), the repository's data/ by default, cross-checked against evo); then the Sim2Real check on the
 # 30 real fr1_rpy frames (Open3D, the study's learned VO, DVO and zero motion against motion capture;
 # memories from GT and noisy poses), a preview picture of a held-out house and the render, VO-training

@@ -21,7 +21,7 @@ Resumable stages (:class:`posenoise.robustness.stages.StageRunner`) under one ou
 Every evaluation is one stage per row that reads only that row's models, and it comes right after
 them: a row is evaluated on the machine that trained it (a study's record keeps no weights, so an
 evaluation left for a later machine would first have to train its models again). ``summary.md`` /
-``summary.json`` merge each evaluation's finished rows, re-written on every run.
+``summary.json`` merge each evaluation's finished rows, re-written after every stage.
 
 Table 2 rows (:data:`TABLE2_ROWS`), each trained at the profile's ``vo`` sizes with ``seeds`` seeds:
 
@@ -180,17 +180,28 @@ def run_vo_study(out: str | os.PathLike, cfg: Config, *, seeds: int = 3, parts: 
     runner = StageRunner(Path(out), log=log)
     if got:
         log(f"[vo study] {len(got)} files of the record {record} brought into {runner.root}")
-    keep = (lambda: export_record(runner.root, record)) if record is not None else (lambda: None)
+
+    def keep() -> dict[str, Any]:  # after every stage: the summary of what is finished, then the record
+        summary = _write_summary(runner)
+        if record is not None:
+            export_record(runner.root, record)
+        return summary
+
     stages = _study_stages(runner, cfg, seeds, parts, workers, eval_houses, max_steps, crop_steps, progress)
     _execute(runner, stages, record is not None, log, keep)
-    evals = {}  # this run's evaluations and the finished ones of earlier runs (another part)
+    return keep()
+
+
+def _write_summary(runner: StageRunner) -> dict[str, Any]:
+    """``summary.json`` / ``summary.md`` from every finished evaluation row (of this run's parts and
+    of earlier runs'); returns the summary."""
+    evals = {}
     for name in EVAL_SETTINGS:
         if (rows := _merged_rows(runner, name)) is not None:
             evals[name] = rows
     summary = summarize(evals)
-    atomic_write_text(Path(out) / "summary.json", json.dumps(summary, indent=1) + "\n")
-    atomic_write_text(Path(out) / "summary.md", summary_markdown(summary))
-    keep()
+    atomic_write_text(runner.root / "summary.json", json.dumps(summary, indent=1) + "\n")
+    atomic_write_text(runner.root / "summary.md", summary_markdown(summary))
     return summary
 
 

@@ -157,27 +157,36 @@ def test_record_settles_finished_stages_and_rebuilds_weights_a_stage_needs(tmp_p
     assert calls == []
 
 
-def test_an_evaluation_merges_its_per_row_stages_in_the_rows_order(tmp_path):
-    """Each row's evaluation is its own stage; the summary's table lists the learned rows in the study's
-    row order, then their TTA rows, one dead reckoning row, Open3D last, and skips unfinished rows."""
+def test_an_evaluation_merges_its_per_seed_stages_in_the_rows_order(tmp_path):
+    """Each seed's evaluation is its own stage; the summary's table has one row per trained row over
+    its finished seeds (mean, std, per seed in seed order), in the study's row order, then their TTA
+    rows, one dead reckoning row, Open3D last; an unfinished seed is left out."""
     from posenoise.robustness.stages import StageRunner
     from posenoise.robustness.vo_study import _merged_rows
 
     runner = StageRunner(tmp_path, log=lambda line: None)
 
-    def stage(row, methods):
-        runner.run(f"eval/ablation/{row}", lambda d: (d / "results.json").write_text(json.dumps(
-            {"rows": [{"method": m, "from": row} for m in methods]})))
+    def learned(method, err):
+        seed = {"models": f"m{err}", "ate_m": err, "crop": {"ate_m": err / 2}}
+        return {"method": method, "ate_m": err, "crop": {"ate_m": err / 2}, "per_seed": [seed], "tours": 10}
+
+    def stage(name, rows):
+        runner.run(name, lambda d: (d / "results.json").write_text(json.dumps({"rows": rows})))
 
     base, flip = ABLATION_ROWS[0].label, ABLATION_ROWS[1].label
+    dr, o3d = {"method": "Dead reckoning", "ate_m": 9.0}, {"method": "Open3D RGB-D odometry", "ate_m": 5.0}
     assert _merged_rows(runner, "eval/ablation") is None
-    stage("flip", [flip, "Dead reckoning", f"{flip} + TTA"])
-    stage("base", [base, f"{base} + TTA", "Dead reckoning", "Open3D RGB-D odometry", "Open3D RGB-D odometry, 96x96"])
-    (tmp_path / "eval" / "ablation" / "unified").mkdir()  # started, not finished: left out
+    stage("eval/ablation/flip/s0", [learned(flip, 4.0), dict(dr, at="flip"), learned(f"{flip} + TTA", 3.0)])
+    stage("eval/ablation/base/s1", [learned(base, 3.0), learned(f"{base} + TTA", 2.0), dict(dr, at="base1")])
+    stage("eval/ablation/base/s0", [learned(base, 1.0), learned(f"{base} + TTA", 1.0), dict(dr, at="base0"), o3d])
+    (tmp_path / "eval" / "ablation" / "base" / "s2").mkdir()  # started, not finished: left out
     got = _merged_rows(runner, "eval/ablation")
     assert [r["method"] for r in got] == [base, flip, f"{base} + TTA", f"{flip} + TTA", "Dead reckoning",
-                                          "Open3D RGB-D odometry", "Open3D RGB-D odometry, 96x96"]
-    assert got[4]["from"] == "base"
+                                          "Open3D RGB-D odometry"]
+    assert got[0]["seeds"] == 2 and got[0]["ate_m"] == 2.0 and got[0]["ate_m_std"] == pytest.approx(2 ** 0.5)
+    assert [p["models"] for p in got[0]["per_seed"]] == ["m1.0", "m3.0"] and got[0]["crop"]["ate_m"] == 1.0
+    assert got[1]["seeds"] == 1 and got[1]["ate_m_std"] == 0.0 and got[0]["tours"] == 10
+    assert got[4]["at"] == "base0"
 
 
 def test_cli_study_refuses_a_record_that_is_a_file_or_inside_the_run(tmp_path, capsys):

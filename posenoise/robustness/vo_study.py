@@ -8,20 +8,21 @@ Resumable stages (:class:`posenoise.robustness.stages.StageRunner`) under one ou
                                    unified``, the profile's ``vo.model``, or ``all``; a killed training
                                    continues from its checkpoint)
     pairs/ilqr1-4x                 the pair folders of the ``pairs4x`` ablation row (rendered once)
-    eval/table2_gt/<row>           ``vo eval --tta`` of each Table 2 row (its seeds) on the GT tours, and
-    eval/table2_ilqr1/<row>        on the same tours driven open loop with LoCoBot ILQR 1x noise, full
+    eval/table2_gt/<row>/s<k>      ``vo eval --tta`` of each Table 2 row's seed k on the GT tours, and
+    eval/table2_ilqr1/<row>/s<k>   on the same tours driven open loop with LoCoBot ILQR 1x noise, full
                                    length and their first 233 steps (``--crop 233``: SMNet's mean tour
                                    length); each row also with test-time augmentation (its ``+ TTA`` row),
-                                   dead reckoning in every stage, Open3D beside the first row
-    eval/table2_gt_clean/<row>     the GT-tour evaluation again on clean frames (the others give each
+                                   dead reckoning in every stage, Open3D beside the first one
+    eval/table2_gt_clean/<row>/s<k>  the GT-tour evaluation again on clean frames (the others give each
                                    learned row frames with the sensor noise it was trained with,
                                    ``vo eval --sensor-noise trained``: the domain gap of clean renders)
-    eval/ablation/<row>            ``vo eval --tta`` of each ablation row on the ILQR 1x-driven tours
+    eval/ablation/<row>/s<k>       ``vo eval --tta`` of each ablation row on the ILQR 1x-driven tours
 
-Every evaluation is one stage per row that reads only that row's models, and it comes right after
-them: a row is evaluated on the machine that trained it (a study's record keeps no weights, so an
-evaluation left for a later machine would first have to train its models again). ``summary.md`` /
-``summary.json`` merge each evaluation's finished rows, re-written after every stage.
+Every evaluation is one stage per seed that reads only that seed's models, and it comes right after
+their training: a seed is evaluated on the machine that trained it (a study's record keeps no weights,
+so an evaluation left for a later machine would first have to train its models again). ``summary.md``
+/ ``summary.json`` merge each evaluation's finished seeds into one row per trained row (mean +- std
+over the seeds finished so far), re-written after every stage.
 
 Table 2 rows (:data:`TABLE2_ROWS`), each trained at the profile's ``vo`` sizes with ``seeds`` seeds:
 
@@ -59,7 +60,7 @@ from posenoise.config import Config
 from posenoise.datasets.jobs import make_scenes, make_tours
 from posenoise.errors import PosenoiseError
 from posenoise.robustness.stages import StageRunner, export_record, import_record, read_stage
-from posenoise.vo.evaluate import OPEN3D_ROW, evaluate_vo, mean_std_text
+from posenoise.vo.evaluate import OPEN3D_ROW, evaluate_vo, mean_std_text, seeds_body
 from posenoise.vo.setups import setup_settings
 from posenoise.vo.train import DATA_FIELDS, UNIFIED, TrainSettings, model_stages, settings_from_config, train_all
 
@@ -227,10 +228,11 @@ def _study_stages(runner: StageRunner, cfg: Config, seeds: int, parts: Sequence[
                               {f: getattr(s, f) for f in DATA_FIELDS}))  # what the pairs depend on, nothing more
             pairs_dir, deps = str(runner.path(row.pairs).resolve()), (row.pairs,)
         trained[row.name] = [f"models/{row.name}/s{seed}" for seed in range(row.seeds or seeds)]
-        out += [_Stage(name, _train(cfg, row, seed, pairs_dir, progress, workers), _key(cfg, row, seed, pairs_dir),
-                       deps, resumable=True) for seed, name in enumerate(trained[row.name])]
-        out += [_eval_stage(runner, setting, row, trained[row.name], max_steps, crop_steps, progress)
-                for setting in (TABLE2_EVALS if row in TABLE2_ROWS else ABLATION_EVALS)]
+        for k, name in enumerate(trained[row.name]):  # each seed's evaluations right after its training
+            out += [_Stage(name, _train(cfg, row, k, pairs_dir, progress, workers), _key(cfg, row, k, pairs_dir), deps,
+                           resumable=True)]
+            out += [_eval_stage(runner, setting, row, k, name, max_steps, crop_steps, progress)
+                    for setting in (TABLE2_EVALS if row in TABLE2_ROWS else ABLATION_EVALS)]
     return out
 
 
@@ -239,42 +241,51 @@ def _row_label(row: StudyRow) -> str:
     return {"paper-ilqr1": "Egomotion (re-trained)", "challenge2020": "Egomotion (pre-trained)"}.get(row.name, row.label)
 
 
-def _eval_stage(runner: StageRunner, setting: tuple[str, str | None, str | None], row: StudyRow, models: list[str],
-                max_steps: int | None, crop_steps: int, progress: bool) -> _Stage:
-    """``<setting>/<row>``: ``vo eval --tta`` of one row's seeds (and dead reckoning; Open3D beside the
-    first row of its part). One stage per row, reading only that row's models, so a row is evaluated
-    as soon as its seeds are trained, on the machine that holds their weights."""
+def _eval_stage(runner: StageRunner, setting: tuple[str, str | None, str | None], row: StudyRow, k: int,
+                model: str, max_steps: int | None, crop_steps: int, progress: bool) -> _Stage:
+    """``<setting>/<row>/s<k>``: ``vo eval --tta`` of one seed's models (and dead reckoning; Open3D
+    beside the first seed of the first row of its part). One stage per seed, right after its
+    training and reading only its models, so a seed is evaluated on the machine that holds its
+    weights. The frames (and their sensor noise) do not depend on the seed, so the merged row over
+    the seeds is the one an evaluation of all of them together gives."""
     from posenoise.noise.actuation import LoCoBotNoise
 
     name, noise, frames = setting
-    first = row in (TABLE2_ROWS[0], ABLATION_ROWS[0])
+    first = k == 0 and row in (TABLE2_ROWS[0], ABLATION_ROWS[0])
     sizes = ABLATION_OPEN3D_SIZES if first and row in ABLATION_ROWS else ()
-    paths = [str(runner.path(n)) for n in models]
+    path = str(runner.path(model))
     label = _row_label(row)
-    return _Stage(f"{name}/{row.name}", lambda d: evaluate_vo(
-        d, models=paths, tours_dir=str(runner.path("data/tours")),
+    return _Stage(f"{name}/{row.name}/s{k}", lambda d: evaluate_vo(
+        d, models=[path], tours_dir=str(runner.path("data/tours")),
         actuation_noise=None if noise is None else LoCoBotNoise.parse(noise), crop_steps=crop_steps, tta=True,
         max_steps=max_steps, label=label, sensor_noise=frames, open3d=first, open3d_sizes=sizes, force=True,
         progress=progress),
         {"noise": noise, "tta": True, "crop": crop_steps, "max_steps": max_steps, "label": label, "frames": frames,
          "open3d": first, **({"open3d_sizes": [list(s) for s in sizes]} if sizes else {})},
-        ("data/tours", *models))
+        ("data/tours", model))
 
 
 def _merged_rows(runner: StageRunner, setting: str) -> list[dict[str, Any]] | None:
-    """One evaluation's rows from its finished per-row stages, in the rows' order: the learned rows,
-    their ``+ TTA`` rows, dead reckoning (the same in every stage: the first one's), then Open3D's;
-    None when no row of it is finished."""
-    rows = TABLE2_ROWS if setting.startswith("eval/table2") else ABLATION_ROWS
-    got = [_load_rows(str(runner.path(f"{setting}/{r.name}"))) for r in rows
-           if read_stage(runner.path(f"{setting}/{r.name}")) is not None]
-    if not got:
+    """One evaluation's rows from its finished per-seed stages, in the rows' order: each learned row
+    over its finished seeds (:func:`~posenoise.vo.evaluate.seeds_body`), then their ``+ TTA`` rows,
+    dead reckoning (the same in every stage: the first one's), then Open3D's; None when nothing of
+    it is finished."""
+    learned, every = [], []
+    for r in (TABLE2_ROWS if setting.startswith("eval/table2") else ABLATION_ROWS):
+        d = runner.path(f"{setting}/{r.name}")
+        seeds = sorted((int(p.name[1:]), p) for p in d.glob("s*") if p.name[1:].isdigit() and read_stage(p) is not None)
+        per = [_load_rows(str(p)) for _, p in seeds]
+        every += [x for rows in per for x in rows]
+        for method in [x["method"] for x in per[0]] if per else []:
+            if method == "Dead reckoning" or method.startswith(OPEN3D_ROW):
+                continue
+            rs = [x for rows in per for x in rows if x["method"] == method]
+            learned.append({**rs[0], **seeds_body([q for x in rs for q in x["per_seed"]], "crop" in rs[0])})
+    if not every:
         return None
-    every = [r for rows_ in got for r in rows_]
-    plain = [r for r in every if r["method"] != "Dead reckoning" and not r["method"].startswith(OPEN3D_ROW)]
-    out = [r for r in plain if not r["method"].endswith(" + TTA")] + [r for r in plain if r["method"].endswith(" + TTA")]
-    out += [next(r for r in every if r["method"] == "Dead reckoning")]
-    return out + [r for r in every if r["method"].startswith(OPEN3D_ROW)]
+    out = [x for x in learned if not x["method"].endswith(" + TTA")] + [x for x in learned if x["method"].endswith(" + TTA")]
+    out.append(next(x for x in every if x["method"] == "Dead reckoning"))
+    return out + [x for x in every if x["method"].startswith(OPEN3D_ROW)]
 
 
 def _settled(runner: StageRunner, stages: Sequence[_Stage]) -> set[str]:

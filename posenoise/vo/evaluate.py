@@ -62,7 +62,7 @@ from posenoise.vo.predict import (VOSet, add_sensor_noise, frame_sensor_noise, l
                                   vo_trajectory)
 from posenoise.vo.train import VOTrainError
 
-__all__ = ["PAPER_EGOMOTION", "STEP_ACTIONS", "TABLE_COLUMNS", "trajectory_metrics", "table_lines", "latex_table",
+__all__ = ["PAPER_EGOMOTION", "seeds_body", "STEP_ACTIONS", "TABLE_COLUMNS", "trajectory_metrics", "table_lines", "latex_table",
            "mean_std_text", "seed_row", "evaluate_vo"]
 
 PAPER_EGOMOTION = {k: PAPER_TABLE2[k] for k in ("Egomotion (re-trained)", "Egomotion (pre-trained)")}
@@ -216,8 +216,9 @@ def _trained_fields(s: VOSet, view: tuple[int, int], hfov_deg: float) -> dict[st
                                               f"({s.hfov_deg:g} deg camera)")}
 
 
-def _learned_body(per_seed: list[dict[str, Any]], crop: bool) -> dict[str, Any]:
-    """A learned row's metrics over its seeds (:func:`seed_row`), the crop's likewise."""
+def seeds_body(per_seed: list[dict[str, Any]], crop: bool) -> dict[str, Any]:
+    """A learned row's metrics over its seeds (:func:`seed_row`), the crop's likewise (``per_seed``: each
+    seed's metrics, with ``models`` and, with ``crop``, ``crop``)."""
     body = seed_row([{k: v for k, v in p.items() if k not in ("models", "crop")} for p in per_seed])
     body["per_seed"] = per_seed
     if crop:
@@ -355,7 +356,7 @@ def evaluate_vo(out: str | os.PathLike, *, models, tours_dir: str | os.PathLike,
     for name in names:
         group = dict(groups).get(name)
         if group is not None:
-            body = _learned_body([{"models": str(s.files["forward"].parent.parent), **metrics(est[(name, j)])}
+            body = seeds_body([{"models": str(s.files["forward"].parent.parent), **metrics(est[(name, j)])}
                                   for j, s in enumerate(group)], crop_steps is not None)
         else:
             body = metrics(est[name])

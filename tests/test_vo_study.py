@@ -22,6 +22,12 @@ def test_row_settings():
     big = row_settings(cfg, rows["in128"], "forward", 0)
     assert big.image_hw == (128, 128) and big.sensor_noise is None and big.augment == "swap"
     assert row_settings(cfg, rows["pairs4x"], "forward", 0).train_pairs == 4 * cfg.vo.train_pairs_per_action
+    # Table 2's rows train 3x the profile's epochs (the joint fine-tune keeps its own); the ablation
+    # compares at the profile's, beside its own 3x row
+    assert row_settings(cfg, TABLE2_ROWS[0], "unified", 0).epochs == 3 * cfg.vo.epochs == 24
+    assert row_settings(cfg, TABLE2_ROWS[2], "joint", 0).epochs == cfg.vo.joint_epochs
+    assert row_settings(cfg, rows["base"], "forward", 0).epochs == cfg.vo.epochs
+    assert row_settings(cfg, rows["epochs3x"], "unified", 0).epochs == 3 * cfg.vo.epochs
     both = row_settings(cfg, rows["combined"], "unified", 0)
     assert (both.augment, both.image_hw, both.stage) == ("swap,flip", (64, 64), "unified")
     # Table 2's rows train what the profile's vo.model says; the ablation's rows keep their own model

@@ -24,7 +24,8 @@ so an evaluation left for a later machine would first have to train its models a
 / ``summary.json`` merge each evaluation's finished seeds into one row per trained row (mean +- std
 over the seeds finished so far), re-written after every stage.
 
-Table 2 rows (:data:`TABLE2_ROWS`), each trained at the profile's ``vo`` sizes with ``seeds`` seeds:
+Table 2 rows (:data:`TABLE2_ROWS`), each trained at the profile's ``vo`` sizes for three times its
+``vo.epochs`` (:data:`TABLE2_EPOCHS_SCALE`: why) with ``seeds`` seeds:
 
     paper-ilqr1     re-trained, EMQA's protocol: emqa pairs under LoCoBot ILQR 1x actuation noise (the
                     controller and multiplier of the study's Noise rows) and the challenge sensor noise
@@ -40,6 +41,7 @@ the VO table before this study, so each option is measured against the same base
 model), ``in96`` / ``in128`` (input size), ``combined`` (the recipe options that won on their own at
 64 px: the action-embedding model trained with swap and flip; its ``+ TTA`` row adds the third),
 ``unified96`` (the two that won most on their own: the action-embedding model at input 96),
+``epochs3x`` (the action-embedding model trained three times as long: Table 2's training length),
 ``pairs4x`` (four times the training pairs, from a pair folder), and test-time augmentation as the
 ``+ TTA`` row of each. Beside them, Open3D's RGB-D odometry
 on clean frames at 64 (the base row's input), 96, 128 and 256 px a side (:data:`ABLATION_OPEN3D_SIZES`):
@@ -64,7 +66,7 @@ from posenoise.vo.evaluate import OPEN3D_ROW, evaluate_vo, mean_std_text, seeds_
 from posenoise.vo.setups import setup_settings
 from posenoise.vo.train import DATA_FIELDS, UNIFIED, TrainSettings, model_stages, settings_from_config, train_all
 
-__all__ = ["StudyRow", "TABLE2_ROWS", "ABLATION_ROWS", "EVAL_HOUSES", "CROP_STEPS", "row_settings", "run_vo_study"]
+__all__ = ["StudyRow", "TABLE2_EPOCHS_SCALE", "TABLE2_ROWS", "ABLATION_ROWS", "EVAL_HOUSES", "CROP_STEPS", "row_settings", "run_vo_study"]
 
 EVAL_HOUSES = 10  # the evaluation houses: scenes make --count 10 --seed 0 (the VO table's since it began)
 CROP_STEPS = 233  # SMNet's tours: 233 poses on average
@@ -89,15 +91,26 @@ class StudyRow:
     overrides: dict[str, Any] = field(default_factory=dict)  # TrainSettings fields (image_hw, train_pairs, ...)
     pairs: str | None = None  # a pair-folder stage to read the pairs from
     seeds: int | None = None  # None: the study's seed count
+    epochs_scale: int = 1  # train vo.epochs x this (the joint stage keeps vo.joint_epochs)
+
+
+# Table 2's rows train three times the profile's epochs (24 on the quick profile). Measured on 2
+# cores (2026-12-22, unified model, ILQR 1x + sensor noise, 5,000 pairs per action, seed 0): the
+# validation error still fell at 8 epochs (forward x / z 4.12 / 4.10 cm, yaw 1.67 deg) and levelled
+# off between 20 and 24 (3.63 / 3.01 cm, 1.22 deg); on the study's ILQR 1x-driven tours the 24-epoch
+# model (with TTA) erred 4.72 cm / 1.75 deg per step and 3.46 m ATE over the whole tours, against
+# 6.31 cm / 2.13 deg and 6.26 m at 8 epochs (docs/vo.md, "How long to train"). The ablation compares its options at 8.
+TABLE2_EPOCHS_SCALE = 3
 
 
 TABLE2_ROWS = (
     StudyRow("paper-ilqr1", "Egomotion (re-trained: ILQR 1x + sensor noise)", actuation_noise="ILQR:1.0",
-             sensor_noise="challenge"),
+             sensor_noise="challenge", epochs_scale=TABLE2_EPOCHS_SCALE),
     StudyRow("paper-prop05", "Egomotion (re-trained: Proportional 0.5x + sensor noise)",
-             actuation_noise="LoCoBot/Proportional:0.5", sensor_noise="challenge"),
-    StudyRow("challenge2020", "Egomotion (pre-trained stand-in: challenge2020, zero-shot)", setup="challenge2020"),
-    StudyRow("noiseless", "Sanity: re-trained on noiseless pairs", seeds=1),
+             actuation_noise="LoCoBot/Proportional:0.5", sensor_noise="challenge", epochs_scale=TABLE2_EPOCHS_SCALE),
+    StudyRow("challenge2020", "Egomotion (pre-trained stand-in: challenge2020, zero-shot)", setup="challenge2020",
+             epochs_scale=TABLE2_EPOCHS_SCALE),
+    StudyRow("noiseless", "Sanity: re-trained on noiseless pairs", seeds=1, epochs_scale=TABLE2_EPOCHS_SCALE),
 )
 ABLATION_ROWS = (
     StudyRow("base", "base (swap)", actuation_noise="ILQR:1.0", augment="swap", model="per_action", seeds=1),
@@ -112,6 +125,8 @@ ABLATION_ROWS = (
              model=UNIFIED, seeds=1),
     StudyRow("unified96", "action embedding + input 96x96", actuation_noise="ILQR:1.0", augment="swap", model=UNIFIED,
              overrides={"image_hw": (96, 96)}, seeds=1),
+    StudyRow("epochs3x", "action embedding, 3x epochs", actuation_noise="ILQR:1.0", augment="swap", model=UNIFIED,
+             epochs_scale=3, seeds=1),
     StudyRow("pairs4x", "4x training pairs (pair folder)", actuation_noise="ILQR:1.0", augment="swap", model="per_action",
              pairs="pairs/ilqr1-4x", seeds=1),
 )
@@ -126,6 +141,8 @@ def row_settings(cfg: Config, row: StudyRow, stage: str, seed: int, *, pairs_dir
         kw["augment"] = row.augment
     if row.name == "pairs4x":  # four times the profile's training pairs
         kw["train_pairs"] = 4 * cfg.vo.train_pairs_per_action
+    if row.epochs_scale != 1 and stage != "joint":
+        kw["epochs"] = row.epochs_scale * cfg.vo.epochs
     return settings_from_config(cfg, stage, seed=seed, pairs_dir=pairs_dir, **kw)
 
 

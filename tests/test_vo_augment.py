@@ -97,6 +97,41 @@ def test_tta_changes_nothing_on_an_equivariant_model_and_a_symmetric_pair():
         assert torch.all(d[:, [0, 2]] == 0) and torch.equal(d[:, 1], raw(x).delta[:, 1])
 
 
+class _Turn(nn.Module):
+    """A pure-rotation turn model, yaw = sign * w . (the input, mirrored for the right turn): a left
+    model and its mirror image, the right model, so the pair is consistent under M and S by design."""
+
+    def __init__(self, w, sign):
+        super().__init__()
+        self.w, self.sign = w, sign
+
+    def forward(self, x):
+        v = ((mirror_frames(x) if self.sign < 0 else x) * self.w).sum(dim=(1, 2, 3))
+        return VOOutput(torch.stack([torch.zeros_like(v), torch.zeros_like(v), self.sign * v], dim=1), None)
+
+
+def test_tta_changes_nothing_on_a_consistent_turn_set_and_a_symmetric_pair():
+    """The turn branch's four views (own, mirrored, swapped, swapped and mirrored) on a pair whose
+    second frame is the mirror of its first (so swapping then mirroring gives the pair back) and a
+    left / right set consistent under mirroring and swapping: every view predicts the same turn."""
+    g = torch.Generator().manual_seed(3)
+    w = torch.rand(1, 8, 16, 16, generator=g) * 1e-4  # turns of about 0.03 rad (yaw wraps at pi)
+    models = {FWD: _models()[FWD], LEFT: _Turn(w, 1.0), RIGHT: _Turn(w, -1.0)}
+    a = torch.rand(2, 4, 16, 16, generator=g)
+    x = torch.cat([a, a.flip(3)], dim=1)  # [frame, mirror(frame)]
+    from posenoise.vo.losses import swap_frames
+
+    assert torch.equal(mirror_frames(swap_frames(x)), x)
+    with torch.no_grad():
+        for turn in (LEFT, RIGHT):
+            plain = models[turn](x).delta
+            assert torch.equal(tta_delta(models, x, turn), plain)
+        assert torch.all(models[LEFT](x).delta[:, 2] != 0)
+        # a set that is not consistent under the swap is changed: the right model predicts half the turn
+        models[RIGHT] = _Turn(w / 2, -1.0)
+        assert not torch.allclose(tta_delta(models, x, LEFT), models[LEFT](x).delta)
+
+
 @pytest.mark.parametrize("option, message", [
     (["--augment", "swap,rotate"], "unknown augmentation 'rotate'"),
     (["--set", "vo.image_width=16"], "(32, 16) is too small for the ResNet-18 backbone"),  # an input it cannot take

@@ -203,6 +203,8 @@ def test_cli_eval_end_to_end(tmp_path, capsys):
     assert float(table[3]["rmse_heading_deg"]) == pytest.approx(np.degrees(r0["rmse_heading"]))
     assert float(table[3]["rmse_x_m"]) == pytest.approx(r0["rmse_x"])
     assert not {"step_trans_mae_m", "step_rot_mae_rad", "rmse_heading"} & set(table[3])
+    # no distance travelled (40 steps of turning in place): no drift in %, an empty cell
+    assert all(r["drift_pct"] is None for r in rows.values()) and {t["drift_pct"] for t in table} == {""}
     tex = (tmp_path / "ev/table.tex").read_text()
     assert tex.startswith("\\begin{tabular}") and tex.count("\\\\") == 1 + len(rows)
     assert "Egomotion (re-trained) & " in tex and "drift (\\%)" in tex
@@ -211,6 +213,13 @@ def test_cli_eval_end_to_end(tmp_path, capsys):
     noisy = {r["method"]: r for r in json.loads((tmp_path / "evn/results.json").read_text())["rows"]}
     assert "Open3D RGB-D odometry" not in noisy
     assert noisy["Dead reckoning"]["ate_m"] > rows["Dead reckoning"]["ate_m"]
+    # the noisy turns slide: every row's drift and per-action cells are its JSON numbers
+    for t, r in zip(_csv.DictReader((tmp_path / "evn/table.csv").open()), noisy.values()):
+        assert t["method"] == r["method"] and np.isfinite(r["drift_pct"]) and r["drift_pct"] > 0
+        for key in ("drift_pct", "step_trans_mae_cm", "left_trans_cm", "left_rot_deg"):
+            value = 100 * r["step_trans_mae_m"] if key == "step_trans_mae_cm" else r[key]
+            assert value is not None and float(t[key]) == pytest.approx(value, rel=1e-12)
+        assert r["right_steps"] == 0 and t["right_trans_cm"] == ""  # the opening turn is a left one
     # seeds of one recipe: one row over them (mean, std, every seed's own metrics), and a crop beside
     _models(tmp_path / "re2", spec="emqa", seed=5)
     assert main(["vo", "eval", "--models", f"{tmp_path / 're'},{tmp_path / 're2'}", "--tours", str(tmp_path / "tours"),

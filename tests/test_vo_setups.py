@@ -146,3 +146,29 @@ def test_driven_vo_feeds_a_model_of_another_camera_the_resampled_frames(tmp_path
     rgb, depth = resample_frames(np.stack([o.rgb for o in obs]), np.stack([o.depth for o in obs]), (32, 57))
     assert rgb.shape == (len(truth), 32, 57, 3)
     np.testing.assert_array_equal(got, predict_deltas(pre, rgb, depth, tour.actions))
+
+
+def test_challenge2020_trains_on_its_own_houses_without_sliding(monkeypatch):
+    """The stand-in's houses are not the emqa set-up's (another seed stream, another texture seed),
+    and its pair episodes never slide along walls (the Challenge 2020 task's rule)."""
+    import posenoise.datasets.vo_pairs as vp
+    from posenoise.vo.train import training_scenes
+
+    tiny = dict(stage="forward", train_pairs=2, val_pairs=2, houses=2, seed=0)
+    emqa = TrainSettings(**tiny, image_hw=(32, 32))
+    ch = TrainSettings(**tiny, **setup_overrides("challenge2020", image_height=32))
+    ours = [s for part in training_scenes(emqa) for s in part]
+    theirs = [s for part in training_scenes(ch) for s in part]
+    for a in ours:
+        for b in theirs:
+            assert a.vertices.shape != b.vertices.shape or not np.array_equal(a.vertices, b.vertices)
+    seen = []
+    real = vp.generate_pairs
+
+    def spy(*args, **kwargs):
+        seen.append(kwargs.get("allow_sliding"))
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(vp, "generate_pairs", spy)
+    stage_datasets(ch, ["forward"])
+    assert seen and all(s is False for s in seen)

@@ -207,3 +207,19 @@ def test_cli_study_refuses_a_record_that_is_a_file_or_inside_the_run(tmp_path, c
     assert main(["vo", "study", "--profile", "smoke", "--record", str(tmp_path / "run" / "rec"),
                  "--out", str(tmp_path / "run")]) == 2
     assert "beside the run directory" in capsys.readouterr().err
+
+
+def test_stages_run_seed_by_seed(tmp_path):
+    """Every row's first seed (with its evaluations) before any row's second, so a study cut short
+    holds a seed of every row; a row of one seed (the sanity row) only in the first round."""
+    from posenoise.robustness.stages import StageRunner
+    from posenoise.robustness.vo_study import _study_stages
+
+    cfg = load_config("smoke")
+    stages = _study_stages(StageRunner(tmp_path), cfg, 2, ["table2", "ablation"], 0, 1, None, 10, False)
+    models = [s.name for s in stages if s.name.startswith("models/")]
+    assert models == ([f"models/{r.name}/s0" for r in TABLE2_ROWS] + [f"models/{r.name}/s1" for r in TABLE2_ROWS[:3]]
+                      + [f"models/{r.name}/s0" for r in ABLATION_ROWS])
+    names = [s.name for s in stages]
+    assert names.index("eval/table2_gt/paper-ilqr1/s0") < names.index("models/paper-prop05/s0")
+    assert names.index("pairs/ilqr1-4x") == names.index("models/pairs4x/s0") - 1

@@ -225,32 +225,41 @@ def _write_summary(runner: StageRunner) -> dict[str, Any]:
 
 def _study_stages(runner: StageRunner, cfg: Config, seeds: int, parts: Sequence[str], workers: int, eval_houses: int,
                   max_steps: int | None, crop_steps: int, progress: bool) -> list[_Stage]:
-    """The study's stages of ``parts``, each after the stages it reads: per row, its pair folder, its
-    seeds' models, then its evaluations."""
-    from posenoise.vo.pairs import write_pairs
-
+    """The study's stages of ``parts``, each after the stages it reads, seed by seed: every row's first
+    seed (its pair folder before it), then every row's second, ..., so a study cut short holds a seed
+    of every row; each seed's evaluations right after its training."""
     out = [_Stage("data/scenes", lambda d: make_scenes(eval_houses, 0, d, force=True, progress=progress),
                   {"count": eval_houses, "seed": 0}),
            _Stage("data/tours", lambda d: make_tours(runner.path("data/scenes"), d, spec="emqa", seed=0, short_count=0,
                                                      force=True, progress=progress),
                   {"spec": "emqa", "seed": 0, "short_count": 0}, ("data/scenes",))]
-    rows = (TABLE2_ROWS if "table2" in parts else ()) + (ABLATION_ROWS if "ablation" in parts else ())
-    trained: dict[str, list[str]] = {}
-    for row in rows:
-        pairs_dir, deps = None, ()
-        if row.pairs is not None:
-            s = row_settings(cfg, row, "forward", 0)
+    part_rows = [rows for part, rows in (("table2", TABLE2_ROWS), ("ablation", ABLATION_ROWS)) if part in parts]
+    for rows in part_rows:
+        for k in range(max(row.seeds or seeds for row in rows)):
+            for row in rows:
+                if k < (row.seeds or seeds):
+                    out += _seed_stages(runner, cfg, row, k, workers, max_steps, crop_steps, progress)
+    return out
+
+
+def _seed_stages(runner: StageRunner, cfg: Config, row: StudyRow, k: int, workers: int, max_steps: int | None,
+                 crop_steps: int, progress: bool) -> list[_Stage]:
+    """Seed ``k`` of ``row``: its pair folder (before the first seed), its models, its evaluations."""
+    from posenoise.vo.pairs import write_pairs
+
+    out, pairs_dir, deps = [], None, ()
+    if row.pairs is not None:
+        s = row_settings(cfg, row, "forward", 0)
+        if k == 0:
             out.append(_Stage(row.pairs, lambda d, s=s: write_pairs(cfg, s, d, actions=["forward", "left", "right"],
                                                                     progress=progress),
                               {f: getattr(s, f) for f in DATA_FIELDS}))  # what the pairs depend on, nothing more
-            pairs_dir, deps = str(runner.path(row.pairs).resolve()), (row.pairs,)
-        trained[row.name] = [f"models/{row.name}/s{seed}" for seed in range(row.seeds or seeds)]
-        for k, name in enumerate(trained[row.name]):  # each seed's evaluations right after its training
-            out += [_Stage(name, _train(cfg, row, k, pairs_dir, progress, workers), _key(cfg, row, k, pairs_dir), deps,
-                           resumable=True)]
-            out += [_eval_stage(runner, setting, row, k, name, max_steps, crop_steps, progress)
-                    for setting in (TABLE2_EVALS if row in TABLE2_ROWS else ABLATION_EVALS)]
-    return out
+        pairs_dir, deps = str(runner.path(row.pairs).resolve()), (row.pairs,)
+    name = f"models/{row.name}/s{k}"
+    out.append(_Stage(name, _train(cfg, row, k, pairs_dir, progress, workers), _key(cfg, row, k, pairs_dir), deps,
+                      resumable=True))
+    return out + [_eval_stage(runner, setting, row, k, name, max_steps, crop_steps, progress)
+                  for setting in (TABLE2_EVALS if row in TABLE2_ROWS else ABLATION_EVALS)]
 
 
 def _row_label(row: StudyRow) -> str:

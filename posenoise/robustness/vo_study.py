@@ -92,6 +92,7 @@ class StudyRow:
     pairs: str | None = None  # a pair-folder stage to read the pairs from
     seeds: int | None = None  # None: the study's seed count
     epochs_scale: int = 1  # train vo.epochs x this (the joint stage keeps vo.joint_epochs)
+    pairs_scale: int = 1  # train on vo.train_pairs_per_action x this
 
 
 # Table 2's rows train three times the profile's epochs (24 on the quick profile). Measured on 2
@@ -99,7 +100,8 @@ class StudyRow:
 # validation error still fell at 8 epochs (forward x / z 4.12 / 4.10 cm, yaw 1.67 deg) and levelled
 # off between 20 and 24 (3.63 / 3.01 cm, 1.22 deg); on the study's ILQR 1x-driven tours the 24-epoch
 # model (with TTA) erred 4.72 cm / 1.75 deg per step and 3.46 m ATE over the whole tours, against
-# 6.31 cm / 2.13 deg and 6.26 m at 8 epochs (docs/vo.md, "How long to train"). The ablation compares its options at 8.
+# 6.31 cm / 2.13 deg and 6.26 m at 8 epochs (docs/vo.md, "How long to train"). The ablation compares
+# its options at 8.
 TABLE2_EPOCHS_SCALE = 3
 
 
@@ -128,7 +130,7 @@ ABLATION_ROWS = (
     StudyRow("epochs3x", "action embedding, 3x epochs", actuation_noise="ILQR:1.0", augment="swap", model=UNIFIED,
              epochs_scale=3, seeds=1),
     StudyRow("pairs4x", "4x training pairs (pair folder)", actuation_noise="ILQR:1.0", augment="swap", model="per_action",
-             pairs="pairs/ilqr1-4x", seeds=1),
+             pairs="pairs/ilqr1-4x", pairs_scale=4, seeds=1),
 )
 
 
@@ -139,8 +141,8 @@ def row_settings(cfg: Config, row: StudyRow, stage: str, seed: int, *, pairs_dir
     kw.update(row.overrides)
     if row.augment is not None:
         kw["augment"] = row.augment
-    if row.name == "pairs4x":  # four times the profile's training pairs
-        kw["train_pairs"] = 4 * cfg.vo.train_pairs_per_action
+    if row.pairs_scale != 1:
+        kw["train_pairs"] = row.pairs_scale * cfg.vo.train_pairs_per_action
     if row.epochs_scale != 1 and stage != "joint":
         kw["epochs"] = row.epochs_scale * cfg.vo.epochs
     return settings_from_config(cfg, stage, seed=seed, pairs_dir=pairs_dir, **kw)
@@ -249,8 +251,8 @@ def _seed_stages(runner: StageRunner, cfg: Config, row: StudyRow, k: int, worker
 
     out, pairs_dir, deps = [], None, ()
     if row.pairs is not None:
-        s = row_settings(cfg, row, "forward", 0)
         if k == 0:
+            s = row_settings(cfg, row, "forward", 0)
             out.append(_Stage(row.pairs, lambda d, s=s: write_pairs(cfg, s, d, actions=["forward", "left", "right"],
                                                                     progress=progress),
                               {f: getattr(s, f) for f in DATA_FIELDS}))  # what the pairs depend on, nothing more

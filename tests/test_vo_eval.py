@@ -18,10 +18,12 @@ from posenoise.datasets.render import Camera, Renderer
 from posenoise.datasets.vo_pairs import pair_input
 from posenoise.geometry import compose, integrate
 from posenoise.vo.checkpoints import save_model
-from posenoise.vo.classical import OdometryError, commanded_trajectory, rgbd_odometry_deltas
+from posenoise.vo.checkpoints import VOCheckpointError
+from posenoise.vo.classical import (OdometryError, commanded_deltas, commanded_trajectory, refine_deltas,
+                                    rgbd_odometry_deltas)
 from posenoise.vo.evaluate import trajectory_metrics
 from posenoise.vo.model import VOModel, make_input
-from posenoise.vo.predict import load_vo_set, predict_deltas, vo_trajectory
+from posenoise.vo.predict import REFINE_GATE_K, load_vo_set, predict_deltas, refine_gate, vo_trajectory
 
 
 def test_make_input_is_bit_identical_to_pair_input():
@@ -84,6 +86,66 @@ def test_open3d_implausible_steps_fall_back_to_the_command(house):
     assert gated.failures == 1 and np.allclose(gated.deltas[0], [0.0, -0.1, 0.0])
     free = rgbd_odometry_deltas(*frames, np.array([1]), cam, "emqa")
     assert free.failures == 0 and np.abs(free.deltas[0] - true).max() < 0.02
+
+
+def test_refine_starts_from_the_prior_and_keeps_it_where_the_odometry_disagrees(house):
+    """Open3D's odometry started from a prior 3 cm / 1.5 deg off the true step lands nearer it; a gate
+    tighter than any result keeps the prior exactly; started from the command with a gate wider than any
+    step it is the plain odometry's result (one odometry, two starts)."""
+    scene, grid = house
+    cam = Camera(64, 64, 90.0)
+    r = Renderer(scene, cam)
+    rng = np.random.default_rng(7)
+    true = np.array([0.02, -0.12, 0.03])  # a noisy forward step
+    prior_err, refined_err = [], []
+    for p in grid.largest_component().sample_navigable(rng, 6):
+        pose = np.array([p[0], p[1], rng.uniform(-math.pi, math.pi)])
+        o1, o2 = r.render(pose), r.render(compose(pose, true))
+        frames = (np.stack([o1.rgb, o2.rgb]), np.stack([o1.depth, o2.depth]))
+        prior = (true + [0.03, -0.03, math.radians(1.5)])[None]
+        res = refine_deltas(*frames, prior, cam, np.array([0.2, 0.2, 0.2]))
+        prior_err.append(np.abs(prior[0] - true))
+        refined_err.append(np.abs(res.deltas[0] - true))
+        tight = refine_deltas(*frames, prior, cam, np.full(3, 1e-12))
+        assert tight.failures == 1 and np.array_equal(tight.deltas, prior)
+        plain = rgbd_odometry_deltas(*frames, np.array([1]), cam, "emqa")
+        wide = refine_deltas(*frames, commanded_deltas(np.array([1]), "emqa"), cam, np.array([1.0, 1.0, math.pi / 2]))
+        assert np.allclose(wide.deltas, plain.deltas, rtol=0, atol=1e-9)  # Open3D sums over threads: rounding
+    med_prior, med_refined = np.median(prior_err, axis=0), np.median(refined_err, axis=0)
+    # at 64 px: the translation error falls by more than 3x, the yaw error (1.5 deg off) by a third or more
+    assert np.all(med_refined[:2] < med_prior[:2] / 3) and med_refined[2] < 2 * med_prior[2] / 3, (med_prior, med_refined)
+
+
+def test_refine_bad_input():
+    cam = Camera(8, 8)
+    frames = (np.zeros((2, 8, 8, 3), np.uint8), np.ones((2, 8, 8), np.float32))
+    for prior, gate, match in ((np.zeros((1, 2)), np.ones(3), "finite"), (np.full((1, 3), np.nan), np.ones(3), "finite"),
+                               (np.zeros((1, 3)), np.array([0.1, 0.0, 0.1]), "positive"),
+                               (np.zeros((2, 3)), np.ones(3), r"\(3, 8, 8, 3\)")):
+        with pytest.raises(OdometryError, match=match):
+            refine_deltas(*frames, prior, cam, gate)
+
+
+def _write_val_mae(root, mae=((0.03, 0.02, 0.01), (0.02, 0.01, 0.015), (0.025, 0.012, 0.02))):
+    """A ``results.json`` beside each model of ``_models``, as ``vo train`` writes it."""
+    for a, (x, z, yaw) in zip(("forward", "left", "right"), mae):
+        rows = [{"model": a, "file": "model.pt", "val_mae_x": x, "val_mae_z": z, "val_mae_yaw": yaw}]
+        (root / a / "results.json").write_text(json.dumps({"experiment": "vo_train", "rows": rows}))
+    return root
+
+
+def test_refine_gate_scales_each_actions_validation_error(tmp_path):
+    vo = load_vo_set(_write_val_mae(_models(tmp_path / "m")))
+    acts = np.array([1, 2, 3, 0, 1])
+    gate = refine_gate(vo, acts)
+    assert REFINE_GATE_K == pytest.approx(math.log(100))
+    assert np.allclose(gate[0], REFINE_GATE_K * np.array([0.03, 0.02, 0.01]))
+    assert np.allclose(gate[2], REFINE_GATE_K * np.array([0.025, 0.012, 0.02])) and np.all(gate[3] == 1)
+    assert np.allclose(refine_gate(vo, acts, k=2.0)[1], [0.04, 0.02, 0.03])
+    with pytest.raises(VOCheckpointError, match="positive"):
+        refine_gate(vo, acts, k=0.0)
+    with pytest.raises(VOCheckpointError, match=r"forward/model\.pt: no validation errors"):
+        refine_gate(load_vo_set(_models(tmp_path / "bare")), acts)
 
 
 def test_open3d_odometry_bad_input():
@@ -350,3 +412,35 @@ def test_cli_eval_frames_with_sensor_noise(tmp_path, capsys):
                         "--sensor-noise", "bogus"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "bogus" in err[0] and not (tmp_path / "bad").exists()
+
+
+def test_cli_eval_refine_rows(tmp_path, capsys):
+    """``--refine`` adds a ``+ Open3D`` row per learned row (``+ TTA + Open3D`` with ``--tta``) that counts
+    the steps whose odometry it kept; the plain rows keep their numbers; models without their validation
+    errors exit 2 with one line, writing nothing."""
+    assert main(["scenes", "make", "--count", "1", "--seed", "4", "--out", str(tmp_path / "scenes")]) == 0
+    assert main(["tours", "make", "--scenes", str(tmp_path / "scenes"), "--short-count", "0",
+                 "--out", str(tmp_path / "tours")]) == 0
+    _write_val_mae(_models(tmp_path / "re"))
+    base = ["vo", "eval", "--models", str(tmp_path / "re"), "--tours", str(tmp_path / "tours"), "--max-steps", "30",
+            "--no-open3d", "--quiet", "--actuation-noise", "ILQR:1.0"]
+
+    def rows(out, *extra):
+        assert main(base + ["--out", str(tmp_path / out), *extra]) == 0
+        return {r["method"]: r for r in json.loads((tmp_path / out / "results.json").read_text())["rows"]}
+
+    plain, refined, both = rows("e0"), rows("e1", "--refine"), rows("e2", "--refine", "--tta")
+    vo = "Egomotion (re-trained)"
+    assert list(refined) == [vo, f"{vo} + Open3D", "Dead reckoning"]
+    assert list(both) == [vo, f"{vo} + TTA", f"{vo} + TTA + Open3D", "Dead reckoning"]
+    assert all(refined[vo][k] == plain[vo][k] for k in ("rmse_x", "ate_m", "step_trans_mae_m"))
+    r = refined[f"{vo} + Open3D"]
+    assert 0 <= r["refined_steps"] <= r["moving_steps"] <= 30 and r["moving_steps"] > 0
+    # an untrained model's predictions are far off; where Open3D's result is kept, it is the better one
+    assert r["refined_steps"] == 0 or r["step_trans_mae_m"] != plain[vo]["step_trans_mae_m"]
+    _models(tmp_path / "bare")
+    capsys.readouterr()
+    assert main(["vo", "eval", "--models", str(tmp_path / "bare"), "--tours", str(tmp_path / "tours"),
+                 "--no-open3d", "--quiet", "--refine", "--out", str(tmp_path / "bad")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "results.json" in err[0] and not (tmp_path / "bad").exists()

@@ -103,6 +103,10 @@ def _add_eval_parsers(vo_sub) -> None:
     p_veval.add_argument("--tta", action="store_true",
                          help="add a '<label> + TTA' row per model set: test-time augmentation (the mean of the "
                               "prediction and its flipped and, for turns, swapped counterparts)")
+    p_veval.add_argument("--refine", action="store_true",
+                         help="add a '<label> + Open3D' row per model set ('+ TTA + Open3D' with --tta): Open3D's "
+                              "RGB-D odometry on the row's frames, started from each prediction and kept where it "
+                              "agrees with it (within ln(100) times the model's validation error per axis)")
     p_veval.add_argument("--out", required=True, metavar="DIR", help="output directory")
     p_veval.add_argument("--force", action="store_true", help="overwrite the results of an earlier run in --out")
     p_veval.add_argument("--quiet", action="store_true", help="no progress bars")
@@ -232,7 +236,7 @@ def run(args: argparse.Namespace) -> int:
                            actuation_noise=optional_noise(args.actuation_noise),
                            seed=args.seed, max_tours=args.max_tours, max_steps=args.max_steps,
                            open3d=not args.no_open3d, open3d_sizes=_sizes(args.open3d_size), tta=args.tta,
-                           force=args.force,
+                           refine=args.refine, force=args.force,
                            sensor_noise=args.sensor_noise, progress=not args.quiet)
         r0 = rows[0]
         print(f"{r0['tours']} tours, {r0['steps_mean']:.0f} steps ({r0['steps_min']}-{r0['steps_max']}), "

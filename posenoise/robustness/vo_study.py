@@ -11,12 +11,14 @@ Resumable stages (:class:`posenoise.robustness.stages.StageRunner`) under one ou
     eval/table2_gt/<row>/s<k>      ``vo eval --tta`` of each Table 2 row's seed k on the GT tours, and
     eval/table2_ilqr1/<row>/s<k>   on the same tours driven open loop with LoCoBot ILQR 1x noise, full
                                    length and their first 233 steps (``--crop 233``: SMNet's mean tour
-                                   length); each row also with test-time augmentation (its ``+ TTA`` row),
-                                   dead reckoning in every stage, Open3D beside the first one
+                                   length); each row also with test-time augmentation (its ``+ TTA`` row)
+                                   and with its TTA predictions refined by Open3D's odometry (``vo eval
+                                   --refine``: its ``+ TTA + Open3D`` row), dead reckoning in every stage,
+                                   Open3D beside the first one
     eval/table2_gt_clean/<row>/s<k>  the GT-tour evaluation again on clean frames (the others give each
                                    learned row frames with the sensor noise it was trained with,
                                    ``vo eval --sensor-noise trained``: the domain gap of clean renders)
-    eval/ablation/<row>/s<k>       ``vo eval --tta`` of each ablation row on the ILQR 1x-driven tours
+    eval/ablation/<row>/s<k>       ``vo eval --tta --refine`` of each ablation row on the ILQR 1x-driven tours
 
 Every evaluation is one stage per seed that reads only that seed's models, and it comes right after
 their training: a seed is evaluated on the machine that trained it (a study's record keeps no weights,
@@ -62,7 +64,7 @@ from posenoise.config import Config
 from posenoise.datasets.jobs import make_scenes, make_tours
 from posenoise.errors import PosenoiseError
 from posenoise.robustness.stages import StageRunner, export_record, import_record, read_stage
-from posenoise.vo.evaluate import OPEN3D_ROW, evaluate_vo, mean_std_text, seeds_body
+from posenoise.vo.evaluate import OPEN3D_ROW, REFINED_SUFFIX, evaluate_vo, mean_std_text, seeds_body
 from posenoise.vo.setups import setup_settings
 from posenoise.vo.train import DATA_FIELDS, UNIFIED, TrainSettings, model_stages, settings_from_config, train_all
 
@@ -283,19 +285,22 @@ def _eval_stage(runner: StageRunner, setting: tuple[str, str | None, str | None]
     sizes = ABLATION_OPEN3D_SIZES if first and row in ABLATION_ROWS else ()
     path = str(runner.path(model))
     label = _row_label(row)
+    refine = frames is not None  # the Open3D refinement where the frames carry the training's sensor noise
     return _Stage(f"{name}/{row.name}/s{k}", lambda d: evaluate_vo(
         d, models=[path], tours_dir=str(runner.path("data/tours")),
         actuation_noise=None if noise is None else LoCoBotNoise.parse(noise), crop_steps=crop_steps, tta=True,
-        max_steps=max_steps, label=label, sensor_noise=frames, open3d=first, open3d_sizes=sizes, force=True,
-        progress=progress),
+        refine=refine, max_steps=max_steps, label=label, sensor_noise=frames, open3d=first, open3d_sizes=sizes,
+        force=True, progress=progress),
         {"noise": noise, "tta": True, "crop": crop_steps, "max_steps": max_steps, "label": label, "frames": frames,
-         "open3d": first, **({"open3d_sizes": [list(s) for s in sizes]} if sizes else {})},
+         "open3d": first, **({"open3d_sizes": [list(s) for s in sizes]} if sizes else {}),
+         **({"refine": True} if refine else {})},
         ("data/tours", model))
 
 
 def _merged_rows(runner: StageRunner, setting: str) -> list[dict[str, Any]] | None:
     """One evaluation's rows from its finished per-seed stages, in the rows' order: each learned row
-    over its finished seeds (:func:`~posenoise.vo.evaluate.seeds_body`), then their ``+ TTA`` rows,
+    over its finished seeds (:func:`~posenoise.vo.evaluate.seeds_body`), then their ``+ TTA`` rows and
+    their ``+ Open3D`` rows,
     dead reckoning (the same in every stage: the first one's), then Open3D's; None when nothing of
     it is finished."""
     learned, every = [], []
@@ -308,10 +313,11 @@ def _merged_rows(runner: StageRunner, setting: str) -> list[dict[str, Any]] | No
             if method == "Dead reckoning" or method.startswith(OPEN3D_ROW):
                 continue
             rs = [x for rows in per for x in rows if x["method"] == method]
-            learned.append({**rs[0], **seeds_body([q for x in rs for q in x["per_seed"]], "crop" in rs[0])})
+            counts = {k: sum(x[k] for x in rs) for k in ("refined_steps", "moving_steps") if k in rs[0]}
+            learned.append({**rs[0], **seeds_body([q for x in rs for q in x["per_seed"]], "crop" in rs[0]), **counts})
     if not every:
         return None
-    out = [x for x in learned if not x["method"].endswith(" + TTA")] + [x for x in learned if x["method"].endswith(" + TTA")]
+    out = sorted(learned, key=lambda x: (x["method"].endswith(REFINED_SUFFIX), x["method"].endswith(" + TTA")))
     out.append(next(x for x in every if x["method"] == "Dead reckoning"))
     return out + [x for x in every if x["method"].startswith(OPEN3D_ROW)]
 

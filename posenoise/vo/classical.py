@@ -32,12 +32,12 @@ import numpy as np
 from posenoise.datasets.agent import ActionSpec, get_spec
 from posenoise.datasets.render import Camera
 from posenoise.errors import PosenoiseError
-from posenoise.geometry import CV_TO_HABITAT, se2_to_se3, se3_to_se2
+from posenoise.geometry import CV_TO_HABITAT, se2_to_se3, se3_to_se2, wrap_angle
 from posenoise.metrics import rotation_angle
 from posenoise.noise.poses import commanded_deltas, commanded_trajectory
 
 __all__ = ["OdometryError", "OdometryResult", "Registration", "commanded_trajectory", "commanded_deltas",
-           "fpfh_registration_se3", "open3d_intrinsic", "rgbd_odometry_deltas", "rgbd_odometry_se3"]
+           "fpfh_registration_se3", "open3d_intrinsic", "refine_deltas", "rgbd_odometry_deltas", "rgbd_odometry_se3"]
 
 # OpenCV camera axes (x right, y down, z forward) <-> Habitat's (x right, y up, z back); its own inverse
 
@@ -89,6 +89,38 @@ def _rgbd_image(rgb: np.ndarray, depth: np.ndarray, max_depth_m: float):
         depth_trunc=float(max_depth_m), convert_rgb_to_intensity=True)
 
 
+def _check_frames(rgb: np.ndarray, depth: np.ndarray, n: int, camera: Camera, jacobian: str) -> None:
+    if rgb.dtype != np.uint8 or rgb.shape != (n + 1, camera.height, camera.width, 3):
+        raise OdometryError(f"rgb must be ({n + 1}, {camera.height}, {camera.width}, 3) uint8 for {n} steps. "
+                            f"Got {rgb.dtype} {rgb.shape}")
+    if depth.shape != rgb.shape[:3]:
+        raise OdometryError(f"depth must be {rgb.shape[:3]} metres. Got {depth.shape}")
+    if jacobian not in ("hybrid", "color"):
+        raise OdometryError(f"jacobian must be 'hybrid' or 'color'. Got {jacobian!r}")
+
+
+def _planar_odometry(rgb: np.ndarray, depth: np.ndarray, init: np.ndarray, camera: Camera, *, max_depth_m: float,
+                     jacobian: str, max_depth_diff_m: float) -> np.ndarray:
+    """``(T, 3)`` SE(2) deltas of Open3D's odometry between consecutive frames, each started from
+    ``init[t]`` (a planar delta); NaN where Open3D reports failure or a non-finite result."""
+    import open3d as o3d
+
+    intrinsic = open3d_intrinsic(camera)
+    option, term = _odometry_setup(jacobian, max_depth_m, max_depth_diff_m)
+    n = init.shape[0]
+    out = np.full((n, 3), np.nan)
+    prev = _rgbd_image(rgb[0], depth[0], max_depth_m) if n else None
+    for t in range(n):
+        cur = _rgbd_image(rgb[t + 1], depth[t + 1], max_depth_m)
+        # the initial guess as T_tp1_t in OpenCV axes
+        guess = np.linalg.inv(CV_TO_HABITAT @ se2_to_se3(init[t]) @ CV_TO_HABITAT)
+        success, T, _ = o3d.pipelines.odometry.compute_rgbd_odometry(prev, cur, intrinsic, guess, term, option)
+        if success and np.all(np.isfinite(T)):
+            out[t] = se3_to_se2(CV_TO_HABITAT @ np.linalg.inv(np.asarray(T)) @ CV_TO_HABITAT)
+        prev = cur
+    return out
+
+
 def rgbd_odometry_deltas(rgb: np.ndarray, depth: np.ndarray, actions: np.ndarray, camera: Camera,
                          spec: str | ActionSpec, *, max_depth_m: float = 10.0, jacobian: str = "hybrid",
                          max_depth_diff_m: float = 0.07, max_step_m: float = 1.0,
@@ -107,43 +139,50 @@ def rgbd_odometry_deltas(rgb: np.ndarray, depth: np.ndarray, actions: np.ndarray
         max_step_m, max_step_rad: a result that moves farther or turns more than this in one step
             is a wrong convergence (Open3D still reports success): it counts as a failure.
     """
-    import open3d as o3d
-
     rgb = np.asarray(rgb)
     depth = np.asarray(depth)
     acts = np.asarray(actions).reshape(-1)
-    n = acts.shape[0]
-    if rgb.dtype != np.uint8 or rgb.shape != (n + 1, camera.height, camera.width, 3):
-        raise OdometryError(f"rgb must be ({n + 1}, {camera.height}, {camera.width}, 3) uint8 for {n} actions. "
-                            f"Got {rgb.dtype} {rgb.shape}")
-    if depth.shape != rgb.shape[:3]:
-        raise OdometryError(f"depth must be {rgb.shape[:3]} metres. Got {depth.shape}")
-    if jacobian not in ("hybrid", "color"):
-        raise OdometryError(f"jacobian must be 'hybrid' or 'color'. Got {jacobian!r}")
-    spec = get_spec(spec)
-    intrinsic = open3d_intrinsic(camera)
-    option, term = _odometry_setup(jacobian, max_depth_m, max_depth_diff_m)
-    commanded = commanded_deltas(acts, spec)
+    _check_frames(rgb, depth, acts.shape[0], camera, jacobian)
+    commanded = commanded_deltas(acts, get_spec(spec))
+    found = _planar_odometry(rgb, depth, commanded, camera, max_depth_m=max_depth_m, jacobian=jacobian,
+                             max_depth_diff_m=max_depth_diff_m)
+    with np.errstate(invalid="ignore"):  # NaN rows (failures) compare False
+        ok = (np.hypot(found[:, 0], found[:, 1]) <= max_step_m) & (np.abs(found[:, 2]) <= max_step_rad)
+    return OdometryResult(np.where(ok[:, None], found, commanded), ok)
 
-    def rgbd(i: int):
-        return _rgbd_image(rgb[i], depth[i], max_depth_m)
 
-    out = commanded.copy()
-    ok = np.zeros(n, dtype=bool)
-    prev = rgbd(0) if n else None
-    for t in range(n):
-        cur = rgbd(t + 1)
-        # initial guess: the commanded motion as T_tp1_t in OpenCV axes
-        T_t_tp1 = CV_TO_HABITAT @ se2_to_se3(commanded[t]) @ CV_TO_HABITAT
-        init = np.linalg.inv(T_t_tp1)
-        success, T, _ = o3d.pipelines.odometry.compute_rgbd_odometry(prev, cur, intrinsic, init, term, option)
-        if success and np.all(np.isfinite(T)):
-            d = se3_to_se2(CV_TO_HABITAT @ np.linalg.inv(np.asarray(T)) @ CV_TO_HABITAT)
-            if np.hypot(d[0], d[1]) <= max_step_m and abs(d[2]) <= max_step_rad:  # else: a wrong convergence
-                ok[t] = True
-                out[t] = d
-        prev = cur
-    return OdometryResult(out, ok)
+def refine_deltas(rgb: np.ndarray, depth: np.ndarray, prior: np.ndarray, camera: Camera, gate: np.ndarray, *,
+                  max_depth_m: float = 10.0, jacobian: str = "hybrid",
+                  max_depth_diff_m: float = 0.07) -> OdometryResult:
+    """Open3D RGB-D odometry started from ``prior`` deltas (a learned VO's), kept where it agrees with them.
+
+    Each step's odometry starts from ``prior[t]`` instead of the command; its result is kept when it
+    is within ``gate[t]`` of the prior on every axis (``|dx|``, ``|dz|`` in metres, ``|dyaw|`` in
+    radians), else the step keeps ``prior[t]`` (``success[t] = False``). The prior makes the start
+    close to the truth, so photometric odometry converges in the right basin more often; the gate
+    drops the results that moved far from it, a wrong convergence (a bare wall in view).
+
+    Args:
+        rgb, depth: ``(T + 1, H, W, 3)`` uint8 and ``(T + 1, H, W)`` metres, rendered with ``camera``.
+        prior: ``(T, 3)`` deltas, frame t+1 in frame t.
+        gate: ``(T, 3)`` (or ``(3,)``) positive per-axis tolerances around the prior.
+    """
+    rgb = np.asarray(rgb)
+    depth = np.asarray(depth)
+    prior = np.asarray(prior, dtype=np.float64)
+    if prior.ndim != 2 or prior.shape[1] != 3 or not np.all(np.isfinite(prior)):
+        raise OdometryError(f"the prior must be finite (T, 3) deltas. Got shape {prior.shape}")
+    gate = np.broadcast_to(np.asarray(gate, dtype=np.float64), prior.shape) if np.ndim(gate) else None
+    if gate is None or not np.all(gate > 0):
+        raise OdometryError("the refinement's gate must hold positive tolerances (dx, dz, dyaw) per step")
+    _check_frames(rgb, depth, prior.shape[0], camera, jacobian)
+    found = _planar_odometry(rgb, depth, prior, camera, max_depth_m=max_depth_m, jacobian=jacobian,
+                             max_depth_diff_m=max_depth_diff_m)
+    dev = np.abs(found - prior)
+    dev[:, 2] = np.abs(wrap_angle(found[:, 2] - prior[:, 2]))
+    with np.errstate(invalid="ignore"):
+        ok = np.all(dev <= gate, axis=1)
+    return OdometryResult(np.where(ok[:, None], found, prior), ok)
 
 
 def rgbd_odometry_se3(rgb: np.ndarray, depth: np.ndarray, intrinsics: tuple[float, float, float, float], *,

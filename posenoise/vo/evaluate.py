@@ -13,6 +13,9 @@ reckoning and Open3D keep the clean frames). Estimators, all started from the fi
     Egomotion (pre-trained)   the models of ``--models-pretrained`` (trained on the pointnav spec,
                               applied zero-shot: EMQA's use of PointNav-VO's released models)
     <label>                   any ``--compare LABEL=DIR`` model set
+    <label> + Open3D          with ``refine``: each learned row's predictions refined by Open3D's
+                              odometry on the row's own frames, started from the prediction and kept
+                              within a gate of it (``+ TTA + Open3D`` refines the TTA predictions)
     Dead reckoning            the commanded motions integrated (knows no collision or noise)
     Open3D RGB-D odometry     ``compute_rgbd_odometry`` between consecutive frames (at the
                               re-trained models' input size), projected to SE(2)
@@ -58,8 +61,8 @@ from posenoise.paper import PAPER_TABLE2
 from posenoise.progress import progress_bar
 from posenoise.runs import open_run
 from posenoise.vo.classical import rgbd_odometry_deltas
-from posenoise.vo.predict import (VOSet, add_sensor_noise, frame_sensor_noise, load_vo_set, resample_frames,
-                                  vo_trajectory)
+from posenoise.vo.predict import (VOSet, add_sensor_noise, frame_sensor_noise, load_vo_set, refine_gate,
+                                  refined_deltas, resample_frames, vo_trajectory)
 from posenoise.vo.train import VOTrainError
 
 __all__ = ["PAPER_EGOMOTION", "seeds_body", "STEP_ACTIONS", "TABLE_COLUMNS", "trajectory_metrics", "table_lines", "latex_table",
@@ -69,6 +72,8 @@ PAPER_EGOMOTION = {k: PAPER_TABLE2[k] for k in ("Egomotion (re-trained)", "Egomo
 STEP_ACTIONS = {"forward": int(Action.MOVE_FORWARD), "left": int(Action.TURN_LEFT), "right": int(Action.TURN_RIGHT)}
 """The actions whose per-step errors are reported on their own (``stop`` has no motion to measure)."""
 OPEN3D_ROW = "Open3D RGB-D odometry"
+REFINED_SUFFIX = " + Open3D"
+"""The label suffix of a learned row refined by Open3D's odometry (:func:`posenoise.vo.predict.refined_deltas`)."""
 MIN_OPEN3D_SIDE = 16  # Open3D's default odometry pyramid has 3 levels: 4 px a side at the coarsest
 
 
@@ -189,18 +194,27 @@ def _as_dirs(value) -> list:
     return [value] if isinstance(value, (str, os.PathLike)) else list(value)
 
 
-def _load_groups(models, pretrained, compare, tta: bool, label: str) -> list[tuple[str, list[VOSet]]]:
-    """``(row label, model sets: one per seed)`` of each learned row, the ``+ TTA`` rows last."""
+def _load_groups(models, pretrained, compare, tta: bool, label: str,
+                 refine: bool = False) -> list[tuple[str, list[VOSet]]]:
+    """``(row label, model sets: one per seed)`` of each learned row, then the ``+ TTA`` rows, then the
+    ``+ Open3D`` rows (with ``tta``: ``+ TTA + Open3D``, refining the TTA predictions)."""
     groups: list[tuple[str, list[VOSet]]] = [(label, [load_vo_set(d) for d in _as_dirs(models)])]
     if pretrained is not None:
         groups.append(("Egomotion (pre-trained)", [load_vo_set(d) for d in _as_dirs(pretrained)]))
     for label, path in compare:
         groups.append((label, [load_vo_set(d) for d in _as_dirs(path)]))
+    base = list(groups)
     if tta:
-        groups += [(f"{label} + TTA", [dataclasses.replace(s, tta=True) for s in ss]) for label, ss in groups]
+        groups += [(f"{label} + TTA", [dataclasses.replace(s, tta=True) for s in ss]) for label, ss in base]
+    if refine:
+        groups += [(f"{label}{' + TTA' if tta else ''}{REFINED_SUFFIX}",
+                    [dataclasses.replace(s, tta=tta, refine=True) for s in ss]) for label, ss in base]
     for label, ss in groups:
         if not ss:
             raise VOTrainError(f"row {label!r} has no models directory")
+        for s in ss:
+            if s.refine:  # the gate needs each model's validation errors: say so before anything runs
+                refine_gate(s, np.asarray(sorted(s.models)))
         if len({s.input_hw for s in ss}) > 1 or len({s.hfov_deg for s in ss}) > 1:
             raise VOTrainError(f"row {label!r}: its models directories differ in input size or camera "
                                f"({', '.join(str(s.files['forward'].parent.parent) for s in ss)})")
@@ -250,13 +264,15 @@ def _views(groups, hfov_deg: float, sensor_noise: str | None) -> dict[str, tuple
 def _estimate(ts, tours, groups, views, *, noise, seed: int, max_steps: int | None,
               o3d_views: dict[str, tuple[int, int]], hfov_deg: float, progress: bool):
     """Every estimator along every tour: ``(tours, truths, step actions, estimates by row (learned rows by
-    (label, seed index)), (steps, metres) per tour, Open3D row -> [failures, pairs])``. ``o3d_views``:
-    each Open3D row's clean render size ``(H, W)``."""
+    (label, seed index)), (steps, metres) per tour, Open3D row -> [failures, pairs], refined row ->
+    [steps whose odometry was kept, moving steps])``. ``o3d_views``: each Open3D row's clean render size
+    ``(H, W)``."""
     rngs = [np.random.default_rng(s) for s in seed_stream(seed, "noise").spawn(len(tours))]
     learned = [(label, j) for label, ss in groups for j in range(len(ss))]
     est: dict[Any, list[np.ndarray]] = {key: [] for key in learned + ["Dead reckoning", *o3d_views]}
     truths, step_actions, lengths, cut_tours = [], [], [], []
     o3d = {name: [0, 0] for name in o3d_views}
+    kept_steps: dict[str, list[int]] = {}  # a refined row -> [steps whose odometry was kept, moving steps]
     frame_views = set(views.values()) | {(hw, None) for hw in o3d_views.values()}
     sensor_seeds = {text: seed_stream(seed, f"sensor:{text}").spawn(len(tours))
                     for text in sorted({t for _, t in frame_views if t is not None})}
@@ -272,16 +288,25 @@ def _estimate(ts, tours, groups, views, *, noise, seed: int, max_steps: int | No
                                        None if view[1] is None else sensor_seeds[view[1]][k])
                   for view in sorted(frame_views, key=str)}
         for label, ss in groups:
-            rgb, depth = resample_frames(*frames[views[label]], ss[0].input_hw)
+            rendered = frames[views[label]]
+            rgb, depth = resample_frames(*rendered, ss[0].input_hw)
             for j, s in enumerate(ss):
-                est[(label, j)].append(vo_trajectory(s, rgb, depth, tour.actions, truth[0]))
+                if s.refine:
+                    hw = views[label][0]
+                    res = refined_deltas(s, *rendered, tour.actions, Camera(hw[1], hw[0], hfov_deg))
+                    est[(label, j)].append(integrate(res.deltas, start=truth[0]))
+                    kept = kept_steps.setdefault(label, [0, 0])
+                    kept[0] += int(res.success.sum())
+                    kept[1] += int(np.isin(np.asarray(tour.actions), list(s.models)).sum())
+                else:
+                    est[(label, j)].append(vo_trajectory(s, rgb, depth, tour.actions, truth[0]))
         est["Dead reckoning"].append(commanded_trajectory(tour.actions, tour.spec, truth[0]))
         for name, hw in o3d_views.items():
             res = rgbd_odometry_deltas(*frames[(hw, None)], tour.actions, Camera(hw[1], hw[0], hfov_deg), tour.spec)
             est[name].append(integrate(res.deltas, start=truth[0]))
             o3d[name][0] += res.failures
             o3d[name][1] += tour.num_steps
-    return cut_tours, truths, step_actions, est, lengths, o3d
+    return cut_tours, truths, step_actions, est, lengths, o3d, kept_steps
 
 
 def _o3d_views(groups, views, open3d: bool, open3d_sizes) -> dict[str, tuple[int, int]]:
@@ -306,7 +331,7 @@ def evaluate_vo(out: str | os.PathLike, *, models, tours_dir: str | os.PathLike,
                 seed: int = 0,
                 max_tours: int | None = None, max_steps: int | None = None, crop_steps: int | None = None,
                 open3d: bool = True, open3d_sizes: Sequence[tuple[int, int]] = (), hfov_deg: float = 90.0,
-                tta: bool = False, force: bool = False, label: str = "Egomotion (re-trained)",
+                tta: bool = False, refine: bool = False, force: bool = False, label: str = "Egomotion (re-trained)",
                 sensor_noise: str | None = None, progress: bool = True) -> list[dict[str, Any]]:
     """Run the evaluation of the module docstring into ``out``; returns the result rows.
 
@@ -315,14 +340,17 @@ def evaluate_vo(out: str | os.PathLike, *, models, tours_dir: str | os.PathLike,
     over them (:func:`seed_row`). ``compare``: more ``(row label, models)`` pairs;
     ``actuation_noise``: drive the tours open loop with it (None: the GT tours); ``tta``: add a row
     ``<label> + TTA`` per model set, the same models with test-time augmentation
-    (:func:`posenoise.vo.predict.tta_delta`); ``crop_steps``: also score every row on the first
+    (:func:`posenoise.vo.predict.tta_delta`); ``refine``: add a row ``<label> + Open3D`` per model set
+    (``<label> + TTA + Open3D`` with ``tta``), its predictions refined by Open3D's odometry on the same
+    frames (:func:`posenoise.vo.predict.refined_deltas`; the row records ``refined_steps``, the steps
+    whose odometry was kept, of ``moving_steps``); ``crop_steps``: also score every row on the first
     ``crop_steps`` steps of each tour (the same integration, cut: ``row["crop"]``, ``table_crop.csv``);
     ``label``: the row of ``models`` (EMQA's values stand beside it under the default name only);
     ``sensor_noise``: None (clean frames), ``"trained"`` or a sensor-noise spec (module docstring;
     an unknown name raises :class:`posenoise.noise.sensors.SensorNoiseError` before anything runs);
     ``open3d``: the Open3D row at the main row's input size; ``open3d_sizes``: more Open3D rows, one
     per ``(H, W)``, on clean frames rendered at that size."""
-    groups = _load_groups(models, pretrained, compare, tta, label)
+    groups = _load_groups(models, pretrained, compare, tta, label, refine)
     views = _views(groups, hfov_deg, sensor_noise)
     o3d_views = _o3d_views(groups, views, open3d, open3d_sizes)
     noise = actuation_noise
@@ -334,11 +362,11 @@ def evaluate_vo(out: str | os.PathLike, *, models, tours_dir: str | os.PathLike,
                    tours=str(Path(tours_dir).resolve()), actuation_noise=noise_text, seed=seed,
                    max_tours=max_tours, max_steps=max_steps, crop_steps=crop_steps, open3d=open3d,
                    open3d_sizes=[list(hw) for name, hw in o3d_views.items() if name != OPEN3D_ROW],
-                   hfov_deg=hfov_deg, tta=tta, sensor_noise=sensor_noise)
+                   hfov_deg=hfov_deg, tta=tta, sensor_noise=sensor_noise, **({"refine": True} if refine else {}))
     ts = load_tour_set(tours_dir, scenes_dir=scenes_dir)
     tours = ts.tours[:max_tours] if max_tours else ts.tours
     names = [label for label, _ in groups] + ["Dead reckoning"] + list(o3d_views)
-    tours, truths, step_actions, est, lengths, o3d = _estimate(ts, tours, groups, views, noise=noise, seed=seed,
+    tours, truths, step_actions, est, lengths, o3d, kept = _estimate(ts, tours, groups, views, noise=noise, seed=seed,
                                                                 max_steps=max_steps, o3d_views=o3d_views,
                                                                 hfov_deg=hfov_deg, progress=progress)
 
@@ -363,9 +391,7 @@ def evaluate_vo(out: str | os.PathLike, *, models, tours_dir: str | os.PathLike,
         row = {"method": name, **body, **common}
         if name in PAPER_EGOMOTION:
             row.update({f"paper_{k}": v for k, v in PAPER_EGOMOTION[name].items()})
-        if name in o3d:
-            row["failed_pairs"], row["pairs"] = o3d[name]
-            row["frames"] = f"clean, rendered at {o3d_views[name][1]}x{o3d_views[name][0]} (W x H)"
+        row.update(_count_fields(name, o3d, kept, o3d_views))
         if group is not None:
             row.update(_trained_fields(group[0], views[name][0], hfov_deg))
             row["frames_sensor_noise"] = views[name][1]
@@ -377,6 +403,17 @@ def evaluate_vo(out: str | os.PathLike, *, models, tours_dir: str | os.PathLike,
         _write_tables(run, "table_crop", [{"method": r["method"], **r["crop"]} for r in rows])
     run.write_results(rows, paper=PAPER_EGOMOTION, spec=get_spec(tours[0].spec).name)
     return rows
+
+
+def _count_fields(name: str, o3d: dict[str, list[int]], kept: dict[str, list[int]],
+                  o3d_views: dict[str, tuple[int, int]]) -> dict[str, Any]:
+    """An Open3D row's failures and frames, a refined row's kept steps (over its seeds)."""
+    if name in o3d:
+        h, w = o3d_views[name]
+        return {"failed_pairs": o3d[name][0], "pairs": o3d[name][1], "frames": f"clean, rendered at {w}x{h} (W x H)"}
+    if name in kept:
+        return {"refined_steps": kept[name][0], "moving_steps": kept[name][1]}
+    return {}
 
 
 def _common_fields(truths, lengths, noise_text: str | None, crop_steps: int | None) -> dict[str, Any]:

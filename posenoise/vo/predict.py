@@ -25,15 +25,20 @@ import numpy as np
 import torch
 
 from posenoise.datasets.agent import Action
+from posenoise.datasets.render import Camera
 from posenoise.datasets.scenes import CAMERA_HEIGHT_M
 from posenoise.geometry import integrate
 from posenoise.noise.sensors import parse_sensor_noise
 from posenoise.vo.checkpoints import VOCheckpointError, load_model
+from posenoise.vo.classical import OdometryResult
 from posenoise.vo.losses import mirror_frames, mirror_targets, swap_frames, swap_targets
 from posenoise.vo.model import ActionBound, VOModel, make_input
 
-__all__ = ["VOSet", "load_vo_set", "frame_sensor_noise", "add_sensor_noise", "resample_frames", "predict_deltas",
-           "tta_delta", "vo_trajectory"]
+__all__ = ["REFINE_GATE_K", "VOSet", "load_vo_set", "frame_sensor_noise", "add_sensor_noise", "resample_frames",
+           "predict_deltas", "tta_delta", "refine_gate", "refined_deltas", "vo_trajectory"]
+
+REFINE_GATE_K = math.log(100.0)
+"""The default gate factor of :func:`refine_gate` (99 % of a Laplace error's mass on each axis)."""
 
 _ACTIONS = {"forward": int(Action.MOVE_FORWARD), "left": int(Action.TURN_LEFT), "right": int(Action.TURN_RIGHT)}
 
@@ -49,6 +54,10 @@ class VOSet:
     files: dict[str, Path]
     trained_on: dict[str, Any] = field(default_factory=dict)
     tta: bool = False  # predict with test-time augmentation (:func:`tta_delta`)
+    refine: bool = False  # refine each prediction with Open3D's odometry (:func:`refined_deltas`)
+    val_mae: dict[int, tuple[float, float, float]] = field(default_factory=dict)
+    """Each action's validation MAE ``(x m, z m, yaw rad)`` from its training stage's ``results.json``
+    (empty for files without one): the scale of :func:`refine_gate`."""
 
     @property
     def hfov_deg(self) -> float:
@@ -75,7 +84,7 @@ class VOSet:
 
     def describe(self) -> dict[str, Any]:
         return {"spec": self.spec, "input_hw": list(self.input_hw), "actuation_noise": self.actuation_noise,
-                "trained_on": self.trained_on, "tta": self.tta, "files": {k: str(v) for k, v in self.files.items()}}
+                "trained_on": self.trained_on, "tta": self.tta, **({"refine": True} if self.refine else {}), "files": {k: str(v) for k, v in self.files.items()}}
 
 
 def model_files(root: Path) -> dict[str, Path]:
@@ -85,6 +94,21 @@ def model_files(root: Path) -> dict[str, Path]:
         j = joint / f"{turn}.pt"
         files[turn] = j if j.is_file() else root / turn / "model.pt"
     return files
+
+
+def _val_mae(files: dict[str, Path]) -> dict[int, tuple[float, float, float]]:
+    """Each action's last validation MAE, from the ``results.json`` beside its model file (if any)."""
+    import json
+
+    out = {}
+    for name, path in files.items():
+        try:
+            rows = json.loads((path.parent / "results.json").read_text())["rows"]
+            row = next(r for r in rows if r.get("model") == name)
+            out[_ACTIONS[name]] = (float(row["val_mae_x"]), float(row["val_mae_z"]), float(row["val_mae_yaw"]))
+        except (OSError, ValueError, KeyError, TypeError, StopIteration):
+            continue
+    return out
 
 
 def load_vo_set(models_dir: str | os.PathLike, *, tta: bool = False) -> VOSet:
@@ -106,7 +130,7 @@ def load_vo_set(models_dir: str | os.PathLike, *, tta: bool = False) -> VOSet:
         files = {name: unified for name in _ACTIONS}
         models = {aid: ActionBound(model, aid) for aid in _ACTIONS.values()}
         return VOSet(models, tuple(meta["input_hw"]), meta["spec"], meta.get("actuation_noise"), files,
-                     dict(meta.get("trained_on") or {}), bool(tta))
+                     dict(meta.get("trained_on") or {}), bool(tta), val_mae=_val_mae(files))
     for name, path in files.items():
         model, meta = load_model(path, action=name)
         models[_ACTIONS[name]], metas[name] = model, meta
@@ -117,7 +141,7 @@ def load_vo_set(models_dir: str | os.PathLike, *, tta: bool = False) -> VOSet:
                 raise VOCheckpointError(f"{files[name]}: {key} {meta[key]!r} differs from the forward model's "
                                         f"{ref[key]!r} ({files['forward']})")
     return VOSet(models, tuple(ref["input_hw"]), ref["spec"], ref.get("actuation_noise"), files,
-                 dict(ref.get("trained_on") or {}), bool(tta))
+                 dict(ref.get("trained_on") or {}), bool(tta), val_mae=_val_mae(files))
 
 
 def frame_sensor_noise(sensor_noise: str | None, vo: VOSet) -> str | None:
@@ -226,6 +250,49 @@ def tta_delta(models: dict[int, VOModel], x: torch.Tensor, action: int) -> torch
     parts = (own(x).delta, mirror_targets(other(mx).delta), swap_targets(other(sx).delta),
              swap_targets(mirror_targets(own(mirror_frames(sx)).delta)))
     return sum(parts[1:], parts[0]) / 4
+
+
+def refine_gate(vo: VOSet, actions: np.ndarray, k: float = REFINE_GATE_K) -> np.ndarray:
+    """``(T, 3)`` per-axis tolerances of :func:`refined_deltas`: ``k`` times each step's action's
+    validation MAE ``(x, z, yaw)`` (:attr:`VOSet.val_mae`). Under a Laplace error model, whose MAE is its
+    scale ``b``, ``|e| > k b`` has probability ``exp(-k)``: the default ``k = ln 100`` keeps 99 % of
+    the model's own errors on each axis, so a result outside it disagrees with the model by more than
+    the model's errors explain. The rule is fixed a priori from the validation pairs, never from the
+    tours scored."""
+    acts = np.asarray(actions, dtype=np.int64).reshape(-1)
+    if not (np.isfinite(k) and k > 0):
+        raise VOCheckpointError(f"the refinement's gate factor must be positive. Got {k!r}")
+    out = np.ones((acts.size, 3))  # stop steps: any tolerance (they have no motion to refine)
+    for action in np.unique(acts):
+        if int(action) not in vo.models:
+            continue
+        if int(action) not in vo.val_mae:
+            raise VOCheckpointError(f"{vo.files[next(n for n, a in _ACTIONS.items() if a == int(action))]}: no "
+                                    "validation errors beside the model (results.json), which the refinement's "
+                                    "gate is scaled by")
+        out[acts == action] = k * np.asarray(vo.val_mae[int(action)])
+    return out
+
+
+def refined_deltas(vo: VOSet, rgb: np.ndarray, depth: np.ndarray, actions: np.ndarray, camera: Camera, *,
+                   k: float = REFINE_GATE_K) -> OdometryResult:
+    """The VO's deltas refined by Open3D's RGB-D odometry (:func:`posenoise.vo.classical.refine_deltas`):
+    each step's odometry starts from the VO's prediction and is kept where it lies within
+    :func:`refine_gate` of it, else the prediction stands.
+
+    Args:
+        rgb, depth: ``(T + 1, H, W, 3)`` uint8 and ``(T + 1, H, W)`` metres, rendered with ``camera`` (the
+            frames are resized to the models' input for the prediction, :func:`resample_frames`; the
+            odometry uses them as rendered).
+        actions: ``(T,)`` Habitat action ids (stop steps keep zero motion).
+    """
+    from posenoise.vo.classical import refine_deltas
+
+    acts = np.asarray(actions, dtype=np.int64).reshape(-1)
+    prior = predict_deltas(vo, *resample_frames(rgb, depth, vo.input_hw), acts)
+    res = refine_deltas(rgb, depth, prior, camera, refine_gate(vo, acts, k))
+    moving = np.isin(acts, list(vo.models))
+    return OdometryResult(np.where(moving[:, None], res.deltas, prior), res.success & moving)
 
 
 def vo_trajectory(vo: VOSet, rgb: np.ndarray, depth: np.ndarray, actions: np.ndarray,

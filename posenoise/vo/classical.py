@@ -17,6 +17,11 @@ failure, or whose result moves more than ``max_step_m`` (1 m) or turns more than
 (90 deg) in one step (a wrong convergence that Open3D reports as a success: seen on tours driven
 with actuation noise), gets the commanded motion (counted in :attr:`OdometryResult.failures`).
 
+Refinement of a learned VO (:func:`refine_deltas`): the same odometry started from a prior (the
+learned VO's prediction) instead of the command, kept where it lies within a per-axis gate of the prior
+and the prior elsewhere. A learned VO errs a few cm on every step; photometric odometry is exact to
+a few mm on most steps and metres off on a few (a bare wall in view): each covers the other's failure.
+
 Wide-baseline registration (:func:`fpfh_registration_se3`): where photometric odometry has no
 overlap to work with, Open3D's global registration of the two depth frames' point clouds (FPFH
 features, RANSAC on their matches, Rusu et al. 2009 / Zhou et al. 2016) refined by point-to-plane

@@ -112,6 +112,29 @@ def test_noise_changes_the_true_motion(houses):
     np.testing.assert_allclose(zero.delta[:, 2], math.radians(9.0), atol=1e-12)
 
 
+def test_open_loop_episodes_execute_the_noiseless_plan_blind(houses):
+    """``episodes="open_loop"``: each episode's actions are the noiseless follower's plan (so without
+    noise the table is the follow mode's, byte for byte), executed with the noise from the pose each
+    step really reached (every delta is ``between`` of the stored poses and the poses chain), so the
+    agent drifts into walls: far more collided forward steps than when the follower re-plans."""
+    grids = houses[1]
+    noise = LoCoBotNoise.parse("ILQR:1.0")
+    plain = {k: generate_pairs(grids, action="all", spec="emqa", num_pairs=200, seed=2, episodes=k)
+             for k in ("follow", "open_loop")}
+    for key in ("pose_t", "pose_tp1", "action", "collided", "episode", "delta"):
+        assert np.array_equal(getattr(plain["follow"], key), getattr(plain["open_loop"], key)), key
+    blind = generate_pairs(grids, action="all", spec="emqa", num_pairs=200, seed=2, noise=noise, episodes="open_loop")
+    first = blind.episode == blind.episode[0]
+    assert np.array_equal(blind.action[first], plain["follow"].action[plain["follow"].episode == blind.episode[0]])
+    np.testing.assert_array_equal(blind.pose_t[first][1:], blind.pose_tp1[first][:-1])  # one chained trajectory
+    np.testing.assert_allclose(blind.delta, between(blind.pose_t, blind.pose_tp1), atol=1e-12)
+    fwd = {k: generate_pairs(grids, action="forward", spec="emqa", num_pairs=300, seed=2, noise=noise, episodes=k)
+           for k in ("follow", "open_loop")}
+    assert fwd["open_loop"].collided.mean() > 3 * fwd["follow"].collided.mean() > 0
+    with pytest.raises(VOPairsError, match="unknown pair episodes 'closed'"):
+        generate_pairs(grids, action="forward", spec="emqa", num_pairs=5, seed=2, noise=noise, episodes="closed")
+
+
 def test_action_filter(houses):
     for name, ids in (("forward", {1}), ("left", {2}), ("turn_right", {3})):
         ds = make(houses, action=name, num_pairs=10)

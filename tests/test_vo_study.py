@@ -218,7 +218,9 @@ def test_stages_run_seed_by_seed(tmp_path):
     cfg = load_config("smoke")
     stages = _study_stages(StageRunner(tmp_path), cfg, 2, ["table2", "ablation"], 0, 1, None, 10, False)
     models = [s.name for s in stages if s.name.startswith("models/")]
-    assert models == ([f"models/{r.name}/s0" for r in TABLE2_ROWS] + [f"models/{r.name}/s1" for r in TABLE2_ROWS[:3]]
+    several = [r for r in TABLE2_ROWS if r.seeds is None]  # the rows of the study's seed count
+    assert [r.name for r in TABLE2_ROWS if r not in several] == ["noiseless"]
+    assert models == ([f"models/{r.name}/s0" for r in TABLE2_ROWS] + [f"models/{r.name}/s1" for r in several]
                       + [f"models/{r.name}/s0" for r in ABLATION_ROWS])
     names = [s.name for s in stages]
     assert names.index("eval/table2_gt/paper-ilqr1/s0") < names.index("models/paper-prop05/s0")

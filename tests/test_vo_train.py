@@ -200,6 +200,19 @@ def test_settings_errors():
         tiny("forward", epochs=0)
     with pytest.raises(VOTrainError, match="2 houses"):
         tiny("forward", houses=1)
+    with pytest.raises(VOTrainError, match="pair_episodes must be one of follow, open_loop") as info:
+        tiny("forward", pair_episodes="closed")
+    assert info.value.param == "pair_episodes"
+
+
+def test_open_loop_settings_are_recorded_and_the_default_is_left_out():
+    """A field added after runs were stored is absent from their settings at its default, so those runs (and
+    study records) still match; set, it is in the settings, the data key and what a model file records."""
+    follow, blind = tiny("forward"), tiny("forward", actuation_noise="ILQR:1.0", pair_episodes="open_loop")
+    assert "pair_episodes" not in follow.to_dict() and "pair_episodes" not in follow.data_key()
+    assert "pair_episodes" not in follow.trained_on()
+    assert blind.to_dict()["pair_episodes"] == blind.data_key()["pair_episodes"] == "open_loop"
+    assert blind.trained_on()["pair_episodes"] == "open_loop"
 
 
 def test_calibration_zeroes_the_mean_residual():

@@ -13,6 +13,7 @@ from posenoise.config import Config
 from posenoise.errors import PosenoiseError
 from posenoise.vo.bench import bench_vo
 from posenoise.vo.evaluate import evaluate_vo, mean_std_text
+from posenoise.datasets.vo_pairs import EPISODE_MODES
 from posenoise.vo.pairs import write_pairs
 from posenoise.vo.setups import SETUPS, setup_settings
 from posenoise.vo.train import STAGES, StageResult, TrainSettings, settings_from_config, train_all
@@ -31,6 +32,10 @@ def _pair_args(p: argparse.ArgumentParser) -> None:
                    help="sensor noise on the pair frames: gaussian, speckle, salt_and_pepper, poisson (RGB), redwood "
                         "(depth), VALUE their intensity / amount / multiplier; 'challenge' = gaussian:0.1,redwood:1; "
                         "'none' (default: the set-up's; emqa: none)")
+    p.add_argument("--pair-episodes", choices=EPISODE_MODES, default="follow",
+                   help="how the pair episodes meet the actuation noise: follow (PointNav-VO: the follower re-plans "
+                        "from where the agent is; default) or open_loop (the noiseless plan executed blind, as "
+                        "'vo eval --actuation-noise' drives its tours)")
     p.add_argument("--scenes", metavar="DIR", help="train on these scenes (default: generated houses, vo.houses)")
 
 
@@ -151,7 +156,8 @@ def _settings(cfg: Config, stage: str, args: argparse.Namespace) -> TrainSetting
         base_width=_WIDTHS[getattr(args, "width", "half")], predict_logvar=getattr(args, "logvar", False),
         augment=getattr(args, "augment", None), calibrate=not getattr(args, "no_calibrate", False),
         scenes_dir=None if args.scenes is None else str(Path(args.scenes).resolve()),
-        pairs_dir=None if getattr(args, "pairs", None) is None else str(Path(args.pairs).resolve()))
+        pairs_dir=None if getattr(args, "pairs", None) is None else str(Path(args.pairs).resolve()),
+        pair_episodes=args.pair_episodes)
 
 
 def _train(args: argparse.Namespace) -> list[StageResult]:

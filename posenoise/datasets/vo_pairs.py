@@ -10,6 +10,11 @@ command, and the follower re-plans from where the agent really is). Every consec
 delta ``delta_t_tp1 = geometry.between(pose_t, pose_tp1)`` (float64; PointNav-VO stored float16, about
 1 cm error at 10 m). The follower never emits ``stop``, so no pair has it.
 
+With ``episodes="open_loop"`` an episode instead plans without noise and executes the plan's actions
+blind with the noise, each from the pose the last one really reached: the trajectories of a tour
+driven open loop (``vo eval --actuation-noise``), where the agent drifts off its plan and many forward
+steps end at a wall.
+
 Collisions: a forward step that hits an obstacle stops at the obstacle (or slides, with
 ``allow_sliding``); such pairs are KEPT by default with ``collided = True`` (their target is still
 the true motion, often shorter than commanded); ``include_collided=False`` drops them.
@@ -53,7 +58,8 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-from posenoise.datasets.agent import Action, ActionSpec, AgentError, PathFollowResult, follow_path, get_spec
+from posenoise.datasets.agent import (Action, ActionSpec, AgentError, PathFollowResult, follow_path, get_spec,
+                                      step_pose)
 from posenoise.datasets.navigation import NavGrid, build_navgrid
 from posenoise.datasets.render import Camera, NoiseModel, Renderer
 from posenoise.datasets.scenes import CAMERA_HEIGHT_M, Scene
@@ -64,6 +70,7 @@ __all__ = [
     "VOPairsError",
     "DEPTH_NORM_M",
     "VO_ACTIONS",
+    "EPISODE_MODES",
     "PairSpec",
     "PairTable",
     "parse_vo_action",
@@ -239,16 +246,35 @@ def _largest_components(grids: list[NavGrid]) -> list[NavGrid]:
     return comps
 
 
+EPISODE_MODES = ("follow", "open_loop")
+"""How a pair episode meets the actuation noise: ``follow`` (PointNav-VO's collection: the follower
+re-plans from where the noisy agent really is) or ``open_loop`` (the noiseless plan's actions executed
+blind with the noise, as ``vo eval --actuation-noise`` drives its tours: the agent drifts off the plan
+and walks into walls)."""
+
+
 def _run_episode(grid: NavGrid, spec: ActionSpec, seed: int, episode: int, noise,
-                 allow_sliding: bool) -> PathFollowResult:
+                 allow_sliding: bool, mode: str = "follow") -> PathFollowResult:
     """Episode ``episode``: with ``default_rng([seed, episode])``, a start and a goal uniform among
     ``grid``'s free cells, a start yaw uniform in ``[-pi, pi)`` rad, then :func:`follow_path` (at most
-    :data:`MAX_EPISODE_STEPS` actions; the noise draws from the same generator)."""
+    :data:`MAX_EPISODE_STEPS` actions; the noise draws from the same generator). ``mode="open_loop"``
+    (with noise): the noiseless follower's actions, then each executed from the pose the last one
+    really reached, with the noise (:func:`posenoise.datasets.agent.step_pose`, the step of
+    :func:`posenoise.noise.poses.dead_reckoning`)."""
     rng = np.random.default_rng([seed, episode])
     start, goal = grid.sample_navigable(rng, 2)
-    yaw = float(rng.uniform(-math.pi, math.pi))
-    return follow_path(grid, np.array([start[0], start[1], yaw]), goal, spec, max_steps=MAX_EPISODE_STEPS,
-                       noise=noise, rng=rng, allow_sliding=allow_sliding)
+    pose = np.array([start[0], start[1], float(rng.uniform(-math.pi, math.pi))])
+    if mode == "follow" or noise is None:
+        return follow_path(grid, pose, goal, spec, max_steps=MAX_EPISODE_STEPS, noise=noise, rng=rng,
+                           allow_sliding=allow_sliding)
+    plan = follow_path(grid, pose, goal, spec, max_steps=MAX_EPISODE_STEPS, allow_sliding=allow_sliding)
+    poses = np.empty((plan.actions.size + 1, 3))
+    poses[0] = pose
+    collided = np.zeros(plan.actions.size, dtype=bool)
+    for t, a in enumerate(plan.actions.tolist()):
+        res = step_pose(grid, poses[t], a, spec, noise=noise, rng=rng, allow_sliding=allow_sliding)
+        poses[t + 1], collided[t] = res.pose, res.collided
+    return PathFollowResult(plan.actions, poses, collided, False)
 
 
 def _selected_steps(run: PathFollowResult, keep: np.ndarray, include_collided: bool) -> np.ndarray:
@@ -292,6 +318,7 @@ def generate_pairs(
     include_collided: bool = True,
     allow_sliding: bool = False,
     max_episodes: int | None = None,
+    episodes: str = "follow",
 ) -> PairTable:
     """The first ``num_pairs`` pairs of the selected action from seeded shortest-path episodes.
 
@@ -311,6 +338,7 @@ def generate_pairs(
         include_collided: keep pairs whose action collided (flagged in ``collided``).
         allow_sliding: slide along obstacles on collision (see ``step_pose``).
         max_episodes: give up after this many episodes; default ``100 + 10 * num_pairs``.
+        episodes: how an episode meets the noise (:data:`EPISODE_MODES`); without noise both are alike.
 
     Returns:
         A :class:`PairTable` of exactly ``num_pairs`` rows.
@@ -327,6 +355,8 @@ def generate_pairs(
     _check_noise(noise)
     grids = _check_grids(grids)
     limit = 100 + 10 * n if max_episodes is None else _positive_int(max_episodes, "max_episodes")
+    if episodes not in EPISODE_MODES:
+        raise VOPairsError(f"unknown pair episodes {episodes!r}; expected one of {', '.join(EPISODE_MODES)}")
     comps = _largest_components(grids)
     keep = np.asarray(VO_ACTIONS[key], dtype=np.int64)
 
@@ -337,7 +367,7 @@ def generate_pairs(
         if have >= n:
             break
         s = e % len(comps)
-        run = _run_episode(comps[s], spec, seed, e, noise, allow_sliding)
+        run = _run_episode(comps[s], spec, seed, e, noise, allow_sliding, episodes)
         idx = _selected_steps(run, keep, include_collided)[: n - have]
         if idx.size == 0:
             continue
@@ -434,7 +464,7 @@ class VOPairDataset(Dataset):
         agent_radius_m: agent radius of the default grids, metres.
         camera_height_m: camera height above the floor, metres.
         texture_seed: the renderer's texture seed (another seed: other procedural textures).
-        include_collided, allow_sliding: see :func:`generate_pairs`.
+        include_collided, allow_sliding, episodes: see :func:`generate_pairs`.
         rgb_noise, depth_noise: optional sensor-noise models for the renderer
             (:mod:`posenoise.noise.sensors`), drawn per sample from ``SeedSequence([seed, i, 1])``
             (two children: frame t, frame t+1).
@@ -475,6 +505,7 @@ class VOPairDataset(Dataset):
         texture_seed: int = 0,
         include_collided: bool = True,
         allow_sliding: bool = False,
+        episodes: str = "follow",
         rgb_noise: NoiseModel | None = None,
         depth_noise: NoiseModel | None = None,
         render_threads: int | None = None,
@@ -511,7 +542,7 @@ class VOPairDataset(Dataset):
         self.render_threads = render_threads
         self.pairs = generate_pairs(grids, action=self.action, spec=self.spec, num_pairs=self.num_pairs,
                                     seed=self.seed, noise=noise, include_collided=include_collided,
-                                    allow_sliding=allow_sliding)
+                                    allow_sliding=allow_sliding, episodes=episodes)
         self.cache_frames = bool(cache_frames)
         self._frames: dict[tuple[int, bytes], tuple[np.ndarray, np.ndarray]] = {}
         self._noisy: dict[int, tuple[np.ndarray, ...]] = {}  # pair index -> its noisy frames (cache_frames)

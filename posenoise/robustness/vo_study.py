@@ -36,6 +36,9 @@ Table 2 rows (:data:`TABLE2_ROWS`), each trained at the profile's ``vo`` sizes f
     challenge2020   the pre-trained stand-in: ``--setup challenge2020`` on its own houses, applied
                     zero-shot (frames of our camera resized to its input)
     noiseless       a sanity row: noiseless pairs (one seed; every step of an action is then alike)
+    openloop-ilqr1  paper-ilqr1's recipe on pairs from open-loop episodes (``vo train --pair-episodes
+                    open_loop``): the noiseless plan executed blind with the noise, as the driven tours
+                    are, so the pairs hold as many steps against a wall as the driven tours do (our addition)
 
 Ablation rows (:data:`ABLATION_ROWS`, one seed each, ILQR 1x pairs without sensor noise, the setting of
 the VO table before this study, so each option is measured against the same baseline): ``base``
@@ -66,7 +69,7 @@ from posenoise.errors import PosenoiseError
 from posenoise.robustness.stages import StageRunner, export_record, import_record, read_stage
 from posenoise.vo.evaluate import OPEN3D_ROW, REFINED_SUFFIX, evaluate_vo, mean_std_text, seeds_body
 from posenoise.vo.setups import setup_settings
-from posenoise.vo.train import DATA_FIELDS, UNIFIED, TrainSettings, model_stages, settings_from_config, train_all
+from posenoise.vo.train import UNIFIED, TrainSettings, model_stages, settings_from_config, train_all
 
 __all__ = ["StudyRow", "TABLE2_EPOCHS_SCALE", "TABLE2_ROWS", "ABLATION_ROWS", "EVAL_HOUSES", "CROP_STEPS", "row_settings", "run_vo_study"]
 
@@ -115,6 +118,9 @@ TABLE2_ROWS = (
     StudyRow("challenge2020", "Egomotion (pre-trained stand-in: challenge2020, zero-shot)", setup="challenge2020",
              epochs_scale=TABLE2_EPOCHS_SCALE),
     StudyRow("noiseless", "Sanity: re-trained on noiseless pairs", seeds=1, epochs_scale=TABLE2_EPOCHS_SCALE),
+    StudyRow("openloop-ilqr1", "Egomotion (re-trained on open-loop episodes: ILQR 1x + sensor noise)",
+             actuation_noise="ILQR:1.0", sensor_noise="challenge", overrides={"pair_episodes": "open_loop"},
+             epochs_scale=TABLE2_EPOCHS_SCALE),
 )
 ABLATION_ROWS = (
     StudyRow("base", "base (swap)", actuation_noise="ILQR:1.0", augment="swap", model="per_action", seeds=1),
@@ -257,7 +263,7 @@ def _seed_stages(runner: StageRunner, cfg: Config, row: StudyRow, k: int, worker
             s = row_settings(cfg, row, "forward", 0)
             out.append(_Stage(row.pairs, lambda d, s=s: write_pairs(cfg, s, d, actions=["forward", "left", "right"],
                                                                     progress=progress),
-                              {f: getattr(s, f) for f in DATA_FIELDS}))  # what the pairs depend on, nothing more
+                              s.data_key()))  # what the pairs depend on, nothing more
         pairs_dir, deps = str(runner.path(row.pairs).resolve()), (row.pairs,)
     name = f"models/{row.name}/s{k}"
     out.append(_Stage(name, _train(cfg, row, k, pairs_dir, progress, workers), _key(cfg, row, k, pairs_dir), deps,

@@ -60,6 +60,7 @@ from posenoise.config import Config, seed_stream
 from posenoise.datasets.agent import Action, get_spec
 from posenoise.datasets.navigation import build_navgrid
 from posenoise.datasets.scenes import CAMERA_HEIGHT_M, Scene
+from posenoise.datasets.vo_pairs import EPISODE_MODES
 from posenoise.errors import PosenoiseError
 from posenoise.noise.actuation import LoCoBotNoise
 from posenoise.noise.sensors import parse_sensor_noise
@@ -84,6 +85,10 @@ MODEL_KINDS = ("per_action", "unified")
 """What a models directory holds (``vo.model``): PointNav-VO's per-action models (:data:`STAGES`) or
 the action-embedding model (:data:`UNIFIED`)."""
 ACTION_EMBEDDING_DIM = 16
+LATE_DEFAULTS = {"pair_episodes": "follow"}
+"""Settings added after stored runs existed, with the value those runs had: at it, :meth:`TrainSettings.to_dict`
+leaves them out, so a record stored before them still matches."""
+
 HIDDEN_LR_SCALE = 0.1
 """Every stage trains the head's hidden layer (``Linear(2048 (+ E) -> 512)``) at this fraction of
 ``lr`` by default (``TrainSettings.hidden_lr_scale``; 1 is PointNav-VO's single rate); everything
@@ -163,6 +168,7 @@ class TrainSettings:
     texture_seed: int = 0
     house_stream: str = "vo_houses"
     hidden_lr_scale: float = HIDDEN_LR_SCALE  # the head's hidden layer at lr * this (1: PointNav-VO's one rate)
+    pair_episodes: str = "follow"  # how the pair episodes meet the actuation noise (vo_pairs.EPISODE_MODES)
 
     def __post_init__(self) -> None:
         if self.stage not in STAGES + (UNIFIED,):
@@ -188,6 +194,9 @@ class TrainSettings:
                 raise VOTrainError(f"{name} must be a positive number. Got {v!r}")
             object.__setattr__(self, name, float(v))
         object.__setattr__(self, "image_hw", check_input_hw(self.image_hw))
+        if self.pair_episodes not in EPISODE_MODES:
+            raise VOTrainError(f"pair_episodes must be one of {', '.join(EPISODE_MODES)}. Got {self.pair_episodes!r}",
+                               param="pair_episodes")
 
     def sensor_models(self):
         """``(rgb, depth)`` sensor-noise models of ``sensor_noise`` for the renderer (None: clean)."""
@@ -196,9 +205,10 @@ class TrainSettings:
 
     def trained_on(self) -> dict[str, Any]:
         """What a model file records of its data (the evaluation resamples frames of another camera)."""
-        return {"hfov_deg": self.hfov_deg, "camera_height_m": self.camera_height_m,
-                "sensor_noise": self.sensor_noise, "agent_radius_m": self.agent_radius_m,
-                "house_stream": self.house_stream, "texture_seed": self.texture_seed}
+        out = {"hfov_deg": self.hfov_deg, "camera_height_m": self.camera_height_m,
+               "sensor_noise": self.sensor_noise, "agent_radius_m": self.agent_radius_m,
+               "house_stream": self.house_stream, "texture_seed": self.texture_seed}
+        return out if self.pair_episodes == "follow" else {**out, "pair_episodes": self.pair_episodes}
 
     @property
     def noise(self) -> LoCoBotNoise | None:
@@ -211,7 +221,15 @@ class TrainSettings:
         refuses them, a study stage re-runs)."""
         d = asdict(self)
         d["image_hw"] = list(self.image_hw)
+        for name, default in LATE_DEFAULTS.items():  # fields added after records were stored: absent at default
+            if d[name] == default:
+                del d[name]
         return d
+
+    def data_key(self) -> dict[str, Any]:
+        """What the stage's pairs depend on (:data:`DATA_FIELDS`), late fields at their default left out."""
+        return {f: getattr(self, f) for f in DATA_FIELDS
+                if not (f in LATE_DEFAULTS and getattr(self, f) == LATE_DEFAULTS[f])}
 
 
 def model_stages(model: str) -> tuple[str, ...]:
@@ -260,7 +278,7 @@ def training_scenes(settings: TrainSettings) -> tuple[list[Scene], list[Scene]]:
 
 DATA_FIELDS = ("spec", "image_hw", "train_pairs", "val_pairs", "seed", "houses", "val_fraction", "actuation_noise",
                "hfov_deg", "scenes_dir", "pairs_dir", "sensor_noise", "camera_height_m", "agent_radius_m",
-               "texture_seed", "house_stream")  # the settings a stage's pairs depend on
+               "texture_seed", "house_stream", "pair_episodes")  # the settings a stage's pairs depend on
 
 
 def stage_datasets(settings: TrainSettings, actions: Sequence[str], *,
@@ -307,7 +325,8 @@ def stage_datasets(settings: TrainSettings, actions: Sequence[str], *,
                                           image_hw=settings.image_hw, seed=seed, noise=noise, grids=grids,
                                           hfov_deg=settings.hfov_deg, camera_height_m=settings.camera_height_m,
                                           texture_seed=settings.texture_seed, rgb_noise=rgb_noise,
-                                          depth_noise=depth_noise, cache_frames=True)
+                                          depth_noise=depth_noise, cache_frames=True,
+                                          episodes=settings.pair_episodes)
     return out
 
 

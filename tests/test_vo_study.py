@@ -16,8 +16,12 @@ def test_row_settings():
     cfg = load_config("quick")
     s = row_settings(cfg, TABLE2_ROWS[0], "forward", 2)
     assert (s.actuation_noise, s.sensor_noise, s.seed, s.spec) == ("ILQR:1.0", "gaussian:0.1,redwood:1", 2, "emqa")
-    pre = row_settings(cfg, TABLE2_ROWS[2], "left", 0)
+    t2 = {r.name: r for r in TABLE2_ROWS}
+    pre = row_settings(cfg, t2["challenge2020"], "left", 0)
     assert pre.spec == "pointnav" and pre.image_hw == (64, 114) and pre.actuation_noise == "LoCoBot/Proportional:0.5"
+    blind = row_settings(cfg, t2["openloop-ilqr1"], "unified", 0)
+    assert blind.pair_episodes == "open_loop" and blind.to_dict() == {**s.to_dict(), "stage": "unified", "seed": 0,
+                                                                     "epochs": 24, "pair_episodes": "open_loop"}
     rows = {r.name: r for r in ABLATION_ROWS}
     big = row_settings(cfg, rows["in128"], "forward", 0)
     assert big.image_hw == (128, 128) and big.sensor_noise is None and big.augment == "swap"
@@ -25,7 +29,7 @@ def test_row_settings():
     # Table 2's rows train 3x the profile's epochs (the joint fine-tune keeps its own); the ablation
     # compares at the profile's, beside its own 3x row
     assert row_settings(cfg, TABLE2_ROWS[0], "unified", 0).epochs == 3 * cfg.vo.epochs == 24
-    assert row_settings(cfg, TABLE2_ROWS[2], "joint", 0).epochs == cfg.vo.joint_epochs
+    assert row_settings(cfg, t2["challenge2020"], "joint", 0).epochs == cfg.vo.joint_epochs
     assert row_settings(cfg, rows["base"], "forward", 0).epochs == cfg.vo.epochs
     assert row_settings(cfg, rows["epochs3x"], "unified", 0).epochs == 3 * cfg.vo.epochs
     both = row_settings(cfg, rows["combined"], "unified", 0)

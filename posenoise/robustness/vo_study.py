@@ -113,14 +113,14 @@ TABLE2_EPOCHS_SCALE = 3
 TABLE2_ROWS = (
     StudyRow("paper-ilqr1", "Egomotion (re-trained: ILQR 1x + sensor noise)", actuation_noise="ILQR:1.0",
              sensor_noise="challenge", epochs_scale=TABLE2_EPOCHS_SCALE),
+    StudyRow("openloop-ilqr1", "Egomotion (re-trained on open-loop episodes: ILQR 1x + sensor noise)",
+             actuation_noise="ILQR:1.0", sensor_noise="challenge", overrides={"pair_episodes": "open_loop"},
+             epochs_scale=TABLE2_EPOCHS_SCALE),
     StudyRow("paper-prop05", "Egomotion (re-trained: Proportional 0.5x + sensor noise)",
              actuation_noise="LoCoBot/Proportional:0.5", sensor_noise="challenge", epochs_scale=TABLE2_EPOCHS_SCALE),
     StudyRow("challenge2020", "Egomotion (pre-trained stand-in: challenge2020, zero-shot)", setup="challenge2020",
              epochs_scale=TABLE2_EPOCHS_SCALE),
     StudyRow("noiseless", "Sanity: re-trained on noiseless pairs", seeds=1, epochs_scale=TABLE2_EPOCHS_SCALE),
-    StudyRow("openloop-ilqr1", "Egomotion (re-trained on open-loop episodes: ILQR 1x + sensor noise)",
-             actuation_noise="ILQR:1.0", sensor_noise="challenge", overrides={"pair_episodes": "open_loop"},
-             epochs_scale=TABLE2_EPOCHS_SCALE),
 )
 ABLATION_ROWS = (
     StudyRow("base", "base (swap)", actuation_noise="ILQR:1.0", augment="swap", model="per_action", seeds=1),

@@ -52,10 +52,11 @@ demo: $(STAMP)
 # The VO study (quick profile, resumable over sessions through its record; docs/vo.md): EMQA Table 2's
 # egomotion rows over VO_SEEDS training seeds, each trained 24 epochs (re-trained under EMQA's protocol,
 # ILQR 1x and Proportional 0.5x with sensor noise; the pre-trained stand-in in PointNav-VO's
-# challenge2020 set-up, zero-shot; a noiseless sanity row), evaluated on the full tours of 10 held-out
-# houses and their first 233 steps, noiseless and driven with ILQR 1x noise; then the ablation (flip,
-# TTA, action embedding, input size, epochs, 4x pairs). On 2 cores a Table 2 set takes about 40 minutes
-# with its evaluations (10 sets), the ablation about 7 hours.
+# challenge2020 set-up, zero-shot; a noiseless sanity row; the ILQR recipe on open-loop pair episodes),
+# evaluated on the full tours of 10 held-out houses and their first 233 steps, noiseless and driven
+# with ILQR 1x noise, each learned row also with TTA and refined by Open3D; then the ablation (flip, TTA,
+# action embedding, input size, epochs, 4x pairs). On 2 cores a Table 2 set takes about 45 minutes with
+# its evaluations (13 sets, about 10 hours), the ablation about 7 hours.
 VO_OUT ?= runs/vo
 VO_SEEDS ?= 3
 VO_PART ?= all

@@ -438,9 +438,18 @@ def test_cli_eval_refine_rows(tmp_path, capsys):
     assert 0 <= r["refined_steps"] <= r["moving_steps"] <= 30 and r["moving_steps"] > 0
     # an untrained model's predictions are far off; where Open3D's result is kept, it is the better one
     assert r["refined_steps"] == 0 or r["step_trans_mae_m"] != plain[vo]["step_trans_mae_m"]
+    # the odometry on frames of another size (the camera's own, say): the model's rows keep their numbers
+    sharp = rows("e3", "--refine", "--refine-size", "48")
+    assert all(sharp[vo][k] == plain[vo][k] for k in ("rmse_x", "ate_m", "step_trans_mae_m"))
+    assert sharp[f"{vo} + Open3D"]["odometry_frames"].startswith("rendered at 48x48")
+    assert r["odometry_frames"].startswith("rendered at 32x32")
+    assert sharp[f"{vo} + Open3D"]["moving_steps"] == r["moving_steps"]
     _models(tmp_path / "bare")
     capsys.readouterr()
-    assert main(["vo", "eval", "--models", str(tmp_path / "bare"), "--tours", str(tmp_path / "tours"),
-                 "--no-open3d", "--quiet", "--refine", "--out", str(tmp_path / "bad")]) == 2
-    err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and "results.json" in err[0] and not (tmp_path / "bad").exists()
+    for extra, word in ((["--refine"], "results.json"), (["--refine", "--refine-size", "8"], "16 px"),
+                        (["--refine", "--refine-size", "4x"], "--refine-size")):
+        models = "bare" if word == "results.json" else "re"
+        assert main(["vo", "eval", "--models", str(tmp_path / models), "--tours", str(tmp_path / "tours"),
+                     "--no-open3d", "--quiet", *extra, "--out", str(tmp_path / "bad")]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and word in err[0] and not (tmp_path / "bad").exists(), err

@@ -112,6 +112,9 @@ def _add_eval_parsers(vo_sub) -> None:
                          help="add a '<label> + Open3D' row per model set ('+ TTA + Open3D' with --tta): Open3D's "
                               "RGB-D odometry on the row's frames, started from each prediction and kept where it "
                               "agrees with it (within ln(100) times the model's validation error per axis)")
+    p_veval.add_argument("--refine-size", metavar="WxH",
+                         help="with --refine: Open3D reads frames rendered at W x H (e.g. the camera's own 96x96; "
+                              "a single number: square) with the row's sensor noise (default: the model's frames)")
     p_veval.add_argument("--out", required=True, metavar="DIR", help="output directory")
     p_veval.add_argument("--force", action="store_true", help="overwrite the results of an earlier run in --out")
     p_veval.add_argument("--quiet", action="store_true", help="no progress bars")
@@ -176,13 +179,13 @@ def _dirs(text: str) -> list[str]:
     return dirs
 
 
-def _sizes(items: list[str]) -> list[tuple[int, int]]:
-    """``--open3d-size`` values (``WxH`` or ``N``) as ``(H, W)`` pairs."""
+def _sizes(items: list[str], flag: str = "--open3d-size") -> list[tuple[int, int]]:
+    """``--open3d-size`` (or ``flag``) values (``WxH`` or ``N``) as ``(H, W)`` pairs."""
     out = []
     for item in items:
         parts = item.lower().split("x")
         if len(parts) > 2 or not all(p.strip().isdigit() for p in parts):
-            raise PosenoiseError(f"--open3d-size takes WxH or N (pixels). Got {item!r}")
+            raise PosenoiseError(f"{flag} takes WxH or N (pixels). Got {item!r}")
         w, h = (int(parts[0]), int(parts[-1]))
         out.append((h, w))
     return out
@@ -243,6 +246,8 @@ def run(args: argparse.Namespace) -> int:
                            seed=args.seed, max_tours=args.max_tours, max_steps=args.max_steps,
                            open3d=not args.no_open3d, open3d_sizes=_sizes(args.open3d_size), tta=args.tta,
                            refine=args.refine, force=args.force,
+                           refine_hw=None if args.refine_size is None else _sizes([args.refine_size],
+                                                                                  "--refine-size")[0],
                            sensor_noise=args.sensor_noise, progress=not args.quiet)
         r0 = rows[0]
         print(f"{r0['tours']} tours, {r0['steps_mean']:.0f} steps ({r0['steps_min']}-{r0['steps_max']}), "

@@ -12,8 +12,10 @@ Resumable stages (:class:`posenoise.robustness.stages.StageRunner`) under one ou
     eval/table2_ilqr1/<row>/s<k>   on the same tours driven open loop with LoCoBot ILQR 1x noise, full
                                    length and their first 233 steps (``--crop 233``: SMNet's mean tour
                                    length); each row also with test-time augmentation (its ``+ TTA`` row)
-                                   and with its TTA predictions refined by Open3D's odometry (``vo eval
-                                   --refine``: its ``+ TTA + Open3D`` row), dead reckoning in every stage,
+                                   and with its TTA predictions refined by Open3D's odometry on the
+                                   agent's camera frames (``vo eval --refine --refine-size``, the profile's
+                                   ``sim`` size, with the row's sensor noise: its ``+ TTA + Open3D`` row),
+                                   dead reckoning in every stage,
                                    Open3D beside the first one
     eval/table2_gt_clean/<row>/s<k>  the GT-tour evaluation again on clean frames (the others give each
                                    learned row frames with the sensor noise it was trained with,
@@ -268,7 +270,8 @@ def _seed_stages(runner: StageRunner, cfg: Config, row: StudyRow, k: int, worker
     name = f"models/{row.name}/s{k}"
     out.append(_Stage(name, _train(cfg, row, k, pairs_dir, progress, workers), _key(cfg, row, k, pairs_dir), deps,
                       resumable=True))
-    return out + [_eval_stage(runner, setting, row, k, name, max_steps, crop_steps, progress)
+    camera = (cfg.sim.image_height, cfg.sim.image_width)  # the agent's camera: what the refinement reads
+    return out + [_eval_stage(runner, setting, row, k, name, max_steps, crop_steps, progress, camera)
                   for setting in (TABLE2_EVALS if row in TABLE2_ROWS else ABLATION_EVALS)]
 
 
@@ -278,7 +281,8 @@ def _row_label(row: StudyRow) -> str:
 
 
 def _eval_stage(runner: StageRunner, setting: tuple[str, str | None, str | None], row: StudyRow, k: int,
-                model: str, max_steps: int | None, crop_steps: int, progress: bool) -> _Stage:
+                model: str, max_steps: int | None, crop_steps: int, progress: bool,
+                camera: tuple[int, int]) -> _Stage:
     """``<setting>/<row>/s<k>``: ``vo eval --tta`` of one seed's models (and dead reckoning; Open3D
     beside the first seed of the first row of its part). One stage per seed, right after its
     training and reading only its models, so a seed is evaluated on the machine that holds its
@@ -295,11 +299,11 @@ def _eval_stage(runner: StageRunner, setting: tuple[str, str | None, str | None]
     return _Stage(f"{name}/{row.name}/s{k}", lambda d: evaluate_vo(
         d, models=[path], tours_dir=str(runner.path("data/tours")),
         actuation_noise=None if noise is None else LoCoBotNoise.parse(noise), crop_steps=crop_steps, tta=True,
-        refine=refine, max_steps=max_steps, label=label, sensor_noise=frames, open3d=first, open3d_sizes=sizes,
-        force=True, progress=progress),
+        refine=refine, refine_hw=camera, max_steps=max_steps, label=label, sensor_noise=frames, open3d=first,
+        open3d_sizes=sizes, force=True, progress=progress),
         {"noise": noise, "tta": True, "crop": crop_steps, "max_steps": max_steps, "label": label, "frames": frames,
          "open3d": first, **({"open3d_sizes": [list(s) for s in sizes]} if sizes else {}),
-         **({"refine": True} if refine else {})},
+         **({"refine": True, "refine_hw": list(camera)} if refine else {})},
         ("data/tours", model))
 
 

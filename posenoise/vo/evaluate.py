@@ -261,19 +261,39 @@ def _views(groups, hfov_deg: float, sensor_noise: str | None) -> dict[str, tuple
     return {label: (ss[0].render_hw(hfov_deg), frame_sensor_noise(sensor_noise, ss[0])) for label, ss in groups}
 
 
+def _learned(groups, views, refine_views, frames, tour, truth, hfov_deg: float, est, kept_steps) -> None:
+    """Append each learned row's (and seed's) trajectory along one tour to ``est``; a refined row reads
+    the odometry's frames of ``refine_views`` and counts its kept steps in ``kept_steps``."""
+    for label, ss in groups:
+        rendered = frames[views[label]]
+        rgb, depth = resample_frames(*rendered, ss[0].input_hw)
+        for j, s in enumerate(ss):
+            if not s.refine:
+                est[(label, j)].append(vo_trajectory(s, rgb, depth, tour.actions, truth[0]))
+                continue
+            hw = refine_views[label][0]
+            res = refined_deltas(s, *frames[refine_views[label]], tour.actions, Camera(hw[1], hw[0], hfov_deg),
+                                 model_frames=rendered)
+            est[(label, j)].append(integrate(res.deltas, start=truth[0]))
+            kept = kept_steps.setdefault(label, [0, 0])
+            kept[0] += int(res.success.sum())
+            kept[1] += int(np.isin(np.asarray(tour.actions), list(s.models)).sum())
+
+
 def _estimate(ts, tours, groups, views, *, noise, seed: int, max_steps: int | None,
-              o3d_views: dict[str, tuple[int, int]], hfov_deg: float, progress: bool):
+              o3d_views: dict[str, tuple[int, int]], hfov_deg: float, progress: bool,
+              refine_views: dict[str, tuple[tuple[int, int], str | None]]):
     """Every estimator along every tour: ``(tours, truths, step actions, estimates by row (learned rows by
     (label, seed index)), (steps, metres) per tour, Open3D row -> [failures, pairs], refined row ->
     [steps whose odometry was kept, moving steps])``. ``o3d_views``: each Open3D row's clean render size
-    ``(H, W)``."""
+    ``(H, W)``; ``refine_views``: each refined row's odometry frames, like ``views``."""
     rngs = [np.random.default_rng(s) for s in seed_stream(seed, "noise").spawn(len(tours))]
     learned = [(label, j) for label, ss in groups for j in range(len(ss))]
     est: dict[Any, list[np.ndarray]] = {key: [] for key in learned + ["Dead reckoning", *o3d_views]}
     truths, step_actions, lengths, cut_tours = [], [], [], []
     o3d = {name: [0, 0] for name in o3d_views}
     kept_steps: dict[str, list[int]] = {}  # a refined row -> [steps whose odometry was kept, moving steps]
-    frame_views = set(views.values()) | {(hw, None) for hw in o3d_views.values()}
+    frame_views = set(views.values()) | set(refine_views.values()) | {(hw, None) for hw in o3d_views.values()}
     sensor_seeds = {text: seed_stream(seed, f"sensor:{text}").spawn(len(tours))
                     for text in sorted({t for _, t in frame_views if t is not None})}
     for k, tour in enumerate(progress_bar(tours, desc="tours", enabled=progress)):
@@ -287,19 +307,7 @@ def _estimate(ts, tours, groups, views, *, noise, seed: int, max_steps: int | No
         frames = {view: _render_frames(ts.scenes[k], view, truth, hfov_deg,
                                        None if view[1] is None else sensor_seeds[view[1]][k])
                   for view in sorted(frame_views, key=str)}
-        for label, ss in groups:
-            rendered = frames[views[label]]
-            rgb, depth = resample_frames(*rendered, ss[0].input_hw)
-            for j, s in enumerate(ss):
-                if s.refine:
-                    hw = views[label][0]
-                    res = refined_deltas(s, *rendered, tour.actions, Camera(hw[1], hw[0], hfov_deg))
-                    est[(label, j)].append(integrate(res.deltas, start=truth[0]))
-                    kept = kept_steps.setdefault(label, [0, 0])
-                    kept[0] += int(res.success.sum())
-                    kept[1] += int(np.isin(np.asarray(tour.actions), list(s.models)).sum())
-                else:
-                    est[(label, j)].append(vo_trajectory(s, rgb, depth, tour.actions, truth[0]))
+        _learned(groups, views, refine_views, frames, tour, truth, hfov_deg, est, kept_steps)
         est["Dead reckoning"].append(commanded_trajectory(tour.actions, tour.spec, truth[0]))
         for name, hw in o3d_views.items():
             res = rgbd_odometry_deltas(*frames[(hw, None)], tour.actions, Camera(hw[1], hw[0], hfov_deg), tour.spec)
@@ -307,6 +315,21 @@ def _estimate(ts, tours, groups, views, *, noise, seed: int, max_steps: int | No
             o3d[name][0] += res.failures
             o3d[name][1] += tour.num_steps
     return cut_tours, truths, step_actions, est, lengths, o3d, kept_steps
+
+
+def _refine_views(groups, views, refine_hw) -> dict[str, tuple[tuple[int, int], str | None]]:
+    """Each refined row's odometry frames: rendered at ``refine_hw`` ``(H, W)`` (None: the row's own
+    render size), with the row's sensor noise."""
+    if refine_hw is not None:
+        try:
+            h, w = (int(v) for v in refine_hw)
+        except (TypeError, ValueError):
+            raise VOTrainError(f"refine_hw: an (H, W) pair of integers. Got {refine_hw!r}") from None
+        if min(h, w) < MIN_OPEN3D_SIDE:
+            raise VOTrainError(f"refine_hw: Open3D's odometry pyramid needs at least {MIN_OPEN3D_SIDE} px a side. "
+                               f"Got {w}x{h} (W x H)")
+        refine_hw = (h, w)
+    return {label: (refine_hw or views[label][0], views[label][1]) for label, ss in groups if ss[0].refine}
 
 
 def _o3d_views(groups, views, open3d: bool, open3d_sizes) -> dict[str, tuple[int, int]]:
@@ -331,7 +354,8 @@ def evaluate_vo(out: str | os.PathLike, *, models, tours_dir: str | os.PathLike,
                 seed: int = 0,
                 max_tours: int | None = None, max_steps: int | None = None, crop_steps: int | None = None,
                 open3d: bool = True, open3d_sizes: Sequence[tuple[int, int]] = (), hfov_deg: float = 90.0,
-                tta: bool = False, refine: bool = False, force: bool = False, label: str = "Egomotion (re-trained)",
+                tta: bool = False, refine: bool = False, refine_hw: tuple[int, int] | None = None,
+                force: bool = False, label: str = "Egomotion (re-trained)",
                 sensor_noise: str | None = None, progress: bool = True) -> list[dict[str, Any]]:
     """Run the evaluation of the module docstring into ``out``; returns the result rows.
 
@@ -343,7 +367,9 @@ def evaluate_vo(out: str | os.PathLike, *, models, tours_dir: str | os.PathLike,
     (:func:`posenoise.vo.predict.tta_delta`); ``refine``: add a row ``<label> + Open3D`` per model set
     (``<label> + TTA + Open3D`` with ``tta``), its predictions refined by Open3D's odometry on the same
     frames (:func:`posenoise.vo.predict.refined_deltas`; the row records ``refined_steps``, the steps
-    whose odometry was kept, of ``moving_steps``); ``crop_steps``: also score every row on the first
+    whose odometry was kept, of ``moving_steps``); ``refine_hw``: the odometry's frames rendered at
+    ``(H, W)`` (the camera's full resolution, say) with the row's sensor noise, while the model reads its
+    own (None: the same frames); ``crop_steps``: also score every row on the first
     ``crop_steps`` steps of each tour (the same integration, cut: ``row["crop"]``, ``table_crop.csv``);
     ``label``: the row of ``models`` (EMQA's values stand beside it under the default name only);
     ``sensor_noise``: None (clean frames), ``"trained"`` or a sensor-noise spec (module docstring;
@@ -353,6 +379,7 @@ def evaluate_vo(out: str | os.PathLike, *, models, tours_dir: str | os.PathLike,
     groups = _load_groups(models, pretrained, compare, tta, label, refine)
     views = _views(groups, hfov_deg, sensor_noise)
     o3d_views = _o3d_views(groups, views, open3d, open3d_sizes)
+    refine_views = _refine_views(groups, views, refine_hw)
     noise = actuation_noise
     noise_text = None if noise is None else str(noise)
     if any(v is not None and v < 1 for v in (max_tours, max_steps, crop_steps)):
@@ -362,13 +389,15 @@ def evaluate_vo(out: str | os.PathLike, *, models, tours_dir: str | os.PathLike,
                    tours=str(Path(tours_dir).resolve()), actuation_noise=noise_text, seed=seed,
                    max_tours=max_tours, max_steps=max_steps, crop_steps=crop_steps, open3d=open3d,
                    open3d_sizes=[list(hw) for name, hw in o3d_views.items() if name != OPEN3D_ROW],
-                   hfov_deg=hfov_deg, tta=tta, sensor_noise=sensor_noise, **({"refine": True} if refine else {}))
+                   hfov_deg=hfov_deg, tta=tta, sensor_noise=sensor_noise, **({"refine": True} if refine else {}),
+                   **({"refine_hw": list(refine_hw)} if refine and refine_hw is not None else {}))
     ts = load_tour_set(tours_dir, scenes_dir=scenes_dir)
     tours = ts.tours[:max_tours] if max_tours else ts.tours
     names = [label for label, _ in groups] + ["Dead reckoning"] + list(o3d_views)
     tours, truths, step_actions, est, lengths, o3d, kept = _estimate(ts, tours, groups, views, noise=noise, seed=seed,
                                                                 max_steps=max_steps, o3d_views=o3d_views,
-                                                                hfov_deg=hfov_deg, progress=progress)
+                                                                hfov_deg=hfov_deg, progress=progress,
+                                                                refine_views=refine_views)
 
     def cut(poses: list[np.ndarray]) -> list[np.ndarray]:
         return [p[:crop_steps + 1] for p in poses]
@@ -388,14 +417,9 @@ def evaluate_vo(out: str | os.PathLike, *, models, tours_dir: str | os.PathLike,
                                   for j, s in enumerate(group)], crop_steps is not None)
         else:
             body = metrics(est[name])
-        row = {"method": name, **body, **common}
-        if name in PAPER_EGOMOTION:
-            row.update({f"paper_{k}": v for k, v in PAPER_EGOMOTION[name].items()})
-        row.update(_count_fields(name, o3d, kept, o3d_views))
-        if group is not None:
-            row.update(_trained_fields(group[0], views[name][0], hfov_deg))
-            row["frames_sensor_noise"] = views[name][1]
-        rows.append(row)
+        rows.append({"method": name, **body, **common, **_count_fields(name, o3d, kept, o3d_views, refine_views),
+                     **({} if group is None else {**_trained_fields(group[0], views[name][0], hfov_deg),
+                                                  "frames_sensor_noise": views[name][1]})})
     shown = {n: est[(n, 0)] if (n, 0) in est else est[n] for n in names}  # the first seed's, in the figure
     run.write_bytes("trajectories.png", _plot(tours, ts, truths, shown, names))
     _write_tables(run, "table", rows)
@@ -406,13 +430,18 @@ def evaluate_vo(out: str | os.PathLike, *, models, tours_dir: str | os.PathLike,
 
 
 def _count_fields(name: str, o3d: dict[str, list[int]], kept: dict[str, list[int]],
-                  o3d_views: dict[str, tuple[int, int]]) -> dict[str, Any]:
-    """An Open3D row's failures and frames, a refined row's kept steps (over its seeds)."""
+                  o3d_views: dict[str, tuple[int, int]], refine_views: dict[str, Any]) -> dict[str, Any]:
+    """EMQA's values beside its rows; an Open3D row's failures and frames; a refined row's kept steps
+    (over its seeds) and odometry frames."""
+    if name in PAPER_EGOMOTION:
+        return {f"paper_{k}": v for k, v in PAPER_EGOMOTION[name].items()}
     if name in o3d:
         h, w = o3d_views[name]
         return {"failed_pairs": o3d[name][0], "pairs": o3d[name][1], "frames": f"clean, rendered at {w}x{h} (W x H)"}
     if name in kept:
-        return {"refined_steps": kept[name][0], "moving_steps": kept[name][1]}
+        (h, w), _ = refine_views[name]
+        return {"refined_steps": kept[name][0], "moving_steps": kept[name][1],
+                "odometry_frames": f"rendered at {w}x{h} (W x H), the row's sensor noise"}
     return {}
 
 

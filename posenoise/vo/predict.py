@@ -275,7 +275,8 @@ def refine_gate(vo: VOSet, actions: np.ndarray, k: float = REFINE_GATE_K) -> np.
 
 
 def refined_deltas(vo: VOSet, rgb: np.ndarray, depth: np.ndarray, actions: np.ndarray, camera: Camera, *,
-                   k: float = REFINE_GATE_K) -> OdometryResult:
+                   k: float = REFINE_GATE_K,
+                   model_frames: tuple[np.ndarray, np.ndarray] | None = None) -> OdometryResult:
     """The VO's deltas refined by Open3D's RGB-D odometry (:func:`posenoise.vo.classical.refine_deltas`):
     each step's odometry starts from the VO's prediction and is kept where it lies within
     :func:`refine_gate` of it, else the prediction stands.
@@ -285,11 +286,14 @@ def refined_deltas(vo: VOSet, rgb: np.ndarray, depth: np.ndarray, actions: np.nd
             frames are resized to the models' input for the prediction, :func:`resample_frames`; the
             odometry uses them as rendered).
         actions: ``(T,)`` Habitat action ids (stop steps keep zero motion).
+        model_frames: ``(rgb, depth)`` the prediction reads instead (another render of the same path,
+            e.g. at the models' input size while the odometry reads the camera's full frames); they
+            are resized to the models' input likewise.
     """
     from posenoise.vo.classical import refine_deltas
 
     acts = np.asarray(actions, dtype=np.int64).reshape(-1)
-    prior = predict_deltas(vo, *resample_frames(rgb, depth, vo.input_hw), acts)
+    prior = predict_deltas(vo, *resample_frames(*(model_frames or (rgb, depth)), vo.input_hw), acts)
     res = refine_deltas(rgb, depth, prior, camera, refine_gate(vo, acts, k))
     moving = np.isin(acts, list(vo.models))
     return OdometryResult(np.where(moving[:, None], res.deltas, prior), res.success & moving)

@@ -83,6 +83,9 @@ params:
   tta: true
   sensor_noise: trained
   refine: true
+  refine_hw:
+  - 96
+  - 96
 config: null
 environment:
   python: 3.11.7
@@ -99,4 +102,4 @@ environment:
     filterpy: 2.0.0
     matplotlib: 3.11.2
     evo: 1.38.1
-  git_commit: 9f779a4a0d30642f7869858688e2d16b7d92dadb-dirty
+  git_commit: 0e4e28cbf13a230539128bac5bd487e5f848f9f4-dirty

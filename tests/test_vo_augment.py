@@ -126,10 +126,24 @@ def test_tta_changes_nothing_on_a_consistent_turn_set_and_a_symmetric_pair():
         for turn in (LEFT, RIGHT):
             plain = models[turn](x).delta
             assert torch.equal(tta_delta(models, x, turn), plain)
+            assert torch.equal(tta_delta(models, x, turn, mirror=False), plain)  # the swap alone, likewise
         assert torch.all(models[LEFT](x).delta[:, 2] != 0)
         # a set that is not consistent under the swap is changed: the right model predicts half the turn
         models[RIGHT] = _Turn(w / 2, -1.0)
         assert not torch.allclose(tta_delta(models, x, LEFT), models[LEFT](x).delta)
+        swap_only = tta_delta(models, x, LEFT, mirror=False)  # the mean of the turn and its half-sized swap
+        assert torch.allclose(swap_only[:, 2], 0.75 * models[LEFT](x).delta[:, 2], rtol=1e-5)
+
+
+def test_swap_only_tta_leaves_forward_steps_and_averages_a_turn_with_its_swap():
+    models = _models()
+    x = torch.rand(3, 8, 32, 32, generator=torch.Generator().manual_seed(4))
+    from posenoise.vo.losses import swap_frames, swap_targets
+
+    with torch.no_grad():
+        assert torch.equal(tta_delta(models, x, FWD, mirror=False), models[FWD](x).delta)
+        want = (models[LEFT](x).delta + swap_targets(models[RIGHT](swap_frames(x)).delta)) / 2
+        assert torch.equal(tta_delta(models, x, LEFT, mirror=False), want)
 
 
 @pytest.mark.parametrize("option, message", [

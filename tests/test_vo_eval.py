@@ -429,10 +429,15 @@ def test_cli_eval_refine_rows(tmp_path, capsys):
         assert main(base + ["--out", str(tmp_path / out), *extra]) == 0
         return {r["method"]: r for r in json.loads((tmp_path / out / "results.json").read_text())["rows"]}
 
-    plain, refined, both = rows("e0"), rows("e1", "--refine"), rows("e2", "--refine", "--tta")
+    plain, refined, both = rows("e0"), rows("e1", "--refine"), rows("e2", "--refine", "--tta", "--tta-swap")
     vo = "Egomotion (re-trained)"
     assert list(refined) == [vo, f"{vo} + Open3D", "Dead reckoning"]
-    assert list(both) == [vo, f"{vo} + TTA", f"{vo} + TTA + Open3D", "Dead reckoning"]
+    assert list(both) == [vo, f"{vo} + TTA", f"{vo} + TTA (swap)", f"{vo} + TTA + Open3D", "Dead reckoning"]
+    # the swap-only TTA leaves forward steps as predicted and averages the turns with their swap
+    swap = both[f"{vo} + TTA (swap)"]
+    assert swap["left_steps"] > 0 and swap["left_rot_deg"] != plain[vo]["left_rot_deg"]
+    if swap["forward_steps"]:
+        assert swap["forward_trans_cm"] == pytest.approx(plain[vo]["forward_trans_cm"], rel=1e-6)
     assert all(refined[vo][k] == plain[vo][k] for k in ("rmse_x", "ate_m", "step_trans_mae_m"))
     r = refined[f"{vo} + Open3D"]
     assert 0 <= r["refined_steps"] <= r["moving_steps"] <= 30 and r["moving_steps"] > 0

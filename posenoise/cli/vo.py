@@ -108,6 +108,9 @@ def _add_eval_parsers(vo_sub) -> None:
     p_veval.add_argument("--tta", action="store_true",
                          help="add a '<label> + TTA' row per model set: test-time augmentation (the mean of the "
                               "prediction and its flipped and, for turns, swapped counterparts)")
+    p_veval.add_argument("--tta-swap", action="store_true",
+                         help="add a '<label> + TTA (swap)' row per model set: a turn averaged with its swapped "
+                              "counterpart only, no mirror (the mirror is not a symmetry of the Redwood depth noise)")
     p_veval.add_argument("--refine", action="store_true",
                          help="add a '<label> + Open3D' row per model set ('+ TTA + Open3D' with --tta): Open3D's "
                               "RGB-D odometry on the row's frames, started from each prediction and kept where it "
@@ -245,7 +248,7 @@ def run(args: argparse.Namespace) -> int:
                            actuation_noise=optional_noise(args.actuation_noise),
                            seed=args.seed, max_tours=args.max_tours, max_steps=args.max_steps,
                            open3d=not args.no_open3d, open3d_sizes=_sizes(args.open3d_size), tta=args.tta,
-                           refine=args.refine, force=args.force,
+                           refine=args.refine, tta_swap=args.tta_swap, force=args.force,
                            refine_hw=None if args.refine_size is None else _sizes([args.refine_size],
                                                                                   "--refine-size")[0],
                            sensor_noise=args.sensor_noise, progress=not args.quiet)

@@ -11,7 +11,8 @@ Resumable stages (:class:`posenoise.robustness.stages.StageRunner`) under one ou
     eval/table2_gt/<row>/s<k>      ``vo eval --tta`` of each Table 2 row's seed k on the GT tours, and
     eval/table2_ilqr1/<row>/s<k>   on the same tours driven open loop with LoCoBot ILQR 1x noise, full
                                    length and their first 233 steps (``--crop 233``: SMNet's mean tour
-                                   length); each row also with test-time augmentation (its ``+ TTA`` row)
+                                   length); each row also with test-time augmentation (its ``+ TTA`` row),
+                                   with the swap-only one (``+ TTA (swap)``, ``vo eval --tta-swap``)
                                    and with its TTA predictions refined by Open3D's odometry on the
                                    agent's camera frames (``vo eval --refine --refine-size``, the profile's
                                    ``sim`` size, with the row's sensor noise: its ``+ TTA + Open3D`` row),
@@ -69,7 +70,8 @@ from posenoise.config import Config
 from posenoise.datasets.jobs import make_scenes, make_tours
 from posenoise.errors import PosenoiseError
 from posenoise.robustness.stages import StageRunner, export_record, import_record, read_stage
-from posenoise.vo.evaluate import OPEN3D_ROW, REFINED_SUFFIX, evaluate_vo, mean_std_text, seeds_body
+from posenoise.vo.evaluate import (OPEN3D_ROW, REFINED_SUFFIX, SWAP_TTA_SUFFIX, evaluate_vo, mean_std_text,
+                                  seeds_body)
 from posenoise.vo.setups import setup_settings
 from posenoise.vo.train import UNIFIED, TrainSettings, model_stages, settings_from_config, train_all
 
@@ -299,9 +301,9 @@ def _eval_stage(runner: StageRunner, setting: tuple[str, str | None, str | None]
     return _Stage(f"{name}/{row.name}/s{k}", lambda d: evaluate_vo(
         d, models=[path], tours_dir=str(runner.path("data/tours")),
         actuation_noise=None if noise is None else LoCoBotNoise.parse(noise), crop_steps=crop_steps, tta=True,
-        refine=refine, refine_hw=camera, max_steps=max_steps, label=label, sensor_noise=frames, open3d=first,
+        tta_swap=True, refine=refine, refine_hw=camera, max_steps=max_steps, label=label, sensor_noise=frames, open3d=first,
         open3d_sizes=sizes, force=True, progress=progress),
-        {"noise": noise, "tta": True, "crop": crop_steps, "max_steps": max_steps, "label": label, "frames": frames,
+        {"noise": noise, "tta": True, "tta_swap": True, "crop": crop_steps, "max_steps": max_steps, "label": label, "frames": frames,
          "open3d": first, **({"open3d_sizes": [list(s) for s in sizes]} if sizes else {}),
          **({"refine": True, "refine_hw": list(camera)} if refine else {})},
         ("data/tours", model))
@@ -327,7 +329,11 @@ def _merged_rows(runner: StageRunner, setting: str) -> list[dict[str, Any]] | No
             learned.append({**rs[0], **seeds_body([q for x in rs for q in x["per_seed"]], "crop" in rs[0]), **counts})
     if not every:
         return None
-    out = sorted(learned, key=lambda x: (x["method"].endswith(REFINED_SUFFIX), x["method"].endswith(" + TTA")))
+    def rank(method: str) -> int:  # plain, + TTA, + TTA (swap), + Open3D
+        return 3 if method.endswith(REFINED_SUFFIX) else 2 if method.endswith(SWAP_TTA_SUFFIX) else int(
+            method.endswith(" + TTA"))
+
+    out = sorted(learned, key=lambda x: rank(x["method"]))
     out.append(next(x for x in every if x["method"] == "Dead reckoning"))
     return out + [x for x in every if x["method"].startswith(OPEN3D_ROW)]
 

@@ -13,6 +13,7 @@ reckoning and Open3D keep the clean frames). Estimators, all started from the fi
     Egomotion (pre-trained)   the models of ``--models-pretrained`` (trained on the pointnav spec,
                               applied zero-shot: EMQA's use of PointNav-VO's released models)
     <label>                   any ``--compare LABEL=DIR`` model set
+    <label> + TTA (swap)      with ``tta_swap``: test-time augmentation by the swapped turn only
     <label> + Open3D          with ``refine``: each learned row's predictions refined by Open3D's
                               odometry on the row's own frames, started from the prediction and kept
                               within a gate of it (``+ TTA + Open3D`` refines the TTA predictions)
@@ -73,6 +74,9 @@ STEP_ACTIONS = {"forward": int(Action.MOVE_FORWARD), "left": int(Action.TURN_LEF
 """The actions whose per-step errors are reported on their own (``stop`` has no motion to measure)."""
 OPEN3D_ROW = "Open3D RGB-D odometry"
 REFINED_SUFFIX = " + Open3D"
+SWAP_TTA_SUFFIX = " + TTA (swap)"
+"""The label suffix of a learned row predicted with the swap-only test-time augmentation
+(:func:`posenoise.vo.predict.tta_delta` with ``mirror=False``)."""
 """The label suffix of a learned row refined by Open3D's odometry (:func:`posenoise.vo.predict.refined_deltas`)."""
 MIN_OPEN3D_SIDE = 16  # Open3D's default odometry pyramid has 3 levels: 4 px a side at the coarsest
 
@@ -194,10 +198,11 @@ def _as_dirs(value) -> list:
     return [value] if isinstance(value, (str, os.PathLike)) else list(value)
 
 
-def _load_groups(models, pretrained, compare, tta: bool, label: str,
-                 refine: bool = False) -> list[tuple[str, list[VOSet]]]:
-    """``(row label, model sets: one per seed)`` of each learned row, then the ``+ TTA`` rows, then the
-    ``+ Open3D`` rows (with ``tta``: ``+ TTA + Open3D``, refining the TTA predictions)."""
+def _load_groups(models, pretrained, compare, tta: bool, label: str, refine: bool = False,
+                 tta_swap: bool = False) -> list[tuple[str, list[VOSet]]]:
+    """``(row label, model sets: one per seed)`` of each learned row, then the ``+ TTA`` rows, the
+    ``+ TTA (swap)`` rows, then the ``+ Open3D`` rows (with ``tta``: ``+ TTA + Open3D``, refining the TTA
+    predictions)."""
     groups: list[tuple[str, list[VOSet]]] = [(label, [load_vo_set(d) for d in _as_dirs(models)])]
     if pretrained is not None:
         groups.append(("Egomotion (pre-trained)", [load_vo_set(d) for d in _as_dirs(pretrained)]))
@@ -206,6 +211,9 @@ def _load_groups(models, pretrained, compare, tta: bool, label: str,
     base = list(groups)
     if tta:
         groups += [(f"{label} + TTA", [dataclasses.replace(s, tta=True) for s in ss]) for label, ss in base]
+    if tta_swap:
+        groups += [(f"{label}{SWAP_TTA_SUFFIX}", [dataclasses.replace(s, tta=True, tta_mirror=False) for s in ss])
+                   for label, ss in base]
     if refine:
         groups += [(f"{label}{' + TTA' if tta else ''}{REFINED_SUFFIX}",
                     [dataclasses.replace(s, tta=tta, refine=True) for s in ss]) for label, ss in base]
@@ -354,7 +362,8 @@ def evaluate_vo(out: str | os.PathLike, *, models, tours_dir: str | os.PathLike,
                 seed: int = 0,
                 max_tours: int | None = None, max_steps: int | None = None, crop_steps: int | None = None,
                 open3d: bool = True, open3d_sizes: Sequence[tuple[int, int]] = (), hfov_deg: float = 90.0,
-                tta: bool = False, refine: bool = False, refine_hw: tuple[int, int] | None = None,
+                tta: bool = False, tta_swap: bool = False, refine: bool = False,
+                refine_hw: tuple[int, int] | None = None,
                 force: bool = False, label: str = "Egomotion (re-trained)",
                 sensor_noise: str | None = None, progress: bool = True) -> list[dict[str, Any]]:
     """Run the evaluation of the module docstring into ``out``; returns the result rows.
@@ -364,7 +373,8 @@ def evaluate_vo(out: str | os.PathLike, *, models, tours_dir: str | os.PathLike,
     over them (:func:`seed_row`). ``compare``: more ``(row label, models)`` pairs;
     ``actuation_noise``: drive the tours open loop with it (None: the GT tours); ``tta``: add a row
     ``<label> + TTA`` per model set, the same models with test-time augmentation
-    (:func:`posenoise.vo.predict.tta_delta`); ``refine``: add a row ``<label> + Open3D`` per model set
+    (:func:`posenoise.vo.predict.tta_delta`); ``tta_swap``: add a row ``<label> + TTA (swap)``, the swap
+    only (no mirror); ``refine``: add a row ``<label> + Open3D`` per model set
     (``<label> + TTA + Open3D`` with ``tta``), its predictions refined by Open3D's odometry on the same
     frames (:func:`posenoise.vo.predict.refined_deltas`; the row records ``refined_steps``, the steps
     whose odometry was kept, of ``moving_steps``); ``refine_hw``: the odometry's frames rendered at
@@ -376,7 +386,7 @@ def evaluate_vo(out: str | os.PathLike, *, models, tours_dir: str | os.PathLike,
     an unknown name raises :class:`posenoise.noise.sensors.SensorNoiseError` before anything runs);
     ``open3d``: the Open3D row at the main row's input size; ``open3d_sizes``: more Open3D rows, one
     per ``(H, W)``, on clean frames rendered at that size."""
-    groups = _load_groups(models, pretrained, compare, tta, label, refine)
+    groups = _load_groups(models, pretrained, compare, tta, label, refine, tta_swap)
     views = _views(groups, hfov_deg, sensor_noise)
     o3d_views = _o3d_views(groups, views, open3d, open3d_sizes)
     refine_views = _refine_views(groups, views, refine_hw)
@@ -390,7 +400,8 @@ def evaluate_vo(out: str | os.PathLike, *, models, tours_dir: str | os.PathLike,
                    max_tours=max_tours, max_steps=max_steps, crop_steps=crop_steps, open3d=open3d,
                    open3d_sizes=[list(hw) for name, hw in o3d_views.items() if name != OPEN3D_ROW],
                    hfov_deg=hfov_deg, tta=tta, sensor_noise=sensor_noise, **({"refine": True} if refine else {}),
-                   **({"refine_hw": list(refine_hw)} if refine and refine_hw is not None else {}))
+                   **({"refine_hw": list(refine_hw)} if refine and refine_hw is not None else {}),
+                   **({"tta_swap": True} if tta_swap else {}))
     ts = load_tour_set(tours_dir, scenes_dir=scenes_dir)
     tours = ts.tours[:max_tours] if max_tours else ts.tours
     names = [label for label, _ in groups] + ["Dead reckoning"] + list(o3d_views)
@@ -399,14 +410,8 @@ def evaluate_vo(out: str | os.PathLike, *, models, tours_dir: str | os.PathLike,
                                                                 hfov_deg=hfov_deg, progress=progress,
                                                                 refine_views=refine_views)
 
-    def cut(poses: list[np.ndarray]) -> list[np.ndarray]:
-        return [p[:crop_steps + 1] for p in poses]
-
     def metrics(estimates: list[np.ndarray]) -> dict[str, Any]:
-        m = trajectory_metrics(truths, estimates, step_actions)
-        if crop_steps is not None:
-            m["crop"] = trajectory_metrics(cut(truths), cut(estimates), [a[:crop_steps] for a in step_actions])
-        return m
+        return _metrics(truths, estimates, step_actions, crop_steps)
 
     rows = []
     common = _common_fields(truths, lengths, noise_text, crop_steps)
@@ -427,6 +432,15 @@ def evaluate_vo(out: str | os.PathLike, *, models, tours_dir: str | os.PathLike,
         _write_tables(run, "table_crop", [{"method": r["method"], **r["crop"]} for r in rows])
     run.write_results(rows, paper=PAPER_EGOMOTION, spec=get_spec(tours[0].spec).name)
     return rows
+
+
+def _metrics(truths, estimates, step_actions, crop_steps: int | None) -> dict[str, Any]:
+    """:func:`trajectory_metrics` of the estimates, and with ``crop_steps`` of their first steps (``"crop"``)."""
+    m = trajectory_metrics(truths, estimates, step_actions)
+    if crop_steps is not None:
+        m["crop"] = trajectory_metrics([p[:crop_steps + 1] for p in truths], [p[:crop_steps + 1] for p in estimates],
+                                       [a[:crop_steps] for a in step_actions])
+    return m
 
 
 def _count_fields(name: str, o3d: dict[str, list[int]], kept: dict[str, list[int]],

@@ -54,6 +54,7 @@ class VOSet:
     files: dict[str, Path]
     trained_on: dict[str, Any] = field(default_factory=dict)
     tta: bool = False  # predict with test-time augmentation (:func:`tta_delta`)
+    tta_mirror: bool = True  # with tta: also the mirrored counterparts (False: the swapped turn only)
     refine: bool = False  # refine each prediction with Open3D's odometry (:func:`refined_deltas`)
     val_mae: dict[int, tuple[float, float, float]] = field(default_factory=dict)
     """Each action's validation MAE ``(x m, z m, yaw rad)`` from its training stage's ``results.json``
@@ -84,7 +85,9 @@ class VOSet:
 
     def describe(self) -> dict[str, Any]:
         return {"spec": self.spec, "input_hw": list(self.input_hw), "actuation_noise": self.actuation_noise,
-                "trained_on": self.trained_on, "tta": self.tta, **({"refine": True} if self.refine else {}), "files": {k: str(v) for k, v in self.files.items()}}
+                "trained_on": self.trained_on, "tta": self.tta,
+                **({"tta_mirror": False} if self.tta and not self.tta_mirror else {}),
+                **({"refine": True} if self.refine else {}), "files": {k: str(v) for k, v in self.files.items()}}
 
 
 def model_files(root: Path) -> dict[str, Path]:
@@ -222,11 +225,12 @@ def predict_deltas(vo: VOSet, rgb: np.ndarray, depth: np.ndarray, actions: np.nd
         for start in range(0, idx.size, batch_size):
             b = idx[start:start + batch_size]
             x = make_input(rgb[b], depth[b], rgb[b + 1], depth[b + 1])
-            out[b] = (tta_delta(vo.models, x, action) if vo.tta else model(x).delta).double().numpy()
+            out[b] = (tta_delta(vo.models, x, action, mirror=vo.tta_mirror) if vo.tta
+                      else model(x).delta).double().numpy()
     return out
 
 
-def tta_delta(models: dict[int, VOModel], x: torch.Tensor, action: int) -> torch.Tensor:
+def tta_delta(models: dict[int, VOModel], x: torch.Tensor, action: int, *, mirror: bool = True) -> torch.Tensor:
     """Test-time augmentation: the mean of a batch's prediction and its counterparts' (``(B, 3)``).
 
     Each counterpart is the same pair seen another way, predicted by the model of the action it
@@ -239,15 +243,21 @@ def tta_delta(models: dict[int, VOModel], x: torch.Tensor, action: int) -> torch
     A swapped forward step is a backward step, which no model predicts, so forward pairs are not
     swapped (Partsey et al., CVPR 2022, average flipped predictions the same way). The mean of
     motions this small (<= 0.25 m, 30 deg) is taken per component.
+
+    ``mirror=False`` keeps the swap only: a turn averages ``t(x)`` and ``S o(S x)``, a forward step is
+    predicted as it is. The mirror is a symmetry of the motion but not of every sensor: the Redwood
+    depth noise is not left-right symmetric, and on frames with it a mirrored pair is one the model
+    never saw (docs/vo.md, "Why the tours' ATE does not follow the per-step error").
     """
     fwd, left, right = int(Action.MOVE_FORWARD), int(Action.TURN_LEFT), int(Action.TURN_RIGHT)
-    mx = mirror_frames(x)
     if action == fwd:
         f = models[fwd]
-        return (f(x).delta + mirror_targets(f(mx).delta)) / 2
+        return (f(x).delta + mirror_targets(f(mirror_frames(x)).delta)) / 2 if mirror else f(x).delta
     own, other = models[action], models[right if action == left else left]
     sx = swap_frames(x)
-    parts = (own(x).delta, mirror_targets(other(mx).delta), swap_targets(other(sx).delta),
+    if not mirror:
+        return (own(x).delta + swap_targets(other(sx).delta)) / 2
+    parts = (own(x).delta, mirror_targets(other(mirror_frames(x)).delta), swap_targets(other(sx).delta),
              swap_targets(mirror_targets(own(mirror_frames(sx)).delta)))
     return sum(parts[1:], parts[0]) / 4
 

@@ -325,18 +325,22 @@ def _estimate(ts, tours, groups, views, *, noise, seed: int, max_steps: int | No
     return cut_tours, truths, step_actions, est, lengths, o3d, kept_steps
 
 
+def _odometry_size(size, what: str) -> tuple[int, int]:
+    """``(H, W)`` of frames for Open3D's odometry, checked: two integers, at least :data:`MIN_OPEN3D_SIDE`."""
+    try:
+        h, w = (int(v) for v in size)
+    except (TypeError, ValueError):
+        raise VOTrainError(f"{what}: each entry is an (H, W) pair of integers. Got {size!r}") from None
+    if min(h, w) < MIN_OPEN3D_SIDE:
+        raise VOTrainError(f"{what}: Open3D's odometry pyramid needs at least {MIN_OPEN3D_SIDE} px a side. "
+                           f"Got {w}x{h} (W x H)")
+    return h, w
+
+
 def _refine_views(groups, views, refine_hw) -> dict[str, tuple[tuple[int, int], str | None]]:
     """Each refined row's odometry frames: rendered at ``refine_hw`` ``(H, W)`` (None: the row's own
     render size), with the row's sensor noise."""
-    if refine_hw is not None:
-        try:
-            h, w = (int(v) for v in refine_hw)
-        except (TypeError, ValueError):
-            raise VOTrainError(f"refine_hw: an (H, W) pair of integers. Got {refine_hw!r}") from None
-        if min(h, w) < MIN_OPEN3D_SIDE:
-            raise VOTrainError(f"refine_hw: Open3D's odometry pyramid needs at least {MIN_OPEN3D_SIDE} px a side. "
-                               f"Got {w}x{h} (W x H)")
-        refine_hw = (h, w)
+    refine_hw = None if refine_hw is None else _odometry_size(refine_hw, "refine_hw")
     return {label: (refine_hw or views[label][0], views[label][1]) for label, ss in groups if ss[0].refine}
 
 
@@ -345,13 +349,7 @@ def _o3d_views(groups, views, open3d: bool, open3d_sizes) -> dict[str, tuple[int
     of ``open3d_sizes`` (``(H, W)`` pairs, at least :data:`MIN_OPEN3D_SIDE` a side)."""
     out = {OPEN3D_ROW: views[groups[0][0]][0]} if open3d else {}
     for size in open3d_sizes:
-        try:
-            h, w = (int(v) for v in size)
-        except (TypeError, ValueError):
-            raise VOTrainError(f"open3d_sizes: each entry is an (H, W) pair of integers. Got {size!r}") from None
-        if min(h, w) < MIN_OPEN3D_SIDE:
-            raise VOTrainError(f"open3d_sizes: Open3D's odometry pyramid needs at least {MIN_OPEN3D_SIDE} px a "
-                               f"side. Got {w}x{h} (W x H)")
+        h, w = _odometry_size(size, "open3d_sizes")
         out.setdefault(f"{OPEN3D_ROW}, {w}x{h}", (h, w))
     return out
 

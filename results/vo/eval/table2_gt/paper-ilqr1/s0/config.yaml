@@ -52,6 +52,25 @@ params:
         forward: /work/vo_study/out/models/paper-ilqr1/s0/unified/model.pt
         left: /work/vo_study/out/models/paper-ilqr1/s0/unified/model.pt
         right: /work/vo_study/out/models/paper-ilqr1/s0/unified/model.pt
+    Egomotion (re-trained) + TTA (swap):
+    - spec: emqa
+      input_hw:
+      - 64
+      - 64
+      actuation_noise: ILQR:1.0
+      trained_on:
+        hfov_deg: 90.0
+        camera_height_m: 1.25
+        sensor_noise: gaussian:0.1,redwood:1
+        agent_radius_m: 0.1
+        house_stream: vo_houses
+        texture_seed: 0
+      tta: true
+      tta_mirror: false
+      files:
+        forward: /work/vo_study/out/models/paper-ilqr1/s0/unified/model.pt
+        left: /work/vo_study/out/models/paper-ilqr1/s0/unified/model.pt
+        right: /work/vo_study/out/models/paper-ilqr1/s0/unified/model.pt
     Egomotion (re-trained) + TTA + Open3D:
     - spec: emqa
       input_hw:
@@ -86,6 +105,7 @@ params:
   refine_hw:
   - 96
   - 96
+  tta_swap: true
 config: null
 environment:
   python: 3.11.7
@@ -102,4 +122,4 @@ environment:
     filterpy: 2.0.0
     matplotlib: 3.11.2
     evo: 1.38.1
-  git_commit: 0e4e28cbf13a230539128bac5bd487e5f848f9f4
+  git_commit: 8ba4a9458977c6784c2a576f8d52c9d112985b2d

@@ -52,6 +52,25 @@ params:
         forward: /work/vo_study/out/models/paper-ilqr1/s0/unified/model.pt
         left: /work/vo_study/out/models/paper-ilqr1/s0/unified/model.pt
         right: /work/vo_study/out/models/paper-ilqr1/s0/unified/model.pt
+    Egomotion (re-trained) + TTA (swap):
+    - spec: emqa
+      input_hw:
+      - 64
+      - 64
+      actuation_noise: ILQR:1.0
+      trained_on:
+        hfov_deg: 90.0
+        camera_height_m: 1.25
+        sensor_noise: gaussian:0.1,redwood:1
+        agent_radius_m: 0.1
+        house_stream: vo_houses
+        texture_seed: 0
+      tta: true
+      tta_mirror: false
+      files:
+        forward: /work/vo_study/out/models/paper-ilqr1/s0/unified/model.pt
+        left: /work/vo_study/out/models/paper-ilqr1/s0/unified/model.pt
+        right: /work/vo_study/out/models/paper-ilqr1/s0/unified/model.pt
   tours: /work/vo_study/out/data/tours
   actuation_noise: null
   seed: 0
@@ -63,6 +82,7 @@ params:
   hfov_deg: 90.0
   tta: true
   sensor_noise: null
+  tta_swap: true
 config: null
 environment:
   python: 3.11.7
@@ -79,4 +99,4 @@ environment:
     filterpy: 2.0.0
     matplotlib: 3.11.2
     evo: 1.38.1
-  git_commit: fa12f33f34de238deae3029a7df422a92d1627c9
+  git_commit: 678a4bcf04e4abada62b0ca28c90efcb81ee8d45-dirty

@@ -52,6 +52,25 @@ params:
         forward: /work/vo_study/out/models/paper-prop05/s0/unified/model.pt
         left: /work/vo_study/out/models/paper-prop05/s0/unified/model.pt
         right: /work/vo_study/out/models/paper-prop05/s0/unified/model.pt
+    'Egomotion (re-trained: Proportional 0.5x + sensor noise) + TTA (swap)':
+    - spec: emqa
+      input_hw:
+      - 64
+      - 64
+      actuation_noise: LoCoBot/Proportional:0.5
+      trained_on:
+        hfov_deg: 90.0
+        camera_height_m: 1.25
+        sensor_noise: gaussian:0.1,redwood:1
+        agent_radius_m: 0.1
+        house_stream: vo_houses
+        texture_seed: 0
+      tta: true
+      tta_mirror: false
+      files:
+        forward: /work/vo_study/out/models/paper-prop05/s0/unified/model.pt
+        left: /work/vo_study/out/models/paper-prop05/s0/unified/model.pt
+        right: /work/vo_study/out/models/paper-prop05/s0/unified/model.pt
     'Egomotion (re-trained: Proportional 0.5x + sensor noise) + TTA + Open3D':
     - spec: emqa
       input_hw:
@@ -83,6 +102,10 @@ params:
   tta: true
   sensor_noise: trained
   refine: true
+  refine_hw:
+  - 96
+  - 96
+  tta_swap: true
 config: null
 environment:
   python: 3.11.7
@@ -99,4 +122,4 @@ environment:
     filterpy: 2.0.0
     matplotlib: 3.11.2
     evo: 1.38.1
-  git_commit: 9f779a4a0d30642f7869858688e2d16b7d92dadb-dirty
+  git_commit: 4d0d6a8a191b53f4df374faa13081d08189ff248-dirty

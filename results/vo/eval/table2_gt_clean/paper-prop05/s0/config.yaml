@@ -52,6 +52,25 @@ params:
         forward: /work/vo_study/out/models/paper-prop05/s0/unified/model.pt
         left: /work/vo_study/out/models/paper-prop05/s0/unified/model.pt
         right: /work/vo_study/out/models/paper-prop05/s0/unified/model.pt
+    'Egomotion (re-trained: Proportional 0.5x + sensor noise) + TTA (swap)':
+    - spec: emqa
+      input_hw:
+      - 64
+      - 64
+      actuation_noise: LoCoBot/Proportional:0.5
+      trained_on:
+        hfov_deg: 90.0
+        camera_height_m: 1.25
+        sensor_noise: gaussian:0.1,redwood:1
+        agent_radius_m: 0.1
+        house_stream: vo_houses
+        texture_seed: 0
+      tta: true
+      tta_mirror: false
+      files:
+        forward: /work/vo_study/out/models/paper-prop05/s0/unified/model.pt
+        left: /work/vo_study/out/models/paper-prop05/s0/unified/model.pt
+        right: /work/vo_study/out/models/paper-prop05/s0/unified/model.pt
   tours: /work/vo_study/out/data/tours
   actuation_noise: null
   seed: 0
@@ -63,6 +82,7 @@ params:
   hfov_deg: 90.0
   tta: true
   sensor_noise: null
+  tta_swap: true
 config: null
 environment:
   python: 3.11.7
@@ -79,4 +99,4 @@ environment:
     filterpy: 2.0.0
     matplotlib: 3.11.2
     evo: 1.38.1
-  git_commit: b80dba6ec3ec1208e7b64724a0b3bedad298f328-dirty
+  git_commit: 16a7e03c87cc65140eb0008223b6cf1fff92d8d1-dirty

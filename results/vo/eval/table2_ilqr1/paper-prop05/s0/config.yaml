@@ -52,6 +52,25 @@ params:
         forward: /work/vo_study/out/models/paper-prop05/s0/unified/model.pt
         left: /work/vo_study/out/models/paper-prop05/s0/unified/model.pt
         right: /work/vo_study/out/models/paper-prop05/s0/unified/model.pt
+    'Egomotion (re-trained: Proportional 0.5x + sensor noise) + TTA (swap)':
+    - spec: emqa
+      input_hw:
+      - 64
+      - 64
+      actuation_noise: LoCoBot/Proportional:0.5
+      trained_on:
+        hfov_deg: 90.0
+        camera_height_m: 1.25
+        sensor_noise: gaussian:0.1,redwood:1
+        agent_radius_m: 0.1
+        house_stream: vo_houses
+        texture_seed: 0
+      tta: true
+      tta_mirror: false
+      files:
+        forward: /work/vo_study/out/models/paper-prop05/s0/unified/model.pt
+        left: /work/vo_study/out/models/paper-prop05/s0/unified/model.pt
+        right: /work/vo_study/out/models/paper-prop05/s0/unified/model.pt
     'Egomotion (re-trained: Proportional 0.5x + sensor noise) + TTA + Open3D':
     - spec: emqa
       input_hw:
@@ -83,6 +102,10 @@ params:
   tta: true
   sensor_noise: trained
   refine: true
+  refine_hw:
+  - 96
+  - 96
+  tta_swap: true
 config: null
 environment:
   python: 3.11.7
@@ -99,4 +122,4 @@ environment:
     filterpy: 2.0.0
     matplotlib: 3.11.2
     evo: 1.38.1
-  git_commit: 59070c2f45b30a0946eda380f5bf5ec9bd224946-dirty
+  git_commit: 16a7e03c87cc65140eb0008223b6cf1fff92d8d1-dirty

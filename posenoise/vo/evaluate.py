@@ -281,7 +281,7 @@ def _learned(groups, views, refine_views, frames, tour, truth, hfov_deg: float, 
                 continue
             hw = refine_views[label][0]
             res = refined_deltas(s, *frames[refine_views[label]], tour.actions, Camera(hw[1], hw[0], hfov_deg),
-                                 model_frames=rendered)
+                                 model_frames=(rgb, depth))  # already at the models' input
             est[(label, j)].append(integrate(res.deltas, start=truth[0]))
             kept = kept_steps.setdefault(label, [0, 0])
             kept[0] += int(res.success.sum())

@@ -103,11 +103,12 @@ def _val_mae(files: dict[str, Path]) -> dict[int, tuple[float, float, float]]:
     """Each action's last validation MAE, from the ``results.json`` beside its model file (if any)."""
     import json
 
-    out = {}
+    out, read = {}, {}
     for name, path in files.items():
         try:
-            rows = json.loads((path.parent / "results.json").read_text())["rows"]
-            row = next(r for r in rows if r.get("model") == name)
+            if path.parent not in read:  # a unified set's three actions share one file
+                read[path.parent] = json.loads((path.parent / "results.json").read_text())["rows"]
+            row = next(r for r in read[path.parent] if r.get("model") == name)
             out[_ACTIONS[name]] = (float(row["val_mae_x"]), float(row["val_mae_z"]), float(row["val_mae_yaw"]))
         except (OSError, ValueError, KeyError, TypeError, StopIteration):
             continue

@@ -115,6 +115,10 @@ class VOConfig:
     # test-time augmentation (vo.predict.tta_delta) in Table 2, the calibration and the vo: sources
     tta: bool = True
     model: str = "unified"
+    # reproduce's Table 2 also gives each learned row refined by Open3D's RGB-D odometry on the agent's
+    # camera frames (sim size, the VO's sensor noise, Redwood depth corrected): the VO study's most
+    # accurate option (docs/vo.md, "Refining the learned VO with Open3D")
+    refine: bool = True
 
     def __post_init__(self) -> None:
         _positive(self, "image_width", "image_height", "train_pairs_per_action", "val_pairs_per_action",

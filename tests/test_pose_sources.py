@@ -207,3 +207,49 @@ def test_vo_sources_with_tta_predict_as_a_tta_set_does(tmp_path):
     np.testing.assert_array_equal(tta.truth, plain.truth)
     assert np.abs(tta.estimate - plain.estimate).max() > 1e-6
     np.testing.assert_array_equal(poses().estimate, plain.estimate)  # the cache hands the plain set back plain
+
+
+def test_refined_vo_corrects_a_biased_prior_on_the_cameras_frames(tmp_path):
+    """``refined_vo`` runs Open3D's odometry on the camera's frames from the given prior: a prior 2 cm
+    sideways and 1 deg off on every moving step comes out much closer to the true steps on clean frames
+    (most steps kept); with Redwood noise the odometry reads the depth through Redwood's correction, drawn
+    from the generator after the VO's own frames; a bad prior and noise without a generator fail."""
+    from posenoise.geometry import deltas
+    from posenoise.noise.sensors import parse_sensor_noise
+    from posenoise.robustness.pose_sources import refined_vo
+    from posenoise.vo.model import VOError
+    from posenoise.vo.predict import add_sensor_noise, load_vo_set, refined_deltas
+
+    tour, grid, renderer_for = _cropped_tour(40)
+    vo = load_vo_set(_models(tmp_path / "clean"))
+    true = deltas(tour.poses)
+    moving = np.isin(tour.actions, list(vo.models))
+    prior = true + np.where(moving[:, None], [0.02, 0.0, np.radians(1.0)], 0.0)
+    res = refined_vo(vo, tour, tour.poses, prior, renderer_for=renderer_for, camera_hw=(64, 64))
+    err_prior = np.abs(prior - true)[moving]
+    err = np.abs(res.deltas - true)[moving]
+    assert res.success[moving].mean() > 0.8 and not res.success[~moving].any()
+    assert err[:, 0].mean() < 0.5 * err_prior[:, 0].mean() and err[:, 2].mean() < 0.5 * err_prior[:, 2].mean()
+    np.testing.assert_array_equal(res.deltas[~moving], prior[~moving])  # stop steps keep the prior
+    # Redwood frames: the depth the odometry reads is corrected; the noise continues the given generator
+    text = "gaussian:0.1,redwood:1"
+    noisy = load_vo_set(_models(tmp_path / "noisy", trained_on={"sensor_noise": text}))
+    rng = np.random.default_rng(5)
+    rng.random(3)  # as if the VO's own frames had drawn first
+    got = refined_vo(noisy, tour, tour.poses, prior, renderer_for=renderer_for, camera_hw=(64, 64),
+                     sensor_noise="trained", sensor_rng=rng)
+    ref_rng = np.random.default_rng(5)
+    ref_rng.random(3)
+    obs = [renderer_for((64, 64)).render(p) for p in tour.poses]
+    rgb, depth = add_sensor_noise(np.stack([o.rgb for o in obs]), np.stack([o.depth for o in obs]), text, ref_rng)
+    cam = renderer_for((64, 64)).camera
+    want = refined_deltas(noisy, rgb, depth, tour.actions, cam, prior=prior,
+                          depth_correction=parse_sensor_noise(text).depth_correction())
+    raw = refined_deltas(noisy, rgb, depth, tour.actions, cam, prior=prior)
+    np.testing.assert_allclose(got.deltas, want.deltas, rtol=0, atol=1e-9)  # Open3D's sums: 1e-15 apart
+    np.testing.assert_array_equal(got.success, want.success)
+    assert np.abs(got.deltas - raw.deltas).max() > 1e-4
+    with pytest.raises(PoseSourceError, match="sensor_rng"):
+        refined_vo(noisy, tour, tour.poses, prior, renderer_for=renderer_for, camera_hw=(64, 64), sensor_noise="trained")
+    with pytest.raises(VOError, match="prior"):
+        refined_vo(vo, tour, tour.poses, prior[:-1], renderer_for=renderer_for, camera_hw=(64, 64))

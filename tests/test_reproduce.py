@@ -192,9 +192,10 @@ def test_experiment_table2_unknown_sensor_noise_exits_2_naming_it(tmp_path, caps
     assert not out.exists()
 
 
-def _vo_set(root: Path, torch_seed: int, trained_on: dict | None = None) -> Path:
+def _vo_set(root: Path, torch_seed: int, trained_on: dict | None = None, val_mae: tuple = (0.02, 0.02, 0.01)) -> Path:
     """A 32x32 emqa model set (untrained weights, drawn from ``torch_seed``) with the validation errors
-    the smoother's sigmas read (``results.json`` as ``vo train`` writes it)."""
+    ``val_mae`` (x m, z m, yaw rad) the smoother's sigmas and the refinement's gate read (``results.json``
+    as ``vo train`` writes it)."""
     import torch
 
     from posenoise.vo.checkpoints import save_model
@@ -204,7 +205,7 @@ def _vo_set(root: Path, torch_seed: int, trained_on: dict | None = None) -> Path
     for a in ("forward", "left", "right"):
         save_model(VOModel((32, 32), base_width=8), root / a / "model.pt", action=a, spec="emqa", trained_on=trained_on)
         (root / a / "results.json").write_text(json.dumps(
-            {"rows": [{"model": a, "val_mae_x": 0.02, "val_mae_z": 0.02, "val_mae_yaw": 0.01}]}))
+            {"rows": [{"model": a, "val_mae_x": val_mae[0], "val_mae_z": val_mae[1], "val_mae_yaw": val_mae[2]}]}))
     return root
 
 
@@ -263,8 +264,9 @@ def test_table2_vo_rows_see_their_training_sensor_noise_with_clean_frames_beside
     from posenoise.robustness.table2 import CLEAN_SUFFIX, FULL_SUFFIX, PRETRAINED_ROW, table2
 
     text = "gaussian:0.1,redwood:1"
-    a = _vo_set(tmp_path / "a", 0, trained_on={"sensor_noise": text})
-    b = _vo_set(tmp_path / "b", 1, trained_on={"sensor_noise": text})
+    wide = (0.3, 0.3, 0.3)  # untrained models: a gate this wide keeps the odometry wherever it converges
+    a = _vo_set(tmp_path / "a", 0, trained_on={"sensor_noise": text}, val_mae=wide)
+    b = _vo_set(tmp_path / "b", 1, trained_on={"sensor_noise": text}, val_mae=wide)
     assert main(["scenes", "make", "--count", "1", "--seed", "4", "--out", str(tmp_path / "scenes")]) == 0
     assert main(["tours", "make", "--scenes", str(tmp_path / "scenes"), "--short-count", "0",
                  "--out", str(tmp_path / "tours")]) == 0
@@ -361,6 +363,21 @@ def test_report_targets_compare_the_stand_in_with_the_re_trained_vo_seed_by_seed
     assert got["pre-trained / re-trained rmse_z >= 3 on each of 3 seeds"]["met"] is False  # 1.0 / 1.0
     one = [{k: v for k, v in r.items() if k != "per_seed"} for r in rows]  # one seed: no per-seed target
     assert not [t for t in targets(one, {}, load_config("smoke")) if "each of" in t["target"]]
+    # the refined rows: each against its own kind (the refined stand-in), and the refined driven VO
+    refined = rows + [row("Egomotion (re-trained) + Open3D", [0.5, 0.5, 0.5]),
+                      row("Egomotion (pre-trained) + Open3D", [1.0, 2.0, 3.0]),
+                      {"method": "VO + Open3D", "step_trans_mae_m": 0.01, "step_rot_mae_rad": 0.2, "ate_m": 0.5},
+                      {"method": "Dead reckoning (commands)", "step_trans_mae_m": 0.06, "step_rot_mae_rad": 0.07,
+                       "ate_m": 3.0}]
+    got = {t["target"]: t for t in targets(refined, {}, load_config("smoke"))}
+    assert got["pre-trained / re-trained rmse_x >= 3"]["value"] == pytest.approx(36.6 / 6.0)  # the plain rows as before
+    r = got["pre-trained + Open3D / re-trained + Open3D rmse_x >= 3"]
+    assert (r["value"], r["met"]) == (pytest.approx(4.0), True)
+    r = got["pre-trained + Open3D / re-trained + Open3D rmse_x >= 3 on each of 3 seeds"]
+    assert (r["value"], r["met"]) == (pytest.approx(2.0), False)
+    assert [got[f"VO + Open3D {k} < dead reckoning"]["met"] for k in ("step_trans_mae_m", "step_rot_mae_rad",
+                                                                       "ate_m")] == [True, False, True]
+    assert not any(t.startswith("VO ") and "Open3D" not in t for t in got)  # no plain driven VO row given
 
 
 def test_table2_with_tta_predicts_every_learned_row_with_it_and_reads_its_own_calibration(tmp_path, capsys,
@@ -474,3 +491,67 @@ def test_vo_model_unified_trains_the_action_embedding_model_in_every_vo_stage(tm
         load_config("smoke", overrides=["vo.model=both"])
     with pytest.raises(Exception, match="unknown VO model kind 'both'"):
         model_stages("both")
+
+
+def test_table2_refined_rows_are_each_learned_row_refined_by_open3d_on_the_cameras_frames(tmp_path, capsys):
+    """``table2(refine_hw=...)`` adds each learned row (GT path, every seed, the whole tours beside the crop)
+    and the driven VO refined by Open3D on the camera's frames: each refined GT row is the plain row's
+    deltas through :func:`~posenoise.robustness.pose_sources.refined_vo` with the frames' noise drawn after
+    the VO's own; the plain rows do not move; a refined row names its frames and the share of its steps
+    whose odometry was kept; frames too small for Open3D fail before anything is written."""
+    import numpy as np
+
+    from posenoise.datasets.render import renderer_cache
+    from posenoise.datasets.tour_sets import crop_tour, load_tour_set
+    from posenoise.geometry import integrate
+    from posenoise.metrics import emqa_rmse
+    from posenoise.robustness.pose_sources import driven_vo, refined_vo
+    from posenoise.config import seed_stream
+    from posenoise.robustness.table2 import FULL_SUFFIX, PRETRAINED_ROW, table2
+    from posenoise.vo.evaluate import REFINED_SUFFIX
+    from posenoise.vo.train import VOTrainError
+    from posenoise.vo.predict import load_vo_set
+
+    text = "gaussian:0.1,redwood:1"
+    wide = (0.3, 0.3, 0.3)  # untrained models: a gate this wide keeps the odometry wherever it converges
+    a = _vo_set(tmp_path / "a", 0, trained_on={"sensor_noise": text}, val_mae=wide)
+    b = _vo_set(tmp_path / "b", 1, trained_on={"sensor_noise": text}, val_mae=wide)
+    assert main(["scenes", "make", "--count", "1", "--seed", "4", "--out", str(tmp_path / "scenes")]) == 0
+    assert main(["tours", "make", "--scenes", str(tmp_path / "scenes"), "--short-count", "0",
+                 "--out", str(tmp_path / "tours")]) == 0
+    capsys.readouterr()
+
+    def rows(name, **kw):
+        got = table2(tmp_path / name, tours_dir=tmp_path / "tours", vo_dir=a, vo_pretrained=b, vo_seeds=[b],
+                     smoothers=["ekf"], max_steps=10, progress=False, **kw)
+        return {r["method"]: r for r in got}
+
+    plain, refined = rows("plain"), rows("refined", refine_hw=(32, 32))
+    new = set(refined) - set(plain)
+    assert new == {n + REFINED_SUFFIX + sfx for n in ("Egomotion (re-trained)", PRETRAINED_ROW)
+                   for sfx in ("", FULL_SUFFIX)} | {"VO" + REFINED_SUFFIX}
+    keys = ("rmse_x", "rmse_z", "rmse_heading", "ate_m")
+    for name in plain:
+        assert all(refined[name][k] == plain[name][k] for k in keys), name
+    re_row = refined["Egomotion (re-trained)" + REFINED_SUFFIX]
+    assert re_row["seeds"] == 2 and re_row["protocol"] == "GT path" and re_row["frames"] == text
+    assert refined["VO" + REFINED_SUFFIX]["protocol"].startswith("driven")
+    for n in new:
+        assert 0.0 < refined[n]["odometry_kept"] <= 1.0, n
+    # by hand: seed 0 of the re-trained row over the crop
+    ts = load_tour_set(tmp_path / "tours")
+    full = ts.tours[0]
+    tour = crop_tour(full, 10)
+    rf = renderer_cache(ts.scenes[0], 90.0)
+    vo = load_vo_set(a)
+    gen = np.random.default_rng(seed_stream(0, f"table2:sensor:{tour.tour_id}"))
+    d = driven_vo(vo, full, ts.grids[0], noise=None, rng=None, renderer_for=rf, sensor_noise="trained", sensor_rng=gen)[1]
+    res = refined_vo(vo, full, full.poses, d, renderer_for=rf, camera_hw=(32, 32), sensor_noise="trained",
+                     sensor_rng=gen)
+    want = emqa_rmse([tour.poses], [integrate(res.deltas, start=full.poses[0])[:11]])
+    got = re_row["per_seed"][0]
+    assert (got["rmse_x"], got["rmse_z"]) == pytest.approx((want.x_m, want.z_m), abs=1e-9)
+    assert got["rmse_x"] != plain["Egomotion (re-trained)"]["per_seed"][0]["rmse_x"]
+    with pytest.raises(VOTrainError, match="refine_hw"):
+        rows("small", refine_hw=(8, 8))
+    assert not (tmp_path / "small").exists()

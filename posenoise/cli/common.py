@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 
 from posenoise.config import PROFILES, Config, load_config
+from posenoise.errors import PosenoiseError
 from posenoise.noise.actuation import LoCoBotNoise
 
 __all__ = ["add_profile_args", "load_profile", "optional_noise"]
@@ -29,3 +30,15 @@ def optional_noise(text: str | None) -> LoCoBotNoise | None:
     if text is None or str(text).strip().lower() in ("", "none"):
         return None
     return LoCoBotNoise.parse(text)
+
+
+def parse_sizes(items: list[str], flag: str = "--open3d-size") -> list[tuple[int, int]]:
+    """``flag``'s values (``WxH`` or ``N`` pixels) as ``(H, W)`` pairs."""
+    out = []
+    for item in items:
+        parts = item.lower().split("x")
+        if len(parts) > 2 or not all(p.strip().isdigit() for p in parts):
+            raise PosenoiseError(f"{flag} takes WxH or N (pixels). Got {item!r}")
+        w, h = (int(parts[0]), int(parts[-1]))
+        out.append((h, w))
+    return out

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 
 from posenoise.cli.commands import COMMANDS
-from posenoise.cli.common import add_profile_args, load_profile
+from posenoise.cli.common import add_profile_args, load_profile, parse_sizes
 from posenoise.errors import PosenoiseError
 from posenoise.noise.actuation import LoCoBotNoise
 from posenoise.robustness.fig8 import fig8, fig8_models
@@ -40,6 +40,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p_t2.add_argument("--sensor-noise", default="trained", metavar="trained|none|SPEC", help=VO_FRAMES_HELP + "; "
                       "with noise, the re-trained and pre-trained rows are also given on clean frames")
     p_t2.add_argument("--tta", action="store_true", help=TTA_HELP)
+    p_t2.add_argument("--refine-size", metavar="WxH", help="also give each learned row (and the driven VO) refined "
+                      "by Open3D's RGB-D odometry on the agent's frames rendered at W x H (e.g. the camera's own "
+                      "96x96; a single number: square), with the VO's sensor noise, Redwood depth corrected")
     p_t2.add_argument("--out", required=True, metavar="DIR", help="output directory")
     p_t2.add_argument("--force", action="store_true", help="overwrite the results of an earlier run in --out")
     p_t2.add_argument("--quiet", action="store_true", help="no progress bars")
@@ -71,11 +74,14 @@ def run(args: argparse.Namespace) -> int:
         rows = table2(args.out, tours_dir=args.tours, vo_dir=args.vo, vo_pretrained=args.vo_pretrained,
                       noise=LoCoBotNoise.parse(args.noise),
                       smoothers=[s for s in args.smoothers.split(",") if s], seed=args.seed, max_steps=args.max_steps,
-                      sensor_noise=args.sensor_noise, tta=args.tta, force=args.force, progress=not args.quiet)
+                      sensor_noise=args.sensor_noise, tta=args.tta,
+                      refine_hw=None if args.refine_size is None else parse_sizes([args.refine_size], "--refine-size")[0],
+                      force=args.force, progress=not args.quiet)
         for r in rows:
             paper = f" (paper {r['paper_rmse_x']:.3f} / {r['paper_rmse_z']:.3f})" if "paper_rmse_x" in r else ""
             nees = f", NEES {r['nees_mean']:.2f}" if "nees_mean" in r else ""
-            print(f"{r['method']:<34} {r['protocol']:<22} RMSE x {r['rmse_x']:.3f} z {r['rmse_z']:.3f}{paper}{nees}")
+            kept = f", odometry kept {100 * r['odometry_kept']:.0f} %" if r.get("odometry_kept") is not None else ""
+            print(f"{r['method']:<34} {r['protocol']:<22} RMSE x {r['rmse_x']:.3f} z {r['rmse_z']:.3f}{paper}{nees}{kept}")
         return 0
     if args.experiment_command == "calibrate":
         if args.max_steps is not None and args.max_steps < 1:

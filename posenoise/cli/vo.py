@@ -8,7 +8,7 @@ import math
 from pathlib import Path
 
 from posenoise.cli.commands import COMMANDS
-from posenoise.cli.common import add_profile_args, load_profile, optional_noise
+from posenoise.cli.common import add_profile_args, load_profile, optional_noise, parse_sizes
 from posenoise.config import Config
 from posenoise.errors import PosenoiseError
 from posenoise.vo.bench import bench_vo
@@ -185,18 +185,6 @@ def _dirs(text: str) -> list[str]:
     return dirs
 
 
-def _sizes(items: list[str], flag: str = "--open3d-size") -> list[tuple[int, int]]:
-    """``--open3d-size`` (or ``flag``) values (``WxH`` or ``N``) as ``(H, W)`` pairs."""
-    out = []
-    for item in items:
-        parts = item.lower().split("x")
-        if len(parts) > 2 or not all(p.strip().isdigit() for p in parts):
-            raise PosenoiseError(f"{flag} takes WxH or N (pixels). Got {item!r}")
-        w, h = (int(parts[0]), int(parts[-1]))
-        out.append((h, w))
-    return out
-
-
 def _compare(items: list[str]) -> list[tuple[str, list[str]]]:
     out = []
     for item in items:
@@ -250,10 +238,10 @@ def run(args: argparse.Namespace) -> int:
                            compare=_compare(args.compare), crop_steps=args.crop,
                            actuation_noise=optional_noise(args.actuation_noise),
                            seed=args.seed, max_tours=args.max_tours, max_steps=args.max_steps,
-                           open3d=not args.no_open3d, open3d_sizes=_sizes(args.open3d_size), tta=args.tta,
+                           open3d=not args.no_open3d, open3d_sizes=parse_sizes(args.open3d_size), tta=args.tta,
                            refine=args.refine, tta_swap=args.tta_swap, force=args.force,
                            refine_raw_depth=args.refine_raw_depth,
-                           refine_hw=None if args.refine_size is None else _sizes([args.refine_size],
+                           refine_hw=None if args.refine_size is None else parse_sizes([args.refine_size],
                                                                                   "--refine-size")[0],
                            sensor_noise=args.sensor_noise, progress=not args.quiet)
         r0 = rows[0]

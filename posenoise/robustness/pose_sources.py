@@ -49,13 +49,15 @@ from posenoise.errors import PosenoiseError
 from posenoise.geometry import integrate
 from posenoise.noise.actuation import ActuationNoiseError, LoCoBotNoise
 from posenoise.noise.poses import apply_mode, dead_reckoning
+from posenoise.noise.sensors import parse_sensor_noise
 from posenoise.robustness.smoothing import (SMOOTHERS, Odometry, action_odometry, fused_odometry, joint_noise_path,
                                             load_joint_noise, smooth, vo_odometry, vo_sigmas)
+from posenoise.vo.classical import OdometryResult
 from posenoise.vo.predict import (VOSet, add_sensor_noise, frame_sensor_noise, load_vo_set, model_files, predict_deltas,
-                                  resample_frames)
+                                  refined_deltas, resample_frames)
 
 __all__ = ["PoseSourceError", "POSE_SOURCE_KINDS", "PoseSource", "source_label", "parse_pose_source", "PoseTrack",
-           "tour_poses", "driven_vo", "smoothing_streams"]
+           "tour_poses", "driven_vo", "refined_vo", "smoothing_streams"]
 
 POSE_SOURCE_KINDS = ("gt", "independent", "perturb", "dead_reckoning", "vo", "smoothed")
 
@@ -227,6 +229,36 @@ def driven_vo(vo: VOSet, tour: Tour, grid: NavGrid, *, noise: LoCoBotNoise | Non
         cache[hw] = (obs.rgb, obs.depth)
     rgb, depth = resample_frames(*add_sensor_noise(*cache[hw], text, sensor_rng), vo.input_hw)
     return truth, predict_deltas(vo, rgb, depth, tour.actions), collided
+
+
+
+def refined_vo(vo: VOSet, tour: Tour, truth: np.ndarray, prior: np.ndarray, *, renderer_for: RendererFor,
+               camera_hw: tuple[int, int], frames: dict | None = None, sensor_noise: str | None = None,
+               sensor_rng: np.random.Generator | None = None) -> OdometryResult:
+    """The VO's deltas ``prior`` (:func:`driven_vo`'s, along ``truth``) refined by Open3D's RGB-D odometry
+    on the agent's camera frames (:func:`posenoise.vo.predict.refined_deltas`: each step's odometry
+    starts from the prediction and is kept where it agrees with it, else the prediction stands).
+
+    The frames are rendered along ``truth`` at ``camera_hw`` ``(H, W)`` by ``renderer_for`` (``frames``:
+    the GT path's cache of clean frames, as in :func:`driven_vo`), with the sensor noise the VO saw
+    (``sensor_noise`` as in :func:`driven_vo`, drawn from ``sensor_rng``: pass the generator the VO's
+    own frames drew from, so a call after :func:`driven_vo` continues its stream). The odometry reads
+    the depth through the depth model's calibration where it has one (Redwood's distortion table,
+    :meth:`posenoise.noise.sensors.SensorNoise.depth_correction`); the model read it raw."""
+    text = frame_sensor_noise(sensor_noise, vo)
+    if text is not None and sensor_rng is None:
+        raise PoseSourceError(f"frames with sensor noise {text!r} need a generator for it (sensor_rng)")
+    hw = (int(camera_hw[0]), int(camera_hw[1]))
+    r = renderer_for(hw)
+    cache = {} if frames is None else frames
+    if hw not in cache:
+        path = Tour(tour.tour_id, tour.scene_id, tour.spec, tour.actions, truth, tour.collisions, tour.metadata)
+        obs = render_tour(path, r)
+        cache[hw] = (obs.rgb, obs.depth)
+    rgb, depth = add_sensor_noise(*cache[hw], text, sensor_rng)
+    noise = parse_sensor_noise(text) if text is not None else None
+    return refined_deltas(vo, rgb, depth, tour.actions, r.camera, prior=prior,
+                          depth_correction=None if noise is None else noise.depth_correction())
 
 
 def smoothing_streams(vo: VOSet, models_dir: str | os.PathLike, tour: Tour, noise: LoCoBotNoise,

@@ -9,7 +9,7 @@ import yaml
 
 from posenoise.config import Config
 from posenoise.paper import FIG8_METRICS, FIG8_TITLES, SMOOTHER_LABELS
-from posenoise.vo.evaluate import mean_std_text
+from posenoise.vo.evaluate import REFINED_SUFFIX, mean_std_text
 
 __all__ = ["targets", "render_report"]
 
@@ -17,28 +17,15 @@ __all__ = ["targets", "render_report"]
 def targets(table2_rows: list[dict], summary: dict, cfg: Config) -> list[dict[str, Any]]:
     """The targets beyond the paper, each with its numbers and whether it is met: the re-trained VO beats
     the pre-trained stand-in by at least 3x in RMSE on both axes (the paper's order); the driven VO beats
-    dead reckoning per step and in ATE; the study's smoother beats the VO and dead reckoning on both
-    axes; the smoothed poses recover at least half of the VO's downstream drop."""
+    dead reckoning per step and in ATE (both also for the rows refined by Open3D, each against its own
+    kind: the refined re-trained row against the refined stand-in); the study's smoother beats the VO
+    and dead reckoning on both axes; the smoothed poses recover at least half of the VO's downstream drop."""
     by = {r["method"]: r for r in table2_rows}
     name = SMOOTHER_LABELS[cfg.study.smoother]
     out = []
-    re_, pre = by.get("Egomotion (re-trained)"), by.get("Egomotion (pre-trained)")
-    if re_ and pre:  # the paper's order: the stand-in's domain gap costs a factor (the paper: 7.6x / 7.7x)
-        for axis in ("rmse_x", "rmse_z"):
-            ratio = pre[axis] / re_[axis] if re_[axis] > 0 else None
-            out.append({"target": f"pre-trained / re-trained {axis} >= 3", "value": ratio, "pre_trained": pre[axis],
-                        "re_trained": re_[axis], "met": ratio is not None and ratio >= 3.0})
-            per_seed = _seed_ratios(pre, re_, axis)
-            if len(per_seed) > 1:  # seed k of the stand-in against seed k of the re-trained recipe
-                worst = min(per_seed, key=lambda r: float("inf") if r is None else r)
-                out.append({"target": f"pre-trained / re-trained {axis} >= 3 on each of {len(per_seed)} seeds",
-                            "value": worst, "met": None not in per_seed and worst >= 3.0})
-    vo, dr = by.get("VO"), by.get("Dead reckoning (commands)")
-    if vo and dr:  # the VO measures the motion: it beats the commands on the driven tours, per step and in ATE
-        for key in ("step_trans_mae_m", "step_rot_mae_rad", "ate_m"):
-            out.append({"target": f"VO {key} < dead reckoning", "value": vo[key], "dead_reckoning": dr[key],
-                        "met": vo[key] < dr[key]})
-    sm = by.get(name)
+    for sfx in ("", REFINED_SUFFIX):
+        out += _vo_targets(by, sfx)
+    sm, vo, dr = by.get(name), by.get("VO"), by.get("Dead reckoning (commands)")
     if sm and vo and dr:
         for axis in ("rmse_x", "rmse_z"):
             out.append({"target": f"{name} {axis} < VO and < dead reckoning", "value": sm[axis],
@@ -48,6 +35,28 @@ def targets(table2_rows: list[dict], summary: dict, cfg: Config) -> list[dict[st
         if rec is not None:
             out.append({"target": f"{m}: smoothed poses recover >= 50% of the VO drop", "value": rec,
                         "vo_drop_pct": d.get("vo_drop_pct"), "met": rec >= 50.0})
+    return out
+
+
+def _vo_targets(by: dict[str, dict[str, Any]], sfx: str) -> list[dict[str, Any]]:
+    """The stand-in ratio and the driven VO against dead reckoning for the rows of suffix ``sfx``."""
+    out = []
+    re_, pre = by.get("Egomotion (re-trained)" + sfx), by.get("Egomotion (pre-trained)" + sfx)
+    if re_ and pre:  # the paper's order: the stand-in's domain gap costs a factor (the paper: 7.6x / 7.7x)
+        for axis in ("rmse_x", "rmse_z"):
+            ratio = pre[axis] / re_[axis] if re_[axis] > 0 else None
+            out.append({"target": f"pre-trained{sfx} / re-trained{sfx} {axis} >= 3", "value": ratio,
+                        "pre_trained": pre[axis], "re_trained": re_[axis], "met": ratio is not None and ratio >= 3.0})
+            per_seed = _seed_ratios(pre, re_, axis)
+            if len(per_seed) > 1:  # seed k of the stand-in against seed k of the re-trained recipe
+                worst = min(per_seed, key=lambda r: float("inf") if r is None else r)
+                out.append({"target": f"pre-trained{sfx} / re-trained{sfx} {axis} >= 3 on each of {len(per_seed)} seeds",
+                            "value": worst, "met": None not in per_seed and worst >= 3.0})
+    vo, dr = by.get("VO" + sfx), by.get("Dead reckoning (commands)")
+    if vo and dr:  # the VO measures the motion: it beats the commands on the driven tours, per step and in ATE
+        for key in ("step_trans_mae_m", "step_rot_mae_rad", "ate_m"):
+            out.append({"target": f"VO{sfx} {key} < dead reckoning", "value": vo[key], "dead_reckoning": dr[key],
+                        "met": vo[key] < dr[key]})
     return out
 
 
@@ -144,8 +153,14 @@ def render_report(doc: dict[str, Any]) -> str:
               "are the GT-path block; the driven block executes the tours' actions open loop with the noise "
               "(its truth drifts), which is where smoothing has two odometry streams to fuse. VO frames: the sensor "
               "noise of the frames a learned row predicts from (the noise its set was trained with; the `clean "
-              "frames` rows feed the same sets clean renders).", "",
-              "![trajectories](table2/trajectories.png)", "", "### Targets beyond the paper", "",
+              "frames` rows feed the same sets clean renders).", ""]
+    kept = [r for r in t2 if r.get("odometry_kept") is not None and not r["method"].endswith(", full tours")]
+    if kept:
+        lines += ["`+ Open3D` rows: the learned row's deltas refined by Open3D's RGB-D odometry on the agent's camera "
+                  "frames (the same sensor noise, the depth corrected by its model's calibration), each step's "
+                  "odometry kept where it agrees with the prediction; kept: " + ", ".join(
+                      f"{r['method']} {100 * r['odometry_kept']:.0f} %" for r in kept) + ".", ""]
+    lines += ["![trajectories](table2/trajectories.png)", "", "### Targets beyond the paper", "",
               "| target | value | against | met |", "| --- | --- | --- | --- |"]
     for t in doc["targets"]:
         against = ", ".join(f"{k} {_f(v)}" for k, v in t.items() if k not in ("target", "value", "met"))

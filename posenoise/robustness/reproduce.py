@@ -107,6 +107,7 @@ def reproduce(cfg: Config, out: str | os.PathLike, *, progress: bool = False,
     data = _data_stages(runner, cfg, progress=progress)                                     # 1. houses, tours
     vo = _vo_stages(runner, cfg, data, progress=progress)                                  # 2. VO sets
     st, noise = cfg.study, study_noise(cfg)
+    camera = (cfg.sim.image_height, cfg.sim.image_width)  # the agent's frames: what a refined row's odometry reads
     runner.run("table2", lambda d: table2(                                                 # 3. Table 2
         d, tours_dir=runner.path(data.tours_test), vo_dir=runner.path(vo.retrained),
         vo_pretrained=None if vo.pretrained is None else runner.path(vo.pretrained),
@@ -114,9 +115,9 @@ def reproduce(cfg: Config, out: str | os.PathLike, *, progress: bool = False,
         vo_pretrained_seeds=[runner.path(n) for n in vo.pretrained_seeds],
         vo_sanity=None if vo.sanity is None else runner.path(vo.sanity), noise=noise, seed=cfg.seed,
         max_steps=st.table2_max_steps or None, hfov_deg=cfg.sim.hfov_deg, sensor_noise=VO_FRAMES, tta=cfg.vo.tta,
-        force=True, progress=progress),
+        refine_hw=camera if cfg.vo.refine else None, force=True, progress=progress),
         key={"noise": str(noise), "seed": cfg.seed, "max_steps": st.table2_max_steps, "vo_frames": VO_FRAMES,
-             **({"vo_tta": True} if cfg.vo.tta else {})},
+             **({"vo_tta": True} if cfg.vo.tta else {}), **({"vo_refine": list(camera)} if cfg.vo.refine else {})},
         deps=[data.tours_test, vo.retrained] + ([vo.pretrained] if vo.pretrained else []) + list(vo.retrained_seeds)
         + list(vo.pretrained_seeds) + ([vo.sanity] if vo.sanity else []))
     summary = fig8(runner, cfg, data=data.stages(), vo_stage=vo.retrained, progress=progress)  # 4. Fig. 8

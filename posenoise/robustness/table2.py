@@ -17,6 +17,10 @@
   action stream alone, its bumped steps loosened); the VO; the VO fused with the action stream by
   each smoother, with its mean NEES (consistency of the smoother's covariance; chi-square with 3
   degrees of freedom).
+* *refined* (with ``refine_hw``): each learned row again with its deltas refined by Open3D's RGB-D
+  odometry on the agent's camera frames (``<row> + Open3D``, GT path and driven:
+  :func:`posenoise.robustness.pose_sources.refined_vo`), the share of moving steps whose odometry was
+  kept in ``odometry_kept``; the smoothers fuse the plain VO (their calibration is the plain VO's).
 
 :func:`calibrate_smoother` fits the smoothers' joint (action, VO) noise on calibration tours.
 """
@@ -42,11 +46,12 @@ from posenoise.noise.poses import commanded_trajectory
 from posenoise.paper import PAPER_TABLE2, SMOOTHER_LABELS
 from posenoise.progress import progress_bar
 from posenoise.robustness.plots import plot_trajectories
-from posenoise.robustness.pose_sources import PoseSource, RendererFor, driven_vo, smoothing_streams, tour_poses
+from posenoise.robustness.pose_sources import (PoseSource, RendererFor, driven_vo, refined_vo, smoothing_streams,
+                                               tour_poses)
 from posenoise.robustness.smoothing import (SMOOTHERS, action_odometry, fit_joint_noise, joint_noise_path, nees,
                                             nees_bounds, save_joint_noise, smooth, vo_odometry, vo_sigmas)
 from posenoise.runs import open_run
-from posenoise.vo.evaluate import seed_row, trajectory_metrics
+from posenoise.vo.evaluate import REFINED_SUFFIX, odometry_size, seed_row, trajectory_metrics
 from posenoise.vo.predict import VOSet, frame_sensor_noise, load_vo_set
 
 __all__ = ["STUDY_NOISE", "Table2Models", "Table2Estimates", "table2", "calibrate_smoother"]
@@ -61,6 +66,8 @@ FULL_SUFFIX = ", full tours"  # the Egomotion rows over the whole tours when the
 CLEAN_SUFFIX = ", clean frames"  # a learned row on clean frames when the others see sensor noise
 CLEAN_ROWS = ("Egomotion (re-trained)", PRETRAINED_ROW)  # the rows given again on clean frames
 DRIVEN_ROWS = ("Dead reckoning (commands)", "Actuation model (commands + mean)", "VO")
+REFINED_ROWS = ("Egomotion (re-trained)", PRETRAINED_ROW, "VO")  # the rows given again refined (``refine_hw``)
+SEED_SUFFIXES = ("", FULL_SUFFIX, CLEAN_SUFFIX, REFINED_SUFFIX, REFINED_SUFFIX + FULL_SUFFIX)  # a seeded row's variants
 INDEPENDENT_STREAMS_ROW = "VO + gtsam (LM), streams as independent"
 
 
@@ -93,6 +100,7 @@ class Table2Estimates:
     first_covariances: dict[str, np.ndarray] = field(default_factory=dict)
     bumped: list[float] = field(default_factory=list)
     frames: dict[str, str] = field(default_factory=dict)  # per learned row: its frames' sensor noise or "clean"
+    kept: dict[str, list[int]] = field(default_factory=dict)  # per refined row: [odometry kept, moving steps]
 
 
 def table2(out: str | os.PathLike, *, tours_dir: str | os.PathLike, vo_dir: str | os.PathLike,
@@ -100,8 +108,8 @@ def table2(out: str | os.PathLike, *, tours_dir: str | os.PathLike, vo_dir: str 
            vo_pretrained_seeds: Sequence[str | os.PathLike] = (), vo_sanity: str | os.PathLike | None = None,
            noise: LoCoBotNoise = STUDY_NOISE,
            smoothers: Sequence[str] | None = None, seed: int = 0, max_steps: int | None = None,
-           hfov_deg: float = 90.0, sensor_noise: str | None = "trained", tta: bool = False, force: bool = False,
-           progress: bool = True) -> list[dict[str, Any]]:
+           hfov_deg: float = 90.0, sensor_noise: str | None = "trained", tta: bool = False,
+           refine_hw: tuple[int, int] | None = None, force: bool = False, progress: bool = True) -> list[dict[str, Any]]:
     """EMQA's Table 2 plus the driven rows (module docstring) into ``out``; returns the rows.
 
     ``noise`` is Noise1x and the driving noise (the 0.5x row scales it); ``smoothers`` some of
@@ -117,9 +125,12 @@ def table2(out: str | os.PathLike, *, tours_dir: str | os.PathLike, vo_dir: str 
     "table2:sensor:<tour id>")`` on the GT path (every set and seed the same draws) and from the drive's
     generator after the drive on the driven path. ``tta``: every learned row predicts with test-time
     augmentation (:func:`posenoise.vo.predict.tta_delta`), and the smoothers read ``vo_dir``'s
-    calibration made with it.
+    calibration made with it. ``refine_hw``: ``(H, W)`` of the agent's camera frames; each learned row
+    (every seed) and the driven VO are given again refined by Open3D's odometry on those frames (module
+    docstring), None: no refined rows.
     """
     smoothers = tuple(SMOOTHERS if smoothers is None else smoothers)
+    refine_hw = None if refine_hw is None else odometry_size(refine_hw, "refine_hw")
     for m in smoothers:
         if m not in SMOOTHERS:
             raise PosenoiseError(f"unknown smoother {m!r}; expected some of {', '.join(SMOOTHERS)}", param="smoothers")
@@ -143,10 +154,12 @@ def table2(out: str | os.PathLike, *, tours_dir: str | os.PathLike, vo_dir: str 
                    vo_pretrained_seeds=[s.describe() for s in models.pretrained_seeds],
                    vo_sanity=None if models.sanity is None else models.sanity.describe(), noise=str(noise),
                    smoothers=list(smoothers), seed=seed, max_steps=max_steps, sensor_noise=sensor_noise, tta=tta,
+                   refine_hw=None if refine_hw is None else list(refine_hw),
                    vo_sigmas={int(k): v.tolist() for k, v in models.sigmas.items()})
     # 2. every row's estimate along every tour
-    est = Table2Estimates(estimates={n: [] for n in _row_names(models, smoothers, clean=sensor_noise is not None)},
-                          seed_estimates={name + sfx: [[] for _ in sets] for sfx in ("", FULL_SUFFIX, CLEAN_SUFFIX)
+    est = Table2Estimates(estimates={n: [] for n in _row_names(models, smoothers, clean=sensor_noise is not None,
+                                                               refined=refine_hw is not None)},
+                          seed_estimates={name + sfx: [[] for _ in sets] for sfx in SEED_SUFFIXES
                                           for name, sets in (("Egomotion (re-trained)", models.vo_seeds),
                                                              (PRETRAINED_ROW, models.pretrained_seeds))},
                           nees={m: [] for m in smoothers})
@@ -155,7 +168,8 @@ def table2(out: str | os.PathLike, *, tours_dir: str | os.PathLike, vo_dir: str 
     for k, full in enumerate(progress_bar(ts.tours, desc="table2 tours", enabled=progress)):
         tour = crop_tour(full, max_steps) if max_steps and full.num_steps > max_steps else full
         _estimate_tour(est, tour, full, ts.grids[k], renderer_cache(ts.scenes[k], hfov_deg), models, vo_dir=vo_dir,
-                       noise=noise, smoothers=smoothers, seed=seed, first=k == 0, sensor_noise=sensor_noise)
+                       noise=noise, smoothers=smoothers, seed=seed, first=k == 0, sensor_noise=sensor_noise,
+                       refine_hw=refine_hw)
     # 3. the rows, the figure
     rows = [_row(name, est, noise, smoothers) for name in est.estimates]
     first_smoother = SMOOTHER_LABELS[smoothers[0]] if smoothers else None
@@ -170,15 +184,16 @@ def table2(out: str | os.PathLike, *, tours_dir: str | os.PathLike, vo_dir: str 
     return rows
 
 
-def _row_names(models: Table2Models, smoothers: Sequence[str], *, clean: bool) -> list[str]:
+def _row_names(models: Table2Models, smoothers: Sequence[str], *, clean: bool, refined: bool = False) -> list[str]:
     """The rows in order: the GT-path block (with ``clean``, the :data:`CLEAN_ROWS` again on clean
-    frames), then the driven block."""
+    frames; with ``refined``, the :data:`REFINED_ROWS` refined by Open3D), then the driven block."""
     gt = list(GT_ROWS) + ([PRETRAINED_ROW] if models.pretrained is not None else [])
     gt += [SANITY_ROW] if models.sanity is not None else []
+    gt += [n + REFINED_SUFFIX for n in gt if n in REFINED_ROWS] if refined else []
     gt += [n + CLEAN_SUFFIX for n in gt if n in CLEAN_ROWS] if clean else []
     gt += [n + FULL_SUFFIX for n in gt if n.startswith("Egomotion") and not n.endswith(CLEAN_SUFFIX)]  # (dropped by
     # table2 without a crop)
-    driven = list(DRIVEN_ROWS) + [SMOOTHER_LABELS[m] for m in smoothers]
+    driven = list(DRIVEN_ROWS) + (["VO" + REFINED_SUFFIX] if refined else []) + [SMOOTHER_LABELS[m] for m in smoothers]
     if models.joint:  # the calibrated fusion above; the streams taken as independent for comparison
         driven.append(INDEPENDENT_STREAMS_ROW)
     return gt + driven
@@ -186,7 +201,7 @@ def _row_names(models: Table2Models, smoothers: Sequence[str], *, clean: bool) -
 
 def _estimate_tour(est: Table2Estimates, tour: Tour, full: Tour, grid: NavGrid, rf: RendererFor,
                    models: Table2Models, *, vo_dir: str | os.PathLike, noise: LoCoBotNoise, smoothers: Sequence[str],
-                   seed: int, first: bool, sensor_noise: str | None) -> None:
+                   seed: int, first: bool, sensor_noise: str | None, refine_hw: tuple[int, int] | None = None) -> None:
     """Append one tour's estimates of every row to ``est``: the GT-path rows, then the driven ones.
     ``tour`` is what the rows score, ``full`` the uncropped tour (the same one without a crop)."""
     e = est.estimates
@@ -197,41 +212,35 @@ def _estimate_tour(est: Table2Estimates, tour: Tour, full: Tour, grid: NavGrid, 
         rng = np.random.default_rng(seed_stream(seed, f"table2:independent:{mult}:{tour.tour_id}"))
         e[name].append(tour_poses(PoseSource("independent", noise=noise.scaled(mult)), tour, grid, rng).estimate)
     frames: dict = {}  # the GT path's frames per render size, shared by the model sets and seeds
-
-    def on_gt(name: str, vo: VOSet, out: dict) -> None:  # the whole tour, and its first steps; clean beside
-        for row, frames_noise in ((name, sensor_noise), (name + CLEAN_SUFFIX, None)):
-            if row not in out:
-                continue
-            gen = np.random.default_rng(seed_stream(seed, f"table2:sensor:{tour.tour_id}"))
-            d = driven_vo(vo, full, grid, noise=None, rng=None, renderer_for=rf, frames=frames,
-                          sensor_noise=frames_noise, sensor_rng=gen)[1]
-            poses = integrate(d, start=full.poses[0])
-            out[row].append(poses[:tour.num_steps + 1])
-            for named in (row, row + FULL_SUFFIX):
-                est.frames.setdefault(named, frame_sensor_noise(frames_noise, vo) or "clean")
-            if row + FULL_SUFFIX in out:
-                out[row + FULL_SUFFIX].append(poses)
-
-    on_gt("Egomotion (re-trained)", models.vo, e)
+    on_gt = dict(tour=tour, full=full, grid=grid, rf=rf, frames=frames, seed=seed, sensor_noise=sensor_noise,
+                 refine_hw=refine_hw)
+    _gt_rows(est, "Egomotion (re-trained)", models.vo, e, **on_gt)
     if models.pretrained is not None:  # zero-shot on the tours' spec, as EMQA used PointNav-VO's released models
-        on_gt(PRETRAINED_ROW, models.pretrained, e)
+        _gt_rows(est, PRETRAINED_ROW, models.pretrained, e, **on_gt)
     if models.sanity is not None:
-        on_gt(SANITY_ROW, models.sanity, e)
+        _gt_rows(est, SANITY_ROW, models.sanity, e, **on_gt)
     for name, sets in (("Egomotion (re-trained)", models.vo_seeds), (PRETRAINED_ROW, models.pretrained_seeds)):
+        names = [name + sfx for sfx in SEED_SUFFIXES]
         for j, s in enumerate(sets):
-            on_gt(name, s, {n: est.seed_estimates[n][j] for n in (name, name + FULL_SUFFIX, name + CLEAN_SUFFIX)
-                            if n in e})
+            _gt_rows(est, name, s, {n: est.seed_estimates[n][j] for n in names if n in e}, **on_gt)
     rng = np.random.default_rng(seed_stream(seed, f"table2:drive:{tour.tour_id}"))
     truth, d, collided = driven_vo(models.vo, tour, grid, noise=noise, rng=rng, renderer_for=rf,
                                    sensor_noise=sensor_noise, sensor_rng=rng)
     est.driven_truth.append(truth)
-    for row in ("VO", *(SMOOTHER_LABELS[m] for m in smoothers), *([INDEPENDENT_STREAMS_ROW] if models.joint else [])):
+    refined = "VO" + REFINED_SUFFIX
+    for row in ("VO", *(SMOOTHER_LABELS[m] for m in smoothers), *([INDEPENDENT_STREAMS_ROW] if models.joint else []),
+                *([refined] if refined in e else [])):
         est.frames.setdefault(row, frame_sensor_noise(sensor_noise, models.vo) or "clean")
     est.bumped.append(float(np.mean(collided)))
     act = action_odometry(tour.actions, tour.spec, noise, collided=collided)
     e["Dead reckoning (commands)"].append(commanded_trajectory(tour.actions, tour.spec, truth[0]))
     e["Actuation model (commands + mean)"].append(integrate(act.deltas, start=truth[0]))
     e["VO"].append(integrate(d, start=truth[0]))
+    if refined in e:  # the same drive's frames at the camera's size, the noise continuing the drive's generator
+        res = refined_vo(models.vo, tour, truth, d, renderer_for=rf, camera_hw=refine_hw, sensor_noise=sensor_noise,
+                         sensor_rng=rng)
+        e[refined].append(integrate(res.deltas, start=truth[0]))
+        _count_kept(est, refined, res.success, tour.actions, models.vo)
     streams = smoothing_streams(models.vo, vo_dir, tour, noise, d, collided)
     if models.joint:
         e[INDEPENDENT_STREAMS_ROW].append(
@@ -244,10 +253,45 @@ def _estimate_tour(est: Table2Estimates, tour: Tour, full: Tour, grid: NavGrid, 
             est.first_covariances[SMOOTHER_LABELS[m]] = sm.covariances
 
 
+def _gt_rows(est: Table2Estimates, name: str, vo: VOSet, out: dict[str, list[np.ndarray]], *, tour: Tour, full: Tour,
+             grid: NavGrid, rf: RendererFor, frames: dict, seed: int, sensor_noise: str | None,
+             refine_hw: tuple[int, int] | None) -> None:
+    """One learned set's GT-path estimates of ``name``'s rows present in ``out``: the whole tour
+    integrated once, its first steps scored by the cropped row; the same on clean frames; refined by
+    Open3D (``refine_hw``, the noisy frames' row only). Every set draws the same sensor noise per tour."""
+    for row, frames_noise in ((name, sensor_noise), (name + CLEAN_SUFFIX, None)):
+        if row not in out:
+            continue
+        gen = np.random.default_rng(seed_stream(seed, f"table2:sensor:{tour.tour_id}"))
+        d = driven_vo(vo, full, grid, noise=None, rng=None, renderer_for=rf, frames=frames,
+                      sensor_noise=frames_noise, sensor_rng=gen)[1]
+        tracks = [(row, d)]
+        if row + REFINED_SUFFIX in out:  # the camera's frames, their noise continuing the VO frames' generator
+            res = refined_vo(vo, full, full.poses, d, renderer_for=rf, camera_hw=refine_hw, frames=frames,
+                             sensor_noise=frames_noise, sensor_rng=gen)
+            tracks.append((row + REFINED_SUFFIX, res.deltas))
+            _count_kept(est, row + REFINED_SUFFIX, res.success, full.actions, vo)
+        for named, steps in tracks:
+            poses = integrate(steps, start=full.poses[0])
+            out[named].append(poses[:tour.num_steps + 1])
+            for n in (named, named + FULL_SUFFIX):
+                est.frames.setdefault(n, frame_sensor_noise(frames_noise, vo) or "clean")
+            if named + FULL_SUFFIX in out:
+                out[named + FULL_SUFFIX].append(poses)
+
+
+def _count_kept(est: Table2Estimates, row: str, success: np.ndarray, actions: np.ndarray, vo: VOSet) -> None:
+    """Add a refined track's kept steps and moving steps to ``est.kept[row]`` (every seed and tour)."""
+    kept = est.kept.setdefault(row, [0, 0])
+    kept[0] += int(np.sum(success))
+    kept[1] += int(np.isin(np.asarray(actions), list(vo.models)).sum())
+
+
 def _row(name: str, est: Table2Estimates, noise: LoCoBotNoise, smoothers: Sequence[str]) -> dict[str, Any]:
     """One row: the trajectory metrics against its truths, the paper's values, a smoother's NEES."""
     full = name.endswith(FULL_SUFFIX)
-    on_gt = full or name.endswith(CLEAN_SUFFIX) or name in GT_ROWS or name in (PRETRAINED_ROW, SANITY_ROW)
+    base = name.removesuffix(REFINED_SUFFIX)
+    on_gt = full or name.endswith(CLEAN_SUFFIX) or base in GT_ROWS or base in (PRETRAINED_ROW, SANITY_ROW)
     truths = est.full_truth if full else est.gt_truth if on_gt else est.driven_truth
     runs = [est.estimates[name]] + est.seed_estimates.get(name, [])
     metrics = [trajectory_metrics(truths, r) for r in runs]
@@ -256,6 +300,9 @@ def _row(name: str, est: Table2Estimates, noise: LoCoBotNoise, smoothers: Sequen
            "steps_mean": float(np.mean([len(t) - 1 for t in truths]))}
     if name in est.frames:
         row["frames"] = est.frames[name]
+    kept = est.kept.get(name.removesuffix(FULL_SUFFIX))
+    if kept:  # a refined row: the share of moving steps whose odometry was kept (every seed and tour)
+        row["odometry_kept"] = kept[0] / kept[1] if kept[1] else None
     if name in PAPER_TABLE2:
         row.update({f"paper_{k}": v for k, v in PAPER_TABLE2[name].items()})
     for m in smoothers:

@@ -68,7 +68,7 @@ from posenoise.vo.predict import (VOSet, add_sensor_noise, frame_sensor_noise, l
 from posenoise.vo.train import VOTrainError
 
 __all__ = ["PAPER_EGOMOTION", "seeds_body", "STEP_ACTIONS", "TABLE_COLUMNS", "trajectory_metrics", "table_lines", "latex_table",
-           "mean_std_text", "seed_row", "evaluate_vo"]
+           "mean_std_text", "seed_row", "odometry_size", "evaluate_vo"]
 
 PAPER_EGOMOTION = {k: PAPER_TABLE2[k] for k in ("Egomotion (re-trained)", "Egomotion (pre-trained)")}
 STEP_ACTIONS = {"forward": int(Action.MOVE_FORWARD), "left": int(Action.TURN_LEFT), "right": int(Action.TURN_RIGHT)}
@@ -333,7 +333,7 @@ def _estimate(ts, tours, groups, views, *, noise, seed: int, max_steps: int | No
     return cut_tours, truths, step_actions, est, lengths, o3d, kept_steps
 
 
-def _odometry_size(size, what: str) -> tuple[int, int]:
+def odometry_size(size, what: str) -> tuple[int, int]:
     """``(H, W)`` of frames for Open3D's odometry, checked: two integers, at least :data:`MIN_OPEN3D_SIDE`."""
     try:
         h, w = (int(v) for v in size)
@@ -348,7 +348,7 @@ def _odometry_size(size, what: str) -> tuple[int, int]:
 def _refine_views(groups, views, refine_hw) -> dict[str, tuple[tuple[int, int], str | None]]:
     """Each refined row's odometry frames: rendered at ``refine_hw`` ``(H, W)`` (None: the row's own
     render size), with the row's sensor noise."""
-    refine_hw = None if refine_hw is None else _odometry_size(refine_hw, "refine_hw")
+    refine_hw = None if refine_hw is None else odometry_size(refine_hw, "refine_hw")
     return {label: (refine_hw or views[label][0], views[label][1]) for label, ss in groups if ss[0].refine}
 
 
@@ -369,7 +369,7 @@ def _o3d_views(groups, views, open3d: bool, open3d_sizes) -> dict[str, tuple[int
     of ``open3d_sizes`` (``(H, W)`` pairs, at least :data:`MIN_OPEN3D_SIDE` a side)."""
     out = {OPEN3D_ROW: views[groups[0][0]][0]} if open3d else {}
     for size in open3d_sizes:
-        h, w = _odometry_size(size, "open3d_sizes")
+        h, w = odometry_size(size, "open3d_sizes")
         out.setdefault(f"{OPEN3D_ROW}, {w}x{h}", (h, w))
     return out
 

@@ -32,7 +32,7 @@ from posenoise.noise.sensors import parse_sensor_noise
 from posenoise.vo.checkpoints import VOCheckpointError, load_model
 from posenoise.vo.classical import OdometryResult
 from posenoise.vo.losses import mirror_frames, mirror_targets, swap_frames, swap_targets
-from posenoise.vo.model import ActionBound, VOModel, make_input
+from posenoise.vo.model import ActionBound, VOError, VOModel, make_input
 
 __all__ = ["REFINE_GATE_K", "VOSet", "load_vo_set", "frame_sensor_noise", "add_sensor_noise", "resample_frames",
            "predict_deltas", "tta_delta", "refine_gate", "refined_deltas", "vo_trajectory"]
@@ -290,7 +290,8 @@ def refine_gate(vo: VOSet, actions: np.ndarray, k: float = REFINE_GATE_K) -> np.
 def refined_deltas(vo: VOSet, rgb: np.ndarray, depth: np.ndarray, actions: np.ndarray, camera: Camera, *,
                    k: float = REFINE_GATE_K,
                    model_frames: tuple[np.ndarray, np.ndarray] | None = None,
-                   depth_correction: Callable[[np.ndarray], np.ndarray] | None = None) -> OdometryResult:
+                   depth_correction: Callable[[np.ndarray], np.ndarray] | None = None,
+                   prior: np.ndarray | None = None) -> OdometryResult:
     """The VO's deltas refined by Open3D's RGB-D odometry (:func:`posenoise.vo.classical.refine_deltas`):
     each step's odometry starts from the VO's prediction and is kept where it lies within
     :func:`refine_gate` of it, else the prediction stands.
@@ -306,11 +307,18 @@ def refined_deltas(vo: VOSet, rgb: np.ndarray, depth: np.ndarray, actions: np.nd
         depth_correction: ``(H, W) depth -> depth`` applied to each of the odometry's depth frames, not
             to the model's (which learned from the sensor as it is): the depth sensor's calibration,
             e.g. :meth:`posenoise.noise.sensors.SensorNoise.depth_correction` of the frames' noise.
+        prior: ``(T, 3)`` the VO's own deltas along these frames, if already predicted (then neither the
+            frames nor ``model_frames`` go through the models again).
     """
     from posenoise.vo.classical import refine_deltas
 
     acts = np.asarray(actions, dtype=np.int64).reshape(-1)
-    prior = predict_deltas(vo, *resample_frames(*(model_frames or (rgb, depth)), vo.input_hw), acts)
+    if prior is None:
+        prior = predict_deltas(vo, *resample_frames(*(model_frames or (rgb, depth)), vo.input_hw), acts)
+    elif np.shape(prior) != (acts.size, 3):
+        raise VOError(f"expected ({acts.size}, 3) prior deltas for {acts.size} actions, got "
+                      f"{np.shape(prior)}", param="prior")
+    prior = np.asarray(prior, dtype=np.float64)
     if depth_correction is not None:
         depth = np.stack([depth_correction(frame) for frame in np.asarray(depth)])
     res = refine_deltas(rgb, depth, prior, camera, refine_gate(vo, acts, k))

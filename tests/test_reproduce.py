@@ -160,6 +160,7 @@ def test_summarise_fig8_arithmetic():
     ("study.seeds=3", "'study.seeds' is gone: Fig. 8's seeds are fig8.seeds"),
     ("study.train_houses=1", "study.train_houses must be >= 2"),
     ("study.vo_seeds=0", "study.vo_seeds must be > 0"),
+    ("sim.image_height=12", "vo.refine: sim.image_height x sim.image_width: Open3D's odometry pyramid needs at least 16"),
 ])
 def test_reproduce_bad_config_fails_before_any_work(tmp_path, capsys, override, match):
     out = tmp_path / "study"

@@ -47,6 +47,7 @@ from posenoise.robustness.stages import StageRunner, house_stages
 from posenoise.robustness.sweep import sweep
 from posenoise.robustness.table2 import calibrate_smoother, table2
 from posenoise.runs import to_jsonable
+from posenoise.vo.evaluate import odometry_size
 from posenoise.vo.predict import load_vo_set
 from posenoise.vo.setups import setup_settings
 from posenoise.vo.train import TrainSettings, model_stages, settings_from_config, train_all
@@ -69,6 +70,11 @@ def _check(cfg: Config) -> None:
         raise PosenoiseError(f"study.smoother {st.smoother!r}: expected one of {', '.join(SMOOTHERS)}")
     parse_multipliers(st.sweep_multipliers)
     check_fig8(cfg)
+    if cfg.vo.refine:  # Table 2's refined rows run Open3D's odometry on the camera's frames
+        try:
+            odometry_size((cfg.sim.image_height, cfg.sim.image_width), "sim.image_height x sim.image_width")
+        except PosenoiseError as exc:
+            raise PosenoiseError(f"vo.refine: {exc} (or set vo.refine=false)") from None
 
 
 @dataclass(frozen=True)

@@ -31,7 +31,7 @@ so an evaluation left for a later machine would first have to train its models a
 over the seeds finished so far), re-written after every stage.
 
 Table 2 rows (:data:`TABLE2_ROWS`), each trained at the profile's ``vo`` sizes for three times its
-``vo.epochs`` (:data:`TABLE2_EPOCHS_SCALE`: why) with ``seeds`` seeds:
+``vo.epochs`` (:data:`TABLE2_EPOCHS_SCALE`: why; the sanity row for ``vo.epochs``) with ``seeds`` seeds:
 
     paper-ilqr1     re-trained, EMQA's protocol: emqa pairs under LoCoBot ILQR 1x actuation noise (the
                     controller and multiplier of the study's Noise rows) and the challenge sensor noise
@@ -39,7 +39,8 @@ Table 2 rows (:data:`TABLE2_ROWS`), each trained at the profile's ``vo`` sizes f
     paper-prop05    the same under LoCoBot Proportional 0.5x (PointNav-VO's own actuation setting)
     challenge2020   the pre-trained stand-in: ``--setup challenge2020`` on its own houses, applied
                     zero-shot (frames of our camera resized to its input)
-    noiseless       a sanity row: noiseless pairs (one seed; every step of an action is then alike)
+    noiseless       a sanity row: noiseless pairs (one seed, the profile's epochs; every step of an action is
+                    then alike)
     openloop-ilqr1  paper-ilqr1's recipe on pairs from open-loop episodes (``vo train --pair-episodes
                     open_loop``): the noiseless plan executed blind with the noise, as the driven tours
                     are, so the pairs hold as many steps against a wall as the driven tours do (our addition)
@@ -125,7 +126,9 @@ TABLE2_ROWS = (
              actuation_noise="LoCoBot/Proportional:0.5", sensor_noise="challenge", epochs_scale=TABLE2_EPOCHS_SCALE),
     StudyRow("challenge2020", "Egomotion (pre-trained stand-in: challenge2020, zero-shot)", setup="challenge2020",
              epochs_scale=TABLE2_EPOCHS_SCALE),
-    StudyRow("noiseless", "Sanity: re-trained on noiseless pairs", seeds=1, epochs_scale=TABLE2_EPOCHS_SCALE),
+    # the sanity row trains the profile's epochs: with every step of an action alike there is only the
+    # command to learn (the quick study's sanity set, 4 epochs of 1,500 pairs, is within 6 mm of it)
+    StudyRow("noiseless", "Sanity: re-trained on noiseless pairs", seeds=1),
 )
 ABLATION_ROWS = (
     StudyRow("base", "base (swap)", actuation_noise="ILQR:1.0", augment="swap", model="per_action", seeds=1),

@@ -497,8 +497,8 @@ def test_vo_model_unified_trains_the_action_embedding_model_in_every_vo_stage(tm
 def test_table2_refined_rows_are_each_learned_row_refined_by_open3d_on_the_cameras_frames(tmp_path, capsys):
     """``table2(refine_hw=...)`` adds each learned row (GT path, every seed, the whole tours beside the crop)
     and the driven VO refined by Open3D on the camera's frames: each refined GT row is the plain row's
-    deltas through :func:`~posenoise.robustness.pose_sources.refined_vo` with the frames' noise drawn after
-    the VO's own; the plain rows do not move; a refined row names its frames and the share of its steps
+    deltas through :func:`~posenoise.robustness.pose_sources.refined_vo`, its frames' noise from a stream of
+    their own; the plain rows do not move; a refined row names its frames and the share of its steps
     whose odometry was kept; frames too small for Open3D fail before anything is written."""
     import numpy as np
 
@@ -547,8 +547,9 @@ def test_table2_refined_rows_are_each_learned_row_refined_by_open3d_on_the_camer
     vo = load_vo_set(a)
     gen = np.random.default_rng(seed_stream(0, f"table2:sensor:{tour.tour_id}"))
     d = driven_vo(vo, full, ts.grids[0], noise=None, rng=None, renderer_for=rf, sensor_noise="trained", sensor_rng=gen)[1]
+    odo = np.random.default_rng(seed_stream(0, f"table2:odometry_sensor:{tour.tour_id}"))
     res = refined_vo(vo, full, full.poses, d, renderer_for=rf, camera_hw=(32, 32), sensor_noise="trained",
-                     sensor_rng=gen)
+                     sensor_rng=odo)
     want = emqa_rmse([tour.poses], [integrate(res.deltas, start=full.poses[0])[:11]])
     got = re_row["per_seed"][0]
     assert (got["rmse_x"], got["rmse_z"]) == pytest.approx((want.x_m, want.z_m), abs=1e-9)

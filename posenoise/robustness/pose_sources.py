@@ -231,7 +231,6 @@ def driven_vo(vo: VOSet, tour: Tour, grid: NavGrid, *, noise: LoCoBotNoise | Non
     return truth, predict_deltas(vo, rgb, depth, tour.actions), collided
 
 
-
 def refined_vo(vo: VOSet, tour: Tour, truth: np.ndarray, prior: np.ndarray, *, renderer_for: RendererFor,
                camera_hw: tuple[int, int], frames: dict | None = None, sensor_noise: str | None = None,
                sensor_rng: np.random.Generator | None = None) -> OdometryResult:
@@ -241,8 +240,8 @@ def refined_vo(vo: VOSet, tour: Tour, truth: np.ndarray, prior: np.ndarray, *, r
 
     The frames are rendered along ``truth`` at ``camera_hw`` ``(H, W)`` by ``renderer_for`` (``frames``:
     the GT path's cache of clean frames, as in :func:`driven_vo`), with the sensor noise the VO saw
-    (``sensor_noise`` as in :func:`driven_vo`, drawn from ``sensor_rng``: pass the generator the VO's
-    own frames drew from, so a call after :func:`driven_vo` continues its stream). The odometry reads
+    (``sensor_noise`` as in :func:`driven_vo`, drawn from ``sensor_rng``; after :func:`driven_vo` its
+    generator continues the VO frames' stream). The odometry reads
     the depth through the depth model's calibration where it has one (Redwood's distortion table,
     :meth:`posenoise.noise.sensors.SensorNoise.depth_correction`); the model read it raw."""
     text = frame_sensor_noise(sensor_noise, vo)

@@ -122,8 +122,9 @@ def table2(out: str | os.PathLike, *, tours_dir: str | os.PathLike, vo_dir: str 
     set can only learn the commands). ``sensor_noise``: the frames of every learned row, GT path and
     driven (:func:`posenoise.robustness.pose_sources.driven_vo`): ``"trained"`` (default), None (clean:
     no ``clean frames`` rows then) or a sensor-noise spec; drawn per tour from ``seed_stream(seed,
-    "table2:sensor:<tour id>")`` on the GT path (every set and seed the same draws) and from the drive's
-    generator after the drive on the driven path. ``tta``: every learned row predicts with test-time
+    "table2:sensor:<tour id>")`` on the GT path (every set and seed the same draws; a refined row's
+    odometry frames from ``"table2:odometry_sensor:<tour id>"``) and from the drive's generator after
+    the drive on the driven path (the refined VO's odometry frames after the VO's). ``tta``: every learned row predicts with test-time
     augmentation (:func:`posenoise.vo.predict.tta_delta`), and the smoothers read ``vo_dir``'s
     calibration made with it. ``refine_hw``: ``(H, W)`` of the agent's camera frames; each learned row
     (every seed) and the driven VO are given again refined by Open3D's odometry on those frames (module
@@ -258,7 +259,8 @@ def _gt_rows(est: Table2Estimates, name: str, vo: VOSet, out: dict[str, list[np.
              refine_hw: tuple[int, int] | None) -> None:
     """One learned set's GT-path estimates of ``name``'s rows present in ``out``: the whole tour
     integrated once, its first steps scored by the cropped row; the same on clean frames; refined by
-    Open3D (``refine_hw``, the noisy frames' row only). Every set draws the same sensor noise per tour."""
+    Open3D (``refine_hw``, the noisy frames' row only). Every set of one render size draws the same
+    sensor noise per tour, and every refined set's odometry frames the same noise of their own stream."""
     for row, frames_noise in ((name, sensor_noise), (name + CLEAN_SUFFIX, None)):
         if row not in out:
             continue
@@ -266,9 +268,10 @@ def _gt_rows(est: Table2Estimates, name: str, vo: VOSet, out: dict[str, list[np.
         d = driven_vo(vo, full, grid, noise=None, rng=None, renderer_for=rf, frames=frames,
                       sensor_noise=frames_noise, sensor_rng=gen)[1]
         tracks = [(row, d)]
-        if row + REFINED_SUFFIX in out:  # the camera's frames, their noise continuing the VO frames' generator
+        if row + REFINED_SUFFIX in out:  # the camera's frames: every set's odometry sees the same noise draws
+            odo = np.random.default_rng(seed_stream(seed, f"table2:odometry_sensor:{tour.tour_id}"))
             res = refined_vo(vo, full, full.poses, d, renderer_for=rf, camera_hw=refine_hw, frames=frames,
-                             sensor_noise=frames_noise, sensor_rng=gen)
+                             sensor_noise=frames_noise, sensor_rng=odo)
             tracks.append((row + REFINED_SUFFIX, res.deltas))
             _count_kept(est, row + REFINED_SUFFIX, res.success, full.actions, vo)
         for named, steps in tracks:

@@ -193,6 +193,18 @@ def test_experiment_table2_unknown_sensor_noise_exits_2_naming_it(tmp_path, caps
     assert not out.exists()
 
 
+@pytest.mark.parametrize("size, match", [("8x8", "needs at least 16 px a side. Got 8x8"),
+                                         ("96x", "--refine-size takes WxH or N"), ("a", "--refine-size takes WxH")])
+def test_experiment_table2_bad_refine_size_exits_2_naming_it(tmp_path, capsys, size, match):
+    vo = _vo_set(tmp_path / "vo", 0)
+    out = tmp_path / "t2"
+    assert main(["experiment", "table2", "--tours", str(tmp_path), "--vo", str(vo), "--refine-size", size,
+                 "--out", str(out), "--quiet"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert match in err and len(err.splitlines()) == 1
+    assert not out.exists()
+
+
 def _vo_set(root: Path, torch_seed: int, trained_on: dict | None = None, val_mae: tuple = (0.02, 0.02, 0.01)) -> Path:
     """A 32x32 emqa model set (untrained weights, drawn from ``torch_seed``) with the validation errors
     ``val_mae`` (x m, z m, yaw rad) the smoother's sigmas and the refinement's gate read (``results.json``

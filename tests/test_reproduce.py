@@ -268,27 +268,41 @@ def test_table2_egomotion_rows_over_seeds_are_each_seed_then_the_mean(tmp_path, 
             assert [p[key] for p in f["per_seed"]] == [p[key] for p in whole[name]["per_seed"]]
 
 
+def _noisy_sets_and_tours(tmp_path: Path, capsys, text: str, **kw) -> tuple[Path, Path]:
+    """Two model sets (``a``, ``b``) recorded as trained with sensor noise ``text`` (``kw``: to
+    :func:`_vo_set`) and the whole tour of one generated house under ``tmp_path / "tours"``."""
+    a = _vo_set(tmp_path / "a", 0, trained_on={"sensor_noise": text}, **kw)
+    b = _vo_set(tmp_path / "b", 1, trained_on={"sensor_noise": text}, **kw)
+    assert main(["scenes", "make", "--count", "1", "--seed", "4", "--out", str(tmp_path / "scenes")]) == 0
+    assert main(["tours", "make", "--scenes", str(tmp_path / "scenes"), "--short-count", "0",
+                 "--out", str(tmp_path / "tours")]) == 0
+    capsys.readouterr()
+    return a, b
+
+
+def _table2_rows(tmp_path: Path, name: str, a: Path, b: Path, **kw) -> dict:
+    """Table 2 of ``_noisy_sets_and_tours``'s tour (first 10 steps): ``a`` re-trained (``b`` its second
+    seed), ``b`` the stand-in, the EKF alone; rows by method."""
+    from posenoise.robustness.table2 import table2
+
+    got = table2(tmp_path / name, tours_dir=tmp_path / "tours", vo_dir=a, vo_pretrained=b, vo_seeds=[b],
+                 smoothers=["ekf"], max_steps=10, progress=False, **kw)
+    return {r["method"]: r for r in got}
+
+
 def test_table2_vo_rows_see_their_training_sensor_noise_with_clean_frames_beside(tmp_path, capsys):
     """By default every learned row predicts from frames with the sensor noise its set was trained with;
     the re-trained and pre-trained rows come again on clean frames (``, clean frames``), which are exactly
     the rows of a table with clean frames throughout; ``none`` gives that table (no clean rows); rows name
     their frames; an unknown name fails before anything is written."""
     from posenoise.noise.sensors import SensorNoiseError
-    from posenoise.robustness.table2 import CLEAN_SUFFIX, FULL_SUFFIX, PRETRAINED_ROW, table2
+    from posenoise.robustness.table2 import CLEAN_SUFFIX, FULL_SUFFIX, PRETRAINED_ROW
 
     text = "gaussian:0.1,redwood:1"
-    wide = (0.3, 0.3, 0.3)  # untrained models: a gate this wide keeps the odometry wherever it converges
-    a = _vo_set(tmp_path / "a", 0, trained_on={"sensor_noise": text}, val_mae=wide)
-    b = _vo_set(tmp_path / "b", 1, trained_on={"sensor_noise": text}, val_mae=wide)
-    assert main(["scenes", "make", "--count", "1", "--seed", "4", "--out", str(tmp_path / "scenes")]) == 0
-    assert main(["tours", "make", "--scenes", str(tmp_path / "scenes"), "--short-count", "0",
-                 "--out", str(tmp_path / "tours")]) == 0
-    capsys.readouterr()
+    a, b = _noisy_sets_and_tours(tmp_path, capsys, text)
 
     def rows(name, **kw):
-        got = table2(tmp_path / name, tours_dir=tmp_path / "tours", vo_dir=a, vo_pretrained=b, vo_seeds=[b],
-                     smoothers=["ekf"], max_steps=10, progress=False, **kw)
-        return {r["method"]: r for r in got}
+        return _table2_rows(tmp_path, name, a, b, **kw)
 
     noisy, clean, none = rows("noisy"), rows("clean", sensor_noise=None), rows("none", sensor_noise="none")
     keys = ("rmse_x", "rmse_z", "rmse_heading", "ate_m")
@@ -520,24 +534,17 @@ def test_table2_refined_rows_are_each_learned_row_refined_by_open3d_on_the_camer
     from posenoise.metrics import emqa_rmse
     from posenoise.robustness.pose_sources import driven_vo, refined_vo
     from posenoise.config import seed_stream
-    from posenoise.robustness.table2 import FULL_SUFFIX, PRETRAINED_ROW, table2
+    from posenoise.robustness.table2 import FULL_SUFFIX, PRETRAINED_ROW
     from posenoise.vo.evaluate import REFINED_SUFFIX
     from posenoise.vo.train import VOTrainError
     from posenoise.vo.predict import load_vo_set
 
     text = "gaussian:0.1,redwood:1"
     wide = (0.3, 0.3, 0.3)  # untrained models: a gate this wide keeps the odometry wherever it converges
-    a = _vo_set(tmp_path / "a", 0, trained_on={"sensor_noise": text}, val_mae=wide)
-    b = _vo_set(tmp_path / "b", 1, trained_on={"sensor_noise": text}, val_mae=wide)
-    assert main(["scenes", "make", "--count", "1", "--seed", "4", "--out", str(tmp_path / "scenes")]) == 0
-    assert main(["tours", "make", "--scenes", str(tmp_path / "scenes"), "--short-count", "0",
-                 "--out", str(tmp_path / "tours")]) == 0
-    capsys.readouterr()
+    a, b = _noisy_sets_and_tours(tmp_path, capsys, text, val_mae=wide)
 
     def rows(name, **kw):
-        got = table2(tmp_path / name, tours_dir=tmp_path / "tours", vo_dir=a, vo_pretrained=b, vo_seeds=[b],
-                     smoothers=["ekf"], max_steps=10, progress=False, **kw)
-        return {r["method"]: r for r in got}
+        return _table2_rows(tmp_path, name, a, b, **kw)
 
     plain, refined = rows("plain"), rows("refined", refine_hw=(32, 32))
     new = set(refined) - set(plain)

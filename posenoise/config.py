@@ -115,9 +115,11 @@ class VOConfig:
     # test-time augmentation (vo.predict.tta_delta) in Table 2, the calibration and the vo: sources
     tta: bool = True
     model: str = "unified"
-    # reproduce's Table 2 also gives each learned row refined by Open3D's RGB-D odometry on the agent's
-    # camera frames (sim size, the VO's sensor noise, Redwood depth corrected): the VO study's most
-    # accurate option (docs/vo.md, "Refining the learned VO with Open3D")
+    # reproduce's Table 2 also gives the re-trained and stand-in rows and the driven VO refined by
+    # Open3D's RGB-D odometry on the agent's camera frames (sim size, the VO's sensor noise, Redwood
+    # depth corrected): the VO study's most accurate option (docs/vo.md, "Refining the learned VO with
+    # Open3D"). Open3D's cost grows with the camera's pixels (the paper profile's 640x480 frames are
+    # about 33x the quick profile's 96x96 ones)
     refine: bool = True
 
     def __post_init__(self) -> None:

@@ -217,7 +217,6 @@ def test_refined_vo_corrects_a_biased_prior_on_the_cameras_frames(tmp_path):
     from posenoise.geometry import deltas
     from posenoise.noise.sensors import parse_sensor_noise
     from posenoise.robustness.pose_sources import refined_vo
-    from posenoise.vo.model import VOError
     from posenoise.vo.predict import add_sensor_noise, load_vo_set, refined_deltas
 
     tour, grid, renderer_for = _cropped_tour(40)
@@ -251,5 +250,5 @@ def test_refined_vo_corrects_a_biased_prior_on_the_cameras_frames(tmp_path):
     assert np.abs(got.deltas - raw.deltas).max() > 1e-4
     with pytest.raises(PoseSourceError, match="sensor_rng"):
         refined_vo(noisy, tour, tour.poses, prior, renderer_for=renderer_for, camera_hw=(64, 64), sensor_noise="trained")
-    with pytest.raises(VOError, match="prior"):
+    with pytest.raises(PoseSourceError, match="prior deltas"):
         refined_vo(vo, tour, tour.poses, prior[:-1], renderer_for=renderer_for, camera_hw=(64, 64))

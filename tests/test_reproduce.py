@@ -160,7 +160,8 @@ def test_summarise_fig8_arithmetic():
     ("study.seeds=3", "'study.seeds' is gone: Fig. 8's seeds are fig8.seeds"),
     ("study.train_houses=1", "study.train_houses must be >= 2"),
     ("study.vo_seeds=0", "study.vo_seeds must be > 0"),
-    ("sim.image_height=12", "vo.refine: sim.image_height x sim.image_width: Open3D's odometry pyramid needs at least 16"),
+    ("sim.image_height=12", "vo.refine: the camera (sim.image_width x sim.image_height): Open3D's odometry pyramid "
+                            "needs at least 16 px a side. Got 32x12 (W x H)"),
 ])
 def test_reproduce_bad_config_fails_before_any_work(tmp_path, capsys, override, match):
     out = tmp_path / "study"
@@ -193,7 +194,8 @@ def test_experiment_table2_unknown_sensor_noise_exits_2_naming_it(tmp_path, caps
     assert not out.exists()
 
 
-@pytest.mark.parametrize("size, match", [("8x8", "needs at least 16 px a side. Got 8x8"),
+@pytest.mark.parametrize("size, match", [("8x8", "--refine-size: Open3D's odometry pyramid needs at least 16 px a side. "
+                                                 "Got 8x8"),
                                          ("96x", "--refine-size takes WxH or N"), ("a", "--refine-size takes WxH")])
 def test_experiment_table2_bad_refine_size_exits_2_naming_it(tmp_path, capsys, size, match):
     vo = _vo_set(tmp_path / "vo", 0)
@@ -373,7 +375,9 @@ def test_vo_seeds_train_each_recipe_again_with_the_next_seeds(tmp_path, monkeypa
 
 
 def test_report_targets_compare_the_stand_in_with_the_re_trained_vo_seed_by_seed():
-    """The domain-gap target holds on the mean and, with seeds, on every seed (seed k against seed k)."""
+    """The domain-gap target holds on the mean and, with seeds, on every seed (seed k against seed k); the
+    refined rows are judged the same way, each against its own kind, and the refined driven VO against
+    dead reckoning."""
     from posenoise.config import load_config
     from posenoise.robustness.report import targets
 
@@ -534,6 +538,7 @@ def test_table2_refined_rows_are_each_learned_row_refined_by_open3d_on_the_camer
     from posenoise.metrics import emqa_rmse
     from posenoise.robustness.pose_sources import driven_vo, refined_vo
     from posenoise.config import seed_stream
+    from posenoise.noise.actuation import LoCoBotNoise
     from posenoise.robustness.table2 import FULL_SUFFIX, PRETRAINED_ROW
     from posenoise.vo.evaluate import REFINED_SUFFIX
     from posenoise.vo.train import VOTrainError
@@ -546,7 +551,8 @@ def test_table2_refined_rows_are_each_learned_row_refined_by_open3d_on_the_camer
     def rows(name, **kw):
         return _table2_rows(tmp_path, name, a, b, **kw)
 
-    plain, refined = rows("plain"), rows("refined", refine_hw=(32, 32))
+    camera = (48, 48)  # the camera's frames, not the sets' 32x32 input
+    plain, refined = rows("plain"), rows("refined", refine_hw=camera)
     new = set(refined) - set(plain)
     assert new == {n + REFINED_SUFFIX + sfx for n in ("Egomotion (re-trained)", PRETRAINED_ROW)
                    for sfx in ("", FULL_SUFFIX)} | {"VO" + REFINED_SUFFIX}
@@ -556,23 +562,46 @@ def test_table2_refined_rows_are_each_learned_row_refined_by_open3d_on_the_camer
     re_row = refined["Egomotion (re-trained)" + REFINED_SUFFIX]
     assert re_row["seeds"] == 2 and re_row["protocol"] == "GT path" and re_row["frames"] == text
     assert refined["VO" + REFINED_SUFFIX]["protocol"].startswith("driven")
-    for n in new:
-        assert 0.0 < refined[n]["odometry_kept"] <= 1.0, n
-    # by hand: seed 0 of the re-trained row over the crop
+    # by hand: both seeds of the re-trained row (sets a, b), cropped and whole; their odometry frames
+    # draw the same noise; the kept share counts the scored steps of both seeds
     ts = load_tour_set(tmp_path / "tours")
     full = ts.tours[0]
     tour = crop_tour(full, 10)
     rf = renderer_cache(ts.scenes[0], 90.0)
+    kept = {"crop": [0, 0], "full": [0, 0]}
+    for j, d_ in enumerate((a, b)):
+        vo = load_vo_set(d_)
+        gen = np.random.default_rng(seed_stream(0, f"table2:sensor:{tour.tour_id}"))
+        d = driven_vo(vo, full, ts.grids[0], noise=None, rng=None, renderer_for=rf, sensor_noise="trained",
+                      sensor_rng=gen)[1]
+        odo = np.random.default_rng(seed_stream(0, f"table2:odometry_sensor:{tour.tour_id}"))
+        res = refined_vo(vo, full, full.poses, d, renderer_for=rf, camera_hw=camera, sensor_noise="trained",
+                         sensor_rng=odo)
+        poses = integrate(res.deltas, start=full.poses[0])
+        for row, truth, est in ((re_row, tour.poses, poses[:11]),
+                                (refined["Egomotion (re-trained)" + REFINED_SUFFIX + FULL_SUFFIX], full.poses, poses)):
+            want = emqa_rmse([truth], [est])
+            got = row["per_seed"][j]
+            assert (got["rmse_x"], got["rmse_z"]) == pytest.approx((want.x_m, want.z_m), abs=1e-9)
+        for key, n in (("crop", 10), ("full", full.num_steps)):
+            kept[key][0] += int(res.success[:n].sum())
+            kept[key][1] += int(np.isin(full.actions[:n], [1, 2, 3]).sum())
+    assert re_row["per_seed"][0]["rmse_x"] != plain["Egomotion (re-trained)"]["per_seed"][0]["rmse_x"]
+    assert re_row["odometry_kept"] == kept["crop"][0] / kept["crop"][1] > 0
+    assert refined["Egomotion (re-trained)" + REFINED_SUFFIX + FULL_SUFFIX]["odometry_kept"] == \
+        kept["full"][0] / kept["full"][1]
+    # by hand: the driven VO, its odometry frames drawn from the drive's generator after the VO's
     vo = load_vo_set(a)
-    gen = np.random.default_rng(seed_stream(0, f"table2:sensor:{tour.tour_id}"))
-    d = driven_vo(vo, full, ts.grids[0], noise=None, rng=None, renderer_for=rf, sensor_noise="trained", sensor_rng=gen)[1]
-    odo = np.random.default_rng(seed_stream(0, f"table2:odometry_sensor:{tour.tour_id}"))
-    res = refined_vo(vo, full, full.poses, d, renderer_for=rf, camera_hw=(32, 32), sensor_noise="trained",
-                     sensor_rng=odo)
-    want = emqa_rmse([tour.poses], [integrate(res.deltas, start=full.poses[0])[:11]])
-    got = re_row["per_seed"][0]
+    rng = np.random.default_rng(seed_stream(0, f"table2:drive:{tour.tour_id}"))
+    truth, d, _ = driven_vo(vo, tour, ts.grids[0], noise=LoCoBotNoise.parse("ILQR:1.0"), rng=rng, renderer_for=rf,
+                            sensor_noise="trained", sensor_rng=rng)
+    res = refined_vo(vo, tour, truth, d, renderer_for=rf, camera_hw=camera, sensor_noise="trained", sensor_rng=rng)
+    got = refined["VO" + REFINED_SUFFIX]
+    want = emqa_rmse([truth], [integrate(res.deltas, start=truth[0])])
     assert (got["rmse_x"], got["rmse_z"]) == pytest.approx((want.x_m, want.z_m), abs=1e-9)
-    assert got["rmse_x"] != plain["Egomotion (re-trained)"]["per_seed"][0]["rmse_x"]
+    assert got["odometry_kept"] == res.success.sum() / np.isin(tour.actions, [1, 2, 3]).sum()
+    for n in new:
+        assert 0.0 < refined[n]["odometry_kept"] <= 1.0, n
     with pytest.raises(VOTrainError, match="refine_hw"):
         rows("small", refine_hw=(8, 8))
     assert not (tmp_path / "small").exists()

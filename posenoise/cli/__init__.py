@@ -52,7 +52,8 @@ def build_parser(commands: Sequence[str] | None = None) -> argparse.ArgumentPars
 # library parameter -> flag, where the flag is not --param-name (a group's FLAGS take precedence)
 FLAGS: dict[str, str] = {"tours_dir": "--tours", "scenes_dir": "--scenes", "data_dir": "--data", "tour_path": "--tour",
                          "episodes_dir": "--episodes", "models_dir": "--models", "overrides": "--set", "kind": "--model",
-                         "stage": "--action", "count": "--count"}
+                         "stage": "--action", "count": "--count", "refine_hw": "--refine-size",
+                         "open3d_sizes": "--open3d-size"}
 
 
 def error_line(exc: PosenoiseError, flags: Mapping[str, str]) -> str:

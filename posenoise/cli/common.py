@@ -8,7 +8,7 @@ from posenoise.config import PROFILES, Config, load_config
 from posenoise.errors import PosenoiseError
 from posenoise.noise.actuation import LoCoBotNoise
 
-__all__ = ["add_profile_args", "load_profile", "optional_noise"]
+__all__ = ["add_profile_args", "load_profile", "optional_noise", "parse_sizes"]
 
 
 def add_profile_args(p: argparse.ArgumentParser) -> None:
@@ -32,7 +32,7 @@ def optional_noise(text: str | None) -> LoCoBotNoise | None:
     return LoCoBotNoise.parse(text)
 
 
-def parse_sizes(items: list[str], flag: str = "--open3d-size") -> list[tuple[int, int]]:
+def parse_sizes(items: list[str], flag: str) -> list[tuple[int, int]]:
     """``flag``'s values (``WxH`` or ``N`` pixels) as ``(H, W)`` pairs."""
     out = []
     for item in items:

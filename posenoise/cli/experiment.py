@@ -40,9 +40,10 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p_t2.add_argument("--sensor-noise", default="trained", metavar="trained|none|SPEC", help=VO_FRAMES_HELP + "; "
                       "with noise, the re-trained and pre-trained rows are also given on clean frames")
     p_t2.add_argument("--tta", action="store_true", help=TTA_HELP)
-    p_t2.add_argument("--refine-size", metavar="WxH", help="also give each learned row (and the driven VO) refined "
-                      "by Open3D's RGB-D odometry on the agent's frames rendered at W x H (e.g. the camera's own "
-                      "96x96; a single number: square), with the VO's sensor noise, Redwood depth corrected")
+    p_t2.add_argument("--refine-size", metavar="WxH", help="also give the re-trained and pre-trained rows (and the "
+                      "driven VO) refined by Open3D's RGB-D odometry on the agent's frames rendered at W x H (e.g. "
+                      "the camera's own 96x96; a single number: square), with the VO's sensor noise, Redwood "
+                      "depth corrected")
     p_t2.add_argument("--out", required=True, metavar="DIR", help="output directory")
     p_t2.add_argument("--force", action="store_true", help="overwrite the results of an earlier run in --out")
     p_t2.add_argument("--quiet", action="store_true", help="no progress bars")

@@ -238,7 +238,7 @@ def run(args: argparse.Namespace) -> int:
                            compare=_compare(args.compare), crop_steps=args.crop,
                            actuation_noise=optional_noise(args.actuation_noise),
                            seed=args.seed, max_tours=args.max_tours, max_steps=args.max_steps,
-                           open3d=not args.no_open3d, open3d_sizes=parse_sizes(args.open3d_size), tta=args.tta,
+                           open3d=not args.no_open3d, open3d_sizes=parse_sizes(args.open3d_size, "--open3d-size"), tta=args.tta,
                            refine=args.refine, tta_swap=args.tta_swap, force=args.force,
                            refine_raw_depth=args.refine_raw_depth,
                            refine_hw=None if args.refine_size is None else parse_sizes([args.refine_size],

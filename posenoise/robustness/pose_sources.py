@@ -239,7 +239,8 @@ def refined_vo(vo: VOSet, tour: Tour, truth: np.ndarray, prior: np.ndarray, *, r
     starts from the prediction and is kept where it agrees with it, else the prediction stands).
 
     The frames are rendered along ``truth`` at ``camera_hw`` ``(H, W)`` by ``renderer_for`` (``frames``:
-    the GT path's cache of clean frames, as in :func:`driven_vo`), with the sensor noise the VO saw
+    the GT path's cache of clean frames, as in :func:`driven_vo`: used only when ``truth`` is the tour's
+    own path), with the sensor noise the VO saw
     (``sensor_noise`` as in :func:`driven_vo`, drawn from ``sensor_rng``; after :func:`driven_vo` its
     generator continues the VO frames' stream). The odometry reads
     the depth through the depth model's calibration where it has one (Redwood's distortion table,
@@ -247,9 +248,13 @@ def refined_vo(vo: VOSet, tour: Tour, truth: np.ndarray, prior: np.ndarray, *, r
     text = frame_sensor_noise(sensor_noise, vo)
     if text is not None and sensor_rng is None:
         raise PoseSourceError(f"frames with sensor noise {text!r} need a generator for it (sensor_rng)")
+    if np.shape(prior) != (tour.num_steps, 3):
+        raise PoseSourceError(f"expected ({tour.num_steps}, 3) prior deltas for tour {tour.tour_id}'s "
+                              f"{tour.num_steps} steps, got {np.shape(prior)}", param="prior")
     hw = (int(camera_hw[0]), int(camera_hw[1]))
     r = renderer_for(hw)
-    cache = {} if frames is None else frames
+    on_tour = np.shape(truth) == np.shape(tour.poses) and np.array_equal(truth, tour.poses)
+    cache = frames if frames is not None and on_tour else {}
     if hw not in cache:
         path = Tour(tour.tour_id, tour.scene_id, tour.spec, tour.actions, truth, tour.collisions, tour.metadata)
         obs = render_tour(path, r)

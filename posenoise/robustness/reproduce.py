@@ -72,7 +72,7 @@ def _check(cfg: Config) -> None:
     check_fig8(cfg)
     if cfg.vo.refine:  # Table 2's refined rows run Open3D's odometry on the camera's frames
         try:
-            odometry_size((cfg.sim.image_height, cfg.sim.image_width), "sim.image_height x sim.image_width")
+            odometry_size((cfg.sim.image_height, cfg.sim.image_width), "the camera (sim.image_width x sim.image_height)")
         except PosenoiseError as exc:
             raise PosenoiseError(f"vo.refine: {exc} (or set vo.refine=false)") from None
 

@@ -17,10 +17,11 @@
   action stream alone, its bumped steps loosened); the VO; the VO fused with the action stream by
   each smoother, with its mean NEES (consistency of the smoother's covariance; chi-square with 3
   degrees of freedom).
-* *refined* (with ``refine_hw``): each learned row again with its deltas refined by Open3D's RGB-D
-  odometry on the agent's camera frames (``<row> + Open3D``, GT path and driven:
-  :func:`posenoise.robustness.pose_sources.refined_vo`), the share of moving steps whose odometry was
-  kept in ``odometry_kept``; the smoothers fuse the plain VO (their calibration is the plain VO's).
+* *refined* (with ``refine_hw``): the re-trained and stand-in rows (every seed, the whole tours beside
+  the crop) and the driven VO again with their deltas refined by Open3D's RGB-D odometry on the
+  agent's camera frames (``<row> + Open3D``: :func:`posenoise.robustness.pose_sources.refined_vo`), the
+  share of the scored moving steps whose odometry was kept in ``odometry_kept``; the sanity and clean
+  rows are not refined, and the smoothers fuse the plain VO (their calibration is the plain VO's).
 
 :func:`calibrate_smoother` fits the smoothers' joint (action, VO) noise on calibration tours.
 """
@@ -123,15 +124,15 @@ def table2(out: str | os.PathLike, *, tours_dir: str | os.PathLike, vo_dir: str 
     driven (:func:`posenoise.robustness.pose_sources.driven_vo`): ``"trained"`` (default), None (clean:
     no ``clean frames`` rows then) or a sensor-noise spec; drawn per tour from ``seed_stream(seed,
     "table2:sensor:<tour id>")`` on the GT path (every set and seed the same draws; a refined row's
-    odometry frames from ``"table2:odometry_sensor:<tour id>"``) and from the drive's generator after
-    the drive on the driven path (the refined VO's odometry frames after the VO's). ``tta``: every learned row predicts with test-time
-    augmentation (:func:`posenoise.vo.predict.tta_delta`), and the smoothers read ``vo_dir``'s
-    calibration made with it. ``refine_hw``: ``(H, W)`` of the agent's camera frames; each learned row
-    (every seed) and the driven VO are given again refined by Open3D's odometry on those frames (module
-    docstring), None: no refined rows.
+    odometry frames from ``"table2:odometry_sensor:<tour id>"``, also at the VO's size) and from the
+    drive's generator after the drive on the driven path (the refined VO's odometry frames next).
+    ``tta``: every learned row predicts with test-time augmentation (:func:`posenoise.vo.predict.tta_delta`),
+    and the smoothers read ``vo_dir``'s calibration made with it. ``refine_hw``: ``(H, W)`` of the agent's camera frames; the re-trained and
+    stand-in rows (every seed) and the driven VO are given again refined by Open3D's odometry on those
+    frames (module docstring), None: no refined rows.
     """
     smoothers = tuple(SMOOTHERS if smoothers is None else smoothers)
-    refine_hw = None if refine_hw is None else odometry_size(refine_hw, "refine_hw")
+    refine_hw = None if refine_hw is None else odometry_size(refine_hw, "`refine_hw`")
     for m in smoothers:
         if m not in SMOOTHERS:
             raise PosenoiseError(f"unknown smoother {m!r}; expected some of {', '.join(SMOOTHERS)}", param="smoothers")
@@ -273,7 +274,9 @@ def _gt_rows(est: Table2Estimates, name: str, vo: VOSet, out: dict[str, list[np.
             res = refined_vo(vo, full, full.poses, d, renderer_for=rf, camera_hw=refine_hw, frames=frames,
                              sensor_noise=frames_noise, sensor_rng=odo)
             tracks.append((row + REFINED_SUFFIX, res.deltas))
-            _count_kept(est, row + REFINED_SUFFIX, res.success, full.actions, vo)
+            n = tour.num_steps  # the cropped row's steps, then the whole tour's
+            _count_kept(est, row + REFINED_SUFFIX, res.success[:n], full.actions[:n], vo)
+            _count_kept(est, row + REFINED_SUFFIX + FULL_SUFFIX, res.success, full.actions, vo)
         for named, steps in tracks:
             poses = integrate(steps, start=full.poses[0])
             out[named].append(poses[:tour.num_steps + 1])
@@ -303,8 +306,8 @@ def _row(name: str, est: Table2Estimates, noise: LoCoBotNoise, smoothers: Sequen
            "steps_mean": float(np.mean([len(t) - 1 for t in truths]))}
     if name in est.frames:
         row["frames"] = est.frames[name]
-    kept = est.kept.get(name.removesuffix(FULL_SUFFIX))
-    if kept:  # a refined row: the share of moving steps whose odometry was kept (every seed and tour)
+    kept = est.kept.get(name)
+    if kept:  # a refined row: the share of its scored moving steps whose odometry was kept (every seed, tour)
         row["odometry_kept"] = kept[0] / kept[1] if kept[1] else None
     if name in PAPER_TABLE2:
         row.update({f"paper_{k}": v for k, v in PAPER_TABLE2[name].items()})

@@ -348,7 +348,7 @@ def odometry_size(size, what: str) -> tuple[int, int]:
 def _refine_views(groups, views, refine_hw) -> dict[str, tuple[tuple[int, int], str | None]]:
     """Each refined row's odometry frames: rendered at ``refine_hw`` ``(H, W)`` (None: the row's own
     render size), with the row's sensor noise."""
-    refine_hw = None if refine_hw is None else odometry_size(refine_hw, "refine_hw")
+    refine_hw = None if refine_hw is None else odometry_size(refine_hw, "`refine_hw`")
     return {label: (refine_hw or views[label][0], views[label][1]) for label, ss in groups if ss[0].refine}
 
 
@@ -369,7 +369,7 @@ def _o3d_views(groups, views, open3d: bool, open3d_sizes) -> dict[str, tuple[int
     of ``open3d_sizes`` (``(H, W)`` pairs, at least :data:`MIN_OPEN3D_SIDE` a side)."""
     out = {OPEN3D_ROW: views[groups[0][0]][0]} if open3d else {}
     for size in open3d_sizes:
-        h, w = odometry_size(size, "open3d_sizes")
+        h, w = odometry_size(size, "`open3d_sizes`")
         out.setdefault(f"{OPEN3D_ROW}, {w}x{h}", (h, w))
     return out
 

@@ -43,7 +43,7 @@ from typing import Callable
 import numpy as np
 
 from posenoise.datasets.navigation import NavGrid
-from posenoise.datasets.render import Renderer
+from posenoise.datasets.render import Camera, Renderer
 from posenoise.datasets.tours import Tour, render_tour
 from posenoise.errors import PosenoiseError
 from posenoise.geometry import integrate
@@ -57,7 +57,7 @@ from posenoise.vo.predict import (VOSet, add_sensor_noise, frame_sensor_noise, l
                                   refined_deltas, resample_frames)
 
 __all__ = ["PoseSourceError", "POSE_SOURCE_KINDS", "PoseSource", "source_label", "parse_pose_source", "PoseTrack",
-           "tour_poses", "driven_vo", "refined_vo", "smoothing_streams"]
+           "tour_poses", "driven_vo", "odometry_frames", "refined_vo", "smoothing_streams"]
 
 POSE_SOURCE_KINDS = ("gt", "independent", "perturb", "dead_reckoning", "vo", "smoothed")
 
@@ -245,12 +245,24 @@ def refined_vo(vo: VOSet, tour: Tour, truth: np.ndarray, prior: np.ndarray, *, r
     generator continues the VO frames' stream). The odometry reads
     the depth through the depth model's calibration where it has one (Redwood's distortion table,
     :meth:`posenoise.noise.sensors.SensorNoise.depth_correction`); the model read it raw."""
-    text = frame_sensor_noise(sensor_noise, vo)
-    if text is not None and sensor_rng is None:
-        raise PoseSourceError(f"frames with sensor noise {text!r} need a generator for it (sensor_rng)")
     if np.shape(prior) != (tour.num_steps, 3):
         raise PoseSourceError(f"expected ({tour.num_steps}, 3) prior deltas for tour {tour.tour_id}'s "
                               f"{tour.num_steps} steps, got {np.shape(prior)}", param="prior")
+    rgb, depth, camera = odometry_frames(frame_sensor_noise(sensor_noise, vo), tour, truth, renderer_for=renderer_for,
+                                         camera_hw=camera_hw, frames=frames, sensor_rng=sensor_rng)
+    return refined_deltas(vo, rgb, depth, tour.actions, camera, prior=prior)
+
+
+def odometry_frames(noise_text: str | None, tour: Tour, truth: np.ndarray, *, renderer_for: RendererFor,
+                    camera_hw: tuple[int, int], frames: dict | None = None,
+                    sensor_rng: np.random.Generator | None = None) -> tuple[np.ndarray, np.ndarray, Camera]:
+    """``(rgb, depth, camera)``: the frames :func:`refined_vo`'s odometry reads along ``truth`` (its
+    docstring), with the sensor noise ``noise_text`` (a spec, or None: clean) drawn from ``sensor_rng``
+    and the depth through the depth model's calibration where it has one. A caller whose every set
+    draws the same noise computes them once and passes them to
+    :func:`posenoise.vo.predict.refined_deltas` itself."""
+    if noise_text is not None and sensor_rng is None:
+        raise PoseSourceError(f"frames with sensor noise {noise_text!r} need a generator for it (sensor_rng)")
     hw = (int(camera_hw[0]), int(camera_hw[1]))
     r = renderer_for(hw)
     on_tour = np.shape(truth) == np.shape(tour.poses) and np.array_equal(truth, tour.poses)
@@ -259,10 +271,11 @@ def refined_vo(vo: VOSet, tour: Tour, truth: np.ndarray, prior: np.ndarray, *, r
         path = Tour(tour.tour_id, tour.scene_id, tour.spec, tour.actions, truth, tour.collisions, tour.metadata)
         obs = render_tour(path, r)
         cache[hw] = (obs.rgb, obs.depth)
-    rgb, depth = add_sensor_noise(*cache[hw], text, sensor_rng)
-    noise = parse_sensor_noise(text) if text is not None else None
-    return refined_deltas(vo, rgb, depth, tour.actions, r.camera, prior=prior,
-                          depth_correction=None if noise is None else noise.depth_correction())
+    rgb, depth = add_sensor_noise(*cache[hw], noise_text, sensor_rng)
+    fix = None if noise_text is None else parse_sensor_noise(noise_text).depth_correction()
+    if fix is not None:
+        depth = np.stack([fix(frame) for frame in depth])
+    return rgb, depth, r.camera
 
 
 def smoothing_streams(vo: VOSet, models_dir: str | os.PathLike, tour: Tour, noise: LoCoBotNoise,

@@ -47,13 +47,13 @@ from posenoise.noise.poses import commanded_trajectory
 from posenoise.paper import PAPER_TABLE2, SMOOTHER_LABELS
 from posenoise.progress import progress_bar
 from posenoise.robustness.plots import plot_trajectories
-from posenoise.robustness.pose_sources import (PoseSource, RendererFor, driven_vo, refined_vo, smoothing_streams,
-                                               tour_poses)
+from posenoise.robustness.pose_sources import (PoseSource, RendererFor, driven_vo, odometry_frames, refined_vo,
+                                               smoothing_streams, tour_poses)
 from posenoise.robustness.smoothing import (SMOOTHERS, action_odometry, fit_joint_noise, joint_noise_path, nees,
                                             nees_bounds, save_joint_noise, smooth, vo_odometry, vo_sigmas)
 from posenoise.runs import open_run
 from posenoise.vo.evaluate import REFINED_SUFFIX, odometry_size, seed_row, trajectory_metrics
-from posenoise.vo.predict import VOSet, frame_sensor_noise, load_vo_set
+from posenoise.vo.predict import VOSet, frame_sensor_noise, load_vo_set, refined_deltas
 
 __all__ = ["STUDY_NOISE", "Table2Models", "Table2Estimates", "table2", "calibrate_smoother"]
 
@@ -127,9 +127,9 @@ def table2(out: str | os.PathLike, *, tours_dir: str | os.PathLike, vo_dir: str 
     odometry frames from ``"table2:odometry_sensor:<tour id>"``, also at the VO's size) and from the
     drive's generator after the drive on the driven path (the refined VO's odometry frames next).
     ``tta``: every learned row predicts with test-time augmentation (:func:`posenoise.vo.predict.tta_delta`),
-    and the smoothers read ``vo_dir``'s calibration made with it. ``refine_hw``: ``(H, W)`` of the agent's camera frames; the re-trained and
-    stand-in rows (every seed) and the driven VO are given again refined by Open3D's odometry on those
-    frames (module docstring), None: no refined rows.
+    and the smoothers read ``vo_dir``'s calibration made with it. ``refine_hw``: ``(H, W)`` of the
+    agent's camera frames; the re-trained and stand-in rows (every seed) and the driven VO are given
+    again refined by Open3D's odometry on those frames (module docstring), None: no refined rows.
     """
     smoothers = tuple(SMOOTHERS if smoothers is None else smoothers)
     refine_hw = None if refine_hw is None else odometry_size(refine_hw, "`refine_hw`")
@@ -270,9 +270,14 @@ def _gt_rows(est: Table2Estimates, name: str, vo: VOSet, out: dict[str, list[np.
                       sensor_noise=frames_noise, sensor_rng=gen)[1]
         tracks = [(row, d)]
         if row + REFINED_SUFFIX in out:  # the camera's frames: every set's odometry sees the same noise draws
-            odo = np.random.default_rng(seed_stream(seed, f"table2:odometry_sensor:{tour.tour_id}"))
-            res = refined_vo(vo, full, full.poses, d, renderer_for=rf, camera_hw=refine_hw, frames=frames,
-                             sensor_noise=frames_noise, sensor_rng=odo)
+            text = frame_sensor_noise(frames_noise, vo)
+            key = ("odometry", refine_hw, text)  # drawn and corrected once per tour for every set and seed
+            if key not in frames:
+                odo = np.random.default_rng(seed_stream(seed, f"table2:odometry_sensor:{tour.tour_id}"))
+                frames[key] = odometry_frames(text, full, full.poses, renderer_for=rf, camera_hw=refine_hw,
+                                              frames=frames, sensor_rng=odo)
+            rgb, depth, camera = frames[key]
+            res = refined_deltas(vo, rgb, depth, full.actions, camera, prior=d)
             tracks.append((row + REFINED_SUFFIX, res.deltas))
             n = tour.num_steps  # the cropped row's steps, then the whole tour's
             _count_kept(est, row + REFINED_SUFFIX, res.success[:n], full.actions[:n], vo)

@@ -258,6 +258,17 @@ def test_table2_egomotion_rows_over_seeds_are_each_seed_then_the_mean(tmp_path, 
     assert (sanity["protocol"], "seeds" in sanity) == ("GT path", False)
     assert all(sanity[k] == alone[1][k] for k in ("rmse_x", "rmse_z", "rmse_heading"))
     assert SANITY_ROW not in alone[0]
+    # zero motion (GT path, cropped and whole): each axis's RMS offset from the tour's start, the tours' mean
+    from posenoise.datasets.tour_sets import load_tour_set
+    from posenoise.vo.evaluate import ZERO_ROW
+
+    poses = [t.poses for t in load_tour_set(tmp_path / "tours").tours]
+    for got, n in ((both[ZERO_ROW], 11), (both[ZERO_ROW + FULL_SUFFIX], None)):
+        off = [p[:n, :2] - p[0, :2] for p in poses]
+        assert (got["protocol"], "seeds" in got, got["steps_mean"]) == ("GT path", False, len(off[0]) - 1)
+        for axis, key in ((0, "rmse_x"), (1, "rmse_z")):
+            assert got[key] == pytest.approx(np.mean([np.sqrt(np.mean(o[:, axis] ** 2)) for o in off]), rel=1e-12)
+    assert both[ZERO_ROW + FULL_SUFFIX]["rmse_x"] > 0.1
     # the whole tours beside the crop: the ", full tours" rows are the uncropped table's Egomotion rows, per seed
     whole = rows("whole", vo_dir=a, vo_pretrained=c, vo_seeds=[b, c], vo_pretrained_seeds=[a], max_steps=None)
     assert not any(n.endswith(FULL_SUFFIX) for n in whole)  # nothing cropped: no second row

@@ -220,7 +220,7 @@ def test_cli_unified_train_and_eval(tmp_path, capsys):
     assert main(["vo", "eval", "--models", str(tmp_path / "uni"), "--tours", str(tmp_path / "tours"), "--max-steps",
                  "90", "--no-open3d", "--tta", "--quiet", "--out", str(tmp_path / "ev")]) == 0
     rows = {r["method"]: r for r in json.loads((tmp_path / "ev/results.json").read_text())["rows"]}
-    assert list(rows) == ["Egomotion (re-trained)", "Egomotion (re-trained) + TTA", "Dead reckoning"]
+    assert list(rows) == ["Egomotion (re-trained)", "Egomotion (re-trained) + TTA", "Dead reckoning", "Zero motion"]
     for r in rows.values():
         assert np.isfinite(r["ate_m"]) and r["left_steps"] >= 40 and r["forward_steps"] > 0
     assert rows["Egomotion (re-trained)"]["ate_m"] != rows["Egomotion (re-trained) + TTA"]["ate_m"]

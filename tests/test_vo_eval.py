@@ -304,7 +304,7 @@ def test_cli_eval_end_to_end(tmp_path, capsys):
     doc = json.loads((tmp_path / "ev/results.json").read_text())
     rows = {r["method"]: r for r in doc["rows"]}
     assert list(rows) == ["Egomotion (re-trained)", "Egomotion (pre-trained)", "other", "Dead reckoning",
-                          "Open3D RGB-D odometry"]
+                          "Zero motion", "Open3D RGB-D odometry"]
     assert rows["Egomotion (re-trained)"] == {**rows["other"], "method": "Egomotion (re-trained)",
                                               "paper_rmse_x": 1.448, "paper_rmse_z": 1.346}
     assert rows["other"]["seeds"] == 1 and rows["other"]["rmse_x_std"] == 0.0
@@ -477,6 +477,31 @@ def test_cli_eval_frames_with_sensor_noise(tmp_path, capsys):
     assert len(err) == 1 and "bogus" in err[0] and not (tmp_path / "bad").exists()
 
 
+def test_zero_motion_row_is_the_tours_spread_about_their_start(tmp_path, capsys):
+    """``Zero motion`` (an estimate that never leaves the first true pose) scores each axis's RMS
+    offset from the start per tour, then the mean over tours (EMQA's protocol), its ATE the RMS distance
+    from the start, its per-step translation error the mean true step length; cropped and whole."""
+    from posenoise.datasets.tour_sets import load_tour_set
+
+    assert main(["scenes", "make", "--count", "2", "--seed", "4", "--out", str(tmp_path / "scenes")]) == 0
+    assert main(["tours", "make", "--scenes", str(tmp_path / "scenes"), "--short-count", "0",
+                 "--out", str(tmp_path / "tours")]) == 0
+    _models(tmp_path / "re")
+    assert main(["vo", "eval", "--models", str(tmp_path / "re"), "--tours", str(tmp_path / "tours"), "--max-steps",
+                 "150", "--crop", "60", "--no-open3d", "--quiet", "--out", str(tmp_path / "ev")]) == 0
+    zero = next(r for r in json.loads((tmp_path / "ev/results.json").read_text())["rows"] if r["method"] == "Zero motion")
+    poses = [t.poses[:151] for t in load_tour_set(tmp_path / "tours").tours]
+    for got, n in ((zero, 151), (zero["crop"], 61)):
+        off = [p[:n, :2] - p[0, :2] for p in poses]
+        assert got["rmse_x"] == pytest.approx(np.mean([np.sqrt(np.mean(o[:, 0] ** 2)) for o in off]), rel=1e-12)
+        assert got["rmse_z"] == pytest.approx(np.mean([np.sqrt(np.mean(o[:, 1] ** 2)) for o in off]), rel=1e-12)
+        assert got["ate_m"] == pytest.approx(np.mean([np.sqrt(np.mean(np.sum(o ** 2, 1))) for o in off]), rel=1e-12)
+        steps = np.concatenate([np.linalg.norm(np.diff(p[:n, :2], axis=0), axis=1) for p in poses])
+        assert got["step_trans_mae_m"] == pytest.approx(steps.mean(), rel=1e-12)
+    assert zero["rmse_x"] > 0.1 and zero["forward_trans_cm"] == pytest.approx(10.0)  # each forward step 10 cm
+    capsys.readouterr()
+
+
 def test_cli_eval_refine_rows(tmp_path, capsys):
     """``--refine`` adds a ``+ Open3D`` row per learned row (``+ TTA + Open3D`` with ``--tta``) that counts
     the steps whose odometry it kept; the plain rows keep their numbers; models without their validation
@@ -494,8 +519,9 @@ def test_cli_eval_refine_rows(tmp_path, capsys):
 
     plain, refined, both = rows("e0"), rows("e1", "--refine"), rows("e2", "--refine", "--tta", "--tta-swap")
     vo = "Egomotion (re-trained)"
-    assert list(refined) == [vo, f"{vo} + Open3D", "Dead reckoning"]
-    assert list(both) == [vo, f"{vo} + TTA", f"{vo} + TTA (swap)", f"{vo} + TTA + Open3D", "Dead reckoning"]
+    assert list(refined) == [vo, f"{vo} + Open3D", "Dead reckoning", "Zero motion"]
+    assert list(both) == [vo, f"{vo} + TTA", f"{vo} + TTA (swap)", f"{vo} + TTA + Open3D", "Dead reckoning",
+                          "Zero motion"]
     # the swap-only TTA leaves forward steps as predicted and averages the turns with their swap
     swap = both[f"{vo} + TTA (swap)"]
     assert swap["left_steps"] > 0 and swap["left_rot_deg"] != plain[vo]["left_rot_deg"]

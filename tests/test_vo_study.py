@@ -63,8 +63,10 @@ def test_summary_gives_the_targets_per_seed_and_the_ratios_per_variant():
     rows = [_row("Egomotion (re-trained)", [good, bad_rot]), _row("Egomotion (re-trained) + TTA + Open3D", [good, good]),
             _row("Egomotion (pre-trained)", [(0.05, 0.05, 6.0), (0.05, 0.05, 3.0)]),
             _row("Egomotion (pre-trained) + TTA + Open3D", [(0.05, 0.05, 2.0), (0.05, 0.05, 2.0)]),
-            _row("Dead reckoning", [(0.064, 0.07, 5.0)]), _row("Open3D RGB-D odometry", [(0.06, 0.03, 5.0)])]
+            _row("Dead reckoning", [(0.064, 0.07, 5.0)]), _row("Zero motion", [(0.09, 0.05, 4.0)]),
+            _row("Open3D RGB-D odometry", [(0.06, 0.03, 5.0)])]
     s = summarize({"eval/table2_ilqr1": rows})
+    assert "Zero motion" not in {r["method"] for r in s["vs_dead_reckoning"]["eval/table2_ilqr1"]}
     t = {r["method"]: r for r in s["targets"]["eval/table2_ilqr1"]}
     assert set(t) == {r["method"] for r in rows[:4]}
     assert t["Egomotion (re-trained)"]["step_trans_mae_m_met"] and not t["Egomotion (re-trained)"]["step_rot_mae_rad_met"]
@@ -227,16 +229,18 @@ def test_an_evaluation_merges_its_per_seed_stages_in_the_rows_order(tmp_path):
     dr, o3d = {"method": "Dead reckoning", "ate_m": 9.0}, {"method": "Open3D RGB-D odometry", "ate_m": 5.0}
     assert _merged_rows(runner, "eval/ablation") is None
     stage("eval/ablation/flip/s0", [learned(flip, 4.0), dict(dr, at="flip"), learned(f"{flip} + TTA", 3.0)])
-    stage("eval/ablation/base/s1", [learned(base, 3.0), learned(f"{base} + TTA", 2.0), dict(dr, at="base1")])
+    zero = {"method": "Zero motion", "ate_m": 4.0}  # only in stages recorded since the row exists
+    stage("eval/ablation/base/s1", [learned(base, 3.0), learned(f"{base} + TTA", 2.0), dict(dr, at="base1"),
+                                    dict(zero, at="base1")])
     stage("eval/ablation/base/s0", [learned(base, 1.0), learned(f"{base} + TTA", 1.0), dict(dr, at="base0"), o3d])
     (tmp_path / "eval" / "ablation" / "base" / "s2").mkdir()  # started, not finished: left out
     got = _merged_rows(runner, "eval/ablation")
     assert [r["method"] for r in got] == [base, flip, f"{base} + TTA", f"{flip} + TTA", "Dead reckoning",
-                                          "Open3D RGB-D odometry"]
+                                          "Zero motion", "Open3D RGB-D odometry"]
     assert got[0]["seeds"] == 2 and got[0]["ate_m"] == 2.0 and got[0]["ate_m_std"] == pytest.approx(2 ** 0.5)
     assert [p["models"] for p in got[0]["per_seed"]] == ["m1.0", "m3.0"] and got[0]["crop"]["ate_m"] == 1.0
     assert got[1]["seeds"] == 1 and got[1]["ate_m_std"] == 0.0 and got[0]["tours"] == 10
-    assert got[4]["at"] == "base0"
+    assert got[4]["at"] == "base0" and got[5]["at"] == "base1"
 
 
 def test_cli_study_refuses_a_record_that_is_a_file_or_inside_the_run(tmp_path, capsys):

@@ -22,6 +22,9 @@
   agent's camera frames (``<row> + Open3D``: :func:`posenoise.robustness.pose_sources.refined_vo`), the
   share of the scored moving steps whose odometry was kept in ``odometry_kept``; the sanity and clean
   rows are not refined, and the smoothers fuse the plain VO (their calibration is the plain VO's).
+* *zero motion* (:data:`~posenoise.vo.evaluate.ZERO_ROW`, GT path, cropped and whole tours): an
+  estimate that stays at the first pose, the tour's own spread about its start; a VO that has lost
+  the path scores about as much, whatever it got wrong, so it is the scale of the stand-in's row.
 
 :func:`calibrate_smoother` fits the smoothers' joint (action, VO) noise on calibration tours.
 """
@@ -52,7 +55,7 @@ from posenoise.robustness.pose_sources import (PoseSource, RendererFor, driven_v
 from posenoise.robustness.smoothing import (SMOOTHERS, action_odometry, fit_joint_noise, joint_noise_path, nees,
                                             nees_bounds, save_joint_noise, smooth, vo_odometry, vo_sigmas)
 from posenoise.runs import open_run
-from posenoise.vo.evaluate import REFINED_SUFFIX, odometry_size, seed_row, trajectory_metrics
+from posenoise.vo.evaluate import REFINED_SUFFIX, ZERO_ROW, odometry_size, seed_row, trajectory_metrics
 from posenoise.vo.predict import VOSet, frame_sensor_noise, load_vo_set, refined_deltas
 
 __all__ = ["STUDY_NOISE", "Table2Models", "Table2Estimates", "table2", "calibrate_smoother"]
@@ -191,10 +194,11 @@ def _row_names(models: Table2Models, smoothers: Sequence[str], *, clean: bool, r
     frames; with ``refined``, the :data:`REFINED_ROWS` refined by Open3D), then the driven block."""
     gt = list(GT_ROWS) + ([PRETRAINED_ROW] if models.pretrained is not None else [])
     gt += [SANITY_ROW] if models.sanity is not None else []
+    gt += [ZERO_ROW]
     gt += [n + REFINED_SUFFIX for n in gt if n in REFINED_ROWS] if refined else []
     gt += [n + CLEAN_SUFFIX for n in gt if n in CLEAN_ROWS] if clean else []
-    gt += [n + FULL_SUFFIX for n in gt if n.startswith("Egomotion") and not n.endswith(CLEAN_SUFFIX)]  # (dropped by
-    # table2 without a crop)
+    gt += [n + FULL_SUFFIX for n in gt if (n.startswith("Egomotion") or n == ZERO_ROW)
+           and not n.endswith(CLEAN_SUFFIX)]  # (dropped by table2 without a crop)
     driven = list(DRIVEN_ROWS) + (["VO" + REFINED_SUFFIX] if refined else []) + [SMOOTHER_LABELS[m] for m in smoothers]
     if models.joint:  # the calibrated fusion above; the streams taken as independent for comparison
         driven.append(INDEPENDENT_STREAMS_ROW)
@@ -213,6 +217,9 @@ def _estimate_tour(est: Table2Estimates, tour: Tour, full: Tour, grid: NavGrid, 
     for name, mult in (("Noise 0.5x (independent)", 0.5), ("Noise 1x (independent)", 1.0)):
         rng = np.random.default_rng(seed_stream(seed, f"table2:independent:{mult}:{tour.tour_id}"))
         e[name].append(tour_poses(PoseSource("independent", noise=noise.scaled(mult)), tour, grid, rng).estimate)
+    e[ZERO_ROW].append(np.repeat(tour.poses[:1], tour.num_steps + 1, axis=0))  # an estimate that never moves
+    if ZERO_ROW + FULL_SUFFIX in e:
+        e[ZERO_ROW + FULL_SUFFIX].append(np.repeat(full.poses[:1], full.num_steps + 1, axis=0))
     frames: dict = {}  # the GT path's frames per render size, shared by the model sets and seeds
     on_gt = dict(tour=tour, full=full, grid=grid, rf=rf, frames=frames, seed=seed, sensor_noise=sensor_noise,
                  refine_hw=refine_hw)
@@ -302,7 +309,7 @@ def _row(name: str, est: Table2Estimates, noise: LoCoBotNoise, smoothers: Sequen
     """One row: the trajectory metrics against its truths, the paper's values, a smoother's NEES."""
     full = name.endswith(FULL_SUFFIX)
     base = name.removesuffix(REFINED_SUFFIX)
-    on_gt = full or name.endswith(CLEAN_SUFFIX) or base in GT_ROWS or base in (PRETRAINED_ROW, SANITY_ROW)
+    on_gt = full or name.endswith(CLEAN_SUFFIX) or base in GT_ROWS or base in (PRETRAINED_ROW, SANITY_ROW, ZERO_ROW)
     truths = est.full_truth if full else est.gt_truth if on_gt else est.driven_truth
     runs = [est.estimates[name]] + est.seed_estimates.get(name, [])
     metrics = [trajectory_metrics(truths, r) for r in runs]

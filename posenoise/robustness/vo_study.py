@@ -72,8 +72,8 @@ from posenoise.config import Config
 from posenoise.datasets.jobs import make_scenes, make_tours
 from posenoise.errors import PosenoiseError
 from posenoise.robustness.stages import StageRunner, export_record, import_record, read_stage
-from posenoise.vo.evaluate import (OPEN3D_ROW, REFINED_SUFFIX, SWAP_TTA_SUFFIX, evaluate_vo, mean_std_text,
-                                  seeds_body)
+from posenoise.vo.evaluate import (OPEN3D_ROW, REFINED_SUFFIX, SWAP_TTA_SUFFIX, ZERO_ROW, evaluate_vo,
+                                  mean_std_text, seeds_body)
 from posenoise.vo.setups import setup_settings
 from posenoise.vo.train import UNIFIED, TrainSettings, model_stages, settings_from_config, train_all
 
@@ -317,7 +317,8 @@ def _merged_rows(runner: StageRunner, setting: str) -> list[dict[str, Any]] | No
     """One evaluation's rows from its finished per-seed stages, in the rows' order: each learned row
     over its finished seeds (:func:`~posenoise.vo.evaluate.seeds_body`), then their ``+ TTA`` rows and
     their ``+ Open3D`` rows,
-    dead reckoning (the same in every stage: the first one's), then Open3D's; None when nothing of
+    dead reckoning (the same in every stage: the first one's), zero motion (likewise, from the first
+    stage that has it: stages recorded before the row existed lack it), then Open3D's; None when nothing of
     it is finished."""
     learned, every = [], []
     for r in (TABLE2_ROWS if setting.startswith("eval/table2") else ABLATION_ROWS):
@@ -326,7 +327,7 @@ def _merged_rows(runner: StageRunner, setting: str) -> list[dict[str, Any]] | No
         per = [_load_rows(str(p)) for _, p in seeds]
         every += [x for rows in per for x in rows]
         for method in [x["method"] for x in per[0]] if per else []:
-            if method == "Dead reckoning" or method.startswith(OPEN3D_ROW):
+            if _reference(method):
                 continue
             rs = [x for rows in per for x in rows if x["method"] == method]
             counts = {k: sum(x[k] for x in rs) for k in ("refined_steps", "moving_steps") if k in rs[0]}
@@ -339,7 +340,13 @@ def _merged_rows(runner: StageRunner, setting: str) -> list[dict[str, Any]] | No
 
     out = sorted(learned, key=lambda x: rank(x["method"]))
     out.append(next(x for x in every if x["method"] == "Dead reckoning"))
+    out += [next(x for x in every if x["method"] == ZERO_ROW)] if any(x["method"] == ZERO_ROW for x in every) else []
     return out + [x for x in every if x["method"].startswith(OPEN3D_ROW)]
+
+
+def _reference(method: str) -> bool:
+    """A row that no trained model makes (the same in every seed's stage): dead reckoning, zero motion, Open3D."""
+    return method in ("Dead reckoning", ZERO_ROW) or method.startswith(OPEN3D_ROW)
 
 
 def _settled(runner: StageRunner, stages: Sequence[_Stage]) -> set[str]:
@@ -415,7 +422,7 @@ def _targets(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
     """Each learned row's per-seed values of :data:`ACCURACY_TARGETS` and whether every seed meets each."""
     out = []
     for r in rows:
-        if r["method"] == "Dead reckoning" or r["method"].startswith(OPEN3D_ROW) or "crop" not in r:
+        if _reference(r["method"]) or "crop" not in r:
             continue
         per = r.get("per_seed", [r])
         vals = {"step_trans_mae_m": [p["step_trans_mae_m"] for p in per],
@@ -443,7 +450,7 @@ def summarize(evals: dict[str, list[dict[str, Any]]]) -> dict[str, Any]:
             {"method": r["method"], **{f"{k}_ratio": [p[k] / dr[k] if dr[k] > 1e-9 else None
                                                       for p in r.get("per_seed", [r])]
                                        for k in ("step_trans_mae_m", "step_rot_mae_rad", "ate_m")}}
-            for r in rows if r["method"] != "Dead reckoning"]
+            for r in rows if r["method"] not in ("Dead reckoning", ZERO_ROW)]
         out.setdefault("targets", {})[name] = _targets(rows)
     return out
 
@@ -523,12 +530,12 @@ def _ablation_lines(rows: list[dict[str, Any]]) -> list[str]:
              "| row | step (cm) | step (deg) | median step (cm) | median step (deg) |"
              + (f" ATE, first {crop} steps (m) |" if crop else ""), "| --- " * (5 + bool(crop)) + "|"]
     for r in rows:
-        if r["method"] == "Dead reckoning" or r["method"].startswith(OPEN3D_ROW) or r is base:
+        if _reference(r["method"]) or r is base:
             continue
         lines.append(f"| {r['method']} | " + " | ".join(f"{v:.3g} ({100 * (v / b - 1):+.0f} %)" for v, b in cells(r))
                      + " |")
     lines.insert(4, f"| {base['method']} (base) | " + " | ".join(f"{b:.3g}" for _, b in cells(base)) + " |")
-    for name in ["Dead reckoning"] + [r["method"] for r in rows if r["method"].startswith(OPEN3D_ROW)]:
+    for name in ["Dead reckoning", ZERO_ROW] + [r["method"] for r in rows if r["method"].startswith(OPEN3D_ROW)]:
         if name in by:
             lines.append(f"| {name} | " + " | ".join(f"{v:.3g}" for v, _ in cells(by[name])) + " |")
     return lines + [""]

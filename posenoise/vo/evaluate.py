@@ -18,6 +18,11 @@ reckoning and Open3D keep the clean frames). Estimators, all started from the fi
                               odometry on the row's own frames, started from the prediction and kept
                               within a gate of it (``+ TTA + Open3D`` refines the TTA predictions)
     Dead reckoning            the commanded motions integrated (knows no collision or noise)
+    Zero motion               every pose the first true pose: a VO that reports no motion. The
+                              RMSE of an estimate that stays put is the tour's own spread about its
+                              start, the scale against which a badly wrong VO's RMSE saturates (an
+                              estimate that strays as far as the tour, in any direction, scores
+                              about as much): a stand-in near it has lost the path, not measured it
     Open3D RGB-D odometry     ``compute_rgbd_odometry`` between consecutive frames (at the
                               re-trained models' input size), projected to SE(2)
     Open3D RGB-D odometry, WxH   the same on clean frames rendered at W x H, one row per
@@ -67,13 +72,15 @@ from posenoise.vo.predict import (VOSet, add_sensor_noise, frame_sensor_noise, l
                                   refined_deltas, resample_frames, vo_trajectory)
 from posenoise.vo.train import VOTrainError
 
-__all__ = ["PAPER_EGOMOTION", "seeds_body", "STEP_ACTIONS", "TABLE_COLUMNS", "trajectory_metrics", "table_lines", "latex_table",
+__all__ = ["PAPER_EGOMOTION", "ZERO_ROW", "seeds_body", "STEP_ACTIONS", "TABLE_COLUMNS", "trajectory_metrics", "table_lines", "latex_table",
            "mean_std_text", "seed_row", "odometry_size", "evaluate_vo"]
 
 PAPER_EGOMOTION = {k: PAPER_TABLE2[k] for k in ("Egomotion (re-trained)", "Egomotion (pre-trained)")}
 STEP_ACTIONS = {"forward": int(Action.MOVE_FORWARD), "left": int(Action.TURN_LEFT), "right": int(Action.TURN_RIGHT)}
 """The actions whose per-step errors are reported on their own (``stop`` has no motion to measure)."""
 OPEN3D_ROW = "Open3D RGB-D odometry"
+ZERO_ROW = "Zero motion"
+"""The row of an estimate that never moves (every pose the first true pose)."""
 REFINED_SUFFIX = " + Open3D"
 """The label suffix of a learned row refined by Open3D's odometry (:func:`posenoise.vo.predict.refined_deltas`)."""
 SWAP_TTA_SUFFIX = " + TTA (swap)"
@@ -305,7 +312,7 @@ def _estimate(ts, tours, groups, views, *, noise, seed: int, max_steps: int | No
     each refined row's depth correction or None (:func:`_depth_corrections`)."""
     rngs = [np.random.default_rng(s) for s in seed_stream(seed, "noise").spawn(len(tours))]
     learned = [(label, j) for label, ss in groups for j in range(len(ss))]
-    est: dict[Any, list[np.ndarray]] = {key: [] for key in learned + ["Dead reckoning", *o3d_views]}
+    est: dict[Any, list[np.ndarray]] = {key: [] for key in learned + ["Dead reckoning", ZERO_ROW, *o3d_views]}
     truths, step_actions, lengths, cut_tours = [], [], [], []
     o3d = {name: [0, 0] for name in o3d_views}
     kept_steps: dict[str, list[int]] = {}  # a refined row -> [steps whose odometry was kept, moving steps]
@@ -325,6 +332,7 @@ def _estimate(ts, tours, groups, views, *, noise, seed: int, max_steps: int | No
                   for view in sorted(frame_views, key=str)}
         _learned(groups, views, refine_views, frames, tour, truth, hfov_deg, est, kept_steps, corrections)
         est["Dead reckoning"].append(commanded_trajectory(tour.actions, tour.spec, truth[0]))
+        est[ZERO_ROW].append(np.repeat(truth[:1], len(truth), axis=0))
         for name, hw in o3d_views.items():
             res = rgbd_odometry_deltas(*frames[(hw, None)], tour.actions, Camera(hw[1], hw[0], hfov_deg), tour.spec)
             est[name].append(integrate(res.deltas, start=truth[0]))
@@ -426,7 +434,7 @@ def evaluate_vo(out: str | os.PathLike, *, models, tours_dir: str | os.PathLike,
                    **({"tta_swap": True} if tta_swap else {}))
     ts = load_tour_set(tours_dir, scenes_dir=scenes_dir)
     tours = ts.tours[:max_tours] if max_tours else ts.tours
-    names = [label for label, _ in groups] + ["Dead reckoning"] + list(o3d_views)
+    names = [label for label, _ in groups] + ["Dead reckoning", ZERO_ROW] + list(o3d_views)
     tours, truths, step_actions, est, lengths, o3d, kept = _estimate(ts, tours, groups, views, noise=noise, seed=seed,
                                                                 max_steps=max_steps, o3d_views=o3d_views,
                                                                 hfov_deg=hfov_deg, progress=progress,

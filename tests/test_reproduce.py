@@ -422,6 +422,19 @@ def test_report_targets_compare_the_stand_in_with_the_re_trained_vo_seed_by_seed
     assert not any(t.startswith("VO ") and "Open3D" not in t for t in got)  # no plain driven VO row given
 
 
+def test_report_puts_the_stand_in_against_zero_motion():
+    """The report says where the stand-in's rows sit against an estimate that never moves, as a
+    multiple of its RMSE per axis; without a ``Zero motion`` row (a run from before it) it says nothing."""
+    from posenoise.robustness.report import _zero_motion_lines
+
+    by = {"Zero motion": {"rmse_x": 2.0, "rmse_z": 4.0}, "Egomotion (pre-trained)": {"rmse_x": 3.0, "rmse_z": 2.0},
+          "Egomotion (pre-trained) + Open3D": {"rmse_x": 1.0, "rmse_z": 1.0}}
+    line = _zero_motion_lines(by)[0]
+    assert "scores 2.000 / 4.000 m" in line and "Egomotion (pre-trained) 1.50x / 0.50x of it" in line
+    assert "Egomotion (pre-trained) + Open3D 0.50x / 0.25x of it" in line
+    assert _zero_motion_lines({k: v for k, v in by.items() if k != "Zero motion"}) == []
+
+
 def test_table2_with_tta_predicts_every_learned_row_with_it_and_reads_its_own_calibration(tmp_path, capsys,
                                                                                             monkeypatch):
     """``table2(tta=True)``: every learned row predicts with test-time augmentation (the rows of sets

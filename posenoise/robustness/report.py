@@ -9,7 +9,7 @@ import yaml
 
 from posenoise.config import Config
 from posenoise.paper import FIG8_METRICS, FIG8_TITLES, SMOOTHER_LABELS
-from posenoise.vo.evaluate import REFINED_SUFFIX, mean_std_text
+from posenoise.vo.evaluate import REFINED_SUFFIX, ZERO_ROW, mean_std_text
 
 __all__ = ["targets", "render_report"]
 
@@ -125,6 +125,23 @@ def _convergence(s: dict[str, Any]) -> list[str]:
                     + (f": {', '.join(capped)}." if capped else "."), ""]
 
 
+def _zero_motion_lines(by: dict[str, dict[str, Any]]) -> list[str]:
+    """Where the stand-in's rows sit against an estimate that never moves (the tours' own spread): a VO
+    that has lost the path scores about as much, so its ratio to the re-trained row is capped there."""
+    zero = by.get(ZERO_ROW)
+    if zero is None:
+        return []
+    parts = [f"`{ZERO_ROW}` (an estimate that never leaves the first pose: the tours' spread about their start) "
+             f"scores {_f(zero['rmse_x'])} / {_f(zero['rmse_z'])} m"]
+    for name in ("Egomotion (pre-trained)", "Egomotion (pre-trained) + Open3D"):
+        r = by.get(name)
+        if r is not None:
+            parts.append(f"{name} {r['rmse_x'] / zero['rmse_x']:.2f}x / {r['rmse_z'] / zero['rmse_z']:.2f}x of it")
+    return ["; ".join(parts) + ". A VO that has lost the path scores about as much as standing still, whatever "
+            "it got wrong, so a stand-in near 1x caps its ratio to the re-trained row at the tours' spread over "
+            "the re-trained error.", ""]
+
+
 def render_report(doc: dict[str, Any]) -> str:
     """``report.md`` from a reproduce ``results.json`` document."""
     cfg = doc["config"]
@@ -160,6 +177,7 @@ def render_report(doc: dict[str, Any]) -> str:
                   "frames (the same sensor noise, the depth corrected by its model's calibration), each step's "
                   "odometry kept where it agrees with the prediction; kept: " + ", ".join(
                       f"{r['method']} {100 * r['odometry_kept']:.0f} %" for r in kept) + ".", ""]
+    lines += _zero_motion_lines({r["method"]: r for r in t2})
     lines += ["![trajectories](table2/trajectories.png)", "", "### Targets beyond the paper", "",
               "| target | value | against | met |", "| --- | --- | --- | --- |"]
     for t in doc["targets"]:

@@ -263,12 +263,14 @@ def test_table2_egomotion_rows_over_seeds_are_each_seed_then_the_mean(tmp_path, 
     from posenoise.vo.evaluate import ZERO_ROW
 
     poses = [t.poses for t in load_tour_set(tmp_path / "tours").tours]
-    for got, n in ((both[ZERO_ROW], 11), (both[ZERO_ROW + FULL_SUFFIX], None)):
+    past_turn = rows("zero", max_steps=60, vo_dir=a)  # past the tours' opening turn in place (40 steps of 9 deg)
+    assert both[ZERO_ROW]["rmse_x"] == 0.0 == both[ZERO_ROW]["rmse_z"]  # 10 steps of turning: exact by design
+    for got, n in ((past_turn[ZERO_ROW], 61), (both[ZERO_ROW + FULL_SUFFIX], None)):
         off = [p[:n, :2] - p[0, :2] for p in poses]
         assert (got["protocol"], "seeds" in got, got["steps_mean"]) == ("GT path", False, len(off[0]) - 1)
         for axis, key in ((0, "rmse_x"), (1, "rmse_z")):
             assert got[key] == pytest.approx(np.mean([np.sqrt(np.mean(o[:, axis] ** 2)) for o in off]), rel=1e-12)
-    assert both[ZERO_ROW + FULL_SUFFIX]["rmse_x"] > 0.1
+    assert both[ZERO_ROW + FULL_SUFFIX]["rmse_x"] > 0.1 and past_turn[ZERO_ROW]["rmse_x"] > 0.05
     # the whole tours beside the crop: the ", full tours" rows are the uncropped table's Egomotion rows, per seed
     whole = rows("whole", vo_dir=a, vo_pretrained=c, vo_seeds=[b, c], vo_pretrained_seeds=[a], max_steps=None)
     assert not any(n.endswith(FULL_SUFFIX) for n in whole)  # nothing cropped: no second row
@@ -433,6 +435,9 @@ def test_report_puts_the_stand_in_against_zero_motion():
     assert "scores 2.000 / 4.000 m" in line and "Egomotion (pre-trained) 1.50x / 0.50x of it" in line
     assert "Egomotion (pre-trained) + Open3D 0.50x / 0.25x of it" in line
     assert _zero_motion_lines({k: v for k, v in by.items() if k != "Zero motion"}) == []
+    # a crop inside the tours' opening turn in place: the estimate that never moves is exact, no multiple
+    line = _zero_motion_lines({**by, "Zero motion": {"rmse_x": 0.0, "rmse_z": 0.0}})[0]
+    assert "scores 0.000 / 0.000 m" in line and "Egomotion (pre-trained) n/a / n/a of it" in line
 
 
 def test_table2_with_tta_predicts_every_learned_row_with_it_and_reads_its_own_calibration(tmp_path, capsys,

@@ -499,7 +499,15 @@ def test_zero_motion_row_is_the_tours_spread_about_their_start(tmp_path, capsys)
         steps = np.concatenate([np.linalg.norm(np.diff(p[:n, :2], axis=0), axis=1) for p in poses])
         assert got["step_trans_mae_m"] == pytest.approx(steps.mean(), rel=1e-12)
     assert zero["rmse_x"] > 0.1 and zero["forward_trans_cm"] == pytest.approx(10.0)  # each forward step 10 cm
-    capsys.readouterr()
+    # a compared set may not take a reference row's (or another row's) label: exit 2, one line, nothing written
+    for label in ("Zero motion", "Dead reckoning", "Open3D RGB-D odometry", "Egomotion (re-trained)"):
+        capsys.readouterr()
+        assert main(["vo", "eval", "--models", str(tmp_path / "re"), "--compare", f"{label}={tmp_path / 're'}",
+                     "--tours", str(tmp_path / "tours"), "--max-steps", "20", "--quiet",
+                     "--out", str(tmp_path / "bad")]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and "--compare" in err[0] and label in err[0], err
+        assert not (tmp_path / "bad").exists()
 
 
 def test_cli_eval_refine_rows(tmp_path, capsys):

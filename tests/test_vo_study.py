@@ -137,15 +137,17 @@ def test_ablation_table_gives_each_option_against_the_base_row():
                                                        "ate_m": ate, "rmse_x": 1.0, "rmse_z": 1.0}}
 
     rows = [row(ABLATION_ROWS[0].label, 5.0, 2.0, 1.0), row(ABLATION_ROWS[1].label, 4.0, 1.0, 1.5),
-            row("Open3D RGB-D odometry, 256x256", 1.0, 0.5, 0.25), row("Dead reckoning", 6.4, 4.0, 2.0)]
+            row("Open3D RGB-D odometry, 256x256", 1.0, 0.5, 0.25), row("Zero motion", 9.0, 3.0, 3.0),
+            row("Dead reckoning", 6.4, 4.0, 2.0)]
     md = summary_markdown({"evals": {"eval/ablation": rows}})
     lines = md[md.index("## Ablation: what each option bought"):].splitlines()
     assert lines[2] == "| row | step (cm) | step (deg) | median step (cm) | median step (deg) | ATE, first 233 steps (m) |"
     assert lines[4] == f"| {ABLATION_ROWS[0].label} (base) | 5 | 2 | 2.5 | 1 | 1 |"
     assert lines[5] == f"| {ABLATION_ROWS[1].label} | 4 (-20 %) | 1 (-50 %) | 2 (-20 %) | 0.5 (-50 %) | 1.5 (+50 %) |"
-    # the baselines last, dead reckoning first, then each Open3D row (not options: no change column)
+    # the baselines last, dead reckoning first, zero motion, then each Open3D row (not options: no change column)
     assert lines[6] == "| Dead reckoning | 6.4 | 4 | 3.2 | 2 | 2 |"
-    assert lines[7] == "| Open3D RGB-D odometry, 256x256 | 1 | 0.5 | 0.5 | 0.25 | 0.25 |"
+    assert lines[7] == "| Zero motion | 9 | 3 | 4.5 | 1.5 | 3 |"
+    assert lines[8] == "| Open3D RGB-D odometry, 256x256 | 1 | 0.5 | 0.5 | 0.25 | 0.25 |"
 
 
 def test_record_settles_finished_stages_and_rebuilds_weights_a_stage_needs(tmp_path):

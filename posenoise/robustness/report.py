@@ -133,13 +133,16 @@ def _zero_motion_lines(by: dict[str, dict[str, Any]]) -> list[str]:
         return []
     parts = [f"`{ZERO_ROW}` (an estimate that never leaves the first pose: the tours' spread about their start) "
              f"scores {_f(zero['rmse_x'])} / {_f(zero['rmse_z'])} m"]
+    def times(r: dict[str, Any], axis: str) -> str:  # a crop inside the tours' opening turn: no spread at all
+        return f"{r[axis] / zero[axis]:.2f}x" if zero[axis] > 0 else "n/a"
+
     for name in ("Egomotion (pre-trained)", "Egomotion (pre-trained) + Open3D"):
         r = by.get(name)
         if r is not None:
-            parts.append(f"{name} {r['rmse_x'] / zero['rmse_x']:.2f}x / {r['rmse_z'] / zero['rmse_z']:.2f}x of it")
-    return ["; ".join(parts) + ". A VO that has lost the path scores about as much as standing still, whatever "
-            "it got wrong, so a stand-in near 1x caps its ratio to the re-trained row at the tours' spread over "
-            "the re-trained error.", ""]
+            parts.append(f"{name} {times(r, 'rmse_x')} / {times(r, 'rmse_z')} of it")
+    return ["; ".join(parts) + ". A VO that has lost the path scores of the order of standing still, so the "
+            "tours' spread, not how wrong its steps are, sets the scale of a lost stand-in's RMSE, and of its "
+            "ratio to the re-trained row.", ""]
 
 
 def render_report(doc: dict[str, Any]) -> str:

@@ -215,6 +215,10 @@ def _load_groups(models, pretrained, compare, tta: bool, label: str, refine: boo
     if pretrained is not None:
         groups.append(("Egomotion (pre-trained)", [load_vo_set(d) for d in _as_dirs(pretrained)]))
     for label, path in compare:
+        taken = {g for g, _ in groups} | {"Dead reckoning", ZERO_ROW}
+        if label in taken or label.startswith(OPEN3D_ROW):
+            raise VOTrainError(f"row label {label!r} is taken (a learned row's, or a reference row's: dead reckoning, "
+                               f"{ZERO_ROW.lower()}, Open3D); give the compared models another", param="compare")
         groups.append((label, [load_vo_set(d) for d in _as_dirs(path)]))
     base = list(groups)
     if tta:
@@ -528,6 +532,8 @@ def _plot(tours, ts, truths, est, names) -> bytes:
         ax.plot(g[:, 0], g[:, 1], "k-", lw=2.0, label="true path")
         for j, name in enumerate(names):
             e = est[name][k]
+            if name == ZERO_ROW:  # a point: the first pose, already marked
+                continue
             ax.plot(e[:, 0], e[:, 1], "-", color=f"C{j}", lw=1.0, label=name)
         ax.plot(g[0, 0], g[0, 1], "ko", ms=5)
         ax.set_aspect("equal", adjustable="datalim")

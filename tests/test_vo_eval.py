@@ -24,8 +24,8 @@ from posenoise.vo.classical import (OdometryError, commanded_deltas, commanded_t
                                     rgbd_odometry_deltas)
 from posenoise.vo.evaluate import trajectory_metrics
 from posenoise.vo.model import VOModel, make_input
-from posenoise.vo.predict import (REFINE_GATE_K, load_vo_set, predict_deltas, refine_gate, refined_deltas,
-                                  vo_trajectory)
+from posenoise.vo.predict import (REFINE_GATE_FLOOR, REFINE_GATE_K, load_vo_set, predict_deltas, refine_gate,
+                                  refined_deltas, vo_trajectory)
 
 
 def test_make_input_is_bit_identical_to_pair_input():
@@ -209,6 +209,12 @@ def test_refine_gate_scales_each_actions_validation_error(tmp_path):
         refine_gate(vo, acts, k=0.0)
     with pytest.raises(VOCheckpointError, match=r"forward/model\.pt: no validation errors"):
         refine_gate(load_vo_set(_models(tmp_path / "bare")), acts)
+    # a model without any validation error on an axis (noiseless pairs, calibrated yaw): the floor, not 0
+    exact = load_vo_set(_write_val_mae(_models(tmp_path / "exact"), ((0.0, 2e-4, 0.0), (1e-13, 7e-12, 0.0),
+                                                                     (0.0, 0.0, 0.0))))
+    gate = refine_gate(exact, acts)
+    assert np.allclose(gate[0], [REFINE_GATE_FLOOR, 2e-4 * REFINE_GATE_K, REFINE_GATE_FLOOR], rtol=1e-12, atol=0)
+    assert np.all(gate[1:3] == REFINE_GATE_FLOOR) and np.all(gate[3] == 1)
 
 
 def test_open3d_odometry_bad_input():

@@ -34,11 +34,16 @@ from posenoise.vo.classical import OdometryResult
 from posenoise.vo.losses import mirror_frames, mirror_targets, swap_frames, swap_targets
 from posenoise.vo.model import ActionBound, VOError, VOModel, make_input
 
-__all__ = ["REFINE_GATE_K", "VOSet", "load_vo_set", "frame_sensor_noise", "add_sensor_noise", "resample_frames",
+__all__ = ["REFINE_GATE_K", "REFINE_GATE_FLOOR", "VOSet", "load_vo_set", "frame_sensor_noise", "add_sensor_noise", "resample_frames",
            "predict_deltas", "tta_delta", "refine_gate", "refined_deltas", "vo_trajectory"]
 
 REFINE_GATE_K = math.log(100.0)
 """The default gate factor of :func:`refine_gate` (99 % of a Laplace error's mass on each axis)."""
+REFINE_GATE_FLOOR = 1e-6
+"""The smallest tolerance of :func:`refine_gate` (m or rad), for an axis on which the model made no
+validation error at all (a model trained on noiseless pairs: every validation pair of a turn alike, its
+yaw calibrated to them exactly): there the odometry is kept only where it agrees to float32 resolution,
+so the prediction stands."""
 
 _ACTIONS = {"forward": int(Action.MOVE_FORWARD), "left": int(Action.TURN_LEFT), "right": int(Action.TURN_RIGHT)}
 
@@ -271,7 +276,7 @@ def refine_gate(vo: VOSet, actions: np.ndarray, k: float = REFINE_GATE_K) -> np.
     scale ``b``, ``|e| > k b`` has probability ``exp(-k)``: the default ``k = ln 100`` keeps 99 % of
     the model's own errors on each axis, so a result outside it disagrees with the model by more than
     the model's errors explain. The rule is fixed a priori from the validation pairs, never from the
-    tours scored."""
+    tours scored. No tolerance is below :data:`REFINE_GATE_FLOOR`."""
     acts = np.asarray(actions, dtype=np.int64).reshape(-1)
     if not (np.isfinite(k) and k > 0):
         raise VOCheckpointError(f"the refinement's gate factor must be positive. Got {k!r}")
@@ -283,7 +288,7 @@ def refine_gate(vo: VOSet, actions: np.ndarray, k: float = REFINE_GATE_K) -> np.
             raise VOCheckpointError(f"{vo.files[next(n for n, a in _ACTIONS.items() if a == int(action))]}: no "
                                     "validation errors beside the model (results.json), which the refinement's "
                                     "gate is scaled by")
-        out[acts == action] = k * np.asarray(vo.val_mae[int(action)])
+        out[acts == action] = np.maximum(k * np.asarray(vo.val_mae[int(action)]), REFINE_GATE_FLOOR)
     return out
 
 

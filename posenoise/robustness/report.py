@@ -133,6 +133,7 @@ def _zero_motion_lines(by: dict[str, dict[str, Any]]) -> list[str]:
         return []
     parts = [f"`{ZERO_ROW}` (an estimate that never leaves the first pose: the tours' spread about their start) "
              f"scores {_f(zero['rmse_x'])} / {_f(zero['rmse_z'])} m"]
+
     def times(r: dict[str, Any], axis: str) -> str:  # a crop inside the tours' opening turn: no spread at all
         return f"{r[axis] / zero[axis]:.2f}x" if zero[axis] > 0 else "n/a"
 

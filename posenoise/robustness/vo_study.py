@@ -340,7 +340,7 @@ def _merged_rows(runner: StageRunner, setting: str) -> list[dict[str, Any]] | No
 
     out = sorted(learned, key=lambda x: rank(x["method"]))
     out.append(next(x for x in every if x["method"] == "Dead reckoning"))
-    out += [next(x for x in every if x["method"] == ZERO_ROW)] if any(x["method"] == ZERO_ROW for x in every) else []
+    out += [x for x in every if x["method"] == ZERO_ROW][:1]  # the first stage's that has it
     return out + [x for x in every if x["method"].startswith(OPEN3D_ROW)]
 
 

@@ -8,8 +8,8 @@ import torch
 
 from posenoise.datasets.houses import generate_house
 from posenoise.datasets.navigation import build_navgrid
-from posenoise.datasets.render import Camera
-from posenoise.datasets.tours import generate_tour, short_tours
+from posenoise.datasets.render import Camera, renderer_cache
+from posenoise.datasets.tours import generate_tour, render_tour, short_tours
 from posenoise.emqa.episodes import EpisodeError, build_episode, load_episode, save_episode
 from posenoise.emqa.memory import build_memory
 from posenoise.robustness.pose_sources import tour_poses
@@ -46,6 +46,30 @@ def test_gt_episode_round_trip_and_memory(house, tmp_path):
     m2 = build_memory(back.selected, back.projection, update="mean")
     torch.testing.assert_close(m1.features, m2.features)
     torch.testing.assert_close(m1.observed, m2.observed)
+
+
+def test_per_step_volumes_are_the_frames_features_pooled_and_survive_a_round_trip(house, tmp_path):
+    scene, grid, tour = house
+    short = short_tours(tour, length=12, count=1, seed=0)[0]
+    cam = Camera(32, 32, 90.0)
+    kw = dict(truth=short.poses, estimate=short.poses, pose_source="gt", camera=cam, cell_size_m=0.1, crop_cells=48,
+              min_instance_pixels=10)
+    ep = build_episode(short, scene, step_side=8, **kw)
+    assert ep.steps.shape == (short.num_frames, 13, 8, 8) and ep.steps.dtype == torch.float16
+    # oracle one-hot features averaged over 4 x 4 blocks: each block's share of each label
+    obs = render_tour(short, renderer_cache(scene, cam.hfov_deg, {})((32, 32)))
+    onehot = np.eye(13, dtype=np.float64)[obs.semantic]  # (T, 32, 32, 13)
+    share = onehot.reshape(short.num_frames, 8, 4, 8, 4, 13).mean(axis=(2, 4)).transpose(0, 3, 1, 2)
+    np.testing.assert_allclose(ep.steps.float().numpy(), share, atol=1e-3)  # float16 of multiples of 1/16
+    back = load_episode(save_episode(ep, tmp_path))
+    torch.testing.assert_close(back.steps, ep.steps, rtol=0, atol=0)
+    assert ep.crop_cells == back.crop_cells == 48
+    # without them (step_side 0, and every file written before they existed) the episode has none
+    plain = build_episode(short, scene, **{**kw, "crop_cells": None})
+    back = load_episode(save_episode(plain, tmp_path / "plain"))
+    assert plain.steps is None and back.steps is None and plain.crop_cells is None and back.crop_cells is None
+    with pytest.raises(EpisodeError, match=r"side must be a whole number >= 0 \(0: none\)\. Got -1"):
+        build_episode(short, scene, step_side=-1, **kw)
 
 
 def test_noisy_episode_moves_the_memory_not_the_gt(house):
@@ -92,7 +116,9 @@ def test_memory_build_cli_and_its_errors(tmp_path, capsys):
     assert "2 episodes in" in out and "32x32 cells" in out  # smoke: crops of memory.crop_cells = 32
     files = sorted((tmp_path / "mem").glob("*.npz"))
     assert len(files) == 2 and load_episode(files[0]).pose_source == "independent:LoCoBot/ILQR:1"  # normalised
+    assert load_episode(files[0]).steps.shape[2:] == (16, 16)  # the default per-step volumes
     for bad, msg in ((["--pose", "noisy"], "unknown pose source 'noisy'"),
+                     (["--step-side", "-2"], "--step-side must be a whole number of cells >= 0"),
                      (["--features", "learned:" + str(tmp_path / "nothing")], "nothing does not exist"),
                      (["--features", "rednet"], "expected 'oracle' or 'learned:DIR'")):
         assert main(["memory", "build", *common, *bad, "--out", str(tmp_path / "m2")]) == 2

@@ -69,3 +69,37 @@ def test_qa_train_and_eval_cli(episodes, capsys):
     assert main(["qa", "eval", "--model", "smnetdecoder", "--category", cat, *common, "--out", str(d / "q5")]) == 0
     row = json.loads((d / "q5/results.json").read_text())["rows"][0]
     assert row["categories"] == [cat] and row["questions"] == asked.count(cat)
+
+
+def test_egobuffer_train_and_eval_cli_short_crops_and_whole_tours(episodes, capsys, tmp_path):
+    d = episodes
+    common = ["--profile", "smoke", "--quiet"]
+    assert main(["qa", "train", "--model", "egobuffer-attn", "--epochs", "1", "--episodes", str(d / "short"), *common,
+                 "--out", str(d / "eb")]) == 0  # no mapper: it reads the episodes' per-step volumes
+    assert "val IoU" in capsys.readouterr().out
+    for episodes_dir, out in (("short", "ebs"), ("full", "ebf")):  # the whole tours answered chunk by chunk
+        assert main(["qa", "eval", "--model", "egobuffer-attn", "--trained", str(d / "eb"), "--episodes",
+                     str(d / episodes_dir), *common, "--out", str(d / out)]) == 0
+        row = json.loads((d / out / "results.json").read_text())["rows"][0]
+        assert row["method"] == "EgoBuffer-Attn" and row["questions"] > 0 and 0 <= row["pooled_iou"] <= 1
+    assert json.loads((d / "ebs/results.json").read_text())["paper"]["EgoBuffer-Attn"] == 2.18
+    # bad input: crops of another size, episodes without volumes, whole houses to train on, no mapper for LingUNet
+    assert main(["memory", "build", "--tours", str(d / "tours"), "--profile", "smoke", "--set", "memory.crop_cells=40",
+                 "--short", "--quiet", "--out", str(tmp_path / "c40")]) == 0
+    assert main(["memory", "build", "--tours", str(d / "tours"), "--profile", "smoke", "--step-side", "0", "--short",
+                 "--quiet", "--out", str(tmp_path / "bare")]) == 0
+    capsys.readouterr()
+    for argv, msg in (
+            (["eval", "--trained", str(d / "eb"), "--episodes", str(tmp_path / "c40")],
+             "decodes 32 x 32 cells; asked for 40 x 40"),
+            (["eval", "--trained", str(d / "eb"), "--episodes", str(tmp_path / "bare")],
+             "keeps no per-step volumes, which the EgoBuffer models read"),
+            (["train", "--episodes", str(d / "full")], "is a whole house; the EgoBuffer models train on short-tour crops"),
+            (["train", "--episodes", str(d / "short"), "--temporal"], "reads no temporal bits")):
+        assert main(["qa", argv[0], "--model", "egobuffer-attn", *argv[1:], *common, "--out", str(tmp_path / "x")]) == 2
+        err = capsys.readouterr().err
+        assert msg in err and len(err.strip().splitlines()) == 1, err
+        assert not (tmp_path / "x" / "results.json").exists()
+    assert main(["qa", "train", "--model", "lingunet", "--episodes", str(d / "short"), *common, "--out",
+                 str(tmp_path / "y")]) == 2
+    assert "give --mapper" in capsys.readouterr().err

@@ -53,7 +53,7 @@ def build_parser(commands: Sequence[str] | None = None) -> argparse.ArgumentPars
 FLAGS: dict[str, str] = {"tours_dir": "--tours", "scenes_dir": "--scenes", "data_dir": "--data", "tour_path": "--tour",
                          "episodes_dir": "--episodes", "models_dir": "--models", "overrides": "--set", "kind": "--model",
                          "stage": "--action", "count": "--count", "refine_hw": "--refine-size",
-                         "open3d_sizes": "--open3d-size"}
+                         "open3d_sizes": "--open3d-size", "mapper_path": "--mapper"}
 
 
 def error_line(exc: PosenoiseError, flags: Mapping[str, str]) -> str:

@@ -9,7 +9,7 @@ from posenoise.cli.commands import COMMANDS
 from posenoise.cli.common import add_profile_args, load_profile
 from posenoise.emqa.memory_bench import bench_memory
 from posenoise.errors import PosenoiseError
-from posenoise.robustness.memories import memory_build
+from posenoise.robustness.memories import STEP_SIDE, memory_build
 from posenoise.robustness.pose_sources import parse_pose_source
 
 
@@ -27,6 +27,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                           help="oracle (one-hot labels) or learned:DIR (an 'ego train' directory; default oracle)")
     p_mbuild.add_argument("--short", action="store_true", help="the short tours (DIR/short), cropped to memory.crop_cells")
     p_mbuild.add_argument("--limit", type=int, metavar="N", help="only the first N tours")
+    p_mbuild.add_argument("--step-side", type=int, default=STEP_SIDE, metavar="S",
+                          help=f"keep each step's egocentric features pooled to S x S for the EgoBuffer baselines "
+                               f"(default {STEP_SIDE}; 0: none)")
     add_profile_args(p_mbuild)
     p_mbuild.add_argument("--out", required=True, metavar="DIR", help="output directory")
     p_mbuild.add_argument("--force", action="store_true", help="overwrite the results of an earlier run in --out")
@@ -50,7 +53,8 @@ def run(args: argparse.Namespace) -> int:
             raise PosenoiseError("--limit must be >= 1")
         rows = memory_build(load_profile(args), args.tours, args.out, pose=parse_pose_source(args.pose),
                             features=args.features,
-                            short=args.short, scenes_dir=args.scenes, limit=args.limit, force=args.force,
+                            short=args.short, scenes_dir=args.scenes, limit=args.limit, step_side=args.step_side,
+                            force=args.force,
                             progress=not args.quiet)
         for r in rows:
             print(f"{r['tour_id']}: {r['frames']} frames, {r['observed_cells']} of {r['map_cells'][0]}x{r['map_cells'][1]} "

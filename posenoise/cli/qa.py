@@ -15,20 +15,22 @@ FLAGS = {"max_epochs": "--epochs", "patience": "--patience"}
 def add_parser(sub: argparse._SubParsersAction) -> None:
     qa = sub.add_parser("qa", help=COMMANDS["qa"])
     qa_sub = qa.add_subparsers(dest="qa_command", metavar="ACTION", required=True)
-    for name, text in (("train", "train lingunet or langonly on episodes with a trained mapper's memory"),
+    for name, text in (("train", "train lingunet, langonly (on a trained mapper's memory) or an EgoBuffer baseline "
+                                 "(on the episodes' per-step volumes)"),
                        ("eval", "IoU / recall / precision of one QA method on episodes")):
         p_q = qa_sub.add_parser(name, help=text)
-        p_q.add_argument("--model", required=True, choices=("lingunet", "langonly", "smnetdecoder"), help="the QA method")
+        p_q.add_argument("--model", required=True, choices=qa_jobs.QA_MODELS, help="the QA method")
         p_q.add_argument("--temporal", action="store_true", help="feed the temporal bits (lingunet / langonly)")
         p_q.add_argument("--episodes", required=True, metavar="DIR", help="a 'memory build' directory")
-        p_q.add_argument("--mapper", required=True, metavar="DIR", help="a 'semmap train' directory (its memory)")
+        p_q.add_argument("--mapper", metavar="DIR",
+                         help="a 'semmap train' directory (its memory; every method but the EgoBuffer ones)")
         if name == "train":
             p_q.add_argument("--epochs", type=int, default=5, help="at most this many epochs (default 5)")
             p_q.add_argument("--patience", type=int, default=None,
                              help="stop after this many epochs without a better val IoU (default: never early)")
             p_q.add_argument("--init", metavar="DIR", help="start from this 'qa train' model (fine-tuning)")
         else:
-            p_q.add_argument("--trained", metavar="DIR", help="the 'qa train' directory of a lingunet / langonly model")
+            p_q.add_argument("--trained", metavar="DIR", help="the 'qa train' directory of a trained model")
             p_q.add_argument("--category", action="append", metavar="NAME",
                              help="only the questions about this category (one of the 12; repeatable)")
         add_profile_args(p_q)

@@ -10,9 +10,12 @@ For a tour, a pose source (:mod:`posenoise.robustness.pose_sources`) and a featu
    observed cells (short tours, SMNet's training crops);
 4. the selected features ``(M, C)`` (the highest point's feature per frame and cell), kept instead
    of the frames' features (a 780-frame tour at 96x96 is ~460 MB of 16-d features, its selection ~40);
-5. the GT top-down semantic and instance maps on the same grid, in the world frame: a noisy pose
+5. with ``step_side > 0``, the per-step egocentric volumes: each frame's features average-pooled
+   to ``step_side x step_side`` (the buffer the EgoBuffer baselines read, :mod:`posenoise.emqa.egobuffer`);
+   0 keeps none;
+6. the GT top-down semantic and instance maps on the same grid, in the world frame: a noisy pose
    misplaces the memory against them, which is the effect under study;
-6. the questions about the categories seen along the tour and their answer maps
+7. the questions about the categories seen along the tour and their answer maps
    (:mod:`posenoise.emqa.questions`), from the true frames' instance images.
 
 ``memory build`` writes one ``<tour_id>.npz`` per tour plus ``results.json``; :func:`load_episode`
@@ -29,6 +32,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 
 from posenoise._io import atomic_write_bytes
 from posenoise.datasets.render import Camera, renderer_cache
@@ -65,6 +69,9 @@ class Episode:
         labels: ``(M,)`` uint8: the egocentric label of each selected point: the rendered label
             (oracle features) or the encoder's argmax (learned); the EgoSemSeg baseline projects them.
         pose_rmse_m: RMSE of the estimated positions against the true ones, metres.
+        steps: ``(T, C, s, s)`` float16 per-step volumes (step 5), or None when built without them.
+        crop_cells: the side of a short tour's crop; None for a whole house (and for files written
+            before it was stored).
     """
 
     tour_id: str
@@ -80,6 +87,8 @@ class Episode:
     answers: np.ndarray
     labels: np.ndarray
     pose_rmse_m: float
+    steps: torch.Tensor | None = None
+    crop_cells: int | None = None
 
     @property
     def cell_size_m(self) -> float:
@@ -100,6 +109,7 @@ class TourView:
         ego_labels: ``(T, H, W)`` uint8 egocentric labels (rendered or the encoder's argmax).
         visibility: the instances seen along the tour (:func:`posenoise.emqa.questions.visibility`).
         house: the whole house's grid; ``topdown_semantic`` / ``topdown_instance`` its GT maps.
+        steps: ``(T, C, s, s)`` float16 per-step volumes, or None (``step_side`` 0).
     """
 
     tour: Tour
@@ -113,6 +123,7 @@ class TourView:
     house: MapFrame
     topdown_semantic: np.ndarray
     topdown_instance: np.ndarray
+    steps: torch.Tensor | None = None
 
     @property
     def cell_size_m(self) -> float:
@@ -121,9 +132,12 @@ class TourView:
 
 def observe_tour(tour: Tour, scene: Scene, *, truth: np.ndarray, camera: Camera, cell_size_m: float,
                  encoder: EgoEncoder | None = None, min_instance_pixels: int = 100,
-                 cache_dir: str | os.PathLike | None = None, scene_cache: dict | None = None) -> TourView:
+                 cache_dir: str | os.PathLike | None = None, scene_cache: dict | None = None,
+                 step_side: int = 0) -> TourView:
     """Render ``tour`` at the poses ``truth`` and compute its features and visibility (:class:`TourView`;
     the arguments as :func:`build_episode`'s)."""
+    if isinstance(step_side, bool) or int(step_side) != step_side or step_side < 0:
+        raise EpisodeError(f"the per-step volumes' side must be a whole number >= 0 (0: none). Got {step_side!r}")
     truth = np.asarray(truth, np.float64)
     if truth.shape != (tour.num_frames, 3):
         raise EpisodeError(f"tour {tour.tour_id}: truth must be ({tour.num_frames}, 3) poses. Got {truth.shape}")
@@ -142,8 +156,11 @@ def observe_tour(tour: Tour, scene: Scene, *, truth: np.ndarray, camera: Camera,
         cache[key] = topdown_maps(scene, house)
     td = cache[key]
     vis = visibility(obs.semantic, obs.instance, min_pixels=min_instance_pixels)
+    steps = None
+    if step_side:
+        steps = F.adaptive_avg_pool2d(feats.float(), int(step_side)).to(torch.float16)
     return TourView(true_tour, truth, np.asarray(obs.depth, np.float32), feats.to(torch.float16), feature_source,
-                    np.asarray(ego_labels, np.uint8), vis, camera, house, td.semantic, td.instance)
+                    np.asarray(ego_labels, np.uint8), vis, camera, house, td.semantic, td.instance, steps)
 
 
 def place_episode(view: TourView, *, estimate: np.ndarray, pose_source: str, crop_cells: int | None) -> Episode:
@@ -173,13 +190,14 @@ def place_episode(view: TourView, *, estimate: np.ndarray, pose_source: str, cro
     err = estimate[:, :2] - truth[:, :2]
     return Episode(tour.tour_id, tour.scene_id, pose_source, view.feature_source, frame, proj, sel.float(), gt_sem,
                    gt_ins, tuple(qs), np.stack(answers) if answers else np.zeros((0, *frame.shape), bool),
-                   labels.astype(np.uint8), float(np.sqrt(np.mean(np.sum(err * err, axis=1)))))
+                   labels.astype(np.uint8), float(np.sqrt(np.mean(np.sum(err * err, axis=1)))), view.steps,
+                   None if crop_cells is None else int(crop_cells))
 
 
 def build_episode(tour: Tour, scene: Scene, *, truth: np.ndarray, estimate: np.ndarray, pose_source: str,
                   camera: Camera, cell_size_m: float, crop_cells: int | None, encoder: EgoEncoder | None = None,
                   min_instance_pixels: int = 100, cache_dir: str | os.PathLike | None = None,
-                  scene_cache: dict | None = None) -> Episode:
+                  scene_cache: dict | None = None, step_side: int = 0) -> Episode:
     """Build the :class:`Episode` of ``tour`` (module docstring): :func:`observe_tour`, then
     :func:`place_episode`.
 
@@ -195,13 +213,15 @@ def build_episode(tour: Tour, scene: Scene, *, truth: np.ndarray, estimate: np.n
         cache_dir: where rendered frames are cached.
         scene_cache: a dict reused across tours: the GT maps (per scene and cell size) and the
             renderers (per scene and image size) are built once, not per tour.
+        step_side: keep the per-step volumes pooled to this side (0: none; module docstring, step 5).
     """
     truth, estimate = np.asarray(truth, np.float64), np.asarray(estimate, np.float64)
     if truth.shape != (tour.num_frames, 3) or estimate.shape != truth.shape:
         raise EpisodeError(f"tour {tour.tour_id}: truth and estimate must be ({tour.num_frames}, 3) poses. Got "
                            f"{truth.shape} and {estimate.shape}")
     view = observe_tour(tour, scene, truth=truth, camera=camera, cell_size_m=cell_size_m, encoder=encoder,
-                        min_instance_pixels=min_instance_pixels, cache_dir=cache_dir, scene_cache=scene_cache)
+                        min_instance_pixels=min_instance_pixels, cache_dir=cache_dir, scene_cache=scene_cache,
+                        step_side=step_side)
     return place_episode(view, estimate=estimate, pose_source=pose_source, crop_cells=crop_cells)
 
 
@@ -209,6 +229,8 @@ def save_episode(ep: Episode, directory: str | os.PathLike) -> Path:
     """Write ``<directory>/<tour_id>.npz`` atomically (features stored as float16)."""
     mf = ep.map_frame
     buf = io.BytesIO()
+    extra = {} if ep.steps is None else {"steps": ep.steps.numpy().astype(np.float16)}
+    extra["crop_cells"] = np.int64(ep.crop_cells or 0)  # 0: the whole house
     np.savez_compressed(
         buf, version=np.int64(EPISODE_VERSION), tour_id=ep.tour_id, scene_id=ep.scene_id, pose_source=ep.pose_source,
         feature_source=ep.feature_source, map_frame=np.array([mf.x_min, mf.z_min, mf.cell_size_m, mf.rows, mf.cols]),
@@ -219,7 +241,7 @@ def save_episode(ep: Episode, directory: str | os.PathLike) -> Path:
         question_kinds=np.array([q.kind for q in ep.questions], dtype="U5"),
         question_categories=np.array([q.category for q in ep.questions], dtype="U16"),
         answers=np.packbits(ep.answers, axis=-1), answers_shape=np.array(ep.answers.shape),
-        labels=ep.labels, pose_rmse_m=np.float64(ep.pose_rmse_m))
+        labels=ep.labels, pose_rmse_m=np.float64(ep.pose_rmse_m), **extra)
     return atomic_write_bytes(Path(directory) / f"{ep.tour_id}.npz", buf.getvalue())
 
 
@@ -239,9 +261,11 @@ def load_episode(path: str | os.PathLike) -> Episode:
             shape = tuple(int(v) for v in z["answers_shape"])
             answers = np.unpackbits(z["answers"], axis=-1, count=shape[-1]).astype(bool).reshape(shape)
             qs = tuple(Question(str(k), str(c)) for k, c in zip(z["question_kinds"], z["question_categories"]))
+            steps = torch.from_numpy(z["steps"]) if "steps" in z.files else None  # optional: older files lack it
+            crop = int(z["crop_cells"]) if "crop_cells" in z.files else 0
             return Episode(str(z["tour_id"]), str(z["scene_id"]), str(z["pose_source"]), str(z["feature_source"]), mf,
                            proj, torch.from_numpy(z["selected"].astype(np.float32)), z["gt_semantic"], z["gt_instance"],
-                           qs, answers, z["labels"], float(z["pose_rmse_m"]))
+                           qs, answers, z["labels"], float(z["pose_rmse_m"]), steps, crop or None)
     except EpisodeError:
         raise
     except FileNotFoundError:

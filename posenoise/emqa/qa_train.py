@@ -5,11 +5,15 @@ Samples are (episode, question) pairs. The memory of an episode is the mapper's 
 mode) ``D`` features, plus with ``--temporal`` the S temporal bits; its sides are zero-padded up to
 a multiple of 8 for LingUNet's three stride-2 levels and the answer cropped back.
 
-train  ``lingunet`` or ``langonly`` on the episodes' houses split 80/20 (``split_episodes``):
+The EgoBuffer baselines (``egobuffer-avg|gru|attn``, :mod:`posenoise.emqa.egobuffer`) read no mapper:
+their input is the episode's per-step volumes (``memory build`` keeps them), and they train on
+short-tour crops, answering a whole tour chunk by chunk.
+
+train  ``lingunet``, ``langonly`` or an EgoBuffer model on the episodes' houses split 80/20 (``split_episodes``):
        focal loss (``qa.focal_gamma``), Adam (``qa.lr``, ``qa.weight_decay``), batch 1 with
        gradient accumulation (``qa.grad_accumulation``); val IoU per epoch. Writes ``model.pt``,
        ``log.csv``, ``results.json``.
-eval   ``lingunet`` / ``langonly`` (``--trained DIR``) or ``smnetdecoder`` (no training: the mapper's
+eval   a trained model (``--trained DIR``) or ``smnetdecoder`` (no training: the mapper's
        predicted semantic map restricted to the asked category, temporal bits for first / last):
        rows with ``iou``, ``recall``, ``precision`` (mean over questions) and their pooled values,
        and ``answers.png`` (GT against predictions for a few questions, as EMQA's Fig. 5).
@@ -27,8 +31,10 @@ import torch
 import torch.nn.functional as F
 
 from posenoise.config import Config, QAConfig, config_to_dict, seed_stream
+from posenoise.emqa.egobuffer import EgoBuffer, predict_whole_tour
 from posenoise.emqa.episodes import Episode
-from posenoise.emqa.qa import LangOnly, LingUNet, answer_probabilities, focal_loss, smnet_decoder_answer, tokens_tensor
+from posenoise.emqa.qa import (LangOnly, LingUNet, QAError, answer_probabilities, focal_loss, smnet_decoder_answer,
+                               tokens_tensor)
 from posenoise.emqa.semmap_train import EpochEpisodes, load_episodes, load_mapper, split_episodes
 from posenoise.errors import PosenoiseError
 from posenoise.figures import png_bytes
@@ -37,10 +43,16 @@ from posenoise.runs import open_run
 from posenoise.seeding import init_parameters, isolated, torch_generator
 from posenoise.training import CHECKPOINT, FitResult, Stopping, fit
 
-__all__ = ["QA_MODELS", "QA_FORMAT", "episode_memory", "new_qa_model", "save_qa_model", "train_qa", "qa_train", "qa_eval",
-           "load_qa_model", "predict_answer"]
+__all__ = ["QA_MODELS", "QA_FORMAT", "EGOBUFFER_KINDS", "METHOD_NAMES", "episode_memory", "step_input", "new_qa_model",
+           "save_qa_model", "train_qa", "qa_train", "qa_eval", "load_qa_model", "predict_answer"]
 
-QA_MODELS = ("lingunet", "langonly", "smnetdecoder")
+EGOBUFFER_KINDS = {"egobuffer-avg": "avg", "egobuffer-gru": "gru", "egobuffer-attn": "attn"}
+QA_MODELS = ("lingunet", "langonly", "smnetdecoder", *EGOBUFFER_KINDS)
+METHOD_NAMES = {"lingunet": "LingUNet", "langonly": "LangOnly", "smnetdecoder": "SMNetDecoder",
+                "egobuffer-avg": "EgoBuffer-Avg", "egobuffer-gru": "EgoBuffer-GRU", "egobuffer-attn": "EgoBuffer-Attn"}
+# EMQA Table 1, short tours, top-down output space: IoU %
+PAPER_IOU = {"LingUNet": 36.09, "SMNetDecoder": 30.76, "LangOnly": 15.09, "EgoBuffer-Avg": 2.46, "EgoBuffer-GRU": 1.39,
+             "EgoBuffer-Attn": 2.18}
 QA_FORMAT = "posenoise.qa.model"
 QA_VERSION = 1
 
@@ -58,22 +70,45 @@ def episode_memory(mapper, ep: Episode, *, temporal: bool, segments: int) -> dic
     return {"input": x, "semantic": sem, "temporal": mem.temporal, "observed": mem.observed}
 
 
+def step_input(ep: Episode) -> torch.Tensor:
+    """``(1, T, C, s, s)`` float32: the episode's per-step volumes, the EgoBuffer models' input."""
+    if ep.steps is None:
+        raise PosenoiseError(f"episode {ep.tour_id} keeps no per-step volumes, which the EgoBuffer models read "
+                             "(rebuild it with 'posenoise memory build', `step_side` > 0)", param="episodes_dir")
+    return ep.steps[None].float()
+
+
 def _samples(episodes: list[Episode]) -> list[tuple[int, int]]:
     return [(e, q) for e, ep in enumerate(episodes) for q in range(len(ep.questions))]
 
 
 def _new_model(kind: str, in_dim: int, *, temporal: bool, segments: int, question_dim: int, hidden: int = 64,
-               out_dim: int = 128):
+               out_dim: int = 128, buffer: dict[str, int] | None = None):
+    if kind in EGOBUFFER_KINDS:  # the tour and step vectors: 4 x hidden (256 at the paper's 64)
+        b = buffer or {}
+        if set(b) != {"out_size", "step_side", "chunk_steps"}:
+            raise PosenoiseError(f"{kind} needs its output size, volume side and chunk length. Got {sorted(b)}")
+        return EgoBuffer(in_dim, mode=EGOBUFFER_KINDS[kind], out_size=b["out_size"], step_hw=(b["step_side"],) * 2,
+                         hidden=hidden, tour_dim=4 * hidden, question_dim=question_dim, out_dim=out_dim,
+                         chunk_steps=b["chunk_steps"])
     cls = {"lingunet": LingUNet, "langonly": LangOnly}.get(kind)
     if cls is None:
-        raise PosenoiseError(f"{kind!r}: only lingunet and langonly are trained (smnetdecoder needs no training)", param="kind")
+        raise PosenoiseError(f"{kind!r}: smnetdecoder needs no training; the trained methods are "
+                             f"{', '.join(k for k in QA_MODELS if k != 'smnetdecoder')}", param="kind")
     return cls(in_dim, temporal=temporal, temporal_segments=segments, question_dim=question_dim, hidden=hidden,
                out_dim=out_dim)
 
 
 def predict_answer(model, mem: dict[str, torch.Tensor], ep: Episode, q: int) -> torch.Tensor:
+    """``(rows, cols)`` answer probabilities of question ``q`` on the episode's grid. An EgoBuffer model
+    answers a short-tour crop of its own size directly and a whole tour chunk by chunk."""
     r, c = ep.map_frame.shape
-    return answer_probabilities(model(mem["input"], tokens_tensor([ep.questions[q]])))[0, 0, :r, :c]
+    tokens = tokens_tensor([ep.questions[q]])
+    if isinstance(model, EgoBuffer):
+        if ep.crop_cells is None:
+            return predict_whole_tour(model, mem["input"][0], ep.projection, tokens)
+        model.check_output((r, c))
+    return answer_probabilities(model(mem["input"], tokens))[0, 0, :r, :c]
 
 
 def load_qa_model(path: str | os.PathLike, *, kind: str | None = None):
@@ -86,24 +121,27 @@ def load_qa_model(path: str | os.PathLike, *, kind: str | None = None):
     if kind is not None and rec["kind"] != kind:
         raise PosenoiseError(f"{p}: a {rec['kind']} model, not {kind}")
     model = _new_model(rec["kind"], rec["memory_dim"], temporal=rec["temporal"], segments=rec["segments"],
-                       question_dim=rec["question_dim"], hidden=rec["hidden"], out_dim=rec["out_dim"])
+                       question_dim=rec["question_dim"], hidden=rec["hidden"], out_dim=rec["out_dim"],
+                       buffer=rec.get("buffer"))
     model.load_state_dict(rec["state_dict"])
     return model.eval(), rec
 
 
 def new_qa_model(kind: str, memory_dim: int, *, qa: QAConfig, temporal: bool, segments: int, seed: int,
-                 cell_size_m: float, init: str | os.PathLike | None = None):
-    """A fresh ``lingunet`` / ``langonly`` drawn from ``seed_stream(seed, "qa_init:<kind>")``, or with
-    ``init`` (a ``qa train`` directory of the same kind and sizes) its weights (fine-tuning)."""
+                 cell_size_m: float, init: str | os.PathLike | None = None, buffer: dict[str, int] | None = None):
+    """A fresh trainable model (``lingunet``, ``langonly`` or an EgoBuffer one, whose ``buffer`` gives
+    ``out_size``, ``step_side`` and ``chunk_steps``; ``memory_dim`` is then the volumes' channels) drawn
+    from ``seed_stream(seed, "qa_init:<kind>")``, or with ``init`` (a ``qa train`` directory of the same
+    kind and sizes) its weights (fine-tuning)."""
     with isolated():
         model = _new_model(kind, memory_dim, temporal=temporal, segments=segments, question_dim=qa.question_dim,
-                           hidden=qa.hidden, out_dim=qa.out_dim)
+                           hidden=qa.hidden, out_dim=qa.out_dim, buffer=buffer)
     init_parameters(model, torch_generator(seed_stream(seed, f"qa_init:{kind}")))  # the trainer's own stream
     if init is not None:
         start, rec = load_qa_model(init, kind=kind)
         want = {"temporal": temporal, "segments": segments, "memory_dim": memory_dim, "question_dim": qa.question_dim,
-                "hidden": qa.hidden, "out_dim": qa.out_dim, "cell_size_m": cell_size_m}
-        diff = {k: (rec[k], v) for k, v in want.items() if rec[k] != v}
+                "hidden": qa.hidden, "out_dim": qa.out_dim, "cell_size_m": cell_size_m, "buffer": buffer}
+        diff = {k: (rec.get(k), v) for k, v in want.items() if rec.get(k) != v}
         if diff:
             raise PosenoiseError(f"{init}: the model differs from the one to train in "
                                  + ", ".join(f"{k} ({a} vs {b})" for k, (a, b) in diff.items()), param="init")
@@ -112,17 +150,19 @@ def new_qa_model(kind: str, memory_dim: int, *, qa: QAConfig, temporal: bool, se
 
 
 def save_qa_model(model, path: str | os.PathLike, *, kind: str, qa: QAConfig, temporal: bool, segments: int,
-                  memory_dim: int, cell_size_m: float) -> Path:
+                  memory_dim: int, cell_size_m: float, buffer: dict[str, int] | None = None) -> Path:
     from posenoise.vo.checkpoints import save_archive
 
+    extra = {} if buffer is None else {"buffer": dict(buffer)}  # an EgoBuffer model's sizes
     return save_archive({"format": QA_FORMAT, "version": QA_VERSION, "kind": kind, "temporal": temporal,
                          "segments": segments, "memory_dim": memory_dim, "question_dim": qa.question_dim,
-                         "hidden": qa.hidden, "out_dim": qa.out_dim, "cell_size_m": cell_size_m,
+                         "hidden": qa.hidden, "out_dim": qa.out_dim, "cell_size_m": cell_size_m, **extra,
                          "state_dict": model.state_dict()}, path)
 
 
 class _Memories:
-    """The mapper's memories of an epoch's episodes, kept while the epoch hands in the same list."""
+    """The mapper's memories of an epoch's episodes, kept while the epoch hands in the same list (no
+    mapper: the episodes' per-step volumes, for the EgoBuffer models)."""
 
     def __init__(self, mapper, *, temporal: bool, segments: int) -> None:
         self.mapper, self.temporal, self.segments = mapper, temporal, segments
@@ -132,7 +172,8 @@ class _Memories:
     def __call__(self, episodes: Sequence[Episode]) -> list[dict[str, torch.Tensor]]:
         if episodes is not self.episodes:
             self.episodes = episodes
-            self.memories = [episode_memory(self.mapper, ep, temporal=self.temporal, segments=self.segments)
+            self.memories = [{"input": step_input(ep)} if self.mapper is None else
+                             episode_memory(self.mapper, ep, temporal=self.temporal, segments=self.segments)
                              for ep in episodes]
         return self.memories
 
@@ -191,18 +232,28 @@ def qa_train(cfg: Config, episodes_dir, mapper_path, out, *, kind: str = "lingun
              stopping: Stopping, init=None, force: bool = False, progress: bool = True) -> dict[str, Any]:
     """Train a QA model (module docstring); returns the best epoch's row. With ``init`` (a ``qa train``
     directory of the same kind and sizes) start from its weights (fine-tuning). An interrupted training
-    in ``out`` resumes from its checkpoint; ``force`` starts it over."""
-    mapper = load_mapper(mapper_path)
+    in ``out`` resumes from its checkpoint; ``force`` starts it over. An EgoBuffer model reads no
+    mapper (``mapper_path`` may be None)."""
+    buffered = kind in EGOBUFFER_KINDS
+    if temporal and buffered:
+        raise PosenoiseError(f"{kind} reads no temporal bits; drop `temporal`", param="temporal")
+    mapper = None if buffered else load_mapper(_need_mapper(kind, mapper_path))
     episodes = load_episodes(episodes_dir)
     train, val = split_episodes(episodes, seed=cfg.seed)
     segs = cfg.memory.temporal_segments
     if not _samples(train) or not _samples(val):
         raise PosenoiseError(f"{episodes_dir}: {len(_samples(train))} train and {len(_samples(val))} val questions; "
                              "both need some", param="episodes_dir")
-    model = new_qa_model(kind, mapper.memory_dim, qa=cfg.qa, temporal=temporal, segments=segs, seed=cfg.seed,
-                         cell_size_m=mapper.cell_size_m, init=init)
+    if buffered:
+        buffer = _buffer_shape(episodes, episodes_dir)
+        memory_dim, cell = episodes[0].steps.shape[1], episodes[0].cell_size_m
+    else:
+        buffer, memory_dim, cell = None, mapper.memory_dim, mapper.cell_size_m
+    model = new_qa_model(kind, memory_dim, qa=cfg.qa, temporal=temporal, segments=segs, seed=cfg.seed,
+                         cell_size_m=cell, init=init, buffer=buffer)
     params = dict(kind=kind, temporal=temporal, patience=stopping.patience, max_epochs=stopping.max_epochs,
-                  episodes=str(Path(episodes_dir).resolve()), mapper=str(Path(mapper_path).resolve()),
+                  episodes=str(Path(episodes_dir).resolve()),
+                  mapper=None if buffered else str(Path(mapper_path).resolve()),
                   train_questions=len(_samples(train)), val_questions=len(_samples(val)),
                   init=None if init is None else str(Path(init).resolve()))
     run = open_run(out, experiment="qa_train", config=cfg, force=force, **params)
@@ -213,10 +264,56 @@ def qa_train(cfg: Config, episodes_dir, mapper_path, out, *, kind: str = "lingun
                       seed=cfg.seed, kind=kind, stopping=stopping, progress=progress,
                       key={"config": config_to_dict(cfg), **params})
     save_qa_model(model, run.artifact("model.pt"), kind=kind, qa=cfg.qa, temporal=temporal, segments=segs,
-                  memory_dim=mapper.memory_dim, cell_size_m=mapper.cell_size_m)
+                  memory_dim=memory_dim, cell_size_m=cell, buffer=buffer)
     best = result.history[result.best_epoch - 1]
     run.write_results([best], seconds=round(time.perf_counter() - t0, 1), **result.summary())
     return {**best, **result.summary()}
+
+
+def _trained_for(kind: str, trained, episodes: Sequence[Episode], mapper) -> tuple[Any, dict[str, Any]]:
+    """The trained model of ``kind`` in ``trained`` and its record, refused (naming what differs)
+    unless it fits the mapper's memories or, for an EgoBuffer model, the episodes' volumes and crops."""
+    if trained is None:
+        raise PosenoiseError(f"{kind} needs `trained` (a 'qa train' directory of a {kind} model)", param="kind")
+    model, rec = load_qa_model(trained, kind=kind)
+    if mapper is not None:
+        dim, cell, what = mapper.memory_dim, mapper.cell_size_m, "memories"
+    else:
+        for ep in episodes:
+            step_input(ep)  # every episode keeps its volumes
+            if ep.crop_cells is not None:
+                try:
+                    model.check_output(ep.map_frame.shape)
+                except QAError as exc:
+                    raise PosenoiseError(f"{trained}: episode {ep.tour_id}: {exc}", param="trained") from None
+        dim, cell, what = episodes[0].steps.shape[1], episodes[0].cell_size_m, "volumes"
+    if abs(rec["cell_size_m"] - cell) > 1e-9 or rec["memory_dim"] != dim:
+        raise PosenoiseError(f"{trained}: trained on {rec['memory_dim']}-d {what} at {rec['cell_size_m']} m cells; "
+                             f"these are {dim}-d at {cell} m", param="trained")
+    return model, rec
+
+
+def _need_mapper(kind: str, mapper_path) -> str | os.PathLike:
+    if mapper_path is None:
+        raise PosenoiseError(f"{kind} reads a trained mapper's memory: give `mapper_path` (a 'semmap train' directory)",
+                             param="mapper_path")
+    return mapper_path
+
+
+def _buffer_shape(episodes: Sequence[Episode], episodes_dir) -> dict[str, int]:
+    """An EgoBuffer model's sizes from its training episodes: short-tour crops of one size, each with
+    its per-step volumes (the chunk length is their longest tour)."""
+    for ep in episodes:
+        step_input(ep)  # names the first episode without volumes
+        if ep.crop_cells is None or ep.map_frame.shape != (ep.crop_cells, ep.crop_cells):
+            raise PosenoiseError(f"{episodes_dir}: episode {ep.tour_id} is a whole house; the EgoBuffer models train "
+                                 "on short-tour crops ('posenoise memory build' with `short`)", param="episodes_dir")
+    sizes = {(ep.crop_cells, ep.steps.shape[1], ep.steps.shape[2]) for ep in episodes}
+    if len(sizes) != 1:
+        raise PosenoiseError(f"{episodes_dir}: the episodes differ in crop, feature or volume size ({sorted(sizes)})",
+                             param="episodes_dir")
+    (crop, _, side), = sizes
+    return {"out_size": crop, "step_side": side, "chunk_steps": max(ep.steps.shape[0] for ep in episodes)}
 
 
 def _plot(items: list[tuple[Episode, int, np.ndarray]]) -> bytes:
@@ -251,7 +348,8 @@ def qa_eval(cfg: Config, episodes_dir, mapper_path, out, *, kind: str, trained=N
     wanted = None
     if categories:
         wanted = {Question("see", c).category for c in categories}  # an unknown category fails here, naming the 12
-    mapper = load_mapper(mapper_path)
+    buffered = kind in EGOBUFFER_KINDS
+    mapper = None if buffered else load_mapper(_need_mapper(kind, mapper_path))
     episodes = load_episodes(episodes_dir)
     segs = cfg.memory.temporal_segments
     if kind == "smnetdecoder":
@@ -259,15 +357,11 @@ def qa_eval(cfg: Config, episodes_dir, mapper_path, out, *, kind: str, trained=N
         if trained is not None:
             raise PosenoiseError("smnetdecoder has no trained weights; drop `trained`", param="kind")
     else:
-        if trained is None:
-            raise PosenoiseError(f"{kind} needs `trained` (a 'qa train' directory of a {kind} model)", param="kind")
-        model, rec = load_qa_model(trained, kind=kind)
+        model, rec = _trained_for(kind, trained, episodes, mapper)
         temporal, segs = rec["temporal"], rec["segments"]
-        if abs(rec["cell_size_m"] - mapper.cell_size_m) > 1e-9 or rec["memory_dim"] != mapper.memory_dim:
-            raise PosenoiseError(f"{trained}: trained on {rec['memory_dim']}-d memories at {rec['cell_size_m']} m "
-                                 f"cells; the mapper gives {mapper.memory_dim}-d at {mapper.cell_size_m} m", param="trained")
     run = open_run(out, experiment="qa_eval", config=cfg, force=force, kind=kind, temporal=temporal,
-                   episodes=str(Path(episodes_dir).resolve()), mapper=str(Path(mapper_path).resolve()),
+                   episodes=str(Path(episodes_dir).resolve()),
+                   mapper=None if buffered else str(Path(mapper_path).resolve()),
                    trained=None if trained is None else str(Path(trained).resolve()))
     preds, gts, shown = [], [], []
     with torch.no_grad():
@@ -275,7 +369,8 @@ def qa_eval(cfg: Config, episodes_dir, mapper_path, out, *, kind: str, trained=N
             asked = [q for q, question in enumerate(ep.questions) if wanted is None or question.category in wanted]
             if not asked:
                 continue  # no memory to build for an episode without a question to answer
-            mem = episode_memory(mapper, ep, temporal=temporal, segments=segs)
+            mem = ({"input": step_input(ep)} if buffered
+                   else episode_memory(mapper, ep, temporal=temporal, segments=segs))
             for q in asked:
                 if model is None:
                     p = smnet_decoder_answer(mem["semantic"], mem["temporal"], ep.questions[q]).float().numpy()
@@ -289,12 +384,11 @@ def qa_eval(cfg: Config, episodes_dir, mapper_path, out, *, kind: str, trained=N
         raise PosenoiseError(f"{episodes_dir}: no questions to answer"
                              + (f" about {', '.join(sorted(wanted))}" if wanted else ""), param="episodes_dir")
     s = answer_scores(preds, gts)
-    row = {"method": {"lingunet": "LingUNet", "langonly": "LangOnly", "smnetdecoder": "SMNetDecoder"}[kind]
-           + (" (temporal)" if temporal and kind != "smnetdecoder" else ""),
+    row = {"method": METHOD_NAMES[kind] + (" (temporal)" if temporal and kind != "smnetdecoder" else ""),
            "iou": s.mean_iou, "recall": s.mean_recall, "precision": s.mean_precision, "pooled_iou": s.pooled_iou,
            "pooled_recall": s.pooled_recall, "pooled_precision": s.pooled_precision, "questions": len(preds),
            "pose_source": episodes[0].pose_source, "features": episodes[0].feature_source,
            "categories": sorted(wanted) if wanted else "all"}
     run.write_bytes("answers.png", _plot(shown))
-    run.write_results([row], paper={"LingUNet": 36.09, "SMNetDecoder": 30.76, "LangOnly": 15.09, "unit": "IoU %"})
+    run.write_results([row], paper={**PAPER_IOU, "unit": "IoU %"})
     return row

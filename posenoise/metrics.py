@@ -47,6 +47,7 @@ __all__ = [
     "boundary_f1",
     "AnswerScores",
     "answer_scores",
+    "average_precision",
 ]
 
 STATISTICS = ("rmse", "mean", "median", "std", "min", "max")
@@ -584,10 +585,34 @@ def boundary_f1(counts: np.ndarray) -> tuple[np.ndarray, float]:
     return f1, float(np.nanmean(f1)) if np.isfinite(f1).any() else float("nan")
 
 
+def average_precision(scores: np.ndarray, gt: np.ndarray) -> float:
+    """Average precision of ranking the cells by ``scores`` against the bool ``gt`` (nan if it has no
+    positive): ``sum_n (R_n - R_(n-1)) P_n`` over the distinct scores from high to low, with ``P_n`` and
+    ``R_n`` the precision and recall of keeping the cells scoring at least the n-th (not interpolated;
+    the definition of scikit-learn's ``average_precision_score``). Threshold-free: a model whose
+    probabilities never reach 0.5 still shows what it ranks first."""
+    sc, g = np.asarray(scores, dtype=np.float64).ravel(), np.asarray(gt, dtype=bool).ravel()
+    if sc.shape != g.shape:
+        raise MetricsError(f"scores {np.shape(scores)} and GT {np.shape(gt)} differ in shape")
+    if not np.isfinite(sc).all():
+        raise MetricsError("the scores must be finite")
+    positives = int(np.count_nonzero(g))
+    if positives == 0:
+        return float("nan")
+    order = np.argsort(-sc, kind="stable")
+    sc, g = sc[order], g[order]
+    last = np.r_[np.nonzero(np.diff(sc))[0], sc.size - 1]  # the last cell of each distinct score
+    tp = np.cumsum(g)[last]
+    precision, recall = tp / (last + 1), tp / positives
+    return float(np.sum(np.diff(np.r_[0.0, recall]) * precision))
+
+
 @dataclass(frozen=True)
 class AnswerScores:
     """Answer-map scores: per question ``iou``, ``recall``, ``precision`` (nan where undefined) and
-    their means; ``pooled_*`` from the summed TP / FP / FN over all questions."""
+    their means; ``pooled_*`` from the summed TP / FP / FN over all questions. With ``with_ap``,
+    also the per-question :func:`average_precision` ``ap``, its mean, and ``pooled_ap`` over the
+    cells of every question together (otherwise None / nan)."""
 
     iou: np.ndarray
     recall: np.ndarray
@@ -598,9 +623,13 @@ class AnswerScores:
     pooled_iou: float
     pooled_recall: float
     pooled_precision: float
+    ap: np.ndarray | None = None
+    mean_ap: float = float("nan")
+    pooled_ap: float = float("nan")
 
 
-def answer_scores(preds: Sequence[np.ndarray], gts: Sequence[np.ndarray], *, threshold: float = 0.5) -> AnswerScores:
+def answer_scores(preds: Sequence[np.ndarray], gts: Sequence[np.ndarray], *, threshold: float = 0.5,
+                  with_ap: bool = False) -> AnswerScores:
     """IoU, recall and precision of answer maps (EMQA): ``pred >= threshold`` against the GT bool map.
 
     A question whose prediction and GT are both empty has IoU nan (excluded from the means), as has
@@ -627,5 +656,11 @@ def answer_scores(preds: Sequence[np.ndarray], gts: Sequence[np.ndarray], *, thr
     def nanmean(a: np.ndarray) -> float:
         return float(np.nanmean(a)) if np.isfinite(a).any() else float("nan")
 
+    ap = {}
+    if with_ap:
+        per = np.array([average_precision(p, g) for p, g in zip(preds, gts)])
+        pooled = average_precision(np.concatenate([np.asarray(p, np.float64).ravel() for p in preds]),
+                                   np.concatenate([np.asarray(g, bool).ravel() for g in gts]))
+        ap = {"ap": per, "mean_ap": nanmean(per), "pooled_ap": pooled}
     return AnswerScores(iou, rec, prec, nanmean(iou), nanmean(rec), nanmean(prec),
-                        ratio(T, T + F + N), ratio(T, T + N), ratio(T, T + F))
+                        ratio(T, T + F + N), ratio(T, T + N), ratio(T, T + F), **ap)

@@ -6,8 +6,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from posenoise.metrics import (MetricsError, answer_scores, boundary_counts, boundary_f1, confusion_matrix,
-                               segmentation_scores)
+from posenoise.metrics import (MetricsError, answer_scores, average_precision, boundary_counts, boundary_f1,
+                               confusion_matrix, segmentation_scores)
 
 
 def test_confusion_matrix_counts_masked_cells_by_gt_row_and_predicted_column():
@@ -81,6 +81,41 @@ def test_answer_scores_by_hand_and_pooled():
     assert s.pooled_precision == pytest.approx(2 / 3)
     empty = answer_scores([np.zeros((1, 4))], [np.zeros((1, 4), bool)])
     assert np.isnan(empty.iou[0]) and np.isnan(empty.mean_iou)
+
+
+def _ap_by_rank(scores: np.ndarray, gt: np.ndarray) -> float:
+    # the rank form of AP for distinct scores: the mean, over the positives, of the precision at each one's rank
+    g = gt.ravel()[np.argsort(-scores.ravel())]
+    ranks = np.nonzero(g)[0] + 1
+    return float(np.mean(np.arange(1, len(ranks) + 1) / ranks))
+
+
+def test_average_precision_by_hand_by_rank_and_with_ties():
+    # p1's ranking: 0.9 (pos), 0.7 (neg), 0.2 (pos), 0.1: AP = (1/1 + 2/3) / 2
+    gt1, p1 = np.array([[1, 1, 0, 0]], bool), np.array([[0.9, 0.2, 0.7, 0.1]])
+    assert average_precision(p1, gt1) == pytest.approx((1 + 2 / 3) / 2)
+    rng = np.random.default_rng(7)
+    for _ in range(20):
+        sc, g = rng.random((6, 9)), rng.random((6, 9)) < 0.3
+        if g.any():
+            assert average_precision(sc, g) == pytest.approx(_ap_by_rank(sc, g), abs=1e-12)
+    # below 0.5 everywhere: IoU sees nothing, AP sees a perfect ranking
+    low = np.where(gt1, 0.3, 0.1)
+    assert answer_scores([low], [gt1]).mean_iou == 0.0
+    assert answer_scores([low], [gt1], with_ap=True).mean_ap == 1.0
+    # ties form one threshold: a constant score has the prevalence as its AP; a bool map P * R + (1 - R) * prevalence
+    assert average_precision(np.full((2, 5), 0.4), np.eye(2, 5, dtype=bool)) == pytest.approx(0.2)
+    pred = np.array([1, 1, 0, 0, 0, 0, 0, 0], bool)
+    gt = np.array([1, 0, 1, 0, 0, 0, 0, 0], bool)
+    assert average_precision(pred, gt) == pytest.approx(0.5 * 0.5 + 0.5 * 2 / 8)
+    assert np.isnan(average_precision(np.zeros(3), np.zeros(3, bool)))
+    # pooled: every question's cells ranked together
+    s = answer_scores([p1, low], [gt1, gt1], with_ap=True)
+    both = average_precision(np.concatenate([p1.ravel(), low.ravel()]), np.concatenate([gt1.ravel(), gt1.ravel()]))
+    assert s.pooled_ap == pytest.approx(both) and s.mean_ap == pytest.approx(((1 + 2 / 3) / 2 + 1) / 2)
+    assert answer_scores([p1], [gt1]).ap is None  # only when asked
+    with pytest.raises(MetricsError, match="finite"):
+        average_precision(np.array([np.nan, 1.0]), np.array([True, False]))
 
 
 def test_map_metric_errors():

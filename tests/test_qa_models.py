@@ -50,6 +50,54 @@ def test_temporal_channels_and_langonly_ignores_the_memory():
     torch.testing.assert_close(lo(torch.randn(1, 8, 16, 16), q), lo(torch.randn(1, 8, 16, 16), q), rtol=0, atol=0)
 
 
+def test_langonly_with_coordinates_learns_where_answers_lie_and_on_a_zero_memory_cannot():
+    from posenoise.seeding import init_parameters, isolated, torch_generator
+
+    yy, xx = torch.meshgrid(torch.arange(16.0), torch.arange(16.0), indexing="ij")
+    target = (((yy - 7.5) ** 2 + (xx - 7.5) ** 2) < 16).float()[None, None]  # a disc in the crop's centre
+    q, mem = tokens_tensor([Question("see", "bed")]), torch.zeros(1, 4, 16, 16)
+    iou = {}
+    for prior in ("coords", "none"):
+        with isolated():
+            m = LangOnly(4, prior=prior, hidden=8, out_dim=8)
+        init_parameters(m, torch_generator(0))
+        opt = torch.optim.Adam(m.parameters(), lr=3e-2)
+        for _ in range(50):
+            opt.zero_grad()
+            F.binary_cross_entropy_with_logits(m(mem, q), target).backward()
+            opt.step()
+        with torch.no_grad():
+            p, t = torch.sigmoid(m(mem, q)) >= 0.5, target.bool()
+        iou[prior] = float((p & t).sum() / (p | t).sum())
+    # measured 1.0 and 0.0 (the zero memory's output is flat but for the borders: no cell reaches 0.5)
+    assert iou["coords"] > 0.9 and iou["none"] < 0.5, iou
+    assert LangOnly(4, hidden=8, out_dim=8, temporal=True).net.in_channels == 2  # the bits are memory: not read
+    with pytest.raises(QAError, match="unknown LangOnly prior 'mean'"):
+        LangOnly(4, prior="mean")
+
+
+def test_langonly_and_egobuffer_records_round_trip(tmp_path):
+    from posenoise.config import QAConfig
+    from posenoise.emqa.qa_train import load_qa_model, new_qa_model, save_qa_model
+
+    qa = QAConfig(hidden=8, out_dim=16, question_dim=16)
+    mem, q = torch.randn(1, 4, 16, 16, generator=torch.Generator().manual_seed(2)), _two_questions()[:1]
+    buffer = {"out_size": 16, "step_side": 8, "chunk_steps": 5}
+    for kind, kw, x in (("langonly", {}, mem), ("egobuffer-gru", {"buffer": buffer}, torch.rand(1, 5, 4, 8, 8))):
+        m = new_qa_model(kind, 4, qa=qa, temporal=False, segments=20, seed=3, cell_size_m=0.1, **kw).eval()
+        save_qa_model(m, tmp_path / kind / "model.pt", kind=kind, qa=qa, temporal=False, segments=20, memory_dim=4,
+                      cell_size_m=0.1, **kw)
+        back, rec = load_qa_model(tmp_path / kind, kind=kind)
+        with torch.no_grad():
+            torch.testing.assert_close(back(x, q), m(x, q), rtol=0, atol=0)
+        assert rec.get("prior") == ("coords" if kind == "langonly" else None) and rec.get("buffer") == kw.get("buffer")
+        # fine-tuning resumes from it; a model of other sizes is refused, naming them
+        new_qa_model(kind, 4, qa=qa, temporal=False, segments=20, seed=4, cell_size_m=0.1, init=tmp_path / kind, **kw)
+        with pytest.raises(Exception, match="cell_size_m"):
+            new_qa_model(kind, 4, qa=qa, temporal=False, segments=20, seed=4, cell_size_m=0.2, init=tmp_path / kind,
+                         **kw)
+
+
 def test_focal_loss_equals_bce_at_gamma_zero_and_down_weights_easy_cells():
     g = torch.Generator().manual_seed(0)
     logits = torch.randn(2, 1, 8, 8, generator=g) * 3

@@ -51,6 +51,8 @@ def test_qa_train_and_eval_cli(episodes, capsys):
     assert main(["qa", "eval", "--model", "lingunet", "--trained", str(d / "qa"), *common, "--out", str(d / "qe")]) == 0
     row = json.loads((d / "qe/results.json").read_text())["rows"][0]
     assert row["method"] == "LingUNet (temporal)" and row["questions"] > 0 and 0 <= row["pooled_iou"] <= 1
+    # the threshold-free score: above 0 whenever some answer cell is ranked (every question has one)
+    assert 0 < row["ap"] <= 1 and 0 < row["pooled_ap"] <= 1 and "AP" in capsys.readouterr().out
     assert main(["qa", "eval", "--model", "smnetdecoder", *common, "--out", str(d / "qs")]) == 0
     assert json.loads((d / "qs/results.json").read_text())["rows"][0]["method"] == "SMNetDecoder"
     # a model of another kind, and a baseline that has nothing to train: exit 2, one line

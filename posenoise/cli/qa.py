@@ -52,5 +52,6 @@ def run(args: argparse.Namespace) -> int:
     r = qa_jobs.qa_eval(cfg, args.episodes, args.mapper, args.out, kind=args.model, trained=args.trained,
                         categories=args.category, force=args.force)
     print(f"{r['method']}: IoU {r['iou']:.3f}, recall {r['recall']:.3f}, precision {r['precision']:.3f} "
-          f"(pooled IoU {r['pooled_iou']:.3f}) over {r['questions']} questions; poses {r['pose_source']}")
+          f"(pooled IoU {r['pooled_iou']:.3f}), AP {r['ap']:.3f} (pooled {r['pooled_ap']:.3f}) over {r['questions']} "
+          f"questions; poses {r['pose_source']}")
     return 0

@@ -11,7 +11,11 @@ Models map ``(memory (B, D [+ S], rows, cols), question tokens (B, L))`` to answ
                      1x1 conv to one logit per cell. Everything the decoder sees passed through a
                      language kernel, so with zeroed kernels the output ignores the question.
                      ``temporal=True``: the S temporal bits are extra input channels.
-    LangOnly         the same LingUNet fed a zero memory: the question alone (a prior).
+    LangOnly         the same LingUNet without the memory: the question alone (a prior). Its input is
+                     two coordinate channels (each cell's row and column, scaled to [-1, 1] over the
+                     map), so it can learn where a category's answers lie in the crop; fed a zero
+                     memory (``prior="none"``, the models saved before) its bias-free, GroupNorm
+                     convolutions can express almost no spatial prior, and it predicted no cell.
     smnet_decoder_answer  no learning: the predicted semantic map restricted to the asked category;
                      for "first" / "last", the temporal bits keep the cells seen in the earliest /
                      latest segment in which any cell of that category was seen.
@@ -31,8 +35,8 @@ from torch import Tensor, nn
 from posenoise.emqa.questions import VOCABULARY, Question, question_tokens
 from posenoise.errors import PosenoiseError
 
-__all__ = ["QAError", "QuestionEncoder", "LingUNet", "LangOnly", "focal_loss", "answer_probabilities",
-           "smnet_decoder_answer", "tokens_tensor"]
+__all__ = ["QAError", "QuestionEncoder", "LingUNet", "LangOnly", "LANGONLY_PRIORS", "coordinate_channels", "focal_loss",
+           "answer_probabilities", "smnet_decoder_answer", "tokens_tensor"]
 
 
 class QAError(PosenoiseError, ValueError):
@@ -131,15 +135,38 @@ class LingUNet(nn.Module):
         return self.head(x)
 
 
-class LangOnly(nn.Module):
-    """The question-only baseline: a :class:`LingUNet` whose memory input is always zero."""
+LANGONLY_PRIORS = ("coords", "none")
 
-    def __init__(self, memory_dim: int, **kw) -> None:
+
+def coordinate_channels(memory: Tensor) -> Tensor:
+    """``(B, 2, rows, cols)``: each cell's row and column, scaled linearly to [-1, 1] over the map."""
+    b, _, r, c = memory.shape
+    rows = torch.linspace(-1.0, 1.0, r, dtype=memory.dtype).view(1, 1, r, 1).expand(b, 1, r, c)
+    cols = torch.linspace(-1.0, 1.0, c, dtype=memory.dtype).view(1, 1, 1, c).expand(b, 1, r, c)
+    return torch.cat([rows, cols], 1)
+
+
+class LangOnly(nn.Module):
+    """The question-only baseline: a :class:`LingUNet` that never reads the memory, fed the map's
+    coordinate channels (``prior="coords"``) or a zero memory (``prior="none"``; module docstring).
+    The memory handed in sets only the map's size."""
+
+    def __init__(self, memory_dim: int, *, prior: str = "coords", **kw) -> None:
         super().__init__()
-        self.net = LingUNet(memory_dim, **kw)
+        if prior not in LANGONLY_PRIORS:
+            raise QAError(f"unknown LangOnly prior {prior!r}: one of {', '.join(LANGONLY_PRIORS)}")
+        self.prior = prior
+        if prior == "coords":
+            kw = {**kw, "temporal": False}  # the temporal bits are memory too
+            self.net = LingUNet(2, **kw)
+        else:
+            self.net = LingUNet(memory_dim, **kw)
 
     def forward(self, memory: Tensor, tokens: Tensor) -> Tensor:
-        return self.net(torch.zeros_like(memory), tokens)
+        if memory.ndim != 4:
+            raise QAError(f"the memory must be (B, C, rows, cols). Got {tuple(memory.shape)}")
+        x = coordinate_channels(memory) if self.prior == "coords" else torch.zeros_like(memory)
+        return self.net(x, tokens)
 
 
 def focal_loss(logits: Tensor, target: Tensor, *, gamma: float = 2.0, alpha: float = -1.0) -> Tensor:

@@ -16,6 +16,7 @@ train  ``lingunet``, ``langonly`` or an EgoBuffer model on the episodes' houses 
 eval   a trained model (``--trained DIR``) or ``smnetdecoder`` (no training: the mapper's
        predicted semantic map restricted to the asked category, temporal bits for first / last):
        rows with ``iou``, ``recall``, ``precision`` (mean over questions) and their pooled values,
+       and the threshold-free average precision over cells (``ap`` per question averaged, ``pooled_ap``),
        and ``answers.png`` (GT against predictions for a few questions, as EMQA's Fig. 5).
 """
 
@@ -83,7 +84,7 @@ def _samples(episodes: list[Episode]) -> list[tuple[int, int]]:
 
 
 def _new_model(kind: str, in_dim: int, *, temporal: bool, segments: int, question_dim: int, hidden: int = 64,
-               out_dim: int = 128, buffer: dict[str, int] | None = None):
+               out_dim: int = 128, buffer: dict[str, int] | None = None, prior: str = "coords"):
     if kind in EGOBUFFER_KINDS:  # the tour and step vectors: 4 x hidden (256 at the paper's 64)
         b = buffer or {}
         if set(b) != {"out_size", "step_side", "chunk_steps"}:
@@ -95,8 +96,9 @@ def _new_model(kind: str, in_dim: int, *, temporal: bool, segments: int, questio
     if cls is None:
         raise PosenoiseError(f"{kind!r}: smnetdecoder needs no training; the trained methods are "
                              f"{', '.join(k for k in QA_MODELS if k != 'smnetdecoder')}", param="kind")
+    extra = {"prior": prior} if kind == "langonly" else {}
     return cls(in_dim, temporal=temporal, temporal_segments=segments, question_dim=question_dim, hidden=hidden,
-               out_dim=out_dim)
+               out_dim=out_dim, **extra)
 
 
 def predict_answer(model, mem: dict[str, torch.Tensor], ep: Episode, q: int) -> torch.Tensor:
@@ -122,7 +124,7 @@ def load_qa_model(path: str | os.PathLike, *, kind: str | None = None):
         raise PosenoiseError(f"{p}: a {rec['kind']} model, not {kind}")
     model = _new_model(rec["kind"], rec["memory_dim"], temporal=rec["temporal"], segments=rec["segments"],
                        question_dim=rec["question_dim"], hidden=rec["hidden"], out_dim=rec["out_dim"],
-                       buffer=rec.get("buffer"))
+                       buffer=rec.get("buffer"), prior=rec.get("prior", "none"))  # LangOnly saved before its prior
     model.load_state_dict(rec["state_dict"])
     return model.eval(), rec
 
@@ -141,7 +143,10 @@ def new_qa_model(kind: str, memory_dim: int, *, qa: QAConfig, temporal: bool, se
         start, rec = load_qa_model(init, kind=kind)
         want = {"temporal": temporal, "segments": segments, "memory_dim": memory_dim, "question_dim": qa.question_dim,
                 "hidden": qa.hidden, "out_dim": qa.out_dim, "cell_size_m": cell_size_m, "buffer": buffer}
-        diff = {k: (rec.get(k), v) for k, v in want.items() if rec.get(k) != v}
+        if kind == "langonly":
+            want["prior"] = model.prior
+        diff = {k: (rec.get(k, "none" if k == "prior" else None), v) for k, v in want.items()
+                if rec.get(k, "none" if k == "prior" else None) != v}
         if diff:
             raise PosenoiseError(f"{init}: the model differs from the one to train in "
                                  + ", ".join(f"{k} ({a} vs {b})" for k, (a, b) in diff.items()), param="init")
@@ -154,6 +159,8 @@ def save_qa_model(model, path: str | os.PathLike, *, kind: str, qa: QAConfig, te
     from posenoise.vo.checkpoints import save_archive
 
     extra = {} if buffer is None else {"buffer": dict(buffer)}  # an EgoBuffer model's sizes
+    if kind == "langonly":
+        extra["prior"] = model.prior
     return save_archive({"format": QA_FORMAT, "version": QA_VERSION, "kind": kind, "temporal": temporal,
                          "segments": segments, "memory_dim": memory_dim, "question_dim": qa.question_dim,
                          "hidden": qa.hidden, "out_dim": qa.out_dim, "cell_size_m": cell_size_m, **extra,
@@ -383,10 +390,11 @@ def qa_eval(cfg: Config, episodes_dir, mapper_path, out, *, kind: str, trained=N
     if not preds:
         raise PosenoiseError(f"{episodes_dir}: no questions to answer"
                              + (f" about {', '.join(sorted(wanted))}" if wanted else ""), param="episodes_dir")
-    s = answer_scores(preds, gts)
+    s = answer_scores(preds, gts, with_ap=True)
     row = {"method": METHOD_NAMES[kind] + (" (temporal)" if temporal and kind != "smnetdecoder" else ""),
            "iou": s.mean_iou, "recall": s.mean_recall, "precision": s.mean_precision, "pooled_iou": s.pooled_iou,
-           "pooled_recall": s.pooled_recall, "pooled_precision": s.pooled_precision, "questions": len(preds),
+           "pooled_recall": s.pooled_recall, "pooled_precision": s.pooled_precision, "ap": s.mean_ap,
+           "pooled_ap": s.pooled_ap, "questions": len(preds),
            "pose_source": episodes[0].pose_source, "features": episodes[0].feature_source,
            "categories": sorted(wanted) if wanted else "all"}
     run.write_bytes("answers.png", _plot(shown))

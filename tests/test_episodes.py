@@ -68,8 +68,46 @@ def test_per_step_volumes_are_the_frames_features_pooled_and_survive_a_round_tri
     plain = build_episode(short, scene, **{**kw, "crop_cells": None})
     back = load_episode(save_episode(plain, tmp_path / "plain"))
     assert plain.steps is None and back.steps is None and plain.crop_cells is None and back.crop_cells is None
+    # a file written before the volumes and the crop size were stored loads without them
+    with np.load(save_episode(ep, tmp_path / "old"), allow_pickle=False) as z:
+        old = {k: z[k] for k in z.files if k not in ("steps", "crop_cells")}
+    np.savez_compressed(tmp_path / "old" / "legacy.npz", **old)
+    legacy = load_episode(tmp_path / "old" / "legacy.npz")
+    assert legacy.steps is None and legacy.crop_cells is None and legacy.questions == ep.questions
     with pytest.raises(EpisodeError, match=r"side must be a whole number >= 0 \(0: none\)\. Got -1"):
         build_episode(short, scene, step_side=-1, **kw)
+
+
+def test_the_pixel_space_lifts_a_top_down_answer_through_each_pixels_cell(house, tmp_path):
+    from posenoise.emqa.episodes import pixel_space
+    from posenoise.metrics import answer_scores
+
+    scene, grid, tour = house
+    short = short_tours(tour, length=30, count=1, seed=0)[0]
+    ep = build_episode(short, scene, truth=short.poses, estimate=short.poses, pose_source="gt", camera=Camera(32, 32, 90.0),
+                       cell_size_m=0.1, crop_cells=48, min_instance_pixels=10, pixel_stride=2)
+    assert ep.pixel_cells.shape == ep.pixel_instances.shape == (short.num_frames, 16, 16)
+    back = load_episode(save_episode(ep, tmp_path))
+    np.testing.assert_array_equal(back.pixel_cells, ep.pixel_cells)
+    np.testing.assert_array_equal(back.pixel_instances, ep.pixel_instances)
+    perfect, shifted = [], []
+    for q, answer in enumerate(ep.answers):
+        pred, gt = pixel_space(ep, q, answer.astype(np.float32))
+        lands = (ep.pixel_cells >= 0) & answer.reshape(-1)[np.maximum(ep.pixel_cells, 0)]
+        # a perfect top-down answer is 1 exactly on the pixels whose depth lands in the answer's cells
+        np.testing.assert_array_equal(pred, lands.astype(np.float32))
+        assert gt.any() and bool(np.all(pred[gt & lands] == 1.0))
+        perfect.append((pred, gt))
+        shifted.append(pixel_space(ep, q, np.roll(answer, 6, axis=1).astype(np.float32)))
+    # the GT is the answer instances' own pixels: a perfect answer scores well above one moved by 6 cells
+    # (measured pooled IoU 0.62, recall 0.91, against 0.22: at 10 cm cells, floor and neighbours' pixels
+    # land in the footprint's cells too, so even a perfect answer is not 1 over all pixels)
+    good = answer_scores([p for p, _ in perfect], [g for _, g in perfect])
+    bad = answer_scores([p for p, _ in shifted], [g for _, g in shifted])
+    assert good.pooled_iou > 0.5 and good.pooled_iou > 2 * bad.pooled_iou, (good.pooled_iou, bad.pooled_iou)
+    with pytest.raises(EpisodeError, match="keeps no pixel output space"):
+        pixel_space(build_episode(short, scene, truth=short.poses, estimate=short.poses, pose_source="gt",
+                                  camera=Camera(32, 32, 90.0), cell_size_m=0.1, crop_cells=48), 0, ep.answers[0])
 
 
 def test_noisy_episode_moves_the_memory_not_the_gt(house):
@@ -119,6 +157,7 @@ def test_memory_build_cli_and_its_errors(tmp_path, capsys):
     assert load_episode(files[0]).steps.shape[2:] == (16, 16)  # the default per-step volumes
     for bad, msg in ((["--pose", "noisy"], "unknown pose source 'noisy'"),
                      (["--step-side", "-2"], "--step-side must be a whole number of cells >= 0"),
+                     (["--pixel-stride", "-1"], "--pixel-stride must be a whole number >= 0"),
                      (["--features", "learned:" + str(tmp_path / "nothing")], "nothing does not exist"),
                      (["--features", "rednet"], "expected 'oracle' or 'learned:DIR'")):
         assert main(["memory", "build", *common, *bad, "--out", str(tmp_path / "m2")]) == 2

@@ -14,8 +14,8 @@ from posenoise.datasets.navigation import build_navgrid
 from posenoise.datasets.render import Camera, Renderer
 from posenoise.datasets.scenes import CAMERA_HEIGHT_M
 from posenoise.datasets.topdown import MapFrame, map_frame_for_scene, observed_mask
-from posenoise.emqa.memory import (SceneMemoryError, bare_scatter, build_memory, crop_frame, project_frames,
-                                         restrict, temporal_segments)
+from posenoise.emqa.memory import (SceneMemoryError, bare_scatter, build_memory, crop_frame, pixel_cells,
+                                   project_frames, restrict, temporal_segments)
 
 CAM = Camera(32, 24, 90.0)
 GRID = MapFrame(-5.0, -5.0, 0.05, 200, 200)
@@ -139,6 +139,26 @@ def test_flat_floor_ties_go_to_the_lowest_pixel_and_heights_above_the_quantum_ar
     depth[vv, uu] -= np.float32(0.001 / ry[vv])
     again = project_frames(depth[None], np.zeros((1, 3)), cam, grid)
     assert {int(c): int(p) for c, p in zip(again.cell, again.pixel)}[c0] == other
+
+
+def test_pixel_cells_are_the_projections_cells_and_stride_samples_them():
+    scene, cam, poses, depths, _ = _house_frames(6)
+    frame = map_frame_for_scene(scene, cell_size_m=0.1)
+    full = pixel_cells(depths, poses, cam, frame)
+    assert full.shape == (6, cam.height, cam.width) and int((full >= 0).sum()) > 1000
+    # every highest point of the projection lies in the cell its pixel lands in
+    proj = project_frames(depths, poses, cam, frame)
+    flat = full.reshape(6, -1)
+    torch.testing.assert_close(flat[proj.frame, proj.pixel], proj.cell, rtol=0, atol=0)
+    # and a pixel with no cell is one the projection drops: no highest point comes from it
+    assert not bool((flat[proj.frame, proj.pixel] < 0).any())
+    # stride 3: the pixels 1, 4, 7, ... of the full-resolution answer
+    torch.testing.assert_close(pixel_cells(depths, poses, cam, frame, stride=3), full[:, 1::3, 1::3], rtol=0, atol=0)
+    d = wall_depth(2.0)[None].copy()
+    d[0, :, :8] = np.nan
+    assert bool((pixel_cells(d, np.zeros((1, 3)), CAM, GRID)[0, :, :8] == -1).all())
+    with pytest.raises(SceneMemoryError, match="pixel stride must be a positive whole number"):
+        pixel_cells(depths, poses, cam, frame, stride=0)
 
 
 def test_one_row_per_frame_and_cell_sorted_by_frame():

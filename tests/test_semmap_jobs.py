@@ -53,13 +53,22 @@ def test_qa_train_and_eval_cli(episodes, capsys):
     assert row["method"] == "LingUNet (temporal)" and row["questions"] > 0 and 0 <= row["pooled_iou"] <= 1
     # the threshold-free score: above 0 whenever some answer cell is ranked (every question has one)
     assert 0 < row["ap"] <= 1 and 0 < row["pooled_ap"] <= 1 and "AP" in capsys.readouterr().out
+    # and every score again in the egocentric pixel output space (memory build keeps it by default)
+    assert all(0 <= row[f"pixel_{k}"] <= 1 for k in ("iou", "recall", "precision", "pooled_iou", "ap", "pooled_ap"))
     assert main(["qa", "eval", "--model", "smnetdecoder", *common, "--out", str(d / "qs")]) == 0
     assert json.loads((d / "qs/results.json").read_text())["rows"][0]["method"] == "SMNetDecoder"
+    # EgoSemSeg answers as SMNetDecoder does, from the projected egocentric labels (no mapper): with
+    # oracle labels on GT poses its map is near exact (semmap eval above), so it answers well
+    assert main(["qa", "eval", "--model", "egosemseg", "--episodes", str(d / "short"), "--profile", "smoke", "--quiet",
+                 "--out", str(d / "qg")]) == 0
+    ego = json.loads((d / "qg/results.json").read_text())["rows"][0]
+    smnet = json.loads((d / "qs/results.json").read_text())["rows"][0]
+    assert ego["method"] == "EgoSemSeg" and ego["questions"] == smnet["questions"] and ego["iou"] > 0.2, ego
     # a model of another kind, and a baseline that has nothing to train: exit 2, one line
     assert main(["qa", "eval", "--model", "langonly", "--trained", str(d / "qa"), *common, "--out", str(d / "q2")]) == 2
     assert "a lingunet model, not langonly" in capsys.readouterr().err
     assert main(["qa", "train", "--model", "smnetdecoder", *common, "--out", str(d / "q3")]) == 2
-    assert "needs no training" in capsys.readouterr().err
+    assert "need no training" in capsys.readouterr().err
     # a category outside the 12: exit 2 naming the 12, before any work
     assert main(["qa", "eval", "--model", "smnetdecoder", "--category", "television", *common, "--out", str(d / "q4")]) == 2
     err = capsys.readouterr().err
@@ -88,20 +97,23 @@ def test_egobuffer_train_and_eval_cli_short_crops_and_whole_tours(episodes, caps
     # bad input: crops of another size, episodes without volumes, whole houses to train on, no mapper for LingUNet
     assert main(["memory", "build", "--tours", str(d / "tours"), "--profile", "smoke", "--set", "memory.crop_cells=40",
                  "--short", "--quiet", "--out", str(tmp_path / "c40")]) == 0
-    assert main(["memory", "build", "--tours", str(d / "tours"), "--profile", "smoke", "--step-side", "0", "--short",
-                 "--quiet", "--out", str(tmp_path / "bare")]) == 0
+    for side, name in (("0", "bare"), ("8", "s8")):
+        assert main(["memory", "build", "--tours", str(d / "tours"), "--profile", "smoke", "--step-side", side,
+                     "--pixel-stride", "0", "--short", "--quiet", "--out", str(tmp_path / name)]) == 0
     capsys.readouterr()
     for argv, msg in (
             (["eval", "--trained", str(d / "eb"), "--episodes", str(tmp_path / "c40")],
              "decodes 32 x 32 cells; asked for 40 x 40"),
             (["eval", "--trained", str(d / "eb"), "--episodes", str(tmp_path / "bare")],
              "keeps no per-step volumes, which the EgoBuffer models read"),
+            (["eval", "--trained", str(d / "eb"), "--episodes", str(tmp_path / "s8")],
+             "trained on 16 x 16 per-step volumes; episode"),
             (["train", "--episodes", str(d / "full")], "is a whole house; the EgoBuffer models train on short-tour crops"),
             (["train", "--episodes", str(d / "short"), "--temporal"], "reads no temporal bits")):
         assert main(["qa", argv[0], "--model", "egobuffer-attn", *argv[1:], *common, "--out", str(tmp_path / "x")]) == 2
         err = capsys.readouterr().err
         assert msg in err and len(err.strip().splitlines()) == 1, err
-        assert not (tmp_path / "x" / "results.json").exists()
+        assert not (tmp_path / "x").exists()  # refused before anything is written
     assert main(["qa", "train", "--model", "lingunet", "--episodes", str(d / "short"), *common, "--out",
                  str(tmp_path / "y")]) == 2
     assert "give --mapper" in capsys.readouterr().err

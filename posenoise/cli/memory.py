@@ -9,7 +9,7 @@ from posenoise.cli.commands import COMMANDS
 from posenoise.cli.common import add_profile_args, load_profile
 from posenoise.emqa.memory_bench import bench_memory
 from posenoise.errors import PosenoiseError
-from posenoise.robustness.memories import STEP_SIDE, memory_build
+from posenoise.robustness.memories import PIXEL_STRIDE, STEP_SIDE, memory_build
 from posenoise.robustness.pose_sources import parse_pose_source
 
 
@@ -30,6 +30,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p_mbuild.add_argument("--step-side", type=int, default=STEP_SIDE, metavar="S",
                           help=f"keep each step's egocentric features pooled to S x S for the EgoBuffer baselines "
                                f"(default {STEP_SIDE}; 0: none)")
+    p_mbuild.add_argument("--pixel-stride", type=int, default=PIXEL_STRIDE, metavar="K",
+                          help=f"keep the egocentric pixel output space at every K-th pixel (default {PIXEL_STRIDE}; "
+                               f"0: none)")
     add_profile_args(p_mbuild)
     p_mbuild.add_argument("--out", required=True, metavar="DIR", help="output directory")
     p_mbuild.add_argument("--force", action="store_true", help="overwrite the results of an earlier run in --out")
@@ -54,6 +57,7 @@ def run(args: argparse.Namespace) -> int:
         rows = memory_build(load_profile(args), args.tours, args.out, pose=parse_pose_source(args.pose),
                             features=args.features,
                             short=args.short, scenes_dir=args.scenes, limit=args.limit, step_side=args.step_side,
+                            pixel_stride=args.pixel_stride,
                             force=args.force,
                             progress=not args.quiet)
         for r in rows:

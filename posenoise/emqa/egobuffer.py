@@ -20,7 +20,7 @@ to 250 x 250; 8 x 32 = 256 is cropped to 250). :func:`posenoise.emqa.qa.answer_p
 applies the sigmoid.
 
 Our choices where the paper is silent: the conv net's widths (``hidden``), stride 2 in each of its
-4 layers, GroupNorm with at least 4 channels a group, the tour vector's size (``tour_dim``), the
+4 layers, GroupNorm with up to 8 groups of at least 4 channels, the tour vector's size (``tour_dim``), the
 decoder's widths (halving from ``2 * out_dim`` to ``out_dim / 16``, at least 8), the key projection
 of the attention.
 
@@ -49,9 +49,10 @@ STITCH_MODES = ("mean", "max")
 
 
 def _norm(c: int) -> nn.GroupNorm:
-    # at least 4 channels a group: the conv net's last layer may be 1 x 1, where a group of one channel
-    # would normalise every value to zero
-    return nn.GroupNorm(max(1, min(8, c // 4)), c)
+    # up to 8 groups of at least 4 channels each (the groups must divide c): the conv net's last layer
+    # may be 1 x 1, where a group of one channel would normalise every value to zero
+    groups = next(g for g in (8, 4, 2, 1) if c % g == 0 and (c // g >= 4 or g == 1))
+    return nn.GroupNorm(groups, c)
 
 
 def _down(cin: int, cout: int) -> nn.Sequential:

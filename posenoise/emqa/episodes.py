@@ -13,9 +13,12 @@ For a tour, a pose source (:mod:`posenoise.robustness.pose_sources`) and a featu
 5. with ``step_side > 0``, the per-step egocentric volumes: each frame's features average-pooled
    to ``step_side x step_side`` (the buffer the EgoBuffer baselines read, :mod:`posenoise.emqa.egobuffer`);
    0 keeps none;
-6. the GT top-down semantic and instance maps on the same grid, in the world frame: a noisy pose
+6. with ``pixel_stride > 0``, the egocentric pixel output space: for every ``pixel_stride``-th pixel
+   of every frame, the cell it lands in at the estimated pose (:func:`posenoise.emqa.memory.pixel_cells`)
+   and the true instance it shows; 0 keeps none;
+7. the GT top-down semantic and instance maps on the same grid, in the world frame: a noisy pose
    misplaces the memory against them, which is the effect under study;
-7. the questions about the categories seen along the tour and their answer maps
+8. the questions about the categories seen along the tour and their answer maps
    (:mod:`posenoise.emqa.questions`), from the true frames' instance images.
 
 ``memory build`` writes one ``<tour_id>.npz`` per tour plus ``results.json``; :func:`load_episode`
@@ -40,12 +43,12 @@ from posenoise.datasets.scenes import Scene
 from posenoise.datasets.topdown import MapFrame, map_frame_for_scene, topdown_maps
 from posenoise.datasets.tours import Tour, render_tour
 from posenoise.emqa.features import EgoEncoder, learned_features, oracle_features
-from posenoise.emqa.memory import Projection, crop_frame, project_frames, restrict, select_features
+from posenoise.emqa.memory import Projection, crop_frame, pixel_cells, project_frames, restrict, select_features
 from posenoise.emqa.questions import Question, Visibility, answer_map, crop_map, tour_questions, visibility
 from posenoise.errors import PosenoiseError
 
 __all__ = ["EpisodeError", "EPISODE_VERSION", "Episode", "TourView", "observe_tour", "place_episode", "build_episode",
-           "save_episode", "load_episode"]
+           "save_episode", "load_episode", "pixel_space"]
 
 EPISODE_VERSION = 1
 
@@ -72,6 +75,8 @@ class Episode:
         steps: ``(T, C, s, s)`` float16 per-step volumes (step 5), or None when built without them.
         crop_cells: the side of a short tour's crop; None for a whole house (and for files written
             before it was stored).
+        pixel_cells: ``(T, h, w)`` int32 cell of each sampled pixel at the estimated pose (-1: none),
+            ``pixel_instances`` the same pixels' true instance ids (0: none); None without them.
     """
 
     tour_id: str
@@ -89,6 +94,8 @@ class Episode:
     pose_rmse_m: float
     steps: torch.Tensor | None = None
     crop_cells: int | None = None
+    pixel_cells: np.ndarray | None = None
+    pixel_instances: np.ndarray | None = None
 
     @property
     def cell_size_m(self) -> float:
@@ -97,8 +104,8 @@ class Episode:
 
 @dataclass(frozen=True, eq=False)
 class TourView:
-    """The pose-independent part of an episode (steps 1, 2 and 6's visibility): what the camera saw
-    at the true poses. :func:`place_episode` turns it into an :class:`Episode` for one estimate, so a
+    """The pose-independent part of an episode (steps 1, 2, 5, 6's instances and 8's visibility): what
+    the camera saw at the true poses. :func:`place_episode` turns it into an :class:`Episode` for one estimate, so a
     trainer can draw a fresh pose noise every epoch without rendering or encoding the frames again.
 
     Attributes:
@@ -110,6 +117,8 @@ class TourView:
         visibility: the instances seen along the tour (:func:`posenoise.emqa.questions.visibility`).
         house: the whole house's grid; ``topdown_semantic`` / ``topdown_instance`` its GT maps.
         steps: ``(T, C, s, s)`` float16 per-step volumes, or None (``step_side`` 0).
+        pixel_stride: the sampling of the pixel output space (0: none); ``pixel_instances`` ``(T, h, w)``
+            int32 the sampled pixels' true instance ids.
     """
 
     tour: Tour
@@ -124,6 +133,8 @@ class TourView:
     topdown_semantic: np.ndarray
     topdown_instance: np.ndarray
     steps: torch.Tensor | None = None
+    pixel_stride: int = 0
+    pixel_instances: np.ndarray | None = None
 
     @property
     def cell_size_m(self) -> float:
@@ -133,11 +144,13 @@ class TourView:
 def observe_tour(tour: Tour, scene: Scene, *, truth: np.ndarray, camera: Camera, cell_size_m: float,
                  encoder: EgoEncoder | None = None, min_instance_pixels: int = 100,
                  cache_dir: str | os.PathLike | None = None, scene_cache: dict | None = None,
-                 step_side: int = 0) -> TourView:
+                 step_side: int = 0, pixel_stride: int = 0) -> TourView:
     """Render ``tour`` at the poses ``truth`` and compute its features and visibility (:class:`TourView`;
     the arguments as :func:`build_episode`'s)."""
     if isinstance(step_side, bool) or int(step_side) != step_side or step_side < 0:
         raise EpisodeError(f"the per-step volumes' side must be a whole number >= 0 (0: none). Got {step_side!r}")
+    if isinstance(pixel_stride, bool) or int(pixel_stride) != pixel_stride or pixel_stride < 0:
+        raise EpisodeError(f"the pixel stride must be a whole number >= 0 (0: no pixel space). Got {pixel_stride!r}")
     truth = np.asarray(truth, np.float64)
     if truth.shape != (tour.num_frames, 3):
         raise EpisodeError(f"tour {tour.tour_id}: truth must be ({tour.num_frames}, 3) poses. Got {truth.shape}")
@@ -159,12 +172,17 @@ def observe_tour(tour: Tour, scene: Scene, *, truth: np.ndarray, camera: Camera,
     steps = None
     if step_side:
         steps = F.adaptive_avg_pool2d(feats.float(), int(step_side)).to(torch.float16)
+    pix = None
+    if pixel_stride:
+        o = int(pixel_stride) // 2  # the pixels pixel_cells samples
+        pix = np.ascontiguousarray(np.asarray(obs.instance)[:, o::int(pixel_stride), o::int(pixel_stride)], np.int32)
     return TourView(true_tour, truth, np.asarray(obs.depth, np.float32), feats.to(torch.float16), feature_source,
-                    np.asarray(ego_labels, np.uint8), vis, camera, house, td.semantic, td.instance, steps)
+                    np.asarray(ego_labels, np.uint8), vis, camera, house, td.semantic, td.instance, steps,
+                    int(pixel_stride), pix)
 
 
 def place_episode(view: TourView, *, estimate: np.ndarray, pose_source: str, crop_cells: int | None) -> Episode:
-    """The :class:`Episode` of ``view`` with its frames placed at ``estimate`` (steps 3-6)."""
+    """The :class:`Episode` of ``view`` with its frames placed at ``estimate`` (steps 3, 4, 6's cells, 7, 8)."""
     tour, truth = view.tour, view.truth
     estimate = np.asarray(estimate, np.float64)
     if estimate.shape != truth.shape:
@@ -191,13 +209,37 @@ def place_episode(view: TourView, *, estimate: np.ndarray, pose_source: str, cro
     return Episode(tour.tour_id, tour.scene_id, pose_source, view.feature_source, frame, proj, sel.float(), gt_sem,
                    gt_ins, tuple(qs), np.stack(answers) if answers else np.zeros((0, *frame.shape), bool),
                    labels.astype(np.uint8), float(np.sqrt(np.mean(np.sum(err * err, axis=1)))), view.steps,
-                   None if crop_cells is None else int(crop_cells))
+                   None if crop_cells is None else int(crop_cells), *_pixel_space(view, estimate, frame))
+
+
+def _pixel_space(view: TourView, estimate: np.ndarray, frame: MapFrame) -> tuple[np.ndarray | None, np.ndarray | None]:
+    if not view.pixel_stride:
+        return None, None
+    cells = pixel_cells(view.depth, estimate, view.camera, frame, stride=view.pixel_stride)
+    return cells.numpy().astype(np.int32), view.pixel_instances
+
+
+def pixel_space(ep: Episode, q: int, pred: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Question ``q``'s answer in the egocentric pixel output space: ``(predicted (T, h, w) float32,
+    GT (T, h, w) bool)`` over the episode's sampled pixels. Each pixel takes the top-down prediction
+    ``pred`` of the cell it lands in (0 where it lands in none); the GT is the pixels that show one of
+    the answer's instances (those of its top-down cells)."""
+    if ep.pixel_cells is None or ep.pixel_instances is None:
+        raise EpisodeError(f"episode {ep.tour_id} keeps no pixel output space (rebuild it with 'posenoise memory "
+                           "build', `pixel_stride` > 0)", param="episodes_dir")
+    p = np.asarray(pred, dtype=np.float32)
+    if p.shape != ep.map_frame.shape:
+        raise EpisodeError(f"a prediction {p.shape} for episode {ep.tour_id}'s {ep.map_frame.shape} cells")
+    cells = ep.pixel_cells
+    out = np.where(cells >= 0, p.reshape(-1)[np.maximum(cells, 0)], np.float32(0.0))
+    ids = np.unique(ep.gt_instance[ep.answers[q]])
+    return out, np.isin(ep.pixel_instances, ids[ids > 0])
 
 
 def build_episode(tour: Tour, scene: Scene, *, truth: np.ndarray, estimate: np.ndarray, pose_source: str,
                   camera: Camera, cell_size_m: float, crop_cells: int | None, encoder: EgoEncoder | None = None,
                   min_instance_pixels: int = 100, cache_dir: str | os.PathLike | None = None,
-                  scene_cache: dict | None = None, step_side: int = 0) -> Episode:
+                  scene_cache: dict | None = None, step_side: int = 0, pixel_stride: int = 0) -> Episode:
     """Build the :class:`Episode` of ``tour`` (module docstring): :func:`observe_tour`, then
     :func:`place_episode`.
 
@@ -214,6 +256,7 @@ def build_episode(tour: Tour, scene: Scene, *, truth: np.ndarray, estimate: np.n
         scene_cache: a dict reused across tours: the GT maps (per scene and cell size) and the
             renderers (per scene and image size) are built once, not per tour.
         step_side: keep the per-step volumes pooled to this side (0: none; module docstring, step 5).
+        pixel_stride: keep the pixel output space at every ``pixel_stride``-th pixel (0: none; step 6).
     """
     truth, estimate = np.asarray(truth, np.float64), np.asarray(estimate, np.float64)
     if truth.shape != (tour.num_frames, 3) or estimate.shape != truth.shape:
@@ -221,7 +264,7 @@ def build_episode(tour: Tour, scene: Scene, *, truth: np.ndarray, estimate: np.n
                            f"{truth.shape} and {estimate.shape}")
     view = observe_tour(tour, scene, truth=truth, camera=camera, cell_size_m=cell_size_m, encoder=encoder,
                         min_instance_pixels=min_instance_pixels, cache_dir=cache_dir, scene_cache=scene_cache,
-                        step_side=step_side)
+                        step_side=step_side, pixel_stride=pixel_stride)
     return place_episode(view, estimate=estimate, pose_source=pose_source, crop_cells=crop_cells)
 
 
@@ -231,6 +274,8 @@ def save_episode(ep: Episode, directory: str | os.PathLike) -> Path:
     buf = io.BytesIO()
     extra = {} if ep.steps is None else {"steps": ep.steps.numpy().astype(np.float16)}
     extra["crop_cells"] = np.int64(ep.crop_cells or 0)  # 0: the whole house
+    if ep.pixel_cells is not None:
+        extra.update(pixel_cells=ep.pixel_cells, pixel_instances=ep.pixel_instances)
     np.savez_compressed(
         buf, version=np.int64(EPISODE_VERSION), tour_id=ep.tour_id, scene_id=ep.scene_id, pose_source=ep.pose_source,
         feature_source=ep.feature_source, map_frame=np.array([mf.x_min, mf.z_min, mf.cell_size_m, mf.rows, mf.cols]),
@@ -263,9 +308,10 @@ def load_episode(path: str | os.PathLike) -> Episode:
             qs = tuple(Question(str(k), str(c)) for k, c in zip(z["question_kinds"], z["question_categories"]))
             steps = torch.from_numpy(z["steps"]) if "steps" in z.files else None  # optional: older files lack it
             crop = int(z["crop_cells"]) if "crop_cells" in z.files else 0
+            pix = (z["pixel_cells"], z["pixel_instances"]) if "pixel_cells" in z.files else (None, None)
             return Episode(str(z["tour_id"]), str(z["scene_id"]), str(z["pose_source"]), str(z["feature_source"]), mf,
                            proj, torch.from_numpy(z["selected"].astype(np.float32)), z["gt_semantic"], z["gt_instance"],
-                           qs, answers, z["labels"], float(z["pose_rmse_m"]), steps, crop or None)
+                           qs, answers, z["labels"], float(z["pose_rmse_m"]), steps, crop or None, *pix)
     except EpisodeError:
         raise
     except FileNotFoundError:

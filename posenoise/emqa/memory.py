@@ -47,7 +47,7 @@ from posenoise.datasets.topdown import MapFrame
 from posenoise.errors import PosenoiseError
 
 __all__ = ["SceneMemoryError", "UPDATES", "Projection", "SceneMemory", "project_frames", "project_frames_se3",
-           "crop_frame", "restrict",
+           "pixel_cells", "crop_frame", "restrict",
            "temporal_segments", "select_features", "build_memory",
            "bare_scatter"]
 
@@ -142,10 +142,16 @@ def project_frames(depths: "np.ndarray | Tensor", poses: "np.ndarray | Tensor", 
     p = _as_tensor(poses, torch.float64)
     _check_frames(d, p, camera)
     _, h, w = d.shape
-    v, u = torch.meshgrid(torch.arange(h, dtype=torch.float64), torch.arange(w, dtype=torch.float64), indexing="ij")
+    return _highest_points(d, _se2_world(p, camera, torch.arange(h), torch.arange(w), camera_height_m,
+                                         camera_height_m + max_above_camera_m), map_frame)
+
+
+def _se2_world(p: Tensor, camera: Camera, rows: Tensor, cols: Tensor, camera_height_m: float, top: float):
+    """``world(s, dd)`` for the pixels ``rows x cols`` of frames placed at the SE(2) poses ``p``: the
+    world ``x, y, z`` of the ``(B, len(rows) len(cols))`` depths ``dd`` of frames ``s..s+B``, and ``top``."""
+    v, u = torch.meshgrid(rows.to(torch.float64), cols.to(torch.float64), indexing="ij")
     rx = ((u + 0.5 - camera.width / 2.0) / camera.fx).reshape(-1)
     ry = ((v + 0.5 - camera.height / 2.0) / camera.fy).reshape(-1)
-    top = camera_height_m + max_above_camera_m
 
     def world(s: int, dd: Tensor):
         pp = p[s:s + dd.shape[0]]
@@ -156,7 +162,31 @@ def project_frames(depths: "np.ndarray | Tensor", poses: "np.ndarray | Tensor", 
         wy = camera_height_m - dd * ry
         return wx, wy, wz, top
 
-    return _highest_points(d, world, map_frame)
+    return world
+
+
+def pixel_cells(depths: "np.ndarray | Tensor", poses: "np.ndarray | Tensor", camera: Camera, map_frame: MapFrame, *,
+                stride: int = 1, camera_height_m: float = CAMERA_HEIGHT_M,
+                max_above_camera_m: float = MAX_ABOVE_CAMERA_M) -> Tensor:
+    """``(T, ceil(H / stride), ceil(W / stride))`` int64: the flat cell (``row * cols + col`` of
+    ``map_frame``) every ``stride``-th pixel lands in (rows and columns ``stride // 2``,
+    ``stride // 2 + stride``, ...), through its depth and the frame's pose; -1 where the depth is
+    invalid, the point lies above the height filter's top or outside the map. The egocentric pixel
+    output space reads a top-down answer through it (arguments as :func:`project_frames`)."""
+    if isinstance(stride, bool) or not isinstance(stride, (int, np.integer)) or stride < 1:
+        raise SceneMemoryError(f"the pixel stride must be a positive whole number. Got {stride!r}")
+    d = _as_tensor(depths, torch.float64)
+    p = _as_tensor(poses, torch.float64)
+    _check_frames(d, p, camera)
+    t, h, w = d.shape
+    rows, cols = torch.arange(stride // 2, h, stride), torch.arange(stride // 2, w, stride)
+    dd = d[:, rows][:, :, cols].reshape(t, -1)
+    wx, wy, wz, top = _se2_world(p, camera, rows, cols, camera_height_m, camera_height_m + max_above_camera_m)(0, dd)
+    col = ((wx - map_frame.x_min) / map_frame.cell_size_m).floor_()
+    row = ((wz - map_frame.z_min) / map_frame.cell_size_m).floor_()
+    keep = (dd > 0) & (wy <= top) & (col >= 0) & (col < map_frame.cols) & (row >= 0) & (row < map_frame.rows)
+    cell = torch.where(keep, row.nan_to_num(0).long() * map_frame.cols + col.nan_to_num(0).long(), -1)
+    return cell.reshape(t, len(rows), len(cols))
 
 
 def project_frames_se3(depths: "np.ndarray | Tensor", poses: "np.ndarray | Tensor",

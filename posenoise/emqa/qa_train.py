@@ -33,9 +33,11 @@ import torch.nn.functional as F
 
 from posenoise.config import Config, QAConfig, config_to_dict, seed_stream
 from posenoise.emqa.egobuffer import EgoBuffer, predict_whole_tour
-from posenoise.emqa.episodes import Episode
+from posenoise.emqa.episodes import Episode, pixel_space
+from posenoise.emqa.memory import build_memory
 from posenoise.emqa.qa import (LangOnly, LingUNet, QAError, answer_probabilities, focal_loss, smnet_decoder_answer,
                                tokens_tensor)
+from posenoise.emqa.semmap import SemanticMapper, egosemseg_map
 from posenoise.emqa.semmap_train import EpochEpisodes, load_episodes, load_mapper, split_episodes
 from posenoise.errors import PosenoiseError
 from posenoise.figures import png_bytes
@@ -48,12 +50,14 @@ __all__ = ["QA_MODELS", "QA_FORMAT", "EGOBUFFER_KINDS", "METHOD_NAMES", "episode
            "save_qa_model", "train_qa", "qa_train", "qa_eval", "load_qa_model", "predict_answer"]
 
 EGOBUFFER_KINDS = {"egobuffer-avg": "avg", "egobuffer-gru": "gru", "egobuffer-attn": "attn"}
-QA_MODELS = ("lingunet", "langonly", "smnetdecoder", *EGOBUFFER_KINDS)
+UNTRAINED = ("smnetdecoder", "egosemseg")
+QA_MODELS = ("lingunet", "langonly", *UNTRAINED, *EGOBUFFER_KINDS)
 METHOD_NAMES = {"lingunet": "LingUNet", "langonly": "LangOnly", "smnetdecoder": "SMNetDecoder",
-                "egobuffer-avg": "EgoBuffer-Avg", "egobuffer-gru": "EgoBuffer-GRU", "egobuffer-attn": "EgoBuffer-Attn"}
+                "egosemseg": "EgoSemSeg", "egobuffer-avg": "EgoBuffer-Avg", "egobuffer-gru": "EgoBuffer-GRU",
+                "egobuffer-attn": "EgoBuffer-Attn"}
 # EMQA Table 1, short tours, top-down output space: IoU %
-PAPER_IOU = {"LingUNet": 36.09, "SMNetDecoder": 30.76, "LangOnly": 15.09, "EgoBuffer-Avg": 2.46, "EgoBuffer-GRU": 1.39,
-             "EgoBuffer-Attn": 2.18}
+PAPER_IOU = {"LingUNet": 36.09, "SMNetDecoder": 30.76, "EgoSemSeg": 27.51, "LangOnly": 15.09, "EgoBuffer-Avg": 2.46,
+             "EgoBuffer-GRU": 1.39, "EgoBuffer-Attn": 2.18}
 QA_FORMAT = "posenoise.qa.model"
 QA_VERSION = 1
 
@@ -94,8 +98,8 @@ def _new_model(kind: str, in_dim: int, *, temporal: bool, segments: int, questio
                          chunk_steps=b["chunk_steps"])
     cls = {"lingunet": LingUNet, "langonly": LangOnly}.get(kind)
     if cls is None:
-        raise PosenoiseError(f"{kind!r}: smnetdecoder needs no training; the trained methods are "
-                             f"{', '.join(k for k in QA_MODELS if k != 'smnetdecoder')}", param="kind")
+        raise PosenoiseError(f"{kind!r}: smnetdecoder and egosemseg need no training; the trained methods are "
+                             f"{', '.join(k for k in QA_MODELS if k not in UNTRAINED)}", param="kind")
     extra = {"prior": prior} if kind == "langonly" else {}
     return cls(in_dim, temporal=temporal, temporal_segments=segments, question_dim=question_dim, hidden=hidden,
                out_dim=out_dim, **extra)
@@ -241,6 +245,9 @@ def qa_train(cfg: Config, episodes_dir, mapper_path, out, *, kind: str = "lingun
     directory of the same kind and sizes) start from its weights (fine-tuning). An interrupted training
     in ``out`` resumes from its checkpoint; ``force`` starts it over. An EgoBuffer model reads no
     mapper (``mapper_path`` may be None)."""
+    if kind in UNTRAINED:
+        raise PosenoiseError(f"{kind!r}: smnetdecoder and egosemseg need no training; the trained methods are "
+                             f"{', '.join(k for k in QA_MODELS if k not in UNTRAINED)}", param="kind")
     buffered = kind in EGOBUFFER_KINDS
     if temporal and buffered:
         raise PosenoiseError(f"{kind} reads no temporal bits; drop `temporal`", param="temporal")
@@ -263,6 +270,8 @@ def qa_train(cfg: Config, episodes_dir, mapper_path, out, *, kind: str = "lingun
                   mapper=None if buffered else str(Path(mapper_path).resolve()),
                   train_questions=len(_samples(train)), val_questions=len(_samples(val)),
                   init=None if init is None else str(Path(init).resolve()))
+    if buffer is not None:  # episodes rebuilt at another volume side must not resume this training
+        params["buffer"] = buffer
     run = open_run(out, experiment="qa_train", config=cfg, force=force, **params)
     if force:
         (run.path / CHECKPOINT).unlink(missing_ok=True)
@@ -277,49 +286,81 @@ def qa_train(cfg: Config, episodes_dir, mapper_path, out, *, kind: str = "lingun
     return {**best, **result.summary()}
 
 
-def _trained_for(kind: str, trained, episodes: Sequence[Episode], mapper) -> tuple[Any, dict[str, Any]]:
+def _trained_for(kind: str, trained: str | os.PathLike | None, episodes: Sequence[Episode],
+                 mapper: SemanticMapper | None) -> tuple[Any, dict[str, Any]]:
     """The trained model of ``kind`` in ``trained`` and its record, refused (naming what differs)
-    unless it fits the mapper's memories or, for an EgoBuffer model, the episodes' volumes and crops."""
+    unless it fits the mapper's memories or, for an EgoBuffer model, every episode's volumes, cells and
+    crop (all checked before anything is written)."""
     if trained is None:
         raise PosenoiseError(f"{kind} needs `trained` (a 'qa train' directory of a {kind} model)", param="kind")
     model, rec = load_qa_model(trained, kind=kind)
     if mapper is not None:
-        dim, cell, what = mapper.memory_dim, mapper.cell_size_m, "memories"
+        given = [(mapper.memory_dim, mapper.cell_size_m, "the mapper's memories")]
     else:
+        given = []
         for ep in episodes:
-            step_input(ep)  # every episode keeps its volumes
+            steps = step_input(ep)  # every episode keeps its volumes
+            side = rec["buffer"]["step_side"]
+            if tuple(steps.shape[3:]) != (side, side):
+                raise PosenoiseError(f"{trained}: trained on {side} x {side} per-step volumes; episode {ep.tour_id} "
+                                     f"keeps {steps.shape[3]} x {steps.shape[4]}", param="trained")
             if ep.crop_cells is not None:
                 try:
                     model.check_output(ep.map_frame.shape)
                 except QAError as exc:
                     raise PosenoiseError(f"{trained}: episode {ep.tour_id}: {exc}", param="trained") from None
-        dim, cell, what = episodes[0].steps.shape[1], episodes[0].cell_size_m, "volumes"
-    if abs(rec["cell_size_m"] - cell) > 1e-9 or rec["memory_dim"] != dim:
-        raise PosenoiseError(f"{trained}: trained on {rec['memory_dim']}-d {what} at {rec['cell_size_m']} m cells; "
-                             f"these are {dim}-d at {cell} m", param="trained")
+            given.append((steps.shape[2], ep.cell_size_m, f"episode {ep.tour_id}'s volumes"))
+    for dim, cell, what in given:
+        if abs(rec["cell_size_m"] - cell) > 1e-9 or rec["memory_dim"] != dim:
+            raise PosenoiseError(f"{trained}: trained on {rec['memory_dim']}-d inputs at {rec['cell_size_m']} m cells; "
+                                 f"{what} are {dim}-d at {cell} m", param="trained")
     return model, rec
 
 
-def _need_mapper(kind: str, mapper_path) -> str | os.PathLike:
+def _eval_memory(kind: str, mapper: SemanticMapper | None, ep: Episode, *, temporal: bool,
+                 segments: int) -> dict[str, torch.Tensor]:
+    """What ``kind`` answers from: the per-step volumes (EgoBuffer), the EgoSemSeg map of the episode's
+    egocentric labels with the observation times' temporal bits (EgoSemSeg), or the mapper's memory."""
+    if kind in EGOBUFFER_KINDS:
+        return {"input": step_input(ep)}
+    if kind == "egosemseg":
+        seen = build_memory(ep.selected, ep.projection, update="mean", segments=segments).temporal
+        return {"semantic": egosemseg_map(ep.labels, ep.projection), "temporal": seen}
+    return episode_memory(mapper, ep, temporal=temporal, segments=segments)
+
+
+def _scores(preds: list[np.ndarray], gts: list[np.ndarray], *, prefix: str = "", skip: bool = False) -> dict[str, Any]:
+    """IoU / recall / precision (mean over questions and pooled) and average precision, keyed with
+    ``prefix`` (all None with ``skip``: episodes without the pixel output space)."""
+    keys = ("iou", "recall", "precision", "pooled_iou", "pooled_recall", "pooled_precision", "ap", "pooled_ap")
+    if skip:
+        return {prefix + k: None for k in keys}
+    s = answer_scores(preds, gts, with_ap=True)
+    values = (s.mean_iou, s.mean_recall, s.mean_precision, s.pooled_iou, s.pooled_recall, s.pooled_precision, s.mean_ap,
+              s.pooled_ap)
+    return {prefix + k: v for k, v in zip(keys, values)}
+
+
+def _need_mapper(kind: str, mapper_path: str | os.PathLike | None) -> str | os.PathLike:
     if mapper_path is None:
         raise PosenoiseError(f"{kind} reads a trained mapper's memory: give `mapper_path` (a 'semmap train' directory)",
                              param="mapper_path")
     return mapper_path
 
 
-def _buffer_shape(episodes: Sequence[Episode], episodes_dir) -> dict[str, int]:
-    """An EgoBuffer model's sizes from its training episodes: short-tour crops of one size, each with
-    its per-step volumes (the chunk length is their longest tour)."""
+def _buffer_shape(episodes: Sequence[Episode], episodes_dir: str | os.PathLike) -> dict[str, int]:
+    """An EgoBuffer model's sizes from its training episodes: short-tour crops of one size and cell,
+    each with its per-step volumes (the chunk length is their longest tour)."""
     for ep in episodes:
         step_input(ep)  # names the first episode without volumes
         if ep.crop_cells is None or ep.map_frame.shape != (ep.crop_cells, ep.crop_cells):
             raise PosenoiseError(f"{episodes_dir}: episode {ep.tour_id} is a whole house; the EgoBuffer models train "
                                  "on short-tour crops ('posenoise memory build' with `short`)", param="episodes_dir")
-    sizes = {(ep.crop_cells, ep.steps.shape[1], ep.steps.shape[2]) for ep in episodes}
+    sizes = {(ep.crop_cells, ep.steps.shape[1], ep.steps.shape[2], round(ep.cell_size_m, 9)) for ep in episodes}
     if len(sizes) != 1:
-        raise PosenoiseError(f"{episodes_dir}: the episodes differ in crop, feature or volume size ({sorted(sizes)})",
-                             param="episodes_dir")
-    (crop, _, side), = sizes
+        raise PosenoiseError(f"{episodes_dir}: the episodes differ in crop, feature size, volume side or cell size "
+                             f"({sorted(sizes)})", param="episodes_dir")
+    (crop, _, side, _), = sizes
     return {"out_size": crop, "step_side": side, "chunk_steps": max(ep.steps.shape[0] for ep in episodes)}
 
 
@@ -356,28 +397,28 @@ def qa_eval(cfg: Config, episodes_dir, mapper_path, out, *, kind: str, trained=N
     if categories:
         wanted = {Question("see", c).category for c in categories}  # an unknown category fails here, naming the 12
     buffered = kind in EGOBUFFER_KINDS
-    mapper = None if buffered else load_mapper(_need_mapper(kind, mapper_path))
+    mapper = None if buffered or kind == "egosemseg" else load_mapper(_need_mapper(kind, mapper_path))
     episodes = load_episodes(episodes_dir)
     segs = cfg.memory.temporal_segments
-    if kind == "smnetdecoder":
+    if kind in UNTRAINED:
         model, temporal = None, True
         if trained is not None:
-            raise PosenoiseError("smnetdecoder has no trained weights; drop `trained`", param="kind")
+            raise PosenoiseError(f"{kind} has no trained weights; drop `trained`", param="kind")
     else:
         model, rec = _trained_for(kind, trained, episodes, mapper)
         temporal, segs = rec["temporal"], rec["segments"]
     run = open_run(out, experiment="qa_eval", config=cfg, force=force, kind=kind, temporal=temporal,
                    episodes=str(Path(episodes_dir).resolve()),
-                   mapper=None if buffered else str(Path(mapper_path).resolve()),
+                   mapper=None if mapper is None else str(Path(mapper_path).resolve()),
                    trained=None if trained is None else str(Path(trained).resolve()))
-    preds, gts, shown = [], [], []
+    preds, gts, shown, pixels = [], [], [], []
+    in_pixels = all(ep.pixel_cells is not None for ep in episodes)  # the egocentric pixel output space
     with torch.no_grad():
         for ep in episodes:
             asked = [q for q, question in enumerate(ep.questions) if wanted is None or question.category in wanted]
             if not asked:
                 continue  # no memory to build for an episode without a question to answer
-            mem = ({"input": step_input(ep)} if buffered
-                   else episode_memory(mapper, ep, temporal=temporal, segments=segs))
+            mem = _eval_memory(kind, mapper, ep, temporal=temporal, segments=segs)
             for q in asked:
                 if model is None:
                     p = smnet_decoder_answer(mem["semantic"], mem["temporal"], ep.questions[q]).float().numpy()
@@ -385,16 +426,16 @@ def qa_eval(cfg: Config, episodes_dir, mapper_path, out, *, kind: str, trained=N
                     p = predict_answer(model, mem, ep, q).numpy()
                 preds.append(p)
                 gts.append(ep.answers[q])
+                if in_pixels:
+                    pixels.append(pixel_space(ep, q, p))
                 if len(shown) < 4:
                     shown.append((ep, q, p))
     if not preds:
         raise PosenoiseError(f"{episodes_dir}: no questions to answer"
                              + (f" about {', '.join(sorted(wanted))}" if wanted else ""), param="episodes_dir")
-    s = answer_scores(preds, gts, with_ap=True)
-    row = {"method": METHOD_NAMES[kind] + (" (temporal)" if temporal and kind != "smnetdecoder" else ""),
-           "iou": s.mean_iou, "recall": s.mean_recall, "precision": s.mean_precision, "pooled_iou": s.pooled_iou,
-           "pooled_recall": s.pooled_recall, "pooled_precision": s.pooled_precision, "ap": s.mean_ap,
-           "pooled_ap": s.pooled_ap, "questions": len(preds),
+    row = {"method": METHOD_NAMES[kind] + (" (temporal)" if temporal and kind not in UNTRAINED else ""),
+           **_scores(preds, gts), "questions": len(preds),
+           **_scores([p for p, _ in pixels], [g for _, g in pixels], prefix="pixel_", skip=not in_pixels),
            "pose_source": episodes[0].pose_source, "features": episodes[0].feature_source,
            "categories": sorted(wanted) if wanted else "all"}
     run.write_bytes("answers.png", _plot(shown))

@@ -23,13 +23,17 @@ from posenoise.progress import progress_bar
 from posenoise.robustness.pose_sources import PoseSource, tour_poses
 from posenoise.runs import open_run
 
-__all__ = ["parse_feature_source", "memory_build", "STEP_SIDE"]
+__all__ = ["parse_feature_source", "memory_build", "STEP_SIDE", "PIXEL_STRIDE"]
 
 GT = PoseSource("gt")
 # the per-step egocentric volumes each episode keeps for the EgoBuffer baselines: the frame's features
 # average-pooled to 16 x 16 (our choice; EMQA does not say how large its buffered volumes were). A
 # short tour at the quick profile's 16-d features keeps 20 x 16 x 16 x 16 float16 values (164 kB).
 STEP_SIDE = 16
+# the egocentric pixel output space samples every 4th pixel of every frame (576 of a 96 x 96 frame):
+# our choice, to keep whole tours' episodes small (EMQA scores its frames' pixels, at what sampling
+# it does not say)
+PIXEL_STRIDE = 4
 
 
 def parse_feature_source(text: str):
@@ -48,11 +52,12 @@ def parse_feature_source(text: str):
 
 def memory_build(cfg: Config, tours_dir: str | os.PathLike, out: str | os.PathLike, *, pose: PoseSource = GT,
                  features: str = "oracle", short: bool = False, scenes_dir: str | os.PathLike | None = None,
-                 limit: int | None = None, step_side: int = STEP_SIDE, force: bool = False,
-                 progress: bool = True) -> list[dict[str, Any]]:
+                 limit: int | None = None, step_side: int = STEP_SIDE, pixel_stride: int = PIXEL_STRIDE,
+                 force: bool = False, progress: bool = True) -> list[dict[str, Any]]:
     """One episode per tour of ``tours_dir`` (its full tours, or with ``short`` its ``short/`` windows,
     cropped to ``memory.crop_cells``) into ``out``; returns the ``results.json`` rows. Each episode keeps
-    its per-step volumes pooled to ``step_side`` (0: none; :data:`STEP_SIDE`).
+    its per-step volumes pooled to ``step_side`` (0: none; :data:`STEP_SIDE`) and the egocentric pixel
+    output space at every ``pixel_stride``-th pixel (0: none; :data:`PIXEL_STRIDE`).
 
     The pose source's noise of tour ``k`` draws from ``seed_stream(seed, "memory_poses:<tour_id>")``.
     """
@@ -60,6 +65,9 @@ def memory_build(cfg: Config, tours_dir: str | os.PathLike, out: str | os.PathLi
     if isinstance(step_side, bool) or not isinstance(step_side, int) or step_side < 0:
         raise PosenoiseError(f"`step_side` must be a whole number of cells >= 0 (0: no per-step volumes). Got "
                              f"{step_side!r}", param="step_side")
+    if isinstance(pixel_stride, bool) or not isinstance(pixel_stride, int) or pixel_stride < 0:
+        raise PosenoiseError(f"`pixel_stride` must be a whole number >= 0 (0: no pixel output space). Got "
+                             f"{pixel_stride!r}", param="pixel_stride")
     encoder = parse_feature_source(features)
     if encoder is not None and encoder.feature_dim != cfg.memory.feature_dim:
         raise FeatureError(f"{features}: an encoder of {encoder.feature_dim}-d features; memory.feature_dim "
@@ -76,7 +84,8 @@ def memory_build(cfg: Config, tours_dir: str | os.PathLike, out: str | os.PathLi
     if limit is not None:
         tours = tours[:limit]
     run = open_run(out, experiment="memory_build", config=cfg, force=force, tours=str(Path(tours_dir).resolve()),
-                   pose=str(src), features=features, short=short, step_side=step_side)
+                   pose=str(src), features=features, short=short, step_side=step_side,
+                   pixel_stride=pixel_stride)
     camera = Camera(cfg.sim.image_width, cfg.sim.image_height, cfg.sim.hfov_deg)
     cache = run.path / "frames"
     scene_cache: dict = {}  # GT maps and renderers, once per scene
@@ -93,7 +102,7 @@ def memory_build(cfg: Config, tours_dir: str | os.PathLike, out: str | os.PathLi
                            camera=camera,
                            cell_size_m=cfg.memory.cell_size_m, crop_cells=cfg.memory.crop_cells if short else None,
                            encoder=encoder, min_instance_pixels=cfg.qa.min_instance_pixels, cache_dir=cache,
-                           scene_cache=scene_cache, step_side=step_side)
+                           scene_cache=scene_cache, step_side=step_side, pixel_stride=pixel_stride)
         save_episode(ep, run.path)
         rows.append({"tour_id": ep.tour_id, "scene_id": ep.scene_id, "frames": ep.projection.num_frames,
                      "map_cells": list(ep.map_frame.shape), "observed_cells": int(np.unique(ep.projection.cell.numpy()).size),

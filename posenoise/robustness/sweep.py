@@ -48,7 +48,8 @@ def memory_stage(runner: StageRunner, name: str, cfg: Config, tours_stage: str, 
     if pose.kind in ("vo", "smoothed") and cfg.vo.tta:  # the VO's predictions (a key without it: plain)
         key["vo_tta"] = True
     return runner.run(name, lambda d: memory_build(cfg, runner.path(tours_stage), d, pose=pose, features=features,
-                                                   short=True, limit=limit, force=True, progress=progress),
+                                                   short=True, limit=limit, step_side=0, pixel_stride=0,
+                                                   force=True, progress=progress),  # nothing reads either
                       key=key, deps=[tours_stage, *features_dep, *deps_extra])
 
 

@@ -10,7 +10,7 @@ PYTEST_ARGS ?=
 
 STAMP := $(VENV)/.installed
 
-.PHONY: install test test-slow demo fig8 fig8-ablation vo-table qa-table qa-chain clean
+.PHONY: install test test-slow demo fig8 fig8-ablation vo-table qa-table clean
 
 install: $(STAMP)
 
@@ -38,7 +38,7 @@ test-slow: $(STAMP)
 # and memory benchmarks.
 PROFILE ?= quick
 # the Sim2Real semantic map needs a learned encoder and mapper: those of `make qa-table`, when it has run
-S2R_SEMANTIC = $(if $(wildcard $(QA_OUT)/ego/model.pt),$(if $(wildcard $(QA_OUT)/semmap_learned/model.pt),--ego $(QA_OUT)/ego --mapper $(QA_OUT)/semmap_learned))
+S2R_SEMANTIC = $(if $(wildcard $(QA_OUT)/ego/model.pt),$(if $(wildcard $(QA_OUT)/s0/learned/semmap/model.pt),--ego $(QA_OUT)/ego --mapper $(QA_OUT)/s0/learned/semmap))
 demo: $(STAMP)
 	$(VENV)/bin/posenoise traj demo --data $(DATA) --out $(OUT)/traj --force
 	$(VENV)/bin/posenoise reproduce --profile $(PROFILE) --out $(OUT)/study
@@ -68,32 +68,16 @@ vo-table: $(STAMP)
 	$(VENV)/bin/posenoise vo study --profile quick --seeds $(VO_SEEDS) --part $(VO_PART) --out $(VO_OUT) \
 		$(if $(VO_RECORD),--record $(VO_RECORD)) --quiet
 
-# The README's EMQA Table 1 (quick profile, short tours, GT poses, about 80 minutes on 2 cores): the
-# learned egocentric encoder; 10 training houses and 4 held-out houses (seeds no other house set
-# uses), 50 short tours each; then the chain below with learned features and with oracle ones (the
-# upper bound): memories, the SMNet mapper, LingUNet (and LangOnly, which never reads the memory)
-# trained on the training houses (split 80/20 by house), everything scored on the held-out houses.
+# EMQA's Table 1 (`posenoise qa table`, docs/memory_qa.md): every QA method of the paper (LangOnly,
+# EgoSemSeg, SMNetDecoder, the three EgoBuffer models, LingUNet, LingUNet +temporal) on held-out
+# houses' short and full tours, in the top-down and the egocentric pixel output spaces, over the
+# table1 section's 3 training seeds, with learned features and the oracle upper bound; resumable (a
+# stopped run continues from its finished stages). PROFILE=smoke runs every stage at smoke size (CI).
 QA_OUT ?= runs/qa
+QA_PROFILE ?= $(if $(filter smoke,$(PROFILE)),smoke,quick)
 PN := $(VENV)/bin/posenoise
 qa-table: $(STAMP)
-	$(PN) ego train --profile quick --out $(QA_OUT)/ego --force --quiet
-	$(PN) scenes make --count 10 --seed 100 --out $(QA_OUT)/scenes_train --force
-	$(PN) tours make --scenes $(QA_OUT)/scenes_train --spec emqa --out $(QA_OUT)/tours_train --force
-	$(PN) scenes make --count 4 --seed 200 --out $(QA_OUT)/scenes_test --force
-	$(PN) tours make --scenes $(QA_OUT)/scenes_test --spec emqa --out $(QA_OUT)/tours_test --force
-	$(MAKE) qa-chain TAG=learned FEATURES=learned:$(QA_OUT)/ego QA_TRAINED="lingunet langonly"
-	$(MAKE) qa-chain TAG=oracle FEATURES=oracle QA_TRAINED=lingunet
-
-qa-chain: $(STAMP)
-	$(PN) memory build --tours $(QA_OUT)/tours_train --short --features $(FEATURES) --profile quick --out $(QA_OUT)/mem_train_$(TAG) --force --quiet > /dev/null
-	$(PN) memory build --tours $(QA_OUT)/tours_test --short --features $(FEATURES) --profile quick --out $(QA_OUT)/mem_test_$(TAG) --force --quiet > /dev/null
-	$(PN) semmap train --episodes $(QA_OUT)/mem_train_$(TAG) --epochs 10 --profile quick --out $(QA_OUT)/semmap_$(TAG) --force --quiet
-	$(PN) semmap eval --model $(QA_OUT)/semmap_$(TAG) --episodes $(QA_OUT)/mem_test_$(TAG) --out $(QA_OUT)/semmap_eval_$(TAG) --force
-	for m in $(QA_TRAINED); do \
-	  $(PN) qa train --model $$m --episodes $(QA_OUT)/mem_train_$(TAG) --mapper $(QA_OUT)/semmap_$(TAG) --epochs 5 --profile quick --out $(QA_OUT)/qa_$${m}_$(TAG) --force --quiet && \
-	  $(PN) qa eval --model $$m --trained $(QA_OUT)/qa_$${m}_$(TAG) --episodes $(QA_OUT)/mem_test_$(TAG) --mapper $(QA_OUT)/semmap_$(TAG) --profile quick --out $(QA_OUT)/eval_$${m}_$(TAG) --force --quiet || exit 1; \
-	done
-	$(PN) qa eval --model smnetdecoder --episodes $(QA_OUT)/mem_test_$(TAG) --mapper $(QA_OUT)/semmap_$(TAG) --profile quick --out $(QA_OUT)/eval_smnetdecoder_$(TAG) --force --quiet
+	$(PN) qa table --profile $(QA_PROFILE) --out $(QA_OUT) --quiet
 
 # EMQA's Fig. 8 at the paper's geometry (2 cm cells, 250-cell crops, learned features, fresh Noise1x
 # draws every epoch, early stopping, retraining from scratch (fine-tuning in the ablation), short and

@@ -32,6 +32,7 @@ __all__ = [
     "QAConfig",
     "StudyConfig",
     "Fig8Config",
+    "Table1Config",
     "FIG8_FACTORS",
     "crop_cells_for",
     "Config",
@@ -380,6 +381,34 @@ def crop_cells_for(crop_m: float, cell_size_m: float, *, key: str) -> int:
 
 
 @dataclass
+class Table1Config:
+    """EMQA's Table 1 (``posenoise qa table``; :mod:`posenoise.robustness.table1`): ``train_houses`` /
+    ``test_houses`` houses with ``short_tours`` short tours each, ``seeds`` training seeds, mappers
+    trained at most ``semmap_epochs`` and QA models ``qa_epochs`` epochs (``patience`` epochs without
+    a better validation score end a training; 0: never early), the oracle-feature upper bound with
+    ``oracle``, the held-out full tours with ``full_tours``."""
+
+    section = "table1"
+    train_houses: int = 10
+    test_houses: int = 4
+    short_tours: int = 50
+    seeds: int = 3
+    semmap_epochs: int = 10
+    qa_epochs: int = 5
+    patience: int = 0
+    oracle: bool = True
+    full_tours: bool = True
+
+    def __post_init__(self) -> None:
+        _positive(self, "train_houses", "test_houses", "short_tours", "seeds", "semmap_epochs", "qa_epochs")
+        if self.train_houses < 2:
+            raise ConfigError(f"table1.train_houses must be >= 2 (the models' train / val split is by house). Got "
+                              f"{self.train_houses}")
+        if self.patience < 0:
+            raise ConfigError(f"table1.patience must be >= 0 (0: never early). Got {self.patience}")
+
+
+@dataclass
 class Config:
     """The resolved configuration of one run."""
 
@@ -393,6 +422,7 @@ class Config:
     qa: QAConfig = field(default_factory=QAConfig)
     study: StudyConfig = field(default_factory=StudyConfig)
     fig8: Fig8Config = field(default_factory=Fig8Config)
+    table1: Table1Config = field(default_factory=Table1Config)
 
     def __post_init__(self) -> None:
         if self.profile not in PROFILES:

@@ -5,14 +5,30 @@ section 6 ("robustness to pose noise"): Table 2 (per-axis RMSE of the pose estim
 tours, metres) and Fig. 8 (the relative change of each downstream metric when the models trained on
 ground-truth poses are evaluated on noisy ones, and after they are re-trained on noisy poses).
 
+Also Table 1 of the supplementary material: EMQA on the 20-step "short" tours, IoU / recall /
+precision in %, mean over questions (the paper gives each +- its spread), in the top-down map and
+the egocentric pixel output spaces.
+
 Also here: the labels the study's tables and figures use for these quantities. The values are
 plain dicts so that they serialise into results files as they are; treat them as read-only.
 """
 
 from __future__ import annotations
 
-__all__ = ["PAPER_TABLE2", "PAPER_TABLE2_BY_KEY", "PAPER_NOISE_NOTE", "PAPER_FIG8", "FIG8_METRICS", "FIG8_TITLES",
+__all__ = ["PAPER_TABLE1", "PAPER_TABLE2", "PAPER_TABLE2_BY_KEY", "PAPER_NOISE_NOTE", "PAPER_FIG8", "FIG8_METRICS", "FIG8_TITLES",
            "TRAIN_CONDITIONS", "SMOOTHER_LABELS"]
+
+# Table 1 (short tours), by method: each output space's (IoU, recall, precision), in %.
+PAPER_TABLE1 = {
+    "LangOnly": {"top-down": (15.09, 22.36, 29.56), "pixels": (15.23, 23.19, 29.61)},
+    "EgoSemSeg": {"top-down": (27.51, 39.24, 55.53), "pixels": (29.05, 39.45, 59.57)},
+    "SMNetDecoder": {"top-down": (30.76, 45.06, 54.51), "pixels": (31.36, 45.86, 55.52)},
+    "EgoBuffer-Avg": {"top-down": (2.46, 4.53, 8.10), "pixels": (2.18, 4.29, 7.98)},
+    "EgoBuffer-GRU": {"top-down": (1.39, 2.02, 9.09), "pixels": (1.34, 2.08, 9.36)},
+    "EgoBuffer-Attn": {"top-down": (2.18, 3.67, 10.08), "pixels": (2.01, 3.66, 10.15)},
+    "LingUNet": {"top-down": (36.09, 48.03, 53.04), "pixels": (36.66, 49.64, 53.12)},
+    "LingUNet (temporal)": {"top-down": (37.72, 49.88, 53.48), "pixels": (38.29, 51.47, 53.48)},
+}
 
 # Table 2, by the row names of the study's table (metres).
 PAPER_TABLE2 = {

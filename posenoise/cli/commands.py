@@ -15,7 +15,7 @@ COMMANDS: dict[str, str] = {
     "ego": "the learned egocentric RGB-D encoder whose features the memory projects",
     "memory": "scene memory: egocentric features projected into a top-down map",
     "semmap": "semantic top-down maps from the memory (SMNet decoder, EgoSemSeg)",
-    "qa": "EMQA question answering on the memory: LingUNet, LangOnly, SMNetDecoder",
+    "qa": "EMQA question answering: LingUNet and the baselines, trained, scored, and Table 1 as a study",
     "reproduce": "the whole pose-noise study in resumable stages: Table 2, Fig. 8, the sweep, report.md",
     "fig8": ("EMQA Fig. 8 at the paper's geometry: retraining on noisy poses to convergence, seeds with CIs, "
              "and the one-factor ablation"),

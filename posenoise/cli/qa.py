@@ -7,6 +7,7 @@ import argparse
 from posenoise.cli.commands import COMMANDS
 from posenoise.cli.common import add_profile_args, load_profile
 from posenoise.emqa import qa_train as qa_jobs
+from posenoise.robustness.table1 import run_table1
 from posenoise.training import Stopping
 
 FLAGS = {"max_epochs": "--epochs", "patience": "--patience"}
@@ -37,10 +38,19 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         p_q.add_argument("--out", required=True, metavar="DIR", help="output directory")
         p_q.add_argument("--force", action="store_true", help="overwrite the results of an earlier run in --out")
         p_q.add_argument("--quiet", action="store_true", help="no progress bars")
+    p_t = qa_sub.add_parser("table", help="EMQA Table 1 as a resumable study: every method, short and full tours, "
+                                          "top-down and pixel output spaces, over the table1 section's seeds")
+    add_profile_args(p_t)
+    p_t.add_argument("--out", required=True, metavar="DIR", help="the study's directory (a stopped run resumes)")
+    p_t.add_argument("--quiet", action="store_true", help="no progress bars")
 
 
 def run(args: argparse.Namespace) -> int:
     cfg = load_profile(args)
+    if args.qa_command == "table":
+        doc = run_table1(cfg, args.out, progress=not args.quiet, log=lambda line: print(line, flush=True))
+        print(f"{len(doc['rows'])} rows; Table 1 in {args.out}/report.md")
+        return 0
     if args.qa_command == "train":
         stopping = Stopping(patience=args.epochs if args.patience is None else args.patience, max_epochs=args.epochs)
         r = qa_jobs.qa_train(cfg, args.episodes, args.mapper, args.out, kind=args.model, temporal=args.temporal,

@@ -56,3 +56,12 @@ fig8:  # reproduce's Fig. 8: the fig8 study's protocol at 5 cm with oracle featu
   patience: 2
   max_epochs: 10
   augment: true
+table1:  # make qa-table / posenoise qa table --profile quick. Sizes chosen for ~2 hours on 2 cores from the
+  # per-epoch times of the single-seed table (docs/memory_qa.md), not yet measured as a whole study
+  train_houses: 8
+  test_houses: 4
+  short_tours: 20
+  seeds: 3
+  semmap_epochs: 8
+  qa_epochs: 4
+  patience: 2

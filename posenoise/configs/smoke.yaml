@@ -52,3 +52,10 @@ fig8:  # posenoise fig8 --profile smoke: the whole path (headline and ablation) 
   window_m: 1.6  # 16-cell training windows (8 at the ablation's 20 cm cells)
   regimes: scratch
   ablation: cells,oracle,fixed_draw,temporal,regime
+table1:  # posenoise qa table --profile smoke: every row and stage in a few minutes
+  train_houses: 2
+  test_houses: 1
+  short_tours: 3
+  seeds: 2
+  semmap_epochs: 1
+  qa_epochs: 1

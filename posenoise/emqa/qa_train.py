@@ -42,6 +42,7 @@ from posenoise.emqa.semmap_train import EpochEpisodes, load_episodes, load_mappe
 from posenoise.errors import PosenoiseError
 from posenoise.figures import png_bytes
 from posenoise.metrics import answer_scores
+from posenoise.paper import PAPER_TABLE1
 from posenoise.runs import open_run
 from posenoise.seeding import init_parameters, isolated, torch_generator
 from posenoise.training import CHECKPOINT, FitResult, Stopping, fit
@@ -56,8 +57,7 @@ METHOD_NAMES = {"lingunet": "LingUNet", "langonly": "LangOnly", "smnetdecoder": 
                 "egosemseg": "EgoSemSeg", "egobuffer-avg": "EgoBuffer-Avg", "egobuffer-gru": "EgoBuffer-GRU",
                 "egobuffer-attn": "EgoBuffer-Attn"}
 # EMQA Table 1, short tours, top-down output space: IoU %
-PAPER_IOU = {"LingUNet": 36.09, "SMNetDecoder": 30.76, "EgoSemSeg": 27.51, "LangOnly": 15.09, "EgoBuffer-Avg": 2.46,
-             "EgoBuffer-GRU": 1.39, "EgoBuffer-Attn": 2.18}
+PAPER_IOU = {m: v["top-down"][0] for m, v in PAPER_TABLE1.items() if "temporal" not in m}
 QA_FORMAT = "posenoise.qa.model"
 QA_VERSION = 1
 

@@ -95,11 +95,10 @@ def test_egobuffer_train_and_eval_cli_short_crops_and_whole_tours(episodes, caps
         assert row["method"] == "EgoBuffer-Attn" and row["questions"] > 0 and 0 <= row["pooled_iou"] <= 1
     assert json.loads((d / "ebs/results.json").read_text())["paper"]["EgoBuffer-Attn"] == 2.18
     # bad input: crops of another size, episodes without volumes, whole houses to train on, no mapper for LingUNet
-    assert main(["memory", "build", "--tours", str(d / "tours"), "--profile", "smoke", "--set", "memory.crop_cells=40",
-                 "--short", "--quiet", "--out", str(tmp_path / "c40")]) == 0
+    one = ["memory", "build", "--tours", str(d / "tours"), "--profile", "smoke", "--short", "--limit", "1", "--quiet"]
+    assert main([*one, "--set", "memory.crop_cells=40", "--out", str(tmp_path / "c40")]) == 0
     for side, name in (("0", "bare"), ("8", "s8")):
-        assert main(["memory", "build", "--tours", str(d / "tours"), "--profile", "smoke", "--step-side", side,
-                     "--pixel-stride", "0", "--short", "--quiet", "--out", str(tmp_path / name)]) == 0
+        assert main([*one, "--step-side", side, "--pixel-stride", "0", "--out", str(tmp_path / name)]) == 0
     capsys.readouterr()
     for argv, msg in (
             (["eval", "--trained", str(d / "eb"), "--episodes", str(tmp_path / "c40")],

@@ -42,7 +42,8 @@ from posenoise.datasets.topdown import MapFrame
 from posenoise.emqa.memory import Projection, crop_frame
 from posenoise.emqa.qa import QAError, QuestionEncoder, answer_probabilities
 
-__all__ = ["EGOBUFFER_MODES", "EgoBuffer", "stitch", "STITCH_MODES", "chunk_projection", "predict_whole_tour"]
+__all__ = ["EGOBUFFER_MODES", "EgoBuffer", "stitch", "STITCH_MODES", "chunk_projection", "tour_chunks",
+           "predict_whole_tour"]
 
 EGOBUFFER_MODES = ("avg", "gru", "attn")
 STITCH_MODES = ("mean", "max")
@@ -196,31 +197,44 @@ def stitch(parent: MapFrame, chunks: "list[tuple[MapFrame, Tensor]]", *, combine
 
 
 def chunk_projection(projection: Projection, start: int, stop: int) -> Projection:
-    """The points of ``projection`` seen from frames ``start`` to ``stop - 1``."""
-    keep = (projection.frame >= start) & (projection.frame < stop)
-    return Projection(projection.frame[keep], projection.cell[keep], projection.pixel[keep], projection.height[keep],
+    """The points of ``projection`` seen from frames ``start`` to ``stop - 1`` (its rows are sorted by frame)."""
+    a, b = torch.searchsorted(projection.frame, torch.tensor([start, stop], dtype=projection.frame.dtype)).tolist()
+    return Projection(projection.frame[a:b], projection.cell[a:b], projection.pixel[a:b], projection.height[a:b],
                       projection.map_frame, projection.num_frames, projection.image_hw)
+
+
+def tour_chunks(model: EgoBuffer, projection: Projection) -> list[tuple[int, int, MapFrame]]:
+    """A whole tour's chunks: ``(first step, stop, crop frame)`` of every consecutive ``model.chunk_steps``
+    steps (the last may be shorter) whose frames observed some cell; the crop is the ``out_size`` window
+    centred on those cells. The same for every question of the tour."""
+    out = []
+    for start in range(0, projection.num_frames, model.chunk_steps):
+        stop = min(start + model.chunk_steps, projection.num_frames)
+        part = chunk_projection(projection, start, stop)
+        if len(part):
+            out.append((start, stop, crop_frame(projection.map_frame, part, model.out_size)))
+    return out
 
 
 @torch.no_grad()
 def predict_whole_tour(model: EgoBuffer, steps: Tensor, projection: Projection, tokens: Tensor, *,
-                       combine: str = "mean") -> Tensor:
+                       combine: str = "mean", chunks: "list[tuple[int, int, MapFrame]] | None" = None) -> Tensor:
     """A whole tour's answer ``(rows, cols)`` of ``projection.map_frame`` (module docstring, "Full tours").
 
-    The tour's ``steps (T, C, h, w)`` are cut into consecutive chunks of ``model.chunk_steps`` (the
-    last may be shorter); each chunk's answer covers the ``out_size`` crop centred on the cells its
-    frames observed (a chunk that observed none is skipped) and the crops are stitched.
+    The tour's ``steps (T, C, h, w)`` are cut into the chunks of :func:`tour_chunks` (``chunks``: those
+    computed once for the tour); each chunk's answer covers its crop, and the crops are stitched.
     """
     if steps.ndim != 4 or steps.shape[0] != projection.num_frames:
         raise QAError(f"a whole tour needs (T, C, h, w) volumes for its {projection.num_frames} frames. Got "
                       f"{tuple(steps.shape)}")
     model.eval()
-    chunks = []
-    for start in range(0, steps.shape[0], model.chunk_steps):
-        stop = min(start + model.chunk_steps, steps.shape[0])
-        part = chunk_projection(projection, start, stop)
-        if len(part) == 0:
-            continue
-        frame = crop_frame(projection.map_frame, part, model.out_size)
-        chunks.append((frame, answer_probabilities(model(steps[None, start:stop].float(), tokens))[0, 0]))
-    return stitch(projection.map_frame, chunks, combine=combine)
+    spans = tour_chunks(model, projection) if chunks is None else chunks
+    probs: list[Tensor | None] = [None] * len(spans)
+    # the chunks of the full length in one batch (the models treat the samples of a batch apart)
+    full = [i for i, (a, b, _) in enumerate(spans) if b - a == model.chunk_steps]
+    for group in ([full] if full else []) + [[i] for i in range(len(spans)) if i not in full]:
+        x = torch.stack([steps[spans[i][0]:spans[i][1]] for i in group]).float()
+        out = answer_probabilities(model(x, tokens.expand(len(group), -1)))[:, 0]
+        for k, i in enumerate(group):
+            probs[i] = out[k]
+    return stitch(projection.map_frame, [(f, p) for (_, _, f), p in zip(spans, probs)], combine=combine)

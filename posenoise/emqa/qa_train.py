@@ -32,7 +32,7 @@ import torch
 import torch.nn.functional as F
 
 from posenoise.config import Config, QAConfig, config_to_dict, seed_stream
-from posenoise.emqa.egobuffer import EgoBuffer, predict_whole_tour
+from posenoise.emqa.egobuffer import EgoBuffer, predict_whole_tour, tour_chunks
 from posenoise.emqa.episodes import Episode, pixel_space
 from posenoise.emqa.memory import build_memory
 from posenoise.emqa.qa import (LangOnly, LingUNet, QAError, answer_probabilities, focal_loss, smnet_decoder_answer,
@@ -105,14 +105,16 @@ def _new_model(kind: str, in_dim: int, *, temporal: bool, segments: int, questio
                out_dim=out_dim, **extra)
 
 
-def predict_answer(model, mem: dict[str, torch.Tensor], ep: Episode, q: int) -> torch.Tensor:
+def predict_answer(model, mem: dict[str, Any], ep: Episode, q: int) -> torch.Tensor:
     """``(rows, cols)`` answer probabilities of question ``q`` on the episode's grid. An EgoBuffer model
     answers a short-tour crop of its own size directly and a whole tour chunk by chunk."""
     r, c = ep.map_frame.shape
     tokens = tokens_tensor([ep.questions[q]])
     if isinstance(model, EgoBuffer):
         if ep.crop_cells is None:
-            return predict_whole_tour(model, mem["input"][0], ep.projection, tokens)
+            if "chunks" not in mem:  # the tour's chunks and their crops: the same for every question
+                mem["chunks"] = tour_chunks(model, ep.projection)
+            return predict_whole_tour(model, mem["input"][0], ep.projection, tokens, chunks=mem["chunks"])
         model.check_output((r, c))
     return answer_probabilities(model(mem["input"], tokens))[0, 0, :r, :c]
 

@@ -22,11 +22,17 @@ $(STAMP): pyproject.toml scripts/ensure-system-deps.sh
 		|| { echo "error: the environment in $(VENV) does not import; run 'make clean install'" >&2; exit 1; }
 	@touch $@
 
+# The suite runs on TEST_WORKERS processes (pytest-xdist; a test file stays on one process, so its
+# module fixtures are built once), each with one torch / BLAS thread: two threads in each of two
+# processes on two cores made the suite several times slower. TEST_WORKERS=0 runs it in this process.
+TEST_WORKERS ?= 2
+TEST_RUN = $(if $(filter-out 0 1,$(TEST_WORKERS)),OMP_NUM_THREADS=1 MKL_NUM_THREADS=1) $(PY) -m pytest \
+	$(if $(filter-out 0 1,$(TEST_WORKERS)),-n $(TEST_WORKERS) --dist loadfile)
 test: $(STAMP)
-	$(PY) -m pytest $(PYTEST_ARGS)
+	$(TEST_RUN) $(PYTEST_ARGS)
 
 test-slow: $(STAMP)
-	$(PY) -m pytest -m slow $(PYTEST_ARGS)
+	$(TEST_RUN) -m slow $(PYTEST_ARGS)
 
 # The main job: `posenoise reproduce` (the EMQA pose-noise study: Table 2, Fig. 8, the sweep and
 # report.md; resumable, so a second `make demo` skips the finished stages; a progress bar per long

@@ -34,13 +34,14 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import torch
-import torch.nn.functional as F
 from torch import Tensor, nn
 
 from posenoise.datasets.topdown import MapFrame
 from posenoise.emqa.memory import Projection, crop_frame
 from posenoise.emqa.qa import QAError, QuestionEncoder, answer_probabilities
+from posenoise.emqa.questions import QuestionError, crop_map
 
 __all__ = ["EGOBUFFER_MODES", "EgoBuffer", "stitch", "STITCH_MODES", "chunk_projection", "tour_chunks",
            "predict_whole_tour"]
@@ -171,29 +172,23 @@ def stitch(parent: MapFrame, chunks: "list[tuple[MapFrame, Tensor]]", *, combine
     """
     if combine not in STITCH_MODES:
         raise QAError(f"unknown way to combine chunks {combine!r}: one of {', '.join(STITCH_MODES)}")
-    total = torch.zeros(parent.shape, dtype=torch.float32)
-    count = torch.zeros(parent.shape, dtype=torch.float32)
+    total = np.zeros(parent.shape, dtype=np.float32)
+    count = np.zeros(parent.shape, dtype=np.float32)
     for frame, prob in chunks:
         if tuple(prob.shape) != frame.shape:
             raise QAError(f"a chunk's output {tuple(prob.shape)} is not its frame's shape {frame.shape}")
-        if not math.isclose(frame.cell_size_m, parent.cell_size_m):
-            raise QAError(f"a chunk's cells ({frame.cell_size_m} m) are not the map's ({parent.cell_size_m} m)")
-        dc = (frame.x_min - parent.x_min) / parent.cell_size_m
-        dr = (frame.z_min - parent.z_min) / parent.cell_size_m
-        if abs(dc - round(dc)) > 1e-6 or abs(dr - round(dr)) > 1e-6:
-            raise QAError("a chunk's frame must be offset from the map by whole cells")
-        r0, c0 = int(round(dr)), int(round(dc))
-        pr0, pc0 = max(r0, 0), max(c0, 0)
-        pr1, pc1 = min(r0 + frame.rows, parent.rows), min(c0 + frame.cols, parent.cols)
-        if pr0 >= pr1 or pc0 >= pc1:
-            continue
-        part = prob[pr0 - r0:pr1 - r0, pc0 - c0:pc1 - c0].float()
+        try:  # the chunk's window of the whole map, read from its own grid: NaN where it does not reach
+            placed = crop_map(prob.detach().float().numpy(), frame, parent, fill=np.nan)
+        except QuestionError as exc:
+            raise QAError(f"a chunk does not fit the map: {exc}") from None
+        seen = ~np.isnan(placed)
         if combine == "mean":
-            total[pr0:pr1, pc0:pc1] += part
+            total = np.where(seen, total + placed, total)
         else:
-            total[pr0:pr1, pc0:pc1] = torch.maximum(total[pr0:pr1, pc0:pc1], part)
-        count[pr0:pr1, pc0:pc1] += 1
-    return total / count.clamp_min(1) if combine == "mean" else total
+            total = np.where(seen, np.fmax(total, placed), total)
+        count += seen
+    out = total / np.maximum(count, 1) if combine == "mean" else total
+    return torch.from_numpy(out.astype(np.float32))
 
 
 def chunk_projection(projection: Projection, start: int, stop: int) -> Projection:

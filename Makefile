@@ -77,7 +77,7 @@ vo-table: $(STAMP)
 # EMQA's Table 1 (`posenoise qa table`, docs/memory_qa.md): every QA method of the paper (LangOnly,
 # EgoSemSeg, SMNetDecoder, the three EgoBuffer models, LingUNet, LingUNet +temporal) on held-out
 # houses' short and full tours, in the top-down and the egocentric pixel output spaces, over the
-# table1 section's 3 training seeds, with learned features and the oracle upper bound; resumable (a
+# table1 section's training seeds (3 at quick), with learned features and the oracle upper bound; resumable (a
 # stopped run continues from its finished stages). PROFILE=smoke runs every stage at smoke size (CI).
 QA_OUT ?= runs/qa
 QA_PROFILE ?= $(if $(filter smoke,$(PROFILE)),smoke,quick)

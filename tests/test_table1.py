@@ -31,9 +31,9 @@ def test_summary_is_the_mean_and_sample_std_over_seeds_in_percent_and_the_report
     lu = s[("learned", "lingunet", "short")]
     assert lu["seeds"] == 3 and lu["top-down:iou"][0] == pytest.approx(33.0)
     assert lu["top-down:iou"][1] == pytest.approx(2.6457513, rel=1e-6)  # sqrt(((-3)^2 + 1 + 2^2) / 2)
-    assert lu["pixels:iou"] == pytest.approx((16.5, 1.3228757), rel=1e-6) and lu["top-down:ap"][0] == 12.5
+    assert lu["pixels:iou"] == pytest.approx((16.5, 1.3228757, 3), rel=1e-6) and lu["top-down:ap"][0] == 12.5
     ego = s[("learned", "egosemseg", "short")]
-    assert ego["seeds"] == 1 and ego["top-down:iou"] == (20.0, 0.0) and ego["pixels:iou"] is None
+    assert ego["seeds"] == 1 and ego["top-down:iou"] == (20.0, 0.0, 1) and ego["pixels:iou"] is None
     report = render_table1({"summary": list(s.values()), "seconds_this_run": 1.0, "timings": {}})
     # the paper's short-tour values beside the learned rows only, its pixel values in the pixel table
     assert "| LingUNet | learned | 3 | 33.0 +- 2.6 | 50.0 +- 0.0 | 25.0 +- 0.0 | 12.5 +- 0.0 | 36.09 / 48.03 / 53.04 |" \
@@ -43,6 +43,17 @@ def test_summary_is_the_mean_and_sample_std_over_seeds_in_percent_and_the_report
     assert "| LingUNet | oracle | 1 | 90.0 | 50.0 | 25.0 | 12.5 | - |" in report
     assert "| EgoSemSeg | learned | 1 | - | - | - | - | 29.05 / 39.45 / 59.57 |" in report  # no pixel space
     assert "## full tours, top-down" in report and "| LingUNet | learned | 1 | 10.0 | 50.0 | 25.0 | 12.5 | - |" in report
+    # a precision undefined on one seed (no cell predicted) is averaged over the seeds that have it, and said
+    two = [_row("langonly", "LangOnly", 0, 0.0), _row("langonly", "LangOnly", 1, 0.1)]
+    two[0]["precision"] = None  # a results file's NaN
+    two[1]["precision"] = float("nan")
+    e = summarise_table1(two)[0]
+    assert e["top-down:precision"][2] == 0 and e["top-down:iou"] == pytest.approx((5.0, 7.0710678, 2))
+    two[1]["precision"] = 0.3
+    e = summarise_table1(two)[0]
+    assert e["top-down:precision"] == (30.0, 0.0, 1)
+    report = render_table1({"summary": [e], "seconds_this_run": 1.0, "timings": {}})
+    assert "| 30.0 (1 of 2 seeds) |" in report
 
 
 @pytest.mark.parametrize("override, match", [("table1.train_houses=1", "train_houses must be >= 2"),
@@ -65,7 +76,9 @@ def test_the_smoke_study_killed_and_resumed_gives_every_row(tmp_path):
     assert killed.returncode == -9, killed.stderr[-2000:]
     done = subprocess.run(run, capture_output=True, text=True, timeout=1200)
     assert done.returncode == 0, done.stderr[-3000:]
-    assert "[skip] s0/learned/semmap: complete" in done.stdout and "s0/learned/qa/lingunet" in done.stdout
+    # killed after LingUNet's training, before its stage was recorded: it is redone, what came before kept
+    assert "[skip] s0/learned/semmap: complete" in done.stdout
+    assert "[redo] s0/learned/qa/lingunet: " in done.stdout
     doc = json.loads((tmp_path / "t1/summary.json").read_text())
     got = {(e["features"], e["method"], e["tours"]): e for e in doc["summary"]}
     learned = {"langonly", "egosemseg", "smnetdecoder", "egobuffer-avg", "egobuffer-gru", "egobuffer-attn", "lingunet",
@@ -76,7 +89,8 @@ def test_the_smoke_study_killed_and_resumed_gives_every_row(tmp_path):
     for e in got.values():
         assert e["seeds"] == (1 if e["method"] == "egosemseg" else 2)
         assert all(e[f"{s}:iou"] is not None and 0 <= e[f"{s}:iou"][0] <= 100 for s in ("top-down", "pixels"))
-    assert {(r["features"], r["method"]) for r in doc["semantic_maps"]} == {(f, m) for f in ("learned", "oracle")
-                                                                            for m in ("SMNet", "EgoSemSeg")}
+    maps = [(r["features"], r["method"]) for r in doc["semantic_maps"]]
+    assert sorted(maps) == sorted([(f, "SMNet") for f in ("learned", "oracle") for _ in range(2)]
+                                  + [("learned", "EgoSemSeg"), ("oracle", "EgoSemSeg")])  # EgoSemSeg's map once
     report = (tmp_path / "t1/report.md").read_text()
     assert report.count("## ") == 6 and "## full tours, pixels" in report

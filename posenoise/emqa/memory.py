@@ -168,9 +168,9 @@ def _se2_world(p: Tensor, camera: Camera, rows: Tensor, cols: Tensor, camera_hei
 def pixel_cells(depths: "np.ndarray | Tensor", poses: "np.ndarray | Tensor", camera: Camera, map_frame: MapFrame, *,
                 stride: int = 1, camera_height_m: float = CAMERA_HEIGHT_M,
                 max_above_camera_m: float = MAX_ABOVE_CAMERA_M) -> Tensor:
-    """``(T, ceil(H / stride), ceil(W / stride))`` int64: the flat cell (``row * cols + col`` of
-    ``map_frame``) every ``stride``-th pixel lands in (rows and columns ``stride // 2``,
-    ``stride // 2 + stride``, ...), through its depth and the frame's pose; -1 where the depth is
+    """``(T, h, w)`` int64: the flat cell (``row * cols + col`` of ``map_frame``) every ``stride``-th
+    pixel lands in (rows and columns ``stride // 2``, ``stride // 2 + stride``, ... below H and W:
+    ``h = len(range(stride // 2, H, stride))``), through its depth and the frame's pose; -1 where the depth is
     invalid, the point lies above the height filter's top or outside the map. The egocentric pixel
     output space reads a top-down answer through it (arguments as :func:`project_frames`)."""
     if isinstance(stride, bool) or not isinstance(stride, (int, np.integer)) or stride < 1:

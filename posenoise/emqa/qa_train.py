@@ -242,11 +242,13 @@ def train_qa(model, mapper, train: EpochEpisodes, val: Sequence[Episode], out: s
 
 
 def qa_train(cfg: Config, episodes_dir, mapper_path, out, *, kind: str = "lingunet", temporal: bool = False,
-             stopping: Stopping, init=None, force: bool = False, progress: bool = True) -> dict[str, Any]:
+             stopping: Stopping, init=None, force: bool = False, progress: bool = True,
+             resume_key: Any = None) -> dict[str, Any]:
     """Train a QA model (module docstring); returns the best epoch's row. With ``init`` (a ``qa train``
     directory of the same kind and sizes) start from its weights (fine-tuning). An interrupted training
-    in ``out`` resumes from its checkpoint; ``force`` starts it over. An EgoBuffer model reads no
-    mapper (``mapper_path`` may be None)."""
+    in ``out`` resumes from its checkpoint when it was started under the same key (``resume_key``, by
+    default the whole configuration and the parameters: a study passes its stage's key); ``force``
+    starts it over. An EgoBuffer model reads no mapper (``mapper_path`` may be None)."""
     if kind in UNTRAINED:
         raise PosenoiseError(f"{kind!r}: smnetdecoder and egosemseg need no training; the trained methods are "
                              f"{', '.join(k for k in QA_MODELS if k not in UNTRAINED)}", param="kind")
@@ -280,7 +282,7 @@ def qa_train(cfg: Config, episodes_dir, mapper_path, out, *, kind: str = "lingun
     t0 = time.perf_counter()
     result = train_qa(model, mapper, lambda epoch: train, val, run.path, qa=cfg.qa, temporal=temporal, segments=segs,
                       seed=cfg.seed, kind=kind, stopping=stopping, progress=progress,
-                      key={"config": config_to_dict(cfg), **params})
+                      key={"config": config_to_dict(cfg), **params} if resume_key is None else resume_key)
     save_qa_model(model, run.artifact("model.pt"), kind=kind, qa=cfg.qa, temporal=temporal, segments=segs,
                   memory_dim=memory_dim, cell_size_m=cell, buffer=buffer)
     best = result.history[result.best_epoch - 1]

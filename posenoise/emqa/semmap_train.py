@@ -237,10 +237,12 @@ def train_mapper(model: SemanticMapper, train: EpochEpisodes, val: Sequence[Epis
 
 def semmap_train(cfg: Config, episodes_dir: str | os.PathLike, out: str | os.PathLike, *, update: str = "gru",
                  stopping: Stopping, lr: float = 1e-3, init: str | os.PathLike | None = None, force: bool = False,
-                 progress: bool = True) -> dict[str, Any]:
+                 progress: bool = True, resume_key: Any = None) -> dict[str, Any]:
     """Train a mapper on the episodes of ``episodes_dir`` into ``out`` (module docstring); with ``init``
     (a ``semmap train`` directory) start from its weights (fine-tuning) instead of a fresh model. An
-    interrupted training in ``out`` resumes from its checkpoint; ``force`` starts it over."""
+    interrupted training in ``out`` resumes from its checkpoint when it was started under the same key
+    (``resume_key``, by default the whole configuration and the parameters: a study passes its stage's
+    key); ``force`` starts it over."""
     episodes = load_episodes(episodes_dir)
     train, val = split_episodes(episodes, seed=cfg.seed)
     model = new_mapper(int(train[0].selected.shape[1]), cfg.memory.memory_dim, cell_size_m=train[0].cell_size_m,
@@ -254,7 +256,8 @@ def semmap_train(cfg: Config, episodes_dir: str | os.PathLike, out: str | os.Pat
         (run.path / CHECKPOINT).unlink(missing_ok=True)
     t0 = time.perf_counter()
     result = train_mapper(model, lambda epoch: train, val, run.path, seed=cfg.seed, stopping=stopping, lr=lr,
-                          progress=progress, key={"config": config_to_dict(cfg), **params})
+                          progress=progress,
+                          key={"config": config_to_dict(cfg), **params} if resume_key is None else resume_key)
     save_mapper(model, run.artifact("model.pt"), result.best_epoch)
     best = result.history[result.best_epoch - 1]
     run.write_results([best], seconds=round(time.perf_counter() - t0, 1), **result.summary())

@@ -76,9 +76,12 @@ def _memory_stages(runner: StageRunner, cfg: Config, tours: dict[str, str], feat
     for split, (tour_stage, short) in {"train": (tours["train"], True), "short": (tours["test"], True),
                                        "full": (tours["test"], False)}.items():
         name = f"memories/{features}/{split}"
+        # what memory_build reads: the camera, the grid, the feature width, the question threshold
+        m = cfg.memory
         key = {"features": features, "short": short, "seed": cfg.seed, "step_side": STEP_SIDE,
-               "pixel_stride": PIXEL_STRIDE,
-               **{s: dataclasses.asdict(getattr(cfg, s)) for s in ("sim", "memory", "qa")}}
+               "pixel_stride": PIXEL_STRIDE, "sim": dataclasses.asdict(cfg.sim), "cell_size_m": m.cell_size_m,
+               "crop_cells": m.crop_cells, "feature_dim": m.feature_dim,
+               "min_instance_pixels": cfg.qa.min_instance_pixels}
         runner.run(name, lambda d, t=tour_stage, s=short: memory_build(cfg, runner.path(t), d, features=source, short=s,
                                                                         force=True, progress=progress),
                    key=key, deps=[tour_stage] + ([ego] if ego else []))
@@ -92,13 +95,16 @@ def _model_stages(runner: StageRunner, cfg: Config, mem: dict[str, str], feature
     t = cfg.table1
     c = dataclasses.replace(cfg, seed=cfg.seed + seed)
     base = f"s{seed}/{features}"
-    sizes = {"memory": dataclasses.asdict(cfg.memory), "qa": dataclasses.asdict(cfg.qa), "seed": c.seed,
-             "patience": t.patience}
+    sizes = {"memory": dataclasses.asdict(cfg.memory), "seed": c.seed, "patience": t.patience}
     out = {"semmap": f"{base}/semmap"}
     stop = Stopping(patience=t.patience or t.semmap_epochs, max_epochs=t.semmap_epochs)
-    runner.run(out["semmap"], lambda d: semmap_train(c, runner.path(mem["train"]), _resume(d), stopping=stop,
-                                                     progress=progress),
-               key={**sizes, "epochs": t.semmap_epochs}, deps=[mem["train"]], resumable=True)
+    # the trainers resume a checkpoint started under the stage's own key (not the whole configuration:
+    # another table1.seeds or output folder must not orphan an interrupted training)
+    key = {**sizes, "epochs": t.semmap_epochs}
+    runner.run(out["semmap"], lambda d: semmap_train(c, runner.path(mem["train"]), _rerun(d), stopping=stop,
+                                                     progress=progress, resume_key=key),
+               key=key, deps=[mem["train"]], resumable=True)
+    sizes["qa"] = dataclasses.asdict(cfg.qa)
     stop = Stopping(patience=t.patience or t.qa_epochs, max_epochs=t.qa_epochs)
     for method in methods:
         kind, temporal = TABLE1_METHODS[method]
@@ -106,16 +112,16 @@ def _model_stages(runner: StageRunner, cfg: Config, mem: dict[str, str], feature
             continue
         mapper = None if kind.startswith("egobuffer") else runner.path(out["semmap"])
         out[method] = f"{base}/qa/{method}"
-        runner.run(out[method], lambda d, k=kind, tm=temporal, m=mapper: qa_train(
-            c, runner.path(mem["train"]), m, _resume(d), kind=k, temporal=tm, stopping=stop, progress=progress),
-            key={**sizes, "kind": kind, "temporal": temporal, "epochs": t.qa_epochs},
-            deps=[mem["train"]] + ([out["semmap"]] if mapper else []), resumable=True)
+        key = {**sizes, "kind": kind, "temporal": temporal, "epochs": t.qa_epochs}
+        runner.run(out[method], lambda d, k=kind, tm=temporal, m=mapper, rk=key: qa_train(
+            c, runner.path(mem["train"]), m, _rerun(d), kind=k, temporal=tm, stopping=stop, progress=progress,
+            resume_key=rk), key=key, deps=[mem["train"]] + ([out["semmap"]] if mapper else []), resumable=True)
     return out
 
 
-def _resume(d: Path) -> Path:
-    # a training stage killed after its results but before its stage.json is run again in place: its
-    # checkpoint resumes it (the trainer refuses a directory that holds results)
+def _rerun(d: Path) -> Path:
+    # a training killed after writing its results, before its function returned, is run again in place
+    # (its checkpoint is gone by then: it trains again); the trainer refuses a directory with results
     (d / "results.json").unlink(missing_ok=True)
     return d
 
@@ -162,7 +168,8 @@ def run_table1(cfg: Config, out: str | os.PathLike, *, progress: bool = False,
         methods = tuple(TABLE1_METHODS) if features == "learned" else ORACLE_METHODS
         for seed in range(t.seeds):
             models = _model_stages(runner, cfg, mem, features, seed, methods, progress)
-            maps += _semmap_eval_stage(runner, mem, models, features, seed)
+            maps += [r for r in _semmap_eval_stage(runner, mem, models, features, seed)
+                     if not (seed and r["method"] == "EgoSemSeg")]  # the same map every seed: once
             for method in methods:
                 if seed and method in _SEEDLESS:
                     continue
@@ -177,8 +184,10 @@ def run_table1(cfg: Config, out: str | os.PathLike, *, progress: bool = False,
 
 
 def summarise_table1(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
-    """Per (features, method, tours): each metric of each output space as mean and std over seeds (ddof
-    1; 0 for one seed), in %, with the seeds counted."""
+    """Per (features, method, tours): each metric of each output space as ``(mean, std, n)`` over the
+    ``n`` seeds where it is defined (std ddof 1; 0 for one seed), in %; None without the output space.
+    A metric is undefined for a seed where no question has it (precision of a model that predicts no
+    cell)."""
     groups: dict[tuple[str, str, str], list[dict[str, Any]]] = {}
     for r in rows:
         groups.setdefault((r["features"], r["method"], r["tours"]), []).append(r)
@@ -187,18 +196,26 @@ def summarise_table1(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
         entry: dict[str, Any] = {"features": features, "method": method, "label": rs[0]["label"], "tours": tours,
                                  "seeds": len(rs), "questions": rs[0]["questions"]}
         for space, prefix in SPACES.items():
+            if all(r.get(prefix + "iou") is None for r in rs):  # episodes without this output space
+                entry.update({f"{space}:{m}": None for m in METRICS})
+                continue
             for m in METRICS:
-                v = np.array([r[prefix + m] for r in rs if r.get(prefix + m) is not None], dtype=np.float64) * 100
-                entry[f"{space}:{m}"] = (float(v.mean()), float(v.std(ddof=1)) if v.size > 1 else 0.0) if v.size \
-                    else None
+                vals = [r.get(prefix + m) for r in rs]
+                v = np.array([x for x in vals if x is not None and np.isfinite(x)], dtype=np.float64) * 100
+                entry[f"{space}:{m}"] = ((float(v.mean()), float(v.std(ddof=1)) if v.size > 1 else 0.0, int(v.size))
+                                         if v.size else (float("nan"), float("nan"), 0))
         out.append(entry)
     return out
 
 
-def _cell(value: tuple[float, float] | None, seeds: int) -> str:
+def _cell(value: tuple[float, float, int] | None, seeds: int) -> str:
     if value is None:
         return "-"
-    return f"{value[0]:.1f}" if seeds < 2 else f"{value[0]:.1f} +- {value[1]:.1f}"
+    mean, std, n = value
+    if n == 0:
+        return "undefined"
+    text = f"{mean:.1f}" if n < 2 else f"{mean:.1f} +- {std:.1f}"
+    return text + (f" ({n} of {seeds} seeds)" if n < seeds else "")
 
 
 def _semmap_lines(maps: list[dict[str, Any]]) -> list[str]:
@@ -222,8 +239,9 @@ def render_table1(doc: dict[str, Any]) -> str:
     """``report.md``: one table per (tours, output space), the paper's short-tour values beside."""
     summary = doc["summary"]
     lines = ["# EMQA Table 1", "", "IoU, recall and precision at 0.5 (mean over questions) and the average precision "
-             "over cells, in %, mean +- std over the training seeds (EgoSemSeg trains nothing: one score). The "
-             "paper's values are its Table 1 (short tours, Matterport3D).", ""]
+             "over cells, in %, mean +- std over the training seeds (EgoSemSeg trains nothing: one score). A "
+             "precision is undefined where a model predicts no cell for any question; '-': no such output space. "
+             "The paper's values are its Table 1 (short tours, Matterport3D).", ""]
     for tours in ("short", "full"):
         for space in SPACES:
             entries = [e for e in summary if e["tours"] == tours]

@@ -33,11 +33,13 @@ __all__ = [
     "StudyConfig",
     "Fig8Config",
     "Table1Config",
+    "RuntimeConfig",
     "FIG8_FACTORS",
     "crop_cells_for",
     "Config",
     "load_config",
     "config_to_dict",
+    "computed_config",
     "config_from_dict",
     "apply_overrides",
     "profile_path",
@@ -409,6 +411,23 @@ class Table1Config:
 
 
 @dataclass
+class RuntimeConfig:
+    """Where the work runs (not what it computes: studies leave this section out of their keys).
+    ``device``: auto (CUDA when present, else the CPU), cpu, cuda or cuda:N (:mod:`posenoise.devices`;
+    every trainer's ``--device`` overrides it)."""
+
+    section = "runtime"
+    device: str = "auto"
+
+    def __post_init__(self) -> None:
+        from posenoise.devices import DEVICE_HELP
+
+        head, sep, index = self.device.strip().lower().partition(":")
+        if not (head in ("auto", "cpu") and not sep) and not (head == "cuda" and (not sep or index.isdigit())):
+            raise ConfigError(f"runtime.device must be {DEVICE_HELP}. Got {self.device!r}")
+
+
+@dataclass
 class Config:
     """The resolved configuration of one run."""
 
@@ -423,6 +442,7 @@ class Config:
     study: StudyConfig = field(default_factory=StudyConfig)
     fig8: Fig8Config = field(default_factory=Fig8Config)
     table1: Table1Config = field(default_factory=Table1Config)
+    runtime: RuntimeConfig = field(default_factory=RuntimeConfig)
 
     def __post_init__(self) -> None:
         if self.profile not in PROFILES:
@@ -439,6 +459,12 @@ class Config:
 def config_to_dict(cfg: Any) -> dict[str, Any]:
     """The config as plain nested dicts (YAML/JSON-ready)."""
     return dataclasses.asdict(cfg)
+
+
+def computed_config(cfg: "Config") -> dict[str, Any]:
+    """What of ``cfg`` decides what a run computes: every section but ``runtime`` (where it runs), so a
+    study's record stays valid when it moves to another device."""
+    return {k: v for k, v in config_to_dict(cfg).items() if k != "runtime"}
 
 
 def _check_value(key: str, value: Any, expected: type) -> Any:

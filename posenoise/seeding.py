@@ -117,13 +117,23 @@ class Dropout(nn.Module):
             raise SeedingError(f"dropout probability must be in [0, 1). Got {p}")
         self.p = float(p)
         self.generator: torch.Generator | None = None
+        # (start, stop, total): this process holds rows start:stop of a batch of ``total`` spread over
+        # data-parallel processes; the mask is drawn for the whole batch and sliced, so every process
+        # draws what one process would and the shards' masks are one process's (posenoise.distributed)
+        self.rows: tuple[int, int, int] | None = None
 
     def forward(self, x: Tensor) -> Tensor:
         if not self.training or self.p == 0.0:
             return x
         if self.generator is None:
             return F.dropout(x, self.p, training=True)
-        keep = torch.empty_like(x).bernoulli_(1.0 - self.p, generator=self.generator)  # as torch's own dropout
+        rows = self.rows
+        shape = x.shape if rows is None else (rows[2], *x.shape[1:])
+        if self.generator.device == x.device and rows is None:
+            keep = torch.empty_like(x).bernoulli_(1.0 - self.p, generator=self.generator)  # as torch's own dropout
+        else:  # drawn where the generator is (the CPU), in float32, whatever the device and autocast dtype
+            keep = torch.empty(shape, dtype=torch.float32).bernoulli_(1.0 - self.p, generator=self.generator)
+            keep = (keep if rows is None else keep[rows[0]:rows[1]]).to(device=x.device, dtype=x.dtype)
         return x * keep / (1.0 - self.p)
 
     def extra_repr(self) -> str:

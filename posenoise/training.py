@@ -20,20 +20,24 @@ import math
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, Sequence
 
 import torch
-from torch import nn
+from torch import Tensor, nn
 
 from posenoise._io import atomic_write_bytes
+from posenoise.devices import Precision, cpu_state, to_device
+from posenoise.distributed import DataParallel, data_parallel, single_process
 from posenoise.errors import PosenoiseError
 from posenoise.progress import progress_bar
 from posenoise.runs import atomic_csv
 
-__all__ = ["TrainingError", "Stopping", "FitResult", "CHECKPOINT", "fit"]
+__all__ = ["TrainingError", "Stopping", "FitResult", "CHECKPOINT", "fit", "Runtime", "EventLog"]
 
 CHECKPOINT = "checkpoint.pt"
 _FORMAT = "posenoise.fit.checkpoint"
+EVENTS_DIR = "tensorboard"
+"""Each training's TensorBoard event files: ``<run directory>/tensorboard/`` (``tensorboard --logdir runs/``)."""
 
 
 class TrainingError(PosenoiseError, ValueError):
@@ -182,3 +186,100 @@ def fit(model: nn.Module, optimizer: torch.optim.Optimizer, *, stopping: Stoppin
     model.load_state_dict(best_state)
     ckpt.unlink(missing_ok=True)
     return FitResult(history, best_epoch, best_score, epoch, converged, resumed_from, spent)
+
+
+@dataclass(eq=False)
+class Runtime:
+    """Where a training's steps run: its data-parallel place (device, rank, world: posenoise.distributed),
+    mixed precision on CUDA (posenoise.devices.Precision) and the gradient scaler that goes with it.
+
+    Every trainer steps through :meth:`step` and scales its losses with :meth:`share_loss`, so one
+    code path trains on the CPU, on a GPU and over torchrun processes."""
+
+    parallel: DataParallel
+    precision: Precision
+    scaler: torch.amp.GradScaler
+
+    @classmethod
+    def create(cls, device: str | torch.device | None = "cpu", *, parallel: DataParallel | None = None,
+               distributed: bool = False) -> "Runtime":
+        """A runtime on ``device`` (posenoise.devices.DEVICE_HELP), alone; with ``distributed``, joined to the
+        torchrun process group when there is one (its processes' devices then follow LOCAL_RANK);
+        ``parallel``: an existing place, which wins over both."""
+        dp = parallel or (data_parallel(device) if distributed else single_process(device))
+        precision = Precision(dp.device)
+        return cls(dp, precision, precision.scaler())
+
+    @property
+    def device(self) -> torch.device:
+        return self.parallel.device
+
+    @property
+    def is_main(self) -> bool:
+        """The process that writes (rank 0; the only one alone)."""
+        return self.parallel.is_main
+
+    def share(self, n: int) -> slice:
+        """This process's rows of a global batch of ``n``."""
+        return self.parallel.shard(n)
+
+    def local(self, n: int, *tensors: Tensor) -> tuple[Tensor, ...]:
+        """This process's rows of each of ``tensors`` (a global batch of ``n``), on the device."""
+        s = self.share(n)
+        return tuple(to_device(t[s], self.device) for t in tensors)
+
+    def share_loss(self, mean_loss: Tensor, rows: int, n: int, like: Tensor) -> tuple[Tensor, float]:
+        """``(what to back-propagate, this share's summed loss)`` for ``mean_loss``, the mean over this
+        process's ``rows`` of a global batch of ``n``: the mean scaled by ``rows / n`` (the processes'
+        gradients then add up to the global mean's); an empty share gives a zero loss still joined to
+        ``like`` (an output of the forward pass), so every process runs the same collectives."""
+        if rows == 0:
+            return like.sum() * 0.0, 0.0
+        return mean_loss * (rows / n), float(mean_loss.detach()) * rows
+
+    def step(self, optimizer: torch.optim.Optimizer, loss: Tensor) -> None:
+        """One optimiser step on ``loss`` (this share's, scaled by :meth:`share_loss`): back-propagation
+        (through the float16 scaler on CUDA), the gradients added over the processes, the step."""
+        optimizer.zero_grad(set_to_none=True)
+        self.scaler.scale(loss).backward()
+        self.parallel.sum_gradients(p for g in optimizer.param_groups for p in g["params"])
+        self.scaler.step(optimizer)
+        self.scaler.update()
+
+    def total(self, values: Sequence[float] | Tensor) -> list[float]:
+        """Per-process sums (losses, absolute errors, counts) added over the processes, float64."""
+        t = values.detach().to(torch.float64).cpu() if isinstance(values, Tensor) else torch.tensor(
+            [float(v) for v in values], dtype=torch.float64)
+        return self.parallel.sum(t.to(self.device if self.parallel.backend == "nccl" else "cpu")).cpu().tolist()
+
+    def save_state(self, state: dict[str, Any]) -> dict[str, Any]:
+        """``state`` with every tensor on the CPU (what is written loads without a GPU)."""
+        return cpu_state(state)
+
+
+class EventLog:
+    """TensorBoard scalars of one training, written by the main process only (``enabled``), under
+    ``directory/tensorboard`` (:data:`EVENTS_DIR`): every finite number of a row, tagged
+    ``prefix/key``, at ``step`` (the epoch). Opened on the first row; :meth:`close` flushes."""
+
+    def __init__(self, directory: str | Path, *, enabled: bool = True) -> None:
+        self.path, self.enabled, self._writer = Path(directory) / EVENTS_DIR, enabled, None
+
+    def add(self, row: dict[str, Any], step: int, *, prefix: str = "", skip: Sequence[str] = ("epoch",)) -> None:
+        if not self.enabled:
+            return
+        if self._writer is None:
+            from torch.utils.tensorboard import SummaryWriter
+
+            self._writer = SummaryWriter(log_dir=str(self.path))
+        for key, value in row.items():
+            if key in skip or isinstance(value, bool) or not isinstance(value, (int, float)):
+                continue
+            if math.isfinite(float(value)):
+                self._writer.add_scalar(f"{prefix}/{key}" if prefix else key, float(value), step)
+        self._writer.flush()
+
+    def close(self) -> None:
+        if self._writer is not None:
+            self._writer.close()
+            self._writer = None

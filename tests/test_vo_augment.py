@@ -45,9 +45,9 @@ def test_turn_stage_trains_on_what_augment_says(tmp_path, monkeypatch, augment, 
     seen = []
     real = vo_train._loss
 
-    def spy(model, x, target):
+    def spy(model, x, target, **kw):
         seen.append(target.detach().clone())
-        return real(model, x, target)
+        return real(model, x, target, **kw)
 
     monkeypatch.setattr(vo_train, "_loss", spy)
     s = TrainSettings(stage="left", image_hw=(32, 32), train_pairs=10, val_pairs=4, epochs=1, batch_size=8,

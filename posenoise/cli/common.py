@@ -8,7 +8,7 @@ from posenoise.config import PROFILES, Config, load_config
 from posenoise.errors import PosenoiseError
 from posenoise.noise.actuation import LoCoBotNoise
 
-__all__ = ["add_profile_args", "load_profile", "optional_noise", "parse_sizes"]
+__all__ = ["add_profile_args", "add_device_arg", "load_profile", "optional_noise", "parse_sizes"]
 
 
 def add_profile_args(p: argparse.ArgumentParser) -> None:
@@ -20,9 +20,21 @@ def add_profile_args(p: argparse.ArgumentParser) -> None:
                    help="override one key, e.g. --set vo.epochs=3 (repeatable)")
 
 
+def add_device_arg(p: argparse.ArgumentParser) -> None:
+    """``--device`` (overrides the configuration's ``runtime.device``)."""
+    p.add_argument("--device", metavar="NAME",
+                   help="auto (CUDA when present, else the CPU), cpu, cuda or cuda:N (default: the profile's "
+                        "runtime.device: auto, cpu at smoke). Under torchrun each process takes the GPU of its "
+                        "LOCAL_RANK")
+
+
 def load_profile(args: argparse.Namespace) -> Config:
-    """The resolved configuration of ``--profile`` / ``--config`` / ``--set``."""
-    return load_config(args.profile, file=args.config, overrides=args.set)
+    """The resolved configuration of ``--profile`` / ``--config`` / ``--set`` (and ``--device``, where the
+    command has it: it sets ``runtime.device``)."""
+    overrides = list(args.set)
+    if getattr(args, "device", None):
+        overrides.append(f"runtime.device={args.device}")
+    return load_config(args.profile, file=args.config, overrides=overrides)
 
 
 def optional_noise(text: str | None) -> LoCoBotNoise | None:

@@ -8,9 +8,10 @@ import math
 from pathlib import Path
 
 from posenoise.cli.commands import COMMANDS
-from posenoise.cli.common import add_profile_args, load_profile, optional_noise, parse_sizes
+from posenoise.cli.common import add_device_arg, add_profile_args, load_profile, optional_noise, parse_sizes
 from posenoise.config import Config
 from posenoise.errors import PosenoiseError
+from posenoise.training import Runtime
 from posenoise.vo.bench import bench_vo
 from posenoise.vo.evaluate import evaluate_vo, mean_std_text
 from posenoise.datasets.vo_pairs import EPISODE_MODES
@@ -60,7 +61,10 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                                "(left/right mirror, Partsey et al.), or none (default: the profile's vo.augment)")
     p_vtrain.add_argument("--no-calibrate", action="store_true",
                           help="keep the trained output bias (default: recalibrate it in closed form after training)")
+    p_vtrain.add_argument("--no-tensorboard", action="store_true",
+                          help="no TensorBoard event files (default: DIR/<stage>/tensorboard, beside log.csv)")
     add_profile_args(p_vtrain)
+    add_device_arg(p_vtrain)
     p_vtrain.add_argument("--out", required=True, metavar="DIR", help="models directory: one run per stage in DIR/<stage>")
     p_vtrain.add_argument("--resume", action="store_true", help="continue an interrupted run from its train_state.pt")
     p_vtrain.add_argument("--force", action="store_true", help="start over in a directory holding an earlier run")
@@ -174,8 +178,11 @@ def _train(args: argparse.Namespace) -> list[StageResult]:
     stages = STAGES if args.action == "all" else (args.action,)
     for stage in stages:  # every stage's settings are checked before any work
         _settings(cfg, stage, args)
+    runtime = Runtime.create(cfg.runtime.device, distributed=True)  # joins torchrun's processes when started by it
+    args.main_process = runtime.is_main
     return train_all(lambda st: _settings(cfg, st, args), args.out, stages=stages, resume=args.resume,
-                     force=args.force, progress=not args.quiet, workers=args.workers)
+                     force=args.force, progress=not args.quiet, workers=args.workers, runtime=runtime,
+                     tensorboard=not args.no_tensorboard)
 
 
 def _dirs(text: str) -> list[str]:
@@ -217,6 +224,8 @@ def _print_table(rows: list[dict], title: str) -> None:
 def run(args: argparse.Namespace) -> int:
     if args.vo_command == "train":
         results = _train(args)
+        if not args.main_process:  # another torchrun process: rank 0 reports
+            return 0
         for r in results:
             for name, mae in r.val_mae.items():
                 print(f"{r.path.name:<8} {name:<8} val MAE x {mae[0] * 100:.2f} cm, z {mae[1] * 100:.2f} cm, "

@@ -1,4 +1,6 @@
 # smoke: tests and CI, seconds per stage.
+runtime:
+  device: cpu  # the tests' pinned outputs are the CPU's, whatever the machine
 sim:
   image_width: 32
   image_height: 32

@@ -39,7 +39,7 @@ import torch
 from scipy import stats as sps
 
 from posenoise._io import atomic_write_text
-from posenoise.config import Config, config_to_dict, crop_cells_for
+from posenoise.config import Config, computed_config, config_to_dict, crop_cells_for
 from posenoise.emqa.ego_train import train_ego
 from posenoise.emqa.qa_train import load_qa_model, new_qa_model, save_qa_model, train_qa
 from posenoise.emqa.semmap_train import load_mapper, new_mapper, save_mapper, train_mapper
@@ -668,7 +668,7 @@ def fig8_study(cfg: Config, out: str | os.PathLike, *, part: str = "headline", p
     else:
         data = _data_stages(runner, cfg, learned=learned, progress=progress)
     ctx = fig8_context(runner, cfg, data, progress=progress)
-    config_key = json.dumps(to_jsonable(config_to_dict(cfg)), sort_keys=True)
+    config_key = json.dumps(to_jsonable(computed_config(cfg)), sort_keys=True)
     done = _load_summary(runner, config_key)
     plan = _plan(setups)
     keep = (lambda: export_record(runner.root, record)) if record is not None else (lambda: None)

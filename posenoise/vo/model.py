@@ -190,16 +190,24 @@ class RunningNormalizer(nn.Module):
         self.register_buffer("mean", torch.zeros(num_channels, dtype=torch.float64))
         self.register_buffer("var", torch.ones(num_channels, dtype=torch.float64))
         self.register_buffer("count", torch.zeros((), dtype=torch.float64))
+        # data-parallel training sets this to posenoise.distributed.DataParallel.moments: x's share of a
+        # global batch -> (count, mean, m2) of the whole batch, so every process merges the same statistics
+        self.reduce: Callable[[Tensor], tuple[float, Tensor, Tensor]] | None = None
 
     @torch.no_grad()
     def update(self, x: Tensor) -> None:
         """Merge the statistics of ``x (B, C, H, W)`` into the running ones (Chan's update)."""
-        xs = x.detach().to(torch.float64).transpose(0, 1).reshape(self.num_channels, -1)
-        n_b = float(xs.shape[1])
-        if n_b == 0:
-            return
-        mean_b = xs.mean(dim=1)
-        m2_b = ((xs - mean_b[:, None]) ** 2).sum(dim=1)
+        if self.reduce is not None:  # data-parallel: the global batch's statistics (collective: every rank calls)
+            n_b, mean_b, m2_b = self.reduce(x)
+            if n_b == 0:
+                return
+        else:
+            xs = x.detach().to(torch.float64).transpose(0, 1).reshape(self.num_channels, -1)
+            n_b = float(xs.shape[1])
+            if n_b == 0:
+                return
+            mean_b = xs.mean(dim=1)
+            m2_b = ((xs - mean_b[:, None]) ** 2).sum(dim=1)
         n_a = self.count
         n = n_a + n_b
         delta = mean_b - self.mean

@@ -56,21 +56,26 @@ import numpy as np
 import torch
 from torch import Tensor
 
+import contextlib
+
 from posenoise.config import Config, seed_stream
 from posenoise.datasets.agent import Action, get_spec
 from posenoise.datasets.navigation import build_navgrid
 from posenoise.datasets.scenes import CAMERA_HEIGHT_M, Scene
 from posenoise.datasets.vo_pairs import EPISODE_MODES
+from posenoise.devices import Precision, to_device
+from posenoise.distributed import sharded_rows
 from posenoise.errors import PosenoiseError
 from posenoise.noise.actuation import LoCoBotNoise
 from posenoise.noise.sensors import parse_sensor_noise
 from posenoise.progress import progress_bar
 from posenoise.runs import RunError, open_run
 from posenoise.seeding import torch_generator, use_generator
+from posenoise.training import EventLog, Runtime
 from posenoise.vo.checkpoints import STATE_FORMAT, STATE_VERSION, load_archive, load_model, model_record, save_archive
 from posenoise.vo.losses import (gaussian_nll_loss, mirror_pairs, position_consistency_loss, regression_loss,
                                  rotation_consistency_loss, swap_frames, swap_pairs, swap_targets)
-from posenoise.vo.model import ActionBound, VOModel, check_input_hw
+from posenoise.vo.model import ActionBound, RunningNormalizer, VOModel, check_input_hw
 
 __all__ = ["VOTrainError", "STAGES", "UNIFIED", "MODEL_KINDS", "model_stages", "AUGMENTATIONS", "parse_augment", "TrainSettings", "settings_from_config",
            "training_scenes", "stage_datasets", "train_stage", "train_all", "StageResult"]
@@ -380,26 +385,40 @@ def _targets(ds) -> np.ndarray:
     return np.asarray(ds.pairs.delta if hasattr(ds, "pairs") else ds.delta, dtype=np.float64)
 
 
-def _loss(model: VOModel, x: Tensor, target: Tensor, action: Tensor | None = None) -> tuple[Tensor, Tensor]:
-    out = model(x) if action is None else model(x, action)
+def _loss(model: VOModel, x: Tensor, target: Tensor, action: Tensor | None = None,
+          precision: Precision | None = None) -> tuple[Tensor, Tensor]:
+    """The loss (float32 whatever the autocast dtype of the forward pass) and the predicted deltas."""
+    with precision.autocast() if precision is not None else contextlib.nullcontext():
+        out = model(x) if action is None else model(x, action)
+    delta = out.delta.float()
     if out.logvar is not None:
-        return gaussian_nll_loss(out.delta, out.logvar, target), out.delta
-    return regression_loss(out.delta, target), out.delta
+        return gaussian_nll_loss(delta, out.logvar.float(), target), delta
+    return regression_loss(delta, target), delta
+
+
+def _runtime(runtime: Runtime | None) -> Runtime:
+    return runtime if runtime is not None else Runtime.create("cpu")
 
 
 @torch.no_grad()
-def evaluate_mae(model: VOModel, ds, *, batch_size: int = 128) -> np.ndarray:
-    """Per-axis mean absolute error ``(3,)`` (m, m, rad) of ``model`` on every pair of ``ds``."""
+def evaluate_mae(model: VOModel, ds, *, batch_size: int = 128, runtime: Runtime | None = None) -> np.ndarray:
+    """Per-axis mean absolute error ``(3,)`` (m, m, rad) of ``model`` on every pair of ``ds`` (over
+    data-parallel processes: each its share of the pairs, the sums added)."""
+    rt = _runtime(runtime)
     model.eval()
+    share = rt.share(len(ds))
     total = np.zeros(3)
-    for start in range(0, len(ds), batch_size):
-        x, t, _ = _batch(ds, np.arange(start, min(start + batch_size, len(ds))))
-        total += (model(x).delta - t).abs().sum(dim=0).double().numpy()
-    return total / len(ds)
+    for start in range(share.start, share.stop, batch_size):
+        x, t, _ = _batch(ds, np.arange(start, min(start + batch_size, share.stop)))
+        x, t = to_device((x, t), rt.device)
+        with rt.precision.autocast():
+            delta = model(x).delta.float()
+        total += (delta - t).abs().sum(dim=0).double().cpu().numpy()
+    return np.asarray(rt.total(total.tolist()) if rt.parallel.active else total) / len(ds)
 
 
 @torch.no_grad()
-def calibrate_output_bias(model: VOModel, ds, *, batch_size: int = 128) -> list[float]:
+def calibrate_output_bias(model: VOModel, ds, *, batch_size: int = 128, runtime: Runtime | None = None) -> list[float]:
     """Set the output bias of the delta to its least-squares value on ``ds`` (eval mode); returns the shift.
 
     With the other weights fixed, the bias that minimises the summed per-axis MSE over ``ds`` is the
@@ -409,14 +428,21 @@ def calibrate_output_bias(model: VOModel, ds, *, batch_size: int = 128) -> list[
     quick-profile turn models 0.3-0.55 degrees off per step in eval mode, a pure bias; this closed-form
     correction cut the val yaw MAE 30-57x. Not in PointNav-VO (whose 150 GPU epochs average it out).
     """
+    rt = _runtime(runtime)
     model.eval()
+    share = rt.share(len(ds))
     total = torch.zeros(3, dtype=torch.float64)
-    for start in range(0, len(ds), batch_size):
-        x, t, _ = _batch(ds, np.arange(start, min(start + batch_size, len(ds))))
-        total += (t - model(x).delta).double().sum(dim=0)
+    for start in range(share.start, share.stop, batch_size):
+        x, t, _ = _batch(ds, np.arange(start, min(start + batch_size, share.stop)))
+        x, t = to_device((x, t), rt.device)
+        with rt.precision.autocast():
+            delta = model(x).delta.float()
+        total += (t - delta).double().sum(dim=0).cpu()
+    if rt.parallel.active:
+        total = torch.tensor(rt.total(total), dtype=torch.float64)
     shift = total / len(ds)
     offset = model.output_offset()  # the output bias; a unified model's row of this action
-    offset += shift.to(offset.dtype)
+    offset += shift.to(device=offset.device, dtype=offset.dtype)
     return shift.tolist()
 
 
@@ -467,7 +493,7 @@ def _joint_models(settings: TrainSettings, models_dir: Path) -> dict[str, VOMode
 def train_stage(settings: TrainSettings, models_dir: str | os.PathLike, *, resume: bool = False,
                 force: bool = False, progress: bool = True,
                 on_step: Callable[[int, int], None] | None = None, data_cache: dict | None = None,
-                workers: int = 0) -> StageResult:
+                workers: int = 0, runtime: Runtime | None = None, tensorboard: bool = True) -> StageResult:
     """Train one stage into ``models_dir/<stage>`` (see the module docstring).
 
     Args:
@@ -482,6 +508,10 @@ def train_stage(settings: TrainSettings, models_dir: str | os.PathLike, *, resum
         workers: DataLoader worker processes that read and augment the batches ahead of the model
             step (:func:`batches`); only with a pair folder (``pairs_dir``), else 0. The batches,
             and so the weights, are the same for any count.
+        runtime: where the steps run (:class:`posenoise.training.Runtime`: a device, mixed precision on
+            CUDA, data-parallel processes under torchrun; None: one process on the CPU). Over N
+            processes each takes its share of every batch of ``batch_size`` and only rank 0 writes.
+        tensorboard: write the epochs' scalars as TensorBoard events under ``<stage>/tensorboard``.
 
     Raises:
         VOTrainError / VOCheckpointError / RunError: see the messages; nothing existing is
@@ -495,52 +525,92 @@ def train_stage(settings: TrainSettings, models_dir: str | os.PathLike, *, resum
     if settings.pairs_dir is not None and not Path(settings.pairs_dir).is_dir():
         raise VOTrainError(f"{settings.pairs_dir}: no such pair folder (write one with 'posenoise vo pairs')",
                            param="pairs_dir")
+    rt = _runtime(runtime)
+    progress = progress and rt.is_main
     root = Path(models_dir)
     out = root / settings.stage
     state = _resume_state(settings, out, resume=resume, force=force)                       # 1. what to continue
-    run = open_run(out, experiment=f"vo_train_{settings.stage}", force=force or resume, **settings.to_dict())
+    rt.parallel.barrier()  # every process has read the state before rank 0 opens the run
+    run = open_run(out, experiment=f"vo_train_{settings.stage}", force=force or resume,
+                   **settings.to_dict()) if rt.is_main else None
     t0 = time.perf_counter()
     actions = STAGE_ACTIONS[settings.stage]
     data = stage_datasets(settings, actions, cache=data_cache)                            # 2. the pairs
-    start = _start(settings, root, data, state)                                           # 3. models, optimiser
+    start = _start(settings, root, data, state, rt)                                       # 3. models, optimiser
     models, optimizer, dropout, history = start.models, start.optimizer, start.dropout, start.history
+    events = EventLog(out, enabled=tensorboard and rt.is_main)
     for epoch in range(start.epoch, settings.epochs):                                     # 4. epochs, checkpointed
         te = time.perf_counter()
-        if settings.stage == "joint":
-            stats = _joint_epoch(settings, models, optimizer, data["train"], epoch, progress, on_step, workers)
-        elif settings.stage == UNIFIED:
-            stats = _unified_epoch(settings, models[UNIFIED], optimizer, data["train"], epoch, progress, on_step,
-                                   workers)
-        else:
-            stats = train_epoch(settings, models[settings.stage], optimizer, data["train"], actions, epoch,
-                                progress, on_step, workers)
+        stats = _run_epoch(settings, models, optimizer, data["train"], actions, epoch, progress, on_step, workers, rt)
         for name, m in _evaluated(settings, models):
-            val = evaluate_mae(m, data["val"][name], batch_size=settings.batch_size)
+            val = evaluate_mae(m, data["val"][name], batch_size=settings.batch_size, runtime=rt)
             history.append(_history_row(settings, epoch + 1, name, stats.get(name), val, time.perf_counter() - te))
-        save_archive({"format": STATE_FORMAT, "version": STATE_VERSION, "settings": settings.to_dict(),
-                      "epoch": epoch + 1, "models": {n: m.state_dict() for n, m in models.items()},
-                      "optimizer": optimizer.state_dict(), "dropout_rng": dropout.get_state(),
-                      "history": history}, out / "train_state.pt")
+        if rt.is_main:
+            save_archive(rt.save_state({"format": STATE_FORMAT, "version": STATE_VERSION, "settings": settings.to_dict(),
+                                        "epoch": epoch + 1, "models": {n: m.state_dict() for n, m in models.items()},
+                                        "optimizer": optimizer.state_dict(), "dropout_rng": dropout.get_state(),
+                                        "history": history}), out / "train_state.pt")
+            _write_log(run, history)
+        _epoch_events(events, history, epoch + 1, optimizer, stats, time.perf_counter() - te)
+    calibration = _calibrate(settings, models, data, history, rt) if settings.calibrate else {}  # 5. output bias
+    files = _save_models(settings, models, out, run)                                      # 6. the models
+    if run is not None:
         _write_log(run, history)
-    calibration = _calibrate(settings, models, data, history) if settings.calibrate else {}  # 5. output bias
-    files = {}                                                                            # 6. the models
-    for name, m in models.items():
-        fname = "model.pt" if settings.stage != "joint" else f"{name}.pt"
-        files[name] = save_archive(model_record(m, action="all" if name == UNIFIED else name, spec=settings.spec,
-                                                actuation_noise=settings.actuation_noise, epochs=settings.epochs,
-                                                trained_on=settings.trained_on()),
-                                   run.artifact(fname))
-    _write_log(run, history)
-    if settings.stage == UNIFIED:  # one file for every action
-        files = {a: files[UNIFIED] for a in STAGE_ACTIONS[UNIFIED]}
+    for r in (r for r in history if r["model"].endswith("+calibrated")):
+        events.add({k: r[k] for k in ("val_mae_x", "val_mae_z", "val_mae_yaw")}, settings.epochs, prefix=r["model"])
+    events.close()
     last = {}
     for r in history:  # the last row of each model: after calibration, when it ran
         last[r["model"].removesuffix("+calibrated")] = [r["val_mae_x"], r["val_mae_z"], r["val_mae_yaw"]]
     seconds = time.perf_counter() - t0
-    run.write_results([{"model": n, "file": files[n].name, "val_mae_x": v[0], "val_mae_z": v[1], "val_mae_yaw": v[2],
-                        "calibration_offset": calibration.get(n)} for n, v in last.items()],
-                      stage=settings.stage, seconds_this_session=round(seconds, 1))
+    if run is not None:
+        run.write_results([{"model": n, "file": files[n].name, "val_mae_x": v[0], "val_mae_z": v[1], "val_mae_yaw": v[2],
+                            "calibration_offset": calibration.get(n)} for n, v in last.items()], stage=settings.stage,
+                          seconds_this_session=round(seconds, 1), **_where(rt))
+    rt.parallel.barrier()  # the files exist when any process returns
     return StageResult(out, files, last, history, seconds)
+
+
+def _where(rt: Runtime) -> dict[str, Any]:
+    """Where a stage trained, for its results: device, processes, precision."""
+    return {"device": str(rt.device), "processes": rt.parallel.world, "precision": rt.precision.describe()}
+
+
+def _save_models(settings: TrainSettings, models: dict[str, VOModel], out: Path, run) -> dict[str, Path]:
+    """The stage's model files (written by the process holding ``run``, rank 0; the others get the paths)."""
+    files = {}
+    for name, m in models.items():
+        fname = "model.pt" if settings.stage != "joint" else f"{name}.pt"
+        files[name] = out / fname
+        if run is not None:
+            save_archive(model_record(m, action="all" if name == UNIFIED else name, spec=settings.spec,
+                                      actuation_noise=settings.actuation_noise, epochs=settings.epochs,
+                                      trained_on=settings.trained_on()), run.artifact(fname))
+    if settings.stage == UNIFIED:  # one file for every action
+        files = {a: files[UNIFIED] for a in STAGE_ACTIONS[UNIFIED]}
+    return files
+
+
+def _run_epoch(settings: TrainSettings, models: dict[str, VOModel], optimizer, train: dict[str, Any],
+               actions: list[str], epoch: int, progress: bool, on_step, workers: int, rt: Runtime) -> dict:
+    """One epoch of the stage's kind (joint, unified or single-model); its per-model statistics."""
+    if settings.stage == "joint":
+        return _joint_epoch(settings, models, optimizer, train, epoch, progress, on_step, workers, rt)
+    if settings.stage == UNIFIED:
+        return _unified_epoch(settings, models[UNIFIED], optimizer, train, epoch, progress, on_step, workers, rt)
+    return train_epoch(settings, models[settings.stage], optimizer, train, actions, epoch, progress, on_step,
+                       workers, rt)
+
+
+def _epoch_events(events: EventLog, history: list[dict[str, Any]], epoch: int, optimizer, stats: dict,
+                  seconds: float) -> None:
+    """TensorBoard: each model's row of this epoch (train loss and MAE, val MAE), the learning rate and
+    the epoch's training samples per second (validation included in the time)."""
+    for r in (r for r in history if r["epoch"] == epoch and not r["model"].endswith("+calibrated")):
+        events.add({k: v for k, v in r.items() if k != "seconds"}, epoch, prefix=r["model"])
+    samples = sum(v.get("samples", 0) for v in stats.values())
+    events.add({"lr": optimizer.param_groups[0]["lr"], "samples_per_s": samples / seconds if seconds > 0 else 0.0},
+               epoch, prefix="train")
 
 
 STAGE_ACTIONS = {"forward": ["forward"], "left": ["left", "right"], "right": ["right", "left"],
@@ -581,15 +651,20 @@ class StageStart:
     epoch: int
 
 
-def _start(settings: TrainSettings, root: Path, data: dict, state: dict | None) -> StageStart:
+def _start(settings: TrainSettings, root: Path, data: dict, state: dict | None, rt: Runtime) -> StageStart:
     """Fresh models, optimiser and generator (the joint stage starts from the turn models), or those
-    of ``state``."""
+    of ``state``; the models on ``rt``'s device (drawn on the CPU, so every device starts alike), their
+    input normalisers merging the global batch's statistics over data-parallel processes."""
     models = _joint_models(settings, root) if settings.stage == "joint" else {}
     if settings.stage == UNIFIED:
         models = {UNIFIED: _new_model(settings, {ACTION_IDS[a]: _targets(data["train"][a]).mean(axis=0)
                                                  for a in STAGE_ACTIONS[UNIFIED]})}
     if not models:
         models = {settings.stage: _new_model(settings, _targets(data["train"][settings.stage]).mean(axis=0))}
+    for m in models.values():
+        m.to(rt.device)
+        for norm in (n for n in m.modules() if isinstance(n, RunningNormalizer)):
+            norm.reduce = rt.parallel.moments if rt.parallel.active else None
     optimizer = torch.optim.Adam(_param_groups(settings, models), lr=settings.lr)
     dropout = torch_generator(seed_stream(settings.seed, f"vo_dropout:{settings.stage}"))
     for m in models.values():
@@ -624,21 +699,19 @@ def _history_row(settings: TrainSettings, epoch: int, model: str, stats: dict | 
             "val_mae_yaw": float(val[2]), "seconds": round(seconds, 3)}
 
 
-def _calibrate(settings: TrainSettings, models: dict, data: dict, history: list[dict]) -> dict:
+def _calibrate(settings: TrainSettings, models: dict, data: dict, history: list[dict], rt: Runtime) -> dict:
     """Recalibrate each model's output bias in closed form; adds the val MAE of the models as saved."""
-    calibration = {name: calibrate_output_bias(m, data["train"][name], batch_size=settings.batch_size)
+    calibration = {name: calibrate_output_bias(m, data["train"][name], batch_size=settings.batch_size, runtime=rt)
                    for name, m in _evaluated(settings, models)}
     for name, m in _evaluated(settings, models):
-        val = evaluate_mae(m, data["val"][name], batch_size=settings.batch_size)
+        val = evaluate_mae(m, data["val"][name], batch_size=settings.batch_size, runtime=rt)
         history.append(_history_row(settings, settings.epochs, f"{name}+calibrated", None, val, 0.0))
     return calibration
 
 
-def _optimise(optimizer, loss: Tensor, bar, progress: bool, on_step, epoch: int, step: int) -> None:
-    """One Adam step on ``loss``, then the progress bar and the ``on_step`` hook."""
-    optimizer.zero_grad(set_to_none=True)
-    loss.backward()
-    optimizer.step()
+def _optimise(optimizer, loss: Tensor, bar, progress: bool, on_step, epoch: int, step: int, rt: Runtime) -> None:
+    """One Adam step on ``loss`` (:meth:`Runtime.step`), then the progress bar and the ``on_step`` hook."""
+    rt.step(optimizer, loss)
     bar.update()
     if progress:
         bar.set_postfix(loss=f"{float(loss.detach()):.2e}")
@@ -681,7 +754,8 @@ def batches(make: Callable[[int], Any], steps: int, workers: int = 0):
 
 
 def train_epoch(settings: TrainSettings, model: VOModel, optimizer, train: dict[str, Any], actions: list[str],
-                  epoch: int, progress: bool, on_step, workers: int = 0) -> dict[str, dict[str, Any]]:
+                  epoch: int, progress: bool, on_step, workers: int = 0,
+                  runtime: Runtime | None = None) -> dict[str, dict[str, Any]]:
     """One epoch of a single-model stage: own pairs, plus (turns) the other turn swapped or mirrored."""
     own = train[actions[0]]
     entries = [(0, i) for i in range(len(own))]
@@ -691,6 +765,7 @@ def train_epoch(settings: TrainSettings, model: VOModel, optimizer, train: dict[
         entries += [(1, i) for i in range(len(train[actions[1]]))]
     order = _rng(settings, "order", epoch).permutation(len(entries))
     mirror_draw = _rng(settings, "mirror", epoch).random(len(entries)) < 0.5
+    rt = _runtime(runtime)
     model.train()
     total_loss, total_abs, seen = 0.0, torch.zeros(3, dtype=torch.float64), 0
     steps = math.ceil(len(entries) / settings.batch_size)
@@ -723,17 +798,24 @@ def train_epoch(settings: TrainSettings, model: VOModel, optimizer, train: dict[
     # batches are made when needed: a background thread making the next one during the model's step
     # oversubscribed 2 cores (vo bench ratio 0.887-0.949 with it, 0.908-0.939 without)
     for step, (x, t) in enumerate(batches(make, steps, workers)):
-        loss, pred = _loss(model, x, t)
-        total_loss += float(loss.detach()) * x.shape[0]
-        total_abs += (pred.detach() - t).abs().sum(dim=0).double()
+        n = x.shape[0]
+        x, t = rt.local(n, x, t)
+        with sharded_rows([model], rt.parallel, n):
+            loss, pred = _loss(model, x, t, precision=rt.precision)
+        loss, part = rt.share_loss(loss, x.shape[0], n, pred)
+        total_loss += part
+        total_abs += (pred.detach() - t).abs().sum(dim=0).double().cpu()
         seen += x.shape[0]
-        _optimise(optimizer, loss, bar, progress, on_step, epoch, step)
+        _optimise(optimizer, loss, bar, progress, on_step, epoch, step, rt)
     bar.close()
-    return {settings.stage: {"loss": total_loss / seen, "mae": (total_abs / seen).tolist()}}
+    if rt.parallel.active:
+        total_loss, seen, *rest = rt.total([total_loss, seen, *total_abs.tolist()])
+        total_abs = torch.tensor(rest, dtype=torch.float64)
+    return {settings.stage: {"loss": total_loss / seen, "mae": (total_abs / seen).tolist(), "samples": int(seen)}}
 
 
 def _unified_epoch(settings: TrainSettings, model: VOModel, optimizer, train: dict[str, Any], epoch: int,
-                   progress: bool, on_step, workers: int = 0) -> dict[str, dict[str, Any]]:
+                   progress: bool, on_step, workers: int = 0, rt: Runtime | None = None) -> dict[str, dict[str, Any]]:
     """One epoch of the action-embedding model over every action's pairs, the action an input.
 
     Augmentations (``augment``): ``swap`` swaps each turn pair's observation order with probability
@@ -775,24 +857,40 @@ def _unified_epoch(settings: TrainSettings, model: VOModel, optimizer, train: di
 
     bar = progress_bar(total=settings.epochs * steps, initial=epoch * steps, enabled=progress, leave=False,
                        desc=f"VO unified epoch {epoch + 1}/{settings.epochs}")
+    rt = _runtime(rt)
     for step, (x, t, a) in enumerate(batches(make, steps, workers)):
-        loss, pred = _loss(model, x, t, a)
-        err = (pred.detach() - t).abs().double()
-        per_sample = ((pred.detach() - t) ** 2).sum(dim=1).double()  # each sample's share of the regression loss
+        n = x.shape[0]
+        x, t, a = rt.local(n, x, t, a)
+        with sharded_rows([model], rt.parallel, n):
+            loss, pred = _loss(model, x, t, a, precision=rt.precision)
+        loss, _ = rt.share_loss(loss, x.shape[0], n, pred)
+        err = (pred.detach() - t).abs().double().cpu()
+        per_sample = ((pred.detach() - t) ** 2).sum(dim=1).double().cpu()  # each sample's share of the regression loss
+        a = a.cpu()
         for name in names:
             sel = a == ACTION_IDS[name]
             s = sums[name]
             s["loss"] += float(per_sample[sel].sum())
             s["abs"] += err[sel].sum(dim=0)
             s["n"] += int(sel.sum())
-        _optimise(optimizer, loss, bar, progress, on_step, epoch, step)
+        _optimise(optimizer, loss, bar, progress, on_step, epoch, step, rt)
     bar.close()
-    return {n: {"loss": s["loss"] / max(s["n"], 1), "mae": (s["abs"] / max(s["n"], 1)).tolist()}
+    return _epoch_stats(sums, rt)
+
+
+def _epoch_stats(sums: dict[str, dict[str, Any]], rt: Runtime) -> dict[str, dict[str, Any]]:
+    """Per-model ``{"loss", "mae", "samples"}`` of an epoch from per-process sums (added over the processes)."""
+    if rt.parallel.active:
+        flat = rt.total([v for s in sums.values() for v in (s["loss"], s["n"], *s["abs"].tolist())])
+        for k, s in enumerate(sums.values()):
+            row = flat[5 * k:5 * k + 5]
+            s["loss"], s["n"], s["abs"] = row[0], int(row[1]), torch.tensor(row[2:], dtype=torch.float64)
+    return {n: {"loss": s["loss"] / max(s["n"], 1), "mae": (s["abs"] / max(s["n"], 1)).tolist(), "samples": s["n"]}
             for n, s in sums.items()}
 
 
 def _joint_epoch(settings: TrainSettings, models: dict[str, VOModel], optimizer, train: dict[str, Any], epoch: int,
-                 progress: bool, on_step, workers: int = 0) -> dict[str, dict[str, Any]]:
+                 progress: bool, on_step, workers: int = 0, rt: Runtime | None = None) -> dict[str, dict[str, Any]]:
     """One epoch of the joint left/right fine-tune with the consistency losses."""
     left, right = train["left"], train["right"]
     order_l = _rng(settings, "order_left", epoch).permutation(len(left))
@@ -813,30 +911,36 @@ def _joint_epoch(settings: TrainSettings, models: dict[str, VOModel], optimizer,
 
     bar = progress_bar(total=settings.epochs * steps, initial=epoch * steps, enabled=progress, leave=False,
                        desc=f"VO joint epoch {epoch + 1}/{settings.epochs}")
+    rt = _runtime(rt)
+    pair = list(models.values())
     for step, made in enumerate(batches(make, steps, workers)):
-        loss = torch.zeros(())
+        loss = torch.zeros((), device=rt.device)
         for (name, other, _, _), b in zip(plan, made):
             if b is None:
                 continue
-            x, t = b
-            l_fwd, p_fwd = _loss(models[name], x, t)
-            l_bwd, p_bwd = _loss(models[other], swap_frames(x), swap_targets(t))
+            n = b[0].shape[0]
+            x, t = rt.local(n, *b)
+            with sharded_rows(pair, rt.parallel, n):
+                l_fwd, p_fwd = _loss(models[name], x, t, precision=rt.precision)
+                l_bwd, p_bwd = _loss(models[other], swap_frames(x), swap_targets(t), precision=rt.precision)
             part = l_fwd + l_bwd + rotation_consistency_loss(p_fwd, p_bwd) + position_consistency_loss(p_fwd, p_bwd)
+            part, part_sum = rt.share_loss(part, x.shape[0], n, p_fwd + p_bwd)
             loss = loss + part
             s = sums[name]
-            s["loss"] += float(part.detach()) * x.shape[0]
-            s["abs"] += (p_fwd.detach() - t).abs().sum(dim=0).double()
+            s["loss"] += part_sum
+            s["abs"] += (p_fwd.detach() - t).abs().sum(dim=0).double().cpu()
             s["n"] += x.shape[0]
-        _optimise(optimizer, loss, bar, progress, on_step, epoch, step)
+        _optimise(optimizer, loss, bar, progress, on_step, epoch, step, rt)
     bar.close()
-    return {n: {"loss": s["loss"] / max(s["n"], 1), "mae": (s["abs"] / max(s["n"], 1)).tolist()}
-            for n, s in sums.items()}
+    return _epoch_stats(sums, rt)
 
 
 def train_all(settings_for: Callable[[str], TrainSettings], models_dir: str | os.PathLike, *,
               stages: Sequence[str] = STAGES, resume: bool = False, force: bool = False,
-              progress: bool = True, workers: int = 0) -> list[StageResult]:
-    """Run ``stages`` in order into one models directory (``--action all``); ``workers``: see :func:`train_stage`.
+              progress: bool = True, workers: int = 0, runtime: Runtime | None = None,
+              tensorboard: bool = True) -> list[StageResult]:
+    """Run ``stages`` in order into one models directory (``--action all``); ``workers``, ``runtime``,
+    ``tensorboard``: see :func:`train_stage`.
 
     With ``resume``, finished stages (``results.json`` present) are skipped and an interrupted one
     continues from its ``train_state.pt``.
@@ -849,7 +953,8 @@ def train_all(settings_for: Callable[[str], TrainSettings], models_dir: str | os
         if resume and (out / "results.json").is_file():
             continue
         results.append(train_stage(settings, models_dir, resume=resume and (out / "train_state.pt").is_file(),
-                                   force=force, progress=progress, data_cache=cache, workers=workers))
+                                   force=force, progress=progress, data_cache=cache, workers=workers,
+                                   runtime=runtime, tensorboard=tensorboard))
     return results
 
 

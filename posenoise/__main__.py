@@ -1,0 +1,8 @@
+"""``python -m posenoise`` (and ``torchrun ... -m posenoise``): the ``posenoise`` command."""
+
+import sys
+
+from posenoise.cli import main
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,108 @@
+"""Device choice (posenoise.devices), the --device option and TensorBoard events of the VO trainer."""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+
+import pytest
+import torch
+
+from posenoise.cli import main
+from posenoise.config import ConfigError, load_config
+from posenoise.devices import DeviceError, Precision, cpu_state, resolve_device
+
+no_cuda = pytest.mark.skipif(torch.cuda.is_available(), reason="checks a machine without CUDA")
+
+
+@no_cuda
+def test_auto_is_the_cpu_without_cuda():
+    assert resolve_device("auto") == torch.device("cpu")
+    assert resolve_device(None) == torch.device("cpu")
+    assert resolve_device("CPU") == torch.device("cpu")
+
+
+@no_cuda
+@pytest.mark.parametrize("name", ["cuda", "cuda:0", "cuda:1"])
+def test_cuda_without_cuda_is_refused(name):
+    with pytest.raises(DeviceError, match="CUDA is not available on this machine"):
+        resolve_device(name)
+
+
+@pytest.mark.parametrize("name", ["gpu", "cuda:", "cuda:x", "cuda0", "mps", ""])
+def test_names_that_are_no_device(name):
+    with pytest.raises(DeviceError, match="device must be auto"):
+        resolve_device(name)
+
+
+def test_gpu_index_past_the_last(monkeypatch):
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    monkeypatch.setattr(torch.cuda, "device_count", lambda: 2)
+    with pytest.raises(DeviceError, match=r"has 2 CUDA device\(s\) \(cuda:0 to cuda:1\)"):
+        resolve_device("cuda:2")
+    assert resolve_device("cuda:1") == torch.device("cuda", 1)
+
+
+def test_cpu_precision_is_float32_and_the_scaler_is_off():
+    p = Precision(torch.device("cpu"))
+    assert p.dtype is None and p.describe() == "float32"
+    assert not p.scaler().is_enabled()
+    with p.autocast():
+        assert (torch.ones(2, 2) @ torch.ones(2, 2)).dtype == torch.float32
+
+
+def test_cpu_state_moves_every_tensor_and_keeps_the_rest():
+    state = {"a": torch.ones(2), "b": [torch.zeros(1), 3], "c": {"d": "x"}}
+    out = cpu_state(state)
+    assert out["b"][1] == 3 and out["c"] == {"d": "x"} and torch.equal(out["a"], state["a"])
+
+
+def test_config_refuses_a_device_that_is_none():
+    with pytest.raises(ConfigError, match="runtime.device must be"):
+        load_config("smoke", overrides=["runtime.device=gpu"])
+    assert load_config("smoke").runtime.device == "cpu"  # the tests' profile pins the CPU
+    assert load_config("quick").runtime.device == "auto"
+
+
+@no_cuda
+def test_vo_train_on_cuda_without_cuda_exits_2_and_writes_nothing(tmp_path, capsys):
+    out = tmp_path / "models"
+    rc = main(["vo", "train", "--action", "forward", "--profile", "smoke", "--device", "cuda", "--out", str(out),
+               "--quiet"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and len(err) == 1 and "CUDA is not available on this machine" in err[0]
+    assert not out.exists()
+
+
+@no_cuda
+def test_vo_train_auto_runs_on_the_cpu_and_logs_tensorboard(tmp_path):
+    """--device auto trains on the CPU here; the TensorBoard events hold log.csv's numbers."""
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    out = tmp_path / "models"
+    assert main(["vo", "train", "--action", "forward", "--profile", "smoke", "--set", "vo.epochs=3",
+                 "--device", "auto", "--out", str(out), "--quiet"]) == 0
+    results = json.loads((out / "forward" / "results.json").read_text())
+    assert results["device"] == "cpu" and results["processes"] == 1 and results["precision"] == "float32"
+    with open(out / "forward" / "log.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    acc = EventAccumulator(str(out / "forward" / "tensorboard"))
+    acc.Reload()
+    tags = set(acc.Tags()["scalars"])
+    assert {"forward/train_loss", "forward/val_mae_x", "train/lr", "train/samples_per_s",
+            "forward+calibrated/val_mae_yaw"} <= tags
+    for key in ("train_loss", "train_mae_z", "val_mae_yaw"):
+        events = [(e.step, e.value) for e in acc.Scalars(f"forward/{key}")]
+        logged = [(int(r["epoch"]), float(r[key])) for r in rows if r["model"] == "forward"]
+        assert [s for s, _ in events] == [s for s, _ in logged] == [1, 2, 3]
+        for (_, v), (_, w) in zip(events, logged):
+            assert math.isclose(v, w, rel_tol=1e-6)  # float32 in the event file
+    assert all(e.value > 0 for e in acc.Scalars("train/samples_per_s"))
+
+
+def test_vo_train_without_tensorboard_writes_no_events(tmp_path):
+    out = tmp_path / "models"
+    assert main(["vo", "train", "--action", "forward", "--profile", "smoke", "--no-tensorboard", "--out", str(out),
+                 "--quiet"]) == 0
+    assert (out / "forward" / "log.csv").is_file() and not (out / "forward" / "tensorboard").exists()

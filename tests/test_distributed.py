@@ -1,0 +1,166 @@
+"""Data-parallel VO training under torchrun (gloo, CPU) against one process, and its exact resume.
+
+Two processes share each global batch of ``vo.batch_size`` (posenoise.distributed), so they must
+train the model one process trains: the same per-epoch losses to rounding (within 1e-4 relative),
+the same weights to float tolerance, and the input normaliser's statistics the same to 1e-12. What
+cannot be bit for bit: the order of float additions (a share's mean, then the all-reduce), which
+Adam amplifies in parameters whose gradients are near zero (it steps by about ``lr`` whatever the
+gradient's size). Measured at smoke size (2026-12-24, 2-core AMD EPYC): per-action stages' losses
+agree to about 1e-7 relative and their parameters to 4e-8 - 2e-6 relative (L2); a joint stage run
+from the same left / right models 9e-6 in loss, but from left / right models trained apart by 1 and
+2 processes (a whole ``--action all`` chain), the rounding of the earlier stages compounds to 5e-4
+in its loss, so the joint stage is compared from the same starting models.
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import torch
+
+from posenoise.distributed import DataParallel, sharded_rows
+from posenoise.seeding import Dropout, torch_generator, use_generator
+
+SMOKE = ["--profile", "smoke", "--set", "vo.epochs=2", "--quiet"]
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _env() -> dict[str, str]:
+    return {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+
+
+def _posenoise(*args: str, nproc: int = 1) -> list[str]:
+    if nproc == 1:
+        return [sys.executable, "-m", "posenoise", *args]
+    return [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", str(nproc), "--master_addr",
+            "127.0.0.1", "--master_port", str(_free_port()), "-m", "posenoise", *args]
+
+
+def _train(out: Path, action: str, nproc: int, *extra: str) -> None:
+    p = subprocess.run(_posenoise("vo", "train", "--action", action, "--out", str(out), *SMOKE, *extra, nproc=nproc),
+                       env=_env(), capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0, p.stderr[-3000:]
+
+
+def _losses(run: Path) -> list[tuple[str, float]]:
+    with open(run / "log.csv", newline="") as f:
+        return [(r["epoch"] + r["model"], float(r["train_loss"])) for r in csv.DictReader(f)
+                if not r["model"].endswith("+calibrated")]
+
+
+def _state(path: Path) -> dict[str, torch.Tensor]:
+    return torch.load(path, map_location="cpu", weights_only=True)["state_dict"]
+
+
+def _assert_same_training(one: Path, two: Path, model: str = "model.pt") -> None:
+    l1, l2 = _losses(one), _losses(two)
+    assert [k for k, _ in l1] == [k for k, _ in l2] and l1
+    for (k, a), (_, b) in zip(l1, l2):
+        assert math.isclose(a, b, rel_tol=1e-4), (k, a, b)
+    a, b = _state(one / model), _state(two / model)
+    params = [k for k in a if a[k].dtype == torch.float32]
+    va, vb = (torch.cat([s[k].double().flatten() for k in params]) for s in (a, b))
+    assert float((va - vb).norm() / va.norm()) < 1e-4
+    for k in (k for k in a if k.startswith("normalizer.")):  # float64 statistics, merged over the processes
+        torch.testing.assert_close(a[k], b[k], rtol=1e-12, atol=0)
+
+
+@pytest.fixture(scope="module")
+def one_process(tmp_path_factory):
+    """``one_process(action)``: the one-process run of a stage, trained once per module."""
+    out = tmp_path_factory.mktemp("one")
+
+    def stage(action: str) -> Path:
+        if not (out / action / "results.json").is_file():
+            _train(out, action, 1)
+        return out / action
+
+    return stage
+
+
+@pytest.mark.parametrize("action", ["left", pytest.param("unified", marks=pytest.mark.slow)])
+def test_two_processes_train_what_one_trains(one_process, tmp_path, action):
+    """A turn stage (its batches mix own and swapped pairs) and the action-embedding model (three
+    actions per batch, per-action statistics reduced over the processes)."""
+    _train(tmp_path, action, 2)
+    _assert_same_training(one_process(action), tmp_path / action)
+
+
+@pytest.mark.slow
+def test_joint_stage_over_two_processes(one_process, tmp_path):
+    """The joint fine-tune (two models, the consistency losses) from the same left / right models."""
+    for d, n in ((tmp_path / "one", 1), (tmp_path / "two", 2)):
+        d.mkdir()
+        for a in ("left", "right"):
+            shutil.copytree(one_process(a), d / a)
+        _train(d, "joint", n)
+    for m in ("left.pt", "right.pt"):
+        _assert_same_training(tmp_path / "one" / "joint", tmp_path / "two" / "joint", m)
+
+
+@pytest.mark.slow
+def test_killed_torchrun_resumes_to_the_same_weights(tmp_path):
+    """SIGKILL to the launcher and both workers after the first epoch's state; resumed, the weights
+    are those of an uninterrupted two-process run, bit for bit."""
+    extra = ("--set", "vo.epochs=3", "--set", "vo.train_pairs_per_action=128")
+    _train(tmp_path / "whole", "forward", 2, *extra)
+    out = tmp_path / "cut"
+    p = subprocess.Popen(_posenoise("vo", "train", "--action", "forward", "--out", str(out), *SMOKE, *extra, nproc=2),
+                         env=_env(), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    state = out / "forward" / "train_state.pt"
+    deadline = time.monotonic() + 240
+    while not state.is_file() and p.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.05)
+    os.killpg(p.pid, signal.SIGKILL)  # every process of the group: the launcher and both workers
+    p.wait()
+    assert state.is_file() and not (out / "forward" / "results.json").exists(), "the run was not cut mid-way"
+    _train(out, "forward", 2, *extra, "--resume")
+    a, b = _state(tmp_path / "whole" / "forward" / "model.pt"), _state(out / "forward" / "model.pt")
+    assert a.keys() == b.keys()
+    for k in a:
+        assert torch.equal(a[k], b[k]), k
+
+
+def test_dropout_rows_are_the_global_mask_sliced():
+    """What each process draws is its rows of the mask one process draws for the whole batch."""
+    x = torch.ones(10, 7)
+    whole = Dropout(0.5)
+    use_generator(whole, torch_generator(3))
+    full = whole.train()(x)
+    parts = []
+    for rank in range(3):
+        d = Dropout(0.5)
+        use_generator(d, torch_generator(3))
+        s = DataParallel(rank=rank, world=3).shard(10)
+        d.rows = (s.start, s.stop, 10)
+        parts.append(d.train()(x[s]))
+    assert torch.equal(torch.cat(parts), full)
+
+
+def test_shards_cover_the_batch_once():
+    for n in (0, 1, 5, 16, 17):
+        for world in (1, 2, 3, 8):
+            rows = [i for r in range(world) for i in range(n)[DataParallel(rank=r, world=world).shard(n)]]
+            assert rows == list(range(n))
+            assert math.isclose(sum(DataParallel(rank=r, world=world).scale(n) for r in range(world)), 1.0 if n else 0.0)
+
+
+def test_sharded_rows_alone_changes_nothing():
+    d = Dropout(0.5)
+    with sharded_rows([d], DataParallel(), 10):
+        assert d.rows is None

@@ -123,7 +123,7 @@ def _copy_state(model: nn.Module) -> dict[str, torch.Tensor]:
 def fit(model: nn.Module, optimizer: torch.optim.Optimizer, *, stopping: Stopping,
         train_epoch: Callable[[int], dict[str, Any]], validate: Callable[[], dict[str, Any]], score: str,
         directory: str | Path, curve: str | Path | None = None, progress: bool = False, desc: str = "epochs",
-        resume: bool = True, key: Any = None) -> FitResult:
+        resume: bool = True, key: Any = None, events: "EventLog | None" = None) -> FitResult:
     """Train ``model`` to convergence (module docstring).
 
     Args:
@@ -137,6 +137,7 @@ def fit(model: nn.Module, optimizer: torch.optim.Optimizer, *, stopping: Stoppin
         resume: continue from ``checkpoint.pt`` when there is one.
         key: what identifies this training (its settings); a checkpoint written under another key
             is refused, naming the file, rather than continued.
+        events: TensorBoard scalars of every epoch's row (:class:`EventLog`; None: none).
     """
     ckpt = Path(directory) / CHECKPOINT
     history: list[dict[str, Any]] = []
@@ -174,6 +175,8 @@ def fit(model: nn.Module, optimizer: torch.optim.Optimizer, *, stopping: Stoppin
             reduced = epoch
         row.update(best_epoch=best_epoch, lr_reduced_at=reduced)
         history.append(row)
+        if events is not None:
+            events.add(row, epoch)
         bar.update(1)
         spent += time.perf_counter() - t0
         _save(ckpt, {"format": _FORMAT, "key": key, "model": model.state_dict(), "optimizer": optimizer.state_dict(),
@@ -182,6 +185,8 @@ def fit(model: nn.Module, optimizer: torch.optim.Optimizer, *, stopping: Stoppin
         if curve is not None:
             atomic_csv(curve, history)
     bar.close()
+    if events is not None:
+        events.close()
     converged = bool(best_epoch) and epoch - best_epoch >= stopping.patience
     model.load_state_dict(best_state)
     ckpt.unlink(missing_ok=True)

@@ -106,3 +106,46 @@ def test_vo_train_without_tensorboard_writes_no_events(tmp_path):
     assert main(["vo", "train", "--action", "forward", "--profile", "smoke", "--no-tensorboard", "--out", str(out),
                  "--quiet"]) == 0
     assert (out / "forward" / "log.csv").is_file() and not (out / "forward" / "tensorboard").exists()
+
+
+def _events_match_log(run, tags: dict[str, str], prefix: str = "") -> None:
+    """Every ``tags`` column of ``run/log.csv`` is the TensorBoard scalar ``prefix + tag``, epoch by epoch."""
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    with open(run / "log.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    acc = EventAccumulator(str(run / "tensorboard"))
+    acc.Reload()
+    for column, tag in tags.items():
+        events = acc.Scalars(prefix + tag)
+        assert [e.step for e in events] == [int(r["epoch"]) for r in rows]
+        for e, r in zip(events, rows):
+            assert math.isclose(e.value, float(r[column]), rel_tol=1e-6, abs_tol=1e-12)
+
+
+def test_fit_writes_its_rows_as_events(tmp_path):
+    """posenoise.training.fit (semmap, QA and EgoBuffer training): each epoch's row, as log.csv has it."""
+    from posenoise.training import EventLog, Stopping, fit
+
+    model = torch.nn.Linear(2, 1)
+    opt = torch.optim.SGD(model.parameters(), lr=0.1)
+    x, y = torch.ones(4, 2), torch.zeros(4, 1)
+
+    def train_epoch(epoch):
+        loss = ((model(x) - y) ** 2).mean()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        return {"train_loss": float(loss.detach())}
+
+    fit(model, opt, stopping=Stopping(patience=5, max_epochs=4), train_epoch=train_epoch,
+        validate=lambda: {"val_score": -float(((model(x) - y) ** 2).mean())}, score="val_score", directory=tmp_path,
+        curve=tmp_path / "log.csv", events=EventLog(tmp_path))
+    _events_match_log(tmp_path, {"train_loss": "train_loss", "val_score": "val_score", "lr": "lr"})
+
+
+def test_ego_train_writes_events_beside_its_log(tmp_path):
+    out = tmp_path / "ego"
+    assert main(["ego", "train", "--profile", "smoke", "--set", "ego.epochs=2", "--out", str(out), "--quiet"]) == 0
+    _events_match_log(out, {"train_loss": "train_loss", "val_miou": "val_miou", "val_acc": "val_acc"})
+    assert json.loads((out / "results.json").read_text())["device"] == "cpu"

@@ -30,6 +30,7 @@ from posenoise.metrics import confusion_matrix, segmentation_scores
 from posenoise.progress import progress_bar
 from posenoise.runs import open_run
 from posenoise.seeding import init_parameters, isolated, torch_generator
+from posenoise.training import EventLog, Runtime
 
 __all__ = ["ego_frames", "train_ego"]
 
@@ -66,19 +67,24 @@ def ego_frames(cfg: Config) -> dict[str, dict[str, np.ndarray]]:
 
 
 @torch.no_grad()
-def _evaluate(model: EgoEncoder, x: torch.Tensor, y: np.ndarray, batch_size: int) -> dict[str, float]:
+def _evaluate(model: EgoEncoder, x: torch.Tensor, y: np.ndarray, batch_size: int, rt: Runtime) -> dict[str, float]:
     model.eval()
     conf = np.zeros((NUM_CLASSES, NUM_CLASSES), np.int64)
     for s in range(0, x.shape[0], batch_size):
-        pred = model(x[s:s + batch_size])[1].argmax(1).numpy()
+        with rt.precision.autocast():
+            pred = model(x[s:s + batch_size].to(rt.device))[1].argmax(1).cpu().numpy()
         conf += confusion_matrix(pred, y[s:s + batch_size], NUM_CLASSES)
     sc = segmentation_scores(conf)
     return {"val_acc": sc.acc, "val_miou": sc.miou}
 
 
-def train_ego(cfg: Config, out: str | os.PathLike, *, force: bool = False, progress: bool = True) -> dict[str, Any]:
-    """Train the encoder of ``cfg`` into ``out`` (module docstring); returns the last epoch's row."""
+def train_ego(cfg: Config, out: str | os.PathLike, *, force: bool = False, progress: bool = True,
+              runtime: Runtime | None = None, tensorboard: bool = True) -> dict[str, Any]:
+    """Train the encoder of ``cfg`` into ``out`` (module docstring); returns the last epoch's row.
+    ``runtime``: the device (None: ``cfg.runtime.device``); ``tensorboard``: the epochs' rows also as
+    TensorBoard events under ``out/tensorboard``."""
     ego = cfg.ego
+    rt = runtime if runtime is not None else Runtime.create(cfg.runtime.device)
     run = open_run(out, experiment="ego_train", config=cfg, force=force)
     t0 = time.perf_counter()
     frames = ego_frames(cfg)
@@ -89,7 +95,9 @@ def train_ego(cfg: Config, out: str | os.PathLike, *, force: bool = False, progr
     with isolated():
         model = EgoEncoder(cfg.memory.feature_dim, base_width=ego.base_width, levels=ego.levels)
     init_parameters(model, torch_generator(seed_stream(cfg.seed, "ego_init")))  # the trainer's own stream
+    model.to(rt.device)
     opt = torch.optim.Adam(model.parameters(), lr=ego.lr)
+    events = EventLog(run.path, enabled=tensorboard)
     steps = ego.epochs * ((x_tr.shape[0] + ego.batch_size - 1) // ego.batch_size)
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=2 * ego.lr, total_steps=steps) \
         if ego.schedule == "onecycle" else None
@@ -108,21 +116,27 @@ def train_ego(cfg: Config, out: str | os.PathLike, *, force: bool = False, progr
             if ego.augment:  # a mirrored frame is as plausible a view as the frame
                 f = torch.from_numpy(flips[s:s + ego.batch_size])
                 xb, yb = torch.where(f[:, None, None, None], xb.flip(-1), xb), torch.where(f[:, None, None], yb.flip(-1), yb)
-            loss = F.cross_entropy(model(xb)[1], yb)
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            opt.step()
+            xb, yb = xb.to(rt.device), yb.to(rt.device)
+            with rt.precision.autocast():
+                logits = model(xb)[1]
+            loss = F.cross_entropy(logits.float(), yb)
+            rt.step(opt, loss)
             if sched is not None:
                 sched.step()
             total += float(loss.detach()) * len(b)
             seen += len(b)
         row = {"epoch": epoch + 1, "train_loss": total / seen,
-               **_evaluate(model, x_va, frames["val"]["semantic"], ego.batch_size),
+               **_evaluate(model, x_va, frames["val"]["semantic"], ego.batch_size, rt),
                "seconds": round(time.perf_counter() - te, 2)}
         history.append(row)
+        events.add({**row, "lr": opt.param_groups[0]["lr"], "samples_per_s": seen / max(row["seconds"], 1e-9)},
+                   epoch + 1, skip=("epoch", "seconds"))
         run.write_csv("log.csv", list(row), [list(r.values()) for r in history])
-    save_ego_model(model, run.artifact("model.pt"), image_hw=(ego.image_height, ego.image_width), epochs=ego.epochs)
+    events.close()
+    save_ego_model(model.cpu(), run.artifact("model.pt"), image_hw=(ego.image_height, ego.image_width),
+                   epochs=ego.epochs)
     last = dict(history[-1])
     run.write_results([last], render_seconds=round(render_s, 1), seconds=round(time.perf_counter() - t0, 1),
-                      train_frames=int(x_tr.shape[0]), val_frames=int(x_va.shape[0]))
+                      train_frames=int(x_tr.shape[0]), val_frames=int(x_va.shape[0]), device=str(rt.device),
+                      precision=rt.precision.describe())
     return last

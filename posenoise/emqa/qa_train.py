@@ -45,7 +45,7 @@ from posenoise.metrics import answer_scores
 from posenoise.paper import PAPER_TABLE1
 from posenoise.runs import open_run
 from posenoise.seeding import init_parameters, isolated, torch_generator
-from posenoise.training import CHECKPOINT, FitResult, Stopping, fit
+from posenoise.training import CHECKPOINT, EventLog, FitResult, Stopping, fit
 
 __all__ = ["QA_MODELS", "QA_FORMAT", "EGOBUFFER_KINDS", "METHOD_NAMES", "episode_memory", "step_input", "new_qa_model",
            "save_qa_model", "train_qa", "qa_train", "qa_eval", "load_qa_model", "predict_answer"]
@@ -193,9 +193,10 @@ class _Memories:
 
 def train_qa(model, mapper, train: EpochEpisodes, val: Sequence[Episode], out: str | os.PathLike, *, qa: QAConfig,
              temporal: bool, segments: int, seed: int, kind: str, stopping: Stopping, progress: bool = False,
-             key: Any = None) -> FitResult:
+             key: Any = None, tensorboard: bool = True) -> FitResult:
     """Train ``model`` on ``mapper``'s memories of ``train(epoch)`` until its mean IoU on ``val``
-    stops improving (:func:`posenoise.training.fit`); ``log.csv`` is the learning curve."""
+    stops improving (:func:`posenoise.training.fit`); ``log.csv`` is the learning curve (and, with
+    ``tensorboard``, TensorBoard events under ``out/tensorboard``)."""
     out = Path(out)
     val_mems = _Memories(mapper, temporal=temporal, segments=segments)
     train_mems = _Memories(mapper, temporal=temporal, segments=segments)
@@ -237,7 +238,8 @@ def train_qa(model, mapper, train: EpochEpisodes, val: Sequence[Episode], out: s
         return {"val_iou": s.mean_iou, "val_recall": s.mean_recall, "val_precision": s.mean_precision}
 
     result = fit(model, opt, stopping=stopping, train_epoch=train_epoch, validate=validate, score="val_iou",
-                 directory=out, curve=out / "log.csv", progress=progress, desc=f"{kind} epochs", key=key)
+                 directory=out, curve=out / "log.csv", progress=progress, desc=f"{kind} epochs", key=key,
+                 events=EventLog(out) if tensorboard else None)
     return result
 
 

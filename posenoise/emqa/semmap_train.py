@@ -31,7 +31,7 @@ from posenoise.figures import png_bytes
 from posenoise.metrics import boundary_counts, boundary_f1, confusion_matrix, segmentation_scores
 from posenoise.runs import open_run
 from posenoise.seeding import init_parameters, isolated, torch_generator
-from posenoise.training import CHECKPOINT, FitResult, Stopping, fit
+from posenoise.training import CHECKPOINT, EventLog, FitResult, Stopping, fit
 
 __all__ = ["SEMMAP_FORMAT", "EpochEpisodes", "load_episodes", "split_episodes", "new_mapper", "dihedral", "window",
            "random_window", "train_mapper",
@@ -189,7 +189,7 @@ def random_window(projection: Projection, size: int, rng: np.random.Generator) -
 
 def train_mapper(model: SemanticMapper, train: EpochEpisodes, val: Sequence[Episode], out: str | os.PathLike, *,
                  seed: int, stopping: Stopping, lr: float = 1e-3, augment: bool = False, window_cells: int = 0,
-                 progress: bool = False, key: Any = None) -> FitResult:
+                 progress: bool = False, key: Any = None, tensorboard: bool = True) -> FitResult:
     """Train ``model`` on ``train(epoch)`` (the episodes of each epoch: fixed, or a fresh noise draw)
     until its mIoU on ``val`` stops improving (:func:`posenoise.training.fit`); writes ``log.csv``
     (the learning curve) into ``out`` after every epoch and leaves the best weights in ``model``.
@@ -197,7 +197,8 @@ def train_mapper(model: SemanticMapper, train: EpochEpisodes, val: Sequence[Epis
     own stream ``semmap_augment:<epoch>``); with ``window_cells`` (0: the whole map) only a random
     :func:`window` of that many cells a side is trained on (:func:`random_window`, stream
     ``semmap_window:<epoch>``): a step of a 128-cell window costs about 0.4 of a 250-cell crop's, and
-    it keeps about 0.4 of the crop's points (docs/fig8.md)."""
+    it keeps about 0.4 of the crop's points (docs/fig8.md). With ``tensorboard`` the epochs' rows also go
+    to TensorBoard events under ``out/tensorboard``."""
     out = Path(out)
     opt = torch.optim.Adam(model.parameters(), lr=lr)
 
@@ -231,7 +232,8 @@ def train_mapper(model: SemanticMapper, train: EpochEpisodes, val: Sequence[Epis
         return {"val_miou": s["miou"], "val_acc": s["acc"], "val_bf1": s["bf1"]}
 
     result = fit(model, opt, stopping=stopping, train_epoch=train_epoch, validate=validate, score="val_miou",
-                 directory=out, curve=out / "log.csv", progress=progress, desc="semmap epochs", key=key)
+                 directory=out, curve=out / "log.csv", progress=progress, desc="semmap epochs", key=key,
+                 events=EventLog(out) if tensorboard else None)
     return result
 
 

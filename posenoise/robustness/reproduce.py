@@ -47,6 +47,7 @@ from posenoise.robustness.stages import StageRunner, house_stages
 from posenoise.robustness.sweep import sweep
 from posenoise.robustness.table2 import calibrate_smoother, table2
 from posenoise.runs import to_jsonable
+from posenoise.training import Runtime
 from posenoise.vo.evaluate import odometry_size
 from posenoise.vo.predict import load_vo_set
 from posenoise.vo.setups import setup_settings
@@ -219,7 +220,8 @@ def _vo_stage(runner: StageRunner, cfg: Config, name: str, setup: str, pairs: in
         if given:
             shutil.copytree(given, d, dirs_exist_ok=True, ignore=shutil.ignore_patterns("smoothing", "stage.json"))
         else:
-            train_all(settings, d, stages=model_stages(kind), force=True, progress=progress)
+            train_all(settings, d, stages=model_stages(kind), force=True, progress=progress,
+                      runtime=Runtime.create(cfg.runtime.device))
         if calibrate:
             calibrate_smoother(d, runner.path(tours_train), noise=noise, seed=cfg.seed, hfov_deg=cfg.sim.hfov_deg,
                                sensor_noise=VO_FRAMES, tta=cfg.vo.tta, progress=progress)

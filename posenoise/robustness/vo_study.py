@@ -72,6 +72,7 @@ from posenoise.config import Config
 from posenoise.datasets.jobs import make_scenes, make_tours
 from posenoise.errors import PosenoiseError
 from posenoise.robustness.stages import StageRunner, export_record, import_record, read_stage
+from posenoise.training import Runtime
 from posenoise.vo.evaluate import (OPEN3D_ROW, REFINED_SUFFIX, SWAP_TTA_SUFFIX, ZERO_ROW, evaluate_vo,
                                   mean_std_text, seeds_body)
 from posenoise.vo.setups import setup_settings
@@ -171,7 +172,8 @@ def _stages(cfg: Config, row: StudyRow) -> tuple[str, ...]:
 def _train(cfg: Config, row: StudyRow, seed: int, pairs_dir: str | None, progress: bool, workers: int):
     def fn(d: Path) -> None:
         train_all(lambda st: row_settings(cfg, row, st, seed, pairs_dir=pairs_dir), d, stages=_stages(cfg, row),
-                  resume=True, progress=progress, workers=workers if pairs_dir else 0)
+                  resume=True, progress=progress, workers=workers if pairs_dir else 0,
+                  runtime=Runtime.create(cfg.runtime.device))
     return fn
 
 

@@ -139,7 +139,7 @@ def test_fit_writes_its_rows_as_events(tmp_path):
         return {"train_loss": float(loss.detach())}
 
     fit(model, opt, stopping=Stopping(patience=5, max_epochs=4), train_epoch=train_epoch,
-        validate=lambda: {"val_score": -float(((model(x) - y) ** 2).mean())}, score="val_score", directory=tmp_path,
+        validate=lambda: {"val_score": -float(((model(x) - y) ** 2).mean().detach())}, score="val_score", directory=tmp_path,
         curve=tmp_path / "log.csv", events=EventLog(tmp_path))
     _events_match_log(tmp_path, {"train_loss": "train_loss", "val_score": "val_score", "lr": "lr"})
 

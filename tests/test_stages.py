@@ -3,10 +3,11 @@
 from __future__ import annotations
 
 import json
+import time
 
 import pytest
 
-from posenoise.robustness.stages import STAGE_FILE, StageError, StageRunner
+from posenoise.robustness.stages import STAGE_FILE, StageBusy, StageError, StageRunner, read_stage
 
 
 def _writer(calls: list, text: str = "hello"):
@@ -186,3 +187,66 @@ def test_a_record_is_refused_in_or_around_the_run(tmp_path):
     with pytest.raises(StageError, match="not a directory"):
         import_record(tmp_path / "file", r.root)
     assert import_record(tmp_path / "none", r.root) == []
+
+
+# ----------------------------------------------------------------------------------------------
+# Stage locks: two processes on one directory
+# ----------------------------------------------------------------------------------------------
+
+_HOLDER = """
+import sys, time
+from pathlib import Path
+from posenoise.robustness.stages import StageRunner
+root, hold = Path(sys.argv[1]), float(sys.argv[2])
+def work(d):
+    (root / "started").write_text("1")
+    time.sleep(hold)
+    (d / "out.txt").write_text("from the holder")
+StageRunner(root, log=lambda line: None).run("a/b", work, key={"k": 1})
+"""
+
+
+def _holder(root, hold_s: float):
+    import subprocess
+    import sys
+
+    p = subprocess.Popen([sys.executable, "-c", _HOLDER, str(root), str(hold_s)])
+    deadline = time.monotonic() + 60
+    while not (root / "started").exists():
+        assert p.poll() is None and time.monotonic() < deadline, "the holder did not start its stage"
+        time.sleep(0.02)
+    return p
+
+
+def test_a_stage_held_by_another_process_is_refused_naming_the_holder(tmp_path):
+    import socket
+
+    p = _holder(tmp_path, 30)
+    try:
+        ran = []
+        with pytest.raises(StageBusy, match=rf"stage 'a/b' is being run by {socket.gethostname()} pid {p.pid} since"):
+            StageRunner(tmp_path, log=lambda line: None).run("a/b", ran.append, key={"k": 1})
+        assert ran == [] and not (tmp_path / "a/b/stage.json").exists()
+    finally:
+        p.kill()
+        p.wait()
+
+
+def test_a_waiting_claimant_finds_the_stage_done_by_the_holder(tmp_path):
+    p = _holder(tmp_path, 1.0)
+    ran, lines = [], []
+    d = StageRunner(tmp_path, log=lines.append, busy="wait", poll_s=0.05).run("a/b", ran.append, key={"k": 1})
+    assert p.wait() == 0
+    assert ran == [] and (d / "out.txt").read_text() == "from the holder"
+    assert any(line.startswith("[skip] a/b") for line in lines)
+
+
+def test_a_killed_holder_leaves_no_lock(tmp_path):
+    import signal
+
+    p = _holder(tmp_path, 30)
+    p.send_signal(signal.SIGKILL)
+    p.wait()
+    d = StageRunner(tmp_path, log=lambda line: None).run("a/b", lambda d: (d / "x").write_text("mine"), key={"k": 1},
+                                                         resumable=True)
+    assert (d / "x").read_text() == "mine" and read_stage(d) is not None

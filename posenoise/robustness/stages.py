@@ -26,22 +26,25 @@ built on it is redone.
 
 from __future__ import annotations
 
+import contextlib
+import fcntl
 import hashlib
 import json
 import os
 import shutil
 import signal
+import socket
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Sequence
+from typing import Any, Callable, Iterator, Sequence
 
 from posenoise._io import atomic_write_text
 from posenoise.datasets.jobs import make_scenes, make_tours
 from posenoise.errors import PosenoiseError
 from posenoise.runs import to_jsonable
 
-__all__ = ["StageError", "StageRunner", "STAGE_FILE", "STARTED_FILE", "FAULT_ENV", "WEIGHTS_SUFFIXES", "export_record",
+__all__ = ["StageError", "StageBusy", "StageRunner", "LOCKS_DIR", "STAGE_FILE", "STARTED_FILE", "FAULT_ENV", "WEIGHTS_SUFFIXES", "export_record",
            "import_record", "house_stages", "read_stage"]
 
 STAGE_FILE = "stage.json"
@@ -50,6 +53,7 @@ STAGE_VERSION = 1
 FAULT_ENV = "POSENOISE_FAULT_AFTER"  # a stage name: SIGKILL the process after its work, before stage.json
 _SKIP_DIRS = ("frames",)  # render caches: not outputs
 WEIGHTS_SUFFIXES = (".pt", ".h5")  # models and checkpoints, pair-folder shards: left out of a record
+LOCKS_DIR = ".locks"  # one lock file per stage being run: ROOT/.locks/<stage, / as -->.lock
 
 
 def read_stage(directory: str | os.PathLike) -> dict | None:
@@ -64,6 +68,10 @@ def read_stage(directory: str | os.PathLike) -> dict | None:
 
 class StageError(PosenoiseError):
     """A stage root that is not a directory, or a dependency that has not run."""
+
+
+class StageBusy(StageError):
+    """Another process holds the stage (its lock), and this runner does not wait."""
 
 
 def _sha256(path: Path) -> str:
@@ -95,6 +103,8 @@ class StageRunner:
     root: Path
     log: Callable[[str], None] = print
     timings: dict[str, dict[str, Any]] = field(default_factory=dict)
+    busy: str = "fail"  # a stage another process holds: "fail" (StageBusy, naming it) or "wait" for it
+    poll_s: float = 0.5
 
     def __post_init__(self) -> None:
         self.root = Path(self.root)
@@ -189,16 +199,60 @@ class StageRunner:
         """Run stage ``name`` unless it is complete under ``key`` and ``deps``; returns its directory.
 
         With ``resumable``, an interrupted stage started under the same key keeps its directory and
-        ``fn`` runs again in it (a trainer continues from its checkpoint there)."""
+        ``fn`` runs again in it (a trainer continues from its checkpoint there).
+
+        A stage to run is first claimed (:meth:`claim`): two processes on one directory (two shells,
+        a retried Ray task beside its first attempt) never run one stage at once; the second waits
+        and then finds it complete, or (``busy="fail"``) raises :class:`StageBusy` naming the holder."""
         full = self._full_key(name, key, deps)
         key_hash = _digest(full)
-        d = self.path(name)
-        reason = self.check(name, key_hash)
-        if reason is None:
-            doc = self._read(d)
+        if self._skip(name, key_hash):
+            return self.path(name)
+        with self.claim(name):
+            if self._skip(name, key_hash):  # finished by the process that held it
+                return self.path(name)
+            return self._run_claimed(name, fn, full, key_hash, resumable)
+
+    def _skip(self, name: str, key_hash: str) -> bool:
+        doc = self._read(self.path(name)) if self.check(name, key_hash) is None else None
+        if doc is not None:
             self.log(f"[skip] {name}: complete ({doc.get('seconds', 0):.0f} s when it ran)")
             self.timings[name] = {"seconds": doc.get("seconds"), "skipped": True}
-            return d
+        return doc is not None
+
+    def _lock_path(self, name: str) -> Path:
+        return self.root / LOCKS_DIR / (name.replace("/", "--") + ".lock")
+
+    @contextlib.contextmanager
+    def claim(self, name: str) -> Iterator[None]:
+        """Hold stage ``name``'s lock inside (an exclusive POSIX lock on ``ROOT/.locks/<name>.lock``:
+        released by the kernel when the holder exits, even killed, so no lock outlives its process;
+        it works across the hosts of a shared file system that supports POSIX locks, as NFS does).
+        The file names the holder (host, pid, since), for the message of a process that finds it held."""
+        path = self._lock_path(name)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            while True:
+                try:
+                    fcntl.lockf(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                    break
+                except OSError:
+                    holder = os.pread(fd, 4096, 0).decode(errors="replace").strip() or "another process"
+                    if self.busy != "wait":
+                        raise StageBusy(f"stage {name!r} is being run by {holder} ({path}); wait for that run "
+                                        "to finish, or stop it") from None
+                    time.sleep(self.poll_s)
+            me = f"{socket.gethostname()} pid {os.getpid()} since {time.strftime('%Y-%m-%dT%H:%M:%S')}"
+            os.ftruncate(fd, 0)
+            os.pwrite(fd, me.encode(), 0)
+            yield
+        finally:
+            os.close(fd)  # releases the lock (the file stays: unlinking it would race a waiting claimant)
+
+    def _run_claimed(self, name: str, fn: Callable[[Path], Any], full: dict, key_hash: str, resumable: bool) -> Path:
+        d = self.path(name)
+        reason = self.check(name, key_hash)
         record = self._read(d) if self.check(name, key_hash, record=True) is None else None
         work = d.parent / f".restore-{d.name}" if record is not None else d  # weights rebuilt beside the record
         if resumable and self._started(work) == key_hash and self._read(work) is None:

@@ -7,6 +7,7 @@ import argparse
 from posenoise.cli.commands import COMMANDS
 from posenoise.cli.common import add_device_arg, add_profile_args, load_profile
 from posenoise.emqa.ego_train import train_ego
+from posenoise.training import Runtime
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -23,8 +24,12 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    row = train_ego(load_profile(args), args.out, force=args.force, progress=not args.quiet,
+    cfg = load_profile(args)
+    runtime = Runtime.create(cfg.runtime.device, distributed=True)  # joins torchrun's processes when started by it
+    row = train_ego(cfg, args.out, force=args.force, progress=not args.quiet, runtime=runtime,
                     tensorboard=not args.no_tensorboard)
+    if not runtime.is_main:  # another torchrun process: rank 0 reports
+        return 0
     print(f"{row['epoch']} epochs: val pixel accuracy {row['val_acc']:.3f}, mIoU {row['val_miou']:.3f}; "
           f"model in {args.out}/model.pt")
     return 0

@@ -68,24 +68,63 @@ def ego_frames(cfg: Config) -> dict[str, dict[str, np.ndarray]]:
 
 @torch.no_grad()
 def _evaluate(model: EgoEncoder, x: torch.Tensor, y: np.ndarray, batch_size: int, rt: Runtime) -> dict[str, float]:
+    """Pixel accuracy and mIoU on the validation frames (over data-parallel processes: each scores its
+    share of the frames, the confusion matrices are added)."""
     model.eval()
     conf = np.zeros((NUM_CLASSES, NUM_CLASSES), np.int64)
-    for s in range(0, x.shape[0], batch_size):
+    share = rt.share(x.shape[0])
+    for s in range(share.start, share.stop, batch_size):
+        e = min(s + batch_size, share.stop)
         with rt.precision.autocast():
-            pred = model(x[s:s + batch_size].to(rt.device))[1].argmax(1).cpu().numpy()
-        conf += confusion_matrix(pred, y[s:s + batch_size], NUM_CLASSES)
+            pred = model(x[s:e].to(rt.device))[1].argmax(1).cpu().numpy()
+        conf += confusion_matrix(pred, y[s:e], NUM_CLASSES)
+    if rt.parallel.active:  # counts below 2**53 add exactly in float64
+        conf = np.asarray(rt.total(conf.reshape(-1).tolist()), dtype=np.int64).reshape(conf.shape)
     sc = segmentation_scores(conf)
     return {"val_acc": sc.acc, "val_miou": sc.miou}
+
+
+def _epoch(cfg: Config, model: EgoEncoder, opt, sched, x_tr: torch.Tensor, y_tr: torch.Tensor, epoch: int,
+           progress: bool, rt: Runtime) -> tuple[float, int]:
+    """One epoch over the training frames in batches of ``ego.batch_size`` (each process its share of
+    every batch); returns ``(mean training loss, frames)`` over all processes."""
+    ego = cfg.ego
+    model.train()
+    order = np.random.default_rng(seed_stream(cfg.seed, f"ego_order:{epoch}")).permutation(x_tr.shape[0])
+    flips = np.random.default_rng(seed_stream(cfg.seed, f"ego_flip:{epoch}")).random(len(order)) < 0.5
+    total, seen = 0.0, 0
+    batches = range(0, len(order), ego.batch_size)
+    for s in progress_bar(batches, desc=f"ego epoch {epoch + 1}/{ego.epochs}", enabled=progress, leave=False,
+                          total=ego.epochs * len(batches), initial=epoch * len(batches)):
+        b = torch.from_numpy(order[s:s + ego.batch_size])
+        xb, yb = x_tr[b], y_tr[b]
+        if ego.augment:  # a mirrored frame is as plausible a view as the frame
+            f = torch.from_numpy(flips[s:s + ego.batch_size])
+            xb, yb = torch.where(f[:, None, None, None], xb.flip(-1), xb), torch.where(f[:, None, None], yb.flip(-1), yb)
+        xb, yb = rt.local(len(b), xb, yb)
+        with rt.precision.autocast():
+            logits = model(xb)[1]
+        loss, part = rt.share_loss(F.cross_entropy(logits.float(), yb), xb.shape[0], len(b), logits)
+        rt.step(opt, loss)
+        if sched is not None:
+            sched.step()
+        total += part
+        seen += xb.shape[0]
+    if rt.parallel.active:
+        total, seen = rt.total([total, seen])
+    return total / seen, int(seen)
 
 
 def train_ego(cfg: Config, out: str | os.PathLike, *, force: bool = False, progress: bool = True,
               runtime: Runtime | None = None, tensorboard: bool = True) -> dict[str, Any]:
     """Train the encoder of ``cfg`` into ``out`` (module docstring); returns the last epoch's row.
-    ``runtime``: the device (None: ``cfg.runtime.device``); ``tensorboard``: the epochs' rows also as
-    TensorBoard events under ``out/tensorboard``."""
+    ``runtime``: the device and data-parallel processes (None: one process on ``cfg.runtime.device``;
+    over N processes each takes its share of every batch, only rank 0 writes); ``tensorboard``: the
+    epochs' rows also as TensorBoard events under ``out/tensorboard``."""
     ego = cfg.ego
     rt = runtime if runtime is not None else Runtime.create(cfg.runtime.device)
-    run = open_run(out, experiment="ego_train", config=cfg, force=force)
+    progress = progress and rt.is_main
+    run = open_run(out, experiment="ego_train", config=cfg, force=force) if rt.is_main else None
     t0 = time.perf_counter()
     frames = ego_frames(cfg)
     x_tr = ego_input(frames["train"]["rgb"], frames["train"]["depth"])
@@ -97,46 +136,29 @@ def train_ego(cfg: Config, out: str | os.PathLike, *, force: bool = False, progr
     init_parameters(model, torch_generator(seed_stream(cfg.seed, "ego_init")))  # the trainer's own stream
     model.to(rt.device)
     opt = torch.optim.Adam(model.parameters(), lr=ego.lr)
-    events = EventLog(run.path, enabled=tensorboard)
+    events = EventLog(out, enabled=tensorboard and rt.is_main)
     steps = ego.epochs * ((x_tr.shape[0] + ego.batch_size - 1) // ego.batch_size)
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=2 * ego.lr, total_steps=steps) \
         if ego.schedule == "onecycle" else None
     history = []
     for epoch in range(ego.epochs):
         te = time.perf_counter()
-        model.train()
-        order = np.random.default_rng(seed_stream(cfg.seed, f"ego_order:{epoch}")).permutation(x_tr.shape[0])
-        flips = np.random.default_rng(seed_stream(cfg.seed, f"ego_flip:{epoch}")).random(len(order)) < 0.5
-        total, seen = 0.0, 0
-        batches = range(0, len(order), ego.batch_size)
-        for s in progress_bar(batches, desc=f"ego epoch {epoch + 1}/{ego.epochs}", enabled=progress, leave=False,
-                              total=ego.epochs * len(batches), initial=epoch * len(batches)):
-            b = torch.from_numpy(order[s:s + ego.batch_size])
-            xb, yb = x_tr[b], y_tr[b]
-            if ego.augment:  # a mirrored frame is as plausible a view as the frame
-                f = torch.from_numpy(flips[s:s + ego.batch_size])
-                xb, yb = torch.where(f[:, None, None, None], xb.flip(-1), xb), torch.where(f[:, None, None], yb.flip(-1), yb)
-            xb, yb = xb.to(rt.device), yb.to(rt.device)
-            with rt.precision.autocast():
-                logits = model(xb)[1]
-            loss = F.cross_entropy(logits.float(), yb)
-            rt.step(opt, loss)
-            if sched is not None:
-                sched.step()
-            total += float(loss.detach()) * len(b)
-            seen += len(b)
-        row = {"epoch": epoch + 1, "train_loss": total / seen,
-               **_evaluate(model, x_va, frames["val"]["semantic"], ego.batch_size, rt),
+        loss, seen = _epoch(cfg, model, opt, sched, x_tr, y_tr, epoch, progress, rt)
+        row = {"epoch": epoch + 1, "train_loss": loss, **_evaluate(model, x_va, frames["val"]["semantic"],
+                                                                    ego.batch_size, rt),
                "seconds": round(time.perf_counter() - te, 2)}
         history.append(row)
         events.add({**row, "lr": opt.param_groups[0]["lr"], "samples_per_s": seen / max(row["seconds"], 1e-9)},
                    epoch + 1, skip=("epoch", "seconds"))
-        run.write_csv("log.csv", list(row), [list(r.values()) for r in history])
+        if run is not None:
+            run.write_csv("log.csv", list(row), [list(r.values()) for r in history])
     events.close()
-    save_ego_model(model.cpu(), run.artifact("model.pt"), image_hw=(ego.image_height, ego.image_width),
-                   epochs=ego.epochs)
     last = dict(history[-1])
-    run.write_results([last], render_seconds=round(render_s, 1), seconds=round(time.perf_counter() - t0, 1),
-                      train_frames=int(x_tr.shape[0]), val_frames=int(x_va.shape[0]), device=str(rt.device),
-                      precision=rt.precision.describe())
+    if run is not None:
+        save_ego_model(model.cpu(), run.artifact("model.pt"), image_hw=(ego.image_height, ego.image_width),
+                       epochs=ego.epochs)
+        run.write_results([last], render_seconds=round(render_s, 1), seconds=round(time.perf_counter() - t0, 1),
+                          train_frames=int(x_tr.shape[0]), val_frames=int(x_va.shape[0]), device=str(rt.device),
+                          processes=rt.parallel.world, precision=rt.precision.describe())
+    rt.parallel.barrier()  # the files exist when any process returns
     return last

@@ -77,7 +77,9 @@ class Precision:
         """The autocast dtype (None: float32 throughout)."""
         if self.device.type != "cuda":
             return None
-        return torch.bfloat16 if torch.cuda.is_bf16_supported() else torch.float16
+        with torch.cuda.device(self.device):  # native bfloat16 (Ampere and later), not torch's emulation
+            native = torch.cuda.is_bf16_supported(including_emulation=False)
+        return torch.bfloat16 if native else torch.float16
 
     def autocast(self) -> contextlib.AbstractContextManager:
         """The context a forward pass and its loss run in."""
@@ -112,8 +114,11 @@ def cpu_state(state: Any) -> Any:
     CPU, for writing: a file written on a GPU then loads where there is none."""
     if isinstance(state, torch.Tensor):
         return state.detach().cpu()
-    if isinstance(state, dict):
-        return {k: cpu_state(v) for k, v in state.items()}
+    if isinstance(state, dict):  # an OrderedDict state_dict keeps its type and its modules' versions
+        out = type(state)((k, cpu_state(v)) for k, v in state.items())
+        if hasattr(state, "_metadata"):
+            out._metadata = state._metadata
+        return out
     if isinstance(state, (list, tuple)):
         return type(state)(cpu_state(v) for v in state)
     return state

@@ -71,16 +71,20 @@ class DataParallel:
         """This process's contiguous share of a batch of ``n`` rows (empty when ``n < world`` leaves it none)."""
         return slice(n * self.rank // self.world, n * (self.rank + 1) // self.world)
 
-    def scale(self, n: int) -> float:
-        """What this share's mean loss is multiplied by: ``share / n`` (1 alone)."""
-        s = self.shard(n)
-        return (s.stop - s.start) / n if n else 0.0
 
     def sum_gradients(self, parameters: Iterable[nn.Parameter]) -> None:
-        """Add every parameter's gradient over the processes (missing gradients count as zeros)."""
+        """Add every parameter's gradient over the processes (one all-reduce of which ones have one,
+        one of the flattened gradients)."""
         if not self.active:
             return
         params = [p for p in parameters if p.requires_grad]
+        # a parameter no process has a gradient for keeps none (the optimiser skips it, as alone);
+        # one only some processes have counts as zeros on the others
+        dev = params[0].device if params and self.backend == "nccl" else torch.device("cpu")
+        has = self.sum(torch.tensor([0.0 if p.grad is None else 1.0 for p in params], device=dev)).cpu()
+        params = [p for p, h in zip(params, has.tolist()) if h > 0]
+        if not params:
+            return
         for p in params:
             if p.grad is None:
                 p.grad = torch.zeros_like(p)

@@ -123,7 +123,8 @@ def _copy_state(model: nn.Module) -> dict[str, torch.Tensor]:
 def fit(model: nn.Module, optimizer: torch.optim.Optimizer, *, stopping: Stopping,
         train_epoch: Callable[[int], dict[str, Any]], validate: Callable[[], dict[str, Any]], score: str,
         directory: str | Path, curve: str | Path | None = None, progress: bool = False, desc: str = "epochs",
-        resume: bool = True, key: Any = None, events: "EventLog | None" = None) -> FitResult:
+        resume: bool = True, key: Any = None, events: "EventLog | None" = None,
+        runtime: "Runtime | None" = None) -> FitResult:
     """Train ``model`` to convergence (module docstring).
 
     Args:
@@ -138,7 +139,11 @@ def fit(model: nn.Module, optimizer: torch.optim.Optimizer, *, stopping: Stoppin
         key: what identifies this training (its settings); a checkpoint written under another key
             is refused, naming the file, rather than continued.
         events: TensorBoard scalars of every epoch's row (:class:`EventLog`; None: none).
+        runtime: the data-parallel place (:class:`Runtime`): only its main process writes the
+            checkpoint, the curve and the events; every process resumes from the same checkpoint and,
+            validating the same weights, stops at the same epoch. None: one process.
     """
+    writes = runtime is None or runtime.is_main
     ckpt = Path(directory) / CHECKPOINT
     history: list[dict[str, Any]] = []
     best_epoch, best_score, best_state, start, spent = 0, -math.inf, _copy_state(model), 0, 0.0
@@ -155,6 +160,8 @@ def fit(model: nn.Module, optimizer: torch.optim.Optimizer, *, stopping: Stoppin
         # a checkpoint without the time spent (an older one): its epochs' training time, a lower bound
         spent = float(state.get("seconds", sum(float(h.get("train_seconds", 0.0)) for h in history)))
     resumed_from = start
+    if events is not None and writes and start == 0:
+        events.fresh()
     epoch = start
     bar = progress_bar(total=stopping.max_epochs, initial=start, desc=desc, enabled=progress, leave=False)
     reduced = history[-1].get("lr_reduced_at", 0) if history else 0
@@ -175,21 +182,25 @@ def fit(model: nn.Module, optimizer: torch.optim.Optimizer, *, stopping: Stoppin
             reduced = epoch
         row.update(best_epoch=best_epoch, lr_reduced_at=reduced)
         history.append(row)
-        if events is not None:
+        if events is not None and writes:
             events.add(row, epoch)
         bar.update(1)
         spent += time.perf_counter() - t0
-        _save(ckpt, {"format": _FORMAT, "key": key, "model": model.state_dict(), "optimizer": optimizer.state_dict(),
-                     "history": history, "best_epoch": best_epoch, "best_score": best_score, "best_state": best_state,
-                     "seconds": spent})
-        if curve is not None:
-            atomic_csv(curve, history)
+        if writes:
+            _save(ckpt, cpu_state({"format": _FORMAT, "key": key, "model": model.state_dict(),
+                                   "optimizer": optimizer.state_dict(), "history": history, "best_epoch": best_epoch,
+                                   "best_score": best_score, "best_state": best_state, "seconds": spent}))
+            if curve is not None:
+                atomic_csv(curve, history)
     bar.close()
     if events is not None:
         events.close()
     converged = bool(best_epoch) and epoch - best_epoch >= stopping.patience
     model.load_state_dict(best_state)
-    ckpt.unlink(missing_ok=True)
+    if runtime is not None:
+        runtime.parallel.barrier()  # every process is done with the checkpoint before rank 0 removes it
+    if writes:
+        ckpt.unlink(missing_ok=True)
     return FitResult(history, best_epoch, best_score, epoch, converged, resumed_from, spent)
 
 
@@ -246,16 +257,44 @@ class Runtime:
         """One optimiser step on ``loss`` (this share's, scaled by :meth:`share_loss`): back-propagation
         (through the float16 scaler on CUDA), the gradients added over the processes, the step."""
         optimizer.zero_grad(set_to_none=True)
+        self.backward(loss)
+        self.apply(optimizer)
+
+    def backward(self, loss: Tensor) -> None:
+        """Back-propagate ``loss`` (scaled for float16 on CUDA), accumulating into the gradients."""
         self.scaler.scale(loss).backward()
+
+    def apply(self, optimizer: torch.optim.Optimizer) -> None:
+        """The optimiser step on the gradients accumulated since the last one (added over the
+        processes first), then the gradients cleared: the end of an accumulation group."""
         self.parallel.sum_gradients(p for g in optimizer.param_groups for p in g["params"])
         self.scaler.step(optimizer)
         self.scaler.update()
+        optimizer.zero_grad(set_to_none=True)
 
     def total(self, values: Sequence[float] | Tensor) -> list[float]:
         """Per-process sums (losses, absolute errors, counts) added over the processes, float64."""
         t = values.detach().to(torch.float64).cpu() if isinstance(values, Tensor) else torch.tensor(
             [float(v) for v in values], dtype=torch.float64)
         return self.parallel.sum(t.to(self.device if self.parallel.backend == "nccl" else "cpu")).cpu().tolist()
+
+    def main_only(self, fn: Callable[[], Any]) -> Any:
+        """``fn()`` on the main process (None on the others); when it raises, every process raises, so
+        the others stop at once instead of working until a collective fails."""
+        result, error = None, None
+        if self.is_main:
+            try:
+                result = fn()
+            except Exception as exc:  # re-raised below, after the others are told
+                error = exc
+        ok = self.parallel.broadcast_flag(error is None)
+        if error is not None:
+            raise error
+        if not ok:
+            from posenoise.distributed import DistributedError
+
+            raise DistributedError("rank 0 stopped with an error (reported by that process)")
+        return result
 
     def save_state(self, state: dict[str, Any]) -> dict[str, Any]:
         """``state`` with every tensor on the CPU (what is written loads without a GPU)."""
@@ -265,10 +304,20 @@ class Runtime:
 class EventLog:
     """TensorBoard scalars of one training, written by the main process only (``enabled``), under
     ``directory/tensorboard`` (:data:`EVENTS_DIR`): every finite number of a row, tagged
-    ``prefix/key``, at ``step`` (the epoch). Opened on the first row; :meth:`close` flushes."""
+    ``prefix/key``, at ``step`` (the epoch). Opened on the first row; :meth:`close` flushes. A training
+    that starts over (not a resumed one: :meth:`fresh`) first removes the events of an earlier run, so
+    TensorBoard never shows two runs' curves as one. The studies' records leave these files out."""
 
     def __init__(self, directory: str | Path, *, enabled: bool = True) -> None:
         self.path, self.enabled, self._writer = Path(directory) / EVENTS_DIR, enabled, None
+
+    def fresh(self) -> "EventLog":
+        """Remove what an earlier run wrote here (the main process only); returns self."""
+        if self.enabled and self.path.is_dir():
+            import shutil
+
+            shutil.rmtree(self.path)
+        return self
 
     def add(self, row: dict[str, Any], step: int, *, prefix: str = "", skip: Sequence[str] = ("epoch",)) -> None:
         if not self.enabled:

@@ -48,14 +48,16 @@ def test_cpu_precision_is_float32_and_the_scaler_is_off():
     p = Precision(torch.device("cpu"))
     assert p.dtype is None and p.describe() == "float32"
     assert not p.scaler().is_enabled()
-    with p.autocast():
-        assert (torch.ones(2, 2) @ torch.ones(2, 2)).dtype == torch.float32
 
 
-def test_cpu_state_moves_every_tensor_and_keeps_the_rest():
-    state = {"a": torch.ones(2), "b": [torch.zeros(1), 3], "c": {"d": "x"}}
+def test_cpu_state_detaches_and_keeps_the_containers():
+    model = torch.nn.Linear(2, 1)
+    state = {"model": model.state_dict(), "pair": (torch.ones(2, requires_grad=True), 3), "c": {"d": "x"}}
     out = cpu_state(state)
-    assert out["b"][1] == 3 and out["c"] == {"d": "x"} and torch.equal(out["a"], state["a"])
+    assert type(out["model"]) is type(state["model"]) and out["model"]._metadata == state["model"]._metadata
+    assert isinstance(out["pair"], tuple) and out["pair"][1] == 3 and out["c"] == {"d": "x"}
+    assert not out["pair"][0].requires_grad and out["pair"][0].device.type == "cpu"
+    torch.nn.Linear(2, 1).load_state_dict(out["model"])
 
 
 def test_config_refuses_a_device_that_is_none():

@@ -15,6 +15,7 @@ in its loss, so the joint stage is compared from the same starting models.
 from __future__ import annotations
 
 import csv
+import json
 import math
 import os
 import shutil
@@ -157,31 +158,55 @@ def test_shards_cover_the_batch_once():
         for world in (1, 2, 3, 8):
             rows = [i for r in range(world) for i in range(n)[DataParallel(rank=r, world=world).shard(n)]]
             assert rows == list(range(n))
-            assert math.isclose(sum(DataParallel(rank=r, world=world).scale(n) for r in range(world)), 1.0 if n else 0.0)
 
 
-def test_sharded_rows_alone_changes_nothing():
-    d = Dropout(0.5)
-    with sharded_rows([d], DataParallel(), 10):
-        assert d.rows is None
+def test_sharded_rows_sets_and_clears_each_dropouts_share():
+    a, b = Dropout(0.5), torch.nn.Sequential(torch.nn.Linear(2, 2), Dropout(0.2))
+    with sharded_rows([a, b], DataParallel(rank=1, world=2), 9):
+        assert a.rows == b[1].rows == (4, 9, 9)
+    assert a.rows is None and b[1].rows is None
+    with sharded_rows([a], DataParallel(), 9):  # one process: nothing to slice
+        assert a.rows is None
 
 
-@pytest.mark.slow
-def test_encoder_over_two_processes(tmp_path):
-    """ego train under torchrun: one process's per-epoch losses (to 1e-4) and validation scores (an
-    argmax per pixel: near-tied logits flip with the rounding, measured 10 of 8,192 validation pixels
-    after two epochs, so the scores agree to 0.25 % of the pixels)."""
-    rows = {}
-    for n in (1, 2):
-        out = tmp_path / f"p{n}"
-        cmd = _posenoise("ego", "train", "--profile", "smoke", "--set", "ego.epochs=2", "--out", str(out), "--quiet",
-                         nproc=n)
-        p = subprocess.run(cmd, env=_env(), capture_output=True, text=True, timeout=300)
-        assert p.returncode == 0, p.stderr[-3000:]
-        with open(out / "log.csv", newline="") as f:
-            rows[n] = list(csv.DictReader(f))
-    assert len(rows[1]) == len(rows[2]) == 2
-    for a, b in zip(rows[1], rows[2]):
-        assert math.isclose(float(a["train_loss"]), float(b["train_loss"]), rel_tol=1e-4)
-        assert abs(float(a["val_acc"]) - float(b["val_acc"])) <= 2.5e-3
-        assert abs(float(a["val_miou"]) - float(b["val_miou"])) <= 2.5e-3
+_SHARE = """
+import json, sys
+import torch
+from posenoise.training import Runtime
+n, out = int(sys.argv[1]), sys.argv[2]
+rt = Runtime.create("cpu", distributed=True)
+g = torch.Generator().manual_seed(0)
+model = torch.nn.ModuleDict({"used": torch.nn.Linear(3, 2), "unused": torch.nn.Linear(2, 1)})
+for p in model.parameters():
+    torch.nn.init.normal_(p, generator=g)
+x, y = torch.randn(n, 3, generator=g), torch.randn(n, 2, generator=g)
+x, y = rt.local(n, x, y)
+pred = model["used"](x)
+loss, part = rt.share_loss(((pred - y) ** 2).mean(), x.shape[0], n, pred)
+opt = torch.optim.SGD(model.parameters(), lr=1.0, weight_decay=0.5)  # decay moves a parameter given a gradient
+rt.step(opt, loss)
+(total,) = rt.total([part])
+if rt.is_main:
+    json.dump({"total": total, "state": {k: v.tolist() for k, v in model.state_dict().items()},
+               "unused_grad": model["unused"].weight.grad is None}, open(out, "w"))
+"""
+
+
+@pytest.mark.parametrize("n", [5, 1])
+def test_shared_steps_equal_one_process_step_with_odd_and_empty_shards(tmp_path, n):
+    """Two processes' steps on shares of a batch of 5 (3 + 2) and of 1 (1 + none) give the weights of
+    one process's step on the global mean loss, with SGD (no normalisation to hide a wrong gradient
+    scale); a parameter no process has a gradient for is skipped by the optimiser, as it is alone."""
+    results = {}
+    for world in (1, 2):
+        port, out = _free_port(), tmp_path / f"w{world}.json"
+        procs = [subprocess.Popen([sys.executable, "-c", _SHARE, str(n), str(out)], env={
+            **_env(), "WORLD_SIZE": str(world), "RANK": str(r), "LOCAL_RANK": str(r), "MASTER_ADDR": "127.0.0.1",
+            "MASTER_PORT": str(port)}) for r in range(world)]
+        assert [p.wait(timeout=120) for p in procs] == [0] * world
+        results[world] = json.loads(out.read_text())
+    one, two = results[1], results[2]
+    assert math.isclose(one["total"], two["total"], rel_tol=1e-6)
+    for k, v in one["state"].items():
+        torch.testing.assert_close(torch.tensor(two["state"][k]), torch.tensor(v), rtol=1e-6, atol=1e-7)
+    assert one["unused_grad"] and two["unused_grad"]

@@ -250,3 +250,26 @@ def test_a_killed_holder_leaves_no_lock(tmp_path):
     d = StageRunner(tmp_path, log=lambda line: None).run("a/b", lambda d: (d / "x").write_text("mine"), key={"k": 1},
                                                          resumable=True)
     assert (d / "x").read_text() == "mine" and read_stage(d) is not None
+
+
+def test_where_a_study_computes_is_in_its_keys_off_the_cpu_only(tmp_path):
+    from posenoise.robustness.stages import runner_for
+
+    cpu = runner_for(tmp_path, "cpu", log=lambda line: None)
+    assert cpu.where == "" and cpu.key_hash("a", {"k": 1}) == StageRunner(tmp_path).key_hash("a", {"k": 1})
+    gpu = StageRunner(tmp_path, where="cuda:autocast bfloat16")
+    assert gpu.key_hash("a", {"k": 1}) != cpu.key_hash("a", {"k": 1})
+
+
+def test_tensorboard_events_are_neither_outputs_nor_record(tmp_path):
+    from posenoise.robustness.stages import export_record
+
+    def fn(d):
+        (d / "model" / "tensorboard").mkdir(parents=True)
+        (d / "model" / "tensorboard" / "events.out.tfevents.1.host.2").write_bytes(b"x")
+        (d / "model" / "log.csv").write_text("epoch\n1\n")
+
+    d = StageRunner(tmp_path / "run", log=lambda line: None).run("s", fn)
+    assert set(read_stage(d)["files"]) == {"model/log.csv"}
+    copied = export_record(tmp_path / "run", tmp_path / "record")
+    assert "s/model/log.csv" in copied and not any("tensorboard" in c for c in copied)

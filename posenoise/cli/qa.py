@@ -5,10 +5,10 @@ from __future__ import annotations
 import argparse
 
 from posenoise.cli.commands import COMMANDS
-from posenoise.cli.common import add_profile_args, load_profile
+from posenoise.cli.common import add_device_arg, add_profile_args, load_profile
 from posenoise.emqa import qa_train as qa_jobs
 from posenoise.robustness.table1 import run_table1
-from posenoise.training import Stopping
+from posenoise.training import Runtime, Stopping
 
 FLAGS = {"max_epochs": "--epochs", "patience": "--patience"}
 
@@ -30,6 +30,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
             p_q.add_argument("--patience", type=int, default=None,
                              help="stop after this many epochs without a better val IoU (default: never early)")
             p_q.add_argument("--init", metavar="DIR", help="start from this 'qa train' model (fine-tuning)")
+            add_device_arg(p_q)
         else:
             p_q.add_argument("--trained", metavar="DIR", help="the 'qa train' directory of a trained model")
             p_q.add_argument("--category", action="append", metavar="NAME",
@@ -53,8 +54,12 @@ def run(args: argparse.Namespace) -> int:
         return 0
     if args.qa_command == "train":
         stopping = Stopping(patience=args.epochs if args.patience is None else args.patience, max_epochs=args.epochs)
+        runtime = Runtime.create(cfg.runtime.device, distributed=True)  # joins torchrun's processes when started by it
         r = qa_jobs.qa_train(cfg, args.episodes, args.mapper, args.out, kind=args.model, temporal=args.temporal,
-                             stopping=stopping, init=args.init, force=args.force, progress=not args.quiet)
+                             stopping=stopping, init=args.init, force=args.force, progress=not args.quiet,
+                             runtime=runtime)
+        if not runtime.is_main:  # another torchrun process: rank 0 reports
+            return 0
         state = "converged" if r["converged"] else "at the epoch cap"
         print(f"best of {r['stopped_epoch']} epochs ({state}): epoch {r['epoch']}, val IoU {r['val_iou']:.3f}, recall {r['val_recall']:.3f}, precision "
               f"{r['val_precision']:.3f}; model in {args.out}/model.pt")

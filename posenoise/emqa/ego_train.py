@@ -124,7 +124,7 @@ def train_ego(cfg: Config, out: str | os.PathLike, *, force: bool = False, progr
     ego = cfg.ego
     rt = runtime if runtime is not None else Runtime.create(cfg.runtime.device)
     progress = progress and rt.is_main
-    run = open_run(out, experiment="ego_train", config=cfg, force=force) if rt.is_main else None
+    run = rt.main_only(lambda: open_run(out, experiment="ego_train", config=cfg, force=force))
     t0 = time.perf_counter()
     frames = ego_frames(cfg)
     x_tr = ego_input(frames["train"]["rgb"], frames["train"]["depth"])
@@ -136,7 +136,7 @@ def train_ego(cfg: Config, out: str | os.PathLike, *, force: bool = False, progr
     init_parameters(model, torch_generator(seed_stream(cfg.seed, "ego_init")))  # the trainer's own stream
     model.to(rt.device)
     opt = torch.optim.Adam(model.parameters(), lr=ego.lr)
-    events = EventLog(out, enabled=tensorboard and rt.is_main)
+    events = EventLog(out, enabled=tensorboard and rt.is_main).fresh()
     steps = ego.epochs * ((x_tr.shape[0] + ego.batch_size - 1) // ego.batch_size)
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=2 * ego.lr, total_steps=steps) \
         if ego.schedule == "onecycle" else None

@@ -31,7 +31,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from posenoise.config import Config, QAConfig, config_to_dict, seed_stream
+from posenoise.config import Config, QAConfig, computed_config, seed_stream
 from posenoise.emqa.egobuffer import EgoBuffer, predict_whole_tour, tour_chunks
 from posenoise.emqa.episodes import Episode, pixel_space
 from posenoise.emqa.memory import build_memory
@@ -45,7 +45,7 @@ from posenoise.metrics import answer_scores
 from posenoise.paper import PAPER_TABLE1
 from posenoise.runs import open_run
 from posenoise.seeding import init_parameters, isolated, torch_generator
-from posenoise.training import CHECKPOINT, EventLog, FitResult, Stopping, fit
+from posenoise.training import CHECKPOINT, EventLog, FitResult, Runtime, Stopping, fit
 
 __all__ = ["QA_MODELS", "QA_FORMAT", "EGOBUFFER_KINDS", "METHOD_NAMES", "episode_memory", "step_input", "new_qa_model",
            "save_qa_model", "train_qa", "qa_train", "qa_eval", "load_qa_model", "predict_answer"]
@@ -109,14 +109,16 @@ def predict_answer(model, mem: dict[str, Any], ep: Episode, q: int) -> torch.Ten
     """``(rows, cols)`` answer probabilities of question ``q`` on the episode's grid. An EgoBuffer model
     answers a short-tour crop of its own size directly and a whole tour chunk by chunk."""
     r, c = ep.map_frame.shape
-    tokens = tokens_tensor([ep.questions[q]])
+    dev = next(model.parameters()).device  # the memories live on the CPU; the model may not
+    tokens = tokens_tensor([ep.questions[q]]).to(dev)
     if isinstance(model, EgoBuffer):
         if ep.crop_cells is None:
             if "chunks" not in mem:  # the tour's chunks and their crops: the same for every question
                 mem["chunks"] = tour_chunks(model, ep.projection)
-            return predict_whole_tour(model, mem["input"][0], ep.projection, tokens, chunks=mem["chunks"])
+            return predict_whole_tour(model, mem["input"][0].to(dev), ep.projection, tokens,
+                                      chunks=mem["chunks"]).cpu()
         model.check_output((r, c))
-    return answer_probabilities(model(mem["input"], tokens))[0, 0, :r, :c]
+    return answer_probabilities(model(mem["input"].to(dev), tokens))[0, 0, :r, :c].cpu()
 
 
 def load_qa_model(path: str | os.PathLike, *, kind: str | None = None):
@@ -193,11 +195,17 @@ class _Memories:
 
 def train_qa(model, mapper, train: EpochEpisodes, val: Sequence[Episode], out: str | os.PathLike, *, qa: QAConfig,
              temporal: bool, segments: int, seed: int, kind: str, stopping: Stopping, progress: bool = False,
-             key: Any = None, tensorboard: bool = True) -> FitResult:
+             key: Any = None, tensorboard: bool = True, runtime: Runtime | None = None) -> FitResult:
     """Train ``model`` on ``mapper``'s memories of ``train(epoch)`` until its mean IoU on ``val``
     stops improving (:func:`posenoise.training.fit`); ``log.csv`` is the learning curve (and, with
-    ``tensorboard``, TensorBoard events under ``out/tensorboard``)."""
+    ``tensorboard``, TensorBoard events under ``out/tensorboard``).
+
+    A step is ``qa.grad_accumulation`` questions, each one's loss divided by that number (the last
+    step of an epoch may hold fewer). ``runtime``: the model's device (the mapper's memories are made on
+    the CPU, once per epoch, and moved) and data-parallel processes: each takes its share of every
+    step's questions and the gradients are added before the step, so N processes take one's steps."""
     out = Path(out)
+    rt = runtime if runtime is not None else Runtime.create("cpu")
     val_mems = _Memories(mapper, temporal=temporal, segments=segments)
     train_mems = _Memories(mapper, temporal=temporal, segments=segments)
     va = _samples(list(val))
@@ -213,19 +221,22 @@ def train_qa(model, mapper, train: EpochEpisodes, val: Sequence[Episode], out: s
             raise PosenoiseError("the training episodes ask no question", param="episodes_dir")
         model.train()
         order = np.random.default_rng(seed_stream(seed, f"qa_order:{kind}:{epoch}")).permutation(len(tr))
-        total = 0.0
+        total, dev, g = 0.0, rt.device, qa.grad_accumulation
         opt.zero_grad(set_to_none=True)
-        for k, i in enumerate(order):
-            e, q = tr[int(i)]
-            ep = episodes[e]
-            r, c = ep.map_frame.shape
-            logits = model(mems[e]["input"], tokens_tensor([ep.questions[q]]))[0, 0, :r, :c]
-            loss = focal_loss(logits, torch.from_numpy(ep.answers[q]).float(), gamma=qa.focal_gamma)
-            (loss / qa.grad_accumulation).backward()
-            total += float(loss.detach())
-            if (k + 1) % qa.grad_accumulation == 0 or k + 1 == len(order):
-                opt.step()
-                opt.zero_grad(set_to_none=True)
+        for start in range(0, len(order), g):
+            group = order[start:start + g]
+            for i in group[rt.share(len(group))]:
+                e, q = tr[int(i)]
+                ep = episodes[e]
+                r, c = ep.map_frame.shape
+                with rt.precision.autocast():
+                    logits = model(mems[e]["input"].to(dev), tokens_tensor([ep.questions[q]]).to(dev))[0, 0, :r, :c]
+                loss = focal_loss(logits.float(), torch.from_numpy(ep.answers[q]).float().to(dev), gamma=qa.focal_gamma)
+                rt.backward(loss / g)
+                total += float(loss.detach())
+            rt.apply(opt)
+        if rt.parallel.active:
+            (total,) = rt.total([total])
         return {"train_loss": total / len(tr), "train_questions": len(tr),
                 "train_seconds": round(time.perf_counter() - te, 2)}
 
@@ -239,18 +250,20 @@ def train_qa(model, mapper, train: EpochEpisodes, val: Sequence[Episode], out: s
 
     result = fit(model, opt, stopping=stopping, train_epoch=train_epoch, validate=validate, score="val_iou",
                  directory=out, curve=out / "log.csv", progress=progress, desc=f"{kind} epochs", key=key,
-                 events=EventLog(out) if tensorboard else None)
+                 events=EventLog(out, enabled=rt.is_main) if tensorboard else None, runtime=rt)
     return result
 
 
 def qa_train(cfg: Config, episodes_dir, mapper_path, out, *, kind: str = "lingunet", temporal: bool = False,
              stopping: Stopping, init=None, force: bool = False, progress: bool = True,
-             resume_key: Any = None) -> dict[str, Any]:
+             resume_key: Any = None, runtime: Runtime | None = None) -> dict[str, Any]:
     """Train a QA model (module docstring); returns the best epoch's row. With ``init`` (a ``qa train``
     directory of the same kind and sizes) start from its weights (fine-tuning). An interrupted training
     in ``out`` resumes from its checkpoint when it was started under the same key (``resume_key``, by
     default the whole configuration and the parameters: a study passes its stage's key); ``force``
-    starts it over. An EgoBuffer model reads no mapper (``mapper_path`` may be None)."""
+    starts it over. An EgoBuffer model reads no mapper (``mapper_path`` may be None). ``runtime``: the
+    model's device and data-parallel processes (:func:`train_qa`; None: one process on
+    ``cfg.runtime.device``); only rank 0 writes."""
     if kind in UNTRAINED:
         raise PosenoiseError(f"{kind!r}: smnetdecoder and egosemseg need no training; the trained methods are "
                              f"{', '.join(k for k in QA_MODELS if k not in UNTRAINED)}", param="kind")
@@ -278,17 +291,25 @@ def qa_train(cfg: Config, episodes_dir, mapper_path, out, *, kind: str = "lingun
                   init=None if init is None else str(Path(init).resolve()))
     if buffer is not None:  # episodes rebuilt at another volume side must not resume this training
         params["buffer"] = buffer
-    run = open_run(out, experiment="qa_train", config=cfg, force=force, **params)
-    if force:
-        (run.path / CHECKPOINT).unlink(missing_ok=True)
+    rt = runtime if runtime is not None else Runtime.create(cfg.runtime.device)
+    def opened():  # rank 0, once every process has checked the inputs; its failure stops them all
+        r = open_run(out, experiment="qa_train", config=cfg, force=force, **params)
+        if force:
+            (r.path / CHECKPOINT).unlink(missing_ok=True)
+        return r
+
+    run = rt.main_only(opened)
     t0 = time.perf_counter()
-    result = train_qa(model, mapper, lambda epoch: train, val, run.path, qa=cfg.qa, temporal=temporal, segments=segs,
-                      seed=cfg.seed, kind=kind, stopping=stopping, progress=progress,
-                      key={"config": config_to_dict(cfg), **params} if resume_key is None else resume_key)
-    save_qa_model(model, run.artifact("model.pt"), kind=kind, qa=cfg.qa, temporal=temporal, segments=segs,
-                  memory_dim=memory_dim, cell_size_m=cell, buffer=buffer)
+    result = train_qa(model.to(rt.device), mapper, lambda epoch: train, val, Path(out), qa=cfg.qa, temporal=temporal,
+                      segments=segs, seed=cfg.seed, kind=kind, stopping=stopping, progress=progress and rt.is_main,
+                      key={"config": computed_config(cfg), **params} if resume_key is None else resume_key, runtime=rt)
     best = result.history[result.best_epoch - 1]
-    run.write_results([best], seconds=round(time.perf_counter() - t0, 1), **result.summary())
+    if run is not None:
+        save_qa_model(model.cpu(), run.artifact("model.pt"), kind=kind, qa=cfg.qa, temporal=temporal, segments=segs,
+                      memory_dim=memory_dim, cell_size_m=cell, buffer=buffer)
+        run.write_results([best], seconds=round(time.perf_counter() - t0, 1), device=str(rt.device),
+                          processes=rt.parallel.world, precision=rt.precision.describe(), **result.summary())
+    rt.parallel.barrier()  # the files exist when any process returns
     return {**best, **result.summary()}
 
 

@@ -20,7 +20,7 @@ from typing import Any, Callable, Sequence
 import numpy as np
 import torch
 
-from posenoise.config import Config, config_to_dict, seed_stream
+from posenoise.config import Config, computed_config, seed_stream
 from posenoise.datasets.scenes import NUM_CLASSES
 from posenoise.datasets.topdown import MapFrame
 from posenoise.emqa.episodes import Episode, load_episode
@@ -259,7 +259,7 @@ def semmap_train(cfg: Config, episodes_dir: str | os.PathLike, out: str | os.Pat
     t0 = time.perf_counter()
     result = train_mapper(model, lambda epoch: train, val, run.path, seed=cfg.seed, stopping=stopping, lr=lr,
                           progress=progress,
-                          key={"config": config_to_dict(cfg), **params} if resume_key is None else resume_key)
+                          key={"config": computed_config(cfg), **params} if resume_key is None else resume_key)
     save_mapper(model, run.artifact("model.pt"), result.best_epoch)
     best = result.history[result.best_epoch - 1]
     run.write_results([best], seconds=round(time.perf_counter() - t0, 1), **result.summary())

@@ -49,7 +49,7 @@ from posenoise.paper import FIG8_METRICS, PAPER_FIG8
 from posenoise.robustness.fig8_report import render_fig8_report, seeds_text
 from posenoise.robustness.fig8_setups import Fig8Episodes, Fig8Setup, fig8_setups, window_cells_for
 from posenoise.robustness.scoring import score_episodes
-from posenoise.robustness.stages import StageRunner, export_record, house_stages, import_record
+from posenoise.robustness.stages import StageRunner, export_record, house_stages, import_record, runner_for
 from posenoise.runs import open_run, to_jsonable
 from posenoise.training import Stopping
 
@@ -394,7 +394,8 @@ def _worker_init(cfg: Config, root: str, data: dict[str, str], threads: int) -> 
 def _worker_context() -> _Context:
     if "ctx" not in _WORKER:
         cfg, data = _WORKER["cfg"], _WORKER["data"]
-        runner = StageRunner(Path(_WORKER["root"]), log=lambda line: print(f"[worker {os.getpid()}] {line}", flush=True))
+        runner = runner_for(Path(_WORKER["root"]), cfg.runtime.device,
+                            log=lambda line: print(f"[worker {os.getpid()}] {line}", flush=True))
         eps = Fig8Episodes(cfg, {"train": runner.path(data["train"]), "test": runner.path(data["test"])},
                            encoder_dir=runner.path(data["ego"]) if "ego" in data else None,
                            cache_dir=runner.root / "cache" / "frames")
@@ -657,7 +658,7 @@ def fig8_study(cfg: Config, out: str | os.PathLike, *, part: str = "headline", p
     setups = fig8_setups(cfg, part)
     got = [] if record is None else import_record(record, out)  # first: runs.json comes with it
     log = _WallClock(Path(out).resolve(), part, workers, log, count=not report_only)
-    runner = StageRunner(Path(out).resolve(), log=log)
+    runner = runner_for(Path(out).resolve(), cfg.runtime.device, log=log)
     if got:
         log(f"[fig8] {len(got)} files of the record {record} brought into {runner.root}")
     if not report_only and (warning := kernel_warning(log.runs[:-1], torch.backends.cpu.get_cpu_capability())):

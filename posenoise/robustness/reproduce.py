@@ -43,7 +43,7 @@ from posenoise.robustness.fig8 import fig8, fig8_models, study_noise
 from posenoise.robustness.fig8_study import check_fig8, ego_stage
 from posenoise.robustness.report import render_report, targets
 from posenoise.robustness.smoothing import SMOOTHERS
-from posenoise.robustness.stages import StageRunner, house_stages
+from posenoise.robustness.stages import StageRunner, house_stages, runner_for
 from posenoise.robustness.sweep import sweep
 from posenoise.robustness.table2 import calibrate_smoother, table2
 from posenoise.runs import to_jsonable
@@ -110,7 +110,7 @@ def reproduce(cfg: Config, out: str | os.PathLike, *, progress: bool = False,
     """Run every stage of the module docstring into ``out`` and write the report; returns results.json."""
     _check(cfg)
     t0 = time.perf_counter()
-    runner = StageRunner(Path(out).resolve(), log=log)
+    runner = runner_for(Path(out).resolve(), cfg.runtime.device, log=log)
     data = _data_stages(runner, cfg, progress=progress)                                     # 1. houses, tours
     vo = _vo_stages(runner, cfg, data, progress=progress)                                  # 2. VO sets
     st, noise = cfg.study, study_noise(cfg)

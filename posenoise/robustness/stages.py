@@ -44,7 +44,7 @@ from posenoise.datasets.jobs import make_scenes, make_tours
 from posenoise.errors import PosenoiseError
 from posenoise.runs import to_jsonable
 
-__all__ = ["StageError", "StageBusy", "StageRunner", "LOCKS_DIR", "STAGE_FILE", "STARTED_FILE", "FAULT_ENV", "WEIGHTS_SUFFIXES", "export_record",
+__all__ = ["StageError", "StageBusy", "StageRunner", "runner_for", "LOCKS_DIR", "STAGE_FILE", "STARTED_FILE", "FAULT_ENV", "WEIGHTS_SUFFIXES", "export_record",
            "import_record", "house_stages", "read_stage"]
 
 STAGE_FILE = "stage.json"
@@ -52,6 +52,7 @@ STARTED_FILE = "stage.started.json"  # a stage's key, written when it starts (a 
 STAGE_VERSION = 1
 FAULT_ENV = "POSENOISE_FAULT_AFTER"  # a stage name: SIGKILL the process after its work, before stage.json
 _SKIP_DIRS = ("frames",)  # render caches: not outputs
+_EVENTS_DIRS = {"tensorboard"}  # trainers' TensorBoard events (host- and time-stamped): for viewing, not outputs
 WEIGHTS_SUFFIXES = (".pt", ".h5")  # models and checkpoints, pair-folder shards: left out of a record
 LOCKS_DIR = ".locks"  # one lock file per stage being run: ROOT/.locks/<stage, / as -->.lock
 
@@ -86,7 +87,8 @@ def _manifest(directory: Path) -> dict[str, list]:
     files = {}
     for p in sorted(directory.rglob("*")):
         rel = p.relative_to(directory)
-        if not p.is_file() or rel.parts[0] in _SKIP_DIRS or rel.as_posix() == STAGE_FILE or p.name.startswith(".tmp"):
+        if (not p.is_file() or rel.parts[0] in _SKIP_DIRS or rel.as_posix() == STAGE_FILE or p.name.startswith(".tmp")
+                or _EVENTS_DIRS & set(rel.parts[:-1])):
             continue
         files[rel.as_posix()] = [p.stat().st_size, _sha256(p)]
     return files
@@ -105,6 +107,10 @@ class StageRunner:
     timings: dict[str, dict[str, Any]] = field(default_factory=dict)
     busy: str = "fail"  # a stage another process holds: "fail" (StageBusy, naming it) or "wait" for it
     poll_s: float = 0.5
+    # where the stages compute, when not on the CPU ("cuda:bfloat16", ...: runner_for(cfg)): part of every
+    # stage's key, so a GPU run neither reuses nor replaces what the CPU computed (nor the reverse); the
+    # CPU adds nothing, so the keys of the records made before devices existed still hold
+    where: str = ""
 
     def __post_init__(self) -> None:
         self.root = Path(self.root)
@@ -136,7 +142,8 @@ class StageRunner:
     def _full_key(self, name: str, key: Any, deps: Sequence[str]) -> dict[str, Any]:
         from posenoise import __version__
 
-        return {"stage": name, "version": __version__, "key": key, "deps": {d: self.digest(d) for d in deps}}
+        full = {"stage": name, "version": __version__, "key": key, "deps": {d: self.digest(d) for d in deps}}
+        return {**full, "where": self.where} if self.where else full
 
     def key_hash(self, name: str, key: Any = None, deps: Sequence[str] = ()) -> str:
         """The hash :meth:`run` files stage ``name`` under: its key, the version, its inputs' digests."""
@@ -300,6 +307,16 @@ class StageRunner:
         return d
 
 
+def runner_for(root: str | os.PathLike, device: str, **kw: Any) -> StageRunner:
+    """A :class:`StageRunner` for a study whose models train on ``device`` (``runtime.device``): on the
+    CPU its keys are the CPU's; on CUDA they carry the device type and precision (``where``)."""
+    from posenoise.devices import Precision, resolve_device
+
+    dev = resolve_device(device)
+    where = "" if dev.type == "cpu" else f"{dev.type}:{Precision(dev).describe()}"
+    return StageRunner(Path(root), where=where, **kw)
+
+
 def _stage_dirs(root: Path) -> dict[Path, dict | None]:
     """Every stage directory under ``root`` (one holding stage.json or stage.started.json) and its
     stage.json (None when the stage is unfinished)."""
@@ -323,7 +340,7 @@ def _record_files(root: Path) -> list[Path]:
     for p in root.rglob("*"):
         rel = p.relative_to(root)
         if (p.is_file() and not p.name.endswith(WEIGHTS_SUFFIXES) and not any(x.startswith(".") for x in rel.parts)
-                and not set(rel.parts[:-1]) & {*_SKIP_DIRS, "cache"}
+                and not set(rel.parts[:-1]) & {*_SKIP_DIRS, *_EVENTS_DIRS, "cache"}
                 and not any(parent in stages for parent in p.parents)):
             out.append(p)
     return sorted(out)

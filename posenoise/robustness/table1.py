@@ -45,7 +45,7 @@ from posenoise.emqa.semmap_train import semmap_eval, semmap_train
 from posenoise.paper import PAPER_TABLE1
 from posenoise.robustness.fig8_study import ego_stage
 from posenoise.robustness.memories import PIXEL_STRIDE, STEP_SIDE, memory_build
-from posenoise.robustness.stages import StageRunner, house_stages
+from posenoise.robustness.stages import StageRunner, house_stages, runner_for
 from posenoise.runs import to_jsonable
 from posenoise.training import Stopping
 
@@ -157,7 +157,7 @@ def run_table1(cfg: Config, out: str | os.PathLike, *, progress: bool = False,
     """Run (or resume) the study of the module docstring into ``out``; returns ``summary.json``'s content."""
     t0 = time.perf_counter()
     t = cfg.table1
-    runner = StageRunner(Path(out).resolve(), log=log)
+    runner = runner_for(Path(out).resolve(), cfg.runtime.device, log=log)
     train, test = house_stages(runner, train_houses=t.train_houses, test_houses=t.test_houses,
                                short_tours=t.short_tours, spec="emqa", seed=cfg.seed, progress=progress)
     ego = ego_stage(runner, cfg, progress=progress)

@@ -71,7 +71,7 @@ from posenoise._io import atomic_write_text
 from posenoise.config import Config
 from posenoise.datasets.jobs import make_scenes, make_tours
 from posenoise.errors import PosenoiseError
-from posenoise.robustness.stages import StageRunner, export_record, import_record, read_stage
+from posenoise.robustness.stages import StageRunner, export_record, import_record, read_stage, runner_for
 from posenoise.training import Runtime
 from posenoise.vo.evaluate import (OPEN3D_ROW, REFINED_SUFFIX, SWAP_TTA_SUFFIX, ZERO_ROW, evaluate_vo,
                                   mean_std_text, seeds_body)
@@ -215,7 +215,7 @@ def run_vo_study(out: str | os.PathLike, cfg: Config, *, seeds: int = 3, parts: 
     if bad or not parts:
         raise PosenoiseError(f"parts are table2 and/or ablation. Got {list(parts)}", param="parts")
     got = [] if record is None else import_record(record, out)
-    runner = StageRunner(Path(out), log=log)
+    runner = runner_for(Path(out), cfg.runtime.device, log=log)
     if got:
         log(f"[vo study] {len(got)} files of the record {record} brought into {runner.root}")
 

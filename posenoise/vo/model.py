@@ -491,15 +491,19 @@ class VOModel(nn.Module):
             :class:`VOOutput` with ``delta (B, 3)`` ``(dx m, dz m, dyaw rad)`` and ``logvar (B, 3)``
             (or ``None`` without ``predict_logvar``).
         """
-        if not self.action_embedding:
-            out = self.head(self.features(x))
-        else:
-            if action is None or action.shape != (x.shape[0],) or action.is_floating_point():
-                raise VOError(f"a model with an action embedding needs the (B,) action ids of its {x.shape[0]} pairs")
-            a = action.to(torch.int64)
-            f = torch.cat([self.head[0](self.features(x)), self.action_embed(a)], dim=1)
-            out = self.head[1:](f)
-            out = torch.cat([out[:, :3] + self.action_bias(a), out[:, 3:]], dim=1)
+        if self.action_embedding and (action is None or action.shape != (x.shape[0],) or action.is_floating_point()):
+            raise VOError(f"a model with an action embedding needs the (B,) action ids of its {x.shape[0]} pairs")
+        feats = self.features(x).float()
+        # the head in float32 whatever the autocast around it: its output bias holds each action's mean
+        # motion, and bfloat16 would round a 0.25 m step to about 0.5 mm (a no-op on the CPU, float32 already)
+        with torch.autocast(device_type=x.device.type, enabled=False):
+            if not self.action_embedding:
+                out = self.head(feats)
+            else:
+                a = action.to(torch.int64)
+                f = torch.cat([self.head[0](feats), self.action_embed(a)], dim=1)
+                out = self.head[1:](f)
+                out = torch.cat([out[:, :3] + self.action_bias(a), out[:, 3:]], dim=1)
         if self.predict_logvar:
             return VOOutput(out[:, :3], out[:, 3:])
         return VOOutput(out, None)

@@ -530,15 +530,17 @@ def train_stage(settings: TrainSettings, models_dir: str | os.PathLike, *, resum
     root = Path(models_dir)
     out = root / settings.stage
     state = _resume_state(settings, out, resume=resume, force=force)                       # 1. what to continue
-    rt.parallel.barrier()  # every process has read the state before rank 0 opens the run
-    run = open_run(out, experiment=f"vo_train_{settings.stage}", force=force or resume,
-                   **settings.to_dict()) if rt.is_main else None
+    # every process has read the state when rank 0 opens the run; its failure stops them all
+    run = rt.main_only(lambda: open_run(out, experiment=f"vo_train_{settings.stage}", force=force or resume,
+                                        **settings.to_dict()))
     t0 = time.perf_counter()
     actions = STAGE_ACTIONS[settings.stage]
     data = stage_datasets(settings, actions, cache=data_cache)                            # 2. the pairs
     start = _start(settings, root, data, state, rt)                                       # 3. models, optimiser
     models, optimizer, dropout, history = start.models, start.optimizer, start.dropout, start.history
     events = EventLog(out, enabled=tensorboard and rt.is_main)
+    if state is None:
+        events.fresh()
     for epoch in range(start.epoch, settings.epochs):                                     # 4. epochs, checkpointed
         te = time.perf_counter()
         stats = _run_epoch(settings, models, optimizer, data["train"], actions, epoch, progress, on_step, workers, rt)

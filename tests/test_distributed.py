@@ -210,3 +210,33 @@ def test_shared_steps_equal_one_process_step_with_odd_and_empty_shards(tmp_path,
     for k, v in one["state"].items():
         torch.testing.assert_close(torch.tensor(two["state"][k]), torch.tensor(v), rtol=1e-6, atol=1e-7)
     assert one["unused_grad"] and two["unused_grad"]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("model", ["lingunet", "egobuffer-attn"])
+def test_qa_over_two_processes(tmp_path, model):
+    """qa train under torchrun (each process its share of every accumulation group of questions)."""
+    from posenoise.cli import main
+
+    common = ["--profile", "smoke", "--set", "qa.min_instance_pixels=3", "--quiet"]
+    assert main(["scenes", "make", "--count", "3", "--seed", "5", "--out", str(tmp_path / "scenes")]) == 0
+    assert main(["tours", "make", "--scenes", str(tmp_path / "scenes"), "--short-count", "3", "--out",
+                 str(tmp_path / "tours")]) == 0
+    assert main(["memory", "build", "--tours", str(tmp_path / "tours"), *common, "--short", "--out",
+                 str(tmp_path / "short")]) == 0
+    assert main(["semmap", "train", "--episodes", str(tmp_path / "short"), "--epochs", "1", "--profile", "smoke",
+                 "--quiet", "--out", str(tmp_path / "mapper")]) == 0
+    rows = {}
+    for n in (1, 2):
+        out = tmp_path / f"p{n}"
+        cmd = _posenoise("qa", "train", "--model", model, "--epochs", "2", "--episodes", str(tmp_path / "short"),
+                         *(["--mapper", str(tmp_path / "mapper")] if model == "lingunet" else []), *common,
+                         "--out", str(out), nproc=n)
+        p = subprocess.run(cmd, env=_env(), capture_output=True, text=True, timeout=300)
+        assert p.returncode == 0, p.stderr[-3000:]
+        with open(out / "log.csv", newline="") as f:
+            rows[n] = list(csv.DictReader(f))
+    assert len(rows[1]) == len(rows[2]) == 2
+    for a, b in zip(rows[1], rows[2]):
+        assert math.isclose(float(a["train_loss"]), float(b["train_loss"]), rel_tol=1e-4), (a, b)
+        assert abs(float(a["val_iou"]) - float(b["val_iou"])) <= 1e-3, (a, b)

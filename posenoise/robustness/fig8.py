@@ -196,5 +196,5 @@ def fig8(runner: StageRunner, cfg: Config, *, data: Mapping[str, str], vo_stage:
            "seeds": list(setup.seeds), "eval_draws": cfg.fig8.eval_draws, "full_tours": setup.full_tours,
            "cell_size_m": setup.cell_size_m, "crop_cells": setup.crop_cells, "features": setup.features,
            **({"vo_tta": True} if vo_stage and cfg.vo.tta else {})}
-    d = runner.run("fig8/eval", evaluate, key=key, deps=deps)
-    return json.loads((d / "results.json").read_text())["summary"]
+    runner.run("fig8/eval", evaluate, key=key, deps=deps)
+    return json.loads((runner.done("fig8/eval") / "results.json").read_text())["summary"]

@@ -107,7 +107,7 @@ def _ego_spec(cfg: Config, progress: bool) -> _Spec:
     # the encoder depends on its own section, the camera and the feature width only
     return _Spec("ego", lambda d: train_ego(cfg, d, force=True, progress=progress),
                  {"seed": cfg.seed, "ego": dataclasses.asdict(cfg.ego), "sim": dataclasses.asdict(cfg.sim),
-                  "feature_dim": cfg.memory.feature_dim})
+                  "feature_dim": cfg.memory.feature_dim}, gpu=True)
 
 
 # --------------------------------------------------------------------------------------------
@@ -134,9 +134,10 @@ class _Spec:
     key: dict[str, Any]
     deps: Sequence[str] = ()
     resumable: bool = False
+    gpu: bool = False  # trains on runtime.device (the encoder)
 
     def run(self, runner: StageRunner) -> str:
-        runner.run(self.name, self.make, key=self.key, deps=self.deps, resumable=self.resumable)
+        runner.run(self.name, self.make, key=self.key, deps=self.deps, resumable=self.resumable, gpu=self.gpu)
         return self.name
 
 

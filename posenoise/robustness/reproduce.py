@@ -43,7 +43,8 @@ from posenoise.robustness.fig8 import fig8, fig8_models, study_noise
 from posenoise.robustness.fig8_study import check_fig8, ego_stage
 from posenoise.robustness.report import render_report, targets
 from posenoise.robustness.smoothing import SMOOTHERS
-from posenoise.robustness.stages import StageRunner, house_stages, runner_for
+from posenoise.robustness.executors import make_runner
+from posenoise.robustness.stages import StageRunner, house_stages
 from posenoise.robustness.sweep import sweep
 from posenoise.robustness.table2 import calibrate_smoother, table2
 from posenoise.runs import to_jsonable
@@ -106,11 +107,21 @@ class StudyVO:
 
 
 def reproduce(cfg: Config, out: str | os.PathLike, *, progress: bool = False,
-              log: Callable[[str], None] = print) -> dict[str, Any]:
-    """Run every stage of the module docstring into ``out`` and write the report; returns results.json."""
+              log: Callable[[str], None] = print, executor: str = "local") -> dict[str, Any]:
+    """Run every stage of the module docstring into ``out`` and write the report; returns results.json.
+    ``executor``: where the stages run (:func:`posenoise.robustness.executors.parse_executor`: here, or
+    as Ray tasks, each as soon as what it reads is done)."""
     _check(cfg)
     t0 = time.perf_counter()
-    runner = runner_for(Path(out).resolve(), cfg.runtime.device, log=log)
+    runner = make_runner(Path(out).resolve(), cfg.runtime.device, executor, log=log)
+    try:
+        return _reproduce(runner, cfg, progress=progress, log=log, t0=t0)
+    finally:
+        runner.finish()
+
+
+def _reproduce(runner: StageRunner, cfg: Config, *, progress: bool, log: Callable[[str], None],
+               t0: float) -> dict[str, Any]:
     data = _data_stages(runner, cfg, progress=progress)                                     # 1. houses, tours
     vo = _vo_stages(runner, cfg, data, progress=progress)                                  # 2. VO sets
     st, noise = cfg.study, study_noise(cfg)
@@ -131,8 +142,8 @@ def reproduce(cfg: Config, out: str | os.PathLike, *, progress: bool = False,
     sweep_rows = sweep(runner, cfg, test_tours=data.tours_test, vo_stage=vo.retrained,     # 5. the sweep
                        models=fig8_models(cfg, cfg.seed)["GT"], features=data.features,
                        features_dep=data.features_dep, progress=progress)
-    t2 = json.loads((runner.path("table2") / "results.json").read_text())["rows"]          # 6. the report
-    f8 = json.loads((runner.path("fig8/eval") / "results.json").read_text())["rows"]
+    t2 = json.loads((runner.done("table2") / "results.json").read_text())["rows"]          # 6. the report
+    f8 = json.loads((runner.done("fig8/eval") / "results.json").read_text())["rows"]
     seconds = time.perf_counter() - t0
     doc = {"experiment": "reproduce", "profile": cfg.profile,
            "rows": [{"table": "table2", **r} for r in t2] + [{"table": "fig8", **r} for r in f8]
@@ -238,5 +249,5 @@ def _vo_stage(runner: StageRunner, cfg: Config, name: str, setup: str, pairs: in
         key.update(settings={st_: {k: v for k, v in settings(st_).to_dict().items() if k != "scenes_dir"}
                              for st_ in model_stages(kind)})
     deps = (["data/scenes_train"] if own_houses and not given else []) + ([tours_train] if calibrate else [])
-    runner.run(name, make, key=key, deps=deps)
+    runner.run(name, make, key=key, deps=deps, gpu=not given)
     return name

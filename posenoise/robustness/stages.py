@@ -201,9 +201,19 @@ class StageRunner:
                                                         ignore=shutil.ignore_patterns(*_SKIP_DIRS, STAGE_FILE)),
                         key={"source": str(src), "files": _digest(listing)})
 
+    def done(self, name: str) -> Path:
+        """Stage ``name``'s directory, once what runs it has finished: at once here (:meth:`run` returns
+        when it is done); an executor that runs stages elsewhere waits for it
+        (:class:`posenoise.robustness.executors.RayRunner`). Read a stage's outputs after this."""
+        return self.path(name)
+
+    def finish(self) -> None:
+        """Wait for every stage declared (nothing to wait for here)."""
+
     def run(self, name: str, fn: Callable[[Path], Any], *, key: Any = None, deps: Sequence[str] = (),
-            resumable: bool = False) -> Path:
+            resumable: bool = False, gpu: bool = False) -> Path:
         """Run stage ``name`` unless it is complete under ``key`` and ``deps``; returns its directory.
+        ``gpu``: the stage trains on ``runtime.device`` (an executor gives it a GPU when that is CUDA).
 
         With ``resumable``, an interrupted stage started under the same key keeps its directory and
         ``fn`` runs again in it (a trainer continues from its checkpoint there).

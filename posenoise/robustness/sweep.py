@@ -92,4 +92,4 @@ def sweep(runner: StageRunner, cfg: Config, *, test_tours: str, vo_stage: str | 
 
     runner.run(f"{prefix}/eval", evaluate, key={"multipliers": mults, "points": [list(p) for p in points]},
                deps=sorted(set(stages.values())) + [sm, qa])
-    return json.loads((runner.path(f"{prefix}/eval") / "results.json").read_text())["rows"]
+    return json.loads((runner.done(f"{prefix}/eval") / "results.json").read_text())["rows"]

@@ -1,0 +1,141 @@
+"""Where a study's stages run: in this process (``local``, the default) or as Ray tasks (``ray``).
+
+A study (``reproduce``) declares its stages through a :class:`~posenoise.robustness.stages.StageRunner`:
+``runner.run(name, fn, key=..., deps=...)``. The local runner runs each at once, in order. The Ray
+runner (:class:`RayRunner`) submits each as a Ray task the moment it is declared, with the tasks of
+the stages it reads as the task's arguments, so Ray starts it when they are done and runs every stage
+whose inputs are ready side by side (the VO sets of the seeds, the Fig. 8 models, the sweep's memory
+builds). Each task runs the stage with an ordinary ``StageRunner`` on the shared output directory:
+the stage manifests there stay the one truth, so a killed Ray run resumes like a local one, and a
+task retried while its first attempt still runs waits on the stage's lock
+(:meth:`~posenoise.robustness.stages.StageRunner.claim`) and then finds it done.
+
+What the driver reads of a stage (a results file, for the report) it reads after
+:meth:`StageRunner.done`, which waits for that stage's task (the local runner has nothing to wait
+for). Resources: each stage task takes ``cpus_per_stage`` CPUs (default: this process's torch
+threads, so a task computes with the threads a local run uses and gives its numbers) and, for the
+stages that train on ``runtime.device`` when it is CUDA, one GPU.
+
+``ray`` starts a local Ray with this machine's CPUs for the run and stops it after; ``ray:auto``
+joins the cluster ``ray start`` made (the ``RAY_ADDRESS`` of this machine), ``ray:HOST:PORT`` or
+``ray:ray://HOST:PORT`` a given one. Ray is an optional extra: ``pip install posenoise[ray]``.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Any, Callable, Sequence
+
+from posenoise.errors import PosenoiseError
+from posenoise.robustness.stages import StageRunner, runner_for
+
+__all__ = ["EXECUTOR_HELP", "RayRunner", "make_runner", "parse_executor"]
+
+EXECUTOR_HELP = "local (this process, the default), ray (a local Ray started for the run), ray:auto or ray:ADDRESS"
+
+
+def parse_executor(text: str) -> tuple[str, str | None]:
+    """``("local", None)`` or ``("ray", address or None)`` from ``local`` / ``ray`` / ``ray:ADDRESS``."""
+    kind, sep, address = str(text).strip().partition(":")
+    if kind == "local" and not sep:
+        return "local", None
+    if kind == "ray" and (not sep or address):
+        return "ray", address or None
+    raise PosenoiseError(f"executor must be {EXECUTOR_HELP}. Got {text!r}", param="executor")
+
+
+def make_runner(root: str | os.PathLike, device: str, executor: str = "local", *,
+                log: Callable[[str], None] = print, cpus_per_stage: int | None = None) -> StageRunner:
+    """The runner of a study under ``root`` whose models train on ``device``, on ``executor``
+    (:func:`parse_executor`)."""
+    kind, address = parse_executor(executor)
+    local = runner_for(root, device, log=log)
+    if kind == "local":
+        return local
+    return RayRunner(local.root, where=local.where, log=log, address=address, cpus_per_stage=cpus_per_stage)
+
+
+def _plain_runner(root: str, where: str) -> StageRunner:
+    """What a RayRunner is inside a task (a stage's function refers to its runner for paths)."""
+    return StageRunner(Path(root), log=lambda line: print(line, flush=True), busy="wait", where=where)
+
+
+def _run_stage(root: str, where: str, name: str, fn: Callable[[Path], Any], key: Any, deps: Sequence[str],
+               resumable: bool, *_ready: Any) -> dict[str, Any]:
+    """A stage task: the stage run by an ordinary runner in the worker (``_ready``: the finished tasks of
+    ``deps``, there only so that Ray waits for them); returns its timing."""
+    runner = _plain_runner(root, where)
+    runner.run(name, fn, key=key, deps=deps, resumable=resumable)
+    return {"name": name, "timing": runner.timings.get(name)}
+
+
+class RayRunner(StageRunner):
+    """A :class:`StageRunner` whose stages run as Ray tasks (module docstring)."""
+
+    def __init__(self, root: str | os.PathLike, *, where: str = "", log: Callable[[str], None] = print,
+                 address: str | None = None, cpus_per_stage: int | None = None) -> None:
+        super().__init__(Path(root), log=log, where=where)
+        try:
+            import ray
+        except ImportError:
+            raise PosenoiseError("the ray executor needs Ray: pip install 'posenoise[ray]'", param="executor") from None
+        import torch
+
+        self._ray, self._pending, self._started = ray, {}, False
+        self.cpus_per_stage = int(cpus_per_stage or torch.get_num_threads())
+        if not ray.is_initialized():
+            if address is None:  # a local Ray for this run: this machine's CPUs, a small object store
+                ray.init(num_cpus=max(os.cpu_count() or 1, self.cpus_per_stage), include_dashboard=False,
+                         object_store_memory=256 * 1024 * 1024, log_to_driver=True, configure_logging=False)
+            else:
+                ray.init(address=address, log_to_driver=True, configure_logging=False)
+            self._started = True
+        self._task = ray.remote(_run_stage)
+        self.log(f"[ray] stages as Ray tasks of {self.cpus_per_stage} CPU(s) each on "
+                 f"{int(ray.cluster_resources().get('CPU', 0))} CPU(s)")
+
+    def __reduce__(self):  # inside a task, the runner its stage's function refers to is a plain one
+        return _plain_runner, (str(self.root), self.where)
+
+    def run(self, name: str, fn: Callable[[Path], Any], *, key: Any = None, deps: Sequence[str] = (),
+            resumable: bool = False, gpu: bool = False) -> Path:
+        """Submit stage ``name`` as a task that starts when the tasks of ``deps`` have finished; returns
+        its directory at once (read its outputs after :meth:`done`)."""
+        if name in self._pending:
+            return self.path(name)
+        ready = [self._pending[d] for d in deps if d in self._pending]
+        gpus = 1 if gpu and self.where.startswith("cuda") else 0
+        task = self._task.options(num_cpus=self.cpus_per_stage, num_gpus=gpus, name=name)
+        self._pending[name] = task.remote(str(self.root), self.where, name, fn, key, list(deps), resumable, *ready)
+        return self.path(name)
+
+    def done(self, name: str) -> Path:
+        """Stage ``name``'s directory once its task has finished (a failed task raises here)."""
+        ref = self._pending.get(name)
+        if ref is not None:
+            try:
+                result = self._ray.get(ref)
+            except self._ray.exceptions.RayTaskError as exc:
+                cause = exc.cause if isinstance(getattr(exc, "cause", None), Exception) else exc
+                if isinstance(cause, PosenoiseError):
+                    raise cause from None
+                raise PosenoiseError(f"stage {name!r} failed on Ray: {type(cause).__name__}: {cause}") from None
+            if result.get("timing") is not None:
+                self.timings[name] = result["timing"]
+        return self.path(name)
+
+    def check(self, name: str, key_hash: str, *, record: bool = False) -> str | None:
+        if name in self._pending:
+            self.done(name)
+        return super().check(name, key_hash, record=record)
+
+    def finish(self) -> None:
+        """Wait for every task (the first failure raises), then stop the Ray this runner started."""
+        try:
+            for name in list(self._pending):
+                self.done(name)
+        finally:
+            if self._started:
+                self._ray.shutdown()
+                self._started = False

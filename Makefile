@@ -10,7 +10,7 @@ PYTEST_ARGS ?=
 
 STAMP := $(VENV)/.installed
 
-.PHONY: install test test-slow demo fig8 fig8-ablation vo-table qa-table clean
+.PHONY: install test test-slow demo fig8 fig8-ablation vo-table qa-table gpu-check clean
 
 install: $(STAMP)
 
@@ -33,6 +33,13 @@ test: $(STAMP)
 
 test-slow: $(STAMP)
 	$(TEST_RUN) -m slow $(PYTEST_ARGS)
+
+# The GPU check (docs/scaling.md): the GPU and torch's CUDA build, vo bench, memory bench, a slice of the
+# paper profile's VO training with the profile's time estimated from it, torchrun on nccl with two GPUs;
+# one JSON (GPU_CHECK_OUT). Exits 2 on a machine without CUDA.
+GPU_CHECK_OUT ?= runs/gpu-check.json
+gpu-check: $(STAMP)
+	PY=$(PY) scripts/gpu-check --out $(GPU_CHECK_OUT)
 
 # The main job: `posenoise reproduce` (the EMQA pose-noise study: Table 2, Fig. 8, the sweep and
 # report.md; resumable, so a second `make demo` skips the finished stages; a progress bar per long

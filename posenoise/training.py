@@ -120,6 +120,24 @@ def _copy_state(model: nn.Module) -> dict[str, torch.Tensor]:
     return {k: v.detach().clone() for k, v in model.state_dict().items()}
 
 
+def _resumed(ckpt: Path, key: Any, model: nn.Module, optimizer: torch.optim.Optimizer,
+             resume: bool) -> tuple[list[dict[str, Any]], int, float, dict[str, torch.Tensor], float]:
+    """``(history, best epoch, best score, best weights, seconds spent)`` of the checkpoint (model and
+    optimiser loaded from it), or of a fresh start."""
+    if not (resume and ckpt.is_file()):
+        return [], 0, -math.inf, _copy_state(model), 0.0
+    state = _load(ckpt)
+    if state.get("key") != key:
+        raise TrainingError(f"{ckpt}: the checkpoint of another training (other settings or data); remove it, "
+                            "or start over with `force`")
+    model.load_state_dict(state["model"])
+    optimizer.load_state_dict(state["optimizer"])
+    history = state["history"]
+    # a checkpoint without the time spent (an older one): its epochs' training time, a lower bound
+    spent = float(state.get("seconds", sum(float(h.get("train_seconds", 0.0)) for h in history)))
+    return history, state["best_epoch"], state["best_score"], state["best_state"], spent
+
+
 def fit(model: nn.Module, optimizer: torch.optim.Optimizer, *, stopping: Stopping,
         train_epoch: Callable[[int], dict[str, Any]], validate: Callable[[], dict[str, Any]], score: str,
         directory: str | Path, curve: str | Path | None = None, progress: bool = False, desc: str = "epochs",
@@ -144,23 +162,11 @@ def fit(model: nn.Module, optimizer: torch.optim.Optimizer, *, stopping: Stoppin
             validating the same weights, stops at the same epoch. None: one process.
     """
     writes = runtime is None or runtime.is_main
+    events = events if writes else None
     ckpt = Path(directory) / CHECKPOINT
-    history: list[dict[str, Any]] = []
-    best_epoch, best_score, best_state, start, spent = 0, -math.inf, _copy_state(model), 0, 0.0
-    if resume and ckpt.is_file():
-        state = _load(ckpt)
-        if state.get("key") != key:
-            raise TrainingError(f"{ckpt}: the checkpoint of another training (other settings or data); remove it, "
-                                "or start over with `force`")
-        model.load_state_dict(state["model"])
-        optimizer.load_state_dict(state["optimizer"])
-        history, best_epoch, best_score, best_state = (state["history"], state["best_epoch"], state["best_score"],
-                                                       state["best_state"])
-        start = len(history)
-        # a checkpoint without the time spent (an older one): its epochs' training time, a lower bound
-        spent = float(state.get("seconds", sum(float(h.get("train_seconds", 0.0)) for h in history)))
-    resumed_from = start
-    if events is not None and writes and start == 0:
+    history, best_epoch, best_score, best_state, spent = _resumed(ckpt, key, model, optimizer, resume)
+    start = resumed_from = len(history)
+    if events is not None and start == 0:
         events.fresh()
     epoch = start
     bar = progress_bar(total=stopping.max_epochs, initial=start, desc=desc, enabled=progress, leave=False)
@@ -182,7 +188,7 @@ def fit(model: nn.Module, optimizer: torch.optim.Optimizer, *, stopping: Stoppin
             reduced = epoch
         row.update(best_epoch=best_epoch, lr_reduced_at=reduced)
         history.append(row)
-        if events is not None and writes:
+        if events is not None:
             events.add(row, epoch)
         bar.update(1)
         spent += time.perf_counter() - t0

@@ -151,3 +151,24 @@ def test_ego_train_writes_events_beside_its_log(tmp_path):
     assert main(["ego", "train", "--profile", "smoke", "--set", "ego.epochs=2", "--out", str(out), "--quiet"]) == 0
     _events_match_log(out, {"train_loss": "train_loss", "val_miou": "val_miou", "val_acc": "val_acc"})
     assert json.loads((out / "results.json").read_text())["device"] == "cpu"
+
+
+@no_cuda
+def test_gpu_check_without_cuda_exits_2_in_one_line(tmp_path, capsys):
+    assert main(["gpu-check", "--out", str(tmp_path / "gc.json")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "CUDA is not available on this machine" in err[0]
+    assert not (tmp_path / "gc.json").exists()
+
+
+@pytest.mark.slow
+def test_gpu_check_on_the_cpu_writes_every_figure(tmp_path):
+    from posenoise.robustness.gpucheck import gpu_check
+
+    doc = gpu_check(tmp_path / "gc.json", device="cpu", quick=True)
+    assert json.loads((tmp_path / "gc.json").read_text())["host"]["device"] == "cpu"
+    assert doc["vo_bench"]["device"] == "cpu" and doc["vo_bench"]["loop_sps"] > 0
+    assert doc["memory_bench"]["device"] == "cpu"
+    s = doc["paper_vo_slice"]
+    assert s["image_hw"] == [240, 320] and s["samples_per_s"] > 0 and s["paper_estimate"]["unified_hours"] > 0
+    assert "skipped" in doc["ddp_nccl"]

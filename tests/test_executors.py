@@ -21,7 +21,7 @@ import numpy as np
 import pytest
 
 from posenoise.cli import main
-from posenoise.robustness.executors import parse_executor
+from posenoise.parallel import map_tasks, parse_executor
 from posenoise.robustness.stages import STAGE_FILE, StageRunner, read_stage
 
 RUN = [sys.executable, "-m", "posenoise", "reproduce", "--profile", "smoke", "--quiet"]
@@ -149,3 +149,19 @@ def test_two_runs_started_at_once_leave_one_consistent_set_of_stages(uninterrupt
     p = _reproduce(out)
     assert p.returncode == 0, p.stderr[-3000:]
     _assert_same_rows(_rows(uninterrupted), _rows(out))
+
+
+def test_noise_sweep_on_ray_gives_the_local_rows(tmp_path):
+    """The grid's points as Ray tasks (a local Ray of this machine's CPUs): the same rows, in order."""
+    args = dict(multipliers=(0.5, 1.0), controllers=("ILQR", "Proportional"), modes=("independent",), generated=2,
+                seed=3, progress=False)
+    from posenoise.noise.tables import noise_sweep
+
+    local = noise_sweep(tmp_path / "local", **args)
+    ray = noise_sweep(tmp_path / "ray", executor="ray", **args)
+    assert ray == local and len(local) == 4
+    assert json.loads((tmp_path / "ray/results.json").read_text())["rows"] == ray
+
+
+def test_map_tasks_runs_here_in_order():
+    assert map_tasks(pow, [(2, 3), (3, 2)]) == [8, 9]

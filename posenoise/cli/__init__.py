@@ -27,7 +27,7 @@ __all__ = ["main", "build_parser", "command_module"]
 
 def command_module(name: str) -> ModuleType:
     """The module of command group ``name`` (``posenoise.cli.<name>``), imported on first use."""
-    return importlib.import_module(f"posenoise.cli.{name}")
+    return importlib.import_module(f"posenoise.cli.{name.replace('-', '_')}")
 
 
 def build_parser(commands: Sequence[str] | None = None) -> argparse.ArgumentParser:

@@ -23,4 +23,5 @@ COMMANDS: dict[str, str] = {
     "sim2real": ("real TUM RGB-D frames: the paper's preprocessing, Open3D / learned VO / DVO / zero motion against "
                  "motion capture, and scene memories from GT and noisy poses"),
     "config": "show the resolved configuration of a profile",
+    "gpu-check": "what a GPU machine gives: vo bench, memory bench, a paper-profile VO training slice, torchrun on nccl",
 }

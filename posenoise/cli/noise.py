@@ -6,6 +6,7 @@ import argparse
 
 from posenoise.cli.commands import COMMANDS
 from posenoise.noise.tables import noise_sweep, noise_table
+from posenoise.parallel import EXECUTOR_HELP
 
 
 FLAGS = {"count": "--generate", "generated": "--generate"}  # library parameter -> this group's flag
@@ -35,6 +36,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p_sweep.add_argument("--multipliers", default="0,0.25,0.5,1,1.5,2", help="comma-separated multipliers")
     p_sweep.add_argument("--controllers", default="ILQR,Proportional,Movebase", help="comma-separated controllers")
     p_sweep.add_argument("--modes", default="independent,dead_reckoning", help="comma-separated modes")
+    p_sweep.add_argument("--executor", default="local", metavar="KIND",
+                         help=f"where the grid's points run: {EXECUTOR_HELP}")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -50,7 +53,7 @@ def run(args: argparse.Namespace) -> int:
             print(f"{r['method']:<28} {r['rmse_x']:>8.4f} {r['rmse_z']:>8.4f} {pred} {r['rmse_heading_deg']:>7.2f}d  {paper}")
     else:
         rows = noise_sweep(args.out, multipliers=args.multipliers, controllers=args.controllers.split(","),
-                           modes=args.modes.split(","), **common)
+                           modes=args.modes.split(","), executor=args.executor, **common)
         for r in rows:
             print(f"{r['controller']:<13} {r['mode']:<15} {r['multiplier']:>5g}x  rmse_x {r['rmse_x']:.4f}  "
                   f"rmse_z {r['rmse_z']:.4f}")

@@ -6,7 +6,7 @@ import argparse
 
 from posenoise.cli.commands import COMMANDS
 from posenoise.cli.common import add_device_arg, add_profile_args, load_profile
-from posenoise.robustness.executors import EXECUTOR_HELP
+from posenoise.parallel import EXECUTOR_HELP
 from posenoise.robustness.reproduce import reproduce
 
 FLAGS = {"executor": "--executor"}

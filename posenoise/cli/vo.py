@@ -152,6 +152,7 @@ def _add_eval_parsers(vo_sub) -> None:
     p_vbench.add_argument("--workers", type=int, default=0, metavar="N",
                           help="with --pair-folder: DataLoader worker processes making the batches (default 0)")
     add_profile_args(p_vbench)
+    add_device_arg(p_vbench)
     p_vbench.add_argument("--json", action="store_true", help="print one JSON object")
 
 
@@ -274,8 +275,9 @@ def run(args: argparse.Namespace) -> int:
     if args.vo_command == "bench":
         if args.pairs < 1 or (args.epochs is not None and args.epochs < 1):
             raise PosenoiseError("--pairs and --epochs must be >= 1")
-        r = bench_vo(load_profile(args), pairs=args.pairs, epochs=args.epochs, seed=args.seed,
-                     pairs_dir=args.pair_folder, workers=args.workers)
+        cfg = load_profile(args)
+        r = bench_vo(cfg, pairs=args.pairs, epochs=args.epochs, seed=args.seed, pairs_dir=args.pair_folder,
+                     workers=args.workers, runtime=Runtime.create(cfg.runtime.device))
         if args.json:
             print(json.dumps(r))
         else:

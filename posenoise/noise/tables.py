@@ -25,6 +25,7 @@ from posenoise.metrics import emqa_rmse
 from posenoise.noise.actuation import CONTROLLERS, ROBOTS, ActuationNoiseError, LoCoBotNoise
 from posenoise.noise.poses import MODES, PoseNoiseError, apply_mode, expected_independent_rmse
 from posenoise.paper import PAPER_NOISE_NOTE, PAPER_TABLE2_BY_KEY
+from posenoise.parallel import map_tasks, parse_executor
 from posenoise.progress import progress_bar
 from posenoise.runs import open_run
 
@@ -111,18 +112,27 @@ def noise_sweep(out: str | os.PathLike, *, tours_dir: str | os.PathLike | None =
                 scenes_dir: str | os.PathLike | None = None,
                 multipliers: Sequence[float] = (0.0, 0.25, 0.5, 1.0, 1.5, 2.0), robot: str = "LoCoBot",
                 controllers: Sequence[str] = CONTROLLERS, modes: Sequence[str] = ("independent", "dead_reckoning"),
-                seed: int = 0, generated: int = 20, force: bool = False, progress: bool = True) -> list[dict[str, Any]]:
+                seed: int = 0, generated: int = 20, force: bool = False, progress: bool = True,
+                executor: str = "local") -> list[dict[str, Any]]:
     """RMSE over multipliers x controllers x modes; ``results.json``, ``rmse_vs_multiplier.png`` and
-    ``trajectories.png`` (GT against noisy trajectories of the first tour on its top-down map)."""
+    ``trajectories.png`` (GT against noisy trajectories of the first tour on its top-down map).
+    ``executor``: the grid's points here, one after the other, or as Ray tasks side by side
+    (:func:`posenoise.parallel.parse_executor`); each point draws from its own seeded streams, so the
+    rows are the same either way."""
     _check(robot, controllers, modes)
+    parse_executor(executor)
     multipliers = parse_multipliers(multipliers)
     ts = _tour_set(tours_dir, scenes_dir, generated, seed)
     run = open_run(out, experiment="noise_sweep", force=force, tours=ts.source, robot=robot,
                    controllers=list(controllers), modes=list(modes), multipliers=multipliers, seed=seed)
     rows, examples = [], {}
     combos = [(c, md, m) for c in controllers for md in modes for m in multipliers]
-    for c, md, m in progress_bar(combos, desc="sweep", enabled=progress):
-        row, results = _evaluate(ts, LoCoBotNoise(robot, c, m), md, seed)
+    if parse_executor(executor)[0] == "local":
+        done = [_evaluate(ts, LoCoBotNoise(robot, c, m), md, seed)
+                for c, md, m in progress_bar(combos, desc="sweep", enabled=progress)]
+    else:
+        done = map_tasks(_evaluate, [(ts, LoCoBotNoise(robot, c, m), md, seed) for c, md, m in combos], executor)
+    for (c, md, m), (row, results) in zip(combos, done):
         rows.append(row)
         if m == max(multipliers):
             examples[(c, md)] = results[0]

@@ -16,9 +16,7 @@ for). Resources: each stage task takes ``cpus_per_stage`` CPUs (default: this pr
 threads, so a task computes with the threads a local run uses and gives its numbers) and, for the
 stages that train on ``runtime.device`` when it is CUDA, one GPU.
 
-``ray`` starts a local Ray with this machine's CPUs for the run and stops it after; ``ray:auto``
-joins the cluster ``ray start`` made (the ``RAY_ADDRESS`` of this machine), ``ray:HOST:PORT`` or
-``ray:ray://HOST:PORT`` a given one. Ray is an optional extra: ``pip install posenoise[ray]``.
+The executor names are :func:`posenoise.parallel.parse_executor`'s.
 """
 
 from __future__ import annotations
@@ -28,22 +26,10 @@ from pathlib import Path
 from typing import Any, Callable, Sequence
 
 from posenoise.errors import PosenoiseError
+from posenoise.parallel import parse_executor, start_ray
 from posenoise.robustness.stages import StageRunner, runner_for
 
-__all__ = ["EXECUTOR_HELP", "RayRunner", "make_runner", "parse_executor"]
-
-EXECUTOR_HELP = "local (this process, the default), ray (a local Ray started for the run), ray:auto or ray:ADDRESS"
-
-
-def parse_executor(text: str) -> tuple[str, str | None]:
-    """``("local", None)`` or ``("ray", address or None)`` from ``local`` / ``ray`` / ``ray:ADDRESS``."""
-    kind, sep, address = str(text).strip().partition(":")
-    if kind == "local" and not sep:
-        return "local", None
-    if kind == "ray" and (not sep or address):
-        return "ray", address or None
-    raise PosenoiseError(f"executor must be {EXECUTOR_HELP}. Got {text!r}", param="executor")
-
+__all__ = ["RayRunner", "make_runner"]
 
 def make_runner(root: str | os.PathLike, device: str, executor: str = "local", *,
                 log: Callable[[str], None] = print, cpus_per_stage: int | None = None) -> StageRunner:
@@ -76,21 +62,11 @@ class RayRunner(StageRunner):
     def __init__(self, root: str | os.PathLike, *, where: str = "", log: Callable[[str], None] = print,
                  address: str | None = None, cpus_per_stage: int | None = None) -> None:
         super().__init__(Path(root), log=log, where=where)
-        try:
-            import ray
-        except ImportError:
-            raise PosenoiseError("the ray executor needs Ray: pip install 'posenoise[ray]'", param="executor") from None
         import torch
 
-        self._ray, self._pending, self._started = ray, {}, False
         self.cpus_per_stage = int(cpus_per_stage or torch.get_num_threads())
-        if not ray.is_initialized():
-            if address is None:  # a local Ray for this run: this machine's CPUs, a small object store
-                ray.init(num_cpus=max(os.cpu_count() or 1, self.cpus_per_stage), include_dashboard=False,
-                         object_store_memory=256 * 1024 * 1024, log_to_driver=True, configure_logging=False)
-            else:
-                ray.init(address=address, log_to_driver=True, configure_logging=False)
-            self._started = True
+        ray, self._started = start_ray(address, min_cpus=self.cpus_per_stage)
+        self._ray, self._pending = ray, {}
         self._task = ray.remote(_run_stage)
         self.log(f"[ray] stages as Ray tasks of {self.cpus_per_stage} CPU(s) each on "
                  f"{int(ray.cluster_resources().get('CPU', 0))} CPU(s)")

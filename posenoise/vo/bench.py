@@ -28,6 +28,7 @@ import torch
 
 from posenoise.config import Config
 from posenoise.seeding import torch_generator, use_generator
+from posenoise.training import Runtime
 from posenoise.vo.losses import regression_loss
 from posenoise.vo.model import VOModel
 from posenoise.vo.train import TrainSettings, VOTrainError, settings_from_config, stage_datasets, train_epoch
@@ -36,9 +37,12 @@ __all__ = ["bench_vo"]
 
 
 def bench_vo(cfg: Config, *, pairs: int = 512, epochs: int | None = None, seed: int = 0,
-             pairs_dir: str | None = None, workers: int = 0) -> dict[str, Any]:
+             pairs_dir: str | None = None, workers: int = 0, runtime: Runtime | None = None) -> dict[str, Any]:
     """Measure ``loop_sps``, ``model_sps`` and their ratio (see the module docstring); ``workers``:
-    DataLoader workers making the loop's batches from the pair folder (:func:`posenoise.vo.train.batches`)."""
+    DataLoader workers making the loop's batches from the pair folder (:func:`posenoise.vo.train.batches`);
+    ``runtime``: the device both rates are measured on (None: the CPU; on CUDA, with its autocast and
+    the clock read after the device has finished)."""
+    rt = runtime if runtime is not None else Runtime.create("cpu")
     if workers and pairs_dir is None:
         raise VOTrainError("DataLoader workers read pair folders: give the bench a pair folder to use them",
                            param="workers")
@@ -61,26 +65,27 @@ def bench_vo(cfg: Config, *, pairs: int = 512, epochs: int | None = None, seed: 
     def fresh() -> tuple[VOModel, torch.optim.Optimizer]:
         m = VOModel(settings.image_hw, base_width=settings.base_width, generator=torch_generator(seed))
         use_generator(m, torch_generator(seed + 1))
-        m.train()
+        m.to(rt.device).train()
         return m, torch.optim.Adam(m.parameters(), lr=settings.lr)
 
     loop_model, loop_opt = fresh()
     ref_model, ref_opt = fresh()
     # one epoch of distinct ready batches (as the loop's fresh tensors, not one cache-hot batch)
     g = torch.Generator().manual_seed(seed)
-    batches = [(torch.rand(min(b, n_train - s), 8, *settings.image_hw, generator=g),
-                torch.randn(min(b, n_train - s), 3, generator=g) * 0.1) for s in range(0, n_train, b)]
+    batches = [(torch.rand(min(b, n_train - s), 8, *settings.image_hw, generator=g).to(rt.device),
+                (torch.randn(min(b, n_train - s), 3, generator=g) * 0.1).to(rt.device)) for s in range(0, n_train, b)]
     loop_s, model_s = [], []
     for epoch in range(settings.epochs):
         t0 = time.perf_counter()
-        train_epoch(settings, loop_model, loop_opt, data["train"], ["forward"], epoch, False, None, workers)
+        train_epoch(settings, loop_model, loop_opt, data["train"], ["forward"], epoch, False, None, workers, rt)
+        _sync(rt)
         loop_s.append(time.perf_counter() - t0)
         t0 = time.perf_counter()
         for xb, tb in batches:
-            loss = regression_loss(ref_model(xb).delta, tb)
-            ref_opt.zero_grad(set_to_none=True)
-            loss.backward()
-            ref_opt.step()
+            with rt.precision.autocast():
+                delta = ref_model(xb).delta
+            rt.step(ref_opt, regression_loss(delta.float(), tb))
+        _sync(rt)
         model_s.append(time.perf_counter() - t0)
     n = n_train * settings.epochs
     loop_sps, model_sps = n / sum(loop_s), n / sum(model_s)
@@ -91,4 +96,10 @@ def bench_vo(cfg: Config, *, pairs: int = 512, epochs: int | None = None, seed: 
             "later_epoch_ratio": sum(model_s[1:]) / sum(later) if later else None,
             "pairs": n_train, "epochs": settings.epochs, "batch_size": b, "image_hw": list(settings.image_hw),
             "source": "pair folder" if pairs_dir else "rendered, frame cache", "setup_s": setup_s,
-            "threads": torch.get_num_threads(), "profile": cfg.profile, "workers": workers}
+            "threads": torch.get_num_threads(), "profile": cfg.profile, "workers": workers,
+            "device": str(rt.device), "precision": rt.precision.describe()}
+
+
+def _sync(rt: Runtime) -> None:
+    if rt.device.type == "cuda":
+        torch.cuda.synchronize(rt.device)

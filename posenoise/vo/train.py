@@ -471,7 +471,9 @@ class StageResult:
 
 
 def _write_log(run, history: list[dict[str, Any]]) -> None:
-    run.write_csv("log.csv", LOG_HEADER, [[row[k] for k in LOG_HEADER] for row in history])
+    """``log.csv``, by the process holding ``run`` (rank 0; None on the others)."""
+    if run is not None:
+        run.write_csv("log.csv", LOG_HEADER, [[row[k] for k in LOG_HEADER] for row in history])
 
 
 def _joint_models(settings: TrainSettings, models_dir: Path) -> dict[str, VOModel]:
@@ -539,8 +541,7 @@ def train_stage(settings: TrainSettings, models_dir: str | os.PathLike, *, resum
     start = _start(settings, root, data, state, rt)                                       # 3. models, optimiser
     models, optimizer, dropout, history = start.models, start.optimizer, start.dropout, start.history
     events = EventLog(out, enabled=tensorboard and rt.is_main)
-    if state is None:
-        events.fresh()
+    events = events.fresh() if state is None else events  # a run started over drops the old curves
     for epoch in range(start.epoch, settings.epochs):                                     # 4. epochs, checkpointed
         te = time.perf_counter()
         stats = _run_epoch(settings, models, optimizer, data["train"], actions, epoch, progress, on_step, workers, rt)
@@ -556,8 +557,7 @@ def train_stage(settings: TrainSettings, models_dir: str | os.PathLike, *, resum
         _epoch_events(events, history, epoch + 1, optimizer, stats, time.perf_counter() - te)
     calibration = _calibrate(settings, models, data, history, rt) if settings.calibrate else {}  # 5. output bias
     files = _save_models(settings, models, out, run)                                      # 6. the models
-    if run is not None:
-        _write_log(run, history)
+    _write_log(run, history)
     for r in (r for r in history if r["model"].endswith("+calibrated")):
         events.add({k: r[k] for k in ("val_mae_x", "val_mae_z", "val_mae_yaw")}, settings.epochs, prefix=r["model"])
     events.close()

@@ -240,3 +240,15 @@ def test_qa_over_two_processes(tmp_path, model):
     for a, b in zip(rows[1], rows[2]):
         assert math.isclose(float(a["train_loss"]), float(b["train_loss"]), rel_tol=1e-4), (a, b)
         assert abs(float(a["val_iou"]) - float(b["val_iou"])) <= 1e-3, (a, b)
+
+
+def test_a_command_that_is_not_data_parallel_is_refused_under_torchrun(tmp_path, monkeypatch, capsys):
+    """torchrun starting N copies of a one-process command would write its files N times."""
+    from posenoise.cli import main
+
+    monkeypatch.setenv("WORLD_SIZE", "2")
+    out = tmp_path / "m"
+    assert main(["semmap", "train", "--episodes", str(tmp_path), "--profile", "smoke", "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "'semmap train' runs in one process, not over torchrun's 2" in err[0]
+    assert "vo train" in err[0] and not out.exists()

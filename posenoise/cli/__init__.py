@@ -13,6 +13,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import logging
+import os
 import re
 import sys
 from types import ModuleType
@@ -72,6 +73,22 @@ def _command_of(argv: Sequence[str]) -> list[str]:
     return [a for a in argv if a in COMMANDS][:1]
 
 
+DATA_PARALLEL = {("vo", "train"), ("ego", "train"), ("qa", "train")}
+"""The commands that train over torchrun's processes (posenoise.distributed); any other command
+started N times by torchrun would write the same files N times, so it is refused there."""
+
+
+def _check_processes(args: argparse.Namespace) -> None:
+    world = os.environ.get("WORLD_SIZE", "1")
+    if world.strip() in ("", "1"):
+        return
+    action = next((getattr(args, k) for k in vars(args) if k.endswith("_command") and getattr(args, k)), None)
+    if (args.command, action) not in DATA_PARALLEL:
+        names = ", ".join(" ".join(c) for c in sorted(DATA_PARALLEL))
+        raise PosenoiseError(f"'{args.command}{' ' + action if action else ''}' runs in one process, not over "
+                             f"torchrun's {world} (WORLD_SIZE); data-parallel: {names}")
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``posenoise`` console script; returns the exit status."""
     argv = list(sys.argv[1:] if argv is None else argv)
@@ -81,6 +98,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                         format="%(levelname)s %(name)s: %(message)s")
     module = command_module(args.command)
     try:
+        _check_processes(args)
         return module.run(args)
     except PosenoiseError as e:
         print(f"posenoise: error: {error_line(e, getattr(module, 'FLAGS', {}))}", file=sys.stderr)

@@ -6,7 +6,7 @@ import argparse
 import json
 
 from posenoise.cli.commands import COMMANDS
-from posenoise.cli.common import add_profile_args, load_profile
+from posenoise.cli.common import add_device_arg, add_profile_args, load_profile
 from posenoise.emqa.memory_bench import bench_memory
 from posenoise.errors import PosenoiseError
 from posenoise.robustness.memories import PIXEL_STRIDE, STEP_SIDE, memory_build
@@ -34,6 +34,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                           help=f"keep the egocentric pixel output space at every K-th pixel (default {PIXEL_STRIDE}; "
                                f"0: none)")
     add_profile_args(p_mbuild)
+    add_device_arg(p_mbuild)
     p_mbuild.add_argument("--out", required=True, metavar="DIR", help="output directory")
     p_mbuild.add_argument("--force", action="store_true", help="overwrite the results of an earlier run in --out")
     p_mbuild.add_argument("--quiet", action="store_true", help="no progress bars")

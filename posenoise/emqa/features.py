@@ -143,14 +143,16 @@ class EgoEncoder(nn.Module):
 def learned_features(model: EgoEncoder, rgb: np.ndarray, depth: np.ndarray, *, batch_size: int = 32,
                      with_labels: bool = False):
     """``(T, feature_dim, H, W)`` features of the frames (eval mode); with ``with_labels`` also the
-    encoder's own per-pixel argmax labels ``(T, H, W)`` uint8 (the EgoSemSeg baseline projects them)."""
+    encoder's own per-pixel argmax labels ``(T, H, W)`` uint8 (the EgoSemSeg baseline projects them).
+    The encoder runs where its weights are (a GPU when moved there); the features come back on the CPU."""
     model.eval()
     x = ego_input(rgb, depth)
+    dev = next(model.parameters()).device
     feats, labels = [], []
     for s in range(0, x.shape[0], batch_size):
-        f, logits = model(x[s:s + batch_size])
-        feats.append(f)
-        labels.append(logits.argmax(1).to(torch.uint8))
+        f, logits = model(x[s:s + batch_size].to(dev))
+        feats.append(f.cpu())
+        labels.append(logits.argmax(1).to(torch.uint8).cpu())
     out = torch.cat(feats)
     return (out, torch.cat(labels).numpy()) if with_labels else out
 

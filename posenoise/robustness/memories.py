@@ -16,6 +16,7 @@ from posenoise.config import Config, seed_stream
 from posenoise.datasets.render import Camera, renderer_cache
 from posenoise.datasets.tour_sets import load_tour_set
 from posenoise.datasets.tours import TourError, load_tour
+from posenoise.devices import resolve_device
 from posenoise.emqa.episodes import build_episode, save_episode
 from posenoise.emqa.features import FeatureError, load_ego_model
 from posenoise.errors import PosenoiseError
@@ -72,6 +73,8 @@ def memory_build(cfg: Config, tours_dir: str | os.PathLike, out: str | os.PathLi
     if encoder is not None and encoder.feature_dim != cfg.memory.feature_dim:
         raise FeatureError(f"{features}: an encoder of {encoder.feature_dim}-d features; memory.feature_dim "
                            f"is {cfg.memory.feature_dim}", param="features")
+    if encoder is not None:  # the learned features on runtime.device; the projection and memory on the CPU
+        encoder.to(resolve_device(cfg.runtime.device))
     ts = load_tour_set(tours_dir, scenes_dir=scenes_dir)
     by_scene = {t.scene_id: k for k, t in enumerate(ts.tours)}
     if short:

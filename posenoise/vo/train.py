@@ -742,17 +742,19 @@ class _Steps(torch.utils.data.Dataset):
         return self.make(k)
 
 
-def batches(make: Callable[[int], Any], steps: int, workers: int = 0):
+def batches(make: Callable[[int], Any], steps: int, workers: int = 0, pin: bool = False):
     """``make(0), make(1), ...`` in order: made here when they are needed (``workers = 0``), or by that many
     DataLoader worker processes ahead of the model step (forked, so ``make`` and the datasets it reads
     travel without pickling; a pair folder reopens its shards per process). The same batches either way:
-    ``make`` draws nothing at random (the epoch's order and augmentation choices are drawn before)."""
+    ``make`` draws nothing at random (the epoch's order and augmentation choices are drawn before).
+    ``pin``: the workers' batches in pinned memory (training on CUDA: copied to the GPU asynchronously)."""
     if workers == 0:
         return (make(k) for k in range(steps))
     import multiprocessing
 
     return iter(torch.utils.data.DataLoader(_Steps(make, steps), batch_size=None, shuffle=False, num_workers=workers,
-                                            prefetch_factor=2, multiprocessing_context=multiprocessing.get_context("fork")))
+                                            prefetch_factor=2, pin_memory=pin,
+                                            multiprocessing_context=multiprocessing.get_context("fork")))
 
 
 def train_epoch(settings: TrainSettings, model: VOModel, optimizer, train: dict[str, Any], actions: list[str],
@@ -799,7 +801,7 @@ def train_epoch(settings: TrainSettings, model: VOModel, optimizer, train: dict[
                        desc=f"VO {settings.stage} epoch {epoch + 1}/{settings.epochs}")
     # batches are made when needed: a background thread making the next one during the model's step
     # oversubscribed 2 cores (vo bench ratio 0.887-0.949 with it, 0.908-0.939 without)
-    for step, (x, t) in enumerate(batches(make, steps, workers)):
+    for step, (x, t) in enumerate(batches(make, steps, workers, rt.device.type == "cuda")):
         n = x.shape[0]
         x, t = rt.local(n, x, t)
         with sharded_rows([model], rt.parallel, n):
@@ -860,7 +862,7 @@ def _unified_epoch(settings: TrainSettings, model: VOModel, optimizer, train: di
     bar = progress_bar(total=settings.epochs * steps, initial=epoch * steps, enabled=progress, leave=False,
                        desc=f"VO unified epoch {epoch + 1}/{settings.epochs}")
     rt = _runtime(rt)
-    for step, (x, t, a) in enumerate(batches(make, steps, workers)):
+    for step, (x, t, a) in enumerate(batches(make, steps, workers, rt.device.type == "cuda")):
         n = x.shape[0]
         x, t, a = rt.local(n, x, t, a)
         with sharded_rows([model], rt.parallel, n):
@@ -915,7 +917,7 @@ def _joint_epoch(settings: TrainSettings, models: dict[str, VOModel], optimizer,
                        desc=f"VO joint epoch {epoch + 1}/{settings.epochs}")
     rt = _runtime(rt)
     pair = list(models.values())
-    for step, made in enumerate(batches(make, steps, workers)):
+    for step, made in enumerate(batches(make, steps, workers, rt.device.type == "cuda")):
         loss = torch.zeros((), device=rt.device)
         for (name, other, _, _), b in zip(plan, made):
             if b is None:

@@ -252,3 +252,24 @@ def test_a_command_that_is_not_data_parallel_is_refused_under_torchrun(tmp_path,
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "'semmap train' runs in one process, not over torchrun's 2" in err[0]
     assert "vo train" in err[0] and not out.exists()
+
+
+@pytest.mark.slow
+def test_encoder_over_two_processes(tmp_path):
+    """ego train under torchrun: one process's per-epoch losses (to 1e-4) and validation scores (an
+    argmax per pixel: near-tied logits flip with the rounding, measured 10 of 8,192 validation pixels
+    after two epochs, so the scores agree to 0.25 % of the pixels)."""
+    rows = {}
+    for n in (1, 2):
+        out = tmp_path / f"p{n}"
+        cmd = _posenoise("ego", "train", "--profile", "smoke", "--set", "ego.epochs=2", "--out", str(out), "--quiet",
+                         nproc=n)
+        p = subprocess.run(cmd, env=_env(), capture_output=True, text=True, timeout=300)
+        assert p.returncode == 0, p.stderr[-3000:]
+        with open(out / "log.csv", newline="") as f:
+            rows[n] = list(csv.DictReader(f))
+    assert len(rows[1]) == len(rows[2]) == 2
+    for a, b in zip(rows[1], rows[2]):
+        assert math.isclose(float(a["train_loss"]), float(b["train_loss"]), rel_tol=1e-4)
+        assert abs(float(a["val_acc"]) - float(b["val_acc"])) <= 2.5e-3
+        assert abs(float(a["val_miou"]) - float(b["val_miou"])) <= 2.5e-3

@@ -121,11 +121,15 @@ class DataParallel:
 
     def broadcast_flag(self, flag: bool) -> bool:
         """Rank 0's ``flag`` on every process (a decision only rank 0 can take, such as 'stop')."""
+        return self.broadcast_value(1.0 if flag else 0.0) != 0.0
+
+    def broadcast_value(self, value: float) -> float:
+        """Rank 0's ``value`` (float64) on every process."""
         if not self.active:
-            return flag
-        t = torch.tensor([1.0 if flag else 0.0], device=self.device if self.backend == "nccl" else "cpu")
+            return value
+        t = torch.tensor([value], dtype=torch.float64, device=self.device if self.backend == "nccl" else "cpu")
         torch.distributed.broadcast(t, src=0)
-        return bool(t.item())
+        return float(t.item())
 
 
 def single_process(device: str | torch.device | None = "cpu") -> DataParallel:

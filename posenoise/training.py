@@ -176,7 +176,9 @@ def fit(model: nn.Module, optimizer: torch.optim.Optimizer, *, stopping: Stoppin
         t0 = time.perf_counter()
         row = {"epoch": epoch + 1, "lr": optimizer.param_groups[0]["lr"], **train_epoch(epoch)}
         row.update(validate())
-        value = float(row[score])
+        # rank 0's score decides on every process (they validate the same weights; this keeps them in
+        # step even if a device's inference were not bitwise the same across processes)
+        value = float(row[score]) if runtime is None else runtime.parallel.broadcast_value(float(row[score]))
         if not math.isfinite(value):
             raise TrainingError(f"the validation {score} of epoch {epoch + 1} is {value}: the training diverged")
         if value > best_score + stopping.min_delta or not best_epoch:
@@ -273,6 +275,8 @@ class Runtime:
     def apply(self, optimizer: torch.optim.Optimizer) -> None:
         """The optimiser step on the gradients accumulated since the last one (added over the
         processes first), then the gradients cleared: the end of an accumulation group."""
+        if self.scaler.is_enabled():  # a process that back-propagated nothing this step (an empty share)
+            self.scaler.scale(torch.zeros((), device=self.device))  # still needs the scale set
         self.parallel.sum_gradients(p for g in optimizer.param_groups for p in g["params"])
         self.scaler.step(optimizer)
         self.scaler.update()

@@ -171,4 +171,7 @@ def test_gpu_check_on_the_cpu_writes_every_figure(tmp_path):
     assert doc["memory_bench"]["device"] == "cpu"
     s = doc["paper_vo_slice"]
     assert s["image_hw"] == [240, 320] and s["samples_per_s"] > 0 and s["paper_estimate"]["unified_hours"] > 0
+    est = s["paper_estimate"]  # per-action: 5P x 150 + 4P x 50 samples against the unified 3P x 150
+    assert math.isclose(est["per_action_stages_hours"] / est["unified_hours"], (5 * 150 + 4 * 50) / (3 * 150),
+                        rel_tol=0.05)
     assert "skipped" in doc["ddp_nccl"]

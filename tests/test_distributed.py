@@ -187,8 +187,7 @@ opt = torch.optim.SGD(model.parameters(), lr=1.0, weight_decay=0.5)  # decay mov
 rt.step(opt, loss)
 (total,) = rt.total([part])
 if rt.is_main:
-    json.dump({"total": total, "state": {k: v.tolist() for k, v in model.state_dict().items()},
-               "unused_grad": model["unused"].weight.grad is None}, open(out, "w"))
+    json.dump({"total": total, "state": {k: v.tolist() for k, v in model.state_dict().items()}}, open(out, "w"))
 """
 
 
@@ -196,7 +195,8 @@ if rt.is_main:
 def test_shared_steps_equal_one_process_step_with_odd_and_empty_shards(tmp_path, n):
     """Two processes' steps on shares of a batch of 5 (3 + 2) and of 1 (1 + none) give the weights of
     one process's step on the global mean loss, with SGD (no normalisation to hide a wrong gradient
-    scale); a parameter no process has a gradient for is skipped by the optimiser, as it is alone."""
+    scale); a parameter no process has a gradient for is skipped by the optimiser, as it is alone
+    (SGD's weight decay would move it if it were given a zero gradient: its weights would differ)."""
     results = {}
     for world in (1, 2):
         port, out = _free_port(), tmp_path / f"w{world}.json"
@@ -209,7 +209,6 @@ def test_shared_steps_equal_one_process_step_with_odd_and_empty_shards(tmp_path,
     assert math.isclose(one["total"], two["total"], rel_tol=1e-6)
     for k, v in one["state"].items():
         torch.testing.assert_close(torch.tensor(two["state"][k]), torch.tensor(v), rtol=1e-6, atol=1e-7)
-    assert one["unused_grad"] and two["unused_grad"]
 
 
 @pytest.mark.slow

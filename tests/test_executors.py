@@ -141,7 +141,7 @@ def test_two_runs_started_at_once_leave_one_consistent_set_of_stages(uninterrupt
                               text=True) for _ in range(2)]
     results = [(p.wait(timeout=1200), p.stderr.read()) for p in procs]
     codes = [rc for rc, _ in results]
-    assert set(codes) <= {0, 2} and 0 in codes, results
+    assert sorted(codes) == [0, 2], results  # the later one met a stage the other was running
     for rc, err in results:
         if rc == 2:
             assert "is being run by" in err.strip().splitlines()[-1]

@@ -273,3 +273,31 @@ def test_tensorboard_events_are_neither_outputs_nor_record(tmp_path):
     assert set(read_stage(d)["files"]) == {"model/log.csv"}
     copied = export_record(tmp_path / "run", tmp_path / "record")
     assert "s/model/log.csv" in copied and not any("tensorboard" in c for c in copied)
+
+
+def test_stage_names_never_share_a_lock(tmp_path):
+    """'a/b' is held by another process; 'a--b' (once the same lock file) is free."""
+    p = _holder(tmp_path, 30)
+    try:
+        d = StageRunner(tmp_path, log=lambda line: None).run("a--b", lambda d: (d / "x").write_text("1"))
+        assert read_stage(d) is not None
+    finally:
+        p.kill()
+        p.wait()
+
+
+def test_a_record_never_replaces_a_stage_another_process_runs(tmp_path):
+    from posenoise.robustness.stages import import_record
+
+    record = tmp_path / "record"
+    StageRunner(record, log=lambda line: None).run("a/b", lambda d: (d / "out.txt").write_text("recorded"), key={"k": 1})
+    root = tmp_path / "run"
+    root.mkdir()
+    p = _holder(root, 30)  # runs a/b in root: unfinished there, under its lock
+    try:
+        with pytest.raises(StageBusy, match="stage 'a/b' is being run by"):
+            import_record(record, root)
+        assert (root / "a/b/stage.started.json").exists()  # the running stage's directory is untouched
+    finally:
+        p.kill()
+        p.wait()

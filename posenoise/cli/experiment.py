@@ -10,7 +10,7 @@ from posenoise.errors import PosenoiseError
 from posenoise.noise.actuation import LoCoBotNoise
 from posenoise.robustness.fig8 import fig8, fig8_models
 from posenoise.robustness.fig8_study import check_fig8, ego_stage
-from posenoise.robustness.stages import StageRunner
+from posenoise.robustness.stages import runner_for
 from posenoise.robustness.sweep import sweep
 from posenoise.robustness.table2 import calibrate_smoother, table2
 
@@ -94,7 +94,7 @@ def run(args: argparse.Namespace) -> int:
               f"(steps per (action, bumped): {r['models']})")
         return 0
     cfg = load_profile(args)
-    runner = StageRunner(args.out, log=lambda line: print(line, flush=True))
+    runner = runner_for(args.out, cfg.runtime.device, log=lambda line: print(line, flush=True))
     runner.adopt("inputs/tours_train", args.train_tours)
     runner.adopt("inputs/tours_test", args.test_tours)
     vo = None

@@ -39,6 +39,9 @@ def make_runner(root: str | os.PathLike, device: str, executor: str = "local", *
     local = runner_for(root, device, log=log)
     if kind == "local":
         return local
+    if ":" in str(device):
+        raise PosenoiseError(f"device {device!r} with the ray executor: give cuda or auto (Ray gives each stage "
+                             "that trains a GPU of its own)", param="device")
     return RayRunner(local.root, where=local.where, log=log, address=address, cpus_per_stage=cpus_per_stage)
 
 
@@ -67,6 +70,11 @@ class RayRunner(StageRunner):
         self.cpus_per_stage = int(cpus_per_stage or torch.get_num_threads())
         ray, self._started = start_ray(address, min_cpus=self.cpus_per_stage)
         self._ray, self._pending = ray, {}
+        widest = max((n.get("Resources", {}).get("CPU", 0) for n in ray.nodes() if n.get("Alive")), default=0)
+        if widest < self.cpus_per_stage:
+            self.abort()
+            raise PosenoiseError(f"a stage task asks for {self.cpus_per_stage} CPUs; the widest node of this Ray "
+                                 f"cluster has {widest:g}: no stage could ever start", param="cpus_per_stage")
         self._task = ray.remote(_run_stage)
         self.log(f"[ray] stages as Ray tasks of {self.cpus_per_stage} CPU(s) each on "
                  f"{int(ray.cluster_resources().get('CPU', 0))} CPU(s)")
@@ -88,7 +96,7 @@ class RayRunner(StageRunner):
 
     def done(self, name: str) -> Path:
         """Stage ``name``'s directory once its task has finished (a failed task raises here)."""
-        ref = self._pending.get(name)
+        ref = self._pending.pop(name, None)
         if ref is not None:
             try:
                 result = self._ray.get(ref)
@@ -96,10 +104,33 @@ class RayRunner(StageRunner):
                 cause = exc.cause if isinstance(getattr(exc, "cause", None), Exception) else exc
                 if isinstance(cause, PosenoiseError):
                     raise cause from None
-                raise PosenoiseError(f"stage {name!r} failed on Ray: {type(cause).__name__}: {cause}") from None
+                raise PosenoiseError(f"stage {name!r} (or a stage it reads) failed on Ray: "
+                                     f"{type(cause).__name__}: {str(cause).strip().splitlines()[-1:]}") from None
+            except self._ray.exceptions.RayError as exc:  # a worker lost, out of memory, cancelled
+                raise PosenoiseError(f"stage {name!r} did not finish on Ray: {type(exc).__name__}") from None
             if result.get("timing") is not None:
                 self.timings[name] = result["timing"]
         return self.path(name)
+
+    def wait_all(self) -> None:
+        """Wait for every stage declared so far (their timings join :attr:`timings`)."""
+        for name in list(self._pending):
+            self.done(name)
+
+    def complete(self, name: str, key: Any = None, deps: Sequence[str] = (), *, record: bool = False) -> bool:
+        for d in (name, *deps):  # their digests exist once their tasks are done
+            if d in self._pending:
+                self.done(d)
+        return super().complete(name, key, deps, record=record)
+
+    def abort(self) -> None:
+        """Cancel every task still pending and stop the Ray this runner started (after a failure)."""
+        for ref in self._pending.values():
+            self._ray.cancel(ref, force=True)
+        self._pending.clear()
+        if self._started:
+            self._ray.shutdown()
+            self._started = False
 
     def check(self, name: str, key_hash: str, *, record: bool = False) -> str | None:
         if name in self._pending:
@@ -107,11 +138,11 @@ class RayRunner(StageRunner):
         return super().check(name, key_hash, record=record)
 
     def finish(self) -> None:
-        """Wait for every task (the first failure raises), then stop the Ray this runner started."""
+        """Wait for every task (the first failure cancels the rest and raises), then stop the Ray this
+        runner started."""
         try:
-            for name in list(self._pending):
-                self.done(name)
-        finally:
-            if self._started:
-                self._ray.shutdown()
-                self._started = False
+            self.wait_all()
+        except BaseException:
+            self.abort()
+            raise
+        self.abort()

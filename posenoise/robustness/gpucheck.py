@@ -62,14 +62,17 @@ def _training_slice(device: torch.device, pairs: int, out: Path) -> dict[str, An
     seconds = time.perf_counter() - t0
     sps = 3 * pairs / seconds
     paper = cfg.vo
-    epoch_samples = 3 * paper.train_pairs_per_action
+    p = paper.train_pairs_per_action
+    epoch_samples = 3 * p
+    per_action = 5 * p * paper.epochs + 4 * p * paper.joint_epochs
     return {"pairs_per_action": pairs, "image_hw": list(settings.image_hw), "batch_size": settings.batch_size,
             "seconds": round(seconds, 1), "samples_per_s": round(sps, 1), "val_mae": result.val_mae,
             "paper_estimate": {"unified_hours": round(epoch_samples * paper.epochs / sps / 3600, 1),
-                               "per_action_stages_hours": round(3 * paper.train_pairs_per_action * paper.epochs / sps
-                                                                / 3600, 1),
+                               "per_action_stages_hours": round(per_action / sps / 3600, 1),
                                "note": "the measured slice's samples/s (rendering included) times the paper "
-                                       "profile's samples; the joint stage and validation not included"}}
+                                       "profile's samples: unified 3P per epoch; per-action forward P, left and "
+                                       "right 2P each (their own pairs and the other turn's, swapped), the joint "
+                                       "stage about 4P (two models on both turns' pairs); validation not included"}}
 
 
 def _ddp_smoke(out: Path) -> dict[str, Any]:

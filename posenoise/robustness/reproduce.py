@@ -109,15 +109,18 @@ class StudyVO:
 def reproduce(cfg: Config, out: str | os.PathLike, *, progress: bool = False,
               log: Callable[[str], None] = print, executor: str = "local") -> dict[str, Any]:
     """Run every stage of the module docstring into ``out`` and write the report; returns results.json.
-    ``executor``: where the stages run (:func:`posenoise.robustness.executors.parse_executor`: here, or
-    as Ray tasks, each as soon as what it reads is done)."""
+    ``executor``: where the stages run (:func:`posenoise.parallel.parse_executor`: here, or as Ray
+    tasks, each as soon as what it reads is done)."""
     _check(cfg)
     t0 = time.perf_counter()
     runner = make_runner(Path(out).resolve(), cfg.runtime.device, executor, log=log)
     try:
-        return _reproduce(runner, cfg, progress=progress, log=log, t0=t0)
-    finally:
-        runner.finish()
+        doc = _reproduce(runner, cfg, progress=progress, log=log, t0=t0)
+    except BaseException:
+        runner.abort()  # a failed or interrupted run cancels what is still queued
+        raise
+    runner.finish()
+    return doc
 
 
 def _reproduce(runner: StageRunner, cfg: Config, *, progress: bool, log: Callable[[str], None],
@@ -142,6 +145,7 @@ def _reproduce(runner: StageRunner, cfg: Config, *, progress: bool, log: Callabl
     sweep_rows = sweep(runner, cfg, test_tours=data.tours_test, vo_stage=vo.retrained,     # 5. the sweep
                        models=fig8_models(cfg, cfg.seed)["GT"], features=data.features,
                        features_dep=data.features_dep, progress=progress)
+    runner.wait_all()  # every stage's timing for the report
     t2 = json.loads((runner.done("table2") / "results.json").read_text())["rows"]          # 6. the report
     f8 = json.loads((runner.done("fig8/eval") / "results.json").read_text())["rows"]
     seconds = time.perf_counter() - t0

@@ -27,6 +27,7 @@ built on it is redone.
 from __future__ import annotations
 
 import contextlib
+import errno
 import fcntl
 import hashlib
 import json
@@ -35,6 +36,7 @@ import shutil
 import signal
 import socket
 import time
+import urllib.parse
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Iterator, Sequence
@@ -198,7 +200,8 @@ class StageRunner:
         listing = sorted((p.relative_to(src).as_posix(), p.stat().st_size, p.stat().st_mtime_ns)
                          for p in src.rglob("*") if p.is_file() and p.relative_to(src).parts[0] not in _SKIP_DIRS)
         return self.run(name, lambda d: shutil.copytree(src, d, dirs_exist_ok=True,
-                                                        ignore=shutil.ignore_patterns(*_SKIP_DIRS, STAGE_FILE)),
+                                                        ignore=shutil.ignore_patterns(*_SKIP_DIRS, STAGE_FILE,
+                                                                                      LOCKS_DIR)),
                         key={"source": str(src), "files": _digest(listing)})
 
     def done(self, name: str) -> Path:
@@ -207,8 +210,14 @@ class StageRunner:
         (:class:`posenoise.robustness.executors.RayRunner`). Read a stage's outputs after this."""
         return self.path(name)
 
-    def finish(self) -> None:
+    def wait_all(self) -> None:
         """Wait for every stage declared (nothing to wait for here)."""
+
+    def finish(self) -> None:
+        """Wait for every stage declared and release what ran them (nothing here)."""
+
+    def abort(self) -> None:
+        """Stop what runs the stages declared, after a failure (nothing here)."""
 
     def run(self, name: str, fn: Callable[[Path], Any], *, key: Any = None, deps: Sequence[str] = (),
             resumable: bool = False, gpu: bool = False) -> Path:
@@ -238,7 +247,7 @@ class StageRunner:
         return doc is not None
 
     def _lock_path(self, name: str) -> Path:
-        return self.root / LOCKS_DIR / (name.replace("/", "--") + ".lock")
+        return self.root / LOCKS_DIR / (urllib.parse.quote(name, safe="") + ".lock")  # one file per name
 
     @contextlib.contextmanager
     def claim(self, name: str) -> Iterator[None]:
@@ -254,7 +263,11 @@ class StageRunner:
                 try:
                     fcntl.lockf(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
                     break
-                except OSError:
+                except OSError as exc:
+                    if exc.errno not in (errno.EACCES, errno.EAGAIN):  # not "held": no POSIX locks here
+                        raise StageError(f"{path}: cannot take a lock ({os.strerror(exc.errno)}); the output "
+                                         "directory needs a file system with POSIX locks (local, or NFS with "
+                                         "its lock service)") from None
                     holder = os.pread(fd, 4096, 0).decode(errors="replace").strip() or "another process"
                     if self.busy != "wait":
                         raise StageBusy(f"stage {name!r} is being run by {holder} ({path}); wait for that run "
@@ -398,17 +411,20 @@ def import_record(src: str | os.PathLike, root: str | os.PathLike) -> list[str]:
     stages = _stage_dirs(src)
     take = {d for d, doc in stages.items() if doc is not None and have.get(root / d.relative_to(src)) is None}
     copied = []
-    for d in sorted(take):
-        if (root / d.relative_to(src)).exists():
-            shutil.rmtree(root / d.relative_to(src))
-    for p in _record_files(src):
-        rel = p.relative_to(src)
-        stage = next((d for d in p.parents if d in stages), None)
-        if (stage is not None and stage not in take) or (stage is None and (root / rel).exists()):
-            continue
-        (root / rel).parent.mkdir(parents=True, exist_ok=True)
-        shutil.copy2(p, root / rel)
-        copied.append(rel.as_posix())
+    with contextlib.ExitStack() as held:  # an unfinished stage is replaced under its lock: never one that runs
+        for d in sorted(take):
+            target = root / d.relative_to(src)
+            if target.exists():
+                held.enter_context(StageRunner(root, log=lambda line: None).claim(target.relative_to(root).as_posix()))
+                shutil.rmtree(target)
+        for p in _record_files(src):
+            rel = p.relative_to(src)
+            stage = next((d for d in p.parents if d in stages), None)
+            if (stage is not None and stage not in take) or (stage is None and (root / rel).exists()):
+                continue
+            (root / rel).parent.mkdir(parents=True, exist_ok=True)
+            shutil.copy2(p, root / rel)
+            copied.append(rel.as_posix())
     return copied
 
 

@@ -50,7 +50,8 @@ def memory_stage(runner: StageRunner, name: str, cfg: Config, tours_stage: str, 
     return runner.run(name, lambda d: memory_build(cfg, runner.path(tours_stage), d, pose=pose, features=features,
                                                    short=True, limit=limit, step_side=0, pixel_stride=0,
                                                    force=True, progress=progress),  # nothing reads either
-                      key=key, deps=[tours_stage, *features_dep, *deps_extra])
+                      key=key, deps=[tours_stage, *features_dep, *deps_extra],
+                      gpu=features.startswith("learned"))  # the encoder's features on runtime.device
 
 
 def sweep(runner: StageRunner, cfg: Config, *, test_tours: str, vo_stage: str | None, models: tuple[str, str],

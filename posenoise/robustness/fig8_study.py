@@ -39,7 +39,7 @@ import torch
 from scipy import stats as sps
 
 from posenoise._io import atomic_write_text
-from posenoise.config import Config, config_to_dict, crop_cells_for
+from posenoise.config import Config, computed_config, config_to_dict, crop_cells_for
 from posenoise.emqa.ego_train import train_ego
 from posenoise.emqa.qa_train import load_qa_model, new_qa_model, save_qa_model, train_qa
 from posenoise.emqa.semmap_train import load_mapper, new_mapper, save_mapper, train_mapper
@@ -49,7 +49,7 @@ from posenoise.paper import FIG8_METRICS, PAPER_FIG8
 from posenoise.robustness.fig8_report import render_fig8_report, seeds_text
 from posenoise.robustness.fig8_setups import Fig8Episodes, Fig8Setup, fig8_setups, window_cells_for
 from posenoise.robustness.scoring import score_episodes
-from posenoise.robustness.stages import StageRunner, export_record, house_stages, import_record
+from posenoise.robustness.stages import StageRunner, export_record, house_stages, import_record, runner_for
 from posenoise.runs import open_run, to_jsonable
 from posenoise.training import Stopping
 
@@ -107,7 +107,7 @@ def _ego_spec(cfg: Config, progress: bool) -> _Spec:
     # the encoder depends on its own section, the camera and the feature width only
     return _Spec("ego", lambda d: train_ego(cfg, d, force=True, progress=progress),
                  {"seed": cfg.seed, "ego": dataclasses.asdict(cfg.ego), "sim": dataclasses.asdict(cfg.sim),
-                  "feature_dim": cfg.memory.feature_dim})
+                  "feature_dim": cfg.memory.feature_dim}, gpu=True)
 
 
 # --------------------------------------------------------------------------------------------
@@ -134,9 +134,10 @@ class _Spec:
     key: dict[str, Any]
     deps: Sequence[str] = ()
     resumable: bool = False
+    gpu: bool = False  # trains on runtime.device (the encoder)
 
     def run(self, runner: StageRunner) -> str:
-        runner.run(self.name, self.make, key=self.key, deps=self.deps, resumable=self.resumable)
+        runner.run(self.name, self.make, key=self.key, deps=self.deps, resumable=self.resumable, gpu=self.gpu)
         return self.name
 
 
@@ -394,7 +395,8 @@ def _worker_init(cfg: Config, root: str, data: dict[str, str], threads: int) -> 
 def _worker_context() -> _Context:
     if "ctx" not in _WORKER:
         cfg, data = _WORKER["cfg"], _WORKER["data"]
-        runner = StageRunner(Path(_WORKER["root"]), log=lambda line: print(f"[worker {os.getpid()}] {line}", flush=True))
+        runner = runner_for(Path(_WORKER["root"]), cfg.runtime.device,
+                            log=lambda line: print(f"[worker {os.getpid()}] {line}", flush=True))
         eps = Fig8Episodes(cfg, {"train": runner.path(data["train"]), "test": runner.path(data["test"])},
                            encoder_dir=runner.path(data["ego"]) if "ego" in data else None,
                            cache_dir=runner.root / "cache" / "frames")
@@ -657,7 +659,7 @@ def fig8_study(cfg: Config, out: str | os.PathLike, *, part: str = "headline", p
     setups = fig8_setups(cfg, part)
     got = [] if record is None else import_record(record, out)  # first: runs.json comes with it
     log = _WallClock(Path(out).resolve(), part, workers, log, count=not report_only)
-    runner = StageRunner(Path(out).resolve(), log=log)
+    runner = runner_for(Path(out).resolve(), cfg.runtime.device, log=log)
     if got:
         log(f"[fig8] {len(got)} files of the record {record} brought into {runner.root}")
     if not report_only and (warning := kernel_warning(log.runs[:-1], torch.backends.cpu.get_cpu_capability())):
@@ -668,7 +670,7 @@ def fig8_study(cfg: Config, out: str | os.PathLike, *, part: str = "headline", p
     else:
         data = _data_stages(runner, cfg, learned=learned, progress=progress)
     ctx = fig8_context(runner, cfg, data, progress=progress)
-    config_key = json.dumps(to_jsonable(config_to_dict(cfg)), sort_keys=True)
+    config_key = json.dumps(to_jsonable(computed_config(cfg)), sort_keys=True)
     done = _load_summary(runner, config_key)
     plan = _plan(setups)
     keep = (lambda: export_record(runner.root, record)) if record is not None else (lambda: None)

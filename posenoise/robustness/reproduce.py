@@ -43,10 +43,12 @@ from posenoise.robustness.fig8 import fig8, fig8_models, study_noise
 from posenoise.robustness.fig8_study import check_fig8, ego_stage
 from posenoise.robustness.report import render_report, targets
 from posenoise.robustness.smoothing import SMOOTHERS
+from posenoise.robustness.executors import make_runner
 from posenoise.robustness.stages import StageRunner, house_stages
 from posenoise.robustness.sweep import sweep
 from posenoise.robustness.table2 import calibrate_smoother, table2
 from posenoise.runs import to_jsonable
+from posenoise.training import Runtime
 from posenoise.vo.evaluate import odometry_size
 from posenoise.vo.predict import load_vo_set
 from posenoise.vo.setups import setup_settings
@@ -105,11 +107,24 @@ class StudyVO:
 
 
 def reproduce(cfg: Config, out: str | os.PathLike, *, progress: bool = False,
-              log: Callable[[str], None] = print) -> dict[str, Any]:
-    """Run every stage of the module docstring into ``out`` and write the report; returns results.json."""
+              log: Callable[[str], None] = print, executor: str = "local") -> dict[str, Any]:
+    """Run every stage of the module docstring into ``out`` and write the report; returns results.json.
+    ``executor``: where the stages run (:func:`posenoise.parallel.parse_executor`: here, or as Ray
+    tasks, each as soon as what it reads is done)."""
     _check(cfg)
     t0 = time.perf_counter()
-    runner = StageRunner(Path(out).resolve(), log=log)
+    runner = make_runner(Path(out).resolve(), cfg.runtime.device, executor, log=log)
+    try:
+        doc = _reproduce(runner, cfg, progress=progress, log=log, t0=t0)
+    except BaseException:
+        runner.abort()  # a failed or interrupted run cancels what is still queued
+        raise
+    runner.finish()
+    return doc
+
+
+def _reproduce(runner: StageRunner, cfg: Config, *, progress: bool, log: Callable[[str], None],
+               t0: float) -> dict[str, Any]:
     data = _data_stages(runner, cfg, progress=progress)                                     # 1. houses, tours
     vo = _vo_stages(runner, cfg, data, progress=progress)                                  # 2. VO sets
     st, noise = cfg.study, study_noise(cfg)
@@ -130,8 +145,9 @@ def reproduce(cfg: Config, out: str | os.PathLike, *, progress: bool = False,
     sweep_rows = sweep(runner, cfg, test_tours=data.tours_test, vo_stage=vo.retrained,     # 5. the sweep
                        models=fig8_models(cfg, cfg.seed)["GT"], features=data.features,
                        features_dep=data.features_dep, progress=progress)
-    t2 = json.loads((runner.path("table2") / "results.json").read_text())["rows"]          # 6. the report
-    f8 = json.loads((runner.path("fig8/eval") / "results.json").read_text())["rows"]
+    runner.wait_all()  # every stage's timing for the report
+    t2 = json.loads((runner.done("table2") / "results.json").read_text())["rows"]          # 6. the report
+    f8 = json.loads((runner.done("fig8/eval") / "results.json").read_text())["rows"]
     seconds = time.perf_counter() - t0
     doc = {"experiment": "reproduce", "profile": cfg.profile,
            "rows": [{"table": "table2", **r} for r in t2] + [{"table": "fig8", **r} for r in f8]
@@ -219,7 +235,8 @@ def _vo_stage(runner: StageRunner, cfg: Config, name: str, setup: str, pairs: in
         if given:
             shutil.copytree(given, d, dirs_exist_ok=True, ignore=shutil.ignore_patterns("smoothing", "stage.json"))
         else:
-            train_all(settings, d, stages=model_stages(kind), force=True, progress=progress)
+            train_all(settings, d, stages=model_stages(kind), force=True, progress=progress,
+                      runtime=Runtime.create(cfg.runtime.device))
         if calibrate:
             calibrate_smoother(d, runner.path(tours_train), noise=noise, seed=cfg.seed, hfov_deg=cfg.sim.hfov_deg,
                                sensor_noise=VO_FRAMES, tta=cfg.vo.tta, progress=progress)
@@ -236,5 +253,5 @@ def _vo_stage(runner: StageRunner, cfg: Config, name: str, setup: str, pairs: in
         key.update(settings={st_: {k: v for k, v in settings(st_).to_dict().items() if k != "scenes_dir"}
                              for st_ in model_stages(kind)})
     deps = (["data/scenes_train"] if own_houses and not given else []) + ([tours_train] if calibrate else [])
-    runner.run(name, make, key=key, deps=deps)
+    runner.run(name, make, key=key, deps=deps, gpu=not given)
     return name

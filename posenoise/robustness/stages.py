@@ -26,22 +26,27 @@ built on it is redone.
 
 from __future__ import annotations
 
+import contextlib
+import errno
+import fcntl
 import hashlib
 import json
 import os
 import shutil
 import signal
+import socket
 import time
+import urllib.parse
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Sequence
+from typing import Any, Callable, Iterator, Sequence
 
 from posenoise._io import atomic_write_text
 from posenoise.datasets.jobs import make_scenes, make_tours
 from posenoise.errors import PosenoiseError
 from posenoise.runs import to_jsonable
 
-__all__ = ["StageError", "StageRunner", "STAGE_FILE", "STARTED_FILE", "FAULT_ENV", "WEIGHTS_SUFFIXES", "export_record",
+__all__ = ["StageError", "StageBusy", "StageRunner", "runner_for", "LOCKS_DIR", "STAGE_FILE", "STARTED_FILE", "FAULT_ENV", "WEIGHTS_SUFFIXES", "export_record",
            "import_record", "house_stages", "read_stage"]
 
 STAGE_FILE = "stage.json"
@@ -49,7 +54,9 @@ STARTED_FILE = "stage.started.json"  # a stage's key, written when it starts (a 
 STAGE_VERSION = 1
 FAULT_ENV = "POSENOISE_FAULT_AFTER"  # a stage name: SIGKILL the process after its work, before stage.json
 _SKIP_DIRS = ("frames",)  # render caches: not outputs
+_EVENTS_DIRS = {"tensorboard"}  # trainers' TensorBoard events (host- and time-stamped): for viewing, not outputs
 WEIGHTS_SUFFIXES = (".pt", ".h5")  # models and checkpoints, pair-folder shards: left out of a record
+LOCKS_DIR = ".locks"  # one lock file per stage being run: ROOT/.locks/<stage, / as -->.lock
 
 
 def read_stage(directory: str | os.PathLike) -> dict | None:
@@ -66,6 +73,10 @@ class StageError(PosenoiseError):
     """A stage root that is not a directory, or a dependency that has not run."""
 
 
+class StageBusy(StageError):
+    """Another process holds the stage (its lock), and this runner does not wait."""
+
+
 def _sha256(path: Path) -> str:
     h = hashlib.sha256()
     with path.open("rb") as f:
@@ -78,7 +89,8 @@ def _manifest(directory: Path) -> dict[str, list]:
     files = {}
     for p in sorted(directory.rglob("*")):
         rel = p.relative_to(directory)
-        if not p.is_file() or rel.parts[0] in _SKIP_DIRS or rel.as_posix() == STAGE_FILE or p.name.startswith(".tmp"):
+        if (not p.is_file() or rel.parts[0] in _SKIP_DIRS or rel.as_posix() == STAGE_FILE or p.name.startswith(".tmp")
+                or _EVENTS_DIRS & set(rel.parts[:-1])):
             continue
         files[rel.as_posix()] = [p.stat().st_size, _sha256(p)]
     return files
@@ -95,6 +107,12 @@ class StageRunner:
     root: Path
     log: Callable[[str], None] = print
     timings: dict[str, dict[str, Any]] = field(default_factory=dict)
+    busy: str = "fail"  # a stage another process holds: "fail" (StageBusy, naming it) or "wait" for it
+    poll_s: float = 0.5
+    # where the stages compute, when not on the CPU ("cuda:bfloat16", ...: runner_for(cfg)): part of every
+    # stage's key, so a GPU run neither reuses nor replaces what the CPU computed (nor the reverse); the
+    # CPU adds nothing, so the keys of the records made before devices existed still hold
+    where: str = ""
 
     def __post_init__(self) -> None:
         self.root = Path(self.root)
@@ -126,7 +144,8 @@ class StageRunner:
     def _full_key(self, name: str, key: Any, deps: Sequence[str]) -> dict[str, Any]:
         from posenoise import __version__
 
-        return {"stage": name, "version": __version__, "key": key, "deps": {d: self.digest(d) for d in deps}}
+        full = {"stage": name, "version": __version__, "key": key, "deps": {d: self.digest(d) for d in deps}}
+        return {**full, "where": self.where} if self.where else full
 
     def key_hash(self, name: str, key: Any = None, deps: Sequence[str] = ()) -> str:
         """The hash :meth:`run` files stage ``name`` under: its key, the version, its inputs' digests."""
@@ -181,24 +200,89 @@ class StageRunner:
         listing = sorted((p.relative_to(src).as_posix(), p.stat().st_size, p.stat().st_mtime_ns)
                          for p in src.rglob("*") if p.is_file() and p.relative_to(src).parts[0] not in _SKIP_DIRS)
         return self.run(name, lambda d: shutil.copytree(src, d, dirs_exist_ok=True,
-                                                        ignore=shutil.ignore_patterns(*_SKIP_DIRS, STAGE_FILE)),
+                                                        ignore=shutil.ignore_patterns(*_SKIP_DIRS, STAGE_FILE,
+                                                                                      LOCKS_DIR)),
                         key={"source": str(src), "files": _digest(listing)})
 
+    def done(self, name: str) -> Path:
+        """Stage ``name``'s directory, once what runs it has finished: at once here (:meth:`run` returns
+        when it is done); an executor that runs stages elsewhere waits for it
+        (:class:`posenoise.robustness.executors.RayRunner`). Read a stage's outputs after this."""
+        return self.path(name)
+
+    def wait_all(self) -> None:
+        """Wait for every stage declared (nothing to wait for here)."""
+
+    def finish(self) -> None:
+        """Wait for every stage declared and release what ran them (nothing here)."""
+
+    def abort(self) -> None:
+        """Stop what runs the stages declared, after a failure (nothing here)."""
+
     def run(self, name: str, fn: Callable[[Path], Any], *, key: Any = None, deps: Sequence[str] = (),
-            resumable: bool = False) -> Path:
+            resumable: bool = False, gpu: bool = False) -> Path:
         """Run stage ``name`` unless it is complete under ``key`` and ``deps``; returns its directory.
+        ``gpu``: the stage trains on ``runtime.device`` (an executor gives it a GPU when that is CUDA).
 
         With ``resumable``, an interrupted stage started under the same key keeps its directory and
-        ``fn`` runs again in it (a trainer continues from its checkpoint there)."""
+        ``fn`` runs again in it (a trainer continues from its checkpoint there).
+
+        A stage to run is first claimed (:meth:`claim`): two processes on one directory (two shells,
+        a retried Ray task beside its first attempt) never run one stage at once; the second waits
+        and then finds it complete, or (``busy="fail"``) raises :class:`StageBusy` naming the holder."""
         full = self._full_key(name, key, deps)
         key_hash = _digest(full)
-        d = self.path(name)
-        reason = self.check(name, key_hash)
-        if reason is None:
-            doc = self._read(d)
+        if self._skip(name, key_hash):
+            return self.path(name)
+        with self.claim(name):
+            if self._skip(name, key_hash):  # finished by the process that held it
+                return self.path(name)
+            return self._run_claimed(name, fn, full, key_hash, resumable)
+
+    def _skip(self, name: str, key_hash: str) -> bool:
+        doc = self._read(self.path(name)) if self.check(name, key_hash) is None else None
+        if doc is not None:
             self.log(f"[skip] {name}: complete ({doc.get('seconds', 0):.0f} s when it ran)")
             self.timings[name] = {"seconds": doc.get("seconds"), "skipped": True}
-            return d
+        return doc is not None
+
+    def _lock_path(self, name: str) -> Path:
+        return self.root / LOCKS_DIR / (urllib.parse.quote(name, safe="") + ".lock")  # one file per name
+
+    @contextlib.contextmanager
+    def claim(self, name: str) -> Iterator[None]:
+        """Hold stage ``name``'s lock inside (an exclusive POSIX lock on ``ROOT/.locks/<name>.lock``:
+        released by the kernel when the holder exits, even killed, so no lock outlives its process;
+        it works across the hosts of a shared file system that supports POSIX locks, as NFS does).
+        The file names the holder (host, pid, since), for the message of a process that finds it held."""
+        path = self._lock_path(name)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            while True:
+                try:
+                    fcntl.lockf(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                    break
+                except OSError as exc:
+                    if exc.errno not in (errno.EACCES, errno.EAGAIN):  # not "held": no POSIX locks here
+                        raise StageError(f"{path}: cannot take a lock ({os.strerror(exc.errno)}); the output "
+                                         "directory needs a file system with POSIX locks (local, or NFS with "
+                                         "its lock service)") from None
+                    holder = os.pread(fd, 4096, 0).decode(errors="replace").strip() or "another process"
+                    if self.busy != "wait":
+                        raise StageBusy(f"stage {name!r} is being run by {holder} ({path}); wait for that run "
+                                        "to finish, or stop it") from None
+                    time.sleep(self.poll_s)
+            me = f"{socket.gethostname()} pid {os.getpid()} since {time.strftime('%Y-%m-%dT%H:%M:%S')}"
+            os.ftruncate(fd, 0)
+            os.pwrite(fd, me.encode(), 0)
+            yield
+        finally:
+            os.close(fd)  # releases the lock (the file stays: unlinking it would race a waiting claimant)
+
+    def _run_claimed(self, name: str, fn: Callable[[Path], Any], full: dict, key_hash: str, resumable: bool) -> Path:
+        d = self.path(name)
+        reason = self.check(name, key_hash)
         record = self._read(d) if self.check(name, key_hash, record=True) is None else None
         work = d.parent / f".restore-{d.name}" if record is not None else d  # weights rebuilt beside the record
         if resumable and self._started(work) == key_hash and self._read(work) is None:
@@ -246,6 +330,16 @@ class StageRunner:
         return d
 
 
+def runner_for(root: str | os.PathLike, device: str, **kw: Any) -> StageRunner:
+    """A :class:`StageRunner` for a study whose models train on ``device`` (``runtime.device``): on the
+    CPU its keys are the CPU's; on CUDA they carry the device type and precision (``where``)."""
+    from posenoise.devices import Precision, resolve_device
+
+    dev = resolve_device(device)
+    where = "" if dev.type == "cpu" else f"{dev.type}:{Precision(dev).describe()}"
+    return StageRunner(Path(root), where=where, **kw)
+
+
 def _stage_dirs(root: Path) -> dict[Path, dict | None]:
     """Every stage directory under ``root`` (one holding stage.json or stage.started.json) and its
     stage.json (None when the stage is unfinished)."""
@@ -269,7 +363,7 @@ def _record_files(root: Path) -> list[Path]:
     for p in root.rglob("*"):
         rel = p.relative_to(root)
         if (p.is_file() and not p.name.endswith(WEIGHTS_SUFFIXES) and not any(x.startswith(".") for x in rel.parts)
-                and not set(rel.parts[:-1]) & {*_SKIP_DIRS, "cache"}
+                and not set(rel.parts[:-1]) & {*_SKIP_DIRS, *_EVENTS_DIRS, "cache"}
                 and not any(parent in stages for parent in p.parents)):
             out.append(p)
     return sorted(out)
@@ -317,17 +411,20 @@ def import_record(src: str | os.PathLike, root: str | os.PathLike) -> list[str]:
     stages = _stage_dirs(src)
     take = {d for d, doc in stages.items() if doc is not None and have.get(root / d.relative_to(src)) is None}
     copied = []
-    for d in sorted(take):
-        if (root / d.relative_to(src)).exists():
-            shutil.rmtree(root / d.relative_to(src))
-    for p in _record_files(src):
-        rel = p.relative_to(src)
-        stage = next((d for d in p.parents if d in stages), None)
-        if (stage is not None and stage not in take) or (stage is None and (root / rel).exists()):
-            continue
-        (root / rel).parent.mkdir(parents=True, exist_ok=True)
-        shutil.copy2(p, root / rel)
-        copied.append(rel.as_posix())
+    with contextlib.ExitStack() as held:  # an unfinished stage is replaced under its lock: never one that runs
+        for d in sorted(take):
+            target = root / d.relative_to(src)
+            if target.exists():
+                held.enter_context(StageRunner(root, log=lambda line: None).claim(target.relative_to(root).as_posix()))
+                shutil.rmtree(target)
+        for p in _record_files(src):
+            rel = p.relative_to(src)
+            stage = next((d for d in p.parents if d in stages), None)
+            if (stage is not None and stage not in take) or (stage is None and (root / rel).exists()):
+                continue
+            (root / rel).parent.mkdir(parents=True, exist_ok=True)
+            shutil.copy2(p, root / rel)
+            copied.append(rel.as_posix())
     return copied
 
 

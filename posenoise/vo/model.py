@@ -190,16 +190,24 @@ class RunningNormalizer(nn.Module):
         self.register_buffer("mean", torch.zeros(num_channels, dtype=torch.float64))
         self.register_buffer("var", torch.ones(num_channels, dtype=torch.float64))
         self.register_buffer("count", torch.zeros((), dtype=torch.float64))
+        # data-parallel training sets this to posenoise.distributed.DataParallel.moments: x's share of a
+        # global batch -> (count, mean, m2) of the whole batch, so every process merges the same statistics
+        self.reduce: Callable[[Tensor], tuple[float, Tensor, Tensor]] | None = None
 
     @torch.no_grad()
     def update(self, x: Tensor) -> None:
         """Merge the statistics of ``x (B, C, H, W)`` into the running ones (Chan's update)."""
-        xs = x.detach().to(torch.float64).transpose(0, 1).reshape(self.num_channels, -1)
-        n_b = float(xs.shape[1])
-        if n_b == 0:
-            return
-        mean_b = xs.mean(dim=1)
-        m2_b = ((xs - mean_b[:, None]) ** 2).sum(dim=1)
+        if self.reduce is not None:  # data-parallel: the global batch's statistics (collective: every rank calls)
+            n_b, mean_b, m2_b = self.reduce(x)
+            if n_b == 0:
+                return
+        else:
+            xs = x.detach().to(torch.float64).transpose(0, 1).reshape(self.num_channels, -1)
+            n_b = float(xs.shape[1])
+            if n_b == 0:
+                return
+            mean_b = xs.mean(dim=1)
+            m2_b = ((xs - mean_b[:, None]) ** 2).sum(dim=1)
         n_a = self.count
         n = n_a + n_b
         delta = mean_b - self.mean
@@ -483,15 +491,19 @@ class VOModel(nn.Module):
             :class:`VOOutput` with ``delta (B, 3)`` ``(dx m, dz m, dyaw rad)`` and ``logvar (B, 3)``
             (or ``None`` without ``predict_logvar``).
         """
-        if not self.action_embedding:
-            out = self.head(self.features(x))
-        else:
-            if action is None or action.shape != (x.shape[0],) or action.is_floating_point():
-                raise VOError(f"a model with an action embedding needs the (B,) action ids of its {x.shape[0]} pairs")
-            a = action.to(torch.int64)
-            f = torch.cat([self.head[0](self.features(x)), self.action_embed(a)], dim=1)
-            out = self.head[1:](f)
-            out = torch.cat([out[:, :3] + self.action_bias(a), out[:, 3:]], dim=1)
+        if self.action_embedding and (action is None or action.shape != (x.shape[0],) or action.is_floating_point()):
+            raise VOError(f"a model with an action embedding needs the (B,) action ids of its {x.shape[0]} pairs")
+        feats = self.features(x).float()
+        # the head in float32 whatever the autocast around it: its output bias holds each action's mean
+        # motion, and bfloat16 would round a 0.25 m step to about 0.5 mm (a no-op on the CPU, float32 already)
+        with torch.autocast(device_type=x.device.type, enabled=False):
+            if not self.action_embedding:
+                out = self.head(feats)
+            else:
+                a = action.to(torch.int64)
+                f = torch.cat([self.head[0](feats), self.action_embed(a)], dim=1)
+                out = self.head[1:](f)
+                out = torch.cat([out[:, :3] + self.action_bias(a), out[:, 3:]], dim=1)
         if self.predict_logvar:
             return VOOutput(out[:, :3], out[:, 3:])
         return VOOutput(out, None)

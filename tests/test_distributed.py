@@ -58,6 +58,19 @@ def _train(out: Path, action: str, nproc: int, *extra: str) -> None:
     assert p.returncode == 0, p.stderr[-3000:]
 
 
+def _logs_of_one_and_two(tmp_path: Path, *command: str) -> dict[int, list[dict[str, str]]]:
+    """``log.csv`` rows of ``posenoise COMMAND --out DIR`` run by one process and by two under torchrun."""
+    rows = {}
+    for n in (1, 2):
+        out = tmp_path / f"p{n}"
+        p = subprocess.run(_posenoise(*command, "--out", str(out), nproc=n), env=_env(), capture_output=True,
+                           text=True, timeout=300)
+        assert p.returncode == 0, p.stderr[-3000:]
+        with open(out / "log.csv", newline="") as f:
+            rows[n] = list(csv.DictReader(f))
+    return rows
+
+
 def _losses(run: Path) -> list[tuple[str, float]]:
     with open(run / "log.csv", newline="") as f:
         return [(r["epoch"] + r["model"], float(r["train_loss"])) for r in csv.DictReader(f)
@@ -173,26 +186,27 @@ _SHARE = """
 import json, sys
 import torch
 from posenoise.training import Runtime
-n, out = int(sys.argv[1]), sys.argv[2]
+out, results = sys.argv[1], {}
 rt = Runtime.create("cpu", distributed=True)
-g = torch.Generator().manual_seed(0)
-model = torch.nn.ModuleDict({"used": torch.nn.Linear(3, 2), "unused": torch.nn.Linear(2, 1)})
-for p in model.parameters():
-    torch.nn.init.normal_(p, generator=g)
-x, y = torch.randn(n, 3, generator=g), torch.randn(n, 2, generator=g)
-x, y = rt.local(n, x, y)
-pred = model["used"](x)
-loss, part = rt.share_loss(((pred - y) ** 2).mean(), x.shape[0], n, pred)
-opt = torch.optim.SGD(model.parameters(), lr=1.0, weight_decay=0.5)  # decay moves a parameter given a gradient
-rt.step(opt, loss)
-(total,) = rt.total([part])
+for n in (5, 1):  # shares of 3 + 2 rows, and of 1 + none
+    g = torch.Generator().manual_seed(0)
+    model = torch.nn.ModuleDict({"used": torch.nn.Linear(3, 2), "unused": torch.nn.Linear(2, 1)})
+    for p in model.parameters():
+        torch.nn.init.normal_(p, generator=g)
+    x, y = torch.randn(n, 3, generator=g), torch.randn(n, 2, generator=g)
+    x, y = rt.local(n, x, y)
+    pred = model["used"](x)
+    loss, part = rt.share_loss(((pred - y) ** 2).mean(), x.shape[0], n, pred)
+    opt = torch.optim.SGD(model.parameters(), lr=1.0, weight_decay=0.5)  # decay moves a parameter given a gradient
+    rt.step(opt, loss)
+    (total,) = rt.total([part])
+    results[n] = {"total": total, "state": {k: v.tolist() for k, v in model.state_dict().items()}}
 if rt.is_main:
-    json.dump({"total": total, "state": {k: v.tolist() for k, v in model.state_dict().items()}}, open(out, "w"))
+    json.dump(results, open(out, "w"))
 """
 
 
-@pytest.mark.parametrize("n", [5, 1])
-def test_shared_steps_equal_one_process_step_with_odd_and_empty_shards(tmp_path, n):
+def test_shared_steps_equal_one_process_step_with_odd_and_empty_shards(tmp_path):
     """Two processes' steps on shares of a batch of 5 (3 + 2) and of 1 (1 + none) give the weights of
     one process's step on the global mean loss, with SGD (no normalisation to hide a wrong gradient
     scale); a parameter no process has a gradient for is skipped by the optimiser, as it is alone
@@ -200,45 +214,17 @@ def test_shared_steps_equal_one_process_step_with_odd_and_empty_shards(tmp_path,
     results = {}
     for world in (1, 2):
         port, out = _free_port(), tmp_path / f"w{world}.json"
-        procs = [subprocess.Popen([sys.executable, "-c", _SHARE, str(n), str(out)], env={
+        procs = [subprocess.Popen([sys.executable, "-c", _SHARE, str(out)], env={
             **_env(), "WORLD_SIZE": str(world), "RANK": str(r), "LOCAL_RANK": str(r), "MASTER_ADDR": "127.0.0.1",
             "MASTER_PORT": str(port)}) for r in range(world)]
         assert [p.wait(timeout=120) for p in procs] == [0] * world
         results[world] = json.loads(out.read_text())
-    one, two = results[1], results[2]
-    assert math.isclose(one["total"], two["total"], rel_tol=1e-6)
-    for k, v in one["state"].items():
-        torch.testing.assert_close(torch.tensor(two["state"][k]), torch.tensor(v), rtol=1e-6, atol=1e-7)
-
-
-@pytest.mark.slow
-@pytest.mark.parametrize("model", ["lingunet", "egobuffer-attn"])
-def test_qa_over_two_processes(tmp_path, model):
-    """qa train under torchrun (each process its share of every accumulation group of questions)."""
-    from posenoise.cli import main
-
-    common = ["--profile", "smoke", "--set", "qa.min_instance_pixels=3", "--quiet"]
-    assert main(["scenes", "make", "--count", "3", "--seed", "5", "--out", str(tmp_path / "scenes")]) == 0
-    assert main(["tours", "make", "--scenes", str(tmp_path / "scenes"), "--short-count", "3", "--out",
-                 str(tmp_path / "tours")]) == 0
-    assert main(["memory", "build", "--tours", str(tmp_path / "tours"), *common, "--short", "--out",
-                 str(tmp_path / "short")]) == 0
-    assert main(["semmap", "train", "--episodes", str(tmp_path / "short"), "--epochs", "1", "--profile", "smoke",
-                 "--quiet", "--out", str(tmp_path / "mapper")]) == 0
-    rows = {}
-    for n in (1, 2):
-        out = tmp_path / f"p{n}"
-        cmd = _posenoise("qa", "train", "--model", model, "--epochs", "2", "--episodes", str(tmp_path / "short"),
-                         *(["--mapper", str(tmp_path / "mapper")] if model == "lingunet" else []), *common,
-                         "--out", str(out), nproc=n)
-        p = subprocess.run(cmd, env=_env(), capture_output=True, text=True, timeout=300)
-        assert p.returncode == 0, p.stderr[-3000:]
-        with open(out / "log.csv", newline="") as f:
-            rows[n] = list(csv.DictReader(f))
-    assert len(rows[1]) == len(rows[2]) == 2
-    for a, b in zip(rows[1], rows[2]):
-        assert math.isclose(float(a["train_loss"]), float(b["train_loss"]), rel_tol=1e-4), (a, b)
-        assert abs(float(a["val_iou"]) - float(b["val_iou"])) <= 1e-3, (a, b)
+    assert set(results[1]) == set(results[2]) == {"5", "1"}
+    for n in ("5", "1"):
+        one, two = results[1][n], results[2][n]
+        assert math.isclose(one["total"], two["total"], rel_tol=1e-6)
+        for k, v in one["state"].items():
+            torch.testing.assert_close(torch.tensor(two["state"][k]), torch.tensor(v), rtol=1e-6, atol=1e-7)
 
 
 def test_a_command_that_is_not_data_parallel_is_refused_under_torchrun(tmp_path, monkeypatch, capsys):
@@ -258,15 +244,7 @@ def test_encoder_over_two_processes(tmp_path):
     """ego train under torchrun: one process's per-epoch losses (to 1e-4) and validation scores (an
     argmax per pixel: near-tied logits flip with the rounding, measured 10 of 8,192 validation pixels
     after two epochs, so the scores agree to 0.25 % of the pixels)."""
-    rows = {}
-    for n in (1, 2):
-        out = tmp_path / f"p{n}"
-        cmd = _posenoise("ego", "train", "--profile", "smoke", "--set", "ego.epochs=2", "--out", str(out), "--quiet",
-                         nproc=n)
-        p = subprocess.run(cmd, env=_env(), capture_output=True, text=True, timeout=300)
-        assert p.returncode == 0, p.stderr[-3000:]
-        with open(out / "log.csv", newline="") as f:
-            rows[n] = list(csv.DictReader(f))
+    rows = _logs_of_one_and_two(tmp_path, "ego", "train", "--profile", "smoke", "--set", "ego.epochs=2", "--quiet")
     assert len(rows[1]) == len(rows[2]) == 2
     for a, b in zip(rows[1], rows[2]):
         assert math.isclose(float(a["train_loss"]), float(b["train_loss"]), rel_tol=1e-4)

@@ -51,7 +51,7 @@ from posenoise.robustness.fig8_setups import Fig8Episodes, Fig8Setup, fig8_setup
 from posenoise.robustness.scoring import score_episodes
 from posenoise.robustness.stages import StageRunner, export_record, house_stages, import_record, runner_for
 from posenoise.runs import open_run, to_jsonable
-from posenoise.training import Stopping
+from posenoise.training import Runtime, Stopping
 
 __all__ = ["FIG8_PARTS", "check_fig8", "ego_stage", "fig8_context", "model_pairs", "train_models", "recovery_stats",
            "summarise_setup", "fig8_study"]
@@ -232,13 +232,16 @@ def _lingunet_stage(ctx: _Context, setup: Fig8Setup, seed: int, regime: str, map
         segs = cfg.memory.temporal_segments
         model = new_qa_model("lingunet", m.memory_dim, qa=cfg.qa, temporal=setup.temporal, segments=segs, seed=seed,
                              cell_size_m=m.cell_size_m, init=None if init is None else runner.path(init))
-        result = train_qa(model, m, train, val, d, qa=cfg.qa, temporal=setup.temporal, segments=segs, seed=seed,
-                          kind="lingunet", stopping=ctx.stopping, progress=ctx.progress, key=to_jsonable(key))
-        save_qa_model(model, d / "model.pt", kind="lingunet", qa=cfg.qa, temporal=setup.temporal, segments=segs,
+        rt = Runtime.create(cfg.runtime.device)
+        result = train_qa(model.to(rt.device), m, train, val, d, qa=cfg.qa, temporal=setup.temporal, segments=segs,
+                          seed=seed, kind="lingunet", stopping=ctx.stopping, progress=ctx.progress,
+                          key=to_jsonable(key), runtime=rt)
+        save_qa_model(model.cpu(), d / "model.pt", kind="lingunet", qa=cfg.qa, temporal=setup.temporal, segments=segs,
                       memory_dim=m.memory_dim, cell_size_m=m.cell_size_m)
         _write_fit(d, result, name)
 
-    return _Spec(name, make, key, _data_deps(ctx, setup) + [mapper] + ([init] if init else []), resumable=True)
+    return _Spec(name, make, key, _data_deps(ctx, setup) + [mapper] + ([init] if init else []), resumable=True,
+                 gpu=True)
 
 
 def _pairs(setup: Fig8Setup, seed: int) -> list[tuple[str, str, str, str]]:

@@ -120,14 +120,14 @@ def noise_sweep(out: str | os.PathLike, *, tours_dir: str | os.PathLike | None =
     (:func:`posenoise.parallel.parse_executor`); each point draws from its own seeded streams, so the
     rows are the same either way."""
     _check(robot, controllers, modes)
-    parse_executor(executor)
+    where, _ = parse_executor(executor)  # checked before anything is read or written
     multipliers = parse_multipliers(multipliers)
     ts = _tour_set(tours_dir, scenes_dir, generated, seed)
     run = open_run(out, experiment="noise_sweep", force=force, tours=ts.source, robot=robot,
                    controllers=list(controllers), modes=list(modes), multipliers=multipliers, seed=seed)
     rows, examples = [], {}
     combos = [(c, md, m) for c in controllers for md in modes for m in multipliers]
-    if parse_executor(executor)[0] == "local":
+    if where == "local":
         done = [_evaluate(ts, LoCoBotNoise(robot, c, m), md, seed)
                 for c, md, m in progress_bar(combos, desc="sweep", enabled=progress)]
     else:

@@ -14,19 +14,23 @@ What stays on the CPU whatever the device: every random draw (the trainers' ``to
 are CPU generators; :class:`posenoise.seeding.Dropout` draws its masks there and moves them), and
 everything written to disk (model files and training states are saved with CPU tensors, so a model
 trained on a GPU loads on a machine without one).
+
+The evaluations run in float32 on any device, inside :func:`exact_float32`: torch lets cuDNN's
+convolutions use TF32 by default (10-bit mantissas: about 1e-3 relative), which would make one model
+file score differently on a GPU than on the CPU by more than float rounding; training keeps TF32.
 """
 
 from __future__ import annotations
 
 import contextlib
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Iterator
 
 import torch
 
 from posenoise.errors import PosenoiseError
 
-__all__ = ["DeviceError", "DEVICE_HELP", "resolve_device", "Precision", "to_device", "cpu_state"]
+__all__ = ["DeviceError", "DEVICE_HELP", "resolve_device", "Precision", "to_device", "cpu_state", "exact_float32"]
 
 DEVICE_HELP = "auto (CUDA when present, else the CPU), cpu, cuda or cuda:N"
 
@@ -123,3 +127,21 @@ def cpu_state(state: Any) -> Any:
         return type(state)(cpu_state(v) for v in state)
     return state
 
+
+
+@contextlib.contextmanager
+def exact_float32(device: torch.device) -> Iterator[None]:
+    """Inside, float32 on ``device`` is IEEE float32 (no TF32 in cuDNN's convolutions or in matmuls),
+    as the CPU computes it, so an evaluation gives the CPU's numbers to float rounding; on the CPU
+    nothing changes. The flags are restored on the way out."""
+    if torch.device(device).type != "cuda":
+        yield
+        return
+    matmul = torch.backends.cuda.matmul.allow_tf32
+    with torch.backends.cudnn.flags(enabled=True, benchmark=torch.backends.cudnn.benchmark,
+                                    deterministic=torch.backends.cudnn.deterministic, allow_tf32=False):
+        torch.backends.cuda.matmul.allow_tf32 = False
+        try:
+            yield
+        finally:
+            torch.backends.cuda.matmul.allow_tf32 = matmul

@@ -20,6 +20,11 @@ What makes N processes train the model one process trains:
   sliced to the share (:func:`sharded_rows`; :class:`posenoise.seeding.Dropout`), and
   :class:`posenoise.vo.model.RunningNormalizer` merges the global batch's statistics
   (:meth:`DataParallel.moments`), so the masks and the input normalisation are one process's.
+- **BatchNorm's running statistics.** A trainer that forwards one sample at a time (the semantic
+  mapper: one episode a forward, so each forward's batch statistics are that episode's alone, the
+  same on any process) updates BatchNorm's running averages sample by sample; with N processes each
+  would see only its share. :class:`SequentialNorms` gives every process the averages one process
+  would hold after forwarding the whole step's samples in order.
 - **One writer.** Only rank 0 (:attr:`DataParallel.is_main`) writes logs, checkpoints, TensorBoard
   events and results; every rank resumes from the same checkpoint, so an interrupted torchrun run
   resumes exactly as a one-process run does.
@@ -42,7 +47,7 @@ from torch import Tensor, nn
 from posenoise.devices import DeviceError, resolve_device
 from posenoise.errors import PosenoiseError
 
-__all__ = ["DistributedError", "DataParallel", "data_parallel", "single_process", "sharded_rows"]
+__all__ = ["DistributedError", "DataParallel", "data_parallel", "single_process", "sharded_rows", "SequentialNorms"]
 
 
 class DistributedError(PosenoiseError, RuntimeError):
@@ -198,3 +203,67 @@ def sharded_rows(modules: Sequence[nn.Module], dp: DataParallel, n: int) -> Iter
     finally:
         for d in drops:
             d.rows = None
+
+
+_BATCH_NORMS = (nn.BatchNorm1d, nn.BatchNorm2d, nn.BatchNorm3d)
+
+
+class SequentialNorms:
+    """BatchNorm running statistics over a step whose samples are forwarded one at a time and shared
+    over the processes, as one process forwarding them in order would hold them.
+
+    A forward of sample ``i`` sets each running statistic ``r <- (1 - m) r + c_i`` (``m``: the
+    momentum; ``c_i = m * stat_i``), so after the step's ``n`` samples
+    ``r_n = (1 - m)^n r_0 + sum_i (1 - m)^(n - 1 - i) c_i``. Each process records the ``c_i`` of its
+    own samples (:meth:`sample`, around the forward); :meth:`finish` adds the weighted sums over the
+    processes (one all-reduce) and sets ``r_n`` and the batch counter on every process. Alone (one
+    process) it does nothing: the forwards' own updates are exact. Usage::
+
+        norms.start()
+        for i in my_positions:
+            with norms.sample(i, n):
+                out = model(x[i])
+        norms.finish(n)
+    """
+
+    def __init__(self, model: nn.Module, parallel: DataParallel) -> None:
+        self.parallel = parallel
+        self.norms = [m for m in model.modules() if isinstance(m, _BATCH_NORMS) and m.track_running_stats] \
+            if parallel.active else []
+        for m in self.norms:
+            if m.momentum is None:  # a cumulative average has no fixed weight per sample
+                raise DistributedError(f"{type(m).__name__} with momentum=None cannot be shared over processes")
+        self._start: list[tuple[Tensor, Tensor, Tensor]] = []
+        self._sums: list[Tensor] = []
+
+    def _stats(self) -> list[Tensor]:
+        return [s for m in self.norms for s in (m.running_mean, m.running_var)]
+
+    def start(self) -> None:
+        """Before the step's first forward: the statistics it starts from."""
+        self._start = [(m.running_mean.clone(), m.running_var.clone(), m.num_batches_tracked.clone())
+                       for m in self.norms]
+        self._sums = [torch.zeros_like(s, dtype=torch.float64) for s in self._stats()]
+
+    @contextlib.contextmanager
+    def sample(self, position: int, n: int) -> Iterator[None]:
+        """Around the forward of the step's sample ``position`` (of ``n``): records its contribution."""
+        before = [s.clone() for s in self._stats()]
+        yield
+        momenta = [m.momentum for m in self.norms for _ in (0, 1)]
+        for acc, b, a, mom in zip(self._sums, before, self._stats(), momenta):
+            acc.add_((a.double() - (1.0 - mom) * b.double()) * (1.0 - mom) ** (n - 1 - position))
+
+    def finish(self, n: int) -> None:
+        """After the step's forwards (every process calls it, with the step's ``n`` samples)."""
+        if not self.norms:
+            return
+        summed = self.parallel.sum(torch.cat([t.flatten() for t in self._sums])) if self._sums else None
+        at = 0
+        for m, (mean0, var0, count0) in zip(self.norms, self._start):
+            decay = (1.0 - m.momentum) ** n
+            for stat, start in ((m.running_mean, mean0), (m.running_var, var0)):
+                k = stat.numel()
+                stat.copy_((decay * start.double() + summed[at:at + k].view_as(stat)).to(stat.dtype))
+                at += k
+            m.num_batches_tracked.copy_(count0 + n)

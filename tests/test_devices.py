@@ -175,3 +175,7 @@ def test_gpu_check_on_the_cpu_writes_every_figure(tmp_path):
     assert math.isclose(est["per_action_stages_hours"] / est["unified_hours"], (5 * 150 + 4 * 50) / (3 * 150),
                         rel_tol=0.05)
     assert "skipped" in doc["ddp_nccl"]
+    assert doc["cross_device"]["devices"] == ["cpu", "cpu"] and doc["cross_device"]["max_abs_diff"] == 0.0
+    from posenoise.robustness.gpucheck import summary_lines
+
+    assert len(summary_lines(doc)) == 5

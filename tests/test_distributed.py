@@ -233,10 +233,11 @@ def test_a_command_that_is_not_data_parallel_is_refused_under_torchrun(tmp_path,
 
     monkeypatch.setenv("WORLD_SIZE", "2")
     out = tmp_path / "m"
-    assert main(["semmap", "train", "--episodes", str(tmp_path), "--profile", "smoke", "--out", str(out)]) == 2
+    assert main(["semmap", "eval", "--model", str(tmp_path), "--episodes", str(tmp_path), "--profile", "smoke",
+                 "--out", str(out)]) == 2
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and "'semmap train' runs in one process, not over torchrun's 2" in err[0]
-    assert "vo train" in err[0] and not out.exists()
+    assert len(err) == 1 and "'semmap eval' runs in one process, not over torchrun's 2" in err[0]
+    assert "vo train" in err[0] and "semmap train" in err[0] and not out.exists()
 
 
 @pytest.mark.slow
@@ -250,3 +251,118 @@ def test_encoder_over_two_processes(tmp_path):
         assert math.isclose(float(a["train_loss"]), float(b["train_loss"]), rel_tol=1e-4)
         assert abs(float(a["val_acc"]) - float(b["val_acc"])) <= 2.5e-3
         assert abs(float(a["val_miou"]) - float(b["val_miou"])) <= 2.5e-3
+
+
+@pytest.fixture(scope="module")
+def episodes(tmp_path_factory):
+    """Smoke-sized short-tour episodes (memory build) and a mapper trained on them by one process."""
+    from posenoise.cli import main
+
+    d = tmp_path_factory.mktemp("episodes")
+    assert main(["scenes", "make", "--count", "3", "--seed", "5", "--out", str(d / "scenes")]) == 0
+    assert main(["tours", "make", "--scenes", str(d / "scenes"), "--short-count", "3", "--out", str(d / "tours")]) == 0
+    assert main(["memory", "build", "--tours", str(d / "tours"), "--profile", "smoke", "--set",
+                 "qa.min_instance_pixels=3", "--quiet", "--short", "--out", str(d / "short")]) == 0
+    return d
+
+
+def _assert_same_weights(one: Path, two: Path) -> None:
+    a, b = (torch.load(p, map_location="cpu", weights_only=True)["state_dict"] for p in (one, two))
+    va, vb = (torch.cat([s[k].double().flatten() for k in a if s[k].is_floating_point()]) for s in (a, b))
+    assert float((va - vb).norm() / va.norm()) < 1e-4
+
+
+def test_semmap_training_over_two_processes(episodes, tmp_path):
+    """semmap train, two episodes a step: two processes (one each) train what one process trains, the
+    same per-epoch losses to 1e-4 and the same weights; only rank 0 writes."""
+    rows = _logs_of_one_and_two(tmp_path, "semmap", "train", "--episodes", str(episodes / "short"), "--epochs", "2",
+                                "--batch-episodes", "2", "--profile", "smoke", "--quiet")
+    assert len(rows[1]) == len(rows[2]) == 2
+    for a, b in zip(rows[1], rows[2]):
+        assert math.isclose(float(a["train_loss"]), float(b["train_loss"]), rel_tol=1e-4), (a, b)
+        assert abs(float(a["val_miou"]) - float(b["val_miou"])) <= 1e-3
+    _assert_same_weights(tmp_path / "p1/model.pt", tmp_path / "p2/model.pt")
+    for n in (1, 2):
+        doc = json.loads((tmp_path / f"p{n}/results.json").read_text())
+        assert doc["processes"] == n and doc["precision"] == "float32"
+        assert "batch_episodes: 2" in (tmp_path / f"p{n}/config.yaml").read_text()
+    assert len(list((tmp_path / "p2/tensorboard").iterdir())) == 1  # one writer: rank 0's
+
+
+@pytest.mark.slow
+def test_question_answering_over_two_processes(episodes, tmp_path):
+    """qa train (LingUNet, four questions a step): two processes' losses and weights are one's."""
+    mapper = episodes / "mapper"
+    if not (mapper / "model.pt").is_file():
+        p = subprocess.run(_posenoise("semmap", "train", "--episodes", str(episodes / "short"), "--epochs", "1",
+                                      "--profile", "smoke", "--quiet", "--out", str(mapper)),
+                           env=_env(), capture_output=True, text=True, timeout=300)
+        assert p.returncode == 0, p.stderr[-3000:]
+    rows = _logs_of_one_and_two(tmp_path, "qa", "train", "--model", "lingunet", "--episodes", str(episodes / "short"),
+                                "--mapper", str(mapper), "--epochs", "2", "--profile", "smoke", "--set",
+                                "qa.min_instance_pixels=3", "--quiet")
+    assert len(rows[1]) == len(rows[2]) == 2
+    for a, b in zip(rows[1], rows[2]):
+        assert math.isclose(float(a["train_loss"]), float(b["train_loss"]), rel_tol=1e-4), (a, b)
+    _assert_same_weights(tmp_path / "p1/model.pt", tmp_path / "p2/model.pt")
+
+
+class _ThreadMember:
+    """One member of an all-reduce among threads (a stand-in for a process group, for SequentialNorms)."""
+
+    active = True
+
+    def __init__(self, parts: list, barrier, rank: int) -> None:
+        self.parts, self.barrier, self.rank = parts, barrier, rank
+
+    def sum(self, values: torch.Tensor) -> torch.Tensor:
+        self.parts[self.rank] = values.clone()
+        self.barrier.wait()
+        out = sum(self.parts[1:], self.parts[0].clone())
+        self.barrier.wait()
+        return out
+
+
+def test_sequential_norms_give_the_running_statistics_of_one_process():
+    """Five samples forwarded one at a time through two BatchNorms: split 3 + 2 over two members, each
+    member's running means, variances and counters are those of one process forwarding all five."""
+    import copy
+    import threading
+
+    from torch import nn
+
+    from posenoise.distributed import SequentialNorms
+
+    g = torch_generator(7)
+    net = nn.Sequential(nn.Conv2d(3, 4, 3), nn.BatchNorm2d(4), nn.ReLU(), nn.Conv2d(4, 2, 1),
+                        nn.BatchNorm2d(2, momentum=0.3))
+    xs = [torch.randn(1, 3, 8, 8, generator=g) * (i + 1) for i in range(5)]
+    one = copy.deepcopy(net).train()
+    with torch.no_grad():
+        for x in xs:
+            one(x)
+    parts, barrier = [None, None], threading.Barrier(2)
+    members = [copy.deepcopy(net).train() for _ in range(2)]
+
+    def work(rank: int, share: range) -> None:
+        norms = SequentialNorms(members[rank], _ThreadMember(parts, barrier, rank))
+        norms.start()
+        with torch.no_grad():
+            for i in share:
+                with norms.sample(i, len(xs)):
+                    members[rank](xs[i])
+        norms.finish(len(xs))
+
+    threads = [threading.Thread(target=work, args=a) for a in ((0, range(0, 3)), (1, range(3, 5)))]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    ref = one.state_dict()
+    for m in members:
+        for k, v in m.state_dict().items():
+            if "running" in k:
+                torch.testing.assert_close(v, ref[k], rtol=1e-6, atol=1e-7)
+            elif "num_batches" in k:
+                assert int(v) == int(ref[k]) == 5
+    assert not torch.equal(members[0].state_dict()["1.running_mean"], net.state_dict()["1.running_mean"])

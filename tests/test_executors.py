@@ -39,16 +39,28 @@ def _rows(out: Path) -> list[dict]:
     return json.loads((out / "results.json").read_text())["rows"]
 
 
+def _assert_close(x, y, where: str) -> None:
+    """``x == y``, floats (in nested rows too) to 1e-9 relative."""
+    if isinstance(x, dict):
+        assert isinstance(y, dict) and x.keys() == y.keys(), where
+        for k in x:
+            _assert_close(x[k], y[k], f"{where}.{k}")
+    elif isinstance(x, list):
+        assert isinstance(y, list) and len(x) == len(y), where
+        for i, (u, v) in enumerate(zip(x, y)):
+            _assert_close(u, v, f"{where}[{i}]")
+    elif isinstance(x, float):
+        assert math.isclose(x, y, rel_tol=1e-9, abs_tol=1e-12), (where, x, y)
+    else:
+        assert x == y, where
+
+
 def _assert_same_rows(a: list[dict], b: list[dict]) -> None:
     assert len(a) == len(b)
     for x, y in zip(a, b):
         assert x.keys() == y.keys()
         if "Open3D" in str(x.get("method", "")):
-            for k, v in x.items():
-                if isinstance(v, float):
-                    assert math.isclose(v, y[k], rel_tol=1e-9, abs_tol=1e-12), (x["method"], k, v, y[k])
-                else:
-                    assert v == y[k], (x["method"], k)
+            _assert_close(x, y, str(x["method"]))
         else:
             assert x == y
 
@@ -81,6 +93,32 @@ def test_an_unknown_executor_exits_2_naming_it_before_any_work(tmp_path, capsys,
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "executor must be local" in err[0]
     assert not out.exists()
+
+
+def test_vo_study_refuses_an_unknown_executor_before_any_work(tmp_path, capsys):
+    out = tmp_path / "study"
+    assert main(["vo", "study", "--profile", "smoke", "--executor", "mpi", "--out", str(out), "--quiet"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("posenoise: error: --executor executor must be local")
+    assert not out.exists()
+
+
+@pytest.mark.slow
+def test_vo_study_on_ray_gives_the_local_summary(tmp_path):
+    """vo study's stages as Ray tasks (the rows' and seeds' trainings side by side): the local summary
+    (the refined rows to Open3D's thread-sum rounding), every stage's manifest consistent."""
+    from posenoise.config import load_config
+    from posenoise.robustness.vo_study import run_vo_study
+
+    cfg = load_config("smoke", overrides=["vo.train_pairs_per_action=8", "vo.val_pairs_per_action=4"])
+    args = dict(seeds=1, parts=("table2",), eval_houses=1, max_steps=40, crop_steps=30, log=lambda line: None)
+    local = run_vo_study(tmp_path / "local", cfg, **args)
+    ray = run_vo_study(tmp_path / "ray", cfg, executor="ray", **args)
+    assert local.keys() == ray.keys() and local["evals"].keys() == ray["evals"].keys()
+    for name, rows in local["evals"].items():
+        _assert_same_rows([{k: v for k, v in r.items() if k != "per_seed"} for r in rows],
+                          [{k: v for k, v in r.items() if k != "per_seed"} for r in ray["evals"][name]])
+    assert _stages_consistent(tmp_path / "ray") == _stages_consistent(tmp_path / "local")
 
 
 @pytest.fixture(scope="module")

@@ -94,3 +94,17 @@ def test_the_smoke_study_killed_and_resumed_gives_every_row(tmp_path):
                                   + [("learned", "EgoSemSeg"), ("oracle", "EgoSemSeg")])  # EgoSemSeg's map once
     report = (tmp_path / "t1/report.md").read_text()
     assert report.count("## ") == 6 and "## full tours, pixels" in report
+
+
+@pytest.mark.slow
+def test_the_smoke_study_on_ray_gives_the_local_rows(tmp_path):
+    """qa table's stages as Ray tasks (a local Ray; the seeds' and methods' trainings side by side):
+    the local run's rows and semantic-map rows, the same bytes trained."""
+    from posenoise.config import load_config
+    from posenoise.robustness.table1 import run_table1
+
+    cfg = load_config("smoke", overrides=["table1.oracle=false", "table1.seeds=1"])
+    local = run_table1(cfg, tmp_path / "local", log=lambda line: None)
+    ray = run_table1(cfg, tmp_path / "ray", log=lambda line: None, executor="ray")
+    assert ray["rows"] == local["rows"] and ray["semantic_maps"] == local["semantic_maps"]
+    assert ray["summary"] == local["summary"] and len(local["rows"]) > 8

@@ -73,7 +73,7 @@ def _command_of(argv: Sequence[str]) -> list[str]:
     return [a for a in argv if a in COMMANDS][:1]
 
 
-DATA_PARALLEL = {("vo", "train"), ("ego", "train"), ("qa", "train")}
+DATA_PARALLEL = {("vo", "train"), ("ego", "train"), ("semmap", "train"), ("qa", "train")}
 """The commands that train over torchrun's processes (posenoise.distributed); any other command
 started N times by torchrun would write the same files N times, so it is refused there."""
 

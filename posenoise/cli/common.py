@@ -20,12 +20,13 @@ def add_profile_args(p: argparse.ArgumentParser) -> None:
                    help="override one key, e.g. --set vo.epochs=3 (repeatable)")
 
 
-def add_device_arg(p: argparse.ArgumentParser) -> None:
-    """``--device`` (overrides the configuration's ``runtime.device``)."""
-    p.add_argument("--device", metavar="NAME",
-                   help="auto (CUDA when present, else the CPU), cpu, cuda or cuda:N (default: the profile's "
-                        "runtime.device: auto, cpu at smoke). Under torchrun each process takes the GPU of its "
-                        "LOCAL_RANK")
+def add_device_arg(p: argparse.ArgumentParser, *, profile: bool = True) -> None:
+    """``--device``: overrides the configuration's ``runtime.device`` (``profile``), or, for a command
+    that reads no profile, stands alone with default auto."""
+    where = ("the profile's runtime.device: auto, cpu at smoke" if profile else "auto")
+    p.add_argument("--device", metavar="NAME", default=None if profile else "auto",
+                   help=f"auto (CUDA when present, else the CPU), cpu, cuda or cuda:N (default: {where}). Under "
+                        "torchrun each process takes the GPU of its LOCAL_RANK")
 
 
 def load_profile(args: argparse.Namespace) -> Config:

@@ -48,6 +48,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p_mbench.add_argument("--repeats", type=int, default=5, help="timed runs, best kept (default 5)")
     p_mbench.add_argument("--update", default="mean", choices=("mean", "max"), help="the scatter update timed (default mean)")
     p_mbench.add_argument("--seed", type=int, default=0, help="seed of the benchmark house and tour (default 0)")
+    add_device_arg(p_mbench, profile=False)
     p_mbench.add_argument("--json", action="store_true", help="print one JSON object")
 
 
@@ -74,13 +75,13 @@ def run(args: argparse.Namespace) -> int:
             raise PosenoiseError("--cell-size must be > 0")
         r = bench_memory(size=args.size, cells=args.cells, cell_size_m=args.cell_size, feature_dim=args.features,
                          memory_dim=args.memory_dim, frames=args.frames, repeats=args.repeats, update=args.update,
-                         seed=args.seed)
+                         seed=args.seed, device=args.device)
         if args.json:
             print(json.dumps(r))
         else:
             print(f"{args.size}x{args.size} depth -> {args.cells}x{args.cells} map, {args.features}-d features "
                   f"({r['points_per_frame']:.0f} points/frame): memory ({args.update}) {r['memory_fps']:.0f} frames/s, "
                   f"bare scatter_reduce {r['scatter_fps']:.0f} frames/s, ratio {r['ratio']:.2f}; "
-                  f"GRU {args.features}->{args.memory_dim} {r['gru_fps']:.0f} frames/s")
+                  f"GRU {args.features}->{args.memory_dim} {r['gru_fps']:.0f} frames/s (on {r['device']})")
         return 0
     raise AssertionError(args.memory_command)

@@ -7,6 +7,7 @@ import argparse
 from posenoise.cli.commands import COMMANDS
 from posenoise.cli.common import add_device_arg, add_profile_args, load_profile
 from posenoise.emqa import qa_train as qa_jobs
+from posenoise.parallel import EXECUTOR_HELP
 from posenoise.robustness.table1 import run_table1
 from posenoise.training import Runtime, Stopping
 
@@ -30,11 +31,11 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
             p_q.add_argument("--patience", type=int, default=None,
                              help="stop after this many epochs without a better val IoU (default: never early)")
             p_q.add_argument("--init", metavar="DIR", help="start from this 'qa train' model (fine-tuning)")
-            add_device_arg(p_q)
         else:
             p_q.add_argument("--trained", metavar="DIR", help="the 'qa train' directory of a trained model")
             p_q.add_argument("--category", action="append", metavar="NAME",
                              help="only the questions about this category (one of the 12; repeatable)")
+        add_device_arg(p_q)
         add_profile_args(p_q)
         p_q.add_argument("--out", required=True, metavar="DIR", help="output directory")
         p_q.add_argument("--force", action="store_true", help="overwrite the results of an earlier run in --out")
@@ -43,13 +44,15 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                                           "top-down and pixel output spaces, over the table1 section's seeds")
     add_profile_args(p_t)
     p_t.add_argument("--out", required=True, metavar="DIR", help="the study's directory (a stopped run resumes)")
+    p_t.add_argument("--executor", default="local", metavar="KIND", help=f"where the stages run: {EXECUTOR_HELP}")
     p_t.add_argument("--quiet", action="store_true", help="no progress bars")
 
 
 def run(args: argparse.Namespace) -> int:
     cfg = load_profile(args)
     if args.qa_command == "table":
-        doc = run_table1(cfg, args.out, progress=not args.quiet, log=lambda line: print(line, flush=True))
+        doc = run_table1(cfg, args.out, progress=not args.quiet, log=lambda line: print(line, flush=True),
+                         executor=args.executor)
         print(f"{len(doc['rows'])} rows; Table 1 in {args.out}/report.md")
         return 0
     if args.qa_command == "train":

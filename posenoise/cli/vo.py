@@ -11,6 +11,7 @@ from posenoise.cli.commands import COMMANDS
 from posenoise.cli.common import add_device_arg, add_profile_args, load_profile, optional_noise, parse_sizes
 from posenoise.config import Config
 from posenoise.errors import PosenoiseError
+from posenoise.parallel import EXECUTOR_HELP
 from posenoise.training import Runtime
 from posenoise.vo.bench import bench_vo
 from posenoise.vo.evaluate import evaluate_vo, mean_std_text
@@ -125,6 +126,7 @@ def _add_eval_parsers(vo_sub) -> None:
     p_veval.add_argument("--refine-raw-depth", action="store_true",
                          help="with --refine: Open3D reads the depth as the sensor gives it (default: Redwood depth "
                               "corrected by its distortion table, the sensor's calibration; the model reads it raw)")
+    add_device_arg(p_veval, profile=False)
     p_veval.add_argument("--out", required=True, metavar="DIR", help="output directory")
     p_veval.add_argument("--force", action="store_true", help="overwrite the results of an earlier run in --out")
     p_veval.add_argument("--quiet", action="store_true", help="no progress bars")
@@ -141,6 +143,7 @@ def _add_eval_parsers(vo_sub) -> None:
                           help="keep the study's record in DIR (its finished stages without weights and pair shards, "
                                "and the summary; e.g. a folder in git): brought into --out first, copied back after "
                                "every stage")
+    p_vstudy.add_argument("--executor", default="local", metavar="KIND", help=f"where the stages run: {EXECUTOR_HELP}")
     p_vstudy.add_argument("--quiet", action="store_true", help="no progress bars")
 
     p_vbench = vo_sub.add_parser("bench", help="training-loop samples/s (data included) vs the model's own rate")
@@ -253,7 +256,7 @@ def run(args: argparse.Namespace) -> int:
                            refine_raw_depth=args.refine_raw_depth,
                            refine_hw=None if args.refine_size is None else parse_sizes([args.refine_size],
                                                                                   "--refine-size")[0],
-                           sensor_noise=args.sensor_noise, progress=not args.quiet)
+                           sensor_noise=args.sensor_noise, progress=not args.quiet, device=args.device)
         r0 = rows[0]
         print(f"{r0['tours']} tours, {r0['steps_mean']:.0f} steps ({r0['steps_min']}-{r0['steps_max']}), "
               f"{r0['path_m_mean']:.1f} m on average; actuation noise: {r0['actuation_noise'] or 'none'}")
@@ -269,7 +272,7 @@ def run(args: argparse.Namespace) -> int:
 
         parts = ("table2", "ablation") if args.part == "all" else (args.part,)
         run_vo_study(args.out, load_profile(args), seeds=args.seeds, parts=parts, workers=args.workers,
-                     record=args.record, progress=not args.quiet)
+                     record=args.record, progress=not args.quiet, executor=args.executor)
         print(f"summary in {args.out}/summary.md and summary.json")
         return 0
     if args.vo_command == "bench":

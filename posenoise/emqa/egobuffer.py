@@ -178,7 +178,7 @@ def stitch(parent: MapFrame, chunks: "list[tuple[MapFrame, Tensor]]", *, combine
         if tuple(prob.shape) != frame.shape:
             raise QAError(f"a chunk's output {tuple(prob.shape)} is not its frame's shape {frame.shape}")
         try:  # the chunk's window of the whole map, read from its own grid: NaN where it does not reach
-            placed = crop_map(prob.detach().float().numpy(), frame, parent, fill=np.nan)
+            placed = crop_map(prob.detach().float().cpu().numpy(), frame, parent, fill=np.nan)
         except QuestionError as exc:
             raise QAError(f"a chunk does not fit the map: {exc}") from None
         seen = ~np.isnan(placed)

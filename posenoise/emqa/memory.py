@@ -348,7 +348,8 @@ def select_features(features, projection: Projection) -> Tensor:
     # (C, M) gathered frame by frame (each channel's row of a frame is contiguous), returned as (M, C)
     f = f.reshape(t, f.shape[1], h * w)
     bounds = torch.searchsorted(projection.frame, torch.arange(t + 1)).tolist()
-    cols = [f[i].index_select(1, projection.pixel[bounds[i]:bounds[i + 1]]) for i in range(t) if bounds[i] < bounds[i + 1]]
+    pixel = projection.pixel.to(f.device)
+    cols = [f[i].index_select(1, pixel[bounds[i]:bounds[i + 1]]) for i in range(t) if bounds[i] < bounds[i + 1]]
     if not cols:
         return f.new_zeros(0, f.shape[1])
     return torch.cat(cols, 1).T
@@ -365,26 +366,29 @@ def build_memory(features: "np.ndarray | Tensor", projection: Projection, *, upd
         update: ``"gru"`` (needs ``gru``, a ``GRUCell(C, D)``; differentiable, one step per frame in
             time order), ``"mean"`` or ``"max"`` (``D = C``).
         segments: the temporal multi-hot's number of segments ``S``.
+
+    The memory is on the features' device (the projection's indices may stay on the CPU).
     """
     if update not in UPDATES:
         raise SceneMemoryError(f"update must be one of {', '.join(UPDATES)}. Got {update!r}")
     sel = select_features(features, projection)
     mf = projection.map_frame
     ncells = mf.rows * mf.cols
-    cell, frame = projection.cell, projection.frame
+    cell, frame, dev = projection.cell, projection.frame, sel.device  # the projection's indices stay on the CPU
     observed = torch.zeros(ncells, dtype=torch.bool)
     observed[cell] = True
     temporal = torch.zeros(segments, ncells, dtype=torch.bool)
     temporal[temporal_segments(projection.num_frames, segments)[frame], cell] = True
+    observed, temporal, cell = observed.to(dev), temporal.to(dev), cell.to(dev)  # the memory is on the features' device
     if update == "gru":
         if gru is None or not isinstance(gru, nn.GRUCell):
             raise SceneMemoryError("update='gru' needs gru=nn.GRUCell(C, D)")
         if gru.input_size != sel.shape[1]:
             raise SceneMemoryError(f"the GRU takes {gru.input_size}-d features; these are {sel.shape[1]}-d")
-        state = torch.zeros(ncells, gru.hidden_size, dtype=sel.dtype)
-        bounds = torch.searchsorted(frame, torch.arange(projection.num_frames + 1))
+        state = torch.zeros(ncells, gru.hidden_size, dtype=sel.dtype, device=dev)
+        bounds = torch.searchsorted(frame, torch.arange(projection.num_frames + 1)).tolist()
         for t in range(projection.num_frames):
-            a, b = int(bounds[t]), int(bounds[t + 1])
+            a, b = bounds[t], bounds[t + 1]
             if a == b:
                 continue
             idx = cell[a:b]
@@ -393,10 +397,10 @@ def build_memory(features: "np.ndarray | Tensor", projection: Projection, *, upd
             state.index_copy_(0, idx, gru(sel[a:b], state[idx]))
         mem = state.T
     elif update == "mean":  # channel-first (C, cells), the map's layout
-        sums = torch.zeros(sel.shape[1], ncells, dtype=sel.dtype).index_add_(1, cell, sel.T)
+        sums = torch.zeros(sel.shape[1], ncells, dtype=sel.dtype, device=dev).index_add_(1, cell, sel.T)
         mem = sums.div_(torch.bincount(cell, minlength=ncells).clamp_min(1).to(sel.dtype))
     else:
-        mem = torch.zeros(sel.shape[1], ncells, dtype=sel.dtype)
+        mem = torch.zeros(sel.shape[1], ncells, dtype=sel.dtype, device=dev)
         mem = mem.scatter_reduce(1, cell[None].expand(sel.shape[1], -1), sel.T, reduce="amax", include_self=False)
     return SceneMemory(mem.reshape(-1, mf.rows, mf.cols), observed.reshape(mf.rows, mf.cols),
                        temporal.reshape(segments, mf.rows, mf.cols), mf, update)
@@ -407,5 +411,5 @@ def bare_scatter(features: Tensor, cell: Tensor, ncells: int) -> Tensor:
 
     ``features (N, C)``, ``cell (N,)`` -> ``(ncells, C)``.
     """
-    out = torch.zeros(ncells, features.shape[1], dtype=features.dtype)
+    out = torch.zeros(ncells, features.shape[1], dtype=features.dtype, device=features.device)
     return out.scatter_reduce_(0, cell[:, None].expand_as(features), features, reduce="amax", include_self=False)

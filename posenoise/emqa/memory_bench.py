@@ -13,6 +13,10 @@ On the frames of a guided tour through an embedded house (rendered once, not tim
 
 The rates are timed in turns (memory, scatter, memory, ...; best of ``repeats``), so machine drift
 moves both alike. ``ratio = memory_fps / scatter_fps``.
+
+On a GPU (``device``) the features, the scatter and the updates run there and the projection stays on
+the CPU (as ``memory build`` runs it): ``memory_fps`` then includes moving each tour's cell indices to
+the device; every timed run ends with a CUDA synchronisation.
 """
 
 from __future__ import annotations
@@ -56,8 +60,12 @@ def _points(depths: torch.Tensor, poses: torch.Tensor, camera: Camera, frame) ->
 
 def bench_memory(*, size: int = 128, cells: int = 250, cell_size_m: float = 0.05, feature_dim: int = 64,
                  memory_dim: int = 256, frames: int = 64, repeats: int = 5, update: str = "mean",
-                 seed: int = 0) -> dict[str, Any]:
-    """Measure ``memory_fps``, ``scatter_fps``, their ratio and ``gru_fps`` (module docstring)."""
+                 seed: int = 0, device: str = "cpu") -> dict[str, Any]:
+    """Measure ``memory_fps``, ``scatter_fps``, their ratio and ``gru_fps`` (module docstring) on
+    ``device`` (posenoise.devices.DEVICE_HELP)."""
+    from posenoise.devices import resolve_device
+
+    dev = resolve_device(device)
     scene = generate_house(seed)
     grid = build_navgrid(scene)
     tour = generate_tour(scene, grid, spec="emqa", seed=seed)
@@ -73,9 +81,18 @@ def bench_memory(*, size: int = 128, cells: int = 250, cell_size_m: float = 0.05
     pts = _points(depths, poses, camera, frame)
     flat = feats.reshape(frames, feature_dim, -1)
     # the bare scatter's input, gathered beforehand: (N_t, C) features and (N_t,) cells per frame
-    bare_in = [(flat[t][:, torch.from_numpy(pix)].T.contiguous(), torch.from_numpy(cell)) for t, (pix, cell) in enumerate(pts)]
+    bare_in = [(flat[t][:, torch.from_numpy(pix)].T.contiguous().to(dev), torch.from_numpy(cell).to(dev))
+               for t, (pix, cell) in enumerate(pts)]
     ncells = frame.rows * frame.cols
-    gru = torch.nn.GRUCell(feature_dim, memory_dim)
+    gru = torch.nn.GRUCell(feature_dim, memory_dim).to(dev)
+    feats = feats.to(dev)
+
+    def synced(fn):
+        def run() -> None:
+            fn()
+            if dev.type == "cuda":
+                torch.cuda.synchronize(dev)
+        return run
 
     def run_memory() -> None:
         build_memory(feats, project_frames(depths, poses, camera, frame), update=update)
@@ -88,6 +105,7 @@ def bench_memory(*, size: int = 128, cells: int = 250, cell_size_m: float = 0.05
         with torch.no_grad():
             build_memory(feats, project_frames(depths, poses, camera, frame), update="gru", gru=gru)
 
+    run_memory, run_scatter, run_gru = synced(run_memory), synced(run_scatter), synced(run_gru)
     best = {"memory": float("inf"), "scatter": float("inf"), "gru": float("inf")}
     run_memory(), run_scatter()  # warm-up
     for _ in range(repeats):
@@ -103,4 +121,5 @@ def bench_memory(*, size: int = 128, cells: int = 250, cell_size_m: float = 0.05
     return {"memory_fps": memory_fps, "scatter_fps": scatter_fps, "ratio": memory_fps / scatter_fps,
             "gru_fps": frames / best["gru"], "frames": frames, "image_hw": [size, size], "map_cells": [cells, cells],
             "cell_size_m": cell_size_m, "feature_dim": feature_dim, "memory_dim": memory_dim, "update": update,
-            "points_per_frame": float(np.mean([len(c) for _, c in pts])), "threads": torch.get_num_threads()}
+            "points_per_frame": float(np.mean([len(c) for _, c in pts])), "threads": torch.get_num_threads(),
+            "device": str(dev)}

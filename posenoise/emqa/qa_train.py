@@ -415,7 +415,9 @@ def _plot(items: list[tuple[Episode, int, np.ndarray]]) -> bytes:
 def qa_eval(cfg: Config, episodes_dir, mapper_path, out, *, kind: str, trained=None, categories=None,
             force: bool = False) -> dict[str, Any]:
     """Score one QA method on every question of ``episodes_dir`` (module docstring), or only on the
-    questions about ``categories``; returns its row."""
+    questions about ``categories``; returns its row. A trained model answers on ``cfg.runtime.device``
+    (IEEE float32: posenoise.devices.exact_float32; the memories are built on the CPU and moved)."""
+    from posenoise.devices import exact_float32, resolve_device
     from posenoise.emqa.questions import Question
 
     if kind not in QA_MODELS:
@@ -433,6 +435,7 @@ def qa_eval(cfg: Config, episodes_dir, mapper_path, out, *, kind: str, trained=N
             raise PosenoiseError(f"{kind} has no trained weights; drop `trained`", param="kind")
     else:
         model, rec = _trained_for(kind, trained, episodes, mapper)
+        model.to(resolve_device(cfg.runtime.device))
         temporal, segs = rec["temporal"], rec["segments"]
     run = open_run(out, experiment="qa_eval", config=cfg, force=force, kind=kind, temporal=temporal,
                    episodes=str(Path(episodes_dir).resolve()),
@@ -440,7 +443,7 @@ def qa_eval(cfg: Config, episodes_dir, mapper_path, out, *, kind: str, trained=N
                    trained=None if trained is None else str(Path(trained).resolve()))
     preds, gts, shown, pixels = [], [], [], []
     in_pixels = all(ep.pixel_cells is not None for ep in episodes)  # the egocentric pixel output space
-    with torch.no_grad():
+    with torch.no_grad(), exact_float32(resolve_device(cfg.runtime.device)):
         for ep in episodes:
             asked = [q for q, question in enumerate(ep.questions) if wanted is None or question.category in wanted]
             if not asked:

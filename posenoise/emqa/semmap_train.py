@@ -12,10 +12,11 @@ eval   on the episodes of another directory (full tours of held-out houses): row
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import time
 from pathlib import Path
-from typing import Any, Callable, Sequence
+from typing import Any, Callable, Iterator, Sequence
 
 import numpy as np
 import torch
@@ -26,12 +27,13 @@ from posenoise.datasets.topdown import MapFrame
 from posenoise.emqa.episodes import Episode, load_episode
 from posenoise.emqa.memory import Projection
 from posenoise.emqa.semmap import SemanticMapper, egosemseg_map, semmap_loss
+from posenoise.distributed import SequentialNorms
 from posenoise.errors import PosenoiseError
 from posenoise.figures import png_bytes
 from posenoise.metrics import boundary_counts, boundary_f1, confusion_matrix, segmentation_scores
 from posenoise.runs import open_run
 from posenoise.seeding import init_parameters, isolated, torch_generator
-from posenoise.training import CHECKPOINT, EventLog, FitResult, Stopping, fit
+from posenoise.training import CHECKPOINT, EventLog, FitResult, Runtime, Stopping, fit
 
 __all__ = ["SEMMAP_FORMAT", "EpochEpisodes", "load_episodes", "split_episodes", "new_mapper", "dihedral", "window",
            "random_window", "train_mapper",
@@ -67,9 +69,13 @@ def split_episodes(episodes: list[Episode], *, seed: int, val_fraction: float = 
 @torch.no_grad()
 def predict_semmap(model: SemanticMapper, ep: Episode) -> tuple[np.ndarray, np.ndarray]:
     """``(predicted labels (rows, cols), observed (rows, cols))`` of one episode (eval mode)."""
+    from posenoise.devices import exact_float32
+
     model.eval()
-    logits, mem = model(ep.selected, ep.projection)
-    return logits.argmax(0).numpy(), mem.observed.numpy()
+    dev = next(model.parameters()).device
+    with exact_float32(dev):
+        logits, mem = model(ep.selected.to(dev), ep.projection)
+    return logits.argmax(0).cpu().numpy(), mem.observed.cpu().numpy()
 
 
 def score_semmaps(preds: list[np.ndarray], episodes: list[Episode], observed: list[np.ndarray]) -> dict[str, float]:
@@ -187,9 +193,30 @@ def random_window(projection: Projection, size: int, rng: np.random.Generator) -
     return clamp(cell // mf.cols, mf.rows), clamp(cell % mf.cols, mf.cols)
 
 
+def _views(episodes: Sequence[Episode], order: np.ndarray, turns: np.ndarray, windows: np.random.Generator, *,
+           augment: bool, window_cells: int) -> Iterator[tuple[Projection, np.ndarray, torch.Tensor]]:
+    """``(projection, GT map, selected features)`` of each training episode in ``order``, as a step
+    sees it (turned by ``turns`` with ``augment``, cut to a window drawn from ``windows`` with
+    ``window_cells``). Every data-parallel process walks all of them, so the draws stay in step."""
+    for i in order:
+        ep = episodes[int(i)]
+        proj, gt = dihedral(ep, int(turns[i]) % 4, bool(turns[i] >= 4)) if augment else (ep.projection, ep.gt_semantic)
+        selected = ep.selected
+        if window_cells and window_cells < min(proj.map_frame.rows, proj.map_frame.cols):
+            top, left = random_window(proj, window_cells, windows)
+            proj, gt, selected = window(proj, gt, selected, top=top, left=left, size=window_cells)
+        yield proj, gt, selected
+
+
+def _check_batch(batch_episodes: int) -> None:
+    if isinstance(batch_episodes, bool) or not isinstance(batch_episodes, int) or batch_episodes < 1:
+        raise PosenoiseError(f"batch_episodes must be an integer >= 1. Got {batch_episodes!r}", param="batch_episodes")
+
+
 def train_mapper(model: SemanticMapper, train: EpochEpisodes, val: Sequence[Episode], out: str | os.PathLike, *,
                  seed: int, stopping: Stopping, lr: float = 1e-3, augment: bool = False, window_cells: int = 0,
-                 progress: bool = False, key: Any = None, tensorboard: bool = True) -> FitResult:
+                 batch_episodes: int = 1, progress: bool = False, key: Any = None, tensorboard: bool = True,
+                 runtime: Runtime | None = None) -> FitResult:
     """Train ``model`` on ``train(epoch)`` (the episodes of each epoch: fixed, or a fresh noise draw)
     until its mIoU on ``val`` stops improving (:func:`posenoise.training.fit`); writes ``log.csv``
     (the learning curve) into ``out`` after every epoch and leaves the best weights in ``model``.
@@ -198,9 +225,21 @@ def train_mapper(model: SemanticMapper, train: EpochEpisodes, val: Sequence[Epis
     :func:`window` of that many cells a side is trained on (:func:`random_window`, stream
     ``semmap_window:<epoch>``): a step of a 128-cell window costs about 0.4 of a 250-cell crop's, and
     it keeps about 0.4 of the crop's points (docs/fig8.md). With ``tensorboard`` the epochs' rows also go
-    to TensorBoard events under ``out/tensorboard``."""
+    to TensorBoard events under ``out/tensorboard``.
+
+    A step is ``batch_episodes`` episodes (the last of an epoch may hold fewer), the mean of their
+    losses; one episode a step is SMNet's. ``runtime``: the model's device (``model`` must be on it;
+    the memories are built there, in float32: the GRU's in-place state update takes no autocast) and
+    the data-parallel processes: each takes its share of every step's episodes and the gradients are
+    added before the step, so N processes take one's steps (with one episode a step, only one
+    process works at a time: give ``batch_episodes`` >= N)."""
+    _check_batch(batch_episodes)
     out = Path(out)
+    rt = runtime if runtime is not None else Runtime.create("cpu")
+    if rt.scaler.is_enabled():  # float32 throughout: a float16 gradient scaler would only skip steps
+        rt = dataclasses.replace(rt, scaler=torch.amp.GradScaler(rt.device.type, enabled=False))
     opt = torch.optim.Adam(model.parameters(), lr=lr)
+    norms = SequentialNorms(model, rt.parallel)  # the decoder's BatchNorm averages: one process's
 
     def train_epoch(epoch: int) -> dict[str, Any]:
         te = time.perf_counter()
@@ -208,22 +247,24 @@ def train_mapper(model: SemanticMapper, train: EpochEpisodes, val: Sequence[Epis
         model.train()
         order = np.random.default_rng(seed_stream(seed, f"semmap_order:{epoch}")).permutation(len(episodes))
         turns = np.random.default_rng(seed_stream(seed, f"semmap_augment:{epoch}")).integers(0, 8, len(episodes))
-        windows = np.random.default_rng(seed_stream(seed, f"semmap_window:{epoch}"))
-        total = 0.0
-        for i in order:
-            ep = episodes[int(i)]
-            proj, gt = dihedral(ep, int(turns[i]) % 4, bool(turns[i] >= 4)) if augment else (ep.projection,
-                                                                                              ep.gt_semantic)
-            selected = ep.selected
-            if window_cells and window_cells < min(proj.map_frame.rows, proj.map_frame.cols):
-                top, left = random_window(proj, window_cells, windows)
-                proj, gt, selected = window(proj, gt, selected, top=top, left=left, size=window_cells)
-            logits, mem = model(selected, proj)
-            loss = semmap_loss(logits, torch.from_numpy(gt.astype(np.int64)), mem.observed)
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            opt.step()
-            total += float(loss.detach())
+        views = _views(episodes, order, turns, np.random.default_rng(seed_stream(seed, f"semmap_window:{epoch}")),
+                       augment=augment, window_cells=window_cells)
+        total, dev = 0.0, rt.device
+        opt.zero_grad(set_to_none=True)
+        for start in range(0, len(order), batch_episodes):
+            group = [next(views) for _ in range(min(batch_episodes, len(order) - start))]
+            mine, n = rt.share(len(group)), len(group)
+            norms.start()
+            for position, (proj, gt, selected) in zip(range(mine.start, mine.stop), group[mine]):
+                with norms.sample(position, n):
+                    logits, mem = model(selected.to(dev), proj)
+                loss = semmap_loss(logits, torch.from_numpy(gt.astype(np.int64)).to(dev), mem.observed)
+                rt.backward(loss / n)
+                total += float(loss.detach())
+            norms.finish(n)
+            rt.apply(opt)
+        if rt.parallel.active:
+            (total,) = rt.total([total])
         return {"train_loss": total / max(1, len(episodes)), "train_seconds": round(time.perf_counter() - te, 2)}
 
     def validate() -> dict[str, Any]:
@@ -232,19 +273,24 @@ def train_mapper(model: SemanticMapper, train: EpochEpisodes, val: Sequence[Epis
         return {"val_miou": s["miou"], "val_acc": s["acc"], "val_bf1": s["bf1"]}
 
     result = fit(model, opt, stopping=stopping, train_epoch=train_epoch, validate=validate, score="val_miou",
-                 directory=out, curve=out / "log.csv", progress=progress, desc="semmap epochs", key=key,
-                 events=EventLog(out) if tensorboard else None)
+                 directory=out, curve=out / "log.csv", progress=progress and rt.is_main, desc="semmap epochs",
+                 key=key, events=EventLog(out, enabled=rt.is_main) if tensorboard else None, runtime=rt)
     return result
 
 
 def semmap_train(cfg: Config, episodes_dir: str | os.PathLike, out: str | os.PathLike, *, update: str = "gru",
-                 stopping: Stopping, lr: float = 1e-3, init: str | os.PathLike | None = None, force: bool = False,
-                 progress: bool = True, resume_key: Any = None) -> dict[str, Any]:
+                 stopping: Stopping, lr: float = 1e-3, batch_episodes: int = 1, init: str | os.PathLike | None = None,
+                 force: bool = False, progress: bool = True, resume_key: Any = None,
+                 runtime: Runtime | None = None) -> dict[str, Any]:
     """Train a mapper on the episodes of ``episodes_dir`` into ``out`` (module docstring); with ``init``
     (a ``semmap train`` directory) start from its weights (fine-tuning) instead of a fresh model. An
     interrupted training in ``out`` resumes from its checkpoint when it was started under the same key
     (``resume_key``, by default the whole configuration and the parameters: a study passes its stage's
-    key); ``force`` starts it over."""
+    key); ``force`` starts it over. ``batch_episodes``: episodes a step (:func:`train_mapper`);
+    ``runtime``: the device and data-parallel processes (None: one process on ``cfg.runtime.device``;
+    only rank 0 writes)."""
+    _check_batch(batch_episodes)
+    rt = runtime if runtime is not None else Runtime.create(cfg.runtime.device)
     episodes = load_episodes(episodes_dir)
     train, val = split_episodes(episodes, seed=cfg.seed)
     model = new_mapper(int(train[0].selected.shape[1]), cfg.memory.memory_dim, cell_size_m=train[0].cell_size_m,
@@ -252,17 +298,30 @@ def semmap_train(cfg: Config, episodes_dir: str | os.PathLike, out: str | os.Pat
     check_episodes(model, episodes, str(episodes_dir))
     params = dict(episodes=str(Path(episodes_dir).resolve()), update=update, patience=stopping.patience,
                   max_epochs=stopping.max_epochs, lr=lr, train_episodes=len(train), val_episodes=len(val),
-                  init=None if init is None else str(Path(init).resolve()))
-    run = open_run(out, experiment="semmap_train", config=cfg, force=force, **params)
-    if force:
-        (run.path / CHECKPOINT).unlink(missing_ok=True)
+                  init=None if init is None else str(Path(init).resolve()),
+                  # SMNet's one episode a step is what runs made before the option recorded (and resume under)
+                  **({"batch_episodes": batch_episodes} if batch_episodes != 1 else {}))
+
+    def opened():
+        run = open_run(out, experiment="semmap_train", config=cfg, force=force, **params)
+        if force:
+            (run.path / CHECKPOINT).unlink(missing_ok=True)
+        return run
+
+    run = rt.main_only(opened)  # the others wait for it: none reads a checkpoint that force is removing
     t0 = time.perf_counter()
-    result = train_mapper(model, lambda epoch: train, val, run.path, seed=cfg.seed, stopping=stopping, lr=lr,
-                          progress=progress,
+    result = train_mapper(model.to(rt.device), lambda epoch: train, val, Path(out), seed=cfg.seed, stopping=stopping,
+                          lr=lr, batch_episodes=batch_episodes, progress=progress, runtime=rt,
                           key={"config": computed_config(cfg), **params} if resume_key is None else resume_key)
-    save_mapper(model, run.artifact("model.pt"), result.best_epoch)
     best = result.history[result.best_epoch - 1]
-    run.write_results([best], seconds=round(time.perf_counter() - t0, 1), **result.summary())
+
+    def written() -> None:
+        save_mapper(model.cpu(), run.artifact("model.pt"), result.best_epoch)
+        run.write_results([best], seconds=round(time.perf_counter() - t0, 1), device=str(rt.device),
+                          processes=rt.parallel.world, precision="float32", batch_episodes=batch_episodes,
+                          **result.summary())
+
+    rt.main_only(written)  # the files exist when any process returns (a failure stops them all)
     return {**best, **result.summary()}
 
 
@@ -288,9 +347,12 @@ def _plot(episodes: list[Episode], preds: dict[str, list[np.ndarray]], observed:
 
 
 def semmap_eval(model_path: str | os.PathLike, episodes_dir: str | os.PathLike, out: str | os.PathLike, *,
-                force: bool = False) -> list[dict[str, Any]]:
-    """Score the model and EgoSemSeg on the episodes of ``episodes_dir`` (module docstring)."""
-    model = load_mapper(model_path)
+                force: bool = False, device: str = "cpu") -> list[dict[str, Any]]:
+    """Score the model and EgoSemSeg on the episodes of ``episodes_dir`` (module docstring); the model
+    runs on ``device`` (posenoise.devices.DEVICE_HELP)."""
+    from posenoise.devices import resolve_device
+
+    model = load_mapper(model_path).to(resolve_device(device))
     episodes = load_episodes(episodes_dir)
     check_episodes(model, episodes, str(episodes_dir))
     run = open_run(out, experiment="semmap_eval", force=force, model=str(Path(model_path).resolve()),

@@ -1,6 +1,6 @@
 """Where a study's stages run: in this process (``local``, the default) or as Ray tasks (``ray``).
 
-A study (``reproduce``) declares its stages through a :class:`~posenoise.robustness.stages.StageRunner`:
+A study (``reproduce``, ``vo study``) declares its stages through a :class:`~posenoise.robustness.stages.StageRunner`:
 ``runner.run(name, fn, key=..., deps=...)``. The local runner runs each at once, in order. The Ray
 runner (:class:`RayRunner`) submits each as a Ray task the moment it is declared, with the tasks of
 the stages it reads as the task's arguments, so Ray starts it when they are done and runs every stage
@@ -61,6 +61,8 @@ def _run_stage(root: str, where: str, name: str, fn: Callable[[Path], Any], key:
 
 class RayRunner(StageRunner):
     """A :class:`StageRunner` whose stages run as Ray tasks (module docstring)."""
+
+    concurrent = True
 
     def __init__(self, root: str | os.PathLike, *, where: str = "", log: Callable[[str], None] = print,
                  address: str | None = None, cpus_per_stage: int | None = None) -> None:

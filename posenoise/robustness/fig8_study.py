@@ -134,7 +134,7 @@ class _Spec:
     key: dict[str, Any]
     deps: Sequence[str] = ()
     resumable: bool = False
-    gpu: bool = False  # trains on runtime.device (the encoder)
+    gpu: bool = False  # trains on runtime.device (the encoder, the mappers, the LingUNets)
 
     def run(self, runner: StageRunner) -> str:
         runner.run(self.name, self.make, key=self.key, deps=self.deps, resumable=self.resumable, gpu=self.gpu)
@@ -209,13 +209,14 @@ def _mapper_stage(ctx: _Context, setup: Fig8Setup, seed: int, regime: str) -> _S
         model = new_mapper(int(views[0].features.shape[1]), cfg.memory.memory_dim, cell_size_m=setup.cell_size_m,
                            seed=seed, decoder_width=cfg.memory.decoder_width,
                            init=None if init is None else runner.path(init))
-        result = train_mapper(model, train, val, d, seed=seed, stopping=ctx.stopping, lr=cfg.fig8.semmap_lr,
-                              augment=cfg.fig8.augment, window_cells=setup.window_cells, progress=ctx.progress,
-                              key=to_jsonable(key))
-        save_mapper(model, d / "model.pt", result.best_epoch)
+        rt = Runtime.create(cfg.runtime.device)
+        result = train_mapper(model.to(rt.device), train, val, d, seed=seed, stopping=ctx.stopping,
+                              lr=cfg.fig8.semmap_lr, augment=cfg.fig8.augment, window_cells=setup.window_cells,
+                              progress=ctx.progress, key=to_jsonable(key), runtime=rt)
+        save_mapper(model.cpu(), d / "model.pt", result.best_epoch)
         _write_fit(d, result, name)
 
-    return _Spec(name, make, key, _data_deps(ctx, setup) + ([init] if init else []), resumable=True)
+    return _Spec(name, make, key, _data_deps(ctx, setup) + ([init] if init else []), resumable=True, gpu=True)
 
 
 def _lingunet_stage(ctx: _Context, setup: Fig8Setup, seed: int, regime: str, mapper: str) -> _Spec:

@@ -4,13 +4,15 @@
    bfloat16, the CPU threads.
 2. ``vo bench`` on the device (the quick profile's 64x64 model and batch; the loop with its rendered
    pairs against the model alone).
-3. ``memory bench`` (the SMNet memory update; on the CPU: it has no device support yet, said in the
-   JSON).
+3. ``memory bench`` on the device (the SMNet memory update: the features, scatters and GRU there,
+   the projection on the CPU).
 4. A slice of the paper profile's VO training on the device: the action-embedding stage at 320x240,
    batch 128, on ``slice_pairs`` pairs per action for one epoch (rendering included, as a real run's
    first epoch), timed; from its samples per second, the paper profile's VO training time (100,000
    pairs per action, 150 epochs, one model over the three actions) and the per-action stages'.
-5. With two or more GPUs, a two-process torchrun ``vo train`` at smoke size on ``nccl``.
+5. The slice's model, trained on the device, predicting the same frames on the device and on the
+   CPU (its file loaded on each): the largest difference of the deltas (float tolerance expected).
+6. With two or more GPUs, a two-process torchrun ``vo train`` at smoke size on ``nccl``.
 
 ``--device cpu --quick`` runs the same on the CPU at tiny sizes: what the test suite checks (no test
 needs a GPU). On a machine without CUDA, ``--device cuda`` (the default) exits with status 2.
@@ -75,6 +77,24 @@ def _training_slice(device: torch.device, pairs: int, out: Path) -> dict[str, An
                                        "stage about 4P (two models on both turns' pairs); validation not included"}}
 
 
+def _cross_device(models_dir: Path, device: torch.device, steps: int = 32) -> dict[str, Any]:
+    """One model file's predictions on ``device`` against the CPU's, on the same random frames."""
+    import numpy as np
+
+    from posenoise.vo.predict import load_vo_set, predict_deltas
+
+    rng = np.random.default_rng(0)
+    on = [load_vo_set(models_dir, device=d) for d in (device, torch.device("cpu"))]
+    h, w = on[0].input_hw
+    rgb = rng.integers(0, 256, (steps + 1, h, w, 3), dtype=np.uint8)
+    depth = rng.uniform(0.3, 6.0, (steps + 1, h, w)).astype(np.float32)
+    actions = rng.integers(1, 4, steps)
+    a, b = (predict_deltas(vo, rgb, depth, actions) for vo in on)
+    diff = np.abs(a - b)
+    return {"devices": [str(vo.device) for vo in on], "steps": steps, "max_abs_diff": float(diff.max()),
+            "max_rel_diff": float((diff / np.maximum(np.abs(b), 1e-6)).max())}
+
+
 def _ddp_smoke(out: Path) -> dict[str, Any]:
     cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "-m", "posenoise", "vo", "train",
            "--action", "forward", "--profile", "smoke", "--device", "cuda", "--out", str(out), "--quiet"]
@@ -98,9 +118,9 @@ def gpu_check(out: str | os.PathLike, *, device: str = "cuda", quick: bool = Fal
     doc["vo_bench"] = bench_vo(vo_cfg, pairs=32 if quick else 512, epochs=2, runtime=Runtime.create(dev))
     doc["memory_bench"] = {**bench_memory(size=16 if quick else 128, cells=32 if quick else 250,
                                           feature_dim=8 if quick else 64, memory_dim=8 if quick else 256,
-                                          frames=8 if quick else 64, repeats=1 if quick else 5),
-                           "device": "cpu", "note": "the memory update has no device support yet"}
+                                          frames=8 if quick else 64, repeats=1 if quick else 5, device=str(dev))}
     doc["paper_vo_slice"] = _training_slice(dev, 8 if quick else 256, work / "slice")
+    doc["cross_device"] = _cross_device(work / "slice", dev)
     gpus = torch.cuda.device_count() if dev.type == "cuda" else 0
     doc["ddp_nccl"] = _ddp_smoke(work / "ddp") if gpus >= 2 else {"skipped": f"{gpus} GPU(s): needs two"}
     doc["seconds"] = round(time.perf_counter() - t0, 1)
@@ -116,4 +136,7 @@ def summary_lines(doc: dict[str, Any]) -> list[str]:
     return [f"{name}, torch {h['torch']} (CUDA {h['cuda_build']}), {h['precision']}",
             f"vo bench: loop {doc['vo_bench']['loop_sps']:.0f} / model {doc['vo_bench']['model_sps']:.0f} samples/s",
             f"paper VO slice: {s['samples_per_s']:.0f} samples/s -> the unified stage "
-            f"{s['paper_estimate']['unified_hours']} h at the paper profile"]
+            f"{s['paper_estimate']['unified_hours']} h at the paper profile",
+            f"memory bench: {doc['memory_bench']['memory_fps']:.0f} frames/s (GRU {doc['memory_bench']['gru_fps']:.0f})",
+            f"one model on {' and '.join(doc['cross_device']['devices'])}: deltas differ by at most "
+            f"{doc['cross_device']['max_abs_diff']:.2e}"]

@@ -39,7 +39,7 @@ import time
 import urllib.parse
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Iterator, Sequence
+from typing import Any, Callable, ClassVar, Iterator, Sequence
 
 from posenoise._io import atomic_write_text
 from posenoise.datasets.jobs import make_scenes, make_tours
@@ -113,6 +113,7 @@ class StageRunner:
     # stage's key, so a GPU run neither reuses nor replaces what the CPU computed (nor the reverse); the
     # CPU adds nothing, so the keys of the records made before devices existed still hold
     where: str = ""
+    concurrent: ClassVar[bool] = False  # run() returns before the stage is done (an executor elsewhere)
 
     def __post_init__(self) -> None:
         self.root = Path(self.root)

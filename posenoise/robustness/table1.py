@@ -43,9 +43,10 @@ from posenoise.config import Config
 from posenoise.emqa.qa_train import METHOD_NAMES, qa_eval, qa_train
 from posenoise.emqa.semmap_train import semmap_eval, semmap_train
 from posenoise.paper import PAPER_TABLE1
+from posenoise.robustness.executors import make_runner
 from posenoise.robustness.fig8_study import ego_stage
 from posenoise.robustness.memories import PIXEL_STRIDE, STEP_SIDE, memory_build
-from posenoise.robustness.stages import StageRunner, house_stages, runner_for
+from posenoise.robustness.stages import StageRunner, house_stages
 from posenoise.runs import to_jsonable
 from posenoise.training import Stopping
 
@@ -84,7 +85,7 @@ def _memory_stages(runner: StageRunner, cfg: Config, tours: dict[str, str], feat
                "min_instance_pixels": cfg.qa.min_instance_pixels}
         runner.run(name, lambda d, t=tour_stage, s=short: memory_build(cfg, runner.path(t), d, features=source, short=s,
                                                                         force=True, progress=progress),
-                   key=key, deps=[tour_stage] + ([ego] if ego else []))
+                   key=key, deps=[tour_stage] + ([ego] if ego else []), gpu=ego is not None)
         out[split] = name
     return out
 
@@ -101,9 +102,9 @@ def _model_stages(runner: StageRunner, cfg: Config, mem: dict[str, str], feature
     # the trainers resume a checkpoint started under the stage's own key (not the whole configuration:
     # another table1.seeds or output folder must not orphan an interrupted training)
     key = {**sizes, "epochs": t.semmap_epochs}
-    runner.run(out["semmap"], lambda d: semmap_train(c, runner.path(mem["train"]), _rerun(d), stopping=stop,
-                                                     progress=progress, resume_key=key),
-               key=key, deps=[mem["train"]], resumable=True)
+    runner.run(out["semmap"], lambda d, st=stop, rk=key: semmap_train(c, runner.path(mem["train"]), _rerun(d),
+                                                                   stopping=st, progress=progress, resume_key=rk),
+               key=key, deps=[mem["train"]], resumable=True, gpu=True)
     sizes["qa"] = dataclasses.asdict(cfg.qa)
     stop = Stopping(patience=t.patience or t.qa_epochs, max_epochs=t.qa_epochs)
     for method in methods:
@@ -113,9 +114,10 @@ def _model_stages(runner: StageRunner, cfg: Config, mem: dict[str, str], feature
         mapper = None if kind.startswith("egobuffer") else runner.path(out["semmap"])
         out[method] = f"{base}/qa/{method}"
         key = {**sizes, "kind": kind, "temporal": temporal, "epochs": t.qa_epochs}
-        runner.run(out[method], lambda d, k=kind, tm=temporal, m=mapper, rk=key: qa_train(
-            c, runner.path(mem["train"]), m, _rerun(d), kind=k, temporal=tm, stopping=stop, progress=progress,
-            resume_key=rk), key=key, deps=[mem["train"]] + ([out["semmap"]] if mapper else []), resumable=True)
+        runner.run(out[method], lambda d, k=kind, tm=temporal, m=mapper, rk=key, st=stop: qa_train(
+            c, runner.path(mem["train"]), m, _rerun(d), kind=k, temporal=tm, stopping=st, progress=progress,
+            resume_key=rk), key=key, deps=[mem["train"]] + ([out["semmap"]] if mapper else []), resumable=True,
+            gpu=True)
     return out
 
 
@@ -127,7 +129,8 @@ def _rerun(d: Path) -> Path:
 
 
 def _eval_stage(runner: StageRunner, cfg: Config, mem: dict[str, str], models: dict[str, str], features: str,
-                seed: int, method: str, tours: str) -> dict[str, Any]:
+                seed: int, method: str, tours: str) -> Callable[[], dict[str, Any]]:
+    """Declare the evaluation of ``method`` on ``tours``; returns what reads its row once it is done."""
     kind, _ = TABLE1_METHODS[method]
     name = f"s{seed}/{features}/eval/{method}/{tours}"
     mapper = None if kind.startswith("egobuffer") or kind == "egosemseg" else models["semmap"]
@@ -136,28 +139,57 @@ def _eval_stage(runner: StageRunner, cfg: Config, mem: dict[str, str], models: d
     runner.run(name, lambda d: qa_eval(cfg, runner.path(mem[tours]), None if mapper is None else runner.path(mapper), d,
                                        kind=kind, trained=None if trained is None else runner.path(trained),
                                        force=True),
-               key={"kind": kind, "tours": tours, "segments": cfg.memory.temporal_segments}, deps=deps)
-    row = json.loads((runner.path(name) / "results.json").read_text())["rows"][0]
-    # the row's own "method" is the label, its "features" the episodes' source (e.g. learned:16)
-    return {**row, "method": method, "label": _label(method), "features": features,
-            "episodes_features": row["features"], "seed": seed, "tours": tours}
+               key={"kind": kind, "tours": tours, "segments": cfg.memory.temporal_segments}, deps=deps,
+               gpu=trained is not None)
+
+    def read() -> dict[str, Any]:
+        row = json.loads((runner.done(name) / "results.json").read_text())["rows"][0]
+        # the row's own "method" is the label, its "features" the episodes' source (e.g. learned:16)
+        return {**row, "method": method, "label": _label(method), "features": features,
+                "episodes_features": row["features"], "seed": seed, "tours": tours}
+
+    return read
 
 
 def _semmap_eval_stage(runner: StageRunner, mem: dict[str, str], models: dict[str, str], features: str,
-                       seed: int) -> list[dict[str, Any]]:
+                       seed: int) -> Callable[[], list[dict[str, Any]]]:
+    """Declare the mapper's evaluation; returns what reads its rows once it is done."""
     name = f"s{seed}/{features}/semmap_eval"
     runner.run(name, lambda d: semmap_eval(runner.path(models["semmap"]), runner.path(mem["short"]), d, force=True),
                deps=[models["semmap"], mem["short"]])
-    rows = json.loads((runner.path(name) / "results.json").read_text())["rows"]
-    return [{**r, "features": features, "seed": seed} for r in rows]
+
+    def read() -> list[dict[str, Any]]:
+        rows = json.loads((runner.done(name) / "results.json").read_text())["rows"]
+        return [{**r, "features": features, "seed": seed} for r in rows]
+
+    return read
 
 
 def run_table1(cfg: Config, out: str | os.PathLike, *, progress: bool = False,
-               log: Callable[[str], None] = print) -> dict[str, Any]:
-    """Run (or resume) the study of the module docstring into ``out``; returns ``summary.json``'s content."""
+               log: Callable[[str], None] = print, executor: str = "local") -> dict[str, Any]:
+    """Run (or resume) the study of the module docstring into ``out``; returns ``summary.json``'s content.
+    ``executor``: where the stages run (:func:`posenoise.parallel.parse_executor`): here, in order, or as
+    Ray tasks, each as soon as what it reads is done (the seeds' and methods' trainings side by side)."""
     t0 = time.perf_counter()
+    runner = make_runner(Path(out).resolve(), cfg.runtime.device, executor, log=log)
+    try:
+        rows, maps = _declare(runner, cfg, progress)
+        rows, maps = [read() for read in rows], [r for read in maps for r in read()]
+    except BaseException:
+        runner.abort()  # a failed or interrupted run cancels what is still queued
+        raise
+    runner.finish()
+    doc = {"rows": rows, "summary": summarise_table1(rows), "semantic_maps": maps, "timings": runner.timings,
+           "config": dataclasses.asdict(cfg), "seconds_this_run": round(time.perf_counter() - t0, 1)}
+    atomic_write_text(runner.root / "summary.json", json.dumps(to_jsonable(doc), indent=1) + "\n")
+    atomic_write_text(runner.root / "report.md", render_table1(doc))
+    log(f"[done] report: {runner.root / 'report.md'} ({doc['seconds_this_run']:.0f} s this run)")
+    return doc
+
+
+def _declare(runner: StageRunner, cfg: Config, progress: bool) -> tuple[list[Callable], list[Callable]]:
+    """Declare every stage of the study, in order; returns what reads the rows and the semantic maps."""
     t = cfg.table1
-    runner = runner_for(Path(out).resolve(), cfg.runtime.device, log=log)
     train, test = house_stages(runner, train_houses=t.train_houses, test_houses=t.test_houses,
                                short_tours=t.short_tours, spec="emqa", seed=cfg.seed, progress=progress)
     ego = ego_stage(runner, cfg, progress=progress)
@@ -168,19 +200,15 @@ def run_table1(cfg: Config, out: str | os.PathLike, *, progress: bool = False,
         methods = tuple(TABLE1_METHODS) if features == "learned" else ORACLE_METHODS
         for seed in range(t.seeds):
             models = _model_stages(runner, cfg, mem, features, seed, methods, progress)
-            maps += [r for r in _semmap_eval_stage(runner, mem, models, features, seed)
-                     if not (seed and r["method"] == "EgoSemSeg")]  # the same map every seed: once
+            read = _semmap_eval_stage(runner, mem, models, features, seed)
+            # the same EgoSemSeg map every seed: once
+            maps.append(read if not seed else lambda read=read: [r for r in read() if r["method"] != "EgoSemSeg"])
             for method in methods:
                 if seed and method in _SEEDLESS:
                     continue
                 for tours in ("short", "full") if t.full_tours else ("short",):
                     rows.append(_eval_stage(runner, cfg, mem, models, features, seed, method, tours))
-    doc = {"rows": rows, "summary": summarise_table1(rows), "semantic_maps": maps, "timings": runner.timings,
-           "config": dataclasses.asdict(cfg), "seconds_this_run": round(time.perf_counter() - t0, 1)}
-    atomic_write_text(runner.root / "summary.json", json.dumps(to_jsonable(doc), indent=1) + "\n")
-    atomic_write_text(runner.root / "report.md", render_table1(doc))
-    log(f"[done] report: {runner.root / 'report.md'} ({doc['seconds_this_run']:.0f} s this run)")
-    return doc
+    return rows, maps
 
 
 def summarise_table1(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:

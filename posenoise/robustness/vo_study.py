@@ -71,7 +71,9 @@ from posenoise._io import atomic_write_text
 from posenoise.config import Config
 from posenoise.datasets.jobs import make_scenes, make_tours
 from posenoise.errors import PosenoiseError
-from posenoise.robustness.stages import StageRunner, export_record, import_record, read_stage, runner_for
+from posenoise.parallel import parse_executor
+from posenoise.robustness.executors import make_runner
+from posenoise.robustness.stages import StageRunner, export_record, import_record, read_stage
 from posenoise.training import Runtime
 from posenoise.vo.evaluate import (OPEN3D_ROW, REFINED_SUFFIX, SWAP_TTA_SUFFIX, ZERO_ROW, evaluate_vo,
                                   mean_std_text, seeds_body)
@@ -191,12 +193,13 @@ class _Stage:
     key: Any
     deps: tuple[str, ...] = ()
     resumable: bool = False
+    gpu: bool = False  # computes on runtime.device (an executor gives it a GPU when that is CUDA)
 
 
 def run_vo_study(out: str | os.PathLike, cfg: Config, *, seeds: int = 3, parts: Sequence[str] = ("table2", "ablation"),
                  workers: int = 0, eval_houses: int = EVAL_HOUSES, max_steps: int | None = None,
                  crop_steps: int = CROP_STEPS, record: str | os.PathLike | None = None, progress: bool = False,
-                 log: Callable[[str], None] = print) -> dict[str, Any]:
+                 log: Callable[[str], None] = print, executor: str = "local") -> dict[str, Any]:
     """Run (or resume) the study of the module docstring into ``out``; returns ``summary.json``'s content.
 
     ``eval_houses``, ``max_steps`` (tours cut to their first steps) and ``crop_steps`` size the
@@ -208,14 +211,19 @@ def run_vo_study(out: str | os.PathLike, cfg: Config, *, seeds: int = 3, parts: 
     :func:`~posenoise.robustness.stages.export_record`) is copied back after every stage. A stage
     whose record is complete is not run again unless a stage still to run needs its weights; then
     it is rebuilt beside its record (``[restore]``), and what was built on it stays valid when the
-    rebuilt bytes are the recorded ones."""
+    rebuilt bytes are the recorded ones.
+
+    ``executor``: where the stages run (:func:`posenoise.parallel.parse_executor`): here, in order, or
+    as Ray tasks, each as soon as the stages it reads are done (every row's and seed's training side by
+    side); on Ray the summary and the record are written after each round of stages, not each stage."""
     if isinstance(seeds, bool) or not isinstance(seeds, int) or seeds < 1:
         raise PosenoiseError(f"seeds must be a positive integer. Got {seeds!r}", param="seeds")
     bad = [p for p in parts if p not in ("table2", "ablation")]
     if bad or not parts:
         raise PosenoiseError(f"parts are table2 and/or ablation. Got {list(parts)}", param="parts")
+    parse_executor(executor)  # an unknown executor fails before any work
     got = [] if record is None else import_record(record, out)
-    runner = runner_for(Path(out), cfg.runtime.device, log=log)
+    runner = make_runner(Path(out).resolve(), cfg.runtime.device, executor, log=log)
     if got:
         log(f"[vo study] {len(got)} files of the record {record} brought into {runner.root}")
 
@@ -226,7 +234,12 @@ def run_vo_study(out: str | os.PathLike, cfg: Config, *, seeds: int = 3, parts: 
         return summary
 
     stages = _study_stages(runner, cfg, seeds, parts, workers, eval_houses, max_steps, crop_steps, progress)
-    _execute(runner, stages, record is not None, log, keep)
+    try:
+        _execute(runner, stages, record is not None, log, keep)
+    except BaseException:
+        runner.abort()  # a failed or interrupted run cancels what is still queued
+        raise
+    runner.finish()
     return keep()
 
 
@@ -277,9 +290,9 @@ def _seed_stages(runner: StageRunner, cfg: Config, row: StudyRow, k: int, worker
         pairs_dir, deps = str(runner.path(row.pairs).resolve()), (row.pairs,)
     name = f"models/{row.name}/s{k}"
     out.append(_Stage(name, _train(cfg, row, k, pairs_dir, progress, workers), _key(cfg, row, k, pairs_dir), deps,
-                      resumable=True))
+                      resumable=True, gpu=True))
     camera = (cfg.sim.image_height, cfg.sim.image_width)  # the agent's camera: what the refinement reads
-    return out + [_eval_stage(runner, setting, row, k, name, max_steps, crop_steps, progress, camera)
+    return out + [_eval_stage(runner, setting, row, k, name, max_steps, crop_steps, progress, camera, cfg.runtime.device)
                   for setting in (TABLE2_EVALS if row in TABLE2_ROWS else ABLATION_EVALS)]
 
 
@@ -290,7 +303,7 @@ def _row_label(row: StudyRow) -> str:
 
 def _eval_stage(runner: StageRunner, setting: tuple[str, str | None, str | None], row: StudyRow, k: int,
                 model: str, max_steps: int | None, crop_steps: int, progress: bool,
-                camera: tuple[int, int]) -> _Stage:
+                camera: tuple[int, int], device: str = "cpu") -> _Stage:
     """``<setting>/<row>/s<k>``: ``vo eval --tta`` of one seed's models (and dead reckoning; Open3D
     beside the first seed of the first row of its part). One stage per seed, right after its
     training and reading only its models, so a seed is evaluated on the machine that holds its
@@ -308,11 +321,11 @@ def _eval_stage(runner: StageRunner, setting: tuple[str, str | None, str | None]
         d, models=[path], tours_dir=str(runner.path("data/tours")),
         actuation_noise=None if noise is None else LoCoBotNoise.parse(noise), crop_steps=crop_steps, tta=True,
         tta_swap=True, refine=refine, refine_hw=camera, max_steps=max_steps, label=label, sensor_noise=frames, open3d=first,
-        open3d_sizes=sizes, force=True, progress=progress),
+        open3d_sizes=sizes, force=True, progress=progress, device=device),
         {"noise": noise, "tta": True, "tta_swap": True, "crop": crop_steps, "max_steps": max_steps, "label": label, "frames": frames,
          "open3d": first, **({"open3d_sizes": [list(s) for s in sizes]} if sizes else {}),
          **({"refine": True, "refine_hw": list(camera), "refine_depth": "corrected"} if refine else {})},
-        ("data/tours", model))
+        ("data/tours", model), gpu=True)
 
 
 def _merged_rows(runner: StageRunner, setting: str) -> list[dict[str, Any]] | None:
@@ -383,8 +396,13 @@ def _execute(runner: StageRunner, stages: Sequence[_Stage], record: bool, log: C
         if settled:
             log(f"[vo study] {len(settled)} of {len(stages)} stages settled by their record; {len(todo)} to run")
         for s in todo:
-            runner.run(s.name, s.fn, key=s.key, deps=s.deps, resumable=s.resumable)
-            keep()
+            runner.run(s.name, s.fn, key=s.key, deps=s.deps, resumable=s.resumable, gpu=s.gpu)
+            if not runner.concurrent:
+                keep()
+        try:
+            runner.wait_all()  # an executor elsewhere: the round's stages, then what they leave
+        finally:
+            keep()  # also after a failure: what finished is summarised and recorded
         if not record:
             return
     raise PosenoiseError(f"vo study: stages still unsettled after {len(stages) + 1} rounds")

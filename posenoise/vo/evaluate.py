@@ -207,19 +207,19 @@ def _as_dirs(value) -> list:
 
 
 def _load_groups(models, pretrained, compare, tta: bool, label: str, refine: bool = False,
-                 tta_swap: bool = False) -> list[tuple[str, list[VOSet]]]:
+                 tta_swap: bool = False, device: str = "cpu") -> list[tuple[str, list[VOSet]]]:
     """``(row label, model sets: one per seed)`` of each learned row, then the ``+ TTA`` rows, the
     ``+ TTA (swap)`` rows, then the ``+ Open3D`` rows (with ``tta``: ``+ TTA + Open3D``, refining the TTA
     predictions)."""
-    groups: list[tuple[str, list[VOSet]]] = [(label, [load_vo_set(d) for d in _as_dirs(models)])]
+    groups: list[tuple[str, list[VOSet]]] = [(label, [load_vo_set(d, device=device) for d in _as_dirs(models)])]
     if pretrained is not None:
-        groups.append(("Egomotion (pre-trained)", [load_vo_set(d) for d in _as_dirs(pretrained)]))
+        groups.append(("Egomotion (pre-trained)", [load_vo_set(d, device=device) for d in _as_dirs(pretrained)]))
     for label, path in compare:
         taken = {g for g, _ in groups} | {"Dead reckoning", ZERO_ROW}
         if label in taken or label.startswith(OPEN3D_ROW):
             raise VOTrainError(f"row label {label!r} is taken (a learned row's, or a reference row's: dead reckoning, "
                                f"{ZERO_ROW.lower()}, Open3D); give the compared models another", param="compare")
-        groups.append((label, [load_vo_set(d) for d in _as_dirs(path)]))
+        groups.append((label, [load_vo_set(d, device=device) for d in _as_dirs(path)]))
     base = list(groups)
     if tta:
         groups += [(f"{label} + TTA", [dataclasses.replace(s, tta=True) for s in ss]) for label, ss in base]
@@ -395,7 +395,7 @@ def evaluate_vo(out: str | os.PathLike, *, models, tours_dir: str | os.PathLike,
                 tta: bool = False, tta_swap: bool = False, refine: bool = False,
                 refine_hw: tuple[int, int] | None = None, refine_raw_depth: bool = False,
                 force: bool = False, label: str = "Egomotion (re-trained)",
-                sensor_noise: str | None = None, progress: bool = True) -> list[dict[str, Any]]:
+                sensor_noise: str | None = None, progress: bool = True, device: str = "cpu") -> list[dict[str, Any]]:
     """Run the evaluation of the module docstring into ``out``; returns the result rows.
 
     ``models``, ``pretrained`` and each ``compare`` entry's second element are a models directory or
@@ -417,8 +417,8 @@ def evaluate_vo(out: str | os.PathLike, *, models, tours_dir: str | os.PathLike,
     ``sensor_noise``: None (clean frames), ``"trained"`` or a sensor-noise spec (module docstring;
     an unknown name raises :class:`posenoise.noise.sensors.SensorNoiseError` before anything runs);
     ``open3d``: the Open3D row at the main row's input size; ``open3d_sizes``: more Open3D rows, one
-    per ``(H, W)``, on clean frames rendered at that size."""
-    groups = _load_groups(models, pretrained, compare, tta, label, refine, tta_swap)
+    per ``(H, W)``, on clean frames rendered at that size; ``device``: where the models run (float32)."""
+    groups = _load_groups(models, pretrained, compare, tta, label, refine, tta_swap, device)
     views = _views(groups, hfov_deg, sensor_noise)
     o3d_views = _o3d_views(groups, views, open3d, open3d_sizes)
     refine_views = _refine_views(groups, views, refine_hw)
@@ -464,7 +464,7 @@ def evaluate_vo(out: str | os.PathLike, *, models, tours_dir: str | os.PathLike,
     _write_tables(run, "table", rows)
     if crop_steps is not None:
         _write_tables(run, "table_crop", [{"method": r["method"], **r["crop"]} for r in rows])
-    run.write_results(rows, paper=PAPER_EGOMOTION, spec=get_spec(tours[0].spec).name)
+    run.write_results(rows, paper=PAPER_EGOMOTION, spec=get_spec(tours[0].spec).name, device=str(groups[0][1][0].device))
     return rows
 
 

@@ -64,6 +64,10 @@ class VOSet:
     val_mae: dict[int, tuple[float, float, float]] = field(default_factory=dict)
     """Each action's validation MAE ``(x m, z m, yaw rad)`` from its training stage's ``results.json``
     (empty for files without one): the scale of :func:`refine_gate`."""
+    device: torch.device = torch.device("cpu")
+    """Where the models run (:func:`load_vo_set`'s ``device``); predictions come back as float64 on the
+    CPU, computed in IEEE float32 on any device (no autocast, no TF32: posenoise.devices.exact_float32),
+    so one model set predicts the same deltas to float rounding wherever it runs."""
 
     @property
     def hfov_deg(self) -> float:
@@ -120,14 +124,18 @@ def _val_mae(files: dict[str, Path]) -> dict[int, tuple[float, float, float]]:
     return out
 
 
-def load_vo_set(models_dir: str | os.PathLike, *, tta: bool = False) -> VOSet:
+def load_vo_set(models_dir: str | os.PathLike, *, tta: bool = False, device: str | torch.device = "cpu") -> VOSet:
     """Load the three models of a models directory (see the module docstring); ``tta``: predict
-    with test-time augmentation (:func:`tta_delta`).
+    with test-time augmentation (:func:`tta_delta`); ``device``: where they run
+    (posenoise.devices.DEVICE_HELP; the files load on any machine).
 
     Raises:
         VOCheckpointError: a missing or unreadable model file, a file of another action, or models
             that disagree on input size or action spec (the message names the file).
     """
+    from posenoise.devices import resolve_device
+
+    dev = resolve_device(device)
     root = Path(models_dir)
     if not root.is_dir():
         raise VOCheckpointError(f"{root}: no such directory (train models into it with 'posenoise vo train')", param="models_dir")
@@ -136,13 +144,14 @@ def load_vo_set(models_dir: str | os.PathLike, *, tta: bool = False) -> VOSet:
     unified = root / "unified" / "model.pt"
     if not files["forward"].is_file() and unified.is_file():  # the action-embedding model, bound per action
         model, meta = load_model(unified, action="all")
+        model.to(dev)
         files = {name: unified for name in _ACTIONS}
         models = {aid: ActionBound(model, aid) for aid in _ACTIONS.values()}
         return VOSet(models, tuple(meta["input_hw"]), meta["spec"], meta.get("actuation_noise"), files,
-                     dict(meta.get("trained_on") or {}), bool(tta), val_mae=_val_mae(files))
+                     dict(meta.get("trained_on") or {}), bool(tta), val_mae=_val_mae(files), device=dev)
     for name, path in files.items():
         model, meta = load_model(path, action=name)
-        models[_ACTIONS[name]], metas[name] = model, meta
+        models[_ACTIONS[name]], metas[name] = model.to(dev), meta
     ref = metas["forward"]
     for name, meta in metas.items():
         for key in ("input_hw", "spec"):
@@ -150,7 +159,7 @@ def load_vo_set(models_dir: str | os.PathLike, *, tta: bool = False) -> VOSet:
                 raise VOCheckpointError(f"{files[name]}: {key} {meta[key]!r} differs from the forward model's "
                                         f"{ref[key]!r} ({files['forward']})")
     return VOSet(models, tuple(ref["input_hw"]), ref["spec"], ref.get("actuation_noise"), files,
-                 dict(ref.get("trained_on") or {}), bool(tta), val_mae=_val_mae(files))
+                 dict(ref.get("trained_on") or {}), bool(tta), val_mae=_val_mae(files), device=dev)
 
 
 def frame_sensor_noise(sensor_noise: str | None, vo: VOSet) -> str | None:
@@ -225,14 +234,17 @@ def predict_deltas(vo: VOSet, rgb: np.ndarray, depth: np.ndarray, actions: np.nd
     if rgb.shape[1:3] != vo.input_hw or rgb.shape[0] != acts.size + 1:
         raise VOCheckpointError(f"the frames must be ({acts.size + 1}, {vo.input_hw[0]}, {vo.input_hw[1]}, 3) for "
                                 f"these models and {acts.size} actions. Got {rgb.shape}")
+    from posenoise.devices import exact_float32
+
     out = np.zeros((acts.size, 3))
-    for action, model in vo.models.items():
-        idx = np.flatnonzero(acts == action)
-        for start in range(0, idx.size, batch_size):
-            b = idx[start:start + batch_size]
-            x = make_input(rgb[b], depth[b], rgb[b + 1], depth[b + 1])
-            out[b] = (tta_delta(vo.models, x, action, mirror=vo.tta_mirror) if vo.tta
-                      else model(x).delta).double().numpy()
+    with exact_float32(vo.device):
+        for action, model in vo.models.items():
+            idx = np.flatnonzero(acts == action)
+            for start in range(0, idx.size, batch_size):
+                b = idx[start:start + batch_size]
+                x = make_input(rgb[b], depth[b], rgb[b + 1], depth[b + 1]).to(vo.device)
+                out[b] = (tta_delta(vo.models, x, action, mirror=vo.tta_mirror) if vo.tta
+                          else model(x).delta).double().cpu().numpy()
     return out
 
 

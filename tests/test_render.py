@@ -322,11 +322,59 @@ def test_sample_poses_inside_rooms():
 
 
 def test_render_bench_reports_both_rates():
-    res = render_bench(labelled_room(), size=32, frames=20, warmup=2)
-    assert set(res) == {"render_fps", "raycast_fps", "ratio", "size", "frames", "triangles"}
+    res = render_bench(labelled_room(), size=32, frames=20, warmup=2, batches=(1, 4))
+    assert set(res) == {"render_fps", "raycast_fps", "ratio", "batched", "batched_ratio", "size", "frames",
+                        "triangles", "threads"}
     assert res["render_fps"] > 0 and res["raycast_fps"] > 0
     assert res["ratio"] == pytest.approx(res["render_fps"] / res["raycast_fps"])
+    assert set(res["batched"]) == {1, 4}
+    for b, fps in res["batched"].items():
+        assert fps > 0 and res["batched_ratio"][b] == pytest.approx(fps / res["raycast_fps"])
     assert res["size"] == 32 and res["frames"] == 20 and res["triangles"] == 48
+    with pytest.raises(RenderError, match="batches must be integers >= 1"):
+        render_bench(labelled_room(), size=32, frames=4, batches=(0,))
+
+
+@pytest.mark.parametrize("batch", [1, 3, 7, 64])
+def test_batched_rendering_gives_the_bytes_of_frame_by_frame_rendering(batch):
+    """render_many casts the rays of ``batch`` frames per call and shades them beside the next cast:
+    every image of every frame the same bytes as render() one frame at a time, noise draws included
+    (one generator per frame, or one for all in order)."""
+    from posenoise.datasets.render import Frames
+
+    def noisy(img, rng):
+        return np.clip(img.astype(np.int16) + rng.integers(-20, 21, img.shape), 0, 255).astype(np.uint8)
+
+    scene = labelled_room()
+    r = Renderer(scene, Camera(24, 16), batch_frames=batch, rgb_noise=noisy)
+    poses = sample_poses(scene, 11, rng=np.random.default_rng(3))
+    frames = r.render_many(poses)
+    assert isinstance(frames, Frames) and len(frames) == 11 and frames.rgb.shape == (11, 16, 24, 3)
+    for k, p in enumerate(poses):
+        o = r.render(p)
+        for name in ("rgb", "depth", "semantic", "instance"):
+            np.testing.assert_array_equal(getattr(frames, name)[k], getattr(o, name), err_msg=f"{name} {k}")
+    one = r.render_many(poses, rngs=np.random.default_rng(5))
+    rng = np.random.default_rng(5)
+    np.testing.assert_array_equal(one.rgb, np.stack([r.render(p, rng=rng).rgb for p in poses]))
+    own = r.render_many(poses, rngs=[np.random.default_rng(k) if k % 2 else None for k in range(11)])
+    for k, p in enumerate(poses):
+        np.testing.assert_array_equal(own.rgb[k], r.render(p, rng=np.random.default_rng(k) if k % 2 else None).rgb)
+    assert not np.array_equal(one.rgb, frames.rgb)
+
+
+def test_batched_rendering_refuses_bad_input():
+    scene = labelled_room()
+    with pytest.raises(RenderError, match="batch_frames must be an integer >= 1"):
+        Renderer(scene, Camera(8, 8), batch_frames=0)
+    r = Renderer(scene, Camera(8, 8))
+    with pytest.raises(RenderError, match=r"finite \(N, 3\)"):
+        r.render_many(np.zeros((2, 2)))
+    with pytest.raises(RenderError, match="one generator per pose"):
+        r.render_many(np.zeros((2, 3)), rngs=[None])
+    with pytest.raises(RenderError, match="beyond the renderer's range"):
+        r.render_many(np.array([[1e9, 0.0, 0.0]]))
+    assert Renderer(scene, Camera(1500, 1500)).batch_frames == 1  # MAX_BATCH_RAYS caps large frames
 
 
 # ---- colours against an independent reference ----------------------------------------------

@@ -7,6 +7,8 @@ import json
 
 from posenoise.cli.commands import COMMANDS
 from posenoise.datasets.jobs import bench_render, preview_scene
+from posenoise.datasets.render import RENDER_BATCH_FRAMES
+from posenoise.errors import PosenoiseError
 from posenoise.noise.sensors import depth_noise_model, rgb_noise_model
 
 
@@ -27,6 +29,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p_bench.add_argument("--size", type=int, default=128, help="square image size in pixels (default 128)")
     p_bench.add_argument("--frames", type=int, default=300, help="frames timed (default 300)")
     p_bench.add_argument("--seed", type=int, default=0, help="seed of the benchmark house (default 0)")
+    p_bench.add_argument("--batches", default=str(RENDER_BATCH_FRAMES), metavar="N[,N...]",
+                         help=f"frames per cast_rays call of the batched render, each timed (default "
+                              f"{RENDER_BATCH_FRAMES}, the renderer's)")
     p_bench.add_argument("--json", action="store_true", help="print one JSON object")
 
 
@@ -38,10 +43,17 @@ def run(args: argparse.Namespace) -> int:
                              rgb_noise=rgb, depth_noise=depth)
         print(f"wrote {path}")
         return 0
-    result = bench_render(size=args.size, frames=args.frames, seed=args.seed)
+    try:
+        batches = [int(b) for b in args.batches.split(",") if b.strip()]
+    except ValueError:
+        raise PosenoiseError(f"--batches takes N[,N...]. Got {args.batches!r}") from None
+    result = bench_render(size=args.size, frames=args.frames, seed=args.seed, batches=batches)
     if args.json:
         print(json.dumps(result))
     else:
-        print(f"{args.size}x{args.size}, {result['triangles']} triangles: render {result['render_fps']:.0f} frames/s, "
-              f"bare cast_rays {result['raycast_fps']:.0f} frames/s, ratio {result['ratio']:.2f}")
+        batched = ", ".join(f"{b} a call {fps:.0f} ({result['batched_ratio'][b]:.2f})"
+                            for b, fps in result["batched"].items())
+        print(f"{args.size}x{args.size}, {result['triangles']} triangles, {result['threads']} threads: bare cast_rays "
+              f"{result['raycast_fps']:.0f} frames/s; render frame by frame {result['render_fps']:.0f} "
+              f"({result['ratio']:.2f}), batched {batched}")
     return 0

@@ -8,14 +8,14 @@ from __future__ import annotations
 import json
 import os
 from pathlib import Path
-from typing import Any
+from typing import Any, Sequence
 
 import numpy as np
 
 from posenoise.config import seed_stream
 from posenoise.datasets.houses import generate_house
 from posenoise.datasets.navigation import build_navgrid
-from posenoise.datasets.render import Camera, Renderer, RenderError, render_bench
+from posenoise.datasets.render import RENDER_BATCH_FRAMES, Camera, Renderer, RenderError, render_bench
 from posenoise.datasets.scenes import CAMERA_HEIGHT_M, CATEGORIES, Scene, SceneError, load_scene, save_scene
 from posenoise.datasets.tours import TourError, generate_tour, load_tour, save_tour, short_tours
 from posenoise.progress import progress_bar
@@ -147,11 +147,13 @@ def preview_scene(scene_path: str | os.PathLike, out: str | os.PathLike, *, tour
     return preview_figure(scene, grid, tour, renderer, out, rng=np.random.default_rng(seed) if noisy else None)
 
 
-def bench_render(*, size: int = 128, frames: int = 300, seed: int = 0) -> dict[str, Any]:
-    """Render benchmark on a generated house: full observation vs bare ``cast_rays`` of the same rays."""
+def bench_render(*, size: int = 128, frames: int = 300, seed: int = 0,
+                 batches: Sequence[int] = (RENDER_BATCH_FRAMES,)) -> dict[str, Any]:
+    """Render benchmark on a generated house: full observation, frame by frame and batched (``batches``:
+    frames per ``cast_rays`` call), vs bare ``cast_rays`` of the same rays."""
     _check_size(size)
     if frames < 1:
         raise RenderError(f"must be >= 1. Got {frames}", param="frames")
     scene = generate_house(seed, scene_id=f"bench_{seed}")
-    result = render_bench(scene, size=size, frames=frames)
+    result = render_bench(scene, size=size, frames=frames, batches=batches)
     return {**result, "scene_id": scene.scene_id}

@@ -63,7 +63,10 @@ __all__ = [
     "RenderError",
     "Camera",
     "Observation",
+    "Frames",
     "NoiseModel",
+    "RENDER_BATCH_FRAMES",
+    "MAX_BATCH_RAYS",
     "PATTERNS",
     "Renderer",
     "renderer_cache",
@@ -84,6 +87,13 @@ _FILL_WEIGHT = 0.18
 _SHADE_LEVELS = 32  # per-triangle shade is quantised to 1/32; _render_kernels.shade divides by 32 (>> 5)
 _PERIOD_M = 2.0  # the texture atlas repeats every 2 m in world space
 _DETAIL_FEATURE_M = 0.05
+
+RENDER_BATCH_FRAMES = 16
+"""Frames whose rays one ``cast_rays`` call takes in :meth:`Renderer.render_many` (``sim bench``
+measures the choice: between two calls Open3D's thread pool may fall asleep, and a call that
+wakes it is slower, so fewer, larger calls keep the cores busy)."""
+MAX_BATCH_RAYS = 1 << 21
+"""At most this many rays per batched call (2M rays: a 48 MiB ray buffer), so large frames batch fewer."""
 
 NoiseModel = Callable[[np.ndarray, np.random.Generator], np.ndarray]
 """A sensor-noise model: ``(clean image, rng) -> noisy image`` of the same shape and dtype
@@ -182,6 +192,20 @@ class Observation:
     depth: np.ndarray
     semantic: np.ndarray
     instance: np.ndarray
+
+
+@dataclass
+class Frames:
+    """Rendered frames stacked: ``rgb (N, H, W, 3) uint8``, ``depth (N, H, W) float32`` metres,
+    ``semantic (N, H, W) uint8``, ``instance (N, H, W) int32`` (:meth:`Renderer.render_many`)."""
+
+    rgb: np.ndarray
+    depth: np.ndarray
+    semantic: np.ndarray
+    instance: np.ndarray
+
+    def __len__(self) -> int:
+        return int(self.rgb.shape[0])
 
 
 def _as_int(value) -> int:
@@ -323,6 +347,8 @@ class Renderer:
             (:data:`NoiseModel`) applied to the clean RGB / depth when :meth:`render` is given an
             ``rng``; without ``rng`` the clean images are returned.
         nthreads: threads of ``cast_rays`` (0 = all cores).
+        batch_frames: frames per ``cast_rays`` call in :meth:`render_many` (default
+            :data:`RENDER_BATCH_FRAMES`; at most :data:`MAX_BATCH_RAYS` rays a call).
 
     Example:
         >>> r = Renderer(scene, Camera(128, 128))           # doctest: +SKIP
@@ -334,7 +360,8 @@ class Renderer:
     def __init__(self, scene: Scene, camera: Camera, *, camera_height_m: float = CAMERA_HEIGHT_M,
                  max_depth_m: float = 10.0, texels_per_m: int = 64, detail: float = 0.12,
                  texture_seed: int = 0, rgb_noise: NoiseModel | None = None,
-                 depth_noise: NoiseModel | None = None, nthreads: int = 0) -> None:
+                 depth_noise: NoiseModel | None = None, nthreads: int = 0,
+                 batch_frames: int = RENDER_BATCH_FRAMES) -> None:
         if not isinstance(scene, Scene):
             raise RenderError(f"scene must be a posenoise Scene. Got {type(scene).__name__}")
         if not isinstance(camera, Camera):
@@ -356,6 +383,8 @@ class Renderer:
             raise RenderError(f"detail must lie in [0, 1]. Got {detail}")
         if nthreads < 0:
             raise RenderError(f"nthreads must be >= 0 (0 = all cores). Got {nthreads}")
+        if isinstance(batch_frames, bool) or not isinstance(batch_frames, (int, np.integer)) or batch_frames < 1:
+            raise RenderError(f"batch_frames must be an integer >= 1. Got {batch_frames!r}")
         for name, model in (("rgb_noise", rgb_noise), ("depth_noise", depth_noise)):
             if model is not None and not callable(model):
                 raise RenderError(f"{name} must be a callable (image, rng) -> image or None. Got {model!r}")
@@ -369,6 +398,8 @@ class Renderer:
         self.rgb_noise = rgb_noise
         self.depth_noise = depth_noise
         self.nthreads = int(nthreads)
+        self.batch_frames = max(1, min(int(batch_frames), MAX_BATCH_RAYS // (camera.width * camera.height)))
+        self._batch_rays: tuple[np.ndarray, object] | None = None
 
         import open3d as o3d
 
@@ -462,6 +493,77 @@ class Renderer:
         if rng is not None:
             obs = self._apply_noise(obs, rng)
         return obs
+
+    def _ray_buffer(self, n: int):
+        """A ``(n * H * W, 6)`` ray buffer and the Open3D tensor sharing it (kept for the next batch)."""
+        import open3d as o3d
+
+        rays = self.camera.width * self.camera.height * n
+        if self._batch_rays is None or self._batch_rays[0].shape[0] != rays:
+            buf = np.zeros((rays, 6), dtype=np.float32)
+            self._batch_rays = (buf, o3d.core.Tensor.from_numpy(buf))
+        return self._batch_rays
+
+    def _cast_batch(self, Rs: np.ndarray, origins: np.ndarray) -> dict:
+        """One ``cast_rays`` of the rays of ``n`` cameras (rotations ``Rs (n, 3, 3)``, positions
+        ``origins (n, 3)``); returns Open3D's result (fresh tensors: the ray buffer is free again)."""
+        n, P = len(Rs), self.camera.width * self.camera.height
+        for o in origins:
+            if np.abs(o).max() >= self._max_coordinate_m:
+                raise RenderError(f"camera position {o.tolist()} is beyond the renderer's range "
+                                  f"(|coordinate| < {self._max_coordinate_m:.0f} m)")
+        rays, tensor = self._ray_buffer(n)
+        for k in range(n):
+            write_rays(rays[k * P:(k + 1) * P], self._x_u, self._y_v, Rs[k], origins[k])
+        return self._rc.cast_rays(tensor, nthreads=self.nthreads)
+
+    def _shade_batch(self, hit: dict, Rs: np.ndarray, origins: np.ndarray, out: Frames, at: int) -> None:
+        """Frames ``at .. at + n`` of ``out`` (clean images) from a :meth:`_cast_batch` result."""
+        n, P = len(Rs), self.camera.width * self.camera.height
+        t = hit["t_hit"].numpy().reshape(n, P)
+        prim = hit["primitive_ids"].numpy().reshape(n, P).view(np.int32)  # INVALID_ID -> -1
+        for k in range(n):
+            j = at + k
+            shade(t[k], prim[k], self._x_u, self._y_v, Rs[k], origins[k], float(self.texels_per_m), self._tile_base,
+                  self._axis_table, self._shade_table, self._category_table, self._instance_table, self._atlas,
+                  self._tile, self.max_depth_m, out.rgb[j].reshape(P, 3), out.depth[j].reshape(P),
+                  out.semantic[j].reshape(P), out.instance[j].reshape(P))
+
+    def render_many(self, poses: np.ndarray | Sequence[Sequence[float]], *,
+                    rngs: Sequence[np.random.Generator | None] | np.random.Generator | None = None) -> Frames:
+        """Render SE(2) agent poses ``(N, 3)`` as :meth:`render` does, :attr:`batch_frames` frames per
+        ``cast_rays`` call: the same bytes as ``N`` calls of :meth:`render` (a test checks it), faster
+        (fewer calls that wake Open3D's thread pool: ``sim bench``).
+
+        ``rngs``: one generator per frame (None entries: clean), or one generator for every frame in
+        order (as ``N`` calls of :meth:`render` with it would draw), or None: clean frames.
+        """
+        p = np.asarray(poses, dtype=np.float64)
+        if p.ndim != 2 or p.shape[1] != 3 or not np.all(np.isfinite(p)):
+            raise RenderError(f"poses must be a finite (N, 3) array of (x, z, yaw). Got shape {p.shape}")
+        n, (H, W) = len(p), (self.camera.height, self.camera.width)
+        if isinstance(rngs, np.random.Generator) or rngs is None:
+            rngs = [rngs] * n
+        elif len(rngs) != n:
+            raise RenderError(f"rngs must be one generator per pose ({n}). Got {len(rngs)}")
+        c = np.array([math.cos(v) for v in p[:, 2]])  # math's, as render() takes them (numpy's may round otherwise)
+        s = np.array([math.sin(v) for v in p[:, 2]])
+        Rs = np.zeros((n, 3, 3))
+        Rs[:, 0, 0], Rs[:, 0, 2], Rs[:, 1, 1], Rs[:, 2, 0], Rs[:, 2, 2] = c, s, 1.0, -s, c  # rotation_y(yaw)
+        origins = np.column_stack([p[:, 0], np.full(n, self.camera_height_m), p[:, 1]])
+        out = Frames(np.empty((n, H, W, 3), np.uint8), np.empty((n, H, W), np.float32), np.empty((n, H, W), np.uint8),
+                     np.empty((n, H, W), np.int32))
+        # one cast_rays per batch, then the batch's frames shaded one by one on this thread: shading on
+        # a second thread beside the next cast, or over numba's threads between casts, measured slower
+        # (docs/benchmarks.md): their threads compete with (or wake) Open3D's
+        for a in range(0, n, self.batch_frames):
+            b = slice(a, min(n, a + self.batch_frames))
+            self._shade_batch(self._cast_batch(Rs[b], origins[b]), Rs[b], origins[b], out, a)
+        for j, rng in enumerate(rngs):
+            if rng is not None:
+                obs = self._apply_noise(Observation(out.rgb[j], out.depth[j], out.semantic[j], out.instance[j]), rng)
+                out.rgb[j], out.depth[j] = obs.rgb, obs.depth
+        return out
 
     def render_se3(self, T_world_camera: np.ndarray, *, rng: np.random.Generator | None = None) -> Observation:
         """Render from a general camera pose.
@@ -568,12 +670,14 @@ def sample_poses(scene: Scene, n: int, *, rng: np.random.Generator, margin_m: fl
 
 def render_bench(scene: Scene, *, size: int = 128, frames: int = 300, warmup: int = 20,
                  poses: np.ndarray | None = None, hfov_deg: float = 90.0, seed: int = 0,
-                 chunk: int = 25) -> dict:
-    """Frames/s of the full render vs the bare Open3D ``cast_rays`` of the very same rays.
+                 chunk: int = 64, batches: Sequence[int] = (RENDER_BATCH_FRAMES,)) -> dict:
+    """Frames/s of the full render, per frame and batched, vs the bare Open3D ``cast_rays`` of the
+    very same rays, one frame a call.
 
-    Both run in the same process on the same raycasting scene, interleaved in chunks of ``chunk``
-    poses (render the chunk, then cast its prepared rays bare), so machine load affects both alike.
-    The full render includes ray generation, ``cast_rays`` and all post-processing (RGB, depth,
+    All run in the same process on the same raycasting scene, interleaved in chunks of ``chunk``
+    poses (render the chunk frame by frame, cast its prepared rays bare frame by frame, render it with
+    :meth:`Renderer.render_many` at each batch size of ``batches``), so machine load affects them
+    alike. A render includes ray generation, ``cast_rays`` and all post-processing (RGB, depth,
     semantic, instance); the bare figure is ``cast_rays`` alone on ray tensors prepared outside the
     timer.
 
@@ -586,19 +690,43 @@ def render_bench(scene: Scene, *, size: int = 128, frames: int = 300, warmup: in
         hfov_deg: the camera's horizontal field of view.
         seed: seed of the default poses.
         chunk: poses per interleaved chunk.
+        batches: the batch sizes (frames per ``cast_rays`` call) timed with :meth:`Renderer.render_many`.
 
     Returns:
-        ``{"render_fps", "raycast_fps", "ratio" (render / raycast), "size", "frames", "triangles"}``.
+        ``{"render_fps", "raycast_fps", "ratio" (render / raycast), "batched": {batch: fps},
+        "batched_ratio": {batch: fps / raycast_fps}, "size", "frames", "triangles"}``.
     """
-    import open3d as o3d
-
     if frames <= 0 or warmup < 0 or chunk <= 0:
         raise RenderError(f"frames and chunk must be positive, warmup >= 0. Got {frames}, {chunk}, {warmup}")
+    if not batches or any(isinstance(b, bool) or not isinstance(b, (int, np.integer)) or b < 1 for b in batches):
+        raise RenderError(f"batches must be integers >= 1. Got {list(batches)}", param="batches")
     renderer = Renderer(scene, Camera(size, size, hfov_deg))
     if poses is None:
         poses = sample_poses(scene, frames, rng=np.random.default_rng(seed))
     poses = np.asarray(poses, dtype=np.float64).reshape(-1, 3)
     order = np.arange(frames) % len(poses)
+    t_render, t_cast, t_batch = _bench_times(renderer, poses, order, warmup, chunk, [int(b) for b in batches])
+    render_fps = frames / t_render
+    raycast_fps = frames / t_cast
+    fps = {b: frames / t for b, t in t_batch.items()}
+    return {
+        "render_fps": render_fps,
+        "raycast_fps": raycast_fps,
+        "ratio": render_fps / raycast_fps,
+        "batched": fps,
+        "batched_ratio": {b: v / raycast_fps for b, v in fps.items()},
+        "size": int(size),
+        "frames": int(frames),
+        "triangles": scene.num_triangles,
+        "threads": renderer.nthreads or _cores(),
+    }
+
+
+def _bench_times(renderer: Renderer, poses: np.ndarray, order: np.ndarray, warmup: int, chunk: int,
+                 batches: list[int]) -> tuple[float, float, dict[int, float]]:
+    """:func:`render_bench`'s timings: frame by frame, bare ``cast_rays``, and batched per batch size."""
+    import open3d as o3d
+
     rc, nthreads = renderer._rc, renderer.nthreads
 
     def prepared(indices: np.ndarray) -> list:
@@ -608,13 +736,21 @@ def render_bench(scene: Scene, *, size: int = 128, frames: int = 300, warmup: in
             out.append(o3d.core.Tensor(renderer._rays.copy()))
         return out
 
+    def batched(indices: np.ndarray, b: int) -> float:
+        renderer.batch_frames = b
+        t0 = time.perf_counter()
+        renderer.render_many(poses[indices])
+        return time.perf_counter() - t0
+
     for i in order[:warmup]:
         renderer.render(poses[i])
     for rays in prepared(order[:warmup]):
         rc.cast_rays(rays, nthreads=nthreads)
-
+    for b in batches:
+        batched(order[:warmup], b)
     t_render = t_cast = 0.0
-    for start in range(0, frames, chunk):
+    t_batch = {b: 0.0 for b in batches}
+    for start in range(0, len(order), chunk):
         idx = order[start:start + chunk]
         rays_list = prepared(idx)
         t0 = time.perf_counter()
@@ -626,13 +762,12 @@ def render_bench(scene: Scene, *, size: int = 128, frames: int = 300, warmup: in
         t2 = time.perf_counter()
         t_render += t1 - t0
         t_cast += t2 - t1
-    render_fps = frames / t_render
-    raycast_fps = frames / t_cast
-    return {
-        "render_fps": render_fps,
-        "raycast_fps": raycast_fps,
-        "ratio": render_fps / raycast_fps,
-        "size": int(size),
-        "frames": int(frames),
-        "triangles": scene.num_triangles,
-    }
+        for b in t_batch:
+            t_batch[b] += batched(idx, b)
+    return t_render, t_cast, t_batch
+
+
+def _cores() -> int:
+    import os
+
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)

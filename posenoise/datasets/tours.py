@@ -382,9 +382,8 @@ def render_tour(tour: Tour, renderer, *, frames: Sequence[int] | None = None,
         idx_render = np.arange(tour.num_frames)
     else:
         idx_render = idx
-    obs = [renderer.render(tour.poses[i]) for i in idx_render]
-    stack = TourObservations(np.stack([o.rgb for o in obs]), np.stack([o.depth for o in obs]),
-                             np.stack([o.semantic for o in obs]), np.stack([o.instance for o in obs]))
+    f = renderer.render_many(tour.poses[idx_render])  # batched ray casting: the bytes of frame-by-frame renders
+    stack = TourObservations(f.rgb, f.depth, f.semantic, f.instance)
     if cache is not None:
         buf = io.BytesIO()
         np.savez(buf, rgb=stack.rgb, depth=stack.depth, semantic=stack.semantic, instance=stack.instance)

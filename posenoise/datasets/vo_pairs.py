@@ -614,6 +614,21 @@ class VOPairDataset(Dataset):
             hit = self._frames[key] = (obs.rgb, obs.depth)
         return hit if rng is None else r.add_noise(hit[0], hit[1], rng)
 
+    def _render_missing(self, idx: Sequence[int]) -> None:
+        """Put the frames of pairs ``idx`` that the frame cache lacks into it, each scene's in one
+        :meth:`~posenoise.datasets.render.Renderer.render_many` (batched ray casting; the bytes of
+        frame-by-frame rendering)."""
+        todo: dict[int, dict[bytes, np.ndarray]] = {}
+        for i in idx:
+            scene = int(self.pairs.scene[i])
+            for pose in (self.pairs.pose_t[i], self.pairs.pose_tp1[i]):
+                if (scene, pose.tobytes()) not in self._frames:
+                    todo.setdefault(scene, {})[pose.tobytes()] = pose
+        for scene, poses in todo.items():
+            f = self.renderer(scene).render_many(np.stack(list(poses.values())))
+            for k, key in enumerate(poses):
+                self._frames[(scene, key)] = (f.rgb[k], f.depth[k])
+
     def _index(self, index) -> int:
         n = self.num_pairs
         if isinstance(index, bool) or not isinstance(index, (int, np.integer)) or not -n <= index < n:
@@ -627,6 +642,8 @@ class VOPairDataset(Dataset):
         (with the frame cache, later epochs cost a dictionary lookup and a copy per frame).
         """
         idx = [self._index(i) for i in np.asarray(indices).reshape(-1).tolist()]
+        if self.cache_frames:
+            self._render_missing(idx)
         frames = [self.frames(i) for i in idx]
         x = pair_inputs(*(np.stack([f[k] for f in frames]) for k in range(4)))
         rows = np.asarray(idx, dtype=np.int64)

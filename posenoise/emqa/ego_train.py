@@ -56,12 +56,10 @@ def ego_frames(cfg: Config) -> dict[str, dict[str, np.ndarray]]:
             grid = build_navgrid(scene).largest_component()
             xz = grid.sample_navigable(rng, int(n))
             yaw = rng.uniform(-np.pi, np.pi, int(n))
-            r = Renderer(scene, camera)
-            for p in np.column_stack([xz, yaw]):
-                o = r.render(p)
-                rgb.append(o.rgb)
-                depth.append(o.depth)
-                sem.append(o.semantic)
+            f = Renderer(scene, camera).render_many(np.column_stack([xz, yaw]))
+            rgb += list(f.rgb)
+            depth += list(f.depth)
+            sem += list(f.semantic)
         out[split] = {"rgb": np.stack(rgb), "depth": np.stack(depth), "semantic": np.stack(sem)}
     return out
 

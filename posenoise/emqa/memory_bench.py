@@ -73,7 +73,7 @@ def bench_memory(*, size: int = 128, cells: int = 250, cell_size_m: float = 0.05
     r = Renderer(scene, camera)
     idx = np.linspace(0, tour.num_frames - 1, frames).round().astype(int)
     poses = torch.from_numpy(tour.poses[idx].astype(np.float64))
-    depths = torch.from_numpy(np.stack([r.render(p).depth for p in tour.poses[idx]]))
+    depths = torch.from_numpy(r.render_many(tour.poses[idx]).depth)
     house = map_frame_for_scene(scene, cell_size_m=cell_size_m)
     frame = crop_frame(house, project_frames(depths, poses, camera, house), cells)
     g = torch.Generator().manual_seed(seed)

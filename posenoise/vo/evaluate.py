@@ -268,8 +268,8 @@ def _render_frames(scene, view: tuple[tuple[int, int], str | None], truth: np.nd
     None)``; with noise, every frame draws from one generator seeded by ``seq``."""
     hw, text = view
     r = Renderer(scene, Camera(hw[1], hw[0], hfov_deg))
-    obs = [r.render(p) for p in truth]
-    rgb, depth = np.stack([o.rgb for o in obs]), np.stack([o.depth for o in obs])
+    f = r.render_many(truth)
+    rgb, depth = f.rgb, f.depth
     return (rgb, depth) if seq is None else add_sensor_noise(rgb, depth, text, np.random.default_rng(seq))
 
 

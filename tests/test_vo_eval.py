@@ -443,6 +443,8 @@ def test_cli_pairs_then_train_from_them_and_bench(tmp_path, capsys):
     assert main(["vo", "bench", "--profile", "smoke", "--pairs", "8", "--epochs", "1", "--json"]) == 0
     r = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert {"loop_sps", "model_sps", "ratio"} <= set(r) and r["loop_sps"] > 0 and r["model_sps"] > 0
+    assert r["peak_fraction"] == pytest.approx(r["step_gflops"] / r["matmul_gflops"])
+    assert r["step_gflops"] == pytest.approx(r["step_gflop"] * r["warm_model_sps"])
 
 
 def test_cli_eval_frames_with_sensor_noise(tmp_path, capsys):
@@ -571,3 +573,37 @@ def test_cli_eval_refine_rows(tmp_path, capsys):
                      "--no-open3d", "--quiet", *extra, "--out", str(tmp_path / "bad")]) == 2
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and word in err[0] and not (tmp_path / "bad").exists(), err
+
+
+def test_vo_step_flops_are_the_closed_form_of_its_convolutions_and_matmuls():
+    """vo bench's ``step_gflop`` (torch's flop counter, forward and backward) against the closed form:
+    a convolution or linear layer costs ``2 * MACs`` forward, the same again for the weights' gradient,
+    and again for its input's gradient unless its input needs none (the first layer: the frames)."""
+    import torch
+    from torch import nn
+
+    from posenoise.seeding import torch_generator
+    from posenoise.vo.bench import matmul_gflops, step_gflop
+    from posenoise.vo.model import VOModel
+
+    model = VOModel((32, 32), base_width=8, generator=torch_generator(0)).train()
+    x, target = torch.rand(4, 8, 32, 32), torch.zeros(4, 3)
+    expected, first = [], []
+
+    def hook(m, inputs, out):
+        if isinstance(m, nn.Conv2d):
+            macs = out.numel() * (m.in_channels // m.groups) * m.kernel_size[0] * m.kernel_size[1]
+        else:
+            macs = out.numel() * m.in_features
+        expected.append(2 * macs * (2 + bool(inputs[0].requires_grad)))
+        first.append(not inputs[0].requires_grad)
+
+    handles = [m.register_forward_hook(hook) for m in model.modules() if isinstance(m, (nn.Conv2d, nn.Linear))]
+    model(x)
+    for h in handles:
+        h.remove()
+    assert sum(first) == 1  # the first convolution alone reads a tensor without gradient
+    got = step_gflop(model, x, target) * x.shape[0] * 1e9
+    assert got == pytest.approx(sum(expected), rel=1e-9)
+    assert all(p.grad is None for p in model.parameters())
+    assert matmul_gflops(n=64, repeats=2) > 0

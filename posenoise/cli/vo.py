@@ -286,6 +286,8 @@ def run(args: argparse.Namespace) -> int:
         else:
             print(f"{r['image_hw'][0]}x{r['image_hw'][1]}, batch {r['batch_size']}, {r['pairs']} pairs x {r['epochs']} epochs: "
                   f"{r['source']}{', %d workers' % r['workers'] if r['workers'] else ''}: loop {r['loop_sps']:.0f} samples/s (first epoch {r['first_epoch_sps']:.0f}), "
-                  f"model alone {r['model_sps']:.0f} samples/s, ratio {r['ratio']:.2f}")
+                  f"model alone {r['model_sps']:.0f} samples/s, ratio {r['ratio']:.2f}; the step "
+                  f"{r['step_gflops']:.1f} GFLOP/s ({r['step_gflop']:.3f} GFLOP a sample) = {r['peak_fraction']:.2f} of "
+                  f"a float32 matmul's {r['matmul_gflops']:.1f} GFLOP/s")
         return 0
     raise AssertionError(args.vo_command)

@@ -16,6 +16,18 @@ The two are timed epoch by epoch in turn (loop epoch 1, model epoch 1, loop epoc
 machine that speeds up or slows down during the run (shared hosts, thermal limits) moves both rates
 alike; timed one after the other, the same code gave ratios of 0.73-0.86 on this 2-core machine.
 ``ratio = loop_sps / model_sps``; 1.0 means the data costs nothing.
+
+Against what the cores can do:
+
+    step_gflop     float operations of one training step per sample, forward and backward, as
+                   ``torch.utils.flop_counter`` counts them (convolutions and matmuls; the
+                   element-wise work and Adam's update, a few percent, are not counted).
+    step_gflops    ``step_gflop * warm_model_sps`` (the model's rate after its first epoch, which
+                   pays oneDNN's first-call set-up): the model's achieved rate.
+    matmul_gflops  the host's own reference: the best of a few large float32 matmuls
+                   (``2 n^3`` operations for ``n x n`` matrices, :func:`matmul_gflops`), on the same
+                   device and threads.
+    peak_fraction  ``step_gflops / matmul_gflops``.
 """
 
 from __future__ import annotations
@@ -33,7 +45,36 @@ from posenoise.vo.losses import regression_loss
 from posenoise.vo.model import VOModel
 from posenoise.vo.train import TrainSettings, VOTrainError, settings_from_config, stage_datasets, train_epoch
 
-__all__ = ["bench_vo"]
+__all__ = ["bench_vo", "matmul_gflops", "step_gflop"]
+
+
+def matmul_gflops(device: torch.device | str = "cpu", *, n: int = 2048, repeats: int = 5) -> float:
+    """GFLOP/s of the best of ``repeats`` float32 ``n x n`` matmuls (``2 n^3`` operations each) on
+    ``device``, after one untimed: the practical peak the VO step is measured against."""
+    dev = torch.device(device)
+    g = torch.Generator().manual_seed(0)
+    a, b = (torch.rand(n, n, generator=g).to(dev) for _ in range(2))
+    sync = (lambda: torch.cuda.synchronize(dev)) if dev.type == "cuda" else (lambda: None)
+    a @ b
+    sync()
+    best = float("inf")
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        a @ b
+        sync()
+        best = min(best, time.perf_counter() - t0)
+    return 2.0 * n**3 / best / 1e9
+
+
+def step_gflop(model: VOModel, x: torch.Tensor, target: torch.Tensor) -> float:
+    """GFLOP per sample of one forward + backward of ``model`` on the batch ``x`` (counted by
+    ``torch.utils.flop_counter``: convolutions and matmuls); the gradients are cleared after."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    with FlopCounterMode(display=False) as counter:
+        regression_loss(model(x).delta.float(), target).backward()
+    model.zero_grad(set_to_none=True)
+    return counter.get_total_flops() / x.shape[0] / 1e9
 
 
 def bench_vo(cfg: Config, *, pairs: int = 512, epochs: int | None = None, seed: int = 0,
@@ -90,7 +131,12 @@ def bench_vo(cfg: Config, *, pairs: int = 512, epochs: int | None = None, seed: 
     n = n_train * settings.epochs
     loop_sps, model_sps = n / sum(loop_s), n / sum(model_s)
     later = loop_s[1:]
+    flop = step_gflop(fresh()[0], *batches[0])
+    peak = matmul_gflops(rt.device)
+    warm = n_train * (settings.epochs - 1) / sum(model_s[1:]) if settings.epochs > 1 else model_sps
     return {"loop_sps": loop_sps, "model_sps": model_sps, "ratio": loop_sps / model_sps,
+            "warm_model_sps": warm, "step_gflop": flop, "step_gflops": flop * warm, "matmul_gflops": peak,
+            "peak_fraction": flop * warm / peak,
             "first_epoch_sps": n_train / loop_s[0],
             "later_epoch_sps": n_train * len(later) / sum(later) if later else None,
             "later_epoch_ratio": sum(model_s[1:]) / sum(later) if later else None,

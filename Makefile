@@ -10,7 +10,7 @@ PYTEST_ARGS ?=
 
 STAMP := $(VENV)/.installed
 
-.PHONY: install test test-slow demo fig8 fig8-ablation vo-table qa-table gpu-check clean
+.PHONY: install test test-slow demo fig8 fig8-ablation vo-table qa-table gpu-check bench clean
 
 install: $(STAMP)
 
@@ -61,6 +61,10 @@ demo: $(STAMP)
 	$(VENV)/bin/posenoise sim bench --size 128
 	$(VENV)/bin/posenoise vo bench --profile quick --pairs 256
 	$(VENV)/bin/posenoise memory bench --size 128 --cells 250 --features 64 --memory-dim 256
+
+# Every benchmark three times, with the host, in one table (docs/benchmarks.md)
+bench: $(STAMP)
+	$(VENV)/bin/posenoise bench --runs 3
 
 # The VO study (quick profile, resumable over sessions through its record; docs/vo.md): EMQA Table 2's
 # egomotion rows over VO_SEEDS training seeds, each trained 24 epochs (re-trained under EMQA's protocol,

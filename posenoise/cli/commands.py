@@ -23,5 +23,6 @@ COMMANDS: dict[str, str] = {
     "sim2real": ("real TUM RGB-D frames: the paper's preprocessing, Open3D / learned VO / DVO / zero motion against "
                  "motion capture, and scene memories from GT and noisy poses"),
     "config": "show the resolved configuration of a profile",
+    "bench": "every benchmark (render, VO loop and step, memory) over runs, with the host, in one table",
     "gpu-check": "what a GPU machine gives: vo bench, memory bench, a paper-profile VO training slice, torchrun on nccl",
 }

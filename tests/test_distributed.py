@@ -272,6 +272,7 @@ def _assert_same_weights(one: Path, two: Path) -> None:
     assert float((va - vb).norm() / va.norm()) < 1e-4
 
 
+@pytest.mark.slow  # the shared BatchNorm averages are checked in the default suite on threads (below)
 def test_semmap_training_over_two_processes(episodes, tmp_path):
     """semmap train, two episodes a step: two processes (one each) train what one process trains, the
     same per-epoch losses to 1e-4 and the same weights; only rank 0 writes."""

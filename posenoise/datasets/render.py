@@ -56,6 +56,7 @@ from typing import Callable, Sequence
 import numpy as np
 
 from posenoise.datasets._render_kernels import shade, write_rays
+from posenoise.datasets.frames import Frames
 from posenoise.datasets.scenes import CAMERA_HEIGHT_M, Material, Scene, raycasting_scene, triangle_normals
 from posenoise.errors import PosenoiseError
 
@@ -192,20 +193,6 @@ class Observation:
     depth: np.ndarray
     semantic: np.ndarray
     instance: np.ndarray
-
-
-@dataclass
-class Frames:
-    """Rendered frames stacked: ``rgb (N, H, W, 3) uint8``, ``depth (N, H, W) float32`` metres,
-    ``semantic (N, H, W) uint8``, ``instance (N, H, W) int32`` (:meth:`Renderer.render_many`)."""
-
-    rgb: np.ndarray
-    depth: np.ndarray
-    semantic: np.ndarray
-    instance: np.ndarray
-
-    def __len__(self) -> int:
-        return int(self.rgb.shape[0])
 
 
 def _as_int(value) -> int:

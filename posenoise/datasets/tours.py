@@ -29,6 +29,7 @@ from scipy import ndimage
 from posenoise._io import atomic_write_bytes, atomic_write_text
 from posenoise.datasets.agent import follow_path, get_spec, step_pose, turn_in_place
 from posenoise.datasets.navigation import NavGrid
+from posenoise.datasets.frames import Frames
 from posenoise.datasets.scenes import Scene
 from posenoise.errors import PosenoiseError
 from posenoise.geometry import wrap_angle
@@ -340,15 +341,8 @@ def load_tour(path: str | os.PathLike) -> Tour:
 # --------------------------------------------------------------------------------------------
 
 
-@dataclass(frozen=True, eq=False)
-class TourObservations:
-    """All frames of a tour: ``rgb (N, H, W, 3) uint8``, ``depth (N, H, W) float32`` metres,
-    ``semantic (N, H, W) uint8``, ``instance (N, H, W) int32``, ``N = tour.num_frames``."""
-
-    rgb: np.ndarray
-    depth: np.ndarray
-    semantic: np.ndarray
-    instance: np.ndarray
+TourObservations = Frames
+"""All frames of a tour (:class:`posenoise.datasets.render.Frames`, ``N = tour.num_frames``)."""
 
 
 def _cache_key(tour: Tour, renderer) -> str:

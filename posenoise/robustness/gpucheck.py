@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import json
 import os
-import platform
 import subprocess
 import sys
 import time
@@ -39,11 +38,13 @@ __all__ = ["host_info", "gpu_check", "summary_lines"]
 
 
 def host_info(device: torch.device) -> dict[str, Any]:
-    """The machine and the torch build, and each GPU."""
-    info: dict[str, Any] = {"python": platform.python_version(), "torch": torch.__version__,
-                            "cuda_build": torch.version.cuda, "cudnn": torch.backends.cudnn.version(),
-                            "cpu": platform.processor() or platform.machine(), "cpu_threads": torch.get_num_threads(),
-                            "device": str(device), "precision": Runtime.create(device).precision.describe()}
+    """The machine and the torch build (posenoise.benchmarks.host_info), CUDA's build, and each GPU."""
+    from posenoise.benchmarks import host_info as cpu_host
+
+    base = cpu_host()
+    info: dict[str, Any] = {**base, "cuda_build": torch.version.cuda, "cudnn": torch.backends.cudnn.version(),
+                            "cpu_threads": base["torch_threads"], "device": str(device),
+                            "precision": Runtime.create(device).precision.describe()}
     if torch.cuda.is_available():
         info["gpus"] = [{"name": torch.cuda.get_device_name(i),
                          "memory_gib": round(torch.cuda.get_device_properties(i).total_memory / 2**30, 1),

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import os
 
 import numpy as np
 import pytest
@@ -323,8 +324,9 @@ def test_sample_poses_inside_rooms():
 
 def test_render_bench_reports_both_rates():
     res = render_bench(labelled_room(), size=32, frames=20, warmup=2, batches=(1, 4))
-    assert set(res) == {"render_fps", "raycast_fps", "ratio", "batched", "batched_ratio", "size", "frames",
-                        "triangles", "threads"}
+    assert set(res) == {"render_fps", "raycast_fps", "ratio", "batched", "batched_ratio", "serial_shading_ratio",
+                        "shade_threads", "size", "frames", "triangles", "threads"}
+    assert set(res["serial_shading_ratio"]) == {1, 4} and all(v > 0 for v in res["serial_shading_ratio"].values())
     assert res["render_fps"] > 0 and res["raycast_fps"] > 0
     assert res["ratio"] == pytest.approx(res["render_fps"] / res["raycast_fps"])
     assert set(res["batched"]) == {1, 4}
@@ -335,18 +337,19 @@ def test_render_bench_reports_both_rates():
         render_bench(labelled_room(), size=32, frames=4, batches=(0,))
 
 
-@pytest.mark.parametrize("batch", [1, 3, 7, 64])
-def test_batched_rendering_gives_the_bytes_of_frame_by_frame_rendering(batch):
-    """render_many casts the rays of ``batch`` frames per call and shades them beside the next cast:
-    every image of every frame the same bytes as render() one frame at a time, noise draws included
-    (one generator per frame, or one for all in order)."""
+@pytest.mark.parametrize("batch,threads", [(1, 0), (3, 2), (7, 3), (64, 1), (64, 0)])
+def test_batched_rendering_gives_the_bytes_of_frame_by_frame_rendering(batch, threads):
+    """render_many casts the rays of ``batch`` frames per call and shades them over ``threads``
+    threads: every image of every frame the same bytes as render() one frame at a time, noise draws
+    included (one generator per frame, or one for all in order)."""
     from posenoise.datasets.render import Frames
 
     def noisy(img, rng):
         return np.clip(img.astype(np.int16) + rng.integers(-20, 21, img.shape), 0, 255).astype(np.uint8)
 
     scene = labelled_room()
-    r = Renderer(scene, Camera(24, 16), batch_frames=batch, rgb_noise=noisy)
+    r = Renderer(scene, Camera(24, 16), batch_frames=batch, rgb_noise=noisy, shade_threads=threads)
+    assert r.shade_threads == (threads or r.nthreads or len(os.sched_getaffinity(0)))
     poses = sample_poses(scene, 11, rng=np.random.default_rng(3))
     frames = r.render_many(poses)
     assert isinstance(frames, Frames) and len(frames) == 11 and frames.rgb.shape == (11, 16, 24, 3)
@@ -367,6 +370,8 @@ def test_batched_rendering_refuses_bad_input():
     scene = labelled_room()
     with pytest.raises(RenderError, match="batch_frames must be an integer >= 1"):
         Renderer(scene, Camera(8, 8), batch_frames=0)
+    with pytest.raises(RenderError, match="shade_threads must be an integer >= 0"):
+        Renderer(scene, Camera(8, 8), shade_threads=-1)
     r = Renderer(scene, Camera(8, 8))
     with pytest.raises(RenderError, match=r"finite \(N, 3\)"):
         r.render_many(np.zeros((2, 2)))
@@ -375,6 +380,28 @@ def test_batched_rendering_refuses_bad_input():
     with pytest.raises(RenderError, match="beyond the renderer's range"):
         r.render_many(np.array([[1e9, 0.0, 0.0]]))
     assert Renderer(scene, Camera(1500, 1500)).batch_frames == 1  # MAX_BATCH_RAYS caps large frames
+
+
+def test_a_failing_shading_thread_fails_the_batch_after_every_thread_is_done(monkeypatch):
+    """An error in a helper thread's frames reaches the caller (not a half-written result), and the
+    caller's own frames finish first: nothing is still writing into the frames when it is raised."""
+    import threading
+
+    from posenoise.datasets import render as render_module
+
+    real, calls, caller = render_module.shade_many, [], threading.current_thread()
+
+    def failing(*args):
+        calls.append(threading.current_thread() is caller)
+        if threading.current_thread() is not caller:
+            raise ValueError("helper failed")
+        real(*args)
+
+    monkeypatch.setattr(render_module, "shade_many", failing)
+    r = Renderer(labelled_room(), Camera(8, 8), batch_frames=4, shade_threads=2)
+    with pytest.raises(ValueError, match="helper failed"):
+        r.render_many(sample_poses(r.scene, 4, rng=np.random.default_rng(0)))
+    assert sorted(calls) == [False, True]  # the caller's share of the frames and the helper's
 
 
 # ---- colours against an independent reference ----------------------------------------------

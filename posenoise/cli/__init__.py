@@ -20,6 +20,7 @@ from types import ModuleType
 from typing import Mapping, Sequence
 
 from posenoise import __version__
+from posenoise.allocator import keep_freed_memory
 from posenoise.cli.commands import COMMANDS
 from posenoise.errors import PosenoiseError
 
@@ -97,6 +98,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
                         format="%(levelname)s %(name)s: %(message)s")
     module = command_module(args.command)
+    keep_freed_memory()  # fewer page faults between render batches (posenoise.allocator)
     try:
         _check_processes(args)
         return module.run(args)

@@ -118,3 +118,29 @@ def shade(t: np.ndarray, prim: np.ndarray, x_u: np.ndarray, y_v: np.ndarray, R: 
             rgb[i, 0] = ((texel & 255) * level + 16) >> 5
             rgb[i, 1] = (((texel >> 8) & 255) * level + 16) >> 5
             rgb[i, 2] = (((texel >> 16) & 255) * level + 16) >> 5
+
+
+@njit(cache=True, nogil=True)
+def write_rays_many(rays: np.ndarray, x_u: np.ndarray, y_v: np.ndarray, Rs: np.ndarray, origins: np.ndarray,
+                    start: int, stop: int) -> None:
+    """:func:`write_rays` of cameras ``start .. stop`` of ``Rs (n, 3, 3)``, ``origins (n, 3)`` into
+    ``rays (n * H * W, 6)``, camera ``k`` at rows ``k * H * W`` (one call for many frames: a
+    thread's share of a batch without a Python call per frame)."""
+    P = x_u.shape[0] * y_v.shape[0]
+    for k in range(start, stop):
+        write_rays(rays[k * P:(k + 1) * P], x_u, y_v, Rs[k], origins[k])
+
+
+@njit(cache=True, nogil=True)
+def shade_many(t: np.ndarray, prim: np.ndarray, x_u: np.ndarray, y_v: np.ndarray, Rs: np.ndarray,
+               origins: np.ndarray, texels_per_m: float, tile_base: np.ndarray, axis: np.ndarray,
+               shade_level: np.ndarray, category: np.ndarray, instance: np.ndarray, atlas: np.ndarray, tile: int,
+               max_depth_m: float, rgb: np.ndarray, depth: np.ndarray, semantic: np.ndarray,
+               instance_out: np.ndarray, start: int, stop: int, at: int) -> None:
+    """:func:`shade` of frames ``start .. stop`` of a batch (``t``, ``prim``: ``(n, H * W)``; cameras
+    ``Rs (n, 3, 3)``, ``origins (n, 3)``) into frames ``at + start .. at + stop`` of the outputs
+    ``rgb (N, H * W, 3)``, ``depth``, ``semantic``, ``instance_out (N, H * W)``."""
+    for k in range(start, stop):
+        j = at + k
+        shade(t[k], prim[k], x_u, y_v, Rs[k], origins[k], texels_per_m, tile_base, axis, shade_level, category,
+              instance, atlas, tile, max_depth_m, rgb[j], depth[j], semantic[j], instance_out[j])

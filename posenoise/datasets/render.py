@@ -49,13 +49,15 @@ from __future__ import annotations
 import hashlib
 import math
 import time
+import os
 import zlib
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Callable, Sequence
 
 import numpy as np
 
-from posenoise.datasets._render_kernels import shade, write_rays
+from posenoise.datasets._render_kernels import shade, shade_many, write_rays, write_rays_many
 from posenoise.datasets.frames import Frames
 from posenoise.datasets.scenes import CAMERA_HEIGHT_M, Material, Scene, raycasting_scene, triangle_normals
 from posenoise.errors import PosenoiseError
@@ -336,6 +338,9 @@ class Renderer:
         nthreads: threads of ``cast_rays`` (0 = all cores).
         batch_frames: frames per ``cast_rays`` call in :meth:`render_many` (default
             :data:`RENDER_BATCH_FRAMES`; at most :data:`MAX_BATCH_RAYS` rays a call).
+        shade_threads: threads that shade a batch's frames in :meth:`render_many`, each its own
+            frames (0 = as many as ``cast_rays`` uses; 1 = the calling thread alone). The frames are
+            the same bytes whatever the number.
 
     Example:
         >>> r = Renderer(scene, Camera(128, 128))           # doctest: +SKIP
@@ -348,7 +353,7 @@ class Renderer:
                  max_depth_m: float = 10.0, texels_per_m: int = 64, detail: float = 0.12,
                  texture_seed: int = 0, rgb_noise: NoiseModel | None = None,
                  depth_noise: NoiseModel | None = None, nthreads: int = 0,
-                 batch_frames: int = RENDER_BATCH_FRAMES) -> None:
+                 batch_frames: int = RENDER_BATCH_FRAMES, shade_threads: int = 0) -> None:
         if not isinstance(scene, Scene):
             raise RenderError(f"scene must be a posenoise Scene. Got {type(scene).__name__}")
         if not isinstance(camera, Camera):
@@ -372,6 +377,8 @@ class Renderer:
             raise RenderError(f"nthreads must be >= 0 (0 = all cores). Got {nthreads}")
         if isinstance(batch_frames, bool) or not isinstance(batch_frames, (int, np.integer)) or batch_frames < 1:
             raise RenderError(f"batch_frames must be an integer >= 1. Got {batch_frames!r}")
+        if isinstance(shade_threads, bool) or not isinstance(shade_threads, (int, np.integer)) or shade_threads < 0:
+            raise RenderError(f"shade_threads must be an integer >= 0 (0 = the cast's threads). Got {shade_threads!r}")
         for name, model in (("rgb_noise", rgb_noise), ("depth_noise", depth_noise)):
             if model is not None and not callable(model):
                 raise RenderError(f"{name} must be a callable (image, rng) -> image or None. Got {model!r}")
@@ -386,7 +393,8 @@ class Renderer:
         self.depth_noise = depth_noise
         self.nthreads = int(nthreads)
         self.batch_frames = max(1, min(int(batch_frames), MAX_BATCH_RAYS // (camera.width * camera.height)))
-        self._batch_rays: tuple[np.ndarray, object] | None = None
+        self.shade_threads = int(shade_threads) or self.nthreads or _cores()
+        self._batch_rays: dict[int, tuple[np.ndarray, object]] = {}
 
         import open3d as o3d
 
@@ -482,39 +490,56 @@ class Renderer:
         return obs
 
     def _ray_buffer(self, n: int):
-        """A ``(n * H * W, 6)`` ray buffer and the Open3D tensor sharing it (kept for the next batch)."""
+        """A ``(n * H * W, 6)`` ray buffer and the Open3D tensor sharing it, kept per size (a tour's
+        last, shorter batch gets its own, so the full-size one is not rebuilt on every call)."""
         import open3d as o3d
 
         rays = self.camera.width * self.camera.height * n
-        if self._batch_rays is None or self._batch_rays[0].shape[0] != rays:
+        if rays not in self._batch_rays:
+            if len(self._batch_rays) >= 2:
+                self._batch_rays.clear()
             buf = np.zeros((rays, 6), dtype=np.float32)
-            self._batch_rays = (buf, o3d.core.Tensor.from_numpy(buf))
-        return self._batch_rays
+            self._batch_rays[rays] = (buf, o3d.core.Tensor.from_numpy(buf))
+        return self._batch_rays[rays]
 
-    def _cast_batch(self, Rs: np.ndarray, origins: np.ndarray) -> dict:
-        """One ``cast_rays`` of the rays of ``n`` cameras (rotations ``Rs (n, 3, 3)``, positions
-        ``origins (n, 3)``); returns Open3D's result (fresh tensors: the ray buffer is free again)."""
-        n, P = len(Rs), self.camera.width * self.camera.height
-        for o in origins:
-            if np.abs(o).max() >= self._max_coordinate_m:
-                raise RenderError(f"camera position {o.tolist()} is beyond the renderer's range "
-                                  f"(|coordinate| < {self._max_coordinate_m:.0f} m)")
-        rays, tensor = self._ray_buffer(n)
-        for k in range(n):
-            write_rays(rays[k * P:(k + 1) * P], self._x_u, self._y_v, Rs[k], origins[k])
-        return self._rc.cast_rays(tensor, nthreads=self.nthreads)
+    def _shade_and_write(self, hit: dict | None, Rs: np.ndarray, origins: np.ndarray, out: Frames, at: int,
+                         next_Rs: np.ndarray, next_origins: np.ndarray) -> None:
+        """Shade frames ``at .. at + n`` of ``out`` (clean images) from the ``cast_rays`` result ``hit`` of
+        cameras ``Rs (n, 3, 3)``, ``origins (n, 3)``, and write the next batch's rays into its buffer,
+        both split over :attr:`shade_threads` threads (this one and helpers: the kernels release the GIL).
 
-    def _shade_batch(self, hit: dict, Rs: np.ndarray, origins: np.ndarray, out: Frames, at: int) -> None:
-        """Frames ``at .. at + n`` of ``out`` (clean images) from a :meth:`_cast_batch` result."""
-        n, P = len(Rs), self.camera.width * self.camera.height
-        t = hit["t_hit"].numpy().reshape(n, P)
-        prim = hit["primitive_ids"].numpy().reshape(n, P).view(np.int32)  # INVALID_ID -> -1
-        for k in range(n):
-            j = at + k
-            shade(t[k], prim[k], self._x_u, self._y_v, Rs[k], origins[k], float(self.texels_per_m), self._tile_base,
-                  self._axis_table, self._shade_table, self._category_table, self._instance_table, self._atlas,
-                  self._tile, self.max_depth_m, out.rgb[j].reshape(P, 3), out.depth[j].reshape(P),
-                  out.semantic[j].reshape(P), out.instance[j].reshape(P))
+        Working on both cores between two casts, instead of one thread shading while the other core
+        idles, is what lifts the batched render towards bare ``cast_rays`` (``sim bench``,
+        docs/benchmarks.md). ``hit`` None: only write (the first batch).
+        """
+        P = self.camera.width * self.camera.height
+        n, m = (len(Rs) if hit is not None else 0), len(next_Rs)
+        if hit is not None:
+            t = hit["t_hit"].numpy().reshape(n, P)
+            prim = hit["primitive_ids"].numpy().reshape(n, P).view(np.int32)  # INVALID_ID -> -1
+        rays = self._ray_buffer(m)[0] if m else None
+
+        N = len(out)
+        rgb, depth = out.rgb.reshape(N, P, 3), out.depth.reshape(N, P)
+        semantic, instance = out.semantic.reshape(N, P), out.instance.reshape(N, P)
+
+        def work(g: int, groups: int) -> None:
+            if n:
+                shade_many(t, prim, self._x_u, self._y_v, Rs, origins, float(self.texels_per_m), self._tile_base,
+                           self._axis_table, self._shade_table, self._category_table, self._instance_table,
+                           self._atlas, self._tile, self.max_depth_m, rgb, depth, semantic, instance,
+                           n * g // groups, n * (g + 1) // groups, at)
+            if m:
+                write_rays_many(rays, self._x_u, self._y_v, next_Rs, next_origins, m * g // groups,
+                                m * (g + 1) // groups)
+
+        groups = max(1, min(self.shade_threads, max(n, m)))
+        helpers = [_shading_pool(groups - 1).submit(work, g, groups) for g in range(1, groups)]
+        try:
+            work(0, groups)
+        finally:
+            for f in helpers:
+                f.result()  # waits for every helper (re-raises its error) before the result is read
 
     def render_many(self, poses: np.ndarray | Sequence[Sequence[float]], *,
                     rngs: Sequence[np.random.Generator | None] | np.random.Generator | None = None) -> Frames:
@@ -538,14 +563,21 @@ class Renderer:
         Rs = np.zeros((n, 3, 3))
         Rs[:, 0, 0], Rs[:, 0, 2], Rs[:, 1, 1], Rs[:, 2, 0], Rs[:, 2, 2] = c, s, 1.0, -s, c  # rotation_y(yaw)
         origins = np.column_stack([p[:, 0], np.full(n, self.camera_height_m), p[:, 1]])
+        for o in origins:
+            if np.abs(o).max() >= self._max_coordinate_m:
+                raise RenderError(f"camera position {o.tolist()} is beyond the renderer's range "
+                                  f"(|coordinate| < {self._max_coordinate_m:.0f} m)")
         out = Frames(np.empty((n, H, W, 3), np.uint8), np.empty((n, H, W), np.float32), np.empty((n, H, W), np.uint8),
                      np.empty((n, H, W), np.int32))
-        # one cast_rays per batch, then the batch's frames shaded one by one on this thread: shading on
-        # a second thread beside the next cast, or over numba's threads between casts, measured slower
-        # (docs/benchmarks.md): their threads compete with (or wake) Open3D's
-        for a in range(0, n, self.batch_frames):
-            b = slice(a, min(n, a + self.batch_frames))
-            self._shade_batch(self._cast_batch(Rs[b], origins[b]), Rs[b], origins[b], out, a)
+        # one cast_rays per batch, then the batch's frames shaded (and the next batch's rays written)
+        # over shade_threads threads; shading on a second thread beside the next cast, or over numba's
+        # own threads, measured slower (docs/benchmarks.md): their threads compete with (or wake) Open3D's
+        bf = self.batch_frames
+        self._shade_and_write(None, Rs[:0], origins[:0], out, 0, Rs[:bf], origins[:bf])
+        for a in range(0, n, bf):
+            b, c = slice(a, min(n, a + bf)), slice(a + bf, min(n, a + 2 * bf))
+            hit = self._rc.cast_rays(self._ray_buffer(b.stop - a)[1], nthreads=self.nthreads)
+            self._shade_and_write(hit, Rs[b], origins[b], out, a, Rs[c], origins[c])
         for j, rng in enumerate(rngs):
             if rng is not None:
                 obs = self._apply_noise(Observation(out.rgb[j], out.depth[j], out.semantic[j], out.instance[j]), rng)
@@ -663,7 +695,8 @@ def render_bench(scene: Scene, *, size: int = 128, frames: int = 300, warmup: in
 
     All run in the same process on the same raycasting scene, interleaved in chunks of ``chunk``
     poses (render the chunk frame by frame, cast its prepared rays bare frame by frame, render it with
-    :meth:`Renderer.render_many` at each batch size of ``batches``), so machine load affects them
+    :meth:`Renderer.render_many` at each batch size of ``batches``, shaded over the renderer's
+    ``shade_threads`` and on one thread), so machine load affects them
     alike. A render includes ray generation, ``cast_rays`` and all post-processing (RGB, depth,
     semantic, instance); the bare figure is ``cast_rays`` alone on ray tensors prepared outside the
     timer.
@@ -681,7 +714,8 @@ def render_bench(scene: Scene, *, size: int = 128, frames: int = 300, warmup: in
 
     Returns:
         ``{"render_fps", "raycast_fps", "ratio" (render / raycast), "batched": {batch: fps},
-        "batched_ratio": {batch: fps / raycast_fps}, "size", "frames", "triangles"}``.
+        "batched_ratio": {batch: fps / raycast_fps}, "serial_shading_ratio": {batch: the same
+        shaded on one thread}, "shade_threads", "size", "frames", "triangles", "threads"}``.
     """
     if frames <= 0 or warmup < 0 or chunk <= 0:
         raise RenderError(f"frames and chunk must be positive, warmup >= 0. Got {frames}, {chunk}, {warmup}")
@@ -692,16 +726,20 @@ def render_bench(scene: Scene, *, size: int = 128, frames: int = 300, warmup: in
         poses = sample_poses(scene, frames, rng=np.random.default_rng(seed))
     poses = np.asarray(poses, dtype=np.float64).reshape(-1, 3)
     order = np.arange(frames) % len(poses)
-    t_render, t_cast, t_batch = _bench_times(renderer, poses, order, warmup, chunk, [int(b) for b in batches])
+    t_render, t_cast, t_batch, t_serial = _bench_times(renderer, poses, order, warmup, chunk,
+                                                       [int(b) for b in batches])
     render_fps = frames / t_render
     raycast_fps = frames / t_cast
     fps = {b: frames / t for b, t in t_batch.items()}
+    serial = {b: frames / t for b, t in t_serial.items()}
     return {
         "render_fps": render_fps,
         "raycast_fps": raycast_fps,
         "ratio": render_fps / raycast_fps,
         "batched": fps,
         "batched_ratio": {b: v / raycast_fps for b, v in fps.items()},
+        "serial_shading_ratio": {b: v / raycast_fps for b, v in serial.items()},
+        "shade_threads": renderer.shade_threads,
         "size": int(size),
         "frames": int(frames),
         "triangles": scene.num_triangles,
@@ -710,8 +748,9 @@ def render_bench(scene: Scene, *, size: int = 128, frames: int = 300, warmup: in
 
 
 def _bench_times(renderer: Renderer, poses: np.ndarray, order: np.ndarray, warmup: int, chunk: int,
-                 batches: list[int]) -> tuple[float, float, dict[int, float]]:
-    """:func:`render_bench`'s timings: frame by frame, bare ``cast_rays``, and batched per batch size."""
+                 batches: list[int]) -> tuple[float, float, dict[int, float], dict[int, float]]:
+    """:func:`render_bench`'s timings: frame by frame, bare ``cast_rays``, and batched per batch size
+    (shaded over the renderer's threads, and on one thread)."""
     import open3d as o3d
 
     rc, nthreads = renderer._rc, renderer.nthreads
@@ -723,8 +762,10 @@ def _bench_times(renderer: Renderer, poses: np.ndarray, order: np.ndarray, warmu
             out.append(o3d.core.Tensor(renderer._rays.copy()))
         return out
 
-    def batched(indices: np.ndarray, b: int) -> float:
-        renderer.batch_frames = b
+    shading = renderer.shade_threads
+
+    def batched(indices: np.ndarray, b: int, threads: int = shading) -> float:
+        renderer.batch_frames, renderer.shade_threads = b, threads
         t0 = time.perf_counter()
         renderer.render_many(poses[indices])
         return time.perf_counter() - t0
@@ -735,8 +776,10 @@ def _bench_times(renderer: Renderer, poses: np.ndarray, order: np.ndarray, warmu
         rc.cast_rays(rays, nthreads=nthreads)
     for b in batches:
         batched(order[:warmup], b)
+        batched(order[:warmup], b, 1)
     t_render = t_cast = 0.0
     t_batch = {b: 0.0 for b in batches}
+    t_serial = {b: 0.0 for b in batches}
     for start in range(0, len(order), chunk):
         idx = order[start:start + chunk]
         rays_list = prepared(idx)
@@ -751,10 +794,26 @@ def _bench_times(renderer: Renderer, poses: np.ndarray, order: np.ndarray, warmu
         t_cast += t2 - t1
         for b in t_batch:
             t_batch[b] += batched(idx, b)
-    return t_render, t_cast, t_batch
+            t_serial[b] += batched(idx, b, 1)
+    renderer.shade_threads = shading
+    return t_render, t_cast, t_batch, t_serial
+
+
+_SHADING_POOLS: dict[tuple[int, int], ThreadPoolExecutor] = {}
+
+
+def _shading_pool(workers: int) -> ThreadPoolExecutor:
+    """This process's helper threads for :meth:`Renderer._shade_and_write` (kept for the next batch).
+
+    Keyed by the process id too: a forked child (a DataLoader worker) inherits its parent's pool
+    object but not its threads, so it makes its own.
+    """
+    key = (os.getpid(), workers)
+    pool = _SHADING_POOLS.get(key)
+    if pool is None:
+        pool = _SHADING_POOLS[key] = ThreadPoolExecutor(workers, thread_name_prefix="posenoise-shade")
+    return pool
 
 
 def _cores() -> int:
-    import os
-
     return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)

@@ -2,7 +2,7 @@
 
 import sys
 
-from posenoise.cli import main
+from posenoise.cli import console
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(console())

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import ctypes
 import os
+from typing import Mapping
 
 from posenoise.errors import PosenoiseError
 
@@ -27,6 +28,13 @@ TRIM_THRESHOLD_BYTES = 512 << 20
 
 _M_TRIM_THRESHOLD = -1  # glibc's mallopt parameter numbers (malloc.h)
 _M_MMAP_THRESHOLD = -3
+_INT_MAX = 2**31 - 1  # mallopt takes a C int
+
+
+def user_tunables(env: Mapping[str, str]) -> bool:
+    """Whether ``env`` sets glibc malloc's thresholds or tunables itself."""
+    return ("MALLOC_MMAP_THRESHOLD_" in env or "MALLOC_TRIM_THRESHOLD_" in env
+            or "glibc.malloc." in env.get("GLIBC_TUNABLES", ""))
 
 
 def keep_freed_memory(mmap_threshold_bytes: int = MMAP_THRESHOLD_BYTES,
@@ -34,19 +42,20 @@ def keep_freed_memory(mmap_threshold_bytes: int = MMAP_THRESHOLD_BYTES,
     """Set glibc's mmap and trim thresholds; returns whether they were set.
 
     Nothing is changed (False) off glibc, or when the environment already sets malloc's tunables
-    (``GLIBC_TUNABLES``, ``MALLOC_MMAP_THRESHOLD_``, ``MALLOC_TRIM_THRESHOLD_``): the user's choice stands.
+    (``glibc.malloc.*`` in ``GLIBC_TUNABLES``, ``MALLOC_MMAP_THRESHOLD_``, ``MALLOC_TRIM_THRESHOLD_``): the
+    user's choice stands. False also when glibc refuses a value (the first may then be set already).
     """
+    if not (0 < mmap_threshold_bytes <= MMAP_THRESHOLD_BYTES and 0 < trim_threshold_bytes <= _INT_MAX):
+        raise PosenoiseError(f"the mmap threshold must lie in (0, {MMAP_THRESHOLD_BYTES}] bytes and the trim threshold "
+                             f"in (0, {_INT_MAX}]. Got {mmap_threshold_bytes}, {trim_threshold_bytes}")
     try:
         libc = os.confstr("CS_GNU_LIBC_VERSION") or ""
     except (AttributeError, ValueError, OSError):
         libc = ""
     if not libc.startswith("glibc"):
         return False
-    if any(k in os.environ for k in ("GLIBC_TUNABLES", "MALLOC_MMAP_THRESHOLD_", "MALLOC_TRIM_THRESHOLD_")):
+    if user_tunables(os.environ):
         return False
-    if not (0 < mmap_threshold_bytes <= MMAP_THRESHOLD_BYTES and trim_threshold_bytes > 0):
-        raise PosenoiseError(f"the mmap threshold must lie in (0, {MMAP_THRESHOLD_BYTES}] bytes and the trim threshold "
-                         f"be positive. Got {mmap_threshold_bytes}, {trim_threshold_bytes}")
     try:
         mallopt = ctypes.CDLL(None).mallopt
     except (OSError, AttributeError):

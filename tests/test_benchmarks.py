@@ -43,40 +43,57 @@ def test_bench_refuses_a_bad_number_of_runs(capsys, runs):
 
 _FAULTS = """
 import resource, sys
-import numpy as np
 from posenoise.allocator import keep_freed_memory
 if sys.argv[1].startswith("keep"):
     assert keep_freed_memory() is (sys.argv[1] == "keep")
-np.ones(8 << 20, np.uint8)  # allocated, written, freed
+block = bytearray(8 << 20)  # 2,048 pages allocated, written (zeroed) and freed
+del block
 before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
-np.ones(8 << 20, np.uint8)  # 2048 pages: fresh ones fault, kept ones do not
+block = bytearray(8 << 20)  # fresh pages fault, kept ones do not
 print(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before)
 """
+_GLIBC = (os.confstr("CS_GNU_LIBC_VERSION") or "").startswith("glibc")
 
 
-@pytest.mark.skipif(not (os.confstr("CS_GNU_LIBC_VERSION") or "").startswith("glibc"), reason="glibc's malloc only")
+def _always_huge_pages() -> bool:
+    try:
+        with open("/sys/kernel/mm/transparent_hugepage/enabled", encoding="ascii") as f:
+            return "[always]" in f.read()
+    except OSError:
+        return False
+
+
+@pytest.mark.skipif(not _GLIBC, reason="glibc's malloc only")
 def test_kept_memory_is_not_faulted_in_again():
-    """keep_freed_memory: a freed 8 MiB block is reused without page faults; by default glibc hands its
-    pages back and the next block faults them in again (fewer than its 2,048 pages where transparent
-    huge pages serve part of it: 507 on the 2-core host). One process each: the setting is the process's."""
-    def faults(mode: str, env: dict | None = None) -> int:
+    """keep_freed_memory: a freed 8 MiB block is reused without page faults; by default glibc maps it
+    afresh and each of its 2,048 pages faults again (a bytearray: numpy would ask for huge pages, which
+    fault 2 MiB at a time). One process each, as the setting is the process's; the runner's own malloc
+    settings are removed from the children's environment."""
+    env = {k: v for k, v in os.environ.items() if k not in ("GLIBC_TUNABLES", "MALLOC_MMAP_THRESHOLD_",
+                                                             "MALLOC_TRIM_THRESHOLD_")}
+
+    def faults(mode: str, extra: dict | None = None) -> int:
         out = subprocess.run([sys.executable, "-c", _FAULTS, mode], capture_output=True, text=True, check=True,
-                             env={**os.environ, **(env or {})})
+                             env={**env, **(extra or {})})
         return int(out.stdout)
 
     kept = faults("keep")
     assert kept < 50
-    assert faults("default") > kept + 200
-    assert faults("keep-but-user-set", {"GLIBC_TUNABLES": "glibc.malloc.perturb=0"}) > kept + 200
+    if _always_huge_pages():
+        pytest.skip("transparent huge pages always on: the default's faults are not countable per page")
+    assert faults("default") > 1500
+    assert faults("keep-but-user-set", {"GLIBC_TUNABLES": "glibc.malloc.perturb=0"}) > 1500
 
 
 def test_kept_memory_refuses_impossible_thresholds_and_respects_the_users_tunables(monkeypatch):
-    from posenoise.allocator import keep_freed_memory
+    from posenoise.allocator import keep_freed_memory, user_tunables
     from posenoise.errors import PosenoiseError
 
-    monkeypatch.delenv("GLIBC_TUNABLES", raising=False)
-    if (os.confstr("CS_GNU_LIBC_VERSION") or "").startswith("glibc"):
+    for bad in ((64 << 20, 1 << 20), (0, 1 << 20), (1 << 20, 2**31), (1 << 20, 0)):
         with pytest.raises(PosenoiseError, match="mmap threshold must lie in"):
-            keep_freed_memory(64 << 20)
+            keep_freed_memory(*bad)
+    assert user_tunables({"MALLOC_TRIM_THRESHOLD_": "131072"}) and user_tunables({"MALLOC_MMAP_THRESHOLD_": "1"})
+    assert user_tunables({"GLIBC_TUNABLES": "glibc.rtld.nns=2:glibc.malloc.trim_threshold=1"})
+    assert not user_tunables({"GLIBC_TUNABLES": "glibc.rtld.nns=2"}) and not user_tunables({})
     monkeypatch.setenv("MALLOC_TRIM_THRESHOLD_", "131072")
     assert keep_freed_memory() is False

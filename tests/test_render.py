@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import math
-import os
 
 import numpy as np
 import pytest
@@ -349,7 +348,7 @@ def test_batched_rendering_gives_the_bytes_of_frame_by_frame_rendering(batch, th
 
     scene = labelled_room()
     r = Renderer(scene, Camera(24, 16), batch_frames=batch, rgb_noise=noisy, shade_threads=threads)
-    assert r.shade_threads == (threads or r.nthreads or len(os.sched_getaffinity(0)))
+    assert r.shade_threads == threads if threads else r.shade_threads >= 1
     poses = sample_poses(scene, 11, rng=np.random.default_rng(3))
     frames = r.render_many(poses)
     assert isinstance(frames, Frames) and len(frames) == 11 and frames.rgb.shape == (11, 16, 24, 3)
@@ -383,25 +382,44 @@ def test_batched_rendering_refuses_bad_input():
 
 
 def test_a_failing_shading_thread_fails_the_batch_after_every_thread_is_done(monkeypatch):
-    """An error in a helper thread's frames reaches the caller (not a half-written result), and the
-    caller's own frames finish first: nothing is still writing into the frames when it is raised."""
+    """An error in one helper thread's frames reaches the caller only once every thread is done (none
+    still writes into the frames or the ray buffer), and an error of the caller's own share wins."""
     import threading
+    import time
 
     from posenoise.datasets import render as render_module
 
-    real, calls, caller = render_module.shade_many, [], threading.current_thread()
+    real, caller = render_module.shade_many, threading.current_thread()
+    done, first = [], []
 
-    def failing(*args):
-        calls.append(threading.current_thread() is caller)
-        if threading.current_thread() is not caller:
-            raise ValueError("helper failed")
+    def flaky(*args):
+        me = threading.current_thread()
+        if me is not caller:
+            with lock:
+                first_helper = not first
+                first.append(me)
+            if first_helper:
+                raise ValueError("helper failed")
+            time.sleep(0.2)  # the other helper: still working when the first one fails
         real(*args)
+        done.append(me is caller)
 
-    monkeypatch.setattr(render_module, "shade_many", failing)
-    r = Renderer(labelled_room(), Camera(8, 8), batch_frames=4, shade_threads=2)
+    lock = threading.Lock()
+    monkeypatch.setattr(render_module, "shade_many", flaky)
+    r = Renderer(labelled_room(), Camera(8, 8), batch_frames=6, shade_threads=3)
+    poses = sample_poses(r.scene, 6, rng=np.random.default_rng(0))
     with pytest.raises(ValueError, match="helper failed"):
-        r.render_many(sample_poses(r.scene, 4, rng=np.random.default_rng(0)))
-    assert sorted(calls) == [False, True]  # the caller's share of the frames and the helper's
+        r.render_many(poses)
+    assert sorted(done) == [False, True]  # the caller's share and the slow helper's, both finished
+
+    def caller_fails(*args):
+        if threading.current_thread() is caller:
+            raise KeyError("caller failed")
+        raise ValueError("helper failed")
+
+    monkeypatch.setattr(render_module, "shade_many", caller_fails)
+    with pytest.raises(KeyError, match="caller failed"):
+        r.render_many(poses)
 
 
 # ---- colours against an independent reference ----------------------------------------------

@@ -90,15 +90,22 @@ def _check_processes(args: argparse.Namespace) -> None:
                              f"torchrun's {world} (WORLD_SIZE); data-parallel: {names}")
 
 
+def console() -> int:
+    """The ``posenoise`` console script and ``python -m posenoise``: the process's malloc thresholds
+    (:func:`posenoise.allocator.keep_freed_memory`: fewer page faults between render batches), then
+    :func:`main` on the command line. Tests call :func:`main` and leave their process's allocator alone."""
+    keep_freed_memory()
+    return main()
+
+
 def main(argv: Sequence[str] | None = None) -> int:
-    """Entry point of the ``posenoise`` console script; returns the exit status."""
+    """Parse ``argv`` (default: the command line), run the command; returns the exit status."""
     argv = list(sys.argv[1:] if argv is None else argv)
     parser = build_parser(_command_of(argv))
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
                         format="%(levelname)s %(name)s: %(message)s")
     module = command_module(args.command)
-    keep_freed_memory()  # fewer page faults between render batches (posenoise.allocator)
     try:
         _check_processes(args)
         return module.run(args)

@@ -2,6 +2,6 @@
 
 import sys
 
-from posenoise.cli import main
+from posenoise.cli import console
 
-sys.exit(main())
+sys.exit(console())

@@ -51,9 +51,11 @@ def run(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(result))
     else:
+        serial = result["serial_shading_ratio"]
         batched = ", ".join(f"{b} a call {fps:.0f} ({result['batched_ratio'][b]:.2f}; shaded on one thread "
-                            f"{result['serial_shading_ratio'][b]:.2f})" for b, fps in result["batched"].items())
-        print(f"{args.size}x{args.size}, {result['triangles']} triangles, {result['threads']} threads ({result['shade_threads']} shading): bare cast_rays "
+                            f"{serial[b]:.2f})" for b, fps in result["batched"].items())
+        print(f"{args.size}x{args.size}, {result['triangles']} triangles, {result['threads']} threads "
+              f"({result['shade_threads']} shading): bare cast_rays "
               f"{result['raycast_fps']:.0f} frames/s; render frame by frame {result['render_fps']:.0f} "
               f"({result['ratio']:.2f}), batched {batched}")
     return 0

@@ -51,7 +51,7 @@ import math
 import time
 import os
 import zlib
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import ThreadPoolExecutor, wait
 from dataclasses import dataclass
 from typing import Callable, Sequence
 
@@ -538,8 +538,9 @@ class Renderer:
         try:
             work(0, groups)
         finally:
-            for f in helpers:
-                f.result()  # waits for every helper (re-raises its error) before the result is read
+            wait(helpers)  # every helper done before anything is raised or read: none still writes
+        for f in helpers:
+            f.result()  # a helper's error (the caller's own, raised above, takes precedence)
 
     def render_many(self, poses: np.ndarray | Sequence[Sequence[float]], *,
                     rngs: Sequence[np.random.Generator | None] | np.random.Generator | None = None) -> Frames:
@@ -799,19 +800,23 @@ def _bench_times(renderer: Renderer, poses: np.ndarray, order: np.ndarray, warmu
     return t_render, t_cast, t_batch, t_serial
 
 
-_SHADING_POOLS: dict[tuple[int, int], ThreadPoolExecutor] = {}
+_SHADING_POOLS: dict[int, tuple[ThreadPoolExecutor, int]] = {}
 
 
 def _shading_pool(workers: int) -> ThreadPoolExecutor:
-    """This process's helper threads for :meth:`Renderer._shade_and_write` (kept for the next batch).
+    """This process's helper threads for :meth:`Renderer._shade_and_write`: at least ``workers`` of
+    them, kept for the next batch (one pool a process, replaced by a larger one when more are asked).
 
-    Keyed by the process id too: a forked child (a DataLoader worker) inherits its parent's pool
-    object but not its threads, so it makes its own.
+    Keyed by the process id: a forked child (a DataLoader worker) inherits its parent's pool object
+    but not its threads, so it makes its own.
     """
-    key = (os.getpid(), workers)
-    pool = _SHADING_POOLS.get(key)
-    if pool is None:
-        pool = _SHADING_POOLS[key] = ThreadPoolExecutor(workers, thread_name_prefix="posenoise-shade")
+    pid = os.getpid()
+    pool, size = _SHADING_POOLS.get(pid, (None, 0))
+    if pool is None or size < workers:
+        if pool is not None:
+            pool.shutdown(wait=False)  # its threads end once idle; tasks already queued still run
+        pool = ThreadPoolExecutor(workers, thread_name_prefix="posenoise-shade")
+        _SHADING_POOLS[pid] = (pool, workers)
     return pool
 
 

@@ -32,16 +32,20 @@ def _stage_files(root: Path) -> dict[str, str]:
 
 def test_reproduce_smoke_killed_resumed_and_damaged(tmp_path):
     out = tmp_path / "study"
-    # 1. killed (SIGKILL) at the end of the VO stage, before its stage.json
-    killed = _reproduce(out, {FAULT_ENV: "vo/emqa"})
+    # 1. killed (SIGKILL) at the end of the last stage, its outputs written but not its stage.json (the
+    # last, so that the run that resumes it redoes a second's work, not a VO model's: the suite's budget)
+    killed = _reproduce(out, {FAULT_ENV: "sweep/eval"})
     assert killed.returncode == -9, killed.stderr[-2000:]
-    assert (out / "vo/emqa/unified/model.pt").exists() and not (out / "vo/emqa" / STAGE_FILE).exists()
+    assert (out / "sweep/eval/results.json").exists() and not (out / "sweep/eval" / STAGE_FILE).exists()
     before = _stage_files(out)
-    assert set(before) == {"data/scenes_train", "data/tours_train", "data/scenes_test", "data/tours_test", "ego"}
-    # 2. started again: the finished stages are kept, the killed one is redone, the rest run
+    assert "sweep/eval" not in before and not (out / "report.md").exists()
+    assert {"data/scenes_train", "data/tours_train", "data/scenes_test", "data/tours_test", "ego", "vo/emqa",
+            "vo/challenge2020", "table2", "fig8/eval"} <= set(before)
+    # 2. started again: the finished stages are kept, the killed one is redone, then the report
     done = _reproduce(out)
     assert done.returncode == 0, done.stderr[-3000:]
-    assert "[redo] vo/emqa: incomplete" in done.stdout
+    assert "[redo] sweep/eval: incomplete" in done.stdout
+    assert "[run ]" not in done.stdout.replace("[run ] sweep/eval", "")  # nothing else ran again
     for name in before:
         assert f"[skip] {name}: complete" in done.stdout
     after = _stage_files(out)

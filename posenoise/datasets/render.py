@@ -48,8 +48,8 @@ from __future__ import annotations
 
 import hashlib
 import math
-import time
 import os
+import time
 import zlib
 from concurrent.futures import ThreadPoolExecutor, wait
 from dataclasses import dataclass
@@ -510,11 +510,11 @@ class Renderer:
 
         Working on both cores between two casts, instead of one thread shading while the other core
         idles, is what lifts the batched render towards bare ``cast_rays`` (``sim bench``,
-        docs/benchmarks.md). ``hit`` None: only write (the first batch).
+        docs/benchmarks.md). No cameras (``hit`` None): only write (the first batch's rays).
         """
         P = self.camera.width * self.camera.height
-        n, m = (len(Rs) if hit is not None else 0), len(next_Rs)
-        if hit is not None:
+        n, m = len(Rs), len(next_Rs)
+        if n:
             t = hit["t_hit"].numpy().reshape(n, P)
             prim = hit["primitive_ids"].numpy().reshape(n, P).view(np.int32)  # INVALID_ID -> -1
         rays = self._ray_buffer(m)[0] if m else None

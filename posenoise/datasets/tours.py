@@ -342,7 +342,7 @@ def load_tour(path: str | os.PathLike) -> Tour:
 
 
 TourObservations = Frames
-"""All frames of a tour (:class:`posenoise.datasets.render.Frames`, ``N = tour.num_frames``)."""
+"""All frames of a tour (:class:`posenoise.datasets.frames.Frames`, ``N = tour.num_frames``)."""
 
 
 def _cache_key(tour: Tour, renderer) -> str:

@@ -99,16 +99,27 @@ def test_observed_mask_equals_the_cells_hit_by_an_independent_projection():
     ref = observed_mask(frame, depths, poses, fx=cam.fx, fy=cam.fy, cx=cam.width / 2, cy=cam.height / 2)
     assert ref.sum() > 100
     np.testing.assert_array_equal(mem.observed.numpy(), ref)
-    # chunking (frames x cells beyond one dense buffer) changes nothing
+    # frames split over kernel calls and threads, and the scan of the cell table instead of the sort of
+    # the touched cells (a small map: many points per cell), change nothing
     import posenoise.emqa.memory as M
-    old = M._DENSE_LIMIT
+    small = MapFrame(frame.x_min, frame.z_min, 0.5, 8, 8)
+    ref_small = project_frames(depths, poses, cam, small)
+    old, threads = M._CHUNK_POINTS, torch.get_num_threads()
     try:
-        M._DENSE_LIMIT = frame.rows * frame.cols * 5
-        again = project_frames(depths, poses, cam, frame)
+        M._CHUNK_POINTS = cam.width * cam.height * 2
+        for n in (1, 3):
+            torch.set_num_threads(n)
+            for a, b in ((proj, project_frames(depths, poses, cam, frame)),
+                         (ref_small, project_frames(depths, poses, cam, small))):
+                for x, y in ((a.frame, b.frame), (a.cell, b.cell), (a.pixel, b.pixel), (a.height, b.height)):
+                    torch.testing.assert_close(x, y, rtol=0, atol=0)
     finally:
-        M._DENSE_LIMIT = old
-    for a, b in ((proj.frame, again.frame), (proj.cell, again.cell), (proj.pixel, again.pixel)):
-        torch.testing.assert_close(a, b)
+        M._CHUNK_POINTS = old
+        torch.set_num_threads(threads)
+    assert len(ref_small) > 0
+    small_ref = observed_mask(small, depths, poses, fx=cam.fx, fy=cam.fy, cx=cam.width / 2, cy=cam.height / 2)
+    np.testing.assert_array_equal(build_memory(torch.ones(len(poses), 1, cam.height, cam.width), ref_small,
+                                               update="mean").observed.numpy(), small_ref)
 
 
 def test_flat_floor_ties_go_to_the_lowest_pixel_and_heights_above_the_quantum_are_ordered():
@@ -227,14 +238,14 @@ def test_crop_is_centred_on_the_observed_cells_and_restrict_keeps_them():
 
 
 def test_a_large_grid_gives_the_projection_of_a_small_one_restricted():
-    """On a grid much larger than the frames the projection takes its sorting path, on a small one the
-    dense table: the same highest point per (frame, cell) either way."""
+    """A frame that touches few of the grid's cells has its touched cells sorted, one that touches at
+    least 1/16 of them has the cell table scanned: the same highest point per (frame, cell) either way."""
     rng = np.random.default_rng(3)
     depth = rng.uniform(0.3, 6.0, (5, CAM.height, CAM.width)).astype(np.float32)
     depth[:, :3] = 0.0  # some invalid pixels
     poses = np.column_stack([rng.uniform(-1, 1, 5), rng.uniform(-1, 1, 5), rng.uniform(-np.pi, np.pi, 5)])
-    small = MapFrame(-7.0, -7.0, 0.05, 280, 280)  # 78 400 cells > 4 x 768 pixels: the sorting path
-    tiny = MapFrame(-1.0, -1.0, 0.05, 40, 40)  # 1600 cells <= 4 x 768: the dense table
+    small = MapFrame(-7.0, -7.0, 0.05, 280, 280)  # 78 400 cells, ~470 touched a frame: sorted
+    tiny = MapFrame(-1.0, -1.0, 0.05, 40, 40)  # 1600 cells, 8-148 touched: 2 frames scanned, 3 sorted
     huge = MapFrame(-30.0, -30.0, 0.05, 1200, 1200)
     for a, b in ((project_frames(depth, poses, CAM, huge), project_frames(depth, poses, CAM, tiny)),
                  (project_frames(depth, poses, CAM, small), project_frames(depth, poses, CAM, tiny))):

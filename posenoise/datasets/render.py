@@ -48,10 +48,8 @@ from __future__ import annotations
 
 import hashlib
 import math
-import os
 import time
 import zlib
-from concurrent.futures import ThreadPoolExecutor, wait
 from dataclasses import dataclass
 from typing import Callable, Sequence
 
@@ -61,6 +59,7 @@ from posenoise.datasets._render_kernels import shade, shade_many, write_rays, wr
 from posenoise.datasets.frames import Frames
 from posenoise.datasets.scenes import CAMERA_HEIGHT_M, Material, Scene, raycasting_scene, triangle_normals
 from posenoise.errors import PosenoiseError
+from posenoise.threads import cores, run_split
 
 __all__ = [
     "RenderError",
@@ -393,7 +392,7 @@ class Renderer:
         self.depth_noise = depth_noise
         self.nthreads = int(nthreads)
         self.batch_frames = max(1, min(int(batch_frames), MAX_BATCH_RAYS // (camera.width * camera.height)))
-        self.shade_threads = int(shade_threads) or self.nthreads or _cores()
+        self.shade_threads = int(shade_threads) or self.nthreads or cores()
         self._batch_rays: dict[int, tuple[np.ndarray, object]] = {}
 
         import open3d as o3d
@@ -533,14 +532,7 @@ class Renderer:
                 write_rays_many(rays, self._x_u, self._y_v, next_Rs, next_origins, m * g // groups,
                                 m * (g + 1) // groups)
 
-        groups = max(1, min(self.shade_threads, max(n, m)))
-        helpers = [_shading_pool(groups - 1).submit(work, g, groups) for g in range(1, groups)]
-        try:
-            work(0, groups)
-        finally:
-            wait(helpers)  # every helper done before anything is raised or read: none still writes
-        for f in helpers:
-            f.result()  # a helper's error (the caller's own, raised above, takes precedence)
+        run_split(work, max(1, min(self.shade_threads, max(n, m))))
 
     def render_many(self, poses: np.ndarray | Sequence[Sequence[float]], *,
                     rngs: Sequence[np.random.Generator | None] | np.random.Generator | None = None) -> Frames:
@@ -744,7 +736,7 @@ def render_bench(scene: Scene, *, size: int = 128, frames: int = 300, warmup: in
         "size": int(size),
         "frames": int(frames),
         "triangles": scene.num_triangles,
-        "threads": renderer.nthreads or _cores(),
+        "threads": renderer.nthreads or cores(),
     }
 
 
@@ -798,27 +790,3 @@ def _bench_times(renderer: Renderer, poses: np.ndarray, order: np.ndarray, warmu
             t_serial[b] += batched(idx, b, 1)
     renderer.shade_threads = shading
     return t_render, t_cast, t_batch, t_serial
-
-
-_SHADING_POOLS: dict[int, tuple[ThreadPoolExecutor, int]] = {}
-
-
-def _shading_pool(workers: int) -> ThreadPoolExecutor:
-    """This process's helper threads for :meth:`Renderer._shade_and_write`: at least ``workers`` of
-    them, kept for the next batch (one pool a process, replaced by a larger one when more are asked).
-
-    Keyed by the process id: a forked child (a DataLoader worker) inherits its parent's pool object
-    but not its threads, so it makes its own.
-    """
-    pid = os.getpid()
-    pool, size = _SHADING_POOLS.get(pid, (None, 0))
-    if pool is None or size < workers:
-        if pool is not None:
-            pool.shutdown(wait=False)  # its threads end once idle; tasks already queued still run
-        pool = ThreadPoolExecutor(workers, thread_name_prefix="posenoise-shade")
-        _SHADING_POOLS[pid] = (pool, workers)
-    return pool
-
-
-def _cores() -> int:
-    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)

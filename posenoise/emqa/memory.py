@@ -19,9 +19,11 @@ VO, smoothed) and features ``F_t (C, H, W)``:
    (20) equal segments, ``frame t`` in segment ``floor(t S / T)``; bit ``k`` of a cell is set when
    a frame of segment ``k`` observed it.
 
-Everything is vectorised with torch scatter operations over batches of frames: one ``amin``
-scatter of an int64 code (height, then pixel) into a dense ``frames x cells`` buffer picks each
-cell's highest point. Geometry runs in float64 (a cell of 2 cm must not move with rounding),
+Steps 1-3 are one compiled pass per frame (:mod:`posenoise.emqa._memory_kernels`, the frames split
+over torch's intra-op threads): each pixel's int64 code (height, then pixel) competes for its cell in
+a table of ``rows x cols`` slots. It replaced about twenty full-size torch passes and a dense
+``frames x cells`` scatter buffer, with the same results, at half the time (``memory bench``).
+Steps 4-5 are torch scatters. Geometry runs in float64 (a cell of 2 cm must not move with rounding),
 features in their own dtype.
 
 Map frames: :func:`posenoise.datasets.topdown.map_frame_for_scene` (the whole house, 1 m padding)
@@ -44,7 +46,9 @@ from torch import Tensor, nn
 from posenoise.datasets.render import Camera
 from posenoise.datasets.scenes import CAMERA_HEIGHT_M
 from posenoise.datasets.topdown import MapFrame
+from posenoise.emqa._memory_kernels import NONE, highest_points
 from posenoise.errors import PosenoiseError
+from posenoise.threads import run_split
 
 __all__ = ["SceneMemoryError", "UPDATES", "Projection", "SceneMemory", "project_frames", "project_frames_se3",
            "pixel_cells", "crop_frame", "restrict",
@@ -54,10 +58,8 @@ __all__ = ["SceneMemoryError", "UPDATES", "Projection", "SceneMemory", "project_
 UPDATES = ("gru", "mean", "max")
 MAX_ABOVE_CAMERA_M = 0.5
 HEIGHT_QUANTUM_M = 2.0 ** -20  # heights are compared in these units (about 1 um): a flat floor is a tie
-# (frames x cells) of one chunk's dense buffer: 1M int64 entries, 8 MB. Below glibc's largest mmap
-# threshold (32 MB), so the buffer is reused from the heap instead of page-faulted in on every call.
-_DENSE_LIMIT = 1 << 20
-_NONE = torch.iinfo(torch.int64).max
+# pixels of the frames of one kernel call: its winners' buffers (cell, pixel, height) take 24 B each
+_CHUNK_POINTS = 1 << 18
 
 
 class SceneMemoryError(PosenoiseError, ValueError):
@@ -112,6 +114,12 @@ def _as_tensor(a, dtype=None) -> Tensor:
     return t if dtype is None else t.to(dtype)
 
 
+def _as_depths(a) -> Tensor:
+    """Depths as a float32 or float64 tensor (the projection's kernel reads either as float64)."""
+    d = _as_tensor(a)
+    return d if d.dtype in (torch.float32, torch.float64) else d.to(torch.float64)
+
+
 def _check_frames(depths: Tensor, poses: Tensor, camera: Camera) -> None:
     if depths.ndim != 3:
         raise SceneMemoryError(f"depths must be (T, H, W) metres. Got shape {tuple(depths.shape)}")
@@ -138,12 +146,19 @@ def project_frames(depths: "np.ndarray | Tensor", poses: "np.ndarray | Tensor", 
         camera_height_m: camera height above the floor.
         max_above_camera_m: the height filter's margin.
     """
-    d = _as_tensor(depths, torch.float64)
+    d = _as_depths(depths)
     p = _as_tensor(poses, torch.float64)
     _check_frames(d, p, camera)
-    _, h, w = d.shape
-    return _highest_points(d, _se2_world(p, camera, torch.arange(h), torch.arange(w), camera_height_m,
-                                         camera_height_m + max_above_camera_m), map_frame)
+    t, h, w = d.shape
+    v, u = torch.meshgrid(torch.arange(h, dtype=torch.float64), torch.arange(w, dtype=torch.float64), indexing="ij")
+    c, sn = torch.cos(p[:, 2:3]), torch.sin(p[:, 2:3])
+    # camera point (d rx, -d ry, -d), rotated by yaw about +y and moved to (x, h, z)
+    pose = torch.zeros(t, 3, 4, dtype=torch.float64)
+    pose[:, 0, 0], pose[:, 0, 2], pose[:, 0, 3] = c[:, 0], -sn[:, 0], p[:, 0]
+    pose[:, 1, 1], pose[:, 1, 3] = -1.0, camera_height_m
+    pose[:, 2, 0], pose[:, 2, 2], pose[:, 2, 3] = -sn[:, 0], -c[:, 0], p[:, 1]
+    return _highest_points(d, (u + 0.5 - camera.width / 2.0) / camera.fx, (v + 0.5 - camera.height / 2.0) / camera.fy,
+                           pose, torch.full((t,), camera_height_m + max_above_camera_m, dtype=torch.float64), map_frame)
 
 
 def _se2_world(p: Tensor, camera: Camera, rows: Tensor, cols: Tensor, camera_height_m: float, top: float):
@@ -203,7 +218,7 @@ def project_frames_se3(depths: "np.ndarray | Tensor", poses: "np.ndarray | Tenso
         map_frame: the top-down grid (rows = world z, columns = world x).
         max_above_camera_m: points higher than each frame's camera plus this are dropped.
     """
-    d = _as_tensor(depths, torch.float64)
+    d = _as_depths(depths)
     T = _as_tensor(poses, torch.float64)
     if d.ndim != 3:
         raise SceneMemoryError(f"depths must be (T, H, W) metres. Got shape {tuple(d.shape)}")
@@ -216,79 +231,48 @@ def project_frames_se3(depths: "np.ndarray | Tensor", poses: "np.ndarray | Tenso
         raise SceneMemoryError(f"focal lengths must be positive. Got fx={fx}, fy={fy}")
     _, h, w = d.shape
     v, u = torch.meshgrid(torch.arange(h, dtype=torch.float64), torch.arange(w, dtype=torch.float64), indexing="ij")
-    rx = ((u - cx) / fx).reshape(-1)
-    ry = ((v - cy) / fy).reshape(-1)
+    rx, ry = (u - cx) / fx, (v - cy) / fy
 
-    def world(s: int, dd: Tensor):
-        TT = T[s:s + dd.shape[0]]
-        R, t = TT[:, :3, :3], TT[:, :3, 3]
-        # R (d rx, d ry, d) + t, one row of R at a time
-        wx, wy, wz = (t[:, k:k + 1] + dd * (R[:, k, 0:1] * rx + R[:, k, 1:2] * ry + R[:, k, 2:3]) for k in range(3))
-        return wx, wy, wz, t[:, 1:2] + max_above_camera_m
-
-    return _highest_points(d, world, map_frame)
+    # R (d rx, d ry, d) + t
+    return _highest_points(d, rx, ry, T[:, :3, :4], T[:, 1, 3] + max_above_camera_m, map_frame)
 
 
-def _smallest_code_per_key(key: Tensor, code: Tensor, keep: Tensor, dump: int) -> tuple[Tensor, Tensor]:
-    """``(keys, codes)``: every key of the kept points once, ascending, with its smallest code.
-
-    A dense table of ``dump`` slots (scatter-min, then the occupied slots) when the points are many
-    against the slots; otherwise two stable sorts (by code, then by key) and each key's first entry,
-    which gives the same answer without touching every cell of a large grid (a short tour placed on
-    a whole house at 2 cm: millions of slots for some ten thousand points per frame)."""
-    if key.numel() * 4 >= dump:
-        best = torch.full((dump + 1,), _NONE, dtype=torch.int64)
-        best.scatter_reduce_(0, key, code, reduce="amin")
-        occ = (best[:dump] != _NONE).nonzero().squeeze(1)  # sorted keys: by frame, then cell
-        return occ, best.take(occ)
-    k, c = key[keep], code[keep]
-    by_code = torch.argsort(c, stable=True)
-    order = by_code[torch.argsort(k[by_code], stable=True)]
-    k, c = k[order], c[order]
-    first = torch.ones_like(k, dtype=torch.bool)
-    first[1:] = k[1:] != k[:-1]
-    return k[first], c[first]
-
-
-def _highest_points(d: Tensor, world, map_frame: MapFrame) -> Projection:
-    """Steps 2-3 for ``(T, H, W)`` depths; ``world(s, dd)`` gives the world ``x, y, z`` of the
-    ``(B, HW)`` depths ``dd`` of frames ``s..s+B`` and the height filter's top (scalar or ``(B, 1)``)."""
+def _highest_points(d: Tensor, rx: Tensor, ry: Tensor, pose: Tensor, top: Tensor, map_frame: MapFrame) -> Projection:
+    """Steps 2-3 for ``(T, H, W)`` depths whose pixel ``p`` is the world point ``pose[t, :, 3] +
+    d (pose[t, :, 0] rx[p] + pose[t, :, 1] ry[p] + pose[t, :, 2])`` (``rx, ry (H, W)``, ``pose (T, 3, 4)``),
+    kept at heights up to ``top (T,)``. The per-point loop is
+    :func:`posenoise.emqa._memory_kernels.highest_points`, the frames split over torch's intra-op threads."""
     t_frames, h, w = d.shape
     hw = h * w
-    ncells = map_frame.rows * map_frame.cols
     pix_bits = max(1, (hw - 1).bit_length())
-    q_max = (1 << (62 - pix_bits)) - 1
-    pixel = torch.arange(hw)
-    parts: dict[str, list[Tensor]] = {"frame": [], "cell": [], "pixel": [], "height": []}
-    # frames per chunk: a dense table of ncells slots per frame, or (large grids) 4 HW points' worth
-    chunk = max(1, min(t_frames, _DENSE_LIMIT // max(min(ncells, 4 * hw), 1)))
-    for s in range(0, t_frames, chunk):
-        dd = d[s:s + chunk].reshape(-1, hw)  # (B, HW)
-        b = dd.shape[0]
-        wx, wy, wz, top = world(s, dd)
-        col = ((wx - map_frame.x_min) / map_frame.cell_size_m).floor_()
-        row = ((wz - map_frame.z_min) / map_frame.cell_size_m).floor_()
-        # an infinite or NaN depth gives an infinite or NaN height or cell, which these comparisons drop
-        keep = ((dd > 0) & (wy <= top) & (col >= 0) & (col < map_frame.cols) & (row >= 0)
-                & (row < map_frame.rows))
-        dump = b * ncells  # the slot of the points that are dropped
-        key = (row.long().mul_(map_frame.cols).add_(col.long())
-               .add_(torch.arange(0, dump, ncells)[:, None]).masked_fill_(~keep, dump))
-        # (depth below the top in HEIGHT_QUANTUM_M units) << pixel bits | pixel: the smallest is
-        # the highest point, ties to the lowest pixel
-        code = ((top - wy).mul_(1.0 / HEIGHT_QUANTUM_M).clamp_(0, q_max).long() << pix_bits).bitwise_or_(pixel)
-        occ, win = _smallest_code_per_key(key.view(-1), code.view(-1), keep.view(-1), dump)
-        win &= (1 << pix_bits) - 1
-        f = torch.repeat_interleave(torch.arange(b), torch.searchsorted(occ, torch.arange(0, dump + 1, ncells)).diff())
-        parts["frame"].append(f + s)
-        parts["cell"].append(occ - f * ncells)
-        parts["pixel"].append(win)
-        parts["height"].append(wy.reshape(-1).take(f * hw + win))
-    if parts["cell"]:
-        out = {k: torch.cat(v) for k, v in parts.items()}
-    else:
-        out = {k: torch.zeros(0, dtype=torch.float64 if k == "height" else torch.int64) for k in parts}
-    return Projection(out["frame"], out["cell"], out["pixel"], out["height"], map_frame, t_frames, (h, w))
+    depth = np.ascontiguousarray(d.detach().reshape(t_frames, hw).numpy())  # float32 or float64
+    pixel_rays = [np.ascontiguousarray(a.reshape(hw).numpy()) for a in (rx, ry)]
+    poses, tops = np.ascontiguousarray(pose.numpy()), np.ascontiguousarray(top.numpy())
+    fixed = (map_frame.x_min, map_frame.z_min, map_frame.cell_size_m, map_frame.rows, map_frame.cols,
+             1.0 / HEIGHT_QUANTUM_M, float((1 << (62 - pix_bits)) - 1), pix_bits)
+    groups = max(1, min(torch.get_num_threads(), t_frames))
+    bounds = [t_frames * g // groups for g in range(groups + 1)]
+    chunk = max(1, _CHUNK_POINTS // hw)  # frames per kernel call: bounds the winners' buffers
+    counts = np.zeros(t_frames, np.int64)
+    found: list[list[tuple[np.ndarray, ...]]] = [[] for _ in range(groups)]
+
+    def work(g: int, _groups: int) -> None:
+        # a cell table (the kernel leaves it all NONE again), the touched cells, the winners
+        table, touched = np.full(map_frame.rows * map_frame.cols, NONE, np.int64), np.empty(hw, np.int64)
+        size = min(chunk, bounds[g + 1] - bounds[g]) * min(hw, map_frame.rows * map_frame.cols)
+        buf = (np.empty(size, np.int64), np.empty(size, np.int64), np.empty(size, np.float64))
+        for lo in range(bounds[g], bounds[g + 1], chunk):
+            hi = min(lo + chunk, bounds[g + 1])
+            n = highest_points(depth[lo:hi], *pixel_rays, poses[lo:hi], tops[lo:hi], *fixed, table, touched, *buf,
+                               counts[lo:hi])
+            found[g].append(tuple(a[:n].copy() for a in buf))
+
+    run_split(work, groups)
+    parts = [p for group in found for p in group]
+    cell, pixel, height = (torch.from_numpy(np.concatenate([p[k] for p in parts])) if parts
+                           else torch.zeros(0, dtype=torch.float64 if k == 2 else torch.int64) for k in range(3))
+    frame = torch.repeat_interleave(torch.arange(t_frames), torch.from_numpy(counts))
+    return Projection(frame, cell, pixel, height, map_frame, t_frames, (h, w))
 
 
 def crop_frame(map_frame: MapFrame, projection: Projection, size: int) -> MapFrame:

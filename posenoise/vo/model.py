@@ -36,7 +36,6 @@ from typing import Callable, NamedTuple, Sequence
 import numpy as np
 import torch
 from torch import Tensor, nn
-from torchvision.models.resnet import BasicBlock, conv1x1
 
 from posenoise.datasets.vo_pairs import DEPTH_NORM_M
 from posenoise.errors import PosenoiseError
@@ -229,8 +228,37 @@ class RunningNormalizer(nn.Module):
         return f"{self.num_channels}, eps={self.eps}"
 
 
+class BasicBlock(nn.Module):
+    """ResNet's basic residual block: ``relu(norm2(conv2(relu(norm1(conv1(x))))) + shortcut(x))``, two
+    3x3 convolutions (the first with ``stride``) without bias, the shortcut ``downsample`` or the identity.
+
+    Written here rather than imported from torchvision (importing torchvision costs each process
+    about 1.5 s, most of it torch._dynamo pulled in by torchvision.ops); it is the same block as
+    torchvision's ``BasicBlock``: the same submodule names and order (``conv1, bn1, relu, conv2, bn2,
+    downsample``), so the state dicts, the order of the initialisation's draws and the sums match.
+    """
+
+    expansion = 1
+
+    def __init__(self, inplanes: int, planes: int, stride: int = 1, downsample: nn.Module | None = None, *,
+                 norm_layer: Callable[[int], nn.Module]) -> None:
+        super().__init__()
+        self.conv1 = nn.Conv2d(inplanes, planes, kernel_size=3, stride=stride, padding=1, bias=False)
+        self.bn1 = norm_layer(planes)
+        self.relu = nn.ReLU(inplace=True)
+        self.conv2 = nn.Conv2d(planes, planes, kernel_size=3, stride=1, padding=1, bias=False)
+        self.bn2 = norm_layer(planes)
+        self.downsample = downsample
+        self.stride = stride
+
+    def forward(self, x: Tensor) -> Tensor:
+        out = self.bn2(self.conv2(self.relu(self.bn1(self.conv1(x)))))
+        out += x if self.downsample is None else self.downsample(x)
+        return self.relu(out)
+
+
 class ResNetBackbone(nn.Module):
-    """ResNet-18 trunk (no pooling head) built from torchvision's ``BasicBlock``.
+    """ResNet-18 trunk (no pooling head) built from :class:`BasicBlock`.
 
     ``conv1`` 7x7 stride 2 from ``in_channels``, norm, ReLU, 3x3/2 max-pool, then four stages of
     ``layers[i]`` blocks at widths ``base_width * (1, 2, 4, 8)`` with strides ``(1, 2, 2, 2)``.
@@ -238,7 +266,7 @@ class ResNetBackbone(nn.Module):
     Departures from torchvision's ``resnet18``: ``in_channels`` (8) instead of 3, a ``base_width``
     (32 in PointNav-VO's habitat-baselines variant, 64 in torchvision), GroupNorm instead of
     BatchNorm, no average pool / fc. Departure from habitat-baselines' ResNet: the blocks are
-    torchvision's ``BasicBlock`` (same conv/norm/ReLU order, the downsample norm is ``norm_layer``).
+    torchvision's (:class:`BasicBlock`: same conv/norm/ReLU order, the downsample norm is ``norm_layer``).
 
     Shapes: ``(B, in_channels, H, W)`` -> ``(B, 8 * base_width, ceil(H / 32), ceil(W / 32))``.
     """
@@ -282,7 +310,7 @@ class ResNetBackbone(nn.Module):
         downsample = None
         if stride != 1 or self.inplanes != planes * BasicBlock.expansion:
             downsample = nn.Sequential(
-                conv1x1(self.inplanes, planes * BasicBlock.expansion, stride),
+                nn.Conv2d(self.inplanes, planes * BasicBlock.expansion, kernel_size=1, stride=stride, bias=False),
                 self.norm_layer(planes * BasicBlock.expansion),
             )
         out = [BasicBlock(self.inplanes, planes, stride, downsample, norm_layer=self.norm_layer)]

@@ -244,6 +244,28 @@ def test_segment_free_fraction_exact(furnished: NavGrid) -> None:
         assert furnished.segment_free_fraction(p, q) == pytest.approx(0.5 - e / (0.04 + 2 * e), abs=1e-9)
 
 
+def test_blocked_segments_stop_at_the_first_blocked_cell_and_their_last_free_piece_is_navigable(furnished: NavGrid) -> None:
+    """Against sampling every 0.1 mm: the points before ``t_free`` are navigable, the cell just past it
+    is not, and the midpoint ``t_prev`` of the last free piece is navigable (-1 only when ``a`` is blocked)."""
+    rng = np.random.default_rng(4)
+    a = furnished.sample_navigable(rng, 300)
+    b = a + rng.normal(0.0, 1.5, (300, 2))
+    t_free, t_prev = furnished._free_fractions(a, b)
+    blocked = t_free < 1.0
+    assert 50 < blocked.sum() < 300
+    for i in np.flatnonzero(blocked):
+        length = np.hypot(*(b[i] - a[i]))
+        s = np.arange(0.0, t_free[i] * length, 1e-4)[:, None] / length
+        assert furnished.is_navigable(a[i] + s * (b[i] - a[i])).all()
+        assert not furnished.is_navigable(a[i] + min(t_free[i] + 1e-6 / length, 1.0) * (b[i] - a[i]))
+        assert 0.0 <= t_prev[i] < t_free[i] and furnished.is_navigable(a[i] + t_prev[i] * (b[i] - a[i]))
+    start = b[~furnished.is_navigable(b)][:5]
+    assert len(start) == 5
+    t_free, t_prev = furnished._free_fractions(start, a[:5])
+    np.testing.assert_array_equal(t_free, 0.0)
+    np.testing.assert_array_equal(t_prev, -1.0)
+
+
 # ---- geodesics and paths ------------------------------------------------------------------
 
 

@@ -26,6 +26,7 @@ from functools import cached_property
 import numpy as np
 from scipy import ndimage
 
+from posenoise.datasets._navigation_kernels import free_fractions
 from posenoise.datasets.scenes import Scene, raycasting_scene, triangle_normals
 from posenoise.errors import PosenoiseError
 
@@ -220,45 +221,14 @@ class NavGrid:
 
         The segment is split at every crossing of a grid line; each piece lies in one cell, which
         is looked up at the piece's midpoint. Pieces of zero length (passing exactly through a
-        cell corner) touch a cell without entering it and are ignored.
+        cell corner) touch a cell without entering it and are ignored. The loop is compiled:
+        :func:`posenoise.datasets._navigation_kernels.free_fractions`.
         """
-        cs = self.cell_size_m
-        u0, v0 = (a[:, 0] - self.x_min) / cs, (a[:, 1] - self.z_min) / cs
-        u1, v1 = (b[:, 0] - self.x_min) / cs, (b[:, 1] - self.z_min) / cs
-        ts = [np.zeros((a.shape[0], 1)), np.ones((a.shape[0], 1))]
-        for p0, p1 in ((u0, u1), (v0, v1)):
-            lo = np.floor(np.minimum(p0, p1)) + 1.0
-            hi = np.ceil(np.maximum(p0, p1)) - 1.0
-            count = np.maximum(hi - lo + 1.0, 0.0).astype(np.int64)
-            m = int(count.max()) if count.size else 0
-            if m == 0:
-                continue
-            k = lo[:, None] + np.arange(m)[None, :]
-            d = p1 - p0
-            with np.errstate(divide="ignore", invalid="ignore"):
-                t = (k - p0[:, None]) / d[:, None]
-            t = np.where(np.arange(m)[None, :] < count[:, None], t, 1.0)
-            ts.append(np.clip(t, 0.0, 1.0))
-        t = np.sort(np.concatenate(ts, axis=1), axis=1)  # (N, M + 2)
-        mid = 0.5 * (t[:, :-1] + t[:, 1:])
-        length = t[:, 1:] - t[:, :-1]
-        pts = a[:, None, :] + mid[..., None] * (b - a)[:, None, :]
-        ok = self.is_navigable(pts)
-        real = length > _T_EPS
-        # A zero-length segment (or one inside a cell corner) is judged by its start cell.
-        degenerate = ~real.any(axis=1)
-        real[degenerate, 0] = True
-        blocked = real & ~ok
-        has_block = blocked.any(axis=1)
-        first = np.argmax(blocked, axis=1)
         n = a.shape[0]
-        rows = np.arange(n)
-        t_free = np.where(has_block, t[rows, first], 1.0)
-        # Midpoint of the last real free piece before the first blocked one.
-        idx = np.arange(mid.shape[1])[None, :]
-        before = real & ok & (idx < np.where(has_block, first, mid.shape[1])[:, None])
-        last = np.where(before.any(axis=1), mid.shape[1] - 1 - np.argmax(before[:, ::-1], axis=1), -1)
-        t_prev = np.where(last >= 0, mid[rows, np.maximum(last, 0)], -1.0)
+        t_free, t_prev = np.empty(n), np.empty(n)
+        free_fractions(np.ascontiguousarray(a, dtype=np.float64), np.ascontiguousarray(b, dtype=np.float64),
+                       np.ascontiguousarray(self.free, dtype=np.bool_), float(self.x_min), float(self.z_min),
+                       float(self.cell_size_m), _T_EPS, t_free, t_prev)
         return t_free, t_prev
 
     def segment_free_fraction(self, a_xz: np.ndarray, b_xz: np.ndarray) -> float:

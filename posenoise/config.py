@@ -124,10 +124,13 @@ class VOConfig:
     # Open3D"). Open3D's cost grows with the camera's pixels (the paper profile's 640x480 frames are
     # about 33x the quick profile's 96x96 ones)
     refine: bool = True
+    # the ResNet-18's first width (32: PointNav-VO's half width; 64 torchvision's full one); smaller
+    # only where the numbers do not matter (the smoke profile's 8: a fifth of its run was convolutions)
+    base_width: int = 32
 
     def __post_init__(self) -> None:
         _positive(self, "image_width", "image_height", "train_pairs_per_action", "val_pairs_per_action",
-                  "epochs", "batch_size", "lr", "joint_epochs", "houses")
+                  "epochs", "batch_size", "lr", "joint_epochs", "houses", "base_width")
         if not self.hidden_lr_scale > 0:
             raise ConfigError(f"vo.hidden_lr_scale must be > 0. Got {self.hidden_lr_scale}")
         if self.houses < 2:

@@ -13,6 +13,7 @@ vo:
   batch_size: 16
   joint_epochs: 1
   houses: 2
+  base_width: 8  # a quarter of the half-width ResNet-18: the smoke run's numbers do not matter
 memory:
   cell_size_m: 0.1
   crop_cells: 32

@@ -253,7 +253,7 @@ def settings_from_config(cfg: Config, stage: str, *, spec: str = "emqa", actuati
                               epochs=vo.joint_epochs if stage == "joint" else vo.epochs,
                               batch_size=vo.batch_size, lr=vo.lr, seed=cfg.seed, houses=vo.houses,
                               actuation_noise=actuation_noise, hfov_deg=cfg.sim.hfov_deg, augment=vo.augment,
-                              hidden_lr_scale=vo.hidden_lr_scale)
+                              hidden_lr_scale=vo.hidden_lr_scale, base_width=vo.base_width)
     kw.update({k: v for k, v in overrides.items() if v is not None})
     return TrainSettings(**kw)
 

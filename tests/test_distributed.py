@@ -32,7 +32,10 @@ import torch
 from posenoise.distributed import DataParallel, sharded_rows
 from posenoise.seeding import Dropout, torch_generator, use_generator
 
-SMOKE = ["--profile", "smoke", "--set", "vo.epochs=2", "--quiet"]
+# the half-width model the 1e-4 agreement was measured on: at the smoke profile's width 8 the two
+# runs' losses after two epochs differ by 1.2e-3 relative (3.3358e-05 vs 3.3398e-05, left stage), the
+# summation order of the reduced gradients weighing more in a net of 8-channel layers
+SMOKE = ["--profile", "smoke", "--set", "vo.epochs=2", "--set", "vo.base_width=32", "--quiet"]
 
 
 def _free_port() -> int:

@@ -109,23 +109,23 @@ def test_reproduce_smoke_killed_resumed_and_damaged(tmp_path):
     assert {(r["tours"], r["eval"]) for r in f8 if r["tours"] == "full"} == {("full", "GT"), ("full", "Noise1x")}
     assert set(doc["fig8_summary"]["full_tours"]["conditions"]) >= {"GT/GT", "GT/Noise1x", "Noise1x/Noise1x"}
     assert doc["targets"] and all(isinstance(t["met"], bool) for t in doc["targets"])
-    # 3. a truncated output of a finished stage is detected and that stage redone, nothing upstream
-    victim = out / "fig8/eval/results.json"
+    # 3. in one run (each run costs the suite a process start): a truncated output of a finished stage
+    # is detected and that stage redone, nothing upstream; and another configuration redoes what
+    # depends on it and keeps the rest
+    victim = out / "sweep/eval/results.json"
     victim.write_bytes(victim.read_bytes()[:100])
-    again = _reproduce(out)
-    assert again.returncode == 0, again.stderr[-3000:]
-    assert re.search(r"\[redo\] fig8/eval: results\.json is truncated", again.stdout)
-    assert "[skip] vo/emqa: complete" in again.stdout and "[skip] sweep/eval: complete" in again.stdout
-    json.loads(victim.read_text())  # whole again
-    # 4. another configuration redoes what depends on it and keeps the rest
     other = subprocess.run(RUN + ["reproduce", "--profile", "smoke", "--set", "fig8.eval_draws=3", "--out", str(out),
                                   "--quiet"], capture_output=True, text=True, timeout=900)
     assert other.returncode == 0, other.stderr[-3000:]
+    assert re.search(r"\[redo\] sweep/eval: results\.json is truncated", other.stdout), other.stdout
+    assert "[skip] vo/emqa: complete" in other.stdout and "[skip] sweep/memory/gt: complete" in other.stdout
+    json.loads(victim.read_text())  # whole again
     for model in ("c10cm-learned/s0/semmap_GT", "c10cm-learned/s0/lingunet_GT", "c10cm-learned/fresh/s1/lingunet_scratch"):
         assert f"[skip] fig8/models/{model}: complete" in other.stdout
     assert "[redo] fig8/eval: its configuration or inputs changed" in other.stdout
-    assert {r["draws"] for r in json.loads(victim.read_text())["rows"] if r["eval"] == "Noise1x"} == {3}
-    # 5. the same Fig. 8 and sweep as one experiment on the study's own tours and VO: the same models, the same rows
+    assert {r["draws"] for r in json.loads((out / "fig8/eval/results.json").read_text())["rows"]
+            if r["eval"] == "Noise1x"} == {3}
+    # 4. the same Fig. 8 and sweep as one experiment on the study's own tours and VO: the same models, the same rows
     exp = tmp_path / "experiment"
     argv = ["experiment", "sweep", "--train-tours", str(out / "data/tours_train"), "--test-tours",
             str(out / "data/tours_test"), "--vo", str(out / "vo/emqa"), "--profile", "smoke", "--out", str(exp), "--quiet"]

@@ -54,8 +54,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p_vtrain.add_argument("--workers", type=int, default=0, metavar="N",
                           help="with --pairs: N DataLoader worker processes read and augment the batches ahead of the "
                                "model step (default 0: in the main process); the weights do not depend on N")
-    p_vtrain.add_argument("--width", choices=("half", "full"), default="half",
-                          help="ResNet-18 width: half (PointNav-VO, default) or full")
+    p_vtrain.add_argument("--width", choices=("half", "full"), default=None,
+                          help="ResNet-18 width: half (PointNav-VO) or full (default: the profile's vo.base_width, "
+                               "32 = half; 8 in the smoke profile)")
     p_vtrain.add_argument("--logvar", action="store_true", help="also predict per-axis log-variances (Gaussian NLL)")
     p_vtrain.add_argument("--augment", metavar="LIST",
                           help="training augmentations, comma-separated: swap (observation order, PointNav-VO), flip "
@@ -170,7 +171,7 @@ def _settings(cfg: Config, stage: str, args: argparse.Namespace) -> TrainSetting
         kw["actuation_noise"] = None
     return settings_from_config(
         cfg, stage, **kw,
-        base_width=_WIDTHS[getattr(args, "width", "half")], predict_logvar=getattr(args, "logvar", False),
+        base_width=_WIDTHS.get(getattr(args, "width", None)), predict_logvar=getattr(args, "logvar", False),
         augment=getattr(args, "augment", None), calibrate=not getattr(args, "no_calibrate", False),
         scenes_dir=None if args.scenes is None else str(Path(args.scenes).resolve()),
         pairs_dir=None if getattr(args, "pairs", None) is None else str(Path(args.pairs).resolve()),

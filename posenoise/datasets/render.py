@@ -46,6 +46,7 @@ A :class:`Renderer` reuses its ray buffer between frames: use one per thread.
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import math
 import time
@@ -302,6 +303,17 @@ def material_texture(material: Material, *, texels_per_m: int = 64, detail: floa
     return np.clip(rgb, 0.0, 1.0).astype(np.float32)
 
 
+@functools.lru_cache(maxsize=256)
+def _material_tile(material: Material, texels_per_m: int, detail: float, seed: int) -> np.ndarray:
+    """:func:`material_texture` as the atlas stores it, ``(T, T, 3)`` uint8, read-only; kept for the
+    process's next renderer of a scene with this material (the studies build one per house and
+    stage: the textures were 5 % of a smoke study's time)."""
+    tile = np.rint(material_texture(material, texels_per_m=texels_per_m, detail=detail, seed=seed) * 255.0)
+    tile = tile.astype(np.uint8)
+    tile.flags.writeable = False
+    return tile
+
+
 def _shade(normals: np.ndarray) -> np.ndarray:
     """Lambert shade ``(F,)`` in [0, 1]: ambient + key + fill light on the outward normals."""
     key = np.asarray(_KEY_LIGHT) / np.linalg.norm(_KEY_LIGHT)
@@ -430,9 +442,8 @@ class Renderer:
         # maps a hit point's projected pair to (row, column), see _render_kernels.shade.
         tiles = np.zeros((len(scene.materials) + 1, T, T, 4), dtype=np.uint8)
         for m in np.unique(scene.material).tolist():
-            tex = material_texture(scene.materials[m], texels_per_m=self.texels_per_m, detail=self.detail,
-                                   seed=self.texture_seed + m)
-            tiles[m + 1, ..., :3] = np.rint(tex * 255.0).astype(np.uint8)
+            tiles[m + 1, ..., :3] = _material_tile(scene.materials[m], self.texels_per_m, self.detail,
+                                                   self.texture_seed + m)
         self._atlas = tiles.reshape(-1, 4).view(np.uint32).reshape(-1)
         # Per-triangle tables, with one sentinel entry at the end for the no-hit id (-1): black
         # tile 0, void, no instance. Projection axis: the dominant normal component (0: x-facing

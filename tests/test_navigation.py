@@ -372,3 +372,14 @@ def test_large_house_grid_is_connected() -> None:
     grid = build_navgrid(scene)
     assert grid.shape[0] * grid.shape[1] > 160_000
     assert grid.largest_component().num_free > 0.95 * grid.num_free  # the doors connect every room
+
+
+def test_a_grid_is_built_once_per_mesh_and_arguments() -> None:
+    scene = make_scene(room_boxes(4.0, 3.0))
+    grid = build_navgrid(scene)
+    assert build_navgrid(make_scene(room_boxes(4.0, 3.0))) is grid  # the same mesh, a new Scene object
+    other = build_navgrid(scene, agent_radius_m=0.3)
+    assert other is not grid and other.num_free < grid.num_free
+    assert build_navgrid(make_scene(room_boxes(4.0, 3.5))).shape != grid.shape
+    with pytest.raises(NavigationError):
+        build_navgrid(scene, floor_y_m=float("nan"))

@@ -19,6 +19,7 @@ that polyline, so in an open room it is the Euclidean distance.
 
 from __future__ import annotations
 
+import hashlib
 import math
 from dataclasses import dataclass
 from functools import cached_property
@@ -703,13 +704,43 @@ def build_navgrid(
             one cell, with corners on multiples of the cell size.
 
     Returns:
-        The :class:`NavGrid`.
+        The :class:`NavGrid` (immutable): built once per process for the same mesh (vertices and
+        triangles) and arguments, later calls return the same grid.
 
     Raises:
         NavigationError: non-positive sizes, a tolerance above the height, empty bounds, a
             non-finite ``floor_y_m``, or (``floor_y_m=None``) a mesh without a floor.
     """
     cs = _check_sizes(cell_size_m, agent_radius_m, agent_height_m, floor_tolerance_m)
+    key = (_mesh_digest(scene), cs, float(agent_radius_m), float(agent_height_m), float(floor_tolerance_m),
+           None if floor_y_m is None else float(floor_y_m), None if bounds_xz is None else tuple(map(float, bounds_xz)))
+    grid = _NAVGRIDS.get(key)
+    if grid is None:
+        grid = _build_navgrid(scene, cs, agent_radius_m, agent_height_m, floor_tolerance_m, floor_y_m, bounds_xz)
+        while len(_NAVGRIDS) >= _NAVGRID_CACHE:
+            _NAVGRIDS.pop(next(iter(_NAVGRIDS)))
+        _NAVGRIDS[key] = grid
+    return grid
+
+
+# The grids this process built, by mesh and arguments (a NavGrid is immutable, so the same one is
+# returned). The studies build the grid of a house in every stage that walks it: 25 builds of a
+# few houses in a smoke study, 0.1-0.2 s each.
+_NAVGRID_CACHE = 64
+_NAVGRIDS: dict[tuple, NavGrid] = {}
+
+
+def _mesh_digest(scene: Scene) -> bytes:
+    h = hashlib.blake2b(digest_size=16)
+    for a in (scene.vertices, scene.triangles):
+        arr = np.ascontiguousarray(a)
+        h.update(f"{arr.dtype.str}{arr.shape}".encode())
+        h.update(arr.tobytes())
+    return h.digest()
+
+
+def _build_navgrid(scene: Scene, cs: float, agent_radius_m: float, agent_height_m: float, floor_tolerance_m: float,
+                   floor_y_m: float | None, bounds_xz: tuple[float, float, float, float] | None) -> NavGrid:
     x0, z0, h, w = _grid_frame(scene, cs, bounds_xz)
     normals = triangle_normals(scene)
     rc = raycasting_scene(_shrunk_soup(scene, normals))

@@ -16,11 +16,12 @@ side by side:
 
 from __future__ import annotations
 
-import os
 import platform
 from typing import Any, Callable
 
 import torch
+
+from posenoise.threads import cores
 
 __all__ = ["GOALS", "host_info", "run_benches", "bench_table"]
 
@@ -50,8 +51,7 @@ def _cpu_model_and_flags() -> tuple[str, set[str]]:
 def host_info() -> dict[str, Any]:
     """The machine and the torch build: what a figure needs beside it to be compared."""
     model, flags = _cpu_model_and_flags()
-    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
-    return {"cpu": model, "isa": [f for f in _ISA if f in flags], "cores": cores,
+    return {"cpu": model, "isa": [f for f in _ISA if f in flags], "cores": cores(),
             "torch_threads": torch.get_num_threads(), "torch": torch.__version__,
             "torch_cpu_capability": torch.backends.cpu.get_cpu_capability(),
             "native_bfloat16": "avx512_bf16" in flags or "amx_bf16" in flags,

@@ -150,34 +150,24 @@ def project_frames(depths: "np.ndarray | Tensor", poses: "np.ndarray | Tensor", 
     p = _as_tensor(poses, torch.float64)
     _check_frames(d, p, camera)
     t, h, w = d.shape
-    v, u = torch.meshgrid(torch.arange(h, dtype=torch.float64), torch.arange(w, dtype=torch.float64), indexing="ij")
-    c, sn = torch.cos(p[:, 2:3]), torch.sin(p[:, 2:3])
-    # camera point (d rx, -d ry, -d), rotated by yaw about +y and moved to (x, h, z)
-    pose = torch.zeros(t, 3, 4, dtype=torch.float64)
-    pose[:, 0, 0], pose[:, 0, 2], pose[:, 0, 3] = c[:, 0], -sn[:, 0], p[:, 0]
-    pose[:, 1, 1], pose[:, 1, 3] = -1.0, camera_height_m
-    pose[:, 2, 0], pose[:, 2, 2], pose[:, 2, 3] = -sn[:, 0], -c[:, 0], p[:, 1]
-    return _highest_points(d, (u + 0.5 - camera.width / 2.0) / camera.fx, (v + 0.5 - camera.height / 2.0) / camera.fy,
-                           pose, torch.full((t,), camera_height_m + max_above_camera_m, dtype=torch.float64), map_frame)
+    rx, ry, pose = _se2_camera(p, camera, torch.arange(h), torch.arange(w), camera_height_m)
+    return _highest_points(d, rx, ry, pose, torch.full((t,), camera_height_m + max_above_camera_m, dtype=torch.float64),
+                           map_frame)
 
 
-def _se2_world(p: Tensor, camera: Camera, rows: Tensor, cols: Tensor, camera_height_m: float, top: float):
-    """``world(s, dd)`` for the pixels ``rows x cols`` of frames placed at the SE(2) poses ``p``: the
-    world ``x, y, z`` of the ``(B, len(rows) len(cols))`` depths ``dd`` of frames ``s..s+B``, and ``top``."""
+def _se2_camera(p: Tensor, camera: Camera, rows: Tensor, cols: Tensor, camera_height_m: float):
+    """``(rx, ry, pose)`` of the pixels ``rows x cols`` of frames placed at the SE(2) poses ``p``:
+    pixel ``(v, u)`` at depth ``d`` is the world point ``pose[t, :, 3] + d (pose[t, :, 0] rx +
+    pose[t, :, 1] ry + pose[t, :, 2])``; ``rx, ry (len(rows), len(cols))``, ``pose (T, 3, 4)``."""
     v, u = torch.meshgrid(rows.to(torch.float64), cols.to(torch.float64), indexing="ij")
-    rx = ((u + 0.5 - camera.width / 2.0) / camera.fx).reshape(-1)
-    ry = ((v + 0.5 - camera.height / 2.0) / camera.fy).reshape(-1)
-
-    def world(s: int, dd: Tensor):
-        pp = p[s:s + dd.shape[0]]
-        c, sn = torch.cos(pp[:, 2:3]), torch.sin(pp[:, 2:3])
-        # camera point (d rx, -d ry, -d), rotated by yaw about +y and moved to (x, h, z)
-        wx = torch.addcmul(pp[:, 0:1], dd, c * rx - sn)
-        wz = torch.addcmul(pp[:, 1:2], dd, -sn * rx - c)
-        wy = camera_height_m - dd * ry
-        return wx, wy, wz, top
-
-    return world
+    rx, ry = (u + 0.5 - camera.width / 2.0) / camera.fx, (v + 0.5 - camera.height / 2.0) / camera.fy
+    c, sn = torch.cos(p[:, 2]), torch.sin(p[:, 2])
+    # camera point (d rx, -d ry, -d), rotated by yaw about +y and moved to (x, h, z)
+    pose = torch.zeros(len(p), 3, 4, dtype=torch.float64)
+    pose[:, 0, 0], pose[:, 0, 2], pose[:, 0, 3] = c, -sn, p[:, 0]
+    pose[:, 1, 1], pose[:, 1, 3] = -1.0, camera_height_m
+    pose[:, 2, 0], pose[:, 2, 2], pose[:, 2, 3] = -sn, -c, p[:, 1]
+    return rx, ry, pose
 
 
 def pixel_cells(depths: "np.ndarray | Tensor", poses: "np.ndarray | Tensor", camera: Camera, map_frame: MapFrame, *,
@@ -196,7 +186,10 @@ def pixel_cells(depths: "np.ndarray | Tensor", poses: "np.ndarray | Tensor", cam
     t, h, w = d.shape
     rows, cols = torch.arange(stride // 2, h, stride), torch.arange(stride // 2, w, stride)
     dd = d[:, rows][:, :, cols].reshape(t, -1)
-    wx, wy, wz, top = _se2_world(p, camera, rows, cols, camera_height_m, camera_height_m + max_above_camera_m)(0, dd)
+    rx, ry, pose = _se2_camera(p, camera, rows, cols, camera_height_m)
+    wx, wy, wz = (pose[:, k, 3:4] + dd * (pose[:, k, 0:1] * rx.reshape(-1) + pose[:, k, 1:2] * ry.reshape(-1)
+                                           + pose[:, k, 2:3]) for k in range(3))
+    top = camera_height_m + max_above_camera_m
     col = ((wx - map_frame.x_min) / map_frame.cell_size_m).floor_()
     row = ((wz - map_frame.z_min) / map_frame.cell_size_m).floor_()
     keep = (dd > 0) & (wy <= top) & (col >= 0) & (col < map_frame.cols) & (row >= 0) & (row < map_frame.rows)
@@ -268,9 +261,8 @@ def _highest_points(d: Tensor, rx: Tensor, ry: Tensor, pose: Tensor, top: Tensor
             found[g].append(tuple(a[:n].copy() for a in buf))
 
     run_split(work, groups)
-    parts = [p for group in found for p in group]
-    cell, pixel, height = (torch.from_numpy(np.concatenate([p[k] for p in parts])) if parts
-                           else torch.zeros(0, dtype=torch.float64 if k == 2 else torch.int64) for k in range(3))
+    parts = [p for group in found for p in group] or [(np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0))]
+    cell, pixel, height = (torch.from_numpy(np.concatenate(column)) for column in zip(*parts))
     frame = torch.repeat_interleave(torch.arange(t_frames), torch.from_numpy(counts))
     return Projection(frame, cell, pixel, height, map_frame, t_frames, (h, w))
 

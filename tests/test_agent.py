@@ -192,6 +192,59 @@ def test_sliding_along_wall(grid: NavGrid) -> None:
     assert head_on.collided and head_on.pose[1] == pytest.approx(3.0)
 
 
+def _numpy_step(grid: NavGrid, pose: np.ndarray, motion: np.ndarray, slide: bool) -> tuple[np.ndarray, bool]:
+    """The step as numpy calls (the formulation the compiled step replaced): compose, the traversal's
+    fractions, the stop before the blocked cell, the slide along each world axis."""
+    along, perp, rot = motion
+    target = compose(pose, np.array([perp, -along, rot]))
+
+    def advance(a, b):
+        t_free, t_prev = grid._free_fractions(a[None], b[None])
+        if t_free[0] >= 1.0:
+            return b.copy(), False
+        t_stop = float(t_free[0]) - 1e-7 * grid.cell_size_m / max(float(np.hypot(*(b - a))), 1e-300)
+        end = a + t_stop * (b - a)
+        if t_stop <= 0.0 or not bool(grid.is_navigable(end)):
+            end = a + max(float(t_prev[0]), 0.0) * (b - a) if t_prev[0] > 0.0 else a.copy()
+        return end, True
+
+    if along == 0.0 and perp == 0.0:
+        return target, False
+    end, blocked = advance(pose[:2], target[:2])
+    if not blocked:
+        return target, False
+    if slide:
+        rest, best, best_move = target[:2] - end, end, 0.0
+        for axis in (0, 1):
+            if rest[axis] != 0.0:
+                goal = end.copy()
+                goal[axis] += rest[axis]
+                slid, _ = advance(end, goal)
+                if abs(slid[axis] - end[axis]) > best_move:
+                    best, best_move = slid, abs(slid[axis] - end[axis])
+        end = best
+    return np.array([end[0], end[1], target[2]]), True
+
+
+def test_the_compiled_step_is_the_numpy_step_bit_for_bit(grid: NavGrid) -> None:
+    """From navigable poses near walls, corners and the door, with large noise, both ways of colliding."""
+    rng = np.random.default_rng(5)
+    starts = grid.sample_navigable(rng, 1500)
+    collided = slid = 0
+    for k, xz in enumerate(starts):
+        pose = np.array([xz[0], xz[1], rng.uniform(-4.0, 4.0)])
+        noise = FixedNoise(*rng.normal(0.0, [0.2, 0.2, 0.5]))
+        for action in (Action.MOVE_FORWARD, Action.TURN_LEFT):
+            motion = commanded_motion(action, SPECS[k % 2]) + noise.value
+            for sliding in (False, True):
+                got = step_pose(grid, pose, action, SPECS[k % 2], noise=noise, rng=rng, allow_sliding=sliding)
+                want, hit = _numpy_step(grid, pose, motion, sliding)
+                assert np.array_equal(got.pose, want) and got.collided == hit, (pose, action, sliding)
+                collided += hit
+                slid += hit and sliding and bool(np.any(got.pose[:2] != _numpy_step(grid, pose, motion, False)[0][:2]))
+    assert collided > 300 and slid > 100  # the collision and slide branches were exercised
+
+
 # ---- the noise hook -------------------------------------------------------------------------
 
 

@@ -25,9 +25,10 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 
+from posenoise.datasets._navigation_kernels import navigable_point, step_motion
 from posenoise.datasets.navigation import GoalPlanner, NavGrid
 from posenoise.errors import PosenoiseError
-from posenoise.geometry import compose, wrap_angle
+from posenoise.geometry import wrap_angle
 
 __all__ = [
     "AgentError",
@@ -180,23 +181,6 @@ def _as_pose(pose: np.ndarray, name: str = "pose") -> np.ndarray:
     return p
 
 
-def _advance(grid: NavGrid, a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, bool]:
-    """Move from ``a`` towards ``b`` (``(2,)`` each) as far as the grid allows.
-
-    Returns ``(end, blocked)``: ``end = b`` exactly when the whole segment is navigable, otherwise a
-    navigable point just before the first blocked cell (``a`` itself if the first step is blocked).
-    """
-    t_free, t_prev = grid._free_fractions(a[None], b[None])
-    if t_free[0] >= 1.0:
-        return b.copy(), False
-    length = float(np.hypot(*(b - a)))
-    t_stop = float(t_free[0]) - 1e-7 * grid.cell_size_m / max(length, 1e-300)
-    end = a + t_stop * (b - a)
-    if t_stop <= 0.0 or not bool(grid.is_navigable(end)):
-        end = a + max(float(t_prev[0]), 0.0) * (b - a) if t_prev[0] > 0.0 else a.copy()
-    return end, True
-
-
 def step_pose(
     grid: NavGrid,
     pose: np.ndarray,
@@ -237,7 +221,8 @@ def step_pose(
     act = Action.parse(action)
     if act == Action.STOP:
         return StepResult(p.copy(), False)
-    if not bool(grid.is_navigable(p[:2])):
+    free, x_min, z_min, cell = grid.free, float(grid.x_min), float(grid.z_min), float(grid.cell_size_m)
+    if not navigable_point(free, x_min, z_min, cell, p[0], p[1]):
         raise AgentError(f"the start position ({p[0]:.3f}, {p[1]:.3f}) is not navigable")
     motion = commanded_motion(act, spec)
     if noise is not None:
@@ -247,27 +232,10 @@ def step_pose(
         if d.shape != (3,) or not np.all(np.isfinite(d)):
             raise AgentError(f"a noise sample must be 3 finite numbers (d_along_m, d_perp_m, d_rot_rad). Got {d!r}")
         motion = motion + d
-    along, perp, rot = motion
-    target = compose(p, np.array([perp, -along, rot]))
-    if along == 0.0 and perp == 0.0:
-        return StepResult(target, False)
-    end, blocked = _advance(grid, p[:2], target[:2])
-    if not blocked:
-        return StepResult(target, False)
-    if allow_sliding:
-        rest = target[:2] - end
-        best, best_move = end, 0.0
-        for axis in (0, 1):
-            if rest[axis] == 0.0:
-                continue
-            goal = end.copy()
-            goal[axis] += rest[axis]
-            slid, _ = _advance(grid, end, goal)
-            move = abs(slid[axis] - end[axis])
-            if move > best_move:
-                best, best_move = slid, move
-        end = best
-    return StepResult(np.array([end[0], end[1], target[2]]), True)
+    along, perp, rot = (float(v) for v in motion)
+    # one compiled call: the target compose(p, (perp, -along, rot)), its segment, the slide
+    x, z, yaw, collided = step_motion(free, x_min, z_min, cell, p[0], p[1], p[2], along, perp, rot, allow_sliding)
+    return StepResult(np.array([x, z, yaw]), bool(collided))
 
 
 class Agent:

@@ -27,7 +27,7 @@ from functools import cached_property
 import numpy as np
 from scipy import ndimage
 
-from posenoise.datasets._navigation_kernels import free_fractions
+from posenoise.datasets._navigation_kernels import T_EPS, free_fractions
 from posenoise.datasets.scenes import Scene, raycasting_scene, triangle_normals
 from posenoise.errors import PosenoiseError
 
@@ -42,7 +42,6 @@ __all__ = [
 ]
 
 _EIGHT = np.ones((3, 3), dtype=bool)  # 8-connectivity, the moves MCP_Geometric allows
-_T_EPS = 1e-12  # intervals of a segment shorter than this fraction are corner touches
 
 
 class NavigationError(PosenoiseError):
@@ -229,7 +228,7 @@ class NavGrid:
         t_free, t_prev = np.empty(n), np.empty(n)
         free_fractions(np.ascontiguousarray(a, dtype=np.float64), np.ascontiguousarray(b, dtype=np.float64),
                        np.ascontiguousarray(self.free, dtype=np.bool_), float(self.x_min), float(self.z_min),
-                       float(self.cell_size_m), _T_EPS, t_free, t_prev)
+                       float(self.cell_size_m), T_EPS, t_free, t_prev)
         return t_free, t_prev
 
     def segment_free_fraction(self, a_xz: np.ndarray, b_xz: np.ndarray) -> float:

@@ -30,8 +30,15 @@ def _stage_files(root: Path) -> dict[str, str]:
     return {str(p.parent.relative_to(root)): p.read_text() for p in root.rglob(STAGE_FILE)}
 
 
-def test_reproduce_smoke_killed_resumed_and_damaged(tmp_path):
+def test_reproduce_smoke_killed_resumed_and_damaged(tmp_path, capsys):
     out = tmp_path / "study"
+
+    def again(*argv: str) -> str:
+        """The CLI in this process (a process start is ~6 s of the suite's budget): its stdout."""
+        capsys.readouterr()
+        assert main(list(argv) + ["--out", str(out), "--quiet"]) == 0, capsys.readouterr().err[-3000:]
+        return capsys.readouterr().out
+
     # 1. killed (SIGKILL) at the end of the last stage, its outputs written but not its stage.json (the
     # last, so that the run that resumes it redoes a second's work, not a VO model's: the suite's budget)
     killed = _reproduce(out, {FAULT_ENV: "sweep/eval"})
@@ -42,12 +49,11 @@ def test_reproduce_smoke_killed_resumed_and_damaged(tmp_path):
     assert {"data/scenes_train", "data/tours_train", "data/scenes_test", "data/tours_test", "ego", "vo/emqa",
             "vo/challenge2020", "table2", "fig8/eval"} <= set(before)
     # 2. started again: the finished stages are kept, the killed one is redone, then the report
-    done = _reproduce(out)
-    assert done.returncode == 0, done.stderr[-3000:]
-    assert "[redo] sweep/eval: incomplete" in done.stdout
-    assert "[run ]" not in done.stdout.replace("[run ] sweep/eval", "")  # nothing else ran again
+    done = again("reproduce", "--profile", "smoke")
+    assert "[redo] sweep/eval: incomplete" in done
+    assert "[run ]" not in done.replace("[run ] sweep/eval", "")  # nothing else ran again
     for name in before:
-        assert f"[skip] {name}: complete" in done.stdout
+        assert f"[skip] {name}: complete" in done
     after = _stage_files(out)
     assert all(after[name] == text for name, text in before.items())
     # every table and plot of the report
@@ -109,27 +115,25 @@ def test_reproduce_smoke_killed_resumed_and_damaged(tmp_path):
     assert {(r["tours"], r["eval"]) for r in f8 if r["tours"] == "full"} == {("full", "GT"), ("full", "Noise1x")}
     assert set(doc["fig8_summary"]["full_tours"]["conditions"]) >= {"GT/GT", "GT/Noise1x", "Noise1x/Noise1x"}
     assert doc["targets"] and all(isinstance(t["met"], bool) for t in doc["targets"])
-    # 3. in one run (each run costs the suite a process start): a truncated output of a finished stage
+    # 3. in one run (each run costs the suite its stages' start-up): a truncated output of a finished stage
     # is detected and that stage redone, nothing upstream; and another configuration redoes what
     # depends on it and keeps the rest
     victim = out / "sweep/eval/results.json"
     victim.write_bytes(victim.read_bytes()[:100])
-    other = subprocess.run(RUN + ["reproduce", "--profile", "smoke", "--set", "fig8.eval_draws=3", "--out", str(out),
-                                  "--quiet"], capture_output=True, text=True, timeout=900)
-    assert other.returncode == 0, other.stderr[-3000:]
-    assert re.search(r"\[redo\] sweep/eval: results\.json is truncated", other.stdout), other.stdout
-    assert "[skip] vo/emqa: complete" in other.stdout and "[skip] sweep/memory/gt: complete" in other.stdout
+    other = again("reproduce", "--profile", "smoke", "--set", "fig8.eval_draws=3")
+    assert re.search(r"\[redo\] sweep/eval: results\.json is truncated", other), other
+    assert "[skip] vo/emqa: complete" in other and "[skip] sweep/memory/gt: complete" in other
     json.loads(victim.read_text())  # whole again
     for model in ("c10cm-learned/s0/semmap_GT", "c10cm-learned/s0/lingunet_GT", "c10cm-learned/fresh/s1/lingunet_scratch"):
-        assert f"[skip] fig8/models/{model}: complete" in other.stdout
-    assert "[redo] fig8/eval: its configuration or inputs changed" in other.stdout
+        assert f"[skip] fig8/models/{model}: complete" in other
+    assert "[redo] fig8/eval: its configuration or inputs changed" in other
     assert {r["draws"] for r in json.loads((out / "fig8/eval/results.json").read_text())["rows"]
             if r["eval"] == "Noise1x"} == {3}
     # 4. the same Fig. 8 and sweep as one experiment on the study's own tours and VO: the same models, the same rows
     exp = tmp_path / "experiment"
-    argv = ["experiment", "sweep", "--train-tours", str(out / "data/tours_train"), "--test-tours",
-            str(out / "data/tours_test"), "--vo", str(out / "vo/emqa"), "--profile", "smoke", "--out", str(exp), "--quiet"]
-    assert subprocess.run(RUN + argv, capture_output=True, text=True, timeout=900).returncode == 0
+    assert main(["experiment", "sweep", "--train-tours", str(out / "data/tours_train"), "--test-tours",
+                 str(out / "data/tours_test"), "--vo", str(out / "vo/emqa"), "--profile", "smoke", "--out", str(exp),
+                 "--quiet"]) == 0
     ours = json.loads((exp / "fig8/eval/results.json").read_text())["rows"]
     theirs = [r for r in doc["rows"] if r["table"] == "fig8"]
     assert [{k: v for k, v in r.items() if k != "table"} for r in theirs] == ours

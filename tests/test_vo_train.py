@@ -178,7 +178,9 @@ def test_tiny_model_overfits_a_tiny_dataset():
     opt = torch.optim.Adam(model.parameters(), lr=1e-3)
     model.train()
     losses = []
-    for _ in range(150):
+    # measured (2026-12-24, 2-core AMD EPYC): after 50 steps the first loss is 968x the final one and the
+    # final loss 0.0013 of the best constant's (40 steps: 185x, 0.0067), far inside the bounds below
+    for _ in range(50):
         loss = regression_loss(model(x).delta, t)
         opt.zero_grad()
         loss.backward()

@@ -247,7 +247,8 @@ def test_table2_egomotion_rows_over_seeds_are_each_seed_then_the_mean(tmp_path, 
 
     def rows(name, max_steps=10, **kw):
         got = table2(tmp_path / name, tours_dir=tmp_path / "tours", smoothers=[], max_steps=max_steps,
-                     progress=False, **kw)
+                     progress=False, plot=False, **kw)
+        assert not (tmp_path / name / "trajectories.png").exists()  # (the smoke study draws it)
         return {r["method"]: r for r in got}
 
     alone = [rows(f"alone_{k}", vo_dir=d, vo_pretrained=d)["Egomotion (re-trained)"] for k, d in enumerate((a, b, c))]
@@ -308,7 +309,7 @@ def _table2_rows(tmp_path: Path, name: str, a: Path, b: Path, **kw) -> dict:
     seed), ``b`` the stand-in, the EKF alone; rows by method."""
     from posenoise.robustness.table2 import table2
 
-    got = table2(tmp_path / name, tours_dir=tmp_path / "tours", vo_dir=a, vo_pretrained=b, vo_seeds=[b],
+    got = table2(tmp_path / name, tours_dir=tmp_path / "tours", vo_dir=a, vo_pretrained=b, vo_seeds=[b], plot=False,
                  smoothers=["ekf"], max_steps=10, progress=False, **kw)
     return {r["method"]: r for r in got}
 
@@ -479,7 +480,7 @@ def test_table2_with_tta_predicts_every_learned_row_with_it_and_reads_its_own_ca
 
     def rows(name, **kw):
         got = t2.table2(tmp_path / name, tours_dir=tmp_path / "tours", vo_dir=a, vo_pretrained=a, smoothers=["ekf"],
-                        max_steps=10, progress=False, **kw)
+                        max_steps=10, progress=False, plot=False, **kw)
         return {r["method"]: r for r in got}
 
     plain, tta = rows("plain"), rows("tta", tta=True)

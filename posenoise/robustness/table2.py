@@ -113,7 +113,8 @@ def table2(out: str | os.PathLike, *, tours_dir: str | os.PathLike, vo_dir: str 
            noise: LoCoBotNoise = STUDY_NOISE,
            smoothers: Sequence[str] | None = None, seed: int = 0, max_steps: int | None = None,
            hfov_deg: float = 90.0, sensor_noise: str | None = "trained", tta: bool = False,
-           refine_hw: tuple[int, int] | None = None, force: bool = False, progress: bool = True) -> list[dict[str, Any]]:
+           refine_hw: tuple[int, int] | None = None, force: bool = False, progress: bool = True,
+           plot: bool = True) -> list[dict[str, Any]]:
     """EMQA's Table 2 plus the driven rows (module docstring) into ``out``; returns the rows.
 
     ``noise`` is Noise1x and the driving noise (the 0.5x row scales it); ``smoothers`` some of
@@ -133,6 +134,7 @@ def table2(out: str | os.PathLike, *, tours_dir: str | os.PathLike, vo_dir: str 
     and the smoothers read ``vo_dir``'s calibration made with it. ``refine_hw``: ``(H, W)`` of the
     agent's camera frames; the re-trained and stand-in rows (every seed) and the driven VO are given
     again refined by Open3D's odometry on those frames (module docstring), None: no refined rows.
+    ``plot``: write ``trajectories.png`` (the first tour's estimates; 0.5-0.9 s of matplotlib a table).
     """
     smoothers = tuple(SMOOTHERS if smoothers is None else smoothers)
     refine_hw = None if refine_hw is None else odometry_size(refine_hw, "`refine_hw`")
@@ -181,9 +183,11 @@ def table2(out: str | os.PathLike, *, tours_dir: str | os.PathLike, vo_dir: str 
     e = est.estimates
     shown = {n: e[n][0] for n in ("Dead reckoning (commands)", "VO", first_smoother) if n}
     gt_shown = {n: e[n][0] for n in ("Egomotion (re-trained)", PRETRAINED_ROW) if n in e}
-    run.write_bytes("trajectories.png", plot_trajectories(ts.scenes[0], est.tours[0].poses, gt_shown,
-                                                          est.driven_truth[0], shown,
-                                                          est.first_covariances.get(first_smoother), noise=str(noise)))
+    if plot:
+        run.write_bytes("trajectories.png", plot_trajectories(ts.scenes[0], est.tours[0].poses, gt_shown,
+                                                              est.driven_truth[0], shown,
+                                                              est.first_covariances.get(first_smoother),
+                                                              noise=str(noise)))
     run.write_results(rows, paper=PAPER_TABLE2, noise=str(noise), collided_step_fraction=float(np.mean(est.bumped)),
                       joint_calibration=str(joint_noise_path(vo_dir, noise, tta=tta)) if models.joint else None)
     return rows

@@ -112,12 +112,14 @@ class DataParallel:
         """``(count, mean (C,), m2 (C,))`` per channel over the global batch of which ``x (b, C, H, W)`` is
         this process's share, float64: the mean first (one all-reduce of the sums), then the squared
         deviations from it (a second), the two passes one process makes."""
-        xs = x.detach().to(torch.float64).transpose(0, 1).reshape(x.shape[1], -1)
-        head = torch.cat([torch.tensor([float(xs.shape[1])], dtype=torch.float64, device=xs.device), xs.sum(dim=1)])
+        xs = x.detach().to(torch.float64, copy=True)
+        n = float(xs.numel() // x.shape[1])
+        head = torch.cat([torch.tensor([n], dtype=torch.float64, device=xs.device), xs.sum(dim=(0, 2, 3))])
         head = self.sum(head)
         count = float(head[0])
         mean = head[1:] / count if count else torch.zeros_like(head[1:])
-        m2 = self.sum(((xs - mean[:, None]) ** 2).sum(dim=1))
+        xs -= mean[None, :, None, None]  # the squared deviations in place: no second copy of x
+        m2 = self.sum(xs.mul_(xs).sum(dim=(0, 2, 3)))
         return count, mean, m2
 
     def barrier(self) -> None:

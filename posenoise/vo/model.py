@@ -201,13 +201,14 @@ class RunningNormalizer(nn.Module):
             n_b, mean_b, m2_b = self.reduce(x)
             if n_b == 0:
                 return
-        else:
-            xs = x.detach().to(torch.float64).transpose(0, 1).reshape(self.num_channels, -1)
-            n_b = float(xs.shape[1])
+        else:  # one float64 copy of x, reduced over (B, H, W) in place (no transposed copy, no squares tensor)
+            xs = x.detach().to(torch.float64, copy=True)
+            n_b = float(xs.numel() // self.num_channels)
             if n_b == 0:
                 return
-            mean_b = xs.mean(dim=1)
-            m2_b = ((xs - mean_b[:, None]) ** 2).sum(dim=1)
+            mean_b = xs.mean(dim=(0, 2, 3))
+            xs -= mean_b[None, :, None, None]
+            m2_b = xs.mul_(xs).sum(dim=(0, 2, 3))
         n_a = self.count
         n = n_a + n_b
         delta = mean_b - self.mean
@@ -435,6 +436,11 @@ class VOModel(nn.Module):
                 raise VOError(f"output_gain must be > 0. Got {output_gain}")
             self.output_gain = float(output_gain)
             self.init_weights(generator)
+        # the convolutions in channels-last layout (NHWC; their input is made so in features()): oneDNN's
+        # faster kernels on the CPU, and CUDA's tensor cores under autocast. The values are the same
+        # (converted after they are drawn), the layout only changes the order of the float sums
+        self.backbone.to(memory_format=torch.channels_last)
+        self.compression.to(memory_format=torch.channels_last)
 
     @torch.no_grad()
     def init_weights(self, generator: torch.Generator | None) -> None:
@@ -478,7 +484,7 @@ class VOModel(nn.Module):
         _check_input(x, self.input_hw)
         if self.normalize_inputs:
             x = self.normalizer(x)
-        return self.compression(self.backbone(x))
+        return self.compression(self.backbone(x.contiguous(memory_format=torch.channels_last)))
 
     def forward(self, x: Tensor, action: Tensor | None = None) -> VOOutput:
         """Predict the delta of each pair.

@@ -179,18 +179,22 @@ def table2(out: str | os.PathLike, *, tours_dir: str | os.PathLike, vo_dir: str 
                        refine_hw=refine_hw)
     # 3. the rows, the figure
     rows = [_row(name, est, noise, smoothers) for name in est.estimates]
+    if plot:
+        run.write_bytes("trajectories.png", _figure(ts.scenes[0], est, smoothers, noise))
+    run.write_results(rows, paper=PAPER_TABLE2, noise=str(noise), collided_step_fraction=float(np.mean(est.bumped)),
+                      joint_calibration=str(joint_noise_path(vo_dir, noise, tta=tta)) if models.joint else None)
+    return rows
+
+
+def _figure(scene, est: Table2Estimates, smoothers: Sequence[str], noise: LoCoBotNoise) -> bytes:
+    """The first tour's figure: the GT-path Egomotion rows, then the driven dead reckoning, VO and the
+    first smoother with its position covariances."""
     first_smoother = SMOOTHER_LABELS[smoothers[0]] if smoothers else None
     e = est.estimates
     shown = {n: e[n][0] for n in ("Dead reckoning (commands)", "VO", first_smoother) if n}
     gt_shown = {n: e[n][0] for n in ("Egomotion (re-trained)", PRETRAINED_ROW) if n in e}
-    if plot:
-        run.write_bytes("trajectories.png", plot_trajectories(ts.scenes[0], est.tours[0].poses, gt_shown,
-                                                              est.driven_truth[0], shown,
-                                                              est.first_covariances.get(first_smoother),
-                                                              noise=str(noise)))
-    run.write_results(rows, paper=PAPER_TABLE2, noise=str(noise), collided_step_fraction=float(np.mean(est.bumped)),
-                      joint_calibration=str(joint_noise_path(vo_dir, noise, tta=tta)) if models.joint else None)
-    return rows
+    return plot_trajectories(scene, est.tours[0].poses, gt_shown, est.driven_truth[0], shown,
+                             est.first_covariances.get(first_smoother), noise=str(noise))
 
 
 def _row_names(models: Table2Models, smoothers: Sequence[str], *, clean: bool, refined: bool = False) -> list[str]:

@@ -25,8 +25,11 @@ $(STAMP): pyproject.toml scripts/ensure-system-deps.sh
 # The suite runs on TEST_WORKERS processes (pytest-xdist; a test file stays on one process, so its
 # module fixtures are built once), each with one torch / BLAS thread: two threads in each of two
 # processes on two cores made the suite several times slower. TEST_WORKERS=0 runs it in this process.
+# PYTHONDONTWRITEBYTECODE (set in some containers) is dropped for the suite: without bytecode caches
+# every one of its ~25 subprocesses compiles the package again and each worker re-rewrites the test
+# modules' assertions (about 0.6 s a process on the 2-core AMD EPYC host).
 TEST_WORKERS ?= 2
-TEST_RUN = $(if $(filter-out 0 1,$(TEST_WORKERS)),OMP_NUM_THREADS=1 MKL_NUM_THREADS=1) $(PY) -m pytest \
+TEST_RUN = env -u PYTHONDONTWRITEBYTECODE $(if $(filter-out 0 1,$(TEST_WORKERS)),OMP_NUM_THREADS=1 MKL_NUM_THREADS=1) $(PY) -m pytest \
 	$(if $(filter-out 0 1,$(TEST_WORKERS)),-n $(TEST_WORKERS) --dist loadfile)
 test: $(STAMP)
 	$(TEST_RUN) $(PYTEST_ARGS)

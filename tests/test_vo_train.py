@@ -167,6 +167,21 @@ def test_cli_bad_checkpoint_exits_2_naming_it(tmp_path, capsys):
     assert code == 2 and "left/model.pt: a 'forward' VO model" in capsys.readouterr().err
 
 
+def test_validating_every_other_epoch_trains_the_same_weights(tmp_path):
+    """``val_every``: the val MAE after every k-th epoch and the last, NaN between; evaluation draws
+    nothing and updates nothing, so the weights are those of a run that validates every epoch."""
+    every = train_stage(tiny("left", epochs=3), tmp_path / "a", progress=False)
+    sparse = train_stage(tiny("left", epochs=3, val_every=2), tmp_path / "b", progress=False)
+    wa, wb = weights(every.models["left"]), weights(sparse.models["left"])
+    assert wa.keys() == wb.keys() and all(torch.equal(wa[k], wb[k]) for k in wa)
+    val = [[r[f"val_mae_{a}"] for a in ("x", "z", "yaw")] for r in sparse.history]
+    assert all(v != v for v in val[0]) and val[1:] == [[r[f"val_mae_{a}"] for a in ("x", "z", "yaw")]
+                                                      for r in every.history[1:]]
+    assert "val_every" not in tiny("left").to_dict() and tiny("left", val_every=2).to_dict()["val_every"] == 2
+    with pytest.raises(VOTrainError, match="val_every must be a positive integer"):
+        tiny("left", val_every=0)
+
+
 def test_tiny_model_overfits_a_tiny_dataset():
     scene = generate_house(5, num_rooms=3)
     ds = VOPairDataset([scene], action="all", spec="emqa", num_pairs=24, image_hw=(32, 32), seed=2,

@@ -63,6 +63,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                                "(left/right mirror, Partsey et al.), or none (default: the profile's vo.augment)")
     p_vtrain.add_argument("--no-calibrate", action="store_true",
                           help="keep the trained output bias (default: recalibrate it in closed form after training)")
+    p_vtrain.add_argument("--val-every", type=int, default=None, metavar="K",
+                          help="the validation MAE after every K-th epoch and the last (default 1; the weights "
+                               "do not depend on it, only the log's val columns, NaN between)")
     p_vtrain.add_argument("--no-tensorboard", action="store_true",
                           help="no TensorBoard event files (default: DIR/<stage>/tensorboard, beside log.csv)")
     add_profile_args(p_vtrain)
@@ -175,7 +178,7 @@ def _settings(cfg: Config, stage: str, args: argparse.Namespace) -> TrainSetting
         augment=getattr(args, "augment", None), calibrate=not getattr(args, "no_calibrate", False),
         scenes_dir=None if args.scenes is None else str(Path(args.scenes).resolve()),
         pairs_dir=None if getattr(args, "pairs", None) is None else str(Path(args.pairs).resolve()),
-        pair_episodes=args.pair_episodes)
+        pair_episodes=args.pair_episodes, val_every=getattr(args, "val_every", None))
 
 
 def _train(args: argparse.Namespace) -> list[StageResult]:

@@ -90,7 +90,7 @@ MODEL_KINDS = ("per_action", "unified")
 """What a models directory holds (``vo.model``): PointNav-VO's per-action models (:data:`STAGES`) or
 the action-embedding model (:data:`UNIFIED`)."""
 ACTION_EMBEDDING_DIM = 16
-LATE_DEFAULTS = {"pair_episodes": "follow"}
+LATE_DEFAULTS = {"pair_episodes": "follow", "val_every": 1}
 """Settings added after stored runs existed, with the value those runs had: at it, :meth:`TrainSettings.to_dict`
 leaves them out, so a record stored before them still matches."""
 
@@ -174,13 +174,14 @@ class TrainSettings:
     house_stream: str = "vo_houses"
     hidden_lr_scale: float = HIDDEN_LR_SCALE  # the head's hidden layer at lr * this (1: PointNav-VO's one rate)
     pair_episodes: str = "follow"  # how the pair episodes meet the actuation noise (vo_pairs.EPISODE_MODES)
+    val_every: int = 1  # the val MAE after every k-th epoch and the last (the models do not depend on it)
 
     def __post_init__(self) -> None:
         if self.stage not in STAGES + (UNIFIED,):
             raise VOTrainError(f"must be one of {', '.join(STAGES + (UNIFIED,))} (or 'all'). Got {self.stage!r}",
                                param="stage")
         get_spec(self.spec)
-        for name in ("train_pairs", "val_pairs", "epochs", "batch_size", "houses", "base_width"):
+        for name in ("train_pairs", "val_pairs", "epochs", "batch_size", "houses", "base_width", "val_every"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                 raise VOTrainError(f"{name} must be a positive integer. Got {v!r}")
@@ -545,9 +546,7 @@ def train_stage(settings: TrainSettings, models_dir: str | os.PathLike, *, resum
     for epoch in range(start.epoch, settings.epochs):                                     # 4. epochs, checkpointed
         te = time.perf_counter()
         stats = _run_epoch(settings, models, optimizer, data["train"], actions, epoch, progress, on_step, workers, rt)
-        for name, m in _evaluated(settings, models):
-            val = evaluate_mae(m, data["val"][name], batch_size=settings.batch_size, runtime=rt)
-            history.append(_history_row(settings, epoch + 1, name, stats.get(name), val, time.perf_counter() - te))
+        history += _epoch_rows(settings, models, data["val"], epoch, stats, te, rt)
         if rt.is_main:
             save_archive(rt.save_state({"format": STATE_FORMAT, "version": STATE_VERSION, "settings": settings.to_dict(),
                                         "epoch": epoch + 1, "models": {n: m.state_dict() for n, m in models.items()},
@@ -690,6 +689,20 @@ def _param_groups(settings: TrainSettings, models: dict[str, VOModel]) -> list[d
     hidden = {id(p) for m in models.values() for p in m.head[2].parameters()}  # Linear(flat (+ E) -> 512)
     return [{"params": [p for p in params if id(p) not in hidden]},
             {"params": [p for p in params if id(p) in hidden], "lr": settings.lr * scale}]
+
+
+def _epoch_rows(settings: TrainSettings, models: dict[str, VOModel], val_data: dict, epoch: int, stats: dict,
+                t_start: float, rt: Runtime) -> list[dict]:
+    """The log rows of epoch ``epoch`` (0-based), one per evaluated model: the val MAE after every
+    ``val_every``-th epoch and the last, NaN between (eval mode draws nothing and updates nothing, so
+    skipping it leaves the weights as they are)."""
+    validate = (epoch + 1) % settings.val_every == 0 or epoch + 1 == settings.epochs
+    rows = []
+    for name, m in _evaluated(settings, models):
+        val = evaluate_mae(m, val_data[name], batch_size=settings.batch_size, runtime=rt) if validate \
+            else (float("nan"),) * 3
+        rows.append(_history_row(settings, epoch + 1, name, stats.get(name), val, time.perf_counter() - t_start))
+    return rows
 
 
 def _history_row(settings: TrainSettings, epoch: int, model: str, stats: dict | None, val, seconds: float) -> dict:

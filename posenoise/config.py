@@ -117,6 +117,9 @@ class VOConfig:
     # action-embedding model (unified; per_action: PointNav-VO's forward / left / right models) with
     # test-time augmentation (vo.predict.tta_delta) in Table 2, the calibration and the vo: sources
     tta: bool = True
+    # with tta: also the mirrored counterparts (false: the swapped turn alone, which the VO study's 3
+    # seeds favour: docs/vo.md, "Table 2's rows over 3 seeds"; the default stays until the quick rerun)
+    tta_mirror: bool = True
     model: str = "unified"
     # reproduce's Table 2 also gives the re-trained and stand-in rows and the driven VO refined by
     # Open3D's RGB-D odometry on the agent's camera frames (sim size, the VO's sensor noise, Redwood
@@ -127,6 +130,11 @@ class VOConfig:
     # the ResNet-18's first width (32: PointNav-VO's half width; 64 torchvision's full one); smaller
     # only where the numbers do not matter (the smoke profile's 8: a fifth of its run was convolutions)
     base_width: int = 32
+
+    @property
+    def tta_mode(self) -> bool | str:
+        """How the studies' VO predicts: False (plain), True (mirror + swap) or ``"swap"`` (the swap alone)."""
+        return "swap" if self.tta and not self.tta_mirror else self.tta
 
     def __post_init__(self) -> None:
         _positive(self, "image_width", "image_height", "train_pairs_per_action", "val_pairs_per_action",

@@ -267,3 +267,42 @@ def test_config_hidden_lr_scale_reaches_the_settings():
     for bad in ("-1", "0"):
         with pytest.raises(ConfigError, match="vo.hidden_lr_scale must be > 0"):
             load_config("smoke", overrides=[f"vo.hidden_lr_scale={bad}"])
+
+
+def test_swap_only_tta_is_a_mode_of_the_set_the_config_and_the_calibration_file(tmp_path):
+    """``tta="swap"``: a set predicting with the swapped turn alone (``tta_delta(mirror=False)``), its
+    own smoother calibration file; the config's ``vo.tta_mirror=false`` selects it; an unknown mode
+    is refused naming itself."""
+    from posenoise.noise.actuation import LoCoBotNoise
+    from posenoise.robustness.smoothing import joint_noise_path
+    from posenoise.vo.checkpoints import save_model
+    from posenoise.vo.model import VOError
+    from posenoise.vo.predict import load_vo_set, predict_deltas
+
+    torch.manual_seed(0)
+    for a in ("forward", "left", "right"):
+        save_model(VOModel((32, 32), base_width=8), tmp_path / a / "model.pt", action=a, spec="emqa")
+    plain, full, swap = (load_vo_set(tmp_path, tta=t) for t in (False, True, "swap"))
+    assert [(s.tta, s.tta_mirror, s.tta_mode) for s in (plain, full, swap)] == [(False, True, False), (True, True, True),
+                                                                               (True, False, "swap")]
+    assert swap.describe()["tta_mirror"] is False and "tta_mirror" not in full.describe()
+    rng = np.random.default_rng(0)
+    rgb, depth = rng.integers(0, 256, (7, 32, 32, 3), dtype=np.uint8), rng.uniform(0.5, 4.0, (7, 32, 32)).astype(np.float32)
+    actions = np.array([1, 2, 3, 2, 3, 1])
+    got = {s.tta_mode: predict_deltas(s, rgb, depth, actions) for s in (plain, full, swap)}
+    from posenoise.vo.model import make_input
+
+    x = make_input(rgb[:-1], depth[:-1], rgb[1:], depth[1:])
+    with torch.no_grad():
+        want = torch.stack([tta_delta(swap.models, x[i:i + 1], int(a), mirror=False)[0]
+                            for i, a in enumerate(actions)]).double().numpy()
+    np.testing.assert_allclose(got["swap"], want, rtol=1e-6, atol=1e-7)
+    assert np.array_equal(got["swap"][actions == 1], got[False][actions == 1])  # a forward step is not swapped
+    assert not np.allclose(got["swap"][actions != 1], got[True][actions != 1])  # the mirror half is gone
+    noise = LoCoBotNoise.parse("ILQR:1")
+    names = {joint_noise_path(tmp_path, noise, tta=t).name for t in (False, True, "swap")}
+    assert names == {"LoCoBot-ILQR_1.json", "LoCoBot-ILQR_1+tta.json", "LoCoBot-ILQR_1+tta-swap.json"}
+    cfg = load_config("smoke", overrides=["vo.tta_mirror=false"])
+    assert cfg.vo.tta_mode == "swap" and load_config("smoke").vo.tta_mode is True
+    with pytest.raises(VOError, match="unknown test-time augmentation 'both'"):
+        load_vo_set(tmp_path, tta="both")

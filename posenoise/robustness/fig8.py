@@ -164,7 +164,7 @@ def fig8(runner: StageRunner, cfg: Config, *, data: Mapping[str, str], vo_stage:
     models = [(s, tc, m, q) for s in setup.seeds for tc, (m, q) in zip(TRAIN_CONDITIONS, train_models(ctx, setup, s))]
 
     def evaluate(d: Path) -> None:
-        vo_set = None if vo_dir is None else load_vo_set(vo_dir, tta=cfg.vo.tta)
+        vo_set = None if vo_dir is None else load_vo_set(vo_dir, tta=cfg.vo.tta_mode)
         rows, examples = [], {}
         tour_sets = ("short", "full") if setup.full_tours else ("short",)
         for seed in progress_bar(setup.seeds, desc="fig8 eval", enabled=progress):
@@ -195,6 +195,6 @@ def fig8(runner: StageRunner, cfg: Config, *, data: Mapping[str, str], vo_stage:
     key = {"sources": {k: source_label(v) for k, v in sources.items()},
            "seeds": list(setup.seeds), "eval_draws": cfg.fig8.eval_draws, "full_tours": setup.full_tours,
            "cell_size_m": setup.cell_size_m, "crop_cells": setup.crop_cells, "features": setup.features,
-           **({"vo_tta": True} if vo_stage and cfg.vo.tta else {})}
+           **({"vo_tta": cfg.vo.tta_mode} if vo_stage and cfg.vo.tta else {})}
     runner.run("fig8/eval", evaluate, key=key, deps=deps)
     return json.loads((runner.done("fig8/eval") / "results.json").read_text())["summary"]

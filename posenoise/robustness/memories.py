@@ -100,7 +100,7 @@ def memory_build(cfg: Config, tours_dir: str | os.PathLike, out: str | os.PathLi
         rng = np.random.default_rng(seed_stream(cfg.seed, f"memory_poses:{tour.tour_id}"))
         track = tour_poses(src, tour, ts.grids[k], rng,
                            renderer_for=renderer_cache(ts.scenes[k], camera.hfov_deg, scene_cache),
-                           vo_tta=cfg.vo.tta)
+                           vo_tta=cfg.vo.tta_mode)
         ep = build_episode(tour, ts.scenes[k], truth=track.truth, estimate=track.estimate, pose_source=str(src),
                            camera=camera,
                            cell_size_m=cfg.memory.cell_size_m, crop_cells=cfg.memory.crop_cells if short else None,

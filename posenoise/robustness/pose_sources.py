@@ -54,7 +54,7 @@ from posenoise.robustness.smoothing import (SMOOTHERS, Odometry, action_odometry
                                             load_joint_noise, smooth, vo_odometry, vo_sigmas)
 from posenoise.vo.classical import OdometryResult
 from posenoise.vo.predict import (VOSet, add_sensor_noise, frame_sensor_noise, load_vo_set, model_files, predict_deltas,
-                                  refined_deltas, resample_frames)
+                                  refined_deltas, resample_frames, tta_flags)
 
 __all__ = ["PoseSourceError", "POSE_SOURCE_KINDS", "PoseSource", "source_label", "parse_pose_source", "PoseTrack",
            "tour_poses", "driven_vo", "odometry_frames", "refined_vo", "smoothing_streams"]
@@ -160,7 +160,7 @@ RendererFor = Callable[[tuple[int, int]], Renderer]
 
 def tour_poses(source: PoseSource | str, tour: Tour, grid: NavGrid, rng: np.random.Generator, *,
                renderer_for: RendererFor | None = None, vo_set: VOSet | None = None,
-               vo_sensor_noise: str | None = "trained", vo_tta: bool = False) -> PoseTrack:
+               vo_sensor_noise: str | None = "trained", vo_tta: bool | str = False) -> PoseTrack:
     """The poses of ``tour`` under ``source``.
 
     Args:
@@ -176,7 +176,7 @@ def tour_poses(source: PoseSource | str, tour: Tour, grid: NavGrid, rng: np.rand
             with the sensor noise the VO was trained with (drawn from ``rng`` after the drive, so
             ``vo:DIR@N`` and ``smoothed:M:vo:DIR@N`` see the same frames); None: clean frames.
         vo_tta: the VO loaded from the source's directory predicts with test-time augmentation
-            (:func:`posenoise.vo.predict.tta_delta`); the smoother then reads the calibration made with
+            (:func:`posenoise.vo.predict.tta_delta`; ``"swap"``: the swap alone); the smoother then reads the calibration made with
             it (:func:`~posenoise.robustness.smoothing.joint_noise_path`). A given ``vo_set`` keeps its own.
     """
     src = parse_pose_source(source) if isinstance(source, str) else source
@@ -284,7 +284,7 @@ def smoothing_streams(vo: VOSet, models_dir: str | os.PathLike, tour: Tour, nois
     (:func:`posenoise.robustness.smoothing.joint_noise_path`), one stream, the two fused with their
     fitted cross-covariance; without one, the action and VO streams as independent measurements."""
     act = action_odometry(tour.actions, tour.spec, noise, collided=collided)
-    path = joint_noise_path(models_dir, noise, tta=vo.tta)
+    path = joint_noise_path(models_dir, noise, tta=vo.tta_mode)
     if path.is_file():
         return [fused_odometry(tour.actions, collided, act, vo_deltas, _cached_file(path, load_joint_noise))]
     sigmas = _cached_file(Path(vo.files["forward"]).parent / "results.json", lambda _: vo_sigmas(vo.files))
@@ -305,9 +305,9 @@ def _cached_file(path: Path, load):
 _VO_CACHE: dict = {}
 
 
-def _cached_vo_set(models_dir: str, tta: bool = False) -> VOSet:
+def _cached_vo_set(models_dir: str, tta: bool | str = False) -> VOSet:
     """Load a VO model set once per (directory, model files' mtimes) and process; ``tta``: predicting
-    with test-time augmentation (the same models)."""
+    with test-time augmentation (the same models; ``"swap"``: the swap alone)."""
     root = Path(os.fspath(models_dir))
     try:
         key = (str(root.resolve()), tuple(p.stat().st_mtime_ns for p in model_files(root).values()))
@@ -316,4 +316,5 @@ def _cached_vo_set(models_dir: str, tta: bool = False) -> VOSet:
     if key not in _VO_CACHE:
         _VO_CACHE.clear()
         _VO_CACHE[key] = load_vo_set(root)
-    return dataclasses.replace(_VO_CACHE[key], tta=True) if tta else _VO_CACHE[key]
+    on, mirror = tta_flags(tta)
+    return dataclasses.replace(_VO_CACHE[key], tta=True, tta_mirror=mirror) if on else _VO_CACHE[key]

@@ -135,10 +135,10 @@ def _reproduce(runner: StageRunner, cfg: Config, *, progress: bool, log: Callabl
         vo_seeds=[runner.path(n) for n in vo.retrained_seeds],
         vo_pretrained_seeds=[runner.path(n) for n in vo.pretrained_seeds],
         vo_sanity=None if vo.sanity is None else runner.path(vo.sanity), noise=noise, seed=cfg.seed,
-        max_steps=st.table2_max_steps or None, hfov_deg=cfg.sim.hfov_deg, sensor_noise=VO_FRAMES, tta=cfg.vo.tta,
+        max_steps=st.table2_max_steps or None, hfov_deg=cfg.sim.hfov_deg, sensor_noise=VO_FRAMES, tta=cfg.vo.tta_mode,
         refine_hw=camera if cfg.vo.refine else None, force=True, progress=progress),
         key={"noise": str(noise), "seed": cfg.seed, "max_steps": st.table2_max_steps, "vo_frames": VO_FRAMES,
-             **({"vo_tta": True} if cfg.vo.tta else {}), **({"vo_refine": list(camera)} if cfg.vo.refine else {})},
+             **({"vo_tta": cfg.vo.tta_mode} if cfg.vo.tta else {}), **({"vo_refine": list(camera)} if cfg.vo.refine else {})},
         deps=[data.tours_test, vo.retrained] + ([vo.pretrained] if vo.pretrained else []) + list(vo.retrained_seeds)
         + list(vo.pretrained_seeds) + ([vo.sanity] if vo.sanity else []))
     summary = fig8(runner, cfg, data=data.stages(), vo_stage=vo.retrained, progress=progress)  # 4. Fig. 8
@@ -239,14 +239,14 @@ def _vo_stage(runner: StageRunner, cfg: Config, name: str, setup: str, pairs: in
                       runtime=Runtime.create(cfg.runtime.device))
         if calibrate:
             calibrate_smoother(d, runner.path(tours_train), noise=noise, seed=cfg.seed, hfov_deg=cfg.sim.hfov_deg,
-                               sensor_noise=VO_FRAMES, tta=cfg.vo.tta, progress=progress)
+                               sensor_noise=VO_FRAMES, tta=cfg.vo.tta_mode, progress=progress)
     key: dict[str, Any] = {"setup": setup, "calibrate": calibrate}
     if noisy or calibrate:  # the stand-in's noise is its set-up's, in its settings
         key.update(noise=str(noise), seed=cfg.seed)
     if calibrate:  # the calibration's VO sees the frames the smoothed pose sources give it, and predicts as they do
         key["vo_frames"] = VO_FRAMES
         if cfg.vo.tta:
-            key["vo_tta"] = True
+            key["vo_tta"] = cfg.vo.tta_mode  # True (a key as before) or "swap"
     if given:
         key["given"] = str(Path(given).resolve())
     else:  # the training houses' path is not part of the key: the dependency on their stage covers them

@@ -46,7 +46,7 @@ def memory_stage(runner: StageRunner, name: str, cfg: Config, tours_stage: str, 
     key = {"pose": source_label(pose), "features": features.split(":")[0], "seed": cfg.seed, "limit": limit,
            **{s: dataclasses.asdict(getattr(cfg, s)) for s in ("sim", "memory", "qa")}}
     if pose.kind in ("vo", "smoothed") and cfg.vo.tta:  # the VO's predictions (a key without it: plain)
-        key["vo_tta"] = True
+        key["vo_tta"] = cfg.vo.tta_mode
     return runner.run(name, lambda d: memory_build(cfg, runner.path(tours_stage), d, pose=pose, features=features,
                                                    short=True, limit=limit, step_side=0, pixel_stride=0,
                                                    force=True, progress=progress),  # nothing reads either

@@ -112,7 +112,7 @@ def table2(out: str | os.PathLike, *, tours_dir: str | os.PathLike, vo_dir: str 
            vo_pretrained_seeds: Sequence[str | os.PathLike] = (), vo_sanity: str | os.PathLike | None = None,
            noise: LoCoBotNoise = STUDY_NOISE,
            smoothers: Sequence[str] | None = None, seed: int = 0, max_steps: int | None = None,
-           hfov_deg: float = 90.0, sensor_noise: str | None = "trained", tta: bool = False,
+           hfov_deg: float = 90.0, sensor_noise: str | None = "trained", tta: bool | str = False,
            refine_hw: tuple[int, int] | None = None, force: bool = False, progress: bool = True,
            plot: bool = True) -> list[dict[str, Any]]:
     """EMQA's Table 2 plus the driven rows (module docstring) into ``out``; returns the rows.
@@ -130,8 +130,8 @@ def table2(out: str | os.PathLike, *, tours_dir: str | os.PathLike, vo_dir: str 
     "table2:sensor:<tour id>")`` on the GT path (every set and seed the same draws; a refined row's
     odometry frames from ``"table2:odometry_sensor:<tour id>"``, also at the VO's size) and from the
     drive's generator after the drive on the driven path (the refined VO's odometry frames next).
-    ``tta``: every learned row predicts with test-time augmentation (:func:`posenoise.vo.predict.tta_delta`),
-    and the smoothers read ``vo_dir``'s calibration made with it. ``refine_hw``: ``(H, W)`` of the
+    ``tta``: every learned row predicts with test-time augmentation (:func:`posenoise.vo.predict.tta_delta`;
+    ``"swap"``: the swap alone), and the smoothers read ``vo_dir``'s calibration made with it. ``refine_hw``: ``(H, W)`` of the
     agent's camera frames; the re-trained and stand-in rows (every seed) and the driven VO are given
     again refined by Open3D's odometry on those frames (module docstring), None: no refined rows.
     ``plot``: write ``trajectories.png`` (the first tour's estimates; 0.5-0.9 s of matplotlib a table).
@@ -342,13 +342,15 @@ def _row(name: str, est: Table2Estimates, noise: LoCoBotNoise, smoothers: Sequen
 
 def calibrate_smoother(models_dir: str | os.PathLike, tours_dir: str | os.PathLike, *, noise: LoCoBotNoise = STUDY_NOISE,
                        seed: int = 0, max_steps: int | None = None, hfov_deg: float = 90.0,
-                       sensor_noise: str | None = "trained", tta: bool = False, progress: bool = False) -> dict[str, Any]:
+                       sensor_noise: str | None = "trained", tta: bool | str = False,
+                       progress: bool = False) -> dict[str, Any]:
     """Fit the joint (action, VO) residual model on the tours of ``tours_dir`` (calibration houses,
     never the test ones) driven with ``noise``, and store it beside the VO models
     (:func:`~posenoise.robustness.smoothing.joint_noise_path`), where the smoothed pose sources find it.
     ``sensor_noise``: the VO's frames, as the smoothed pose sources give them (default: the noise it
     was trained with, :func:`posenoise.robustness.pose_sources.driven_vo`); ``tta``: the VO predicting
-    with test-time augmentation (its own calibration file: ``joint_noise_path(..., tta=True)``)."""
+    with test-time augmentation (its own calibration file: ``joint_noise_path(..., tta=tta)``; ``"swap"``:
+    the swap alone)."""
 
     vo = load_vo_set(models_dir, tta=tta)
     ts = load_tour_set(tours_dir)

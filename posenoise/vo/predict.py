@@ -92,6 +92,11 @@ class VOSet:
         side = max(self.input_hw)
         return (side, side)
 
+    @property
+    def tta_mode(self) -> bool | str:
+        """This set's :func:`tta_flags` mode: False, True or ``"swap"``."""
+        return "swap" if self.tta and not self.tta_mirror else self.tta
+
     def describe(self) -> dict[str, Any]:
         return {"spec": self.spec, "input_hw": list(self.input_hw), "actuation_noise": self.actuation_noise,
                 "trained_on": self.trained_on, "tta": self.tta,
@@ -124,10 +129,21 @@ def _val_mae(files: dict[str, Path]) -> dict[int, tuple[float, float, float]]:
     return out
 
 
-def load_vo_set(models_dir: str | os.PathLike, *, tta: bool = False, device: str | torch.device = "cpu") -> VOSet:
+def tta_flags(tta: bool | str) -> tuple[bool, bool]:
+    """``(tta, mirror)`` of a TTA mode: False (plain), True (the mirrored and swapped counterparts) or
+    ``"swap"`` (the swapped turn alone: :func:`tta_delta` with ``mirror=False``)."""
+    if tta == "swap":
+        return True, False
+    if isinstance(tta, bool):
+        return tta, True
+    raise VOError(f"unknown test-time augmentation {tta!r}; expected False, True or 'swap'")
+
+
+def load_vo_set(models_dir: str | os.PathLike, *, tta: bool | str = False,
+                device: str | torch.device = "cpu") -> VOSet:
     """Load the three models of a models directory (see the module docstring); ``tta``: predict
-    with test-time augmentation (:func:`tta_delta`); ``device``: where they run
-    (posenoise.devices.DEVICE_HELP; the files load on any machine).
+    with test-time augmentation (:func:`tta_delta`; ``"swap"``: the swapped turn alone, :func:`tta_flags`);
+    ``device``: where they run (posenoise.devices.DEVICE_HELP; the files load on any machine).
 
     Raises:
         VOCheckpointError: a missing or unreadable model file, a file of another action, or models
@@ -136,6 +152,7 @@ def load_vo_set(models_dir: str | os.PathLike, *, tta: bool = False, device: str
     from posenoise.devices import resolve_device
 
     dev = resolve_device(device)
+    tta, mirror = tta_flags(tta)
     root = Path(models_dir)
     if not root.is_dir():
         raise VOCheckpointError(f"{root}: no such directory (train models into it with 'posenoise vo train')", param="models_dir")
@@ -148,7 +165,7 @@ def load_vo_set(models_dir: str | os.PathLike, *, tta: bool = False, device: str
         files = {name: unified for name in _ACTIONS}
         models = {aid: ActionBound(model, aid) for aid in _ACTIONS.values()}
         return VOSet(models, tuple(meta["input_hw"]), meta["spec"], meta.get("actuation_noise"), files,
-                     dict(meta.get("trained_on") or {}), bool(tta), val_mae=_val_mae(files), device=dev)
+                     dict(meta.get("trained_on") or {}), tta, mirror, val_mae=_val_mae(files), device=dev)
     for name, path in files.items():
         model, meta = load_model(path, action=name)
         models[_ACTIONS[name]], metas[name] = model.to(dev), meta
@@ -159,7 +176,7 @@ def load_vo_set(models_dir: str | os.PathLike, *, tta: bool = False, device: str
                 raise VOCheckpointError(f"{files[name]}: {key} {meta[key]!r} differs from the forward model's "
                                         f"{ref[key]!r} ({files['forward']})")
     return VOSet(models, tuple(ref["input_hw"]), ref["spec"], ref.get("actuation_noise"), files,
-                 dict(ref.get("trained_on") or {}), bool(tta), val_mae=_val_mae(files), device=dev)
+                 dict(ref.get("trained_on") or {}), tta, mirror, val_mae=_val_mae(files), device=dev)
 
 
 def frame_sensor_noise(sensor_noise: str | None, vo: VOSet) -> str | None:

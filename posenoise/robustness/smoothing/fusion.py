@@ -110,11 +110,13 @@ def fused_odometry(actions: np.ndarray, collided: np.ndarray | None, action: Odo
     return Odometry(d, cov, "actions + vo (joint)")
 
 
-def joint_noise_path(models_dir: str | Path, noise, *, tta: bool = False) -> Path:
+def joint_noise_path(models_dir: str | Path, noise, *, tta: bool | str = False) -> Path:
     """Where a VO model set keeps its joint-noise calibration for an actuation noise
     (:class:`~posenoise.noise.actuation.LoCoBotNoise`): ``<models_dir>/smoothing/<robot>-<ctrl>_<mult>.json``;
-    with ``tta`` (the set predicting with test-time augmentation, whose residuals differ) ``..._<mult>+tta.json``."""
-    stem = f"{noise.robot}-{noise.controller}_{noise.multiplier:g}{'+tta' if tta else ''}"
+    with ``tta`` (the set predicting with test-time augmentation, whose residuals differ) ``..._<mult>+tta.json``,
+    ``..._<mult>+tta-swap.json`` with the swap alone (``tta="swap"``)."""
+    suffix = {False: "", True: "+tta", "swap": "+tta-swap"}[tta]
+    stem = f"{noise.robot}-{noise.controller}_{noise.multiplier:g}{suffix}"
     return Path(models_dir) / "smoothing" / f"{stem}.json"
 
 

@@ -56,6 +56,16 @@ def _posenoise(*args: str, nproc: int = 1) -> list[str]:
 
 
 def _train(out: Path, action: str, nproc: int, *extra: str) -> None:
+    if nproc == 1:  # the one-process reference in this process, on one thread as the subprocesses run
+        from posenoise.cli import main
+
+        threads = torch.get_num_threads()
+        torch.set_num_threads(1)
+        try:
+            assert main(["vo", "train", "--action", action, "--out", str(out), *SMOKE, *extra]) == 0
+        finally:
+            torch.set_num_threads(threads)
+        return
     p = subprocess.run(_posenoise("vo", "train", "--action", action, "--out", str(out), *SMOKE, *extra, nproc=nproc),
                        env=_env(), capture_output=True, text=True, timeout=300)
     assert p.returncode == 0, p.stderr[-3000:]

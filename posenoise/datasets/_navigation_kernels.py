@@ -97,7 +97,7 @@ def _advance(free, x_min, z_min, cell_size, ax, az, bx, bz):  # pragma: no cover
     ex, ez = ax + t_stop * (bx - ax), az + t_stop * (bz - az)
     if t_stop <= 0.0 or not _navigable(free, x_min, z_min, cell_size, ex, ez):
         if t_prev > 0.0:
-            ex, ez = ax + max(t_prev, 0.0) * (bx - ax), az + max(t_prev, 0.0) * (bz - az)
+            ex, ez = ax + t_prev * (bx - ax), az + t_prev * (bz - az)
         else:
             ex, ez = ax, az
     return ex, ez, True

@@ -248,6 +248,7 @@ class StudyConfig:
     vo_seeds: int = 1  # training seeds of both VO recipes; Table 2's two Egomotion rows are over all of them
     vo_sanity: bool = False  # also train the VO on noiseless pairs: Table 2's sanity row (it learns the commands)
     vo_model: str = ""  # what the study's own VO sets train: per_action or unified ("": vo.model)
+    vo_val_every: int = 0  # the study's VO sets validate after every k-th epoch and the last (0: every epoch)
     table2_max_steps: int = 0  # 0: whole tours
     sweep_multipliers: str = "0,0.5,1,1.5,2"
     sweep_tours: int = 0  # short test tours per sweep point (0: all)
@@ -257,7 +258,7 @@ class StudyConfig:
         if self.train_houses < 2:
             raise ConfigError(f"study.train_houses must be >= 2 (train and val are different houses). Got {self.train_houses}")
         for name in ("vo_pairs_per_action", "vo_epochs", "vo_pretrained_pairs_per_action", "table2_max_steps",
-                     "sweep_tours"):
+                     "sweep_tours", "vo_val_every"):
             if getattr(self, name) < 0:
                 raise ConfigError(f"study.{name} must be >= 0. Got {getattr(self, name)}")
         if self.vo_model not in ("", "per_action", "unified"):  # posenoise.vo.train.MODEL_KINDS

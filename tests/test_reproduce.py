@@ -643,3 +643,34 @@ def test_table2_refined_rows_are_each_learned_row_refined_by_open3d_on_the_camer
     with pytest.raises(VOTrainError, match="refine_hw"):
         rows("small", refine_hw=(8, 8))
     assert not (tmp_path / "small").exists()
+
+
+def test_study_vo_val_every_reaches_every_vo_set_of_the_study(tmp_path, monkeypatch):
+    """``study.vo_val_every=K``: every VO set the study trains gets ``val_every=K`` in its stage settings
+    (and so in its key: the sets are redone); 0, the default, leaves the ``vo`` section's (every epoch);
+    a negative value is refused by the config, naming the key."""
+    import posenoise.robustness.reproduce as rep
+    from posenoise.config import ConfigError, load_config
+    from posenoise.robustness.stages import StageRunner
+
+    seen = {}
+
+    def fake_train(settings, d, stages=(), **kw):
+        seen[Path(d).name] = {settings(st).val_every for st in stages}
+        (Path(d) / "trained.txt").write_text("x")
+
+    monkeypatch.setattr(rep, "train_all", fake_train)
+    monkeypatch.setattr(rep, "calibrate_smoother", lambda *a, **k: None)
+    data = rep.StudyData("data/tours_train", "data/tours_test", "oracle", ())
+    for dep in ("data/scenes_train", "data/tours_train"):
+        StageRunner(tmp_path, log=lambda _: None).run(dep, lambda d: (d / "x.txt").write_text("x"), key={})
+    rep._vo_stages(StageRunner(tmp_path, log=lambda _: None), load_config("smoke"), data, progress=False)
+    assert seen and all(v == {1} for v in seen.values()), seen
+    seen.clear()
+    logs = []
+    rep._vo_stages(StageRunner(tmp_path, log=logs.append), load_config("smoke", overrides=["study.vo_val_every=3"]),
+                   data, progress=False)
+    assert seen and all(v == {3} for v in seen.values()), seen
+    assert [line for line in logs if line.startswith("[skip]")] == [], logs  # a new key: every set is redone
+    with pytest.raises(ConfigError, match="study.vo_val_every"):
+        load_config("smoke", overrides=["study.vo_val_every=-1"])

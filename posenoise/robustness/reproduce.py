@@ -229,7 +229,7 @@ def _vo_stage(runner: StageRunner, cfg: Config, name: str, setup: str, pairs: in
     def settings(stage: str) -> TrainSettings:
         epochs = st.vo_epochs if (st.vo_epochs and stage != "joint") else None
         return settings_from_config(cfg, stage, scenes_dir=scenes, train_pairs=pairs or None, epochs=epochs,
-                                    seed=seed, **kw)
+                                    seed=seed, val_every=st.vo_val_every or None, **kw)
 
     def make(d: Path) -> None:
         if given:

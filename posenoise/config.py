@@ -249,6 +249,7 @@ class StudyConfig:
     vo_sanity: bool = False  # also train the VO on noiseless pairs: Table 2's sanity row (it learns the commands)
     vo_model: str = ""  # what the study's own VO sets train: per_action or unified ("": vo.model)
     vo_val_every: int = 0  # the study's VO sets validate after every k-th epoch and the last (0: every epoch)
+    vo_shared_data: bool = False  # the other training seeds train on the first seed's pairs (built once)
     table2_max_steps: int = 0  # 0: whole tours
     sweep_multipliers: str = "0,0.5,1,1.5,2"
     sweep_tours: int = 0  # short test tours per sweep point (0: all)

@@ -674,3 +674,38 @@ def test_study_vo_val_every_reaches_every_vo_set_of_the_study(tmp_path, monkeypa
     assert [line for line in logs if line.startswith("[skip]")] == [], logs  # a new key: every set is redone
     with pytest.raises(ConfigError, match="study.vo_val_every"):
         load_config("smoke", overrides=["study.vo_val_every=-1"])
+
+
+def test_study_vo_shared_data_trains_every_seed_on_the_first_seeds_pairs(tmp_path, monkeypatch):
+    """``study.vo_shared_data``: the other training seeds' sets get the first seed's ``data_seed`` (their
+    own training seed beside it) and every trained recipe one pair cache, so each data set is built once;
+    off (the default), each seed draws its own data and each set builds its own."""
+    import posenoise.robustness.reproduce as rep
+    from posenoise.config import load_config
+    from posenoise.robustness.stages import StageRunner
+
+    seen = {}
+
+    def fake_train(settings, d, stages=(), data_cache=None, **kw):
+        s = settings(stages[0])
+        seen[Path(d).name] = (s.seed, s.data_seed, s.pairs_seed, data_cache)
+        (Path(d) / "trained.txt").write_text("x")
+
+    monkeypatch.setattr(rep, "train_all", fake_train)
+    monkeypatch.setattr(rep, "calibrate_smoother", lambda *a, **k: None)
+    data = rep.StudyData("data/tours_train", "data/tours_test", "oracle", ())
+    for root in ("shared", "own"):
+        for dep in ("data/scenes_train", "data/tours_train"):
+            StageRunner(tmp_path / root, log=lambda _: None).run(dep, lambda d: (d / "x.txt").write_text("x"), key={})
+    cfg = load_config("smoke", overrides=["study.vo_seeds=3", "study.vo_shared_data=true"])
+    rep._vo_stages(StageRunner(tmp_path / "shared", log=lambda _: None), cfg, data, progress=False)
+    seed0 = cfg.seed
+    assert seen["emqa"][:3] == seen["challenge2020"][:3] == (seed0, None, seed0)
+    for k in (1, 2):
+        assert seen[f"emqa_seed{k}"][:3] == seen[f"challenge2020_seed{k}"][:3] == (seed0 + k, seed0, seed0)
+    caches = {id(v[3]) for name, v in seen.items() if name != "noiseless"}
+    assert len(caches) == 1 and seen["emqa"][3] is not None and seen["noiseless"][3] is None
+    seen.clear()
+    rep._vo_stages(StageRunner(tmp_path / "own", log=lambda _: None),
+                   load_config("smoke", overrides=["study.vo_seeds=3"]), data, progress=False)
+    assert seen["emqa_seed2"][:3] == (seed0 + 2, None, seed0 + 2) and all(v[3] is None for v in seen.values())

@@ -250,3 +250,29 @@ def test_calibration_zeroes_the_mean_residual():
         assert torch.equal(model(x).logvar, logvar_before)  # only the delta's bias moves
     assert np.allclose(shift, before.numpy(), atol=1e-7)
     assert np.all(np.abs(after.numpy()) < 1e-6) and np.any(np.abs(before.numpy()) > 1e-3)
+
+
+def test_a_data_seed_shares_one_data_set_between_training_seeds():
+    """``data_seed``: the houses, their split and the pairs (and their sensor noise) are drawn from it, the
+    training from ``seed``; runs of two training seeds on one ``data_seed`` read the same pairs, built once
+    through a shared cache; at None (the default) the data is the training seed's and the settings, the data
+    key and the cache key are those of runs stored before the field existed."""
+    from posenoise.vo.train import stage_datasets
+
+    base = tiny("forward", seed=1, sensor_noise="challenge", actuation_noise="ILQR:1.0")
+    other = tiny("forward", seed=2, data_seed=1, sensor_noise="challenge", actuation_noise="ILQR:1.0")
+    assert "data_seed" not in base.to_dict() and "data_seed" not in base.data_key() and base.pairs_seed == 1
+    assert other.to_dict()["data_seed"] == 1 and other.pairs_seed == 1 and other.to_dict()["seed"] == 2
+    cache: dict = {}
+    a = stage_datasets(base, ["forward"], cache=cache)
+    b = stage_datasets(other, ["forward"], cache=cache)
+    assert len(cache) == 1 and all(a[s]["forward"] is b[s]["forward"] for s in ("train", "val"))
+    fresh = stage_datasets(other, ["forward"])  # built anew: the same pairs, the same frames and noise
+    mine = stage_datasets(tiny("forward", seed=2, sensor_noise="challenge", actuation_noise="ILQR:1.0"), ["forward"])
+    for split in ("train", "val"):
+        x, t, _ = fresh[split]["forward"].batch(np.arange(len(fresh[split]["forward"])))
+        y, u, _ = a[split]["forward"].batch(np.arange(len(a[split]["forward"])))
+        assert torch.equal(x, y) and torch.equal(t, u)
+    assert not np.array_equal(mine["train"]["forward"].pairs.pose_t, a["train"]["forward"].pairs.pose_t)
+    with pytest.raises(VOTrainError, match="data_seed must be a non-negative integer"):
+        tiny("forward", data_seed=-1)

@@ -188,30 +188,39 @@ def _vo_stages(runner: StageRunner, cfg: Config, data: StudyData, *, progress: b
     recipe, the re-trained one on noiseless pairs (stage ``vo/noiseless``, one seed), is Table 2's
     sanity row: with every step of an action alike it can only learn the commands."""
     st = cfg.study
+    # with study.vo_shared_data the other training seeds train on the first seed's pairs, built once
+    # in this process (a resumed run builds them again, the same bytes)
+    shared = {"data_seed": cfg.seed, "cache": {}} if st.vo_shared_data else {}
+    cache = {"cache": shared["cache"]} if shared else {}
     retrained = _vo_stage(runner, cfg, "vo/emqa", "emqa", st.vo_pairs_per_action, st.vo_models,
-                          calibrate=True, tours_train=data.tours_train, progress=progress)
+                          calibrate=True, tours_train=data.tours_train, progress=progress, **cache)
     pretrained = _vo_stage(runner, cfg, "vo/challenge2020", "challenge2020",
                            st.vo_pretrained_pairs_per_action or st.vo_pairs_per_action, st.vo_pretrained_models,
-                           calibrate=False, tours_train=data.tours_train, progress=progress) if st.vo_pretrained else None
+                           calibrate=False, tours_train=data.tours_train, progress=progress,
+                           **cache) if st.vo_pretrained else None
     more, more_pre = [], []
     for k in range(1, st.vo_seeds):  # the same recipes with other training seeds, for Table 2's GT-path rows
         if not st.vo_models:  # a given set is one model set: no seeds of its recipe to add
             more.append(_vo_stage(runner, cfg, f"vo/emqa_seed{k}", "emqa", st.vo_pairs_per_action, "",
-                                  calibrate=False, tours_train=data.tours_train, progress=progress, seed=cfg.seed + k))
+                                  calibrate=False, tours_train=data.tours_train, progress=progress, seed=cfg.seed + k,
+                                  **shared))
         if pretrained is not None and not st.vo_pretrained_models:
             more_pre.append(_vo_stage(runner, cfg, f"vo/challenge2020_seed{k}", "challenge2020",
                                       st.vo_pretrained_pairs_per_action or st.vo_pairs_per_action, "", calibrate=False,
-                                      tours_train=data.tours_train, progress=progress, seed=cfg.seed + k))
+                                      tours_train=data.tours_train, progress=progress, seed=cfg.seed + k, **shared))
     sanity = _vo_stage(runner, cfg, "vo/noiseless", "emqa", st.vo_pairs_per_action, "", calibrate=False,
                        tours_train=data.tours_train, progress=progress, noiseless=True) if st.vo_sanity else None
     return StudyVO(retrained, pretrained, tuple(more), tuple(more_pre), sanity)
 
 
 def _vo_stage(runner: StageRunner, cfg: Config, name: str, setup: str, pairs: int, given: str, *, calibrate: bool,
-              tours_train: str, progress: bool, seed: int | None = None, noiseless: bool = False) -> str:
+              tours_train: str, progress: bool, seed: int | None = None, noiseless: bool = False,
+              data_seed: int | None = None, cache: dict | None = None) -> str:
     """Train (or copy in ``given``) a VO set of set-up ``setup`` as stage ``name``; with ``calibrate``,
     fit the smoother's joint (action, VO) noise on the training houses' tours into it; ``noiseless``:
-    pairs without actuation or sensor noise (the sanity row)."""
+    pairs without actuation or sensor noise (the sanity row); ``data_seed``: the seed of its pairs
+    (None: its training seed's); ``cache``: pair datasets shared with the study's other VO sets
+    (``train_all``'s ``data_cache``)."""
     st, noise = cfg.study, study_noise(cfg)
     own_houses = setup == "emqa"  # the emqa set learns on the study's training houses, the stand-in on its own
     noisy = own_houses and not noiseless
@@ -229,14 +238,14 @@ def _vo_stage(runner: StageRunner, cfg: Config, name: str, setup: str, pairs: in
     def settings(stage: str) -> TrainSettings:
         epochs = st.vo_epochs if (st.vo_epochs and stage != "joint") else None
         return settings_from_config(cfg, stage, scenes_dir=scenes, train_pairs=pairs or None, epochs=epochs,
-                                    seed=seed, val_every=st.vo_val_every or None, **kw)
+                                    seed=seed, val_every=st.vo_val_every or None, data_seed=data_seed, **kw)
 
     def make(d: Path) -> None:
         if given:
             shutil.copytree(given, d, dirs_exist_ok=True, ignore=shutil.ignore_patterns("smoothing", "stage.json"))
         else:
             train_all(settings, d, stages=model_stages(kind), force=True, progress=progress,
-                      runtime=Runtime.create(cfg.runtime.device))
+                      runtime=Runtime.create(cfg.runtime.device), data_cache=cache)
         if calibrate:
             calibrate_smoother(d, runner.path(tours_train), noise=noise, seed=cfg.seed, hfov_deg=cfg.sim.hfov_deg,
                                sensor_noise=VO_FRAMES, tta=cfg.vo.tta_mode, progress=progress)

@@ -40,7 +40,7 @@ def write_pairs(cfg: Config, settings: TrainSettings, out: str | os.PathLike, *,
             ds = data[split][a]
             with progress_bar(total=len(ds), desc=f"{split} {a}", enabled=progress) as bar:
                 folder = write_pair_folder(ds, run.path / split / a, shard_size=shard_size,
-                                           source={"split": split, "seed": settings.seed, "spec": settings.spec,
+                                           source={"split": split, "seed": settings.pairs_seed, "spec": settings.spec,
                                                    "actuation_noise": settings.actuation_noise,
                                                    "houses": settings.houses, "scenes": settings.scenes_dir,
                                                    "pairs_seed": int(ds.seed), **settings.trained_on()},

@@ -90,7 +90,7 @@ MODEL_KINDS = ("per_action", "unified")
 """What a models directory holds (``vo.model``): PointNav-VO's per-action models (:data:`STAGES`) or
 the action-embedding model (:data:`UNIFIED`)."""
 ACTION_EMBEDDING_DIM = 16
-LATE_DEFAULTS = {"pair_episodes": "follow", "val_every": 1}
+LATE_DEFAULTS = {"pair_episodes": "follow", "val_every": 1, "data_seed": None}
 """Settings added after stored runs existed, with the value those runs had: at it, :meth:`TrainSettings.to_dict`
 leaves them out, so a record stored before them still matches."""
 
@@ -175,6 +175,7 @@ class TrainSettings:
     hidden_lr_scale: float = HIDDEN_LR_SCALE  # the head's hidden layer at lr * this (1: PointNav-VO's one rate)
     pair_episodes: str = "follow"  # how the pair episodes meet the actuation noise (vo_pairs.EPISODE_MODES)
     val_every: int = 1  # the val MAE after every k-th epoch and the last (the models do not depend on it)
+    data_seed: int | None = None  # the seed of the data (houses, split, pairs, their sensor noise); None: seed
 
     def __post_init__(self) -> None:
         if self.stage not in STAGES + (UNIFIED,):
@@ -185,6 +186,9 @@ class TrainSettings:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                 raise VOTrainError(f"{name} must be a positive integer. Got {v!r}")
+        if self.data_seed is not None and (isinstance(self.data_seed, bool) or not isinstance(self.data_seed, int)
+                                           or self.data_seed < 0):
+            raise VOTrainError(f"data_seed must be a non-negative integer or None. Got {self.data_seed!r}")
         if not self.lr > 0:
             raise VOTrainError(f"lr must be > 0. Got {self.lr}")
         if self.houses < 2 and self.scenes_dir is None:
@@ -215,6 +219,12 @@ class TrainSettings:
                "sensor_noise": self.sensor_noise, "agent_radius_m": self.agent_radius_m,
                "house_stream": self.house_stream, "texture_seed": self.texture_seed}
         return out if self.pair_episodes == "follow" else {**out, "pair_episodes": self.pair_episodes}
+
+    @property
+    def pairs_seed(self) -> int:
+        """The seed the data is drawn from: ``data_seed``, or ``seed`` when that is None (models of
+        several training seeds on one data set: the same ``data_seed``, other ``seed`` values)."""
+        return self.seed if self.data_seed is None else self.data_seed
 
     @property
     def noise(self) -> LoCoBotNoise | None:
@@ -276,27 +286,36 @@ def training_scenes(settings: TrainSettings) -> tuple[list[Scene], list[Scene]]:
         if len(scenes) < 2:
             raise VOTrainError(f"{settings.scenes_dir}: VO training needs at least 2 scenes (train and val)", param="scenes_dir")
     else:
-        children = seed_stream(settings.seed, settings.house_stream).spawn(settings.houses)
+        children = seed_stream(settings.pairs_seed, settings.house_stream).spawn(settings.houses)
         scenes = [generate_house(c, scene_id=f"vo_house_{i:04d}") for i, c in enumerate(children)]
-    train, val = split_by_scene(len(scenes), val_fraction=settings.val_fraction, seed=settings.seed)
+    train, val = split_by_scene(len(scenes), val_fraction=settings.val_fraction, seed=settings.pairs_seed)
     return [scenes[i] for i in train], [scenes[i] for i in val]
 
 
 DATA_FIELDS = ("spec", "image_hw", "train_pairs", "val_pairs", "seed", "houses", "val_fraction", "actuation_noise",
                "hfov_deg", "scenes_dir", "pairs_dir", "sensor_noise", "camera_height_m", "agent_radius_m",
-               "texture_seed", "house_stream", "pair_episodes")  # the settings a stage's pairs depend on
+               "texture_seed", "house_stream", "pair_episodes", "data_seed")  # the settings a stage's pairs depend on
+
+
+def _data_identity(settings: TrainSettings) -> tuple:
+    """The pairs' identity: :data:`DATA_FIELDS` with the seed the data is drawn from
+    (:attr:`TrainSettings.pairs_seed`), so that stages of other training seeds on one data set share it."""
+    return tuple(settings.pairs_seed if f == "seed" else None if f == "data_seed" else getattr(settings, f)
+                 for f in DATA_FIELDS)
 
 
 def stage_datasets(settings: TrainSettings, actions: Sequence[str], *,
                    cache: dict | None = None) -> dict[str, dict[str, Any]]:
     """``{"train": {action: dataset}, "val": {action: dataset}}`` for the actions a stage reads.
 
-    ``cache``: a dict shared by the stages of one run (:func:`train_all`); datasets of equal
-    :data:`DATA_FIELDS` are built once and keep their frame caches, so the ``right`` and ``joint``
-    stages do not render again the pairs the ``left`` stage rendered (the same pairs, bit for bit).
+    ``cache``: a dict shared by the stages of one run (:func:`train_all`, or of several runs that
+    pass it the same ``data_cache``); datasets of equal :data:`DATA_FIELDS` (the seed being the data's,
+    :attr:`TrainSettings.pairs_seed`) are built once and keep their frame caches, so the ``right`` and
+    ``joint`` stages do not render again the pairs the ``left`` stage rendered (the same pairs, bit for
+    bit), nor does a run of another training seed on the same ``data_seed``.
     """
     if cache is not None:
-        key = tuple(getattr(settings, f) for f in DATA_FIELDS)
+        key = _data_identity(settings)
         have = cache.setdefault(key, {"train": {}, "val": {}})
         missing = [a for a in actions if a not in have["train"]]
         if missing:
@@ -326,7 +345,7 @@ def stage_datasets(settings: TrainSettings, actions: Sequence[str], *,
                                    ("val", val_scenes, settings.val_pairs, 1)):
         grids = [build_navgrid(s, cell_size_m=NAV_CELL_M, agent_radius_m=settings.agent_radius_m) for s in scenes]
         for a in actions:
-            seed = int(seed_stream(settings.seed, f"vo_pairs:{split}:{a}").generate_state(1)[0]) + salt
+            seed = int(seed_stream(settings.pairs_seed, f"vo_pairs:{split}:{a}").generate_state(1)[0]) + salt
             out[split][a] = VOPairDataset(scenes, action=a, spec=settings.spec, num_pairs=n,
                                           image_hw=settings.image_hw, seed=seed, noise=noise, grids=grids,
                                           hfov_deg=settings.hfov_deg, camera_height_m=settings.camera_height_m,
@@ -955,15 +974,16 @@ def _joint_epoch(settings: TrainSettings, models: dict[str, VOModel], optimizer,
 def train_all(settings_for: Callable[[str], TrainSettings], models_dir: str | os.PathLike, *,
               stages: Sequence[str] = STAGES, resume: bool = False, force: bool = False,
               progress: bool = True, workers: int = 0, runtime: Runtime | None = None,
-              tensorboard: bool = True) -> list[StageResult]:
+              tensorboard: bool = True, data_cache: dict | None = None) -> list[StageResult]:
     """Run ``stages`` in order into one models directory (``--action all``); ``workers``, ``runtime``,
     ``tensorboard``: see :func:`train_stage`.
 
     With ``resume``, finished stages (``results.json`` present) are skipped and an interrupted one
-    continues from its ``train_state.pt``.
+    continues from its ``train_state.pt``. ``data_cache``: the pair datasets of earlier runs
+    (:func:`stage_datasets`; by default a new one, shared by this run's stages only).
     """
     results = []
-    cache: dict = {}  # one set of pair datasets (and frame caches) for all stages
+    cache: dict = {} if data_cache is None else data_cache  # pair datasets (and frame caches) for every stage
     for stage in stages:
         settings = settings_for(stage)
         out = Path(models_dir) / stage

@@ -139,3 +139,30 @@ def test_bad_noise_specs_say_what_was_expected_and_name_no_flag(bad, why):
     with pytest.raises(ActuationNoiseError, match=why) as info:
         LoCoBotNoise.parse(bad)
     assert "--" not in str(info.value)
+
+
+def test_one_stacked_draw_is_one_truncnorm_call_per_dimension_bit_for_bit():
+    """``sample_truncated`` draws every dimension of several truncated Gaussians in one scipy call; it must
+    give what one ``truncnorm.rvs(size=n)`` per dimension gives (the order the draws had before it), to
+    the bit, and leave the generator in the same state; a dimension without noise draws nothing."""
+    from scipy.stats import truncnorm
+
+    from posenoise.noise.actuation import TruncatedGaussian, sample_truncated
+
+    lin = TruncatedGaussian((0.01, -0.002), (4e-5, 9e-6))
+    rot = TruncatedGaussian((0.003,), (2e-5,))
+    flat = TruncatedGaussian((0.02, 0.0), (1e-5, 0.0))  # its second dimension has no noise
+    for n in (1, 2, 5, 64):
+        lower = np.tile([-0.05, np.nan], (n, 1))
+        parts = [(lin, lower), (rot, None), (flat, None)]
+        a, b = np.random.default_rng([n, 1]), np.random.default_rng([n, 1])
+        got = sample_truncated(a, n, parts)
+        for (g, low), out in zip(parts, got):
+            lo, hi = (np.broadcast_to(v, (n, len(g.mean))) for v in g.bounds(low))
+            for k in range(len(g.mean)):
+                if g.std[k] == 0:
+                    assert np.all(out[:, k] == g.mean[k])
+                else:
+                    want = truncnorm.rvs(lo[:, k], hi[:, k], loc=g.mean[k], scale=g.std[k], size=n, random_state=b)
+                    assert np.array_equal(out[:, k], want), (n, k)
+        assert a.random() == b.random()

@@ -114,22 +114,46 @@ class TruncatedGaussian:
 
     def sample(self, rng: np.random.Generator, n: int, *, lower: np.ndarray | None = None) -> np.ndarray:
         """``(n, d)`` samples; ``lower`` as in :meth:`bounds` (``(n, d)``)."""
+        return sample_truncated(rng, n, [(self, lower)])[0]
+
+    def _draw_parts(self, n: int, lower: np.ndarray | None):
+        """``(lo, hi, loc, scale)`` rows ``(k, n)`` of the dimensions with noise, and the ``(n, d)`` output
+        holding the mean in the dimensions without (they draw nothing)."""
         lo, hi = self.bounds(lower)
-        lo, hi = np.broadcast_to(lo, (n, len(self.mean))), np.broadcast_to(hi, (n, len(self.mean)))
-        std = self.std
-        out = np.empty((n, len(self.mean)))
-        for k in range(len(self.mean)):
-            if std[k] == 0:
-                out[:, k] = self.mean[k]
-            else:
-                out[:, k] = truncnorm.rvs(lo[:, k], hi[:, k], loc=self.mean[k], scale=std[k], size=n,
-                                          random_state=rng)
-        return out
+        d = len(self.mean)
+        lo, hi = np.broadcast_to(lo, (n, d)), np.broadcast_to(hi, (n, d))
+        std, mean = self.std, np.asarray(self.mean, float)
+        out = np.empty((n, d))
+        live = np.flatnonzero(std != 0)
+        out[:, std == 0] = mean[std == 0]
+        return out, live, (lo[:, live].T, hi[:, live].T, np.repeat(mean[live, None], n, 1),
+                           np.repeat(std[live, None], n, 1))
 
     def moments(self, *, lower: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """Mean and variance per dimension under the truncation (``(d,)`` or ``(n, d)``)."""
         lo, hi = self.bounds(lower)
         return truncated_moments(np.asarray(self.mean), self.std, lo, hi)
+
+
+def sample_truncated(rng: np.random.Generator, n: int,
+                     parts: list[tuple[TruncatedGaussian, np.ndarray | None]]) -> list[np.ndarray]:
+    """``n`` samples of each ``(gaussian, lower)`` in ``parts`` (``(n, d)`` each; ``lower`` as in
+    :meth:`TruncatedGaussian.bounds`), in one draw: dimension by dimension, part by part, ``n`` uniforms
+    each, mapped through scipy's ``truncnorm`` inverse CDF (a dimension without noise draws nothing),
+    which is the order and arithmetic of one ``truncnorm.rvs(size=n)`` call per dimension (the same
+    values from the same generator state) at a fraction of its per-call cost."""
+    outs, rows, slots = [], [], []
+    for g, lower in parts:
+        out, live, cols = g._draw_parts(n, lower)
+        outs.append(out)
+        rows.append(cols)
+        slots += [(len(outs) - 1, k) for k in live]
+    if slots:
+        lo, hi, loc, scale = (np.concatenate([r[i] for r in rows]) for i in range(4))
+        vals = truncnorm.rvs(lo, hi, loc=loc, scale=scale, size=lo.shape, random_state=rng)
+        for row, (j, k) in zip(vals, slots):
+            outs[j][:, k] = row
+    return outs
 
 
 @dataclass(frozen=True)
@@ -233,8 +257,9 @@ class LoCoBotNoise:
             if idx.size == 0:
                 continue
             model, lin_lower, rot_lower, rot_sign = self._parts(a, spec)
-            lin = model.linear.sample(rng, idx.size, lower=None if lin_lower is None else np.tile(lin_lower, (idx.size, 1)))
-            rot = model.rotation.sample(rng, idx.size, lower=None if rot_lower is None else np.tile(rot_lower, (idx.size, 1)))
+            lin, rot = sample_truncated(rng, idx.size, [
+                (model.linear, None if lin_lower is None else np.tile(lin_lower, (idx.size, 1))),
+                (model.rotation, None if rot_lower is None else np.tile(rot_lower, (idx.size, 1)))])
             out[idx, 0] = self.multiplier * lin[:, 0]
             out[idx, 1] = self.multiplier * lin[:, 1]
             out[idx, 2] = self.multiplier * rot_sign * rot[:, 0]

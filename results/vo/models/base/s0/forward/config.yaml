@@ -45,7 +45,7 @@ params:
 config: null
 environment:
   python: 3.11.7
-  platform: Linux-6.18.44-fc-v5701-x86_64-with-glibc2.36
+  platform: Linux-7.3.0-fc-v793-x86_64-with-glibc2.36
   packages:
     posenoise: 0.1.0
     numpy: 2.4.6
@@ -58,4 +58,4 @@ environment:
     filterpy: 2.0.0
     matplotlib: 3.11.2
     evo: 1.38.1
-  git_commit: 6b054d3b3822346ee08500defdc9f4bb6695d21e
+  git_commit: 0bd61cd6c65bc0d4e3ab49b4eebb50654c5fc811

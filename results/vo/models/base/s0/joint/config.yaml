@@ -45,7 +45,7 @@ params:
 config: null
 environment:
   python: 3.11.7
-  platform: Linux-6.18.44-fc-v5701-x86_64-with-glibc2.36
+  platform: Linux-7.3.0-fc-v793-x86_64-with-glibc2.36
   packages:
     posenoise: 0.1.0
     numpy: 2.4.6
@@ -58,4 +58,4 @@ environment:
     filterpy: 2.0.0
     matplotlib: 3.11.2
     evo: 1.38.1
-  git_commit: 5532d12cde18f736d0dc3a764afa705f8f32e9eb
+  git_commit: 1cab7f8af44409f0e0a3abf760f93c4eb5ba172a

@@ -45,7 +45,7 @@ params:
 config: null
 environment:
   python: 3.11.7
-  platform: Linux-6.18.44-fc-v5701-x86_64-with-glibc2.36
+  platform: Linux-7.3.0-fc-v793-x86_64-with-glibc2.36
   packages:
     posenoise: 0.1.0
     numpy: 2.4.6
@@ -58,4 +58,4 @@ environment:
     filterpy: 2.0.0
     matplotlib: 3.11.2
     evo: 1.38.1
-  git_commit: 78eeaf56d713d575547eb564a21b9f91d7bae034
+  git_commit: fd241399b841b9c4f1b09adb39c555fb64864729

@@ -276,3 +276,17 @@ def test_a_data_seed_shares_one_data_set_between_training_seeds():
     assert not np.array_equal(mine["train"]["forward"].pairs.pose_t, a["train"]["forward"].pairs.pose_t)
     with pytest.raises(VOTrainError, match="data_seed must be a non-negative integer"):
         tiny("forward", data_seed=-1)
+
+
+def test_cli_data_seed_reaches_the_settings_and_a_bad_one_exits_2(tmp_path, capsys):
+    from posenoise.cli import build_parser
+    from posenoise.cli.vo import _settings
+    from posenoise.config import load_config
+
+    args = build_parser().parse_args(["vo", "train", "--action", "forward", "--profile", "smoke", "--data-seed", "3", "--out", str(tmp_path)])
+    s = _settings(load_config("smoke"), "forward", args)
+    assert (s.data_seed, s.pairs_seed, s.seed) == (3, 3, 0)
+    code = main(["vo", "train", "--action", "all", "--profile", "smoke", "--data-seed", "-1", "--out", str(tmp_path / "bad"), "--quiet"])
+    err = capsys.readouterr().err
+    assert code == 2 and "data_seed must be a non-negative integer" in err and len(err.strip().splitlines()) == 1
+    assert not (tmp_path / "bad").exists()

@@ -66,6 +66,10 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p_vtrain.add_argument("--val-every", type=int, default=None, metavar="K",
                           help="the validation MAE after every K-th epoch and the last (default 1; the weights "
                                "do not depend on it, only the log's val columns, NaN between)")
+    p_vtrain.add_argument("--data-seed", type=int, default=None, metavar="N",
+                          help="the seed of the data (houses, their split, the pairs and their noise); default: "
+                               "the training seed (the profile's seed, --set seed=K): several training seeds on "
+                               "one data set take one --data-seed")
     p_vtrain.add_argument("--no-tensorboard", action="store_true",
                           help="no TensorBoard event files (default: DIR/<stage>/tensorboard, beside log.csv)")
     add_profile_args(p_vtrain)
@@ -178,7 +182,8 @@ def _settings(cfg: Config, stage: str, args: argparse.Namespace) -> TrainSetting
         augment=getattr(args, "augment", None), calibrate=not getattr(args, "no_calibrate", False),
         scenes_dir=None if args.scenes is None else str(Path(args.scenes).resolve()),
         pairs_dir=None if getattr(args, "pairs", None) is None else str(Path(args.pairs).resolve()),
-        pair_episodes=args.pair_episodes, val_every=getattr(args, "val_every", None))
+        pair_episodes=args.pair_episodes, val_every=getattr(args, "val_every", None),
+        data_seed=getattr(args, "data_seed", None))
 
 
 def _train(args: argparse.Namespace) -> list[StageResult]:

@@ -8,7 +8,8 @@ side by side:
     render        ``sim bench --size 128``: the batched render against bare per-frame ``cast_rays``
                   (goal >= 0.9), and frame by frame.
     vo loop       ``vo bench --profile quick``: the training loop against the model alone (>= 0.9).
-    vo step       the same run: the step's GFLOP/s against a float32 matmul's (>= 0.5).
+    vo step       the same run: the step's GFLOP/s against the host's peak, the faster of a float32
+                  matmul and a float32 convolution (>= 0.5).
     memory        ``memory bench``: projection + update against a bare ``scatter_reduce`` (>= 0.8).
 
 ``quick``: tiny sizes, for the tests (the figures then mean nothing).
@@ -82,7 +83,7 @@ def _one_run(quick: bool) -> dict[str, dict[str, Any]]:
                        "unit": "frames/s", "frame_by_frame_ratio": sim["ratio"], "bare": sim["raycast_fps"]},
             "vo loop": {"ratio": vo["ratio"], "rate": vo["loop_sps"], "unit": "samples/s", "bare": vo["model_sps"]},
             "vo step": {"ratio": vo["peak_fraction"], "rate": vo["step_gflops"], "unit": "GFLOP/s",
-                        "bare": vo["matmul_gflops"]},
+                        "bare": vo["peak_gflops"]},
             "memory": {"ratio": mem["ratio"], "rate": mem["memory_fps"], "unit": "frames/s", "bare": mem["scatter_fps"]}}
 
 

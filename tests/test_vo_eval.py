@@ -443,7 +443,8 @@ def test_cli_pairs_then_train_from_them_and_bench(tmp_path, capsys):
     assert main(["vo", "bench", "--profile", "smoke", "--pairs", "8", "--epochs", "1", "--json"]) == 0
     r = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert {"loop_sps", "model_sps", "ratio"} <= set(r) and r["loop_sps"] > 0 and r["model_sps"] > 0
-    assert r["peak_fraction"] == pytest.approx(r["step_gflops"] / r["matmul_gflops"])
+    assert r["peak_gflops"] == max(r["matmul_gflops"], r["conv_gflops"]) > 0
+    assert r["peak_fraction"] == pytest.approx(r["step_gflops"] / r["peak_gflops"])
     assert r["step_gflops"] == pytest.approx(r["step_gflop"] * r["warm_model_sps"])
 
 
@@ -607,3 +608,11 @@ def test_vo_step_flops_are_the_closed_form_of_its_convolutions_and_matmuls():
     assert got == pytest.approx(sum(expected), rel=1e-9)
     assert all(p.grad is None for p in model.parameters())
     assert matmul_gflops(n=64, repeats=2) > 0
+    # the convolution reference's count is what the flop counter counts for it
+    from torch.utils.flop_counter import FlopCounterMode
+
+    from posenoise.vo.bench import conv_flop, conv_gflops
+    with FlopCounterMode(display=False) as counter:
+        torch.nn.functional.conv2d(torch.rand(2, 16, 8, 8), torch.rand(8, 16, 3, 3), padding=1)
+    assert counter.get_total_flops() == conv_flop(16, 8, 2)
+    assert conv_gflops(channels=16, hw=8, batch=2, repeats=2) > 0

@@ -297,6 +297,7 @@ def run(args: argparse.Namespace) -> int:
                   f"{r['source']}{', %d workers' % r['workers'] if r['workers'] else ''}: loop {r['loop_sps']:.0f} samples/s (first epoch {r['first_epoch_sps']:.0f}), "
                   f"model alone {r['model_sps']:.0f} samples/s, ratio {r['ratio']:.2f}; the step "
                   f"{r['step_gflops']:.1f} GFLOP/s ({r['step_gflop']:.3f} GFLOP a sample) = {r['peak_fraction']:.2f} of "
-                  f"a float32 matmul's {r['matmul_gflops']:.1f} GFLOP/s")
+                  f"the host's peak {r['peak_gflops']:.1f} GFLOP/s (float32 matmul {r['matmul_gflops']:.1f}, 3x3 "
+                  f"convolution {r['conv_gflops']:.1f})")
         return 0
     raise AssertionError(args.vo_command)

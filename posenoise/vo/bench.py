@@ -24,10 +24,16 @@ Against what the cores can do:
                    element-wise work and Adam's update, a few percent, are not counted).
     step_gflops    ``step_gflop * warm_model_sps`` (the model's rate after its first epoch, which
                    pays oneDNN's first-call set-up): the model's achieved rate.
-    matmul_gflops  the host's own reference: the best of a few large float32 matmuls
-                   (``2 n^3`` operations for ``n x n`` matrices, :func:`matmul_gflops`), on the same
-                   device and threads.
-    peak_fraction  ``step_gflops / matmul_gflops``.
+    matmul_gflops  the best of a few large float32 matmuls (``2 n^3`` operations for ``n x n``
+                   matrices, :func:`matmul_gflops`), on the same device and threads.
+    conv_gflops    the best of a few large float32 3x3 convolutions (:func:`conv_gflops`: channels-last,
+                   the VO's layout), on the same device and threads.
+    peak_gflops    the host's own reference: the faster of the two. Each library reaches the cores'
+                   peak on some hosts and not on others: on a 2-core AMD EPYC with AVX-512 (family 26,
+                   2026-12-24) MKL's matmul ran at 142 GFLOP/s and oneDNN's convolution at 357-379 (MKL
+                   dispatches its AVX-512 kernels on Intel CPUs only), so the matmul alone made the VO
+                   step look 2.6x closer to the peak than it was.
+    peak_fraction  ``step_gflops / peak_gflops``.
 """
 
 from __future__ import annotations
@@ -45,7 +51,7 @@ from posenoise.vo.losses import regression_loss
 from posenoise.vo.model import VOModel
 from posenoise.vo.train import TrainSettings, VOTrainError, settings_from_config, stage_datasets, train_epoch
 
-__all__ = ["bench_vo", "matmul_gflops", "step_gflop"]
+__all__ = ["bench_vo", "conv_flop", "conv_gflops", "matmul_gflops", "step_gflop"]
 
 
 def matmul_gflops(device: torch.device | str = "cpu", *, n: int = 2048, repeats: int = 5) -> float:
@@ -64,6 +70,34 @@ def matmul_gflops(device: torch.device | str = "cpu", *, n: int = 2048, repeats:
         sync()
         best = min(best, time.perf_counter() - t0)
     return 2.0 * n**3 / best / 1e9
+
+
+def conv_gflops(device: torch.device | str = "cpu", *, channels: int = 512, hw: int = 32, batch: int = 4,
+                repeats: int = 5) -> float:
+    """GFLOP/s of the best of ``repeats`` float32 3x3 convolutions (``channels`` to ``channels // 2``,
+    ``hw x hw``, padding 1, channels-last; ``2 * batch * hw^2 * channels * channels // 2 * 9`` operations
+    each) on ``device``, after one untimed: the convolution library's practical peak."""
+    dev = torch.device(device)
+    g = torch.Generator().manual_seed(0)
+    x = torch.rand(batch, channels, hw, hw, generator=g).to(dev).contiguous(memory_format=torch.channels_last)
+    w = torch.rand(channels // 2, channels, 3, 3, generator=g).to(dev).contiguous(memory_format=torch.channels_last)
+    sync = (lambda: torch.cuda.synchronize(dev)) if dev.type == "cuda" else (lambda: None)
+    with torch.no_grad():
+        torch.nn.functional.conv2d(x, w, padding=1)
+        sync()
+        best = float("inf")
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            torch.nn.functional.conv2d(x, w, padding=1)
+            sync()
+            best = min(best, time.perf_counter() - t0)
+    return conv_flop(channels, hw, batch) / best / 1e9
+
+
+def conv_flop(channels: int, hw: int, batch: int) -> float:
+    """Float operations of :func:`conv_gflops`'s convolution: ``2 * batch * hw^2 * channels *
+    (channels // 2) * 9`` (a multiply and an add per weight and output pixel)."""
+    return 2.0 * batch * hw * hw * channels * (channels // 2) * 9
 
 
 def step_gflop(model: VOModel, x: torch.Tensor, target: torch.Tensor) -> float:
@@ -132,11 +166,12 @@ def bench_vo(cfg: Config, *, pairs: int = 512, epochs: int | None = None, seed: 
     loop_sps, model_sps = n / sum(loop_s), n / sum(model_s)
     later = loop_s[1:]
     flop = step_gflop(fresh()[0], *batches[0])
-    peak = matmul_gflops(rt.device)
+    mm, conv = matmul_gflops(rt.device), conv_gflops(rt.device)
+    peak = max(mm, conv)
     warm = n_train * (settings.epochs - 1) / sum(model_s[1:]) if settings.epochs > 1 else model_sps
     return {"loop_sps": loop_sps, "model_sps": model_sps, "ratio": loop_sps / model_sps,
-            "warm_model_sps": warm, "step_gflop": flop, "step_gflops": flop * warm, "matmul_gflops": peak,
-            "peak_fraction": flop * warm / peak,
+            "warm_model_sps": warm, "step_gflop": flop, "step_gflops": flop * warm, "matmul_gflops": mm,
+            "conv_gflops": conv, "peak_gflops": peak, "peak_fraction": flop * warm / peak,
             "first_epoch_sps": n_train / loop_s[0],
             "later_epoch_sps": n_train * len(later) / sum(later) if later else None,
             "later_epoch_ratio": sum(model_s[1:]) / sum(later) if later else None,

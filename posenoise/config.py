@@ -12,8 +12,10 @@ Every key is checked: an unknown key, a value of the wrong type or an impossible
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import os
+import types
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Iterable, get_type_hints
@@ -118,8 +120,10 @@ class VOConfig:
     # test-time augmentation (vo.predict.tta_delta) in Table 2, the calibration and the vo: sources
     tta: bool = True
     # with tta: also the mirrored counterparts (false: the swapped turn alone, which the VO study's 3
-    # seeds favour: docs/vo.md, "Table 2's rows over 3 seeds"; the default stays until the quick rerun)
-    tta_mirror: bool = True
+    # seeds favour for sets trained with depth noise: docs/vo.md, "Table 2's rows over 3 seeds"; auto:
+    # the swap alone for those, both for sets trained on clean depth, vo.predict.tta_flags; the
+    # default stays until the quick rerun)
+    tta_mirror: bool | str = True
     model: str = "unified"
     # reproduce's Table 2 also gives the re-trained and stand-in rows and the driven VO refined by
     # Open3D's RGB-D odometry on the agent's camera frames (sim size, the VO's sensor noise, Redwood
@@ -133,14 +137,19 @@ class VOConfig:
 
     @property
     def tta_mode(self) -> bool | str:
-        """How the studies' VO predicts: False (plain), True (mirror + swap) or ``"swap"`` (the swap alone)."""
-        return "swap" if self.tta and not self.tta_mirror else self.tta
+        """How the studies' VO predicts: False (plain), True (mirror + swap), ``"swap"`` (the swap alone)
+        or ``"auto"`` (per set: :func:`posenoise.vo.predict.tta_flags`)."""
+        if not self.tta:
+            return False
+        return "auto" if self.tta_mirror == "auto" else True if self.tta_mirror else "swap"
 
     def __post_init__(self) -> None:
         _positive(self, "image_width", "image_height", "train_pairs_per_action", "val_pairs_per_action",
                   "epochs", "batch_size", "lr", "joint_epochs", "houses", "base_width")
         if not self.hidden_lr_scale > 0:
             raise ConfigError(f"vo.hidden_lr_scale must be > 0. Got {self.hidden_lr_scale}")
+        if self.tta_mirror not in (True, False, "auto"):
+            raise ConfigError(f"vo.tta_mirror must be true, false or auto. Got {self.tta_mirror!r}")
         if self.houses < 2:
             raise ConfigError(f"vo.houses must be >= 2 (train and val are different houses). Got {self.houses}")
         if self.model not in ("per_action", "unified"):  # posenoise.vo.train.MODEL_KINDS
@@ -480,7 +489,13 @@ def computed_config(cfg: "Config") -> dict[str, Any]:
     return {k: v for k, v in config_to_dict(cfg).items() if k != "runtime"}
 
 
-def _check_value(key: str, value: Any, expected: type) -> Any:
+def _check_value(key: str, value: Any, expected: Any) -> Any:
+    if isinstance(expected, types.UnionType):  # e.g. bool | str: the first type the value is
+        for option in expected.__args__:
+            with contextlib.suppress(ConfigError):
+                return _check_value(key, value, option)
+        names = " or ".join(t.__name__ for t in expected.__args__)
+        raise ConfigError(f"{key} must be of type {names}. Got {value!r} ({type(value).__name__})")
     if expected is bool:
         if isinstance(value, bool):
             return value

@@ -306,3 +306,36 @@ def test_swap_only_tta_is_a_mode_of_the_set_the_config_and_the_calibration_file(
     assert cfg.vo.tta_mode == "swap" and load_config("smoke").vo.tta_mode is True
     with pytest.raises(VOError, match="unknown test-time augmentation 'both'"):
         load_vo_set(tmp_path, tta="both")
+
+
+def test_auto_tta_mirrors_only_for_sets_trained_without_depth_noise(tmp_path):
+    """``tta="auto"`` (``vo.tta_mirror=auto``): the swap alone for a set trained with a depth-noise model
+    (Redwood's distortion depends on the pixel, so its mirror image is not an observation the models
+    saw), mirror + swap for one trained on clean depth or with RGB noise alone; its smoother calibration
+    file is the resolved mode's; the config refuses another value, naming the key."""
+    from posenoise.config import ConfigError
+    from posenoise.noise.actuation import LoCoBotNoise
+    from posenoise.robustness.pose_sources import _cached_vo_set as cached
+    from posenoise.robustness.smoothing import joint_noise_path
+    from posenoise.vo.checkpoints import save_model
+    from posenoise.vo.predict import load_vo_set, mirror_is_biased, tta_flags
+
+    torch.manual_seed(0)
+    kinds = {"clean": None, "rgb": "gaussian:0.1", "challenge": "gaussian:0.1,redwood:1"}
+    for name, noise in kinds.items():
+        for a in ("forward", "left", "right"):
+            save_model(VOModel((32, 32), base_width=8), tmp_path / name / a / "model.pt", action=a, spec="emqa",
+                       trained_on={"sensor_noise": noise})
+    modes = {name: load_vo_set(tmp_path / name, tta="auto").tta_mode for name in kinds}
+    assert modes == {"clean": True, "rgb": True, "challenge": "swap"}
+    assert mirror_is_biased({"sensor_noise": "redwood"}) and not mirror_is_biased({})
+    assert tta_flags("auto", {"sensor_noise": "challenge"}) == (True, False) and tta_flags("auto") == (True, True)
+    assert cached(str(tmp_path / "challenge"), tta="auto").tta_mode == "swap"
+    assert cached(str(tmp_path / "clean"), tta="auto").tta_mode is True
+    noise = LoCoBotNoise.parse("ILQR:1")
+    assert joint_noise_path(tmp_path, noise, tta=modes["challenge"]).name == "LoCoBot-ILQR_1+tta-swap.json"
+    cfg = load_config("smoke", overrides=["vo.tta_mirror=auto"])
+    assert cfg.vo.tta_mode == "auto" and load_config("smoke", overrides=["vo.tta_mirror=auto", "vo.tta=false"]).vo.tta_mode is False
+    for bad in ("maybe", "1"):
+        with pytest.raises(ConfigError, match="vo.tta_mirror"):
+            load_config("smoke", overrides=[f"vo.tta_mirror={bad}"])

@@ -316,5 +316,5 @@ def _cached_vo_set(models_dir: str, tta: bool | str = False) -> VOSet:
     if key not in _VO_CACHE:
         _VO_CACHE.clear()
         _VO_CACHE[key] = load_vo_set(root)
-    on, mirror = tta_flags(tta)
+    on, mirror = tta_flags(tta, _VO_CACHE[key].trained_on)
     return dataclasses.replace(_VO_CACHE[key], tta=True, tta_mirror=mirror) if on else _VO_CACHE[key]

@@ -152,7 +152,7 @@ def table2(out: str | os.PathLike, *, tours_dir: str | os.PathLike, vo_dir: str 
     if vo_pretrained_seeds and vo_pretrained is None:
         raise PosenoiseError("vo_pretrained_seeds needs vo_pretrained (the first seed's set)", param="vo_pretrained_seeds")
     models = Table2Models(vo, load(vo_pretrained) if vo_pretrained is not None else None, vo_sigmas(vo.files),
-                          joint_noise_path(vo_dir, noise, tta=tta).is_file(), tuple(load(d) for d in vo_seeds),
+                          joint_noise_path(vo_dir, noise, tta=vo.tta_mode).is_file(), tuple(load(d) for d in vo_seeds),
                           tuple(load(d) for d in vo_pretrained_seeds), None if vo_sanity is None else load(vo_sanity))
     ts = load_tour_set(tours_dir)
     run = open_run(out, experiment="table2", force=force, tours=str(Path(tours_dir).resolve()), vo=vo.describe(),
@@ -182,7 +182,7 @@ def table2(out: str | os.PathLike, *, tours_dir: str | os.PathLike, vo_dir: str 
     if plot:
         run.write_bytes("trajectories.png", _figure(ts.scenes[0], est, smoothers, noise))
     run.write_results(rows, paper=PAPER_TABLE2, noise=str(noise), collided_step_fraction=float(np.mean(est.bumped)),
-                      joint_calibration=str(joint_noise_path(vo_dir, noise, tta=tta)) if models.joint else None)
+                      joint_calibration=str(joint_noise_path(vo_dir, noise, tta=vo.tta_mode)) if models.joint else None)
     return rows
 
 
@@ -368,7 +368,7 @@ def calibrate_smoother(models_dir: str | os.PathLike, tours_dir: str | os.PathLi
         rec["vo_deltas"].append(d)
         rec["true_deltas"].append(deltas(truth))
     joint = fit_joint_noise(**rec, noise=str(noise))
-    path = save_joint_noise(joint, joint_noise_path(models_dir, noise, tta=tta))
+    path = save_joint_noise(joint, joint_noise_path(models_dir, noise, tta=vo.tta_mode))  # "auto" resolved
     return {"file": str(path), "tours": len(ts.tours), "steps": int(sum(a.size for a in rec["actions"])),
-            "frames": frame_sensor_noise(sensor_noise, vo) or "clean", "tta": tta,
+            "frames": frame_sensor_noise(sensor_noise, vo) or "clean", "tta": vo.tta_mode,
             "models": {f"{a}:{b}": n for (a, b), n in joint.counts.items()}}

@@ -129,20 +129,44 @@ def _val_mae(files: dict[str, Path]) -> dict[int, tuple[float, float, float]]:
     return out
 
 
-def tta_flags(tta: bool | str) -> tuple[bool, bool]:
-    """``(tta, mirror)`` of a TTA mode: False (plain), True (the mirrored and swapped counterparts) or
-    ``"swap"`` (the swapped turn alone: :func:`tta_delta` with ``mirror=False``)."""
+TTA_MODES = (False, True, "swap", "auto")
+"""Test-time augmentation modes (:func:`tta_flags`)."""
+
+
+def tta_flags(tta: bool | str, trained_on: dict[str, Any] | None = None) -> tuple[bool, bool]:
+    """``(tta, mirror)`` of a TTA mode: False (plain), True (the mirrored and swapped counterparts),
+    ``"swap"`` (the swapped turn alone: :func:`tta_delta` with ``mirror=False``) or ``"auto"``: the
+    mirror where it is unbiased, the swap alone where the set was trained with a depth-noise model
+    (``trained_on["sensor_noise"]``; :func:`mirror_is_biased`).
+
+    Why "auto" (docs/vo.md, "The defaults and why"): a mirrored frame is a valid observation of the
+    mirrored scene only when its noise is mirror-symmetric. Redwood's depth distortion depends on the
+    pixel's position, so for models trained with it the mirrored half of the average shifts the mean
+    motion (the VO study's 3 seeds: swap alone 0.512 / 0.521 m against 0.730 / 1.250 m for both, GT
+    tours, 233 steps); for models trained on clean frames both halves help (its ablation rows)."""
+    if tta == "auto":
+        return True, not mirror_is_biased(trained_on or {})
     if tta == "swap":
         return True, False
     if isinstance(tta, bool):
         return tta, True
-    raise VOError(f"unknown test-time augmentation {tta!r}; expected False, True or 'swap'")
+    raise VOError(f"unknown test-time augmentation {tta!r}; expected False, True, 'swap' or 'auto'")
+
+
+def mirror_is_biased(trained_on: dict[str, Any]) -> bool:
+    """Whether mirroring the frames of a set trained as ``trained_on`` records biases its predictions:
+    the set learned a depth-noise model (position-dependent, so not mirror-symmetric)."""
+    from posenoise.noise.sensors import parse_sensor_noise
+
+    sensors = parse_sensor_noise(trained_on.get("sensor_noise"))
+    return sensors is not None and sensors.depth is not None
 
 
 def load_vo_set(models_dir: str | os.PathLike, *, tta: bool | str = False,
                 device: str | torch.device = "cpu") -> VOSet:
     """Load the three models of a models directory (see the module docstring); ``tta``: predict
-    with test-time augmentation (:func:`tta_delta`; ``"swap"``: the swapped turn alone, :func:`tta_flags`);
+    with test-time augmentation (:func:`tta_delta`; ``"swap"``: the swapped turn alone; ``"auto"``: the
+    swap alone for a set trained with depth noise, both otherwise: :func:`tta_flags`);
     ``device``: where they run (posenoise.devices.DEVICE_HELP; the files load on any machine).
 
     Raises:
@@ -152,7 +176,7 @@ def load_vo_set(models_dir: str | os.PathLike, *, tta: bool | str = False,
     from posenoise.devices import resolve_device
 
     dev = resolve_device(device)
-    tta, mirror = tta_flags(tta)
+    tta_flags(tta)  # an unknown mode fails before any file is read
     root = Path(models_dir)
     if not root.is_dir():
         raise VOCheckpointError(f"{root}: no such directory (train models into it with 'posenoise vo train')", param="models_dir")
@@ -164,8 +188,9 @@ def load_vo_set(models_dir: str | os.PathLike, *, tta: bool | str = False,
         model.to(dev)
         files = {name: unified for name in _ACTIONS}
         models = {aid: ActionBound(model, aid) for aid in _ACTIONS.values()}
+        trained_on = dict(meta.get("trained_on") or {})
         return VOSet(models, tuple(meta["input_hw"]), meta["spec"], meta.get("actuation_noise"), files,
-                     dict(meta.get("trained_on") or {}), tta, mirror, val_mae=_val_mae(files), device=dev)
+                     trained_on, *tta_flags(tta, trained_on), val_mae=_val_mae(files), device=dev)
     for name, path in files.items():
         model, meta = load_model(path, action=name)
         models[_ACTIONS[name]], metas[name] = model.to(dev), meta
@@ -175,8 +200,9 @@ def load_vo_set(models_dir: str | os.PathLike, *, tta: bool | str = False,
             if meta[key] != ref[key]:
                 raise VOCheckpointError(f"{files[name]}: {key} {meta[key]!r} differs from the forward model's "
                                         f"{ref[key]!r} ({files['forward']})")
+    trained_on = dict(ref.get("trained_on") or {})
     return VOSet(models, tuple(ref["input_hw"]), ref["spec"], ref.get("actuation_noise"), files,
-                 dict(ref.get("trained_on") or {}), tta, mirror, val_mae=_val_mae(files), device=dev)
+                 trained_on, *tta_flags(tta, trained_on), val_mae=_val_mae(files), device=dev)
 
 
 def frame_sensor_noise(sensor_noise: str | None, vo: VOSet) -> str | None:

@@ -704,7 +704,7 @@ def test_study_vo_shared_data_trains_every_seed_on_the_first_seeds_pairs(tmp_pat
     for k in (1, 2):
         assert seen[f"emqa_seed{k}"][:3] == seen[f"challenge2020_seed{k}"][:3] == (seed0 + k, seed0, seed0)
     caches = {id(v[3]) for name, v in seen.items() if name != "noiseless"}
-    assert len(caches) == 1 and seen["emqa"][3] is not None and seen["noiseless"][3] is None
+    assert len(caches) == 1 and seen["emqa"][3] == {} and seen["noiseless"][3] is None  # emptied after the sets
     seen.clear()
     rep._vo_stages(StageRunner(tmp_path / "own", log=lambda _: None),
                    load_config("smoke", overrides=["study.vo_seeds=3"]), data, progress=False)

@@ -210,6 +210,8 @@ def _vo_stages(runner: StageRunner, cfg: Config, data: StudyData, *, progress: b
                                       tours_train=data.tours_train, progress=progress, seed=cfg.seed + k, **shared))
     sanity = _vo_stage(runner, cfg, "vo/noiseless", "emqa", st.vo_pairs_per_action, "", calibrate=False,
                        tours_train=data.tours_train, progress=progress, noiseless=True) if st.vo_sanity else None
+    if shared:
+        shared["cache"].clear()  # the shared pairs and their rendered frames are not needed again
     return StudyVO(retrained, pretrained, tuple(more), tuple(more_pre), sanity)
 
 

@@ -270,8 +270,15 @@ def test_stages_run_seed_by_seed(tmp_path):
     models = [s.name for s in stages if s.name.startswith("models/")]
     several = [r for r in TABLE2_ROWS if r.seeds is None]  # the rows of the study's seed count
     assert [r.name for r in TABLE2_ROWS if r not in several] == ["noiseless"]
-    assert models == ([f"models/{r.name}/s0" for r in TABLE2_ROWS] + [f"models/{r.name}/s1" for r in several]
-                      + [f"models/{r.name}/s0" for r in ABLATION_ROWS])
+    ablation = models[len(TABLE2_ROWS) + len(several):]
+    assert models[:len(TABLE2_ROWS) + len(several)] == ([f"models/{r.name}/s0" for r in TABLE2_ROWS]
+                                                        + [f"models/{r.name}/s1" for r in several])
+    assert sorted(ablation) == sorted(f"models/{r.name}/s0" for r in ABLATION_ROWS)
     names = [s.name for s in stages]
     assert names.index("eval/table2_gt/paper-ilqr1/s0") < names.index("models/paper-prop05/s0")
     assert names.index("pairs/ilqr1-4x") == names.index("models/pairs4x/s0") - 1
+    # the ablation: the base row, then the rest cheapest first (pixels x epochs x pairs, half for the one
+    # action-embedding model), so a study cut short holds as many rows as it can; at the quick profile:
+    quick = _study_stages(StageRunner(tmp_path), load_config("quick"), 1, ["ablation"], 0, 1, None, 10, False)
+    assert [s.name.split("/")[1] for s in quick if s.name.startswith("models/")] == [
+        "base", "unified", "combined", "flip", "unified96", "epochs3x", "in96", "in128", "pairs4x"]

@@ -53,7 +53,8 @@ model), ``in96`` / ``in128`` (input size), ``combined`` (the recipe options that
 ``unified96`` (the two that won most on their own: the action-embedding model at input 96),
 ``epochs3x`` (the action-embedding model trained three times as long: Table 2's training length),
 ``pairs4x`` (four times the training pairs, from a pair folder), and test-time augmentation as the
-``+ TTA`` row of each. Beside them, Open3D's RGB-D odometry
+``+ TTA`` row of each. They run base first, then cheapest first (:func:`_training_cost`), so a study
+cut short by its machine holds as many rows as it can; the tables keep this order. Beside them, Open3D's RGB-D odometry
 on clean frames at 64 (the base row's input), 96, 128 and 256 px a side (:data:`ABLATION_OPEN3D_SIZES`):
 what a geometric method measures from frames of each size.
 """
@@ -266,13 +267,24 @@ def _study_stages(runner: StageRunner, cfg: Config, seeds: int, parts: Sequence[
            _Stage("data/tours", lambda d: make_tours(runner.path("data/scenes"), d, spec="emqa", seed=0, short_count=0,
                                                      force=True, progress=progress),
                   {"spec": "emqa", "seed": 0, "short_count": 0}, ("data/scenes",))]
-    part_rows = [rows for part, rows in (("table2", TABLE2_ROWS), ("ablation", ABLATION_ROWS)) if part in parts]
+    ablation = sorted(ABLATION_ROWS, key=lambda r: (r is not ABLATION_ROWS[0], _training_cost(cfg, r)))
+    part_rows = [rows for part, rows in (("table2", TABLE2_ROWS), ("ablation", ablation)) if part in parts]
     for rows in part_rows:
         for k in range(max(row.seeds or seeds for row in rows)):
             for row in rows:
                 if k < (row.seeds or seeds):
                     out += _seed_stages(runner, cfg, row, k, workers, max_steps, crop_steps, progress)
     return out
+
+
+def _training_cost(cfg: Config, row: StudyRow) -> float:
+    """A row's training cost relative to the profile's per-action set: input pixels x epochs x pairs, half
+    for the one action-embedding model (one model instead of three and the joint stage: about half the
+    time, docs/vo.md). The ablation runs its rows cheapest first after the base row, so a study cut short by its
+    machine holds as many rows as it can; the tables keep :data:`ABLATION_ROWS`' order."""
+    h, w = row.overrides.get("image_hw", (cfg.vo.image_height, cfg.vo.image_width))
+    unified = (row.model or cfg.vo.model) == UNIFIED
+    return h * w * row.epochs_scale * row.pairs_scale * (0.5 if unified else 1.0)
 
 
 def _seed_stages(runner: StageRunner, cfg: Config, row: StudyRow, k: int, workers: int, max_steps: int | None,

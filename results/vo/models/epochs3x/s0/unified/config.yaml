@@ -1,0 +1,61 @@
+experiment: vo_train_unified
+command:
+- .venv/bin/posenoise
+- vo
+- study
+- --profile
+- quick
+- --seeds
+- '3'
+- --part
+- ablation
+- --out
+- /work/vo_study/out
+- --record
+- results/vo
+- --quiet
+params:
+  stage: unified
+  spec: emqa
+  image_hw:
+  - 64
+  - 64
+  train_pairs: 5000
+  val_pairs: 1000
+  epochs: 24
+  batch_size: 64
+  lr: 0.00025
+  seed: 0
+  houses: 10
+  val_fraction: 0.2
+  actuation_noise: ILQR:1.0
+  base_width: 32
+  predict_logvar: false
+  augment: swap
+  calibrate: true
+  hfov_deg: 90.0
+  scenes_dir: null
+  pairs_dir: null
+  sensor_noise: null
+  camera_height_m: 1.25
+  agent_radius_m: 0.1
+  texture_seed: 0
+  house_stream: vo_houses
+  hidden_lr_scale: 0.1
+config: null
+environment:
+  python: 3.11.7
+  platform: Linux-7.3.0-fc-v793-x86_64-with-glibc2.36
+  packages:
+    posenoise: 0.1.0
+    numpy: 2.4.6
+    scipy: 1.17.1
+    torch: 2.14.1
+    torchvision: 0.29.1
+    open3d-cpu: 0.20.0
+    opencv-python-headless: 5.1.0.95
+    gtsam: 4.3.0
+    filterpy: 2.0.0
+    matplotlib: 3.11.2
+    evo: 1.38.1
+  git_commit: 5b6bb16a0a97060c19f443a8c9caacd8f2c96c95-dirty

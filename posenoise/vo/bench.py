@@ -56,20 +56,26 @@ __all__ = ["bench_vo", "conv_flop", "conv_gflops", "matmul_gflops", "step_gflop"
 
 def matmul_gflops(device: torch.device | str = "cpu", *, n: int = 2048, repeats: int = 5) -> float:
     """GFLOP/s of the best of ``repeats`` float32 ``n x n`` matmuls (``2 n^3`` operations each) on
-    ``device``, after one untimed: the practical peak the VO step is measured against."""
+    ``device``, after one untimed: the practical peak of the matmul library."""
     dev = torch.device(device)
     g = torch.Generator().manual_seed(0)
     a, b = (torch.rand(n, n, generator=g).to(dev) for _ in range(2))
+    return 2.0 * n**3 / _best_seconds(lambda: a @ b, dev, repeats) / 1e9
+
+
+def _best_seconds(fn, dev: torch.device, repeats: int) -> float:
+    """The shortest of ``repeats`` timed calls of ``fn`` on ``dev`` (synchronised on CUDA), after one untimed."""
     sync = (lambda: torch.cuda.synchronize(dev)) if dev.type == "cuda" else (lambda: None)
-    a @ b
-    sync()
-    best = float("inf")
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        a @ b
+    with torch.no_grad():
+        fn()
         sync()
-        best = min(best, time.perf_counter() - t0)
-    return 2.0 * n**3 / best / 1e9
+        best = float("inf")
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            fn()
+            sync()
+            best = min(best, time.perf_counter() - t0)
+    return best
 
 
 def conv_gflops(device: torch.device | str = "cpu", *, channels: int = 512, hw: int = 32, batch: int = 4,
@@ -81,16 +87,7 @@ def conv_gflops(device: torch.device | str = "cpu", *, channels: int = 512, hw: 
     g = torch.Generator().manual_seed(0)
     x = torch.rand(batch, channels, hw, hw, generator=g).to(dev).contiguous(memory_format=torch.channels_last)
     w = torch.rand(channels // 2, channels, 3, 3, generator=g).to(dev).contiguous(memory_format=torch.channels_last)
-    sync = (lambda: torch.cuda.synchronize(dev)) if dev.type == "cuda" else (lambda: None)
-    with torch.no_grad():
-        torch.nn.functional.conv2d(x, w, padding=1)
-        sync()
-        best = float("inf")
-        for _ in range(repeats):
-            t0 = time.perf_counter()
-            torch.nn.functional.conv2d(x, w, padding=1)
-            sync()
-            best = min(best, time.perf_counter() - t0)
+    best = _best_seconds(lambda: torch.nn.functional.conv2d(x, w, padding=1), dev, repeats)
     return conv_flop(channels, hw, batch) / best / 1e9
 
 

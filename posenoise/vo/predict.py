@@ -129,10 +129,6 @@ def _val_mae(files: dict[str, Path]) -> dict[int, tuple[float, float, float]]:
     return out
 
 
-TTA_MODES = (False, True, "swap", "auto")
-"""Test-time augmentation modes (:func:`tta_flags`)."""
-
-
 def tta_flags(tta: bool | str, trained_on: dict[str, Any] | None = None) -> tuple[bool, bool]:
     """``(tta, mirror)`` of a TTA mode: False (plain), True (the mirrored and swapped counterparts),
     ``"swap"`` (the swapped turn alone: :func:`tta_delta` with ``mirror=False``) or ``"auto"``: the
